@@ -1,0 +1,89 @@
+"""Configuration of the fast–slow policy runtime (see ``favla.policy`` for the timing model)."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+
+@dataclasses.dataclass(frozen=True)
+class RuntimeConfig:
+    """How the fast–slow runtime schedules the VLM (prefill) and the action expert (denoise).
+
+    Attributes:
+        mode: ``"adaptive"`` — n_t = max(1, ceil(ν̃_t · n_max)) action-expert (AE) calls per visual cycle from the
+            VLM's predicted force variance ν̃_t (needs a model with a variance head); ``"static"`` — always
+            ``static_n`` calls per cycle (the frequency ablation and the baselines).
+        n_max: N_max, the maximum frequency ratio (AE calls per visual cycle) in adaptive mode. Must be
+            ≤ ``cycle_length``: at most one AE call per control step.
+        static_n: n in static mode (1 = plain chunked execution: one prefill + one denoise per cycle).
+        cycle_length: control steps per visual cycle (one prefill each). 8 steps at 30 Hz = 3.75 visual Hz.
+        execution_horizon: how many leading actions of each predicted chunk may be executed / ensembled
+            (``cycle_length ≤ execution_horizon ≤ action_horizon``). ``None`` = the model's full horizon H.
+        temporal_ensemble: ACT temporal ensemble over every chunk that covers a step (across AE calls and cycles).
+            False: execute the newest chunk's action for the step.
+        ensemble_m: m in the ACT weights w_i = exp(-m·i), i = 0 for the OLDEST covering prediction.
+        fix_state_within_cycle: False (default, the issue's spec): every AE call reads the latest state and force
+            window. True: every AE call of a cycle reads the state captured at the cycle start (the paper figure's
+            "we fix the sampled noise and robot state"); the force window is always the latest.
+        clip_actions: clip executed actions to the environment's action limits (when the caller supplies them).
+        seed: base seed of the per-cycle noise ε (fold_in(seed, episode), then fold_in(cycle)).
+    """
+
+    mode: Literal["adaptive", "static"] = "adaptive"
+    n_max: int = 4
+    static_n: int = 1
+    cycle_length: int = 8
+    execution_horizon: int | None = None
+    temporal_ensemble: bool = True
+    ensemble_m: float = 0.01
+    fix_state_within_cycle: bool = False
+    clip_actions: bool = True
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("adaptive", "static"):
+            raise ValueError(f"RuntimeConfig.mode: expected 'adaptive' or 'static', got {self.mode!r}")
+        if self.cycle_length < 1:
+            raise ValueError(f"RuntimeConfig.cycle_length: expected >= 1, got {self.cycle_length}")
+        if not 1 <= self.n_max <= self.cycle_length:
+            raise ValueError(
+                f"RuntimeConfig.n_max: expected 1 <= n_max <= cycle_length={self.cycle_length} "
+                f"(at most one AE call per control step), got {self.n_max}"
+            )
+        if not 1 <= self.static_n <= self.cycle_length:
+            raise ValueError(
+                f"RuntimeConfig.static_n: expected 1 <= static_n <= cycle_length={self.cycle_length}, "
+                f"got {self.static_n}"
+            )
+        if self.execution_horizon is not None and self.execution_horizon < self.cycle_length:
+            raise ValueError(
+                f"RuntimeConfig.execution_horizon: expected >= cycle_length={self.cycle_length} (a chunk must "
+                f"last until the next cycle's first AE call), got {self.execution_horizon}"
+            )
+        if self.ensemble_m < 0:
+            raise ValueError(f"RuntimeConfig.ensemble_m: expected >= 0, got {self.ensemble_m}")
+
+    @property
+    def max_calls(self) -> int:
+        """Upper bound on AE calls per cycle in this mode (sizes the static schedule arrays)."""
+        return self.n_max if self.mode == "adaptive" else self.static_n
+
+    def horizon(self, action_horizon: int) -> int:
+        """The execution horizon E for a model with chunk length ``action_horizon``; validated against it."""
+        e = action_horizon if self.execution_horizon is None else self.execution_horizon
+        if e > action_horizon:
+            raise ValueError(
+                f"RuntimeConfig.execution_horizon: expected <= action_horizon={action_horizon}, got {e}"
+            )
+        if e < self.cycle_length:
+            raise ValueError(
+                f"RuntimeConfig.cycle_length={self.cycle_length} exceeds the chunk length {e}: the last steps of "
+                f"a cycle would have no action"
+            )
+        return e
+
+    def label(self) -> str:
+        """Short human label, e.g. ``adaptive(N_max=4)`` or ``static(n=2)`` (+ ``, no-ens``)."""
+        base = f"adaptive(N_max={self.n_max})" if self.mode == "adaptive" else f"static(n={self.static_n})"
+        return base if self.temporal_ensemble else base + ", no-ens"

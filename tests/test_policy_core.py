@@ -1,0 +1,270 @@
+"""Fast–slow runtime core: scheduler math, call masks, ACT ensemble, per-cycle noise, input checks, statistics.
+
+Uses a stub model (pure jnp prefill/denoise) so these tests do not depend on the real model's size.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from favla.policy import ensemble as ens
+from favla.policy import schedule
+from favla.policy.config import RuntimeConfig
+from favla.policy.record import stack_cycles
+from favla.policy.runtime import FastSlowPolicy, PolicyModel, _prefill_step
+from favla.policy.stats import summarize_setting, wilson_interval
+from favla.types import InputError, Observation
+
+H, A = 8, 7
+
+
+# ----------------------------------------------------------------------------- scheduler
+@pytest.mark.parametrize("n_max", [1, 2, 4, 8])
+def test_schedule_extremes(n_max):
+    assert int(schedule.num_ae_calls(jnp.array([0.0]), n_max)[0]) == 1
+    assert int(schedule.num_ae_calls(jnp.array([1.0]), n_max)[0]) == n_max
+
+
+def test_schedule_ceilings_at_boundaries():
+    nu = jnp.array([0.0, 1e-6, 0.25, 0.2501, 0.5, 0.50001 + 1e-3, 0.75, 0.76, 0.999, 1.0, -0.3, 1.7, jnp.nan])
+    n = np.asarray(schedule.num_ae_calls(nu, 4))
+    #  ν̃·4 = 0, ~0, 1, 1.0004, 2, 2.004, 3, 3.04, 3.996, 4; out-of-range clipped; NaN → 1
+    np.testing.assert_array_equal(n, [1, 1, 1, 2, 2, 3, 3, 4, 4, 4, 1, 4, 1])
+    np.testing.assert_array_equal(schedule.num_ae_calls_np(np.asarray(nu), 4), n)
+
+
+def test_call_mask_even_spacing():
+    n = jnp.array([1, 2, 3, 4, 8])
+    mask = np.asarray(schedule.call_mask(n, 8, 8))
+    expect = {1: [0], 2: [0, 4], 3: [0, 2, 5], 4: [0, 2, 4, 6], 8: list(range(8))}
+    for row, k in zip(mask, [1, 2, 3, 4, 8]):
+        assert np.flatnonzero(row).tolist() == expect[k] == schedule.call_offsets_np(k, 8)
+        assert row.sum() == k
+
+
+def test_runtime_config_errors():
+    with pytest.raises(ValueError, match="n_max"):
+        RuntimeConfig(n_max=9, cycle_length=8)
+    with pytest.raises(ValueError, match="mode"):
+        RuntimeConfig(mode="fast")
+    with pytest.raises(ValueError, match="execution_horizon"):
+        RuntimeConfig(cycle_length=8, execution_horizon=4)
+    with pytest.raises(ValueError, match="execution_horizon"):
+        RuntimeConfig(execution_horizon=40).horizon(32)
+
+
+# ----------------------------------------------------------------------------- ensemble
+def test_ensemble_hand_computed():
+    m = 0.5
+    buf = ens.init_buffer(1, 4, 1)
+    chunks = {0: [1.0, 2, 3, 4], 1: [10.0, 20, 30, 40], 2: [100.0, 200, 300, 400]}
+    for t, c in chunks.items():
+        buf = ens.insert_jit(buf, jnp.array(c)[None, :, None], jnp.array([True]), jnp.int32(t))
+    a, count = ens.act_jit(buf, jnp.int32(2), m=m, temporal_ensemble=True)
+    # step 2 is covered by chunk@0 (index 2 → 3, oldest, w=1), chunk@1 (index 1 → 20, w=e^-.5),
+    # chunk@2 (index 0 → 100, w=e^-1)
+    w = [1.0, math.exp(-0.5), math.exp(-1.0)]
+    expect = (3 * w[0] + 20 * w[1] + 100 * w[2]) / sum(w)
+    assert int(count[0]) == 3
+    np.testing.assert_allclose(float(a[0, 0]), expect, rtol=1e-6)
+    a_new, _ = ens.act_jit(buf, jnp.int32(2), m=m, temporal_ensemble=False)
+    assert float(a_new[0, 0]) == 100.0
+    # step 4: chunk@0 expired (covers 0..3); chunk@1 index 3 → 40 (oldest now), chunk@2 index 2 → 300
+    a4, c4 = ens.act_jit(buf, jnp.int32(4), m=m, temporal_ensemble=True)
+    assert int(c4[0]) == 2
+    np.testing.assert_allclose(float(a4[0, 0]), (40 + 300 * math.exp(-0.5)) / (1 + math.exp(-0.5)), rtol=1e-6)
+    # slot reuse: a chunk at step 4 goes to slot 0 (chunk@0's, expired) and leaves the live ones intact
+    buf = ens.insert_jit(buf, jnp.array([1000.0, 0, 0, 0])[None, :, None], jnp.array([True]), jnp.int32(4))
+    a4b, c4b = ens.act_jit(buf, jnp.int32(4), m=m, temporal_ensemble=True)
+    w3 = [1.0, math.exp(-0.5), math.exp(-1.0)]
+    assert int(c4b[0]) == 3
+    np.testing.assert_allclose(float(a4b[0, 0]), (40 * w3[0] + 300 * w3[1] + 1000 * w3[2]) / sum(w3), rtol=1e-6)
+
+
+def test_ensemble_mask_is_per_world():
+    buf = ens.init_buffer(2, 4, 1)
+    buf = ens.insert_jit(buf, jnp.ones((2, 4, 1)), jnp.array([True, True]), jnp.int32(0))
+    buf = ens.insert_jit(buf, 5 * jnp.ones((2, 4, 1)), jnp.array([False, True]), jnp.int32(1))
+    a, count = ens.act_jit(buf, jnp.int32(1), m=0.0, temporal_ensemble=True)
+    np.testing.assert_array_equal(np.asarray(count), [1, 2])
+    np.testing.assert_allclose(np.asarray(a[:, 0]), [1.0, 3.0])
+
+
+# ----------------------------------------------------------------------------- runtime with a stub model
+def _stub_prefill(params, obs):
+    # ν̃ from the (normalized) state's first coordinate, so tests can steer the schedule per world.
+    return {"ctx": obs.state}, jnp.clip(obs.state[:, 0], 0.0, 1.0)
+
+
+def _stub_denoise(params, cache, obs, noise):
+    # chunk = noise * scale + latest state's 2nd coordinate: exposes both the noise and the state each call saw.
+    return noise * params["scale"] + obs.state[:, 1][:, None, None]
+
+
+STUB = PolicyModel(_stub_prefill, _stub_denoise, action_horizon=H, action_dim=A, noise_dim=A, has_variance=True,
+                   name="stub")
+STUB_NOVAR = PolicyModel(lambda p, o: (None, None), _stub_denoise, action_horizon=H, action_dim=A, noise_dim=A,
+                         has_variance=False, name="stub_novar")
+
+
+class StubBuilder:
+    def reset(self, raw):
+        pass
+
+    def __call__(self, raw):
+        b = raw["state"].shape[0]
+        return Observation(
+            images={c: jnp.zeros((b, 4, 4, 3)) for c in ("head", "wrist")},
+            image_masks={c: jnp.ones((b,), bool) for c in ("head", "wrist")},
+            state=jnp.asarray(raw["state"], jnp.float32),
+            force_history=jnp.zeros((b, 2, 6)), force_latest=jnp.zeros((b, 2, 6)),
+            tokenized_prompt=jnp.zeros((b, 4), jnp.int32), tokenized_prompt_mask=jnp.ones((b, 4), bool),
+        )
+
+
+def _raw(b, nu, y=0.0):
+    state = np.zeros((b, A), np.float32)
+    state[:, 0] = nu
+    state[:, 1] = y
+    return {"images": {c: np.zeros((b, 16, 16, 3), np.uint8) for c in ("head", "wrist")}, "state": state,
+            "force": np.zeros((b, 7, 6), np.float32), "force_count": np.full((b,), 7, np.int32)}
+
+
+def test_noise_fixed_within_cycle_fresh_across_cycles():
+    cfg = RuntimeConfig(mode="static", static_n=4, cycle_length=4, execution_horizon=H, temporal_ensemble=False)
+    pol = FastSlowPolicy({"scale": jnp.float32(1.0)}, STUB, StubBuilder(), cfg)
+    b = 3
+    pol.reset(_raw(b, 0.0), episode_seed=7)
+    chunks = []
+    for t in range(8):
+        pol.step(_raw(b, 0.0, y=0.0))
+        slot = t % H
+        chunks.append(np.asarray(pol.buf.preds[:, slot]))
+    # all 4 calls of cycle 0 (steps 0..3) saw the same ε; cycle 1 (steps 4..7) a different one
+    for t in range(1, 4):
+        np.testing.assert_array_equal(chunks[t], chunks[0])
+        np.testing.assert_array_equal(chunks[4 + t], chunks[4])
+    assert not np.allclose(chunks[0], chunks[4])
+    # per-world noise differs
+    assert not np.allclose(chunks[0][0], chunks[0][1])
+    # same episode seed → same noise stream (reproducible); another seed → different
+    pol.reset(_raw(b, 0.0), episode_seed=7)
+    pol.step(_raw(b, 0.0))
+    np.testing.assert_array_equal(np.asarray(pol.buf.preds[:, 0]), chunks[0])
+    pol.reset(_raw(b, 0.0), episode_seed=8)
+    pol.step(_raw(b, 0.0))
+    assert not np.allclose(np.asarray(pol.buf.preds[:, 0]), chunks[0])
+
+
+def test_ae_calls_follow_adaptive_schedule_and_latest_state():
+    cfg = RuntimeConfig(mode="adaptive", n_max=4, cycle_length=8, execution_horizon=H, temporal_ensemble=False)
+    pol = FastSlowPolicy({"scale": jnp.float32(0.0)}, STUB, StubBuilder(), cfg)
+    nu = np.array([0.0, 0.3, 1.0], np.float32)  # → n = 1, 2, 4
+    raw = _raw(3, nu)
+    pol.reset(raw)
+    executed = []
+    for t in range(16):
+        raw["state"][:, 1] = t  # the latest state changes every step
+        executed.append(pol.step(raw))
+    rec = pol.records[0]
+    np.testing.assert_array_equal(rec.n, [1, 2, 4])
+    assert [c.tolist() for c in rec.ae_call_steps] == [[0], [0, 4], [0, 2, 4, 6]]
+    assert [c.tolist() for c in pol.records[1].ae_call_steps] == [[8], [8, 12], [8, 10, 12, 14]]
+    # with noise scale 0, the executed action = state[1] at the newest AE call (latest state read per call)
+    ex = np.stack(executed)[:, :, 0]
+    np.testing.assert_array_equal(ex[:, 0], [0] * 8 + [8] * 8)
+    np.testing.assert_array_equal(ex[:, 2], [0, 0, 2, 2, 4, 4, 6, 6, 8, 8, 10, 10, 12, 12, 14, 14])
+    tr = stack_cycles(pol.records)
+    assert tr["ae_call"].sum(axis=0).tolist() == [2, 4, 8]
+    # fix_state_within_cycle: every call of a cycle reads the cycle-start state
+    pol2 = FastSlowPolicy({"scale": jnp.float32(0.0)}, STUB,
+                          StubBuilder(), RuntimeConfig(n_max=4, execution_horizon=H, temporal_ensemble=False,
+                                                       fix_state_within_cycle=True))
+    raw = _raw(3, nu)
+    pol2.reset(raw)
+    ex2 = []
+    for t in range(8):
+        raw["state"][:, 1] = t
+        ex2.append(pol2.step(raw)[:, 0])
+    np.testing.assert_array_equal(np.stack(ex2)[:, 2], np.zeros(8))
+
+
+def test_static_and_adaptive_share_one_compilation():
+    _prefill_step._clear_cache()
+    for cfg in [RuntimeConfig(mode="static", static_n=1), RuntimeConfig(mode="static", static_n=2),
+                RuntimeConfig(mode="adaptive", n_max=8)]:
+        cfg = RuntimeConfig(**{**cfg.__dict__, "execution_horizon": H})
+        pol = FastSlowPolicy({"scale": jnp.float32(1.0)}, STUB, StubBuilder(), cfg)
+        pol.reset(_raw(2, 0.5))
+        pol.step(_raw(2, 0.5))
+    assert _prefill_step._cache_size() == 1
+
+
+def test_adaptive_requires_variance_head_and_input_errors():
+    with pytest.raises(ValueError, match="variance head"):
+        FastSlowPolicy({}, STUB_NOVAR, StubBuilder(), RuntimeConfig(mode="adaptive"))
+    pol = FastSlowPolicy({"scale": jnp.float32(1.0)}, STUB_NOVAR, StubBuilder(),
+                         RuntimeConfig(mode="static", static_n=2, execution_horizon=H))
+    pol.reset(_raw(2, 0.0))
+    pol.step(_raw(2, 0.0))
+    assert np.isnan(pol.records[0].nu).all() and pol.records[0].n.tolist() == [2, 2]
+    bad = _raw(2, 0.0)
+    bad["state"][1, 3] = np.nan
+    with pytest.raises(InputError, match=r"state.*NaN"):
+        pol.step(bad)
+    bad = _raw(2, 0.0)
+    del bad["images"]["wrist"]
+    with pytest.raises(InputError, match="wrist"):
+        pol.step(bad)
+    bad = _raw(2, 0.0)
+    bad["images"]["head"] = bad["images"]["head"].astype(np.float32)
+    with pytest.raises(InputError, match="uint8"):
+        pol.step(bad)
+    with pytest.raises(InputError, match="3 worlds|2 worlds"):
+        pol.step(_raw(3, 0.0))
+    bad = _raw(2, 0.0)
+    bad["force_count"][0] = 9
+    with pytest.raises(InputError, match="force_count"):
+        pol.step(bad)
+
+
+def test_action_unnormalize_and_clip():
+    cfg = RuntimeConfig(mode="static", static_n=1, execution_horizon=H, temporal_ensemble=True)
+    scale = np.arange(1, A + 1, dtype=np.float32)
+    low, high = -np.ones(A, np.float32) * 3, np.ones(A, np.float32) * 3
+    pol = FastSlowPolicy({"scale": jnp.float32(0.0)}, STUB, StubBuilder(), cfg, action_scale=scale,
+                         action_offset=np.full(A, 0.5, np.float32), action_limits=(low, high))
+    raw = _raw(1, 0.0, y=1.0)
+    pol.reset(raw)
+    a = pol.step(raw)
+    np.testing.assert_allclose(a[0], np.clip(1.0 * scale + 0.5, low, high))
+
+
+# ----------------------------------------------------------------------------- statistics
+def test_wilson_interval_known_values():
+    lo, hi = wilson_interval(8, 10)
+    assert abs(lo - 0.4902) < 1e-4 and abs(hi - 0.9433) < 1e-4  # standard table value for 8/10
+    lo, hi = wilson_interval(0, 10)
+    assert lo == 0.0 and abs(hi - 0.2775) < 1e-4
+    lo, hi = wilson_interval(10, 10)
+    assert abs(lo - 0.7225) < 1e-4 and abs(hi - 1.0) < 1e-12
+    with pytest.raises(ValueError):
+        wilson_interval(3, 2)
+
+
+def test_summarize_setting():
+    s = summarize_setting(
+        success=np.array([1, 1, 0, 0], bool), peak_force=np.array([2.0, 4.0, 6.0, 8.0]),
+        safety_stop=np.array([0, 0, 1, 0], bool), failure_reason=np.array([0, 0, 2, 1]),
+        failure_names=["none", "timeout", "excess_force"], ae_calls_per_cycle=np.array([1, 2, 3, 2.0]),
+        policy_s_per_episode=np.array([0.1, 0.1, 0.1, 0.1]),
+    )
+    assert s["success_rate"] == 0.5 and s["successes"] == 2
+    assert s["peak_force_mean"] == 5.0 and abs(s["peak_force_std"] - np.std([2, 4, 6, 8], ddof=1)) < 1e-9
+    assert s["failure_reasons"] == {"excess_force": 1, "timeout": 1}
+    assert s["safety_stop_rate"] == 0.25 and s["ae_calls_per_cycle_mean"] == 2.0
