@@ -1,0 +1,240 @@
+"""Orbax checkpoints of training runs, and loading a trained policy for inference.
+
+Checkpoint format (``ckpt_dir`` = ``TrainConfig.checkpoint_dir``)::
+
+    ckpt_dir/<step>/                  one orbax CheckpointManager step (written to a tmp dir, renamed when complete)
+        params/                       StandardSave: the INFERENCE parameter tree (EMA weights when EMA is on,
+                                      else the current weights), float32, the nested-dict tree of
+                                      favla.models.model.init_params
+        train_state/                  StandardSave: {"step": int32, "rng": uint32[2], "opt_state": optax state over
+                                      the trainable leaves, ["raw_trainable": current trainable leaves, EMA only]}
+        norm_stats/metadata           JsonSave: favla.data.normalize.NormStats as its JSON dict
+        config/metadata               JsonSave: {"format_version": 1, "train_config": TrainConfig.to_dict(),
+                                      "model_config_name": "<variant>_<size>", "model_config_kwargs": {...},
+                                      "model_config": dataclasses.asdict(ModelConfig), "trainable": [bool per leaf],
+                                      "ema": bool, "step": int}
+
+``load_for_inference(ckpt_dir, step=None) -> (params, model_cfg, norm_stats, train_cfg)`` restores the latest (or
+the given) step. ``model_cfg`` is rebuilt with ``favla.models.config.get_model_config(name, **kwargs)`` exactly as
+training built it (kwargs include the resolved dtype and LoRA setting) and checked against the stored dict.
+Saves are atomic (orbax finalizes a step by renaming its tmp dir), so a run killed mid-save leaves the previous step
+as the latest complete checkpoint.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+import warnings
+from typing import Any
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+from jaxtyping import PyTree
+
+from favla.training.config import TrainConfig
+from favla.training.state import TrainState, merge_leaves, split_leaves
+
+FORMAT_VERSION = 1
+ITEMS = ("params", "train_state", "norm_stats", "config")
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint directory is missing, empty or inconsistent; the message names the path."""
+
+
+def make_manager(ckpt_dir: str | pathlib.Path, *, max_to_keep: int | None = 3, read_only: bool = False
+                 ) -> ocp.CheckpointManager:
+    ckpt_dir = pathlib.Path(ckpt_dir).absolute()
+    options = ocp.CheckpointManagerOptions(
+        max_to_keep=max_to_keep,
+        create=not read_only,
+        read_only=read_only,
+        # Synchronous saves: the train loop is not I/O bound at these model sizes, and a finished save() call
+        # means the step is on disk (simpler kill/resume semantics).
+        enable_async_checkpointing=False,
+        cleanup_tmp_directories=not read_only,
+    )
+    return ocp.CheckpointManager(ckpt_dir, options=options, item_names=ITEMS)
+
+
+def _jsonable(x: Any) -> Any:
+    if dataclasses.is_dataclass(x) and not isinstance(x, type):
+        return _jsonable(dataclasses.asdict(x))
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, (np.ndarray, np.generic)) or isinstance(x, jax.Array):
+        return np.asarray(x).tolist()
+    return x
+
+
+def save_checkpoint(
+    mngr: ocp.CheckpointManager,
+    state: TrainState,
+    *,
+    norm_stats_json: dict[str, Any],
+    config_json: dict[str, Any],
+) -> int:
+    """Save ``state`` at ``state.step``; blocks until the step is complete on disk. Returns the step."""
+    step = int(jax.device_get(state.step))
+    ts: dict[str, Any] = {"step": state.step, "rng": state.rng, "opt_state": state.opt_state}
+    if state.ema is not None:
+        ts["raw_trainable"], _ = split_leaves(state.params, state.trainable)
+    cfg = dict(config_json, format_version=FORMAT_VERSION, trainable=list(state.trainable),
+               ema=state.ema is not None, step=step)
+    mngr.save(
+        step,
+        args=ocp.args.Composite(
+            params=ocp.args.StandardSave(state.inference_params()),
+            train_state=ocp.args.StandardSave(ts),
+            norm_stats=ocp.args.JsonSave(_jsonable(norm_stats_json)),
+            config=ocp.args.JsonSave(_jsonable(cfg)),
+        ),
+        force=True,
+    )
+    mngr.wait_until_finished()
+    return step
+
+
+def _abstract(tree: Any) -> Any:
+    """ShapeDtypeStructs (with shardings where the leaves have them) as a restore target."""
+    return jax.tree.map(
+        lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=getattr(x, "sharding", None)), tree
+    )
+
+
+def restore_train_state(mngr: ocp.CheckpointManager, template: TrainState, step: int | None = None) -> TrainState:
+    """Restore a full train state into the structure / shardings of ``template`` (e.g. a freshly built state,
+    abstract or concrete). ``step`` None = latest."""
+    step = mngr.latest_step() if step is None else step
+    if step is None:
+        raise CheckpointError(f"{mngr.directory}: no complete checkpoint to resume from")
+    ts_t: dict[str, Any] = {"step": template.step, "rng": template.rng, "opt_state": template.opt_state}
+    if template.ema is not None:
+        ts_t["raw_trainable"] = split_leaves(template.params, template.trainable)[0]
+    stored_cfg = mngr.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore()))["config"]
+    if bool(stored_cfg.get("ema")) != (template.ema is not None):
+        raise CheckpointError(
+            f"{mngr.directory}/{step}: checkpoint ema={stored_cfg.get('ema')} but this run has "
+            f"ema_decay={'set' if template.ema is not None else 'None'}; resume with the same ema_decay"
+        )
+    if list(stored_cfg.get("trainable", [])) != list(template.trainable):
+        raise CheckpointError(f"{mngr.directory}/{step}: trainable mask differs from this run's (LoRA setting?)")
+    out = mngr.restore(
+        step,
+        args=ocp.args.Composite(
+            params=ocp.args.StandardRestore(_abstract(template.params)),
+            train_state=ocp.args.StandardRestore(_abstract(ts_t)),
+        ),
+    )
+    ts = out["train_state"]
+    params = out["params"]
+    ema = None
+    if template.ema is not None:
+        # "params" holds the EMA weights in the trainable slots; the raw weights were saved separately.
+        ema, _ = split_leaves(params, template.trainable)
+        params = merge_leaves(params, template.trainable, ts["raw_trainable"])
+    return template.replace(step=ts["step"], rng=ts["rng"], params=params, opt_state=ts["opt_state"], ema=ema)
+
+
+def read_config(ckpt_dir: str | pathlib.Path, step: int | None = None) -> tuple[int, dict[str, Any]]:
+    """(step, stored config JSON) of the latest / given step, without reading any arrays."""
+    mngr = _open_read_only(ckpt_dir)
+    step = _pick_step(mngr, ckpt_dir, step)
+    return step, mngr.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore()))["config"]
+
+
+def _open_read_only(ckpt_dir: str | pathlib.Path) -> ocp.CheckpointManager:
+    path = pathlib.Path(ckpt_dir)
+    if not path.is_dir():
+        raise CheckpointError(f"{path}: checkpoint directory does not exist")
+    return make_manager(path, max_to_keep=None, read_only=True)
+
+
+def _pick_step(mngr: ocp.CheckpointManager, ckpt_dir: Any, step: int | None) -> int:
+    steps = mngr.all_steps()
+    if not steps:
+        raise CheckpointError(f"{ckpt_dir}: no complete checkpoint steps found")
+    if step is None:
+        return max(steps)
+    if step not in steps:
+        raise CheckpointError(f"{ckpt_dir}: step {step} not found; available steps {sorted(steps)}")
+    return step
+
+
+def model_config_from_json(cfg_json: dict[str, Any]):
+    """Rebuild the ModelConfig exactly as training built it (name + kwargs), checked against the stored dict."""
+    from favla.models import config as mcfg
+
+    kwargs = _tuplify(cfg_json.get("model_config_kwargs", {}))
+    model_cfg = mcfg.get_model_config(cfg_json["model_config_name"], **kwargs)
+    stored = cfg_json.get("model_config")
+    if stored is not None and _jsonable(model_cfg) != stored:
+        diff = sorted(k for k in stored if _jsonable(getattr(model_cfg, k, None)) != stored[k])
+        warnings.warn(f"model config rebuilt from the checkpoint differs from the stored one in fields {diff} "
+                      "(model defaults changed since training?)", stacklevel=2)
+    return model_cfg
+
+
+def _tuplify(x: Any) -> Any:
+    if isinstance(x, list):
+        return tuple(_tuplify(v) for v in x)
+    if isinstance(x, dict):
+        return {k: _tuplify(v) for k, v in x.items()}
+    return x
+
+
+def norm_stats_from_json(d: dict[str, Any]):
+    """favla.data.normalize.NormStats from its stored JSON dict."""
+    from favla.training import data as tdata
+
+    return tdata.norm_stats_from_dict(d)
+
+
+def load_for_inference(ckpt_dir: str | pathlib.Path, step: int | None = None
+                       ) -> tuple[PyTree, Any, Any, TrainConfig]:
+    """Load a trained policy: ``(params, model_cfg, norm_stats, train_cfg)``.
+
+    ``params``: the inference weights (EMA when training used EMA) as a nested dict of jax arrays (float32) on the
+    default device, ready for ``favla.models.model.sample_actions(params, model_cfg, ...)``. ``model_cfg``: the
+    ``favla.models.config.ModelConfig`` used in training (compute dtype as trained; use ``dataclasses.replace`` to
+    change it). ``norm_stats``: ``favla.data.normalize.NormStats`` the data were normalized with. ``train_cfg``: the
+    ``TrainConfig``. ``step`` None = latest complete step. Raises ``CheckpointError`` naming the path on problems.
+    """
+    mngr = _open_read_only(ckpt_dir)
+    step = _pick_step(mngr, ckpt_dir, step)
+    meta = mngr.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore(),
+                                                      norm_stats=ocp.args.JsonRestore()))
+    cfg_json = meta["config"]
+    if cfg_json.get("format_version") != FORMAT_VERSION:
+        raise CheckpointError(f"{ckpt_dir}/{step}: unsupported checkpoint format {cfg_json.get('format_version')}")
+    train_cfg = TrainConfig.from_dict(cfg_json["train_config"])
+    model_cfg = model_config_from_json(cfg_json)
+    # Restore onto one device with the structure the model builds (no sharding info needed from the writer).
+    from favla.models import model as fmodel
+
+    abstract = jax.eval_shape(lambda: fmodel.init_params(model_cfg, jax.random.PRNGKey(0)))
+    dev = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    target = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=dev), abstract)
+    params = mngr.restore(step, args=ocp.args.Composite(params=ocp.args.StandardRestore(target)))["params"]
+    norm_stats = norm_stats_from_json(meta["norm_stats"])
+    return params, model_cfg, norm_stats, train_cfg
+
+
+def checkpoint_steps(ckpt_dir: str | pathlib.Path) -> list[int]:
+    """Complete checkpoint steps in ``ckpt_dir`` (sorted); [] when there are none."""
+    path = pathlib.Path(ckpt_dir)
+    if not path.is_dir():
+        return []
+    return sorted(make_manager(path, max_to_keep=None, read_only=True).all_steps())
+
+
+def dump_json(path: pathlib.Path, obj: Any) -> None:
+    """Atomic JSON write (tmp + rename)."""
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(_jsonable(obj), indent=2, sort_keys=True))
+    tmp.replace(path)

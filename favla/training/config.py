@@ -1,0 +1,217 @@
+"""Training configuration: one frozen dataclass that fully describes a training run.
+
+A ``TrainConfig`` is created from a named preset in the ``configs`` package (``configs.get_config("gear")``) and
+overridden from the command line by tyro (``python -m favla.train --config gear --batch-size 2``). Everything a run
+needs is in it (task, model variant/size and overrides, data and checkpoint locations, optimizer and schedule,
+logging, sharding, force-variance label settings), and it is saved as JSON into every checkpoint so that a checkpoint
+alone is enough to rebuild the model for inference.
+
+Paper defaults (Appendix "Training Details"): 30k steps, batch 8, AdamW, cosine decay 2.5e-5 -> 1e-6, LoRA from pi0
+weights. openpi's optimizer facts (NOTES.md §1): b1 0.9, b2 0.95, weight decay 1e-10, global-norm clip 1.0. Those
+learning rates are for LoRA fine-tuning a pre-trained pi0; the task presets in ``configs`` use larger rates for the
+small models trained from scratch on simulated data and say so.
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import json
+import pathlib
+from typing import Any, Literal
+
+Variant = Literal["favla", "favla_adapter_only", "pi0", "pi0_force", "ta_vla", "forcevla"]
+ModelSize = Literal["full", "small", "tiny"]
+WandbMode = Literal["offline", "online", "disabled"]
+
+VARIANTS: tuple[str, ...] = ("favla", "favla_adapter_only", "pi0", "pi0_force", "ta_vla", "forcevla")
+TASKS: tuple[str, ...] = ("usb", "gear", "box", "wipe")
+
+
+class ConfigError(ValueError):
+    """A training configuration value is invalid; the message names the field."""
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Everything that defines one training run (see module docstring)."""
+
+    # --- identity -----------------------------------------------------------------------------------------------
+    name: str = "gear"
+    """Run name: default checkpoint dir is ./checkpoints/<name>; also the wandb run name."""
+    task: str = "gear"
+    """Simulated task whose dataset is trained on (usb, gear, box, wipe)."""
+    variant: Variant = "favla"
+    """Model variant (FAVLA or a baseline/ablation)."""
+    model_size: ModelSize = "small"
+    """Model size preset of favla.models.config: full (pi0-sized), small, tiny."""
+    model_overrides: tuple[str, ...] = ()
+    """Extra ModelConfig fields as key=value (Python literals), e.g. --model-overrides num_denoise_steps=5."""
+    dtype: Literal["auto", "float32", "bfloat16"] = "auto"
+    """Compute dtype: auto = bfloat16 on GPU/TPU, float32 on CPU. Parameters are always stored in float32."""
+    lora: Literal["auto", "on", "off"] = "auto"
+    """LoRA fine-tuning: auto = on when --init-from is given and the model size is full, else off."""
+
+    # --- data -----------------------------------------------------------------------------------------------------
+    data_dir: str | None = None
+    """LeRobot v2.1 dataset directory; default ./data/<task>."""
+    episodes: int | None = None
+    """Number of episodes the missing-dataset hint tells collect to write (default: the task's preset)."""
+    augment: bool = True
+    """Image augmentation (crop/rotation on non-wrist cameras, colour jitter on all) during training."""
+    label_window: int | None = None
+    """Force-variance label window W (frames); None = the action horizon (paper: W = chunk size)."""
+    label_weights: tuple[float, ...] | None = None
+    """Per-axis weights w_j of the six F/T channels for the variance label; None = the data pipeline's default."""
+    label_alpha: float | None = None
+    """EMA coefficient alpha of the variance label; None = the data pipeline's default."""
+    label_sigma: float | None = None
+    """tanh normalization scale sigma of the variance label; None = the data pipeline's default."""
+    num_workers: int = 2
+    """Host threads the data loader may use."""
+
+    # --- optimization ---------------------------------------------------------------------------------------------
+    batch_size: int = 8
+    num_train_steps: int = 30_000
+    peak_lr: float = 2.5e-5
+    end_lr: float = 1e-6
+    warmup_steps: int = 1_000
+    decay_steps: int | None = None
+    """Cosine decay length (warmup included); None = num_train_steps."""
+    b1: float = 0.9
+    b2: float = 0.95
+    weight_decay: float = 1e-10
+    clip_grad_norm: float = 1.0
+    ema_decay: float | None = None
+    """EMA of the trainable parameters (e.g. 0.99); None = off. Inference loads the EMA weights when present."""
+    seed: int = 0
+
+    # --- initialization -------------------------------------------------------------------------------------------
+    init_from: str | None = None
+    """pi0 checkpoint in openpi's parameter layout (dir holding params/ or the params dir); None = from scratch."""
+
+    # --- checkpoints and logging ----------------------------------------------------------------------------------
+    checkpoint_dir: str | None = None
+    """Default ./checkpoints/<name>."""
+    save_interval: int = 1_000
+    max_to_keep: int | None = 3
+    """Checkpoints kept (oldest deleted first); None keeps all."""
+    resume: bool = False
+    """Continue from the latest checkpoint in checkpoint_dir."""
+    overwrite: bool = False
+    """Delete an existing checkpoint_dir before training (otherwise an existing one without --resume is an error)."""
+    log_interval: int = 50
+    wandb_mode: WandbMode = "offline"
+    wandb_project: str = "favla"
+    wandb_dir: str | None = None
+    """Where wandb writes its run files; default <checkpoint_dir>/wandb."""
+    progress_bar: bool = True
+
+    # --- devices --------------------------------------------------------------------------------------------------
+    fsdp_devices: int = 1
+    """Devices per FSDP group: the mesh is (batch = n_devices / fsdp_devices, fsdp = fsdp_devices)."""
+
+    # ---------------------------------------------------------------------------------------------------------------
+    def __post_init__(self) -> None:
+        _positive(self, "batch_size", "num_train_steps", "save_interval", "log_interval", "fsdp_devices")
+        if self.warmup_steps < 0:
+            raise ConfigError(f"warmup_steps: expected >= 0, got {self.warmup_steps}")
+        if self.decay_steps is not None and self.decay_steps <= self.warmup_steps:
+            raise ConfigError(f"decay_steps: expected > warmup_steps ({self.warmup_steps}), got {self.decay_steps}")
+        if not (self.peak_lr > 0 and self.end_lr >= 0):
+            raise ConfigError(f"peak_lr/end_lr: expected peak > 0 and end >= 0, got {self.peak_lr}, {self.end_lr}")
+        if self.ema_decay is not None and not 0.0 < self.ema_decay < 1.0:
+            raise ConfigError(f"ema_decay: expected in (0, 1) or None, got {self.ema_decay}")
+        if self.label_weights is not None and len(self.label_weights) != 6:
+            raise ConfigError(f"label_weights: expected 6 values (fx fy fz tx ty tz), got {len(self.label_weights)}")
+        if self.variant not in VARIANTS:
+            raise ConfigError(f"variant: expected one of {VARIANTS}, got {self.variant!r}")
+        parse_overrides(self.model_overrides)  # fail early on malformed key=value
+
+    # --- derived values -------------------------------------------------------------------------------------------
+    @property
+    def resolved_data_dir(self) -> pathlib.Path:
+        return pathlib.Path(self.data_dir if self.data_dir is not None else f"./data/{self.task}")
+
+    @property
+    def resolved_checkpoint_dir(self) -> pathlib.Path:
+        return pathlib.Path(self.checkpoint_dir if self.checkpoint_dir is not None else f"./checkpoints/{self.name}")
+
+    @property
+    def resolved_wandb_dir(self) -> pathlib.Path:
+        return pathlib.Path(self.wandb_dir) if self.wandb_dir is not None else self.resolved_checkpoint_dir / "wandb"
+
+    @property
+    def resolved_decay_steps(self) -> int:
+        return self.decay_steps if self.decay_steps is not None else max(self.num_train_steps, self.warmup_steps + 1)
+
+    @property
+    def model_config_name(self) -> str:
+        return f"{self.variant}_{self.model_size}"
+
+    def resolved_dtype(self, platform: str | None = None) -> str:
+        """The compute dtype: ``auto`` picks bfloat16 on accelerators and float32 on CPU."""
+        if self.dtype != "auto":
+            return self.dtype
+        if platform is None:
+            import jax
+
+            platform = jax.default_backend()
+        return "float32" if platform == "cpu" else "bfloat16"
+
+    def use_lora(self) -> bool:
+        if self.lora == "auto":
+            return self.init_from is not None and self.model_size == "full"
+        return self.lora == "on"
+
+    def collect_command(self) -> str:
+        """The exact command that creates this config's dataset."""
+        from configs import default_episodes  # local import: configs imports this module
+
+        episodes = self.episodes if self.episodes is not None else default_episodes(self.task)
+        return f"python -m sim_tasks.collect --task {self.task} --episodes {episodes} --out {self.resolved_data_dir}"
+
+    # --- serialization --------------------------------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
+        """Inverse of ``to_dict`` (JSON turns tuples into lists; unknown keys are an error naming them)."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ConfigError(f"TrainConfig: unknown fields {unknown}")
+        fixed = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+        return cls(**fixed)
+
+
+def _positive(cfg: TrainConfig, *names: str) -> None:
+    for n in names:
+        v = getattr(cfg, n)
+        if not isinstance(v, int) or v <= 0:
+            raise ConfigError(f"{n}: expected a positive integer, got {v!r}")
+
+
+def parse_overrides(items: tuple[str, ...]) -> dict[str, Any]:
+    """Parse ``("key=value", ...)``; values are Python literals (``5``, ``0.1``, ``'bfloat16'``, ``(16, 32)``).
+
+    A bare word that is not a literal (``dtype=bfloat16``) is kept as a string.
+    """
+    out: dict[str, Any] = {}
+    for item in items:
+        if "=" not in item:
+            raise ConfigError(f"model_overrides: expected key=value, got {item!r}")
+        key, raw = item.split("=", 1)
+        key = key.strip().replace("-", "_")
+        if not key.isidentifier():
+            raise ConfigError(f"model_overrides: {key!r} is not a field name")
+        try:
+            val = ast.literal_eval(raw)
+        except (ValueError, SyntaxError):
+            val = raw
+        out[key] = val
+    return out

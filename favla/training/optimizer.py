@@ -1,0 +1,41 @@
+"""Learning-rate schedule and optimizer (AdamW + global-norm clipping), built from a ``TrainConfig``.
+
+The optimizer only ever sees the TRAINABLE parameters (see ``favla.training.state``): frozen (LoRA base) weights get
+no gradient, no optimizer state and no update, so they stay bit-identical and cost no Adam memory.
+"""
+
+from __future__ import annotations
+
+import optax
+
+from favla.training.config import TrainConfig
+
+
+def make_schedule(cfg: TrainConfig) -> optax.Schedule:
+    """Linear warmup from ~0 to ``peak_lr`` over ``warmup_steps``, then cosine decay to ``end_lr``.
+
+    The decay ends at ``decay_steps`` (default ``num_train_steps``); afterwards the rate stays at ``end_lr``.
+    """
+    # Start the warmup slightly above zero (openpi does peak/(warmup+1)) so that step 0 already moves the weights.
+    init = cfg.peak_lr / (cfg.warmup_steps + 1) if cfg.warmup_steps > 0 else cfg.peak_lr
+    return optax.warmup_cosine_decay_schedule(
+        init_value=init,
+        peak_value=cfg.peak_lr,
+        warmup_steps=cfg.warmup_steps,
+        decay_steps=cfg.resolved_decay_steps,
+        end_value=cfg.end_lr,
+    )
+
+
+def make_optimizer(cfg: TrainConfig) -> optax.GradientTransformation:
+    """Global-norm clip, then AdamW with the config's betas / weight decay and the warmup-cosine schedule."""
+    return optax.chain(
+        optax.clip_by_global_norm(cfg.clip_grad_norm),
+        optax.adamw(
+            learning_rate=make_schedule(cfg),
+            b1=cfg.b1,
+            b2=cfg.b2,
+            eps=1e-8,
+            weight_decay=cfg.weight_decay,
+        ),
+    )

@@ -1,0 +1,239 @@
+"""The training loop: build model + data + optimizer from a ``TrainConfig``, train, checkpoint, resume.
+
+``train(cfg)`` is what ``python -m favla.train`` runs; tests call it in-process. Steps:
+
+1. Model config ``<variant>_<size>`` with the resolved compute dtype, LoRA setting and ``model_overrides``.
+2. Data: LeRobot dataset at ``data_dir`` (a missing dataset is an error that prints the collect command),
+   normalization statistics, force-variance labels, and a loader whose order is a pure function of (seed, step).
+3. Parameters: fresh (``init_params``) or imported from a pi0 checkpoint in openpi's layout (``init_from``).
+4. Train state on a ``(batch, fsdp)`` device mesh; one jitted step with donated state.
+5. Orbax checkpoints every ``save_interval`` steps and at the end; ``resume`` continues from the latest one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import pathlib
+import shutil
+import time
+from collections.abc import Callable, Iterator
+from typing import Any
+
+import jax
+import numpy as np
+
+from favla.training import checkpoint as ckpt
+from favla.training import optimizer as optim
+from favla.training import sharding as shard
+from favla.training import state as tstate
+from favla.training.config import ConfigError, TrainConfig, parse_overrides
+
+
+@dataclasses.dataclass
+class TrainResult:
+    """What ``train`` returns: the final state, per-step metrics (host floats) and where checkpoints went."""
+
+    state: tstate.TrainState
+    history: list[dict[str, float]]
+    checkpoint_dir: pathlib.Path
+    start_step: int
+    model_cfg: Any
+
+
+def model_config_kwargs(cfg: TrainConfig, platform: str | None = None) -> dict[str, Any]:
+    """The keyword arguments passed to ``get_model_config(cfg.model_config_name, **kwargs)``."""
+    kwargs: dict[str, Any] = {"dtype": cfg.resolved_dtype(platform), "lora": True if cfg.use_lora() else None}
+    kwargs.update(parse_overrides(cfg.model_overrides))
+    return kwargs
+
+
+def build_model_config(cfg: TrainConfig, platform: str | None = None):
+    from favla.models import config as mcfg
+
+    kwargs = model_config_kwargs(cfg, platform)
+    try:
+        return mcfg.get_model_config(cfg.model_config_name, **kwargs), kwargs
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"model config {cfg.model_config_name} with {kwargs}: {e}") from e
+
+
+def make_loss_fn(model_cfg: Any, augment: Callable | None = None):
+    """``loss_fn(params, rng, batch) -> (loss, metrics)`` over ``favla.models.model.compute_loss``.
+
+    ``augment(rng, batch) -> batch`` (jitted image augmentation) runs inside the step when given.
+    """
+    from favla.models import model as fmodel
+
+    def loss_fn(params, rng, batch):
+        if augment is not None:
+            aug_rng, rng = jax.random.split(rng)
+            batch = augment(aug_rng, batch)
+        loss, metrics = fmodel.compute_loss(params, model_cfg, rng, batch, train=True)
+        return loss, metrics
+
+    return loss_fn
+
+
+def _prepare_checkpoint_dir(cfg: TrainConfig) -> tuple[pathlib.Path, bool]:
+    """Returns (dir, resuming). Refuses to silently mix a new run into an existing checkpoint dir."""
+    path = cfg.resolved_checkpoint_dir
+    steps = ckpt.checkpoint_steps(path)
+    if cfg.overwrite and path.exists():
+        shutil.rmtree(path)
+        steps = []
+    if steps and not cfg.resume:
+        raise ConfigError(
+            f"checkpoint_dir: {path} already holds checkpoints (steps {steps}); pass --resume to continue that "
+            "run or --overwrite to start over"
+        )
+    path.mkdir(parents=True, exist_ok=True)
+    return path, bool(steps) and cfg.resume
+
+
+class Trainer:
+    """Holds everything built for one run; ``run()`` trains. Built by ``train(cfg)``."""
+
+    def __init__(self, cfg: TrainConfig, *, mesh: jax.sharding.Mesh | None = None, data: Any | None = None):
+        from favla.models import model as fmodel
+        from favla.training import data as tdata
+
+        self.cfg = cfg
+        self.mesh = mesh if mesh is not None else shard.make_mesh(cfg.fsdp_devices)
+        n_dev = self.mesh.devices.size
+        if cfg.batch_size % n_dev:
+            raise ConfigError(f"batch_size: must be divisible by the number of devices ({n_dev}), got {cfg.batch_size}")
+        self.model_cfg, self.model_kwargs = build_model_config(cfg)
+        # Data first: a missing dataset should fail before any compile.
+        self.data = data if data is not None else tdata.make_train_data(cfg, self.model_cfg)
+        self.tx = optim.make_optimizer(cfg)
+        self.schedule = optim.make_schedule(cfg)
+
+        root = jax.random.PRNGKey(cfg.seed)
+        self.params_rng = jax.random.fold_in(root, 0)
+        self.train_rng = jax.random.fold_in(root, 1)
+
+        abstract_params = jax.eval_shape(lambda r: fmodel.init_params(self.model_cfg, r), self.params_rng)
+        self.trainable = tstate.mask_to_tuple(abstract_params, fmodel.trainable_mask(abstract_params, self.model_cfg))
+        use_ema = cfg.ema_decay is not None
+        self.abstract_state = jax.eval_shape(
+            lambda p, r: tstate.init_train_state(p, self.trainable, self.tx, r, use_ema), abstract_params,
+            self.train_rng,
+        )
+        self.state_sh = shard.state_shardings(self.abstract_state, self.mesh)
+        self.params_sh = self.state_sh.params
+        self.loss_fn = make_loss_fn(self.model_cfg, self.data.augment_fn if cfg.augment else None)
+        self._step_fn = tstate.make_train_step(self.loss_fn, self.tx, self.schedule, cfg.ema_decay)
+        self._jit_step = None
+
+    # ------------------------------------------------------------------ state
+    def init_state(self) -> tstate.TrainState:
+        from favla.models import model as fmodel
+
+        params = jax.jit(lambda r: fmodel.init_params(self.model_cfg, r), out_shardings=self.params_sh)(
+            self.params_rng
+        )
+        if self.cfg.init_from is not None:
+            from favla.training import pi0_import
+
+            params = pi0_import.load_pi0_params(self.cfg.init_from, params, self.model_cfg)
+            params = jax.device_put(params, self.params_sh)
+        use_ema = self.cfg.ema_decay is not None
+        return jax.jit(
+            lambda p, r: tstate.init_train_state(p, self.trainable, self.tx, r, use_ema),
+            out_shardings=self.state_sh,
+            donate_argnums=0,
+        )(params, self.train_rng)
+
+    def restore_state(self, mngr) -> tstate.TrainState:
+        template = jax.tree.map(
+            lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), self.abstract_state, self.state_sh
+        )
+        return ckpt.restore_train_state(mngr, template)
+
+    # ------------------------------------------------------------------ step
+    def step(self, state: tstate.TrainState, batch: Any) -> tuple[tstate.TrainState, dict[str, jax.Array]]:
+        """One optimizer step on a host batch (sharded onto the mesh here)."""
+        batch = shard.shard_batch(batch, self.mesh)
+        if self._jit_step is None:
+            batch_sh = jax.tree.map(lambda x: x.sharding, batch)
+            self._jit_step = jax.jit(
+                self._step_fn,
+                in_shardings=(self.state_sh, batch_sh),
+                out_shardings=(self.state_sh, shard.replicated(self.mesh)),
+                donate_argnums=0,
+            )
+        with self.mesh:
+            return self._jit_step(state, batch)
+
+    def config_json(self) -> dict[str, Any]:
+        resolved = dataclasses.replace(self.cfg, dtype=self.model_kwargs["dtype"])
+        return {
+            "train_config": resolved.to_dict(),
+            "model_config_name": self.cfg.model_config_name,
+            "model_config_kwargs": self.model_kwargs,
+            "model_config": dataclasses.asdict(self.model_cfg),
+        }
+
+    # ------------------------------------------------------------------ loop
+    def run(self, *, stop_after: int | None = None) -> TrainResult:
+        """Train to ``num_train_steps`` (or stop after ``stop_after`` completed steps without a final save: tests use
+        this to simulate a crash)."""
+        from favla.training.logger import RunLogger
+
+        cfg = self.cfg
+        ckpt_dir, resuming = _prepare_checkpoint_dir(cfg)
+        mngr = ckpt.make_manager(ckpt_dir, max_to_keep=cfg.max_to_keep)
+        state = self.restore_state(mngr) if resuming else self.init_state()
+        start = int(jax.device_get(state.step))
+        ckpt.dump_json(ckpt_dir / "train_config.json", self.config_json())
+        history: list[dict[str, float]] = []
+        pending: list[dict[str, jax.Array]] = []
+        norm_json = self.data.norm_stats_json
+        extra = {"model": dataclasses.asdict(self.model_cfg), "num_params": _count(state.params),
+                 "num_trainable": _count(tstate.split_leaves(state.params, state.trainable)[0]),
+                 "devices": [str(d) for d in self.mesh.devices.flat]}
+        batches: Iterator = self.data.iterator(start)
+        with RunLogger(cfg, start_step=start, resuming=resuming, extra_config=extra) as log:
+            t_last = time.perf_counter()
+            steps_since = 0
+            try:
+                for step in range(start, cfg.num_train_steps):
+                    if stop_after is not None and step >= stop_after:
+                        break
+                    state, metrics = self.step(state, next(batches))
+                    pending.append(metrics)
+                    steps_since += 1
+                    done = step + 1
+                    log.advance()
+                    if done % cfg.log_interval == 0 or done == cfg.num_train_steps:
+                        host = jax.device_get(pending)
+                        history.extend({k: float(v) for k, v in m.items()} for m in host)
+                        now = time.perf_counter()
+                        avg = {k: float(np.mean([m[k] for m in host])) for k in host[0]}
+                        avg["steps_per_sec"] = steps_since / max(now - t_last, 1e-9)
+                        avg["samples_per_sec"] = avg["steps_per_sec"] * cfg.batch_size
+                        log.log(done, avg)
+                        pending, steps_since, t_last = [], 0, now
+                    if done % cfg.save_interval == 0 or done == cfg.num_train_steps:
+                        ckpt.save_checkpoint(mngr, state, norm_stats_json=norm_json, config_json=self.config_json())
+            finally:
+                close = getattr(batches, "close", None)
+                if close is not None:
+                    close()
+        if pending:
+            history.extend({k: float(v) for k, v in m.items()} for m in jax.device_get(pending))
+        mngr.close()
+        return TrainResult(state=state, history=history, checkpoint_dir=ckpt_dir, start_step=start,
+                           model_cfg=self.model_cfg)
+
+
+def _count(tree: Any) -> int:
+    return int(sum(np.prod(x.shape) for x in jax.tree.leaves(tree)))
+
+
+def train(cfg: TrainConfig, *, stop_after: int | None = None, data: Any | None = None) -> TrainResult:
+    """Run training for ``cfg`` (see module docstring). ``data`` may inject a prepared ``TrainData`` (tests)."""
+    return Trainer(cfg, data=data).run(stop_after=stop_after)
+
+
+__all__ = ["TrainResult", "Trainer", "build_model_config", "make_loss_fn", "model_config_kwargs", "train"]
