@@ -1,0 +1,374 @@
+"""Closed-loop batched evaluation of a trained policy in the sim, over inference settings.
+
+    python -m favla.evaluate --config gear --checkpoint DIR --trials 100 --n-max 1 2 4 8 --adaptive --json OUT
+
+Settings: every value of ``--n-max`` gives a STATIC setting with n = that many AE calls per visual cycle
+(``static(n=1)`` is plain chunked execution); ``--adaptive`` adds the force-adaptive setting with
+N_max = ``--adaptive-n-max`` (default: the largest ``--n-max``; several values allowed). Values above the cycle length
+are rejected (at most one AE call per control step). ``--no-ensemble`` turns the ACT temporal ensemble off.
+
+Episodes: trials are split into batches of ``--num-worlds`` worlds; batch j resets the env with seed
+``--seed + j``, so every setting and every checkpoint sees exactly the same randomized initial states. The per-cycle
+noise stream is seeded from the same numbers (per setting, identical across settings).
+
+Per setting it reports: success rate with the 95% Wilson interval, mean ± std of the per-trial peak contact force
+(N), safety-stop rate, failure reasons, mean AE calls per visual cycle (cycles until the episode ended), policy
+compute per episode (batch policy wall time / worlds) and throughput. Outputs: ``OUT`` (JSON), ``OUT`` with suffix
+``.md`` (markdown table), ``<stem>_success.png``, ``<stem>_peak_force.png`` and, with ``--trace``, the
+frequency-trace figure ``<stem>_trace.png`` + its data ``<stem>_trace.json`` (first world of the first adaptive
+setting).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import json
+import os
+import pathlib
+import platform
+import subprocess
+import sys
+import time
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from favla.policy import report
+from favla.policy.config import RuntimeConfig
+from favla.policy.record import stack_cycles
+from favla.policy.stats import summarize_setting
+
+
+@dataclasses.dataclass(frozen=True)
+class Setting:
+    """One inference setting: a label and the runtime config."""
+
+    label: str
+    runtime: RuntimeConfig
+
+
+def make_settings(
+    static_n: Sequence[int] = (1,),
+    adaptive_n_max: Sequence[int] = (),
+    *,
+    cycle_length: int = 8,
+    execution_horizon: int | None = None,
+    temporal_ensemble: bool = True,
+    ensemble_m: float = 0.01,
+    seed: int = 0,
+) -> list[Setting]:
+    """Static settings for each n in ``static_n`` then adaptive settings for each N_max in ``adaptive_n_max``."""
+    common = dict(cycle_length=cycle_length, execution_horizon=execution_horizon,
+                  temporal_ensemble=temporal_ensemble, ensemble_m=ensemble_m, seed=seed)
+    out = []
+    for n in static_n:
+        rc = RuntimeConfig(mode="static", static_n=int(n), n_max=max(1, min(int(n), cycle_length)), **common)
+        out.append(Setting(f"static n={n}", rc))
+    for n_max in adaptive_n_max:
+        rc = RuntimeConfig(mode="adaptive", n_max=int(n_max), **common)
+        out.append(Setting(f"adaptive N_max={n_max}", rc))
+    if not temporal_ensemble:
+        out = [Setting(s.label + " (no ensemble)", s.runtime) for s in out]
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------- rollouts
+def per_frame_force(force: np.ndarray, count: np.ndarray) -> np.ndarray:
+    """The newest valid F/T sample of each world this frame (zeros where none arrived): [b, 6]."""
+    idx = np.maximum(np.asarray(count) - 1, 0)
+    latest = np.take_along_axis(np.asarray(force), idx[:, None, None], axis=1)[:, 0]
+    return np.where((np.asarray(count) > 0)[:, None], latest, 0.0).astype(np.float32)
+
+
+def rollout_batch(env, policy, *, seed: int, max_steps: int | None = None, trace: bool = False,
+                  progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
+    """Run one batch of episodes (all worlds of ``env``) to the end; returns per-world results.
+
+    Worlds that finished keep receiving (ignored) actions until every world is done or ``max_steps`` is reached:
+    the env latches metrics at the first terminal event. Returns metrics (numpy [b] each), ``steps`` [b] (control
+    steps until done), ``ae_calls_per_cycle`` [b] (mean over the cycles that started before the world was done),
+    ``policy_wall_s``/``env_wall_s`` (whole batch) and, with ``trace``, per-step force / ν̃ / n arrays.
+    """
+    t_env = time.perf_counter()
+    state, obs = env.reset(seed)
+    env_wall = time.perf_counter() - t_env
+    policy.reset(obs, episode_seed=seed)
+    T = int(max_steps if max_steps is not None else env.max_episode_steps)
+    b = np.asarray(obs["state"]).shape[0]
+    done_at = np.full(b, T, np.int64)
+    forces, counts, frame_latest = [], [], []
+    for t in range(T):
+        if trace:
+            forces.append(np.asarray(obs["force"]).copy())
+            counts.append(np.asarray(obs["force_count"]).copy())
+            frame_latest.append(per_frame_force(obs["force"], obs["force_count"]))
+        action = policy.step(obs)
+        t0 = time.perf_counter()
+        state, obs = env.step(state, action)
+        m = env.metrics(state)
+        done = np.asarray(m["done"])
+        env_wall += time.perf_counter() - t0
+        done_at = np.where(done & (done_at == T), t + 1, done_at)
+        if progress is not None:
+            progress(t + 1, T)
+        if done.all():
+            break
+    metrics = {k: np.asarray(v) for k, v in env.metrics(state).items()}
+    steps = np.minimum(done_at, t + 1)
+    cyc = stack_cycles(policy.records)
+    # AE calls per cycle: only the cycles that started while the world was still running.
+    started = cyc["cycle_start"][:, None] < steps[None, :]  # [K, b]
+    calls_per_cycle = np.array([
+        np.sum(r.call_mask[:, : r.steps], axis=1) for r in policy.records
+    ])  # [K, b] executed calls
+    ae_per_cycle = (calls_per_cycle * started).sum(0) / np.maximum(started.sum(0), 1)
+    out = {
+        "metrics": metrics,
+        "steps": steps,
+        "ae_calls_per_cycle": ae_per_cycle.astype(np.float64),
+        "policy_wall_s": policy.policy_wall_s,
+        "env_wall_s": env_wall,
+        "num_steps": t + 1,
+        "records": policy.records,
+    }
+    if trace:
+        out["trace"] = {
+            "force_raw": np.stack(forces, 1),  # [b, T, 7, 6]
+            "force_count": np.stack(counts, 1),  # [b, T]
+            "force_frame": np.stack(frame_latest, 1),  # [b, T, 6]
+            "nu": cyc["nu"].T, "n": cyc["n"].T, "ae_call": cyc["ae_call"].T, "actions": cyc["actions"].transpose(1, 0, 2),
+        }
+    return out
+
+
+def trace_for_world(result: dict, world: int = 0, *, label_cfg=None) -> dict[str, np.ndarray]:
+    """The frequency-trace data of one world: time, per-frame force, the future force variance computed from the
+    recorded force (the training label's formula, ``favla.data.labels``), and the predicted ν̃ / n per step."""
+    from favla.data import labels as L
+
+    tr = result["trace"]
+    T = int(result["steps"][world])
+    force, count = tr["force_raw"][world, :T], tr["force_count"][world, :T]
+    cfg = label_cfg or L.LabelConfig()
+    raw = L.raw_variance(force, count, window=cfg.window, weights=cfg.weights, sensor_rate=cfg.sensor_rate)
+    sigma = cfg.sigma if cfg.sigma is not None else 2.0
+    label = np.tanh(np.sqrt(L.ema(raw, cfg.alpha)) / sigma)
+    return {
+        "time": np.arange(T) / 30.0,
+        "force": tr["force_frame"][world, :T],
+        "future_variance_raw": raw,
+        "future_variance": label,
+        "nu": tr["nu"][world, :T],
+        "n": tr["n"][world, :T],
+        "ae_call": tr["ae_call"][world, :T],
+    }
+
+
+def evaluate_setting(make_env: Callable[[int], Any], make_policy: Callable[[RuntimeConfig, Any], Any],
+                     setting: Setting, *, trials: int, num_worlds: int, seed: int, max_steps: int | None = None,
+                     trace: bool = False, log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Evaluate one setting on ``trials`` episodes (batches of ``num_worlds``, seeds ``seed + j``)."""
+    per = {k: [] for k in ("success", "peak_force", "safety_stop", "failure_reason", "ae", "pol", "steps")}
+    traces = None
+    wall0 = time.perf_counter()
+    pol_wall = env_wall = 0.0
+    j = 0
+    envs: dict[int, Any] = {}
+    policies: dict[int, Any] = {}
+    failure_names: list[str] = []
+    while sum(len(x) for x in per["success"]) < trials:
+        b = min(num_worlds, trials - sum(len(x) for x in per["success"]))
+        if b not in envs:
+            envs[b] = make_env(b)
+            policies[b] = make_policy(setting.runtime, envs[b])
+        env, policy = envs[b], policies[b]
+        failure_names = list(env.failure_reasons)
+        t0 = time.perf_counter()
+        res = rollout_batch(env, policy, seed=seed + j, max_steps=max_steps, trace=trace and j == 0)
+        m = res["metrics"]
+        per["success"].append(m["success"].astype(bool))
+        per["peak_force"].append(m["peak_force"].astype(np.float64))
+        per["safety_stop"].append(m["safety_stop"].astype(bool))
+        per["failure_reason"].append(m["failure_reason"].astype(int))
+        per["ae"].append(res["ae_calls_per_cycle"])
+        per["pol"].append(np.full(b, res["policy_wall_s"] / b))
+        per["steps"].append(res["steps"])
+        pol_wall += res["policy_wall_s"]
+        env_wall += res["env_wall_s"]
+        if trace and j == 0:
+            traces = res
+        log(f"  [{setting.label}] batch {j}: {b} episodes, {int(m['success'].sum())} successes, "
+            f"{res['num_steps']} steps, {time.perf_counter() - t0:.1f}s (policy {res['policy_wall_s']:.1f}s)")
+        j += 1
+    cat = {k: np.concatenate(v) for k, v in per.items()}
+    wall = time.perf_counter() - wall0
+    summary = summarize_setting(
+        success=cat["success"], peak_force=cat["peak_force"], safety_stop=cat["safety_stop"],
+        failure_reason=cat["failure_reason"], failure_names=failure_names, ae_calls_per_cycle=cat["ae"],
+        policy_s_per_episode=cat["pol"], episode_steps=cat["steps"],
+    )
+    summary.update({
+        "runtime": dataclasses.asdict(setting.runtime),
+        "wall_s": wall, "policy_wall_s": pol_wall, "env_wall_s": env_wall,
+        "policy_share": pol_wall / wall if wall > 0 else float("nan"),
+        "episodes_per_min": 60.0 * trials / wall if wall > 0 else float("nan"),
+        "per_trial": {"success": cat["success"], "peak_force": cat["peak_force"],
+                      "failure_reason": cat["failure_reason"], "steps": cat["steps"],
+                      "ae_calls_per_cycle": cat["ae"]},
+    })
+    return {"summary": summary, "trace_result": traces}
+
+
+# ---------------------------------------------------------------------------------------------------- checkpoint glue
+def policy_factory(checkpoint: str | os.PathLike, *, step: int | None = None, instruction: str | None = None):
+    """(make_policy(runtime_cfg, env), loaded) for a checkpoint; the model is loaded and traced once."""
+    from favla.policy.loading import load_policy_parts
+
+    parts = load_policy_parts(checkpoint, step=step)
+
+    def make_policy(rc: RuntimeConfig, env):
+        return parts.make(rc, instruction=instruction or env.instruction, action_limits=env.action_limits)
+
+    return make_policy, parts
+
+
+def git_commit() -> str:
+    try:
+        return subprocess.check_output(["git", "rev-parse", "--short", "HEAD"], text=True,
+                                       stderr=subprocess.DEVNULL).strip()
+    except Exception:  # noqa: BLE001 - metadata only
+        return "unknown"
+
+
+def machine_info() -> dict:
+    return {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
+            "cpus": os.cpu_count(), "python": sys.version.split()[0]}
+
+
+def run_evaluation(
+    *, checkpoint: str | os.PathLike, settings: Sequence[Setting], task: str | None = None, trials: int = 100,
+    num_worlds: int = 25, seed: int = 0, backend: str = "cpu", image_size: int | None = None,
+    variant: str = "default", max_steps: int | None = None, trace: bool = False, out_json: str | os.PathLike | None,
+    title: str | None = None, log: Callable[[str], None] = print, step: int | None = None,
+    make_env: Callable[[int], Any] | None = None,
+) -> dict[str, Any]:
+    """Evaluate ``checkpoint`` under every setting; write JSON / markdown / plots when ``out_json`` is given."""
+    import sim_tasks
+
+    make_policy, parts = policy_factory(checkpoint, step=step)
+    task = task or parts.task
+    size = image_size or parts.image_size
+    if make_env is None:
+        def make_env(b: int):
+            return sim_tasks.make_env(task, num_worlds=b, backend=backend, image_size=size, variant=variant)
+    log(f"evaluate {checkpoint} ({parts.model_name}) on {task}: {trials} trials x {len(settings)} settings, "
+        f"{num_worlds} worlds/batch, seed {seed}")
+    results: dict[str, dict] = {}
+    trace_data = None
+    for s in settings:
+        r = evaluate_setting(make_env, make_policy, s, trials=trials, num_worlds=num_worlds, seed=seed,
+                             max_steps=max_steps, trace=trace and s.runtime.mode == "adaptive" and trace_data is None,
+                             log=log)
+        results[s.label] = r["summary"]
+        if r["trace_result"] is not None:
+            trace_data = trace_for_world(r["trace_result"], 0)
+        sm = r["summary"]
+        log(f"  {s.label}: success {report.fmt_rate(sm)}, peak force {report.fmt_force(sm)} N, "
+            f"AE calls/cycle {sm['ae_calls_per_cycle_mean']:.2f}, {sm['episodes_per_min']:.1f} episodes/min")
+    out = {
+        "task": task, "checkpoint": str(checkpoint), "model": parts.model_name, "trials": trials,
+        "num_worlds": num_worlds, "seed": seed, "backend": backend, "image_size": size,
+        "commit": git_commit(), "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "machine": machine_info(), "settings": results,
+    }
+    table = report.settings_table(results)
+    out["markdown"] = table
+    if out_json is not None:
+        out_json = pathlib.Path(out_json)
+        stem = out_json.with_suffix("")
+        report.write_json(out_json, out)
+        head = f"## {title or f'{task}: {parts.model_name}'}\n\n{trials} trials per setting, seed {seed}.\n\n"
+        report.write_text_atomic(out_json.with_suffix(".md"), head + table)
+        report.plot_success(results, f"{stem}_success.png", title=f"{task}: success rate (95% Wilson CI)")
+        report.plot_peak_force(results, f"{stem}_peak_force.png", title=f"{task}: average peak contact force")
+        if trace_data is not None:
+            report.plot_frequency_trace(trace_data, f"{stem}_trace.png", title=f"{task}: adaptive frequency trace")
+            report.write_json(f"{stem}_trace.json", trace_data)
+    out["trace"] = trace_data
+    return out
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m favla.evaluate", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
+    p.add_argument("--config", default=None, help="training config name (configs.get_config); gives the task and "
+                   "the default checkpoint dir")
+    p.add_argument("--checkpoint", default=None, help="checkpoint directory (default: the config's checkpoint_dir)")
+    p.add_argument("--step", type=int, default=None, help="checkpoint step (default: latest)")
+    p.add_argument("--task", default=None, help="sim task (default: the checkpoint's training task)")
+    p.add_argument("--trials", type=int, default=100)
+    p.add_argument("--num-worlds", type=int, default=25, help="worlds per batched rollout")
+    p.add_argument("--n-max", type=int, nargs="*", default=[1], help="static settings: n AE calls per cycle")
+    p.add_argument("--adaptive", action="store_true", help="add the force-adaptive setting")
+    p.add_argument("--adaptive-n-max", type=int, nargs="+", default=None,
+                   help="N_max of the adaptive setting(s) (default: max of --n-max)")
+    p.add_argument("--cycle-length", type=int, default=None,
+                   help="control steps per visual cycle (default: min(8, model chunk length))")
+    p.add_argument("--execution-horizon", type=int, default=None)
+    p.add_argument("--no-ensemble", action="store_true", help="execute the newest chunk (no temporal ensemble)")
+    p.add_argument("--ensemble-m", type=float, default=0.01)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--backend", default="cpu", choices=["cpu", "mjx_jax", "mjx_warp"])
+    p.add_argument("--image-size", type=int, default=None, help="render size (default: the model's image size)")
+    p.add_argument("--variant", default="default", help="sim task variant")
+    p.add_argument("--max-steps", type=int, default=None, help="cap on control steps per episode")
+    p.add_argument("--trace", action="store_true", help="write the frequency-trace figure (adaptive setting)")
+    p.add_argument("--json", default=None, help="output JSON path (default: runs/eval/<name>.json)")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> dict:
+    from favla.cache import enable_compilation_cache
+
+    enable_compilation_cache()
+    args = build_parser().parse_args(argv)
+    checkpoint = args.checkpoint
+    task = args.task
+    if args.config is not None:
+        import configs
+
+        tc = configs.get_config(args.config)
+        checkpoint = checkpoint or tc.checkpoint_dir
+        task = task or tc.task
+    if checkpoint is None:
+        raise SystemExit("evaluate: give --checkpoint DIR or --config NAME")
+    from favla.policy.loading import peek_model_config
+
+    mcfg = peek_model_config(checkpoint, step=args.step)
+    cycle = args.cycle_length or min(8, mcfg.action_horizon)
+    static_n = args.n_max or []
+    adaptive = (args.adaptive_n_max or [max(static_n or [cycle])]) if args.adaptive else []
+    for n in list(static_n) + list(adaptive):
+        if not 1 <= n <= cycle:
+            raise SystemExit(f"evaluate: --n-max/--adaptive-n-max value {n} must be in [1, cycle length {cycle}]")
+    if adaptive and not mcfg.has_variance_head:
+        raise SystemExit(f"evaluate: --adaptive needs a model with a variance head; {mcfg.name} has none")
+    settings = make_settings(static_n, adaptive, cycle_length=cycle, execution_horizon=args.execution_horizon,
+                             temporal_ensemble=not args.no_ensemble, ensemble_m=args.ensemble_m, seed=args.seed)
+    if not settings:
+        raise SystemExit("evaluate: no settings (give --n-max and/or --adaptive)")
+    out_json = args.json or f"runs/eval/{args.config or pathlib.Path(checkpoint).name}.json"
+    res = run_evaluation(checkpoint=checkpoint, settings=settings, task=task, trials=args.trials,
+                         num_worlds=min(args.num_worlds, args.trials), seed=args.seed, backend=args.backend,
+                         image_size=args.image_size, variant=args.variant, max_steps=args.max_steps,
+                         trace=args.trace, out_json=out_json, step=args.step)
+    print()
+    print(res["markdown"])
+    print(f"wrote {out_json} (+ .md, plots)")
+    return res
+
+
+if __name__ == "__main__":
+    main()

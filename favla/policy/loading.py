@@ -1,0 +1,148 @@
+"""Checkpoint → fast–slow policy: the glue between training's checkpoints, the data transform and the model.
+
+``load_policy_parts(ckpt_dir)`` loads params, model config and norm stats ONCE
+(``favla.training.checkpoint.load_for_inference``); ``parts.make(runtime_cfg, instruction=..., action_limits=...)``
+then builds a :class:`~favla.policy.runtime.FastSlowPolicy` for any setting without reloading or recompiling:
+
+- observations: ``favla.data.transforms.ObservationBuilder(model_cfg, norm_stats)`` in its streaming form (the same
+  transform as training: resize, [-1, 1] images, force windows, z-scoring, tokenization);
+- actions: unnormalized with the checkpoint's ``norm_stats["actions"]`` (affine, derived through the public
+  ``favla.data.normalize.unnormalize`` so both normalization modes work).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from typing import Any
+
+import jax.numpy as jnp
+import numpy as np
+
+from favla.policy.config import RuntimeConfig
+from favla.policy.runtime import FastSlowPolicy, PolicyModel
+from favla.types import Observation
+
+
+@dataclasses.dataclass(frozen=True)
+class _Prefill:
+    """``prefill`` of favla.models.model with its config bound; equal (and hashable) by config, so two
+    checkpoints of the same architecture share one compiled runtime."""
+
+    cfg: Any
+
+    def __call__(self, params, obs: Observation):
+        from favla.models import model as fmodel
+
+        cache = fmodel.prefill(params, self.cfg, obs)
+        return cache, (getattr(cache, "variance", None) if self.cfg.has_variance_head else None)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Denoise:
+    cfg: Any
+
+    def __call__(self, params, cache, obs: Observation, noise):
+        from favla.models import model as fmodel
+
+        return fmodel.denoise(params, self.cfg, cache, obs, noise)
+
+
+def policy_model(model_cfg: Any) -> PolicyModel:
+    """The runtime's view of a ``favla.models`` model config."""
+    return PolicyModel(
+        prefill=_Prefill(model_cfg), denoise=_Denoise(model_cfg), action_horizon=int(model_cfg.action_horizon),
+        action_dim=int(model_cfg.action_dim), noise_dim=int(model_cfg.action_dim),
+        has_variance=bool(model_cfg.has_variance_head), name=str(model_cfg.name),
+    )
+
+
+def action_affine(norm_stats: Any, action_dim: int) -> tuple[np.ndarray, np.ndarray]:
+    """(scale, offset) with unnormalize(x) = x · scale + offset for the ``actions`` key (exact for affine maps)."""
+    from favla.data import normalize as N
+
+    zero = np.asarray(N.unnormalize(np.zeros((1, action_dim), np.float32), norm_stats, "actions"), np.float32)[0]
+    one = np.asarray(N.unnormalize(np.ones((1, action_dim), np.float32), norm_stats, "actions"), np.float32)[0]
+    return one - zero, zero
+
+
+class StreamingObs:
+    """Adapter: the runtime's builder protocol over ``ObservationBuilder.stream`` (per-world force buffers)."""
+
+    def __init__(self, builder: Any, instruction: str):
+        self.builder = builder
+        self.instruction = instruction
+        self.stream = None
+
+    def reset(self, raw_obs: dict) -> None:
+        b = int(np.asarray(raw_obs["state"]).shape[0])
+        if self.stream is None or self.stream.num_worlds != b:
+            self.stream = self.builder.stream(b)
+        self.stream.reset()
+
+    def __call__(self, raw_obs: dict) -> Observation:
+        obs = self.stream.push(raw_obs, instruction=self.instruction)
+        return jax_obs(obs)
+
+
+def jax_obs(obs: Observation) -> Observation:
+    """numpy leaves → jax arrays (one host→device transfer per step, outside the jitted functions)."""
+    import jax
+
+    return jax.tree.map(jnp.asarray, obs)
+
+
+@dataclasses.dataclass
+class PolicyParts:
+    """A loaded checkpoint, ready to build policies for any runtime setting."""
+
+    params: Any
+    model_cfg: Any
+    norm_stats: Any
+    train_cfg: Any
+    pmodel: PolicyModel
+
+    @property
+    def task(self) -> str:
+        return str(getattr(self.train_cfg, "task", "gear"))
+
+    @property
+    def image_size(self) -> int:
+        return int(self.model_cfg.image_size)
+
+    @property
+    def model_name(self) -> str:
+        return str(self.model_cfg.name)
+
+    def make(self, runtime: RuntimeConfig, *, instruction: str, action_limits=None,
+             validate_inputs: bool = True) -> FastSlowPolicy:
+        """A policy for one setting (shares params and compiled functions with every other policy of these parts)."""
+        from favla.data.transforms import ObservationBuilder
+
+        cfg = self.model_cfg
+        builder = StreamingObs(ObservationBuilder(cfg, self.norm_stats), instruction)
+        scale, offset = action_affine(self.norm_stats, int(cfg.action_dim))
+        validate = None
+        if validate_inputs:
+            validate = dict(camera_names=tuple(cfg.camera_names), image_size=(cfg.image_size, cfg.image_size),
+                            state_dim=cfg.state_dim, force_history_len=cfg.force_history_len,
+                            force_latest_len=cfg.force_latest_len, max_token_len=cfg.max_token_len)
+        return FastSlowPolicy(self.params, self.pmodel, builder, runtime, action_scale=scale, action_offset=offset,
+                              action_limits=action_limits, camera_names=tuple(cfg.camera_names),
+                              state_dim=int(cfg.state_dim), validate=validate)
+
+
+def load_policy_parts(ckpt_dir: str | os.PathLike, step: int | None = None) -> PolicyParts:
+    """Load a checkpoint written by training (``favla.training.checkpoint``) for closed-loop inference."""
+    from favla.training.checkpoint import load_for_inference
+
+    params, model_cfg, norm_stats, train_cfg = load_for_inference(ckpt_dir, step=step)
+    return PolicyParts(params, model_cfg, norm_stats, train_cfg, policy_model(model_cfg))
+
+
+def peek_model_config(ckpt_dir: str | os.PathLike, step: int | None = None) -> Any:
+    """The checkpoint's ModelConfig without reading any arrays."""
+    from favla.training.checkpoint import model_config_from_json, read_config
+
+    _, cfg_json = read_config(ckpt_dir, step)
+    return model_config_from_json(cfg_json)
