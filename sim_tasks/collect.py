@@ -1,0 +1,339 @@
+"""Collect scripted-expert demonstrations as a LeRobot v2.1 dataset.
+
+    python -m sim_tasks.collect --task gear --episodes 80 --out data/gear [--seed 0] [--image-size 96] [--workers 2]
+
+Layout (``DIR``): ``meta/info.json``, ``meta/episodes.jsonl``, ``meta/tasks.jsonl``, ``meta/episodes_stats.jsonl``,
+``data/chunk-000/episode_000000.parquet``. Per-frame columns: ``observation.images.{head,wrist}`` (struct
+{bytes: PNG, path: null}), ``observation.state`` f32[7], ``observation.force`` f32[7,6] (200 Hz F/T samples since
+the previous frame, zero padded at the end), ``observation.force_count`` int64, ``action`` f32[7], ``timestamp``
+f32, ``frame_index``, ``episode_index``, ``index``, ``task_index`` int64. ``info.json`` has an extra ``favla`` key
+(sensor rate, physics dt, task, variant, image size, seeds, expert success rate).
+
+Episode ``k`` (attempt ``a``) is simulated from seed ``seed * 100003 + a``; by default only successful expert episodes
+are kept (``--keep-failed`` keeps all, with ``success`` false in ``episodes.jsonl``).
+
+Atomicity: each episode's parquet is written to a hidden temp file, fsync-ed and renamed into place, and only then
+are the meta files rewritten (temp + fsync + rename). Readers list episodes from ``meta/episodes.jsonl`` and
+``info.json``, so an interrupted run never exposes a half-written episode; a stray finished parquet without a meta
+entry is ignored by readers and overwritten by a rerun.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import os
+import pathlib
+import shutil
+import sys
+import time
+
+import numpy as np
+
+STATE_NAMES = ["x", "y", "z", "roll", "pitch", "yaw", "gripper"]
+ACTION_NAMES = ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"]
+FORCE_NAMES = ["fx", "fy", "fz", "tx", "ty", "tz"]
+CAMERAS = ("head", "wrist")
+CHUNKS_SIZE = 1000
+FPS = 30
+
+
+def run_episode(task: str, seed: int, image_size: int = 96, variant: str = "default", render: bool = True,
+                max_steps: int | None = None) -> dict:
+    """Run the scripted expert for one episode; returns per-frame arrays (images PNG-encoded) and the outcome."""
+    from sim_tasks import make_env
+    from sim_tasks.experts import make_expert
+
+    env = make_env(task, num_worlds=1, backend="cpu", image_size=image_size, variant=variant, render=render)
+    try:
+        state, obs = env.reset(seed)
+        expert = make_expert(task)
+        es = expert.init(env, state, seed)
+        frames = {k: [] for k in ("head", "wrist", "state", "force", "force_count", "action")}
+        limit = max_steps or env.max_episode_steps
+        for _ in range(limit):
+            action, es = expert(obs, es, env.privileged(state))
+            for cam in CAMERAS:
+                frames[cam].append(_png(obs["images"][cam][0]) if render else b"")
+            frames["state"].append(obs["state"][0])
+            frames["force"].append(obs["force"][0])
+            frames["force_count"].append(int(obs["force_count"][0]))
+            frames["action"].append(np.asarray(action[0], np.float32))
+            state, obs = env.step(state, action)
+            m = env.metrics(state)
+            if es["done"][0] or m["failed"][0]:
+                break
+        m = env.metrics(state)
+        return {
+            "frames": frames,
+            "success": bool(m["success"][0]),
+            "failure_reason": env.failure_reasons[int(m["failure_reason"][0])],
+            "peak_force": float(m["peak_force"][0]),
+            "length": len(frames["action"]),
+            "seed": seed,
+            "instruction": env.instruction,
+        }
+    finally:
+        env.close()
+
+
+def _png(img: np.ndarray) -> bytes:
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(img).save(buf, format="PNG", compress_level=1)
+    return buf.getvalue()
+
+
+def _decode_png(b: bytes) -> np.ndarray:
+    from PIL import Image
+
+    return np.asarray(Image.open(io.BytesIO(b)).convert("RGB"))
+
+
+def _fsync_write(path: pathlib.Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    _fsync_dir(path.parent)
+
+
+def _fsync_dir(path: pathlib.Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def features(image_size: int) -> dict:
+    img = {"dtype": "image", "shape": [image_size, image_size, 3], "names": ["height", "width", "channel"]}
+    return {
+        "observation.images.head": dict(img),
+        "observation.images.wrist": dict(img),
+        "observation.state": {"dtype": "float32", "shape": [7], "names": STATE_NAMES},
+        "observation.force": {"dtype": "float32", "shape": [7, 6], "names": {"axes": ["sample", "wrench"],
+                                                                               "wrench": FORCE_NAMES}},
+        "observation.force_count": {"dtype": "int64", "shape": [1], "names": None},
+        "action": {"dtype": "float32", "shape": [7], "names": ACTION_NAMES},
+        "timestamp": {"dtype": "float32", "shape": [1], "names": None},
+        "frame_index": {"dtype": "int64", "shape": [1], "names": None},
+        "episode_index": {"dtype": "int64", "shape": [1], "names": None},
+        "index": {"dtype": "int64", "shape": [1], "names": None},
+        "task_index": {"dtype": "int64", "shape": [1], "names": None},
+    }
+
+
+def episode_table(ep: dict, episode_index: int, start_index: int, task_index: int = 0):
+    """pyarrow Table of one episode in the LeRobot v2.1 column layout."""
+    import pyarrow as pa
+
+    fr = ep["frames"]
+    n = ep["length"]
+    img_type = pa.struct([("bytes", pa.binary()), ("path", pa.string())])
+    cols = {}
+    for cam in CAMERAS:
+        cols[f"observation.images.{cam}"] = pa.array([{"bytes": b, "path": None} for b in fr[cam]], type=img_type)
+    cols["observation.state"] = pa.array([s.tolist() for s in fr["state"]], type=pa.list_(pa.float32()))
+    cols["observation.force"] = pa.array([f.tolist() for f in fr["force"]], type=pa.list_(pa.list_(pa.float32())))
+    cols["observation.force_count"] = pa.array(fr["force_count"], type=pa.int64())
+    cols["action"] = pa.array([a.tolist() for a in fr["action"]], type=pa.list_(pa.float32()))
+    cols["timestamp"] = pa.array((np.arange(n) / FPS).astype(np.float32), type=pa.float32())
+    cols["frame_index"] = pa.array(np.arange(n), type=pa.int64())
+    cols["episode_index"] = pa.array(np.full(n, episode_index), type=pa.int64())
+    cols["index"] = pa.array(start_index + np.arange(n), type=pa.int64())
+    cols["task_index"] = pa.array(np.full(n, task_index), type=pa.int64())
+    return pa.table(cols)
+
+
+def _stats(x: np.ndarray, axis=0) -> dict:
+    return {"min": x.min(axis).tolist(), "max": x.max(axis).tolist(), "mean": x.mean(axis).tolist(),
+            "std": x.std(axis).tolist(), "count": [int(x.shape[0])]}
+
+
+def episode_stats(ep: dict, episode_index: int, start_index: int) -> dict:
+    fr = ep["frames"]
+    n = ep["length"]
+    st = {}
+    for cam in CAMERAS:
+        if fr[cam] and fr[cam][0]:
+            # per-channel image stats in [0, 1], shape (3, 1, 1) as LeRobot; subsample frames to keep this cheap
+            idx = np.unique(np.linspace(0, n - 1, min(n, 20)).astype(int))
+            imgs = np.stack([_decode_png(fr[cam][i]) for i in idx]).astype(np.float64) / 255.0  # [k,h,w,3]
+            flat = imgs.reshape(-1, 3)
+            s = _stats(flat)
+            st[f"observation.images.{cam}"] = {k: ([[[v]] for v in val] if k != "count" else [int(len(idx))])
+                                               for k, val in s.items()}
+    st["observation.state"] = _stats(np.stack(fr["state"]).astype(np.float64))
+    st["observation.force"] = _stats(np.stack(fr["force"]).astype(np.float64))
+    st["observation.force_count"] = _stats(np.asarray(fr["force_count"], np.float64)[:, None])
+    st["action"] = _stats(np.stack(fr["action"]).astype(np.float64))
+    st["timestamp"] = _stats((np.arange(n) / FPS)[:, None])
+    st["frame_index"] = _stats(np.arange(n, dtype=np.float64)[:, None])
+    st["episode_index"] = _stats(np.full((n, 1), episode_index, np.float64))
+    st["index"] = _stats((start_index + np.arange(n, dtype=np.float64))[:, None])
+    st["task_index"] = _stats(np.zeros((n, 1)))
+    return {"episode_index": episode_index, "stats": st}
+
+
+class DatasetWriter:
+    """Appends episodes to a LeRobot v2.1 directory atomically (see module docstring)."""
+
+    def __init__(self, root, *, task: str, instruction: str, image_size: int, variant: str, extra: dict | None = None,
+                 overwrite: bool = False):
+        self.root = pathlib.Path(root)
+        if self.root.exists() and any(self.root.iterdir()):
+            if not overwrite:
+                raise FileExistsError(f"--out {self.root} exists and is not empty (pass --overwrite to replace it)")
+            shutil.rmtree(self.root)
+        (self.root / "meta").mkdir(parents=True, exist_ok=True)
+        (self.root / "data" / "chunk-000").mkdir(parents=True, exist_ok=True)
+        self.task, self.instruction, self.image_size, self.variant = task, instruction, image_size, variant
+        self.extra = dict(extra or {})
+        self.episodes: list[dict] = []
+        self.stats: list[dict] = []
+        self.total_frames = 0
+        self._write_meta()
+
+    def add(self, ep: dict) -> None:
+        import pyarrow.parquet as pq
+
+        k = len(self.episodes)
+        chunk = k // CHUNKS_SIZE
+        d = self.root / "data" / f"chunk-{chunk:03d}"
+        d.mkdir(parents=True, exist_ok=True)
+        table = episode_table(ep, k, self.total_frames)
+        path = d / f"episode_{k:06d}.parquet"
+        tmp = d / f".episode_{k:06d}.parquet.tmp"
+        pq.write_table(table, tmp)
+        with open(tmp, "rb") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+        _fsync_dir(d)
+        self.stats.append(episode_stats(ep, k, self.total_frames))
+        self.episodes.append({"episode_index": k, "tasks": [self.instruction], "length": ep["length"],
+                              "success": ep["success"], "peak_force": ep["peak_force"], "seed": ep["seed"],
+                              "failure_reason": ep["failure_reason"]})
+        self.total_frames += ep["length"]
+        self._write_meta()
+
+    def _write_meta(self) -> None:
+        from sim_tasks import robot
+
+        n = len(self.episodes)
+        info = {
+            "codebase_version": "v2.1",
+            "robot_type": "favla_sim_floating_gripper",
+            "total_episodes": n,
+            "total_frames": self.total_frames,
+            "total_tasks": 1,
+            "total_videos": 0,
+            "total_chunks": max(1, (n + CHUNKS_SIZE - 1) // CHUNKS_SIZE),
+            "chunks_size": CHUNKS_SIZE,
+            "fps": FPS,
+            "splits": {"train": f"0:{n}"},
+            "data_path": "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
+            "video_path": None,
+            "features": features(self.image_size),
+            "favla": {"sensor_rate_hz": 200, "physics_dt": robot.PHYSICS_DT, "substeps": robot.SUBSTEPS,
+                      "sensor_every": robot.SENSOR_EVERY, "max_force_samples": robot.MAX_SAMPLES,
+                      "task": self.task, "variant": self.variant, "image_size": self.image_size,
+                      "instruction": self.instruction, "action_low": robot.ACTION_LOW.tolist(),
+                      "action_high": robot.ACTION_HIGH.tolist(), **self.extra},
+        }
+        meta = self.root / "meta"
+        # episodes/stats first, info.json last: info's total_episodes never promises more than the jsonl files hold
+        _fsync_write(meta / "tasks.jsonl", (json.dumps({"task_index": 0, "task": self.instruction}) + "\n").encode())
+        _fsync_write(meta / "episodes.jsonl", "".join(json.dumps(e) + "\n" for e in self.episodes).encode())
+        _fsync_write(meta / "episodes_stats.jsonl", "".join(json.dumps(s) + "\n" for s in self.stats).encode())
+        _fsync_write(meta / "info.json", json.dumps(info, indent=2).encode())
+
+
+def _worker(args):
+    return run_episode(*args)
+
+
+def collect(task: str, episodes: int, out, *, seed: int = 0, image_size: int = 96, variant: str = "default",
+            workers: int = 1, keep_failed: bool = False, overwrite: bool = False, max_attempts: int | None = None,
+            progress: bool = True) -> dict:
+    """Collect ``episodes`` expert demonstrations into ``out``; returns a summary dict."""
+    from tqdm import tqdm
+
+    from sim_tasks import get_spec
+
+    if episodes < 1:
+        raise ValueError(f"--episodes must be >= 1, got {episodes}")
+    spec = get_spec(task)
+    writer = DatasetWriter(out, task=task, instruction=spec.instruction, image_size=image_size, variant=variant,
+                           extra={"seed": seed}, overwrite=overwrite)
+    max_attempts = max_attempts or episodes * 3
+    attempts = successes = 0
+    t0 = time.time()
+    bar = tqdm(total=episodes, desc=f"collect {task}", unit="ep", disable=not progress)
+
+    def job_args(a):
+        return (task, seed * 100003 + a, image_size, variant)
+
+    def handle(ep):
+        nonlocal attempts, successes
+        attempts += 1
+        successes += ep["success"]
+        if ep["success"] or keep_failed:
+            if len(writer.episodes) < episodes:
+                writer.add(ep)
+                bar.update(1)
+        bar.set_postfix(attempts=attempts, expert_success=f"{successes / attempts:.0%}")
+
+    if workers > 1:
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        with ctx.Pool(workers) as pool:
+            next_a = 0
+            while len(writer.episodes) < episodes and next_a < max_attempts:
+                need = episodes - len(writer.episodes)
+                batch = [job_args(a) for a in range(next_a, min(max_attempts, next_a + max(need, workers)))]
+                next_a += len(batch)
+                for ep in pool.imap(_worker, batch):
+                    handle(ep)
+    else:
+        a = 0
+        while len(writer.episodes) < episodes and a < max_attempts:
+            handle(run_episode(*job_args(a)))
+            a += 1
+    bar.close()
+    summary = {"task": task, "episodes": len(writer.episodes), "attempts": attempts,
+               "expert_success_rate": successes / max(attempts, 1), "frames": writer.total_frames,
+               "wall_s": time.time() - t0, "out": str(out)}
+    writer.extra.update({"expert_attempts": attempts, "expert_success_rate": summary["expert_success_rate"]})
+    writer._write_meta()
+    if len(writer.episodes) < episodes:
+        raise RuntimeError(f"only {len(writer.episodes)}/{episodes} successful episodes after {attempts} attempts")
+    return summary
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--task", required=True, choices=["usb", "gear", "box", "wipe"])
+    p.add_argument("--episodes", type=int, required=True)
+    p.add_argument("--out", required=True)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--image-size", type=int, default=96)
+    p.add_argument("--variant", default="default")
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--keep-failed", action="store_true")
+    p.add_argument("--overwrite", action="store_true")
+    a = p.parse_args(argv)
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    summary = collect(a.task, a.episodes, a.out, seed=a.seed, image_size=a.image_size, variant=a.variant,
+                      workers=a.workers, keep_failed=a.keep_failed, overwrite=a.overwrite)
+    print(json.dumps(summary))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

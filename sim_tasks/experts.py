@@ -1,0 +1,164 @@
+"""Force-aware scripted experts (privileged simulator state allowed) used to collect demonstrations.
+
+``make_expert(task)`` returns an :class:`Expert`: ``es = expert.init(env, state, seed)`` then
+``action, es = expert(obs, es, env.privileged(state))`` each step; ``es["done"]`` (bool [B]) turns True when the
+expert has finished (e.g. released the part and retreated). Each expert is a per-world phase machine whose
+transitions are triggered by the measured (noisy, compensated) F/T signal, e.g. "contact" = fz above a threshold,
+and whose pressing phases regulate the normal force with an admittance law ``dz = k (fz - F_des)``. Natural
+variety comes from per-episode speed factors, perception noise on the part pose and the search directions.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from sim_tasks import robot
+from sim_tasks.tasks import gear as gear_task
+
+
+def _mean_force(obs) -> np.ndarray:
+    f, n = obs["force"], obs["force_count"]
+    out = np.zeros((f.shape[0], 6))
+    for i in range(f.shape[0]):
+        out[i] = f[i, : max(int(n[i]), 1)].mean(0)
+    return out
+
+
+def _step_toward(cur, goal, gain, limit):
+    return np.clip(gain * (goal - cur), -limit, limit)
+
+
+class Expert:
+    """Base class: holds per-world phase machines."""
+
+    task = ""
+
+    def init(self, env, state, seed: int = 0) -> dict:
+        b = env.num_worlds
+        rng = np.random.default_rng([seed, 77])
+        return {"rng": rng, "phase": ["start"] * b, "t": np.zeros(b, int), "done": np.zeros(b, bool),
+                "speed": rng.uniform(0.7, 1.0, size=b), **self._init_extra(env, state, rng)}
+
+    def _init_extra(self, env, state, rng) -> dict:
+        return {}
+
+    def __call__(self, obs, es, priv):
+        b = obs["state"].shape[0]
+        action = np.zeros((b, 7), np.float32)
+        f = _mean_force(obs)
+        for i in range(b):
+            action[i] = self._act(i, obs, es, priv, f[i])
+            es["t"][i] += 1
+        return action, es
+
+
+class GearExpert(Expert):
+    """Align over the pillar (noisy estimate), descend, spiral-search if resting on the pillar top, yaw-search
+    under a light regulated force if the teeth block, press to seat, release, retreat."""
+
+    task = "gear"
+
+    def _init_extra(self, env, state, rng):
+        b = env.num_worlds
+        return {"est_noise": rng.normal(0, 0.0015, size=(b, 2)), "yaw_dir": rng.choice([-1.0, 1.0], size=b),
+                "yaw_acc": np.zeros(b), "theta": np.zeros(b), "center": np.zeros((b, 2)), "hold": np.zeros(b, int), "h0": np.zeros(b),
+                "f_des": rng.uniform(2.0, 3.5, size=b)}
+
+    def _set(self, es, i, phase):
+        es["phase"][i] = phase
+        es["hold"][i] = 0
+
+    def _act(self, i, obs, es, priv, f):
+        ee = priv["ee_pose"][i]
+        gpos = priv["gear_pos"][i]
+        base = priv["base_pos"][i]
+        plate = base[2] + gear_task.PLATE_TOP
+        h = gpos[2] - plate  # gear bottom above the plate
+        off = gpos[:2] - ee[:2]  # gear centre relative to the EE (in-hand offset incl. tilt)
+        est = base[:2] + es["est_noise"][i]
+        sp = es["speed"][i]
+        a = np.zeros(7)
+        a[6] = 0.034
+        fz = f[2]
+        cy, sy = np.cos(ee[5]), np.sin(ee[5])
+        fxy = np.array([cy * f[0] - sy * f[1], sy * f[0] + cy * f[1]])  # lateral contact force, world frame
+        comply = np.clip(0.0003 * fxy, -0.001, 0.001)  # admittance: yield to lateral contact forces
+        ph = es["phase"][i]
+        es["hold"][i] += 1
+        rp = _step_toward(ee[3:5], 0.0, 0.3, 0.03)
+        a[3:5] = rp
+        if ph == "start":
+            self._set(es, i, "align")
+            ph = "align"
+        if ph == "align":
+            goal_z = gear_task.PILLAR_TOP + 0.008 + 0.004 * sp
+            a[:2] = _step_toward(ee[:2] + off, est, 0.25 * sp, 0.008 * sp)
+            a[2] = _step_toward(h, goal_z, 0.25 * sp, 0.008 * sp)
+            if np.abs(ee[:2] + off - est).max() < 0.0006 and abs(h - goal_z) < 0.002 and np.abs(ee[3:5]).max() < 0.01:
+                self._set(es, i, "descend")
+        elif ph == "descend":
+            a[:2] = _step_toward(ee[:2] + off, est, 0.2, 0.001) + comply
+            a[2] = -0.0025 * sp if h > gear_task.PILLAR_TOP - 0.01 + 0.006 else -0.0012 * sp
+            if fz > 2.5 or es["hold"][i] > 120:
+                if h > gear_task.PILLAR_TOP - 0.01 - 0.006:
+                    es["center"][i] = ee[:2] + off
+                    es["h0"][i] = h
+                    es["theta"][i] = 0.0
+                    self._set(es, i, "spiral")
+                elif h > 0.004:
+                    self._set(es, i, "yaw_search")
+                else:
+                    self._set(es, i, "seat")
+        elif ph == "spiral":
+            # compliant spiral search around the contact point while regulating the normal force
+            es["theta"][i] += 0.35
+            th = es["theta"][i]
+            r = 0.0005 * th / (2 * np.pi)
+            goal = es["center"][i] + r * np.array([np.cos(th), np.sin(th)])
+            a[:2] = _step_toward(ee[:2] + off, goal, 0.6, 0.002) + comply
+            a[2] = np.clip(0.0003 * (fz - es["f_des"][i]), -0.0015, 0.0015)
+            if h < es["h0"][i] - 0.002:  # the hub dropped over the pillar
+                est[:] = ee[:2] + off
+                es["est_noise"][i] = est - base[:2]
+                self._set(es, i, "descend")
+            elif es["hold"][i] > 150:  # lost: back off and retry from a fresh estimate
+                es["est_noise"][i] = es["rng"].normal(0, 0.0008, size=2)
+                self._set(es, i, "align")
+        elif ph == "yaw_search":
+            a[:2] = comply  # the pillar centres the hub; only yield to lateral forces
+            a[2] = np.clip(0.0003 * (fz - es["f_des"][i]), -0.0015, 0.0015)
+            step = 0.02 * es["yaw_dir"][i] * (0.8 + 0.4 * sp)
+            a[5] = step
+            es["yaw_acc"][i] += step
+            if abs(es["yaw_acc"][i]) > np.deg2rad(40):  # searched one way past the pitch: turn around
+                es["yaw_dir"][i] *= -1
+                es["yaw_acc"][i] = 0.0
+            if h < 0.0065:  # dropped below the tooth-on-tooth height: the teeth are in mesh
+                self._set(es, i, "seat")
+        elif ph == "seat":
+            a[:2] = comply
+            a[2] = np.clip(0.0003 * (fz - 5.0), -0.0015, 0.0015)
+            if h < 0.0012 and es["hold"][i] > 6:
+                self._set(es, i, "release")
+            elif es["hold"][i] > 60:
+                self._set(es, i, "yaw_search")
+        elif ph == "release":
+            a[6] = robot.MAX_GRIPPER_WIDTH
+            if es["hold"][i] > 8:
+                self._set(es, i, "retreat")
+        elif ph == "retreat":
+            a[6] = robot.MAX_GRIPPER_WIDTH
+            a[2] = 0.005
+            if es["hold"][i] > 10:
+                es["done"][i] = True
+        return a
+
+
+_EXPERTS = {"gear": GearExpert}
+
+
+def make_expert(task: str) -> Expert:
+    """Scripted expert for ``task``; call ``init(env, state, seed)`` then ``expert(obs, es, env.privileged(state))``."""
+    if task not in _EXPERTS:
+        raise ValueError(f"no scripted expert for task={task!r}; available: {sorted(_EXPERTS)}")
+    return _EXPERTS[task]()
