@@ -52,7 +52,10 @@ def policy_model(model_cfg: Any) -> PolicyModel:
     """The runtime's view of a ``favla.models`` model config."""
     return PolicyModel(
         prefill=_Prefill(model_cfg), denoise=_Denoise(model_cfg), action_horizon=int(model_cfg.action_horizon),
-        action_dim=int(model_cfg.action_dim), noise_dim=int(model_cfg.action_dim),
+        action_dim=int(model_cfg.action_dim),
+        # full flow-matching width (TA-VLA's future-force channels start from noise too, as in training); the model
+        # zeroes its padding channels itself.
+        noise_dim=int(getattr(model_cfg, "flow_dim", model_cfg.action_dim)),
         has_variance=bool(model_cfg.has_variance_head), name=str(model_cfg.name),
     )
 
