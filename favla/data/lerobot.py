@@ -1,0 +1,485 @@
+"""Reader for LeRobot v2.1 datasets (parquet + PNG image structs), with up-front schema validation.
+
+Layout (``NOTES.md`` §4, written by ``python -m sim_tasks.collect``)::
+
+    DIR/meta/info.json            codebase_version "v2.1", fps, features {name: {dtype, shape, names}}, data_path, ...
+    DIR/meta/episodes.jsonl       {"episode_index": i, "tasks": [str], "length": n, ...}
+    DIR/meta/tasks.jsonl          {"task_index": k, "task": str}
+    DIR/data/chunk-000/episode_000000.parquet
+
+Which columns hold what is a :class:`DatasetKeys` (frozen dataclass), so any v2.1 dataset with a per-frame force
+column can be read: pass ``keys=DatasetKeys(images=(("head", "observation.images.top"), ...), force=..., ...)``.
+
+Validation happens in the constructor and fails with :class:`DatasetError` naming the file and the field:
+``info.json`` version and features (dtype, shape) of every mapped column, every episode's parquet exists and is a
+readable parquet file (a truncated file is reported as such), the mapped columns are present with the right nesting,
+the row count equals the ``length`` in ``episodes.jsonl``, and every low-dimensional column's per-frame shape,
+dtype and finiteness. Images are PNG structs ``{bytes, path}`` decoded with Pillow on demand; their shape is checked
+on decode.
+
+Caching: low-dimensional arrays of every episode are read once at construction (small). Compressed image bytes and
+decoded frames are kept in byte-budgeted LRU caches (``image_cache_bytes``, default 1 GiB decoded), so small datasets
+end up fully in memory and large ones stream from disk. All caches are thread-safe (the loader prefetches in threads).
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import hashlib
+import io
+import json
+import os
+import pathlib
+import threading
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+from jaxtyping import Float, Int, UInt8
+from PIL import Image
+
+SUPPORTED_VERSIONS = ("v2.0", "v2.1")
+
+
+class DatasetError(ValueError):
+    """A dataset does not match the expected schema; the message names the file and the field."""
+
+
+class DatasetNotFoundError(DatasetError, FileNotFoundError):
+    """The dataset directory or its ``meta/info.json`` does not exist."""
+
+
+@dataclasses.dataclass(frozen=True)
+class DatasetKeys:
+    """Maps the roles the pipeline needs onto a dataset's column names.
+
+    ``images`` is a tuple of ``(camera_name, column)`` pairs; camera names are the model's ``camera_names``.
+    ``force`` is either a per-frame window ``[K, 6]`` of sensor-rate samples (valid rows counted by
+    ``force_count``; ``force_count=None`` means all K rows are valid) or a single ``[6]`` reading per frame.
+    ``task`` is the integer task-index column resolved through ``meta/tasks.jsonl``.
+    """
+
+    images: tuple[tuple[str, str], ...] = (("head", "observation.images.head"), ("wrist", "observation.images.wrist"))
+    state: str = "observation.state"
+    force: str = "observation.force"
+    force_count: str | None = "observation.force_count"
+    action: str = "action"
+    task: str = "task_index"
+    frame_index: str = "frame_index"
+
+    @property
+    def camera_names(self) -> tuple[str, ...]:
+        return tuple(name for name, _ in self.images)
+
+
+@dataclasses.dataclass(frozen=True)
+class LowDim:
+    """The low-dimensional (non-image) columns of one episode, as numpy arrays (raw units)."""
+
+    state: Float[np.ndarray, "T s"]
+    actions: Float[np.ndarray, "T a"]
+    force: Float[np.ndarray, "T k 6"]  # sensor-rate samples per frame, zero padded at the end
+    force_count: Int[np.ndarray, " T"]  # valid rows of ``force`` per frame
+    task_index: int
+
+    @property
+    def length(self) -> int:
+        return int(self.state.shape[0])
+
+
+@dataclasses.dataclass(frozen=True)
+class Episode:
+    """A fully decoded episode (images decoded for every frame)."""
+
+    index: int
+    instruction: str
+    images: dict[str, UInt8[np.ndarray, "T h w 3"]]
+    lowdim: LowDim
+
+    @property
+    def length(self) -> int:
+        return self.lowdim.length
+
+
+class _LRU:
+    """Byte-budgeted LRU cache, thread-safe."""
+
+    def __init__(self, max_bytes: int):
+        self.max_bytes = int(max_bytes)
+        self._data: collections.OrderedDict[Any, tuple[Any, int]] = collections.OrderedDict()
+        self._bytes = 0
+        self._lock = threading.Lock()
+
+    def get(self, key):
+        with self._lock:
+            hit = self._data.get(key)
+            if hit is None:
+                return None
+            self._data.move_to_end(key)
+            return hit[0]
+
+    def put(self, key, value, nbytes: int) -> None:
+        if nbytes > self.max_bytes:
+            return
+        with self._lock:
+            if key in self._data:
+                return
+            self._data[key] = (value, nbytes)
+            self._bytes += nbytes
+            while self._bytes > self.max_bytes and self._data:
+                _, (_, n) = self._data.popitem(last=False)
+                self._bytes -= n
+
+
+def _read_jsonl(path: pathlib.Path) -> list[dict]:
+    if not path.is_file():
+        raise DatasetError(f"{path}: file not found (required by the LeRobot v2.1 layout)")
+    rows = []
+    with open(path) as f:
+        for lineno, line in enumerate(f, 1):
+            line = line.strip()
+            if not line:
+                continue
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError as e:
+                raise DatasetError(f"{path}:{lineno}: invalid JSON ({e})") from None
+    return rows
+
+
+def _list_depth(t: pa.DataType) -> int:
+    depth = 0
+    while pa.types.is_list(t) or pa.types.is_large_list(t) or pa.types.is_fixed_size_list(t):
+        t = t.value_type
+        depth += 1
+    return depth
+
+
+def _column_to_numpy(col: pa.ChunkedArray | pa.Array, where: str) -> np.ndarray:
+    """Convert a (possibly nested) list column to a dense numpy array ``[rows, *per_frame_shape]``."""
+    arr = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
+    if arr.null_count:
+        raise DatasetError(f"{where}: {arr.null_count} null value(s)")
+    rows = len(arr)
+    shape: list[int] = [rows]
+    while pa.types.is_list(arr.type) or pa.types.is_large_list(arr.type) or pa.types.is_fixed_size_list(arr.type):
+        if pa.types.is_fixed_size_list(arr.type):
+            n = arr.type.list_size
+        else:
+            lens = np.diff(np.asarray(arr.offsets))
+            if len(lens) and not np.all(lens == lens[0]):
+                raise DatasetError(
+                    f"{where}: ragged per-frame lists (lengths {sorted(set(lens.tolist()))[:5]}); expected a fixed shape"
+                )
+            n = int(lens[0]) if len(lens) else 0
+        arr = arr.flatten()
+        if arr.null_count:
+            raise DatasetError(f"{where}: {arr.null_count} null value(s) inside lists")
+        shape.append(n)
+    if not (pa.types.is_integer(arr.type) or pa.types.is_floating(arr.type) or pa.types.is_boolean(arr.type)):
+        raise DatasetError(f"{where}: expected numeric values, got arrow type {arr.type}")
+    return np.asarray(arr.to_numpy(zero_copy_only=False)).reshape(shape)
+
+
+class LeRobotDataset:
+    """A LeRobot v2.1 dataset on disk (see the module docstring).
+
+    Args:
+      root: dataset directory (holds ``meta/`` and ``data/``).
+      keys: column mapping (defaults match ``sim_tasks.collect``).
+      image_cache_bytes: budget of the decoded-frame LRU cache.
+      bytes_cache_bytes: budget of the compressed PNG-bytes LRU cache (per episode and camera).
+    """
+
+    def __init__(
+        self,
+        root: str | os.PathLike,
+        *,
+        keys: DatasetKeys = DatasetKeys(),
+        image_cache_bytes: int = 1 << 30,
+        bytes_cache_bytes: int = 1 << 30,
+    ):
+        self.root = pathlib.Path(root)
+        self.keys = keys
+        self._frames = _LRU(image_cache_bytes)
+        self._bytes = _LRU(bytes_cache_bytes)
+        self._validate_meta()
+        self._lowdim: list[LowDim] = [self._read_lowdim(i) for i in range(self.num_episodes)]
+        lengths = np.array([ld.length for ld in self._lowdim], dtype=np.int64)
+        self.episode_lengths: Int[np.ndarray, " E"] = lengths
+        self.episode_starts: Int[np.ndarray, " E"] = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
+
+    # ------------------------------------------------------------------ validation
+    def _feature(self, name: str, role: str) -> dict:
+        feats = self.info["features"]
+        if name not in feats:
+            raise DatasetError(
+                f"{self.info_path}: features has no {name!r} (the {role} column); available: {sorted(feats)}"
+            )
+        feat = feats[name]
+        if not isinstance(feat, dict) or "dtype" not in feat or "shape" not in feat:
+            raise DatasetError(f"{self.info_path}: features[{name!r}] must have 'dtype' and 'shape'")
+        return feat
+
+    def _validate_meta(self) -> None:
+        if not self.root.is_dir():
+            raise DatasetNotFoundError(f"{self.root}: dataset directory does not exist")
+        self.info_path = self.root / "meta" / "info.json"
+        if not self.info_path.is_file():
+            raise DatasetNotFoundError(f"{self.info_path}: not found (not a LeRobot dataset directory)")
+        try:
+            self.info: dict = json.loads(self.info_path.read_text())
+        except json.JSONDecodeError as e:
+            raise DatasetError(f"{self.info_path}: invalid JSON ({e})") from None
+        for field in ("codebase_version", "fps", "features", "data_path", "total_episodes", "total_frames"):
+            if field not in self.info:
+                raise DatasetError(f"{self.info_path}: missing required field {field!r}")
+        version = self.info["codebase_version"]
+        if version not in SUPPORTED_VERSIONS:
+            raise DatasetError(
+                f"{self.info_path}: codebase_version {version!r} is not supported (expected one of {SUPPORTED_VERSIONS})"
+            )
+        self.fps = float(self.info["fps"])
+        self.chunks_size = int(self.info.get("chunks_size", 1000))
+        extras = self.info.get("favla", {}) or {}
+        self.extras: dict = dict(extras)
+        self.sensor_rate_hz: float | None = float(extras["sensor_rate_hz"]) if "sensor_rate_hz" in extras else None
+        k = self.keys
+
+        # Images.
+        self.image_shapes: dict[str, tuple[int, int, int]] = {}
+        for cam, col in k.images:
+            feat = self._feature(col, f"{cam!r} camera image")
+            if feat["dtype"] == "video":
+                raise DatasetError(
+                    f"{self.info_path}: features[{col!r}] is stored as video (mp4); only 'image' (PNG in parquet) "
+                    "features are supported"
+                )
+            if feat["dtype"] != "image":
+                raise DatasetError(f"{self.info_path}: features[{col!r}].dtype is {feat['dtype']!r}, expected 'image'")
+            shape = tuple(int(s) for s in feat["shape"])
+            if len(shape) != 3 or 3 not in (shape[0], shape[2]):
+                raise DatasetError(f"{self.info_path}: features[{col!r}].shape {list(shape)} is not [H, W, 3]")
+            self.image_shapes[cam] = shape if shape[2] == 3 else (shape[1], shape[2], shape[0])
+
+        def vec_feature(col: str, role: str, kinds: str) -> tuple[int, ...]:
+            feat = self._feature(col, role)
+            dt = str(feat["dtype"])
+            ok = (("float" in dt) and "f" in kinds) or (("int" in dt or dt == "bool") and "i" in kinds)
+            if not ok:
+                raise DatasetError(
+                    f"{self.info_path}: features[{col!r}].dtype is {dt!r}, expected {'a float' if kinds == 'f' else 'an int'} type"
+                )
+            return tuple(int(s) for s in feat["shape"])
+
+        state_shape = vec_feature(k.state, "state", "f")
+        action_shape = vec_feature(k.action, "action", "f")
+        for col, shape in ((k.state, state_shape), (k.action, action_shape)):
+            if len(shape) != 1:
+                raise DatasetError(f"{self.info_path}: features[{col!r}].shape {list(shape)} must be 1-D")
+        self.state_dim, self.action_dim = state_shape[0], action_shape[0]
+        force_shape = vec_feature(k.force, "force", "f")
+        if force_shape == (6,):
+            self.force_window = 1
+        elif len(force_shape) == 2 and force_shape[1] == 6:
+            self.force_window = force_shape[0]
+        else:
+            raise DatasetError(f"{self.info_path}: features[{k.force!r}].shape {list(force_shape)}, expected [K, 6] or [6]")
+        self._force_shape = force_shape
+        if k.force_count is not None:
+            shape = vec_feature(k.force_count, "force count", "i")
+            if shape not in ((), (1,)):
+                raise DatasetError(f"{self.info_path}: features[{k.force_count!r}].shape {list(shape)}, expected [1]")
+        if k.task not in self.info["features"]:
+            raise DatasetError(f"{self.info_path}: features has no {k.task!r} (the task column)")
+
+        # Episodes and tasks.
+        self.episodes = _read_jsonl(self.root / "meta" / "episodes.jsonl")
+        ep_path = self.root / "meta" / "episodes.jsonl"
+        for i, ep in enumerate(self.episodes):
+            for field in ("episode_index", "length"):
+                if field not in ep:
+                    raise DatasetError(f"{ep_path}: line {i + 1} has no {field!r}")
+        self.episodes.sort(key=lambda e: int(e["episode_index"]))
+        if len(self.episodes) != int(self.info["total_episodes"]):
+            raise DatasetError(
+                f"{ep_path}: {len(self.episodes)} episodes but info.json total_episodes = {self.info['total_episodes']}"
+            )
+        if len(self.episodes) == 0:
+            raise DatasetError(f"{ep_path}: dataset has no episodes")
+        total = sum(int(e["length"]) for e in self.episodes)
+        if total != int(self.info["total_frames"]):
+            raise DatasetError(f"{ep_path}: lengths sum to {total} but info.json total_frames = {self.info['total_frames']}")
+        self.tasks = {int(t["task_index"]): str(t["task"]) for t in _read_jsonl(self.root / "meta" / "tasks.jsonl")}
+
+        # Parquet files: existence, readable footer, columns and row counts (no data read yet).
+        self.parquet_paths: list[pathlib.Path] = []
+        needed = [col for _, col in k.images] + [k.state, k.action, k.force, k.task]
+        needed += [k.force_count] if k.force_count is not None else []
+        for ep in self.episodes:
+            idx = int(ep["episode_index"])
+            rel = self.info["data_path"].format(episode_chunk=idx // self.chunks_size, episode_index=idx)
+            path = self.root / rel
+            if not path.is_file():
+                raise DatasetError(f"{path}: parquet file for episode {idx} not found (data_path {self.info['data_path']!r})")
+            try:
+                meta = pq.ParquetFile(path).metadata
+                schema = meta.schema.to_arrow_schema()
+            except (pa.ArrowException, OSError) as e:
+                raise DatasetError(f"{path}: not a readable parquet file (truncated or corrupt?): {e}") from None
+            for col in needed:
+                if schema.get_field_index(col) < 0:
+                    raise DatasetError(f"{path}: column {col!r} missing; columns are {schema.names}")
+            for cam, col in k.images:
+                t = schema.field(col).type
+                if not (pa.types.is_struct(t) and t.get_field_index("bytes") >= 0):
+                    raise DatasetError(f"{path}: column {col!r} has type {t}, expected struct<bytes, path> (PNG image)")
+            if meta.num_rows != int(ep["length"]):
+                raise DatasetError(
+                    f"{path}: {meta.num_rows} rows but {ep_path} says episode {idx} has length {ep['length']}"
+                )
+            self.parquet_paths.append(path)
+
+    def _read_columns(self, ep: int, columns: list[str]) -> pa.Table:
+        path = self.parquet_paths[ep]
+        try:
+            return pq.read_table(path, columns=columns)
+        except (pa.ArrowException, OSError) as e:
+            raise DatasetError(f"{path}: failed reading columns {columns} (truncated or corrupt?): {e}") from None
+
+    def _read_lowdim(self, ep: int) -> LowDim:
+        k = self.keys
+        path = self.parquet_paths[ep]
+        cols = [k.state, k.action, k.force, k.task] + ([k.force_count] if k.force_count else [])
+        if k.frame_index in pq.ParquetFile(path).schema_arrow.names:  # optional: checked when present
+            cols.append(k.frame_index)
+        table = self._read_columns(ep, list(dict.fromkeys(cols)))
+        n = int(self.episodes[ep]["length"])
+
+        def get(col: str, shape: tuple[int, ...], kind: str) -> np.ndarray:
+            where = f"{path}: column {col!r}"
+            x = _column_to_numpy(table.column(col), where)
+            if x.shape[1:] != shape and not (shape in ((1,), ()) and x.shape[1:] in ((1,), ())):
+                raise DatasetError(f"{where}: per-frame shape {list(x.shape[1:])}, expected {list(shape)}")
+            if kind == "f":
+                if not np.issubdtype(x.dtype, np.floating):
+                    raise DatasetError(f"{where}: dtype {x.dtype}, expected float")
+                if not np.all(np.isfinite(x)):
+                    bad = int(np.argwhere(~np.isfinite(x.reshape(n, -1)))[0, 0])
+                    raise DatasetError(f"{where}: non-finite value at frame {bad}")
+                return x.astype(np.float32)
+            if not np.issubdtype(x.dtype, np.integer):
+                raise DatasetError(f"{where}: dtype {x.dtype}, expected integer")
+            return x.reshape(n).astype(np.int64)
+
+        state = get(k.state, (self.state_dim,), "f")
+        actions = get(k.action, (self.action_dim,), "f")
+        force = get(k.force, self._force_shape, "f")
+        if force.ndim == 2:
+            force = force[:, None, :]
+        if k.force_count is not None:
+            count = get(k.force_count, (1,), "i")
+            if np.any(count < 0) or np.any(count > self.force_window):
+                bad = int(np.argmax((count < 0) | (count > self.force_window)))
+                raise DatasetError(
+                    f"{path}: column {k.force_count!r} = {count[bad]} at frame {bad}, expected 0..{self.force_window}"
+                )
+        else:
+            count = np.full((n,), self.force_window, np.int64)
+        task = get(k.task, (1,), "i")
+        if k.frame_index in table.column_names:
+            fi = get(k.frame_index, (1,), "i")
+            if not np.array_equal(fi, np.arange(n)):
+                bad = int(np.argmax(fi != np.arange(n)))
+                raise DatasetError(f"{path}: column {k.frame_index!r} is not 0..{n - 1} (frame {bad} has {fi[bad]})")
+        return LowDim(state=state, actions=actions, force=force, force_count=count.astype(np.int32), task_index=int(task[0]))
+
+    # ------------------------------------------------------------------ access
+    @property
+    def num_episodes(self) -> int:
+        return len(self.episodes)
+
+    @property
+    def total_frames(self) -> int:
+        return int(self.info["total_frames"])
+
+    @property
+    def camera_names(self) -> tuple[str, ...]:
+        return self.keys.camera_names
+
+    def lowdim(self, ep: int) -> LowDim:
+        """Low-dimensional arrays of episode ``ep`` (position in ``self.episodes``, sorted by episode_index)."""
+        return self._lowdim[ep]
+
+    def instruction(self, ep: int) -> str:
+        """Language instruction of episode ``ep`` (via its task index; falls back to episodes.jsonl 'tasks')."""
+        ti = self._lowdim[ep].task_index
+        if ti in self.tasks:
+            return self.tasks[ti]
+        tasks = self.episodes[ep].get("tasks") or []
+        if tasks:
+            return str(tasks[0])
+        raise DatasetError(f"{self.root / 'meta' / 'tasks.jsonl'}: no task with task_index {ti} (episode {ep})")
+
+    def _png_bytes(self, ep: int, cam: str) -> list[Any]:
+        key = (ep, cam)
+        hit = self._bytes.get(key)
+        if hit is not None:
+            return hit
+        col = dict(self.keys.images)[cam]
+        struct = self._read_columns(ep, [col]).column(col).combine_chunks()
+        data = struct.field("bytes").to_pylist()
+        paths = struct.field("path").to_pylist() if struct.type.get_field_index("path") >= 0 else [None] * len(data)
+        items = [b if b is not None else p for b, p in zip(data, paths)]
+        self._bytes.put(key, items, sum(len(b) if isinstance(b, bytes) else 64 for b in items if b is not None) + 64)
+        return items
+
+    def image(self, ep: int, cam: str, t: int) -> UInt8[np.ndarray, "h w 3"]:
+        """Decoded uint8 ``[H, W, 3]`` frame ``t`` of camera ``cam`` in episode ``ep`` (LRU cached)."""
+        key = (ep, cam, int(t))
+        hit = self._frames.get(key)
+        if hit is not None:
+            return hit
+        item = self._png_bytes(ep, cam)[t]
+        col = dict(self.keys.images)[cam]
+        where = f"{self.parquet_paths[ep]}: column {col!r} frame {t}"
+        if item is None:
+            raise DatasetError(f"{where}: image has neither bytes nor path")
+        try:
+            src = io.BytesIO(item) if isinstance(item, bytes) else self.root / item
+            with Image.open(src) as im:
+                img = np.asarray(im.convert("RGB"), dtype=np.uint8)
+        except Exception as e:  # Pillow raises several types for corrupt data
+            raise DatasetError(f"{where}: cannot decode image ({e})") from None
+        if img.shape != self.image_shapes[cam]:
+            raise DatasetError(f"{where}: decoded image shape {list(img.shape)}, info.json says {list(self.image_shapes[cam])}")
+        img.setflags(write=False)
+        self._frames.put(key, img, img.nbytes)
+        return img
+
+    def images(self, ep: int, t: int) -> dict[str, UInt8[np.ndarray, "h w 3"]]:
+        return {cam: self.image(ep, cam, t) for cam in self.camera_names}
+
+    def episode(self, ep: int) -> Episode:
+        """Fully decode episode ``ep`` (all frames of all cameras)."""
+        n = int(self.episode_lengths[ep])
+        images = {cam: np.stack([self.image(ep, cam, t) for t in range(n)]) for cam in self.camera_names}
+        return Episode(index=int(self.episodes[ep]["episode_index"]), instruction=self.instruction(ep), images=images,
+                       lowdim=self._lowdim[ep])
+
+    def locate(self, global_index: int) -> tuple[int, int]:
+        """Map a global frame index (0..total_frames-1) to ``(episode, frame)``."""
+        ep = int(np.searchsorted(self.episode_starts, global_index, side="right") - 1)
+        return ep, int(global_index - self.episode_starts[ep])
+
+    def fingerprint(self) -> str:
+        """Hash of the metadata, column mapping, and parquet file sizes: changes when the data changes."""
+        h = hashlib.sha256()
+        h.update(json.dumps(self.info, sort_keys=True, default=str).encode())
+        h.update(json.dumps(dataclasses.asdict(self.keys), sort_keys=True).encode())
+        for ep, path in zip(self.episodes, self.parquet_paths):
+            h.update(f"{ep['episode_index']}:{ep['length']}:{path.stat().st_size};".encode())
+        return h.hexdigest()[:16]
+

@@ -1,0 +1,199 @@
+"""Normalization statistics for state, actions and force; JSON storage; (un)normalize for numpy and jax.
+
+``NormStats.keys`` holds ``"state"`` [7], ``"actions"`` [7] and ``"force"`` [6] ``KeyStats`` (mean, std, q01, q99,
+count). Force statistics are over every valid sensor-rate sample (the same samples ``force_latest`` and
+``force_history`` are built from). Two modes, a field of the stats so training and inference agree:
+
+- ``"zscore"`` (default, pi0): ``(x - mean) / max(std, min_std)``.
+- ``"quantile"``: ``2 (x - q01) / max(q99 - q01, min_std) - 1`` (q01..q99 -> [-1, 1]).
+
+``min_std`` (default 1e-4, in the data's units: 0.1 mm, 0.006 deg, 0.1 mN) keeps constant dimensions (e.g. an
+unused rotation axis) from dividing by ~0. The gripper width is an ordinary dimension here (z-scored like the
+others): for a binary open/closed gripper that maps the two widths to roughly +-1. Arrays wider than the stats
+(a model's zero-padded action dims, e.g. 7 -> 32) are normalized on the first ``D`` dims and the rest passes
+through unchanged, so padding stays zero.
+
+Default file location: ``<data_dir>/meta/favla_norm_stats.json`` (``default_path``); writes are atomic.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import pathlib
+import tempfile
+from typing import TYPE_CHECKING, Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from favla.data import force as force_lib
+
+if TYPE_CHECKING:
+    from favla.data.lerobot import LeRobotDataset
+
+STATS_FILENAME = "favla_norm_stats.json"
+MODES = ("zscore", "quantile")
+
+
+@dataclasses.dataclass(frozen=True)
+class KeyStats:
+    """Per-dimension statistics of one key."""
+
+    mean: np.ndarray
+    std: np.ndarray
+    q01: np.ndarray
+    q99: np.ndarray
+    count: int = 0
+
+    @staticmethod
+    def from_samples(x: np.ndarray) -> "KeyStats":
+        x = np.asarray(x, np.float64).reshape(-1, np.shape(x)[-1])
+        if x.shape[0] == 0:
+            raise ValueError("KeyStats.from_samples: no samples")
+        q01, q99 = np.quantile(x, [0.01, 0.99], axis=0)
+        return KeyStats(x.mean(0).astype(np.float32), x.std(0).astype(np.float32), q01.astype(np.float32),
+                        q99.astype(np.float32), int(x.shape[0]))
+
+    def to_json(self) -> dict:
+        return {"mean": self.mean.tolist(), "std": self.std.tolist(), "q01": self.q01.tolist(),
+                "q99": self.q99.tolist(), "count": self.count}
+
+    @staticmethod
+    def from_json(d: dict) -> "KeyStats":
+        arrs = {k: np.asarray(d[k], np.float32) for k in ("mean", "std", "q01", "q99")}
+        shapes = {a.shape for a in arrs.values()}
+        if len(shapes) != 1 or len(next(iter(shapes))) != 1:
+            raise ValueError(f"norm stats: mean/std/q01/q99 must be 1-D of equal length, got {shapes}")
+        return KeyStats(**arrs, count=int(d.get("count", 0)))
+
+
+@dataclasses.dataclass(frozen=True)
+class NormStats:
+    """Statistics per key (``state``, ``actions``, ``force``), the normalization mode and the std floor."""
+
+    keys: dict[str, KeyStats]
+    mode: str = "zscore"
+    min_std: float = 1e-4
+
+    def __post_init__(self):
+        if self.mode not in MODES:
+            raise ValueError(f"NormStats.mode must be one of {MODES}, got {self.mode!r}")
+
+    def __getitem__(self, key: str) -> KeyStats:
+        if key not in self.keys:
+            raise KeyError(f"norm stats have no key {key!r}; available: {sorted(self.keys)}")
+        return self.keys[key]
+
+    def to_json(self) -> dict:
+        return {"version": 1, "mode": self.mode, "min_std": self.min_std,
+                "keys": {k: v.to_json() for k, v in self.keys.items()}}
+
+    @staticmethod
+    def from_json(d: dict) -> "NormStats":
+        return NormStats({k: KeyStats.from_json(v) for k, v in d["keys"].items()}, mode=d.get("mode", "zscore"),
+                         min_std=float(d.get("min_std", 1e-4)))
+
+    # Aliases (the dict is what training stores in checkpoints).
+    def to_dict(self) -> dict:
+        return self.to_json()
+
+    @staticmethod
+    def from_dict(d: dict) -> "NormStats":
+        return NormStats.from_json(d)
+
+    def _scale_shift(self, key: str) -> tuple[np.ndarray, np.ndarray]:
+        s = self[key]
+        if self.mode == "zscore":
+            return np.maximum(s.std, self.min_std), s.mean
+        half = np.maximum(s.q99 - s.q01, self.min_std) / 2.0
+        return half, s.q01 + half  # x_norm = (x - centre) / half
+
+
+def _xp(x: Any):
+    return jnp if isinstance(x, (jax.Array, jax.core.Tracer)) else np
+
+
+def normalize(x: Any, stats: NormStats, key: str) -> Any:
+    """Normalize the last axis of ``x`` (numpy or jax) with ``stats[key]``; extra (padded) dims pass through."""
+    scale, shift = stats._scale_shift(key)
+    return _apply(x, scale, shift, inverse=False, key=key)
+
+
+def unnormalize(x: Any, stats: NormStats, key: str) -> Any:
+    """Inverse of :func:`normalize`."""
+    scale, shift = stats._scale_shift(key)
+    return _apply(x, scale, shift, inverse=True, key=key)
+
+
+def _apply(x: Any, scale: np.ndarray, shift: np.ndarray, *, inverse: bool, key: str) -> Any:
+    xp = _xp(x)
+    d = scale.shape[0]
+    if x.shape[-1] < d:
+        raise ValueError(f"{key}: last axis has {x.shape[-1]} dims, norm stats have {d}")
+    dtype = x.dtype if xp.issubdtype(x.dtype, xp.floating) else xp.float32
+    scale, shift = xp.asarray(scale, dtype), xp.asarray(shift, dtype)
+    head = xp.asarray(x[..., :d], dtype)
+    head = head * scale + shift if inverse else (head - shift) / scale
+    if x.shape[-1] == d:
+        return head
+    return xp.concatenate([head, xp.asarray(x[..., d:], dtype)], axis=-1)
+
+
+def compute_norm_stats(dataset: "LeRobotDataset", *, mode: str = "zscore", min_std: float = 1e-4) -> NormStats:
+    """Statistics of state, actions (per frame) and force (every valid sensor-rate sample) over ``dataset``."""
+    states, actions, forces = [], [], []
+    for ep in range(dataset.num_episodes):
+        ld = dataset.lowdim(ep)
+        states.append(ld.state)
+        actions.append(ld.actions)
+        forces.append(force_lib.flatten_samples(ld.force, ld.force_count)[0])
+    return NormStats({"state": KeyStats.from_samples(np.concatenate(states)),
+                      "actions": KeyStats.from_samples(np.concatenate(actions)),
+                      "force": KeyStats.from_samples(np.concatenate(forces))}, mode=mode, min_std=min_std)
+
+
+def default_path(data_dir: str | os.PathLike) -> pathlib.Path:
+    return pathlib.Path(data_dir) / "meta" / STATS_FILENAME
+
+
+def save(stats: NormStats, path: str | os.PathLike) -> pathlib.Path:
+    """Write ``stats`` as JSON atomically (temp file in the same directory, then rename)."""
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(stats.to_json(), f, indent=1)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+    return path
+
+
+def load(path: str | os.PathLike) -> NormStats:
+    """Read stats written by :func:`save`; errors name the file."""
+    path = pathlib.Path(path)
+    try:
+        return NormStats.from_json(json.loads(path.read_text()))
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: norm stats not found (create them with `python -m favla.data.stats`)") from None
+    except (KeyError, ValueError, TypeError) as e:
+        raise ValueError(f"{path}: invalid norm stats file ({e})") from None
+
+
+def load_or_compute(dataset: "LeRobotDataset", path: str | os.PathLike | None = None, **kw) -> NormStats:
+    """Load stats from ``path`` (default ``<data>/meta/favla_norm_stats.json``) or compute and save them there."""
+    path = pathlib.Path(path) if path is not None else default_path(dataset.root)
+    if path.is_file():
+        return load(path)
+    stats = compute_norm_stats(dataset, **kw)
+    try:
+        save(stats, path)
+    except OSError:
+        pass  # read-only dataset: the stats still work, they just are not cached
+    return stats

@@ -1,0 +1,97 @@
+"""CLI: compute and save normalization statistics (and the force-variance labels) for a dataset.
+
+    python -m favla.data.stats --config gear              # data_dir from configs.get_config("gear")
+    python -m favla.data.stats --data-dir DIR [--out FILE] [--mode zscore|quantile] [--no-labels]
+
+Stats go to ``<data_dir>/meta/favla_norm_stats.json`` unless ``--out`` is given; labels to
+``<data_dir>/meta/favla_labels_<hash>.parquet`` (``favla.data.labels``) with the config's label settings
+(``label_window/label_weights/label_alpha/label_sigma``; window defaults to the model's action horizon).
+Prints a JSON summary (paths, frames, per-key mean/std, label sigma and label quantiles).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+from typing import Any
+
+import numpy as np
+
+from favla.data import labels as labels_lib
+from favla.data import normalize
+from favla.data.lerobot import DatasetError, LeRobotDataset
+
+
+def label_config_from_train_config(cfg: Any) -> labels_lib.LabelConfig:
+    """``LabelConfig`` from a TrainConfig's ``label_*`` fields (None = documented defaults; W = action horizon)."""
+    kw: dict[str, Any] = {}
+    window = getattr(cfg, "label_window", None)
+    if window is None:
+        try:
+            from favla.models import config as mcfg
+
+            window = mcfg.get_model_config(cfg.model_config_name).action_horizon
+        except Exception:  # model registry unavailable: the paper's chunk size
+            window = labels_lib.LabelConfig().window
+    kw["window"] = int(window)
+    for field, key in (("label_weights", "weights"), ("label_alpha", "alpha"), ("label_sigma", "sigma")):
+        value = getattr(cfg, field, None)
+        if value is not None:
+            kw[key] = tuple(value) if key == "weights" else float(value)
+    return labels_lib.LabelConfig(**kw)
+
+
+def _resolve_config(name: str) -> tuple[pathlib.Path, labels_lib.LabelConfig]:
+    import configs
+
+    cfg = configs.get_config(name)
+    data_dir = getattr(cfg, "resolved_data_dir", None)
+    data_dir = data_dir() if callable(data_dir) else data_dir
+    if data_dir is None:
+        data_dir = cfg.data_dir if cfg.data_dir is not None else f"./data/{cfg.task}"
+    return pathlib.Path(data_dir), label_config_from_train_config(cfg)
+
+
+def run(data_dir: pathlib.Path, out: pathlib.Path | None, mode: str, label_cfg: labels_lib.LabelConfig | None) -> dict:
+    ds = LeRobotDataset(data_dir)
+    stats = normalize.compute_norm_stats(ds, mode=mode)
+    path = normalize.save(stats, out if out is not None else normalize.default_path(data_dir))
+    summary: dict[str, Any] = {
+        "data_dir": str(data_dir), "norm_stats": str(path), "episodes": ds.num_episodes, "frames": ds.total_frames,
+        "stats": {k: {"mean": np.round(v.mean, 5).tolist(), "std": np.round(v.std, 5).tolist()} for k, v in stats.keys.items()},
+    }
+    if label_cfg is not None:
+        lab = labels_lib.load_or_compute_labels(ds, label_cfg)
+        v = np.concatenate(lab.variance_target)
+        summary["labels"] = {"path": str(lab.path), "sigma": lab.sigma, "config": label_cfg.__dict__,
+                             "variance_target_quantiles": dict(zip(("p10", "p50", "p90", "max"),
+                                                                   np.round(np.percentile(v, [10, 50, 90, 100]), 4).tolist()))}
+    return summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m favla.data.stats", description=__doc__.split("\n")[0])
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--config", help="training config name (configs.get_config)")
+    src.add_argument("--data-dir", type=pathlib.Path, help="LeRobot v2.1 dataset directory")
+    p.add_argument("--out", type=pathlib.Path, default=None, help="stats JSON path (default <data>/meta/favla_norm_stats.json)")
+    p.add_argument("--mode", choices=normalize.MODES, default="zscore")
+    p.add_argument("--no-labels", action="store_true", help="do not compute the force-variance labels")
+    args = p.parse_args(argv)
+    if args.config is not None:
+        data_dir, label_cfg = _resolve_config(args.config)
+    else:
+        data_dir, label_cfg = args.data_dir, labels_lib.LabelConfig()
+    try:
+        summary = run(data_dir, args.out, args.mode, None if args.no_labels else label_cfg)
+    except DatasetError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(json.dumps(summary, indent=1, default=str))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
