@@ -35,10 +35,13 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from favla.policy import report
-from favla.policy.config import RuntimeConfig
-from favla.policy.record import stack_cycles
-from favla.policy.stats import summarize_setting
+# Headless rendering (the sim renders camera images with MuJoCo's EGL backend; set before mujoco is imported).
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from favla.policy import report  # noqa: E402
+from favla.policy.config import RuntimeConfig  # noqa: E402
+from favla.policy.record import stack_cycles  # noqa: E402
+from favla.policy.stats import summarize_setting  # noqa: E402
 
 
 @dataclasses.dataclass(frozen=True)
@@ -273,7 +276,7 @@ def run_evaluation(
                              log=log)
         results[s.label] = r["summary"]
         if r["trace_result"] is not None:
-            trace_data = trace_for_world(r["trace_result"], 0)
+            trace_data = trace_for_world(r["trace_result"], 0, label_cfg=parts.label_config())
         sm = r["summary"]
         log(f"  {s.label}: success {report.fmt_rate(sm)}, peak force {report.fmt_force(sm)} N, "
             f"AE calls/cycle {sm['ae_calls_per_cycle_mean']:.2f}, {sm['episodes_per_min']:.1f} episodes/min")

@@ -117,13 +117,27 @@ class PolicyParts:
     def model_name(self) -> str:
         return str(self.model_cfg.name)
 
+    def label_config(self):
+        """The force-variance label settings training used (for the post-hoc future-variance trace)."""
+        from favla.data import labels as L
+
+        if self.train_cfg is None:
+            return L.LabelConfig(window=int(self.model_cfg.action_horizon))
+        from favla.training.data import make_label_config
+
+        return make_label_config(self.train_cfg, self.model_cfg)
+
     def make(self, runtime: RuntimeConfig, *, instruction: str, action_limits=None,
              validate_inputs: bool = True) -> FastSlowPolicy:
         """A policy for one setting (shares params and compiled functions with every other policy of these parts)."""
         from favla.data.transforms import ObservationBuilder
 
+        from favla.data.tokenizer import make_tokenizer
+
         cfg = self.model_cfg
-        builder = StreamingObs(ObservationBuilder(cfg, self.norm_stats), instruction)
+        # The tokenizer training used (train_cfg.tokenizer_path; None = the offline byte tokenizer).
+        tok = make_tokenizer(getattr(self.train_cfg, "tokenizer_path", None))
+        builder = StreamingObs(ObservationBuilder(cfg, self.norm_stats, tok), instruction)
         scale, offset = action_affine(self.norm_stats, int(cfg.action_dim))
         validate = None
         if validate_inputs:
