@@ -18,6 +18,11 @@ modules in :mod:`sim_tasks.tasks` (physics and success rules).
 
 from __future__ import annotations
 
+import os
+
+# Offscreen rendering needs the GL backend chosen before mujoco is first imported (EGL works headless, also on CPU).
+os.environ.setdefault("MUJOCO_GL", "egl")
+
 from sim_tasks.core import FAILURE_REASONS
 from sim_tasks.tasks import TASK_NAMES, get_spec
 

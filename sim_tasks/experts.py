@@ -130,7 +130,7 @@ class GearExpert(Expert):
             step = 0.02 * es["yaw_dir"][i] * (0.8 + 0.4 * sp)
             a[5] = step
             es["yaw_acc"][i] += step
-            if abs(es["yaw_acc"][i]) > np.deg2rad(40):  # searched one way past the pitch: turn around
+            if abs(es["yaw_acc"][i]) > np.deg2rad(66):  # one full tooth pitch searched: turn around
                 es["yaw_dir"][i] *= -1
                 es["yaw_acc"][i] = 0.0
             if h < 0.0065:  # dropped below the tooth-on-tooth height: the teeth are in mesh

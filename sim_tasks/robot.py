@@ -55,6 +55,23 @@ EE_JOINTS = ("ee_x", "ee_y", "ee_z", "ee_roll", "ee_pitch", "ee_yaw")  # pose or
 FINGER_JOINTS = ("finger_l", "finger_r")
 
 
+def look_at(pos, target, up=(0.0, 0.0, 1.0)) -> str:
+    """``xyaxes`` attribute for a camera at ``pos`` looking at ``target`` (same frame)."""
+    pos, target, up = (np.asarray(v, float) for v in (pos, target, up))
+    f = target - pos
+    f /= np.linalg.norm(f)
+    x = np.cross(f, up)
+    if np.linalg.norm(x) < 1e-6:
+        x = np.cross(f, (1.0, 0.0, 0.0))
+    x /= np.linalg.norm(x)
+    y = np.cross(x, f)
+    return " ".join(f"{v:.5f}" for v in (*x, *y))
+
+
+def head_camera(pos=(0.34, 0.0, 0.3), target=(0.0, 0.0, 0.05), fovy=45) -> str:
+    return f'<camera name="head" pos="{pos[0]} {pos[1]} {pos[2]}" xyaxes="{look_at(pos, target)}" fovy="{fovy}"/>'
+
+
 def robot_xml(*, tool_geoms: str = "", ee_pos=(0.0, 0.0, 0.0), finger_len: float = 0.05) -> str:
     """MJCF <body> of the robot (goes into <worldbody>). ``tool_geoms`` adds geoms rigidly fixed to the tool."""
     x, y, z = ee_pos
@@ -69,7 +86,7 @@ def robot_xml(*, tool_geoms: str = "", ee_pos=(0.0, 0.0, 0.0), finger_len: float
       <joint name="ee_roll" type="hinge" axis="1 0 0"/>
       <inertial pos="0 0 0.03" mass="{EE_MASS}" diaginertia="{EE_INERTIA} {EE_INERTIA} {EE_INERTIA}"/>
       <geom name="flange" type="cylinder" size="0.03 0.02" pos="0 0 0.04" material="robot" contype="0" conaffinity="0"/>
-      <camera name="wrist" pos="0.055 0 0.03" xyaxes="0 -1 0 0.6 0 0.8" fovy="75"/>
+      <camera name="wrist" pos="0.07 0 0.02" xyaxes="{look_at((0.07, 0, 0.02), (0, 0, -0.09), up=(1, 0, 0))}" fovy="70"/>
       <body name="tool" pos="0 0 0" gravcomp="1">
         <site name="ft" pos="0 0 0" size="0.005"/>
         <inertial pos="0 0 -0.01" mass="0.3" diaginertia="2e-4 2e-4 2e-4"/>
@@ -127,7 +144,7 @@ def assets_xml(colors: dict[str, tuple[float, float, float]] | None = None) -> s
 
 
 def scene_xml(*, name: str, worldbody: str, image_size: int, extra: str = "", colors=None,
-              head_cam: str = '<camera name="head" pos="0.45 0 0.42" xyaxes="0 1 0 -0.65 0 0.76" fovy="50"/>',
+              head_cam: str | None = None,
               tool_geoms: str = "", ee_pos=(0.0, 0.0, 0.0), option_extra: str = "") -> str:
     """Assemble one task MJCF from the shared parts. Physics dt = 1/600 s, implicitfast integrator."""
     return f"""<mujoco model="{name}">
@@ -138,13 +155,14 @@ def scene_xml(*, name: str, worldbody: str, image_size: int, extra: str = "", co
   <visual>
     <global offwidth="{image_size}" offheight="{image_size}"/>
     <quality shadowsize="0" offsamples="0"/>
+    <headlight ambient="0.35 0.35 0.35" diffuse="0.5 0.5 0.5"/>
   </visual>
   {assets_xml(colors)}
   <worldbody>
     <light pos="0.3 0.3 1.0" dir="-0.3 -0.3 -1" diffuse="0.8 0.8 0.8" castshadow="false"/>
     <light pos="-0.3 -0.2 1.0" dir="0.3 0.2 -1" diffuse="0.4 0.4 0.4" castshadow="false"/>
     <geom name="floor" type="plane" size="0.6 0.6 0.01" material="floor" contype="1" conaffinity="1"/>
-    {head_cam}
+    {head_cam or head_camera()}
     {robot_xml(tool_geoms=tool_geoms, ee_pos=ee_pos)}
     {worldbody}
   </worldbody>
