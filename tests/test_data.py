@@ -426,3 +426,35 @@ def test_loader_action_chunk_mask_and_targets(ds, stats):
     ref = transforms.ObservationBuilder(CFG, stats).from_episode(
         ds.episode(1).images, ld.state, ld.force, ld.force_count, [T - 3, 0], instruction=ds.instruction(1))
     jax.tree.map(np.testing.assert_array_equal, b.obs, ref)
+
+
+def test_stats_cli_with_config(ds_path, tmp_path, capsys):
+    configs = pytest.importorskip("configs")
+    from favla.data import stats as cli
+
+    cfg = configs.get_config("demo")
+    out = tmp_path / "ns.json"
+    assert cli.main(["--config", "demo", "--data-dir", str(ds_path), "--out", str(out)]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["labels"]["config"]["window"] == cli.label_config_from_train_config(cfg).window
+    assert out.is_file()
+
+
+def test_norm_stats_recomputed_when_dataset_changes(tmp_path):
+    root = synthetic.make_synthetic_dataset(tmp_path / "d", lengths=[20, 20], image_size=8)
+    a = normalize.load_or_compute(lerobot.LeRobotDataset(root))
+    assert normalize.default_path(root).is_file() and a.fingerprint is not None
+    synthetic.make_synthetic_dataset(root, lengths=[20, 20, 30], image_size=8, seed=1)  # re-collected
+    b = normalize.load_or_compute(lerobot.LeRobotDataset(root))
+    assert b.fingerprint != a.fingerprint and b["state"].count == 70
+    assert normalize.load(normalize.default_path(root)).fingerprint == b.fingerprint
+
+
+def test_schema_error_image_shape(tmp_path, ds_path):
+    root, _ = _broken_copy(tmp_path, ds_path)
+    info_path = root / "meta/info.json"
+    info = json.loads(info_path.read_text())
+    info["features"]["observation.images.wrist"]["shape"] = [24, 16, 3]
+    info_path.write_text(json.dumps(info))
+    with pytest.raises(lerobot.DatasetError, match=r"episode_000000\.parquet: column 'observation\.images\.wrist' frame 0: decoded image shape \[16, 16, 3\]"):
+        lerobot.LeRobotDataset(root)

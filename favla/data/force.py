@@ -40,7 +40,7 @@ def flatten_samples(
 
 def history_window(latest: Float[np.ndarray, "T 6"], t: int, tau: int) -> Float[np.ndarray, "tau 6"]:
     """Frames ``t-tau+1 .. t`` of the per-frame signal, padded at the episode start by repeating frame 0."""
-    idx = np.clip(np.arange(t - tau + 1, t + 1), 0, None)
+    idx = np.maximum(np.arange(t - tau + 1, t + 1), 0)
     return latest[idx]
 
 
@@ -48,5 +48,5 @@ def latest_window(samples: Float[np.ndarray, "N 6"], end: int, n: int) -> Float[
     """The last ``n`` sensor-rate samples received before ``end`` (padded by repeating sample 0; zeros if none)."""
     if end <= 0 or samples.shape[0] == 0:
         return np.zeros((n, samples.shape[-1]), np.float32)
-    idx = np.clip(np.arange(end - n, end), 0, None)
+    idx = np.maximum(np.arange(end - n, end), 0)
     return samples[idx]

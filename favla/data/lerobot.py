@@ -210,6 +210,8 @@ class LeRobotDataset:
         lengths = np.array([ld.length for ld in self._lowdim], dtype=np.int64)
         self.episode_lengths: Int[np.ndarray, " E"] = lengths
         self.episode_starts: Int[np.ndarray, " E"] = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
+        for cam in self.camera_names:  # decode one frame per camera now: a wrong image shape fails up front
+            self.image(0, cam, 0)
 
     # ------------------------------------------------------------------ validation
     def _feature(self, name: str, role: str) -> dict:

@@ -77,6 +77,7 @@ class NormStats:
     keys: dict[str, KeyStats]
     mode: str = "zscore"
     min_std: float = 1e-4
+    fingerprint: str | None = None  # LeRobotDataset.fingerprint() of the data they were computed from
 
     def __post_init__(self):
         if self.mode not in MODES:
@@ -88,13 +89,13 @@ class NormStats:
         return self.keys[key]
 
     def to_json(self) -> dict:
-        return {"version": 1, "mode": self.mode, "min_std": self.min_std,
+        return {"version": 1, "mode": self.mode, "min_std": self.min_std, "fingerprint": self.fingerprint,
                 "keys": {k: v.to_json() for k, v in self.keys.items()}}
 
     @staticmethod
     def from_json(d: dict) -> "NormStats":
         return NormStats({k: KeyStats.from_json(v) for k, v in d["keys"].items()}, mode=d.get("mode", "zscore"),
-                         min_std=float(d.get("min_std", 1e-4)))
+                         min_std=float(d.get("min_std", 1e-4)), fingerprint=d.get("fingerprint"))
 
     # Aliases (the dict is what training stores in checkpoints).
     def to_dict(self) -> dict:
@@ -152,7 +153,8 @@ def compute_norm_stats(dataset: "LeRobotDataset", *, mode: str = "zscore", min_s
         forces.append(force_lib.flatten_samples(ld.force, ld.force_count)[0])
     return NormStats({"state": KeyStats.from_samples(np.concatenate(states)),
                       "actions": KeyStats.from_samples(np.concatenate(actions)),
-                      "force": KeyStats.from_samples(np.concatenate(forces))}, mode=mode, min_std=min_std)
+                      "force": KeyStats.from_samples(np.concatenate(forces))}, mode=mode, min_std=min_std,
+                     fingerprint=dataset.fingerprint())
 
 
 def default_path(data_dir: str | os.PathLike) -> pathlib.Path:
@@ -187,10 +189,16 @@ def load(path: str | os.PathLike) -> NormStats:
 
 
 def load_or_compute(dataset: "LeRobotDataset", path: str | os.PathLike | None = None, **kw) -> NormStats:
-    """Load stats from ``path`` (default ``<data>/meta/favla_norm_stats.json``) or compute and save them there."""
+    """Load stats from ``path`` (default ``<data>/meta/favla_norm_stats.json``) or compute and save them there.
+
+    Stored stats whose ``fingerprint`` differs from the dataset's (episodes added or rewritten since) are recomputed;
+    a file without a fingerprint (hand-made, or from another dataset on purpose) is used as is.
+    """
     path = pathlib.Path(path) if path is not None else default_path(dataset.root)
     if path.is_file():
-        return load(path)
+        stats = load(path)
+        if stats.fingerprint is None or stats.fingerprint == dataset.fingerprint():
+            return stats
     stats = compute_norm_stats(dataset, **kw)
     try:
         save(stats, path)

@@ -2,6 +2,7 @@
 
     python -m favla.data.stats --config gear              # data_dir from configs.get_config("gear")
     python -m favla.data.stats --data-dir DIR [--out FILE] [--mode zscore|quantile] [--no-labels]
+    python -m favla.data.stats --config demo --data-dir DIR  # the config's label settings, another dataset
 
 Stats go to ``<data_dir>/meta/favla_norm_stats.json`` unless ``--out`` is given; labels to
 ``<data_dir>/meta/favla_labels_<hash>.parquet`` (``favla.data.labels``) with the config's label settings
@@ -73,17 +74,18 @@ def run(data_dir: pathlib.Path, out: pathlib.Path | None, mode: str, label_cfg: 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m favla.data.stats", description=__doc__.split("\n")[0])
-    src = p.add_mutually_exclusive_group(required=True)
-    src.add_argument("--config", help="training config name (configs.get_config)")
-    src.add_argument("--data-dir", type=pathlib.Path, help="LeRobot v2.1 dataset directory")
+    p.add_argument("--config", help="training config name (configs.get_config): data_dir and label settings")
+    p.add_argument("--data-dir", type=pathlib.Path, help="LeRobot v2.1 dataset directory (overrides the config's)")
     p.add_argument("--out", type=pathlib.Path, default=None, help="stats JSON path (default <data>/meta/favla_norm_stats.json)")
     p.add_argument("--mode", choices=normalize.MODES, default="zscore")
     p.add_argument("--no-labels", action="store_true", help="do not compute the force-variance labels")
     args = p.parse_args(argv)
+    if args.config is None and args.data_dir is None:
+        p.error("give --config NAME or --data-dir DIR")
+    data_dir, label_cfg = args.data_dir, labels_lib.LabelConfig()
     if args.config is not None:
-        data_dir, label_cfg = _resolve_config(args.config)
-    else:
-        data_dir, label_cfg = args.data_dir, labels_lib.LabelConfig()
+        cfg_dir, label_cfg = _resolve_config(args.config)
+        data_dir = data_dir if data_dir is not None else cfg_dir
     try:
         summary = run(data_dir, args.out, args.mode, None if args.no_labels else label_cfg)
     except DatasetError as e:
