@@ -154,7 +154,102 @@ class GearExpert(Expert):
         return a
 
 
-_EXPERTS = {"gear": GearExpert}
+class UsbExpert(Expert):
+    """Align the plug over the (noisily estimated) port with the port's yaw, descend until contact, compliant spiral
+    search under a regulated normal force until the tip drops into the slot, press to full depth, release."""
+
+    task = "usb"
+
+    def _init_extra(self, env, state, rng):
+        b = env.num_worlds
+        return {"est_noise": rng.normal(0, 0.0009, size=(b, 2)), "yaw_noise": rng.normal(0, np.deg2rad(0.15), b),
+                "theta": np.zeros(b), "center": np.zeros((b, 2)), "hold": np.zeros(b, int), "h0": np.zeros(b),
+                "f_des": rng.uniform(2.0, 3.5, size=b), "progress": np.zeros(b)}
+
+    def _set(self, es, i, phase):
+        es["phase"][i] = phase
+        es["hold"][i] = 0
+
+    def _act(self, i, obs, es, priv, f):
+        from sim_tasks.tasks import usb as usb_task
+
+        ee = priv["ee_pose"][i]
+        port = priv["port_pos"][i]
+        tip = priv["tip_local"][i]
+        h = tip[2] - usb_task.PORT_TOP  # tip height above the slot opening
+        off = priv["plug_pos"][i][:2] - ee[:2]
+        est = port[:2] + es["est_noise"][i]
+        # the plug is symmetric under 180 deg: aim for the nearer of the two slot orientations
+        yaw_goal = priv["port_yaw"][i] + es["yaw_noise"][i]
+        dyaw = (yaw_goal - priv["plug_yaw"][i] + np.pi / 2) % np.pi - np.pi / 2
+        sp = es["speed"][i]
+        fz = f[2]
+        cy, sy = np.cos(ee[5]), np.sin(ee[5])
+        fxy = np.array([cy * f[0] - sy * f[1], sy * f[0] + cy * f[1]])
+        comply = np.clip(0.0003 * fxy, -0.001, 0.001)
+        a = np.zeros(7)
+        a[6] = 0.02
+        a[3:5] = _step_toward(ee[3:5], 0.0, 0.3, 0.03)
+        a[5] = np.clip(0.3 * dyaw, -0.04, 0.04)
+        ph = es["phase"][i]
+        es["hold"][i] += 1
+        if ph == "start":
+            self._set(es, i, "align")
+            ph = "align"
+        if ph == "align":
+            goal_h = 0.006 + 0.006 * sp
+            a[:2] = _step_toward(ee[:2] + off, est, 0.25 * sp, 0.008 * sp)
+            a[2] = _step_toward(h, goal_h, 0.25 * sp, 0.008 * sp)
+            if (np.abs(ee[:2] + off - est).max() < 0.0004 and abs(h - goal_h) < 0.002 and abs(dyaw) < 0.004
+                    and np.abs(ee[3:5]).max() < 0.006):
+                self._set(es, i, "descend")
+        elif ph == "descend":
+            a[:2] = _step_toward(ee[:2] + off, est, 0.2, 0.001) + comply
+            a[2] = -0.002 * sp if h > 0.004 else -0.0008
+            if fz > 2.0 or es["hold"][i] > 100:
+                es["center"][i] = ee[:2] + off
+                es["theta"][i] = 0.0
+                es["h0"][i] = h
+                self._set(es, i, "insert" if h < -0.002 else "spiral")
+        elif ph == "spiral":
+            es["theta"][i] += 0.3
+            th = es["theta"][i]
+            r = 0.0003 * th / (2 * np.pi)
+            goal = es["center"][i] + r * np.array([np.cos(th), np.sin(th)])
+            a[:2] = _step_toward(ee[:2] + off, goal, 0.6, 0.0015) + 0.5 * comply
+            a[2] = np.clip(0.0003 * (fz - es["f_des"][i]), -0.0012, 0.0012)
+            if h < es["h0"][i] - 0.0015:  # the tip dropped into the slot
+                self._set(es, i, "insert")
+            elif es["hold"][i] > 200:
+                es["est_noise"][i] = es["rng"].normal(0, 0.0005, size=2)
+                self._set(es, i, "align")
+        elif ph == "insert":
+            a[:2] = comply
+            a[2] = np.clip(0.0003 * (fz - 6.0), -0.0015, 0.0015)
+            if tip[2] < usb_task.PORT_TOP - usb_task.DEPTH + 0.0005:
+                self._set(es, i, "settle")
+            elif es["hold"][i] > 120:  # jammed: back off and search again
+                self._set(es, i, "align")
+        elif ph == "settle":
+            a[:2] = comply
+            a[2] = np.clip(0.0003 * (fz - 4.0), -0.0015, 0.0015)
+            if es["hold"][i] > 5:
+                self._set(es, i, "release")
+        elif ph == "release":
+            a[5] = 0.0
+            a[6] = robot.MAX_GRIPPER_WIDTH
+            if es["hold"][i] > 8:
+                self._set(es, i, "retreat")
+        elif ph == "retreat":
+            a[5] = 0.0
+            a[6] = robot.MAX_GRIPPER_WIDTH
+            a[2] = 0.005
+            if es["hold"][i] > 10:
+                es["done"][i] = True
+        return a
+
+
+_EXPERTS = {"gear": GearExpert, "usb": UsbExpert}
 
 
 def make_expert(task: str) -> Expert:
