@@ -458,3 +458,46 @@ def test_schema_error_image_shape(tmp_path, ds_path):
     info_path.write_text(json.dumps(info))
     with pytest.raises(lerobot.DatasetError, match=r"episode_000000\.parquet: column 'observation\.images\.wrist' frame 0: decoded image shape \[16, 16, 3\]"):
         lerobot.LeRobotDataset(root)
+
+
+def test_other_layout_mapped_by_keys(tmp_path, ds_path, stats):
+    """A v2.1 dataset with other column names and the wrench inside the state vector (ForceVLA-style)."""
+    import shutil
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    root = tmp_path / "other"
+    shutil.copytree(ds_path, root)
+    ref = lerobot.LeRobotDataset(ds_path)
+    info = json.loads((root / "meta/info.json").read_text())
+    f = info["features"]
+    f["observation.images.top"] = f.pop("observation.images.head")
+    f["observation.state"]["shape"] = [13]
+    f["actions"] = f.pop("action")
+    del f["observation.force"], f["observation.force_count"]
+    (root / "meta/info.json").write_text(json.dumps(info))
+    for ep, path in enumerate(sorted((root / "data/chunk-000").glob("*.parquet"))):
+        ld = ref.lowdim(ep)
+        latest = transforms.force_lib.per_frame_latest(ld.force, ld.force_count)
+        t = pq.read_table(path).drop_columns(["observation.force", "observation.force_count"])
+        t = t.rename_columns(["observation.images.top" if c == "observation.images.head" else "actions" if c == "action" else c
+                              for c in t.column_names])
+        state13 = pa.array(np.concatenate([ld.state, latest], 1).tolist(), type=pa.list_(pa.float32()))
+        t = t.set_column(t.schema.get_field_index("observation.state"), "observation.state", state13)
+        pq.write_table(t, path)
+    keys = lerobot.DatasetKeys.from_dict({
+        "images": {"head": "observation.images.top", "wrist": "observation.images.wrist"},
+        "state": "observation.state[0:7]", "force": "observation.state[7:13]", "force_count": None, "action": "actions",
+    })
+    other = lerobot.LeRobotDataset(root, keys=keys)
+    ld, ld_ref = other.lowdim(1), ref.lowdim(1)
+    np.testing.assert_array_equal(ld.state, ld_ref.state)
+    np.testing.assert_array_equal(ld.actions, ld_ref.actions)
+    np.testing.assert_array_equal(ld.force[:, 0], transforms.force_lib.per_frame_latest(ld_ref.force, ld_ref.force_count))
+    assert other.force_window == 1 and (ld.force_count == 1).all()
+    np.testing.assert_array_equal(other.image(1, "head", 3), ref.image(1, "head", 3))
+    b = loader.DataLoader(other, CFG, stats, batch_size=3, seed=0).batch(0)
+    assert b.obs.force_latest.shape == (3, 10, 6) and np.isfinite(b.obs.force_latest).all()
+    with pytest.raises(lerobot.DatasetError, match=r"'observation\.state\[13:20\]' selects nothing"):
+        lerobot.LeRobotDataset(root, keys=dataclasses.replace(keys, force="observation.state[13:20]"))

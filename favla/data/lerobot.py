@@ -31,6 +31,7 @@ import io
 import json
 import os
 import pathlib
+import re
 import threading
 from typing import Any
 
@@ -59,6 +60,10 @@ class DatasetKeys:
     ``force`` is either a per-frame window ``[K, 6]`` of sensor-rate samples (valid rows counted by
     ``force_count``; ``force_count=None`` means all K rows are valid) or a single ``[6]`` reading per frame.
     ``task`` is the integer task-index column resolved through ``meta/tasks.jsonl``.
+
+    ``state``, ``action`` and ``force`` may select a slice of the last axis with ``"column[a:b]"``, e.g. a dataset
+    that stores the wrench inside the state vector (ForceVLA's layout) maps
+    ``state="observation.state[0:7]", force="observation.state[7:13]", force_count=None``.
     """
 
     images: tuple[tuple[str, str], ...] = (("head", "observation.images.head"), ("wrist", "observation.images.wrist"))
@@ -72,6 +77,28 @@ class DatasetKeys:
     @property
     def camera_names(self) -> tuple[str, ...]:
         return tuple(name for name, _ in self.images)
+
+    @staticmethod
+    def from_dict(d: dict) -> "DatasetKeys":
+        """From a JSON-style dict; ``images`` may be ``{camera: column}``."""
+        d = dict(d)
+        if isinstance(d.get("images"), dict):
+            d["images"] = tuple(d["images"].items())
+        elif "images" in d:
+            d["images"] = tuple(tuple(p) for p in d["images"])
+        return DatasetKeys(**d)
+
+
+_SLICE = re.compile(r"^(?P<col>.+?)\[(?P<a>-?\d*):(?P<b>-?\d*)\]$")
+
+
+def _split_spec(spec: str) -> tuple[str, slice | None]:
+    """``"col[a:b]"`` -> ``("col", slice(a, b))``; a plain name -> ``(name, None)``."""
+    m = _SLICE.match(spec)
+    if m is None:
+        return spec, None
+    a, b = m.group("a"), m.group("b")
+    return m.group("col"), slice(int(a) if a else None, int(b) if b else None)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -266,7 +293,10 @@ class LeRobotDataset:
                 raise DatasetError(f"{self.info_path}: features[{col!r}].shape {list(shape)} is not [H, W, 3]")
             self.image_shapes[cam] = shape if shape[2] == 3 else (shape[1], shape[2], shape[0])
 
-        def vec_feature(col: str, role: str, kinds: str) -> tuple[int, ...]:
+        self._decl_shapes: dict[str, tuple[int, ...]] = {}
+
+        def vec_feature(spec: str, role: str, kinds: str) -> tuple[int, ...]:
+            col, sl = _split_spec(spec)
             feat = self._feature(col, role)
             dt = str(feat["dtype"])
             ok = (("float" in dt) and "f" in kinds) or (("int" in dt or dt == "bool") and "i" in kinds)
@@ -274,7 +304,14 @@ class LeRobotDataset:
                 raise DatasetError(
                     f"{self.info_path}: features[{col!r}].dtype is {dt!r}, expected {'a float' if kinds == 'f' else 'an int'} type"
                 )
-            return tuple(int(s) for s in feat["shape"])
+            shape = tuple(int(s) for s in feat["shape"])
+            self._decl_shapes[col] = shape
+            if sl is not None:
+                n = len(range(*sl.indices(shape[-1]))) if shape else 0
+                if n == 0:
+                    raise DatasetError(f"{self.info_path}: {spec!r} selects nothing of features[{col!r}].shape {list(shape)}")
+                shape = shape[:-1] + (n,)
+            return shape
 
         state_shape = vec_feature(k.state, "state", "f")
         action_shape = vec_feature(k.action, "action", "f")
@@ -318,7 +355,7 @@ class LeRobotDataset:
 
         # Parquet files: existence, readable footer, columns and row counts (no data read yet).
         self.parquet_paths: list[pathlib.Path] = []
-        needed = [col for _, col in k.images] + [k.state, k.action, k.force, k.task]
+        needed = [col for _, col in k.images] + [_split_spec(c)[0] for c in (k.state, k.action, k.force)] + [k.task]
         needed += [k.force_count] if k.force_count is not None else []
         for ep in self.episodes:
             idx = int(ep["episode_index"])
@@ -354,17 +391,22 @@ class LeRobotDataset:
     def _read_lowdim(self, ep: int) -> LowDim:
         k = self.keys
         path = self.parquet_paths[ep]
-        cols = [k.state, k.action, k.force, k.task] + ([k.force_count] if k.force_count else [])
+        cols = [_split_spec(c)[0] for c in (k.state, k.action, k.force)] + [k.task]
+        cols += [k.force_count] if k.force_count else []
         if k.frame_index in pq.ParquetFile(path).schema_arrow.names:  # optional: checked when present
             cols.append(k.frame_index)
         table = self._read_columns(ep, list(dict.fromkeys(cols)))
         n = int(self.episodes[ep]["length"])
 
-        def get(col: str, shape: tuple[int, ...], kind: str) -> np.ndarray:
+        def get(spec: str, shape: tuple[int, ...], kind: str) -> np.ndarray:
+            col, sl = _split_spec(spec)
             where = f"{path}: column {col!r}"
             x = _column_to_numpy(table.column(col), where)
-            if x.shape[1:] != shape and not (shape in ((1,), ()) and x.shape[1:] in ((1,), ())):
-                raise DatasetError(f"{where}: per-frame shape {list(x.shape[1:])}, expected {list(shape)}")
+            full = self._decl_shapes.get(col, shape)
+            if x.shape[1:] != full and not (full in ((1,), ()) and x.shape[1:] in ((1,), ())):
+                raise DatasetError(f"{where}: per-frame shape {list(x.shape[1:])}, expected {list(full)}")
+            if sl is not None:
+                x = x[..., sl]
             if kind == "f":
                 if not np.issubdtype(x.dtype, np.floating):
                     raise DatasetError(f"{where}: dtype {x.dtype}, expected float")
