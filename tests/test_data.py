@@ -501,3 +501,11 @@ def test_other_layout_mapped_by_keys(tmp_path, ds_path, stats):
     assert b.obs.force_latest.shape == (3, 10, 6) and np.isfinite(b.obs.force_latest).all()
     with pytest.raises(lerobot.DatasetError, match=r"'observation\.state\[13:20\]' selects nothing"):
         lerobot.LeRobotDataset(root, keys=dataclasses.replace(keys, force="observation.state[13:20]"))
+
+
+def test_loader_episode_subset(ds, stats):
+    dl = loader.DataLoader(ds, CFG, stats, batch_size=4, seed=0, episodes=[0, 2])
+    seen = {p for s in range(len(dl)) for p in dl.indices(s)}
+    assert {e for e, _ in seen} == {0, 2} and len(dl) == (30 + 25) // 4
+    with pytest.raises(ValueError, match="episodes"):
+        loader.DataLoader(ds, CFG, stats, batch_size=4, episodes=[5])

@@ -438,7 +438,10 @@ class LeRobotDataset:
             if not np.array_equal(fi, np.arange(n)):
                 bad = int(np.argmax(fi != np.arange(n)))
                 raise DatasetError(f"{path}: column {k.frame_index!r} is not 0..{n - 1} (frame {bad} has {fi[bad]})")
-        return LowDim(state=state, actions=actions, force=force, force_count=count.astype(np.int32), task_index=int(task[0]))
+        arrays = dict(state=state, actions=actions, force=force, force_count=count.astype(np.int32))
+        for a in arrays.values():
+            a.setflags(write=False)  # shared by every loader thread: nobody may modify them in place
+        return LowDim(**arrays, task_index=int(task[0]))
 
     # ------------------------------------------------------------------ access
     @property

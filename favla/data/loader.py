@@ -1,7 +1,7 @@
 """Deterministic, prefetching training loader yielding ``favla.types.Batch``.
 
-Order: every frame of every episode is one sample. Epoch ``e`` visits the frames in the permutation
-``default_rng([seed, e]).permutation(total_frames)``; step ``s`` takes the ``batch_size`` consecutive positions
+Order: every frame of every (selected) episode is one sample. Epoch ``e`` visits the frames in the permutation
+``default_rng([seed, e]).permutation(num_frames)``; step ``s`` takes the ``batch_size`` consecutive positions
 ``s*B .. s*B+B-1`` of that endless sequence (epochs wrap seamlessly). Hence ``loader.batch(step)`` is a pure
 function of ``(dataset, seed, step)`` and ``loader.iterate(start_step=k)`` yields exactly the batches an
 uninterrupted run yields from step ``k`` on (resume).
@@ -46,12 +46,14 @@ class DataLoader:
       tokenizer: default ``ByteTokenizer``.
       prefetch: batches computed ahead in ``iterate``; num_workers: background threads.
       put_fn: applied to each batch in the background (device transfer / sharding).
+      episodes: restrict sampling to these episodes (positions in ``dataset.episodes``; e.g. a train/val split);
+        None = all. The order is then a permutation of those episodes' frames.
     """
 
     def __init__(self, dataset: LeRobotDataset, model_cfg: Any, norm_stats: norm_lib.NormStats, batch_size: int,
                  seed: int = 0, *, label_config: labels_lib.LabelConfig = labels_lib.LabelConfig(),
                  tokenizer: Tokenizer | None = None, prefetch: int = 4, num_workers: int = 2,
-                 put_fn: Callable[[Batch], Any] | None = None):
+                 put_fn: Callable[[Batch], Any] | None = None, episodes: Any = None):
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         self.dataset = dataset
@@ -82,18 +84,24 @@ class DataLoader:
             ld = dataset.lowdim(ep)
             self._ep_force.append(self.builder.episode_force(ld.force, ld.force_count))
         self._instructions = [dataset.instruction(ep) for ep in range(dataset.num_episodes)]
+        eps = np.arange(dataset.num_episodes) if episodes is None else np.asarray(sorted(set(int(e) for e in episodes)))
+        if eps.size == 0 or eps.min() < 0 or eps.max() >= dataset.num_episodes:
+            raise ValueError(f"episodes: expected a non-empty subset of 0..{dataset.num_episodes - 1}, got {episodes}")
+        self.episodes = eps
+        # Global frame indices this loader samples from (all frames of the selected episodes).
+        self._frames = np.concatenate([dataset.episode_starts[e] + np.arange(dataset.episode_lengths[e]) for e in eps])
         self._perms: dict[int, np.ndarray] = {}
         self._perm_lock = threading.Lock()
 
     def __len__(self) -> int:
         """Steps per epoch (rounded down)."""
-        return self.dataset.total_frames // self.batch_size
+        return len(self._frames) // self.batch_size
 
     def _perm(self, epoch: int) -> np.ndarray:
         with self._perm_lock:
             p = self._perms.get(epoch)
             if p is None:
-                p = np.random.default_rng([self.seed, epoch]).permutation(self.dataset.total_frames)
+                p = self._frames[np.random.default_rng([self.seed, epoch]).permutation(len(self._frames))]
                 if len(self._perms) > 4:  # only the current and next epochs are ever needed
                     self._perms.pop(min(self._perms))
                 self._perms[epoch] = p
@@ -101,7 +109,7 @@ class DataLoader:
 
     def indices(self, step: int) -> list[tuple[int, int]]:
         """``(episode, frame)`` pairs of batch ``step``."""
-        N = self.dataset.total_frames
+        N = len(self._frames)
         pos = np.arange(step * self.batch_size, (step + 1) * self.batch_size, dtype=np.int64)
         out = []
         for p in pos:

@@ -3,7 +3,9 @@
 ``make_tokenizer(path=None)``:
 
 - with a path: ``SentencePieceTokenizer`` — ids as in openpi's PaliGemma prompt format: ``<bos> + pieces(text)
-  + pieces("\\n")``; padding id 0 (Gemma's ``<pad>``); ``vocab_size`` is the model's (257152 for PaliGemma).
+  + pieces("\\n")`` with underscores in the text replaced by spaces (as openpi does, so task names like
+  ``insert_usb`` read as words); padding id 0 (Gemma's ``<pad>``); ``vocab_size`` is the model's (257152 for
+  PaliGemma).
 - without: ``ByteTokenizer`` (works offline, no files): ``vocab_size = 259``; id 0 = pad, 1 = bos, 2 = eos,
   byte ``b`` -> ``b + 3``; sequence = ``[bos] + utf8(text) + [eos]``.
 
@@ -75,7 +77,7 @@ class SentencePieceTokenizer:
         self.path = str(path)
 
     def encode(self, text: str, max_len: int) -> tuple[Int[np.ndarray, " L"], Bool[np.ndarray, " L"]]:
-        ids = list(self._sp.encode(_clean(text), add_bos=True)) + list(self._sp.encode("\n"))
+        ids = list(self._sp.encode(_clean(text.replace("_", " ")), add_bos=True)) + list(self._sp.encode("\n"))
         return _pad(ids, max_len, self.pad_id)
 
     def decode(self, ids: np.ndarray) -> str:
