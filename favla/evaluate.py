@@ -97,6 +97,11 @@ def rollout_batch(env, policy, *, seed: int, max_steps: int | None = None, trace
     t_env = time.perf_counter()
     state, obs = env.reset(seed)
     env_wall = time.perf_counter() - t_env
+    compile_s = 0.0
+    if not getattr(policy, "_warm", False):
+        # Compile outside the timed episode: policy compute per episode should not include XLA compile time.
+        compile_s = policy.warmup(obs)
+        policy._warm = True
     policy.reset(obs, episode_seed=seed)
     T = int(max_steps if max_steps is not None else env.max_episode_steps)
     b = np.asarray(obs["state"]).shape[0]
@@ -134,6 +139,7 @@ def rollout_batch(env, policy, *, seed: int, max_steps: int | None = None, trace
         "policy_wall_s": policy.policy_wall_s,
         "env_wall_s": env_wall,
         "num_steps": t + 1,
+        "compile_s": compile_s,
         "records": policy.records,
     }
     if trace:
@@ -176,7 +182,7 @@ def evaluate_setting(make_env: Callable[[int], Any], make_policy: Callable[[Runt
     per = {k: [] for k in ("success", "peak_force", "safety_stop", "failure_reason", "ae", "pol", "steps")}
     traces = None
     wall0 = time.perf_counter()
-    pol_wall = env_wall = 0.0
+    pol_wall = env_wall = compile_s = 0.0
     j = 0
     envs: dict[int, Any] = {}
     policies: dict[int, Any] = {}
@@ -200,13 +206,14 @@ def evaluate_setting(make_env: Callable[[int], Any], make_policy: Callable[[Runt
         per["steps"].append(res["steps"])
         pol_wall += res["policy_wall_s"]
         env_wall += res["env_wall_s"]
+        compile_s += res["compile_s"]
         if trace and j == 0:
             traces = res
         log(f"  [{setting.label}] batch {j}: {b} episodes, {int(m['success'].sum())} successes, "
             f"{res['num_steps']} steps, {time.perf_counter() - t0:.1f}s (policy {res['policy_wall_s']:.1f}s)")
         j += 1
     cat = {k: np.concatenate(v) for k, v in per.items()}
-    wall = time.perf_counter() - wall0
+    wall = time.perf_counter() - wall0 - compile_s  # throughput excludes the one-off compile
     summary = summarize_setting(
         success=cat["success"], peak_force=cat["peak_force"], safety_stop=cat["safety_stop"],
         failure_reason=cat["failure_reason"], failure_names=failure_names, ae_calls_per_cycle=cat["ae"],
@@ -214,7 +221,7 @@ def evaluate_setting(make_env: Callable[[int], Any], make_policy: Callable[[Runt
     )
     summary.update({
         "runtime": dataclasses.asdict(setting.runtime),
-        "wall_s": wall, "policy_wall_s": pol_wall, "env_wall_s": env_wall,
+        "wall_s": wall, "policy_wall_s": pol_wall, "env_wall_s": env_wall, "compile_s": compile_s,
         "policy_share": pol_wall / wall if wall > 0 else float("nan"),
         "episodes_per_min": 60.0 * trials / wall if wall > 0 else float("nan"),
         "per_trial": {"success": cat["success"], "peak_force": cat["peak_force"],
@@ -318,7 +325,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--adaptive-n-max", type=int, nargs="+", default=None,
                    help="N_max of the adaptive setting(s) (default: max of --n-max)")
     p.add_argument("--cycle-length", type=int, default=None,
-                   help="control steps per visual cycle (default: min(8, model chunk length))")
+                   help="control steps per visual cycle (default: min(8, H/2): each step is covered by chunks of >= 2 cycles)")
     p.add_argument("--execution-horizon", type=int, default=None)
     p.add_argument("--no-ensemble", action="store_true", help="execute the newest chunk (no temporal ensemble)")
     p.add_argument("--ensemble-m", type=float, default=0.01)
@@ -350,7 +357,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     from favla.policy.loading import peek_model_config
 
     mcfg = peek_model_config(checkpoint, step=args.step)
-    cycle = args.cycle_length or min(8, mcfg.action_horizon)
+    cycle = args.cycle_length or min(8, max(1, mcfg.action_horizon // 2))
     static_n = args.n_max or []
     adaptive = (args.adaptive_n_max or [max(static_n or [cycle])]) if args.adaptive else []
     for n in list(static_n) + list(adaptive):

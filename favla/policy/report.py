@@ -180,7 +180,8 @@ def plot_frequency_trace(
     ax2.set_ylabel("ν̃", fontsize=8)
     if "ae_call" in trace:
         calls = np.asarray(trace["ae_call"], bool)
-        axes[2].plot(t[calls], np.zeros(calls.sum()) + 0.5, "|", color="tab:green", ms=6, label="AE call")
+        axes[2].plot(t[calls], np.zeros(calls.sum()) + 0.25, "|", color="tab:green", ms=6, label="AE call")
+    axes[2].set_ylim(0, float(np.max(trace["n"])) + 1 if len(trace["n"]) else 2)
     axes[2].set_ylabel("frequency ratio")
     axes[2].set_xlabel("time (s)")
     axes[2].legend(fontsize=7, loc="upper left")

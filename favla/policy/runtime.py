@@ -276,6 +276,19 @@ class FastSlowPolicy:
         self.t += 1
         return np.asarray(action, np.float32)
 
+    def warmup(self, raw_obs: dict) -> float:
+        """Compile (or load from the persistent cache) every jitted function on this batch shape, outside any
+        timed episode; leaves the policy un-reset (call ``reset`` next). Returns the seconds it took."""
+        t0 = time.perf_counter()
+        self.reset(raw_obs)
+        self.step(raw_obs)  # step 0: prefill + AE call + ensemble (offset 0 always calls the AE)
+        out = _act_step(self.spec, self.buf, jnp.asarray(1, jnp.int32), self._scale, self._offset, self._low,
+                        self._high, self._clip)
+        jax.block_until_ready(out)
+        self._b = None
+        self.records = []
+        return time.perf_counter() - t0
+
     # ------------------------------------------------------------------ accounting
     @property
     def policy_wall_s(self) -> float:
