@@ -34,6 +34,8 @@ class ModelIds:
     grasp_eq: int  # -1 when no grasp weld
     bodies: dict[str, int]
     geoms: dict[str, int]
+    free_dof: dict[str, int]  # body name -> dof address of its free joint
+    free_qpos: dict[str, int]  # body name -> qpos address of its free joint
 
 
 def model_ids(m, held_body: str | None) -> ModelIds:
@@ -53,6 +55,9 @@ def model_ids(m, held_body: str | None) -> ModelIds:
     eq = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_EQUALITY, "grasp") if held_body else -1
     bodies = {m.body(i).name: i for i in range(m.nbody)}
     geoms = {m.geom(i).name: i for i in range(m.ngeom) if m.geom(i).name}
+    free = [j for j in range(m.njnt) if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE]
+    free_dof = {m.body(m.jnt_bodyid[j]).name: int(m.jnt_dofadr[j]) for j in free}
+    free_qpos = {m.body(m.jnt_bodyid[j]).name: int(m.jnt_qposadr[j]) for j in free}
     return ModelIds(
         ee_qpos=np.array([m.jnt_qposadr[j] for j in ee_j]),
         ee_dof=np.array([m.jnt_dofadr[j] for j in ee_j]),
@@ -66,6 +71,8 @@ def model_ids(m, held_body: str | None) -> ModelIds:
         grasp_eq=eq,
         bodies=bodies,
         geoms=geoms,
+        free_dof=free_dof,
+        free_qpos=free_qpos,
     )
 
 

@@ -188,6 +188,9 @@ class Env:
         frame_peak = np.linalg.norm(ft[..., :3], axis=-1).max(axis=1) if n else np.zeros(b)
         steps = state.steps if settle else state.steps + 1
         view["held"] = held
+        view["frame_peak"] = frame_peak
+        view["frame_force"] = np.linalg.norm(ft[:, -1, :3], axis=-1) if n else np.zeros(b)
+        view["ft"] = ft
         view["ee_pose"] = view["qpos"][:, ids.ee_qpos]
         time = steps / robot.CONTROL_HZ
         success, fail, info = self.spec.evaluate(np, ids, view, state.info, self.params)

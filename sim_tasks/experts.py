@@ -249,7 +249,92 @@ class UsbExpert(Expert):
         return a
 
 
-_EXPERTS = {"gear": GearExpert, "usb": UsbExpert}
+class BoxExpert(Expert):
+    """Get behind the box's back face, push it over its front edge with a force-regulated lead angle (pushing
+    harder raises the tilt rate; the normal force is kept in a band to neither crush nor lose the box), stop
+    once past the balance point and back away."""
+
+    task = "box"
+
+    def _init_extra(self, env, state, rng):
+        from sim_tasks.tasks import box as box_task
+
+        b = env.num_worlds
+        hx, hy, hz = box_task.box_half(env.variant)
+        return {"hold": np.zeros(b, int), "pen": np.full(b, -0.004), "lead": np.deg2rad(rng.uniform(0.5, 1.5, size=b)),
+                "f_des": rng.uniform(3.0, 5.0, size=b), "s": rng.uniform(0.55, 0.8, size=b) * 2 * hz,
+                "y_off": rng.uniform(-0.4, 0.4, size=b) * hy, "stop_tilt": np.deg2rad(rng.uniform(75, 79, size=b)),
+                "half": (hx, hy, hz), "retreat_goal": np.zeros((b, 3))}
+
+    def _set(self, es, i, phase):
+        es["phase"][i] = phase
+        es["hold"][i] = 0
+
+    def _act(self, i, obs, es, priv, f):
+        from sim_tasks.tasks import box as box_task
+
+        hx, hy, hz = es["half"]
+        ee = priv["ee_pose"][i]
+        lip = priv["lip_pos"][i]
+        psi = priv["lip_yaw"][i]
+        th = priv["box_tilt"][i]
+        c, s_ = np.cos(psi), np.sin(psi)
+        R = box_task.PUSHER_R
+
+        def world(xl, zl):  # lip frame (x toward the lip, z up) -> EE target position
+            return np.array([lip[0] + c * xl - s_ * es["y_off"][i], lip[1] + s_ * xl + c * es["y_off"][i],
+                             zl - box_task.PUSHER_Z])
+
+        def face(theta, back):  # pusher centre on the rotated back face, ``back`` metres off the face
+            x0, z0 = -2 * hx, es["s"][i]
+            px = x0 * np.cos(theta) + z0 * np.sin(theta)
+            pz = -x0 * np.sin(theta) + z0 * np.cos(theta)
+            nx, nz = -np.cos(theta), np.sin(theta)
+            return world(px + nx * (R + back), pz + nz * (R + back))
+
+        fmag = np.linalg.norm(f[:3])
+        sp = es["speed"][i]
+        a = np.zeros(7)
+        a[3:5] = _step_toward(ee[3:5], 0.0, 0.3, 0.03)
+        a[5] = np.clip(0.3 * ((psi - ee[5] + np.pi) % (2 * np.pi) - np.pi), -0.04, 0.04)
+        ph = es["phase"][i]
+        es["hold"][i] += 1
+        if ph == "start":
+            self._set(es, i, "above")
+            ph = "above"
+        if ph == "above":
+            goal = face(0.0, 0.02)
+            goal[2] = max(goal[2], 2 * hz + 0.04 - box_task.PUSHER_Z)
+            a[:3] = _step_toward(ee[:3], goal, 0.3 * sp, 0.008 * sp)
+            if np.abs(ee[:3] - goal).max() < 0.002:
+                self._set(es, i, "lower")
+        elif ph == "lower":
+            goal = face(0.0, 0.015)
+            a[:3] = _step_toward(ee[:3], goal, 0.3 * sp, 0.006 * sp)
+            if np.abs(ee[:3] - goal).max() < 0.0015:
+                self._set(es, i, "push")
+        elif ph == "push":
+            # force-aware lead: rotate the pushing point ahead of the face faster while the contact force is low,
+            # back off the lead when it rises above the band (crushing) — keeps the push between slip and damage
+            if fmag > es["f_des"][i] + 3.0:
+                es["lead"][i] -= 0.004
+            elif fmag < es["f_des"][i] - 1.0:
+                es["lead"][i] += 0.0015
+            es["lead"][i] = np.clip(es["lead"][i], 0.005, 0.08)
+            goal = face(th + es["lead"][i], -0.0015)
+            a[:3] = _step_toward(ee[:3], goal, 0.5, 0.003)
+            if th > es["stop_tilt"][i] or es["hold"][i] > 220:
+                # past the balance point: gravity finishes the flip; back off along the face normal (goal frozen)
+                es["retreat_goal"][i] = face(th, 0.03) + np.array([0.0, 0.0, 0.03])
+                self._set(es, i, "retreat")
+        elif ph == "retreat":
+            a[:3] = _step_toward(ee[:3], es["retreat_goal"][i], 0.3, 0.006)
+            if es["hold"][i] > 25:
+                es["done"][i] = True
+        return a
+
+
+_EXPERTS = {"gear": GearExpert, "usb": UsbExpert, "box": BoxExpert}
 
 
 def make_expert(task: str) -> Expert:
