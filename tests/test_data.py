@@ -203,21 +203,40 @@ def want_prefix(sp, text, n):
 # --------------------------------------------------------------------------------------------- augmentation
 def test_augment_shapes_ranges_and_cameras():
     rng = jax.random.key(0)
-    x = jax.random.uniform(jax.random.key(1), (3, 16, 16, 3), minval=-1, maxval=1)
-    imgs = {"head": x, "wrist": x}
-    out = augment.augment_images(rng, imgs, wrist_names=("wrist",))
+    x = np.random.default_rng(1).uniform(-1, 1, (3, 16, 16, 3)).astype(np.float32)
+    imgs = {"head": jnp.asarray(x), "wrist": jnp.asarray(x)}
+    out = {k: np.asarray(v) for k, v in augment.augment_images(rng, imgs, wrist_names=("wrist",)).items()}
     for k in imgs:
         assert out[k].shape == x.shape and out[k].dtype == x.dtype
-        assert float(out[k].min()) >= -1.0 and float(out[k].max()) <= 1.0
-    assert float(jnp.abs(out["head"][0] - out["head"][1]).max()) > 0  # per-sample draws differ (same input)
-    ident = augment.augment_images(rng, imgs, crop_scale=1.0, max_rotate_deg=0.0, brightness=0.0, contrast=0.0, saturation=0.0)
-    for k in imgs:
-        np.testing.assert_allclose(ident[k], x, atol=1e-5)
+        assert out[k].min() >= -1.0 and out[k].max() <= 1.0
+        assert np.abs(out[k][0] - out[k][1]).max() > 0  # per-sample draws differ (same input)
     geo_only = augment.augment_images(rng, imgs, brightness=0.0, contrast=0.0, saturation=0.0)
-    np.testing.assert_allclose(geo_only["wrist"], x, atol=1e-5)  # the wrist camera is never cropped/rotated
-    assert float(jnp.abs(geo_only["head"] - x).max()) > 0.05
+    np.testing.assert_allclose(geo_only["wrist"], x, atol=1e-6)  # the wrist camera is never cropped/rotated
+    assert np.abs(np.asarray(geo_only["head"]) - x).max() > 0.05
     again = augment.augment_images(rng, imgs)
     np.testing.assert_array_equal(again["head"], out["head"])  # same rng -> same result
+
+
+def test_augment_geometry_and_colour_math():
+    img = np.random.default_rng(0).uniform(-1, 1, (9, 9, 3)).astype(np.float32)
+    zero = np.zeros(3, np.float32)
+
+    @jax.jit  # one compile for all cases (eager op-by-op dispatch is slow on a busy CPU)
+    def cases(im):
+        return (augment._warp(zero, im, 1.0, 15.0), augment._color(zero, im, 0.2, 0.2, 0.2),
+                augment._warp(np.array([0.0, 0.0, 1.0], np.float32), im, 1.0, 90.0), augment._warp(zero, im, 0.5, 0.0),
+                augment._color(np.array([1.0, 0.0, 0.0], np.float32), im, 0.2, 0.2, 0.2))
+
+    ident_warp, ident_color, rot, zoom, bright = (np.asarray(a) for a in cases(img))
+    np.testing.assert_allclose(ident_warp, img, atol=1e-6)  # no crop, no rotation
+    np.testing.assert_allclose(ident_color, img, atol=1e-6)  # factors of 1
+    # A full-angle draw with max 90 deg is an exact quarter turn (square image, pixel grid maps onto itself).
+    np.testing.assert_allclose(rot, np.rot90(np.asarray(img), k=-1, axes=(0, 1)), atol=1e-5)
+    # Crop scale 0.5 at a centred offset is a 2x zoom about the centre: the centre pixel stays.
+    np.testing.assert_allclose(zoom[4, 4], img[4, 4], atol=1e-6)
+    np.testing.assert_allclose(zoom[4, 6], img[4, 5], atol=1e-6)
+    # Brightness +0.2 scales [0, 1] intensities by 1.2 (then clips).
+    np.testing.assert_allclose(bright, np.clip((np.asarray(img) + 1) / 2 * 1.2, 0, 1) * 2 - 1, atol=1e-5)
 
 
 # ---------------------------------------------------------------------------------------- dataset reading

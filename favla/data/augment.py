@@ -21,37 +21,50 @@ from jaxtyping import Array, Float, PRNGKeyArray
 _GREY = jnp.array([0.299, 0.587, 0.114])
 
 
-def _warp(key: PRNGKeyArray, img: Float[Array, "h w 3"], crop_scale: float, max_rotate_deg: float) -> Float[Array, "h w 3"]:
+def _bilinear(img: Float[Array, "h w 3"], sy: Float[Array, "h w"], sx: Float[Array, "h w"], cval: float) -> Float[Array, "h w 3"]:
+    """Sample ``img`` at fractional pixel coordinates (bilinear; outside the image -> ``cval``)."""
     h, w = img.shape[:2]
-    k_off, k_rot = jax.random.split(key)
-    theta = jnp.deg2rad(max_rotate_deg) * jax.random.uniform(k_rot, (), minval=-1.0, maxval=1.0)
+    y0, x0 = jnp.floor(sy), jnp.floor(sx)
+    wy, wx = (sy - y0)[..., None], (sx - x0)[..., None]
+    flat = img.reshape(h * w, img.shape[-1])
+
+    def tap(yy, xx):
+        inside = ((yy >= 0) & (yy <= h - 1) & (xx >= 0) & (xx <= w - 1))[..., None]
+        idx = (jnp.clip(yy, 0, h - 1) * w + jnp.clip(xx, 0, w - 1)).astype(jnp.int32)
+        return jnp.where(inside, flat[idx], cval)
+
+    top = tap(y0, x0) * (1 - wx) + tap(y0, x0 + 1) * wx
+    bottom = tap(y0 + 1, x0) * (1 - wx) + tap(y0 + 1, x0 + 1) * wx
+    return top * (1 - wy) + bottom * wy
+
+
+def _warp(u: Float[Array, " 3"], img: Float[Array, "h w 3"], crop_scale: float, max_rotate_deg: float) -> Float[Array, "h w 3"]:
+    """Crop + resize back + rotate, as one resampling; ``u`` = three uniform(-1, 1) draws (dy, dx, angle)."""
+    h, w = img.shape[:2]
+    theta = jnp.deg2rad(max_rotate_deg) * u[2]
     # Crop offset (in pixels) keeps the unrotated crop inside the image.
-    max_off = jnp.array([(1.0 - crop_scale) * (h - 1) / 2.0, (1.0 - crop_scale) * (w - 1) / 2.0])
-    off = max_off * jax.random.uniform(k_off, (2,), minval=-1.0, maxval=1.0)
+    off_y = u[0] * (1.0 - crop_scale) * (h - 1) / 2.0
+    off_x = u[1] * (1.0 - crop_scale) * (w - 1) / 2.0
     cy, cx = (h - 1) / 2.0, (w - 1) / 2.0
     yy, xx = jnp.meshgrid(jnp.arange(h, dtype=jnp.float32), jnp.arange(w, dtype=jnp.float32), indexing="ij")
     dy, dx = (yy - cy) * crop_scale, (xx - cx) * crop_scale
     cos, sin = jnp.cos(theta), jnp.sin(theta)
-    sy = cy + off[0] + cos * dy - sin * dx
-    sx = cx + off[1] + sin * dy + cos * dx
+    sy = cy + off_y + cos * dy - sin * dx
+    sx = cx + off_x + sin * dy + cos * dx
+    # Snap coordinates within float rounding of a pixel centre, so the identity warp is exact.
+    sy = jnp.where(jnp.abs(sy - jnp.round(sy)) < 1e-4, jnp.round(sy), sy)
+    sx = jnp.where(jnp.abs(sx - jnp.round(sx)) < 1e-4, jnp.round(sx), sx)
+    return _bilinear(img, sy, sx, -1.0)
 
-    def channel(c):
-        return jax.scipy.ndimage.map_coordinates(c, [sy, sx], order=1, mode="constant", cval=-1.0)
 
-    return jax.vmap(channel, in_axes=2, out_axes=2)(img)
-
-
-def _color(key: PRNGKeyArray, img: Float[Array, "h w 3"], brightness: float, contrast: float, saturation: float) -> Float[Array, "h w 3"]:
-    kb, kc, ks = jax.random.split(key, 3)
+def _color(u: Float[Array, " 3"], img: Float[Array, "h w 3"], brightness: float, contrast: float, saturation: float) -> Float[Array, "h w 3"]:
+    """Brightness, contrast, saturation jitter; ``u`` = three uniform(-1, 1) draws."""
     x = (img + 1.0) / 2.0
-    b = 1.0 + brightness * jax.random.uniform(kb, (), minval=-1.0, maxval=1.0)
-    x = jnp.clip(x * b, 0.0, 1.0)
-    c = 1.0 + contrast * jax.random.uniform(kc, (), minval=-1.0, maxval=1.0)
+    x = jnp.clip(x * (1.0 + brightness * u[0]), 0.0, 1.0)
     mean = jnp.mean(x @ _GREY)
-    x = jnp.clip((x - mean) * c + mean, 0.0, 1.0)
-    s = 1.0 + saturation * jax.random.uniform(ks, (), minval=-1.0, maxval=1.0)
+    x = jnp.clip((x - mean) * (1.0 + contrast * u[1]) + mean, 0.0, 1.0)
     grey = (x @ _GREY)[..., None]
-    x = jnp.clip((x - grey) * s + grey, 0.0, 1.0)
+    x = jnp.clip((x - grey) * (1.0 + saturation * u[2]) + grey, 0.0, 1.0)
     return x * 2.0 - 1.0
 
 
@@ -73,11 +86,13 @@ def augment_images(
     out = {}
     for i, name in enumerate(sorted(images)):
         x = images[name]
-        keys = jax.random.split(jax.random.fold_in(rng, i), (x.shape[0], 2))  # per sample: (warp, colour)
+        # One draw of all parameters per camera: independent per sample, and a single PRNG op to compile.
+        u = jax.random.uniform(jax.random.fold_in(rng, i), (x.shape[0], 6), minval=-1.0, maxval=1.0)
         y = x.astype(jnp.float32)
-        if name not in wrist_names:
-            y = jax.vmap(lambda k, im: _warp(k[0], im, crop_scale, max_rotate_deg))(keys, y)
-        y = jax.vmap(lambda k, im: _color(k[1], im, brightness, contrast, saturation))(keys, y)
+        if name not in wrist_names and (crop_scale != 1.0 or max_rotate_deg != 0.0):
+            y = jax.vmap(lambda uu, im: _warp(uu[:3], im, crop_scale, max_rotate_deg))(u, y)
+        if brightness or contrast or saturation:
+            y = jax.vmap(lambda uu, im: _color(uu[3:], im, brightness, contrast, saturation))(u, y)
         out[name] = y.astype(x.dtype)
     return out
 
