@@ -7,7 +7,9 @@
 Stats go to ``<data_dir>/meta/favla_norm_stats.json`` unless ``--out`` is given; labels to
 ``<data_dir>/meta/favla_labels_<hash>.parquet`` (``favla.data.labels``) with the config's label settings
 (``label_window/label_weights/label_alpha/label_sigma``; window defaults to the model's action horizon).
-Prints a JSON summary (paths, frames, per-key mean/std, label sigma and label quantiles).
+Prints a JSON summary (paths, frames, per-key mean/std, label sigma, label quantiles, and ``suggested_sigma``: the
+sigma that maps this dataset's 90th percentile of sqrt(EMA variance) to tanh(1) = 0.76; set it as the config's
+``label_sigma`` when the default saturates, e.g. box flipping, whose contact forces vary ~4x more than gear's).
 """
 
 from __future__ import annotations
@@ -66,7 +68,11 @@ def run(data_dir: pathlib.Path, out: pathlib.Path | None, mode: str, label_cfg: 
     if label_cfg is not None:
         lab = labels_lib.load_or_compute_labels(ds, label_cfg)
         v = np.concatenate(lab.variance_target)
+        suggested = labels_lib.pick_sigma(np.concatenate(lab.ema_variance), percentile=label_cfg.percentile,
+                                          target=label_cfg.target)
         summary["labels"] = {"path": str(lab.path), "sigma": lab.sigma, "config": label_cfg.__dict__,
+                             # sigma that maps this dataset's p90 of sqrt(EMA variance) to tanh(1) (label_sigma=...)
+                             "suggested_sigma": round(float(suggested), 3),
                              "variance_target_quantiles": dict(zip(("p10", "p50", "p90", "max"),
                                                                    np.round(np.percentile(v, [10, 50, 90, 100]), 4).tolist()))}
     return summary
