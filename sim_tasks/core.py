@@ -213,3 +213,4 @@ class TaskSpec:
     variants: tuple[str, ...] = ("default",)
     params: Callable[[str], dict] = lambda variant: {}
     privileged: Callable[..., dict] | None = None  # (xp, ids, view) -> expert-only quantities
+    render_hook: Callable[..., None] | None = None  # (model, ids, info, world) -> set per-world visuals

@@ -114,6 +114,8 @@ class Env:
         grip = np.array([x["gripper"] for x in inits], np.float64)
         held = np.array([bool(x.get("held", False)) for x in inits])
         info = self.spec.init_info(np, b, self.params) if self.spec.init_info else {}
+        for key in inits[0].get("info", {}):  # per-world task state sampled with the initial state
+            info[key] = np.stack([np.asarray(x["info"][key]) for x in inits])
         info = {**info, "init": inits}
         state = EnvState(data=datas, target=target, grip_target=grip, held=held, frame=0, steps=0,
                          metrics=core.init_metrics(np, b), info=info,
@@ -191,6 +193,7 @@ class Env:
         view["frame_peak"] = frame_peak
         view["frame_force"] = np.linalg.norm(ft[:, -1, :3], axis=-1) if n else np.zeros(b)
         view["ft"] = ft
+        view["frame_fz"] = ft[:, :, 2].mean(axis=1) if n else np.zeros(b)
         view["ee_pose"] = view["qpos"][:, ids.ee_qpos]
         time = steps / robot.CONTROL_HZ
         success, fail, info = self.spec.evaluate(np, ids, view, state.info, self.params)
@@ -318,7 +321,10 @@ class Env:
             self._scene_opt.sitegroup[:] = 0  # hide sites (the F/T marker) in images
         datas = state.data if self._mjx is None else self._mjx.to_mjdata(state)
         out = {c: np.empty((self.num_worlds, self.image_size, self.image_size, 3), np.uint8) for c in ("head", "wrist")}
+        hook = self.spec.render_hook
         for i, d in enumerate(datas):
+            if hook is not None:
+                hook(self.model, self.ids, state.info, i)
             for cam in ("head", "wrist"):
                 self._renderer.update_scene(d, camera=cam, scene_option=self._scene_opt)
                 out[cam][i] = self._renderer.render()

@@ -322,7 +322,9 @@ class BoxExpert(Expert):
                 es["lead"][i] += 0.0015
             es["lead"][i] = np.clip(es["lead"][i], 0.005, 0.08)
             goal = face(th + es["lead"][i], -0.0015)
-            a[:3] = _step_toward(ee[:3], goal, 0.5, 0.003)
+            # servo the controller *target* (not the measured pose): the contact force is then stiffness x
+            # (target - contact) and cannot wind up while the box resists
+            a[:3] = _step_toward(priv["target"][i][:3], goal, 0.5, 0.003)
             if th > es["stop_tilt"][i] or es["hold"][i] > 220:
                 # past the balance point: gravity finishes the flip; back off along the face normal (goal frozen)
                 es["retreat_goal"][i] = face(th, 0.03) + np.array([0.0, 0.0, 0.03])
@@ -334,7 +336,98 @@ class BoxExpert(Expert):
         return a
 
 
-_EXPERTS = {"gear": GearExpert, "usb": UsbExpert, "box": BoxExpert}
+class WipeExpert(Expert):
+    """Boustrophedon wiping over the ink grid with the normal force regulated inside the erase band (admittance on
+    the F/T fz), then targeted strokes over any cell left (privileged ink map), lift when >= 90 % are gone."""
+
+    task = "wipe"
+
+    def _init_extra(self, env, state, rng):
+        from sim_tasks.tasks import wipe as wipe_task
+
+        b = env.num_worlds
+        centers, cell, _ = wipe_task.grid(env.variant)
+        ymax = centers[:, 1].max() + cell / 2
+        npass = int(np.ceil(2 * ymax / 0.04))
+        ys = np.linspace(-ymax + 0.015, ymax - 0.015, npass) if npass > 1 else np.zeros(1)
+        xmax = centers[:, 0].max() + 0.01
+        waypoints = []
+        for k, y in enumerate(ys):
+            xa, xb = (-xmax, xmax) if k % 2 == 0 else (xmax, -xmax)
+            waypoints += [(xa, y), (xb, y)]
+        return {"hold": np.zeros(b, int), "wp": [list(waypoints) for _ in range(b)], "k": np.zeros(b, int),
+                "f_des": rng.uniform(5.0, 9.0, size=b), "est_noise": rng.normal(0, 0.002, size=(b, 2)),
+                "v": rng.uniform(0.004, 0.006, size=b), "cells": centers}
+
+    def _set(self, es, i, phase):
+        es["phase"][i] = phase
+        es["hold"][i] = 0
+
+    def _act(self, i, obs, es, priv, f):
+        from sim_tasks.tasks import wipe as wipe_task
+
+        ee = priv["ee_pose"][i]
+        bpos, byaw = priv["board_pos"][i], priv["board_yaw"][i]
+        c, s_ = np.cos(byaw), np.sin(byaw)
+        rot = np.array([[c, -s_], [s_, c]])
+        off = priv["eraser_pos"][i][:2] - ee[:2]
+        eraser_w = priv["eraser_pos"][i][:2]
+        h = priv["eraser_bottom"][i] - wipe_task.BOARD_TOP
+        info = priv["info"]
+        fz = f[2]
+
+        def to_world(pl):
+            return bpos[:2] + es["est_noise"][i] + rot @ np.asarray(pl)
+
+        a = np.zeros(7)
+        a[6] = 0.03
+        a[3:5] = _step_toward(ee[3:5], 0.0, 0.3, 0.03)
+        a[5] = np.clip(0.3 * ((byaw - ee[5] + np.pi) % (2 * np.pi) - np.pi), -0.04, 0.04)
+        ph = es["phase"][i]
+        es["hold"][i] += 1
+        frac = float(np.asarray(info.get("erased_fraction", np.zeros(len(ee))))[i]) if "erased_fraction" in info else 0.0
+        if ph == "start":
+            self._set(es, i, "align")
+            ph = "align"
+        if ph == "align":
+            goal = to_world(es["wp"][i][0])
+            a[:2] = _step_toward(eraser_w, goal, 0.3 * es["speed"][i], 0.008)
+            a[2] = _step_toward(h, 0.01, 0.3, 0.008)
+            if np.abs(eraser_w - goal).max() < 0.002 and abs(h - 0.01) < 0.003:
+                self._set(es, i, "descend")
+        elif ph == "descend":
+            a[2] = -0.002 if h > 0.004 else -0.0006  # slow touchdown: no impact spike
+            if fz > 1.5:
+                self._set(es, i, "wipe")
+        elif ph in ("wipe", "touchup"):
+            a[2] = np.clip(0.0003 * (fz - es["f_des"][i]), -0.0015, 0.0015)  # force regulation (admittance)
+            if frac >= wipe_task.SUCCESS_FRACTION + 0.02 or (frac >= wipe_task.SUCCESS_FRACTION and ph == "touchup"):
+                self._set(es, i, "lift")
+            else:
+                if ph == "wipe":
+                    goal = to_world(es["wp"][i][es["k"][i]])
+                else:
+                    left = info["inked"][i] & ~info["erased"][i]
+                    if not left.any():
+                        self._set(es, i, "lift")
+                        return a
+                    loc = rot.T @ (eraser_w - bpos[:2] - es["est_noise"][i])
+                    cells = es["cells"][left]
+                    goal = to_world(cells[np.argmin(((cells - loc) ** 2).sum(-1))])
+                a[:2] = _step_toward(eraser_w, goal, 0.5, es["v"][i])
+                if np.abs(eraser_w - goal).max() < 0.002:
+                    if ph == "wipe":
+                        es["k"][i] += 1
+                        if es["k"][i] >= len(es["wp"][i]):
+                            self._set(es, i, "touchup")
+        elif ph == "lift":
+            a[2] = 0.005
+            if es["hold"][i] > 8:
+                es["done"][i] = True
+        return a
+
+
+_EXPERTS = {"gear": GearExpert, "usb": UsbExpert, "box": BoxExpert, "wipe": WipeExpert}
 
 
 def make_expert(task: str) -> Expert:
