@@ -1,0 +1,1 @@
+"""FAVLA model core: configs (``favla.models.config``) and the pure-function model (``favla.models.model``)."""

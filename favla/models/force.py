@@ -1,0 +1,128 @@
+"""Force modules: the TCN force tokenizer and the force adapter of the action expert.
+
+TCN tokenizer (paper, "Slow VLM Backbone"): a 1x1 temporal conv lifts each 6-D F/T sample to ``d_f``; then one
+residual block per dilation (1, 2, 4, 8), each made of two causal dilated 1-D convs (kernel 3; left zero-padding of
+``(k-1)*dilation`` so no output sees the future) each followed by LayerNorm, Swish and dropout 0.1, with
+``x <- x + block(x)``; finally the sequence is downsampled to ``N_f = 4`` tokens by adaptive average pooling over time
+(parameter-free, so the count matches the paper's 25.2M at d_f = 1024: 8 convs x (3*1024*1024 + 1024) + 1x1 conv +
+norms = 25.19M). The SAME tokenizer encodes the frame-rate history (-> VLM prefix) and the sensor-rate latest window
+(-> force adapter); its d_f features are mapped to each expert's width by two separate Dense layers (``force_proj``,
+counted separately from the tokenizer).
+
+Force adapter (paper Eq. 2): in every configured action-expert layer, after the self-attention residual, the noisy
+action tokens cross-attend to the latest force tokens and the result is added: ``z_a <- z_a + Attn(Q_a, K_f, V_f)``.
+Queries come from an RMSNorm of the action tokens, keys/values from an RMSNorm of the force tokens (no RoPE: force
+tokens are a set of 4 summaries), the same GQA head layout as the expert. The output projection is zero-initialised so
+a fresh adapter leaves a pi0 checkpoint's behaviour untouched.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from favla.models import transformer as tfm
+from favla.models.config import ForceConfig, GemmaConfig
+from favla.models.vision import _ln, dense, init_dense, layer_norm
+
+
+# ------------------------------------------------------------------------------------------------------------ TCN
+def init_tcn(rng: jax.Array, cfg: ForceConfig, force_dim: int, dtype) -> dict[str, Any]:
+    d, k = cfg.d_f, cfg.kernel_size
+    nb = len(cfg.dilations)
+    ks = jax.random.split(rng, 3)
+
+    def conv_stack(r):
+        w = jax.random.normal(r, (nb, 2, k, d, d), jnp.float32) / jnp.sqrt(float(k * d))
+        return {"kernel": w.astype(dtype), "bias": jnp.zeros((nb, 2, d), dtype)}
+
+    return {
+        "input_proj": init_dense(ks[0], force_dim, d, dtype),  # the 1x1 temporal conv
+        "blocks": {"conv": conv_stack(ks[1]), "norm": _ln((nb, 2, d), dtype)},
+    }
+
+
+def _causal_conv(x: Array, kernel: Array, bias: Array, dilation: int) -> Array:
+    """x [b, t, c_in], kernel [k, c_in, c_out] -> [b, t, c_out]; output t sees inputs t, t-d, ..., t-(k-1)d."""
+    pad = (kernel.shape[0] - 1) * dilation  # left padding only: causal
+    y = jax.lax.conv_general_dilated(
+        x,
+        kernel.astype(x.dtype),
+        window_strides=(1,),
+        padding=[(pad, 0)],
+        rhs_dilation=(dilation,),
+        dimension_numbers=("NWC", "WIO", "NWC"),
+    )
+    return y + bias.astype(x.dtype)
+
+
+def _adaptive_avg_pool(x: Array, n: int) -> Array:
+    """[b, t, c] -> [b, n, c]: token i averages steps floor(i*t/n) .. ceil((i+1)*t/n)-1 (like adaptive pooling)."""
+    t = x.shape[1]
+    tokens = []
+    for i in range(n):
+        lo, hi = (i * t) // n, -(-((i + 1) * t) // n)
+        tokens.append(jnp.mean(x[:, lo:hi], axis=1))
+    return jnp.stack(tokens, axis=1)
+
+
+def tcn_encode(
+    params: dict[str, Any],
+    cfg: ForceConfig,
+    force: Float[Array, "b t f"],
+    dtype,
+    *,
+    rng: jax.Array | None = None,
+    train: bool = False,
+) -> Float[Array, "b n d_f"]:
+    """Force sequence (oldest first) -> ``N_f`` tokens of width ``d_f``. Dropout only when ``train`` and ``rng``."""
+    x = dense(params["input_proj"], force.astype(dtype))
+    conv, norm = params["blocks"]["conv"], params["blocks"]["norm"]
+    use_dropout = train and rng is not None and cfg.dropout > 0
+    keys = jax.random.split(rng, 2 * len(cfg.dilations)) if use_dropout else None
+    for bi, dil in enumerate(cfg.dilations):
+        y = x
+        for ci in range(2):
+            y = _causal_conv(y, conv["kernel"][bi, ci], conv["bias"][bi, ci], dil)
+            y = layer_norm(y, {"scale": norm["scale"][bi, ci], "bias": norm["bias"][bi, ci]})
+            y = jax.nn.swish(y)
+            if use_dropout:
+                keep = jax.random.bernoulli(keys[2 * bi + ci], 1.0 - cfg.dropout, y.shape)
+                y = jnp.where(keep, y / (1.0 - cfg.dropout), 0.0).astype(y.dtype)
+        x = x + y
+    return _adaptive_avg_pool(x, cfg.num_tokens)
+
+
+# -------------------------------------------------------------------------------------------------------- adapter
+def init_adapter(rng: jax.Array, cfg: GemmaConfig, num_layers: int, dtype) -> dict[str, Any]:
+    """Stacked (over the adapted layers) cross-attention params; output projection zero-initialised."""
+    L, D, N, K, H = num_layers, cfg.width, cfg.num_heads, cfg.num_kv_heads, cfg.head_dim
+    kq, kkv = jax.random.split(rng)
+    return {
+        "query_norm": {"scale": jnp.zeros((L, D), dtype)},
+        "force_norm": {"scale": jnp.zeros((L, D), dtype)},
+        "q_einsum": {"w": (jax.random.normal(kq, (L, N, D, H), jnp.float32) / jnp.sqrt(float(D))).astype(dtype)},
+        "kv_einsum": {"w": (jax.random.normal(kkv, (L, 2, K, D, H), jnp.float32) / jnp.sqrt(float(D))).astype(dtype)},
+        "attn_vec_einsum": {"w": jnp.zeros((L, N, H, D), dtype)},
+    }
+
+
+def adapter_apply(
+    p: dict[str, Any], cfg: GemmaConfig, x: Float[Array, "b t d"], force_tokens: Float[Array, "b n d"]
+) -> Float[Array, "b t d"]:
+    """One layer's cross-attention update ``Attn(Q_a, K_f, V_f)`` (without the residual add)."""
+    dtype = x.dtype
+    q = jnp.einsum("btd,ndh->btnh", tfm.rms_norm(x, p["query_norm"]["scale"]), p["q_einsum"]["w"].astype(dtype))
+    f = tfm.rms_norm(force_tokens.astype(dtype), p["force_norm"]["scale"])
+    kv = jnp.einsum("bsd,ckdh->cbskh", f, p["kv_einsum"]["w"].astype(dtype))
+    q = q * jnp.asarray(cfg.head_dim**-0.5, dtype)
+    o = tfm.attention(q, kv[0], kv[1], None)
+    return jnp.einsum("btnh,nhd->btd", o, p["attn_vec_einsum"]["w"].astype(dtype))
+
+
+def init_force_proj(rng: jax.Array, d_f: int, widths: dict[str, int], dtype) -> dict[str, Any]:
+    ks = jax.random.split(rng, len(widths))
+    return {name: init_dense(k, d_f, w, dtype) for k, (name, w) in zip(ks, widths.items())}

@@ -1,0 +1,525 @@
+"""FAVLA model (and the pi0 / pi0+force / TA-VLA / ForceVLA baselines) as pure functions of a params pytree.
+
+Public API (``cfg`` is a hashable ``ModelConfig``: jit with ``static_argnums=1``)::
+
+    params = init_params(cfg, rng)
+    loss, metrics = compute_loss(params, cfg, rng, batch, train=True)   # metrics: loss, action_loss, variance_loss
+                                                                          # (+ force_loss for ta_vla)
+    cache = prefill(params, cfg, obs)                  # PrefixCache; cache.variance f32[b] in [0,1] or None
+    actions = denoise(params, cfg, cache, obs, noise)  # K Euler steps; reads obs.state, obs.force_latest (+history
+                                                       # for ta_vla); noise [b,H,action_dim] or [b,H,flow_dim]
+    actions = sample_actions(params, cfg, rng, obs, noise=None)
+    noise = make_noise(cfg, rng, batch_size)           # [b, H, flow_dim], the distribution used in training
+    mask = trainable_mask(params, cfg)                 # LoRA freeze mask (all True when cfg.lora is None)
+
+How the paper reads in code
+---------------------------
+- Slow VLM (``embed_prefix`` + ``prefill``): prefix = SigLIP tokens of every camera (masked out when the camera is
+  missing) + language tokens (x sqrt(width)) + TCN tokens of the frame-rate force history (favla, favla_adapter_only,
+  pi0_force) + one learnable variance query token (favla). One bidirectional block (``ar_mask`` all False). The
+  prefill returns the per-layer K/V (``[depth, b, S_pre, kv_heads, head_dim]``, post-RoPE) and nu_hat.
+- Fast action expert (``embed_suffix`` + ``denoise``): suffix = [TA-VLA force token] + state token + H action tokens
+  (pi0: ``action_in_proj`` of x_t, sincos time embedding (min period 4e-3, max 4.0) concatenated, ->
+  ``action_time_mlp_in`` -> swish -> ``action_time_mlp_out``). The state token opens a block, the action tokens open
+  another (TA-VLA's token opens the state's block). Positions continue after the prefix (``cumsum(mask) - 1`` over
+  the whole sequence). Every expert layer attends to [prefix cache, suffix]; with the adapter on, the action tokens
+  then cross-attend to the TCN tokens of the latest sensor-rate force window (same TCN weights as the history).
+- Flow matching (openpi convention, t=1 noise, t=0 data): t ~ Beta(1.5, 1) * 0.999 + 0.001, x_t = t eps + (1-t) a,
+  target u = eps - a; sampling integrates dx = v dt from t=1 with dt = -1/K (K = ``num_denoise_steps``).
+- State and actions are zero-padded to ``padded_action_dim`` inside the model; outputs are sliced back to
+  ``action_dim``. With ``noise_on_padding=False`` (default) the padding channels carry no noise and are held at 0
+  during sampling, so a caller's ``[b, H, action_dim]`` noise is exactly the training distribution.
+- Loss = masked action MSE (``Batch.action_mask``) + variance_loss_weight * MSE(nu_hat, nu_tilde)
+  (+ force_loss_weight * masked future-force MSE for TA-VLA).
+
+Param tree (top-level keys; ``L`` = depth)::
+
+    vision/...                         SigLIP ViT (favla.models.vision docstring)
+    vlm/embedder/input_embedding       [vocab, D0]
+    vlm/layers/...                     expert 0 = Gemma VLM, stacked over L (favla.models.transformer docstring)
+    vlm/final_norm/scale               [D0]
+    expert/layers/..., expert/final_norm/scale       expert 1 = action expert
+    action_io/{state_proj, action_in_proj, action_time_mlp_in, action_time_mlp_out, action_out_proj}/{kernel,bias}
+    force_tokenizer/{input_proj, blocks/conv, blocks/norm}        (TCN; variants with force tokens)
+    force_proj/{vlm, expert}/{kernel,bias}                       (d_f -> each expert's width)
+    force_adapter/{query_norm, force_norm, q_einsum, kv_einsum, attn_vec_einsum}   stacked over adapted layers
+    variance_head/{query [1, D0], mlp/fc1..fc3}
+    ta_vla/{fc1, fc2}                  TA-VLA's force-history token MLP
+    forcevla/{force_in, block, moe, out}
+    LoRA factors sit next to the weights they adapt: .../q_einsum/{w, lora_a, lora_b}
+
+openpi pi0 checkpoint -> this tree (a documented rename; the importer lives in the training workstream)
+-----------------------------------------------------------------------------------------------------------
+==============================================================  ==================================================
+openpi key (``params/...``)                                    here
+==============================================================  ==================================================
+``PaliGemma/llm/embedder/input_embedding``                      ``vlm/embedder/input_embedding``
+``PaliGemma/llm/layers/attn/{q,kv,attn_vec}_einsum/w``          ``vlm/layers/attn/{q,kv,attn_vec}_einsum/w``
+``PaliGemma/llm/layers/attn/{q,kv,attn_vec}_einsum_1/w``        ``expert/layers/attn/{q,kv,attn_vec}_einsum/w``
+``PaliGemma/llm/layers/pre_attention_norm/scale`` (``_1``)      ``vlm`` (``expert``) ``/layers/pre_attention_norm/scale``
+``PaliGemma/llm/layers/pre_ffw_norm/scale`` (``_1``)            ``vlm`` (``expert``) ``/layers/pre_ffw_norm/scale``
+``PaliGemma/llm/layers/mlp/{gating_einsum,linear}`` (``mlp_1``) ``vlm`` (``expert``) ``/layers/mlp/{gating_einsum,linear}/w``
+``PaliGemma/llm/final_norm/scale`` (``final_norm_1``)           ``vlm`` (``expert``) ``/final_norm/scale``
+``PaliGemma/img/embedding/{kernel,bias}``                       ``vision/embedding/{kernel,bias}``
+``PaliGemma/img/pos_embedding``                                 ``vision/pos_embedding``
+``PaliGemma/img/Transformer/encoderblock/LayerNorm_0`` (``_1``) ``vision/encoder/layers/ln_1`` (``ln_2``)
+``.../encoderblock/MultiHeadDotProductAttention_0/{query,key,value,out}``  ``vision/encoder/layers/attn/{query,key,value,out}``
+``.../encoderblock/MlpBlock_0/Dense_0`` (``Dense_1``)           ``vision/encoder/layers/mlp/fc1`` (``fc2``)
+``PaliGemma/img/Transformer/encoder_norm``                      ``vision/encoder/encoder_norm``
+``PaliGemma/img/head``                                          ``vision/head``
+``state_proj``, ``action_in_proj``, ``action_time_mlp_in``,     ``action_io/<same name>``
+``action_time_mlp_out``, ``action_out_proj``
+==============================================================  ==================================================
+Shapes agree one to one (openpi's Gemma and SigLIP params are scanned over depth like ours; SigLIP's kernel is
+already HWIO). openpi's ``llm`` layers are ``[L, ...]`` under ``layers``; if a checkpoint stores them unstacked
+(``layers_0``...), stack them along axis 0. pi0's ``state_proj``/``action_in_proj`` expect ``padded_action_dim=32``.
+New modules (force, variance, baselines' extras, LoRA) are freshly initialised.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+from jaxtyping import Array, Bool, Float, Int
+
+from favla import types
+from favla.models import force as force_mod
+from favla.models import heads, lora, transformer as tfm, vision
+from favla.models.config import ModelConfig
+from favla.types import Batch, InputError, Observation, PyTree
+
+
+@struct.dataclass
+class PrefixCache:
+    """What the slow VLM hands to the fast action expert."""
+
+    k: Float[Array, "depth b s kv h"]
+    v: Float[Array, "depth b s kv h"]
+    prefix_mask: Bool[Array, "b s"]
+    variance: Float[Array, " b"] | None = None  # nu_hat in [0, 1]; None without a variance head
+    forcevla: Float[Array, "b horizon d"] | None = None  # ForceVLA's fusion output (added before action_out_proj)
+
+
+def _dt(name: str):
+    return jnp.bfloat16 if name == "bfloat16" else jnp.float32
+
+
+# ------------------------------------------------------------------------------------------------------------ init
+def init_params(cfg: ModelConfig, rng: jax.Array) -> PyTree:
+    """Fresh parameters for ``cfg`` (nested dicts of arrays in ``cfg.param_dtype``)."""
+    pd = _dt(cfg.param_dtype)
+    ks = iter(jax.random.split(rng, 16))
+    vlm_rank = cfg.lora.vlm_rank if cfg.lora else None
+    exp_rank = cfg.lora.expert_rank if cfg.lora else None
+    D0, D1 = cfg.vlm.width, cfg.expert.width
+    emb = jax.random.normal(next(ks), (cfg.vocab_size, D0), jnp.float32) / math.sqrt(D0)
+    params: dict[str, Any] = {
+        "vision": vision.init_vision(next(ks), cfg.vision, cfg.image_size, D0, pd),
+        "vlm": {"embedder": {"input_embedding": emb.astype(pd)}, **tfm.init_expert(next(ks), cfg.vlm, vlm_rank, pd)},
+        "expert": tfm.init_expert(next(ks), cfg.expert, exp_rank, pd),
+    }
+    kio = jax.random.split(next(ks), 5)
+    params["action_io"] = {
+        "state_proj": vision.init_dense(kio[0], cfg.padded_action_dim, D1, pd),
+        "action_in_proj": vision.init_dense(kio[1], cfg.flow_dim, D1, pd),
+        "action_time_mlp_in": vision.init_dense(kio[2], 2 * D1, D1, pd),
+        "action_time_mlp_out": vision.init_dense(kio[3], D1, D1, pd),
+        "action_out_proj": vision.init_dense(kio[4], D1, cfg.flow_dim, pd),
+    }
+    if cfg.use_prefix_force or cfg.use_force_adapter:
+        params["force_tokenizer"] = force_mod.init_tcn(next(ks), cfg.force, cfg.force_dim, pd)
+        widths = {}
+        if cfg.use_prefix_force:
+            widths["vlm"] = D0
+        if cfg.use_force_adapter:
+            widths["expert"] = D1
+        params["force_proj"] = force_mod.init_force_proj(next(ks), cfg.force.d_f, widths, pd)
+    if cfg.use_force_adapter:
+        params["force_adapter"] = force_mod.init_adapter(next(ks), cfg.expert, len(cfg.adapter_layer_indices), pd)
+    if cfg.use_variance_head:
+        params["variance_head"] = heads.init_variance_head(next(ks), cfg, pd)
+    if cfg.use_ta_force_token:
+        params["ta_vla"] = heads.init_ta_token(next(ks), cfg, pd)
+    if cfg.use_forcevla:
+        params["forcevla"] = heads.init_forcevla(next(ks), cfg, pd)
+    return params
+
+
+FROZEN_UNDER_LORA = ("vision", "vlm", "expert")
+
+
+def trainable_mask(params: PyTree, cfg: ModelConfig) -> PyTree:
+    """Bool pytree like ``params``: with LoRA, the pretrained vision/VLM/expert weights are frozen (False) except their
+    LoRA factors; new modules (action_io, force_*, variance_head, ta_vla, forcevla) train. All True without LoRA."""
+    if cfg.lora is None:
+        return jax.tree.map(lambda _: True, params)
+    return lora.freeze_mask(params, FROZEN_UNDER_LORA)
+
+
+def _lora_scales(cfg: ModelConfig) -> tuple[float, float]:
+    if cfg.lora is None:
+        return (1.0, 1.0)
+    return (cfg.lora.vlm_alpha / cfg.lora.vlm_rank, cfg.lora.expert_alpha / cfg.lora.expert_rank)
+
+
+# ------------------------------------------------------------------------------------------------------ validation
+def _check(name: str, x: Any, shape: tuple, kind: str = "float", finite: bool = True) -> None:
+    types._check_array(name, x, shape, kind, finite)
+
+
+def _validate_obs(cfg: ModelConfig, obs: Observation) -> None:
+    if not isinstance(obs, Observation):
+        raise InputError(f"obs: expected favla.types.Observation, got {type(obs).__name__}")
+    types.validate_observation(
+        obs,
+        camera_names=cfg.camera_names,
+        image_size=(cfg.image_size, cfg.image_size),
+        state_dim=cfg.state_dim,
+        force_history_len=cfg.force_history_len,
+        force_latest_len=cfg.force_latest_len,
+        max_token_len=cfg.max_token_len,
+        force_dim=cfg.force_dim,
+    )
+
+
+def _validate_fast(cfg: ModelConfig, obs: Observation, b: int) -> None:
+    """The fields ``denoise`` reads (the fast inputs)."""
+    _check("state", obs.state, (b, cfg.state_dim))
+    _check("force_latest", obs.force_latest, (b, cfg.force_latest_len, cfg.force_dim))
+    if cfg.use_ta_force_token:
+        _check("force_history", obs.force_history, (b, cfg.force_history_len, cfg.force_dim))
+
+
+# --------------------------------------------------------------------------------------------------------- prefix
+def embed_prefix(
+    params: PyTree, cfg: ModelConfig, obs: Observation, *, rng: jax.Array | None = None, train: bool = False
+) -> tuple[Float[Array, "b s d"], Bool[Array, "b s"], Bool[Array, " s"]]:
+    """Prefix tokens (images, text, [force history], [variance query]), their validity mask and ar_mask."""
+    dtype = _dt(cfg.dtype)
+    b = obs.state.shape[0]
+    cams = cfg.camera_names
+    imgs = jnp.concatenate([obs.images[c] for c in cams], axis=0)  # one ViT pass over all cameras
+    img_tok = vision.encode(params["vision"], cfg.vision, imgs, dtype)
+    img_tok = img_tok.reshape(len(cams), b, *img_tok.shape[1:])
+    tokens, masks = [], []
+    for i, c in enumerate(cams):
+        tokens.append(img_tok[i])
+        masks.append(jnp.broadcast_to(obs.image_masks[c][:, None], img_tok.shape[1:3]))
+    tokens.append(tfm.embed_tokens(params["vlm"]["embedder"], obs.tokenized_prompt, dtype))
+    masks.append(obs.tokenized_prompt_mask)
+    if cfg.use_prefix_force:
+        z = force_mod.tcn_encode(params["force_tokenizer"], cfg.force, obs.force_history, dtype, rng=rng, train=train)
+        tokens.append(vision.dense(params["force_proj"]["vlm"], z))
+        masks.append(jnp.ones(z.shape[:2], bool))
+    if cfg.use_variance_head:
+        tokens.append(jnp.broadcast_to(params["variance_head"]["query"].astype(dtype)[None], (b, 1, cfg.vlm.width)))
+        masks.append(jnp.ones((b, 1), bool))
+    x = jnp.concatenate(tokens, axis=1)
+    mask = jnp.concatenate(masks, axis=1)
+    return x, mask, jnp.zeros((x.shape[1],), bool)
+
+
+def _prefix_heads(params, cfg, obs, vlm_out, prefix_mask, readout, *, rng=None, train=False):
+    variance = None
+    if cfg.use_variance_head:
+        variance = heads.variance_head(
+            params["variance_head"], cfg, readout, params["vlm"]["final_norm"]["scale"], rng=rng, train=train
+        )
+    fvla = None
+    if cfg.use_forcevla:
+        # ForceVLA's force token is the latest frame-rate F/T reading (the slow stream's newest sample).
+        fvla = heads.forcevla_fusion(params["forcevla"], cfg, vlm_out, prefix_mask, obs.force_history[:, -1])
+    return variance, fvla
+
+
+def prefill(params: PyTree, cfg: ModelConfig, obs: Observation) -> PrefixCache:
+    """Run the slow VLM over the prefix once: per-layer K/V cache, nu_hat (favla) and ForceVLA's fusion output."""
+    _validate_obs(cfg, obs)
+    x, mask, ar = embed_prefix(params, cfg, obs)
+    attn = tfm.make_attn_mask(mask, ar)
+    positions = jnp.cumsum(mask.astype(jnp.int32), axis=1) - 1
+    collect = x.shape[1] - 1 if cfg.use_variance_head else None
+    (out, _), (k, v), readout = tfm.forward(
+        [params["vlm"], params["expert"]],
+        [cfg.vlm, cfg.expert],
+        _lora_scales(cfg),
+        [x, None],
+        attn,
+        positions,
+        collect_index=collect,
+        remat=False,
+    )
+    variance, fvla = _prefix_heads(params, cfg, obs, out, mask, readout)
+    return PrefixCache(k=k, v=v, prefix_mask=mask, variance=variance, forcevla=fvla)
+
+
+# --------------------------------------------------------------------------------------------------------- suffix
+def posemb_sincos(t: Float[Array, " b"], dim: int, min_period: float, max_period: float) -> Float[Array, "b d"]:
+    """pi0's sine-cosine embedding of the flow time."""
+    fraction = jnp.linspace(0.0, 1.0, dim // 2)
+    period = min_period * (max_period / min_period) ** fraction
+    arg = jnp.einsum("i,j->ij", t.astype(jnp.float32), 1.0 / period * 2 * jnp.pi, precision=jax.lax.Precision.HIGHEST)
+    return jnp.concatenate([jnp.sin(arg), jnp.cos(arg)], axis=-1)
+
+
+def _pad_last(x: Array, n: int) -> Array:
+    return jnp.pad(x, [(0, 0)] * (x.ndim - 1) + [(0, n - x.shape[-1])])
+
+
+@struct.dataclass
+class _SuffixContext:
+    """The parts of the suffix that stay fixed over the K denoising steps of one call."""
+
+    tokens: Array  # [b, n_ctx, d]: ([TA-VLA token], state token)
+    ar: tuple = struct.field(pytree_node=False)
+    force_tokens: Array | None  # latest-force tokens at expert width (adapter)
+
+
+def _suffix_context(params, cfg, obs, *, rng=None, train=False) -> _SuffixContext:
+    dtype = _dt(cfg.dtype)
+    io = params["action_io"]
+    state = _pad_last(obs.state.astype(dtype), cfg.padded_action_dim)
+    toks, ar = [], []
+    if cfg.use_ta_force_token:
+        toks.append(heads.ta_token(params["ta_vla"], obs.force_history, dtype))
+        ar.append(True)
+    toks.append(vision.dense(io["state_proj"], state)[:, None])
+    ar.append(not cfg.use_ta_force_token)
+    ftok = None
+    if cfg.use_force_adapter:
+        z = force_mod.tcn_encode(params["force_tokenizer"], cfg.force, obs.force_latest, dtype, rng=rng, train=train)
+        ftok = vision.dense(params["force_proj"]["expert"], z)
+    return _SuffixContext(tokens=jnp.concatenate(toks, axis=1), ar=tuple(ar), force_tokens=ftok)
+
+
+def embed_suffix(
+    params: PyTree, cfg: ModelConfig, ctx: _SuffixContext, x_t: Float[Array, "b h a"], t: Float[Array, " b"]
+) -> tuple[Float[Array, "b s d"], Bool[Array, "b s"], Bool[Array, " s"]]:
+    """Suffix tokens ([TA-VLA token], state, H action tokens with the time embedding), mask and ar_mask."""
+    dtype = _dt(cfg.dtype)
+    io = params["action_io"]
+    b, h = x_t.shape[:2]
+    a = vision.dense(io["action_in_proj"], x_t.astype(dtype))
+    temb = posemb_sincos(t, cfg.expert.width, min_period=4e-3, max_period=4.0).astype(dtype)
+    temb = jnp.broadcast_to(temb[:, None], (b, h, cfg.expert.width))
+    at = vision.dense(io["action_time_mlp_in"], jnp.concatenate([a, temb], axis=-1))
+    at = vision.dense(io["action_time_mlp_out"], jax.nn.swish(at))
+    x = jnp.concatenate([ctx.tokens.astype(dtype), at], axis=1)
+    mask = jnp.ones(x.shape[:2], bool)
+    ar = jnp.array(ctx.ar + (True,) + (False,) * (h - 1))
+    return x, mask, ar
+
+
+def _adapter_hook(params: PyTree, cfg: ModelConfig, force_tokens: Array | None):
+    """(hook, hook_xs) applying the force adapter to the action tokens of the configured layers."""
+    if not cfg.use_force_adapter:
+        return None, None
+    idx = cfg.adapter_layer_indices
+    depth = cfg.expert.depth
+    p = params["force_adapter"]
+    if len(idx) == depth:
+        gate = None
+    else:  # spread the stacked adapter params over depth; layers without an adapter get gate 0
+        slot = [idx.index(i) if i in idx else 0 for i in range(depth)]
+        p = jax.tree.map(lambda a: jnp.take(a, jnp.array(slot), axis=0), p)
+        gate = jnp.array([1.0 if i in idx else 0.0 for i in range(depth)], jnp.float32)
+    h = cfg.action_horizon
+
+    def hook(xs_l, x):
+        p_l, g = xs_l
+        upd = force_mod.adapter_apply(p_l, cfg.expert, x[:, -h:], force_tokens)
+        if g is not None:
+            upd = upd * g.astype(upd.dtype)
+        return x.at[:, -h:].add(upd)
+
+    return hook, (p, gate)
+
+
+def _action_out(params, cfg, expert_out, fvla) -> Array:
+    out = expert_out[:, -cfg.action_horizon :]
+    if fvla is not None:
+        out = out + fvla.astype(out.dtype)
+    return vision.dense(params["action_io"]["action_out_proj"], out).astype(jnp.float32)
+
+
+def _velocity_cached(params, cfg, cache: PrefixCache, ctx: _SuffixContext, x_t, t) -> Array:
+    """v(x_t, t) from the prefix cache: the suffix alone runs through the action expert."""
+    x, smask, sar = embed_suffix(params, cfg, ctx, x_t, t)
+    b, ts = smask.shape
+    prefix_attn = jnp.broadcast_to(cache.prefix_mask[:, None, :], (b, ts, cache.prefix_mask.shape[1]))
+    attn = jnp.concatenate([prefix_attn, tfm.make_attn_mask(smask, sar)], axis=-1)
+    positions = jnp.sum(cache.prefix_mask, axis=-1, dtype=jnp.int32)[:, None] + jnp.cumsum(smask, axis=1) - 1
+    hook, hook_xs = _adapter_hook(params, cfg, ctx.force_tokens)
+    (_, out), _, _ = tfm.forward(
+        [params["vlm"], params["expert"]],
+        [cfg.vlm, cfg.expert],
+        _lora_scales(cfg),
+        [None, x],
+        attn,
+        positions,
+        kv_cache=(cache.k, cache.v),
+        hook=hook,
+        hook_xs=hook_xs,
+        remat=False,
+    )
+    return _action_out(params, cfg, out, cache.forcevla)
+
+
+def full_forward(
+    params: PyTree,
+    cfg: ModelConfig,
+    obs: Observation,
+    x_t: Float[Array, "b h a"],
+    t: Float[Array, " b"],
+    *,
+    rng: jax.Array | None = None,
+    train: bool = False,
+) -> tuple[Float[Array, "b h a"], Float[Array, " b"] | None]:
+    """One forward pass over the whole [prefix; suffix] sequence (both experts at once, as in training).
+
+    Returns (v over ``flow_dim`` channels, nu_hat or None). ``denoise`` on a prefilled cache computes the same thing.
+    """
+    r_pre, r_suf, r_head = jax.random.split(rng, 3) if rng is not None else (None, None, None)
+    px, pmask, par = embed_prefix(params, cfg, obs, rng=r_pre, train=train)
+    ctx = _suffix_context(params, cfg, obs, rng=r_suf, train=train)
+    sx, smask, sar = embed_suffix(params, cfg, ctx, x_t, t)
+    mask = jnp.concatenate([pmask, smask], axis=1)
+    attn = tfm.make_attn_mask(mask, jnp.concatenate([par, sar]))
+    positions = jnp.cumsum(mask.astype(jnp.int32), axis=1) - 1
+    hook, hook_xs = _adapter_hook(params, cfg, ctx.force_tokens)
+    (pout, sout), _, readout = tfm.forward(
+        [params["vlm"], params["expert"]],
+        [cfg.vlm, cfg.expert],
+        _lora_scales(cfg),
+        [px, sx],
+        attn,
+        positions,
+        hook=hook,
+        hook_xs=hook_xs,
+        collect_index=px.shape[1] - 1 if cfg.use_variance_head else None,
+        remat=cfg.remat and train,
+    )
+    variance, fvla = _prefix_heads(params, cfg, obs, pout, pmask, readout, rng=r_head, train=train)
+    return _action_out(params, cfg, sout, fvla), variance
+
+
+# ---------------------------------------------------------------------------------------------- flow matching
+def _channel_mask(cfg: ModelConfig) -> Array:
+    """1 on the channels that carry noise/signal, 0 on the zero padding between action_dim and padded_action_dim."""
+    m = jnp.ones((cfg.flow_dim,), jnp.float32)
+    if not cfg.noise_on_padding:
+        m = m.at[cfg.action_dim : cfg.padded_action_dim].set(0.0)
+    return m
+
+
+def make_noise(cfg: ModelConfig, rng: jax.Array, batch_size: int) -> Float[Array, "b h a"]:
+    """Gaussian noise of shape ``[b, H, flow_dim]`` with the training-time channel mask applied."""
+    eps = jax.random.normal(rng, (batch_size, cfg.action_horizon, cfg.flow_dim), jnp.float32)
+    return eps * _channel_mask(cfg)
+
+
+def _expand_noise(cfg: ModelConfig, noise: Array, b: int) -> Array:
+    """Accept ``[b, H, action_dim]`` (other channels start at 0, their mean) or full ``[b, H, flow_dim]`` noise."""
+    shape_ok = hasattr(noise, "shape") and noise.ndim == 3 and tuple(noise.shape[:2]) == (b, cfg.action_horizon)
+    if not shape_ok or noise.shape[-1] not in (cfg.action_dim, cfg.flow_dim):
+        got = tuple(noise.shape) if hasattr(noise, "shape") else type(noise).__name__
+        raise InputError(
+            f"noise: expected shape ({b}, {cfg.action_horizon}, {cfg.action_dim}) or "
+            f"({b}, {cfg.action_horizon}, {cfg.flow_dim}), got {got}"
+        )
+    _check("noise", noise, (b, cfg.action_horizon, noise.shape[-1]))
+    noise = noise.astype(jnp.float32)
+    if noise.shape[-1] == cfg.action_dim:
+        noise = _pad_last(noise, cfg.flow_dim)
+    return noise * _channel_mask(cfg)
+
+
+def euler_integrate(velocity_fn, x1: Array, cfg: ModelConfig) -> Array:
+    """K Euler steps from t=1 (noise) to t=0 with dt = -1/K; padding channels held at 0 (see ``_channel_mask``)."""
+    k = cfg.num_denoise_steps
+    dt = -1.0 / k
+    cmask = _channel_mask(cfg)
+    b = x1.shape[0]
+
+    def step(i, x):
+        t = jnp.full((b,), 1.0, jnp.float32) + i.astype(jnp.float32) * dt
+        return (x + dt * velocity_fn(x, t)) * cmask
+
+    return jax.lax.fori_loop(0, k, step, x1)
+
+
+def denoise(
+    params: PyTree, cfg: ModelConfig, cache: PrefixCache, obs: Observation, noise: Float[Array, "b h a"]
+) -> Float[Array, "b h a"]:
+    """Fast action expert: K Euler steps of flow matching on the prefix cache, conditioned on the latest state and
+    force window. Reads only ``obs.state`` and ``obs.force_latest`` (and ``obs.force_history`` for ta_vla).
+    Returns actions ``[b, H, action_dim]`` (still normalized)."""
+    b = cache.prefix_mask.shape[0]
+    _validate_fast(cfg, obs, b)
+    x1 = _expand_noise(cfg, noise, b)
+    ctx = _suffix_context(params, cfg, obs)
+    x0 = euler_integrate(lambda x, t: _velocity_cached(params, cfg, cache, ctx, x, t), x1, cfg)
+    return x0[..., : cfg.action_dim]
+
+
+def sample_actions(
+    params: PyTree, cfg: ModelConfig, rng: jax.Array, obs: Observation, noise: Array | None = None
+) -> Float[Array, "b h a"]:
+    """``prefill`` + ``denoise``; noise drawn with ``make_noise`` when not given."""
+    _validate_obs(cfg, obs)
+    if noise is None:
+        noise = make_noise(cfg, rng, obs.state.shape[0])
+    return denoise(params, cfg, prefill(params, cfg, obs), obs, noise)
+
+
+# ----------------------------------------------------------------------------------------------------------- loss
+def _validate_batch(cfg: ModelConfig, batch: Batch) -> None:
+    if not isinstance(batch, Batch):
+        raise InputError(f"batch: expected favla.types.Batch, got {type(batch).__name__}")
+    _validate_obs(cfg, batch.obs)
+    b = batch.obs.state.shape[0]
+    h = cfg.action_horizon
+    _check("actions", batch.actions, (b, h, cfg.action_dim))
+    _check("action_mask", batch.action_mask, (b, h), "bool", False)
+    _check("variance_target", batch.variance_target, (b,))
+    _check("future_force", batch.future_force, (b, h, cfg.force_dim))
+
+
+def compute_loss(
+    params: PyTree, cfg: ModelConfig, rng: jax.Array, batch: Batch, train: bool = True
+) -> tuple[Float[Array, ""], dict[str, Array]]:
+    """Flow-matching loss (+ lambda * variance MSE, + TA-VLA future-force loss). Dropout only when ``train``."""
+    _validate_batch(cfg, batch)
+    r_noise, r_time, r_model = jax.random.split(rng, 3)
+    b = batch.actions.shape[0]
+    a = _pad_last(batch.actions.astype(jnp.float32), cfg.padded_action_dim)
+    if cfg.predict_future_force:
+        a = jnp.concatenate([a, batch.future_force.astype(jnp.float32)], axis=-1)
+    eps = make_noise(cfg, r_noise, b)
+    t = jax.random.beta(r_time, 1.5, 1.0, (b,)) * 0.999 + 0.001
+    x_t = t[:, None, None] * eps + (1.0 - t[:, None, None]) * a
+    u = eps - a
+    v, variance = full_forward(params, cfg, batch.obs, x_t, t, rng=r_model, train=train)
+    err = jnp.square(v - u)
+    m = batch.action_mask.astype(jnp.float32)[..., None]
+    n_valid = jnp.maximum(jnp.sum(m), 1.0)
+    act_ch = cfg.padded_action_dim if cfg.noise_on_padding else cfg.action_dim
+    action_loss = jnp.sum(err[..., :act_ch] * m) / (n_valid * act_ch)
+    metrics = {"action_loss": action_loss}
+    loss = action_loss
+    if variance is not None:
+        variance_loss = jnp.mean(jnp.square(variance - batch.variance_target.astype(jnp.float32)))
+        loss = loss + cfg.variance_loss_weight * variance_loss
+    else:
+        variance_loss = jnp.zeros((), jnp.float32)
+    metrics["variance_loss"] = variance_loss
+    if cfg.predict_future_force:
+        force_loss = jnp.sum(err[..., cfg.padded_action_dim :] * m) / (n_valid * cfg.force_dim)
+        loss = loss + cfg.force_loss_weight * force_loss
+        metrics["force_loss"] = force_loss
+    metrics["loss"] = loss
+    return loss, metrics

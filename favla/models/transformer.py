@@ -1,0 +1,218 @@
+"""Gemma-style decoder with several "experts" that share every attention layer (pi0's scheme).
+
+Each expert has its own RMSNorms, Q/K/V/output projections and GeGLU MLP; at every layer the Q/K/V of all experts'
+tokens are concatenated along the sequence and ONE attention runs over the whole sequence, so prefix tokens (expert 0,
+the VLM) and suffix tokens (expert 1, the action expert) see each other exactly as the attention mask allows.
+
+Conventions follow openpi / big_vision:
+
+- RMSNorm: ``x * rsqrt(mean(x^2) + 1e-6) * (1 + scale)``, computed in float32, scale zero-initialised.
+- RoPE on Q and K (max wavelength 10_000, first half / second half rotation), then ``q *= head_dim**-0.5``.
+- Grouped-query attention; logits and softmax in float32; masked logits set to a large negative number.
+- GeGLU MLP: ``gelu_tanh(x W_gate[0]) * (x W_gate[1]) W_linear``.
+- Attention mask from (input_mask, ar_mask) with :func:`make_attn_mask`: ``ar_mask=True`` opens a new block; a token
+  sees every earlier block and its own block, and only valid tokens.
+- Layer parameters are stacked over depth (leading axis) and run with ``lax.scan``; per-layer K/V come out stacked,
+  ``[depth, b, s, kv_heads, head_dim]``, which is the prefix KV cache.
+
+Param layout of one expert (shapes as openpi's, leading ``depth`` axis on everything under ``layers``)::
+
+    layers/pre_attention_norm/scale   [L, D]
+    layers/attn/q_einsum/w            [L, N, D, H]
+    layers/attn/kv_einsum/w           [L, 2, K, D, H]
+    layers/attn/attn_vec_einsum/w     [L, N, H, D]
+    layers/pre_ffw_norm/scale         [L, D]
+    layers/mlp/gating_einsum/w        [L, 2, D, F]
+    layers/mlp/linear/w               [L, F, D]
+    final_norm/scale                  [D]
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float, Int
+
+from favla.models import lora
+from favla.models.config import GemmaConfig
+
+BIG_NEG = -2.3819763e38  # the same large negative logit openpi/big_vision use for masked positions
+
+
+# ----------------------------------------------------------------------------------------------------------- pieces
+def rms_norm(x: Float[Array, "... d"], scale: Float[Array, " d"]) -> Float[Array, "... d"]:
+    """Gemma RMSNorm with a (1 + scale) gain; statistics in float32, result in x's dtype."""
+    xf = x.astype(jnp.float32)
+    var = jnp.mean(jnp.square(xf), axis=-1, keepdims=True)
+    y = xf * jax.lax.rsqrt(var + 1e-6) * (1.0 + scale.astype(jnp.float32))
+    return y.astype(x.dtype)
+
+
+def apply_rope(x: Float[Array, "b t n h"], positions: Int[Array, "b t"], max_wavelength: float = 10_000.0):
+    """Rotary position embedding over the head dimension (halves rotated against each other)."""
+    half = x.shape[-1] // 2
+    freq_exponents = 2.0 * jnp.arange(half, dtype=jnp.float32) / x.shape[-1]
+    timescale = max_wavelength**freq_exponents
+    radians = positions[..., None].astype(jnp.float32) / timescale  # [b, t, half]
+    radians = radians[..., None, :]  # broadcast over heads
+    sin, cos = jnp.sin(radians), jnp.cos(radians)
+    x1, x2 = jnp.split(x.astype(jnp.float32), 2, axis=-1)
+    out = jnp.concatenate([x1 * cos - x2 * sin, x2 * cos + x1 * sin], axis=-1)
+    return out.astype(x.dtype)
+
+
+def make_attn_mask(input_mask: Bool[Array, "b s"], ar_mask: Bool[Array, "b s"] | Bool[Array, " s"]) -> Bool[Array, "b s s"]:
+    """Prefix-LM / block-causal mask (big_vision): token i may attend to token j iff j's block <= i's block and both
+    tokens are valid. ``ar_mask[j] = True`` starts a new block at j (False continues the previous block)."""
+    ar_mask = jnp.broadcast_to(ar_mask, input_mask.shape)
+    cumsum = jnp.cumsum(ar_mask.astype(jnp.int32), axis=1)
+    attn = cumsum[:, None, :] <= cumsum[:, :, None]
+    valid = input_mask[:, None, :] & input_mask[:, :, None]
+    return attn & valid
+
+
+def attention(
+    q: Float[Array, "b t n h"],
+    k: Float[Array, "b s kv h"],
+    v: Float[Array, "b s kv h"],
+    mask: Bool[Array, "b t s"] | None,
+) -> Float[Array, "b t n h"]:
+    """Grouped-query dot-product attention (q already scaled); float32 logits/softmax."""
+    b, t, n, h = q.shape
+    kvh = k.shape[2]
+    qg = q.reshape(b, t, kvh, n // kvh, h)
+    logits = jnp.einsum("btkgh,bskh->bkgts", qg, k, preferred_element_type=jnp.float32)
+    if mask is not None:
+        logits = jnp.where(mask[:, None, None, :, :], logits, BIG_NEG)
+    probs = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
+    out = jnp.einsum("bkgts,bskh->btkgh", probs, v)
+    return out.reshape(b, t, n, h)
+
+
+# ------------------------------------------------------------------------------------------------------------ init
+def _normal(rng, shape, fan_in, dtype):
+    return (jax.random.normal(rng, shape, jnp.float32) / jnp.sqrt(float(fan_in))).astype(dtype)
+
+
+def init_expert(rng: jax.Array, cfg: GemmaConfig, lora_rank: int | None, dtype) -> dict[str, Any]:
+    """Stacked-over-depth parameters of one expert (+ LoRA factors when ``lora_rank``)."""
+    L, D, N, K, H, F = cfg.depth, cfg.width, cfg.num_heads, cfg.num_kv_heads, cfg.head_dim, cfg.mlp_dim
+    ks = jax.random.split(rng, 10)
+    shapes = {
+        "q_einsum": ((N, D, H), D),
+        "kv_einsum": ((2, K, D, H), D),
+        "attn_vec_einsum": ((N, H, D), N * H),
+        "gating_einsum": ((2, D, F), D),
+        "linear": ((F, D), F),
+    }
+    einsums = {}
+    for i, (site, (shape, fan_in)) in enumerate(shapes.items()):
+        p = {"w": _normal(ks[i], (L, *shape), fan_in, dtype)}
+        if lora_rank:
+            lk = jax.random.split(ks[5 + i], L)
+            p.update(jax.vmap(lambda r: lora.init_lora(r, site, shape, lora_rank, dtype))(lk))
+        einsums[site] = p
+    layers = {
+        "pre_attention_norm": {"scale": jnp.zeros((L, D), dtype)},
+        "attn": {k: einsums[k] for k in ("q_einsum", "kv_einsum", "attn_vec_einsum")},
+        "pre_ffw_norm": {"scale": jnp.zeros((L, D), dtype)},
+        "mlp": {k: einsums[k] for k in ("gating_einsum", "linear")},
+    }
+    return {"layers": layers, "final_norm": {"scale": jnp.zeros((D,), dtype)}}
+
+
+def embed_tokens(embedder: dict[str, Array], tokens: Int[Array, "b l"], dtype) -> Float[Array, "b l d"]:
+    """Gemma token embedding, scaled by sqrt(width) like openpi's ``embed``."""
+    table = embedder["input_embedding"]
+    x = jnp.take(table, tokens, axis=0).astype(jnp.float32)
+    return (x * jnp.sqrt(float(table.shape[-1]))).astype(dtype)
+
+
+def mlp(p: dict[str, Any], x: Array, scale: float) -> Array:
+    gate_up = lora.einsum("gating_einsum", x, p["gating_einsum"], scale)
+    hidden = jax.nn.gelu(gate_up[0], approximate=True) * gate_up[1]
+    return lora.einsum("linear", hidden, p["linear"], scale)
+
+
+# --------------------------------------------------------------------------------------------------------- forward
+LayerHook = Callable[[Any, Array], Array]
+
+
+def forward(
+    experts: Sequence[dict[str, Any] | None],
+    cfgs: Sequence[GemmaConfig],
+    lora_scales: Sequence[float],
+    embeds: Sequence[Array | None],
+    mask: Bool[Array, "b t s"],
+    positions: Int[Array, "b t"],
+    *,
+    kv_cache: tuple[Array, Array] | None = None,
+    hook: LayerHook | None = None,
+    hook_xs: Any = None,
+    collect_index: int | None = None,
+    remat: bool = False,
+) -> tuple[list[Array | None], tuple[Array, Array], Array | None]:
+    """Run the shared-attention decoder over the tokens of the experts that are present.
+
+    Args:
+      experts: per-expert params (``init_expert``); entries whose ``embeds`` is None may be None.
+      embeds: per-expert token embeddings ``[b, t_i, d_i]`` (None = expert has no tokens in this call); the sequence is
+        their concatenation in expert order.
+      mask: ``[b, t, s]`` with ``t = sum t_i`` queries and ``s = cache_len + t`` keys (cache keys first).
+      positions: ``[b, t]`` RoPE positions of the new tokens.
+      kv_cache: stacked ``(k, v)`` of shape ``[depth, b, cache_len, kv_heads, head_dim]`` to prepend at every layer.
+      hook: ``hook(hook_xs_layer, x_last_expert) -> x_last_expert`` applied after the attention residual of the last
+        present expert at every layer (the force adapter); ``hook_xs`` is scanned over depth with the layers.
+      collect_index: if set, also return expert 0's hidden state at that sequence index after every layer,
+        ``[depth, b, d_0]`` (the variance token's read-out).
+
+    Returns:
+      (final-normed outputs per expert (None where absent), (k, v) of the new tokens stacked over depth, collected).
+    """
+    present = [i for i, e in enumerate(embeds) if e is not None]
+    lens = [embeds[i].shape[1] for i in present]
+    last = present[-1]
+    depth = cfgs[present[0]].depth
+    head_dim = cfgs[present[0]].head_dim
+
+    def layer(xs, scanned):
+        lps, cache_l, hook_l = scanned
+        qs, ks, vs = [], [], []
+        for i, lp in zip(present, lps):
+            h = rms_norm(xs[i], lp["pre_attention_norm"]["scale"])
+            qs.append(lora.einsum("q_einsum", h, lp["attn"]["q_einsum"], lora_scales[i]))
+            kv = lora.einsum("kv_einsum", h, lp["attn"]["kv_einsum"], lora_scales[i])
+            ks.append(kv[0])
+            vs.append(kv[1])
+        q = apply_rope(jnp.concatenate(qs, axis=1), positions)
+        k = apply_rope(jnp.concatenate(ks, axis=1), positions)
+        v = jnp.concatenate(vs, axis=1)
+        q = q * jnp.asarray(head_dim**-0.5, q.dtype)
+        new_kv = (k, v)
+        if cache_l is not None:
+            k = jnp.concatenate([cache_l[0].astype(k.dtype), k], axis=1)
+            v = jnp.concatenate([cache_l[1].astype(v.dtype), v], axis=1)
+        out = attention(q, k, v, mask)
+        splits = [sum(lens[: j + 1]) for j in range(len(lens) - 1)]
+        outs = jnp.split(out, splits, axis=1) if splits else [out]
+        new_xs = list(xs)
+        for i, lp, o in zip(present, lps, outs):
+            x = xs[i] + lora.einsum("attn_vec_einsum", o, lp["attn"]["attn_vec_einsum"], lora_scales[i])
+            if hook is not None and i == last:
+                x = hook(hook_l, x)
+            h = rms_norm(x, lp["pre_ffw_norm"]["scale"])
+            new_xs[i] = x + mlp(lp["mlp"], h, lora_scales[i])
+        collected = new_xs[0][:, collect_index] if collect_index is not None and 0 in present else None
+        return new_xs, (new_kv, collected)
+
+    if remat:
+        layer = jax.checkpoint(layer)
+    layer_params = tuple(experts[i]["layers"] for i in present)
+    xs0 = [e for e in embeds]
+    xs_final, (kv, collected) = jax.lax.scan(layer, xs0, (layer_params, kv_cache, hook_xs), length=depth)
+    outs = [None] * len(embeds)
+    for i in present:
+        outs[i] = rms_norm(xs_final[i], experts[i]["final_norm"]["scale"])
+    return outs, kv, collected

@@ -1,0 +1,115 @@
+"""SigLIP-style ViT image encoder (sizes from ``VisionConfig``; nothing hard-coded).
+
+Patch embedding (a stride-``p`` conv written as reshape + matmul, kernel stored HWIO like a flax Conv), learned
+position embedding, pre-norm encoder blocks (LayerNorm -> multi-head attention -> residual, LayerNorm -> GELU MLP ->
+residual) stacked over depth and run with ``lax.scan``, a final LayerNorm and a linear head to the VLM width (openpi
+uses SigLIP with ``pool_type="none"`` and ``num_classes = VLM width`` — every patch becomes one prefix token).
+
+Param layout (``L`` = depth, ``W`` = width, ``n`` = heads, ``h = W / n``)::
+
+    embedding/kernel [p, p, 3, W], embedding/bias [W]
+    pos_embedding [1, tokens, W]
+    encoder/layers/ln_1/{scale,bias} [L, W]
+    encoder/layers/attn/{query,key,value}/kernel [L, W, n, h], .../bias [L, n, h]
+    encoder/layers/attn/out/kernel [L, n, h, W], out/bias [L, W]
+    encoder/layers/ln_2/{scale,bias} [L, W]
+    encoder/layers/mlp/fc1/kernel [L, W, mlp], fc1/bias [L, mlp], fc2/kernel [L, mlp, W], fc2/bias [L, W]
+    encoder/encoder_norm/{scale,bias} [W]
+    head/kernel [W, D_vlm], head/bias [D_vlm]
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from favla.models.config import VisionConfig
+
+
+def layer_norm(x: Array, p: dict[str, Array], eps: float = 1e-6) -> Array:
+    xf = x.astype(jnp.float32)
+    mean = jnp.mean(xf, axis=-1, keepdims=True)
+    var = jnp.mean(jnp.square(xf - mean), axis=-1, keepdims=True)
+    y = (xf - mean) * jax.lax.rsqrt(var + eps) * p["scale"].astype(jnp.float32) + p["bias"].astype(jnp.float32)
+    return y.astype(x.dtype)
+
+
+def dense(p: dict[str, Array], x: Array) -> Array:
+    return x @ p["kernel"].astype(x.dtype) + p["bias"].astype(x.dtype)
+
+
+def init_dense(rng: jax.Array, d_in: int, d_out: int, dtype, zero: bool = False) -> dict[str, Array]:
+    if zero:
+        k = jnp.zeros((d_in, d_out), dtype)
+    else:
+        k = (jax.random.normal(rng, (d_in, d_out), jnp.float32) / jnp.sqrt(float(d_in))).astype(dtype)
+    return {"kernel": k, "bias": jnp.zeros((d_out,), dtype)}
+
+
+def _ln(shape, dtype):
+    return {"scale": jnp.ones(shape, dtype), "bias": jnp.zeros(shape, dtype)}
+
+
+def init_vision(rng: jax.Array, cfg: VisionConfig, image_size: int, out_width: int, dtype) -> dict[str, Any]:
+    W, L, n, p = cfg.width, cfg.depth, cfg.num_heads, cfg.patch_size
+    h = W // n
+    tokens = (image_size // p) ** 2
+    ks = jax.random.split(rng, 9)
+
+    def nrm(k, shape, fan_in):
+        return (jax.random.normal(k, shape, jnp.float32) / jnp.sqrt(float(fan_in))).astype(dtype)
+
+    attn = {
+        name: {"kernel": nrm(ks[i], (L, W, n, h), W), "bias": jnp.zeros((L, n, h), dtype)}
+        for i, name in enumerate(("query", "key", "value"))
+    }
+    attn["out"] = {"kernel": nrm(ks[3], (L, n, h, W), W), "bias": jnp.zeros((L, W), dtype)}
+    layers = {
+        "ln_1": _ln((L, W), dtype),
+        "attn": attn,
+        "ln_2": _ln((L, W), dtype),
+        "mlp": {
+            "fc1": {"kernel": nrm(ks[4], (L, W, cfg.mlp_dim), W), "bias": jnp.zeros((L, cfg.mlp_dim), dtype)},
+            "fc2": {"kernel": nrm(ks[5], (L, cfg.mlp_dim, W), cfg.mlp_dim), "bias": jnp.zeros((L, W), dtype)},
+        },
+    }
+    return {
+        "embedding": {"kernel": nrm(ks[6], (p, p, 3, W), p * p * 3), "bias": jnp.zeros((W,), dtype)},
+        "pos_embedding": nrm(ks[7], (1, tokens, W), W),
+        "encoder": {"layers": layers, "encoder_norm": _ln((W,), dtype)},
+        "head": init_dense(ks[8], W, out_width, dtype),
+    }
+
+
+def encode(params: dict[str, Any], cfg: VisionConfig, images: Float[Array, "b hh ww 3"], dtype) -> Array:
+    """Images in [-1, 1] -> ``[b, tokens, D_vlm]`` patch tokens."""
+    b, hh, ww, c = images.shape
+    p = cfg.patch_size
+    x = images.astype(dtype).reshape(b, hh // p, p, ww // p, p, c).transpose(0, 1, 3, 2, 4, 5)
+    x = x.reshape(b, (hh // p) * (ww // p), p * p * c)
+    kernel = params["embedding"]["kernel"].reshape(p * p * c, -1).astype(dtype)
+    x = x @ kernel + params["embedding"]["bias"].astype(dtype)
+    x = x + params["pos_embedding"].astype(dtype)
+    n = cfg.num_heads
+    scale = (cfg.width // n) ** -0.5
+
+    def block(x, lp):
+        y = layer_norm(x, lp["ln_1"])
+        a = lp["attn"]
+        q = jnp.einsum("btd,dnh->btnh", y, a["query"]["kernel"].astype(dtype)) + a["query"]["bias"].astype(dtype)
+        k = jnp.einsum("btd,dnh->btnh", y, a["key"]["kernel"].astype(dtype)) + a["key"]["bias"].astype(dtype)
+        v = jnp.einsum("btd,dnh->btnh", y, a["value"]["kernel"].astype(dtype)) + a["value"]["bias"].astype(dtype)
+        logits = jnp.einsum("btnh,bsnh->bnts", q * jnp.asarray(scale, dtype), k, preferred_element_type=jnp.float32)
+        probs = jax.nn.softmax(logits, axis=-1).astype(dtype)
+        o = jnp.einsum("bnts,bsnh->btnh", probs, v)
+        x = x + jnp.einsum("btnh,nhd->btd", o, a["out"]["kernel"].astype(dtype)) + a["out"]["bias"].astype(dtype)
+        y = layer_norm(x, lp["ln_2"])
+        y = jax.nn.gelu(dense(lp["mlp"]["fc1"], y), approximate=True)
+        return x + dense(lp["mlp"]["fc2"], y), None
+
+    x, _ = jax.lax.scan(block, x, params["encoder"]["layers"])
+    x = layer_norm(x, params["encoder"]["encoder_norm"])
+    return dense(params["head"], x)
