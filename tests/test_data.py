@@ -25,7 +25,7 @@ class Cfg:
     action_dim: int = 7
     force_history_len: int = 10
     force_latest_len: int = 10
-    max_token_len: int = 24
+    max_token_len: int = 32
     action_horizon: int = 8
     vocab_size: int = 259
 
@@ -528,3 +528,16 @@ def test_loader_episode_subset(ds, stats):
     assert {e for e, _ in seen} == {0, 2} and len(dl) == (30 + 25) // 4
     with pytest.raises(ValueError, match="episodes"):
         loader.DataLoader(ds, CFG, stats, batch_size=4, episodes=[5])
+
+
+def test_long_instruction_warns_once(stats):
+    b = transforms.ObservationBuilder(dataclasses.replace(CFG, max_token_len=8), stats)
+    with pytest.warns(UserWarning, match="truncated"):
+        ids, mask = b.tokenize("a long instruction")
+    assert mask.all() and ids.shape == (8,)
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        b.tokenize("a long instruction")  # cached: no second warning
+        b.tokenize("fits")  # 4 bytes + bos + eos

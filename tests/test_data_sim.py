@@ -22,7 +22,7 @@ class Cfg:
     action_dim: int = 7
     force_history_len: int = 10
     force_latest_len: int = 10
-    max_token_len: int = 32
+    max_token_len: int = 96  # the gear instruction is 86 bytes
     action_horizon: int = 8
     vocab_size: int = 259
 

@@ -176,14 +176,6 @@ def _read_jsonl(path: pathlib.Path) -> list[dict]:
     return rows
 
 
-def _list_depth(t: pa.DataType) -> int:
-    depth = 0
-    while pa.types.is_list(t) or pa.types.is_large_list(t) or pa.types.is_fixed_size_list(t):
-        t = t.value_type
-        depth += 1
-    return depth
-
-
 def _column_to_numpy(col: pa.ChunkedArray | pa.Array, where: str) -> np.ndarray:
     """Convert a (possibly nested) list column to a dense numpy array ``[rows, *per_frame_shape]``."""
     arr = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col

@@ -24,6 +24,7 @@ Two forms with identical results (tested):
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from typing import Any, Mapping, Sequence
 
 import numpy as np
@@ -104,7 +105,12 @@ class ObservationBuilder:
         if text is None:
             raise ValueError("no instruction: pass instruction= to the builder or to this call")
         if text not in self._tokens:
-            self._tokens[text] = self.tokenizer.encode(text, self.max_token_len)
+            ids, mask = self.tokenizer.encode(text, self.max_token_len)
+            if mask.all() and self.tokenizer.encode(text, self.max_token_len + 1)[1].all():
+                # Same truncation in training and at inference, so it is consistent, but the user should know.
+                warnings.warn(f"instruction {text!r} is longer than max_token_len={self.max_token_len} tokens and is "
+                              "truncated", stacklevel=2)
+            self._tokens[text] = (ids, mask)
         return self._tokens[text]
 
     def process_images(
@@ -122,7 +128,9 @@ class ObservationBuilder:
                 raise ValueError(f"images[{cam!r}]: expected uint8 [{batch}, h, w, 3], got {x.dtype} {list(x.shape)}")
             if x.shape[1:3] != (s, s):
                 x = np.stack([resize_image(im, s) for im in x])
-            out[cam] = x.astype(np.float32) / 127.5 - 1.0
+            y = np.multiply(x, np.float32(1 / 127.5), dtype=np.float32)  # one float temporary, then in place
+            y -= np.float32(1.0)
+            out[cam] = y
             masks[cam] = np.ones((batch,), bool)
         return out, masks
 
