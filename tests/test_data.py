@@ -541,3 +541,28 @@ def test_long_instruction_warns_once(stats):
         warnings.simplefilter("error")
         b.tokenize("a long instruction")  # cached: no second warning
         b.tokenize("fits")  # 4 bytes + bos + eos
+
+
+def test_corrupt_image_error_reaches_the_consumer(tmp_path, ds_path, stats):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    root, path = _broken_copy(tmp_path, ds_path)  # episode 1
+    t = pq.read_table(path)
+    col = t.column("observation.images.head").to_pylist()
+    col[3] = {"bytes": b"\x89PNG not really", "path": None}
+    t = t.set_column(t.schema.get_field_index("observation.images.head"), "observation.images.head",
+                     pa.array(col, type=t.schema.field("observation.images.head").type))
+    pq.write_table(t, path)
+    broken = lerobot.LeRobotDataset(root)  # frame 0 of episode 0 is fine: opening succeeds
+    with pytest.raises(lerobot.DatasetError, match=r"episode_000001\.parquet: column 'observation\.images\.head' frame 3: cannot decode"):
+        broken.image(1, "head", 3)
+    tagged = []
+    dl = loader.DataLoader(broken, CFG, stats, batch_size=2, seed=0, put_fn=lambda b: tagged.append(1) or b)
+    bad_step = next(s for s in range(100) if (1, 3) in dl.indices(s))
+    it = dl.iterate(bad_step - 1 if bad_step else 0)
+    if bad_step:
+        next(it)
+        assert tagged  # put_fn ran (in the background) on the good batch
+    with pytest.raises(lerobot.DatasetError, match="frame 3: cannot decode"):
+        next(it)
