@@ -25,7 +25,6 @@ from typing import Any, Callable, Iterator
 
 import numpy as np
 
-from favla.data import force as force_lib
 from favla.data import labels as labels_lib
 from favla.data import normalize as norm_lib
 from favla.data.lerobot import DatasetError, LeRobotDataset
