@@ -262,6 +262,14 @@ class Env:
                     sp.append(d.site_xpos[ids.ft_site].copy())
                     sm.append(d.site_xmat[ids.ft_site].copy())
             mujoco.mj_kinematics(m, d)  # xpos/xquat of the final state for the task logic and the renderer
+            full = [w for w in (mujoco.mjtWarning.mjWARN_CONTACTFULL, mujoco.mjtWarning.mjWARN_CNSTRFULL)
+                    if d.warning[w].number > 0]
+            if full:
+                from sim_tasks.mjx_backend import ContactOverflowError
+
+                raise ContactOverflowError(
+                    f"MuJoCo C buffer full in world {i} ({[mujoco.mjtWarning(w).name for w in full]}): contacts "
+                    "would be dropped; enlarge <size memory=...> of the scene")
             return raw, xip, sp, sm
 
         if self._pool is not None:

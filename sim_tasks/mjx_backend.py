@@ -1,0 +1,148 @@
+"""MJX physics behind the :class:`sim_tasks.env.Env` API (``backend="mjx_jax"`` or ``"mjx_warp"``).
+
+One jitted function advances all worlds by one control step: ``vmap`` over worlds of a ``lax.scan`` over the 20
+physics substeps (``mjx.step``), with the same per-substep controller-target ramp as the MuJoCo C path, recording
+the raw F/T sensor after every substep; the 200 Hz samples are then picked on the host with the same global sampling
+schedule, and the tool-weight compensation runs in-jit with :func:`sim_tasks.core.compensate_ft` (``xp=jnp``).
+Task logic (``TaskSpec.evaluate``) runs on the host copy of the state, i.e. the same code as the CPU backend.
+
+Contact buffers. ``impl="jax"``: MJX-JAX allocates a fixed contact slot for every explicit ``<pair>`` (plus the
+filtered geom pairs; our scenes use explicit pairs only), so contacts cannot be dropped; the size is reported as
+``stepper.ncon``. ``impl="warp"``: ``naconmax``/``njmax`` are passed to ``mjx.make_data`` explicitly (default 64 contacts
+and 512 constraint rows per world) and the per-world ``overflow`` bitmask is checked after every control step;
+any overflow raises :class:`ContactOverflowError` instead of silently dropping contacts. The MuJoCo C path checks
+``mjData.warning`` (contact / constraint buffer full) the same way.
+
+Rendering: states are copied back into ``MjData`` and rendered with the CPU renderer (see :mod:`sim_tasks.env`);
+with warp installed, ``mjx.create_render_context``/``mjx.render`` can render on the device instead.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from sim_tasks import core, robot
+
+
+class ContactOverflowError(RuntimeError):
+    """A contact or constraint buffer overflowed: the physics would have dropped contacts."""
+
+
+class MjxStepper:
+    def __init__(self, env, *, impl: str, naconmax: int | None = None, njmax: int | None = None):
+        import jax
+        import jax.numpy as jnp
+        from mujoco import mjx
+
+        if impl == "warp":
+            try:
+                import warp  # noqa: F401
+            except ImportError as e:  # optional extra
+                raise ImportError("backend='mjx_warp' needs warp-lang: pip install -e .[warp]") from e
+        self.env = env
+        self.impl = impl
+        m = env.model
+        b = env.num_worlds
+        self.naconmax = naconmax or 64 * b
+        self.njmax = njmax or 512
+        self.mx = mjx.put_model(m, impl=impl)
+        ids = env.ids
+        self._bodies = np.concatenate([ids.tool_bodies, [ids.held_body] if ids.held_body >= 0 else []]).astype(int)
+
+        mx = self.mx
+        adr = ids.ft_sensor_adr
+        site = ids.ft_site
+
+        def world_frame(d, prev_t, new_t, prev_g, new_g, fracs):
+            def sub(d, frac):
+                ctrl = jnp.concatenate([prev_t + (new_t - prev_t) * frac,
+                                        jnp.repeat((prev_g + (new_g - prev_g) * frac) / 2, 2)])
+                d = d.replace(ctrl=ctrl.astype(d.ctrl.dtype))
+                d = mjx.step(mx, d)
+                return d, (d.sensordata, d.xipos, d.site_xpos[site], d.site_xmat[site])
+
+            d, rec = jax.lax.scan(sub, d, fracs)
+            d = mjx.kinematics(mx, d)  # final-state poses for the task logic and the renderer (as mj_kinematics)
+            return d, rec
+
+        def frame(d, prev_t, new_t, prev_g, new_g, fracs, held):
+            d, (sd, xip, sp, sm) = jax.vmap(world_frame, in_axes=(0, 0, 0, 0, 0, None))(
+                d, prev_t, new_t, prev_g, new_g, fracs)
+            bsz, ns = sd.shape[:2]
+            flat = lambda x: x.reshape((bsz * ns,) + x.shape[2:])  # noqa: E731
+            ft = core.compensate_ft(jnp, ids, flat(sd), flat(xip), flat(sp), flat(sm), jnp.repeat(held, ns))
+            view = {"qpos": d.qpos, "qvel": d.qvel, "xpos": d.xpos, "xquat": d.xquat, "mocap_pos": d.mocap_pos,
+                    "mocap_quat": d.mocap_quat}
+            return d, ft.reshape(bsz, ns, 6), view
+
+        self._frame = jax.jit(frame)
+        self._jnp = jnp
+        self._mjx = mjx
+        del adr
+
+    # --------------------------------------------------------------- host <-> device
+    def put(self, datas):
+        import jax
+
+        kw = {}
+        if self.impl == "warp":
+            kw = {"naconmax": self.naconmax, "njmax": self.njmax}
+        ds = [self._mjx.put_data(self.env.model, d, impl=self.impl, **kw) for d in datas]
+        batched = jax.tree.map(lambda *x: self._jnp.stack(x), *ds)
+        if self.impl == "jax":
+            self.ncon = int(batched._impl.contact.dist.shape[1])
+        return batched
+
+    def pose(self, state) -> np.ndarray:
+        return np.asarray(state.data.qpos)[:, self.env.ids.ee_qpos]
+
+    def to_mjdata(self, state):
+        import mujoco
+
+        m = self.env.model
+        out = []
+        qpos, qvel = np.asarray(state.data.qpos), np.asarray(state.data.qvel)
+        mp, mq = np.asarray(state.data.mocap_pos), np.asarray(state.data.mocap_quat)
+        for i in range(qpos.shape[0]):
+            d = mujoco.MjData(m)
+            d.qpos[:], d.qvel[:] = qpos[i], qvel[i]
+            if m.nmocap:
+                d.mocap_pos[:], d.mocap_quat[:] = mp[i], mq[i]
+            mujoco.mj_kinematics(m, d)
+            out.append(d)
+        return out
+
+    # --------------------------------------------------------------- step
+    def advance(self, state, new_target, grip, held):
+        jnp = self._jnp
+        offsets = core.sample_schedule(state.frame)
+        ends = list(offsets)
+        if not ends or ends[-1] != robot.SUBSTEPS:
+            ends.append(robot.SUBSTEPS)
+        # per-substep ramp fraction: constant within a sampling chunk, as the MuJoCo C path sets ctrl per chunk
+        fracs = np.zeros(robot.SUBSTEPS)
+        start = 0
+        for e in ends:
+            fracs[start:e] = e / robot.SUBSTEPS
+            start = e
+        d = state.data
+        if self.env.ids.held_body >= 0:
+            eq = np.asarray(d.eq_active).copy()
+            eq[:, self.env.ids.grasp_eq] = held
+            d = d.replace(eq_active=jnp.asarray(eq))
+        d, ft, view = self._frame(d, jnp.asarray(state.target), jnp.asarray(new_target),
+                                  jnp.asarray(state.grip_target), jnp.asarray(grip), jnp.asarray(fracs),
+                                  jnp.asarray(held))
+        self.check_overflow(d)
+        ft = np.asarray(ft, np.float64)
+        idx = np.asarray(offsets, int) - 1
+        view = {k: np.asarray(v, np.float64) for k, v in view.items()}
+        return d, view, ft[:, idx].astype(np.float32)
+
+    def check_overflow(self, d) -> None:
+        impl = getattr(d, "_impl", None)
+        ov = getattr(impl, "overflow", None)
+        if ov is not None and np.any(np.asarray(ov)):
+            raise ContactOverflowError(
+                f"MJX-{self.impl} contact/constraint buffer overflow (bitmask {np.asarray(ov).tolist()}): raise "
+                f"naconmax (now {self.naconmax}) / njmax (now {self.njmax}) in make_env(...)")
