@@ -340,6 +340,9 @@ class LeRobotDataset:
             )
         if len(self.episodes) == 0:
             raise DatasetError(f"{ep_path}: dataset has no episodes")
+        for ep in self.episodes:
+            if int(ep["length"]) < 1:
+                raise DatasetError(f"{ep_path}: episode {ep['episode_index']} has length {ep['length']} (must be >= 1)")
         total = sum(int(e["length"]) for e in self.episodes)
         if total != int(self.info["total_frames"]):
             raise DatasetError(f"{ep_path}: lengths sum to {total} but info.json total_frames = {self.info['total_frames']}")

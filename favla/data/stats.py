@@ -3,6 +3,7 @@
     python -m favla.data.stats --config gear              # data_dir from configs.get_config("gear")
     python -m favla.data.stats --data-dir DIR [--out FILE] [--mode zscore|quantile] [--no-labels]
     python -m favla.data.stats --config demo --data-dir DIR  # the config's label settings, another dataset
+    python -m favla.data.stats --data-dir DIR --keys '{"images": {"head": "observation.images.top"}}'  # other layout
 
 Stats go to ``<data_dir>/meta/favla_norm_stats.json`` unless ``--out`` is given; labels to
 ``<data_dir>/meta/favla_labels_<hash>.parquet`` (``favla.data.labels``) with the config's label settings
@@ -24,7 +25,7 @@ import numpy as np
 
 from favla.data import labels as labels_lib
 from favla.data import normalize
-from favla.data.lerobot import DatasetError, LeRobotDataset
+from favla.data.lerobot import DatasetError, DatasetKeys, LeRobotDataset
 
 
 def label_config_from_train_config(cfg: Any) -> labels_lib.LabelConfig:
@@ -57,8 +58,9 @@ def _resolve_config(name: str) -> tuple[pathlib.Path, labels_lib.LabelConfig]:
     return pathlib.Path(data_dir), label_config_from_train_config(cfg)
 
 
-def run(data_dir: pathlib.Path, out: pathlib.Path | None, mode: str, label_cfg: labels_lib.LabelConfig | None) -> dict:
-    ds = LeRobotDataset(data_dir)
+def run(data_dir: pathlib.Path, out: pathlib.Path | None, mode: str, label_cfg: labels_lib.LabelConfig | None,
+        keys: DatasetKeys = DatasetKeys()) -> dict:
+    ds = LeRobotDataset(data_dir, keys=keys)
     stats = normalize.compute_norm_stats(ds, mode=mode)
     path = normalize.save(stats, out if out is not None else normalize.default_path(data_dir))
     summary: dict[str, Any] = {
@@ -85,6 +87,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=pathlib.Path, default=None, help="stats JSON path (default <data>/meta/favla_norm_stats.json)")
     p.add_argument("--mode", choices=normalize.MODES, default="zscore")
     p.add_argument("--no-labels", action="store_true", help="do not compute the force-variance labels")
+    p.add_argument("--keys", default=None, help='column mapping as JSON (DatasetKeys fields), e.g. '
+                   '\'{"images": {"head": "observation.images.top"}, "force": "observation.state[7:13]", "force_count": null}\'')
     args = p.parse_args(argv)
     if args.config is None and args.data_dir is None:
         p.error("give --config NAME or --data-dir DIR")
@@ -93,7 +97,11 @@ def main(argv: list[str] | None = None) -> int:
         cfg_dir, label_cfg = _resolve_config(args.config)
         data_dir = data_dir if data_dir is not None else cfg_dir
     try:
-        summary = run(data_dir, args.out, args.mode, None if args.no_labels else label_cfg)
+        keys = DatasetKeys.from_dict(json.loads(args.keys)) if args.keys else DatasetKeys()
+    except (json.JSONDecodeError, TypeError) as e:
+        p.error(f"--keys: {e}")
+    try:
+        summary = run(data_dir, args.out, args.mode, None if args.no_labels else label_cfg, keys)
     except DatasetError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
