@@ -60,7 +60,8 @@ class Env:
 
     def __init__(self, spec: core.TaskSpec, *, num_worlds: int = 1, backend: str = "cpu", image_size: int = 96,
                  variant: str = "default", render: bool = True, ft_noise: tuple[float, float] = (0.05, 0.002),
-                 num_threads: int = 1, naconmax: int | None = None, njmax: int | None = None):
+                 num_threads: int = 1, naconmax: int | None = None, njmax: int | None = None,
+                 model_xml: str | None = None):
         import mujoco
 
         if variant not in spec.variants:
@@ -80,7 +81,8 @@ class Env:
         self.render_enabled = render
         self.ft_noise = ft_noise
         self.num_threads = num_threads
-        self.xml = spec.build_xml(variant, image_size)
+        # model_xml overrides the scene MJCF (tests/debugging, e.g. a tiny <size memory> to provoke an overflow)
+        self.xml = model_xml if model_xml is not None else spec.build_xml(variant, image_size)
         self.model = mujoco.MjModel.from_xml_string(self.xml)
         self.ids = core.model_ids(self.model, spec.held_body)
         self.params = spec.params(variant)
@@ -253,7 +255,15 @@ class Env:
                 frac = e / robot.SUBSTEPS
                 d.ctrl[:6] = prev_t[i] + (new_target[i] - prev_t[i]) * frac
                 d.ctrl[6:8] = (prev_g[i] + (grip[i] - prev_g[i]) * frac) / 2
-                mujoco.mj_step(m, d, nstep=e - done)
+                try:
+                    mujoco.mj_step(m, d, nstep=e - done)
+                except (mujoco.FatalError, ValueError) as err:
+                    if "memory" not in str(err):
+                        raise
+                    from sim_tasks.mjx_backend import ContactOverflowError
+
+                    raise ContactOverflowError(f"MuJoCo C buffer full in world {i} (arena out of memory): contacts "
+                                               "would be dropped; enlarge <size memory=...> of the scene") from err
                 done = e
                 if e in sample_set:
                     a = ids.ft_sensor_adr

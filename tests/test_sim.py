@@ -1,0 +1,272 @@
+"""sim_tasks on the MuJoCo C backend: API contract, F/T sensing, task rules, experts, dataset writing."""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import signal
+import subprocess
+import sys
+import time
+
+import mujoco
+import numpy as np
+import pytest
+
+from sim_tasks import FAILURE_REASONS, TASK_NAMES, make_env, robot
+from sim_tasks.experts import make_expert
+from sim_tasks.mjx_backend import ContactOverflowError
+
+REPO = pathlib.Path(__file__).resolve().parent.parent
+
+
+def hold(env, state, grip=None):
+    """Action that keeps the controller target (zero delta) and the gripper width."""
+    a = np.zeros((env.num_worlds, 7), np.float32)
+    a[:, 6] = state.grip_target if grip is None else grip
+    return a
+
+
+@pytest.mark.parametrize("task", TASK_NAMES)
+def test_api_shapes_and_metrics(task):
+    env = make_env(task, num_worlds=2, backend="cpu", image_size=24)
+    state, obs = env.reset(seed=3)
+    assert isinstance(env.instruction, str) and env.instruction
+    assert obs["images"]["head"].shape == (2, 24, 24, 3) and obs["images"]["head"].dtype == np.uint8
+    assert obs["images"]["wrist"].shape == (2, 24, 24, 3)
+    assert obs["state"].shape == (2, 7) and obs["state"].dtype == np.float32
+    assert obs["force"].shape == (2, robot.MAX_SAMPLES, 6) and obs["force"].dtype == np.float32
+    counts = []
+    for _ in range(3):
+        state, obs = env.step(state, hold(env, state))
+        counts.append(int(obs["force_count"][0]))
+        n = counts[-1]
+        assert np.all(obs["force"][:, n:] == 0), "rows past force_count must be zero padding"
+    assert sorted(counts) == [6, 7, 7], "200 Hz samples per 30 Hz frame follow the 6/7/7 pattern"
+    m = env.metrics(state)
+    assert set(m) == {"success", "failed", "failure_reason", "peak_force", "safety_stop", "done", "time"}
+    assert all(v.shape == (2,) for v in m.values())
+    np.testing.assert_allclose(m["time"], 3 / 30, atol=1e-6)
+    assert env.failure_reasons == FAILURE_REASONS and env.failure_reasons[0] == "none"
+    lo, hi = env.action_limits
+    assert lo.shape == hi.shape == (7,) and np.all(lo < hi)
+    env.close()
+
+
+def test_reset_is_seeded():
+    env = make_env("usb", num_worlds=3, backend="cpu", render=False)
+    _, o1 = env.reset(seed=11)
+    _, o2 = env.reset(seed=11)
+    _, o3 = env.reset(seed=12)
+    np.testing.assert_array_equal(o1["state"], o2["state"])
+    assert not np.allclose(o1["state"], o3["state"])
+    assert not np.allclose(o1["state"][0], o1["state"][1]), "worlds get different initial states"
+
+
+def test_bad_inputs_raise_clear_errors():
+    with pytest.raises(ValueError, match="task"):
+        make_env("peg", num_worlds=1)
+    with pytest.raises(ValueError, match="variant"):
+        make_env("gear", variant="plaid")
+    with pytest.raises(ValueError, match="backend"):
+        make_env("gear", backend="gpu")
+    env = make_env("gear", num_worlds=2, backend="cpu", render=False)
+    state, _ = env.reset(0)
+    with pytest.raises(ValueError, match=r"\(2, 7\)"):
+        env.step(state, np.zeros((2, 6)))
+    with pytest.raises(ValueError, match="NaN"):
+        env.step(state, np.full((2, 7), np.nan))
+
+
+@pytest.mark.parametrize("task", ["gear", "box"])
+def test_ft_reads_zero_at_rest(task):
+    """Tool (+ held gear) weight is compensated: hovering in free space reads ~0 N / ~0 N m."""
+    env = make_env(task, num_worlds=2, backend="cpu", render=False, ft_noise=None)
+    state, obs = env.reset(seed=0)
+    for _ in range(15):
+        state, obs = env.step(state, hold(env, state))
+    n = int(obs["force_count"][0])
+    assert np.abs(obs["force"][:, :n, :3]).max() < 0.05
+    assert np.abs(obs["force"][:, :n, 3:]).max() < 0.005
+
+
+def test_ft_reads_known_pressing_force():
+    """Pressing the held eraser on the board: F/T fz equals the summed contact normal force and the impedance law."""
+    env = make_env("wipe", num_worlds=1, backend="cpu", render=False, ft_noise=None)
+    state, obs = env.reset(seed=1)
+    priv = env.privileged(state)
+    # move over the board centre, flat, then press 6 mm below first contact
+    for _ in range(60):
+        p = env.privileged(state)
+        a = hold(env, state)
+        goal = p["board_pos"][0, :2] - (p["eraser_pos"][0, :2] - p["ee_pose"][0, :2])
+        a[0, :2] = np.clip(0.3 * (goal - p["target"][0, :2]), -0.01, 0.01)
+        a[0, 3:5] = np.clip(-0.3 * p["target"][0, 3:5], -0.05, 0.05)
+        a[0, 2] = np.clip(0.3 * (0.02 - p["eraser_bottom"][0]), -0.01, 0.01)
+        state, obs = env.step(state, a)
+    for _ in range(40):
+        a = hold(env, state)
+        a[0, 2] = -0.0005 if obs["force"][0, 0, 2] < 6.0 else 0.0
+        state, obs = env.step(state, a)
+    for _ in range(20):
+        state, obs = env.step(state, hold(env, state))
+    d = state.data[0]
+    eraser = env.ids.bodies["eraser"]
+    normal = 0.0
+    f6 = np.zeros(6)
+    for c in range(d.ncon):
+        con = d.contact[c]
+        if eraser in (env.model.geom_bodyid[con.geom1], env.model.geom_bodyid[con.geom2]):
+            mujoco.mj_contactForce(env.model, d, c, f6)
+            normal += f6[0]
+    fz = obs["force"][0, : obs["force_count"][0], 2].mean()
+    assert normal > 4.0, "the eraser presses on the board"
+    assert abs(fz - normal) < 0.05 * normal + 0.1
+    # impedance: contact force = kp * (z - z_target) + held weight (the arm carries the eraser's weight)
+    z, zt = priv and env.privileged(state)["ee_pose"][0, 2], state.target[0, 2]
+    expected = robot.KP_POS * (z - zt) + env.ids.held_mass * 9.81
+    assert abs(fz - expected) < 0.1 * expected
+
+
+def test_usb_opening_gripper_early_fails():
+    env = make_env("usb", num_worlds=2, backend="cpu", render=False)
+    state, obs = env.reset(seed=0)
+    a = hold(env, state, grip=robot.MAX_GRIPPER_WIDTH)
+    state, obs = env.step(state, a)
+    m = env.metrics(state)
+    assert m["failed"].all() and m["done"].all() and not m["success"].any()
+    assert [env.failure_reasons[k] for k in m["failure_reason"]] == ["released_early"] * 2
+    # the released plug falls: it is no longer carried by the gripper
+    z0 = env.privileged(state)["plug_pos"][:, 2].copy()
+    for _ in range(5):
+        state, _ = env.step(state, a)
+    assert np.all(env.privileged(state)["plug_pos"][:, 2] < z0 - 0.01)
+
+
+def test_gear_excess_force_triggers_safety_stop():
+    env = make_env("gear", num_worlds=1, backend="cpu", render=False)
+    state, obs = env.reset(seed=0)
+    for _ in range(120):  # ram straight down (misaligned: onto the pillar top / neighbour teeth) at full speed
+        p = env.privileged(state)
+        a = hold(env, state)
+        goal = p["base_pos"][0, :2] + 0.003 - (p["gear_pos"][0, :2] - p["ee_pose"][0, :2])
+        a[0, :2] = np.clip(0.3 * (goal - p["ee_pose"][0, :2]), -0.01, 0.01)
+        a[0, 2] = -0.01
+        state, obs = env.step(state, a)
+        if env.metrics(state)["done"][0]:
+            break
+    m = env.metrics(state)
+    assert m["safety_stop"][0] and m["failed"][0] and m["done"][0]
+    assert env.failure_reasons[m["failure_reason"][0]] == "safety_stop"
+    assert m["peak_force"][0] > 30.0
+
+
+@pytest.mark.parametrize("task", TASK_NAMES)
+def test_expert_solves_task(task):
+    env = make_env(task, num_worlds=4, backend="cpu", render=False)
+    state, obs = env.reset(seed=5)
+    expert = make_expert(task)
+    es = expert.init(env, state, 5)
+    for _ in range(env.max_episode_steps):
+        action, es = expert(obs, es, env.privileged(state))
+        state, obs = env.step(state, action)
+        if env.metrics(state)["done"].all():
+            break
+    m = env.metrics(state)
+    assert m["success"].sum() >= 3, (task, m)
+
+
+def test_contact_buffer_overflow_raises():
+    env0 = make_env("gear", num_worlds=1, backend="cpu", render=False)
+    tiny = env0.xml.replace('<compiler angle="radian" autolimits="true"/>',
+                            '<compiler angle="radian" autolimits="true"/><size memory="8K"/>')
+    env = make_env("gear", num_worlds=1, backend="cpu", render=False, model_xml=tiny)
+    state, obs = env.reset(seed=0)
+    with pytest.raises(ContactOverflowError, match="buffer full"):
+        for _ in range(200):  # descend onto the pillar until contacts need more memory than the arena holds
+            a = hold(env, state)
+            a[0, 2] = -0.01
+            state, obs = env.step(state, a)
+
+
+# ---------------------------------------------------------------------------- dataset
+def _read_dataset(root: pathlib.Path):
+    import pyarrow.parquet as pq
+
+    info = json.loads((root / "meta" / "info.json").read_text())
+    eps = [json.loads(x) for x in (root / "meta" / "episodes.jsonl").read_text().splitlines()]
+    tables = [pq.read_table(root / info["data_path"].format(episode_chunk=0, episode_index=e["episode_index"]))
+              for e in eps]
+    return info, eps, tables
+
+
+def test_collect_writes_lerobot_v21(tmp_path):
+    from sim_tasks import collect
+
+    out = tmp_path / "gear"
+    summary = collect.collect("gear", 1, out, seed=0, image_size=16, progress=False)
+    assert summary["episodes"] == 1
+    info, eps, (table,) = _read_dataset(out)
+    assert info["codebase_version"] == "v2.1" and info["fps"] == 30 and info["total_episodes"] == 1
+    assert info["total_frames"] == eps[0]["length"] == table.num_rows
+    assert info["favla"]["sensor_rate_hz"] == 200 and info["favla"]["task"] == "gear"
+    assert abs(info["favla"]["physics_dt"] - 1 / 600) < 1e-12
+    feats = info["features"]
+    assert feats["observation.force"]["shape"] == [7, 6] and feats["observation.images.head"]["dtype"] == "image"
+    assert eps[0]["success"] is True and eps[0]["peak_force"] > 0
+    tasks = [json.loads(x) for x in (out / "meta" / "tasks.jsonl").read_text().splitlines()]
+    assert tasks == [{"task_index": 0, "task": eps[0]["tasks"][0]}]
+    stats = [json.loads(x) for x in (out / "meta" / "episodes_stats.jsonl").read_text().splitlines()]
+    assert np.array(stats[0]["stats"]["observation.images.head"]["mean"]).shape == (3, 1, 1)
+    cols = table.to_pydict()
+    assert set(cols) == set(feats)
+    n = table.num_rows
+    assert np.allclose(cols["timestamp"], np.arange(n) / 30, atol=1e-4)
+    assert cols["frame_index"] == list(range(n)) and cols["index"] == list(range(n))
+    force = np.array(cols["observation.force"], np.float32)
+    count = np.array(cols["observation.force_count"])
+    assert force.shape == (n, 7, 6) and set(count.tolist()) <= {6, 7}
+    for k in range(n):
+        assert np.all(force[k, count[k]:] == 0)
+    assert np.array(cols["observation.state"]).shape == (n, 7)
+    act = np.array(cols["action"])
+    assert act.shape == (n, 7)
+    lo, hi = robot.ACTION_LOW, robot.ACTION_HIGH
+    assert np.all(act >= lo - 1e-6) and np.all(act <= hi + 1e-6)
+    img = collect._decode_png(cols["observation.images.wrist"][0]["bytes"])
+    assert img.shape == (16, 16, 3) and img.dtype == np.uint8
+    with pytest.raises(FileExistsError, match="--overwrite"):
+        collect.collect("gear", 1, out, progress=False)
+
+
+def test_collect_interrupted_leaves_no_partial_episode(tmp_path):
+    out = tmp_path / "ds"
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    proc = subprocess.Popen([sys.executable, "-m", "sim_tasks.collect", "--task", "box", "--episodes", "5", "--out",
+                             str(out), "--image-size", "16"], env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 120
+        eps_file = out / "meta" / "episodes.jsonl"
+        while time.time() < deadline:
+            if eps_file.exists() and len(eps_file.read_text().splitlines()) >= 1:
+                break
+            time.sleep(0.05)
+        else:
+            pytest.fail("collect did not finish an episode in time")
+        time.sleep(1.0)  # now inside a later episode
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    info, eps, tables = _read_dataset(out)
+    assert info["total_episodes"] == len(eps) >= 1
+    assert info["total_frames"] == sum(e["length"] for e in eps)
+    for e, t in zip(eps, tables):
+        assert t.num_rows == e["length"]
+    listed = {f"episode_{e['episode_index']:06d}.parquet" for e in eps}
+    for f in (out / "data" / "chunk-000").iterdir():
+        # only listed episodes, hidden temp files, or (killed between rename and meta update) a complete next one
+        assert f.name in listed or f.name.startswith(".") or f.name == f"episode_{len(eps):06d}.parquet"
