@@ -86,6 +86,9 @@ def _demo() -> TrainConfig:
         save_interval=100,
         log_interval=10,
         max_to_keep=1,
+        # Rematerialization saves memory on big models; at this size it only costs compile time.
+        model_overrides=("remat=False",),
+        ema_decay=0.99,
     )
 
 

@@ -69,6 +69,8 @@ class TrainConfig:
     """tanh normalization scale sigma of the variance label; None = the data pipeline's default."""
     num_workers: int = 2
     """Host threads the data loader may use."""
+    tokenizer_path: str | None = None
+    """SentencePiece model (e.g. PaliGemma's) for the instruction; None = the offline byte-level tokenizer."""
 
     # --- optimization ---------------------------------------------------------------------------------------------
     batch_size: int = 8

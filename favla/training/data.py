@@ -57,14 +57,70 @@ def label_kwargs(cfg: TrainConfig, model_cfg: Any) -> dict[str, Any]:
     return out
 
 
-def make_train_data(cfg: TrainConfig, model_cfg: Any) -> TrainData:
-    """Build the training data for ``cfg`` (see module docstring)."""
+def make_label_config(cfg: TrainConfig, model_cfg: Any):
+    from favla.data import labels as labels_lib
+
+    return labels_lib.LabelConfig(**label_kwargs(cfg, model_cfg))
+
+
+def make_train_data(cfg: TrainConfig, model_cfg: Any, *, put_fn: Callable[[Any], Any] | None = None) -> TrainData:
+    """Build the training data for ``cfg`` (see module docstring).
+
+    Normalization statistics are read from (or computed once into) ``<data_dir>/meta`` by ``favla.data.normalize``;
+    labels likewise by ``favla.data.labels`` (keyed by the label settings). ``put_fn`` runs in the loader's
+    background threads (device transfer / sharding).
+    """
+    from favla.data import lerobot, loader, normalize
+    from favla.data.tokenizer import make_tokenizer
+
     check_dataset(cfg)
-    raise NotImplementedError("favla.data.loader has not landed yet")
+    dataset = lerobot.LeRobotDataset(cfg.resolved_data_dir)
+    stats = normalize.load_or_compute(dataset)
+    dl = loader.DataLoader(
+        dataset, model_cfg, stats, cfg.batch_size, cfg.seed,
+        label_config=make_label_config(cfg, model_cfg),
+        tokenizer=make_tokenizer(cfg.tokenizer_path),
+        num_workers=cfg.num_workers,
+        put_fn=put_fn,
+    )
+
+    def iterator(start_step: int) -> Iterator[Any]:
+        gen = dl.iterate(start_step)
+        try:
+            for _, batch in gen:
+                yield batch
+        finally:
+            gen.close()
+
+    return TrainData(
+        norm_stats=stats,
+        norm_stats_json=stats.to_json(),
+        iterator=iterator,
+        augment_fn=make_augment_fn(model_cfg),
+        num_frames=int(dataset.total_frames),
+        num_episodes=int(dataset.num_episodes),
+    )
+
+
+def make_augment_fn(model_cfg: Any) -> Callable[[Any, Any], Any] | None:
+    """Jittable ``augment(rng, batch) -> batch`` from ``favla.data.augment`` (None if that module is absent)."""
+    try:
+        from favla.data import augment
+    except ImportError:
+        return None
+    wrist = tuple(c for c in model_cfg.camera_names if "wrist" in c)
+    if hasattr(augment, "augment_batch"):
+        return lambda rng, batch: augment.augment_batch(rng, batch, wrist_names=wrist)
+
+    def fn(rng, batch):
+        images = augment.augment_images(rng, batch.obs.images, wrist_names=wrist)
+        return batch.replace(obs=batch.obs.replace(images=images))
+
+    return fn
 
 
 def norm_stats_from_dict(d: dict[str, Any]) -> Any:
     """``NormStats`` from its JSON dict (as stored in checkpoints)."""
     from favla.data import normalize
 
-    return normalize.NormStats.from_dict(d)
+    return normalize.NormStats.from_json(d)

@@ -9,6 +9,7 @@ continues the same wandb run.
 from __future__ import annotations
 
 import pathlib
+import uuid
 from typing import Any
 
 import tqdm
@@ -30,7 +31,7 @@ class RunLogger:
             wandb_dir = cfg.resolved_wandb_dir
             wandb_dir.mkdir(parents=True, exist_ok=True)
             id_file = ckpt_dir / "wandb_id.txt"
-            run_id = id_file.read_text().strip() if (resuming and id_file.exists()) else wandb.util.generate_id()
+            run_id = id_file.read_text().strip() if (resuming and id_file.exists()) else uuid.uuid4().hex[:8]
             self.run = wandb.init(
                 project=cfg.wandb_project,
                 name=cfg.name,

@@ -28,14 +28,15 @@ def make_schedule(cfg: TrainConfig) -> optax.Schedule:
 
 
 def make_optimizer(cfg: TrainConfig) -> optax.GradientTransformation:
-    """Global-norm clip, then AdamW with the config's betas / weight decay and the warmup-cosine schedule."""
+    """Global-norm clip, Adam moments, decoupled weight decay: AdamW WITHOUT the final learning-rate scaling.
+
+    The train step multiplies the result by ``-lr`` where ``lr = make_schedule(cfg)(step)`` is computed on the host
+    and passed in as an argument. That is exactly ``optax.adamw`` (scale_by_adam -> add_decayed_weights ->
+    scale_by_learning_rate), but keeps the schedule's constants out of the compiled program: runs that differ only
+    in their schedule (length, peak, warmup) reuse one compilation from the persistent cache.
+    """
     return optax.chain(
         optax.clip_by_global_norm(cfg.clip_grad_norm),
-        optax.adamw(
-            learning_rate=make_schedule(cfg),
-            b1=cfg.b1,
-            b2=cfg.b2,
-            eps=1e-8,
-            weight_decay=cfg.weight_decay,
-        ),
+        optax.scale_by_adam(b1=cfg.b1, b2=cfg.b2, eps=1e-8),
+        optax.add_decayed_weights(cfg.weight_decay),
     )

@@ -84,16 +84,18 @@ def init_train_state(
 def make_train_step(
     loss_fn: LossFn,
     tx: optax.GradientTransformation,
-    schedule: optax.Schedule,
     ema_decay: float | None,
-) -> Callable[[TrainState, Any], tuple[TrainState, dict[str, Array]]]:
-    """Build ``train_step(state, batch) -> (state, metrics)`` (un-jitted; the caller jits with shardings/donation).
+) -> Callable[[TrainState, Any, Array], tuple[TrainState, dict[str, Array]]]:
+    """Build ``train_step(state, batch, lr) -> (state, metrics)`` (un-jitted; the caller jits with shardings and
+    donation of ``state``).
 
-    ``loss_fn(params, rng, batch) -> (loss, metrics)``. Returned metrics: the model's metrics plus ``loss``,
-    ``grad_norm`` (global norm of the trainable gradients before clipping), ``param_norm`` and ``lr``.
+    ``loss_fn(params, rng, batch) -> (loss, metrics)``; ``tx`` produces the AdamW direction without the learning
+    rate (``favla.training.optimizer.make_optimizer``) and the step applies ``-lr`` (the host-computed schedule
+    value for ``state.step``). Returned metrics: the model's metrics plus ``loss``, ``grad_norm`` (global norm of the
+    trainable gradients before clipping), ``param_norm`` and ``lr``.
     """
 
-    def train_step(state: TrainState, batch: Any) -> tuple[TrainState, dict[str, Array]]:
+    def train_step(state: TrainState, batch: Any, lr: Array) -> tuple[TrainState, dict[str, Array]]:
         rng = jax.random.fold_in(state.rng, state.step)
         train_leaves, _ = split_leaves(state.params, state.trainable)
 
@@ -102,7 +104,8 @@ def make_train_step(
 
         (loss, metrics), grads = jax.value_and_grad(loss_of, has_aux=True)(train_leaves)
         updates, opt_state = tx.update(grads, state.opt_state, train_leaves)
-        new_leaves = optax.apply_updates(train_leaves, updates)
+        lr = jnp.asarray(lr, jnp.float32)
+        new_leaves = optax.apply_updates(train_leaves, jax.tree.map(lambda u: -lr * u, updates))
         ema = state.ema
         if ema is not None:
             assert ema_decay is not None
@@ -112,7 +115,7 @@ def make_train_step(
             loss=loss,
             grad_norm=optax.global_norm(grads),
             param_norm=optax.global_norm(new_leaves),
-            lr=jnp.asarray(schedule(state.step), jnp.float32),
+            lr=lr,
         )
         new_state = state.replace(
             step=state.step + 1,

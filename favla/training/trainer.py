@@ -104,7 +104,9 @@ class Trainer:
             raise ConfigError(f"batch_size: must be divisible by the number of devices ({n_dev}), got {cfg.batch_size}")
         self.model_cfg, self.model_kwargs = build_model_config(cfg)
         # Data first: a missing dataset should fail before any compile.
-        self.data = data if data is not None else tdata.make_train_data(cfg, self.model_cfg)
+        self.data = data if data is not None else tdata.make_train_data(
+            cfg, self.model_cfg, put_fn=lambda b: shard.shard_batch(b, self.mesh)
+        )
         self.tx = optim.make_optimizer(cfg)
         self.schedule = optim.make_schedule(cfg)
 
@@ -122,7 +124,7 @@ class Trainer:
         self.state_sh = shard.state_shardings(self.abstract_state, self.mesh)
         self.params_sh = self.state_sh.params
         self.loss_fn = make_loss_fn(self.model_cfg, self.data.augment_fn if cfg.augment else None)
-        self._step_fn = tstate.make_train_step(self.loss_fn, self.tx, self.schedule, cfg.ema_decay)
+        self._step_fn = tstate.make_train_step(self.loss_fn, self.tx, cfg.ema_decay)
         self._jit_step = None
 
     # ------------------------------------------------------------------ state
@@ -151,19 +153,23 @@ class Trainer:
         return ckpt.restore_train_state(mngr, template)
 
     # ------------------------------------------------------------------ step
-    def step(self, state: tstate.TrainState, batch: Any) -> tuple[tstate.TrainState, dict[str, jax.Array]]:
-        """One optimizer step on a host batch (sharded onto the mesh here)."""
+    def lr_at(self, step: int) -> float:
+        return float(self.schedule(step))
+
+    def step(self, state: tstate.TrainState, batch: Any, step: int) -> tuple[tstate.TrainState, dict[str, jax.Array]]:
+        """One optimizer step (number ``step`` = ``state.step``) on a batch (sharded onto the mesh here)."""
         batch = shard.shard_batch(batch, self.mesh)
         if self._jit_step is None:
             batch_sh = jax.tree.map(lambda x: x.sharding, batch)
+            rep = shard.replicated(self.mesh)
             self._jit_step = jax.jit(
                 self._step_fn,
-                in_shardings=(self.state_sh, batch_sh),
-                out_shardings=(self.state_sh, shard.replicated(self.mesh)),
+                in_shardings=(self.state_sh, batch_sh, rep),
+                out_shardings=(self.state_sh, rep),
                 donate_argnums=0,
             )
-        with self.mesh:
-            return self._jit_step(state, batch)
+        lr = np.float32(self.lr_at(step))
+        return self._jit_step(state, batch, lr)
 
     def config_json(self) -> dict[str, Any]:
         resolved = dataclasses.replace(self.cfg, dtype=self.model_kwargs["dtype"])
@@ -200,7 +206,7 @@ class Trainer:
                 for step in range(start, cfg.num_train_steps):
                     if stop_after is not None and step >= stop_after:
                         break
-                    state, metrics = self.step(state, next(batches))
+                    state, metrics = self.step(state, next(batches), step)
                     pending.append(metrics)
                     steps_since += 1
                     done = step + 1
