@@ -91,7 +91,7 @@ def rollout_batch(env, policy, *, seed: int, max_steps: int | None = None, trace
 
     Worlds that finished keep receiving (ignored) actions until every world is done or ``max_steps`` is reached:
     the env latches metrics at the first terminal event. Returns metrics (numpy [b] each), ``steps`` [b] (control
-    steps until done), ``ae_calls_per_cycle`` [b] (mean over the cycles that started before the world was done),
+    steps until done), ``ae_calls_per_cycle`` [b] (mean scheduled n_t over the cycles that started before the world was done), ``ae_calls_per_episode`` [b],
     ``policy_wall_s``/``env_wall_s`` (whole batch) and, with ``trace``, per-step force / ν̃ / n arrays.
     """
     t_env = time.perf_counter()
@@ -126,16 +126,17 @@ def rollout_batch(env, policy, *, seed: int, max_steps: int | None = None, trace
     metrics = {k: np.asarray(v) for k, v in env.metrics(state).items()}
     steps = np.minimum(done_at, t + 1)
     cyc = stack_cycles(policy.records)
-    # AE calls per cycle: only the cycles that started while the world was still running.
+    # AE calls per cycle = the scheduled n_t (the frequency ratio), averaged over the cycles that started while the
+    # world was running; the calls actually executed (a cycle cut short by the episode end runs fewer) are counted
+    # separately per episode.
     started = cyc["cycle_start"][:, None] < steps[None, :]  # [K, b]
-    calls_per_cycle = np.array([
-        np.sum(r.call_mask[:, : r.steps], axis=1) for r in policy.records
-    ])  # [K, b] executed calls
-    ae_per_cycle = (calls_per_cycle * started).sum(0) / np.maximum(started.sum(0), 1)
+    ae_per_cycle = (cyc["cycle_n"] * started).sum(0) / np.maximum(started.sum(0), 1)
+    executed = (cyc["ae_call"] & (cyc["step"][:, None] < steps[None, :])).sum(0)
     out = {
         "metrics": metrics,
         "steps": steps,
         "ae_calls_per_cycle": ae_per_cycle.astype(np.float64),
+        "ae_calls_per_episode": executed.astype(np.int64),
         "policy_wall_s": policy.policy_wall_s,
         "env_wall_s": env_wall,
         "num_steps": t + 1,
@@ -179,7 +180,7 @@ def evaluate_setting(make_env: Callable[[int], Any], make_policy: Callable[[Runt
                      setting: Setting, *, trials: int, num_worlds: int, seed: int, max_steps: int | None = None,
                      trace: bool = False, log: Callable[[str], None] = print) -> dict[str, Any]:
     """Evaluate one setting on ``trials`` episodes (batches of ``num_worlds``, seeds ``seed + j``)."""
-    per = {k: [] for k in ("success", "peak_force", "safety_stop", "failure_reason", "ae", "pol", "steps")}
+    per = {k: [] for k in ("success", "peak_force", "safety_stop", "failure_reason", "ae", "ae_ep", "pol", "steps")}
     traces = None
     wall0 = time.perf_counter()
     pol_wall = env_wall = compile_s = 0.0
@@ -202,6 +203,7 @@ def evaluate_setting(make_env: Callable[[int], Any], make_policy: Callable[[Runt
         per["safety_stop"].append(m["safety_stop"].astype(bool))
         per["failure_reason"].append(m["failure_reason"].astype(int))
         per["ae"].append(res["ae_calls_per_cycle"])
+        per["ae_ep"].append(res["ae_calls_per_episode"])
         per["pol"].append(np.full(b, res["policy_wall_s"] / b))
         per["steps"].append(res["steps"])
         pol_wall += res["policy_wall_s"]
@@ -222,11 +224,12 @@ def evaluate_setting(make_env: Callable[[int], Any], make_policy: Callable[[Runt
     summary.update({
         "runtime": dataclasses.asdict(setting.runtime),
         "wall_s": wall, "policy_wall_s": pol_wall, "env_wall_s": env_wall, "compile_s": compile_s,
+        "ae_calls_per_episode_mean": float(np.mean(cat["ae_ep"])),
         "policy_share": pol_wall / wall if wall > 0 else float("nan"),
         "episodes_per_min": 60.0 * trials / wall if wall > 0 else float("nan"),
         "per_trial": {"success": cat["success"], "peak_force": cat["peak_force"],
                       "failure_reason": cat["failure_reason"], "steps": cat["steps"],
-                      "ae_calls_per_cycle": cat["ae"]},
+                      "ae_calls_per_cycle": cat["ae"], "ae_calls_per_episode": cat["ae_ep"]},
     })
     return {"summary": summary, "trace_result": traces}
 

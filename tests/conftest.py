@@ -10,3 +10,15 @@ from favla.cache import enable_compilation_cache, warp_kernel_cache_dir  # noqa:
 
 enable_compilation_cache()
 warp_kernel_cache_dir()
+
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def tiny_favla_checkpoint(tmp_path_factory):
+    """A 2-episode gear dataset and a 2-step tiny FAVLA checkpoint (``favla.demo.build_tiny_checkpoint``), built
+    once per session and shared by the evaluation, notebook and demo tests. Returns {data, checkpoint, task}."""
+    from favla.demo import build_tiny_checkpoint
+
+    return build_tiny_checkpoint(tmp_path_factory.mktemp("tiny_favla"), log=lambda msg: None)

@@ -1,0 +1,1 @@
+"""Scripts reproducing the paper's evaluation in the simulated benchmark (see ``experiments/README.md``)."""
