@@ -61,7 +61,7 @@ class Env:
     def __init__(self, spec: core.TaskSpec, *, num_worlds: int = 1, backend: str = "cpu", image_size: int = 96,
                  variant: str = "default", render: bool = True, ft_noise: tuple[float, float] = (0.05, 0.002),
                  num_threads: int = 1, naconmax: int | None = None, njmax: int | None = None,
-                 model_xml: str | None = None):
+                 model_xml: str | None = None, mjx_fast_compile: bool = False):
         import mujoco
 
         if variant not in spec.variants:
@@ -96,7 +96,8 @@ class Env:
         if backend != "cpu":
             from sim_tasks import mjx_backend
 
-            self._mjx = mjx_backend.MjxStepper(self, impl=backend.split("_")[1], naconmax=naconmax, njmax=njmax)
+            self._mjx = mjx_backend.MjxStepper(self, impl=backend.split("_")[1], naconmax=naconmax, njmax=njmax,
+                                               fast_compile=mjx_fast_compile)
 
     # ------------------------------------------------------------------ reset
     def reset(self, seed: int) -> tuple[EnvState, dict]:

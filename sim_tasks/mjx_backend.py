@@ -29,7 +29,8 @@ class ContactOverflowError(RuntimeError):
 
 
 class MjxStepper:
-    def __init__(self, env, *, impl: str, naconmax: int | None = None, njmax: int | None = None):
+    def __init__(self, env, *, impl: str, naconmax: int | None = None, njmax: int | None = None,
+                 fast_compile: bool = False):
         import jax
         import jax.numpy as jnp
         from mujoco import mjx
@@ -75,7 +76,10 @@ class MjxStepper:
                     "mocap_quat": d.mocap_quat}
             return d, ft.reshape(bsz, ns, 6), view
 
-        self._frame = jax.jit(frame)
+        # fast_compile: XLA CPU backend at optimization level 0 — compiles several times faster, runs slower; used by
+        # the tests on a small CPU machine (numerics are the same float32 physics)
+        opts = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True} if fast_compile else None
+        self._frame = jax.jit(frame, compiler_options=opts) if opts else jax.jit(frame)
         self._jnp = jnp
         self._mjx = mjx
         del adr
