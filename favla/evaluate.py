@@ -86,7 +86,7 @@ def per_frame_force(force: np.ndarray, count: np.ndarray) -> np.ndarray:
 
 
 def rollout_batch(env, policy, *, seed: int, max_steps: int | None = None, trace: bool = False,
-                  progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
+                  progress: Callable[[int, int], None] | None = None, stop_when_done: bool = True) -> dict[str, Any]:
     """Run one batch of episodes (all worlds of ``env``) to the end; returns per-world results.
 
     Worlds that finished keep receiving (ignored) actions until every world is done or ``max_steps`` is reached:
@@ -121,7 +121,7 @@ def rollout_batch(env, policy, *, seed: int, max_steps: int | None = None, trace
         done_at = np.where(done & (done_at == T), t + 1, done_at)
         if progress is not None:
             progress(t + 1, T)
-        if done.all():
+        if stop_when_done and done.all():
             break
     metrics = {k: np.asarray(v) for k, v in env.metrics(state).items()}
     steps = np.minimum(done_at, t + 1)
@@ -178,8 +178,10 @@ def trace_for_world(result: dict, world: int = 0, *, label_cfg=None) -> dict[str
 
 def evaluate_setting(make_env: Callable[[int], Any], make_policy: Callable[[RuntimeConfig, Any], Any],
                      setting: Setting, *, trials: int, num_worlds: int, seed: int, max_steps: int | None = None,
-                     trace: bool = False, log: Callable[[str], None] = print) -> dict[str, Any]:
-    """Evaluate one setting on ``trials`` episodes (batches of ``num_worlds``, seeds ``seed + j``)."""
+                     trace: bool = False, log: Callable[[str], None] = print, stop_when_done: bool = True
+                     ) -> dict[str, Any]:
+    """Evaluate one setting on ``trials`` episodes (batches of ``num_worlds``, seeds ``seed + j``).
+    ``stop_when_done=False`` runs every batch for the full step budget (benchmarks: fixed work per episode)."""
     per = {k: [] for k in ("success", "peak_force", "safety_stop", "failure_reason", "ae", "ae_ep", "pol", "steps")}
     traces = None
     wall0 = time.perf_counter()
@@ -196,7 +198,8 @@ def evaluate_setting(make_env: Callable[[int], Any], make_policy: Callable[[Runt
         env, policy = envs[b], policies[b]
         failure_names = list(env.failure_reasons)
         t0 = time.perf_counter()
-        res = rollout_batch(env, policy, seed=seed + j, max_steps=max_steps, trace=trace and j == 0)
+        res = rollout_batch(env, policy, seed=seed + j, max_steps=max_steps, trace=trace and j == 0,
+                            stop_when_done=stop_when_done)
         m = res["metrics"]
         per["success"].append(m["success"].astype(bool))
         per["peak_force"].append(m["peak_force"].astype(np.float64))
