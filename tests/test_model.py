@@ -85,3 +85,257 @@ def test_kv_cache_equivalence(setups, variant):
         assert bool(jnp.all((cache.variance >= 0) & (cache.variance <= 1)))
     else:
         assert cache.variance is None
+
+
+full_forward = jax.jit(model.full_forward, static_argnums=1)
+
+
+def _replace_obs(obs, **kw):
+    return dataclasses.replace(obs, **kw)
+
+
+def test_prefix_isolation(setups):
+    """Actions/state/latest force never reach the prefix: same cache and nu_hat; denoise reads only the fast inputs."""
+    cfg, params = setups["favla"]
+    obs = make_obs(cfg, B, seed=0)
+    other = make_obs(cfg, B, seed=1)
+    fast_changed = _replace_obs(obs, state=other.state, force_latest=other.force_latest)
+    c1, c2 = prefill(params, cfg, obs), prefill(params, cfg, fast_changed)
+    for a, b in zip(jax.tree.leaves(c1), jax.tree.leaves(c2)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # In the one-pass training forward, the noisy actions, the flow time, the state and the latest force do not move
+    # nu_hat either (the prefix never attends to the suffix).
+    x_a = jax.random.normal(jax.random.key(0), (B, cfg.action_horizon, cfg.flow_dim))
+    x_b = jax.random.normal(jax.random.key(1), (B, cfg.action_horizon, cfg.flow_dim))
+    _, nu_a = full_forward(params, cfg, obs, x_a, jnp.full((B,), 0.3))
+    _, nu_b = full_forward(params, cfg, fast_changed, x_b, jnp.full((B,), 0.9))
+    np.testing.assert_allclose(np.asarray(nu_a), np.asarray(nu_b), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(nu_a), np.asarray(c1.variance), atol=1e-5)
+    # denoise takes the slow context from the cache only: swapping the slow fields of obs changes nothing.
+    noise = _noise(cfg)
+    slow_changed = _replace_obs(obs, images=other.images, tokenized_prompt=other.tokenized_prompt,
+                                force_history=other.force_history)
+    np.testing.assert_array_equal(
+        np.asarray(denoise(params, cfg, c1, obs, noise)), np.asarray(denoise(params, cfg, c1, slow_changed, noise))
+    )
+
+
+def test_force_adapter_on_off(setups):
+    noise = _noise(cfg := setups["favla"][0])
+    for variant, expect_change in (("favla", True), ("favla_adapter_only", True), ("pi0_force", False), ("pi0", False)):
+        cfg, params = setups[variant]
+        obs = make_obs(cfg, B, seed=0)
+        moved = _replace_obs(obs, force_latest=obs.force_latest + 2.0)
+        cache = prefill(params, cfg, obs)
+        a1 = np.asarray(denoise(params, cfg, cache, obs, noise))
+        a2 = np.asarray(denoise(params, cfg, cache, moved, noise))
+        if expect_change:
+            assert np.max(np.abs(a1 - a2)) > 1e-3, variant
+        else:
+            np.testing.assert_array_equal(a1, a2)
+    # A freshly initialised adapter has a zero output projection: it must not perturb the pi0 path.
+    cfg = setups["favla"][0]
+    fresh = model.init_params(cfg, jax.random.key(0))
+    obs = make_obs(cfg, B)
+    cache = prefill(fresh, cfg, obs)
+    np.testing.assert_array_equal(
+        np.asarray(denoise(fresh, cfg, cache, obs, noise)),
+        np.asarray(denoise(fresh, cfg, cache, _replace_obs(obs, force_latest=obs.force_latest + 2.0), noise)),
+    )
+
+
+def test_missing_camera_mask(setups):
+    cfg, params = setups["favla"]
+    obs = make_obs(cfg, B)
+    other = make_obs(cfg, B, seed=5)
+    cam = cfg.camera_names[-1]
+    noise = _noise(cfg)
+
+    def run(o):
+        c = prefill(params, cfg, o)
+        return np.asarray(denoise(params, cfg, c, o, noise)), np.asarray(c.variance)
+
+    masks_off = {**obs.image_masks, cam: jnp.zeros((B,), bool)}
+    masked = _replace_obs(obs, image_masks=masks_off)
+    masked_new_img = _replace_obs(masked, images={**obs.images, cam: other.images[cam]})
+    a1, v1 = run(masked)
+    a2, v2 = run(masked_new_img)
+    np.testing.assert_allclose(a1, a2, atol=1e-6)
+    np.testing.assert_allclose(v1, v2, atol=1e-6)
+    # With the camera present, its image does matter (so the check above is not vacuous).
+    a3, _ = run(obs)
+    a4, _ = run(_replace_obs(obs, images={**obs.images, cam: other.images[cam]}))
+    assert np.max(np.abs(a3 - a4)) > 1e-3
+
+
+def test_fixed_noise_is_deterministic(setups):
+    cfg, params = setups["favla"]
+    obs = make_obs(cfg, B)
+    noise = _noise(cfg)
+    cache = prefill(params, cfg, obs)
+    a1 = np.asarray(denoise(params, cfg, cache, obs, noise))
+    a2 = np.asarray(denoise(params, cfg, prefill(params, cfg, obs), obs, noise))
+    np.testing.assert_array_equal(a1, a2)
+    a3 = np.asarray(denoise(params, cfg, cache, obs, _noise(cfg, seed=11)))
+    assert np.max(np.abs(a1 - a3)) > 1e-3
+    # sample_actions = prefill + denoise with the same noise
+    np.testing.assert_allclose(np.asarray(model.sample_actions(params, cfg, jax.random.key(0), obs, noise)), a1,
+                               atol=1e-5)
+
+
+_loss_and_grad = jax.jit(jax.value_and_grad(model.compute_loss, has_aux=True), static_argnums=(1, 4))
+
+
+@pytest.mark.parametrize("variant", ["favla", "ta_vla"])
+def test_loss_and_grads_finite(setups, variant):
+    cfg, params = setups[variant]
+    batch = make_batch(cfg, B)
+    (loss, metrics), grads = _loss_and_grad(params, cfg, jax.random.key(0), batch, True)
+    assert np.isfinite(float(loss))
+    expected = {"loss", "action_loss", "variance_loss"} | ({"force_loss"} if cfg.predict_future_force else set())
+    assert set(metrics) == expected
+    for k, v in metrics.items():
+        assert np.isfinite(float(v)), k
+    assert all(bool(jnp.all(jnp.isfinite(g))) for g in jax.tree.leaves(grads))
+    for module in ("vision", "vlm", "expert", "action_io") + (("force_tokenizer", "force_adapter", "variance_head")
+                                                              if variant == "favla" else ("ta_vla",)):
+        gnorm = sum(float(jnp.sum(jnp.square(g))) for g in jax.tree.leaves(grads[module]))
+        assert gnorm > 0, module
+    if cfg.has_variance_head:
+        assert float(metrics["variance_loss"]) > 0
+    # Actions past the episode end do not enter the loss: mask sample 0 entirely, then its actions (which only feed
+    # sample 0's own tokens) can change without moving the loss.
+    mask0 = batch.action_mask.at[0].set(False)
+    b1 = dataclasses.replace(batch, action_mask=mask0)
+    b2 = dataclasses.replace(b1, actions=batch.actions.at[0].add(5.0))
+    (l1, _), _ = _loss_and_grad(params, cfg, jax.random.key(0), b1, True)
+    (l2, _), _ = _loss_and_grad(params, cfg, jax.random.key(0), b2, True)
+    np.testing.assert_allclose(float(l1), float(l2), rtol=1e-6)
+    assert abs(float(l1) - float(loss)) > 1e-6
+
+
+def test_lora_step_keeps_frozen_params_bit_identical():
+    cfg = mcfg.get_model_config("favla_tiny", lora=mcfg.LoRAConfig(vlm_rank=4, vlm_alpha=4.0, expert_rank=8,
+                                                                      expert_alpha=8.0))
+    params = model.init_params(cfg, jax.random.key(0))
+    mask = model.trainable_mask(params, cfg)
+    flat = jax.tree_util.tree_flatten_with_path(mask)[0]
+    names = {jax.tree_util.keystr(p): m for p, m in flat}
+    assert not names["['vlm']['layers']['attn']['q_einsum']['w']"]
+    assert names["['vlm']['layers']['attn']['q_einsum']['lora_a']"]
+    assert names["['expert']['layers']['mlp']['linear']['lora_b']"]
+    assert not names["['vision']['head']['kernel']"] and not names["['vlm']['embedder']['input_embedding']"]
+    assert names["['force_tokenizer']['input_proj']['kernel']"] and names["['variance_head']['query']"]
+    assert names["['action_io']['state_proj']['kernel']"] and names["['force_adapter']['q_einsum']['w']"]
+    labels = jax.tree.map(lambda m: "train" if m else "freeze", mask)
+    tx = optax.multi_transform({"train": optax.adamw(1e-2), "freeze": optax.set_to_zero()}, labels)
+    opt_state = tx.init(params)
+    batch = make_batch(cfg, B)
+
+    @jax.jit
+    def step(params, opt_state):
+        grads, _ = jax.grad(model.compute_loss, has_aux=True)(params, cfg, jax.random.key(1), batch, True)
+        updates, opt_state = tx.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), grads
+
+    new, grads = step(params, opt_state)
+    changed = 0
+    for (path, m), old, nw in zip(flat, jax.tree.leaves(params), jax.tree.leaves(new)):
+        if not m:
+            np.testing.assert_array_equal(np.asarray(nw), np.asarray(old), err_msg=jax.tree_util.keystr(path))
+        elif not np.array_equal(np.asarray(nw), np.asarray(old)):
+            changed += 1
+    assert changed > 0
+    # LoRA factors of the VLM get a gradient (B starts at zero, so A's gradient is zero only at step 0).
+    assert float(jnp.sum(jnp.abs(grads["vlm"]["layers"]["attn"]["q_einsum"]["lora_b"]))) > 0
+
+
+def test_trainable_mask_without_lora_is_all_true(setups):
+    cfg, params = setups["pi0"]
+    assert all(jax.tree.leaves(model.trainable_mask(params, cfg)))
+
+
+@pytest.mark.parametrize(
+    "field, make_bad, match",
+    [
+        ("state", lambda o: _replace_obs(o, state=o.state[:, :5]), r"state: expected shape \(2, 7\)"),
+        ("state", lambda o: _replace_obs(o, state=o.state.at[0, 0].set(jnp.nan)), r"state: contains NaN"),
+        ("state", lambda o: _replace_obs(o, state=o.state.astype(jnp.int32)), r"state: expected a float array"),
+        ("force_history", lambda o: _replace_obs(o, force_history=o.force_history.at[1, 2, 3].set(jnp.inf)),
+         r"force_history: contains NaN or Inf"),
+        ("force_latest", lambda o: _replace_obs(o, force_latest=o.force_latest[:, :3]), r"force_latest: expected shape"),
+        ("images", lambda o: _replace_obs(o, images={k: v[:, :8] for k, v in o.images.items()}), r"images\['head'\]"),
+        ("tokenized_prompt", lambda o: _replace_obs(o, tokenized_prompt=o.tokenized_prompt.astype(jnp.float32)),
+         r"tokenized_prompt: expected a int array"),
+    ],
+)
+def test_bad_observation_raises_input_error(setups, field, make_bad, match):
+    cfg, params = setups["favla"]
+    bad = make_bad(make_obs(cfg, B))
+    with pytest.raises(InputError, match=match):
+        model.prefill(params, cfg, bad)
+    if field in ("state", "force_latest"):  # the fast path validates what it reads
+        cache = prefill(params, cfg, make_obs(cfg, B))
+        with pytest.raises(InputError, match=field):
+            model.denoise(params, cfg, cache, bad, _noise(cfg))
+
+
+def test_bad_noise_and_batch_raise_input_error(setups):
+    cfg, params = setups["favla"]
+    obs = make_obs(cfg, B)
+    cache = prefill(params, cfg, obs)
+    with pytest.raises(InputError, match="noise: expected shape"):
+        model.denoise(params, cfg, cache, obs, jnp.zeros((B, cfg.action_horizon + 1, cfg.action_dim)))
+    with pytest.raises(InputError, match="noise: contains NaN"):
+        model.denoise(params, cfg, cache, obs, _noise(cfg).at[0, 0, 0].set(jnp.nan))
+    batch = make_batch(cfg, B)
+    with pytest.raises(InputError, match="actions: expected shape"):
+        model.compute_loss(params, cfg, jax.random.key(0), dataclasses.replace(batch, actions=batch.actions[:, :3]))
+    with pytest.raises(InputError, match="action_mask: expected a bool array"):
+        model.compute_loss(params, cfg, jax.random.key(0),
+                           dataclasses.replace(batch, action_mask=batch.action_mask.astype(jnp.float32)))
+    with pytest.raises(InputError, match="variance_target: contains NaN"):
+        model.compute_loss(params, cfg, jax.random.key(0),
+                           dataclasses.replace(batch, variance_target=batch.variance_target.at[0].set(jnp.nan)))
+
+
+def test_config_names_and_overrides():
+    cfg = mcfg.get_model_config("forcevla_small", dtype="bfloat16", vlm={"depth": 2}, expert={"depth": 2})
+    assert (cfg.variant, cfg.size, cfg.vlm.depth, cfg.dtype, cfg.use_forcevla) == ("forcevla", "small", 2, "bfloat16",
+                                                                                    True)
+    hash(cfg)
+    assert mcfg.get_model_config("favla_full").lora == mcfg.LoRAConfig(16, 16.0, 32, 32.0)
+    assert mcfg.get_model_config("pi0_tiny").has_variance_head is False
+    with pytest.raises(ValueError, match="variant"):
+        mcfg.get_model_config("pi1_tiny")
+    with pytest.raises(ValueError, match="unknown ModelConfig fields"):
+        mcfg.get_model_config("pi0_tiny", not_a_field=1)
+
+
+def test_summary_param_counts_match_paper():
+    out = subprocess.run([sys.executable, "-m", "favla.models.summary", "--config", "favla_full", "--json"],
+                         capture_output=True, text=True, check=True, env={**__import__("os").environ,
+                                                                          "JAX_PLATFORMS": "cpu"})
+    counts = json.loads(out.stdout)
+    paper = {"expert": 300e6, "force_tokenizer": 25.2e6, "variance_head": 1.6e6, "vlm": 2.5e9, "vision": 0.4e9}
+    for key, want in paper.items():
+        assert abs(counts[key] - want) / want < 0.05, (key, counts[key])
+    for key in ("force_adapter", "total"):
+        assert counts[key] > 0
+    assert counts["total"] == sum(v for k, v in counts.items() if k not in ("total", "trainable"))
+    tiny = __import__("favla.models.summary", fromlist=["x"]).param_counts(mcfg.get_model_config("favla_tiny"))
+    assert tiny["total"] < 1e6
+    small = __import__("favla.models.summary", fromlist=["x"]).param_counts(mcfg.get_model_config("favla_small"))
+    assert 10e6 < small["total"] < 100e6
+
+
+def test_bfloat16_compute_runs_and_tracks_float32(setups):
+    cfg32, params = setups["favla"]
+    cfg16 = dataclasses.replace(cfg32, dtype="bfloat16")
+    obs = make_obs(cfg32, B)
+    noise = _noise(cfg32)
+    a32 = np.asarray(denoise(params, cfg32, prefill(params, cfg32, obs), obs, noise))
+    c16 = prefill(params, cfg16, obs)
+    a16 = np.asarray(denoise(params, cfg16, c16, obs, noise), np.float32)
+    assert c16.k.dtype == jnp.bfloat16 and np.all(np.isfinite(a16))
+    assert np.max(np.abs(a16 - a32)) < 0.1 * (1 + np.max(np.abs(a32)))
