@@ -1,0 +1,1 @@
+"""Benchmarks: analytical FLOPs/bytes (flops), hardware ceilings (roofline), model and training speed."""

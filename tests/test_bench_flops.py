@@ -1,0 +1,124 @@
+"""favla.bench.flops: the analytical FLOP ledgers against two independent counts.
+
+1. ``jaxpr_flops``: the dot_general / conv FLOPs of the jaxpr of the REAL functions (prefill, denoise, and the
+   gradient of compute_loss w.r.t. the trainable leaves, as the train step takes it). Exact match expected (rel 1e-3:
+   the only slack is ForceVLA's block, whose recomputation under remat differs by a few products).
+2. XLA's ``cost_analysis()`` of the compiled prefill on CPU, on a depth-1 config (XLA counts a while/scan body once,
+   so deeper configs undercount by the trip count). It also counts element-wise work, so it must lie within
+   [1.0, 1.06] x the matmul count (measured 1.026 at tiny width).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import pytest
+
+from favla.bench import flops
+from favla.models import config as mcfg
+from favla.models import model, testing
+
+B = 2
+
+
+def _abstract(cfg):
+    return jax.eval_shape(lambda: model.init_params(cfg, jax.random.key(0)))
+
+
+def _train_grad_flops(cfg, b):
+    """FLOPs of grad(compute_loss) w.r.t. the trainable leaves only (the frozen ones closed over as inputs)."""
+    params = _abstract(cfg)
+    mask = jax.tree.leaves(model.trainable_mask(params, cfg))
+    leaves, tdef = jax.tree.flatten(params)
+    batch = testing.make_batch(cfg, b)
+
+    def loss(train_leaves, frozen_leaves):
+        it, fz = iter(train_leaves), iter(frozen_leaves)
+        full = jax.tree.unflatten(tdef, [next(it) if m else next(fz) for m in mask])
+        return model.compute_loss(full, cfg, jax.random.key(1), batch, train=True)[0]
+
+    tl = [x for x, m in zip(leaves, mask) if m]
+    fz = [x for x, m in zip(leaves, mask) if not m]
+    return flops.jaxpr_flops(jax.make_jaxpr(jax.grad(loss))(tl, fz))
+
+
+CASES = [
+    ("favla_tiny", {}),
+    ("favla_tiny", {"lora": True}),
+    ("pi0_tiny", {"lora": True}),
+    ("ta_vla_tiny", {}),
+    ("forcevla_tiny", {}),
+    ("favla_tiny", {"adapter_layers": (1,)}),
+]
+
+
+@pytest.mark.parametrize("name,overrides", CASES)
+def test_inference_ledgers_match_jaxpr(name, overrides):
+    cfg = mcfg.get_model_config(name, **overrides)
+    params = _abstract(cfg)
+    obs = testing.make_obs(cfg, B)
+    counted_p = flops.jaxpr_flops(jax.make_jaxpr(lambda p, o: model.prefill(p, cfg, o))(params, obs))
+    cache = jax.eval_shape(lambda p, o: model.prefill(p, cfg, o), params, obs)
+    noise = jnp.ones((B, cfg.action_horizon, cfg.action_dim))
+    counted_d = flops.jaxpr_flops(
+        jax.make_jaxpr(lambda p, c, o, n: model.denoise(p, cfg, c, o, n))(params, cache, obs, noise)
+    )
+    assert flops.prefill_cost(cfg, B).flops == pytest.approx(counted_p, rel=1e-6)
+    assert flops.denoise_cost(cfg, B).flops == pytest.approx(counted_d, rel=1e-6)
+    # A cycle is its parts; one denoise step is 1/K of the steps' work plus the per-call context.
+    cyc = flops.cycle_cost(cfg, B, 4)
+    assert cyc.flops == pytest.approx(counted_p + 4 * counted_d, rel=1e-6)
+
+
+@pytest.mark.parametrize(
+    "name,overrides",
+    [("favla_tiny", {}), ("favla_tiny", {"lora": True}), ("favla_tiny", {"lora": True, "remat": False}),
+     ("pi0_tiny", {"lora": True}), ("ta_vla_tiny", {}), ("forcevla_tiny", {})],
+)
+def test_train_ledger_matches_jaxpr_of_the_gradient(name, overrides):
+    cfg = mcfg.get_model_config(name, **overrides)
+    assert flops.train_step_cost(cfg, B).flops == pytest.approx(_train_grad_flops(cfg, B), rel=1e-3)
+
+
+def test_lora_backward_skips_frozen_vision_and_weight_grads():
+    """Under LoRA the frozen SigLIP gets no backward and the frozen decoder weights no weight gradient, but the
+    decoder's activations still need the data gradient: backward ~ 1x the decoder forward, not 2x."""
+    full = mcfg.get_model_config("favla_tiny")
+    lo = mcfg.get_model_config("favla_tiny", lora=True, remat=False)
+    led_full, led_lo = flops.train_ledger(full, B), flops.train_ledger(lo, B)
+    vis_bwd = sum(p.flops * (p.lhs_tangent + p.rhs_grad) for p in led_lo.items if p.name.startswith("vision"))
+    assert vis_bwd == 0
+    dec = [p for p in led_lo.items if p.name in ("decoder.q", "decoder.kv", "decoder.gating", "decoder.linear")]
+    assert dec and all(p.lhs_tangent and not p.rhs_grad for p in dec)
+    assert led_lo.backward() < led_full.backward()
+
+
+def test_bytes_and_floors():
+    cfg = mcfg.get_model_config("favla_tiny", dtype="bfloat16", param_dtype="bfloat16")
+    d1 = flops.denoise_cost(cfg, 1, steps=1)
+    d10 = flops.denoise_cost(cfg, 1, steps=10)
+    # Every Euler step re-reads the expert's weights and the prefix cache: bytes grow ~linearly with K.
+    assert d10.bytes > 8 * (d1.bytes - d1.bytes_parts["weights_once"])
+    p = flops.prefill_cost(cfg, 1)
+    assert p.bytes_parts["weights"] < flops._param_bytes_by_group(cfg, 2.0)["total"]  # embedding: prompt rows only
+    f = p.floor_ms(matmul_tflops=1.0, hbm_tb_s=1.0)
+    assert f["floor_ms"] == max(f["compute_ms"], f["memory_ms"])
+    assert f["compute_ms"] == pytest.approx(p.flops / 1e12 * 1e3)
+    rep = flops.report(cfg, [1], 1.0, 1.0)
+    c4 = rep["paths"]["1"]["cycle_n4"]
+    pre, den = rep["paths"]["1"]["prefill"], rep["paths"]["1"]["denoise"]
+    # A cycle runs its parts one after the other: its floor is the sum of their floors.
+    assert c4["floor_ms"] == pytest.approx(pre["floor_ms"] + 4 * den["floor_ms"])
+
+
+def test_cost_analysis_agrees_on_depth_one():
+    cfg = mcfg.get_model_config(
+        "favla_tiny", vision={"depth": 1}, vlm={"depth": 1}, expert={"depth": 1}, variance_readout_layers=1
+    )
+    params = model.init_params(cfg, jax.random.key(0))
+    obs = testing.make_obs(cfg, B)
+    compiled = jax.jit(lambda p, o: model.prefill(p, cfg, o)).lower(params, obs).compile()
+    ca = compiled.cost_analysis()
+    ca = ca[0] if isinstance(ca, (list, tuple)) else ca
+    ratio = ca["flops"] / flops.prefill_cost(cfg, B).flops
+    assert 1.0 <= ratio <= 1.06, ratio
