@@ -34,6 +34,10 @@ REPO = pathlib.Path(__file__).resolve().parent.parent
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
+from favla.cache import enable_compilation_cache  # noqa: E402
+
+enable_compilation_cache()  # every script reuses compiled train steps / policies across processes and tasks
+
 from favla.evaluate import Setting, git_commit, machine_info, make_settings, run_evaluation  # noqa: E402
 from favla.policy import report  # noqa: E402
 
