@@ -106,7 +106,7 @@ class TrainConfig:
     wandb_mode: WandbMode = "offline"
     wandb_project: str = "favla"
     wandb_dir: str | None = None
-    """Where wandb writes its run files; default <checkpoint_dir>/wandb."""
+    """Parent dir of wandb's run files (wandb writes <wandb_dir>/wandb/...); default <checkpoint_dir>."""
     progress_bar: bool = True
 
     # --- devices --------------------------------------------------------------------------------------------------
@@ -141,7 +141,7 @@ class TrainConfig:
 
     @property
     def resolved_wandb_dir(self) -> pathlib.Path:
-        return pathlib.Path(self.wandb_dir) if self.wandb_dir is not None else self.resolved_checkpoint_dir / "wandb"
+        return pathlib.Path(self.wandb_dir) if self.wandb_dir is not None else self.resolved_checkpoint_dir
 
     @property
     def resolved_decay_steps(self) -> int:

@@ -1,6 +1,6 @@
 """Experiment logging: wandb (offline by default, no network needed) and a console progress bar (tqdm).
 
-``wandb_mode="offline"`` writes a real wandb run under ``<checkpoint_dir>/wandb`` (sync later with
+``wandb_mode="offline"`` writes a real wandb run under ``<checkpoint_dir>/wandb/`` (sync later with
 ``wandb sync <dir>/wandb/offline-run-*``); ``"online"`` logs to the wandb server (needs ``wandb login``);
 ``"disabled"`` logs nothing. The wandb run id is kept in ``<checkpoint_dir>/wandb_id.txt`` so that a resumed run
 continues the same wandb run.

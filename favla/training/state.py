@@ -113,8 +113,8 @@ def make_train_step(
         out = dict(metrics)
         out.update(
             loss=loss,
-            grad_norm=optax.global_norm(grads),
-            param_norm=optax.global_norm(new_leaves),
+            grad_norm=optax.tree.norm(grads),
+            param_norm=optax.tree.norm(new_leaves),
             lr=lr,
         )
         new_state = state.replace(

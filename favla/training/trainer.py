@@ -93,7 +93,8 @@ def _prepare_checkpoint_dir(cfg: TrainConfig) -> tuple[pathlib.Path, bool]:
 class Trainer:
     """Holds everything built for one run; ``run()`` trains. Built by ``train(cfg)``."""
 
-    def __init__(self, cfg: TrainConfig, *, mesh: jax.sharding.Mesh | None = None, data: Any | None = None):
+    def __init__(self, cfg: TrainConfig, *, mesh: jax.sharding.Mesh | None = None, data: Any | None = None,
+                 min_fsdp_size: int = 4096):
         from favla.models import model as fmodel
         from favla.training import data as tdata
 
@@ -121,7 +122,7 @@ class Trainer:
             lambda p, r: tstate.init_train_state(p, self.trainable, self.tx, r, use_ema), abstract_params,
             self.train_rng,
         )
-        self.state_sh = shard.state_shardings(self.abstract_state, self.mesh)
+        self.state_sh = shard.state_shardings(self.abstract_state, self.mesh, min_fsdp_size)
         self.params_sh = self.state_sh.params
         self.loss_fn = make_loss_fn(self.model_cfg, self.data.augment_fn if cfg.augment else None)
         self._step_fn = tstate.make_train_step(self.loss_fn, self.tx, cfg.ema_decay)

@@ -1,0 +1,322 @@
+"""Training workstream tests: configs/CLI, schedule, missing data, overfitting, exact resume, LoRA freezing,
+pi0-layout import, and a CLI smoke run whose checkpoint ``load_for_inference`` reads back.
+
+Compile time dominates on CPU, so every test that runs the real train step uses the SAME model/batch/EMA settings
+(``_STD``, identical to the ``demo`` preset without augmentation): the step compiles once and every later test (and
+the CLI subprocess) hits JAX's persistent compilation cache. The learning-rate schedule is passed to the step as an
+argument, so the tests' different schedules do not change the compiled program.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import pathlib
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import configs
+from favla.data.synthetic import make_synthetic_dataset
+from favla.models import config as mcfg
+from favla.models import model as fmodel
+from favla.training import checkpoint as ckpt
+from favla.training import data as tdata
+from favla.training import optimizer as optim
+from favla.training import pi0_import
+from favla.training import state as tstate
+from favla.training.config import ConfigError, TrainConfig
+from favla.training.trainer import Trainer, build_model_config, train
+
+REPO = pathlib.Path(__file__).resolve().parent.parent
+
+# The demo preset's model settings (favla tiny, no remat, EMA 0.99, batch 8) without augmentation.
+_STD = dict(
+    task="gear", variant="favla", model_size="tiny", model_overrides=("remat=False",), augment=False, batch_size=8,
+    ema_decay=0.99, wandb_mode="disabled", progress_bar=False, dtype="float32", seed=0,
+)
+
+
+def std_cfg(tmp: pathlib.Path, data_dir: pathlib.Path, **kw) -> TrainConfig:
+    base = dict(_STD, name="t", data_dir=str(data_dir), checkpoint_dir=str(tmp / "ckpt"), peak_lr=3e-3, end_lr=3e-3,
+                warmup_steps=10, num_train_steps=6, save_interval=1000, log_interval=1000)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory) -> pathlib.Path:
+    """One 8-frame episode in the contract's LeRobot layout (C's reference writer): batch 8 = the whole dataset."""
+    return make_synthetic_dataset(tmp_path_factory.mktemp("data") / "tiny", num_episodes=1, lengths=[8],
+                                  image_size=32, seed=0)
+
+
+# ----------------------------------------------------------------------------------------------- configs & CLI
+def test_registry_has_every_task_variant_and_demo():
+    names = set(configs.list_configs())
+    for task in ("usb", "gear", "box", "wipe"):
+        assert task in names and configs.get_config(task).variant == "favla"
+        for v in ("pi0", "pi0_force", "ta_vla", "forcevla", "favla_adapter_only"):
+            c = configs.get_config(f"{task}_{v}")
+            assert (c.task, c.variant, c.name) == (task, v, f"{task}_{v}")
+    assert configs.get_config("demo").model_size == "tiny"
+    with pytest.raises(ConfigError, match="unknown name 'nope'.*gear_pi0"):
+        configs.get_config("nope")
+    with pytest.raises(ConfigError, match="batch_size"):
+        TrainConfig(batch_size=0)
+    with pytest.raises(ConfigError, match="model_overrides"):
+        TrainConfig(model_overrides=("no_equals_sign",))
+    g = configs.get_config("gear")
+    assert str(g.resolved_data_dir) == "data/gear" and str(g.resolved_checkpoint_dir) == "checkpoints/gear"
+    # Every preset builds a valid model config (cheap: no arrays).
+    for n in sorted(names):
+        build_model_config(configs.get_config(n), platform="cpu")
+
+
+def test_cli_flags_override_fields_and_model(tmp_path):
+    from favla.train import parse_args
+
+    cfg, _ = parse_args(["--config", "gear", "--model-size", "tiny", "--num-train-steps", "3", "--batch-size", "2",
+                         "--data-dir", str(tmp_path / "d"), "--checkpoint-dir", str(tmp_path / "c"),
+                         "--model-overrides", "num_denoise_steps=5", "vlm={'depth': 3}", "expert={'depth': 3}",
+                         "--ema-decay", "0.5", "--lora", "on"])
+    assert (cfg.name, cfg.model_size, cfg.num_train_steps, cfg.batch_size, cfg.ema_decay) == ("gear", "tiny", 3, 2, 0.5)
+    assert cfg.resolved_data_dir == tmp_path / "d" and cfg.resolved_checkpoint_dir == tmp_path / "c"
+    m, kwargs = build_model_config(cfg, platform="gpu")
+    assert (m.num_denoise_steps, m.vlm.depth, m.dtype, m.lora is not None) == (5, 3, "bfloat16", True)
+    assert build_model_config(cfg, platform="cpu")[0].dtype == "float32"
+    assert kwargs["lora"] is True
+    # The saved JSON round-trips to an equal config.
+    assert TrainConfig.from_dict(json.loads(cfg.to_json())) == cfg
+
+
+def test_schedule_warmup_then_cosine_to_end():
+    cfg = TrainConfig(peak_lr=1e-3, end_lr=1e-5, warmup_steps=10, num_train_steps=110)
+    s = optim.make_schedule(cfg)
+    assert float(s(0)) == pytest.approx(1e-3 / 11)
+    assert float(s(10)) == pytest.approx(1e-3)
+    assert float(s(60)) == pytest.approx(1e-5 + 0.5 * (1e-3 - 1e-5), rel=1e-5)
+    assert float(s(110)) == pytest.approx(1e-5) and float(s(500)) == pytest.approx(1e-5)
+    vals = [float(s(i)) for i in range(10, 111)]
+    assert all(a >= b for a, b in zip(vals, vals[1:]))
+
+
+def test_missing_dataset_error_names_the_collect_command(tmp_path, capsys):
+    from favla.train import main
+
+    missing = tmp_path / "nothing_here"
+    cfg = dataclasses.replace(configs.get_config("gear"), data_dir=str(missing), checkpoint_dir=str(tmp_path / "c"))
+    with pytest.raises(tdata.MissingDatasetError) as e:
+        train(cfg)
+    cmd = f"python -m sim_tasks.collect --task gear --episodes 80 --out {missing}"
+    assert cmd in str(e.value)
+    rc = main(["--config", "gear", "--data-dir", str(missing), "--checkpoint-dir", str(tmp_path / "c")])
+    assert rc == 2 and cmd in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------------------------------- training
+def test_tiny_model_overfits_tiny_dataset(tmp_path, tiny_data):
+    cfg = std_cfg(tmp_path, tiny_data, num_train_steps=800, peak_lr=3e-3, end_lr=3e-3, warmup_steps=10)
+    res = train(cfg)
+    losses = np.array([h["loss"] for h in res.history])
+    assert len(losses) == 800 and np.all(np.isfinite(losses))
+    first, last = losses[:5].mean(), losses[-25:].mean()
+    assert last <= first / 10, f"loss fell only {first / last:.1f}x ({first:.3f} -> {last:.3f})"
+    for k in ("action_loss", "variance_loss", "grad_norm", "lr", "param_norm"):
+        assert k in res.history[0]
+
+
+def test_resume_after_crash_reproduces_uninterrupted_losses(tmp_path, tiny_data):
+    n = 6
+    straight = train(std_cfg(tmp_path / "a", tiny_data, num_train_steps=n, save_interval=3))
+    # "Crash" after 5 steps: the last checkpoint is step 3, steps 4-5 are lost and must be recomputed identically.
+    crashed = std_cfg(tmp_path / "b", tiny_data, num_train_steps=n, save_interval=3)
+    first = train(crashed, stop_after=5)
+    assert [round(h["loss"], 7) for h in first.history] == [round(h["loss"], 7) for h in straight.history[:5]]
+    assert ckpt.checkpoint_steps(crashed.resolved_checkpoint_dir) == [3]
+    with pytest.raises(ConfigError, match="--resume"):
+        train(crashed)  # an existing run is never silently mixed with a new one
+    resumed = train(dataclasses.replace(crashed, resume=True))
+    assert resumed.start_step == 3 and int(resumed.state.step) == n
+    a = np.array([h["loss"] for h in straight.history[3:]])
+    b = np.array([h["loss"] for h in resumed.history])
+    np.testing.assert_allclose(b, a, rtol=0, atol=1e-6)
+    for x, y in zip(jax.tree.leaves(straight.state), jax.tree.leaves(resumed.state)):
+        np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=0, atol=1e-6)
+
+
+def test_lora_keeps_frozen_weights_bit_identical():
+    cfg = TrainConfig(lora="on", peak_lr=1e-2, warmup_steps=0, weight_decay=0.1)
+    m = mcfg.get_model_config("favla_tiny", lora=True)
+    params = fmodel.init_params(m, jax.random.PRNGKey(0))
+    # Plant a -0.0 in a frozen weight: an "update" of +0.0 would turn it into +0.0.
+    params["vlm"]["final_norm"]["scale"] = params["vlm"]["final_norm"]["scale"].at[0].set(-0.0)
+    trainable = tstate.mask_to_tuple(params, fmodel.trainable_mask(params, m))
+    flat_paths = list(pi0_import.flatten(params))
+    assert not all(trainable) and any(trainable)
+    assert all(t == (p.endswith(("lora_a", "lora_b")) or not p.startswith(("vision", "vlm", "expert")))
+               for p, t in zip(flat_paths, trainable))
+    before = [np.asarray(x).copy() for x in jax.tree.leaves(params)]
+
+    def loss_fn(p, rng, batch):  # touches every leaf, so frozen leaves DO get nonzero gradients
+        return sum(jnp.sum(jnp.tanh(x + 0.1)) for x in jax.tree.leaves(p)), {}
+
+    tx = optim.make_optimizer(cfg)
+    state = tstate.init_train_state(params, trainable, tx, jax.random.PRNGKey(1), use_ema=True)
+    step = jax.jit(tstate.make_train_step(loss_fn, tx, 0.9), donate_argnums=0)
+    for i in range(3):
+        state, _ = step(state, None, np.float32(optim.make_schedule(cfg)(i)))
+    after = [np.asarray(x) for x in jax.tree.leaves(state.params)]
+    for b, a, t, p in zip(before, after, trainable, flat_paths):
+        if t:
+            assert not np.array_equal(b, a), f"trainable {p} did not change"
+        else:
+            assert a.tobytes() == b.tobytes(), f"frozen {p} changed"
+    # Optimizer state exists only for the trainable leaves (no Adam memory for the frozen base model).
+    n_train = sum(trainable)
+    assert len(state.opt_state[1].mu) == n_train and len(state.ema) == n_train
+
+
+# -------------------------------------------------------------------------------------------------- pi0 import
+def _obs(m, b=2, seed=0):
+    r = np.random.default_rng(seed)
+    s = m.image_size
+    from favla.types import Observation
+
+    return Observation(
+        images={c: jnp.asarray(r.uniform(-1, 1, (b, s, s, 3)), jnp.float32) for c in m.camera_names},
+        image_masks={c: jnp.ones((b,), bool) for c in m.camera_names},
+        state=jnp.asarray(r.normal(size=(b, m.state_dim)), jnp.float32),
+        force_history=jnp.asarray(r.normal(size=(b, m.force_history_len, 6)), jnp.float32),
+        force_latest=jnp.asarray(r.normal(size=(b, m.force_latest_len, 6)), jnp.float32),
+        tokenized_prompt=jnp.asarray(r.integers(0, 200, (b, m.max_token_len)), jnp.int32),
+        tokenized_prompt_mask=jnp.asarray(np.arange(m.max_token_len)[None].repeat(b, 0) < 9),
+    )
+
+
+# openpi's pi0 parameter names (Physical-Intelligence/openpi: pi0.py, gemma.py, siglip.py), written out here
+# independently of the rename table so that the exported checkpoint is checked against the real layout.
+_IMG_BLOCK = "PaliGemma/img/Transformer/encoderblock/"
+OPENPI_PI0_NAMES = sorted(
+    ["PaliGemma/img/embedding/kernel", "PaliGemma/img/embedding/bias", "PaliGemma/img/pos_embedding",
+     "PaliGemma/img/Transformer/encoder_norm/scale", "PaliGemma/img/Transformer/encoder_norm/bias",
+     "PaliGemma/img/head/kernel", "PaliGemma/img/head/bias", "PaliGemma/llm/embedder/input_embedding"]
+    + [_IMG_BLOCK + f"{ln}/{p}" for ln in ("LayerNorm_0", "LayerNorm_1") for p in ("scale", "bias")]
+    + [_IMG_BLOCK + f"MlpBlock_0/{d}/{p}" for d in ("Dense_0", "Dense_1") for p in ("kernel", "bias")]
+    + [_IMG_BLOCK + f"MultiHeadDotProductAttention_0/{q}/{p}" for q in ("query", "key", "value", "out")
+       for p in ("kernel", "bias")]
+    + [f"PaliGemma/llm/layers/attn/{e}{s}/w" for e in ("q_einsum", "kv_einsum", "attn_vec_einsum") for s in ("", "_1")]
+    + [f"PaliGemma/llm/layers/mlp{s}/{w}" for s in ("", "_1") for w in ("gating_einsum", "linear")]
+    + [f"PaliGemma/llm/layers/{n}{s}/scale" for n in ("pre_attention_norm", "pre_ffw_norm") for s in ("", "_1")]
+    + ["PaliGemma/llm/final_norm/scale", "PaliGemma/llm/final_norm_1/scale"]
+    + [f"{m}/{p}" for m in ("state_proj", "action_in_proj", "action_time_mlp_in", "action_time_mlp_out",
+                            "action_out_proj") for p in ("kernel", "bias")]
+)
+
+
+@pytest.fixture(scope="module")
+def pi0_ckpt(tmp_path_factory):
+    """A tiny pi0 written as an openpi params checkpoint (orbax, {"params": ...}, openpi key names)."""
+    m = mcfg.get_model_config("pi0_tiny", remat=False)
+    src = fmodel.init_params(m, jax.random.PRNGKey(11))
+    flat = pi0_import.flatten(src)
+    names = pi0_import.to_our_layout(flat)
+    assert sorted(names) == OPENPI_PI0_NAMES
+    path = tmp_path_factory.mktemp("openpi") / "pi0_tiny"
+    pi0_import.save_openpi_flat(path, {k: np.asarray(flat[v]) for k, v in names.items()})
+    return path, src, m
+
+
+def test_pi0_import_reproduces_pi0_and_favla_starts_from_it(pi0_ckpt):
+    path, src, m_pi0 = pi0_ckpt
+    assert (path / "params").is_dir()
+    fresh = fmodel.init_params(m_pi0, jax.random.PRNGKey(99))
+    imported = pi0_import.load_pi0_params(path, fresh)
+    for a, b in zip(jax.tree.leaves(imported), jax.tree.leaves(src)):
+        assert np.array_equal(np.asarray(a), np.asarray(b))
+    obs = _obs(m_pi0)
+    noise = jax.random.normal(jax.random.PRNGKey(5), (2, m_pi0.action_horizon, m_pi0.action_dim))
+    sample = jax.jit(fmodel.sample_actions, static_argnums=1)
+    ref = sample(src, m_pi0, jax.random.PRNGKey(0), obs, noise)
+    np.testing.assert_array_equal(np.asarray(sample(imported, m_pi0, jax.random.PRNGKey(0), obs, noise)),
+                                  np.asarray(ref))
+
+    # FAVLA's force adapter is zero-initialized: with the prefix extras (force tokens, variance token) off, a
+    # pi0-initialized FAVLA expert computes exactly pi0's actions.
+    m_ad = mcfg.get_model_config("favla_tiny", remat=False, use_prefix_force=False, use_variance_head=False)
+    p_ad, report = pi0_import.import_pi0(pi0_import.load_openpi_flat(path),
+                                         fmodel.init_params(m_ad, jax.random.PRNGKey(3)))
+    assert report["fresh"] and all(p.startswith(("force_", "variance_")) for p in report["fresh"])
+    np.testing.assert_allclose(np.asarray(sample(p_ad, m_ad, jax.random.PRNGKey(0), obs, noise)),
+                               np.asarray(ref), rtol=0, atol=1e-5)
+
+
+def test_pi0_import_errors_list_offending_keys(pi0_ckpt, tmp_path):
+    path, src, m_pi0 = pi0_ckpt
+    flat = pi0_import.load_openpi_flat(path)
+    target = fmodel.init_params(m_pi0, jax.random.PRNGKey(1))
+    extra = dict(flat, **{"PaliGemma/llm/bogus/w": np.zeros(3, np.float32)})
+    with pytest.raises(pi0_import.Pi0ImportError, match="does not use.*PaliGemma/llm/bogus/w"):
+        pi0_import.import_pi0(extra, target)
+    missing = {k: v for k, v in flat.items() if k != "action_out_proj/kernel"}
+    with pytest.raises(pi0_import.Pi0ImportError, match="not found.*action_io/action_out_proj/kernel"):
+        pi0_import.import_pi0(missing, target)
+    bad = dict(flat, **{"state_proj/bias": np.zeros(5, np.float32)})
+    with pytest.raises(pi0_import.Pi0ImportError, match="shape mismatch.*state_proj/bias"):
+        pi0_import.import_pi0(bad, target)
+    unknown_target = dict(target, mystery={"w": jnp.zeros(2)})
+    with pytest.raises(pi0_import.Pi0ImportError, match="neither.*mystery/w"):
+        pi0_import.import_pi0(flat, unknown_target)
+    with pytest.raises(pi0_import.Pi0ImportError, match="does not exist"):
+        pi0_import.load_openpi_flat(tmp_path / "nope")
+
+
+def test_trainer_init_from_pi0_checkpoint(pi0_ckpt, tmp_path, tiny_data):
+    path, src, _ = pi0_ckpt
+    cfg = std_cfg(tmp_path, tiny_data, variant="pi0", init_from=str(path), ema_decay=None)
+    state = Trainer(cfg).init_state()
+    for a, b in zip(jax.tree.leaves(state.params), jax.tree.leaves(src)):
+        assert np.array_equal(np.asarray(a), np.asarray(b))
+
+
+# --------------------------------------------------------------------------------------------------- CLI smoke
+@pytest.fixture(scope="module")
+def collected(tmp_path_factory) -> pathlib.Path:
+    """The smallest dataset the simulator collects (one USB episode, 32 px)."""
+    out = tmp_path_factory.mktemp("collected") / "usb"
+    subprocess.run([sys.executable, "-m", "sim_tasks.collect", "--task", "usb", "--episodes", "1", "--out", str(out),
+                    "--image-size", "32"], check=True, cwd=REPO, capture_output=True, timeout=300)
+    return out
+
+
+def test_cli_demo_writes_checkpoint_that_load_for_inference_reads(tmp_path, collected):
+    ck = tmp_path / "ck"
+    env = dict(os.environ, WANDB_MODE="offline")
+    r = subprocess.run([sys.executable, "-m", "favla.train", "--config", "demo", "--num-train-steps", "2",
+                        "--no-augment", "--data-dir", str(collected), "--checkpoint-dir", str(ck),
+                        "--save-interval", "1", "--log-interval", "1"],
+                       cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "done: demo step 2" in r.stdout
+    params, m, norm_stats, tcfg = ckpt.load_for_inference(ck)
+    assert tcfg.name == "demo" and tcfg.num_train_steps == 2 and tcfg.data_dir == str(collected)
+    assert m == mcfg.get_model_config("favla_tiny", remat=False, dtype="float32", lora=None)
+    abstract = jax.eval_shape(lambda: fmodel.init_params(m, jax.random.PRNGKey(0)))
+    assert jax.tree.structure(params) == jax.tree.structure(abstract)
+    assert all(a.shape == b.shape for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(abstract)))
+    from favla.data import normalize
+
+    stored = normalize.load(normalize.default_path(collected))
+    np.testing.assert_array_equal(norm_stats["actions"].mean, stored["actions"].mean)
+    step, meta = ckpt.read_config(ck)
+    assert step == 2 and meta["ema"] is True
+    assert list((ck / "wandb").glob("offline-run-*")), "no offline wandb run written"
+    with pytest.raises(ckpt.CheckpointError, match="step 7 not found"):
+        ckpt.load_for_inference(ck, step=7)
+    with pytest.raises(ckpt.CheckpointError, match="does not exist"):
+        ckpt.load_for_inference(tmp_path / "none")
