@@ -268,3 +268,22 @@ def test_summarize_setting():
     assert s["peak_force_mean"] == 5.0 and abs(s["peak_force_std"] - np.std([2, 4, 6, 8], ddof=1)) < 1e-9
     assert s["failure_reasons"] == {"excess_force": 1, "timeout": 1}
     assert s["safety_stop_rate"] == 0.25 and s["ae_calls_per_cycle_mean"] == 2.0
+
+
+def test_per_frame_force_and_report_writers(tmp_path):
+    from favla.evaluate import per_frame_force
+    from favla.policy import report
+
+    force = np.zeros((2, 7, 6), np.float32)
+    force[0, :3, 0] = [1, 2, 3]
+    count = np.array([3, 0])
+    np.testing.assert_array_equal(per_frame_force(force, count)[:, 0], [3.0, 0.0])
+    s = summarize_setting(success=np.array([True, False]), peak_force=np.array([1.0, 3.0]),
+                          safety_stop=np.array([False, True]), failure_reason=np.array([0, 1]),
+                          failure_names=["none", "safety_stop"], ae_calls_per_cycle=np.array([1.0, 1.0]),
+                          policy_s_per_episode=np.array([0.1, 0.2]))
+    md = report.settings_table({"static n=1": s})
+    assert "| static n=1 | 50.0% [" in md and "safety_stop: 1" in md and "2.0 ± 1.4" in md
+    p = report.write_json(tmp_path / "r.json", {"x": np.float32(np.nan), "y": np.arange(2)})
+    assert p.read_text().count("null") == 1
+    assert report.plot_success({"a": s}, tmp_path / "s.png").stat().st_size > 0
