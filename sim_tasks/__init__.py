@@ -4,16 +4,38 @@ Quick start::
 
     from sim_tasks import make_env
     from sim_tasks.experts import make_expert
-    env = make_env("gear", num_worlds=4, backend="cpu", image_size=96)
+    env = make_env("gear", num_worlds=4, backend="cpu", image_size=96)   # backend: cpu | mjx_jax | mjx_warp
     state, obs = env.reset(seed=0)
     expert = make_expert("gear")
-    es = expert.init(env, state)
+    es = expert.init(env, state, seed=0)
     while not env.metrics(state)["done"].all():
         action, es = expert(obs, es, env.privileged(state))
         state, obs = env.step(state, action)
 
-See :mod:`sim_tasks.env` (API, backends, rendering), :mod:`sim_tasks.robot` (controller, sensor, grasp) and the task
-modules in :mod:`sim_tasks.tasks` (physics and success rules).
+API (all arrays numpy, leading dim B = ``num_worlds``):
+
+- ``make_env(task, num_worlds=1, backend=None, image_size=96, variant="default", render=True, *, ft_noise=(0.05,
+  0.002), num_threads=1, naconmax=None, njmax=None, model_xml=None, mjx_fast_compile=False) -> Env``;
+  ``backend=None`` picks ``default_backend()`` (``cpu`` unless JAX has an accelerator).
+- ``env.reset(seed) -> (state, obs)``; ``env.step(state, action f32[B, 7]) -> (state, obs)``; ``env.metrics(state)``;
+  ``env.privileged(state)`` (simulator quantities for experts only); ``env.instruction``, ``env.max_episode_steps``,
+  ``env.action_limits`` (low, high f32[7]), ``env.failure_reasons``; ``env.close()``.
+- ``obs``: ``images`` {``head``, ``wrist``: u8[B, h, w, 3]} (empty dict when ``render=False``), ``state`` f32[B, 7]
+  = EE (x, y, z, roll, pitch, yaw) + gripper width (m), ``force`` f32[B, 7, 6] = the 200 Hz compensated F/T samples
+  (fx, fy, fz N; tx, ty, tz N m; sensor frame; wrench of the environment on the tool) since the previous frame,
+  zero padded, ``force_count`` i32[B] (6 or 7).
+- ``metrics``: ``success``, ``failed``, ``safety_stop``, ``done`` bool[B]; ``failure_reason`` i32[B] indexing
+  :data:`FAILURE_REASONS` = ["none", "safety_stop", "timeout", "released_early", "dropped", "slipped", "damage"];
+  ``peak_force`` f32[B] (max F/T force magnitude so far, N, noise free); ``time`` f32[B] (s). Outcomes latch at
+  the first event; ``done`` = success or failure (incl. timeout at ``max_episode_steps``).
+- Action: (dx, dy, dz) m and (droll, dpitch, dyaw) rad per 1/30 s step, world frame, added to the impedance
+  controller's target (clamped to a 6 cm / 0.15 rad tracking error); absolute gripper width target (m).
+  Limits ±1 cm, ±0.05 rad, width [0, 0.08]. A width above 5 cm releases a held object for the rest of the episode.
+
+CLIs: ``python -m sim_tasks.collect`` (LeRobot v2.1 demos), ``python -m sim_tasks.view`` (episode strip/video with
+the force trace), ``python -m sim_tasks.bench`` (throughput), ``python -m sim_tasks.expert_success``.
+See :mod:`sim_tasks.env` (backends, rendering, step semantics), :mod:`sim_tasks.robot` (controller, sensor, grasp),
+:mod:`sim_tasks.mjx_backend` (MJX, contact buffers) and :mod:`sim_tasks.tasks` (each task's physics and rules).
 """
 
 from __future__ import annotations

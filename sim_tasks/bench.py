@@ -123,6 +123,7 @@ def main(argv=None) -> int:
     p.add_argument("--frames", type=int, default=60)
     p.add_argument("--image-size", type=int, default=96)
     p.add_argument("--out", default="experiments/results/sim_bench")
+    p.add_argument("--skip-cpu", action="store_true", help="only the MJX backends (e.g. on a GPU machine)")
     a = p.parse_args(argv)
     from favla.cache import enable_compilation_cache
 
@@ -132,7 +133,10 @@ def main(argv=None) -> int:
     for task in a.tasks:
         actions, snaps, model = _expert_actions(task, 16, 150)
         res = {"task": task, **meta, "mujoco_c_steps_per_s": bench_mujoco_c(model, snaps), "runs": []}
-        for w in a.worlds:
+        import jax
+
+        res["jax_devices"] = [str(d) for d in jax.devices()]
+        for w in ([] if a.skip_cpu else a.worlds):
             frames = max(4, min(a.frames, int(a.frames * 16 / w)))
             r = bench_api(task, "cpu", w, actions, frames=frames, render=True, image_size=a.image_size)
             r["ratio_to_mujoco_c"] = r["physics_steps_per_s"] / res["mujoco_c_steps_per_s"]
@@ -147,7 +151,7 @@ def main(argv=None) -> int:
             res["mjx_warp"] = "not run: warp-lang not installed (pip install -e .[warp])"
         for be in backends:
             for w in a.mjx_worlds:
-                r = bench_api(task, be, w, actions, frames=3)
+                r = bench_api(task, be, w, actions, frames=3 if jax.default_backend() == "cpu" else 10)
                 r["ratio_to_mujoco_c"] = r["physics_steps_per_s"] / res["mujoco_c_steps_per_s"]
                 res["runs"].append(r)
                 print(json.dumps({"task": task, **r}), flush=True)

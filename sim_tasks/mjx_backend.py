@@ -86,13 +86,27 @@ class MjxStepper:
 
     # --------------------------------------------------------------- host <-> device
     def put(self, datas):
+        """Batched mjx.Data from per-world MjData: world 0 is converted, then the per-world *state* fields are
+        overwritten from stacked host arrays (derived quantities are recomputed by the first ``mjx.step``), so reset
+        costs one host->device transfer per field whatever the number of worlds."""
         import jax
 
+        jnp = self._jnp
         kw = {}
         if self.impl == "warp":
             kw = {"naconmax": self.naconmax, "njmax": self.njmax}
-        ds = [self._mjx.put_data(self.env.model, d, impl=self.impl, **kw) for d in datas]
-        batched = jax.tree.map(lambda *x: self._jnp.stack(x), *ds)
+        d0 = self._mjx.put_data(self.env.model, datas[0], impl=self.impl, **kw)
+        b = len(datas)
+        batched = jax.tree.map(lambda x: jnp.broadcast_to(x, (b,) + x.shape) if hasattr(x, "shape") else x, d0)
+        fields = {}
+        for f in ("qpos", "qvel", "act", "ctrl", "mocap_pos", "mocap_quat", "eq_active", "qacc_warmstart",
+                  "xpos", "xquat", "xipos", "site_xpos", "site_xmat", "sensordata"):
+            ref = getattr(d0, f)
+            fields[f] = jnp.asarray(np.stack([np.asarray(getattr(d, f)).reshape(ref.shape) for d in datas]),
+                                    dtype=ref.dtype)
+        batched = batched.replace(**fields)
+        # committed device arrays, like the jitted step's outputs: otherwise the step compiles twice
+        batched = jax.device_put(batched, jax.devices()[0])
         if self.impl == "jax":
             self.ncon = int(batched._impl.contact.dist.shape[1])
         return batched

@@ -177,7 +177,8 @@ def test_expert_solves_task(task):
     assert m["success"].sum() >= 3, (task, m)
 
 
-def test_contact_buffer_overflow_raises():
+def test_contact_buffer_overflow_raises(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # MuJoCo writes its warning log (MUJOCO_LOG.TXT) to the working directory
     env0 = make_env("gear", num_worlds=1, backend="cpu", render=False)
     tiny = env0.xml.replace('<compiler angle="radian" autolimits="true"/>',
                             '<compiler angle="radian" autolimits="true"/><size memory="8K"/>')

@@ -39,9 +39,12 @@ def test_mjx_jax_matches_mujoco_c(task):
     cpu, cs, co, acts, cforces = _record(task)
     env = make_env(task, num_worlds=1, backend="mjx_jax", render=False, ft_noise=None, mjx_fast_compile=True)
     state, obs = env.reset(seed=2)
-    np.testing.assert_allclose(obs["state"], cpu.reset(seed=2)[1]["state"], atol=1e-5)
-    at_rest = np.abs(obs["force"][0, : obs["force_count"][0], :3]).max()
-    assert at_rest < 0.05, f"compensated F/T at rest reads {at_rest} N in MJX"
+    _, cobs = cpu.reset(seed=2)
+    np.testing.assert_allclose(obs["state"], cobs["state"], atol=1e-5)
+    # the settle frame's compensated F/T (free space: only the grasp settling, ~0.1 N) agrees between backends
+    n = obs["force_count"][0]
+    np.testing.assert_allclose(obs["force"][0, :n], cobs["force"][0, :n], atol=0.02)
+    assert np.abs(obs["force"][0, :n, :3]).max() < 0.2
     jforces = []
     for a in acts:
         state, obs = env.step(state, a)
