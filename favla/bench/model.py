@@ -1,0 +1,232 @@
+"""Model speed benchmark (not a test): prefill, one ``denoise`` call (K Euler steps) and the full cycle.
+
+    python -m favla.bench.model --config favla_small
+    python -m favla.bench.model --config favla_full --dtype bfloat16 --batch-sizes 1 8 --out experiments/results/bench_model_h100.json
+
+For every batch size: jit-compile (compile time recorded), warm up, then time ``--runs`` calls of each path with
+``block_until_ready`` and report the median (and p10/p90) in milliseconds. Memory: parameter bytes, KV-cache bytes,
+XLA's compiled temp/argument/output sizes for each path, and on accelerators the device's peak bytes in use.
+Random parameters from ``init_params`` (speed does not depend on the values). ``--dtype bfloat16`` sets both the
+compute dtype and the parameter storage dtype (what inference on an accelerator uses).
+
+Results are printed as a table and merged into ``--out`` (JSON list of records; a record with the same
+config/dtype/batch/device is replaced) and a Markdown table next to it (``.md``). Each record carries device, jax
+version, git commit and date. When ``favla.bench.flops`` is available, the analytical FLOPs of each path and the
+achieved GFLOP/s are added.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import json
+import os
+import pathlib
+import platform
+import statistics
+import subprocess
+import time
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+
+from favla.models import config as mcfg
+from favla.models import model
+from favla.models.testing import make_obs
+
+_REPO = pathlib.Path(__file__).resolve().parents[2]
+
+
+def _git_commit() -> str | None:
+    try:
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=_REPO, capture_output=True, text=True,
+                             timeout=10)
+        return out.stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def _time(fn: Callable[[], Any], runs: int, warmup: int) -> dict[str, float]:
+    for _ in range(warmup):
+        jax.block_until_ready(fn())
+    samples = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        samples.append((time.perf_counter() - t0) * 1e3)
+    samples.sort()
+    q = lambda f: samples[min(len(samples) - 1, int(f * len(samples)))]  # noqa: E731
+    return {"median_ms": statistics.median(samples), "p10_ms": q(0.1), "p90_ms": q(0.9), "runs": runs}
+
+
+def _nbytes(tree) -> int:
+    return int(sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(tree)))
+
+
+def _memory_analysis(compiled) -> dict[str, int] | None:
+    try:
+        m = compiled.memory_analysis()
+    except Exception:  # noqa: BLE001 - not every backend implements it
+        return None
+    if m is None:
+        return None
+    keys = ("temp_size_in_bytes", "argument_size_in_bytes", "output_size_in_bytes", "generated_code_size_in_bytes")
+    return {k.replace("_size_in_bytes", "_bytes"): int(getattr(m, k, 0)) for k in keys}
+
+
+def _peak_device_bytes() -> int | None:
+    try:
+        stats = jax.devices()[0].memory_stats()
+    except Exception:  # noqa: BLE001
+        return None
+    return int(stats["peak_bytes_in_use"]) if stats and "peak_bytes_in_use" in stats else None
+
+
+def _flops(cfg, b: int) -> dict[str, float] | None:
+    try:
+        from favla.bench import flops as fl
+    except Exception:  # noqa: BLE001 - optional: written by another workstream
+        return None
+    try:
+        return {
+            "prefill": fl.prefill_cost(cfg, b).flops,
+            "denoise": fl.denoise_cost(cfg, b).flops,
+            "cycle": fl.prefill_cost(cfg, b).flops + fl.denoise_cost(cfg, b).flops,
+        }
+    except Exception:  # noqa: BLE001
+        return None
+
+
+def bench_one(cfg: mcfg.ModelConfig, b: int, runs: int, warmup: int, params=None) -> dict[str, Any]:
+    """Benchmark prefill / denoise / cycle for one config and batch size."""
+    if params is None:
+        params = jax.jit(model.init_params, static_argnums=0)(cfg, jax.random.key(0))
+    obs = jax.device_put(make_obs(cfg, b))
+    noise = jax.random.normal(jax.random.key(1), (b, cfg.action_horizon, cfg.action_dim), jnp.float32)
+
+    prefill_j = jax.jit(model.prefill, static_argnums=1)
+    denoise_j = jax.jit(model.denoise, static_argnums=1)
+    cycle_j = jax.jit(lambda p, o, n: model.denoise(p, cfg, model.prefill(p, cfg, o), o, n))
+
+    rec: dict[str, Any] = {"batch_size": b}
+    t0 = time.perf_counter()
+    c_prefill = prefill_j.lower(params, cfg, obs).compile()
+    rec["compile_prefill_s"] = time.perf_counter() - t0
+    cache = c_prefill(params, obs)
+    t0 = time.perf_counter()
+    c_denoise = denoise_j.lower(params, cfg, cache, obs, noise).compile()
+    rec["compile_denoise_s"] = time.perf_counter() - t0
+    c_cycle = cycle_j.lower(params, obs, noise).compile()
+
+    rec["prefill"] = _time(lambda: c_prefill(params, obs), runs, warmup)
+    rec["denoise"] = _time(lambda: c_denoise(params, cache, obs, noise), runs, warmup)
+    rec["cycle"] = _time(lambda: c_cycle(params, obs, noise), runs, warmup)
+    rec["memory"] = {
+        "params_bytes": _nbytes(params),
+        "kv_cache_bytes": _nbytes((cache.k, cache.v)),
+        "prefill_compiled": _memory_analysis(c_prefill),
+        "denoise_compiled": _memory_analysis(c_denoise),
+        "device_peak_bytes": _peak_device_bytes(),
+    }
+    fl = _flops(cfg, b)
+    if fl:
+        rec["flops"] = fl
+        rec["achieved_gflops_s"] = {k: fl[k] / (rec[k]["median_ms"] * 1e-3) / 1e9 for k in fl}
+    return rec
+
+
+def _record_key(r: dict[str, Any]) -> tuple:
+    return (r["config"], r["dtype"], r["batch_size"], r["device"])
+
+
+def write_results(records: list[dict[str, Any]], out: pathlib.Path) -> None:
+    """Merge ``records`` into the JSON list at ``out`` (atomic write) and rewrite the Markdown table next to it."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    existing = json.loads(out.read_text()) if out.exists() else []
+    keys = {_record_key(r) for r in records}
+    merged = [r for r in existing if _record_key(r) not in keys] + records
+    tmp = out.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(merged, indent=1))
+    os.replace(tmp, out)
+    md = out.with_suffix(".md")
+    tmp = md.with_suffix(".md.tmp")
+    tmp.write_text(markdown_table(merged))
+    os.replace(tmp, md)
+
+
+def markdown_table(records: list[dict[str, Any]]) -> str:
+    lines = [
+        "# Model latency (`python -m favla.bench.model`)",
+        "",
+        "Median over timed runs after warm-up, `block_until_ready`; denoise = one call of K Euler steps; "
+        "cycle = prefill + one denoise call in one jit.",
+        "",
+        "| config | dtype | device | batch | prefill ms | denoise ms | cycle ms | params MB | KV cache MB | "
+        "commit | date |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in records:
+        m = r["memory"]
+        lines.append(
+            f"| {r['config']} | {r['dtype']} | {r['device']} | {r['batch_size']} | {r['prefill']['median_ms']:.2f} | "
+            f"{r['denoise']['median_ms']:.2f} | {r['cycle']['median_ms']:.2f} | {m['params_bytes'] / 1e6:.1f} | "
+            f"{m['kv_cache_bytes'] / 1e6:.2f} | {r.get('commit')} | {r['date'][:10]} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
+    parser = argparse.ArgumentParser(description="FAVLA model latency benchmark")
+    parser.add_argument("--config", default="favla_small")
+    parser.add_argument("--dtype", choices=mcfg.DTYPES, default=None, help="compute + param dtype (default: config's)")
+    parser.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 8])
+    parser.add_argument("--runs", type=int, default=20)
+    parser.add_argument("--warmup", type=int, default=3)
+    parser.add_argument("--denoise-steps", type=int, default=None, help="override num_denoise_steps (default 10)")
+    parser.add_argument("--out", default=None, help="JSON path (default experiments/results/bench_model_<platform>.json)")
+    parser.add_argument("--no-write", action="store_true")
+    args = parser.parse_args(argv)
+
+    from favla.cache import enable_compilation_cache
+
+    enable_compilation_cache()
+    overrides: dict[str, Any] = {}
+    if args.dtype:
+        overrides.update(dtype=args.dtype, param_dtype=args.dtype)
+    if args.denoise_steps:
+        overrides["num_denoise_steps"] = args.denoise_steps
+    cfg = mcfg.get_model_config(args.config, **overrides)
+    dev = jax.devices()[0]
+    common = {
+        "config": args.config,
+        "dtype": cfg.dtype,
+        "num_denoise_steps": cfg.num_denoise_steps,
+        "device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}",
+        "host": platform.node(),
+        "cpu_count": os.cpu_count(),
+        "load_avg_1min_at_start": os.getloadavg()[0],  # the CPU is shared: high load inflates CPU timings
+        "jax_version": jax.__version__,
+        "commit": _git_commit(),
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+    }
+    params = jax.jit(model.init_params, static_argnums=0)(cfg, jax.random.key(0))
+    records = []
+    print(f"{'config':>14s} {'dtype':>9s} {'b':>3s} {'prefill ms':>11s} {'denoise ms':>11s} {'cycle ms':>9s} "
+          f"{'compile s':>9s}  device={common['device']}")
+    for b in args.batch_sizes:
+        rec = {**common, **bench_one(cfg, b, args.runs, args.warmup, params)}
+        records.append(rec)
+        print(f"{args.config:>14s} {cfg.dtype:>9s} {b:>3d} {rec['prefill']['median_ms']:>11.2f} "
+              f"{rec['denoise']['median_ms']:>11.2f} {rec['cycle']['median_ms']:>9.2f} "
+              f"{rec['compile_prefill_s'] + rec['compile_denoise_s']:>9.1f}", flush=True)
+    if not args.no_write:
+        out = pathlib.Path(args.out or _REPO / "experiments" / "results" / f"bench_model_{dev.platform}.json")
+        write_results(records, out)
+        print(f"wrote {out} and {out.with_suffix('.md')}")
+    return records
+
+
+if __name__ == "__main__":
+    main()
