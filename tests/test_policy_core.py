@@ -287,3 +287,20 @@ def test_per_frame_force_and_report_writers(tmp_path):
     p = report.write_json(tmp_path / "r.json", {"x": np.float32(np.nan), "y": np.arange(2)})
     assert p.read_text().count("null") == 1
     assert report.plot_success({"a": s}, tmp_path / "s.png").stat().st_size > 0
+
+
+def test_no_recompilation_after_warmup():
+    from favla.policy import runtime as rt
+
+    for f in (rt._prefill_step, rt._ae_step, rt._act_step):
+        f._clear_cache()
+    cfg = RuntimeConfig(mode="adaptive", n_max=4, cycle_length=4, execution_horizon=H)
+    pol = FastSlowPolicy({"scale": jnp.float32(1.0)}, STUB, StubBuilder(), cfg)
+    raw = _raw(3, np.array([0.0, 0.5, 1.0], np.float32))
+    pol.warmup(raw)
+    sizes = [f._cache_size() for f in (rt._prefill_step, rt._ae_step, rt._act_step)]
+    for seed in (0, 1):
+        pol.reset(raw, episode_seed=seed)
+        for _ in range(13):
+            pol.step(raw)
+    assert [f._cache_size() for f in (rt._prefill_step, rt._ae_step, rt._act_step)] == sizes

@@ -278,13 +278,24 @@ class FastSlowPolicy:
 
     def warmup(self, raw_obs: dict) -> float:
         """Compile (or load from the persistent cache) every jitted function on this batch shape, outside any
-        timed episode; leaves the policy un-reset (call ``reset`` next). Returns the seconds it took."""
+        timed episode; leaves the policy un-reset (call ``reset`` next). Returns the seconds it took.
+
+        Runs one cycle and the next cycle's first step, then one AE call and one ensemble-only step on a buffer that
+        a previous call produced: jit specializes on whether its inputs are fresh (uncommitted) or outputs of an
+        earlier computation (committed), so both variants of each function are compiled here.
+        """
         t0 = time.perf_counter()
         self.reset(raw_obs)
-        self.step(raw_obs)  # step 0: prefill + AE call + ensemble (offset 0 always calls the AE)
-        out = _act_step(self.spec, self.buf, jnp.asarray(1, jnp.int32), self._scale, self._offset, self._low,
-                        self._high, self._clip)
-        jax.block_until_ready(out)
+        for _ in range(self.config.cycle_length + 1):
+            self.step(raw_obs)
+        obs = self.builder(raw_obs)
+        call = jnp.ones((self._b,), bool)
+        t = jnp.asarray(self.t, jnp.int32)
+        buf, a, c = _ae_step(self.spec, self.params, self.cache, obs, self.noise, self.buf, call, t, self._scale,
+                             self._offset, self._low, self._high, self._clip)
+        for b in (buf, self.buf):
+            jax.block_until_ready(_act_step(self.spec, b, t, self._scale, self._offset, self._low, self._high,
+                                            self._clip))
         self._b = None
         self.records = []
         return time.perf_counter() - t0
