@@ -121,7 +121,7 @@ def main(argv=None) -> dict:
               f"{100 * results[st.label]['policy_share']:.1f}%", flush=True)
     out = {
         "command": "python -m favla.bench.eval " + " ".join(sys.argv[1:] if argv is None else argv),
-        "commit": git_commit(), "machine": machine_info(),
+        "commit": git_commit(), "machine": machine_info(), "loadavg_at_end": list(os.getloadavg()),
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "model": cfg.name, "weights": args.checkpoint or "random init", "task": args.task, "image_size": size,
         "trials": args.trials, "num_worlds": nw, "cycle_length": cycle, "full_length_episodes": True,
@@ -142,7 +142,8 @@ def main(argv=None) -> dict:
           + report.markdown_table(header, rows)
           + f"\nLatencies are per control step for the whole batch of {nw} worlds.\n\n"
           f"Command: `{out['command']}` — commit {out['commit']}, {out['date']}, {out['machine']['platform']}, "
-          f"{out['machine']['cpus']} CPUs (shared with other jobs while measured).\n")
+          f"{out['machine']['cpus']} CPUs, load average {out['loadavg_at_end'][1]:.1f} (5 min) at the end: the CPUs "
+          f"were shared with other jobs while measured.\n")
     path = pathlib.Path(args.json)
     report.write_json(path, out)
     report.write_text_atomic(path.with_suffix(".md"), md)
