@@ -1,0 +1,92 @@
+"""Measure the two hardware ceilings the floors in ``favla.bench.flops`` are divided by.
+
+- matmul rate: a large bf16 matrix product (default 8192^3, float32 accumulation as XLA/cuBLAS do), random normal
+  operands (never zeros: they can run faster than real data), several operand sets rotated.
+- HBM bandwidth: a large device-to-device elementwise pass ``y = x + 1`` over a buffer far larger than L2, counting
+  bytes read plus bytes written.
+
+Each is jitted, warmed up, then timed call by call with ``block_until_ready`` (host clock after the device is done);
+the median over the repeats is reported, with min/max for the spread.
+
+    python -m favla.bench.roofline [--size 8192] [--copy-gib 2] [--json out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+
+
+def time_fn(fn: Callable[..., Any], args_list: list[tuple], warmup: int = 3, repeats: int = 20) -> dict[str, float]:
+    """Median/min/max wall time (ms) of ``fn(*args)`` with a device sync after each call; rotates ``args_list``."""
+    for i in range(warmup):
+        jax.block_until_ready(fn(*args_list[i % len(args_list)]))
+    times = []
+    for i in range(repeats):
+        args = args_list[i % len(args_list)]
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append((time.perf_counter() - t0) * 1e3)
+    return {"median_ms": statistics.median(times), "min_ms": min(times), "max_ms": max(times), "n": repeats}
+
+
+def matmul_rate(size: int = 8192, dtype=jnp.bfloat16, sets: int = 3, repeats: int = 20) -> dict[str, float]:
+    """TFLOP/s of a ``size^3`` matrix product (2 * size^3 FLOPs)."""
+    keys = jax.random.split(jax.random.key(0), 2 * sets)
+    args = [
+        (jax.random.normal(keys[2 * i], (size, size), dtype), jax.random.normal(keys[2 * i + 1], (size, size), dtype))
+        for i in range(sets)
+    ]
+    f = jax.jit(lambda a, b: jnp.matmul(a, b, preferred_element_type=jnp.float32).astype(dtype))
+    t = time_fn(f, args, repeats=repeats)
+    fl = 2.0 * size**3
+    return {"size": size, "dtype": jnp.dtype(dtype).name, **t, "tflops": fl / (t["median_ms"] * 1e-3) / 1e12,
+            "tflops_best": fl / (t["min_ms"] * 1e-3) / 1e12}
+
+
+def copy_bandwidth(gib: float = 2.0, sets: int = 2, repeats: int = 20) -> dict[str, float]:
+    """TB/s of ``y = x + 1`` over ``gib`` GiB of bf16 (read + write counted)."""
+    n = int(gib * 2**30) // 2
+    keys = jax.random.split(jax.random.key(1), sets)
+    args = [(jax.random.normal(k, (n,), jnp.bfloat16),) for k in keys]
+    f = jax.jit(lambda x: x + jnp.asarray(1, x.dtype))
+    t = time_fn(f, args, repeats=repeats)
+    nbytes = 2.0 * n * 2
+    return {"gib": gib, **t, "tb_s": nbytes / (t["median_ms"] * 1e-3) / 1e12,
+            "tb_s_best": nbytes / (t["min_ms"] * 1e-3) / 1e12}
+
+
+def measure(size: int = 8192, copy_gib: float = 2.0) -> dict[str, Any]:
+    """Both ceilings plus the device's name."""
+    dev = jax.devices()[0]
+    return {
+        "device": getattr(dev, "device_kind", str(dev)),
+        "platform": dev.platform,
+        "jax": jax.__version__,
+        "matmul": matmul_rate(size),
+        "copy": copy_bandwidth(copy_gib),
+    }
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description="Measure the bf16 matmul rate and the HBM copy bandwidth")
+    parser.add_argument("--size", type=int, default=8192)
+    parser.add_argument("--copy-gib", type=float, default=2.0)
+    parser.add_argument("--json", default=None, help="also write the result here")
+    args = parser.parse_args(argv)
+    res = measure(args.size, args.copy_gib)
+    print(f"{res['device']}: matmul {res['matmul']['tflops']:.1f} TFLOP/s (bf16 {args.size}^3, median), "
+          f"copy {res['copy']['tb_s']:.3f} TB/s (read+write, median)")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(res, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
