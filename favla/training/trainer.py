@@ -147,11 +147,14 @@ class Trainer:
             donate_argnums=0,
         )(params, self.train_rng)
 
-    def restore_state(self, mngr) -> tstate.TrainState:
-        template = jax.tree.map(
+    def abstract_state_with_shardings(self) -> tstate.TrainState:
+        """The train state as ShapeDtypeStructs carrying this run's shardings (restore target, AOT lowering)."""
+        return jax.tree.map(
             lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), self.abstract_state, self.state_sh
         )
-        return ckpt.restore_train_state(mngr, template)
+
+    def restore_state(self, mngr) -> tstate.TrainState:
+        return ckpt.restore_train_state(mngr, self.abstract_state_with_shardings())
 
     # ------------------------------------------------------------------ step
     def lr_at(self, step: int) -> float:

@@ -1,0 +1,248 @@
+"""Training-step benchmark (not a test): samples/s, step time, memory.
+
+    python -m favla.bench.train --config demo
+    python -m favla.bench.train --config gear --model-size tiny --batch-size 8
+    python -m favla.bench.train --config gear_paper --batch-size 8 --out experiments/results/bench_train_h100.json
+        # full-size FAVLA, LoRA on, bf16 compute on an accelerator (dtype auto): the paper's training setting
+
+What is timed: the jitted train step of ``favla.training.trainer.Trainer`` (the exact function training runs: loss,
+backward, clip, AdamW, EMA, donated state) on batches already on the device, ``--steps`` times after ``--warmup``
+steps, each followed by ``block_until_ready``; the median (p10/p90) step time and ``batch_size / median`` samples/s
+are reported. Compile time (first call) is reported separately, and so is the host data loader's throughput
+(``loader_samples_per_s``: decoding PNGs, building observations, normalizing, on the loader's threads), which has to
+exceed the step's samples/s for the accelerator to stay busy.
+
+Data: the config's dataset when it exists, else a synthetic dataset in the contract's LeRobot layout at the model's
+image size (``favla.data.synthetic``) in a temporary directory; speed does not depend on the content.
+
+Memory: XLA's compiled memory analysis of the step (arguments, outputs, temporaries), the peak bytes in use on an
+accelerator (``device.memory_stats()``), and the host process's peak RSS.
+
+Results are printed as a table and merged into ``--out`` (JSON list; a record with the same config, size, batch,
+dtype, LoRA and device is replaced) plus a Markdown table next to it. Records carry device, jax version, git commit,
+date and the host load average (the CPU here is shared, so CPU timings are noisy).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import json
+import os
+import pathlib
+import resource
+import statistics
+import subprocess
+import tempfile
+import time
+from typing import Any
+
+_REPO = pathlib.Path(__file__).resolve().parents[2]
+
+
+def _git_commit() -> str | None:
+    try:
+        r = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=_REPO, capture_output=True, text=True,
+                           timeout=10)
+        return r.stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def _quantile(xs: list[float], q: float) -> float:
+    s = sorted(xs)
+    return s[min(len(s) - 1, int(q * len(s)))]
+
+
+def bench(cfg, *, steps: int, warmup: int, data_dir: str | None = None) -> dict[str, Any]:
+    import jax
+    import numpy as np
+
+    from favla.data.synthetic import make_synthetic_dataset
+    from favla.training import state as tstate
+    from favla.training.trainer import Trainer, build_model_config
+
+    model_cfg, _ = build_model_config(cfg)
+    tmp = tempfile.TemporaryDirectory(prefix="favla-bench-train-")
+    source = "dataset"
+    if data_dir is not None:
+        cfg = dataclasses.replace(cfg, data_dir=data_dir)
+    if not (cfg.resolved_data_dir / "meta" / "info.json").is_file():
+        root = make_synthetic_dataset(pathlib.Path(tmp.name) / "data", num_episodes=2,
+                                      lengths=[max(cfg.batch_size, 16)] * 2, image_size=model_cfg.image_size)
+        cfg = dataclasses.replace(cfg, data_dir=str(root))
+        source = "synthetic"
+    cfg = dataclasses.replace(cfg, checkpoint_dir=str(pathlib.Path(tmp.name) / "ckpt"), wandb_mode="disabled",
+                              progress_bar=False)
+
+    trainer = Trainer(cfg)
+    t0 = time.perf_counter()
+    state = trainer.init_state()
+    jax.block_until_ready(state)
+    init_s = time.perf_counter() - t0
+
+    it = trainer.data.iterator(0)
+    n_batches = min(steps + warmup + 1, 8)
+    batches = [next(it) for _ in range(n_batches)]
+    # Host loader throughput on its own (threads, prefetch): time further batches.
+    t0 = time.perf_counter()
+    n_load = 8
+    for _ in range(n_load):
+        jax.block_until_ready(next(it))
+    loader_sps = n_load * cfg.batch_size / (time.perf_counter() - t0)
+    it.close()
+
+    t0 = time.perf_counter()
+    state, m = trainer.step(state, batches[0], 0)
+    jax.block_until_ready(m)
+    first_s = time.perf_counter() - t0
+    mem = None
+    try:
+        lowered = trainer._jit_step.lower(trainer.abstract_state_with_shardings(),
+                                          jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype,
+                                                                                      sharding=x.sharding),
+                                                       batches[0]), np.float32(0.0))
+        ma = lowered.compile().memory_analysis()
+        if ma is not None:
+            mem = {k: int(getattr(ma, k)) for k in ("argument_size_in_bytes", "output_size_in_bytes",
+                                                     "temp_size_in_bytes", "generated_code_size_in_bytes")
+                   if hasattr(ma, k)}
+    except Exception as e:  # memory analysis is best effort (not every backend implements it)
+        mem = {"error": str(e)[:200]}
+    times = []
+    for i in range(1, warmup + steps + 1):
+        t0 = time.perf_counter()
+        state, m = trainer.step(state, batches[i % n_batches], i)
+        jax.block_until_ready(m)
+        if i > warmup:
+            times.append(time.perf_counter() - t0)
+    loss = float(m["loss"])
+    dev = jax.devices()[0]
+    peak_dev = None
+    try:
+        stats = dev.memory_stats()
+        peak_dev = int(stats["peak_bytes_in_use"]) if stats and "peak_bytes_in_use" in stats else None
+    except Exception:
+        peak_dev = None
+    med = statistics.median(times)
+    n_params = int(sum(np.prod(x.shape) for x in jax.tree.leaves(state.params)))
+    n_train = int(sum(np.prod(x.shape) for x in tstate.split_leaves(state.params, state.trainable)[0]))
+    tmp.cleanup()
+    return {
+        "config": cfg.name,
+        "variant": cfg.variant,
+        "model_size": cfg.model_size,
+        "batch_size": cfg.batch_size,
+        "dtype": model_cfg.dtype,
+        "lora": model_cfg.lora is not None,
+        "ema": cfg.ema_decay is not None,
+        "augment": cfg.augment,
+        "remat": getattr(model_cfg, "remat", None),
+        "data": source,
+        "params": n_params,
+        "trainable_params": n_train,
+        "steps_timed": len(times),
+        "step_ms_median": 1e3 * med,
+        "step_ms_p10": 1e3 * _quantile(times, 0.1),
+        "step_ms_p90": 1e3 * _quantile(times, 0.9),
+        "samples_per_s": cfg.batch_size / med,
+        "loader_samples_per_s": loader_sps,
+        "compile_plus_first_step_s": first_s,
+        "init_s": init_s,
+        "xla_memory_bytes": mem,
+        "device_peak_bytes": peak_dev,
+        "host_peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "final_loss": loss,
+        "device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}",
+        "n_devices": len(jax.devices()),
+        "jax": jax.__version__,
+        "commit": _git_commit(),
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "load_avg_1m": os.getloadavg()[0],
+        "cpu_count": os.cpu_count(),
+    }
+
+
+def _key(r: dict[str, Any]) -> tuple:
+    return (r["config"], r["model_size"], r["batch_size"], r["dtype"], r["lora"], r["device"], r["n_devices"])
+
+
+def markdown(records: list[dict[str, Any]]) -> str:
+    head = ("| config | size | batch | dtype | LoRA | device | params | trainable | step ms (median) | p10-p90 | "
+            "samples/s | loader samples/s | compile s | XLA temp MB | peak MB | commit | date |")
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    for r in records:
+        mem = r.get("xla_memory_bytes") or {}
+        temp = mem.get("temp_size_in_bytes")
+        peak = r.get("device_peak_bytes")
+        peak_mb = peak / 2**20 if peak else r.get("host_peak_rss_mb")
+        lines.append(
+            f"| {r['config']} | {r['model_size']} | {r['batch_size']} | {r['dtype']} | {r['lora']} | {r['device']} | "
+            f"{r['params'] / 1e6:.2f}M | {r['trainable_params'] / 1e6:.2f}M | {r['step_ms_median']:.1f} | "
+            f"{r['step_ms_p10']:.1f}-{r['step_ms_p90']:.1f} | {r['samples_per_s']:.1f} | "
+            f"{r['loader_samples_per_s']:.0f} | {r['compile_plus_first_step_s']:.1f} | "
+            f"{'' if temp is None else f'{temp / 2**20:.0f}'} | {peak_mb:.0f}{'' if peak else ' (host RSS)'} | "
+            f"{r['commit']} | {r['date']} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def write(records: list[dict[str, Any]], out: pathlib.Path) -> None:
+    out.parent.mkdir(parents=True, exist_ok=True)
+    old = json.loads(out.read_text()) if out.is_file() else []
+    keys = {_key(r) for r in records}
+    merged = [r for r in old if _key(r) not in keys] + records
+    tmp = out.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(merged, indent=2))
+    tmp.replace(out)
+    md = out.with_suffix(".md")
+    md.write_text("# Training-step benchmark (`python -m favla.bench.train`)\n\n" + markdown(merged))
+
+
+def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--config", required=True, help="name in the configs registry")
+    p.add_argument("--model-size", choices=["full", "small", "tiny"])
+    p.add_argument("--batch-size", type=int, nargs="+", help="one or more batch sizes")
+    p.add_argument("--dtype", choices=["auto", "float32", "bfloat16"])
+    p.add_argument("--lora", choices=["auto", "on", "off"])
+    p.add_argument("--model-overrides", nargs="*", default=None)
+    p.add_argument("--fsdp-devices", type=int)
+    p.add_argument("--augment", choices=["on", "off"])
+    p.add_argument("--data-dir")
+    p.add_argument("--steps", type=int, default=10)
+    p.add_argument("--warmup", type=int, default=2)
+    p.add_argument("--out", type=pathlib.Path, default=None, help="JSON results file to merge into")
+    a = p.parse_args(argv)
+
+    from favla.cache import enable_compilation_cache
+
+    enable_compilation_cache()
+    import configs
+
+    base = configs.get_config(a.config)
+    repl: dict[str, Any] = {}
+    for field, val in (("model_size", a.model_size), ("dtype", a.dtype), ("lora", a.lora),
+                       ("fsdp_devices", a.fsdp_devices)):
+        if val is not None:
+            repl[field] = val
+    if a.model_overrides is not None:
+        repl["model_overrides"] = tuple(a.model_overrides)
+    if a.augment is not None:
+        repl["augment"] = a.augment == "on"
+    records = []
+    for b in a.batch_size or [base.batch_size]:
+        cfg = dataclasses.replace(base, batch_size=b, **repl)
+        r = bench(cfg, steps=a.steps, warmup=a.warmup, data_dir=a.data_dir)
+        records.append(r)
+        print(markdown([r]).splitlines()[-1], flush=True)
+    print(markdown(records))
+    if a.out is not None:
+        write(records, a.out)
+        print(f"wrote {a.out} and {a.out.with_suffix('.md')}")
+    return records
+
+
+if __name__ == "__main__":
+    main()
