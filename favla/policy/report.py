@@ -166,7 +166,7 @@ def plot_frequency_trace(
     f = np.asarray(trace["force"])
     for i, name in enumerate(["fx", "fy", "fz"]):
         axes[0].plot(t, f[:, i], lw=1, label=name)
-    axes[0].plot(t, np.linalg.norm(f[:, :3], axis=-1), "k", lw=1.2, label="|F|")
+    axes[0].plot(t, np.linalg.norm(f[:, :3], axis=-1), "k--", lw=0.8, label="|F|")  # dashed: often overlaps fz
     axes[0].set_ylabel("force (N)")
     axes[0].legend(fontsize=7, ncol=4)
     axes[0].set_title("(a) raw force", fontsize=9, loc="left")
