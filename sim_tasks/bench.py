@@ -74,13 +74,15 @@ def bench_mujoco_c(model, snaps, steps_per_snap=400) -> float:
     return total / t
 
 
-def bench_api(task, backend, worlds, actions, *, frames, render=False, image_size=96):
+def bench_api(task, backend, worlds, actions, *, frames, render=False, image_size=96, fast_compile=False):
     from sim_tasks import make_env
     from sim_tasks.robot import SUBSTEPS
 
     t0 = time.perf_counter()
-    env = make_env(task, num_worlds=worlds, backend=backend, render=render, image_size=image_size)
+    kw = {"mjx_fast_compile": True} if fast_compile else {}
+    env = make_env(task, num_worlds=worlds, backend=backend, render=render, image_size=image_size, **kw)
     state, obs = env.reset(0)
+    env.render_enabled = False  # physics timing without rendering; rendering is timed separately below
     setup = time.perf_counter() - t0
     reps = int(np.ceil(worlds / actions.shape[1]))
     acts = np.concatenate([actions] * reps, axis=1)[:, :worlds]
@@ -124,6 +126,8 @@ def main(argv=None) -> int:
     p.add_argument("--image-size", type=int, default=96)
     p.add_argument("--out", default="experiments/results/sim_bench")
     p.add_argument("--skip-cpu", action="store_true", help="only the MJX backends (e.g. on a GPU machine)")
+    p.add_argument("--mjx-fast-compile", action="store_true",
+                   help="XLA opt level 0 for MJX (minutes less compile on a small CPU, slower steps)")
     a = p.parse_args(argv)
     from favla.cache import enable_compilation_cache
 
@@ -151,7 +155,9 @@ def main(argv=None) -> int:
             res["mjx_warp"] = "not run: warp-lang not installed (pip install -e .[warp])"
         for be in backends:
             for w in a.mjx_worlds:
-                r = bench_api(task, be, w, actions, frames=3 if jax.default_backend() == "cpu" else 10)
+                r = bench_api(task, be, w, actions, frames=3 if jax.default_backend() == "cpu" else 10,
+                              fast_compile=a.mjx_fast_compile)
+                r["fast_compile"] = a.mjx_fast_compile
                 r["ratio_to_mujoco_c"] = r["physics_steps_per_s"] / res["mujoco_c_steps_per_s"]
                 res["runs"].append(r)
                 print(json.dumps({"task": task, **r}), flush=True)

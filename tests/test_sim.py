@@ -95,7 +95,6 @@ def test_ft_reads_known_pressing_force():
     """Pressing the held eraser on the board: F/T fz equals the summed contact normal force and the impedance law."""
     env = make_env("wipe", num_worlds=1, backend="cpu", render=False, ft_noise=None)
     state, obs = env.reset(seed=1)
-    priv = env.privileged(state)
     # move over the board centre, flat, then press 6 mm below first contact
     for _ in range(60):
         p = env.privileged(state)
@@ -124,7 +123,7 @@ def test_ft_reads_known_pressing_force():
     assert normal > 4.0, "the eraser presses on the board"
     assert abs(fz - normal) < 0.05 * normal + 0.1
     # impedance: contact force = kp * (z - z_target) + held weight (the arm carries the eraser's weight)
-    z, zt = priv and env.privileged(state)["ee_pose"][0, 2], state.target[0, 2]
+    z, zt = env.privileged(state)["ee_pose"][0, 2], state.target[0, 2]
     expected = robot.KP_POS * (z - zt) + env.ids.held_mass * 9.81
     assert abs(fz - expected) < 0.1 * expected
 
