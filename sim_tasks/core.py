@@ -106,13 +106,20 @@ def compensate_ft(xp, ids: ModelIds, sensordata, xipos, site_xpos, site_xmat, he
     up = xp.asarray([0.0, 0.0, GRAVITY])
     f_w = masses[..., None] * up  # [B, nb, 3] force that holds each body up (world)
     r = pos - site_xpos[:, None, :]
-    t_w = xp.cross(r, f_w).sum(axis=1)
+    t_w = _cross(xp, r, f_w).sum(axis=1)
     f_w = f_w.sum(axis=1)
     rot = site_xmat.reshape(-1, 3, 3)  # columns = site axes in world
     f_s = xp.einsum("bji,bj->bi", rot, f_w)
     t_s = xp.einsum("bji,bj->bi", rot, t_w)
     static = xp.concatenate([f_s, t_s], axis=-1)
     return static - raw
+
+
+def _cross(xp, a, b):
+    """Cross product over the last axis (explicit: numpy's np.cross is slow on tiny arrays)."""
+    return xp.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
+                     a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
 
 
 def sample_schedule(frame_index: int) -> list[int]:

@@ -291,18 +291,15 @@ class Env:
         b = self.num_worlds
         ft = np.zeros((b, n, 6))
         if n:
-            raw = np.array([r[0] for r in res])  # [B, n, 6]
-            xip = np.array([r[1] for r in res])  # [B, n, nb, 3]
-            sp = np.array([r[2] for r in res])
-            sm = np.array([r[3] for r in res])
-            nb = len(tb)
-            for k in range(n):
-                full_xipos = np.zeros((b, m.nbody, 3))
-                full_xipos[:, bodies] = xip[:, k]
-                sd = np.zeros((b, m.nsensordata))
-                sd[:, ids.ft_sensor_adr : ids.ft_sensor_adr + 6] = raw[:, k]
-                ft[:, k] = core.compensate_ft(np, ids, sd, full_xipos, sp[:, k], sm[:, k], held)
-            del nb
+            raw = np.array([r[0] for r in res]).reshape(b * n, 6)
+            xip = np.array([r[1] for r in res]).reshape(b * n, len(bodies), 3)
+            sp = np.array([r[2] for r in res]).reshape(b * n, 3)
+            sm = np.array([r[3] for r in res]).reshape(b * n, 9)
+            full_xipos = np.zeros((b * n, m.nbody, 3))
+            full_xipos[:, bodies] = xip
+            sd = np.zeros((b * n, m.nsensordata))
+            sd[:, ids.ft_sensor_adr : ids.ft_sensor_adr + 6] = raw
+            ft = core.compensate_ft(np, ids, sd, full_xipos, sp, sm, np.repeat(held, n)).reshape(b, n, 6)
         return ft.astype(np.float32), self._view_cpu(state.data)
 
     def _view_cpu(self, datas) -> dict:
