@@ -26,7 +26,22 @@ The mapping from OUR parameter paths to these names is the rename table document
 - model parameters the table marks as new (force TCN, adapter, variance token/head, baseline extras, LoRA factors)
   keep their fresh initialization;
 - anything else is an error listing the keys: model parameters that should have come from the checkpoint but are
-  not in it, checkpoint keys the model does not use, and shape mismatches.
+  not in it, checkpoint keys the model does not use, and shape mismatches;
+- TA-VLA widens ``action_in_proj``/``action_out_proj`` by the future-force channels: pi0's weights fill the leading
+  slice, the extra rows/columns stay fresh.
+
+What a pi0-initialized model computes before any training (same inputs, same noise; tiny models, checked by
+``tests/test_train.py`` where marked, the rest by a one-off script, max |diff| relative to the action scale):
+
+- ``pi0``: exactly pi0's actions (tested, bit-identical).
+- ``favla`` with ``use_prefix_force=False, use_variance_head=False``: exactly pi0 (tested, <= 1e-5) -- the force
+  adapter's output projection is zero-initialized, so the fast expert starts as pi0's.
+- ``forcevla``: exactly pi0 (0.0; the fusion output projection is zero-initialized).
+- ``favla``, ``favla_adapter_only``, ``pi0_force``: NOT identical (~15%): the TCN force tokens (and FAVLA's variance
+  query token) are extra prefix tokens that every prefix and suffix token attends to, which changes the softmax
+  weights even though pi0's weights are untouched. Gating them would need an attention bias the model does not
+  have; fine-tuning adapts quickly because everything else starts at pi0.
+- ``ta_vla``: NOT identical (~17%): its force token is an extra suffix token the action tokens attend to.
 """
 
 from __future__ import annotations
