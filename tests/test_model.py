@@ -28,11 +28,6 @@ prefill = jax.jit(model.prefill, static_argnums=1)
 denoise = jax.jit(model.denoise, static_argnums=1)
 
 
-@jax.jit
-def _noop(x):
-    return x
-
-
 def _reference_actions(params, cfg, obs, noise):
     """The same sampling done WITHOUT a cache: every Euler step runs one full [prefix; suffix] forward pass."""
     x1 = model._expand_noise(cfg, noise, noise.shape[0])
@@ -121,7 +116,7 @@ def test_prefix_isolation(setups):
 
 
 def test_force_adapter_on_off(setups):
-    noise = _noise(cfg := setups["favla"][0])
+    noise = _noise(setups["favla"][0])
     for variant, expect_change in (("favla", True), ("favla_adapter_only", True), ("pi0_force", False), ("pi0", False)):
         cfg, params = setups[variant]
         obs = make_obs(cfg, B, seed=0)

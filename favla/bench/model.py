@@ -18,7 +18,6 @@ achieved GFLOP/s are added.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import datetime
 import json
 import os

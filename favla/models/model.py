@@ -11,6 +11,7 @@ Public API (``cfg`` is a hashable ``ModelConfig``: jit with ``static_argnums=1``
     actions = sample_actions(params, cfg, rng, obs, noise=None)
     noise = make_noise(cfg, rng, batch_size)           # [b, H, flow_dim], the distribution used in training
     mask = trainable_mask(params, cfg)                 # LoRA freeze mask (all True when cfg.lora is None)
+    validate_obs(cfg, obs)                             # eager InputError check (NaN checks need concrete arrays)
 
 How the paper reads in code
 ---------------------------
@@ -84,7 +85,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 from flax import struct
-from jaxtyping import Array, Bool, Float, Int
+from jaxtyping import Array, Bool, Float
 
 from favla import types
 from favla.models import force as force_mod
@@ -169,6 +170,14 @@ def _lora_scales(cfg: ModelConfig) -> tuple[float, float]:
 # ------------------------------------------------------------------------------------------------------ validation
 def _check(name: str, x: Any, shape: tuple, kind: str = "float", finite: bool = True) -> None:
     types._check_array(name, x, shape, kind, finite)
+
+
+def validate_obs(cfg: ModelConfig, obs: Observation) -> None:
+    """Eager check of every observation field (shape, dtype, finiteness) against ``cfg``; raises ``InputError``.
+
+    The public functions call it too, but inside ``jax.jit`` the values are tracers and only shapes/dtypes can be
+    checked: call this on the concrete arrays before a jitted call to also catch NaN/Inf."""
+    _validate_obs(cfg, obs)
 
 
 def _validate_obs(cfg: ModelConfig, obs: Observation) -> None:
