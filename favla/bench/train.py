@@ -170,7 +170,7 @@ def _key(r: dict[str, Any]) -> tuple:
 
 def markdown(records: list[dict[str, Any]]) -> str:
     head = ("| config | size | batch | dtype | LoRA | device | params | trainable | step ms (median) | p10-p90 | "
-            "samples/s | loader samples/s | compile s | XLA temp MB | peak MB | commit | date |")
+            "samples/s | loader samples/s | compile s | XLA temp MB | peak MB | host load (1 min) | commit | date |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in records:
         mem = r.get("xla_memory_bytes") or {}
@@ -183,7 +183,7 @@ def markdown(records: list[dict[str, Any]]) -> str:
             f"{r['step_ms_p10']:.1f}-{r['step_ms_p90']:.1f} | {r['samples_per_s']:.1f} | "
             f"{r['loader_samples_per_s']:.0f} | {r['compile_plus_first_step_s']:.1f} | "
             f"{'' if temp is None else f'{temp / 2**20:.0f}'} | {peak_mb:.0f}{'' if peak else ' (host RSS)'} | "
-            f"{r['commit']} | {r['date']} |"
+            f"{r['load_avg_1m']:.1f} / {r['cpu_count']} cores | {r['commit']} | {r['date']} |"
         )
     return "\n".join(lines) + "\n"
 
