@@ -167,8 +167,18 @@ def main():
             ("full_unroll", "denoise", 8), ("unstack_merge", "prefill", 8),
             ("full_unroll_cudnn", "prefill", 8), ("full_unroll_cudnn", "denoise", 8)]
     vparams = {}
+    prepared = {}  # variants with the same (unstack, merge_lora) share one parameter copy
     for name, v in vs.items():
-        vparams[name] = params if name == "base" else V.prepare_params(params, cfg, v)
+        key = (v.unstack, v.merge_lora)
+        if key not in prepared:
+            prepared[key] = params if key == (False, False) else V.prepare_params(params, cfg, v)
+        vparams[name] = prepared[key]
+    # float32-stored params with bf16 compute (what a policy gets if it keeps a training checkpoint's f32 params)
+    cfg32 = mcfg.get_model_config(CONFIG, dtype="bfloat16", param_dtype="float32", lora=True)
+    vs["base_f32params"] = V.Variant("base_f32params")
+    vparams["base_f32params"] = jax.tree.map(lambda a: a.astype(jnp.float32), params)
+    jobs += [("base_f32params", "prefill", 1), ("base_f32params", "denoise", 1)]
+    cfgs = {n: (cfg32 if n == "base_f32params" else cfg) for n in vs}
     jax.block_until_ready(vparams)
     log(f"variant params ready, peak {peak():.1f} GiB")
 
@@ -178,10 +188,11 @@ def main():
         try:
             with V.patched(v):
                 if path == "prefill":
-                    lowered[(name, path, b)] = jax.jit(model.prefill, static_argnums=1).lower(vparams[name], cfg, obs[b])
+                    lowered[(name, path, b)] = jax.jit(model.prefill, static_argnums=1).lower(
+                        vparams[name], cfgs[name], obs[b])
                 else:
                     lowered[(name, path, b)] = jax.jit(model.denoise, static_argnums=1).lower(
-                        vparams[name], cfg, cache[b], obs[b], noise[b])
+                        vparams[name], cfgs[name], cache[b], obs[b], noise[b])
         except Exception as e:  # noqa: BLE001
             RES.setdefault("errors", {})[f"{name}/{path}/{b}"] = f"lower: {type(e).__name__}: {e}"[:2000]
             log("lower failed", name, path, b, type(e).__name__, str(e)[:300])
@@ -194,7 +205,7 @@ def main():
 
     compiled, ctime = {}, {}
     if os.environ.get("SMOKE"):
-        lowered = {k: v for k, v in lowered.items() if k[0] in ("base", "full_unroll_cudnn") and k[2] == 1}
+        lowered = {k: v for k, v in lowered.items() if k[0] in ("base", "full_unroll_cudnn", "base_f32params") and k[2] == 1}
     with cf.ThreadPoolExecutor(max_workers=int(os.environ.get("COMPILE_WORKERS", "6"))) as ex:
         futs = [ex.submit(comp, k) for k in lowered]
         for f in cf.as_completed(futs):

@@ -239,7 +239,7 @@ ORIG = {"forward": tfm.forward, "encode": vis.encode, "euler": fmodel.euler_inte
 @contextlib.contextmanager
 def patched(var: Variant):
     """Model functions replaced for ``var`` while tracing (jit traces at the first call / at ``.lower``)."""
-    if var.name == "base":
+    if var.name.startswith("base"):
         yield
         return
     tfm.forward = make_forward(var)
