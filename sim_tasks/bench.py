@@ -142,8 +142,11 @@ def main(argv=None) -> int:
         res["jax_devices"] = [str(d) for d in jax.devices()]
         for w in ([] if a.skip_cpu else a.worlds):
             frames = max(4, min(a.frames, int(a.frames * 16 / w)))
+            # the C baseline is re-measured right before each run: on a shared CPU the load changes over minutes
+            c_now = bench_mujoco_c(model, snaps)
             r = bench_api(task, "cpu", w, actions, frames=frames, render=True, image_size=a.image_size)
-            r["ratio_to_mujoco_c"] = r["physics_steps_per_s"] / res["mujoco_c_steps_per_s"]
+            r["mujoco_c_steps_per_s_same_time"] = c_now
+            r["ratio_to_mujoco_c"] = r["physics_steps_per_s"] / c_now
             res["runs"].append(r)
             print(json.dumps({"task": task, **r}), flush=True)
         backends = ["mjx_jax"]
@@ -155,10 +158,12 @@ def main(argv=None) -> int:
             res["mjx_warp"] = "not run: warp-lang not installed (pip install -e .[warp])"
         for be in backends:
             for w in a.mjx_worlds:
+                c_now = bench_mujoco_c(model, snaps)
                 r = bench_api(task, be, w, actions, frames=3 if jax.default_backend() == "cpu" else 10,
                               fast_compile=a.mjx_fast_compile)
+                r["mujoco_c_steps_per_s_same_time"] = c_now
                 r["fast_compile"] = a.mjx_fast_compile
-                r["ratio_to_mujoco_c"] = r["physics_steps_per_s"] / res["mujoco_c_steps_per_s"]
+                r["ratio_to_mujoco_c"] = r["physics_steps_per_s"] / c_now
                 res["runs"].append(r)
                 print(json.dumps({"task": task, **r}), flush=True)
         out = pathlib.Path(f"{a.out}_{task}.json")
@@ -167,7 +172,8 @@ def main(argv=None) -> int:
         rows.append(res)
     lines = [f"# Simulator benchmark ({meta['date']})", "", f"Commit `{meta['commit']}`, machine {meta['machine']}. "
              "Physics steps/s count every world's 1/600 s substeps; `vs C` = batched-API physics throughput / plain "
-             "single-thread `mj_step` on the same scene and states. Rendering: both cameras at "
+             "single-thread `mj_step` on the same scene and states, measured right before each run (the CPU is "
+             "shared, so absolute numbers drift with load). Rendering: both cameras at "
              f"{a.image_size}px through the API (EGL).", "",
              "| task | backend | worlds | physics steps/s | vs C | control steps/s | rendered images/s | compile s | "
              "RSS MB |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
@@ -175,7 +181,8 @@ def main(argv=None) -> int:
         lines.append(f"| {res['task']} | mujoco_c (1 thread) | 1 | {res['mujoco_c_steps_per_s']:.0f} | 1.00 | | | | |")
         for r in res["runs"]:
             lines.append(f"| {res['task']} | {r['backend']} | {r['worlds']} | {r['physics_steps_per_s']:.0f} | "
-                         f"{r['ratio_to_mujoco_c']:.2f} | {r['control_steps_per_s']:.1f} | "
+                         f"{r['ratio_to_mujoco_c']:.2f} (C {r['mujoco_c_steps_per_s_same_time']:.0f}) | "
+                         f"{r['control_steps_per_s']:.1f} | "
                          f"{r.get('rendered_images_per_s', float('nan')):.0f} | "
                          f"{r.get('first_step_compile_s', float('nan')):.1f} | {r['rss_mb']:.0f} |")
     table = "\n".join(lines) + "\n"
