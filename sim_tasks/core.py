@@ -10,6 +10,7 @@ import dataclasses
 from typing import Any, Callable
 
 import numpy as np
+from jaxtyping import Array, Bool, Float
 
 from sim_tasks import robot
 
@@ -84,7 +85,9 @@ def _is_descendant(m, b: int, root: int) -> bool:
     return root == 0
 
 
-def compensate_ft(xp, ids: ModelIds, sensordata, xipos, site_xpos, site_xmat, held):
+def compensate_ft(xp, ids: ModelIds, sensordata: Float[Array, "b ns"], xipos: Float[Array, "b nbody 3"],
+                  site_xpos: Float[Array, "b 3"], site_xmat: Float[Array, "b 9"],
+                  held: Bool[Array, " b"]) -> Float[Array, "b 6"]:
     """Contact wrench on the tool in the sensor frame: static load of tool (+held object) minus the raw reading.
 
     MuJoCo's force/torque sensor reports the wrench the parent (``ee``) applies to the tool subtree, expressed in the
@@ -134,7 +137,8 @@ def sample_mask(xp, frame_index):
     return (k % robot.SENSOR_EVERY) == 0
 
 
-def update_targets(xp, target, pose, delta):
+def update_targets(xp, target: Float[Array, "b 6"], pose: Float[Array, "b 6"],
+                   delta: Float[Array, "b 6"]) -> Float[Array, "b 6"]:
     """New controller target: previous target + delta, clamped to a max tracking error around the measured pose.
 
     target, pose: [B, 6]; delta: [B, 6]. The clamp mimics an impedance controller's error saturation: pushing against

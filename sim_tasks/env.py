@@ -35,6 +35,7 @@ from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
+from jaxtyping import Float
 
 from sim_tasks import core, robot
 
@@ -166,7 +167,7 @@ class Env:
             mujoco.mj_forward(m, d)
 
     # ------------------------------------------------------------------ step
-    def step(self, state: EnvState, action) -> tuple[EnvState, dict]:
+    def step(self, state: EnvState, action: Float[np.ndarray, "b 7"]) -> tuple[EnvState, dict]:
         """Advance all worlds by one 30 Hz control step (20 physics substeps)."""
         a = np.asarray(action, np.float64)
         if a.shape != (self.num_worlds, 7):
