@@ -43,8 +43,7 @@ def _expert_actions(task, worlds, steps, seed=0):
     for t in range(steps):
         a, es = ex(obs, es, env.privileged(state))
         acts.append(a)
-        if t % 15 == 0:
-            snaps.append(_snapshot(env, state.data[0]))
+        snaps.append(_snapshot(env, state.data[0]))
         state, obs = env.step(state, a)
     return np.stack(acts), snaps, env.model
 
@@ -58,19 +57,20 @@ def _snapshot(env, d):
     return s
 
 
-def bench_mujoco_c(model, snaps, steps_per_snap=400) -> float:
+def bench_mujoco_c(model, snaps, steps_per_snap=20, repeat=3) -> float:
     import mujoco
 
     d = mujoco.MjData(model)
     total, t = 0, 0.0
-    for s in snaps:
-        mujoco.mj_setState(model, d, s, mujoco.mjtState.mjSTATE_INTEGRATION)
-        mujoco.mj_forward(model, d)
-        t0 = time.perf_counter()
-        for _ in range(steps_per_snap):
-            mujoco.mj_step(model, d)
-        t += time.perf_counter() - t0
-        total += steps_per_snap
+    for _ in range(repeat):
+        for s in snaps:
+            mujoco.mj_setState(model, d, s, mujoco.mjtState.mjSTATE_INTEGRATION)
+            mujoco.mj_forward(model, d)
+            t0 = time.perf_counter()
+            for _ in range(steps_per_snap):  # one control frame's worth of substeps from each visited state
+                mujoco.mj_step(model, d)
+            t += time.perf_counter() - t0
+            total += steps_per_snap
     return total / t
 
 
@@ -141,9 +141,9 @@ def main(argv=None) -> int:
 
         res["jax_devices"] = [str(d) for d in jax.devices()]
         for w in ([] if a.skip_cpu else a.worlds):
-            frames = max(4, min(a.frames, int(a.frames * 16 / w)))
+            frames = a.frames if w <= 16 else a.frames // 2
             # the C baseline is re-measured right before each run: on a shared CPU the load changes over minutes
-            c_now = bench_mujoco_c(model, snaps)
+            c_now = bench_mujoco_c(model, snaps[: frames + 1])  # the same frames of the same episodes
             r = bench_api(task, "cpu", w, actions, frames=frames, render=True, image_size=a.image_size)
             r["mujoco_c_steps_per_s_same_time"] = c_now
             r["ratio_to_mujoco_c"] = r["physics_steps_per_s"] / c_now
@@ -158,7 +158,7 @@ def main(argv=None) -> int:
             res["mjx_warp"] = "not run: warp-lang not installed (pip install -e .[warp])"
         for be in backends:
             for w in a.mjx_worlds:
-                c_now = bench_mujoco_c(model, snaps)
+                c_now = bench_mujoco_c(model, snaps[:4])
                 r = bench_api(task, be, w, actions, frames=3 if jax.default_backend() == "cpu" else 10,
                               fast_compile=a.mjx_fast_compile)
                 r["mujoco_c_steps_per_s_same_time"] = c_now
