@@ -76,6 +76,7 @@ def parser(description: str) -> argparse.ArgumentParser:
     p.add_argument("--no-cache", action="store_true")
     p.add_argument("--quick-train-steps", type=int, default=4)
     p.add_argument("--quick-root", default="runs/experiments_quick")
+    p.add_argument("--note", default="", help="text put at the top of the markdown (e.g. the scale of the run)")
     return p
 
 
@@ -172,9 +173,9 @@ def write_outputs(args, name: str, *, title: str, table_md: str, data: dict, not
     out = pathlib.Path(args.out)
     meta = {"command": " ".join([pathlib.Path(sys.argv[0]).name] + sys.argv[1:]), "commit": git_commit(),
             "machine": machine_info(), "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-            "quick": bool(args.quick), "seed": args.seed, "max_steps": args.max_steps}
+            "quick": bool(args.quick), "note": args.note, "seed": args.seed, "max_steps": args.max_steps}
     report.write_json(out / f"{name}.json", {"title": title, "meta": meta, **data})
-    banner = QUICK_BANNER + "\n\n" if args.quick else ""
+    banner = (QUICK_BANNER + "\n\n" if args.quick else "") + (f"**Note:** {args.note}\n\n" if args.note else "")
     md = (f"# {title}\n\n{banner}{table_md}\n{notes}\n\n"
           f"Command: `{meta['command']}` — commit {meta['commit']}, {meta['date']}, {meta['machine']['platform']}\n")
     report.write_text_atomic(out / f"{name}.md", md)
