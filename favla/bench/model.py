@@ -101,7 +101,7 @@ def _flops(cfg, b: int) -> dict[str, float] | None:
 def bench_one(cfg: mcfg.ModelConfig, b: int, runs: int, warmup: int, params=None) -> dict[str, Any]:
     """Benchmark prefill / denoise / cycle for one config and batch size."""
     if params is None:
-        params = jax.jit(model.init_params, static_argnums=0)(cfg, jax.random.key(0))
+        params = model.init_params(cfg, jax.random.key(0))
     obs = jax.device_put(make_obs(cfg, b))
     noise = jax.random.normal(jax.random.key(1), (b, cfg.action_horizon, cfg.action_dim), jnp.float32)
 
@@ -210,7 +210,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         "commit": _git_commit(),
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
     }
-    params = jax.jit(model.init_params, static_argnums=0)(cfg, jax.random.key(0))
+    params = model.init_params(cfg, jax.random.key(0))  # eager init: NumPy draws, no RNG compiles
     records = []
     print(f"{'config':>14s} {'dtype':>9s} {'b':>3s} {'prefill ms':>11s} {'denoise ms':>11s} {'cycle ms':>9s} "
           f"{'compile s':>9s}  device={common['device']}")

@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from favla.models import init
 from favla.models import transformer as tfm
 from favla.models.config import ForceConfig, GemmaConfig
 from favla.models.vision import _ln, dense, init_dense, layer_norm
@@ -36,8 +37,7 @@ def init_tcn(rng: jax.Array, cfg: ForceConfig, force_dim: int, dtype) -> dict[st
     ks = jax.random.split(rng, 3)
 
     def conv_stack(r):
-        w = jax.random.normal(r, (nb, 2, k, d, d), jnp.float32) / jnp.sqrt(float(k * d))
-        return {"kernel": w.astype(dtype), "bias": jnp.zeros((nb, 2, d), dtype)}
+        return {"kernel": init.normal(r, (nb, 2, k, d, d), k * d, dtype), "bias": init.zeros((nb, 2, d), dtype)}
 
     return {
         "input_proj": init_dense(ks[0], force_dim, d, dtype),  # the 1x1 temporal conv
@@ -102,11 +102,11 @@ def init_adapter(rng: jax.Array, cfg: GemmaConfig, num_layers: int, dtype) -> di
     L, D, N, K, H = num_layers, cfg.width, cfg.num_heads, cfg.num_kv_heads, cfg.head_dim
     kq, kkv = jax.random.split(rng)
     return {
-        "query_norm": {"scale": jnp.zeros((L, D), dtype)},
-        "force_norm": {"scale": jnp.zeros((L, D), dtype)},
-        "q_einsum": {"w": (jax.random.normal(kq, (L, N, D, H), jnp.float32) / jnp.sqrt(float(D))).astype(dtype)},
-        "kv_einsum": {"w": (jax.random.normal(kkv, (L, 2, K, D, H), jnp.float32) / jnp.sqrt(float(D))).astype(dtype)},
-        "attn_vec_einsum": {"w": jnp.zeros((L, N, H, D), dtype)},
+        "query_norm": {"scale": init.zeros((L, D), dtype)},
+        "force_norm": {"scale": init.zeros((L, D), dtype)},
+        "q_einsum": {"w": init.normal(kq, (L, N, D, H), D, dtype)},
+        "kv_einsum": {"w": init.normal(kkv, (L, 2, K, D, H), D, dtype)},
+        "attn_vec_einsum": {"w": init.zeros((L, N, H, D), dtype)},
     }
 
 

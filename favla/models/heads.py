@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
+from favla.models import init
 from favla.models import transformer as tfm
 from favla.models.config import GemmaConfig, ModelConfig
 from favla.models.vision import dense, init_dense
@@ -36,7 +37,7 @@ def init_variance_head(rng: jax.Array, cfg: ModelConfig, dtype) -> dict[str, Any
     width = cfg.vlm.width
     dims = (cfg.variance_readout_layers * width, *cfg.variance_hidden, 1)
     mlp = {f"fc{i + 1}": init_dense(ks[i], dims[i], dims[i + 1], dtype) for i in range(len(dims) - 1)}
-    query = (jax.random.normal(ks[-1], (1, width), jnp.float32) / jnp.sqrt(float(width))).astype(dtype)
+    query = init.normal(ks[-1], (1, width), width, dtype)
     return {"query": query, "mlp": mlp}
 
 
@@ -99,10 +100,10 @@ def init_forcevla(rng: jax.Array, cfg: ModelConfig, dtype) -> dict[str, Any]:
         "force_in": init_dense(ks[0], cfg.force_dim, w, dtype),
         "block": tfm.init_expert(ks[1], forcevla_block_config(cfg), None, dtype),
         "moe": {
-            "norm": {"scale": jnp.zeros((w,), dtype)},
+            "norm": {"scale": init.zeros((w,), dtype)},
             "router": init_dense(ks[2], w, e, dtype),
-            "fc1": (jax.random.normal(ks[3], (e, w, m), jnp.float32) / jnp.sqrt(float(w))).astype(dtype),
-            "fc2": (jax.random.normal(ks[4], (e, m, w), jnp.float32) / jnp.sqrt(float(m))).astype(dtype),
+            "fc1": init.normal(ks[3], (e, w, m), w, dtype),
+            "fc2": init.normal(ks[4], (e, m, w), m, dtype),
         },
         # Zero-init so a fresh fusion module starts as plain pi0 (like the adapter's zero output projection).
         "out": init_dense(ks[5], w, cfg.expert.width, dtype, zero=True),

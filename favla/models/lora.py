@@ -21,6 +21,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from favla.models import init
 from favla.types import PyTree
 
 # site -> (base equation, A equation, B equation)
@@ -53,12 +54,16 @@ def lora_shapes(site: str, w_shape: tuple[int, ...], rank: int) -> tuple[tuple[i
     raise ValueError(f"unknown LoRA site {site!r}")
 
 
-def init_lora(rng: jax.Array, site: str, w_shape: tuple[int, ...], rank: int, dtype) -> dict[str, jax.Array]:
-    """A ~ N(0, 1/fan_in) over the contracted input, B = 0 (a fresh LoRA is the identity update)."""
+def init_lora(
+    rng: jax.Array, site: str, w_shape: tuple[int, ...], rank: int, dtype, depth: int | None = None
+) -> dict[str, jax.Array]:
+    """A ~ N(0, 1/fan_in) over the contracted input, B = 0 (a fresh LoRA is the identity update); ``depth`` adds a
+    leading stacked-layers axis."""
     a_shape, b_shape = lora_shapes(site, w_shape, rank)
+    if depth is not None:
+        a_shape, b_shape = (depth, *a_shape), (depth, *b_shape)
     fan_in = w_shape[-2] if site != "attn_vec_einsum" else w_shape[0] * w_shape[1]
-    a = jax.random.normal(rng, a_shape, jnp.float32) / jnp.sqrt(fan_in)
-    return {"lora_a": a.astype(dtype), "lora_b": jnp.zeros(b_shape, dtype)}
+    return {"lora_a": init.normal(rng, a_shape, fan_in, dtype), "lora_b": init.zeros(b_shape, dtype)}
 
 
 def einsum(site: str, x: jax.Array, p: dict[str, jax.Array], scale: float) -> jax.Array:

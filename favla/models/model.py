@@ -79,7 +79,6 @@ New modules (force, variance, baselines' extras, LoRA) are freshly initialised.
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import jax
@@ -89,7 +88,7 @@ from jaxtyping import Array, Bool, Float
 
 from favla import types
 from favla.models import force as force_mod
-from favla.models import heads, lora, transformer as tfm, vision
+from favla.models import heads, init, lora, transformer as tfm, vision
 from favla.models.config import ModelConfig
 from favla.types import Batch, InputError, Observation, PyTree
 
@@ -111,16 +110,24 @@ def _dt(name: str):
 
 # ------------------------------------------------------------------------------------------------------------ init
 def init_params(cfg: ModelConfig, rng: jax.Array) -> PyTree:
-    """Fresh parameters for ``cfg`` (nested dicts of arrays in ``cfg.param_dtype``)."""
+    """Fresh parameters for ``cfg`` (nested dicts of arrays in ``cfg.param_dtype``).
+
+    Eager calls draw from NumPy seeded by the JAX key (no per-shape RNG compiles), jitted calls from jax.random; see
+    ``favla.models.init``. Both are deterministic in ``rng``."""
+    with init.mode_for(rng):
+        return _init_params(cfg, rng)
+
+
+def _init_params(cfg: ModelConfig, rng: jax.Array) -> PyTree:
     pd = _dt(cfg.param_dtype)
     ks = iter(jax.random.split(rng, 16))
     vlm_rank = cfg.lora.vlm_rank if cfg.lora else None
     exp_rank = cfg.lora.expert_rank if cfg.lora else None
     D0, D1 = cfg.vlm.width, cfg.expert.width
-    emb = jax.random.normal(next(ks), (cfg.vocab_size, D0), jnp.float32) / math.sqrt(D0)
+    emb = init.normal(next(ks), (cfg.vocab_size, D0), D0, pd)
     params: dict[str, Any] = {
         "vision": vision.init_vision(next(ks), cfg.vision, cfg.image_size, D0, pd),
-        "vlm": {"embedder": {"input_embedding": emb.astype(pd)}, **tfm.init_expert(next(ks), cfg.vlm, vlm_rank, pd)},
+        "vlm": {"embedder": {"input_embedding": emb}, **tfm.init_expert(next(ks), cfg.vlm, vlm_rank, pd)},
         "expert": tfm.init_expert(next(ks), cfg.expert, exp_rank, pd),
     }
     kio = jax.random.split(next(ks), 5)

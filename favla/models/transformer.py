@@ -35,7 +35,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-from favla.models import lora
+from favla.models import init, lora
 from favla.models.config import GemmaConfig
 
 BIG_NEG = -2.3819763e38  # the same large negative logit openpi/big_vision use for masked positions
@@ -93,7 +93,7 @@ def attention(
 
 # ------------------------------------------------------------------------------------------------------------ init
 def _normal(rng, shape, fan_in, dtype):
-    return (jax.random.normal(rng, shape, jnp.float32) / jnp.sqrt(float(fan_in))).astype(dtype)
+    return init.normal(rng, shape, fan_in, dtype)
 
 
 def init_expert(rng: jax.Array, cfg: GemmaConfig, lora_rank: int | None, dtype) -> dict[str, Any]:
@@ -111,16 +111,15 @@ def init_expert(rng: jax.Array, cfg: GemmaConfig, lora_rank: int | None, dtype) 
     for i, (site, (shape, fan_in)) in enumerate(shapes.items()):
         p = {"w": _normal(ks[i], (L, *shape), fan_in, dtype)}
         if lora_rank:
-            lk = jax.random.split(ks[5 + i], L)
-            p.update(jax.vmap(lambda r: lora.init_lora(r, site, shape, lora_rank, dtype))(lk))
+            p.update(lora.init_lora(ks[5 + i], site, shape, lora_rank, dtype, depth=L))
         einsums[site] = p
     layers = {
-        "pre_attention_norm": {"scale": jnp.zeros((L, D), dtype)},
+        "pre_attention_norm": {"scale": init.zeros((L, D), dtype)},
         "attn": {k: einsums[k] for k in ("q_einsum", "kv_einsum", "attn_vec_einsum")},
-        "pre_ffw_norm": {"scale": jnp.zeros((L, D), dtype)},
+        "pre_ffw_norm": {"scale": init.zeros((L, D), dtype)},
         "mlp": {k: einsums[k] for k in ("gating_einsum", "linear")},
     }
-    return {"layers": layers, "final_norm": {"scale": jnp.zeros((D,), dtype)}}
+    return {"layers": layers, "final_norm": {"scale": init.zeros((D,), dtype)}}
 
 
 def embed_tokens(embedder: dict[str, Array], tokens: Int[Array, "b l"], dtype) -> Float[Array, "b l d"]:

@@ -26,6 +26,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from favla.models import init
 from favla.models.config import VisionConfig
 
 
@@ -42,15 +43,12 @@ def dense(p: dict[str, Array], x: Array) -> Array:
 
 
 def init_dense(rng: jax.Array, d_in: int, d_out: int, dtype, zero: bool = False) -> dict[str, Array]:
-    if zero:
-        k = jnp.zeros((d_in, d_out), dtype)
-    else:
-        k = (jax.random.normal(rng, (d_in, d_out), jnp.float32) / jnp.sqrt(float(d_in))).astype(dtype)
-    return {"kernel": k, "bias": jnp.zeros((d_out,), dtype)}
+    k = init.zeros((d_in, d_out), dtype) if zero else init.normal(rng, (d_in, d_out), d_in, dtype)
+    return {"kernel": k, "bias": init.zeros((d_out,), dtype)}
 
 
 def _ln(shape, dtype):
-    return {"scale": jnp.ones(shape, dtype), "bias": jnp.zeros(shape, dtype)}
+    return {"scale": init.ones(shape, dtype), "bias": init.zeros(shape, dtype)}
 
 
 def init_vision(rng: jax.Array, cfg: VisionConfig, image_size: int, out_width: int, dtype) -> dict[str, Any]:
@@ -60,24 +58,24 @@ def init_vision(rng: jax.Array, cfg: VisionConfig, image_size: int, out_width: i
     ks = jax.random.split(rng, 9)
 
     def nrm(k, shape, fan_in):
-        return (jax.random.normal(k, shape, jnp.float32) / jnp.sqrt(float(fan_in))).astype(dtype)
+        return init.normal(k, shape, fan_in, dtype)
 
     attn = {
-        name: {"kernel": nrm(ks[i], (L, W, n, h), W), "bias": jnp.zeros((L, n, h), dtype)}
+        name: {"kernel": nrm(ks[i], (L, W, n, h), W), "bias": init.zeros((L, n, h), dtype)}
         for i, name in enumerate(("query", "key", "value"))
     }
-    attn["out"] = {"kernel": nrm(ks[3], (L, n, h, W), W), "bias": jnp.zeros((L, W), dtype)}
+    attn["out"] = {"kernel": nrm(ks[3], (L, n, h, W), W), "bias": init.zeros((L, W), dtype)}
     layers = {
         "ln_1": _ln((L, W), dtype),
         "attn": attn,
         "ln_2": _ln((L, W), dtype),
         "mlp": {
-            "fc1": {"kernel": nrm(ks[4], (L, W, cfg.mlp_dim), W), "bias": jnp.zeros((L, cfg.mlp_dim), dtype)},
-            "fc2": {"kernel": nrm(ks[5], (L, cfg.mlp_dim, W), cfg.mlp_dim), "bias": jnp.zeros((L, W), dtype)},
+            "fc1": {"kernel": nrm(ks[4], (L, W, cfg.mlp_dim), W), "bias": init.zeros((L, cfg.mlp_dim), dtype)},
+            "fc2": {"kernel": nrm(ks[5], (L, cfg.mlp_dim, W), cfg.mlp_dim), "bias": init.zeros((L, W), dtype)},
         },
     }
     return {
-        "embedding": {"kernel": nrm(ks[6], (p, p, 3, W), p * p * 3), "bias": jnp.zeros((W,), dtype)},
+        "embedding": {"kernel": nrm(ks[6], (p, p, 3, W), p * p * 3), "bias": init.zeros((W,), dtype)},
         "pos_embedding": nrm(ks[7], (1, tokens, W), W),
         "encoder": {"layers": layers, "encoder_norm": _ln((W,), dtype)},
         "head": init_dense(ks[8], W, out_width, dtype),
