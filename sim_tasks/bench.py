@@ -10,7 +10,7 @@ Per task it measures, on this machine:
   (= worlds x 20 substeps x control steps / s) and the ratio to ``mujoco_c``; rendering separately: rendered camera
   images/s (both cameras, ``image_size``) through the same API;
 - ``mjx_jax`` (and ``mjx_warp`` when warp is installed): compile time of the control step, physics steps/s;
-- peak resident memory (RSS) after each configuration.
+- peak resident memory (RSS) of the benchmark process so far (cumulative: later rows include earlier ones).
 Writes ``OUT_<task>.json`` per task and ``OUT.md`` (a table) and prints the table.
 """
 
@@ -87,10 +87,9 @@ def bench_api(task, backend, worlds, actions, *, frames, render=False, image_siz
     reps = int(np.ceil(worlds / actions.shape[1]))
     acts = np.concatenate([actions] * reps, axis=1)[:, :worlds]
     compile_s = None
-    if backend != "cpu":  # first step compiles (or loads from the persistent cache)
-        t0 = time.perf_counter()
+    if backend != "cpu":  # reset's settle frame already compiled (or loaded from the persistent cache) the step
+        compile_s = setup
         state, obs = env.step(state, acts[0])
-        compile_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     n = 0
     for k in range(1, frames + 1):
@@ -101,7 +100,7 @@ def bench_api(task, backend, worlds, actions, *, frames, render=False, image_siz
            "physics_steps_per_s": worlds * SUBSTEPS * n / dt, "control_steps_per_s": worlds * n / dt,
            "setup_s": setup, "rss_mb": _rss_mb()}
     if compile_s is not None:
-        out["first_step_compile_s"] = compile_s
+        out["reset_incl_compile_s"] = compile_s
     if render:
         t0 = time.perf_counter()
         reps_r = max(1, 32 // worlds)
@@ -113,6 +112,29 @@ def bench_api(task, backend, worlds, actions, *, frames, render=False, image_siz
         out["image_size"] = image_size
     env.close()
     return out
+
+
+def write_table(rows, meta, image_size, out) -> str:
+    """Markdown table of the per-task results (also written to ``OUT.md``)."""
+    lines = [f"# Simulator benchmark ({meta['date']})", "", f"Commit `{meta['commit']}`, machine {meta['machine']}. "
+             "Physics steps/s count every world's 1/600 s substeps; `vs C` = batched-API physics throughput / plain "
+             "single-thread `mj_step` on the same scene and states, measured right before each run (the CPU is "
+             "shared, so absolute numbers drift with load). Rendering: both cameras at "
+             f"{image_size}px through the API (EGL).", "",
+             "| task | backend | worlds | physics steps/s | vs C | control steps/s | rendered images/s | reset+compile s | "
+             "RSS MB |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for res in rows:
+        lines.append(f"| {res['task']} | mujoco_c (1 thread) | 1 | {res['mujoco_c_steps_per_s']:.0f} | 1.00 | | | | |")
+        for r in res["runs"]:
+            lines.append(f"| {res['task']} | {r['backend']} | {r['worlds']} | {r['physics_steps_per_s']:.0f} | "
+                         f"{r['ratio_to_mujoco_c']:.2f} (C {r['mujoco_c_steps_per_s_same_time']:.0f}) | "
+                         f"{r['control_steps_per_s']:.1f} | "
+                         f"{r.get('rendered_images_per_s', float('nan')):.0f} | "
+                         f"{r.get('reset_incl_compile_s', r.get('first_step_compile_s', float('nan'))):.1f} | "
+                         f"{r['rss_mb']:.0f} |")
+    table = "\n".join(lines) + "\n"
+    pathlib.Path(f"{out}.md").write_text(table)
+    return table
 
 
 def main(argv=None) -> int:
@@ -170,24 +192,7 @@ def main(argv=None) -> int:
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(res, indent=2))
         rows.append(res)
-    lines = [f"# Simulator benchmark ({meta['date']})", "", f"Commit `{meta['commit']}`, machine {meta['machine']}. "
-             "Physics steps/s count every world's 1/600 s substeps; `vs C` = batched-API physics throughput / plain "
-             "single-thread `mj_step` on the same scene and states, measured right before each run (the CPU is "
-             "shared, so absolute numbers drift with load). Rendering: both cameras at "
-             f"{a.image_size}px through the API (EGL).", "",
-             "| task | backend | worlds | physics steps/s | vs C | control steps/s | rendered images/s | compile s | "
-             "RSS MB |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
-    for res in rows:
-        lines.append(f"| {res['task']} | mujoco_c (1 thread) | 1 | {res['mujoco_c_steps_per_s']:.0f} | 1.00 | | | | |")
-        for r in res["runs"]:
-            lines.append(f"| {res['task']} | {r['backend']} | {r['worlds']} | {r['physics_steps_per_s']:.0f} | "
-                         f"{r['ratio_to_mujoco_c']:.2f} (C {r['mujoco_c_steps_per_s_same_time']:.0f}) | "
-                         f"{r['control_steps_per_s']:.1f} | "
-                         f"{r.get('rendered_images_per_s', float('nan')):.0f} | "
-                         f"{r.get('first_step_compile_s', float('nan')):.1f} | {r['rss_mb']:.0f} |")
-    table = "\n".join(lines) + "\n"
-    pathlib.Path(f"{a.out}.md").write_text(table)
-    print(table)
+    print(write_table(rows, meta, a.image_size, a.out))
     return 0
 
 
