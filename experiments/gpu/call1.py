@@ -161,10 +161,10 @@ def main():
     # which (variant, path, batch) to build
     jobs = [("base", "prefill", 1), ("base", "denoise", 1), ("base", "prefill", 8), ("base", "denoise", 8),
             ("unstack_merge", "prefill", 1), ("unstack_merge", "denoise", 1),
-            ("full_unroll_nomerge", "denoise", 1), ("full_unroll_nomerge", "prefill", 1),
+            ("full_unroll_nomerge", "denoise", 1),
             ("full_unroll", "denoise", 1),
             ("full_unroll_cudnn", "prefill", 1), ("full_unroll_cudnn", "denoise", 1),
-            ("full_unroll", "denoise", 8), ("unstack_merge", "prefill", 8),
+            ("full_unroll", "denoise", 8),
             ("full_unroll_cudnn", "prefill", 8), ("full_unroll_cudnn", "denoise", 8)]
     vparams = {}
     prepared = {}  # variants with the same (unstack, merge_lora) share one parameter copy
@@ -206,7 +206,7 @@ def main():
     compiled, ctime = {}, {}
     if os.environ.get("SMOKE"):
         lowered = {k: v for k, v in lowered.items() if k[0] in ("base", "full_unroll_cudnn", "base_f32params") and k[2] == 1}
-    with cf.ThreadPoolExecutor(max_workers=int(os.environ.get("COMPILE_WORKERS", "6"))) as ex:
+    with cf.ThreadPoolExecutor(max_workers=int(os.environ.get("COMPILE_WORKERS", "8"))) as ex:
         futs = [ex.submit(comp, k) for k in lowered]
         for f in cf.as_completed(futs):
             try:
