@@ -155,13 +155,14 @@ def main():
         V.Variant("unstack_merge", unroll=False, unstack=True, merge_lora=True),  # layers python-unrolled,
         # Euler steps still a fori_loop
         V.Variant("full_unroll_nomerge", unroll=True, unstack=True),
+        V.Variant("unroll_stacked", unroll=True),  # scan(unroll=True) over the stacked params, Euler unrolled
         V.Variant("full_unroll", unroll=True, unstack=True, merge_lora=True),
         V.Variant("full_unroll_cudnn", unroll=True, unstack=True, merge_lora=True, attn="cudnn"),
     ]}
     # which (variant, path, batch) to build
     jobs = [("base", "prefill", 1), ("base", "denoise", 1), ("base", "prefill", 8), ("base", "denoise", 8),
             ("unstack_merge", "prefill", 1), ("unstack_merge", "denoise", 1),
-            ("full_unroll_nomerge", "denoise", 1),
+            ("full_unroll_nomerge", "denoise", 1), ("unroll_stacked", "denoise", 1), ("unroll_stacked", "prefill", 1),
             ("full_unroll", "denoise", 1),
             ("full_unroll_cudnn", "prefill", 1), ("full_unroll_cudnn", "denoise", 1),
             ("full_unroll", "denoise", 8),
