@@ -128,7 +128,7 @@ def main(argv=None) -> dict:
         "max_steps": args.max_steps or envs[batches[0]].max_episode_steps, "results": results,
     }
     header = ["setting", "episodes/min", "wall s", "policy s", "env s", "policy share", "prefill ms",
-              "AE step ms", "ensemble-only step ms", "obs transform ms", "compile s"]
+              "AE step ms", "ensemble-only step ms", "obs transform ms", "warm-up s (compile + C+1 steps)"]
     rows = []
     for k, r in results.items():
         L = r["latency_ms"]
