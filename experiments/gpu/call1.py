@@ -167,6 +167,13 @@ def main():
             ("full_unroll_cudnn", "prefill", 1), ("full_unroll_cudnn", "denoise", 1),
             ("full_unroll", "denoise", 8),
             ("full_unroll_cudnn", "prefill", 8), ("full_unroll_cudnn", "denoise", 8)]
+    if os.environ.get("JOBSET") == "short":  # one short call: the decisive comparisons only
+        jobs = [("base", "prefill", 1), ("base", "denoise", 1), ("base", "prefill", 8), ("base", "denoise", 8),
+                ("unroll_stacked", "denoise", 1), ("unroll_stacked", "prefill", 1),
+                ("full_unroll", "denoise", 1), ("full_unroll_nomerge", "denoise", 1),
+                ("full_unroll_cudnn", "prefill", 1), ("full_unroll_cudnn", "denoise", 1),
+                ("full_unroll", "denoise", 8)]
+        vs.pop("unstack_merge")
     vparams = {}
     prepared = {}  # variants with the same (unstack, merge_lora) share one parameter copy
     for name, v in vs.items():
@@ -178,7 +185,7 @@ def main():
     cfg32 = mcfg.get_model_config(CONFIG, dtype="bfloat16", param_dtype="float32", lora=True)
     vs["base_f32params"] = V.Variant("base_f32params")
     vparams["base_f32params"] = jax.tree.map(lambda a: a.astype(jnp.float32), params)
-    jobs += [("base_f32params", "prefill", 1), ("base_f32params", "denoise", 1)]
+    jobs += [("base_f32params", "denoise", 1)] + ([("base_f32params", "prefill", 1)] if os.environ.get("JOBSET") != "short" else [])
     cfgs = {n: (cfg32 if n == "base_f32params" else cfg) for n in vs}
     jax.block_until_ready(vparams)
     log(f"variant params ready, peak {peak():.1f} GiB")
