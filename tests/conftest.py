@@ -5,6 +5,11 @@ import os
 os.environ.setdefault("WANDB_MODE", "offline")
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+# Tests compile many small graphs once each: cheaper XLA CPU codegen roughly halves the cold-cache compile time
+# (measured on test_model's KV-cache/LoRA tests: 162 s -> 99 s of CPU) and the tiny graphs barely run slower.
+_FAST_COMPILE = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _FAST_COMPILE).strip()
 
 from favla.cache import enable_compilation_cache, warp_kernel_cache_dir  # noqa: E402
 

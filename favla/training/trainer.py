@@ -132,9 +132,14 @@ class Trainer:
     def init_state(self) -> tstate.TrainState:
         from favla.models import model as fmodel
 
-        params = jax.jit(lambda r: fmodel.init_params(self.model_cfg, r), out_shardings=self.params_sh)(
-            self.params_rng
-        )
+        if jax.default_backend() == "cpu":
+            # Eager init draws from NumPy (favla.models.init): on a CPU host that avoids a ~100 s XLA compile of the
+            # whole initializer; on accelerators the jitted init builds the params in place, already sharded.
+            params = jax.device_put(fmodel.init_params(self.model_cfg, self.params_rng), self.params_sh)
+        else:
+            params = jax.jit(lambda r: fmodel.init_params(self.model_cfg, r), out_shardings=self.params_sh)(
+                self.params_rng
+            )
         if self.cfg.init_from is not None:
             from favla.training import pi0_import
 
