@@ -177,7 +177,7 @@ def test_byte_tokenizer_padding_truncation():
 
 
 def test_sentencepiece_tokenizer(tmp_path):
-    spm = pytest.importorskip("sentencepiece")
+    import sentencepiece as spm
     corpus = ["insert the usb stick into the socket", "put the gear on the shaft", "flip the box", "wipe the board"] * 30
     buf = io.BytesIO()
     spm.SentencePieceTrainer.train(sentence_iterator=iter(corpus), model_writer=buf, vocab_size=60, model_type="bpe",
@@ -448,7 +448,7 @@ def test_loader_action_chunk_mask_and_targets(ds, stats):
 
 
 def test_stats_cli_with_config(ds_path, tmp_path, capsys):
-    configs = pytest.importorskip("configs")
+    import configs
     from favla.data import stats as cli
 
     cfg = configs.get_config("demo")

@@ -11,7 +11,7 @@ import pytest
 from favla.data import labels, lerobot, loader, normalize, transforms
 from favla.types import validate_observation
 
-pytest.importorskip("sim_tasks.collect")
+import sim_tasks.collect  # noqa: E402,F401  (fail loudly if the collector is missing)
 
 
 @dataclasses.dataclass(frozen=True)
