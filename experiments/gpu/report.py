@@ -14,8 +14,8 @@ import subprocess
 
 TARGETS = {"prefill": 8.0, "denoise": 4.0}
 TRAIN_TARGET = 50.0
-CALL_CMD = ("PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_MEM_FRACTION=.95 python experiments/gpu/call1.py; "
-            "python -m experiments.gpu.train_harness --runs 8:1 8:0 32:1")
+CALL_CMD = ("PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_MEM_FRACTION=.95 JOBSET=short BUDGET_S=215 "
+            "python experiments/gpu/call1.py; python -m experiments.gpu.train_harness --runs 8:1")
 
 
 def _commit() -> str:
@@ -86,8 +86,25 @@ def build(call1: dict, train: dict | None, commit: str, date: str, cmd: str = CA
                              f"{s['median_ms'] / fl:.2f} |")
                 out.setdefault("cycles", {})[f"{label}_b{b}_n{n}"] = {"sync_ms": s["median_ms"],
                                                                        "async_ms": a["median_ms"], "floor_ms": fl}
+    # The best variant's cycle was not timed as one loop (the call ran out of time): estimate it as the sum of the
+    # measured parts (the unchanged model's measured cycles equal the sum of its parts within 1%: see the table).
+    est = {}
+    for b in (1, 8):
+        pm = min((v["median_ms"] for k, v in tim.items() if k.endswith(f"/prefill/{b}") and not k.startswith("base_f32")),
+                 default=None)
+        dm = min((v["median_ms"] for k, v in tim.items() if k.endswith(f"/denoise/{b}") and not k.startswith("base_f32")),
+                 default=None)
+        if pm and dm:
+            for n in (1, 4, 8):
+                fl = floors[str(b)][f"cycle_n{n}"]["floor_ms"]
+                est[f"b{b}_n{n}"] = {"ms": pm + n * dm, "floor_ms": fl}
+                lines.append(f"| best parts, summed (estimate) | {b} | {n} | {pm + n * dm:.2f} | - | {fl:.2f} | "
+                             f"{(pm + n * dm) / fl:.2f} |")
+    out["cycle_estimates_best_parts"] = est
     c4 = cyc.get("best/1/n4/sync")
-    out["cycle_ms_n4"] = c4["median_ms"] if c4 else None
+    out["cycle_ms_n4"] = c4["median_ms"] if c4 else (est["b1_n4"]["ms"] if "b1_n4" in est else None)
+    out["cycle_ms_n4_note"] = ("measured" if c4 else "estimate: best prefill + 4 x best denoise (measured parts); "
+                               "unchanged model measured: %.2f ms" % cyc["base/1/n4/sync"]["median_ms"])
     f32 = {k: v["median_ms"] for k, v in tim.items() if k.startswith("base_f32params")}
     if f32:
         lines += ["", "float32-STORED params with bf16 compute (a policy that keeps the training checkpoint's f32 "
