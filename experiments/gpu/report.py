@@ -68,6 +68,11 @@ def build(call1: dict, train: dict | None, commit: str, date: str, cmd: str = CA
                 if base and bm else f"| {path} | {b} | - | - | - | {f['floor_ms']:.2f} | - | |")
             out.setdefault("inference", {})[f"{path}_b{b}"] = {"unchanged_ms": base, "best_ms": bm, "best_variant": bn,
                                                                  "floor_ms": f["floor_ms"], "bound": f["bound"]}
+    # The committed code path (model.prepare_inference_params) is the `full_unroll` variant (no cuDNN attention).
+    out["committed_variant"] = "full_unroll"
+    out["committed_denoise_ms"] = tim.get("full_unroll/denoise/1", {}).get("median_ms")
+    out["committed_denoise_ms_b8"] = tim.get("full_unroll/denoise/8", {}).get("median_ms")
+    out["committed_prefill_ms"] = None  # not timed without cuDNN in the short call: between best and unchanged
     out["prefill_ms"] = out["inference"]["prefill_b1"]["best_ms"]
     out["denoise_ms"] = out["inference"]["denoise_b1"]["best_ms"]
     lines += ["", "## Fast–slow cycle (one prefill + n denoise calls)", "",
@@ -135,6 +140,9 @@ def build(call1: dict, train: dict | None, commit: str, date: str, cmd: str = CA
         lines.append(f"\nTarget >= {TRAIN_TARGET:.0f} samples/s: "
                      f"{'met' if best_sps and best_sps >= TRAIN_TARGET else 'missed'} (batch 8: {best_sps}).")
     out["peak_gib_inference_process"] = call1.get("peak_gib_after_inference")
+    extra = os.path.join(os.path.dirname(__file__), "summary.md")
+    if os.path.exists(extra):  # hand-written analysis of the profiles (changes, targets, gaps)
+        lines.append(open(extra).read())
     return out, "\n".join(lines) + "\n"
 
 
