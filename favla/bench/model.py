@@ -186,6 +186,8 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     parser.add_argument("--denoise-steps", type=int, default=None, help="override num_denoise_steps (default 10)")
     parser.add_argument("--out", default=None, help="JSON path (default experiments/results/bench_model_<platform>.json)")
     parser.add_argument("--no-write", action="store_true")
+    parser.add_argument("--raw-params", action="store_true",
+                        help="time the stacked training layout instead of model.prepare_inference_params (the default)")
     args = parser.parse_args(argv)
 
     from favla.cache import enable_compilation_cache
@@ -211,6 +213,10 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
     }
     params = model.init_params(cfg, jax.random.key(0))  # eager init: NumPy draws, no RNG compiles
+    if not args.raw_params:
+        # What a policy should run: LoRA merged, weights in the compute dtype, per-layer lists (experiments/gpu/NOTES.md)
+        params = model.prepare_inference_params(params, cfg)
+    common["params_layout"] = "stacked" if args.raw_params else "prepared"
     records = []
     print(f"{'config':>14s} {'dtype':>9s} {'b':>3s} {'prefill ms':>11s} {'denoise ms':>11s} {'cycle ms':>9s} "
           f"{'compile s':>9s}  device={common['device']}")

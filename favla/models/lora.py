@@ -77,6 +77,35 @@ def einsum(site: str, x: jax.Array, p: dict[str, jax.Array], scale: float) -> ja
     return y
 
 
+# site -> equation of the merged update A B (leading ``l`` = stacked layers)
+MERGE_EQ: dict[str, str] = {
+    "q_einsum": "lndr,lnrh->lndh",
+    "kv_einsum": "lckdr,lckrh->lckdh",
+    "attn_vec_einsum": "lnhr,lrd->lnhd",
+    "gating_einsum": "lcdr,lcrf->lcdf",
+    "linear": "lfr,lrd->lfd",
+}
+
+
+def merge(layers: PyTree, scale: float) -> PyTree:
+    """Fold every LoRA update of a stacked expert's ``layers`` into its weight: ``W + scale * A B`` (summed in float32,
+    stored in W's dtype), factors dropped. For inference: the same function with 10 fewer products per layer."""
+
+    out: dict = {}
+    for group, sub in layers.items():
+        if group not in ("attn", "mlp"):
+            out[group] = sub
+            continue
+        out[group] = {}
+        for site, p in sub.items():
+            if "lora_a" not in p:
+                out[group][site] = p
+                continue
+            delta = jnp.einsum(MERGE_EQ[site], p["lora_a"].astype(jnp.float32), p["lora_b"].astype(jnp.float32))
+            out[group][site] = {"w": (p["w"].astype(jnp.float32) + scale * delta).astype(p["w"].dtype)}
+    return out
+
+
 def is_lora_path(path: tuple) -> bool:
     """True for a key path that ends in a LoRA factor."""
     last = path[-1]

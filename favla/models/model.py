@@ -168,6 +168,57 @@ def trainable_mask(params: PyTree, cfg: ModelConfig) -> PyTree:
     return lora.freeze_mask(params, FROZEN_UNDER_LORA)
 
 
+# ------------------------------------------------------------------------------------------- inference params
+_CAST_LEAVES = ("w", "kernel", "pos_embedding")  # consumed as ``leaf.astype(compute dtype)``: casting once is exact
+
+
+def is_prepared(params: PyTree) -> bool:
+    """True for a tree from :func:`prepare_inference_params` (per-layer lists instead of stacked layers)."""
+    return isinstance(params["expert"]["layers"], list)
+
+
+def prepare_inference_params(params: PyTree, cfg: ModelConfig) -> PyTree:
+    """Parameters laid out for fast ``prefill`` / ``denoise`` / ``sample_actions`` (call once after loading).
+
+    1. LoRA merged: ``W + (alpha/r) A B`` per adapted weight (float32 sum, stored in W's dtype). The same function up
+       to rounding (rel. 3e-3 on the actions in bf16, 3e-6 in float32).
+    2. Matmul weights (``w``, ``kernel``, ``pos_embedding``; not the variance head, which runs in float32) stored in
+       the compute dtype: every use casts them to it anyway, so this is exact, and a float32 training checkpoint
+       stops streaming 4-byte weights through every Euler step.
+    3. Stacked layers split into per-layer lists (SigLIP, VLM, action expert, force adapter): the layers then run as
+       straight-line code without slicing each layer's weights out of the stack (on an H100 at favla_full this and
+       the merge take ``denoise`` from 32.2 to 15.3 ms and ``prefill`` from 15.6 to ~12.3 ms; see
+       experiments/gpu/NOTES.md). Training keeps the stacked tree (``compute_loss`` rejects a prepared one).
+    """
+    if is_prepared(params):
+        return params
+    dtype = _dt(cfg.dtype)
+    out = dict(params)
+    if cfg.lora is not None:
+        s0, s1 = _lora_scales(cfg)
+        out["vlm"] = {**params["vlm"], "layers": lora.merge(params["vlm"]["layers"], s0)}
+        out["expert"] = {**params["expert"], "layers": lora.merge(params["expert"]["layers"], s1)}
+
+    def cast(path, leaf):
+        name = getattr(path[-1], "key", None)
+        if name in _CAST_LEAVES and getattr(path[0], "key", None) != "variance_head":
+            return leaf.astype(dtype)
+        return leaf
+
+    out = jax.tree_util.tree_map_with_path(cast, out)
+
+    def split(tree, n):
+        return [jax.tree.map(lambda a, i=i: a[i], tree) for i in range(n)]
+
+    out["vlm"] = {**out["vlm"], "layers": split(out["vlm"]["layers"], cfg.vlm.depth)}
+    out["expert"] = {**out["expert"], "layers": split(out["expert"]["layers"], cfg.expert.depth)}
+    enc = out["vision"]["encoder"]
+    out["vision"] = {**out["vision"], "encoder": {**enc, "layers": split(enc["layers"], cfg.vision.depth)}}
+    if cfg.use_force_adapter and len(cfg.adapter_layer_indices) == cfg.expert.depth:
+        out["force_adapter"] = split(out["force_adapter"], cfg.expert.depth)
+    return out
+
+
 def _lora_scales(cfg: ModelConfig) -> tuple[float, float]:
     if cfg.lora is None:
         return (1.0, 1.0)
@@ -454,8 +505,9 @@ def _expand_noise(cfg: ModelConfig, noise: Array, b: int) -> Array:
     return noise * _channel_mask(cfg)
 
 
-def euler_integrate(velocity_fn, x1: Array, cfg: ModelConfig) -> Array:
-    """K Euler steps from t=1 (noise) to t=0 with dt = -1/K; padding channels held at 0 (see ``_channel_mask``)."""
+def euler_integrate(velocity_fn, x1: Array, cfg: ModelConfig, unroll: bool = False) -> Array:
+    """K Euler steps from t=1 (noise) to t=0 with dt = -1/K; padding channels held at 0 (see ``_channel_mask``).
+    ``unroll``: the K steps as straight-line code (used with prepared inference params)."""
     k = cfg.num_denoise_steps
     dt = -1.0 / k
     cmask = _channel_mask(cfg)
@@ -465,7 +517,7 @@ def euler_integrate(velocity_fn, x1: Array, cfg: ModelConfig) -> Array:
         t = jnp.full((b,), 1.0, jnp.float32) + i.astype(jnp.float32) * dt
         return (x + dt * velocity_fn(x, t)) * cmask
 
-    return jax.lax.fori_loop(0, k, step, x1)
+    return jax.lax.fori_loop(0, k, step, x1, **({"unroll": True} if unroll else {}))
 
 
 def denoise(
@@ -478,7 +530,8 @@ def denoise(
     _validate_fast(cfg, obs, b)
     x1 = _expand_noise(cfg, noise, b)
     ctx = _suffix_context(params, cfg, obs)
-    x0 = euler_integrate(lambda x, t: _velocity_cached(params, cfg, cache, ctx, x, t), x1, cfg)
+    x0 = euler_integrate(lambda x, t: _velocity_cached(params, cfg, cache, ctx, x, t), x1, cfg,
+                         unroll=is_prepared(params))
     return x0[..., : cfg.action_dim]
 
 
@@ -509,6 +562,9 @@ def compute_loss(
     params: PyTree, cfg: ModelConfig, rng: jax.Array, batch: Batch, train: bool = True
 ) -> tuple[Float[Array, ""], dict[str, Array]]:
     """Flow-matching loss (+ lambda * variance MSE, + TA-VLA future-force loss). Dropout only when ``train``."""
+    if is_prepared(params):
+        raise InputError("params: a prepare_inference_params tree (LoRA merged, layers split) is for inference only; "
+                         "train on the stacked parameter tree")
     _validate_batch(cfg, batch)
     r_noise, r_time, r_model = jax.random.split(rng, 3)
     b = batch.actions.shape[0]

@@ -136,6 +136,13 @@ def mlp(p: dict[str, Any], x: Array, scale: float) -> Array:
 
 
 # --------------------------------------------------------------------------------------------------------- forward
+def _layer_slice(tree: Any, l: int) -> Any:
+    """Layer ``l`` of a per-layer list or of a pytree stacked over depth."""
+    if isinstance(tree, list):
+        return tree[l]
+    return jax.tree.map(lambda a: a[l], tree)
+
+
 LayerHook = Callable[[Any, Array], Array]
 
 
@@ -164,6 +171,8 @@ def forward(
       kv_cache: stacked ``(k, v)`` of shape ``[depth, b, cache_len, kv_heads, head_dim]`` to prepend at every layer.
       hook: ``hook(hook_xs_layer, x_last_expert) -> x_last_expert`` applied after the attention residual of the last
         present expert at every layer (the force adapter); ``hook_xs`` is scanned over depth with the layers.
+      experts[i]["layers"] may also be a python list of per-layer dicts (``model.prepare_inference_params``); the
+        layers then run as straight-line code.
       collect_index: if set, also return expert 0's hidden state at that sequence index after every layer,
         ``[depth, b, d_0]`` (the variance token's read-out).
 
@@ -210,7 +219,23 @@ def forward(
         layer = jax.checkpoint(layer)
     layer_params = tuple(experts[i]["layers"] for i in present)
     xs0 = [e for e in embeds]
-    xs_final, (kv, collected) = jax.lax.scan(layer, xs0, (layer_params, kv_cache, hook_xs), length=depth)
+    if isinstance(layer_params[0], list):
+        # Per-layer params (``model.prepare_inference_params``): straight-line layers, each reading its own weight
+        # buffers. With the stacked form XLA copies every layer's weight slice out of the stack before its matmuls
+        # (H100 profile: 900 copies, ~5 ms of a 32 ms denoise call); unrolling the scan alone does not avoid them
+        # (experiments/gpu/NOTES.md).
+        xs, kvs, cols = xs0, [], []
+        for l in range(depth):
+            cache_l = None if kv_cache is None else (kv_cache[0][l], kv_cache[1][l])
+            hook_l = None if hook_xs is None else tuple(None if t is None else _layer_slice(t, l) for t in hook_xs)
+            xs, (new_kv, col) = layer(xs, (tuple(lp[l] for lp in layer_params), cache_l, hook_l))
+            kvs.append(new_kv)
+            cols.append(col)
+        xs_final = xs
+        kv = (jnp.stack([k for k, _ in kvs]), jnp.stack([v for _, v in kvs]))
+        collected = jnp.stack(cols) if cols[0] is not None else None
+    else:
+        xs_final, (kv, collected) = jax.lax.scan(layer, xs0, (layer_params, kv_cache, hook_xs), length=depth)
     outs = [None] * len(embeds)
     for i in present:
         outs[i] = rms_norm(xs_final[i], experts[i]["final_norm"]["scale"])

@@ -108,6 +108,11 @@ def encode(params: dict[str, Any], cfg: VisionConfig, images: Float[Array, "b hh
         y = jax.nn.gelu(dense(lp["mlp"]["fc1"], y), approximate=True)
         return x + dense(lp["mlp"]["fc2"], y), None
 
-    x, _ = jax.lax.scan(block, x, params["encoder"]["layers"])
+    layers = params["encoder"]["layers"]
+    if isinstance(layers, list):  # per-layer params (model.prepare_inference_params): no stacked-weight slicing
+        for lp in layers:
+            x, _ = block(x, lp)
+    else:
+        x, _ = jax.lax.scan(block, x, layers)
     x = layer_norm(x, params["encoder"]["encoder_norm"])
     return dense(params["head"], x)

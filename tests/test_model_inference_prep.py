@@ -1,0 +1,68 @@
+"""model.prepare_inference_params: the fast inference layout computes the same function as the training layout."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from favla.models import config as mcfg
+from favla.models import lora, model
+from favla.models.testing import make_batch, make_obs
+from favla.types import InputError
+
+B = 2
+
+
+def _params_with_live_lora(cfg):
+    params = model.init_params(cfg, jax.random.key(0))
+    # Non-zero LoRA B (a fresh one is zero) so that the merge is really exercised.
+    return jax.tree_util.tree_map_with_path(
+        lambda p, x: x + 0.05 * jax.random.normal(jax.random.key(3), x.shape, x.dtype) if lora.is_lora_path(p) else x,
+        params,
+    )
+
+
+def _rel(a, b):
+    a, b = np.asarray(a, np.float32), np.asarray(b, np.float32)
+    return float(np.linalg.norm(a - b) / np.linalg.norm(b))
+
+
+@pytest.mark.parametrize("name,overrides,tol", [
+    ("favla_tiny", {"lora": True}, 1e-5),
+    ("favla_tiny", {"lora": True, "adapter_layers": (1,)}, 1e-5),
+    ("favla_tiny", {"lora": True, "dtype": "bfloat16", "param_dtype": "bfloat16"}, 2e-2),
+])
+def test_prepared_params_same_function(name, overrides, tol):
+    cfg = mcfg.get_model_config(name, **overrides)
+    params = _params_with_live_lora(cfg)
+    fast = model.prepare_inference_params(params, cfg)
+    assert model.is_prepared(fast) and not model.is_prepared(params)
+    assert model.prepare_inference_params(fast, cfg) is fast  # idempotent
+    obs = make_obs(cfg, B)
+    noise = model.make_noise(cfg, jax.random.key(1), B)
+    pre = jax.jit(model.prefill, static_argnums=1)
+    den = jax.jit(model.denoise, static_argnums=1)
+    c_ref, c_fast = pre(params, cfg, obs), pre(fast, cfg, obs)
+    assert _rel(c_fast.k, c_ref.k) < tol and _rel(c_fast.v, c_ref.v) < tol
+    np.testing.assert_allclose(np.asarray(c_fast.variance), np.asarray(c_ref.variance), atol=10 * tol)
+    a_ref, a_fast = den(params, cfg, c_ref, obs, noise), den(fast, cfg, c_fast, obs, noise)
+    assert a_fast.shape == a_ref.shape and np.all(np.isfinite(np.asarray(a_fast)))
+    assert _rel(a_fast, a_ref) < tol
+
+
+def test_prepared_layout_and_dtypes():
+    cfg = mcfg.get_model_config("favla_tiny", lora=True, dtype="bfloat16")  # float32 storage, bf16 compute
+    params = model.init_params(cfg, jax.random.key(0))
+    fast = model.prepare_inference_params(params, cfg)
+    assert len(fast["vlm"]["layers"]) == cfg.vlm.depth and len(fast["vision"]["encoder"]["layers"]) == cfg.vision.depth
+    assert isinstance(fast["force_adapter"], list)
+    layer = fast["expert"]["layers"][0]
+    assert "lora_a" not in layer["attn"]["q_einsum"]  # merged
+    assert layer["attn"]["q_einsum"]["w"].dtype == jnp.bfloat16  # matmul weights in the compute dtype
+    assert layer["pre_attention_norm"]["scale"].dtype == jnp.float32  # norms keep their stored values exactly
+    assert fast["variance_head"]["mlp"]["fc1"]["kernel"].dtype == jnp.float32  # float32 head untouched
+    assert params["expert"]["layers"]["attn"]["q_einsum"]["w"].dtype == jnp.float32  # input not modified
+    with pytest.raises(InputError, match="inference only"):
+        model.compute_loss(fast, cfg, jax.random.key(0), make_batch(cfg, B))
