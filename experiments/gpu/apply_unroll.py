@@ -1,4 +1,4 @@
-"""Apply the inference-unrolling change to favla/models (run once, from the repo root; idempotent).
+"""SUPERSEDED, never applied (measured: unrolling the stacked scan gives nothing, see NOTES.md). Apply the inference-unrolling change to favla/models (run once, from the repo root; idempotent).
 
 What it does (same function, different program shape):
 - ``transformer.forward(..., unroll=False)``: new keyword, passed to ``lax.scan`` over the stacked layers.
