@@ -28,15 +28,22 @@ from favla.training.config import TASKS, ConfigError, TrainConfig
 BASELINES: tuple[str, ...] = ("pi0", "pi0_force", "ta_vla", "forcevla", "favla_adapter_only")
 
 # Demonstrations per task that `python -m sim_tasks.collect` is asked for in the missing-dataset hint.
-_EPISODES = {"usb": 80, "gear": 80, "box": 80, "wipe": 80, "demo": 8}
+_EPISODES = {"usb": 80, "gear": 80, "box": 50, "wipe": 50, "demo": 8}  # the paper's dataset sizes
 
 
 def default_episodes(task: str) -> int:
     return _EPISODES.get(task, 80)
 
 
+# Label sigma (N) per task: with favla.data's default (2 N) the box and wipe labels saturate near 1 through contact;
+# these map each task's 90th percentile of sqrt(EMA variance) on expert data to ~0.76 (`python -m favla.data.stats`
+# prints the suggestion for any dataset). None = the data pipeline's default.
+_LABEL_SIGMA = {"box": 7.5, "wipe": 4.3}
+
+
 def _task_preset(task: str) -> TrainConfig:
     return TrainConfig(
+        label_sigma=_LABEL_SIGMA.get(task),
         name=task,
         task=task,
         variant="favla",
@@ -55,6 +62,7 @@ def _task_preset(task: str) -> TrainConfig:
 def _paper_preset(task: str) -> TrainConfig:
     # Appendix "Training Details": pi0 weights + LoRA, 30k iterations, batch 8, cosine 2.5e-5 -> 1e-6.
     return TrainConfig(
+        label_sigma=_LABEL_SIGMA.get(task),
         name=f"{task}_paper",
         task=task,
         variant="favla",
