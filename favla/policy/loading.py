@@ -149,11 +149,22 @@ class PolicyParts:
                               state_dim=int(cfg.state_dim), validate=validate)
 
 
-def load_policy_parts(ckpt_dir: str | os.PathLike, step: int | None = None) -> PolicyParts:
-    """Load a checkpoint written by training (``favla.training.checkpoint``) for closed-loop inference."""
+def load_policy_parts(ckpt_dir: str | os.PathLike, step: int | None = None, *,
+                      prepare: bool | None = None) -> PolicyParts:
+    """Load a checkpoint written by training (``favla.training.checkpoint``) for closed-loop inference.
+
+    ``prepare`` lays the params out for inference (``model.prepare_inference_params``: LoRA merged, per-layer
+    weights). ``None`` = only on accelerators, where it halves ``denoise`` at full size; on a CPU host the unrolled
+    graph mostly adds compile time for the small models used there.
+    """
+    import jax
+
+    from favla.models import model as fmodel
     from favla.training.checkpoint import load_for_inference
 
     params, model_cfg, norm_stats, train_cfg = load_for_inference(ckpt_dir, step=step)
+    if prepare if prepare is not None else jax.default_backend() != "cpu":
+        params = fmodel.prepare_inference_params(params, model_cfg)
     return PolicyParts(params, model_cfg, norm_stats, train_cfg, policy_model(model_cfg))
 
 
