@@ -42,6 +42,11 @@ class Expert:
     def _init_extra(self, env, state, rng) -> dict:
         return {}
 
+    def _set(self, es, i, phase):
+        """Move world ``i`` to ``phase`` and restart its hold counter (every expert keeps ``hold`` in its state)."""
+        es["phase"][i] = phase
+        es["hold"][i] = 0
+
     def __call__(self, obs, es, priv):
         b = obs["state"].shape[0]
         action = np.zeros((b, 7), np.float32)
@@ -63,10 +68,6 @@ class GearExpert(Expert):
         return {"est_noise": rng.normal(0, 0.0015, size=(b, 2)), "yaw_dir": rng.choice([-1.0, 1.0], size=b),
                 "yaw_acc": np.zeros(b), "theta": np.zeros(b), "center": np.zeros((b, 2)), "hold": np.zeros(b, int), "h0": np.zeros(b),
                 "f_des": rng.uniform(2.0, 3.5, size=b)}
-
-    def _set(self, es, i, phase):
-        es["phase"][i] = phase
-        es["hold"][i] = 0
 
     def _act(self, i, obs, es, priv, f):
         ee = priv["ee_pose"][i]
@@ -166,10 +167,6 @@ class UsbExpert(Expert):
                 "theta": np.zeros(b), "center": np.zeros((b, 2)), "hold": np.zeros(b, int), "h0": np.zeros(b),
                 "f_des": rng.uniform(2.0, 3.5, size=b), "progress": np.zeros(b)}
 
-    def _set(self, es, i, phase):
-        es["phase"][i] = phase
-        es["hold"][i] = 0
-
     def _act(self, i, obs, es, priv, f):
         from sim_tasks.tasks import usb as usb_task
 
@@ -266,10 +263,6 @@ class BoxExpert(Expert):
                 "y_off": rng.uniform(-0.4, 0.4, size=b) * hy, "stop_tilt": np.deg2rad(rng.uniform(75, 79, size=b)),
                 "half": (hx, hy, hz), "retreat_goal": np.zeros((b, 3))}
 
-    def _set(self, es, i, phase):
-        es["phase"][i] = phase
-        es["hold"][i] = 0
-
     def _act(self, i, obs, es, priv, f):
         from sim_tasks.tasks import box as box_task
 
@@ -358,10 +351,6 @@ class WipeExpert(Expert):
         return {"hold": np.zeros(b, int), "wp": [list(waypoints) for _ in range(b)], "k": np.zeros(b, int),
                 "f_des": rng.uniform(5.0, 9.0, size=b), "est_noise": rng.normal(0, 0.002, size=(b, 2)),
                 "v": rng.uniform(0.004, 0.006, size=b), "cells": centers}
-
-    def _set(self, es, i, phase):
-        es["phase"][i] = phase
-        es["hold"][i] = 0
 
     def _act(self, i, obs, es, priv, f):
         from sim_tasks.tasks import wipe as wipe_task
