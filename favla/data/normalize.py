@@ -22,7 +22,6 @@ import dataclasses
 import json
 import os
 import pathlib
-import tempfile
 from typing import TYPE_CHECKING, Any
 
 import jax
@@ -30,6 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from favla.data import force as force_lib
+from favla.io import write_text_atomic
 
 if TYPE_CHECKING:
     from favla.data.lerobot import LeRobotDataset
@@ -163,18 +163,7 @@ def default_path(data_dir: str | os.PathLike) -> pathlib.Path:
 
 def save(stats: NormStats, path: str | os.PathLike) -> pathlib.Path:
     """Write ``stats`` as JSON atomically (temp file in the same directory, then rename)."""
-    path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(stats.to_json(), f, indent=1)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
-    return path
+    return write_text_atomic(path, json.dumps(stats.to_json(), indent=1))
 
 
 def load(path: str | os.PathLike) -> NormStats:

@@ -6,10 +6,10 @@ import json
 import math
 import os
 import pathlib
-import tempfile
 from typing import Any, Sequence
 
 import numpy as np
+from favla.io import write_text_atomic  # noqa: F401  (re-exported: callers import it from here)
 
 
 def _to_jsonable(x: Any) -> Any:
@@ -27,22 +27,6 @@ def _to_jsonable(x: Any) -> Any:
     if isinstance(x, np.bool_):
         return bool(x)
     return x
-
-
-def write_text_atomic(path: str | os.PathLike, text: str) -> pathlib.Path:
-    """Write ``text`` to ``path`` via a temp file in the same directory + rename (never a half-written file)."""
-    path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
 
 
 def write_json(path: str | os.PathLike, obj: Any) -> pathlib.Path:

@@ -15,6 +15,7 @@ from typing import Any
 import tqdm
 
 from favla.training.config import TrainConfig
+from favla.io import write_text_atomic
 
 
 class RunLogger:
@@ -42,7 +43,7 @@ class RunLogger:
                 config={"train": cfg.to_dict(), **extra_config},
                 settings=wandb.Settings(console="off", silent=True, x_disable_stats=True),
             )
-            _atomic_write(id_file, run_id)
+            write_text_atomic(id_file, run_id)
         self.bar = tqdm.tqdm(
             total=cfg.num_train_steps,
             initial=start_step,
@@ -72,9 +73,3 @@ class RunLogger:
 
     def __exit__(self, *exc: Any) -> None:
         self.close()
-
-
-def _atomic_write(path: pathlib.Path, text: str) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
