@@ -29,15 +29,16 @@ def _rel(a, b):
     return float(np.linalg.norm(a - b) / np.linalg.norm(b))
 
 
-@pytest.mark.parametrize("name,overrides,tol", [
-    ("favla_tiny", {"lora": True}, 1e-5),
-    ("favla_tiny", {"lora": True, "adapter_layers": (1,)}, 1e-5),
-    ("favla_tiny", {"lora": True, "dtype": "bfloat16", "param_dtype": "bfloat16"}, 2e-2),
+@pytest.mark.parametrize("name,overrides,tol,fuse", [
+    ("favla_tiny", {"lora": True}, 1e-5, True),
+    ("favla_tiny", {"lora": True}, 1e-5, False),
+    ("favla_tiny", {"lora": True, "adapter_layers": (1,)}, 1e-5, True),
+    ("favla_tiny", {"lora": True, "dtype": "bfloat16", "param_dtype": "bfloat16"}, 2e-2, True),
 ])
-def test_prepared_params_same_function(name, overrides, tol):
+def test_prepared_params_same_function(name, overrides, tol, fuse):
     cfg = mcfg.get_model_config(name, **overrides)
     params = _params_with_live_lora(cfg)
-    fast = model.prepare_inference_params(params, cfg)
+    fast = model.prepare_inference_params(params, cfg, fuse=fuse)
     assert model.is_prepared(fast) and not model.is_prepared(params)
     assert model.prepare_inference_params(fast, cfg) is fast  # idempotent
     obs = make_obs(cfg, B)
@@ -59,8 +60,16 @@ def test_prepared_layout_and_dtypes():
     assert len(fast["vlm"]["layers"]) == cfg.vlm.depth and len(fast["vision"]["encoder"]["layers"]) == cfg.vision.depth
     assert isinstance(fast["force_adapter"], list)
     layer = fast["expert"]["layers"][0]
-    assert "lora_a" not in layer["attn"]["q_einsum"]  # merged
-    assert layer["attn"]["q_einsum"]["w"].dtype == jnp.bfloat16  # matmul weights in the compute dtype
+    e = cfg.expert
+    assert set(layer["attn"]) == {"qkv", "out"}  # merged LoRA, fused 2-D [in, out] projections
+    assert layer["attn"]["qkv"]["w"].shape == (e.width, (e.num_heads + 2 * e.num_kv_heads) * e.head_dim)
+    assert layer["mlp"]["gate_up"]["w"].shape == (e.width, 2 * e.mlp_dim)
+    assert layer["attn"]["qkv"]["w"].dtype == jnp.bfloat16  # matmul weights in the compute dtype
+    unfused = model.prepare_inference_params(params, cfg, fuse=False)["expert"]["layers"][0]
+    assert "lora_a" not in unfused["attn"]["q_einsum"]
+    # the fused matrix is a re-layout of the same numbers: Q of head 1 is columns H..2H
+    np.testing.assert_array_equal(np.asarray(layer["attn"]["qkv"]["w"][:, e.head_dim:2 * e.head_dim]),
+                                  np.asarray(unfused["attn"]["q_einsum"]["w"][1]))
     assert layer["pre_attention_norm"]["scale"].dtype == jnp.float32  # norms keep their stored values exactly
     assert fast["variance_head"]["mlp"]["fc1"]["kernel"].dtype == jnp.float32  # float32 head untouched
     assert params["expert"]["layers"]["attn"]["q_einsum"]["w"].dtype == jnp.float32  # input not modified

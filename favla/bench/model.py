@@ -1,4 +1,4 @@
-"""Model speed benchmark (not a test): prefill, one ``denoise`` call (K Euler steps) and the full cycle.
+"""Model speed benchmark (not a test): prefill, one ``denoise`` call (K Euler steps) and fast–slow cycles.
 
     python -m favla.bench.model --config favla_small
     python -m favla.bench.model --config favla_full --dtype bfloat16 --batch-sizes 1 8 --out experiments/results/bench_model_h100.json
@@ -98,8 +98,26 @@ def _flops(cfg, b: int) -> dict[str, float] | None:
         return None
 
 
-def bench_one(cfg: mcfg.ModelConfig, b: int, runs: int, warmup: int, params=None) -> dict[str, Any]:
-    """Benchmark prefill / denoise / cycle for one config and batch size."""
+def _time_cycles(prefill, denoise, params, obs, noise, ns, runs, warmup) -> dict[str, dict[str, float]]:
+    """One fast–slow cycle as the runtime executes it: a prefill, then ``n`` action-expert calls on the cache, each
+    call's actions copied to the host before the next (a control loop acts on them)."""
+    import numpy as np
+
+    out = {}
+    for n in ns:
+        def cycle(n=n):
+            cache = prefill(params, obs)
+            for _ in range(n):
+                a = np.asarray(denoise(params, cache, obs, noise))
+            return a
+
+        out[str(n)] = _time(cycle, runs, warmup)
+    return out
+
+
+def bench_one(cfg: mcfg.ModelConfig, b: int, runs: int, warmup: int, params=None, cycle_ns=(1, 4, 8),
+              profile: bool = False) -> dict[str, Any]:
+    """Benchmark prefill / denoise / cycle (prefill + n denoise calls) for one config and batch size."""
     if params is None:
         params = model.init_params(cfg, jax.random.key(0))
     obs = jax.device_put(make_obs(cfg, b))
@@ -107,7 +125,6 @@ def bench_one(cfg: mcfg.ModelConfig, b: int, runs: int, warmup: int, params=None
 
     prefill_j = jax.jit(model.prefill, static_argnums=1)
     denoise_j = jax.jit(model.denoise, static_argnums=1)
-    cycle_j = jax.jit(lambda p, o, n: model.denoise(p, cfg, model.prefill(p, cfg, o), o, n))
 
     rec: dict[str, Any] = {"batch_size": b}
     t0 = time.perf_counter()
@@ -117,11 +134,18 @@ def bench_one(cfg: mcfg.ModelConfig, b: int, runs: int, warmup: int, params=None
     t0 = time.perf_counter()
     c_denoise = denoise_j.lower(params, cfg, cache, obs, noise).compile()
     rec["compile_denoise_s"] = time.perf_counter() - t0
-    c_cycle = cycle_j.lower(params, obs, noise).compile()
 
     rec["prefill"] = _time(lambda: c_prefill(params, obs), runs, warmup)
     rec["denoise"] = _time(lambda: c_denoise(params, cache, obs, noise), runs, warmup)
-    rec["cycle"] = _time(lambda: c_cycle(params, obs, noise), runs, warmup)
+    rec["cycles"] = _time_cycles(c_prefill, c_denoise, params, obs, noise, sorted({1, *cycle_ns}), runs, warmup)
+    rec["cycle"] = rec["cycles"]["1"]
+    if profile:
+        from favla.bench.profile import profile_calls
+
+        rec["profile"] = {
+            "prefill": profile_calls(lambda: c_prefill(params, obs), "prefill"),
+            "denoise": profile_calls(lambda: c_denoise(params, cache, obs, noise), "denoise"),
+        }
     rec["memory"] = {
         "params_bytes": _nbytes(params),
         "kv_cache_bytes": _nbytes((cache.k, cache.v)),
@@ -137,7 +161,7 @@ def bench_one(cfg: mcfg.ModelConfig, b: int, runs: int, warmup: int, params=None
 
 
 def _record_key(r: dict[str, Any]) -> tuple:
-    return (r["config"], r["dtype"], r["batch_size"], r["device"])
+    return (r["config"], r["dtype"], r["batch_size"], r["device"], r.get("params_layout"), r.get("xla_flags"))
 
 
 def write_results(records: list[dict[str, Any]], out: pathlib.Path) -> None:
@@ -160,18 +184,22 @@ def markdown_table(records: list[dict[str, Any]]) -> str:
         "# Model latency (`python -m favla.bench.model`)",
         "",
         "Median over timed runs after warm-up, `block_until_ready`; denoise = one call of K Euler steps; "
-        "cycle = prefill + one denoise call in one jit.",
+        "cycle n = prefill + n denoise calls, each call's actions copied to the host before the next (a control "
+        "loop); cycle = cycle n=1.",
         "",
-        "| config | dtype | device | batch | prefill ms | denoise ms | cycle ms | params MB | KV cache MB | "
-        "commit | date |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| config | dtype | layout | device | batch | prefill ms | denoise ms | cycle ms | cycle n=1/4/8 ms | "
+        "params MB | KV cache MB | XLA flags | commit | date |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in records:
         m = r["memory"]
+        cyc = r.get("cycles") or {}
+        cyc_s = " / ".join(f"{cyc[k]['median_ms']:.1f}" for k in sorted(cyc, key=int)) if cyc else "-"
         lines.append(
-            f"| {r['config']} | {r['dtype']} | {r['device']} | {r['batch_size']} | {r['prefill']['median_ms']:.2f} | "
-            f"{r['denoise']['median_ms']:.2f} | {r['cycle']['median_ms']:.2f} | {m['params_bytes'] / 1e6:.1f} | "
-            f"{m['kv_cache_bytes'] / 1e6:.2f} | {r.get('commit')} | {r['date'][:10]} |"
+            f"| {r['config']} | {r['dtype']} | {r.get('params_layout', '-')} | {r['device']} | {r['batch_size']} | "
+            f"{r['prefill']['median_ms']:.2f} | {r['denoise']['median_ms']:.2f} | {r['cycle']['median_ms']:.2f} | "
+            f"{cyc_s} | {m['params_bytes'] / 1e6:.1f} | {m['kv_cache_bytes'] / 1e6:.2f} | "
+            f"{r.get('xla_flags') or '-'} | {r.get('commit')} | {r['date'][:10]} |"
         )
     return "\n".join(lines) + "\n"
 
@@ -188,6 +216,12 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     parser.add_argument("--no-write", action="store_true")
     parser.add_argument("--raw-params", action="store_true",
                         help="time the stacked training layout instead of model.prepare_inference_params (the default)")
+    parser.add_argument("--no-fuse", action="store_true",
+                        help="prepared layout without fused [in, out] projections (prepare_inference_params fuse=False)")
+    parser.add_argument("--cycle-n", type=int, nargs="*", default=[1, 4, 8],
+                        help="action-expert calls per cycle to time (prefill + n denoise calls)")
+    parser.add_argument("--profile", action="store_true",
+                        help="also record a kernel summary of prefill and denoise (favla.bench.profile)")
     args = parser.parse_args(argv)
 
     from favla.cache import enable_compilation_cache
@@ -209,23 +243,33 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         "cpu_count": os.cpu_count(),
         "load_avg_1min_at_start": os.getloadavg()[0],  # the CPU is shared: high load inflates CPU timings
         "jax_version": jax.__version__,
+        "xla_flags": os.environ.get("XLA_FLAGS", "").strip() or None,
         "commit": _git_commit(),
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
     }
     params = model.init_params(cfg, jax.random.key(0))  # eager init: NumPy draws, no RNG compiles
     if not args.raw_params:
         # What a policy should run: LoRA merged, weights in the compute dtype, per-layer lists (experiments/gpu/NOTES.md)
-        params = model.prepare_inference_params(params, cfg)
-    common["params_layout"] = "stacked" if args.raw_params else "prepared"
+        params = model.prepare_inference_params(params, cfg, fuse=not args.no_fuse)
+    common["params_layout"] = "stacked" if args.raw_params else ("prepared" if args.no_fuse else "prepared_fused")
     records = []
     print(f"{'config':>14s} {'dtype':>9s} {'b':>3s} {'prefill ms':>11s} {'denoise ms':>11s} {'cycle ms':>9s} "
           f"{'compile s':>9s}  device={common['device']}")
     for b in args.batch_sizes:
-        rec = {**common, **bench_one(cfg, b, args.runs, args.warmup, params)}
+        rec = {**common, **bench_one(cfg, b, args.runs, args.warmup, params, tuple(args.cycle_n), args.profile)}
         records.append(rec)
+        cyc = "  ".join(f"n{k}={v['median_ms']:.1f}" for k, v in rec["cycles"].items())
         print(f"{args.config:>14s} {cfg.dtype:>9s} {b:>3d} {rec['prefill']['median_ms']:>11.2f} "
               f"{rec['denoise']['median_ms']:>11.2f} {rec['cycle']['median_ms']:>9.2f} "
-              f"{rec['compile_prefill_s'] + rec['compile_denoise_s']:>9.1f}", flush=True)
+              f"{rec['compile_prefill_s'] + rec['compile_denoise_s']:>9.1f}  cycles ms: {cyc}", flush=True)
+        if "profile" in rec:
+            for path, prof in rec["profile"].items():
+                for proc, v in prof.items():
+                    if isinstance(v, dict) and "top" in v and "GPU" in proc:
+                        print(f"  {path} {proc}: {v['n_events'] / prof['calls']:.0f} kernels/call, "
+                              f"{v['total_us'] / prof['calls'] / 1e3:.2f} ms busy/call; top: "
+                              + ", ".join(f"{t['name'][:40]} x{t['count'] // prof['calls']} "
+                                          f"{t['us'] / prof['calls']:.0f}us" for t in v["top"][:8]), flush=True)
     if not args.no_write:
         out = pathlib.Path(args.out or _REPO / "experiments" / "results" / f"bench_model_{dev.platform}.json")
         write_results(records, out)

@@ -115,12 +115,34 @@ def adapter_apply(
 ) -> Float[Array, "b t d"]:
     """One layer's cross-attention update ``Attn(Q_a, K_f, V_f)`` (without the residual add)."""
     dtype = x.dtype
-    q = jnp.einsum("btd,ndh->btnh", tfm.rms_norm(x, p["query_norm"]["scale"]), p["q_einsum"]["w"].astype(dtype))
+    xq = tfm.rms_norm(x, p["query_norm"]["scale"])
     f = tfm.rms_norm(force_tokens.astype(dtype), p["force_norm"]["scale"])
-    kv = jnp.einsum("bsd,ckdh->cbskh", f, p["kv_einsum"]["w"].astype(dtype))
+    if "q" in p:  # fused inference layout (``fuse_adapter_layer``)
+        b, t, _ = x.shape
+        q = (xq @ p["q"]["w"].astype(dtype)).reshape(b, t, cfg.num_heads, cfg.head_dim)
+        k, v = jnp.split((f @ p["kv"]["w"].astype(dtype)).reshape(b, f.shape[1], 2 * cfg.num_kv_heads, -1), 2, axis=2)
+    else:
+        q = jnp.einsum("btd,ndh->btnh", xq, p["q_einsum"]["w"].astype(dtype))
+        k, v = jnp.einsum("bsd,ckdh->cbskh", f, p["kv_einsum"]["w"].astype(dtype))
     q = q * jnp.asarray(cfg.head_dim**-0.5, dtype)
-    o = tfm.attention(q, kv[0], kv[1], None)
+    o = tfm.attention(q, k, v, None)
+    if "out" in p:
+        return o.reshape(*o.shape[:2], -1) @ p["out"]["w"].astype(dtype)
     return jnp.einsum("btnh,nhd->btd", o, p["attn_vec_einsum"]["w"].astype(dtype))
+
+
+def fuse_adapter_layer(p: dict[str, Any]) -> dict[str, Any]:
+    """One adapter layer's projections as 2-D ``[in, out]`` matrices (inference layout; see
+    ``transformer.fuse_layer``): ``q`` ``[D, N H]``, ``kv`` ``[D, 2 K H]``, ``out`` ``[N H, D]``."""
+    q, kv, o = p["q_einsum"]["w"], p["kv_einsum"]["w"], p["attn_vec_einsum"]["w"]
+    d = q.shape[1]
+    return {
+        "query_norm": p["query_norm"],
+        "force_norm": p["force_norm"],
+        "q": {"w": jnp.transpose(q, (1, 0, 2)).reshape(d, -1)},
+        "kv": {"w": jnp.transpose(kv, (2, 0, 1, 3)).reshape(d, -1)},
+        "out": {"w": o.reshape(-1, d)},
+    }
 
 
 def init_force_proj(rng: jax.Array, d_f: int, widths: dict[str, int], dtype) -> dict[str, Any]:

@@ -177,7 +177,7 @@ def is_prepared(params: PyTree) -> bool:
     return isinstance(params["expert"]["layers"], list)
 
 
-def prepare_inference_params(params: PyTree, cfg: ModelConfig) -> PyTree:
+def prepare_inference_params(params: PyTree, cfg: ModelConfig, *, fuse: bool = True) -> PyTree:
     """Parameters laid out for fast ``prefill`` / ``denoise`` / ``sample_actions`` (call once after loading).
 
     1. LoRA merged: ``W + (alpha/r) A B`` per adapted weight (float32 sum, stored in W's dtype). The same function up
@@ -189,6 +189,9 @@ def prepare_inference_params(params: PyTree, cfg: ModelConfig) -> PyTree:
        straight-line code without slicing each layer's weights out of the stack (on an H100 at favla_full this and
        the merge take ``denoise`` from 32.2 to 15.3 ms and ``prefill`` from 15.6 to ~12.3 ms; see
        experiments/gpu/NOTES.md). Training keeps the stacked tree (``compute_loss`` rejects a prepared one).
+    4. ``fuse`` (default): each layer's projections as contiguous ``[in, out]`` matrices with Q/K/V (and the GeGLU
+       gate/up) merged into one matmul (``transformer.fuse_layer``, ``vision.fuse_layer``,
+       ``force.fuse_adapter_layer``). Exact: a re-layout of the same numbers.
     """
     if is_prepared(params):
         return params
@@ -207,15 +210,17 @@ def prepare_inference_params(params: PyTree, cfg: ModelConfig) -> PyTree:
 
     out = jax.tree_util.tree_map_with_path(cast, out)
 
-    def split(tree, n):
-        return [jax.tree.map(lambda a, i=i: a[i], tree) for i in range(n)]
+    def split(tree, n, fuse_fn):
+        layers = [jax.tree.map(lambda a, i=i: a[i], tree) for i in range(n)]
+        return [fuse_fn(lp) for lp in layers] if fuse else layers
 
-    out["vlm"] = {**out["vlm"], "layers": split(out["vlm"]["layers"], cfg.vlm.depth)}
-    out["expert"] = {**out["expert"], "layers": split(out["expert"]["layers"], cfg.expert.depth)}
+    out["vlm"] = {**out["vlm"], "layers": split(out["vlm"]["layers"], cfg.vlm.depth, tfm.fuse_layer)}
+    out["expert"] = {**out["expert"], "layers": split(out["expert"]["layers"], cfg.expert.depth, tfm.fuse_layer)}
     enc = out["vision"]["encoder"]
-    out["vision"] = {**out["vision"], "encoder": {**enc, "layers": split(enc["layers"], cfg.vision.depth)}}
+    out["vision"] = {**out["vision"],
+                     "encoder": {**enc, "layers": split(enc["layers"], cfg.vision.depth, vision.fuse_layer)}}
     if cfg.use_force_adapter and len(cfg.adapter_layer_indices) == cfg.expert.depth:
-        out["force_adapter"] = split(out["force_adapter"], cfg.expert.depth)
+        out["force_adapter"] = split(out["force_adapter"], cfg.expert.depth, force_mod.fuse_adapter_layer)
     return out
 
 

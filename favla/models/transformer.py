@@ -130,9 +130,57 @@ def embed_tokens(embedder: dict[str, Array], tokens: Int[Array, "b l"], dtype) -
 
 
 def mlp(p: dict[str, Any], x: Array, scale: float) -> Array:
+    if "gate_up" in p:  # fused inference layout (``fuse_layer``)
+        gate, up = jnp.split(x @ p["gate_up"]["w"].astype(x.dtype), 2, axis=-1)
+        return (jax.nn.gelu(gate, approximate=True) * up) @ p["linear"]["w"].astype(x.dtype)
     gate_up = lora.einsum("gating_einsum", x, p["gating_einsum"], scale)
     hidden = jax.nn.gelu(gate_up[0], approximate=True) * gate_up[1]
     return lora.einsum("linear", hidden, p["linear"], scale)
+
+
+def _qkv(p: dict[str, Any], h: Array, cfg: GemmaConfig, scale: float) -> tuple[Array, Array, Array]:
+    """Q ``[b, t, N, H]``, K and V ``[b, t, K, H]`` of one expert's tokens."""
+    if "qkv" in p:
+        b, t, _ = h.shape
+        n, k, hd = cfg.num_heads, cfg.num_kv_heads, cfg.head_dim
+        y = h @ p["qkv"]["w"].astype(h.dtype)
+        q, kk, v = jnp.split(y, [n * hd, (n + k) * hd], axis=-1)
+        return q.reshape(b, t, n, hd), kk.reshape(b, t, k, hd), v.reshape(b, t, k, hd)
+    kv = lora.einsum("kv_einsum", h, p["kv_einsum"], scale)
+    return lora.einsum("q_einsum", h, p["q_einsum"], scale), kv[0], kv[1]
+
+
+def _attn_out(p: dict[str, Any], o: Array, scale: float) -> Array:
+    if "out" in p:
+        return o.reshape(*o.shape[:2], -1) @ p["out"]["w"].astype(o.dtype)
+    return lora.einsum("attn_vec_einsum", o, p["attn_vec_einsum"], scale)
+
+
+def fuse_layer(lp: dict[str, Any]) -> dict[str, Any]:
+    """One layer's weights (LoRA already merged) as plain 2-D matmul operands for inference.
+
+    ``q_einsum`` ``[N, D, H]`` + ``kv_einsum`` ``[2, K, D, H]`` -> ``qkv`` ``[D, (N + 2K) H]``; ``attn_vec_einsum``
+    ``[N, H, D]`` -> ``out`` ``[N H, D]``; ``gating_einsum`` ``[2, D, F]`` -> ``gate_up`` ``[D, 2F]``. In openpi's
+    layouts the contracted axis D sits between output axes, so every matmul at batch 1 had to read its weight
+    through a transpose; contiguous ``[in, out]`` matrices also merge the Q/K/V (and gate/up) products into one
+    each: fewer, larger kernels for the bandwidth-bound action expert."""
+    a, m = lp["attn"], lp["mlp"]
+    if any("lora_a" in s for s in (*a.values(), *m.values())):
+        raise ValueError("fuse_layer: merge LoRA first (lora.merge)")
+    q, kv = a["q_einsum"]["w"], a["kv_einsum"]["w"]
+    d = q.shape[1]
+    qkv = jnp.concatenate([
+        jnp.transpose(q, (1, 0, 2)).reshape(d, -1),
+        jnp.transpose(kv[0], (1, 0, 2)).reshape(d, -1),
+        jnp.transpose(kv[1], (1, 0, 2)).reshape(d, -1),
+    ], axis=1)
+    g = m["gating_einsum"]["w"]
+    return {
+        "pre_attention_norm": lp["pre_attention_norm"],
+        "attn": {"qkv": {"w": qkv}, "out": {"w": a["attn_vec_einsum"]["w"].reshape(-1, d)}},
+        "pre_ffw_norm": lp["pre_ffw_norm"],
+        "mlp": {"gate_up": {"w": jnp.concatenate([g[0], g[1]], axis=1)}, "linear": m["linear"]},
+    }
 
 
 # --------------------------------------------------------------------------------------------------------- forward
@@ -190,10 +238,10 @@ def forward(
         qs, ks, vs = [], [], []
         for i, lp in zip(present, lps):
             h = rms_norm(xs[i], lp["pre_attention_norm"]["scale"])
-            qs.append(lora.einsum("q_einsum", h, lp["attn"]["q_einsum"], lora_scales[i]))
-            kv = lora.einsum("kv_einsum", h, lp["attn"]["kv_einsum"], lora_scales[i])
-            ks.append(kv[0])
-            vs.append(kv[1])
+            q_i, k_i, v_i = _qkv(lp["attn"], h, cfgs[i], lora_scales[i])
+            qs.append(q_i)
+            ks.append(k_i)
+            vs.append(v_i)
         q = apply_rope(jnp.concatenate(qs, axis=1), positions)
         k = apply_rope(jnp.concatenate(ks, axis=1), positions)
         v = jnp.concatenate(vs, axis=1)
@@ -207,7 +255,7 @@ def forward(
         outs = jnp.split(out, splits, axis=1) if splits else [out]
         new_xs = list(xs)
         for i, lp, o in zip(present, lps, outs):
-            x = xs[i] + lora.einsum("attn_vec_einsum", o, lp["attn"]["attn_vec_einsum"], lora_scales[i])
+            x = xs[i] + _attn_out(lp["attn"], o, lora_scales[i])
             if hook is not None and i == last:
                 x = hook(hook_l, x)
             h = rms_norm(x, lp["pre_ffw_norm"]["scale"])

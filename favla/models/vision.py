@@ -82,6 +82,19 @@ def init_vision(rng: jax.Array, cfg: VisionConfig, image_size: int, out_width: i
     }
 
 
+def fuse_layer(lp: dict[str, Any]) -> dict[str, Any]:
+    """One encoder layer with Q/K/V as one ``[W, 3W]`` dense and the output as ``[W, W]`` (inference layout; see
+    ``transformer.fuse_layer``)."""
+    a = lp["attn"]
+    w = a["query"]["kernel"].shape[0]
+    qkv = {
+        "kernel": jnp.concatenate([a[n]["kernel"].reshape(w, -1) for n in ("query", "key", "value")], axis=1),
+        "bias": jnp.concatenate([a[n]["bias"].reshape(-1) for n in ("query", "key", "value")]),
+    }
+    out = {"kernel": a["out"]["kernel"].reshape(-1, w), "bias": a["out"]["bias"]}
+    return {**lp, "attn": {"qkv": qkv, "out": out}}
+
+
 def encode(params: dict[str, Any], cfg: VisionConfig, images: Float[Array, "b hh ww 3"], dtype) -> Array:
     """Images in [-1, 1] -> ``[b, tokens, D_vlm]`` patch tokens."""
     b, hh, ww, c = images.shape
@@ -97,13 +110,18 @@ def encode(params: dict[str, Any], cfg: VisionConfig, images: Float[Array, "b hh
     def block(x, lp):
         y = layer_norm(x, lp["ln_1"])
         a = lp["attn"]
-        q = jnp.einsum("btd,dnh->btnh", y, a["query"]["kernel"].astype(dtype)) + a["query"]["bias"].astype(dtype)
-        k = jnp.einsum("btd,dnh->btnh", y, a["key"]["kernel"].astype(dtype)) + a["key"]["bias"].astype(dtype)
-        v = jnp.einsum("btd,dnh->btnh", y, a["value"]["kernel"].astype(dtype)) + a["value"]["bias"].astype(dtype)
+        if "qkv" in a:  # fused inference layout (``fuse_layer``)
+            q, k, v = (t.reshape(*y.shape[:2], n, -1) for t in jnp.split(dense(a["qkv"], y), 3, axis=-1))
+        else:
+            q, k, v = (jnp.einsum("btd,dnh->btnh", y, a[name]["kernel"].astype(dtype)) + a[name]["bias"].astype(dtype)
+                       for name in ("query", "key", "value"))
         logits = jnp.einsum("btnh,bsnh->bnts", q * jnp.asarray(scale, dtype), k, preferred_element_type=jnp.float32)
         probs = jax.nn.softmax(logits, axis=-1).astype(dtype)
         o = jnp.einsum("bnts,bsnh->btnh", probs, v)
-        x = x + jnp.einsum("btnh,nhd->btd", o, a["out"]["kernel"].astype(dtype)) + a["out"]["bias"].astype(dtype)
+        if "qkv" in a:
+            x = x + dense(a["out"], o.reshape(*o.shape[:2], -1))
+        else:
+            x = x + jnp.einsum("btnh,nhd->btd", o, a["out"]["kernel"].astype(dtype)) + a["out"]["bias"].astype(dtype)
         y = layer_norm(x, lp["ln_2"])
         y = jax.nn.gelu(dense(lp["mlp"]["fc1"], y), approximate=True)
         return x + dense(lp["mlp"]["fc2"], y), None
