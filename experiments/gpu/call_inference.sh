@@ -8,9 +8,9 @@ export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_MEM_FRACTION=.92 FAVLA_CACHE_DIR=/tm
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 nvidia-smi -L; python -c "import jax; print(jax.__version__, jax.devices())"
 J=$OUT/bench_model_gpu.json
-timeout 60 python -m favla.bench.roofline --json "$OUT/roofline.json"
-timeout 280 python -m favla.bench.model --config favla_full --dtype bfloat16 --batch-sizes 1 8 --profile --out "$J"
-timeout 120 python -m favla.bench.model --config favla_full --dtype bfloat16 --batch-sizes 1 --no-fuse --cycle-n --out "$J"
-XLA_FLAGS=--xla_gpu_enable_triton_gemm=false timeout 150 \
+timeout 45 python -m favla.bench.roofline --json "$OUT/roofline.json"
+timeout 270 python -m favla.bench.model --config favla_full --dtype bfloat16 --batch-sizes 1 8 --profile --out "$J"
+timeout 110 python -m favla.bench.model --config favla_full --dtype bfloat16 --batch-sizes 1 --no-fuse --cycle-n --out "$J"
+XLA_FLAGS=--xla_gpu_enable_triton_gemm=false timeout 140 \
   python -m favla.bench.model --config favla_full --dtype bfloat16 --batch-sizes 1 8 --cycle-n 4 --out "$J"
 ls -la "$OUT"
