@@ -165,11 +165,12 @@ def bench(cfg, *, steps: int, warmup: int, data_dir: str | None = None) -> dict[
 
 
 def _key(r: dict[str, Any]) -> tuple:
-    return (r["config"], r["model_size"], r["batch_size"], r["dtype"], r["lora"], r["device"], r["n_devices"])
+    return (r["config"], r["model_size"], r["batch_size"], r["dtype"], r["lora"], r.get("remat"), r["device"],
+            r["n_devices"])
 
 
 def markdown(records: list[dict[str, Any]]) -> str:
-    head = ("| config | size | batch | dtype | LoRA | device | params | trainable | step ms (median) | p10-p90 | "
+    head = ("| config | size | batch | dtype | LoRA | remat | device | params | trainable | step ms (median) | p10-p90 | "
             "samples/s | loader samples/s | compile s | XLA temp MB | peak MB | host load (1 min) | commit | date |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in records:
@@ -178,7 +179,8 @@ def markdown(records: list[dict[str, Any]]) -> str:
         peak = r.get("device_peak_bytes")
         peak_mb = peak / 2**20 if peak else r.get("host_peak_rss_mb")
         lines.append(
-            f"| {r['config']} | {r['model_size']} | {r['batch_size']} | {r['dtype']} | {r['lora']} | {r['device']} | "
+            f"| {r['config']} | {r['model_size']} | {r['batch_size']} | {r['dtype']} | {r['lora']} | {r.get('remat')} | "
+            f"{r['device']} | "
             f"{r['params'] / 1e6:.2f}M | {r['trainable_params'] / 1e6:.2f}M | {r['step_ms_median']:.1f} | "
             f"{r['step_ms_p10']:.1f}-{r['step_ms_p90']:.1f} | {r['samples_per_s']:.1f} | "
             f"{r['loader_samples_per_s']:.0f} | {r['compile_plus_first_step_s']:.1f} | "
