@@ -39,6 +39,9 @@ _REPO = pathlib.Path(__file__).resolve().parents[2]
 
 
 def _git_commit() -> str | None:
+    """HEAD's short hash; ``FAVLA_COMMIT`` overrides it (a copied tree on a remote machine may carry a stale .git)."""
+    if os.environ.get("FAVLA_COMMIT"):
+        return os.environ["FAVLA_COMMIT"]
     try:
         out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=_REPO, capture_output=True, text=True,
                              timeout=10)
