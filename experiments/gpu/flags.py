@@ -94,7 +94,7 @@ def main():
             res["runs"][f"{name}/{layout}"] = r
             print(f"[{time.perf_counter() - t_start:6.1f}s] {name:>20s}/{layout:<8s} prefill "
                   f"{r['prefill']['median_ms']:7.2f} ms  denoise {r['denoise']['median_ms']:7.2f} ms  "
-                  f"4 denoise {r['cycle_n4']['median_ms']:7.2f} ms  compile {comp:5.1f}s  err {r['denoise_rel_err_vs_default']:.1e}",
+                  f"4 denoise {r['four_denoise_host_sync']['median_ms']:7.2f} ms  compile {comp:5.1f}s  err {r['denoise_rel_err_vs_default']:.1e}",
                   flush=True)
         except Exception:  # noqa: BLE001 - record and go on to the next variant
             res["runs"][f"{name}/{layout}"] = {"error": traceback.format_exc()[-3000:]}
