@@ -250,10 +250,14 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         "commit": _git_commit(),
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
     }
-    params = model.init_params(cfg, jax.random.key(0))  # eager init: NumPy draws, no RNG compiles
+    if jax.default_backend() == "cpu":
+        params = model.init_params(cfg, jax.random.key(0))  # eager init: NumPy draws, no RNG compiles
+    else:  # on the device: seconds instead of a minute of NumPy draws for the full model
+        params = jax.jit(lambda k: model.init_params(cfg, k))(jax.random.key(0))
     if not args.raw_params:
         # What a policy should run: LoRA merged, weights in the compute dtype, per-layer lists (experiments/gpu/NOTES.md)
-        params = model.prepare_inference_params(params, cfg, fuse=not args.no_fuse)
+        prep = lambda p: model.prepare_inference_params(p, cfg, fuse=not args.no_fuse)  # noqa: E731
+        params = prep(params) if jax.default_backend() == "cpu" else jax.jit(prep)(params)
     common["params_layout"] = "stacked" if args.raw_params else ("prepared" if args.no_fuse else "prepared_fused")
     records = []
     print(f"{'config':>14s} {'dtype':>9s} {'b':>3s} {'prefill ms':>11s} {'denoise ms':>11s} {'cycle ms':>9s} "
