@@ -12,6 +12,7 @@ each, plus the unfused prepared layout as the A/B of ``prepare_inference_params(
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import json
 import os
 import statistics
@@ -29,9 +30,8 @@ from favla.models.testing import make_obs
 GRAPHS = "FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN"
 VARIANTS = {
     "default": {},
-    "no_command_buffer": {"xla_gpu_enable_command_buffer": ""},
-    "graphs_min1": {"xla_gpu_enable_command_buffer": GRAPHS, "xla_gpu_graph_min_graph_size": 1},
-    "graphs_min1_cublas": {"xla_gpu_enable_command_buffer": GRAPHS, "xla_gpu_graph_min_graph_size": 1,
+    "graphs_min1": {"xla_gpu_enable_command_buffer": GRAPHS, "xla_gpu_graph_min_graph_size": "1"},
+    "graphs_min1_cublas": {"xla_gpu_enable_command_buffer": GRAPHS, "xla_gpu_graph_min_graph_size": "1",
                            "xla_gpu_enable_triton_gemm": False},
 }
 
@@ -75,30 +75,45 @@ def main():
     ref = np.asarray(den(fused, cfg, cache, obs, noise))
     print(f"[{time.perf_counter() - t_start:6.1f}s] params ready", flush=True)
     jobs = [(v, "fused", VARIANTS[v]) for v in a.variants] + [("default", "unfused", {})]
+    trees = {"fused": fused, "unfused": unfused}
+    # Lower in turn, compile in parallel (XLA compiles release the GIL; the device host has 16 cores).
+    lowered = {}
     for name, layout, opts in jobs:
+        p = trees[layout]
+        lowered[(name, layout)] = (pre.lower(p, cfg, obs), den.lower(p, cfg, cache, obs, noise), opts)
+    t0 = time.perf_counter()
+
+    def comp(key):
+        lp, ld, opts = lowered[key]
+        return lp.compile(compiler_options=opts or None), ld.compile(compiler_options=opts or None)
+
+    with concurrent.futures.ThreadPoolExecutor(len(jobs)) as pool:
+        futs = {k: pool.submit(comp, k) for k in lowered}
+    print(f"[{time.perf_counter() - t_start:6.1f}s] compiled {len(jobs)} variants in {time.perf_counter() - t0:.1f}s",
+          flush=True)
+    for (name, layout), fut in futs.items():
+        key = f"{name}/{layout}"
         if time.perf_counter() - t_start > a.budget_s:
-            res["runs"][f"{name}/{layout}"] = {"skipped": "budget"}
+            res["runs"][key] = {"skipped": "budget"}
             continue
-        p = fused if layout == "fused" else unfused
+        p = trees[layout]
         try:
-            t0 = time.perf_counter()
-            cp = pre.lower(p, cfg, obs).compile(compiler_options=opts or None)
-            cd = den.lower(p, cfg, cache, obs, noise).compile(compiler_options=opts or None)
-            comp = time.perf_counter() - t0
-            r = {"compile_s": comp, "options": {k: str(v) for k, v in opts.items()},
+            cp, cd = fut.result()
+            r = {"options": {k: str(v) for k, v in lowered[(name, layout)][2].items()},
                  "prefill": timeit(lambda: cp(p, obs)), "denoise": timeit(lambda: cd(p, cache, obs, noise))}
             out = np.asarray(cd(p, cache, obs, noise))
             r["denoise_rel_err_vs_default"] = float(np.linalg.norm(out - ref) / np.linalg.norm(ref))
             cache2 = cp(p, obs)
-            r["four_denoise_host_sync"] = timeit(lambda: [np.asarray(cd(p, cache2, obs, noise)) for _ in range(4)], runs=10)
-            res["runs"][f"{name}/{layout}"] = r
-            print(f"[{time.perf_counter() - t_start:6.1f}s] {name:>20s}/{layout:<8s} prefill "
-                  f"{r['prefill']['median_ms']:7.2f} ms  denoise {r['denoise']['median_ms']:7.2f} ms  "
-                  f"4 denoise {r['four_denoise_host_sync']['median_ms']:7.2f} ms  compile {comp:5.1f}s  err {r['denoise_rel_err_vs_default']:.1e}",
+            r["four_denoise_host_sync"] = timeit(lambda: [np.asarray(cd(p, cache2, obs, noise)) for _ in range(4)],
+                                                 runs=10)
+            res["runs"][key] = r
+            print(f"[{time.perf_counter() - t_start:6.1f}s] {key:>28s} prefill {r['prefill']['median_ms']:7.2f} ms  "
+                  f"denoise {r['denoise']['median_ms']:7.2f} ms  4 x denoise (host sync) "
+                  f"{r['four_denoise_host_sync']['median_ms']:7.2f} ms  err {r['denoise_rel_err_vs_default']:.1e}",
                   flush=True)
         except Exception:  # noqa: BLE001 - record and go on to the next variant
-            res["runs"][f"{name}/{layout}"] = {"error": traceback.format_exc()[-3000:]}
-            print(name, layout, "failed:", traceback.format_exc()[-600:], flush=True)
+            res["runs"][key] = {"error": traceback.format_exc()[-3000:]}
+            print(key, "failed:", traceback.format_exc()[-600:], flush=True)
         save()
     save()
 
