@@ -7,10 +7,14 @@ the MJX backends) so the controller and the task logic are ONE implementation wh
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable
+import functools
+import math
+from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
-from jaxtyping import Array, Bool, Float
+
+if TYPE_CHECKING:  # annotations only: the simulator runs without jaxtyping (e.g. a bare GPU image)
+    from jaxtyping import Array, Bool, Float
 
 from sim_tasks import robot
 
@@ -37,6 +41,8 @@ class ModelIds:
     geoms: dict[str, int]
     free_dof: dict[str, int]  # body name -> dof address of its free joint
     free_qpos: dict[str, int]  # body name -> qpos address of its free joint
+    tool_body_mass: np.ndarray  # [nbody] mass of each tool-subtree body, 0 elsewhere (F/T compensation)
+    tool_mass: float  # total mass carried by the F/T sensor without a held object
 
 
 def model_ids(m, held_body: str | None) -> ModelIds:
@@ -74,6 +80,9 @@ def model_ids(m, held_body: str | None) -> ModelIds:
         geoms=geoms,
         free_dof=free_dof,
         free_qpos=free_qpos,
+        tool_body_mass=np.bincount(np.asarray(tool_bodies, int), weights=[m.body_mass[b] for b in tool_bodies],
+                                   minlength=m.nbody),
+        tool_mass=float(sum(m.body_mass[b] for b in tool_bodies)),
     )
 
 
@@ -92,37 +101,30 @@ def compensate_ft(xp, ids: ModelIds, sensordata: Float[Array, "b ns"], xipos: Fl
 
     MuJoCo's force/torque sensor reports the wrench the parent (``ee``) applies to the tool subtree, expressed in the
     site frame; at rest that equals the subtree weight (+ welded object). ``held`` (bool [B]) adds the held object's
-    weight. Shapes: sensordata [B, nsensordata], xipos [B, nbody, 3], site_xpos [B, 3], site_xmat [B, 9].
-    Returns f32 [B, 6] = (fx, fy, fz, tx, ty, tz) exerted by the environment on the tool (pushing the tool up => +fz
+    weight. Shapes: sensordata [B, nsensordata], xipos [B, nbody, 3], site_xpos [B, 3], site_xmat [B, 9] (or
+    [B, 3, 3]).
+    Returns [B, 6] = (fx, fy, fz, tx, ty, tz) exerted by the environment on the tool (pushing the tool up => +fz
     when the sensor frame is aligned with the world).
+
+    The static load of bodies k (mass m_k at xipos p_k) held up against gravity is the world force (0, 0, M g) with
+    M = sum m_k and the torque about the site s: sum (p_k - s) x (0, 0, m_k g) = g (r_y, -r_x, 0) with
+    r = sum m_k p_k - M s; both are rotated into the site frame (rows of ``site_xmat`` are the world axes in site
+    coordinates). Written with few array ops: it runs once per control step on tiny arrays on the CPU backend.
     """
     a = ids.ft_sensor_adr
     raw = sensordata[:, a : a + 6]
-    masses = xp.asarray(ids.tool_masses)[None, :]  # [1, nb]
-    pos = xipos[:, ids.tool_bodies, :]  # [B, nb, 3]
+    mp = xp.asarray(ids.tool_body_mass) @ xipos  # [B, 3] sum_k m_k p_k over the tool subtree
     if ids.held_body >= 0:
-        hm = xp.where(held, ids.held_mass, 0.0)[:, None]
-        masses = xp.concatenate([xp.broadcast_to(masses, (hm.shape[0], masses.shape[1])), hm], axis=1)
-        pos = xp.concatenate([pos, xipos[:, ids.held_body, :][:, None, :]], axis=1)
+        hm = (held * ids.held_mass)[:, None]  # [B, 1] the held object's mass, 0 once released
+        mp = mp + hm * xipos[:, ids.held_body, :]
+        mass = hm + ids.tool_mass
     else:
-        masses = xp.broadcast_to(masses, (pos.shape[0], masses.shape[1]))
-    up = xp.asarray([0.0, 0.0, GRAVITY])
-    f_w = masses[..., None] * up  # [B, nb, 3] force that holds each body up (world)
-    r = pos - site_xpos[:, None, :]
-    t_w = _cross(xp, r, f_w).sum(axis=1)
-    f_w = f_w.sum(axis=1)
-    rot = site_xmat.reshape(-1, 3, 3)  # columns = site axes in world
-    f_s = xp.einsum("bji,bj->bi", rot, f_w)
-    t_s = xp.einsum("bji,bj->bi", rot, t_w)
-    static = xp.concatenate([f_s, t_s], axis=-1)
-    return static - raw
-
-
-def _cross(xp, a, b):
-    """Cross product over the last axis (explicit: numpy's np.cross is slow on tiny arrays)."""
-    return xp.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
-                     a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
-                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
+        mass = ids.tool_mass
+    r = mp - mass * site_xpos
+    rot = site_xmat.reshape(-1, 9)  # MJX keeps site_xmat as [3, 3]
+    f_s = (mass * GRAVITY) * rot[:, 6:9]
+    t_s = GRAVITY * (r[:, 1:2] * rot[:, 0:3] - r[:, 0:1] * rot[:, 3:6])
+    return xp.concatenate([f_s, t_s], axis=-1) - raw
 
 
 def sample_schedule(frame_index: int) -> list[int]:
@@ -137,6 +139,57 @@ def sample_mask(xp, frame_index):
     return (k % robot.SENSOR_EVERY) == 0
 
 
+@dataclasses.dataclass(frozen=True)
+class FramePlan:
+    """Static schedule of one control step's substeps (depends only on the frame index modulo :data:`PLAN_PERIOD`).
+
+    ``offsets``: 1-based substeps after which an F/T sample is taken; ``chunks``: (nstep, sample slot or -1) runs
+    of substeps between samples (the last chunk ends at ``SUBSTEPS``), each with the ramp fraction ``chunk_fracs``
+    (end substep / SUBSTEPS: the controller target is constant within a chunk); ``substep_fracs`` [SUBSTEPS]: the
+    same fraction per substep (MJX); ``sample_idx``: 0-based substep indices of the samples.
+    """
+
+    offsets: tuple[int, ...]
+    chunks: tuple[tuple[int, int], ...]
+    chunk_fracs: np.ndarray
+    substep_fracs: np.ndarray
+    sample_idx: np.ndarray
+
+    @property
+    def n(self) -> int:
+        return len(self.offsets)
+
+
+PLAN_PERIOD = robot.SENSOR_EVERY // math.gcd(robot.SUBSTEPS, robot.SENSOR_EVERY)  # 3: the 6/7/7 pattern
+
+
+@functools.lru_cache(maxsize=None)
+def _frame_plan(phase: int) -> FramePlan:
+    offsets = tuple(sample_schedule(phase))
+    ends = list(offsets)
+    if not ends or ends[-1] != robot.SUBSTEPS:
+        ends.append(robot.SUBSTEPS)
+    chunks, done, slot = [], 0, 0
+    substep_fracs = np.zeros(robot.SUBSTEPS)
+    for e in ends:
+        sampled = e in offsets
+        chunks.append((e - done, slot if sampled else -1))
+        slot += sampled
+        substep_fracs[done:e] = e / robot.SUBSTEPS
+        done = e
+    chunk_fracs = np.array([e / robot.SUBSTEPS for e in ends])
+    for x in (chunk_fracs, substep_fracs):
+        x.flags.writeable = False
+    idx = np.asarray(offsets, int) - 1
+    idx.flags.writeable = False
+    return FramePlan(offsets, tuple(chunks), chunk_fracs, substep_fracs, idx)
+
+
+def frame_plan(frame_index: int) -> FramePlan:
+    """The (cached) :class:`FramePlan` of control step ``frame_index``."""
+    return _frame_plan(int(frame_index) % PLAN_PERIOD)
+
+
 def update_targets(xp, target: Float[Array, "b 6"], pose: Float[Array, "b 6"],
                    delta: Float[Array, "b 6"]) -> Float[Array, "b 6"]:
     """New controller target: previous target + delta, clamped to a max tracking error around the measured pose.
@@ -144,13 +197,16 @@ def update_targets(xp, target: Float[Array, "b 6"], pose: Float[Array, "b 6"],
     target, pose: [B, 6]; delta: [B, 6]. The clamp mimics an impedance controller's error saturation: pushing against
     a wall cannot wind up an unbounded force (max quasi-static force = KP_POS * MAX_POS_ERR).
     """
-    err = xp.asarray([robot.MAX_POS_ERR] * 3 + [robot.MAX_ROT_ERR] * 3)
+    err = xp.asarray(_MAX_ERR)
     new = target + delta
-    return xp.clip(new, pose - err, pose + err)
+    return xp.minimum(xp.maximum(new, pose - err), pose + err)  # = clip (lo < hi); np.clip is slow on tiny arrays
+
+
+_MAX_ERR = np.array([robot.MAX_POS_ERR] * 3 + [robot.MAX_ROT_ERR] * 3)
 
 
 def clip_action(xp, action):
-    return xp.clip(action, xp.asarray(robot.ACTION_LOW), xp.asarray(robot.ACTION_HIGH))
+    return xp.minimum(xp.maximum(action, xp.asarray(robot.ACTION_LOW)), xp.asarray(robot.ACTION_HIGH))
 
 
 def init_metrics(xp, b: int) -> dict[str, Any]:
@@ -168,28 +224,49 @@ def init_metrics(xp, b: int) -> dict[str, Any]:
 def merge_metrics(xp, prev, *, success, fail_code, frame_peak, time, safety_limit, max_time):
     """Latch success/failure (first event wins), track peak force, apply the safety stop and the time limit.
 
-    success: bool [B] (task condition this frame); fail_code: int [B] (0 = none) from the task; frame_peak: [B].
+    success: bool [B] (task condition this frame); fail_code: int [B] (0 = none) from the task; frame_peak: [B];
+    time: [B] or scalar. A frame's outcome: success if the task condition holds; else a failure with the code
+    ``safety_stop`` (frame peak above ``safety_limit``), else the task's code, else ``timeout`` at ``max_time``.
+    Worlds that are already ``done`` keep their metrics. ``prev`` must come from :func:`init_metrics` / this
+    function (success, failed and safety_stop imply done; failure_reason is 0 unless failed), which lets the latch
+    be an ``or`` instead of a select (a few array ops: it runs every control step on tiny arrays).
     """
     done0 = prev["done"]
-    peak = xp.maximum(prev["peak_force"], frame_peak)
-    safety = (frame_peak > safety_limit) if safety_limit is not None else xp.zeros_like(done0)
-    code = xp.where(safety, FAIL["safety_stop"], fail_code)
-    fail_now = (code > 0) & ~success
-    timeout = (time >= max_time - 1e-6) & ~success & ~fail_now
-    code = xp.where(timeout, FAIL["timeout"], code)
-    fail_now = fail_now | timeout
-    new_success = xp.where(done0, prev["success"], success)
-    new_failed = xp.where(done0, prev["failed"], fail_now & ~success)
-    new_code = xp.where(done0, prev["failure_reason"], xp.where(new_failed, code, 0)).astype(np.int32)
+    safety = (frame_peak > safety_limit) if safety_limit is not None else None
+    code = fail_code if safety is None else xp.where(safety, FAIL["safety_stop"], fail_code)
+    timeout = time >= max_time - 1e-6
+    peak = xp.where(done0, prev["peak_force"], xp.maximum(prev["peak_force"], frame_peak)).astype(np.float32,
+                                                                                                 copy=False)
+    new_time = xp.where(done0, prev["time"], time).astype(np.float32, copy=False)
+    if isinstance(code, np.ndarray) and not (timeout.any() or (code > 0).any() or success.any()):
+        # NumPy fast path (most frames): no world reached an outcome, so only the peak force and the time change
+        return {**prev, "peak_force": peak, "time": new_time}
+    live = ~done0
+    code = xp.where((code <= 0) & timeout, FAIL["timeout"], code)
+    success_new = success & live
+    failed_new = (code > 0) & ~success & live
+    safety_new = prev["safety_stop"] if safety is None else prev["safety_stop"] | (safety & ~success & live)
     return {
-        "success": new_success,
-        "failed": new_failed,
-        "failure_reason": new_code,
-        "peak_force": xp.where(done0, prev["peak_force"], peak).astype(np.float32),
-        "safety_stop": xp.where(done0, prev["safety_stop"], safety & ~success),
-        "done": done0 | new_success | new_failed,
-        "time": xp.where(done0, prev["time"], time).astype(np.float32),
+        "success": prev["success"] | success_new,
+        "failed": prev["failed"] | failed_new,
+        "failure_reason": xp.where(failed_new, code, prev["failure_reason"]).astype(np.int32, copy=False),
+        "peak_force": peak,
+        "safety_stop": safety_new,
+        "done": done0 | success_new | failed_new,
+        "time": new_time,
     }
+
+
+def fixture(info: dict, compute: Callable[[], Any]):
+    """Per-episode constants of a task's fixture (a mocap body placed at reset and never moved afterwards, e.g. the
+    USB port or the gear base): ``compute()`` on the first (settle) frame, afterwards ``info["fixture"]``. The
+    task's ``evaluate`` returns the info with the key, so it stays in the episode state; saves recomputing the
+    fixture's yaw etc. every control step."""
+    value = info.get("fixture")
+    if value is None:
+        value = compute()
+        info = {**info, "fixture": value}
+    return value, info
 
 
 def quat_to_yaw(xp, q):
@@ -200,7 +277,7 @@ def quat_to_yaw(xp, q):
 
 def quat_up_z(xp, q):
     """World z component of the body's local z axis (1 = upright)."""
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    x, y = q[..., 1], q[..., 2]
     return 1 - 2 * (x * x + y * y)
 
 

@@ -32,10 +32,12 @@ from __future__ import annotations
 import dataclasses
 import os
 from concurrent.futures import ThreadPoolExecutor
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from jaxtyping import Float
+
+if TYPE_CHECKING:  # annotations only
+    from jaxtyping import Float
 
 from sim_tasks import core, robot
 
@@ -93,6 +95,18 @@ class Env:
         self.action_limits = (robot.ACTION_LOW.copy(), robot.ACTION_HIGH.copy())
         self._renderer = None
         self._pool = ThreadPoolExecutor(num_threads) if num_threads > 1 else None
+        # static per-step quantities, computed once (the step is cheap Python around MuJoCo C at 1 world)
+        m = self.model
+        if m.nu < 8:
+            raise ValueError(f"scene has {m.nu} actuators; the robot needs its 6 pose + 2 finger actuators first")
+        self._view_keys = ("qpos", "qvel", "xpos", "xquat", "mocap_pos", "mocap_quat")
+        self._view_shapes = ((m.nq,), (m.nv,), (m.nbody, 3), (m.nbody, 4), (m.nmocap, 3), (m.nmocap, 4))
+        self._sizes = (m.nsensordata, m.nbody)
+        self._warn_full = (int(mujoco.mjtWarning.mjWARN_CONTACTFULL), int(mujoco.mjtWarning.mjWARN_CNSTRFULL))
+        self._max_time = self.max_episode_steps / robot.CONTROL_HZ
+        self._noise_sd = None
+        if ft_noise is not None and (ft_noise[0] > 0 or ft_noise[1] > 0):
+            self._noise_sd = np.array([ft_noise[0]] * 3 + [ft_noise[1]] * 3, np.float32)
         self._mjx = None
         if backend != "cpu":
             from sim_tasks import mjx_backend
@@ -172,93 +186,112 @@ class Env:
         a = np.asarray(action, np.float64)
         if a.shape != (self.num_worlds, 7):
             raise ValueError(f"action has shape {a.shape}; expected ({self.num_worlds}, 7) = [num_worlds, 7]")
-        if not np.all(np.isfinite(a)):
+        if not np.isfinite(a).all():
             raise ValueError("action contains NaN/inf")
         a = core.clip_action(np, a)
         return self._advance(state, a[:, :6], a[:, 6])
 
     def _advance(self, state: EnvState, delta, grip, settle: bool = False):
+        # Runs once per control step for all worlds. At 1 world its Python/NumPy overhead competes with ~0.6 ms of
+        # physics (every NumPy call on a tiny array costs ~1 us), so everything static (sampling plan, index arrays,
+        # noise scale) is precomputed and the per-step array ops are kept few; see sim_tasks.bench.
         ids, b = self.ids, self.num_worlds
-        pose = self._pose(state)
-        new_target = state.target if settle else core.update_targets(np, state.target, pose, delta)
-        held = state.held & ~(np.asarray(grip) > robot.RELEASE_WIDTH) if ids.held_body >= 0 else state.held
-        offsets = core.sample_schedule(state.frame)
+        grip = np.asarray(grip, np.float64)
+        new_target = state.target if settle else core.update_targets(np, state.target, self._pose(state), delta)
+        held = state.held & (grip <= robot.RELEASE_WIDTH) if ids.held_body >= 0 else state.held
+        plan = core.frame_plan(state.frame)
         if self._mjx is not None:
-            data, view, ft = self._mjx.advance(state, new_target, grip, held)
+            data, view, ft = self._mjx.advance(state, new_target, grip, held, plan)
         else:
-            ft, view = self._advance_cpu(state, new_target, np.asarray(grip, np.float64), held, offsets)
+            ft, view = self._advance_cpu(state, new_target, grip, held, plan)
             data = state.data
-        n = len(offsets)
-        force = np.zeros((b, robot.MAX_SAMPLES, 6), np.float32)
-        force[:, :n] = ft
-        frame_peak = np.linalg.norm(ft[..., :3], axis=-1).max(axis=1) if n else np.zeros(b)
+        n = plan.n
+        if n:
+            f3 = ft[..., :3]
+            fnorm = np.sqrt(np.add.reduce(f3 * f3, axis=-1))  # [B, n] = np.linalg.norm(ft[..., :3], axis=-1)
+            frame_peak = np.maximum.reduce(fnorm, axis=1)
+            frame_force = fnorm[:, -1]
+            frame_fz = np.add.reduce(ft[:, :, 2], axis=1) / n  # = mean (float32)
+        else:
+            frame_peak = frame_force = frame_fz = np.zeros(b)
         steps = state.steps if settle else state.steps + 1
         view["held"] = held
         view["frame_peak"] = frame_peak
-        view["frame_force"] = np.linalg.norm(ft[:, -1, :3], axis=-1) if n else np.zeros(b)
+        view["frame_force"] = frame_force
         view["ft"] = ft
-        view["frame_fz"] = ft[:, :, 2].mean(axis=1) if n else np.zeros(b)
-        view["ee_pose"] = view["qpos"][:, ids.ee_qpos]
-        time = steps / robot.CONTROL_HZ
+        view["frame_fz"] = frame_fz
+        view["ee_pose"] = ee_pose = view["qpos"][:, ids.ee_qpos]
         success, fail, info = self.spec.evaluate(np, ids, view, state.info, self.params)
         metrics = state.metrics
         if not settle:
             metrics = core.merge_metrics(np, metrics, success=np.asarray(success), fail_code=np.asarray(fail),
-                                         frame_peak=frame_peak, time=np.full(b, time, np.float32),
-                                         safety_limit=self.spec.safety_limit,
-                                         max_time=self.max_episode_steps / robot.CONTROL_HZ)
-        new = EnvState(data=data, target=new_target, grip_target=np.asarray(grip, np.float64), held=held,
+                                         frame_peak=frame_peak, time=np.float32(steps / robot.CONTROL_HZ),
+                                         safety_limit=self.spec.safety_limit, max_time=self._max_time)
+        new = EnvState(data=data, target=new_target, grip_target=grip, held=held,
                        frame=state.frame + 1, steps=steps, metrics=metrics, info=info, noise_rng=state.noise_rng,
                        view=view)
-        noisy = force.copy()
-        if self.ft_noise is not None and (self.ft_noise[0] > 0 or self.ft_noise[1] > 0):
-            sd = np.array([self.ft_noise[0]] * 3 + [self.ft_noise[1]] * 3, np.float32)
-            noisy[:, :n] += (state.noise_rng.standard_normal((b, n, 6)) * sd).astype(np.float32)
+        force = np.zeros((b, robot.MAX_SAMPLES, 6), np.float32)  # zero padded to MAX_SAMPLES
+        force[:, :n] = ft
+        if self._noise_sd is not None:
+            force[:, :n] += (state.noise_rng.standard_normal((b, n, 6)) * self._noise_sd).astype(np.float32)
+        vec = np.empty((b, 7), np.float32)  # EE pose + gripper width
+        vec[:, :6] = ee_pose
+        qpos = view["qpos"]
+        vec[:, 6] = qpos[:, ids.finger_qpos[0]] + qpos[:, ids.finger_qpos[1]]
         obs = {
             "images": self._render(new) if self.render_enabled else {},
-            "state": self._state_vec(view),
-            "force": noisy,
+            "state": vec,
+            "force": force,
             "force_count": np.full(b, n, np.int32),
         }
         return new, obs
 
     def _pose(self, state: EnvState) -> np.ndarray:
         if state.view is not None:
-            return state.view["qpos"][:, self.ids.ee_qpos]
+            return state.view["ee_pose"]
         if self._mjx is not None:
             return self._mjx.pose(state)
         return np.stack([d.qpos[self.ids.ee_qpos] for d in state.data])
 
-    def _state_vec(self, view) -> np.ndarray:
-        ids = self.ids
-        width = view["qpos"][:, ids.finger_qpos].sum(-1)
-        return np.concatenate([view["qpos"][:, ids.ee_qpos], width[:, None]], axis=-1).astype(np.float32)
-
-    def _advance_cpu(self, state, new_target, grip, held, offsets):
+    def _advance_cpu(self, state, new_target, grip, held, plan: core.FramePlan):
+        """MuJoCo C: per world, run the plan's chunks of substeps (ctrl = the chunk's ramp point), copying the raw
+        F/T inputs after each sampled chunk into preallocated [B, n, ...] arrays; then compensate all samples of all
+        worlds in one :func:`core.compensate_ft` call."""
         import mujoco
 
-        m, ids = self.model, self.ids
-        prev_t, prev_g = state.target, state.grip_target
-        ends = list(offsets)
-        if not ends or ends[-1] != robot.SUBSTEPS:
-            ends.append(robot.SUBSTEPS)
-        sample_set = set(offsets)
-        tb = ids.tool_bodies
-        extra = [ids.held_body] if ids.held_body >= 0 else []
-        bodies = np.concatenate([tb, np.asarray(extra, int)]).astype(int)
+        m, ids, b = self.model, self.ids, self.num_worlds
+        n = plan.n
+        pt, pg = state.target, state.grip_target
+        # controls of every chunk of every world, [B, chunks, 8]: target prev + (new - prev) * frac and finger
+        # position (prev + (new - prev) * frac) / 2 (= prev/2 + (new - prev)/2 * frac exactly: halving is exact)
+        start = np.empty((b, 8))
+        start[:, :6] = pt
+        np.multiply(pg[:, None], 0.5, out=start[:, 6:])
+        span = np.empty((b, 8))
+        np.subtract(new_target, pt, out=span[:, :6])
+        np.multiply((grip - pg)[:, None], 0.5, out=span[:, 6:])
+        ctrl = start[:, None, :] + span[:, None, :] * plan.chunk_fracs[:, None]
+        nsd, nbody = self._sizes
+        sd = np.empty((b, n, nsd))
+        xip = np.empty((b, n, nbody, 3))
+        sp = np.empty((b, n, 3))
+        sm = np.empty((b, n, 9))
+        vq, vv, vx, vxq, vmp, vmq = views = [np.empty((b,) + shape) for shape in self._view_shapes]
+        site, eq, chunks = ids.ft_site, ids.grasp_eq, plan.chunks
+        release = ids.held_body >= 0
+        step, kinematics = mujoco.mj_step, mujoco.mj_kinematics
+        full = self._warn_full
 
         def run(i):
             d = state.data[i]
-            if ids.held_body >= 0 and not held[i]:
-                d.eq_active[ids.grasp_eq] = 0
-            raw, xip, sp, sm = [], [], [], []
-            done = 0
-            for e in ends:
-                frac = e / robot.SUBSTEPS
-                d.ctrl[:6] = prev_t[i] + (new_target[i] - prev_t[i]) * frac
-                d.ctrl[6:8] = (prev_g[i] + (grip[i] - prev_g[i]) * frac) / 2
+            if release and not held[i]:
+                d.eq_active[eq] = 0
+            dctrl, dsd, dxip, dsp, dsm = d.ctrl, d.sensordata, d.xipos, d.site_xpos[site], d.site_xmat[site]
+            ci, sdi, xi, spi, smi = ctrl[i], sd[i], xip[i], sp[i], sm[i]
+            for c, (nstep, slot) in enumerate(chunks):
+                dctrl[:8] = ci[c]
                 try:
-                    mujoco.mj_step(m, d, nstep=e - done)
+                    step(m, d, nstep=nstep)
                 except (mujoco.FatalError, ValueError) as err:
                     if "memory" not in str(err):
                         raise
@@ -266,52 +299,39 @@ class Env:
 
                     raise ContactOverflowError(f"MuJoCo C buffer full in world {i} (arena out of memory): contacts "
                                                "would be dropped; enlarge <size memory=...> of the scene") from err
-                done = e
-                if e in sample_set:
-                    a = ids.ft_sensor_adr
-                    raw.append(d.sensordata[a : a + 6].copy())
-                    xip.append(d.xipos[bodies].copy())
-                    sp.append(d.site_xpos[ids.ft_site].copy())
-                    sm.append(d.site_xmat[ids.ft_site].copy())
-            mujoco.mj_kinematics(m, d)  # xpos/xquat of the final state for the task logic and the renderer
-            full = [w for w in (mujoco.mjtWarning.mjWARN_CONTACTFULL, mujoco.mjtWarning.mjWARN_CNSTRFULL)
-                    if d.warning[w].number > 0]
-            if full:
+                if slot >= 0:
+                    sdi[slot] = dsd
+                    xi[slot] = dxip
+                    spi[slot] = dsp
+                    smi[slot] = dsm
+            kinematics(m, d)  # xpos/xquat of the final state for the task logic and the renderer
+            warnings = d.warning.number
+            if warnings[full[0]] or warnings[full[1]]:
                 from sim_tasks.mjx_backend import ContactOverflowError
 
-                raise ContactOverflowError(
-                    f"MuJoCo C buffer full in world {i} ({[mujoco.mjtWarning(w).name for w in full]}): contacts "
-                    "would be dropped; enlarge <size memory=...> of the scene")
-            return raw, xip, sp, sm
+                names = [mujoco.mjtWarning(w).name for w in full if warnings[w] > 0]
+                raise ContactOverflowError(f"MuJoCo C buffer full in world {i} ({names}): contacts "
+                                           "would be dropped; enlarge <size memory=...> of the scene")
+            vq[i] = d.qpos
+            vv[i] = d.qvel
+            vx[i] = d.xpos
+            vxq[i] = d.xquat
+            vmp[i] = d.mocap_pos
+            vmq[i] = d.mocap_quat
 
         if self._pool is not None:
-            res = list(self._pool.map(run, range(self.num_worlds)))
+            list(self._pool.map(run, range(b)))
         else:
-            res = [run(i) for i in range(self.num_worlds)]
-        n = len(offsets)
-        b = self.num_worlds
-        ft = np.zeros((b, n, 6))
-        if n:
-            raw = np.array([r[0] for r in res]).reshape(b * n, 6)
-            xip = np.array([r[1] for r in res]).reshape(b * n, len(bodies), 3)
-            sp = np.array([r[2] for r in res]).reshape(b * n, 3)
-            sm = np.array([r[3] for r in res]).reshape(b * n, 9)
-            full_xipos = np.zeros((b * n, m.nbody, 3))
-            full_xipos[:, bodies] = xip
-            sd = np.zeros((b * n, m.nsensordata))
-            sd[:, ids.ft_sensor_adr : ids.ft_sensor_adr + 6] = raw
-            ft = core.compensate_ft(np, ids, sd, full_xipos, sp, sm, np.repeat(held, n)).reshape(b, n, 6)
-        return ft.astype(np.float32), self._view_cpu(state.data)
-
-    def _view_cpu(self, datas) -> dict:
-        return {
-            "qpos": np.stack([d.qpos for d in datas]),
-            "qvel": np.stack([d.qvel for d in datas]),
-            "xpos": np.stack([d.xpos for d in datas]),
-            "xquat": np.stack([d.xquat for d in datas]),
-            "mocap_pos": np.stack([d.mocap_pos for d in datas]),
-            "mocap_quat": np.stack([d.mocap_quat for d in datas]),
-        }
+            for i in range(b):
+                run(i)
+        view = dict(zip(self._view_keys, views))
+        if not n:
+            return np.zeros((b, 0, 6), np.float32), view
+        k = b * n
+        hs = held if n == 1 else held.repeat(n)
+        ft = core.compensate_ft(np, ids, sd.reshape(k, nsd), xip.reshape(k, nbody, 3), sp.reshape(k, 3),
+                                sm.reshape(k, 9), hs)
+        return ft.reshape(b, n, 6).astype(np.float32), view
 
     # ------------------------------------------------------------------ metrics / render
     def metrics(self, state: EnvState) -> dict[str, np.ndarray]:

@@ -131,31 +131,29 @@ class MjxStepper:
         return out
 
     # --------------------------------------------------------------- step
-    def advance(self, state, new_target, grip, held):
+    def frame_args(self, state, new_target, grip, held, plan: core.FramePlan) -> tuple:
+        """Device inputs of the jitted control step (``raw_frame``) for one :meth:`advance`."""
         jnp = self._jnp
-        offsets = core.sample_schedule(state.frame)
-        ends = list(offsets)
-        if not ends or ends[-1] != robot.SUBSTEPS:
-            ends.append(robot.SUBSTEPS)
-        # per-substep ramp fraction: constant within a sampling chunk, as the MuJoCo C path sets ctrl per chunk
-        fracs = np.zeros(robot.SUBSTEPS)
-        start = 0
-        for e in ends:
-            fracs[start:e] = e / robot.SUBSTEPS
-            start = e
         d = state.data
         if self.env.ids.held_body >= 0:
             eq = np.asarray(d.eq_active).copy()
             eq[:, self.env.ids.grasp_eq] = held
             d = d.replace(eq_active=jnp.asarray(eq))
-        d, ft, view = self._frame(d, jnp.asarray(state.target), jnp.asarray(new_target),
-                                  jnp.asarray(state.grip_target), jnp.asarray(grip), jnp.asarray(fracs),
-                                  jnp.asarray(held))
+        # per-substep ramp fraction: constant within a sampling chunk, as the MuJoCo C path sets ctrl per chunk
+        return (d, jnp.asarray(state.target), jnp.asarray(new_target), jnp.asarray(state.grip_target),
+                jnp.asarray(grip), jnp.asarray(plan.substep_fracs), jnp.asarray(held))
+
+    def raw_frame(self, *args):
+        """The jitted control step on device arrays: (data, ft [B, SUBSTEPS, 6], view dict), nothing copied back."""
+        return self._frame(*args)
+
+    def advance(self, state, new_target, grip, held, plan: core.FramePlan | None = None):
+        plan = plan or core.frame_plan(state.frame)
+        d, ft, view = self._frame(*self.frame_args(state, new_target, grip, held, plan))
         self.check_overflow(d)
         ft = np.asarray(ft, np.float64)
-        idx = np.asarray(offsets, int) - 1
         view = {k: np.asarray(v, np.float64) for k, v in view.items()}
-        return d, view, ft[:, idx].astype(np.float32)
+        return d, view, ft[:, plan.sample_idx].astype(np.float32)
 
     def check_overflow(self, d) -> None:
         impl = getattr(d, "_impl", None)

@@ -80,12 +80,16 @@ def sample_init(rng: np.random.Generator, variant: str) -> dict:
 
 def box_tilt(xp, q):
     """Rotation of the box about its pivot axis: 0 flat, pi/2 upright (from the body z axis' world z component)."""
-    up = xp.clip(core.quat_up_z(xp, q), -1.0, 1.0)
+    up = xp.minimum(xp.maximum(core.quat_up_z(xp, q), -1.0), 1.0)  # = clip to [-1, 1]
     return xp.arccos(up)
 
 
 def init_info(xp, b, params):
     return {"max_tilt": xp.zeros(b)}
+
+
+_UP_LO, _UP_HI = np.deg2rad(80), np.deg2rad(100)  # upright window
+_RISEN, _FALLEN, _DROPPED = np.deg2rad(20), np.deg2rad(60), np.deg2rad(115)
 
 
 def evaluate(xp, ids: core.ModelIds, view: dict, info: dict, params: dict):
@@ -94,20 +98,21 @@ def evaluate(xp, ids: core.ModelIds, view: dict, info: dict, params: dict):
     tilt = box_tilt(xp, q)
     max_tilt = xp.maximum(info["max_tilt"], tilt)
     adr = ids.free_dof["box"]
-    v = view["qvel"][:, adr : adr + 3]
-    w = view["qvel"][:, adr + 3 : adr + 6]
-    still = (xp.sqrt((v**2).sum(-1)) < 0.02) & (xp.sqrt((w**2).sum(-1)) < 0.3)
+    sq = view["qvel"][:, adr : adr + 6] ** 2  # free joint: linear then angular velocity
+    speed = xp.sqrt(sq[:, 0] + sq[:, 1] + sq[:, 2])
+    spin = xp.sqrt(sq[:, 3] + sq[:, 4] + sq[:, 5])
+    still = (speed < 0.02) & (spin < 0.3)
     touching = view["frame_force"] > 1.0
-    upright = (tilt > np.deg2rad(80)) & (tilt < np.deg2rad(100))
+    upright = (tilt > _UP_LO) & (tilt < _UP_HI)
     success = upright & still & ~touching
     bpos = view["xpos"][:, bid]
-    lip = view["mocap_pos"][:, 0]
-    dist = xp.sqrt(((bpos[:, :2] - lip[:, :2]) ** 2).sum(-1))
-    fell_back = (max_tilt > np.deg2rad(20)) & (tilt < max_tilt - np.deg2rad(20)) & (tilt < np.deg2rad(60))
+    (lx, ly), info = core.fixture(info, lambda: (view["mocap_pos"][:, 0, 0], view["mocap_pos"][:, 0, 1]))  # lip
+    dx, dy = bpos[:, 0] - lx, bpos[:, 1] - ly
+    dist = xp.sqrt(dx * dx + dy * dy)
+    fell_back = (max_tilt > _RISEN) & (tilt < max_tilt - _RISEN) & (tilt < _FALLEN)
     slid = dist > params["slide_limit"]
     fail = xp.where(view["frame_peak"] > DAMAGE_LIMIT, core.FAIL["damage"],
-                    xp.where(tilt > np.deg2rad(115), core.FAIL["dropped"],
-                             xp.where(fell_back | slid, core.FAIL["slipped"], 0)))
+                    xp.where(tilt > _DROPPED, core.FAIL["dropped"], (fell_back | slid) * core.FAIL["slipped"]))
     return success, fail, {**info, "max_tilt": max_tilt}
 
 

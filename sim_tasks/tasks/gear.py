@@ -138,20 +138,29 @@ def _yaw_quat(yaw):
     return np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
 
 
+COS_UPRIGHT = np.cos(np.deg2rad(5.0))  # seated: tilt below 5 deg
+
+
+def _base(xp, view):
+    """The base fixture's x, y, plate top z and yaw [B] each."""
+    bpos = view["mocap_pos"][:, 0]
+    return bpos[:, 0], bpos[:, 1], bpos[:, 2] + PLATE_TOP, core.quat_to_yaw(xp, view["mocap_quat"][:, 0])
+
+
 def evaluate(xp, ids: core.ModelIds, view: dict, info: dict, params: dict):
     g = ids.bodies["gear"]
     gpos = view["xpos"][:, g]
     gq = view["xquat"][:, g]
-    bpos = view["mocap_pos"][:, 0]
-    byaw = core.quat_to_yaw(xp, view["mocap_quat"][:, 0])
-    dz = gpos[:, 2] - (bpos[:, 2] + PLATE_TOP)
-    dxy = xp.sqrt(((gpos[:, :2] - bpos[:, :2]) ** 2).sum(-1))
-    upright = core.quat_up_z(xp, gq) > np.cos(np.deg2rad(5.0))
+    (bx, by, plate_z, byaw), info = core.fixture(info, lambda: _base(xp, view))
+    dz = gpos[:, 2] - plate_z
+    dx, dy = gpos[:, 0] - bx, gpos[:, 1] - by
+    dxy = xp.sqrt(dx * dx + dy * dy)
+    upright = core.quat_up_z(xp, gq) > COS_UPRIGHT
     seated = (dz < 0.0015) & (dxy < 0.0015) & upright
     yaw_err = core.wrap_angle(xp, core.quat_to_yaw(xp, gq) - byaw, PITCH)
     meshed = xp.abs(yaw_err) < MESH_TOL
     success = seated & meshed
-    fail = xp.where(~view["held"] & ~success, core.FAIL["released_early"], 0)
+    fail = ~(view["held"] | success) * core.FAIL["released_early"]
     return success, fail, info
 
 

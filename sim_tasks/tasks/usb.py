@@ -91,23 +91,33 @@ def sample_init(rng: np.random.Generator, variant: str) -> dict:
     }
 
 
+def _port(xp, view):
+    """The port fixture's position [B, 3] and the cosine and sine of its yaw [B]."""
+    yaw = core.quat_to_yaw(xp, view["mocap_quat"][:, 0])
+    return view["mocap_pos"][:, 0], xp.cos(yaw), xp.sin(yaw)
+
+
+def _plug_tip_xyz(xp, ids, view, port=None, variant_half_z=PLUG_HALF[2]):
+    """Plug tip position in the port frame as three [B] arrays (x, y, z)."""
+    p = view["xpos"][:, ids.bodies["plug"]]
+    bpos, c, s = port if port is not None else _port(xp, view)
+    d = p - bpos
+    d0, d1 = d[:, 0], d[:, 1]
+    return c * d0 + s * d1, c * d1 - s * d0, d[:, 2] - variant_half_z
+
+
 def _plug_tip_local(xp, ids, view, variant_half_z=PLUG_HALF[2]):
     """Plug tip position expressed in the port frame [B, 3]."""
-    p = view["xpos"][:, ids.bodies["plug"]]
-    bpos = view["mocap_pos"][:, 0]
-    yaw = core.quat_to_yaw(xp, view["mocap_quat"][:, 0])
-    d = p - bpos
-    c, s = xp.cos(yaw), xp.sin(yaw)
-    local = xp.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], d[:, 2] - variant_half_z], axis=-1)
-    return local
+    return xp.stack(_plug_tip_xyz(xp, ids, view, variant_half_z=variant_half_z), axis=-1)
 
 
 def evaluate(xp, ids: core.ModelIds, view: dict, info: dict, params: dict):
-    tip = _plug_tip_local(xp, ids, view)
-    inside = (xp.abs(tip[:, 0]) < 0.002) & (xp.abs(tip[:, 1]) < 0.002)
-    full = tip[:, 2] < PORT_TOP - DEPTH + FULL_DEPTH_TOL
+    port, info = core.fixture(info, lambda: _port(xp, view))
+    tx, ty, tz = _plug_tip_xyz(xp, ids, view, port)
+    inside = (xp.abs(tx) < 0.002) & (xp.abs(ty) < 0.002)
+    full = tz < PORT_TOP - DEPTH + FULL_DEPTH_TOL
     success = inside & full
-    fail = xp.where(~view["held"] & ~success, core.FAIL["released_early"], 0)
+    fail = ~(view["held"] | success) * core.FAIL["released_early"]
     return success, fail, info
 
 

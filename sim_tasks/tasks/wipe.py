@@ -38,7 +38,9 @@ def grid(variant: str):
 
 def params(variant: str) -> dict:
     centers, cell, shape = grid(variant)
-    return {"cells": centers, "cell": cell, "grid_shape": shape}
+    # cells_x / cells_y: [1, n] cell centre coordinates (precomputed for evaluate, which runs every control step)
+    return {"cells": centers, "cell": cell, "grid_shape": shape, "cells_x": centers[None, :, 0].copy(),
+            "cells_y": centers[None, :, 1].copy()}
 
 
 def build_xml(variant: str, image_size: int) -> str:
@@ -105,32 +107,42 @@ def init_info(xp, b, params):
     return {"erased": xp.zeros((b, n), bool), "inked": xp.ones((b, n), bool)}
 
 
-def eraser_in_board(xp, ids, view):
+def _board(xp, view):
+    """The board fixture's position [B, 3], yaw and the yaw's cosine and sine [B]."""
+    byaw = core.quat_to_yaw(xp, view["mocap_quat"][:, 0])
+    return view["mocap_pos"][:, 0], byaw, xp.cos(byaw), xp.sin(byaw)
+
+
+def _episode(xp, view, info):
+    """Per-episode constants: the board fixture (:func:`_board`) and the number of inked cells (>= 1) [B]."""
+    return _board(xp, view), xp.maximum(info["inked"].sum(-1), 1)
+
+
+def eraser_in_board(xp, ids, view, board=None):
     """Eraser centre (x, y), yaw and bottom height in the board frame."""
     e = view["xpos"][:, ids.bodies["eraser"]]
     eyaw = core.quat_to_yaw(xp, view["xquat"][:, ids.bodies["eraser"]])
-    bpos = view["mocap_pos"][:, 0]
-    byaw = core.quat_to_yaw(xp, view["mocap_quat"][:, 0])
+    bpos, byaw, c, s = board if board is not None else _board(xp, view)
     d = e - bpos
-    c, s = xp.cos(byaw), xp.sin(byaw)
-    lx, ly = c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]
+    d0, d1 = d[:, 0], d[:, 1]
+    lx, ly = c * d0 + s * d1, c * d1 - s * d0
     return lx, ly, eyaw - byaw, d[:, 2] - ERASER_HALF[2]
 
 
 def evaluate(xp, ids: core.ModelIds, view: dict, info: dict, params: dict):
-    cells = xp.asarray(params["cells"])  # [n, 2]
-    lx, ly, rel_yaw, bottom = eraser_in_board(xp, ids, view)
-    dx = cells[None, :, 0] - lx[:, None]
-    dy = cells[None, :, 1] - ly[:, None]
+    (board, n_inked), info = core.fixture(info, lambda: _episode(xp, view, info))
+    lx, ly, rel_yaw, bottom = eraser_in_board(xp, ids, view, board)
+    dx = xp.asarray(params["cells_x"]) - lx[:, None]  # [B, n]
+    dy = xp.asarray(params["cells_y"]) - ly[:, None]
     c, s = xp.cos(rel_yaw)[:, None], xp.sin(rel_yaw)[:, None]
-    ux, uy = c * dx + s * dy, -s * dx + c * dy  # cell centre in the eraser frame
+    ux, uy = c * dx + s * dy, c * dy - s * dx  # cell centre in the eraser frame
     under = (xp.abs(ux) < ERASER_HALF[0]) & (xp.abs(uy) < ERASER_HALF[1])
     fz = view["frame_fz"]
     pressing = (bottom < BOARD_TOP + 0.0015) & (fz >= BAND[0]) & (fz <= BAND[1])
-    erased = info["erased"] | (under & pressing[:, None] & info["inked"])
-    frac = (erased & info["inked"]).sum(-1) / xp.maximum(info["inked"].sum(-1), 1)
+    erased = info["erased"] | (under & pressing[:, None] & info["inked"])  # only inked cells are ever erased
+    frac = erased.sum(-1) / n_inked
     success = frac >= SUCCESS_FRACTION
-    fail = xp.where(~view["held"] & ~success, core.FAIL["released_early"], 0)
+    fail = ~(view["held"] | success) * core.FAIL["released_early"]
     return success, fail, {**info, "erased": erased, "erased_fraction": frac}
 
 
