@@ -1,17 +1,30 @@
 """Simulator throughput benchmark (not a test): batched API vs plain MuJoCo C on the same scenes.
 
-    python -m sim_tasks.bench [--tasks gear usb box wipe] [--worlds 1 16 256] [--mjx-worlds 1 16]
-        [--out experiments/results/sim_bench]
+    python -m sim_tasks.bench [--tasks gear usb box wipe] [--backends cpu mjx_jax mjx_warp] [--worlds 1 16 256]
+        [--mjx-worlds 1 16] [--rounds 3] [--max-seconds-per-task S] [--out experiments/results/sim_bench]
+    # GPU machine, MJX rows only (no MuJoCo C-backend rows, no rendering):
+    python -m sim_tasks.bench --tasks usb gear box wipe --backends mjx_jax --mjx-worlds 1024 4096 \\
+        --max-seconds-per-task 75 --out experiments/results/sim_bench_gpu
 
 Per task it measures, on this machine:
 - ``mujoco_c``: plain ``mujoco.mj_step`` in a Python loop on one thread, from states visited by the expert
   (so contacts are included), physics steps/s;
-- ``cpu`` backend through the batched API (``env.step``, rendering off) at each world count: physics steps/s
-  (= worlds x 20 substeps x control steps / s) and the ratio to ``mujoco_c``; rendering separately: rendered camera
+- ``cpu`` backend through the batched API (``env.step``, rendering off) at each ``--worlds`` count: physics steps/s
+  (= worlds x 20 substeps x control steps / s) and the ratio to ``mujoco_c``. On a shared CPU the load changes
+  within seconds, so each row runs ``--rounds`` interleaved rounds of [C baseline on the same frames, API on
+  those frames] and reports the median round (all rounds are in the JSON). Rendering separately: rendered camera
   images/s (both cameras, ``image_size``) through the same API;
-- ``mjx_jax`` (and ``mjx_warp`` when warp is installed): compile time of the control step, physics steps/s;
+- ``mjx_jax`` / ``mjx_warp`` (``mjx_warp`` only when warp is installed) at each ``--mjx-worlds`` count: the JAX
+  device (platform, device_kind), compile time of the control step (first reset - second reset: the same work
+  minus the compile; a persistent-cache hit shows as a small number), physics steps/s through ``env.step``
+  (host task logic and transfers included) and of the jitted control step alone (``device_physics_steps_per_s``,
+  timed after compile with ``block_until_ready``), and the device's peak memory (``memory_stats``, GPU only);
 - peak resident memory (RSS) of the benchmark process so far (cumulative: later rows include earlier ones).
-Writes ``OUT_<task>.json`` per task and ``OUT.md`` (a table) and prints the table.
+
+``--max-seconds-per-task``: a task's next row is skipped (recorded with the reason) when the time the task has used
+plus the duration of its previous row of that backend (compile dominated for MJX) exceeds the budget, so a task
+overruns it by at most its first row; a row that fails (e.g. out of memory, contact overflow) is recorded with its error and the run goes on.
+Writes ``OUT_<task>.json`` per task (after every row) and ``OUT.md`` (a table) and prints the table.
 """
 
 from __future__ import annotations
@@ -24,6 +37,8 @@ import sys
 import time
 
 import numpy as np
+
+BACKENDS = ("cpu", "mjx_jax", "mjx_warp")
 
 
 def _rss_mb() -> float:
@@ -74,33 +89,58 @@ def bench_mujoco_c(model, snaps, steps_per_snap=20, repeat=3) -> float:
     return total / t
 
 
-def bench_api(task, backend, worlds, actions, *, frames, render=False, image_size=96, fast_compile=False):
+def jax_device_info() -> dict:
+    import jax
+
+    dev = jax.devices()[0]
+    return {"platform": dev.platform, "device_kind": dev.device_kind, "device_count": jax.device_count()}
+
+
+def _device_peak_mb():
+    import jax
+
+    try:
+        stats = jax.devices()[0].memory_stats()
+    except Exception:  # noqa: BLE001  (backends without memory stats)
+        stats = None
+    if not stats or "peak_bytes_in_use" not in stats:
+        return None
+    return stats["peak_bytes_in_use"] / 2**20
+
+
+def _tile(actions, worlds):
+    reps = int(np.ceil(worlds / actions.shape[1]))
+    return np.concatenate([actions] * reps, axis=1)[:, :worlds]
+
+
+def bench_cpu(task, worlds, actions, model, snaps, *, frames, rounds=3, render=False, image_size=96):
+    """``cpu`` backend row: ``rounds`` interleaved rounds of [C on the same frames' states, API on those frames]."""
     from sim_tasks import make_env
     from sim_tasks.robot import SUBSTEPS
 
     t0 = time.perf_counter()
-    kw = {"mjx_fast_compile": True} if fast_compile else {}
-    env = make_env(task, num_worlds=worlds, backend=backend, render=render, image_size=image_size, **kw)
+    env = make_env(task, num_worlds=worlds, backend="cpu", render=render, image_size=image_size)
     state, obs = env.reset(0)
-    env.render_enabled = False  # physics timing without rendering; rendering is timed separately below
     setup = time.perf_counter() - t0
-    reps = int(np.ceil(worlds / actions.shape[1]))
-    acts = np.concatenate([actions] * reps, axis=1)[:, :worlds]
-    compile_s = None
-    if backend != "cpu":  # reset's settle frame already compiled (or loaded from the persistent cache) the step
-        compile_s = setup
-        state, obs = env.step(state, acts[0])
-    t0 = time.perf_counter()
-    n = 0
-    for k in range(1, frames + 1):
-        state, obs = env.step(state, acts[k % len(acts)])
-        n += 1
-    dt = time.perf_counter() - t0
-    out = {"backend": backend, "worlds": worlds, "frames": n, "seconds": dt,
-           "physics_steps_per_s": worlds * SUBSTEPS * n / dt, "control_steps_per_s": worlds * n / dt,
+    env.render_enabled = False  # physics timing without rendering; rendering is timed separately below
+    acts = _tile(actions, worlds)
+    per_round = []
+    for r in range(rounds):
+        c_now = bench_mujoco_c(model, snaps[: frames + 1])  # the same frames of the same episodes
+        if r:
+            state, obs = env.reset(0)
+        t0 = time.perf_counter()
+        for k in range(1, frames + 1):
+            state, obs = env.step(state, acts[k % len(acts)])
+        dt = time.perf_counter() - t0
+        api = worlds * SUBSTEPS * frames / dt
+        per_round.append({"seconds": dt, "physics_steps_per_s": api, "mujoco_c_steps_per_s": c_now,
+                          "ratio": api / c_now})
+    med = sorted(per_round, key=lambda x: x["ratio"])[len(per_round) // 2]
+    out = {"backend": "cpu", "worlds": worlds, "frames": frames, "rounds": per_round, "seconds": med["seconds"],
+           "physics_steps_per_s": med["physics_steps_per_s"], "control_steps_per_s": worlds * frames / med["seconds"],
+           "mujoco_c_steps_per_s_same_time": med["mujoco_c_steps_per_s"], "ratio_to_mujoco_c": med["ratio"],
            "setup_s": setup, "rss_mb": _rss_mb()}
-    if compile_s is not None:
-        out["reset_incl_compile_s"] = compile_s
     if render:
         t0 = time.perf_counter()
         reps_r = max(1, 32 // worlds)
@@ -114,27 +154,94 @@ def bench_api(task, backend, worlds, actions, *, frames, render=False, image_siz
     return out
 
 
+def bench_mjx(task, backend, worlds, actions, *, frames, fast_compile=False, device_frames=None):
+    """MJX row: compile time, API and device-only physics steps/s, device peak memory."""
+    import jax
+
+    from sim_tasks import core, make_env
+    from sim_tasks.robot import SUBSTEPS
+
+    kw = {"mjx_fast_compile": True} if fast_compile else {}
+    t0 = time.perf_counter()
+    env = make_env(task, num_worlds=worlds, backend=backend, render=False, **kw)
+    make_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    state, obs = env.reset(0)  # its settle frame compiles the control step (or loads it from the persistent cache)
+    reset1 = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    state, obs = env.reset(0)  # the same work without the compile
+    reset2 = time.perf_counter() - t0
+    acts = _tile(actions, worlds)
+    state, obs = env.step(state, acts[0])  # warm (a step's host-side path once)
+    t0 = time.perf_counter()
+    for k in range(1, frames + 1):
+        state, obs = env.step(state, acts[k % len(acts)])  # host copies of the state block on the device
+    dt = time.perf_counter() - t0
+    # the jitted control step alone, device-resident (no host task logic / transfers), same inputs each call
+    stepper = env._mjx
+    plan = core.frame_plan(state.frame)
+    held = np.asarray(state.held)
+    args = stepper.frame_args(state, state.target, state.grip_target, held, plan)
+    jax.block_until_ready(stepper.raw_frame(*args))
+    nd = device_frames or frames
+    t0 = time.perf_counter()
+    for _ in range(nd):
+        res = stepper.raw_frame(*args)
+    jax.block_until_ready(res)
+    ddt = time.perf_counter() - t0
+    out = {"backend": backend, "worlds": worlds, "frames": frames, "seconds": dt, "device": jax_device_info(),
+           "physics_steps_per_s": worlds * SUBSTEPS * frames / dt, "control_steps_per_s": worlds * frames / dt,
+           "device_frames": nd, "device_physics_steps_per_s": worlds * SUBSTEPS * nd / ddt,
+           "make_env_s": make_s, "reset_incl_compile_s": reset1, "reset_s": reset2,
+           "compile_s": max(reset1 - reset2, 0.0), "fast_compile": fast_compile,
+           "device_peak_mb": _device_peak_mb(), "rss_mb": _rss_mb()}
+    if backend == "mjx_jax":
+        out["contact_slots_per_world"] = stepper.ncon
+    env.close()
+    return out
+
+
 def write_table(rows, meta, image_size, out) -> str:
     """Markdown table of the per-task results (also written to ``OUT.md``)."""
-    lines = [f"# Simulator benchmark ({meta['date']})", "", f"Commit `{meta['commit']}`, machine {meta['machine']}. "
+    lines = [f"# Simulator benchmark ({meta['date']})", "", f"Commit `{meta['commit']}`, machine {meta['machine']}"
+             f", JAX device {meta.get('jax_device', {}).get('device_kind', '?')}. Command: `{meta.get('command', '')}`.",
+             "",
              "Physics steps/s count every world's 1/600 s substeps; `vs C` = batched-API physics throughput / plain "
-             "single-thread `mj_step` on the same scene and states, measured right before each run (the CPU is "
-             "shared, so absolute numbers drift with load). Rendering: both cameras at "
-             f"{image_size}px through the API (EGL).", "",
-             "| task | backend | worlds | physics steps/s | vs C | control steps/s | rendered images/s | reset+compile s | "
-             "RSS MB |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+             "single-thread `mj_step` on the same scene and states, measured right before each run (cpu rows: median "
+             "of interleaved rounds, the CPU is shared so absolute numbers drift with load). Rendering: both cameras "
+             f"at {image_size}px through the API (EGL). MJX rows: `device steps/s` = the jitted control step alone "
+             "(block_until_ready), `physics steps/s` = through `env.step` (host task logic + transfers); compile s = "
+             "first reset - second reset.", "",
+             "| task | backend | worlds | physics steps/s | vs C | control steps/s | rendered images/s | device steps/s "
+             "| compile s | device peak MB | RSS MB |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    nan = float("nan")
     for res in rows:
-        lines.append(f"| {res['task']} | mujoco_c (1 thread) | 1 | {res['mujoco_c_steps_per_s']:.0f} | 1.00 | | | | |")
+        lines.append(f"| {res['task']} | mujoco_c (1 thread) | 1 | {res['mujoco_c_steps_per_s']:.0f} | 1.00 "
+                     "| | | | | | |")
         for r in res["runs"]:
-            lines.append(f"| {res['task']} | {r['backend']} | {r['worlds']} | {r['physics_steps_per_s']:.0f} | "
-                         f"{r['ratio_to_mujoco_c']:.2f} (C {r['mujoco_c_steps_per_s_same_time']:.0f}) | "
-                         f"{r['control_steps_per_s']:.1f} | "
-                         f"{r.get('rendered_images_per_s', float('nan')):.0f} | "
-                         f"{r.get('reset_incl_compile_s', r.get('first_step_compile_s', float('nan'))):.1f} | "
-                         f"{r['rss_mb']:.0f} |")
+            if "skipped" in r or "error" in r:
+                why = r.get("skipped") or r.get("error")
+                lines.append(f"| {res['task']} | {r['backend']} | {r['worlds']} | not run: {why} | | | | | | | |")
+                continue
+            ratio = (f"{r['ratio_to_mujoco_c']:.2f} (C {r['mujoco_c_steps_per_s_same_time']:.0f})"
+                     if "ratio_to_mujoco_c" in r else "")
+            peak = r.get("device_peak_mb")
+            lines.append(f"| {res['task']} | {r['backend']} | {r['worlds']} | {r['physics_steps_per_s']:.0f} | {ratio} | "
+                         f"{r['control_steps_per_s']:.1f} | {r.get('rendered_images_per_s', nan):.0f} | "
+                         f"{r.get('device_physics_steps_per_s', nan):.0f} | {r.get('compile_s', nan):.1f} | "
+                         f"{'' if peak is None else f'{peak:.0f}'} | {r['rss_mb']:.0f} |")
     table = "\n".join(lines) + "\n"
     pathlib.Path(f"{out}.md").write_text(table)
     return table
+
+
+def _warp_available() -> bool:
+    try:
+        import warp  # noqa: F401
+    except ImportError:
+        return False
+    return True
 
 
 def main(argv=None) -> int:
@@ -142,56 +249,77 @@ def main(argv=None) -> int:
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--tasks", nargs="+", default=["gear", "usb", "box", "wipe"])
-    p.add_argument("--worlds", nargs="+", type=int, default=[1, 16, 256])
-    p.add_argument("--mjx-worlds", nargs="+", type=int, default=[1, 16])
+    p.add_argument("--backends", nargs="+", choices=BACKENDS, default=list(BACKENDS),
+                   help="rows to run (default all; mjx_warp only runs when warp is installed)")
+    p.add_argument("--worlds", nargs="+", type=int, default=[1, 16, 256], help="world counts of the cpu rows")
+    p.add_argument("--mjx-worlds", nargs="+", type=int, default=[1, 16], help="world counts of the MJX rows")
     p.add_argument("--frames", type=int, default=60)
+    p.add_argument("--rounds", type=int, default=3, help="interleaved C/API rounds per cpu row (median reported)")
     p.add_argument("--image-size", type=int, default=96)
     p.add_argument("--out", default="experiments/results/sim_bench")
-    p.add_argument("--skip-cpu", action="store_true", help="only the MJX backends (e.g. on a GPU machine)")
+    p.add_argument("--skip-cpu", action="store_true", help="same as leaving cpu out of --backends")
+    p.add_argument("--max-seconds-per-task", type=float, default=None,
+                   help="skip a task's next row when time used + its previous row's duration exceed this")
     p.add_argument("--mjx-fast-compile", action="store_true",
                    help="XLA opt level 0 for MJX (minutes less compile on a small CPU, slower steps)")
     a = p.parse_args(argv)
-    from favla.cache import enable_compilation_cache
+    from favla.cache import enable_compilation_cache, warp_kernel_cache_dir
 
+    warp_kernel_cache_dir()
     enable_compilation_cache()
-    meta = machine_info()
+    import jax
+
+    backends = [b for b in a.backends if not (b == "cpu" and a.skip_cpu)]
+    meta = {**machine_info(), "jax_device": jax_device_info(),
+            "command": "python -m sim_tasks.bench " + " ".join(sys.argv[1:] if argv is None else argv)}
+    on_cpu = jax.default_backend() == "cpu"
     rows = []
     for task in a.tasks:
+        t_task = time.perf_counter()
         actions, snaps, model = _expert_actions(task, 16, 150)
-        res = {"task": task, **meta, "mujoco_c_steps_per_s": bench_mujoco_c(model, snaps), "runs": []}
-        import jax
-
-        res["jax_devices"] = [str(d) for d in jax.devices()]
-        for w in ([] if a.skip_cpu else a.worlds):
-            frames = a.frames if w <= 16 else a.frames // 2
-            # the C baseline is re-measured right before each run: on a shared CPU the load changes over minutes
-            c_now = bench_mujoco_c(model, snaps[: frames + 1])  # the same frames of the same episodes
-            r = bench_api(task, "cpu", w, actions, frames=frames, render=True, image_size=a.image_size)
-            r["mujoco_c_steps_per_s_same_time"] = c_now
-            r["ratio_to_mujoco_c"] = r["physics_steps_per_s"] / c_now
-            res["runs"].append(r)
-            print(json.dumps({"task": task, **r}), flush=True)
-        backends = ["mjx_jax"]
-        try:
-            import warp  # noqa: F401
-
-            backends.append("mjx_warp")
-        except ImportError:
-            res["mjx_warp"] = "not run: warp-lang not installed (pip install -e .[warp])"
-        for be in backends:
-            for w in a.mjx_worlds:
-                c_now = bench_mujoco_c(model, snaps[:4])
-                r = bench_api(task, be, w, actions, frames=3 if jax.default_backend() == "cpu" else 10,
-                              fast_compile=a.mjx_fast_compile)
-                r["mujoco_c_steps_per_s_same_time"] = c_now
-                r["fast_compile"] = a.mjx_fast_compile
-                r["ratio_to_mujoco_c"] = r["physics_steps_per_s"] / c_now
-                res["runs"].append(r)
-                print(json.dumps({"task": task, **r}), flush=True)
+        res = {"task": task, **meta, "mujoco_c_steps_per_s": bench_mujoco_c(model, snaps), "runs": [],
+               "jax_devices": [str(d) for d in jax.devices()]}
         out = pathlib.Path(f"{a.out}_{task}.json")
         out.parent.mkdir(parents=True, exist_ok=True)
+        jobs = [("cpu", w) for w in (a.worlds if "cpu" in backends else [])]
+        for be in ("mjx_jax", "mjx_warp"):
+            if be not in backends:
+                continue
+            if be == "mjx_warp" and not _warp_available():
+                res["mjx_warp"] = "not run: warp-lang not installed (pip install -e .[warp])"
+                continue
+            jobs += [(be, w) for w in a.mjx_worlds]
+        last = {}  # backend -> wall time of its previous row (compile dominated for MJX): predicts the next row
+        for be, w in jobs:
+            used = time.perf_counter() - t_task
+            need = last.get(be, 0.0)
+            if a.max_seconds_per_task is not None and used + need > a.max_seconds_per_task:
+                r = {"backend": be, "worlds": w,
+                     "skipped": f"task budget {a.max_seconds_per_task:.0f} s: {used:.0f} s used, previous row took "
+                                f"{need:.0f} s"}
+            else:
+                t_row = time.perf_counter()
+                try:
+                    if be == "cpu":
+                        frames = a.frames if w <= 16 else a.frames // 2
+                        r = bench_cpu(task, w, actions, model, snaps, frames=frames, rounds=a.rounds, render=True,
+                                      image_size=a.image_size)
+                    else:
+                        c_now = bench_mujoco_c(model, snaps[:4])
+                        r = bench_mjx(task, be, w, actions, frames=3 if on_cpu else 10,
+                                      fast_compile=a.mjx_fast_compile, device_frames=3 if on_cpu else 20)
+                        r["mujoco_c_steps_per_s_same_time"] = c_now
+                        r["ratio_to_mujoco_c"] = r["physics_steps_per_s"] / c_now
+                except Exception as e:  # noqa: BLE001  (record and go on: a GPU call must return what it measured)
+                    r = {"backend": be, "worlds": w, "error": f"{type(e).__name__}: {str(e)[:300]}"}
+                last[be] = r["row_s"] = time.perf_counter() - t_row
+            r["task_elapsed_s"] = time.perf_counter() - t_task
+            res["runs"].append(r)
+            print(json.dumps({"task": task, **r}), flush=True)
+            out.write_text(json.dumps(res, indent=2))
         out.write_text(json.dumps(res, indent=2))
         rows.append(res)
+        write_table(rows, meta, a.image_size, a.out)
     print(write_table(rows, meta, a.image_size, a.out))
     return 0
 

@@ -61,8 +61,14 @@ def run_task(task: str, episodes: int, *, variant: str = "default", batch: int =
 
 
 def machine_info() -> dict:
-    commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
-                            cwd=pathlib.Path(__file__).parent).stdout.strip()
+    here = pathlib.Path(__file__).parent
+    try:  # a copy of the tree without git (e.g. on a GPU host) still runs
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, cwd=here).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--", "."], capture_output=True, text=True,
+                               cwd=here).stdout.strip()
+        commit = (commit or "unknown") + (" + uncommitted sim_tasks changes" if dirty and commit else "")
+    except OSError:
+        commit = "unknown (no git)"
     return {"commit": commit, "machine": f"{platform.node()} {platform.processor() or platform.machine()} "
             f"({os.cpu_count()} cores)", "python": platform.python_version(),
             "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
