@@ -104,6 +104,7 @@ class Env:
         self._sizes = (m.nsensordata, m.nbody)
         self._warn_full = (int(mujoco.mjtWarning.mjWARN_CONTACTFULL), int(mujoco.mjtWarning.mjWARN_CNSTRFULL))
         self._max_time = self.max_episode_steps / robot.CONTROL_HZ
+        self._counts = {n: np.full(num_worlds, n, np.int32) for n in range(robot.MAX_SAMPLES + 1)}
         self._noise_sd = None
         if ft_noise is not None and (ft_noise[0] > 0 or ft_noise[1] > 0):
             self._noise_sd = np.array([ft_noise[0]] * 3 + [ft_noise[1]] * 3, np.float32)
@@ -242,7 +243,7 @@ class Env:
             "images": self._render(new) if self.render_enabled else {},
             "state": vec,
             "force": force,
-            "force_count": np.full(b, n, np.int32),
+            "force_count": self._counts[n].copy(),
         }
         return new, obs
 
@@ -291,7 +292,7 @@ class Env:
             for c, (nstep, slot) in enumerate(chunks):
                 dctrl[:8] = ci[c]
                 try:
-                    step(m, d, nstep=nstep)
+                    step(m, d, nstep)  # positional: a keyword argument costs ~1 us per call in the bindings
                 except (mujoco.FatalError, ValueError) as err:
                     if "memory" not in str(err):
                         raise
