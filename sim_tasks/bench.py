@@ -226,6 +226,8 @@ def write_table(rows, meta, image_size, out) -> str:
                 continue
             ratio = (f"{r['ratio_to_mujoco_c']:.2f} (C {r['mujoco_c_steps_per_s_same_time']:.0f})"
                      if "ratio_to_mujoco_c" in r else "")
+            if len(r.get("rounds", ())) > 1:
+                ratio += " rounds " + "/".join(f"{q['ratio']:.2f}" for q in r["rounds"])
             peak = r.get("device_peak_mb")
             lines.append(f"| {res['task']} | {r['backend']} | {r['worlds']} | {r['physics_steps_per_s']:.0f} | {ratio} | "
                          f"{r['control_steps_per_s']:.1f} | {r.get('rendered_images_per_s', nan):.0f} | "
