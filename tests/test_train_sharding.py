@@ -71,7 +71,10 @@ SCRIPT = textwrap.dedent(
 
 def test_sharded_step_equals_single_device_step(tmp_path):
     data = make_synthetic_dataset(tmp_path / "d", num_episodes=1, lengths=[12], image_size=32, seed=1)
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=8", JAX_PLATFORMS="cpu")
+    # Keep the suite's cheap CPU codegen flags (conftest) next to the device count: without them this subprocess
+    # alone compiled for ~2 minutes.
+    flags = (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=8").strip()
+    env = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu")
     r = subprocess.run([sys.executable, "-c", SCRIPT, str(data), str(tmp_path / "ck")], cwd=REPO, env=env,
                        capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr[-4000:]
