@@ -11,6 +11,6 @@ J=$OUT/bench_train_gpu.json
 B="python -m favla.bench.train --config gear_paper --steps 6 --warmup 2 --out $J"
 timeout 100 $B --batch-size 8
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site .wheels/sim/*.whl
-PYTHONPATH=/tmp/site MUJOCO_GL=egl timeout 150 python -m sim_tasks.bench --tasks usb gear wipe box --backends mjx_jax \
+PYTHONPATH=/tmp/site MUJOCO_GL=egl timeout 110 python -m sim_tasks.bench --tasks usb gear --backends mjx_jax \
   --mjx-worlds 4096 --max-seconds-per-task 40 --out "$OUT/sim_bench_gpu"
 ls -la "$OUT"
