@@ -8,9 +8,10 @@ Task logic (``TaskSpec.evaluate``) runs on the host copy of the state, i.e. the 
 
 Contact buffers. ``impl="jax"``: MJX-JAX allocates a fixed contact slot for every explicit ``<pair>`` (plus the
 filtered geom pairs; our scenes use explicit pairs only), so contacts cannot be dropped; the size is reported as
-``stepper.ncon``. ``impl="warp"``: ``naconmax``/``njmax`` are passed to ``mjx.make_data`` explicitly (default 64 contacts
-and 512 constraint rows per world) and the per-world ``overflow`` bitmask is checked after every control step;
-any overflow raises :class:`ContactOverflowError` instead of silently dropping contacts. The MuJoCo C path checks
+``stepper.ncon``. ``impl="warp"``: ``naconmax``/``njmax`` are passed to ``mjx.put_data`` explicitly (default 64 contacts
+per world in a buffer shared by all worlds, 512 constraint rows) and the per-world ``overflow`` bitmask is checked
+after every control step; any buffer overflow (every bit but the solver's iteration limits) raises
+:class:`ContactOverflowError` instead of silently dropping contacts. The MuJoCo C path checks
 ``mjData.warning`` (contact / constraint buffer full) the same way.
 
 Rendering: states are copied back into ``MjData`` and rendered with the CPU renderer (see :mod:`sim_tasks.env`);
@@ -18,6 +19,8 @@ with warp installed, ``mjx.create_render_context``/``mjx.render`` can render on 
 """
 
 from __future__ import annotations
+
+import functools
 
 import numpy as np
 
@@ -28,11 +31,28 @@ class ContactOverflowError(RuntimeError):
     """A contact or constraint buffer overflowed: the physics would have dropped contacts."""
 
 
+@functools.lru_cache(maxsize=None)
+def _warp_buffer_overflow_mask() -> int:
+    """Bits of MJX-Warp's per-world ``overflow`` bitmask that mean a full buffer (contacts, constraint rows,
+    broad/narrow phase, ...), i.e. everything but the solver's ITERATIONS / LS_ITERATIONS limits (not a dropped
+    contact). Values of mujoco_warp's ``OverflowType`` (bits 0-8 and 11), read from the vendored copy if present."""
+    try:
+        from mujoco.mjx.third_party.mujoco_warp._src.types import OverflowType as T
+
+        return int(T.ALL) & ~int(T.ITERATIONS) & ~int(T.LS_ITERATIONS)
+    except ImportError:
+        return 0b1001_1111_1111
+
+
 class MjxStepper:
     def __init__(self, env, *, impl: str, naconmax: int | None = None, njmax: int | None = None,
                  fast_compile: bool = False):
         import jax
         import jax.numpy as jnp
+
+        from favla.cache import warp_kernel_cache_dir
+
+        warp_kernel_cache_dir()  # Warp's kernel cache under the project cache (read when warp initializes)
         from mujoco import mjx
 
         if impl == "warp":
@@ -48,7 +68,6 @@ class MjxStepper:
         self.njmax = njmax or 512
         self.mx = mjx.put_model(m, impl=impl)
         ids = env.ids
-        self._bodies = np.concatenate([ids.tool_bodies, [ids.held_body] if ids.held_body >= 0 else []]).astype(int)
 
         mx = self.mx
         adr = ids.ft_sensor_adr
@@ -88,7 +107,9 @@ class MjxStepper:
     def put(self, datas):
         """Batched mjx.Data from per-world MjData: world 0 is converted, then the per-world *state* fields are
         overwritten from stacked host arrays (derived quantities are recomputed by the first ``mjx.step``), so reset
-        costs one host->device transfer per field whatever the number of worlds."""
+        costs one host->device transfer per field whatever the number of worlds. The batch is built by ``vmap``-ing
+        ``replace`` over the stacked fields: every other field is broadcast to the batch, except MJX-Warp's buffers
+        that all worlds share (contacts, constraint rows: ``naconmax`` / ``njmax`` in total), which stay unbatched."""
         import jax
 
         jnp = self._jnp
@@ -96,15 +117,13 @@ class MjxStepper:
         if self.impl == "warp":
             kw = {"naconmax": self.naconmax, "njmax": self.njmax}
         d0 = self._mjx.put_data(self.env.model, datas[0], impl=self.impl, **kw)
-        b = len(datas)
-        batched = jax.tree.map(lambda x: jnp.broadcast_to(x, (b,) + x.shape) if hasattr(x, "shape") else x, d0)
         fields = {}
         for f in ("qpos", "qvel", "act", "ctrl", "mocap_pos", "mocap_quat", "eq_active", "qacc_warmstart",
                   "xpos", "xquat", "xipos", "site_xpos", "site_xmat", "sensordata"):
             ref = getattr(d0, f)
             fields[f] = jnp.asarray(np.stack([np.asarray(getattr(d, f)).reshape(ref.shape) for d in datas]),
                                     dtype=ref.dtype)
-        batched = batched.replace(**fields)
+        batched = jax.vmap(lambda f: d0.replace(**f))(fields)
         # committed device arrays, like the jitted step's outputs: otherwise the step compiles twice
         batched = jax.device_put(batched, jax.devices()[0])
         if self.impl == "jax":
@@ -158,7 +177,7 @@ class MjxStepper:
     def check_overflow(self, d) -> None:
         impl = getattr(d, "_impl", None)
         ov = getattr(impl, "overflow", None)
-        if ov is not None and np.any(np.asarray(ov)):
+        if ov is not None and np.any(np.asarray(ov) & _warp_buffer_overflow_mask()):
             raise ContactOverflowError(
                 f"MJX-{self.impl} contact/constraint buffer overflow (bitmask {np.asarray(ov).tolist()}): raise "
                 f"naconmax (now {self.naconmax}) / njmax (now {self.njmax}) in make_env(...)")

@@ -1,8 +1,8 @@
 """MJX backends vs MuJoCo C on every scene: same scene, controller, sensor and task code, same trajectory.
 
 A fixed action sequence (the scripted expert's first frames, recorded on the MuJoCo C backend, long enough to make
-contact) is replayed through ``backend="mjx_jax"``. Tolerances: EE pose and the task object's position within
-1 mm / 1e-2 rad (float32 MJX vs float64 MuJoCo C over ~1000 physics steps; observed ~1e-4), peak F/T force within
+contact) is replayed through ``backend="mjx_jax"`` and ``"mjx_warp"`` (MJX with impl="warp"; Warp kernels run on
+the CPU here). Tolerances: EE pose and the task object's position within 1 mm / 1e-2 rad (float32 MJX vs float64 MuJoCo C over ~1000 physics steps; observed ~1e-4), peak F/T force within
 max(1 N, 15 %), identical success/failure. Compiles use XLA opt level 0 (``mjx_fast_compile``) and the persistent
 compile cache, so reruns are fast.
 """
@@ -36,8 +36,19 @@ def _record(task):
 @pytest.mark.mjx
 @pytest.mark.parametrize("task", TASK_NAMES)
 def test_mjx_jax_matches_mujoco_c(task):
+    _check_matches_mujoco_c(task, "mjx_jax")
+
+
+@pytest.mark.mjx
+@pytest.mark.parametrize("task", TASK_NAMES)
+def test_mjx_warp_matches_mujoco_c(task):
+    pytest.importorskip("warp", reason="optional extra: pip install -e .[warp]")
+    _check_matches_mujoco_c(task, "mjx_warp")
+
+
+def _check_matches_mujoco_c(task, backend):
     cpu, cs, co, acts, cforces = _record(task)
-    env = make_env(task, num_worlds=1, backend="mjx_jax", render=False, ft_noise=None, mjx_fast_compile=True)
+    env = make_env(task, num_worlds=1, backend=backend, render=False, ft_noise=None, mjx_fast_compile=True)
     state, obs = env.reset(seed=2)
     _, cobs = cpu.reset(seed=2)
     np.testing.assert_allclose(obs["state"], cobs["state"], atol=1e-5)
