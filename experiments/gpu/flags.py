@@ -15,7 +15,6 @@ import argparse
 import concurrent.futures
 import json
 import os
-import statistics
 import time
 import traceback
 
@@ -23,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from favla.bench.model import time_fn
 from favla.models import config as mcfg
 from favla.models import model
 from favla.models.testing import make_obs
@@ -37,15 +37,7 @@ VARIANTS = {
 
 
 def timeit(fn, runs=30, warmup=5):
-    for _ in range(warmup):
-        jax.block_until_ready(fn())
-    ts = []
-    for _ in range(runs):
-        t = time.perf_counter()
-        jax.block_until_ready(fn())
-        ts.append((time.perf_counter() - t) * 1e3)
-    ts.sort()
-    return {"median_ms": statistics.median(ts), "min_ms": ts[0], "p90_ms": ts[int(0.9 * len(ts))]}
+    return time_fn(fn, runs, warmup)
 
 
 def main():

@@ -50,7 +50,8 @@ def _git_commit() -> str | None:
         return None
 
 
-def _time(fn: Callable[[], Any], runs: int, warmup: int) -> dict[str, float]:
+def time_fn(fn: Callable[[], Any], runs: int, warmup: int) -> dict[str, float]:
+    """Median / p10 / p90 wall time (ms) of ``fn()`` + ``block_until_ready`` over ``runs`` calls after ``warmup``."""
     for _ in range(warmup):
         jax.block_until_ready(fn())
     samples = []
@@ -114,7 +115,7 @@ def _time_cycles(prefill, denoise, params, obs, noise, ns, runs, warmup) -> dict
                 a = np.asarray(denoise(params, cache, obs, noise))
             return a
 
-        out[str(n)] = _time(cycle, runs, warmup)
+        out[str(n)] = time_fn(cycle, runs, warmup)
     return out
 
 
@@ -138,8 +139,8 @@ def bench_one(cfg: mcfg.ModelConfig, b: int, runs: int, warmup: int, params=None
     c_denoise = denoise_j.lower(params, cfg, cache, obs, noise).compile()
     rec["compile_denoise_s"] = time.perf_counter() - t0
 
-    rec["prefill"] = _time(lambda: c_prefill(params, obs), runs, warmup)
-    rec["denoise"] = _time(lambda: c_denoise(params, cache, obs, noise), runs, warmup)
+    rec["prefill"] = time_fn(lambda: c_prefill(params, obs), runs, warmup)
+    rec["denoise"] = time_fn(lambda: c_denoise(params, cache, obs, noise), runs, warmup)
     rec["cycles"] = _time_cycles(c_prefill, c_denoise, params, obs, noise, sorted({1, *cycle_ns}), runs, warmup)
     rec["cycle"] = rec["cycles"]["1"]
     if profile:
