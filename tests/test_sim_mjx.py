@@ -1,13 +1,23 @@
 """MJX backends vs MuJoCo C on every scene: same scene, controller, sensor and task code, same trajectory.
 
-A fixed action sequence (the scripted expert's first frames, recorded on the MuJoCo C backend, long enough to make
-contact) is replayed through ``backend="mjx_jax"`` and ``"mjx_warp"`` (MJX with impl="warp"; Warp kernels run on
-the CPU here). Tolerances: EE pose and the task object's position within 1 mm / 1e-2 rad (float32 MJX vs float64 MuJoCo C over ~1000 physics steps; observed ~1e-4), peak F/T force within
-max(1 N, 15 %), identical success/failure. Compiles use XLA opt level 0 (``mjx_fast_compile``) and the persistent
-compile cache, so reruns are fast.
+A fixed action sequence (the scripted expert's first 50 frames, recorded once per task on the MuJoCo C backend and
+shared by the tests) is replayed through ``backend="mjx_jax"`` and ``"mjx_warp"`` (MJX with impl="warp"; Warp
+kernels run on the CPU here) in two pieces, so the replay spends its (slow, on a CPU) MJX frames where the physics
+differs: the first ``HEAD`` frames from reset (the motion starts: ~1 N of inertial load on the F/T), then, from the
+MuJoCo C state a few frames before first contact, the frames ``CONTACT`` through contact (first contact at frame
+30 / 27 / 31 / 20 for usb / gear / box / wipe; 24-28 frames, ~500 physics steps).
+Tolerances: after the head frames every F/T sample within 0.05 N / 0.005 N m (observed ~1e-3) and the EE pose
+within 1e-4 m / 1e-3 rad; at the end EE pose and the task object's position within 1 mm / 1e-2 rad (float32 MJX vs
+float64 MuJoCo C; observed ~1e-4), peak F/T force over the contact piece (> 1.5 N: it is contact, not inertia)
+within max(1 N, 15 %), identical success/failure. Compiles use XLA opt level 0 (``mjx_fast_compile``) and the
+persistent compile cache, so reruns are fast.
 """
 
 from __future__ import annotations
+
+import copy
+import dataclasses
+import functools
 
 import numpy as np
 import pytest
@@ -16,21 +26,39 @@ from sim_tasks import TASK_NAMES, make_env
 from sim_tasks.experts import make_expert
 
 STEPS = 50
+HEAD = 5
+CONTACT = {"usb": (25, 50), "gear": (22, 50), "box": (26, 50), "wipe": (15, 40)}  # [start, end) frames
 OBJECT = {"gear": "gear", "usb": "plug", "box": "box", "wipe": "eraser"}
 
 
-def _record(task):
+@dataclasses.dataclass(frozen=True)
+class Record:
+    reset_obs: dict
+    acts: list  # [STEPS] actions f32[1, 7]
+    obs: list  # [STEPS] observations after each action
+    forces: list  # [STEPS] F/T samples [1, n, 6]
+    states: list  # [STEPS] EnvState after each action (view, metrics; its MjData advance in place)
+    start: object  # EnvState (its own MjData copies) before action CONTACT[task][0]
+
+
+@functools.lru_cache(maxsize=None)
+def _record(task) -> Record:
     env = make_env(task, num_worlds=1, backend="cpu", render=False, ft_noise=None)
     state, obs = env.reset(seed=2)
+    reset_obs = obs
     ex = make_expert(task)
     es = ex.init(env, state, 2)
-    acts, forces = [], []
-    for _ in range(STEPS):
+    acts, all_obs, forces, states, start = [], [], [], [], None
+    for t in range(STEPS):
+        if t == CONTACT[task][0]:  # the cpu state advances in place: keep a copy of the worlds' MjData
+            start = dataclasses.replace(state, data=[copy.copy(d) for d in state.data])
         a, es = ex(obs, es, env.privileged(state))
         acts.append(a)
         state, obs = env.step(state, a)
+        all_obs.append(obs)
+        states.append(state)
         forces.append(obs["force"][:, : obs["force_count"][0]])
-    return env, state, obs, acts, forces
+    return Record(reset_obs, acts, all_obs, forces, states, start)
 
 
 @pytest.mark.mjx
@@ -47,30 +75,45 @@ def test_mjx_warp_matches_mujoco_c(task):
 
 
 def _check_matches_mujoco_c(task, backend):
-    cpu, cs, co, acts, cforces = _record(task)
+    rec = _record(task)
     env = make_env(task, num_worlds=1, backend=backend, render=False, ft_noise=None, mjx_fast_compile=True)
     state, obs = env.reset(seed=2)
-    _, cobs = cpu.reset(seed=2)
+    cobs = rec.reset_obs
     np.testing.assert_allclose(obs["state"], cobs["state"], atol=1e-5)
     # the settle frame's compensated F/T (free space: only the grasp settling, ~0.1 N) agrees between backends
     n = obs["force_count"][0]
     np.testing.assert_allclose(obs["force"][0, :n], cobs["force"][0, :n], atol=0.02)
     assert np.abs(obs["force"][0, :n, :3]).max() < 0.2
+    # head: the motion starts from reset
+    for t in range(HEAD):
+        state, obs = env.step(state, rec.acts[t])
+        f = obs["force"][:, : obs["force_count"][0]]
+        assert f.shape == rec.forces[t].shape
+        np.testing.assert_allclose(f[..., :3], rec.forces[t][..., :3], atol=0.05)
+        np.testing.assert_allclose(f[..., 3:], rec.forces[t][..., 3:], atol=0.005)
+    err = np.abs(obs["state"] - rec.obs[HEAD - 1]["state"])[0]
+    assert err[:3].max() < 1e-4 and err[3:6].max() < 1e-3, err
+    # contact: continue from the MuJoCo C state a few frames before first contact
+    k, end = CONTACT[task]
+    state = dataclasses.replace(rec.start, data=env._mjx.put(rec.start.data))  # same state on the MJX device
     jforces = []
-    for a in acts:
+    for a in rec.acts[k:end]:
         state, obs = env.step(state, a)
         jforces.append(obs["force"][:, : obs["force_count"][0]])
-    assert np.concatenate(cforces, 1).shape == np.concatenate(jforces, 1).shape
+    cforces = rec.forces[k:end]
+    assert [f.shape for f in cforces] == [f.shape for f in jforces]
+    cs, co = rec.states[end - 1], rec.obs[end - 1]
     pose_err = np.abs(obs["state"] - co["state"])[0]
     assert pose_err[:3].max() < 1e-3 and pose_err[3:6].max() < 1e-2, pose_err
     b = env.ids.bodies[OBJECT[task]]
     obj_err = np.abs(state.view["xpos"][0, b] - cs.view["xpos"][0, b]).max()
     assert obj_err < 1e-3, obj_err
-    pc, pj = float(cs.metrics["peak_force"][0]), float(state.metrics["peak_force"][0])
-    assert pc > 0.5, "the replayed sequence makes contact"
+    pc = max(float(np.linalg.norm(f[0, :, :3], axis=-1).max()) for f in cforces)
+    pj = max(float(np.linalg.norm(f[0, :, :3], axis=-1).max()) for f in jforces)
+    assert pc > 1.5, "the replayed piece makes contact"
     assert abs(pc - pj) < max(1.0, 0.15 * pc), (pc, pj)
-    for k in ("success", "failed", "failure_reason"):
-        assert state.metrics[k][0] == cs.metrics[k][0], k
+    for key in ("success", "failed", "failure_reason"):
+        assert state.metrics[key][0] == cs.metrics[key][0], key
 
 
 @pytest.mark.mjx
