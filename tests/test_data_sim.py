@@ -22,7 +22,7 @@ class Cfg:
     action_dim: int = 7
     force_history_len: int = 10
     force_latest_len: int = 10
-    max_token_len: int = 96  # the gear instruction is 86 bytes
+    max_token_len: int = 48  # what the small and tiny model configs use
     action_horizon: int = 8
     vocab_size: int = 259
 
@@ -84,3 +84,18 @@ def test_live_env_stream_matches_random_access(gear):
         np.testing.assert_array_equal(got.force_latest[w], ref.force_latest[0])
         np.testing.assert_array_equal(got.force_history[w], ref.force_history[0])
         np.testing.assert_array_equal(got.images["head"][w], ref.images["head"][0])
+
+
+@pytest.mark.parametrize("size", ["tiny", "small"])
+def test_every_task_instruction_fits_the_byte_tokenizer(size):
+    """Models trained from scratch read the instruction through the byte tokenizer: none may be cut short."""
+    from favla.data.tokenizer import ByteTokenizer
+    from favla.models import config as mcfg
+    from sim_tasks.tasks import TASK_NAMES, get_spec
+
+    L = mcfg.get_model_config(f"favla_{size}").max_token_len
+    for name in TASK_NAMES:
+        spec = get_spec(name)
+        ids, mask = ByteTokenizer().encode(spec.instruction, L)
+        assert ByteTokenizer().decode(ids[mask]) == spec.instruction, (name, spec.instruction, L)
+        assert not mask.all(), f"{name}: {spec.instruction!r} fills all {L} tokens (EOS cut)"

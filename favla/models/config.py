@@ -220,7 +220,7 @@ def _size_defaults(size: str) -> dict[str, Any]:
             expert=GemmaConfig(width=32, depth=2, mlp_dim=64, num_heads=2, num_kv_heads=1, head_dim=16),
             force=ForceConfig(d_f=32),
             image_size=32,
-            max_token_len=16,
+            max_token_len=48,  # every sim instruction (<= 46 bytes + BOS + EOS) fits the byte tokenizer
             vocab_size=259,
             action_horizon=8,
             padded_action_dim=8,

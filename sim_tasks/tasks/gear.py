@@ -178,7 +178,7 @@ def privileged(xp, ids, view):
 
 SPEC = core.TaskSpec(
     name="gear",
-    instruction="mount the gear onto the central pillar so that it meshes with both neighbouring gears",
+    instruction="mesh the gear onto the central pillar",  # <= 46 bytes: fits the byte tokenizer (see tests)
     max_episode_steps=300,
     held_body="gear",
     safety_limit=SAFETY_LIMIT,

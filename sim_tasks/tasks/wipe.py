@@ -167,7 +167,7 @@ def render_hook(model, ids, info, i):
 
 SPEC = core.TaskSpec(
     name="wipe",
-    instruction="wipe the marker ink off the board with the eraser",
+    instruction="wipe the marker ink off the board",
     max_episode_steps=360,
     held_body="eraser",
     safety_limit=None,
