@@ -28,7 +28,6 @@ import json
 import os
 import pathlib
 import platform
-import subprocess
 import sys
 import time
 from typing import Any, Callable, Sequence
@@ -251,11 +250,9 @@ def policy_factory(checkpoint: str | os.PathLike, *, step: int | None = None, in
 
 
 def git_commit() -> str:
-    try:
-        return subprocess.check_output(["git", "rev-parse", "--short", "HEAD"], text=True,
-                                       stderr=subprocess.DEVNULL).strip()
-    except Exception:  # noqa: BLE001 - metadata only
-        return "unknown"
+    from favla.bench import git_commit as commit
+
+    return commit() or "unknown"
 
 
 def machine_info() -> dict:

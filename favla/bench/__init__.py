@@ -1,1 +1,30 @@
-"""Benchmarks: analytical FLOPs/bytes (flops), hardware ceilings (roofline), model and training speed."""
+"""Benchmarks: analytical FLOPs/bytes (flops), hardware ceilings (roofline), model and training speed.
+
+Shared record helpers: :func:`git_commit` (the commit a record is stamped with) and :func:`quantile`.
+"""
+
+from __future__ import annotations
+
+import os
+import pathlib
+import subprocess
+
+REPO = pathlib.Path(__file__).resolve().parents[2]
+
+
+def git_commit() -> str | None:
+    """HEAD's short hash; ``FAVLA_COMMIT`` overrides it (a copied tree on a remote machine may carry a stale .git)."""
+    if os.environ.get("FAVLA_COMMIT"):
+        return os.environ["FAVLA_COMMIT"]
+    try:
+        r = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True,
+                           timeout=10)
+        return r.stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def quantile(xs: list[float], q: float) -> float:
+    """The ``q`` quantile of ``xs`` by rank (no interpolation: a measured sample)."""
+    s = sorted(xs)
+    return s[min(len(s) - 1, int(q * len(s)))]

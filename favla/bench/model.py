@@ -24,30 +24,16 @@ import os
 import pathlib
 import platform
 import statistics
-import subprocess
 import time
 from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
 
+from favla.bench import REPO, git_commit, quantile
 from favla.models import config as mcfg
 from favla.models import model
 from favla.models.testing import make_obs
-
-_REPO = pathlib.Path(__file__).resolve().parents[2]
-
-
-def _git_commit() -> str | None:
-    """HEAD's short hash; ``FAVLA_COMMIT`` overrides it (a copied tree on a remote machine may carry a stale .git)."""
-    if os.environ.get("FAVLA_COMMIT"):
-        return os.environ["FAVLA_COMMIT"]
-    try:
-        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=_REPO, capture_output=True, text=True,
-                             timeout=10)
-        return out.stdout.strip() or None
-    except (OSError, subprocess.SubprocessError):
-        return None
 
 
 def time_fn(fn: Callable[[], Any], runs: int, warmup: int) -> dict[str, float]:
@@ -59,9 +45,8 @@ def time_fn(fn: Callable[[], Any], runs: int, warmup: int) -> dict[str, float]:
         t0 = time.perf_counter()
         jax.block_until_ready(fn())
         samples.append((time.perf_counter() - t0) * 1e3)
-    samples.sort()
-    q = lambda f: samples[min(len(samples) - 1, int(f * len(samples)))]  # noqa: E731
-    return {"median_ms": statistics.median(samples), "p10_ms": q(0.1), "p90_ms": q(0.9), "runs": runs}
+    return {"median_ms": statistics.median(samples), "p10_ms": quantile(samples, 0.1),
+            "p90_ms": quantile(samples, 0.9), "runs": runs}
 
 
 def _nbytes(tree) -> int:
@@ -248,7 +233,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         "load_avg_1min_at_start": os.getloadavg()[0],  # the CPU is shared: high load inflates CPU timings
         "jax_version": jax.__version__,
         "xla_flags": os.environ.get("XLA_FLAGS", "").strip() or None,
-        "commit": _git_commit(),
+        "commit": git_commit(),
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
     }
     if jax.default_backend() == "cpu":
@@ -279,7 +264,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
                               + ", ".join(f"{t['name'][:40]} x{t['count'] // prof['calls']} "
                                           f"{t['us'] / prof['calls']:.0f}us" for t in v["top"][:8]), flush=True)
     if not args.no_write:
-        out = pathlib.Path(args.out or _REPO / "experiments" / "results" / f"bench_model_{dev.platform}.json")
+        out = pathlib.Path(args.out or REPO / "experiments" / "results" / f"bench_model_{dev.platform}.json")
         write_results(records, out)
         print(f"wrote {out} and {out.with_suffix('.md')}")
     return records

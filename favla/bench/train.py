@@ -33,29 +33,11 @@ import os
 import pathlib
 import resource
 import statistics
-import subprocess
 import tempfile
 import time
 from typing import Any
 
-_REPO = pathlib.Path(__file__).resolve().parents[2]
-
-
-def _git_commit() -> str | None:
-    """HEAD's short hash; ``FAVLA_COMMIT`` overrides it (a copied tree on a remote machine may carry a stale .git)."""
-    if os.environ.get("FAVLA_COMMIT"):
-        return os.environ["FAVLA_COMMIT"]
-    try:
-        r = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=_REPO, capture_output=True, text=True,
-                           timeout=10)
-        return r.stdout.strip() or None
-    except (OSError, subprocess.SubprocessError):
-        return None
-
-
-def _quantile(xs: list[float], q: float) -> float:
-    s = sorted(xs)
-    return s[min(len(s) - 1, int(q * len(s)))]
+from favla.bench import git_commit, quantile
 
 
 def bench(cfg, *, steps: int, warmup: int, data_dir: str | None = None) -> dict[str, Any]:
@@ -147,8 +129,8 @@ def bench(cfg, *, steps: int, warmup: int, data_dir: str | None = None) -> dict[
         "trainable_params": n_train,
         "steps_timed": len(times),
         "step_ms_median": 1e3 * med,
-        "step_ms_p10": 1e3 * _quantile(times, 0.1),
-        "step_ms_p90": 1e3 * _quantile(times, 0.9),
+        "step_ms_p10": 1e3 * quantile(times, 0.1),
+        "step_ms_p90": 1e3 * quantile(times, 0.9),
         "samples_per_s": cfg.batch_size / med,
         "loader_samples_per_s": loader_sps,
         "compile_plus_first_step_s": first_s,
@@ -160,7 +142,7 @@ def bench(cfg, *, steps: int, warmup: int, data_dir: str | None = None) -> dict[
         "device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}",
         "n_devices": len(jax.devices()),
         "jax": jax.__version__,
-        "commit": _git_commit(),
+        "commit": git_commit(),
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "load_avg_1m": os.getloadavg()[0],
         "cpu_count": os.cpu_count(),
