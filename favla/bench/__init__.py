@@ -28,3 +28,20 @@ def quantile(xs: list[float], q: float) -> float:
     """The ``q`` quantile of ``xs`` by rank (no interpolation: a measured sample)."""
     s = sorted(xs)
     return s[min(len(s) - 1, int(q * len(s)))]
+
+
+def merge_records(out: pathlib.Path, records: list[dict], key, markdown, indent: int = 1) -> list[dict]:
+    """Merge ``records`` into the JSON list at ``out`` (an older record with the same ``key(r)`` is replaced) and
+    rewrite ``out`` and the Markdown ``markdown(merged)`` next to it (``.md``), both atomically. Returns the merged
+    list."""
+    import json
+
+    from favla.io import write_text_atomic
+
+    out = pathlib.Path(out)
+    old = json.loads(out.read_text()) if out.is_file() else []
+    keys = {key(r) for r in records}
+    merged = [r for r in old if key(r) not in keys] + list(records)
+    write_text_atomic(out, json.dumps(merged, indent=indent))
+    write_text_atomic(out.with_suffix(".md"), markdown(merged))
+    return merged

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import json
 import os
 import pathlib
 import platform
@@ -30,7 +29,7 @@ from typing import Any, Callable
 import jax
 import jax.numpy as jnp
 
-from favla.bench import REPO, git_commit, quantile
+from favla.bench import REPO, git_commit, merge_records, quantile
 from favla.models import config as mcfg
 from favla.models import model
 from favla.models.testing import make_obs
@@ -154,18 +153,8 @@ def _record_key(r: dict[str, Any]) -> tuple:
 
 
 def write_results(records: list[dict[str, Any]], out: pathlib.Path) -> None:
-    """Merge ``records`` into the JSON list at ``out`` (atomic write) and rewrite the Markdown table next to it."""
-    out.parent.mkdir(parents=True, exist_ok=True)
-    existing = json.loads(out.read_text()) if out.exists() else []
-    keys = {_record_key(r) for r in records}
-    merged = [r for r in existing if _record_key(r) not in keys] + records
-    tmp = out.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(merged, indent=1))
-    os.replace(tmp, out)
-    md = out.with_suffix(".md")
-    tmp = md.with_suffix(".md.tmp")
-    tmp.write_text(markdown_table(merged))
-    os.replace(tmp, md)
+    """Merge ``records`` into the JSON list at ``out`` and rewrite the Markdown table next to it (atomic)."""
+    merge_records(out, records, _record_key, markdown_table)
 
 
 def markdown_table(records: list[dict[str, Any]]) -> str:

@@ -28,7 +28,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import datetime
-import json
 import os
 import pathlib
 import resource
@@ -37,7 +36,7 @@ import tempfile
 import time
 from typing import Any
 
-from favla.bench import git_commit, quantile
+from favla.bench import git_commit, merge_records, quantile
 
 
 def bench(cfg, *, steps: int, warmup: int, data_dir: str | None = None) -> dict[str, Any]:
@@ -176,15 +175,9 @@ def markdown(records: list[dict[str, Any]]) -> str:
 
 
 def write(records: list[dict[str, Any]], out: pathlib.Path) -> None:
-    out.parent.mkdir(parents=True, exist_ok=True)
-    old = json.loads(out.read_text()) if out.is_file() else []
-    keys = {_key(r) for r in records}
-    merged = [r for r in old if _key(r) not in keys] + records
-    tmp = out.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(merged, indent=2))
-    tmp.replace(out)
-    md = out.with_suffix(".md")
-    md.write_text("# Training-step benchmark (`python -m favla.bench.train`)\n\n" + markdown(merged))
+    merge_records(out, records, _key,
+                  lambda merged: "# Training-step benchmark (`python -m favla.bench.train`)\n\n" + markdown(merged),
+                  indent=2)
 
 
 def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
