@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import itertools
 import os
 import pathlib
 import platform
@@ -33,6 +34,8 @@ from favla.bench import REPO, git_commit, merge_records, quantile
 from favla.models import config as mcfg
 from favla.models import model
 from favla.models.testing import make_obs
+from favla.xla_options import PRESETS
+from favla.xla_options import compiler_options as xla_compiler_options
 
 
 def time_fn(fn: Callable[[], Any], runs: int, warmup: int) -> dict[str, float]:
@@ -104,8 +107,11 @@ def _time_cycles(prefill, denoise, params, obs, noise, ns, runs, warmup) -> dict
 
 
 def bench_one(cfg: mcfg.ModelConfig, b: int, runs: int, warmup: int, params=None, cycle_ns=(1, 4, 8),
-              profile: bool = False) -> dict[str, Any]:
-    """Benchmark prefill / denoise / cycle (prefill + n denoise calls) for one config and batch size."""
+              profile: bool = False, compiler_options: str = "default") -> dict[str, Any]:
+    """Benchmark prefill / denoise / cycle (prefill + n denoise calls) for one config and batch size.
+
+    ``compiler_options`` names a ``favla.xla_options`` preset applied to both compiles.
+    """
     if params is None:
         params = model.init_params(cfg, jax.random.key(0))
     obs = jax.device_put(make_obs(cfg, b))
@@ -114,13 +120,14 @@ def bench_one(cfg: mcfg.ModelConfig, b: int, runs: int, warmup: int, params=None
     prefill_j = jax.jit(model.prefill, static_argnums=1)
     denoise_j = jax.jit(model.denoise, static_argnums=1)
 
-    rec: dict[str, Any] = {"batch_size": b}
+    opts = xla_compiler_options(compiler_options)
+    rec: dict[str, Any] = {"batch_size": b, "compiler_options": compiler_options}
     t0 = time.perf_counter()
-    c_prefill = prefill_j.lower(params, cfg, obs).compile()
+    c_prefill = prefill_j.lower(params, cfg, obs).compile(opts)
     rec["compile_prefill_s"] = time.perf_counter() - t0
     cache = c_prefill(params, obs)
     t0 = time.perf_counter()
-    c_denoise = denoise_j.lower(params, cfg, cache, obs, noise).compile()
+    c_denoise = denoise_j.lower(params, cfg, cache, obs, noise).compile(opts)
     rec["compile_denoise_s"] = time.perf_counter() - t0
 
     rec["prefill"] = time_fn(lambda: c_prefill(params, obs), runs, warmup)
@@ -149,7 +156,8 @@ def bench_one(cfg: mcfg.ModelConfig, b: int, runs: int, warmup: int, params=None
 
 
 def _record_key(r: dict[str, Any]) -> tuple:
-    return (r["config"], r["dtype"], r["batch_size"], r["device"], r.get("params_layout"), r.get("xla_flags"))
+    return (r["config"], r["dtype"], r["batch_size"], r["device"], r.get("params_layout"), r.get("xla_flags"),
+            r.get("compiler_options", "default"))
 
 
 def write_results(records: list[dict[str, Any]], out: pathlib.Path) -> None:
@@ -165,16 +173,17 @@ def markdown_table(records: list[dict[str, Any]]) -> str:
         "cycle n = prefill + n denoise calls, each call's actions copied to the host before the next (a control "
         "loop); cycle = cycle n=1.",
         "",
-        "| config | dtype | layout | device | batch | prefill ms | denoise ms | cycle ms | cycle n=1/4/8 ms | "
-        "params MB | KV cache MB | XLA flags | commit | date |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| config | dtype | layout | compiler options | device | batch | prefill ms | denoise ms | cycle ms | "
+        "cycle n=1/4/8 ms | params MB | KV cache MB | XLA flags | commit | date |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in records:
         m = r["memory"]
         cyc = r.get("cycles") or {}
         cyc_s = " / ".join(f"{cyc[k]['median_ms']:.1f}" for k in sorted(cyc, key=int)) if cyc else "-"
         lines.append(
-            f"| {r['config']} | {r['dtype']} | {r.get('params_layout', '-')} | {r['device']} | {r['batch_size']} | "
+            f"| {r['config']} | {r['dtype']} | {r.get('params_layout', '-')} | {r.get('compiler_options', 'default')} | "
+            f"{r['device']} | {r['batch_size']} | "
             f"{r['prefill']['median_ms']:.2f} | {r['denoise']['median_ms']:.2f} | {r['cycle']['median_ms']:.2f} | "
             f"{cyc_s} | {m['params_bytes'] / 1e6:.1f} | {m['kv_cache_bytes'] / 1e6:.2f} | "
             f"{r.get('xla_flags') or '-'} | {r.get('commit')} | {r['date'][:10]} |"
@@ -198,6 +207,9 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
                         help="prepared layout without fused [in, out] projections (prepare_inference_params fuse=False)")
     parser.add_argument("--cycle-n", type=int, nargs="*", default=[1, 4, 8],
                         help="action-expert calls per cycle to time (prefill + n denoise calls)")
+    parser.add_argument("--compiler-options", nargs="+", default=["default"], choices=sorted(PRESETS),
+                        help="favla.xla_options presets to time, each at every batch size (cuda_graphs: XLA command "
+                             "buffers)")
     parser.add_argument("--profile", action="store_true",
                         help="also record a kernel summary of prefill and denoise (favla.bench.profile)")
     args = parser.parse_args(argv)
@@ -237,13 +249,15 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     records = []
     print(f"{'config':>14s} {'dtype':>9s} {'b':>3s} {'prefill ms':>11s} {'denoise ms':>11s} {'cycle ms':>9s} "
           f"{'compile s':>9s}  device={common['device']}")
-    for b in args.batch_sizes:
-        rec = {**common, **bench_one(cfg, b, args.runs, args.warmup, params, tuple(args.cycle_n), args.profile)}
+    for opt_name, b in itertools.product(args.compiler_options, args.batch_sizes):
+        rec = {**common, **bench_one(cfg, b, args.runs, args.warmup, params, tuple(args.cycle_n), args.profile,
+                                     opt_name)}
         records.append(rec)
         cyc = "  ".join(f"n{k}={v['median_ms']:.1f}" for k, v in rec["cycles"].items())
         print(f"{args.config:>14s} {cfg.dtype:>9s} {b:>3d} {rec['prefill']['median_ms']:>11.2f} "
               f"{rec['denoise']['median_ms']:>11.2f} {rec['cycle']['median_ms']:>9.2f} "
-              f"{rec['compile_prefill_s'] + rec['compile_denoise_s']:>9.1f}  cycles ms: {cyc}", flush=True)
+              f"{rec['compile_prefill_s'] + rec['compile_denoise_s']:>9.1f}  cycles ms: {cyc}  [{opt_name}]",
+              flush=True)
         if "profile" in rec:
             for path, prof in rec["profile"].items():
                 for proc, v in prof.items():

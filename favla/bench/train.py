@@ -214,14 +214,25 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     records = []
     for b in a.batch_size or [base.batch_size]:
         cfg = dataclasses.replace(base, batch_size=b, **repl)
-        r = bench(cfg, steps=a.steps, warmup=a.warmup, data_dir=a.data_dir)
+        try:
+            r = bench(cfg, steps=a.steps, warmup=a.warmup, data_dir=a.data_dir)
+        except Exception as e:  # "the largest batch that fits" is found by trying: report and go on
+            if not _is_out_of_memory(e):
+                raise
+            print(f"batch {b}: out of device memory ({str(e).splitlines()[0][:160]})", flush=True)
+            continue
         records.append(r)
         print(markdown([r]).splitlines()[-1], flush=True)
+        if a.out is not None:  # after every batch size: a later OOM or timeout keeps the rows measured so far
+            write([r], a.out)
     print(markdown(records))
     if a.out is not None:
-        write(records, a.out)
         print(f"wrote {a.out} and {a.out.with_suffix('.md')}")
     return records
+
+
+def _is_out_of_memory(e: BaseException) -> bool:
+    return "RESOURCE_EXHAUSTED" in str(e) or "Out of memory" in str(e) or "out of memory" in str(e)
 
 
 if __name__ == "__main__":
