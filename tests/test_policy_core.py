@@ -16,7 +16,7 @@ from favla.policy import ensemble as ens
 from favla.policy import schedule
 from favla.policy.config import RuntimeConfig
 from favla.policy.record import stack_cycles
-from favla.policy.runtime import FastSlowPolicy, PolicyModel, _prefill_step
+from favla.policy.runtime import FastSlowPolicy, PolicyModel, _jitted_steps
 from favla.policy.stats import summarize_setting, wilson_interval
 from favla.types import InputError, Observation
 
@@ -195,6 +195,7 @@ def test_ae_calls_follow_adaptive_schedule_and_latest_state():
 
 
 def test_static_and_adaptive_share_one_compilation():
+    _prefill_step = _jitted_steps("default")[0]
     _prefill_step._clear_cache()
     for cfg in [RuntimeConfig(mode="static", static_n=1), RuntimeConfig(mode="static", static_n=2),
                 RuntimeConfig(mode="adaptive", n_max=8)]:
@@ -290,17 +291,34 @@ def test_per_frame_force_and_report_writers(tmp_path):
 
 
 def test_no_recompilation_after_warmup():
-    from favla.policy import runtime as rt
-
-    for f in (rt._prefill_step, rt._ae_step, rt._act_step):
+    steps = _jitted_steps("default")
+    for f in steps:
         f._clear_cache()
     cfg = RuntimeConfig(mode="adaptive", n_max=4, cycle_length=4, execution_horizon=H)
     pol = FastSlowPolicy({"scale": jnp.float32(1.0)}, STUB, StubBuilder(), cfg)
     raw = _raw(3, np.array([0.0, 0.5, 1.0], np.float32))
     pol.warmup(raw)
-    sizes = [f._cache_size() for f in (rt._prefill_step, rt._ae_step, rt._act_step)]
+    sizes = [f._cache_size() for f in steps]
     for seed in (0, 1):
         pol.reset(raw, episode_seed=seed)
         for _ in range(13):
             pol.step(raw)
-    assert [f._cache_size() for f in (rt._prefill_step, rt._ae_step, rt._act_step)] == sizes
+    assert [f._cache_size() for f in steps] == sizes
+
+
+def test_compiler_options_preset_compiles_its_own_steps_with_the_same_actions():
+    with pytest.raises(ValueError, match="compiler_options.*cuda_graphs"):
+        RuntimeConfig(compiler_options="graphs")
+    graphs = _jitted_steps("cuda_graphs")
+    assert graphs is _jitted_steps("cuda_graphs") and graphs[0] is not _jitted_steps("default")[0]
+    for f in graphs:
+        f._clear_cache()
+    raw = _raw(3, np.array([0.0, 0.5, 1.0], np.float32))
+    actions = {}
+    for preset in ("default", "cuda_graphs"):
+        cfg = RuntimeConfig(n_max=4, cycle_length=4, execution_horizon=H, compiler_options=preset)
+        pol = FastSlowPolicy({"scale": jnp.float32(1.0)}, STUB, StubBuilder(), cfg)
+        pol.reset(raw, episode_seed=3)
+        actions[preset] = np.stack([pol.step(raw) for _ in range(9)])
+    assert all(f._cache_size() >= 1 for f in graphs[:2])  # the preset's own prefill and AE jits ran
+    np.testing.assert_array_equal(actions["cuda_graphs"], actions["default"])

@@ -28,6 +28,8 @@ class RuntimeConfig:
             "we fix the sampled noise and robot state"); the force window is always the latest.
         clip_actions: clip executed actions to the environment's action limits (when the caller supplies them).
         seed: base seed of the per-cycle noise ε (fold_in(seed, episode), then fold_in(cycle)).
+        compiler_options: the ``favla.xla_options`` preset the runtime's jitted prefill / AE / ensemble steps are
+            compiled with (``"cuda_graphs"``: XLA command buffers, for the launch-bound batch-1 expert on a GPU).
     """
 
     mode: Literal["adaptive", "static"] = "adaptive"
@@ -40,8 +42,14 @@ class RuntimeConfig:
     fix_state_within_cycle: bool = False
     clip_actions: bool = True
     seed: int = 0
+    compiler_options: str = "default"
 
     def __post_init__(self) -> None:
+        from favla.xla_options import PRESETS
+
+        if self.compiler_options not in PRESETS:
+            raise ValueError(f"RuntimeConfig.compiler_options: expected one of {sorted(PRESETS)}, "
+                             f"got {self.compiler_options!r}")
         if self.mode not in ("adaptive", "static"):
             raise ValueError(f"RuntimeConfig.mode: expected 'adaptive' or 'static', got {self.mode!r}")
         if self.cycle_length < 1:

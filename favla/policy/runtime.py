@@ -30,6 +30,7 @@ from favla.policy import schedule
 from favla.policy.config import RuntimeConfig
 from favla.policy.record import CycleRecord
 from favla.types import InputError, Observation, validate_observation
+from favla.xla_options import compiler_options
 
 
 @dataclasses.dataclass(frozen=True)
@@ -67,7 +68,6 @@ class _Spec:
     temporal_ensemble: bool
 
 
-@functools.partial(jax.jit, static_argnames=("spec",))
 def _prefill_step(spec: _Spec, params, obs: Observation, rng, adaptive, n_max, static_n):
     cache, nu = spec.model.prefill(params, obs)
     b = obs.state.shape[0]
@@ -88,7 +88,6 @@ def _finish_action(a, scale, offset, low, high, clip):
     return jnp.where(clip, jnp.clip(raw, low, high), raw)
 
 
-@functools.partial(jax.jit, static_argnames=("spec",))
 def _ae_step(spec: _Spec, params, cache, obs, noise, buf, call, t, scale, offset, low, high, clip):
     chunk = spec.model.denoise(params, cache, obs, noise)[..., : spec.model.action_dim]
     # Ensemble in normalized space (affine unnormalization commutes with a convex combination).
@@ -97,10 +96,16 @@ def _ae_step(spec: _Spec, params, cache, obs, noise, buf, call, t, scale, offset
     return buf, _finish_action(a, scale, offset, low, high, clip), count
 
 
-@functools.partial(jax.jit, static_argnames=("spec",))
 def _act_step(spec: _Spec, buf, t, scale, offset, low, high, clip):
     a, count = ens.act(buf, t, m=spec.ensemble_m, temporal_ensemble=spec.temporal_ensemble)
     return _finish_action(a, scale, offset, low, high, clip), count
+
+
+@functools.lru_cache(maxsize=None)
+def _jitted_steps(preset: str) -> tuple[Callable, Callable, Callable]:
+    """(prefill, AE, ensemble-only) steps jitted with the compiler options of ``preset`` (one set per preset)."""
+    jit = functools.partial(jax.jit, static_argnames=("spec",), compiler_options=compiler_options(preset) or None)
+    return jit(_prefill_step), jit(_ae_step), jit(_act_step)
 
 
 def check_raw_obs(raw_obs: dict, *, camera_names: tuple[str, ...], state_dim: int, num_worlds: int | None) -> int:
@@ -183,6 +188,7 @@ class FastSlowPolicy:
         self.config = config
         self.horizon = config.horizon(model.action_horizon)
         self.spec = _Spec(model, config.cycle_length, self.horizon, float(config.ensemble_m), config.temporal_ensemble)
+        self._prefill_step, self._ae_step, self._act_step = _jitted_steps(config.compiler_options)
         a = model.action_dim
         self._scale = jnp.asarray(np.ones(a) if action_scale is None else action_scale, jnp.float32).reshape(a)
         self._offset = jnp.asarray(np.zeros(a) if action_offset is None else action_offset, jnp.float32).reshape(a)
@@ -219,7 +225,7 @@ class FastSlowPolicy:
         self.cycle += 1
         rng = jax.random.fold_in(self._key, self.cycle)  # fresh ε every cycle, shared by its AE calls
         t0 = time.perf_counter()
-        out = _prefill_step(
+        out = self._prefill_step(
             self.spec, self.params, obs, rng,
             jnp.asarray(cfg.mode == "adaptive"), jnp.asarray(cfg.n_max, jnp.int32),
             jnp.asarray(cfg.static_n, jnp.int32),
@@ -257,12 +263,12 @@ class FastSlowPolicy:
         t1 = time.perf_counter()
         if call.any():
             ae_obs = obs.replace(state=self._cycle_state) if cfg.fix_state_within_cycle else obs
-            self.buf, action, count = _ae_step(
+            self.buf, action, count = self._ae_step(
                 self.spec, self.params, self.cache, ae_obs, self.noise, self.buf, jnp.asarray(call), t_arr,
                 self._scale, self._offset, self._low, self._high, self._clip,
             )
         else:
-            action, count = _act_step(
+            action, count = self._act_step(
                 self.spec, self.buf, t_arr, self._scale, self._offset, self._low, self._high, self._clip
             )
         action, count = jax.device_get((action, count))
@@ -291,10 +297,10 @@ class FastSlowPolicy:
         obs = self.builder(raw_obs)
         call = jnp.ones((self._b,), bool)
         t = jnp.asarray(self.t, jnp.int32)
-        buf, a, c = _ae_step(self.spec, self.params, self.cache, obs, self.noise, self.buf, call, t, self._scale,
+        buf, a, c = self._ae_step(self.spec, self.params, self.cache, obs, self.noise, self.buf, call, t, self._scale,
                              self._offset, self._low, self._high, self._clip)
         for b in (buf, self.buf):
-            jax.block_until_ready(_act_step(self.spec, b, t, self._scale, self._offset, self._low, self._high,
+            jax.block_until_ready(self._act_step(self.spec, b, t, self._scale, self._offset, self._low, self._high,
                                             self._clip))
         self._b = None
         self.records = []
