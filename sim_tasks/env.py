@@ -120,7 +120,7 @@ class Env:
         """Randomize B worlds from ``seed`` (world i uses ``np.random.default_rng([seed, i])``) and settle one frame."""
         import mujoco
 
-        m, ids, b = self.model, self.ids, self.num_worlds
+        m, b = self.model, self.num_worlds
         datas, inits = [], []
         for i in range(b):
             rng = np.random.default_rng([int(seed), i])

@@ -359,7 +359,6 @@ class WipeExpert(Expert):
         bpos, byaw = priv["board_pos"][i], priv["board_yaw"][i]
         c, s_ = np.cos(byaw), np.sin(byaw)
         rot = np.array([[c, -s_], [s_, c]])
-        off = priv["eraser_pos"][i][:2] - ee[:2]
         eraser_w = priv["eraser_pos"][i][:2]
         h = priv["eraser_bottom"][i] - wipe_task.BOARD_TOP
         info = priv["info"]

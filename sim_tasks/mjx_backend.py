@@ -24,7 +24,7 @@ import functools
 
 import numpy as np
 
-from sim_tasks import core, robot
+from sim_tasks import core
 
 
 class ContactOverflowError(RuntimeError):

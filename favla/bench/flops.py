@@ -369,7 +369,7 @@ def denoise_cost(cfg: ModelConfig, b: int, param_bytes: float = 2.0, steps: int 
     led = denoise_ledger(cfg, b, k)
     pb = _param_bytes_by_group(cfg, param_bytes)
     ab = _act_bytes(cfg)
-    ts, s = cfg.suffix_len, cfg.prefix_len
+    ts = cfg.suffix_len
     once = pb["state_proj"] + pb["ta_vla"]
     if cfg.use_force_adapter:
         once += pb["force_tokenizer"] + pb["force_proj_expert"]

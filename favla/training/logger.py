@@ -8,7 +8,6 @@ continues the same wandb run.
 
 from __future__ import annotations
 
-import pathlib
 import uuid
 from typing import Any
 
