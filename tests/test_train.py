@@ -182,6 +182,35 @@ def test_lora_keeps_frozen_weights_bit_identical():
     assert len(state.opt_state[1].mu) == n_train and len(state.ema) == n_train
 
 
+def test_frozen_weights_stored_in_compute_dtype_are_exact_and_load_for_inference(tmp_path, tiny_data):
+    """LoRA + bf16 compute: the frozen matmul weights live in bf16 (trainable ones in f32), the loss is bit-identical
+    to f32-stored frozen weights, and a checkpoint of that state loads back for inference (as float32)."""
+    cfg = std_cfg(tmp_path, tiny_data, lora="on", dtype="bfloat16", ema_decay=None)
+    trainer = Trainer(cfg)
+    state = trainer.init_state()
+    paths = list(pi0_import.flatten(state.params))
+    dtypes = {p: x.dtype for p, x in zip(paths, jax.tree.leaves(state.params))}
+    frozen_w = [p for p, t in zip(paths, state.trainable) if not t and p.endswith(("/w", "/kernel"))]
+    assert frozen_w and all(dtypes[p] == jnp.bfloat16 for p in frozen_w)
+    assert all(dtypes[p] == jnp.float32 for p, t in zip(paths, state.trainable) if t)
+    p32 = fmodel.init_params(trainer.model_cfg, trainer.params_rng)
+    for a, b in zip(jax.tree.leaves(state.params), jax.tree.leaves(fmodel.cast_frozen_weights(p32, trainer.model_cfg))):
+        assert a.dtype == b.dtype and np.array_equal(np.asarray(a, np.float32), np.asarray(b, np.float32))
+    batch = next(trainer.data.iterator(0))
+    loss = jax.jit(lambda p: trainer.loss_fn(p, jax.random.PRNGKey(3), batch)[0])
+    assert float(loss(state.params)) == float(loss(p32))
+    # Off: everything stays float32 (the old layout).
+    off = Trainer(dataclasses.replace(cfg, frozen_in_compute_dtype=False))
+    assert {x.dtype for x in jax.tree.leaves(jax.eval_shape(off._init_params, off.params_rng))} == {jnp.dtype("float32")}
+    mngr = ckpt.make_manager(cfg.resolved_checkpoint_dir)
+    ckpt.save_checkpoint(mngr, state, norm_stats_json=trainer.data.norm_stats_json,
+                         config_json=trainer.config_json())
+    params, _, _, _ = ckpt.load_for_inference(cfg.resolved_checkpoint_dir)
+    for p, a, b in zip(paths, jax.tree.leaves(params), jax.tree.leaves(state.params)):
+        assert a.dtype == jnp.float32, p
+        assert np.array_equal(np.asarray(a), np.asarray(b, np.float32)), p
+
+
 # -------------------------------------------------------------------------------------------------- pi0 import
 def _obs(m, b=2, seed=0):
     r = np.random.default_rng(seed)

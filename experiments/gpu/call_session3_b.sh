@@ -1,16 +1,18 @@
 #!/usr/bin/env bash
-# Session 3, device call B (issue 6): LoRA training throughput of the full-size model (gear_paper) with
-# favla.bench.train: batch 8 and 32 with remat (the default), then batch 8 and 16 without. Records are merged into
-# $OUT/bench_train_gpu.json after every batch size; a batch that does not fit is reported and skipped.
+# Session 3, device call B (issue 6), right after call_session3.sh on the same warm card: the A/B of
+# TrainConfig.frozen_in_compute_dtype (batch 8, remat, frozen weights in float32 as before) and the largest batch.
 set -uo pipefail
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_MEM_FRACTION=.94 FAVLA_CACHE_DIR=/tmp/favla-cache WANDB_MODE=disabled
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 date -u +%FT%TZ; nvidia-smi -L
-python -m favla.bench.roofline --json "$OUT/roofline.json"
-timeout 300 python -m favla.bench.train --config gear_paper --steps 6 --warmup 2 --batch-size 8 32 \
+timeout 30 python -m favla.bench.roofline --json "$OUT/roofline.json"
+timeout 150 python -m favla.bench.train --config gear_paper --steps 5 --warmup 2 --batch-size 8 \
+  --frozen-in-compute-dtype off --out "$OUT/bench_train_gpu.json"
+echo "train frozen f32 exit $?"; date -u +%FT%TZ
+timeout 200 python -m favla.bench.train --config gear_paper --steps 4 --warmup 1 --batch-size 32 \
   --out "$OUT/bench_train_gpu.json"
-echo "remat exit $?"; date -u +%FT%TZ
-timeout 240 python -m favla.bench.train --config gear_paper --steps 6 --warmup 2 --batch-size 8 16 \
+echo "train b32 exit $?"; date -u +%FT%TZ
+timeout 180 python -m favla.bench.train --config gear_paper --steps 4 --warmup 1 --batch-size 24 \
   --model-overrides remat=False --out "$OUT/bench_train_gpu.json"
-echo "no-remat exit $?"; date -u +%FT%TZ
+echo "train b24 no-remat exit $?"; date -u +%FT%TZ
 ls -la "$OUT"

@@ -123,6 +123,7 @@ def bench(cfg, *, steps: int, warmup: int, data_dir: str | None = None) -> dict[
         "ema": cfg.ema_decay is not None,
         "augment": cfg.augment,
         "remat": getattr(model_cfg, "remat", None),
+        "frozen_in_compute_dtype": cfg.frozen_in_compute_dtype,
         "data": source,
         "params": n_params,
         "trainable_params": n_train,
@@ -149,13 +150,13 @@ def bench(cfg, *, steps: int, warmup: int, data_dir: str | None = None) -> dict[
 
 
 def _key(r: dict[str, Any]) -> tuple:
-    return (r["config"], r["model_size"], r["batch_size"], r["dtype"], r["lora"], r.get("remat"), r["device"],
-            r["n_devices"])
+    return (r["config"], r["model_size"], r["batch_size"], r["dtype"], r["lora"], r.get("remat"),
+            r.get("frozen_in_compute_dtype"), r["device"], r["n_devices"])
 
 
 def markdown(records: list[dict[str, Any]]) -> str:
-    head = ("| config | size | batch | dtype | LoRA | remat | device | params | trainable | step ms (median) | p10-p90 | "
-            "samples/s | loader samples/s | compile s | XLA temp MB | peak MB | host load (1 min) | commit | date |")
+    head = ("| config | size | batch | dtype | LoRA | remat | frozen in compute dtype | device | params | trainable | "
+            "step ms (median) | p10-p90 | samples/s | loader samples/s | compile s | XLA temp MB | peak MB | host load (1 min) | commit | date |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in records:
         mem = r.get("xla_memory_bytes") or {}
@@ -164,6 +165,7 @@ def markdown(records: list[dict[str, Any]]) -> str:
         peak_mb = peak / 2**20 if peak else r.get("host_peak_rss_mb")
         lines.append(
             f"| {r['config']} | {r['model_size']} | {r['batch_size']} | {r['dtype']} | {r['lora']} | {r.get('remat')} | "
+            f"{r.get('frozen_in_compute_dtype', '-')} | "
             f"{r['device']} | "
             f"{r['params'] / 1e6:.2f}M | {r['trainable_params'] / 1e6:.2f}M | {r['step_ms_median']:.1f} | "
             f"{r['step_ms_p10']:.1f}-{r['step_ms_p90']:.1f} | {r['samples_per_s']:.1f} | "
@@ -190,6 +192,8 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     p.add_argument("--model-overrides", nargs="*", default=None)
     p.add_argument("--fsdp-devices", type=int)
     p.add_argument("--augment", choices=["on", "off"])
+    p.add_argument("--frozen-in-compute-dtype", choices=["on", "off"],
+                   help="store LoRA-frozen weights in the compute dtype (TrainConfig.frozen_in_compute_dtype)")
     p.add_argument("--data-dir")
     p.add_argument("--steps", type=int, default=10)
     p.add_argument("--warmup", type=int, default=2)
@@ -211,6 +215,8 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         repl["model_overrides"] = tuple(a.model_overrides)
     if a.augment is not None:
         repl["augment"] = a.augment == "on"
+    if a.frozen_in_compute_dtype is not None:
+        repl["frozen_in_compute_dtype"] = a.frozen_in_compute_dtype == "on"
     records = []
     for b in a.batch_size or [base.batch_size]:
         cfg = dataclasses.replace(base, batch_size=b, **repl)

@@ -172,6 +172,26 @@ def trainable_mask(params: PyTree, cfg: ModelConfig) -> PyTree:
 _CAST_LEAVES = ("w", "kernel", "pos_embedding")  # consumed as ``leaf.astype(compute dtype)``: casting once is exact
 
 
+def cast_frozen_weights(params: PyTree, cfg: ModelConfig) -> PyTree:
+    """Frozen matmul weights (under LoRA: the pretrained vision / VLM / expert ``w``, ``kernel``, ``pos_embedding``)
+    stored in the compute dtype; trainable leaves and everything else unchanged.
+
+    Exact for training: every use casts these leaves to the compute dtype (``lora.einsum``, ``vision.dense``), and
+    frozen leaves get no update. With bf16 compute it halves their memory and removes the per-layer f32 -> bf16
+    convert that each forward, remat recompute and backward pass otherwise re-does for ~3B frozen parameters
+    (openpi likewise keeps frozen weights in bf16). No-op without LoRA or with float32 compute.
+    """
+    dtype = _dt(cfg.dtype)
+    if cfg.lora is None or dtype == jnp.float32:
+        return params
+
+    def cast(path, leaf, trainable):
+        name = getattr(path[-1], "key", None)
+        return leaf if trainable or name not in _CAST_LEAVES else leaf.astype(dtype)
+
+    return jax.tree_util.tree_map_with_path(cast, params, trainable_mask(params, cfg))
+
+
 def is_prepared(params: PyTree) -> bool:
     """True for a tree from :func:`prepare_inference_params` (per-layer lists instead of stacked layers)."""
     return isinstance(params["expert"]["layers"], list)

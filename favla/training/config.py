@@ -48,7 +48,11 @@ class TrainConfig:
     model_overrides: tuple[str, ...] = ()
     """Extra ModelConfig fields as key=value (Python literals), e.g. --model-overrides num_denoise_steps=5."""
     dtype: Literal["auto", "float32", "bfloat16"] = "auto"
-    """Compute dtype: auto = bfloat16 on GPU/TPU, float32 on CPU. Parameters are always stored in float32."""
+    """Compute dtype: auto = bfloat16 on GPU/TPU, float32 on CPU. Trainable parameters are stored in float32 (see
+    frozen_in_compute_dtype for the frozen ones)."""
+    frozen_in_compute_dtype: bool = True
+    """With LoRA: store the frozen pretrained matmul weights in the compute dtype (exact, every use casts them to it;
+    halves their memory and traffic under bf16). False keeps them in float32."""
     lora: Literal["auto", "on", "off"] = "auto"
     """LoRA fine-tuning: auto = on when --init-from is given and the model size is full, else off."""
 

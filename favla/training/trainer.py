@@ -115,7 +115,7 @@ class Trainer:
         self.params_rng = jax.random.fold_in(root, 0)
         self.train_rng = jax.random.fold_in(root, 1)
 
-        abstract_params = jax.eval_shape(lambda r: fmodel.init_params(self.model_cfg, r), self.params_rng)
+        abstract_params = jax.eval_shape(self._init_params, self.params_rng)
         self.trainable = tstate.mask_to_tuple(abstract_params, fmodel.trainable_mask(abstract_params, self.model_cfg))
         use_ema = cfg.ema_decay is not None
         self.abstract_state = jax.eval_shape(
@@ -129,17 +129,20 @@ class Trainer:
         self._jit_step = None
 
     # ------------------------------------------------------------------ state
-    def init_state(self) -> tstate.TrainState:
+    def _init_params(self, rng: jax.Array) -> Any:
+        """Fresh parameters in the dtypes the train state stores (``frozen_in_compute_dtype``)."""
         from favla.models import model as fmodel
 
+        params = fmodel.init_params(self.model_cfg, rng)
+        return fmodel.cast_frozen_weights(params, self.model_cfg) if self.cfg.frozen_in_compute_dtype else params
+
+    def init_state(self) -> tstate.TrainState:
         if jax.default_backend() == "cpu":
             # Eager init draws from NumPy (favla.models.init): on a CPU host that avoids a ~100 s XLA compile of the
             # whole initializer; on accelerators the jitted init builds the params in place, already sharded.
-            params = jax.device_put(fmodel.init_params(self.model_cfg, self.params_rng), self.params_sh)
+            params = jax.device_put(self._init_params(self.params_rng), self.params_sh)
         else:
-            params = jax.jit(lambda r: fmodel.init_params(self.model_cfg, r), out_shardings=self.params_sh)(
-                self.params_rng
-            )
+            params = jax.jit(self._init_params, out_shardings=self.params_sh)(self.params_rng)
         if self.cfg.init_from is not None:
             from favla.training import pi0_import
 
