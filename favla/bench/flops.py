@@ -165,6 +165,23 @@ def _adapter(led: _Ledger, cfg: ModelConfig, b: int, remat: bool) -> None:
     led.mm("adapter.out", b * h_a, nh, g.width, remat=remat)
 
 
+def _adapter_precompute(led: _Ledger, cfg: ModelConfig, b: int) -> None:
+    """``force.adapter_precompute``, once per ``denoise`` call and layer: K/V, W_q K^T and V W_o."""
+    g = cfg.expert
+    nf, nh = cfg.force.num_tokens, g.num_heads * g.head_dim
+    led.mm("adapter.kv", b * nf, g.width, 2 * g.num_kv_heads * g.head_dim, lhs_t=False)
+    led.mm("adapter.qk", g.width, nh, b * nf, lhs_t=False)
+    led.mm("adapter.vo", b * nf, nh, g.width, lhs_t=False)
+
+
+def _adapter_cached(led: _Ledger, cfg: ModelConfig, b: int) -> None:
+    """``force.adapter_apply_precomputed``, every Euler step and layer: two thin products."""
+    g = cfg.expert
+    h_a, m = cfg.action_horizon, g.num_heads * cfg.force.num_tokens
+    led.mm("adapter.attn", b * h_a, g.width, m, lhs_t=False)
+    led.mm("adapter.attn", b * h_a, m, g.width, lhs_t=False)
+
+
 def _action_in(led: _Ledger, cfg: ModelConfig, b: int) -> None:
     d1, h = cfg.expert.width, cfg.action_horizon
     led.mm("action_io.in", b * h, cfg.flow_dim, d1, lhs_t=False)
@@ -350,15 +367,18 @@ def denoise_ledger(cfg: ModelConfig, b: int, steps: int | None = None) -> _Ledge
     led = _Ledger()
     _suffix_context(led, cfg, b)
     ts, s = cfg.suffix_len, cfg.prefix_len
+    # Partial adapter_layers still run the adapter in every layer with a 0 gate (see model._adapter_hook).
+    if cfg.use_force_adapter:
+        for _ in range(cfg.expert.depth):
+            _adapter_precompute(led, cfg, b)
     for _ in range(k):
         _action_in(led, cfg, b)
         for _ in range(cfg.expert.depth):
             _decoder_layer(led, cfg, [(1, cfg.expert, b * ts)], b * ts, s + ts, base_trainable=False, remat=False,
                            tag="expert")
         if cfg.use_force_adapter:
-            # Partial adapter_layers still run the adapter in every layer with a 0 gate (see model._adapter_hook).
             for _ in range(cfg.expert.depth):
-                _adapter(led, cfg, b, remat=False)
+                _adapter_cached(led, cfg, b)
         _action_out(led, cfg, b)
     return led
 
@@ -371,9 +391,12 @@ def denoise_cost(cfg: ModelConfig, b: int, param_bytes: float = 2.0, steps: int 
     ab = _act_bytes(cfg)
     ts = cfg.suffix_len
     once = pb["state_proj"] + pb["ta_vla"]
+    per_step = pb["expert_layers"] + pb["action_io_step"]
     if cfg.use_force_adapter:
-        once += pb["force_tokenizer"] + pb["force_proj_expert"]
-    per_step = pb["expert_layers"] + pb["action_io_step"] + pb["force_adapter"]
+        # The adapter's projections are read once per call (adapter_precompute); each step reads the folded
+        # W_q K^T and V W_o instead, [D, N n_f] each per layer.
+        once += pb["force_tokenizer"] + pb["force_proj_expert"] + pb["force_adapter"]
+        per_step += 2 * ab * b * cfg.expert.depth * cfg.expert.width * cfg.expert.num_heads * cfg.force.num_tokens
     kv = _kv_cache_bytes(cfg, b, ab) * k  # every step reads the whole prefix cache again
     io = b * (cfg.state_dim + cfg.force_latest_len * cfg.force_dim + 2 * cfg.action_horizon * cfg.action_dim) * 4.0
     resid = 2 * ab * b * k * cfg.expert.depth * ts * cfg.expert.width

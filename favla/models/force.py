@@ -116,19 +116,68 @@ def adapter_apply(
     """One layer's cross-attention update ``Attn(Q_a, K_f, V_f)`` (without the residual add)."""
     dtype = x.dtype
     xq = tfm.rms_norm(x, p["query_norm"]["scale"])
-    f = tfm.rms_norm(force_tokens.astype(dtype), p["force_norm"]["scale"])
+    k, v = _adapter_kv(p, cfg, force_tokens, dtype)
     if "q" in p:  # fused inference layout (``fuse_adapter_layer``)
         b, t, _ = x.shape
         q = (xq @ p["q"]["w"].astype(dtype)).reshape(b, t, cfg.num_heads, cfg.head_dim)
-        k, v = jnp.split((f @ p["kv"]["w"].astype(dtype)).reshape(b, f.shape[1], 2 * cfg.num_kv_heads, -1), 2, axis=2)
     else:
         q = jnp.einsum("btd,ndh->btnh", xq, p["q_einsum"]["w"].astype(dtype))
-        k, v = jnp.einsum("bsd,ckdh->cbskh", f, p["kv_einsum"]["w"].astype(dtype))
     q = q * jnp.asarray(cfg.head_dim**-0.5, dtype)
     o = tfm.attention(q, k, v, None)
     if "out" in p:
         return o.reshape(*o.shape[:2], -1) @ p["out"]["w"].astype(dtype)
     return jnp.einsum("btnh,nhd->btd", o, p["attn_vec_einsum"]["w"].astype(dtype))
+
+
+def _adapter_kv(p: dict[str, Any], cfg: GemmaConfig, force_tokens: Array, dtype) -> tuple[Array, Array]:
+    """K, V ``[b, n, kv, h]`` of one adapter layer from the force tokens."""
+    f = tfm.rms_norm(force_tokens.astype(dtype), p["force_norm"]["scale"])
+    if "kv" in p:
+        kv = (f @ p["kv"]["w"].astype(dtype)).reshape(*f.shape[:2], 2 * cfg.num_kv_heads, cfg.head_dim)
+        return tuple(jnp.split(kv, 2, axis=2))
+    return tuple(jnp.einsum("bsd,ckdh->cbskh", f, p["kv_einsum"]["w"].astype(dtype)))
+
+
+def _adapter_qo(p: dict[str, Any], cfg: GemmaConfig) -> tuple[Array, Array]:
+    """W_q as ``[D, N, H]`` and W_o as ``[N, H, D]`` in either layout."""
+    n, h = cfg.num_heads, cfg.head_dim
+    if "q" in p:
+        d = p["q"]["w"].shape[0]
+        return p["q"]["w"].reshape(d, n, h), p["out"]["w"].reshape(n, h, d)
+    return jnp.transpose(p["q_einsum"]["w"], (1, 0, 2)), p["attn_vec_einsum"]["w"]
+
+
+def adapter_precompute(
+    p: dict[str, Any], cfg: GemmaConfig, force_tokens: Float[Array, "b n d"], dtype
+) -> dict[str, Array]:
+    """The force side of one adapter layer folded into its projections, once per ``denoise`` call.
+
+    ``Attn(Q_a, K_f, V_f) W_o`` with ``Q_a = x W_q``: per query head j (kv head k(j)), the logits are
+    ``x (W_q,j K_k^T) / sqrt(h)`` and the output ``sum_j P_j (V_k W_o,j)``. The force tokens do not change over the
+    Euler steps, so ``qk = W_q K^T / sqrt(h)`` ``[b, D, N n]`` and ``vo = V W_o`` ``[b, N n, D]`` are formed once and
+    each step runs two thin matmuls instead of reading W_q and W_o (8 MB per layer at full size) again. The same
+    function up to rounding (products summed in float32)."""
+    k, v = _adapter_kv(p, cfg, force_tokens, dtype)
+    wq, wo = _adapter_qo(p, cfg)
+    kvh, g = cfg.num_kv_heads, cfg.num_heads // cfg.num_kv_heads
+    d = wq.shape[0]
+    b, nf = k.shape[:2]
+    f32 = jnp.float32
+    qk = jnp.einsum("dkgh,bskh->bdkgs", wq.reshape(d, kvh, g, -1).astype(dtype), k, preferred_element_type=f32)
+    vo = jnp.einsum("bskh,kghd->bkgsd", v, wo.reshape(kvh, g, -1, d).astype(dtype), preferred_element_type=f32)
+    qk = (qk * cfg.head_dim**-0.5).reshape(b, d, cfg.num_heads * nf)
+    return {"qk": qk.astype(dtype), "vo": vo.reshape(b, cfg.num_heads * nf, d).astype(dtype)}
+
+
+def adapter_apply_precomputed(
+    p: dict[str, Any], pre: dict[str, Array], cfg: GemmaConfig, x: Float[Array, "b t d"]
+) -> Float[Array, "b t d"]:
+    """``adapter_apply`` from ``adapter_precompute``'s tensors (the query norm still runs on ``x``)."""
+    b, t, _ = x.shape
+    xq = tfm.rms_norm(x, p["query_norm"]["scale"])
+    logits = jnp.einsum("btd,bdm->btm", xq, pre["qk"], preferred_element_type=jnp.float32)
+    probs = jax.nn.softmax(logits.reshape(b, t, cfg.num_heads, -1), axis=-1).astype(x.dtype)
+    return jnp.einsum("btm,bmd->btd", probs.reshape(b, t, -1), pre["vo"])
 
 
 def fuse_adapter_layer(p: dict[str, Any]) -> dict[str, Any]:

@@ -79,6 +79,7 @@ New modules (force, variance, baselines' extras, LoRA) are freshly initialised.
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import jax
@@ -369,6 +370,7 @@ class _SuffixContext:
     tokens: Array  # [b, n_ctx, d]: ([TA-VLA token], state token)
     ar: tuple = struct.field(pytree_node=False)
     force_tokens: Array | None  # latest-force tokens at expert width (adapter)
+    adapter_pre: Any = None  # per-layer force side of the adapter (``_adapter_precompute``), set by ``denoise``
 
 
 def _suffix_context(params, cfg, obs, *, rng=None, train=False) -> _SuffixContext:
@@ -406,29 +408,46 @@ def embed_suffix(
     return x, mask, ar
 
 
-def _adapter_hook(params: PyTree, cfg: ModelConfig, force_tokens: Array | None):
-    """(hook, hook_xs) applying the force adapter to the action tokens of the configured layers."""
-    if not cfg.use_force_adapter:
-        return None, None
+def _adapter_params(params: PyTree, cfg: ModelConfig) -> tuple[Any, Array | None]:
+    """The force adapter's params with one entry per expert layer, and the per-layer gate (None = all adapted)."""
     idx = cfg.adapter_layer_indices
     depth = cfg.expert.depth
     p = params["force_adapter"]
     if len(idx) == depth:
-        gate = None
-    else:  # spread the stacked adapter params over depth; layers without an adapter get gate 0
-        slot = [idx.index(i) if i in idx else 0 for i in range(depth)]
-        p = jax.tree.map(lambda a: jnp.take(a, jnp.array(slot), axis=0), p)
-        gate = jnp.array([1.0 if i in idx else 0.0 for i in range(depth)], jnp.float32)
+        return p, None
+    # Spread the stacked adapter params over depth; layers without an adapter get gate 0.
+    slot = [idx.index(i) if i in idx else 0 for i in range(depth)]
+    p = jax.tree.map(lambda a: jnp.take(a, jnp.array(slot), axis=0), p)
+    return p, jnp.array([1.0 if i in idx else 0.0 for i in range(depth)], jnp.float32)
+
+
+def _adapter_precompute(params: PyTree, cfg: ModelConfig, force_tokens: Array) -> Any:
+    """Per-layer ``force.adapter_precompute`` (list or stacked over depth, like the adapter params)."""
+    p, _ = _adapter_params(params, cfg)
+    fn = functools.partial(force_mod.adapter_precompute, cfg=cfg.expert, force_tokens=force_tokens,
+                           dtype=_dt(cfg.dtype))
+    return [fn(pl) for pl in p] if isinstance(p, list) else jax.vmap(fn)(p)
+
+
+def _adapter_hook(params: PyTree, cfg: ModelConfig, force_tokens: Array | None, pre: Any = None):
+    """(hook, hook_xs) applying the force adapter to the action tokens of the configured layers; with ``pre``
+    (``_adapter_precompute``, what ``denoise`` passes) the force side comes folded into the projections."""
+    if not cfg.use_force_adapter:
+        return None, None
+    p, gate = _adapter_params(params, cfg)
     h = cfg.action_horizon
 
     def hook(xs_l, x):
-        p_l, g = xs_l
-        upd = force_mod.adapter_apply(p_l, cfg.expert, x[:, -h:], force_tokens)
+        p_l, g, pre_l = xs_l
+        if pre_l is None:
+            upd = force_mod.adapter_apply(p_l, cfg.expert, x[:, -h:], force_tokens)
+        else:
+            upd = force_mod.adapter_apply_precomputed(p_l, pre_l, cfg.expert, x[:, -h:])
         if g is not None:
             upd = upd * g.astype(upd.dtype)
         return x.at[:, -h:].add(upd)
 
-    return hook, (p, gate)
+    return hook, (p, gate, pre)
 
 
 def _action_out(params, cfg, expert_out, fvla) -> Array:
@@ -445,7 +464,7 @@ def _velocity_cached(params, cfg, cache: PrefixCache, ctx: _SuffixContext, x_t, 
     prefix_attn = jnp.broadcast_to(cache.prefix_mask[:, None, :], (b, ts, cache.prefix_mask.shape[1]))
     attn = jnp.concatenate([prefix_attn, tfm.make_attn_mask(smask, sar)], axis=-1)
     positions = jnp.sum(cache.prefix_mask, axis=-1, dtype=jnp.int32)[:, None] + jnp.cumsum(smask, axis=1) - 1
-    hook, hook_xs = _adapter_hook(params, cfg, ctx.force_tokens)
+    hook, hook_xs = _adapter_hook(params, cfg, ctx.force_tokens, ctx.adapter_pre)
     (_, out), _, _ = tfm.forward(
         [params["vlm"], params["expert"]],
         [cfg.vlm, cfg.expert],
@@ -555,6 +574,8 @@ def denoise(
     _validate_fast(cfg, obs, b)
     x1 = _expand_noise(cfg, noise, b)
     ctx = _suffix_context(params, cfg, obs)
+    if cfg.use_force_adapter:  # the force tokens are fixed for the call: fold them into the adapter once
+        ctx = ctx.replace(adapter_pre=_adapter_precompute(params, cfg, ctx.force_tokens))
     x0 = euler_integrate(lambda x, t: _velocity_cached(params, cfg, cache, ctx, x, t), x1, cfg,
                          unroll=is_prepared(params))
     return x0[..., : cfg.action_dim]
