@@ -75,3 +75,24 @@ def test_prepared_layout_and_dtypes():
     assert params["expert"]["layers"]["attn"]["q_einsum"]["w"].dtype == jnp.float32  # input not modified
     with pytest.raises(InputError, match="inference only"):
         model.compute_loss(fast, cfg, jax.random.key(0), make_batch(cfg, B))
+
+
+@pytest.mark.parametrize("fuse", [False, True])
+def test_adapter_precompute_equals_adapter_apply(fuse):
+    """The denoise-time fold of the force side (W_q K^T, V W_o) is the same cross-attention, GQA included."""
+    from favla.models import force
+    from favla.models.config import GemmaConfig
+
+    g = GemmaConfig(width=32, depth=1, mlp_dim=64, num_heads=4, num_kv_heads=2, head_dim=8)
+    p = jax.tree.map(lambda a: a[0], force.init_adapter(jax.random.key(0), g, 1, jnp.float32))
+    ks = jax.random.split(jax.random.key(1), 4)
+    p["attn_vec_einsum"]["w"] = jax.random.normal(ks[0], p["attn_vec_einsum"]["w"].shape)  # zero-initialised
+    p["query_norm"]["scale"] = 0.3 * jax.random.normal(ks[1], (g.width,))
+    if fuse:
+        p = force.fuse_adapter_layer(p)
+    x = jax.random.normal(ks[2], (3, 5, g.width))
+    f = jax.random.normal(ks[3], (3, 4, g.width))
+    want = force.adapter_apply(p, g, x, f)
+    got = force.adapter_apply_precomputed(p, force.adapter_precompute(p, g, f, jnp.float32), g, x)
+    assert float(jnp.abs(want).max()) > 0.1
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-5)
