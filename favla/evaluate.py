@@ -38,6 +38,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from favla.policy import report  # noqa: E402
 from favla.policy.config import RuntimeConfig  # noqa: E402
+from favla.xla_options import PRESETS  # noqa: E402
 from favla.policy.record import stack_cycles  # noqa: E402
 from favla.policy.stats import summarize_setting  # noqa: E402
 
@@ -59,10 +60,12 @@ def make_settings(
     temporal_ensemble: bool = True,
     ensemble_m: float = 0.01,
     seed: int = 0,
+    compiler_options: str = "default",
 ) -> list[Setting]:
     """Static settings for each n in ``static_n`` then adaptive settings for each N_max in ``adaptive_n_max``."""
     common = dict(cycle_length=cycle_length, execution_horizon=execution_horizon,
-                  temporal_ensemble=temporal_ensemble, ensemble_m=ensemble_m, seed=seed)
+                  temporal_ensemble=temporal_ensemble, ensemble_m=ensemble_m, seed=seed,
+                  compiler_options=compiler_options)
     out = []
     for n in static_n:
         rc = RuntimeConfig(mode="static", static_n=int(n), n_max=max(1, min(int(n), cycle_length)), **common)
@@ -332,6 +335,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-ensemble", action="store_true", help="execute the newest chunk (no temporal ensemble)")
     p.add_argument("--ensemble-m", type=float, default=0.01)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--compiler-options", default="default", choices=sorted(PRESETS),
+                   help="XLA preset of the policy's jitted steps (favla.xla_options; cuda_graphs on a GPU)")
     p.add_argument("--backend", default="cpu", choices=["cpu", "mjx_jax", "mjx_warp"])
     p.add_argument("--image-size", type=int, default=None, help="render size (default: the model's image size)")
     p.add_argument("--variant", default="default", help="sim task variant")
@@ -368,7 +373,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
     if adaptive and not mcfg.has_variance_head:
         raise SystemExit(f"evaluate: --adaptive needs a model with a variance head; {mcfg.name} has none")
     settings = make_settings(static_n, adaptive, cycle_length=cycle, execution_horizon=args.execution_horizon,
-                             temporal_ensemble=not args.no_ensemble, ensemble_m=args.ensemble_m, seed=args.seed)
+                             temporal_ensemble=not args.no_ensemble, ensemble_m=args.ensemble_m, seed=args.seed,
+                             compiler_options=args.compiler_options)
     if not settings:
         raise SystemExit("evaluate: no settings (give --n-max and/or --adaptive)")
     out_json = args.json or f"runs/eval/{args.config or pathlib.Path(checkpoint).name}.json"
