@@ -2,8 +2,8 @@
 # Session 3, one device call for issues 6 and 3 (the device came rarely: everything that matters in ~450 s),
 # usage: FAVLA_COMMIT=<hash> bash <this>, carry .wheels/sim. In order of need; every step writes under $OUT as it
 # goes and has its own time limit:
-# 1. card ceilings; 2. favla.bench.model favla_full bf16 batch 1 (default preset; adapter fold, fused layout);
-# 3. MJX (jax impl) physics at 4096 worlds, usb and gear; 4. favla.bench.train gear_paper batch 8 without remat
+# 1. card ceilings; 2. MJX (jax impl) physics at 4096 worlds, usb and gear (issue 3's last number);
+# 3. favla.bench.model favla_full bf16 batch 1 (default preset; adapter fold, fused layout); 4. favla.bench.train gear_paper batch 8 without remat
 # (frozen weights in bf16, the new default); 5. bench.model again with the cuda_graphs preset (same process
 # kind, same card), then batch 8 training with remat if time is left.
 set -uo pipefail
@@ -11,13 +11,13 @@ export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_MEM_FRACTION=.94 FAVLA_CACHE_DIR=/tm
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 date -u +%FT%TZ; nvidia-smi -L
 timeout 30 python -m favla.bench.roofline --json "$OUT/roofline.json"
-timeout 130 python -m favla.bench.model --config favla_full --dtype bfloat16 --batch-sizes 1 --runs 15 \
-  --out "$OUT/bench_model_gpu.json"
-echo "bench.model exit $?"; date -u +%FT%TZ
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site .wheels/sim/*.whl
 PYTHONPATH=/tmp/site MUJOCO_GL=disable timeout 100 python -m sim_tasks.bench --tasks usb gear \
   --backends mjx_jax --mjx-worlds 4096 --max-seconds-per-task 45 --out "$OUT/sim_bench_gpu"
 echo "sim bench exit $?"; date -u +%FT%TZ
+timeout 130 python -m favla.bench.model --config favla_full --dtype bfloat16 --batch-sizes 1 --runs 15 \
+  --out "$OUT/bench_model_gpu.json"
+echo "bench.model exit $?"; date -u +%FT%TZ
 timeout 120 python -m favla.bench.train --config gear_paper --steps 5 --warmup 2 --batch-size 8 \
   --model-overrides remat=False --out "$OUT/bench_train_gpu.json"
 echo "train no-remat exit $?"; date -u +%FT%TZ
