@@ -2,7 +2,7 @@
 
 A fixed action sequence (the scripted expert's first 50 frames, recorded once per task on the MuJoCo C backend and
 shared by the tests) is replayed through ``backend="mjx_jax"`` and ``"mjx_warp"`` (MJX with impl="warp"; Warp
-kernels run on the CPU here) in two pieces, so the replay spends its (slow, on a CPU) MJX frames where the physics
+kernels run on the CPU here, warp-lang is in the test extra and its kernels are cached under the project cache) in two pieces, so the replay spends its (slow, on a CPU) MJX frames where the physics
 differs: the first ``HEAD`` frames from reset (the motion starts: ~1 N of inertial load on the F/T), then, from the
 MuJoCo C state a few frames before first contact, the frames ``CONTACT`` through contact (first contact at frame
 30 / 27 / 31 / 20 for usb / gear / box / wipe; 24-28 frames, ~500 physics steps).
@@ -70,7 +70,6 @@ def test_mjx_jax_matches_mujoco_c(task):
 @pytest.mark.mjx
 @pytest.mark.parametrize("task", TASK_NAMES)
 def test_mjx_warp_matches_mujoco_c(task):
-    pytest.importorskip("warp", reason="optional extra: pip install -e .[warp]")
     _check_matches_mujoco_c(task, "mjx_warp")
 
 
@@ -118,7 +117,6 @@ def _check_matches_mujoco_c(task, backend):
 
 @pytest.mark.mjx
 def test_mjx_warp_overflow_is_detected():
-    pytest.importorskip("warp", reason="optional extra: pip install -e .[warp]")
     from sim_tasks.mjx_backend import ContactOverflowError
 
     env = make_env("gear", num_worlds=2, backend="mjx_warp", render=False, naconmax=1, njmax=8)
