@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Session 3, one device call for issues 6 and 3 (the device came rarely: everything that matters in ~450 s),
-# usage: FAVLA_COMMIT=<hash> bash <this>, carry .wheels/sim. In order of need; every step writes under $OUT as it
+# usage: FAVLA_COMMIT=<hash> bash <this>, carry .wheels/sim (made by experiments/gpu/fetch_sim_wheels.sh).
+# In order of need; every step writes under $OUT as it
 # goes and has its own time limit:
 # 1. card ceilings; 2. MJX (jax impl) physics at 4096 worlds, usb and gear (issue 3's last number);
 # 3. favla.bench.model favla_full bf16 batch 1 (default preset; adapter fold, fused layout); 4. favla.bench.train gear_paper batch 8 without remat
