@@ -122,3 +122,16 @@ def test_cost_analysis_agrees_on_depth_one():
     ca = ca[0] if isinstance(ca, (list, tuple)) else ca
     ratio = ca["flops"] / flops.prefill_cost(cfg, B).flops
     assert 1.0 <= ratio <= 1.06, ratio
+
+
+def test_train_bytes_count_frozen_weights_at_the_compute_dtype():
+    lo = mcfg.get_model_config("favla_tiny", lora=True, dtype="bfloat16", remat=False)
+    n_cast, nbytes = flops._frozen_cast_count(lo)
+    frozen = sum(x.size for x, t in zip(jax.tree.leaves(_abstract(lo)),
+                                        jax.tree.leaves(model.trainable_mask(_abstract(lo), lo))) if not t)
+    assert nbytes == 2.0 and 0 < n_cast <= frozen
+    on, off = flops.train_step_cost(lo, B), flops.train_step_cost(lo, B, frozen_in_compute_dtype=False)
+    assert off.bytes_parts["weights"] - on.bytes_parts["weights"] == pytest.approx(n_cast * 2.0 * 2)  # fwd + bwd
+    assert on.flops == off.flops
+    f32 = mcfg.get_model_config("favla_tiny", lora=True)  # float32 compute: nothing is cast
+    assert flops.train_step_cost(f32, B).bytes == flops.train_step_cost(f32, B, frozen_in_compute_dtype=False).bytes

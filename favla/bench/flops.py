@@ -438,19 +438,35 @@ def train_ledger(cfg: ModelConfig, b: int) -> _Ledger:
     return led
 
 
-def train_step_cost(cfg: ModelConfig, b: int, param_bytes: float = 4.0, act_bytes_saved: float | None = None) -> Cost:
+def _frozen_cast_count(cfg: ModelConfig) -> tuple[float, float]:
+    """(number of weights ``model.cast_frozen_weights`` stores in the compute dtype, that dtype's bytes)."""
+    from favla.models import model
+
+    shapes = jax.eval_shape(lambda: model.init_params(cfg, jax.random.key(0)))
+    cast = jax.eval_shape(lambda p: model.cast_frozen_weights(p, cfg), shapes)
+    n = sum(math.prod(a.shape) for a, c in zip(jax.tree.leaves(shapes), jax.tree.leaves(cast)) if a.dtype != c.dtype)
+    return float(n), float(jax.numpy.dtype(cfg.dtype).itemsize)
+
+
+def train_step_cost(cfg: ModelConfig, b: int, param_bytes: float = 4.0, act_bytes_saved: float | None = None,
+                    frozen_in_compute_dtype: bool = True) -> Cost:
     """One optimizer step on a batch of ``b`` (forward + backward (+ remat recompute) FLOPs).
 
     Bytes: every parameter read in the forward, again in the backward (and once more under remat), plus the
     optimizer's read-modify-write of the trainable leaves (param, grad, Adam m and v in float32), plus the residual
-    stream written in the forward and read in the backward."""
+    stream written in the forward and read in the backward. Parameters are stored at ``param_bytes``, except, with
+    ``frozen_in_compute_dtype`` (the trainer's default), the LoRA-frozen matmul weights at the compute dtype's size."""
     led = train_ledger(cfg, b)
     pb = _param_bytes_by_group(cfg, param_bytes)
     from favla.models import summary
 
     counts = summary.param_counts(cfg)
     reads = 2 + (1 if cfg.remat else 0)
-    weights = (pb["total"] - (cfg.vocab_size - b * cfg.max_token_len) * pb["embedding_row"]) * reads
+    stored = pb["total"] - (cfg.vocab_size - b * cfg.max_token_len) * pb["embedding_row"]
+    if frozen_in_compute_dtype:
+        n_cast, cast_bytes = _frozen_cast_count(cfg)
+        stored -= n_cast * max(param_bytes - cast_bytes, 0.0)
+    weights = stored * reads
     opt = counts["trainable"] * 4.0 * 7  # read p, g, m, v; write p, m, v
     ab = _act_bytes(cfg) if act_bytes_saved is None else act_bytes_saved
     resid = 2 * ab * b * cfg.vlm.depth * ((cfg.prefix_len) * cfg.vlm.width + cfg.suffix_len * cfg.expert.width)
