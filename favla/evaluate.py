@@ -38,9 +38,9 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from favla.policy import report  # noqa: E402
 from favla.policy.config import RuntimeConfig  # noqa: E402
-from favla.xla_options import PRESETS  # noqa: E402
 from favla.policy.record import stack_cycles  # noqa: E402
 from favla.policy.stats import summarize_setting  # noqa: E402
+from favla.xla_options import PRESETS  # noqa: E402
 
 
 @dataclasses.dataclass(frozen=True)

@@ -1,8 +1,9 @@
 """Named XLA compiler-option presets for the jitted inference paths (prefill, ``denoise``).
 
-At batch 1 the full-size action expert is paced by the host launching ~4700 small kernels one by one
-(experiments/gpu/NOTES.md, session 2 profile). XLA's command buffers record a compiled program's kernels into a
-CUDA graph that the host launches once. The presets are passed per compile (``Lowered.compile(options)`` /
+XLA's command buffers record a compiled program's kernels into CUDA graphs that the host launches as a whole; the
+batch-1 action expert runs ~4700 small kernels per ``denoise`` call. jax's defaults already put most of them into
+graphs (experiments/gpu/NOTES.md, session 3); ``cuda_graphs`` also captures the one-kernel stretches between them.
+The presets are passed per compile (``Lowered.compile(options)`` /
 ``jax.jit(..., compiler_options=...)``) rather than through the process-wide ``XLA_FLAGS``, so one process can
 time them side by side and a policy can opt in without changing training's compiles. GPU options are accepted and
 ignored by the CPU backend.

@@ -26,13 +26,12 @@ from favla.bench.model import time_fn
 from favla.models import config as mcfg
 from favla.models import model
 from favla.models.testing import make_obs
+from favla.xla_options import compiler_options
 
-GRAPHS = "FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN"
 VARIANTS = {
-    "default": {},
-    "graphs_min1": {"xla_gpu_enable_command_buffer": GRAPHS, "xla_gpu_graph_min_graph_size": "1"},
-    "graphs_min1_cublas": {"xla_gpu_enable_command_buffer": GRAPHS, "xla_gpu_graph_min_graph_size": "1",
-                           "xla_gpu_enable_triton_gemm": False},
+    "default": compiler_options("default"),
+    "graphs_min1": compiler_options("cuda_graphs"),
+    "graphs_min1_cublas": {**compiler_options("cuda_graphs"), "xla_gpu_enable_triton_gemm": False},
 }
 
 

@@ -156,7 +156,8 @@ def _key(r: dict[str, Any]) -> tuple:
 
 def markdown(records: list[dict[str, Any]]) -> str:
     head = ("| config | size | batch | dtype | LoRA | remat | frozen in compute dtype | device | params | trainable | "
-            "step ms (median) | p10-p90 | samples/s | loader samples/s | compile s | XLA temp MB | peak MB | host load (1 min) | commit | date |")
+            "step ms (median) | p10-p90 | samples/s | loader samples/s | compile s | XLA temp MB | peak MB | "
+            "host load (1 min) | commit | date |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in records:
         mem = r.get("xla_memory_bytes") or {}
@@ -238,7 +239,8 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
 
 
 def _is_out_of_memory(e: BaseException) -> bool:
-    return "RESOURCE_EXHAUSTED" in str(e) or "Out of memory" in str(e) or "out of memory" in str(e)
+    msg = str(e)
+    return "RESOURCE_EXHAUSTED" in msg or "out of memory" in msg.lower()
 
 
 if __name__ == "__main__":

@@ -370,7 +370,7 @@ class _SuffixContext:
     tokens: Array  # [b, n_ctx, d]: ([TA-VLA token], state token)
     ar: tuple = struct.field(pytree_node=False)
     force_tokens: Array | None  # latest-force tokens at expert width (adapter)
-    adapter_pre: Any = None  # per-layer force side of the adapter (``_adapter_precompute``), set by ``denoise``
+    adapter_pre: Any = None  # the adapter's per-layer hook inputs (``_adapter_precompute``), set by ``denoise``
 
 
 def _suffix_context(params, cfg, obs, *, rng=None, train=False) -> _SuffixContext:
@@ -421,12 +421,13 @@ def _adapter_params(params: PyTree, cfg: ModelConfig) -> tuple[Any, Array | None
     return p, jnp.array([1.0 if i in idx else 0.0 for i in range(depth)], jnp.float32)
 
 
-def _adapter_precompute(params: PyTree, cfg: ModelConfig, force_tokens: Array) -> Any:
-    """Per-layer ``force.adapter_precompute`` (list or stacked over depth, like the adapter params)."""
-    p, _ = _adapter_params(params, cfg)
+def _adapter_precompute(params: PyTree, cfg: ModelConfig, force_tokens: Array) -> tuple[Any, Array | None, Any]:
+    """The adapter's per-layer ``hook_xs`` for a ``denoise`` call: (params, gate, ``force.adapter_precompute``),
+    the last a list or stacked over depth like the params."""
+    p, gate = _adapter_params(params, cfg)
     fn = functools.partial(force_mod.adapter_precompute, cfg=cfg.expert, force_tokens=force_tokens,
                            dtype=_dt(cfg.dtype))
-    return [fn(pl) for pl in p] if isinstance(p, list) else jax.vmap(fn)(p)
+    return p, gate, ([fn(pl) for pl in p] if isinstance(p, list) else jax.vmap(fn)(p))
 
 
 def _adapter_hook(params: PyTree, cfg: ModelConfig, force_tokens: Array | None, pre: Any = None):
@@ -434,7 +435,7 @@ def _adapter_hook(params: PyTree, cfg: ModelConfig, force_tokens: Array | None, 
     (``_adapter_precompute``, what ``denoise`` passes) the force side comes folded into the projections."""
     if not cfg.use_force_adapter:
         return None, None
-    p, gate = _adapter_params(params, cfg)
+    p, gate, pre_layers = pre if pre is not None else (*_adapter_params(params, cfg), None)
     h = cfg.action_horizon
 
     def hook(xs_l, x):
@@ -447,7 +448,7 @@ def _adapter_hook(params: PyTree, cfg: ModelConfig, force_tokens: Array | None, 
             upd = upd * g.astype(upd.dtype)
         return x.at[:, -h:].add(upd)
 
-    return hook, (p, gate, pre)
+    return hook, (p, gate, pre_layers)
 
 
 def _action_out(params, cfg, expert_out, fvla) -> Array:
