@@ -139,6 +139,26 @@ def test_force_adapter_on_off(setups):
     )
 
 
+@pytest.mark.parametrize("dilation", [1, 2, 4, 8])
+def test_tcn_causal_conv_matches_lax_conv_and_is_causal(dilation):
+    """The TCN's conv is written as a matmul over shifted inputs (keeps it inside CUDA graphs): it must equal the
+    causal dilated ``conv_general_dilated`` it replaces, and no output may see a later input."""
+    from favla.models.force import _causal_conv
+
+    kx, kw, kb = jax.random.split(jax.random.key(dilation), 3)
+    x = jax.random.normal(kx, (2, 10, 16), jnp.float32)
+    w = jax.random.normal(kw, (3, 16, 24), jnp.float32) / 7.0
+    bias = jax.random.normal(kb, (24,), jnp.float32)
+    ref = jax.lax.conv_general_dilated(x, w, (1,), [(2 * dilation, 0)], rhs_dilation=(dilation,),
+                                       dimension_numbers=("NWC", "WIO", "NWC")) + bias
+    y = _causal_conv(x, w, bias, dilation)
+    np.testing.assert_allclose(np.asarray(y), np.asarray(ref), rtol=1e-5, atol=1e-5)
+    t0 = 6
+    y2 = _causal_conv(x.at[:, t0].add(3.0), w, bias, dilation)
+    np.testing.assert_array_equal(np.asarray(y2[:, :t0]), np.asarray(y[:, :t0]))
+    assert float(jnp.max(jnp.abs(y2[:, t0] - y[:, t0]))) > 1e-2
+
+
 def test_missing_camera_mask(setups):
     cfg, params = setups["favla"]
     obs = make_obs(cfg, B)

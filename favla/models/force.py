@@ -46,17 +46,18 @@ def init_tcn(rng: jax.Array, cfg: ForceConfig, force_dim: int, dtype) -> dict[st
 
 
 def _causal_conv(x: Array, kernel: Array, bias: Array, dilation: int) -> Array:
-    """x [b, t, c_in], kernel [k, c_in, c_out] -> [b, t, c_out]; output t sees inputs t, t-d, ..., t-(k-1)d."""
-    pad = (kernel.shape[0] - 1) * dilation  # left padding only: causal
-    y = jax.lax.conv_general_dilated(
-        x,
-        kernel.astype(x.dtype),
-        window_strides=(1,),
-        padding=[(pad, 0)],
-        rhs_dilation=(dilation,),
-        dimension_numbers=("NWC", "WIO", "NWC"),
-    )
-    return y + bias.astype(x.dtype)
+    """x [b, t, c_in], kernel [k, c_in, c_out] -> [b, t, c_out]; output t sees inputs t, t-d, ..., t-(k-1)d.
+
+    Written as one matmul over the ``k`` shifted copies of ``x`` (``[b, t, k c_in] @ [k c_in, c_out]``) rather than
+    ``lax.conv_general_dilated``: on GPUs XLA lowers that conv to a cuDNN call, which runs outside the command buffer
+    (CUDA graph) of the rest of ``prefill`` / ``denoise`` and splits it; a matmul stays inside. Same function as the
+    conv (``tests/test_model_parts.py`` checks it against ``conv_general_dilated``).
+    """
+    k, t = kernel.shape[0], x.shape[1]
+    pad = (k - 1) * dilation  # left padding only: causal
+    xp = jnp.pad(x, ((0, 0), (pad, 0), (0, 0)))
+    taps = jnp.concatenate([xp[:, j * dilation: j * dilation + t] for j in range(k)], axis=-1)
+    return taps @ kernel.reshape(-1, kernel.shape[-1]).astype(x.dtype) + bias.astype(x.dtype)
 
 
 def _adaptive_avg_pool(x: Array, n: int) -> Array:

@@ -82,9 +82,14 @@ def init_vision(rng: jax.Array, cfg: VisionConfig, image_size: int, out_width: i
     }
 
 
-def fuse_layer(lp: dict[str, Any]) -> dict[str, Any]:
-    """One encoder layer with Q/K/V as one ``[W, 3W]`` dense and the output as ``[W, W]`` (inference layout; see
-    ``transformer.fuse_layer``)."""
+def fuse_layer(lp: dict[str, Any], mlp_multiple: int = 128) -> dict[str, Any]:
+    """One encoder layer in the inference layout: Q/K/V as one ``[W, 3W]`` dense, the output as ``[W, W]`` (see
+    ``transformer.fuse_layer``), and the MLP's hidden width zero-padded up to a multiple of ``mlp_multiple``.
+
+    The padding is exact (GELU(0) = 0 meets zero rows of fc2) and done once here: So400m's 4304 is not a multiple of
+    the GEMM tiles, and on an H100 XLA otherwise pads both MLP weights on every call (two copy kernels per layer,
+    ~12 us at batch 1, in call 2's prefill profile).
+    """
     a = lp["attn"]
     w = a["query"]["kernel"].shape[0]
     qkv = {
@@ -92,7 +97,13 @@ def fuse_layer(lp: dict[str, Any]) -> dict[str, Any]:
         "bias": jnp.concatenate([a[n]["bias"].reshape(-1) for n in ("query", "key", "value")]),
     }
     out = {"kernel": a["out"]["kernel"].reshape(-1, w), "bias": a["out"]["bias"]}
-    return {**lp, "attn": {"qkv": qkv, "out": out}}
+    fc1, fc2 = lp["mlp"]["fc1"], lp["mlp"]["fc2"]
+    extra = -fc1["kernel"].shape[1] % mlp_multiple
+    mlp = {
+        "fc1": {"kernel": jnp.pad(fc1["kernel"], ((0, 0), (0, extra))), "bias": jnp.pad(fc1["bias"], (0, extra))},
+        "fc2": {"kernel": jnp.pad(fc2["kernel"], ((0, extra), (0, 0))), "bias": fc2["bias"]},
+    }
+    return {**lp, "attn": {"qkv": qkv, "out": out}, "mlp": mlp}
 
 
 def encode(params: dict[str, Any], cfg: VisionConfig, images: Float[Array, "b hh ww 3"], dtype) -> Array:
