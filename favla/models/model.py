@@ -446,7 +446,9 @@ def _adapter_hook(params: PyTree, cfg: ModelConfig, force_tokens: Array | None, 
             upd = force_mod.adapter_apply_precomputed(p_l, pre_l, cfg.expert, x[:, -h:])
         if g is not None:
             upd = upd * g.astype(upd.dtype)
-        return x.at[:, -h:].add(upd)
+        # A zero-padded add (exact: x + 0 == x) rather than ``x.at[:, -h:].add``: XLA fuses it into the residual's
+        # consumers, where the update-slice ran as its own kernel per layer and Euler step (call 2's profile).
+        return x + jnp.pad(upd.astype(x.dtype), ((0, 0), (x.shape[1] - h, 0), (0, 0)))
 
     return hook, (p, gate, pre_layers)
 
