@@ -16,7 +16,7 @@ python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --tar
 PYTHONPATH=/tmp/site MUJOCO_GL=disable timeout 100 python -m sim_tasks.bench --tasks usb gear \
   --backends mjx_jax --mjx-worlds 4096 --max-seconds-per-task 45 --out "$OUT/sim_bench_gpu"
 echo "sim bench exit $?"; date -u +%FT%TZ
-timeout 130 python -m favla.bench.model --config favla_full --dtype bfloat16 --batch-sizes 1 --runs 15 \
+timeout 140 python -m favla.bench.model --config favla_full --dtype bfloat16 --batch-sizes 1 --runs 15 --profile \
   --out "$OUT/bench_model_gpu.json"
 echo "bench.model exit $?"; date -u +%FT%TZ
 timeout 120 python -m favla.bench.train --config gear_paper --steps 5 --warmup 2 --batch-size 8 \
