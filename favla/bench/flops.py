@@ -2,9 +2,9 @@
 
 What is counted (so that a measured time can be put against a floor, see ``favla.bench.roofline``):
 
-- FLOPs: every matrix product (``dot_general`` and the TCN's ``conv_general_dilated``) at 2 * m * n * k. Element-wise
-  work (norms, softmax, RoPE, GELU) is left out: it is memory traffic, not tensor-core work, and is small next to the
-  products at every size except ``tiny``. ``tests/test_bench_flops.py`` checks these counts against an independent
+- FLOPs: every matrix product (``dot_general``; the TCN's causal convs are written as matmuls) at 2 * m * n * k.
+  Element-wise work (norms, softmax, RoPE, GELU) is left out: it is memory traffic, not tensor-core work, and is
+  small next to the products at every size except ``tiny``. ``tests/test_bench_flops.py`` checks these counts against an independent
   count (walking the jaxpr of the real functions and summing their dot_general/conv FLOPs).
 - Bytes (the fewest the computation must move through HBM): every parameter the path touches read once at the
   params' storage width (``param_bytes``; 2 for bf16), plus the inputs read once, the outputs written once, the
