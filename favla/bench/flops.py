@@ -4,8 +4,8 @@ What is counted (so that a measured time can be put against a floor, see ``favla
 
 - FLOPs: every matrix product (``dot_general``; the TCN's causal convs are written as matmuls) at 2 * m * n * k.
   Element-wise work (norms, softmax, RoPE, GELU) is left out: it is memory traffic, not tensor-core work, and is
-  small next to the products at every size except ``tiny``. ``tests/test_bench_flops.py`` checks these counts against an independent
-  count (walking the jaxpr of the real functions and summing their dot_general/conv FLOPs).
+  small next to the products at every size except ``tiny``. ``tests/test_bench_flops.py`` checks these counts
+  against an independent count (walking the jaxpr of the real functions and summing their dot_general/conv FLOPs).
 - Bytes (the fewest the computation must move through HBM): every parameter the path touches read once at the
   params' storage width (``param_bytes``; 2 for bf16), plus the inputs read once, the outputs written once, the
   prefix KV cache (written by prefill, read by EVERY denoising step: each Euler step runs the expert over all its
