@@ -7,12 +7,7 @@
 # 3. favla.bench.model favla_full bf16 batch 1 (default preset; adapter fold, fused layout); 4. favla.bench.train gear_paper batch 8 without remat
 # (frozen weights in bf16, the new default); 5. bench.model again with the cuda_graphs preset (same process
 # kind, same card), then batch 8 training with remat if time is left.
-set -uo pipefail
-export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_MEM_FRACTION=.94 FAVLA_CACHE_DIR=/tmp/favla-cache WANDB_MODE=disabled
-OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
-date -u +%FT%TZ; nvidia-smi -L
-timeout 30 python -m favla.bench.roofline --json "$OUT/roofline.json"
-python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site .wheels/sim/*.whl
+source "$(dirname "$0")/call_prelude.sh"
 PYTHONPATH=/tmp/site MUJOCO_GL=disable timeout 100 python -m sim_tasks.bench --tasks usb gear \
   --backends mjx_jax --mjx-worlds 4096 --max-seconds-per-task 45 --out "$OUT/sim_bench_gpu"
 echo "sim bench exit $?"; date -u +%FT%TZ

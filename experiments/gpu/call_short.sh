@@ -2,12 +2,7 @@
 # A device call for a small remaining budget (< ~6 min): issue 3's missing row first (MJX jax impl physics at 4096
 # worlds, usb then gear), then favla.bench.model at batch 1 for issue 6. Every step writes under $OUT as it goes.
 # usage: FAVLA_COMMIT=<hash> bash <this>, carry .wheels/sim (experiments/gpu/fetch_sim_wheels.sh).
-set -uo pipefail
-export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_MEM_FRACTION=.94 FAVLA_CACHE_DIR=/tmp/favla-cache WANDB_MODE=disabled
-OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
-date -u +%FT%TZ; nvidia-smi -L
-timeout 30 python -m favla.bench.roofline --json "$OUT/roofline.json"
-python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site .wheels/sim/*.whl
+source "$(dirname "$0")/call_prelude.sh"
 PYTHONPATH=/tmp/site MUJOCO_GL=disable timeout 150 python -m sim_tasks.bench --tasks usb gear \
   --backends mjx_jax --mjx-worlds 4096 --max-seconds-per-task 70 --out "$OUT/sim_bench_gpu"
 echo "sim bench exit $?"; date -u +%FT%TZ
