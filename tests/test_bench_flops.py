@@ -135,3 +135,17 @@ def test_train_bytes_count_frozen_weights_at_the_compute_dtype():
     assert on.flops == off.flops
     f32 = mcfg.get_model_config("favla_tiny", lora=True)  # float32 compute: nothing is cast
     assert flops.train_step_cost(f32, B).bytes == flops.train_step_cost(f32, B, frozen_in_compute_dtype=False).bytes
+
+
+def test_roofline_takes_the_best_matmul_size_and_rates_follow_times():
+    from favla.bench import roofline
+
+    res = roofline.measure(sizes=(64, 128), copy_gib=1 / 1024)
+    by = res["matmul_by_size"]
+    assert [r["size"] for r in by] == [64, 128]
+    assert res["matmul"] == max(by, key=lambda r: r["tflops"])
+    for r in by:
+        assert r["tflops"] == pytest.approx(2 * r["size"] ** 3 / (r["median_ms"] * 1e-3) / 1e12)
+        assert r["tflops_best"] >= r["tflops"] > 0
+    c = res["copy"]
+    assert c["tb_s"] == pytest.approx(2 * 2 * (2**20 // 2) / (c["median_ms"] * 1e-3) / 1e12)

@@ -121,7 +121,7 @@ def profile(fn, name: str, n: int = 2) -> dict:
 
 # -------------------------------------------------------------------------------------------------------- phases
 def phase_roofline():
-    r = roofline.measure(int(os.environ.get("ROOF_SIZE", "8192")), float(os.environ.get("ROOF_GIB", "2")))
+    r = roofline.measure((int(os.environ.get("ROOF_SIZE", "8192")),), float(os.environ.get("ROOF_GIB", "2")))
     RES["roofline"] = r
     log(f"roofline: {r['device']} matmul {r['matmul']['tflops']:.1f} TFLOP/s, copy {r['copy']['tb_s']:.3f} TB/s")
     save()

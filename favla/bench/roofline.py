@@ -1,14 +1,17 @@
 """Measure the two hardware ceilings the floors in ``favla.bench.flops`` are divided by.
 
-- matmul rate: a large bf16 matrix product (default 8192^3, float32 accumulation as XLA/cuBLAS do), random normal
-  operands (never zeros: they can run faster than real data), several operand sets rotated.
+- matmul rate: large bf16 matrix products (default 4096^3 and 8192^3, float32 accumulation inside the GEMM, bf16
+  out, as the model's own matmuls), random normal operands (never zeros: they can run faster than real data),
+  several operand sets rotated; the ceiling is the best median over the sizes. Why several: on call 2's H100 the
+  8192^3 product ran at 513 TFLOP/s while the VLM's own gate/up GEMM in prefill ran at ~760 TFLOP/s by kernel time
+  (experiments/gpu/NOTES.md), so one large square size under-states the rate a shorter GEMM gets.
 - HBM bandwidth: a large device-to-device elementwise pass ``y = x + 1`` over a buffer far larger than L2, counting
   bytes read plus bytes written.
 
 Each is jitted, warmed up, then timed call by call with ``block_until_ready`` (host clock after the device is done);
 the median over the repeats is reported, with min/max for the spread.
 
-    python -m favla.bench.roofline [--size 8192] [--copy-gib 2] [--json out.json]
+    python -m favla.bench.roofline [--sizes 4096 8192] [--copy-gib 2] [--json out.json]
 """
 
 from __future__ import annotations
@@ -43,7 +46,7 @@ def matmul_rate(size: int = 8192, dtype=jnp.bfloat16, sets: int = 3, repeats: in
         (jax.random.normal(keys[2 * i], (size, size), dtype), jax.random.normal(keys[2 * i + 1], (size, size), dtype))
         for i in range(sets)
     ]
-    f = jax.jit(lambda a, b: jnp.matmul(a, b, preferred_element_type=jnp.float32).astype(dtype))
+    f = jax.jit(jnp.matmul)
     t = time_fn(f, args, repeats=repeats)
     fl = 2.0 * size**3
     return {"size": size, "dtype": jnp.dtype(dtype).name, **t, "tflops": fl / (t["median_ms"] * 1e-3) / 1e12,
@@ -62,26 +65,29 @@ def copy_bandwidth(gib: float = 2.0, sets: int = 2, repeats: int = 20) -> dict[s
             "tb_s_best": nbytes / (t["min_ms"] * 1e-3) / 1e12}
 
 
-def measure(size: int = 8192, copy_gib: float = 2.0) -> dict[str, Any]:
-    """Both ceilings plus the device's name."""
+def measure(sizes: tuple[int, ...] = (4096, 8192), copy_gib: float = 2.0) -> dict[str, Any]:
+    """Both ceilings plus the device's name; ``matmul`` is the size with the best median rate, ``matmul_by_size``
+    every size."""
     dev = jax.devices()[0]
+    by_size = [matmul_rate(n) for n in sizes]
     return {
         "device": getattr(dev, "device_kind", str(dev)),
         "platform": dev.platform,
         "jax": jax.__version__,
-        "matmul": matmul_rate(size),
+        "matmul": max(by_size, key=lambda r: r["tflops"]),
+        "matmul_by_size": by_size,
         "copy": copy_bandwidth(copy_gib),
     }
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description="Measure the bf16 matmul rate and the HBM copy bandwidth")
-    parser.add_argument("--size", type=int, default=8192)
+    parser.add_argument("--sizes", type=int, nargs="+", default=[4096, 8192])
     parser.add_argument("--copy-gib", type=float, default=2.0)
     parser.add_argument("--json", default=None, help="also write the result here")
     args = parser.parse_args(argv)
-    res = measure(args.size, args.copy_gib)
-    print(f"{res['device']}: matmul {res['matmul']['tflops']:.1f} TFLOP/s (bf16 {args.size}^3, median), "
+    res = measure(tuple(args.sizes), args.copy_gib)
+    print(f"{res['device']}: matmul {res['matmul']['tflops']:.1f} TFLOP/s (bf16 {res['matmul']['size']}^3, median), "
           f"copy {res['copy']['tb_s']:.3f} TB/s (read+write, median)")
     if args.json:
         with open(args.json, "w") as f:
