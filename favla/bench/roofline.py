@@ -26,17 +26,20 @@ import jax
 import jax.numpy as jnp
 
 
-def time_fn(fn: Callable[..., Any], args_list: list[tuple], warmup: int = 3, repeats: int = 20) -> dict[str, float]:
-    """Median/min/max wall time (ms) of ``fn(*args)`` with a device sync after each call; rotates ``args_list``."""
+def time_fn(fn: Callable[..., Any], args_list: list[tuple], warmup: int = 3, repeats: int = 20,
+            per_sync: int = 1) -> dict[str, float]:
+    """Median/min/max wall time (ms) per call of ``fn(*args)``; rotates ``args_list``. Each sample enqueues
+    ``per_sync`` calls and then waits for the device once (so a short kernel is not dominated by the host sync)."""
     for i in range(warmup):
         jax.block_until_ready(fn(*args_list[i % len(args_list)]))
     times = []
     for i in range(repeats):
-        args = args_list[i % len(args_list)]
         t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append((time.perf_counter() - t0) * 1e3)
-    return {"median_ms": statistics.median(times), "min_ms": min(times), "max_ms": max(times), "n": repeats}
+        outs = [fn(*args_list[(i * per_sync + j) % len(args_list)]) for j in range(per_sync)]
+        jax.block_until_ready(outs)
+        times.append((time.perf_counter() - t0) * 1e3 / per_sync)
+    return {"median_ms": statistics.median(times), "min_ms": min(times), "max_ms": max(times), "n": repeats,
+            "calls_per_sync": per_sync}
 
 
 def matmul_rate(size: int = 8192, dtype=jnp.bfloat16, sets: int = 3, repeats: int = 20) -> dict[str, float]:
@@ -47,7 +50,7 @@ def matmul_rate(size: int = 8192, dtype=jnp.bfloat16, sets: int = 3, repeats: in
         for i in range(sets)
     ]
     f = jax.jit(jnp.matmul)
-    t = time_fn(f, args, repeats=repeats)
+    t = time_fn(f, args, repeats=repeats, per_sync=min(64, max(1, (8192 // size) ** 3)))
     fl = 2.0 * size**3
     return {"size": size, "dtype": jnp.dtype(dtype).name, **t, "tflops": fl / (t["median_ms"] * 1e-3) / 1e12,
             "tflops_best": fl / (t["min_ms"] * 1e-3) / 1e12}
