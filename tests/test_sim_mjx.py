@@ -2,10 +2,11 @@
 
 A fixed action sequence (the scripted expert's first 50 frames, recorded once per task on the MuJoCo C backend and
 shared by the tests) is replayed through ``backend="mjx_jax"`` and ``"mjx_warp"`` (MJX with impl="warp"; Warp
-kernels run on the CPU here, warp-lang is in the test extra and its kernels are cached under the project cache) in two pieces, so the replay spends its (slow, on a CPU) MJX frames where the physics
-differs: the first ``HEAD`` frames from reset (the motion starts: ~1 N of inertial load on the F/T), then, from the
-MuJoCo C state a few frames before first contact, the frames ``CONTACT`` through contact (first contact at frame
-30 / 27 / 31 / 20 for usb / gear / box / wipe; 24-28 frames, ~500 physics steps).
+kernels run on the CPU here; warp-lang is in the test extra and its kernels are cached under the project cache) in
+two pieces, so the replay spends its (slow, on a CPU) MJX frames where the physics differs: the first ``HEAD``
+frames from reset (the motion starts: ~1 N of inertial load on the F/T), then, from the MuJoCo C state a few
+frames before first contact, the frames ``CONTACT`` through contact (first contact at frame 30 / 27 / 31 / 20 for
+usb / gear / box / wipe; 24-28 frames, ~500 physics steps).
 Tolerances: after the head frames every F/T sample within 0.05 N / 0.005 N m (observed ~1e-3) and the EE pose
 within 1e-4 m / 1e-3 rad; at the end EE pose and the task object's position within 1 mm / 1e-2 rad (float32 MJX vs
 float64 MuJoCo C; observed ~1e-4), peak F/T force over the contact piece (> 1.5 N: it is contact, not inertia)

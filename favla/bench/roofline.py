@@ -8,8 +8,9 @@
 - HBM bandwidth: a large device-to-device elementwise pass ``y = x + 1`` over a buffer far larger than L2, counting
   bytes read plus bytes written.
 
-Each is jitted, warmed up, then timed call by call with ``block_until_ready`` (host clock after the device is done);
-the median over the repeats is reported, with min/max for the spread.
+Each is jitted, warmed up, then timed with ``block_until_ready`` (host clock after the device is done), a sample
+being one call or, for a short product, several enqueued calls per sync; the median over the samples is reported,
+with min/max for the spread.
 
     python -m favla.bench.roofline [--sizes 4096 8192] [--copy-gib 2] [--json out.json]
 """
@@ -24,6 +25,8 @@ from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
+
+from favla.io import write_text_atomic
 
 
 def time_fn(fn: Callable[..., Any], args_list: list[tuple], warmup: int = 3, repeats: int = 20,
@@ -93,8 +96,7 @@ def main(argv: list[str] | None = None) -> None:
     print(f"{res['device']}: matmul {res['matmul']['tflops']:.1f} TFLOP/s (bf16 {res['matmul']['size']}^3, median), "
           f"copy {res['copy']['tb_s']:.3f} TB/s (read+write, median)")
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(res, f, indent=1)
+        write_text_atomic(args.json, json.dumps(res, indent=1))
 
 
 if __name__ == "__main__":

@@ -51,7 +51,7 @@ def _causal_conv(x: Array, kernel: Array, bias: Array, dilation: int) -> Array:
     Written as one matmul over the ``k`` shifted copies of ``x`` (``[b, t, k c_in] @ [k c_in, c_out]``) rather than
     ``lax.conv_general_dilated``: on GPUs XLA lowers that conv to a cuDNN call, which runs outside the command buffer
     (CUDA graph) of the rest of ``prefill`` / ``denoise`` and splits it; a matmul stays inside. Same function as the
-    conv (``tests/test_model_parts.py`` checks it against ``conv_general_dilated``).
+    conv (``tests/test_model.py::test_tcn_causal_conv_matches_lax_conv_and_is_causal``).
     """
     k, t = kernel.shape[0], x.shape[1]
     pad = (k - 1) * dilation  # left padding only: causal

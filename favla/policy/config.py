@@ -29,7 +29,8 @@ class RuntimeConfig:
         clip_actions: clip executed actions to the environment's action limits (when the caller supplies them).
         seed: base seed of the per-cycle noise ε (fold_in(seed, episode), then fold_in(cycle)).
         compiler_options: the ``favla.xla_options`` preset the runtime's jitted prefill / AE / ensemble steps are
-            compiled with (``"cuda_graphs"``: every kernel in XLA command buffers, for the many-kernel batch-1 expert on a GPU).
+            compiled with (``"cuda_graphs"``: every kernel in XLA command buffers, for the many-kernel batch-1
+            expert on a GPU).
     """
 
     mode: Literal["adaptive", "static"] = "adaptive"
