@@ -1,11 +1,7 @@
 #!/usr/bin/env bash
 # Session 3, device call B (issue 6), right after call_session3.sh on the same warm card: the A/B of
 # TrainConfig.frozen_in_compute_dtype (batch 8, remat, frozen weights in float32 as before) and the largest batch.
-set -uo pipefail
-export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_MEM_FRACTION=.94 FAVLA_CACHE_DIR=/tmp/favla-cache WANDB_MODE=disabled
-OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
-date -u +%FT%TZ; nvidia-smi -L
-timeout 30 python -m favla.bench.roofline --json "$OUT/roofline.json"
+source "$(dirname "$0")/call_prelude.sh"
 timeout 150 python -m favla.bench.train --config gear_paper --steps 5 --warmup 2 --batch-size 8 \
   --frozen-in-compute-dtype off --out "$OUT/bench_train_gpu.json"
 echo "train frozen f32 exit $?"; date -u +%FT%TZ
