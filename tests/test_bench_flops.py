@@ -149,3 +149,36 @@ def test_roofline_takes_the_best_matmul_size_and_rates_follow_times():
         assert r["tflops_best"] >= r["tflops"] > 0
     c = res["copy"]
     assert c["tb_s"] == pytest.approx(2 * 2 * (2**20 // 2) / (c["median_ms"] * 1e-3) / 1e12)
+
+
+def _train_record(b, args, temp):
+    return {"batch_size": b, "xla_memory_bytes": {"argument_size_in_bytes": args, "temp_size_in_bytes": temp}}
+
+
+def test_largest_batch_prediction_is_linear_in_compiled_bytes_and_errs_small():
+    from favla.bench import train as btrain
+
+    gib = 2**30
+    # Two sizes on the line bytes = 10 GiB + 1 GiB * b: a 40 GiB card with 10% headroom holds 26 samples -> 24.
+    recs = [_train_record(8, 10 * gib, 8 * gib), _train_record(16, 10 * gib, 16 * gib)]
+    assert btrain.predict_max_batch(recs, 40 * gib) == 24
+    assert btrain.predict_max_batch(recs, 40 * gib, multiple=1) == 26
+    fixed_temp = [_train_record(8, 10 * gib, 2 * gib + 8 * gib), _train_record(16, 10 * gib, 2 * gib + 16 * gib)]
+    one = btrain.predict_max_batch(fixed_temp[:1], 40 * gib, multiple=1)
+    two = btrain.predict_max_batch(fixed_temp, 40 * gib, multiple=1)
+    assert one < two == 24  # one size charges the fixed temporaries per sample: the prediction errs small
+    for b in (one, two):  # and never exceeds the budget on the true line
+        assert 12 * gib + b * gib <= 0.9 * 40 * gib
+    with pytest.raises(ValueError, match="cannot fit"):
+        btrain.predict_max_batch(recs, 10 * gib)
+    with pytest.raises(ValueError, match="xla_memory_bytes"):
+        btrain.predict_max_batch([{"batch_size": 8, "xla_memory_bytes": {"error": "unimplemented"}}], 40 * gib)
+
+
+def test_bench_train_max_batch_needs_a_memory_limit_before_compiling(capsys):
+    from favla.bench import train as btrain
+
+    with pytest.raises(SystemExit, match="memory-limit-gb"):  # the CPU reports no bytes_limit
+        btrain.main(["--config", "gear", "--model-size", "tiny", "--batch-size", "2", "max"])
+    with pytest.raises(SystemExit, match="positive integers"):
+        btrain.main(["--config", "gear", "--batch-size", "8", "huge"])

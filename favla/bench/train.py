@@ -18,6 +18,13 @@ image size (``favla.data.synthetic``) in a temporary directory; speed does not d
 Memory: XLA's compiled memory analysis of the step (arguments, outputs, temporaries), the peak bytes in use on an
 accelerator (``device.memory_stats()``), and the host process's peak RSS.
 
+The largest batch that fits: ``--batch-size 8 max`` times batch 8, then predicts the largest batch from the
+compiled memory of the sizes measured so far (:func:`predict_max_batch`: bytes linear in the batch, the line fitted
+through the measured sizes, or the per-sample temporaries of the one size measured) against the device's memory
+limit (or ``--memory-limit-gb``, required where the backend reports none, e.g. the CPU), times that batch, and on an
+out-of-memory error retries smaller (x0.85) up to ``--max-tries`` times. One device call thus measures both rows the
+speed issue asks for, without a list of guesses that each cost a compile.
+
 Results are printed as a table and merged into ``--out`` (JSON list; a record with the same config, size, batch,
 dtype, LoRA and device is replaced) plus a Markdown table next to it. Records carry device, jax version, git commit,
 date and the host load average (the CPU here is shared, so CPU timings are noisy).
@@ -37,6 +44,73 @@ import time
 from typing import Any
 
 from favla.bench import git_commit, merge_records, quantile
+
+
+MAX_BATCH = "max"
+
+
+def step_bytes(record: dict[str, Any]) -> int | None:
+    """Bytes the compiled step needs at once: arguments + temporaries (outputs alias the donated state), or None
+    when the record has no memory analysis."""
+    mem = record.get("xla_memory_bytes") or {}
+    if "argument_size_in_bytes" not in mem or "temp_size_in_bytes" not in mem:
+        return None
+    return int(mem["argument_size_in_bytes"]) + int(mem["temp_size_in_bytes"])
+
+
+def predict_max_batch(records: list[dict[str, Any]], limit_bytes: int, *, headroom: float = 0.9,
+                      multiple: int = 4) -> int:
+    """The largest batch (a multiple of ``multiple``) whose step is predicted to use at most ``headroom *
+    limit_bytes``, from the records' compiled step bytes (:func:`step_bytes`) taken as linear in the batch.
+
+    Two or more measured batch sizes: least-squares line through (batch, bytes). One: the arguments are taken as
+    fixed and the temporaries as proportional to the batch (an over-estimate of the per-sample cost, since part of
+    the temporaries is fixed too, so the prediction errs small). Raises ValueError when no record has a memory
+    analysis or the fixed part alone exceeds the budget."""
+    pts = [(r["batch_size"], step_bytes(r)) for r in records if step_bytes(r) is not None]
+    if not pts:
+        raise ValueError("predict_max_batch: no record has xla_memory_bytes (argument and temp sizes)")
+    budget = headroom * limit_bytes
+    bs = sorted({b for b, _ in pts})
+    if len(bs) >= 2:
+        n = len(pts)
+        mb = sum(b for b, _ in pts) / n
+        my = sum(y for _, y in pts) / n
+        slope = sum((b - mb) * (y - my) for b, y in pts) / sum((b - mb) ** 2 for b, _ in pts)
+        fixed = my - slope * mb
+    else:
+        r = next(r for r in records if step_bytes(r) is not None)
+        mem = r["xla_memory_bytes"]
+        fixed = float(mem["argument_size_in_bytes"])
+        slope = mem["temp_size_in_bytes"] / r["batch_size"]
+    if slope <= 0 or fixed >= budget:
+        raise ValueError(f"predict_max_batch: cannot fit: fixed {fixed / 2**30:.2f} GiB, "
+                         f"{slope / 2**20:.1f} MiB per sample, budget {budget / 2**30:.2f} GiB")
+    b = int((budget - fixed) // slope)
+    return max(multiple, b - b % multiple)
+
+
+def _device_memory_limit() -> int | None:
+    import jax
+
+    try:
+        stats = jax.devices()[0].memory_stats()
+    except Exception:  # not every backend implements memory_stats
+        return None
+    return int(stats["bytes_limit"]) if stats and "bytes_limit" in stats else None
+
+
+def _parse_batch_sizes(vals: list[str] | None) -> tuple[list[int], bool]:
+    """``--batch-size`` values: integers, optionally followed by ``max``."""
+    sizes, want_max = [], False
+    for v in vals or []:
+        if v == MAX_BATCH:
+            want_max = True
+        elif v.isdigit() and int(v) > 0:
+            sizes.append(int(v))
+        else:
+            raise SystemExit(f"--batch-size: expected positive integers and optionally '{MAX_BATCH}', got {v!r}")
+    return sizes, want_max
 
 
 def bench(cfg, *, steps: int, warmup: int, data_dir: str | None = None) -> dict[str, Any]:
@@ -187,7 +261,12 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--config", required=True, help="name in the configs registry")
     p.add_argument("--model-size", choices=["full", "small", "tiny"])
-    p.add_argument("--batch-size", type=int, nargs="+", help="one or more batch sizes")
+    p.add_argument("--batch-size", nargs="+",
+                   help=f"one or more batch sizes; '{MAX_BATCH}' after them also times the largest batch predicted "
+                        "to fit (see the module docstring)")
+    p.add_argument("--memory-limit-gb", type=float,
+                   help="device memory (GiB) for the 'max' prediction; default: the device's reported bytes_limit")
+    p.add_argument("--max-tries", type=int, default=3, help="'max': attempts, each 0.85x the last on out-of-memory")
     p.add_argument("--dtype", choices=["auto", "float32", "bfloat16"])
     p.add_argument("--lora", choices=["auto", "on", "off"])
     p.add_argument("--model-overrides", nargs="*", default=None)
@@ -218,8 +297,17 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         repl["augment"] = a.augment == "on"
     if a.frozen_in_compute_dtype is not None:
         repl["frozen_in_compute_dtype"] = a.frozen_in_compute_dtype == "on"
-    records = []
-    for b in a.batch_size or [base.batch_size]:
+    sizes, want_max = _parse_batch_sizes(a.batch_size)
+    if not sizes and not want_max:
+        sizes = [base.batch_size]
+    limit = None
+    if want_max:  # known before any step is compiled, so a missing limit fails at once
+        limit = int(a.memory_limit_gb * 2**30) if a.memory_limit_gb else _device_memory_limit()
+        if limit is None:
+            raise SystemExit("--batch-size max: the device reports no memory limit; pass --memory-limit-gb")
+    records: list[dict[str, Any]] = []
+
+    def run(b: int, note: str | None = None) -> bool:
         cfg = dataclasses.replace(base, batch_size=b, **repl)
         try:
             r = bench(cfg, steps=a.steps, warmup=a.warmup, data_dir=a.data_dir)
@@ -227,11 +315,27 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
             if not _is_out_of_memory(e):
                 raise
             print(f"batch {b}: out of device memory ({str(e).splitlines()[0][:160]})", flush=True)
-            continue
+            return False
+        if note:
+            r["batch_search"] = note
         records.append(r)
         print(markdown([r]).splitlines()[-1], flush=True)
         if a.out is not None:  # after every batch size: a later OOM or timeout keeps the rows measured so far
             write([r], a.out)
+        return True
+
+    for b in sizes:
+        run(b)
+    if want_max:
+        if not records:  # the prediction needs one compiled step to measure
+            run(base.batch_size)
+        b = predict_max_batch(records, limit)
+        measured = {r["batch_size"] for r in records}
+        for _ in range(a.max_tries):
+            print(f"largest batch predicted to fit {limit / 2**30:.1f} GiB: {b}", flush=True)
+            if b in measured or run(b, note=f"max (predicted for {limit / 2**30:.1f} GiB)"):
+                break
+            b = max(1, int(b * 0.85))
     print(markdown(records))
     if a.out is not None:
         print(f"wrote {a.out} and {a.out.with_suffix('.md')}")
