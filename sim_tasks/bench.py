@@ -97,15 +97,10 @@ def jax_device_info() -> dict:
 
 
 def _device_peak_mb():
-    import jax
+    from favla.bench import device_memory_stat
 
-    try:
-        stats = jax.devices()[0].memory_stats()
-    except Exception:  # noqa: BLE001  (backends without memory stats)
-        stats = None
-    if not stats or "peak_bytes_in_use" not in stats:
-        return None
-    return stats["peak_bytes_in_use"] / 2**20
+    peak = device_memory_stat("peak_bytes_in_use")
+    return None if peak is None else peak / 2**20
 
 
 def _tile(actions, worlds):

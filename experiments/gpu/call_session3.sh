@@ -1,3 +1,4 @@
+#!/usr/bin/env bash
 # Session 3, one device call for issues 6 and 3 (the device came rarely: everything that matters in ~600 s),
 # usage: FAVLA_COMMIT=<hash> bash <this>, carry .wheels/sim (made by experiments/gpu/fetch_sim_wheels.sh).
 # In order of need; every step writes under $OUT as it goes and has its own time limit:

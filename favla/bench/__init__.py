@@ -1,6 +1,7 @@
 """Benchmarks: analytical FLOPs/bytes (flops), hardware ceilings (roofline), model and training speed.
 
-Shared record helpers: :func:`git_commit` (the commit a record is stamped with) and :func:`quantile`.
+Shared record helpers: :func:`git_commit` (the commit a record is stamped with), :func:`quantile` and
+:func:`device_memory_stat`.
 """
 
 from __future__ import annotations
@@ -28,6 +29,18 @@ def quantile(xs: list[float], q: float) -> float:
     """The ``q`` quantile of ``xs`` by rank (no interpolation: a measured sample)."""
     s = sorted(xs)
     return s[min(len(s) - 1, int(q * len(s)))]
+
+
+def device_memory_stat(key: str) -> int | None:
+    """One entry of the first JAX device's ``memory_stats()`` (e.g. ``peak_bytes_in_use``, ``bytes_limit``), or None
+    where the backend reports none (the CPU)."""
+    import jax
+
+    try:
+        stats = jax.devices()[0].memory_stats()
+    except Exception:  # noqa: BLE001  (not every backend implements memory_stats)
+        return None
+    return int(stats[key]) if stats and key in stats else None
 
 
 def merge_records(out: pathlib.Path, records: list[dict], key, markdown, indent: int = 1) -> list[dict]:

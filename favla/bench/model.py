@@ -30,7 +30,7 @@ from typing import Any, Callable
 import jax
 import jax.numpy as jnp
 
-from favla.bench import REPO, git_commit, merge_records, quantile
+from favla.bench import REPO, device_memory_stat, git_commit, merge_records, quantile
 from favla.models import config as mcfg
 from favla.models import model
 from favla.models.testing import make_obs
@@ -64,14 +64,6 @@ def _memory_analysis(compiled) -> dict[str, int] | None:
         return None
     keys = ("temp_size_in_bytes", "argument_size_in_bytes", "output_size_in_bytes", "generated_code_size_in_bytes")
     return {k.replace("_size_in_bytes", "_bytes"): int(getattr(m, k, 0)) for k in keys}
-
-
-def _peak_device_bytes() -> int | None:
-    try:
-        stats = jax.devices()[0].memory_stats()
-    except Exception:  # noqa: BLE001
-        return None
-    return int(stats["peak_bytes_in_use"]) if stats and "peak_bytes_in_use" in stats else None
 
 
 def _flops(cfg, b: int) -> dict[str, float] | None:
@@ -146,7 +138,7 @@ def bench_one(cfg: mcfg.ModelConfig, b: int, runs: int, warmup: int, params=None
         "kv_cache_bytes": _nbytes((cache.k, cache.v)),
         "prefill_compiled": _memory_analysis(c_prefill),
         "denoise_compiled": _memory_analysis(c_denoise),
-        "device_peak_bytes": _peak_device_bytes(),
+        "device_peak_bytes": device_memory_stat("peak_bytes_in_use"),
     }
     fl = _flops(cfg, b)
     if fl:

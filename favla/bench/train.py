@@ -43,7 +43,7 @@ import tempfile
 import time
 from typing import Any
 
-from favla.bench import git_commit, merge_records, quantile
+from favla.bench import device_memory_stat, git_commit, merge_records, quantile
 
 
 MAX_BATCH = "max"
@@ -67,19 +67,19 @@ def predict_max_batch(records: list[dict[str, Any]], limit_bytes: int, *, headro
     fixed and the temporaries as proportional to the batch (an over-estimate of the per-sample cost, since part of
     the temporaries is fixed too, so the prediction errs small). Raises ValueError when no record has a memory
     analysis or the fixed part alone exceeds the budget."""
-    pts = [(r["batch_size"], step_bytes(r)) for r in records if step_bytes(r) is not None]
-    if not pts:
+    analysed = [r for r in records if step_bytes(r) is not None]
+    if not analysed:
         raise ValueError("predict_max_batch: no record has xla_memory_bytes (argument and temp sizes)")
+    pts = [(r["batch_size"], step_bytes(r)) for r in analysed]
     budget = headroom * limit_bytes
-    bs = sorted({b for b, _ in pts})
-    if len(bs) >= 2:
+    if len({b for b, _ in pts}) >= 2:
         n = len(pts)
         mb = sum(b for b, _ in pts) / n
         my = sum(y for _, y in pts) / n
         slope = sum((b - mb) * (y - my) for b, y in pts) / sum((b - mb) ** 2 for b, _ in pts)
         fixed = my - slope * mb
     else:
-        r = next(r for r in records if step_bytes(r) is not None)
+        r = analysed[0]
         mem = r["xla_memory_bytes"]
         fixed = float(mem["argument_size_in_bytes"])
         slope = mem["temp_size_in_bytes"] / r["batch_size"]
@@ -88,16 +88,6 @@ def predict_max_batch(records: list[dict[str, Any]], limit_bytes: int, *, headro
                          f"{slope / 2**20:.1f} MiB per sample, budget {budget / 2**30:.2f} GiB")
     b = int((budget - fixed) // slope)
     return max(multiple, b - b % multiple)
-
-
-def _device_memory_limit() -> int | None:
-    import jax
-
-    try:
-        stats = jax.devices()[0].memory_stats()
-    except Exception:  # not every backend implements memory_stats
-        return None
-    return int(stats["bytes_limit"]) if stats and "bytes_limit" in stats else None
 
 
 def _parse_batch_sizes(vals: list[str] | None) -> tuple[list[int], bool]:
@@ -177,12 +167,7 @@ def bench(cfg, *, steps: int, warmup: int, data_dir: str | None = None) -> dict[
             times.append(time.perf_counter() - t0)
     loss = float(m["loss"])
     dev = jax.devices()[0]
-    peak_dev = None
-    try:
-        stats = dev.memory_stats()
-        peak_dev = int(stats["peak_bytes_in_use"]) if stats and "peak_bytes_in_use" in stats else None
-    except Exception:
-        peak_dev = None
+    peak_dev = device_memory_stat("peak_bytes_in_use")
     med = statistics.median(times)
     n_params = int(sum(np.prod(x.shape) for x in jax.tree.leaves(state.params)))
     n_train = int(sum(np.prod(x.shape) for x in tstate.split_leaves(state.params, state.trainable)[0]))
@@ -302,7 +287,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         sizes = [base.batch_size]
     limit = None
     if want_max:  # known before any step is compiled, so a missing limit fails at once
-        limit = int(a.memory_limit_gb * 2**30) if a.memory_limit_gb else _device_memory_limit()
+        limit = int(a.memory_limit_gb * 2**30) if a.memory_limit_gb else device_memory_stat("bytes_limit")
         if limit is None:
             raise SystemExit("--batch-size max: the device reports no memory limit; pass --memory-limit-gb")
     records: list[dict[str, Any]] = []
@@ -332,8 +317,8 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         b = predict_max_batch(records, limit)
         measured = {r["batch_size"] for r in records}
         for _ in range(a.max_tries):
-            print(f"largest batch predicted to fit {limit / 2**30:.1f} GiB: {b}", flush=True)
-            if b in measured or run(b, note=f"max (predicted for {limit / 2**30:.1f} GiB)"):
+            print(f"largest batch predicted to fit {limit / 2**30:.3g} GiB: {b}", flush=True)
+            if b in measured or run(b, note=f"max (predicted for {limit / 2**30:.3g} GiB)"):
                 break
             b = max(1, int(b * 0.85))
     print(markdown(records))
