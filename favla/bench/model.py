@@ -238,6 +238,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         prep = lambda p: model.prepare_inference_params(p, cfg, fuse=not args.no_fuse)  # noqa: E731
         params = prep(params) if jax.default_backend() == "cpu" else jax.jit(prep)(params)
     common["params_layout"] = "stacked" if args.raw_params else ("prepared" if args.no_fuse else "prepared_fused")
+    out = pathlib.Path(args.out or REPO / "experiments" / "results" / f"bench_model_{dev.platform}.json")
     records = []
     print(f"{'config':>14s} {'dtype':>9s} {'b':>3s} {'prefill ms':>11s} {'denoise ms':>11s} {'cycle ms':>9s} "
           f"{'compile s':>9s}  device={common['device']}")
@@ -258,9 +259,9 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
                               f"{v['total_us'] / prof['calls'] / 1e3:.2f} ms busy/call; top: "
                               + ", ".join(f"{t['name'][:40]} x{t['count'] // prof['calls']} "
                                           f"{t['us'] / prof['calls']:.0f}us" for t in v["top"][:8]), flush=True)
+        if not args.no_write:  # after every record: a run cut short by a time limit keeps what it measured
+            write_results(records, out)
     if not args.no_write:
-        out = pathlib.Path(args.out or REPO / "experiments" / "results" / f"bench_model_{dev.platform}.json")
-        write_results(records, out)
         print(f"wrote {out} and {out.with_suffix('.md')}")
     return records
 
