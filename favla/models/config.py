@@ -115,6 +115,10 @@ class ModelConfig:
     dtype: str = "float32"  # compute dtype
     param_dtype: str = "float32"  # storage dtype of init_params
     remat: bool = True  # rematerialise decoder layers in the backward pass
+    # denoise: the suffix's context tokens (state, [TA-VLA token]) do not attend to the action tokens, so their keys
+    # and values are the same at every Euler step; take them from the first step and run only the H action tokens
+    # after it (exact up to rounding; False recomputes them at every step, as training's layout does).
+    cache_context_tokens: bool = True
     lora: LoRAConfig | None = None
     # Variant flags (set from ``variant`` by get_model_config; overridable for experiments).
     use_prefix_force: bool = True

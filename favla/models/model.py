@@ -460,15 +460,16 @@ def _action_out(params, cfg, expert_out, fvla) -> Array:
     return vision.dense(params["action_io"]["action_out_proj"], out).astype(jnp.float32)
 
 
-def _velocity_cached(params, cfg, cache: PrefixCache, ctx: _SuffixContext, x_t, t) -> Array:
-    """v(x_t, t) from the prefix cache: the suffix alone runs through the action expert."""
+def _velocity_cached(params, cfg, cache: PrefixCache, ctx: _SuffixContext, x_t, t, *, with_kv: bool = False):
+    """v(x_t, t) from the prefix cache: the suffix alone runs through the action expert. ``with_kv``: also return
+    the suffix tokens' keys and values ``[depth, b, s, kv, h]`` (``denoise`` caches the context tokens' ones)."""
     x, smask, sar = embed_suffix(params, cfg, ctx, x_t, t)
     b, ts = smask.shape
     prefix_attn = jnp.broadcast_to(cache.prefix_mask[:, None, :], (b, ts, cache.prefix_mask.shape[1]))
     attn = jnp.concatenate([prefix_attn, tfm.make_attn_mask(smask, sar)], axis=-1)
     positions = jnp.sum(cache.prefix_mask, axis=-1, dtype=jnp.int32)[:, None] + jnp.cumsum(smask, axis=1) - 1
     hook, hook_xs = _adapter_hook(params, cfg, ctx.force_tokens, ctx.adapter_pre)
-    (_, out), _, _ = tfm.forward(
+    (_, out), kv, _ = tfm.forward(
         [params["vlm"], params["expert"]],
         [cfg.vlm, cfg.expert],
         _lora_scales(cfg),
@@ -480,7 +481,21 @@ def _velocity_cached(params, cfg, cache: PrefixCache, ctx: _SuffixContext, x_t, 
         hook_xs=hook_xs,
         remat=False,
     )
-    return _action_out(params, cfg, out, cache.forcevla)
+    v = _action_out(params, cfg, out, cache.forcevla)
+    return (v, kv) if with_kv else v
+
+
+def _with_context_cached(cache: PrefixCache, ctx: _SuffixContext, kv: tuple[Array, Array]):
+    """(cache, ctx) for the Euler steps after the first: the context tokens' keys/values (the first ``n_ctx`` of
+    the suffix's ``kv``) appended to the prefix cache as always-visible keys, and no context tokens left to embed.
+    The action tokens keep their RoPE positions (prefix length + n_ctx + j) and see the same keys in the same
+    order, so the velocity is the one the full suffix gives."""
+    n = ctx.tokens.shape[1]
+    k = jnp.concatenate([cache.k, kv[0][:, :, :n].astype(cache.k.dtype)], axis=2)
+    v = jnp.concatenate([cache.v, kv[1][:, :, :n].astype(cache.v.dtype)], axis=2)
+    mask = jnp.concatenate([cache.prefix_mask, jnp.ones((cache.prefix_mask.shape[0], n), bool)], axis=1)
+    ctx = ctx.replace(tokens=ctx.tokens[:, :0], ar=())
+    return cache.replace(k=k, v=v, prefix_mask=mask), ctx
 
 
 def full_forward(
@@ -552,9 +567,10 @@ def _expand_noise(cfg: ModelConfig, noise: Array, b: int) -> Array:
     return noise * _channel_mask(cfg)
 
 
-def euler_integrate(velocity_fn, x1: Array, cfg: ModelConfig, unroll: bool = False) -> Array:
+def euler_integrate(velocity_fn, x1: Array, cfg: ModelConfig, unroll: bool = False, first_step: int = 0) -> Array:
     """K Euler steps from t=1 (noise) to t=0 with dt = -1/K; padding channels held at 0 (see ``_channel_mask``).
-    ``unroll``: the K steps as straight-line code (used with prepared inference params)."""
+    ``unroll``: the K steps as straight-line code (used with prepared inference params). ``first_step``: start at
+    step i (t = 1 - i/K) from an ``x1`` that already took the steps before it."""
     k = cfg.num_denoise_steps
     dt = -1.0 / k
     cmask = _channel_mask(cfg)
@@ -564,7 +580,7 @@ def euler_integrate(velocity_fn, x1: Array, cfg: ModelConfig, unroll: bool = Fal
         t = jnp.full((b,), 1.0, jnp.float32) + i.astype(jnp.float32) * dt
         return (x + dt * velocity_fn(x, t)) * cmask
 
-    return jax.lax.fori_loop(0, k, step, x1, **({"unroll": True} if unroll else {}))
+    return jax.lax.fori_loop(first_step, k, step, x1, **({"unroll": True} if unroll else {}))
 
 
 def denoise(
@@ -579,8 +595,18 @@ def denoise(
     ctx = _suffix_context(params, cfg, obs)
     if cfg.use_force_adapter:  # the force tokens are fixed for the call: fold them into the adapter once
         ctx = ctx.replace(adapter_pre=_adapter_precompute(params, cfg, ctx.force_tokens))
-    x0 = euler_integrate(lambda x, t: _velocity_cached(params, cfg, cache, ctx, x, t), x1, cfg,
-                         unroll=is_prepared(params))
+    if cfg.cache_context_tokens and cfg.num_denoise_steps > 1:
+        # First Euler step on the whole suffix, keeping the context tokens' keys/values; the later steps run the
+        # H action tokens alone against them (one token fewer per matmul at every layer and step).
+        dt, cmask = -1.0 / cfg.num_denoise_steps, _channel_mask(cfg)
+        v1, kv = _velocity_cached(params, cfg, cache, ctx, x1, jnp.ones((b,), jnp.float32), with_kv=True)
+        x1 = (x1 + dt * v1) * cmask
+        cache, ctx = _with_context_cached(cache, ctx, kv)
+        x0 = euler_integrate(lambda x, t: _velocity_cached(params, cfg, cache, ctx, x, t), x1, cfg,
+                             unroll=is_prepared(params), first_step=1)
+    else:
+        x0 = euler_integrate(lambda x, t: _velocity_cached(params, cfg, cache, ctx, x, t), x1, cfg,
+                             unroll=is_prepared(params))
     return x0[..., : cfg.action_dim]
 
 
