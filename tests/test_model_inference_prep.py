@@ -96,3 +96,63 @@ def test_adapter_precompute_equals_adapter_apply(fuse):
     got = force.adapter_apply_precomputed(p, force.adapter_precompute(p, g, f, jnp.float32), g, x)
     assert float(jnp.abs(want).max()) > 0.1
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-5)
+
+
+def test_pack_moves_only_norm_params_and_unpacks_exactly():
+    from favla.models import packing
+
+    cfg = mcfg.get_model_config("favla_tiny")
+    fast = model.prepare_inference_params(model.init_params(cfg, jax.random.key(0)), cfg)
+    fast = jax.tree.map(lambda x: x + jax.random.normal(jax.random.key(5), x.shape, x.dtype), fast)  # no zeros/ones
+    packed = packing.pack(fast)
+    moved = [p for p, x in jax.tree_util.tree_flatten_with_path(fast)[0] if packing.is_norm_param(p, x)]
+    assert len(moved) >= 2 * cfg.vlm.depth  # every layer's norms, at least
+    assert all("norm" in jax.tree_util.keystr(p) or "ln_" in jax.tree_util.keystr(p) for p in moved)
+    assert packing.num_buffers(packed) == packing.num_buffers(fast) - len(moved) + len(packed.flat)
+    assert packing.pack(packed) is packed
+    for unpacked in (packing.unpack(packed), jax.jit(packing.unpack)(packed)):
+        assert jax.tree.structure(unpacked) == jax.tree.structure(fast)
+        for a, b in zip(jax.tree.leaves(unpacked), jax.tree.leaves(fast)):
+            assert a.dtype == b.dtype and a.shape == b.shape
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert packing.unpack(fast) is fast
+
+
+@pytest.mark.parametrize("variant", ["favla", "ta_vla", "forcevla", "pi0"])
+def test_entry_params_compute_the_same_with_fewer_buffers(variant):
+    """prefill / denoise on their own packed part of the tree (what the runtime and bench.model pass) give the
+    values the whole tree gives."""
+    from favla.models import packing
+
+    cfg = mcfg.get_model_config(f"{variant}_tiny")
+    fast = model.prepare_inference_params(model.init_params(cfg, jax.random.key(0)), cfg)
+    pre_p, den_p = model.entry_params(fast, "prefill"), model.entry_params(fast, "denoise")
+    n_all = packing.num_buffers(fast)
+    assert packing.num_buffers(pre_p) < n_all and packing.num_buffers(den_p) < n_all // 2
+    obs = make_obs(cfg, B)
+    noise = model.make_noise(cfg, jax.random.key(1), B)
+    pre = jax.jit(model.prefill, static_argnums=1)
+    den = jax.jit(model.denoise, static_argnums=1)
+    c_ref, c_new = pre(fast, cfg, obs), pre(pre_p, cfg, obs)
+    for a, b in zip(jax.tree.leaves(c_new), jax.tree.leaves(c_ref)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-6)
+    a_ref, a_new = den(fast, cfg, c_ref, obs, noise), den(den_p, cfg, c_ref, obs, noise)
+    np.testing.assert_allclose(np.asarray(a_new), np.asarray(a_ref), rtol=1e-6, atol=1e-6)
+    assert model.is_prepared(den_p) and model.is_prepared(pre_p)
+    with pytest.raises(ValueError, match="entry: expected one of"):
+        model.entry_params(fast, "train")
+
+
+def test_entry_params_buffer_counts_at_full_size():
+    """The host-side argument count the H100 numbers depend on (shapes only: nothing is allocated)."""
+    from favla.models import packing
+
+    cfg = mcfg.get_model_config("favla_full", dtype="bfloat16", param_dtype="bfloat16")
+    shapes = jax.eval_shape(lambda k: model.prepare_inference_params(model.init_params(cfg, k), cfg),
+                            jax.random.key(0))
+    counts = {e: packing.num_buffers(jax.eval_shape(lambda p, e=e: model.entry_params(p, e), shapes))
+              for e in model.ENTRIES}
+    assert packing.num_buffers(shapes) == 667
+    # prefill: SigLIP 27 x (4 weights + 4 dense biases) + VLM 18 x 4 + embeddings/heads (310);
+    # denoise: expert 18 x 4 + adapter 18 x 3 + io/TCN (145)
+    assert counts["prefill"] <= 320 and counts["denoise"] <= 150, counts

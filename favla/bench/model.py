@@ -89,9 +89,9 @@ def _time_cycles(prefill, denoise, params, obs, noise, ns, runs, warmup) -> dict
     out = {}
     for n in ns:
         def cycle(n=n):
-            cache = prefill(params, obs)
+            cache = prefill(params[0], obs)
             for _ in range(n):
-                a = np.asarray(denoise(params, cache, obs, noise))
+                a = np.asarray(denoise(params[1], cache, obs, noise))
             return a
 
         out[str(n)] = time_fn(cycle, runs, warmup)
@@ -99,13 +99,20 @@ def _time_cycles(prefill, denoise, params, obs, noise, ns, runs, warmup) -> dict
 
 
 def bench_one(cfg: mcfg.ModelConfig, b: int, runs: int, warmup: int, params=None, cycle_ns=(1, 4, 8),
-              profile: bool = False, compiler_options: str = "default") -> dict[str, Any]:
+              profile: bool = False, compiler_options: str = "default", entry_params: bool = True) -> dict[str, Any]:
     """Benchmark prefill / denoise / cycle (prefill + n denoise calls) for one config and batch size.
 
-    ``compiler_options`` names a ``favla.xla_options`` preset applied to both compiles.
+    ``compiler_options`` names a ``favla.xla_options`` preset applied to both compiles. ``entry_params``: each call
+    gets only its part of the tree, norms packed (``model.entry_params``, what the policy runtime passes); False
+    passes the whole tree to both.
     """
     if params is None:
         params = model.init_params(cfg, jax.random.key(0))
+    whole = params
+    if entry_params:
+        pp, dp = (model.entry_params(whole, e) for e in model.ENTRIES)
+    else:
+        pp = dp = whole
     obs = jax.device_put(make_obs(cfg, b))
     noise = jax.random.normal(jax.random.key(1), (b, cfg.action_horizon, cfg.action_dim), jnp.float32)
 
@@ -115,26 +122,27 @@ def bench_one(cfg: mcfg.ModelConfig, b: int, runs: int, warmup: int, params=None
     opts = xla_compiler_options(compiler_options)
     rec: dict[str, Any] = {"batch_size": b, "compiler_options": compiler_options}
     t0 = time.perf_counter()
-    c_prefill = prefill_j.lower(params, cfg, obs).compile(opts)
+    c_prefill = prefill_j.lower(pp, cfg, obs).compile(opts)
     rec["compile_prefill_s"] = time.perf_counter() - t0
-    cache = c_prefill(params, obs)
+    cache = c_prefill(pp, obs)
     t0 = time.perf_counter()
-    c_denoise = denoise_j.lower(params, cfg, cache, obs, noise).compile(opts)
+    c_denoise = denoise_j.lower(dp, cfg, cache, obs, noise).compile(opts)
     rec["compile_denoise_s"] = time.perf_counter() - t0
+    rec["argument_buffers"] = {"prefill": len(jax.tree.leaves(pp)), "denoise": len(jax.tree.leaves(dp))}
 
-    rec["prefill"] = time_fn(lambda: c_prefill(params, obs), runs, warmup)
-    rec["denoise"] = time_fn(lambda: c_denoise(params, cache, obs, noise), runs, warmup)
-    rec["cycles"] = _time_cycles(c_prefill, c_denoise, params, obs, noise, sorted({1, *cycle_ns}), runs, warmup)
+    rec["prefill"] = time_fn(lambda: c_prefill(pp, obs), runs, warmup)
+    rec["denoise"] = time_fn(lambda: c_denoise(dp, cache, obs, noise), runs, warmup)
+    rec["cycles"] = _time_cycles(c_prefill, c_denoise, (pp, dp), obs, noise, sorted({1, *cycle_ns}), runs, warmup)
     rec["cycle"] = rec["cycles"]["1"]
     if profile:
         from favla.bench.profile import profile_calls
 
         rec["profile"] = {
-            "prefill": profile_calls(lambda: c_prefill(params, obs), "prefill"),
-            "denoise": profile_calls(lambda: c_denoise(params, cache, obs, noise), "denoise"),
+            "prefill": profile_calls(lambda: c_prefill(pp, obs), "prefill"),
+            "denoise": profile_calls(lambda: c_denoise(dp, cache, obs, noise), "denoise"),
         }
     rec["memory"] = {
-        "params_bytes": _nbytes(params),
+        "params_bytes": _nbytes(whole),
         "kv_cache_bytes": _nbytes((cache.k, cache.v)),
         "prefill_compiled": _memory_analysis(c_prefill),
         "denoise_compiled": _memory_analysis(c_denoise),
@@ -195,6 +203,9 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     parser.add_argument("--no-write", action="store_true")
     parser.add_argument("--raw-params", action="store_true",
                         help="time the stacked training layout instead of model.prepare_inference_params (the default)")
+    parser.add_argument("--whole-params", action="store_true",
+                        help="pass the whole params tree to prefill and denoise instead of each one's packed part "
+                             "(model.entry_params; the default, as the policy runtime does)")
     parser.add_argument("--no-fuse", action="store_true",
                         help="prepared layout without fused [in, out] projections (prepare_inference_params fuse=False)")
     parser.add_argument("--cycle-n", type=int, nargs="*", default=[1, 4, 8],
@@ -237,14 +248,15 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         # What a policy should run: LoRA merged, weights in the compute dtype, per-layer lists (experiments/gpu/NOTES.md)
         prep = lambda p: model.prepare_inference_params(p, cfg, fuse=not args.no_fuse)  # noqa: E731
         params = prep(params) if jax.default_backend() == "cpu" else jax.jit(prep)(params)
-    common["params_layout"] = "stacked" if args.raw_params else ("prepared" if args.no_fuse else "prepared_fused")
+    common["params_layout"] = ("stacked" if args.raw_params else ("prepared" if args.no_fuse else "prepared_fused")) \
+        + ("" if args.whole_params else "+entry")
     out = pathlib.Path(args.out or REPO / "experiments" / "results" / f"bench_model_{dev.platform}.json")
     records = []
     print(f"{'config':>14s} {'dtype':>9s} {'b':>3s} {'prefill ms':>11s} {'denoise ms':>11s} {'cycle ms':>9s} "
           f"{'compile s':>9s}  device={common['device']}")
     for opt_name, b in itertools.product(args.compiler_options, args.batch_sizes):
         rec = {**common, **bench_one(cfg, b, args.runs, args.warmup, params, tuple(args.cycle_n), args.profile,
-                                     opt_name)}
+                                     opt_name, entry_params=not args.whole_params)}
         records.append(rec)
         cyc = "  ".join(f"n{k}={v['median_ms']:.1f}" for k, v in rec["cycles"].items())
         print(f"{args.config:>14s} {cfg.dtype:>9s} {b:>3d} {rec['prefill']['median_ms']:>11.2f} "

@@ -89,7 +89,7 @@ from jaxtyping import Array, Bool, Float
 
 from favla import types
 from favla.models import force as force_mod
-from favla.models import heads, init, lora, transformer as tfm, vision
+from favla.models import heads, init, lora, packing, transformer as tfm, vision
 from favla.models.config import ModelConfig
 from favla.types import Batch, InputError, Observation, PyTree
 
@@ -195,7 +195,33 @@ def cast_frozen_weights(params: PyTree, cfg: ModelConfig) -> PyTree:
 
 def is_prepared(params: PyTree) -> bool:
     """True for a tree from :func:`prepare_inference_params` (per-layer lists instead of stacked layers)."""
-    return isinstance(params["expert"]["layers"], list)
+    params = packing.unpack(params)
+    return any(isinstance(params.get(k, {}).get("layers"), list) for k in ("expert", "vlm"))
+
+
+# What only one of the two inference entry points reads (top-level keys, or (key, sub-key)); everything else goes
+# to both. ``entry_params`` hands each jitted call only its own part.
+_PREFILL_ONLY = ("vision", "vlm", "variance_head", "forcevla", ("force_proj", "vlm"))
+_DENOISE_ONLY = ("expert", "action_io", "force_adapter", "ta_vla", ("force_proj", "expert"))
+ENTRIES = ("prefill", "denoise")
+
+
+def entry_params(params: PyTree, entry: str, *, pack: bool = True) -> PyTree:
+    """The part of ``params`` that ``prefill`` or ``denoise`` reads (the same arrays, no copy), with the
+    normalisation parameters packed into one buffer per dtype (``favla.models.packing``) when ``pack``.
+
+    Both functions accept the result in place of the whole tree and compute the same values. Why: every argument
+    buffer of a jitted call costs host time (~1 us each); the prepared ``favla_full`` tree has 667, of which
+    ``denoise`` reads under a quarter."""
+    if entry not in ENTRIES:
+        raise ValueError(f"entry: expected one of {ENTRIES}, got {entry!r}")
+    params = packing.unpack(params)
+    drop = _DENOISE_ONLY if entry == "prefill" else _PREFILL_ONLY
+    out = {k: v for k, v in params.items() if k not in drop}
+    for key in drop:
+        if isinstance(key, tuple) and isinstance(out.get(key[0]), dict):
+            out[key[0]] = {k: v for k, v in out[key[0]].items() if k != key[1]}
+    return packing.pack(out) if pack else out
 
 
 def prepare_inference_params(params: PyTree, cfg: ModelConfig, *, fuse: bool = True) -> PyTree:
@@ -332,12 +358,13 @@ def _prefix_heads(params, cfg, obs, vlm_out, prefix_mask, readout, *, rng=None, 
 def prefill(params: PyTree, cfg: ModelConfig, obs: Observation) -> PrefixCache:
     """Run the slow VLM over the prefix once: per-layer K/V cache, nu_hat (favla) and ForceVLA's fusion output."""
     _validate_obs(cfg, obs)
+    params = packing.unpack(params)
     x, mask, ar = embed_prefix(params, cfg, obs)
     attn = tfm.make_attn_mask(mask, ar)
     positions = jnp.cumsum(mask.astype(jnp.int32), axis=1) - 1
     collect = x.shape[1] - 1 if cfg.use_variance_head else None
     (out, _), (k, v), readout = tfm.forward(
-        [params["vlm"], params["expert"]],
+        [params["vlm"], params.get("expert")],
         [cfg.vlm, cfg.expert],
         _lora_scales(cfg),
         [x, None],
@@ -470,7 +497,7 @@ def _velocity_cached(params, cfg, cache: PrefixCache, ctx: _SuffixContext, x_t, 
     positions = jnp.sum(cache.prefix_mask, axis=-1, dtype=jnp.int32)[:, None] + jnp.cumsum(smask, axis=1) - 1
     hook, hook_xs = _adapter_hook(params, cfg, ctx.force_tokens, ctx.adapter_pre)
     (_, out), kv, _ = tfm.forward(
-        [params["vlm"], params["expert"]],
+        [params.get("vlm"), params["expert"]],
         [cfg.vlm, cfg.expert],
         _lora_scales(cfg),
         [None, x],
@@ -591,6 +618,7 @@ def denoise(
     Returns actions ``[b, H, action_dim]`` (still normalized)."""
     b = cache.prefix_mask.shape[0]
     _validate_fast(cfg, obs, b)
+    params = packing.unpack(params)
     x1 = _expand_noise(cfg, noise, b)
     ctx = _suffix_context(params, cfg, obs)
     if cfg.use_force_adapter:  # the force tokens are fixed for the call: fold them into the adapter once

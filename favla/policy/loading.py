@@ -56,8 +56,14 @@ def policy_model(model_cfg: Any) -> PolicyModel:
         # full flow-matching width (TA-VLA's future-force channels start from noise too, as in training); the model
         # zeroes its padding channels itself.
         noise_dim=int(getattr(model_cfg, "flow_dim", model_cfg.action_dim)),
-        has_variance=bool(model_cfg.has_variance_head), name=str(model_cfg.name),
+        has_variance=bool(model_cfg.has_variance_head), name=str(model_cfg.name), entry_params=_entry_params,
     )
+
+
+def _entry_params(params, entry: str):
+    from favla.models import model as fmodel
+
+    return fmodel.entry_params(params, entry)
 
 
 def action_affine(norm_stats: Any, action_dim: int) -> tuple[np.ndarray, np.ndarray]:

@@ -40,6 +40,8 @@ class PolicyModel:
     ``prefill(params, obs) -> (cache, nu)`` with ``nu`` f32[b] in [0, 1] or None (no variance head);
     ``denoise(params, cache, obs, noise) -> f32[b, H, a_model]`` in normalized action space, ``noise`` f32[b, H,
     noise_dim]. The first ``action_dim`` output dims are the actions (the rest is padding).
+    ``entry_params(params, entry) -> params'`` (optional): the part of the tree that ``entry`` ("prefill" or
+    "denoise") reads; the runtime hands each jitted step only that part (fewer argument buffers per call).
     """
 
     prefill: Callable[[Any, Observation], tuple[Any, Any]]
@@ -49,6 +51,7 @@ class PolicyModel:
     noise_dim: int
     has_variance: bool
     name: str = "model"
+    entry_params: Callable[[Any, str], Any] | None = None
 
 
 class ObsBuilder(Protocol):
@@ -183,6 +186,8 @@ class FastSlowPolicy:
                 f"(use mode='static' with static_n for baselines)"
             )
         self.params = params
+        split = model.entry_params or (lambda p, _entry: p)
+        self._prefill_params, self._denoise_params = split(params, "prefill"), split(params, "denoise")
         self.model = model
         self.builder = obs_builder
         self.config = config
@@ -226,7 +231,7 @@ class FastSlowPolicy:
         rng = jax.random.fold_in(self._key, self.cycle)  # fresh ε every cycle, shared by its AE calls
         t0 = time.perf_counter()
         out = self._prefill_step(
-            self.spec, self.params, obs, rng,
+            self.spec, self._prefill_params, obs, rng,
             jnp.asarray(cfg.mode == "adaptive"), jnp.asarray(cfg.n_max, jnp.int32),
             jnp.asarray(cfg.static_n, jnp.int32),
         )
@@ -264,7 +269,7 @@ class FastSlowPolicy:
         if call.any():
             ae_obs = obs.replace(state=self._cycle_state) if cfg.fix_state_within_cycle else obs
             self.buf, action, count = self._ae_step(
-                self.spec, self.params, self.cache, ae_obs, self.noise, self.buf, jnp.asarray(call), t_arr,
+                self.spec, self._denoise_params, self.cache, ae_obs, self.noise, self.buf, jnp.asarray(call), t_arr,
                 self._scale, self._offset, self._low, self._high, self._clip,
             )
         else:
@@ -297,7 +302,7 @@ class FastSlowPolicy:
         obs = self.builder(raw_obs)
         call = jnp.ones((self._b,), bool)
         t = jnp.asarray(self.t, jnp.int32)
-        buf, a, c = self._ae_step(self.spec, self.params, self.cache, obs, self.noise, self.buf, call, t, self._scale,
+        buf, a, c = self._ae_step(self.spec, self._denoise_params, self.cache, obs, self.noise, self.buf, call, t, self._scale,
                              self._offset, self._low, self._high, self._clip)
         for b in (buf, self.buf):
             jax.block_until_ready(self._act_step(self.spec, b, t, self._scale, self._offset, self._low, self._high,
