@@ -29,6 +29,13 @@ CONTROL_HZ = 30
 SUBSTEPS = 20  # physics steps per 30 Hz control step
 SENSOR_EVERY = 3  # one F/T sample every 3 substeps = 200 Hz
 MAX_SAMPLES = 7  # ceil(20 / 3)
+# Newton solver limits (MuJoCo's defaults are 100 / 50). On the experts' rollouts MuJoCo C needs at most 6 Newton
+# iterations and 8 line-search cost evaluations per iteration (experiments/gpu/solver_iterations.py), so these caps
+# leave its results as they were. They matter for MJX-JAX: under vmap its line search is a fixed-length scan of
+# LS_ITERATIONS steps whose per-step cond becomes a select, so every step runs in every substep whether a world
+# needs it or not (50 -> 10 made a frame 2.1x (usb) and 2.5x (gear) faster at 32 worlds on the CPU).
+SOLVER_ITERATIONS = 10
+LS_ITERATIONS = 10
 
 # Impedance gains: translational 1000 N/m (compliant, like a real Cartesian impedance mode), rotational 20 N m/rad.
 KP_POS = 1000.0
@@ -149,7 +156,8 @@ def scene_xml(*, name: str, worldbody: str, image_size: int, extra: str = "", co
     """Assemble one task MJCF from the shared parts. Physics dt = 1/600 s, implicitfast integrator."""
     return f"""<mujoco model="{name}">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="{PHYSICS_DT!r}" integrator="implicitfast" cone="pyramidal" {option_extra}>
+  <option timestep="{PHYSICS_DT!r}" integrator="implicitfast" cone="pyramidal" iterations="{SOLVER_ITERATIONS}"
+          ls_iterations="{LS_ITERATIONS}" {option_extra}>
     <flag warmstart="enable"/>
   </option>
   <visual>

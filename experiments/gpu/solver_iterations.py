@@ -1,6 +1,8 @@
 """How many Newton iterations MuJoCo C needs on the scripted experts' rollouts (a question for MJX under vmap,
 where the solver loop runs as long as its slowest world): per task, p50/p90/p99/max of ``solver_niter`` at the
-last substep of each frame, and the most contacts / constraint rows seen.
+last substep of each frame, of the line-search cost evaluations per Newton iteration (``solver.neval``; MJX-JAX runs
+its line search as a fixed-length scan of ``ls_iterations`` steps, each evaluating three points, and under vmap every
+step executes), and the most contacts / constraint rows seen.
 
     MUJOCO_GL=disable python experiments/gpu/solver_iterations.py [--seeds 3] [--worlds 4] [--frames 120]
 
@@ -27,7 +29,7 @@ def main(argv: list[str] | None = None) -> None:
     for task in a.tasks:
         env = make_env(task, num_worlds=a.worlds, backend="cpu", render=False)
         m = env.model
-        niter, ncon, nefc = [], [], []
+        niter, neval, ncon, nefc = [], [], [], []
         for seed in range(a.seeds):
             state, obs = env.reset(seed)
             expert = make_expert(task)
@@ -37,11 +39,14 @@ def main(argv: list[str] | None = None) -> None:
                 state, obs = env.step(state, act)
                 for d in state.data:
                     niter.append(int(d.solver_niter[0]))
+                    neval.extend(int(x) for x in d.solver.neval[: niter[-1]])
                     ncon.append(int(d.ncon))
                     nefc.append(int(d.nefc))
         q = np.percentile(niter, [50, 90, 99])
         print(f"{task}: iterations limit {m.opt.iterations} (ls {m.opt.ls_iterations}), Newton iterations "
-              f"p50/p90/p99/max {q[0]:.0f}/{q[1]:.0f}/{q[2]:.0f}/{max(niter)}, contacts max {max(ncon)}, "
+              f"p50/p90/p99/max {q[0]:.0f}/{q[1]:.0f}/{q[2]:.0f}/{max(niter)}, line-search evaluations per "
+              f"iteration p50/p99/max {np.percentile(neval, 50):.0f}/{np.percentile(neval, 99):.0f}/{max(neval)}, "
+              f"contacts max {max(ncon)}, "
               f"constraint rows max {max(nefc)}", flush=True)
         env.close()
 

@@ -12,6 +12,9 @@ Public API (``cfg`` is a hashable ``ModelConfig``: jit with ``static_argnums=1``
     noise = make_noise(cfg, rng, batch_size)           # [b, H, flow_dim], the distribution used in training
     mask = trainable_mask(params, cfg)                 # LoRA freeze mask (all True when cfg.lora is None)
     validate_obs(cfg, obs)                             # eager InputError check (NaN checks need concrete arrays)
+    fast = prepare_inference_params(params, cfg)       # inference layout: LoRA merged, per-layer fused weights
+    pp, dp = entry_params(fast, "prefill"), entry_params(fast, "denoise")   # each call's part, norms packed
+    cache = prefill(pp, cfg, obs); actions = denoise(dp, cfg, cache, obs, noise)   # same values, fewer buffers
 
 How the paper reads in code
 ---------------------------
