@@ -362,6 +362,14 @@ def prefill_cost(cfg: ModelConfig, b: int, param_bytes: float = 2.0) -> Cost:
     return Cost(led.forward(), sum(bp.values()), led.by_name(), bp)
 
 
+def _denoise_step_tokens(cfg: ModelConfig, k: int) -> list[int]:
+    """Suffix tokens each Euler step runs: all of them, or (``cache_context_tokens``) only the H action tokens
+    after step 1."""
+    if cfg.cache_context_tokens and k > 1:
+        return [cfg.suffix_len] + [cfg.action_horizon] * (k - 1)
+    return [cfg.suffix_len] * k
+
+
 def denoise_ledger(cfg: ModelConfig, b: int, steps: int | None = None) -> _Ledger:
     k = cfg.num_denoise_steps if steps is None else steps
     led = _Ledger()
@@ -371,10 +379,11 @@ def denoise_ledger(cfg: ModelConfig, b: int, steps: int | None = None) -> _Ledge
     if cfg.use_force_adapter:
         for _ in range(cfg.expert.depth):
             _adapter_precompute(led, cfg, b)
-    for _ in range(k):
+    for t in _denoise_step_tokens(cfg, k):
         _action_in(led, cfg, b)
         for _ in range(cfg.expert.depth):
-            _decoder_layer(led, cfg, [(1, cfg.expert, b * ts)], b * ts, s + ts, base_trainable=False, remat=False,
+            # the keys are always prefix + whole suffix: after step 1 the context tokens' K/V sit in the cache
+            _decoder_layer(led, cfg, [(1, cfg.expert, b * t)], b * t, s + ts, base_trainable=False, remat=False,
                            tag="expert")
         if cfg.use_force_adapter:
             for _ in range(cfg.expert.depth):
@@ -389,7 +398,6 @@ def denoise_cost(cfg: ModelConfig, b: int, param_bytes: float = 2.0, steps: int 
     led = denoise_ledger(cfg, b, k)
     pb = _param_bytes_by_group(cfg, param_bytes)
     ab = _act_bytes(cfg)
-    ts = cfg.suffix_len
     once = pb["state_proj"] + pb["ta_vla"]
     per_step = pb["expert_layers"] + pb["action_io_step"]
     if cfg.use_force_adapter:
@@ -399,7 +407,7 @@ def denoise_cost(cfg: ModelConfig, b: int, param_bytes: float = 2.0, steps: int 
         per_step += 2 * ab * b * cfg.expert.depth * cfg.expert.width * cfg.expert.num_heads * cfg.force.num_tokens
     kv = _kv_cache_bytes(cfg, b, ab) * k  # every step reads the whole prefix cache again
     io = b * (cfg.state_dim + cfg.force_latest_len * cfg.force_dim + 2 * cfg.action_horizon * cfg.action_dim) * 4.0
-    resid = 2 * ab * b * k * cfg.expert.depth * ts * cfg.expert.width
+    resid = 2 * ab * b * cfg.expert.depth * sum(_denoise_step_tokens(cfg, k)) * cfg.expert.width
     bp = {"weights_once": once, "weights_per_step_x_k": per_step * k, "kv_cache_reads": kv, "io": io,
           "residual": resid}
     return Cost(led.forward(), sum(bp.values()), led.by_name(), bp)
