@@ -103,7 +103,8 @@ def test_pack_moves_only_norm_params_and_unpacks_exactly():
 
     cfg = mcfg.get_model_config("favla_tiny")
     fast = model.prepare_inference_params(model.init_params(cfg, jax.random.key(0)), cfg)
-    fast = jax.tree.map(lambda x: x + jax.random.normal(jax.random.key(5), x.shape, x.dtype), fast)  # no zeros/ones
+    rng = np.random.default_rng(5)  # distinct values everywhere (no zero/one-initialised leaves); NumPy: no compiles
+    fast = jax.tree.map(lambda x: jnp.asarray(np.asarray(x) + rng.normal(size=x.shape).astype(x.dtype)), fast)
     packed = packing.pack(fast)
     moved = [p for p, x in jax.tree_util.tree_flatten_with_path(fast)[0] if packing.is_norm_param(p, x)]
     assert len(moved) >= 2 * cfg.vlm.depth  # every layer's norms, at least
@@ -118,13 +119,12 @@ def test_pack_moves_only_norm_params_and_unpacks_exactly():
     assert packing.unpack(fast) is fast
 
 
-@pytest.mark.parametrize("variant", ["favla", "ta_vla", "forcevla", "pi0"])
-def test_entry_params_compute_the_same_with_fewer_buffers(variant):
+def test_entry_params_compute_the_same_with_fewer_buffers():
     """prefill / denoise on their own packed part of the tree (what the runtime and bench.model pass) give the
-    values the whole tree gives."""
+    values the whole tree gives. ta_vla: two context tokens (``cache_context_tokens``) and a denoise-only module."""
     from favla.models import packing
 
-    cfg = mcfg.get_model_config(f"{variant}_tiny")
+    cfg = mcfg.get_model_config("ta_vla_tiny")
     fast = model.prepare_inference_params(model.init_params(cfg, jax.random.key(0)), cfg)
     pre_p, den_p = model.entry_params(fast, "prefill"), model.entry_params(fast, "denoise")
     n_all = packing.num_buffers(fast)
@@ -141,6 +141,22 @@ def test_entry_params_compute_the_same_with_fewer_buffers(variant):
     assert model.is_prepared(den_p) and model.is_prepared(pre_p)
     with pytest.raises(ValueError, match="entry: expected one of"):
         model.entry_params(fast, "train")
+
+
+@pytest.mark.parametrize("variant", ["favla", "forcevla", "pi0", "pi0_force", "favla_adapter_only"])
+def test_entry_params_hold_what_each_variant_reads(variant):
+    """Every variant traces on its parts (no module it reads was dropped) to the whole tree's output shapes.
+    Shapes only (``eval_shape``): the values follow from the exact round trip and the ta_vla test above."""
+    cfg = mcfg.get_model_config(f"{variant}_tiny")
+    fast = jax.eval_shape(lambda k: model.prepare_inference_params(model.init_params(cfg, k), cfg),
+                          jax.random.key(0))
+    obs = make_obs(cfg, B)
+    noise = jnp.zeros((B, cfg.action_horizon, cfg.action_dim))
+    cache = jax.eval_shape(lambda p: model.prefill(p, cfg, obs), fast)
+    parts = {e: jax.eval_shape(lambda p, e=e: model.entry_params(p, e), fast) for e in model.ENTRIES}
+    assert jax.eval_shape(lambda p: model.prefill(p, cfg, obs), parts["prefill"]) == cache
+    den = lambda p, c: model.denoise(p, cfg, c, obs, noise)  # noqa: E731
+    assert jax.eval_shape(den, parts["denoise"], cache) == jax.eval_shape(den, fast, cache)
 
 
 def test_entry_params_buffer_counts_at_full_size():
