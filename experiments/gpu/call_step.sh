@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # One step of call_session3.sh per device call, so that a machine taken back mid-call loses one step, not all.
-# usage: FAVLA_COMMIT=<hash> bash <this> {model|sim|sim_model|train|train_remat|graphs} [--no-roofline]
+# usage: FAVLA_COMMIT=<hash> bash <this> {model|sim|sim_all|sim_model|train|train_remat|graphs} [--no-roofline]
 # (sim_model: the sim row, then bench.model at batch 1 without a profile, for a small remaining budget)
 # carry .wheels/sim for `sim` (experiments/gpu/fetch_sim_wheels.sh). Steps in order of need for issues 6 and 3.
 step=${1:?step: model, sim, train, train_remat or graphs}
@@ -11,6 +11,8 @@ case "$step" in
            --profile --out "$OUT/bench_model_gpu.json" ;;
   sim) PYTHONPATH=/tmp/site MUJOCO_GL=disable timeout 150 python -m sim_tasks.bench --tasks usb gear \
          --backends mjx_jax --mjx-worlds 4096 --max-seconds-per-task 60 --out "$OUT/sim_bench_gpu" ;;
+  sim_all) PYTHONPATH=/tmp/site MUJOCO_GL=disable timeout 290 python -m sim_tasks.bench --tasks usb gear box wipe \
+             --backends mjx_jax --mjx-worlds 4096 --max-seconds-per-task 65 --out "$OUT/sim_bench_gpu" ;;
   sim_model) PYTHONPATH=/tmp/site MUJOCO_GL=disable timeout 150 python -m sim_tasks.bench --tasks usb gear \
                --backends mjx_jax --mjx-worlds 4096 --max-seconds-per-task 60 --out "$OUT/sim_bench_gpu"
              echo "sim exit $?"; date -u +%FT%TZ
