@@ -32,7 +32,7 @@ import jax.numpy as jnp
 
 from favla.bench import REPO, device_memory_stat, git_commit, merge_records, quantile
 from favla.models import config as mcfg
-from favla.models import model
+from favla.models import model, packing
 from favla.models.testing import make_obs
 from favla.xla_options import PRESETS
 from favla.xla_options import compiler_options as xla_compiler_options
@@ -128,7 +128,7 @@ def bench_one(cfg: mcfg.ModelConfig, b: int, runs: int, warmup: int, params=None
     t0 = time.perf_counter()
     c_denoise = denoise_j.lower(dp, cfg, cache, obs, noise).compile(opts)
     rec["compile_denoise_s"] = time.perf_counter() - t0
-    rec["argument_buffers"] = {"prefill": len(jax.tree.leaves(pp)), "denoise": len(jax.tree.leaves(dp))}
+    rec["argument_buffers"] = {"prefill": packing.num_buffers(pp), "denoise": packing.num_buffers(dp)}
 
     rec["prefill"] = time_fn(lambda: c_prefill(pp, obs), runs, warmup)
     rec["denoise"] = time_fn(lambda: c_denoise(dp, cache, obs, noise), runs, warmup)

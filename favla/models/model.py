@@ -490,9 +490,9 @@ def _action_out(params, cfg, expert_out, fvla) -> Array:
     return vision.dense(params["action_io"]["action_out_proj"], out).astype(jnp.float32)
 
 
-def _velocity_cached(params, cfg, cache: PrefixCache, ctx: _SuffixContext, x_t, t, *, with_kv: bool = False):
-    """v(x_t, t) from the prefix cache: the suffix alone runs through the action expert. ``with_kv``: also return
-    the suffix tokens' keys and values ``[depth, b, s, kv, h]`` (``denoise`` caches the context tokens' ones)."""
+def _velocity_cached(params, cfg, cache: PrefixCache, ctx: _SuffixContext, x_t, t) -> tuple[Array, tuple]:
+    """(v(x_t, t), the suffix tokens' keys and values ``[depth, b, s, kv, h]``) from the prefix cache: the suffix
+    alone runs through the action expert (``denoise`` keeps the context tokens' keys/values; XLA drops unused ones)."""
     x, smask, sar = embed_suffix(params, cfg, ctx, x_t, t)
     b, ts = smask.shape
     prefix_attn = jnp.broadcast_to(cache.prefix_mask[:, None, :], (b, ts, cache.prefix_mask.shape[1]))
@@ -511,8 +511,7 @@ def _velocity_cached(params, cfg, cache: PrefixCache, ctx: _SuffixContext, x_t, 
         hook_xs=hook_xs,
         remat=False,
     )
-    v = _action_out(params, cfg, out, cache.forcevla)
-    return (v, kv) if with_kv else v
+    return _action_out(params, cfg, out, cache.forcevla), kv
 
 
 def _with_context_cached(cache: PrefixCache, ctx: _SuffixContext, kv: tuple[Array, Array]):
@@ -597,18 +596,21 @@ def _expand_noise(cfg: ModelConfig, noise: Array, b: int) -> Array:
     return noise * _channel_mask(cfg)
 
 
+def _euler_update(cfg: ModelConfig, x: Array, v: Array) -> Array:
+    """x + dt v with dt = -1/K, padding channels held at 0."""
+    return (x + (-1.0 / cfg.num_denoise_steps) * v) * _channel_mask(cfg)
+
+
 def euler_integrate(velocity_fn, x1: Array, cfg: ModelConfig, unroll: bool = False, first_step: int = 0) -> Array:
     """K Euler steps from t=1 (noise) to t=0 with dt = -1/K; padding channels held at 0 (see ``_channel_mask``).
     ``unroll``: the K steps as straight-line code (used with prepared inference params). ``first_step``: start at
     step i (t = 1 - i/K) from an ``x1`` that already took the steps before it."""
     k = cfg.num_denoise_steps
-    dt = -1.0 / k
-    cmask = _channel_mask(cfg)
     b = x1.shape[0]
 
     def step(i, x):
-        t = jnp.full((b,), 1.0, jnp.float32) + i.astype(jnp.float32) * dt
-        return (x + dt * velocity_fn(x, t)) * cmask
+        t = jnp.full((b,), 1.0, jnp.float32) + i.astype(jnp.float32) * (-1.0 / k)
+        return _euler_update(cfg, x, velocity_fn(x, t))
 
     return jax.lax.fori_loop(first_step, k, step, x1, **({"unroll": True} if unroll else {}))
 
@@ -626,18 +628,16 @@ def denoise(
     ctx = _suffix_context(params, cfg, obs)
     if cfg.use_force_adapter:  # the force tokens are fixed for the call: fold them into the adapter once
         ctx = ctx.replace(adapter_pre=_adapter_precompute(params, cfg, ctx.force_tokens))
+    first = 0
     if cfg.cache_context_tokens and cfg.num_denoise_steps > 1:
-        # First Euler step on the whole suffix, keeping the context tokens' keys/values; the later steps run the
-        # H action tokens alone against them (one token fewer per matmul at every layer and step).
-        dt, cmask = -1.0 / cfg.num_denoise_steps, _channel_mask(cfg)
-        v1, kv = _velocity_cached(params, cfg, cache, ctx, x1, jnp.ones((b,), jnp.float32), with_kv=True)
-        x1 = (x1 + dt * v1) * cmask
+        # First Euler step (t = 1) on the whole suffix, keeping the context tokens' keys/values; the later steps run
+        # the H action tokens alone against them (one token fewer per matmul at every layer and step).
+        v1, kv = _velocity_cached(params, cfg, cache, ctx, x1, jnp.ones((b,), jnp.float32))
+        x1 = _euler_update(cfg, x1, v1)
         cache, ctx = _with_context_cached(cache, ctx, kv)
-        x0 = euler_integrate(lambda x, t: _velocity_cached(params, cfg, cache, ctx, x, t), x1, cfg,
-                             unroll=is_prepared(params), first_step=1)
-    else:
-        x0 = euler_integrate(lambda x, t: _velocity_cached(params, cfg, cache, ctx, x, t), x1, cfg,
-                             unroll=is_prepared(params))
+        first = 1
+    x0 = euler_integrate(lambda x, t: _velocity_cached(params, cfg, cache, ctx, x, t)[0], x1, cfg,
+                         unroll=is_prepared(params), first_step=first)
     return x0[..., : cfg.action_dim]
 
 

@@ -16,7 +16,6 @@ from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 PyTree = Any
 
@@ -80,8 +79,7 @@ def unpack(params: PyTree | PackedParams) -> PyTree:
             leaves.append(params.kept[entry])
         else:
             name, off, shape = entry
-            n = int(np.prod(shape, dtype=np.int64))
-            leaves.append(jax.lax.slice_in_dim(params.flat[name], off, off + n).reshape(shape))
+            leaves.append(jax.lax.slice_in_dim(params.flat[name], off, off + math.prod(shape)).reshape(shape))
     return jax.tree_util.tree_unflatten(params.treedef, leaves)
 
 
