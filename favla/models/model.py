@@ -490,9 +490,10 @@ def _action_out(params, cfg, expert_out, fvla) -> Array:
     return vision.dense(params["action_io"]["action_out_proj"], out).astype(jnp.float32)
 
 
-def _velocity_cached(params, cfg, cache: PrefixCache, ctx: _SuffixContext, x_t, t) -> tuple[Array, tuple]:
-    """(v(x_t, t), the suffix tokens' keys and values ``[depth, b, s, kv, h]``) from the prefix cache: the suffix
-    alone runs through the action expert (``denoise`` keeps the context tokens' keys/values; XLA drops unused ones)."""
+def _velocity_cached(params, cfg, cache: PrefixCache, ctx: _SuffixContext, x_t, t, *, with_kv: bool = False):
+    """v(x_t, t) from the prefix cache: the suffix alone runs through the action expert. ``with_kv``: also return
+    the suffix tokens' keys and values ``[depth, b, s, kv, h]`` (``denoise`` caches the context tokens' ones; off
+    elsewhere, since unused stacked K/V still cost compile time before XLA drops them)."""
     x, smask, sar = embed_suffix(params, cfg, ctx, x_t, t)
     b, ts = smask.shape
     prefix_attn = jnp.broadcast_to(cache.prefix_mask[:, None, :], (b, ts, cache.prefix_mask.shape[1]))
@@ -511,7 +512,8 @@ def _velocity_cached(params, cfg, cache: PrefixCache, ctx: _SuffixContext, x_t, 
         hook_xs=hook_xs,
         remat=False,
     )
-    return _action_out(params, cfg, out, cache.forcevla), kv
+    v = _action_out(params, cfg, out, cache.forcevla)
+    return (v, kv) if with_kv else v
 
 
 def _with_context_cached(cache: PrefixCache, ctx: _SuffixContext, kv: tuple[Array, Array]):
@@ -632,11 +634,11 @@ def denoise(
     if cfg.cache_context_tokens and cfg.num_denoise_steps > 1:
         # First Euler step (t = 1) on the whole suffix, keeping the context tokens' keys/values; the later steps run
         # the H action tokens alone against them (one token fewer per matmul at every layer and step).
-        v1, kv = _velocity_cached(params, cfg, cache, ctx, x1, jnp.ones((b,), jnp.float32))
+        v1, kv = _velocity_cached(params, cfg, cache, ctx, x1, jnp.ones((b,), jnp.float32), with_kv=True)
         x1 = _euler_update(cfg, x1, v1)
         cache, ctx = _with_context_cached(cache, ctx, kv)
         first = 1
-    x0 = euler_integrate(lambda x, t: _velocity_cached(params, cfg, cache, ctx, x, t)[0], x1, cfg,
+    x0 = euler_integrate(lambda x, t: _velocity_cached(params, cfg, cache, ctx, x, t), x1, cfg,
                          unroll=is_prepared(params), first_step=first)
     return x0[..., : cfg.action_dim]
 
