@@ -2,7 +2,8 @@
 
 XLA's command buffers record a compiled program's kernels into CUDA graphs that the host launches as a whole; the
 batch-1 action expert runs ~4700 small kernels per ``denoise`` call. jax's defaults already put most of them into
-graphs (experiments/gpu/NOTES.md, session 3); ``cuda_graphs`` also captures the one-kernel stretches between them.
+graphs (experiments/gpu/NOTES.md, session 3); ``cuda_graphs`` also captures the one-kernel stretches between them,
+``no_graphs`` turns them off, and a preset may set prefill and ``denoise`` apart (``prefill_no_graphs``).
 The presets are passed per compile (``Lowered.compile(options)`` /
 ``jax.jit(..., compiler_options=...)``) rather than through the process-wide ``XLA_FLAGS``, so one process can
 time them side by side and a policy can opt in without changing training's compiles. GPU options are accepted and
@@ -15,20 +16,37 @@ from types import MappingProxyType
 from typing import Mapping
 
 _COMMAND_BUFFER_KINDS = "FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN"
+ENTRIES = ("prefill", "denoise")
+"""The compiled entry points a preset can set apart (the runtime's ensemble-only step counts as ``denoise``)."""
 
-PRESETS: Mapping[str, Mapping[str, str | bool]] = MappingProxyType({
-    "default": MappingProxyType({}),
+_ALL_GRAPHS = MappingProxyType({"xla_gpu_enable_command_buffer": _COMMAND_BUFFER_KINDS,
+                                "xla_gpu_graph_min_graph_size": "1"})
+_NO_GRAPHS = MappingProxyType({"xla_gpu_enable_command_buffer": ""})  # every kernel launched on its own
+_NONE = MappingProxyType({})
+
+
+def _per_entry(prefill: Mapping[str, str | bool], denoise: Mapping[str, str | bool]):
+    return MappingProxyType({"prefill": prefill, "denoise": denoise})
+
+
+PRESETS: Mapping[str, Mapping[str, Mapping[str, str | bool]]] = MappingProxyType({
+    "default": _per_entry(_NONE, _NONE),
     # Every kernel of the program in command buffers, even one-kernel graphs (XLA's default minimum is 5 ops,
     # which leaves the many small fusions between GEMMs launched one by one).
-    "cuda_graphs": MappingProxyType({
-        "xla_gpu_enable_command_buffer": _COMMAND_BUFFER_KINDS,
-        "xla_gpu_graph_min_graph_size": "1",
-    }),
+    "cuda_graphs": _per_entry(_ALL_GRAPHS, _ALL_GRAPHS),
+    # No command buffers. Launching a CUDA graph is one host call that the GPU waits on: prefill's ~770-node graph
+    # took 2.4 ms of host time per call (call 3's trace), where kernels launched one by one (~4 us each) overlap
+    # with prefill's ~9 us mean kernel. denoise's mean kernel (~2.7 us) is shorter than a launch, so it keeps them.
+    "no_graphs": _per_entry(_NO_GRAPHS, _NO_GRAPHS),
+    "prefill_no_graphs": _per_entry(_NO_GRAPHS, _NONE),
 })
 
 
-def compiler_options(name: str) -> dict[str, str | bool]:
-    """The compiler options of preset ``name`` (a fresh dict, safe to pass to ``compile``)."""
+def compiler_options(name: str, entry: str) -> dict[str, str | bool]:
+    """The compiler options of preset ``name`` for ``entry`` (one of :data:`ENTRIES`; a fresh dict, safe to pass
+    to ``compile``)."""
     if name not in PRESETS:
         raise ValueError(f"compiler_options: unknown preset {name!r}; expected one of {sorted(PRESETS)}")
-    return dict(PRESETS[name])
+    if entry not in ENTRIES:
+        raise ValueError(f"compiler_options: entry={entry!r}; expected one of {ENTRIES}")
+    return dict(PRESETS[name][entry])

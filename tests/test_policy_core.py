@@ -314,10 +314,26 @@ def test_compiler_options_preset_compiles_its_own_steps_with_the_same_actions():
         f._clear_cache()
     raw = _raw(3, np.array([0.0, 0.5, 1.0], np.float32))
     actions = {}
-    for preset in ("default", "cuda_graphs"):
+    for preset in ("default", "cuda_graphs", "prefill_no_graphs"):  # the CPU backend accepts (and ignores) them
         cfg = RuntimeConfig(n_max=4, cycle_length=4, execution_horizon=H, compiler_options=preset)
         pol = FastSlowPolicy({"scale": jnp.float32(1.0)}, STUB, StubBuilder(), cfg)
         pol.reset(raw, episode_seed=3)
         actions[preset] = np.stack([pol.step(raw) for _ in range(9)])
     assert all(f._cache_size() >= 1 for f in graphs[:2])  # the preset's own prefill and AE jits ran
     np.testing.assert_array_equal(actions["cuda_graphs"], actions["default"])
+    np.testing.assert_array_equal(actions["prefill_no_graphs"], actions["default"])
+
+
+def test_compiler_options_presets_set_prefill_and_denoise_apart():
+    from favla.xla_options import compiler_options
+
+    assert compiler_options("prefill_no_graphs", "prefill") == {"xla_gpu_enable_command_buffer": ""}
+    assert compiler_options("prefill_no_graphs", "denoise") == {}
+    assert compiler_options("cuda_graphs", "prefill") == compiler_options("cuda_graphs", "denoise")
+    opts = compiler_options("no_graphs", "denoise")
+    opts["x"] = 1  # a fresh dict: the preset itself is unchanged
+    assert compiler_options("no_graphs", "denoise") == {"xla_gpu_enable_command_buffer": ""}
+    with pytest.raises(ValueError, match="entry='ae'.*prefill"):
+        compiler_options("default", "ae")
+    with pytest.raises(ValueError, match="unknown preset 'graphs'"):
+        compiler_options("graphs", "prefill")

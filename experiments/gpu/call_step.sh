@@ -1,15 +1,30 @@
 #!/usr/bin/env bash
 # One step of call_session3.sh per device call, so that a machine taken back mid-call loses one step, not all.
-# usage: FAVLA_COMMIT=<hash> bash <this> {model|sim|sim_all|sim_model|train|train_remat|graphs} [--no-roofline]
+# usage: FAVLA_COMMIT=<hash> bash <this> {model|model_b8|sim|sim_all|sim_warp|sim_model|train|train_remat|graphs} [--no-roofline]
 # (sim_model: the sim row, then bench.model at batch 1 without a profile, for a small remaining budget;
-# call_short.sh runs it). Carry .wheels/sim for the sim steps (experiments/gpu/fetch_sim_wheels.sh).
-step=${1:?step: model, sim, sim_all, sim_model, train, train_remat or graphs}
+# call_short.sh runs it). Carry .wheels/sim for the sim steps (experiments/gpu/fetch_sim_wheels.sh); sim_warp also needs
+# both .wheels/warp parts on the machine (carried by the two calls before it).
+step=${1:?step: see the usage line}
 if [ "${2:-}" = "--no-roofline" ]; then export FAVLA_SKIP_ROOFLINE=1; fi
 source "$(dirname "$0")/call_prelude.sh"
-sim_row() {  # time limit, then tasks: MJX (jax impl) physics at 4096 worlds
-  local limit=$1; shift
+sim_row() {  # time limit, MJX impl (mjx_jax / mjx_warp), then tasks: physics at 4096 worlds
+  local limit=$1 backend=$2; shift 2
   PYTHONPATH=/tmp/site MUJOCO_GL=disable timeout "$limit" python -m sim_tasks.bench --tasks "$@" \
-    --backends mjx_jax --mjx-worlds 4096 --max-seconds-per-task 60 --out "$OUT/sim_bench_gpu"
+    --backends "$backend" --mjx-worlds 4096 --max-seconds-per-task "${SIM_TASK_S:-60}" \
+    --out "$OUT/sim_bench_gpu_${backend#mjx_}"
+}
+warp_install() {  # warp-lang is over one call's carry: .wheels/warp holds it split (fetch_sim_wheels.sh --warp),
+  # carried over consecutive calls to a warm machine; its parts stay there as ignored files
+  ls -la .wheels/warp 2>/dev/null
+  python3 - <<'PY'
+import glob, io, lzma, tarfile
+parts = sorted(glob.glob(".wheels/warp/warp_pkg.tar.xz.part*"))
+if len(parts) < 2:
+    raise SystemExit(f"warp parts missing: {parts}")
+data = b"".join(open(p, "rb").read() for p in parts)
+tarfile.open(fileobj=io.BytesIO(lzma.decompress(data))).extractall("/tmp/site")
+print("warp installed from", parts)
+PY
 }
 bench_model() {  # time limit, then extra favla.bench.model arguments
   local limit=$1; shift
@@ -22,10 +37,12 @@ bench_train() {  # time limit, then extra favla.bench.train arguments
     --out "$OUT/bench_train_gpu.json" "$@"
 }
 case "$step" in
-  model) bench_model 170 --batch-sizes 1 8 --profile ;;
-  sim) sim_row 150 usb gear ;;
-  sim_all) sim_row 290 usb gear box wipe ;;
-  sim_model) sim_row 150 usb gear; echo "sim exit $?"; date -u +%FT%TZ; bench_model 110 --batch-sizes 1 ;;
+  model) bench_model 240 --batch-sizes 1 --compiler-options default no_graphs prefill_no_graphs ;;
+  model_b8) bench_model 170 --batch-sizes 1 8 --profile ;;
+  sim) sim_row 150 mjx_jax usb gear ;;
+  sim_all) sim_row 290 mjx_jax usb gear box wipe ;;
+  sim_warp) warp_install && SIM_TASK_S=150 sim_row 420 mjx_warp usb gear box wipe ;;
+  sim_model) sim_row 150 mjx_jax usb gear; echo "sim exit $?"; date -u +%FT%TZ; bench_model 110 --batch-sizes 1 ;;
   train) bench_train 260 --batch-size 8 max --model-overrides remat=False ;;
   train_remat) bench_train 150 --batch-size 8 ;;
   graphs) bench_model 150 --batch-sizes 1 --compiler-options cuda_graphs ;;

@@ -29,9 +29,9 @@ from favla.models.testing import make_obs
 from favla.xla_options import compiler_options
 
 VARIANTS = {
-    "default": compiler_options("default"),
-    "graphs_min1": compiler_options("cuda_graphs"),
-    "graphs_min1_cublas": {**compiler_options("cuda_graphs"), "xla_gpu_enable_triton_gemm": False},
+    "default": compiler_options("default", "denoise"),
+    "graphs_min1": compiler_options("cuda_graphs", "denoise"),
+    "graphs_min1_cublas": {**compiler_options("cuda_graphs", "denoise"), "xla_gpu_enable_triton_gemm": False},
 }
 
 

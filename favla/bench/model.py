@@ -119,14 +119,13 @@ def bench_one(cfg: mcfg.ModelConfig, b: int, runs: int, warmup: int, params=None
     prefill_j = jax.jit(model.prefill, static_argnums=1)
     denoise_j = jax.jit(model.denoise, static_argnums=1)
 
-    opts = xla_compiler_options(compiler_options)
     rec: dict[str, Any] = {"batch_size": b, "compiler_options": compiler_options}
     t0 = time.perf_counter()
-    c_prefill = prefill_j.lower(pp, cfg, obs).compile(opts)
+    c_prefill = prefill_j.lower(pp, cfg, obs).compile(xla_compiler_options(compiler_options, "prefill"))
     rec["compile_prefill_s"] = time.perf_counter() - t0
     cache = c_prefill(pp, obs)
     t0 = time.perf_counter()
-    c_denoise = denoise_j.lower(dp, cfg, cache, obs, noise).compile(opts)
+    c_denoise = denoise_j.lower(dp, cfg, cache, obs, noise).compile(xla_compiler_options(compiler_options, "denoise"))
     rec["compile_denoise_s"] = time.perf_counter() - t0
     rec["argument_buffers"] = {"prefill": packing.num_buffers(pp), "denoise": packing.num_buffers(dp)}
 

@@ -107,8 +107,10 @@ def _act_step(spec: _Spec, buf, t, scale, offset, low, high, clip):
 @functools.lru_cache(maxsize=None)
 def _jitted_steps(preset: str) -> tuple[Callable, Callable, Callable]:
     """(prefill, AE, ensemble-only) steps jitted with the compiler options of ``preset`` (one set per preset)."""
-    jit = functools.partial(jax.jit, static_argnames=("spec",), compiler_options=compiler_options(preset) or None)
-    return jit(_prefill_step), jit(_ae_step), jit(_act_step)
+    def jit(f, entry):
+        return jax.jit(f, static_argnames=("spec",), compiler_options=compiler_options(preset, entry) or None)
+
+    return jit(_prefill_step, "prefill"), jit(_ae_step, "denoise"), jit(_act_step, "denoise")
 
 
 def check_raw_obs(raw_obs: dict, *, camera_names: tuple[str, ...], state_dim: int, num_worlds: int | None) -> int:
