@@ -3,7 +3,7 @@
 # usage: FAVLA_COMMIT=<hash> bash <this> {model|model_b8|sim|sim_all|sim_warp|sim_model|train|train_remat|graphs} [--no-roofline]
 # (sim_model: the sim row, then bench.model at batch 1 without a profile, for a small remaining budget;
 # call_short.sh runs it). Carry .wheels/sim for the sim steps (experiments/gpu/fetch_sim_wheels.sh); sim_warp also needs
-# both .wheels/warp parts on the machine (carried by the two calls before it).
+# the three .wheels/warp parts on the machine (carried by this and earlier calls to the same warm machine).
 step=${1:?step: see the usage line}
 if [ "${2:-}" = "--no-roofline" ]; then export FAVLA_SKIP_ROOFLINE=1; fi
 source "$(dirname "$0")/call_prelude.sh"
@@ -19,7 +19,7 @@ warp_install() {  # warp-lang is over one call's carry: .wheels/warp holds it sp
   python3 - <<'PY'
 import glob, io, lzma, tarfile
 parts = sorted(glob.glob(".wheels/warp/warp_pkg.tar.xz.part*"))
-if len(parts) < 2:
+if len(parts) < 3:
     raise SystemExit(f"warp parts missing: {parts}")
 data = b"".join(open(p, "rb").read() for p in parts)
 tarfile.open(fileobj=io.BytesIO(lzma.decompress(data))).extractall("/tmp/site")

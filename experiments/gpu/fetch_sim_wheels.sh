@@ -10,8 +10,8 @@ python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 -
   "mujoco==4.0.1" "mujoco-core==4.0.1" "mujoco-studio==4.0.1" "mujoco-mjx==3.17.0" glfw absl-py etils trimesh pyopengl
 ls .wheels/sim
 # --warp: warp-lang for the sim_warp step. Its wheel (~149 MB) is over one call's 64 MiB carry, so it is repacked
-# without what a GPU run does not load (tests, examples, the CPU JIT warp-clang.so), xz-compressed and split in two
-# parts under .wheels/warp, carried by two consecutive calls to a warm machine (call_step.sh's warp_install).
+# without what a GPU run does not load (tests, examples, the CPU JIT warp-clang.so), xz-compressed and split in three
+# parts (~26 MB each) under .wheels/warp, carried by consecutive calls to a warm machine (call_step.sh's warp_install).
 if [ "${1:-}" = "--warp" ]; then
   tmp=$(mktemp -d); trap 'rm -rf "$tmp"' EXIT
   python3 -m pip download -q --no-deps --only-binary=:all: --platform manylinux_2_28_x86_64 --platform any \
@@ -20,6 +20,6 @@ if [ "${1:-}" = "--warp" ]; then
   rm -rf "$tmp/site/warp/tests" "$tmp/site/warp/examples" "$tmp/site/warp/bin/warp-clang.so"
   mkdir -p .wheels/warp && rm -f .wheels/warp/warp_pkg.tar.xz.part*
   tar -C "$tmp/site" -cf - warp warp_lang-1.19.0.dist-info | xz -9 -T2 > "$tmp/warp_pkg.tar.xz"
-  split -n 2 -d "$tmp/warp_pkg.tar.xz" .wheels/warp/warp_pkg.tar.xz.part
+  split -n 3 -d "$tmp/warp_pkg.tar.xz" .wheels/warp/warp_pkg.tar.xz.part
   ls -la .wheels/warp
 fi
