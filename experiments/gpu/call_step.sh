@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # One step of call_session3.sh per device call, so that a machine taken back mid-call loses one step, not all.
 # usage: FAVLA_COMMIT=<hash> bash <this> {model|model_b8|sim|sim_all|sim_warp|sim_model|train|train_remat|graphs} [--no-roofline]
-# (sim_model: the sim row, then bench.model at batch 1 without a profile, for a small remaining budget;
+# (sim_model: the usb/gear sim row, then the model step, for a small remaining budget;
 # call_short.sh runs it). Carry .wheels/sim for the sim steps (experiments/gpu/fetch_sim_wheels.sh); sim_warp also needs
 # the three .wheels/warp parts on the machine (carried by this and earlier calls to the same warm machine).
 step=${1:?step: see the usage line}
@@ -36,13 +36,14 @@ bench_train() {  # time limit, then extra favla.bench.train arguments
   timeout "$limit" python -m favla.bench.train --config gear_paper --steps 5 --warmup 2 \
     --out "$OUT/bench_train_gpu.json" "$@"
 }
+model_presets() { bench_model 240 --batch-sizes 1 --compiler-options default no_graphs prefill_no_graphs; }
 case "$step" in
-  model) bench_model 240 --batch-sizes 1 --compiler-options default no_graphs prefill_no_graphs ;;
+  model) model_presets ;;
   model_b8) bench_model 170 --batch-sizes 1 8 --profile ;;
   sim) sim_row 150 mjx_jax usb gear ;;
   sim_all) sim_row 290 mjx_jax usb gear box wipe ;;
   sim_warp) warp_install && SIM_TASK_S=150 sim_row 420 mjx_warp usb gear box wipe ;;
-  sim_model) sim_row 150 mjx_jax usb gear; echo "sim exit $?"; date -u +%FT%TZ; bench_model 110 --batch-sizes 1 ;;
+  sim_model) sim_row 150 mjx_jax usb gear; echo "sim exit $?"; date -u +%FT%TZ; model_presets ;;
   train) bench_train 260 --batch-size 8 max --model-overrides remat=False ;;
   train_remat) bench_train 150 --batch-size 8 ;;
   graphs) bench_model 150 --batch-sizes 1 --compiler-options cuda_graphs ;;
