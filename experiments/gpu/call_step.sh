@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # One step of call_session3.sh per device call, so that a machine taken back mid-call loses one step, not all.
-# usage: FAVLA_COMMIT=<hash> bash <this> {model|model_b8|sim|sim_all|sim_warp|sim_model|train|train_remat|graphs} [--no-roofline]
-# (sim_model: the usb/gear sim row, then the model step, for a small remaining budget;
+# usage: FAVLA_COMMIT=<hash> bash <this> {ab_sim|model|model_b8|sim|sim_all|sim_warp|sim_model|train|train_remat|graphs} [--no-roofline]
+# (ab_sim: the prefill command-buffer A/B at b1, then the usb/gear sim row, for the smallest budget;
+# sim_model: the usb/gear sim row, then the model step, for a small remaining budget;
 # call_short.sh runs it). Carry .wheels/sim for the sim steps (experiments/gpu/fetch_sim_wheels.sh); sim_warp also needs
 # the three .wheels/warp parts on the machine (carried by this and earlier calls to the same warm machine).
 step=${1:?step: see the usage line}
@@ -43,6 +44,8 @@ case "$step" in
   sim) sim_row 150 mjx_jax usb gear ;;
   sim_all) sim_row 290 mjx_jax usb gear box wipe ;;
   sim_warp) warp_install && SIM_TASK_S=150 sim_row 420 mjx_warp usb gear box wipe ;;
+  ab_sim) bench_model 200 --batch-sizes 1 --compiler-options default prefill_no_graphs; echo "model exit $?"
+    date -u +%FT%TZ; sim_row 150 mjx_jax usb gear ;;
   sim_model) sim_row 150 mjx_jax usb gear; echo "sim exit $?"; date -u +%FT%TZ; model_presets ;;
   train) bench_train 260 --batch-size 8 max --model-overrides remat=False ;;
   train_remat) bench_train 150 --batch-size 8 ;;
