@@ -18,8 +18,13 @@ setup: $(BIN)/python
 demo: setup
 	$(BIN)/python -m favla.demo
 
+# Two pytest workers, one test file each at a time (module fixtures stay shared): the suite is compile-bound and two
+# processes keep both cores of the CI machine busy (pytest 958 s -> 788 s on a cold clean clone; more workers each
+# hold their own JAX/MuJoCo caches, so raise TEST_WORKERS with memory to spare).
+TEST_WORKERS ?= 2
+
 test: setup
-	$(BIN)/python -m pytest -q tests
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile tests
 
 clean:
 	rm -rf .cache data checkpoints wandb runs
