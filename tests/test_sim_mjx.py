@@ -10,8 +10,9 @@ usb / gear / box / wipe; 24-28 frames, ~500 physics steps).
 Tolerances: after the head frames every F/T sample within 0.05 N / 0.005 N m (observed ~1e-3) and the EE pose
 within 1e-4 m / 1e-3 rad; at the end EE pose and the task object's position within 1 mm / 1e-2 rad (float32 MJX vs
 float64 MuJoCo C; observed ~1e-4), peak F/T force over the contact piece (> 1.5 N: it is contact, not inertia)
-within max(1 N, 15 %), identical success/failure. Compiles use XLA opt level 0 (``mjx_fast_compile``) and the
-persistent compile cache, so reruns are fast.
+within max(1 N, 15 %), identical success/failure. Compiles use XLA opt level 0 (``mjx_fast_compile``), Warp's
+CPU kernels LLVM -O0 (a cold-cache usb + gear warp replay 100 s -> 76 s; the replays run few steps), and the
+persistent caches, so reruns are fast.
 """
 
 from __future__ import annotations
@@ -25,6 +26,13 @@ import pytest
 
 from sim_tasks import TASK_NAMES, make_env
 from sim_tasks.experts import make_expert
+
+try:
+    import warp
+
+    warp.config.optimization_level = 0  # read when a module first compiles (and part of its cache key)
+except ImportError:  # the warp tests then fail with make_env's install hint
+    pass
 
 STEPS = 50
 HEAD = 5
