@@ -149,8 +149,9 @@ def bench_cpu(task, worlds, actions, model, snaps, *, frames, rounds=3, render=F
     return out
 
 
-def bench_mjx(task, backend, worlds, actions, *, frames, fast_compile=False, device_frames=None):
-    """MJX row: compile time, API and device-only physics steps/s, device peak memory."""
+def bench_mjx(task, backend, worlds, actions, *, frames, fast_compile=False, device_frames=None, profile=False):
+    """MJX row: compile time, API and device-only physics steps/s, device peak memory; with ``profile``, also the
+    kernel summary of one jitted control step (``favla.bench.profile``: kernel count, busy vs span, top kernels)."""
     import jax
 
     from sim_tasks import core, make_env
@@ -192,6 +193,10 @@ def bench_mjx(task, backend, worlds, actions, *, frames, fast_compile=False, dev
            "device_peak_mb": _device_peak_mb(), "rss_mb": _rss_mb()}
     if backend == "mjx_jax":
         out["contact_slots_per_world"] = stepper.ncon
+    if profile:
+        from favla.bench.profile import profile_calls
+
+        out["profile"] = profile_calls(lambda: stepper.raw_frame(*args), f"{task}_frame", calls=1)
     env.close()
     return out
 
@@ -257,6 +262,8 @@ def main(argv=None) -> int:
     p.add_argument("--skip-cpu", action="store_true", help="same as leaving cpu out of --backends")
     p.add_argument("--max-seconds-per-task", type=float, default=None,
                    help="skip a task's next row when time used + its previous row's duration exceed this")
+    p.add_argument("--profile", action="store_true",
+                   help="MJX rows: also trace one control step and record its kernel summary")
     p.add_argument("--mjx-fast-compile", action="store_true",
                    help="XLA opt level 0 for MJX (minutes less compile on a small CPU, slower steps)")
     a = p.parse_args(argv)
@@ -304,7 +311,8 @@ def main(argv=None) -> int:
                     else:
                         c_now = bench_mujoco_c(model, snaps[:4])
                         r = bench_mjx(task, be, w, actions, frames=3 if on_cpu else 10,
-                                      fast_compile=a.mjx_fast_compile, device_frames=3 if on_cpu else 20)
+                                      fast_compile=a.mjx_fast_compile, device_frames=3 if on_cpu else 20,
+                                      profile=a.profile)
                         r["mujoco_c_steps_per_s_same_time"] = c_now
                         r["ratio_to_mujoco_c"] = r["physics_steps_per_s"] / c_now
                 except Exception as e:  # noqa: BLE001  (record and go on: a GPU call must return what it measured)

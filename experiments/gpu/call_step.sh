@@ -12,7 +12,7 @@ sim_row() {  # time limit, MJX impl (mjx_jax / mjx_warp), then tasks: physics at
   local limit=$1 backend=$2; shift 2
   PYTHONPATH=/tmp/site MUJOCO_GL=disable timeout "$limit" python -m sim_tasks.bench --tasks "$@" \
     --backends "$backend" --mjx-worlds 4096 --max-seconds-per-task "${SIM_TASK_S:-60}" \
-    --out "$OUT/sim_bench_gpu_${backend#mjx_}"
+    --out "$OUT/sim_bench_gpu_${backend#mjx_}" ${SIM_PROFILE:+--profile}
 }
 warp_install() {  # warp-lang is over one call's carry: .wheels/warp holds it split (fetch_sim_wheels.sh --warp),
   # carried over consecutive calls to a warm machine; its parts stay there as ignored files
@@ -41,7 +41,7 @@ model_presets() { bench_model 240 --batch-sizes 1 --compiler-options default no_
 case "$step" in
   model) model_presets ;;
   model_b8) bench_model 170 --batch-sizes 1 8 --profile ;;
-  sim) sim_row 150 mjx_jax usb gear ;;
+  sim) SIM_PROFILE=1 sim_row 180 mjx_jax usb gear ;;
   sim_all) sim_row 290 mjx_jax usb gear box wipe ;;
   sim_warp) warp_install && SIM_TASK_S=150 sim_row 420 mjx_warp usb gear box wipe ;;
   ab_sim) bench_model 200 --batch-sizes 1 --compiler-options default prefill_no_graphs; echo "model exit $?"
