@@ -1,10 +1,17 @@
 #!/usr/bin/env bash
 # One step of call_session3.sh per device call, so that a machine taken back mid-call loses one step, not all.
-# usage: FAVLA_COMMIT=<hash> bash <this> {ab_sim|model|model_b8|sim|sim_all|sim_warp|sim_model|train|train_remat|graphs} [--no-roofline]
-# (ab_sim: the prefill command-buffer A/B at b1, then the usb/gear sim row, for the smallest budget;
-# sim_model: the usb/gear sim row, then the model step, for a small remaining budget;
-# call_short.sh runs it). Carry .wheels/sim for the sim steps (experiments/gpu/fetch_sim_wheels.sh); sim_warp also needs
-# the three .wheels/warp parts on the machine (carried by this and earlier calls to the same warm machine).
+# usage: FAVLA_COMMIT=<hash> bash <this> STEP [--no-roofline]
+#   ab_sim      prefill command-buffer A/B at b1, then MJX-JAX usb/gear (the smallest budget)
+#   model       bench.model b1 under the default / no_graphs / prefill_no_graphs presets
+#   model_b8    bench.model b1 + b8 with kernel profiles
+#   sim         MJX-JAX usb/gear at 4096 worlds with a kernel profile of one control step
+#   sim_all     MJX-JAX, all four tasks;  sim_warp  MJX-Warp, all four tasks (needs the .wheels/warp parts)
+#   sim_model   the usb/gear sim row, then the model step (call_short.sh runs it)
+#   train       bench.train b8 + the largest batch, no remat;  train_remat  b8 with remat
+#   graphs      bench.model b1 under cuda_graphs
+# Carry .wheels/sim for the sim steps (experiments/gpu/fetch_sim_wheels.sh). sim_warp needs the three .wheels/warp
+# parts on the machine: carry part00 with an earlier call's .wheels/sim, part01 + part02 with this one (same warm
+# machine: ignored files stay there between calls).
 step=${1:?step: see the usage line}
 if [ "${2:-}" = "--no-roofline" ]; then export FAVLA_SKIP_ROOFLINE=1; fi
 source "$(dirname "$0")/call_prelude.sh"
