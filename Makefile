@@ -19,8 +19,9 @@ demo: setup
 	$(BIN)/python -m favla.demo
 
 # Two pytest workers, one test file each at a time (module fixtures stay shared): the suite is compile-bound and two
-# processes keep both cores of the CI machine busy (pytest 958 s -> 788 s on a cold clean clone; more workers each
-# hold their own JAX/MuJoCo caches, so raise TEST_WORKERS with memory to spare).
+# processes keep both cores of the CI machine busy (cold clean clone: pytest 958 s -> 788 s,
+# experiments/results/ci_time_cpu.md); more workers each hold their own compiled functions, so raise TEST_WORKERS
+# with memory to spare.
 TEST_WORKERS ?= 2
 
 test: setup
