@@ -106,6 +106,18 @@ def test_schedule_warmup_then_cosine_to_end():
     assert all(a >= b for a, b in zip(vals, vals[1:]))
 
 
+def test_trainer_reads_the_schedule_from_a_host_table(tmp_path, tiny_data):
+    cfg = std_cfg(tmp_path, tiny_data, peak_lr=1e-3, end_lr=1e-5, warmup_steps=7, num_train_steps=50)
+    tr = Trainer(cfg)
+    s = optim.make_schedule(cfg)
+    got = np.array([tr.lr_at(i) for i in range(60)], np.float32)  # past the table: the schedule itself
+    want = np.array([float(s(i)) for i in range(60)], np.float32)
+    # float32 rounding only: the vectorized cos differs by an ulp, which near the end of the decay (cos ~ -1) is
+    # ~2e-6 of the value but ~3e-11 absolute
+    np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-6 * cfg.peak_lr)
+    assert tr._lr_table.shape == (50,) and tr._lr_table.dtype == np.float32
+
+
 def test_missing_dataset_error_names_the_collect_command(tmp_path, capsys):
     from favla.train import main
 

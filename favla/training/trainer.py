@@ -110,6 +110,7 @@ class Trainer:
         )
         self.tx = optim.make_optimizer(cfg)
         self.schedule = optim.make_schedule(cfg)
+        self._lr_table: np.ndarray | None = None
 
         root = jax.random.PRNGKey(cfg.seed)
         self.params_rng = jax.random.fold_in(root, 0)
@@ -166,6 +167,17 @@ class Trainer:
 
     # ------------------------------------------------------------------ step
     def lr_at(self, step: int) -> float:
+        """The learning rate of step ``step``, read from a host table of the whole run's schedule.
+
+        Evaluating the (jnp) schedule per step would queue a tiny program behind the running train step and block
+        on it, so the next step could only be dispatched after the previous one finished. The table is computed once,
+        on the CPU backend, with the same schedule function."""
+        if self._lr_table is None:
+            with jax.default_device(jax.devices("cpu")[0]):
+                steps = np.arange(self.cfg.num_train_steps, dtype=np.int32)
+                self._lr_table = np.asarray(jax.jit(jax.vmap(self.schedule))(steps), np.float32)
+        if 0 <= step < len(self._lr_table):
+            return float(self._lr_table[step])
         return float(self.schedule(step))
 
     def step(self, state: tstate.TrainState, batch: Any, step: int) -> tuple[tstate.TrainState, dict[str, jax.Array]]:
