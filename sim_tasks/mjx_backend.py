@@ -27,6 +27,14 @@ import numpy as np
 from sim_tasks import core
 
 
+def _to_device(x: np.ndarray):
+    """A host array as a device array by a plain transfer (``jnp.asarray`` of a NumPy array runs an identity program,
+    compiled once per shape); 64-bit dtypes become 32-bit as jax's defaults have them."""
+    import jax
+
+    return jax.device_put(x)
+
+
 class ContactOverflowError(RuntimeError):
     """A contact or constraint buffer overflowed: the physics would have dropped contacts."""
 
@@ -99,7 +107,6 @@ class MjxStepper:
         # the tests on a small CPU machine (numerics are the same float32 physics)
         opts = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True} if fast_compile else None
         self._frame = jax.jit(frame, compiler_options=opts) if opts else jax.jit(frame)
-        self._jnp = jnp
         self._mjx = mjx
         del adr
 
@@ -112,7 +119,6 @@ class MjxStepper:
         that all worlds share (contacts, constraint rows: ``naconmax`` / ``njmax`` in total), which stay unbatched."""
         import jax
 
-        jnp = self._jnp
         kw = {}
         if self.impl == "warp":
             kw = {"naconmax": self.naconmax, "njmax": self.njmax}
@@ -121,8 +127,8 @@ class MjxStepper:
         for f in ("qpos", "qvel", "act", "ctrl", "mocap_pos", "mocap_quat", "eq_active", "qacc_warmstart",
                   "xpos", "xquat", "xipos", "site_xpos", "site_xmat", "sensordata"):
             ref = getattr(d0, f)
-            fields[f] = jnp.asarray(np.stack([np.asarray(getattr(d, f)).reshape(ref.shape) for d in datas]),
-                                    dtype=ref.dtype)
+            fields[f] = _to_device(np.stack([np.asarray(getattr(d, f)).reshape(ref.shape) for d in datas])
+                                   .astype(ref.dtype))
         batched = jax.vmap(lambda f: d0.replace(**f))(fields)
         # committed device arrays, like the jitted step's outputs: otherwise the step compiles twice
         batched = jax.device_put(batched, jax.devices()[0])
@@ -152,15 +158,14 @@ class MjxStepper:
     # --------------------------------------------------------------- step
     def frame_args(self, state, new_target, grip, held, plan: core.FramePlan) -> tuple:
         """Device inputs of the jitted control step (``raw_frame``) for one :meth:`advance`."""
-        jnp = self._jnp
         d = state.data
         if self.env.ids.held_body >= 0:
             eq = np.asarray(d.eq_active).copy()
             eq[:, self.env.ids.grasp_eq] = held
-            d = d.replace(eq_active=jnp.asarray(eq))
+            d = d.replace(eq_active=_to_device(eq))
         # per-substep ramp fraction: constant within a sampling chunk, as the MuJoCo C path sets ctrl per chunk
-        return (d, jnp.asarray(state.target), jnp.asarray(new_target), jnp.asarray(state.grip_target),
-                jnp.asarray(grip), jnp.asarray(plan.substep_fracs), jnp.asarray(held))
+        return (d, *(_to_device(x) for x in (state.target, new_target, state.grip_target, grip, plan.substep_fracs,
+                                               held)))
 
     def raw_frame(self, *args):
         """The jitted control step on device arrays: (data, ft [B, SUBSTEPS, 6], view dict), nothing copied back."""

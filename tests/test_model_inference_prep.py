@@ -103,8 +103,9 @@ def test_pack_moves_only_norm_params_and_unpacks_exactly():
 
     cfg = mcfg.get_model_config("favla_tiny")
     fast = model.prepare_inference_params(model.init_params(cfg, jax.random.key(0)), cfg)
-    rng = np.random.default_rng(5)  # distinct values everywhere (no zero/one-initialised leaves); NumPy: no compiles
-    fast = jax.tree.map(lambda x: jnp.asarray(np.asarray(x) + rng.normal(size=x.shape).astype(x.dtype)), fast)
+    # distinct values everywhere (no zero/one-initialised leaves); NumPy + device_put: no compiles
+    rng = np.random.default_rng(5)
+    fast = jax.tree.map(lambda x: jax.device_put(np.asarray(x) + rng.normal(size=x.shape).astype(x.dtype)), fast)
     packed = packing.pack(fast)
     moved = [p for p, x in jax.tree_util.tree_flatten_with_path(fast)[0] if packing.is_norm_param(p, x)]
     assert len(moved) >= 2 * cfg.vlm.depth  # every layer's norms, at least

@@ -13,13 +13,13 @@ ls .wheels/sim
 # without what a GPU run does not load (tests, examples, the CPU JIT warp-clang.so), xz-compressed and split in three
 # parts (~26 MB each) under .wheels/warp, carried by consecutive calls to a warm machine (call_step.sh's warp_install).
 if [ "${1:-}" = "--warp" ]; then
-  tmp=$(mktemp -d); trap 'rm -rf "$tmp"' EXIT
+  ver=1.19.0 tmp=$(mktemp -d); trap 'rm -rf "$tmp"' EXIT
   python3 -m pip download -q --no-deps --only-binary=:all: --platform manylinux_2_28_x86_64 --platform any \
-    --python-version 3.12 --implementation cp -d "$tmp" "warp-lang==1.19.0"
+    --python-version 3.12 --implementation cp -d "$tmp" "warp-lang==$ver"
   python3 -m zipfile -e "$tmp"/warp_lang-*.whl "$tmp/site"
   rm -rf "$tmp/site/warp/tests" "$tmp/site/warp/examples" "$tmp/site/warp/bin/warp-clang.so"
   mkdir -p .wheels/warp && rm -f .wheels/warp/warp_pkg.tar.xz.part*
-  tar -C "$tmp/site" -cf - warp warp_lang-1.19.0.dist-info | xz -9 -T2 > "$tmp/warp_pkg.tar.xz"
+  tar -C "$tmp/site" -cf - warp warp_lang-$ver.dist-info | xz -9 -T2 > "$tmp/warp_pkg.tar.xz"
   split -n 3 -d "$tmp/warp_pkg.tar.xz" .wheels/warp/warp_pkg.tar.xz.part
   ls -la .wheels/warp
 fi
