@@ -9,7 +9,8 @@
 #   sim_model   the usb/gear sim row, then the model step (call_short.sh runs it)
 #   train       bench.train b8 + the largest batch, no remat;  train_remat  b8 with remat
 #   graphs      bench.model b1 under cuda_graphs
-#   model_train prefill command-buffer A/B at b1, then bench.train b8 + the largest batch (one start, two targets)
+#   model_train prefill command-buffer A/B at b1 (default, then prefill_no_graphs with denoise's suffix attention
+#               xla / pallas / pallas:4), then bench.train b8 + the largest batch (one start, three targets)
 #   sim_both    MJX-JAX then MJX-Warp, usb/gear at 4096 worlds (needs the .wheels/warp parts)
 # Carry .wheels/sim for the sim steps (experiments/gpu/fetch_sim_wheels.sh). sim_warp needs the three .wheels/warp
 # parts on the machine: carry part00 with an earlier call's .wheels/sim, part01 + part02 with this one (same warm
@@ -58,8 +59,9 @@ case "$step" in
   sim_model) sim_row 150 mjx_jax usb gear; echo "sim exit $?"; date -u +%FT%TZ; model_presets ;;
   train) bench_train 260 --batch-size 8 max --model-overrides remat=False ;;
   train_remat) bench_train 150 --batch-size 8 ;;
-  model_train) bench_model 200 --batch-sizes 1 --compiler-options default prefill_no_graphs; echo "model exit $?"
-    date -u +%FT%TZ; bench_train 300 --batch-size 8 max --model-overrides remat=False ;;
+  model_train) bench_model 90 --batch-sizes 1 --compiler-options default; echo "model exit $?"
+    bench_model 210 --batch-sizes 1 --compiler-options prefill_no_graphs --suffix-attention xla pallas pallas:4
+    echo "model exit $?"; date -u +%FT%TZ; bench_train 200 --batch-size 8 max --model-overrides remat=False ;;
   sim_both) SIM_PROFILE=1 sim_row 170 mjx_jax usb gear; echo "sim jax exit $?"; date -u +%FT%TZ
     warp_install && SIM_TASK_S=120 sim_row 300 mjx_warp usb gear ;;
   graphs) bench_model 150 --batch-sizes 1 --compiler-options cuda_graphs ;;

@@ -18,6 +18,7 @@ achieved GFLOP/s are added.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import itertools
 import os
@@ -29,6 +30,7 @@ from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from favla.bench import REPO, device_memory_stat, git_commit, merge_records, quantile
 from favla.models import config as mcfg
@@ -129,6 +131,7 @@ def bench_one(cfg: mcfg.ModelConfig, b: int, runs: int, warmup: int, params=None
     rec["compile_denoise_s"] = time.perf_counter() - t0
     rec["argument_buffers"] = {"prefill": packing.num_buffers(pp), "denoise": packing.num_buffers(dp)}
 
+    rec["_actions"] = np.asarray(c_denoise(dp, cache, obs, noise))  # for the cross-variant check; not written
     rec["prefill"] = time_fn(lambda: c_prefill(pp, obs), runs, warmup)
     rec["denoise"] = time_fn(lambda: c_denoise(dp, cache, obs, noise), runs, warmup)
     rec["cycles"] = _time_cycles(c_prefill, c_denoise, (pp, dp), obs, noise, sorted({1, *cycle_ns}), runs, warmup)
@@ -156,7 +159,7 @@ def bench_one(cfg: mcfg.ModelConfig, b: int, runs: int, warmup: int, params=None
 
 def _record_key(r: dict[str, Any]) -> tuple:
     return (r["config"], r["dtype"], r["batch_size"], r["device"], r.get("params_layout"), r.get("xla_flags"),
-            r.get("compiler_options", "default"))
+            r.get("compiler_options", "default"), r.get("suffix_attention", "xla"))
 
 
 def write_results(records: list[dict[str, Any]], out: pathlib.Path) -> None:
@@ -172,9 +175,9 @@ def markdown_table(records: list[dict[str, Any]]) -> str:
         "cycle n = prefill + n denoise calls, each call's actions copied to the host before the next (a control "
         "loop); cycle = cycle n=1.",
         "",
-        "| config | dtype | layout | compiler options | device | batch | prefill ms | denoise ms | cycle ms | "
-        "cycle n=1/4/8 ms | params MB | KV cache MB | XLA flags | commit | date |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| config | dtype | layout | compiler options | suffix attention | device | batch | prefill ms | denoise ms | "
+        "cycle ms | cycle n=1/4/8 ms | params MB | KV cache MB | XLA flags | commit | date |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in records:
         m = r["memory"]
@@ -182,7 +185,7 @@ def markdown_table(records: list[dict[str, Any]]) -> str:
         cyc_s = " / ".join(f"{cyc[k]['median_ms']:.1f}" for k in sorted(cyc, key=int)) if cyc else "-"
         lines.append(
             f"| {r['config']} | {r['dtype']} | {r.get('params_layout', '-')} | {r.get('compiler_options', 'default')} | "
-            f"{r['device']} | {r['batch_size']} | "
+            f"{r.get('suffix_attention', 'xla')} | {r['device']} | {r['batch_size']} | "
             f"{r['prefill']['median_ms']:.2f} | {r['denoise']['median_ms']:.2f} | {r['cycle']['median_ms']:.2f} | "
             f"{cyc_s} | {m['params_bytes'] / 1e6:.1f} | {m['kv_cache_bytes'] / 1e6:.2f} | "
             f"{r.get('xla_flags') or '-'} | {r.get('commit')} | {r['date'][:10]} |"
@@ -212,6 +215,10 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     parser.add_argument("--compiler-options", nargs="+", default=["default"], choices=sorted(PRESETS),
                         help="favla.xla_options presets to time, each at every batch size (cuda_graphs: XLA command "
                              "buffers)")
+    parser.add_argument("--suffix-attention", nargs="+", default=["xla"], type=_suffix_attention,
+                        help="denoise's attention over the KV cache, each timed at every preset and batch size: xla, "
+                             "pallas or pallas:SPLITS (favla.models.cached_attention); variants after the first "
+                             "also record their actions' largest difference from the first's")
     parser.add_argument("--profile", action="store_true",
                         help="also record a kernel summary of prefill and denoise (favla.bench.profile)")
     args = parser.parse_args(argv)
@@ -253,14 +260,32 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     records = []
     print(f"{'config':>14s} {'dtype':>9s} {'b':>3s} {'prefill ms':>11s} {'denoise ms':>11s} {'cycle ms':>9s} "
           f"{'compile s':>9s}  device={common['device']}")
-    for opt_name, b in itertools.product(args.compiler_options, args.batch_sizes):
-        rec = {**common, **bench_one(cfg, b, args.runs, args.warmup, params, tuple(args.cycle_n), args.profile,
-                                     opt_name, entry_params=not args.whole_params)}
+    first_actions: dict[tuple, np.ndarray] = {}
+    for (impl, splits), opt_name, b in itertools.product(args.suffix_attention, args.compiler_options,
+                                                          args.batch_sizes):
+        label = impl if impl == "xla" else f"{impl}:{splits}"
+        vcfg = dataclasses.replace(cfg, suffix_attention=impl, suffix_attention_splits=splits)
+        try:
+            one = bench_one(vcfg, b, args.runs, args.warmup, params, tuple(args.cycle_n), args.profile, opt_name,
+                            entry_params=not args.whole_params)
+        except Exception as e:  # a kernel that does not lower on this backend: report it, time the other variants
+            if impl == "xla":
+                raise
+            print(f"suffix attention {label}, batch {b}, {opt_name}: FAILED {type(e).__name__}: "
+                  f"{str(e)[:2000]}", flush=True)
+            continue
+        rec = {**common, "suffix_attention": label, **one}
+        actions = rec.pop("_actions")
+        ref = first_actions.setdefault((opt_name, b), actions)
+        if ref is not actions:
+            rec["actions_max_abs_diff_vs_first_variant"] = float(np.max(np.abs(actions - ref)))
         records.append(rec)
         cyc = "  ".join(f"n{k}={v['median_ms']:.1f}" for k, v in rec["cycles"].items())
         print(f"{args.config:>14s} {cfg.dtype:>9s} {b:>3d} {rec['prefill']['median_ms']:>11.2f} "
               f"{rec['denoise']['median_ms']:>11.2f} {rec['cycle']['median_ms']:>9.2f} "
-              f"{rec['compile_prefill_s'] + rec['compile_denoise_s']:>9.1f}  cycles ms: {cyc}  [{opt_name}]",
+              f"{rec['compile_prefill_s'] + rec['compile_denoise_s']:>9.1f}  cycles ms: {cyc}  [{opt_name}, {label}]"
+              + (f" actions vs first variant: max |diff| {rec['actions_max_abs_diff_vs_first_variant']:.3g}"
+                 if "actions_max_abs_diff_vs_first_variant" in rec else ""),
               flush=True)
         if "profile" in rec:
             for path, prof in rec["profile"].items():
@@ -275,6 +300,13 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     if not args.no_write:
         print(f"wrote {out} and {out.with_suffix('.md')}")
     return records
+
+
+def _suffix_attention(value: str) -> tuple[str, int]:
+    impl, _, splits = value.partition(":")
+    if impl not in ("xla", "pallas") or (splits and not splits.isdigit()) or (impl == "xla" and splits):
+        raise argparse.ArgumentTypeError(f"--suffix-attention: {value!r}; expected xla, pallas or pallas:SPLITS")
+    return impl, int(splits or 1)
 
 
 if __name__ == "__main__":

@@ -119,6 +119,10 @@ class ModelConfig:
     # and values are the same at every Euler step; take them from the first step and run only the H action tokens
     # after it (exact up to rounding; False recomputes them at every step, as training's layout does).
     cache_context_tokens: bool = True
+    # denoise: attention of the action tokens over the prefix KV cache as XLA's ops ("xla") or one Pallas kernel
+    # per layer-step ("pallas", favla.models.cached_attention; interpreted off CUDA), with its key splits.
+    suffix_attention: str = "xla"
+    suffix_attention_splits: int = 1
     lora: LoRAConfig | None = None
     # Variant flags (set from ``variant`` by get_model_config; overridable for experiments).
     use_prefix_force: bool = True
@@ -149,6 +153,10 @@ class ModelConfig:
             raise ValueError("padded_action_dim must be >= action_dim and state_dim")
         if self.adapter_layers is not None and any(not 0 <= i < self.expert.depth for i in self.adapter_layers):
             raise ValueError(f"adapter_layers: indices must lie in [0, {self.expert.depth})")
+        if self.suffix_attention not in ("xla", "pallas"):
+            raise ValueError(f"suffix_attention: expected 'xla' or 'pallas', got {self.suffix_attention!r}")
+        if self.suffix_attention_splits < 1:
+            raise ValueError(f"suffix_attention_splits: expected >= 1, got {self.suffix_attention_splits}")
         if self.use_variance_head and self.variance_readout_layers > self.vlm.depth:
             raise ValueError("variance_readout_layers must be <= vlm.depth")
 

@@ -92,7 +92,7 @@ from jaxtyping import Array, Bool, Float
 
 from favla import types
 from favla.models import force as force_mod
-from favla.models import heads, init, lora, packing, transformer as tfm, vision
+from favla.models import cached_attention, heads, init, lora, packing, transformer as tfm, vision
 from favla.models.config import ModelConfig
 from favla.types import Batch, InputError, Observation, PyTree
 
@@ -511,20 +511,24 @@ def _velocity_cached(params, cfg, cache: PrefixCache, ctx: _SuffixContext, x_t, 
         hook=hook,
         hook_xs=hook_xs,
         remat=False,
+        attn_impl=cfg.suffix_attention,
+        attn_splits=cfg.suffix_attention_splits,
     )
     v = _action_out(params, cfg, out, cache.forcevla)
     return (v, kv) if with_kv else v
 
 
-def _with_context_cached(cache: PrefixCache, ctx: _SuffixContext, kv: tuple[Array, Array]):
+def _with_context_cached(cache: PrefixCache, ctx: _SuffixContext, kv: tuple[Array, Array], pad_to: int = 1):
     """(cache, ctx) for the Euler steps after the first: the context tokens' keys/values (the first ``n_ctx`` of
     the suffix's ``kv``) appended to the prefix cache as always-visible keys, and no context tokens left to embed.
     The action tokens keep their RoPE positions (prefix length + n_ctx + j) and see the same keys in the same
-    order, so the velocity is the one the full suffix gives."""
+    order, so the velocity is the one the full suffix gives. ``pad_to``: masked zero keys appended up to a multiple
+    of it (the Pallas kernel's key block; no output changes)."""
     n = ctx.tokens.shape[1]
     k = jnp.concatenate([cache.k, kv[0][:, :, :n].astype(cache.k.dtype)], axis=2)
     v = jnp.concatenate([cache.v, kv[1][:, :, :n].astype(cache.v.dtype)], axis=2)
     mask = jnp.concatenate([cache.prefix_mask, jnp.ones((cache.prefix_mask.shape[0], n), bool)], axis=1)
+    k, v, mask = cached_attention.pad_cache(k, v, mask, pad_to)
     ctx = ctx.replace(tokens=ctx.tokens[:, :0], ar=())
     return cache.replace(k=k, v=v, prefix_mask=mask), ctx
 
@@ -636,7 +640,10 @@ def denoise(
         # the H action tokens alone against them (one token fewer per matmul at every layer and step).
         v1, kv = _velocity_cached(params, cfg, cache, ctx, x1, jnp.ones((b,), jnp.float32), with_kv=True)
         x1 = _euler_update(cfg, x1, v1)
-        cache, ctx = _with_context_cached(cache, ctx, kv)
+        kernel = cfg.suffix_attention == "pallas" and cached_attention.supported(
+            cfg.action_horizon, cfg.expert.head_dim, cached_attention.BLOCK_K)
+        pad = cached_attention.BLOCK_K if kernel else 1
+        cache, ctx = _with_context_cached(cache, ctx, kv, pad)
         first = 1
     x0 = euler_integrate(lambda x, t: _velocity_cached(params, cfg, cache, ctx, x, t), x1, cfg,
                          unroll=is_prepared(params), first_step=first)

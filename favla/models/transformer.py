@@ -35,7 +35,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-from favla.models import init, lora
+from favla.models import cached_attention, init, lora
 from favla.models.config import GemmaConfig
 
 BIG_NEG = -2.3819763e38  # the same large negative logit openpi/big_vision use for masked positions
@@ -89,6 +89,10 @@ def attention(
     probs = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
     out = jnp.einsum("bkgts,bskh->btkgh", probs, v)
     return out.reshape(b, t, n, h)
+
+
+ATTENTION_IMPLS = ("xla", "pallas")
+"""``forward``'s attention over a KV cache: XLA's ops, or the :mod:`cached_attention` kernel where it applies."""
 
 
 # ------------------------------------------------------------------------------------------------------------ init
@@ -207,6 +211,8 @@ def forward(
     hook_xs: Any = None,
     collect_index: int | None = None,
     remat: bool = False,
+    attn_impl: str = "xla",
+    attn_splits: int = 1,
 ) -> tuple[list[Array | None], tuple[Array, Array], Array | None]:
     """Run the shared-attention decoder over the tokens of the experts that are present.
 
@@ -223,15 +229,38 @@ def forward(
         layers then run as straight-line code.
       collect_index: if set, also return expert 0's hidden state at that sequence index after every layer,
         ``[depth, b, d_0]`` (the variance token's read-out).
+      attn_impl: ``"pallas"`` runs the attention over ``kv_cache`` as one :mod:`cached_attention` kernel (cache read
+        in place, no concatenation) when the layers are per-layer lists and the shapes suit the kernel
+        (:func:`cached_attention.supported`); otherwise, and with ``"xla"``, XLA's ops. Same math either way.
+      attn_splits: the kernel's key splits (``cached_attention.cached_attention``'s ``num_splits``).
 
     Returns:
       (final-normed outputs per expert (None where absent), (k, v) of the new tokens stacked over depth, collected).
     """
+    if attn_impl not in ATTENTION_IMPLS:
+        raise ValueError(f"forward: attn_impl={attn_impl!r}; expected one of {ATTENTION_IMPLS}")
     present = [i for i, e in enumerate(embeds) if e is not None]
     lens = [embeds[i].shape[1] for i in present]
     last = present[-1]
     depth = cfgs[present[0]].depth
     head_dim = cfgs[present[0]].head_dim
+    layer_params = tuple(experts[i]["layers"] for i in present)
+    unrolled = isinstance(layer_params[0], list)
+    kernel = (attn_impl == "pallas" and unrolled and kv_cache is not None
+              and cached_attention.supported(sum(lens), head_dim, kv_cache[0].shape[2]))
+    if kernel:  # one bias for all layers; the kernel reads each layer's cache slice in place
+        s_cache = kv_cache[0].shape[2]
+        bias_cache = cached_attention.mask_to_bias(mask[..., :s_cache])
+        bias_new = cached_attention.mask_to_bias(mask[..., s_cache:])
+
+    def attend(q, k, v, cache_l):
+        if isinstance(cache_l, int):  # the kernel path: cache_l is the layer index into the stacked cache
+            return cached_attention.cached_attention(q, k, v, kv_cache[0], kv_cache[1], bias_cache, bias_new,
+                                                     layer=cache_l, num_splits=attn_splits)
+        if cache_l is not None:
+            k = jnp.concatenate([cache_l[0].astype(k.dtype), k], axis=1)
+            v = jnp.concatenate([cache_l[1].astype(v.dtype), v], axis=1)
+        return attention(q, k, v, mask)
 
     def layer(xs, scanned):
         lps, cache_l, hook_l = scanned
@@ -247,10 +276,7 @@ def forward(
         v = jnp.concatenate(vs, axis=1)
         q = q * jnp.asarray(head_dim**-0.5, q.dtype)
         new_kv = (k, v)
-        if cache_l is not None:
-            k = jnp.concatenate([cache_l[0].astype(k.dtype), k], axis=1)
-            v = jnp.concatenate([cache_l[1].astype(v.dtype), v], axis=1)
-        out = attention(q, k, v, mask)
+        out = attend(q, k, v, cache_l)
         splits = [sum(lens[: j + 1]) for j in range(len(lens) - 1)]
         outs = jnp.split(out, splits, axis=1) if splits else [out]
         new_xs = list(xs)
@@ -265,16 +291,15 @@ def forward(
 
     if remat:
         layer = jax.checkpoint(layer)
-    layer_params = tuple(experts[i]["layers"] for i in present)
     xs0 = [e for e in embeds]
-    if isinstance(layer_params[0], list):
+    if unrolled:
         # Per-layer params (``model.prepare_inference_params``): straight-line layers, each reading its own weight
         # buffers. With the stacked form XLA copies every layer's weight slice out of the stack before its matmuls
         # (H100 profile: 900 copies, ~5 ms of a 32 ms denoise call); unrolling the scan alone does not avoid them
         # (experiments/gpu/NOTES.md).
         xs, kvs, cols = xs0, [], []
         for l in range(depth):
-            cache_l = None if kv_cache is None else (kv_cache[0][l], kv_cache[1][l])
+            cache_l = l if kernel else None if kv_cache is None else (kv_cache[0][l], kv_cache[1][l])
             hook_l = None if hook_xs is None else tuple(None if t is None else _layer_slice(t, l) for t in hook_xs)
             xs, (new_kv, col) = layer(xs, (tuple(lp[l] for lp in layer_params), cache_l, hook_l))
             kvs.append(new_kv)

@@ -1,0 +1,193 @@
+"""The action expert's attention over the prefix KV cache as one Pallas (Triton) kernel.
+
+Why a kernel: at batch 1 a ``denoise`` layer-step attends 32 action tokens to ~570 cached keys. XLA runs that as
+about ten small kernels (the cache/new-token K and V concatenations, the QK product, the mask select, softmax's
+max / exp / sum / scale, the PV product), each 1.6-3.4 us on an H100 and latency-bound: ~19 us of a ~72 us
+layer-step in call 3's profile (experiments/results/gpu_full.md). This kernel reads the cached keys and values
+in place (the layer's slice of the stacked cache, no concatenation) and the new tokens' separately, and does the
+masked softmax and both products in registers: flash attention's online softmax, one program per (batch row,
+query head, key split).
+
+Math: ``softmax(q k^T + bias) v`` over the keys ``[cache ; new]``, exactly what :func:`transformer.attention` gives
+for the mask the bias encodes (``0`` where visible, :data:`BIG_NEG` where not); logits, softmax and accumulation
+in float32. ``q`` is already scaled and RoPE'd.
+
+Shapes the Triton backend needs (:func:`supported`): the query and key-block lengths and the head dimension are
+powers of two (>= 16) and the cache length is a multiple of the key block (``pad_cache`` pads it once per call).
+On backends other than CUDA the kernel runs in Pallas' interpreter (for tests; slow).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+from jax.experimental import pallas as pl
+from jaxtyping import Array, Bool, Float
+
+BIG_NEG = -2.3819763e38  # transformer.BIG_NEG: finite, so fully masked blocks give exp(0) = 1, never NaN
+BLOCK_K = 64
+"""Keys per inner step: [32, 256] x [256, 64] logits and a [64, 256] value block per iteration."""
+
+_SQ = getattr(pl, "squeezed", None)  # a size-1 block dimension dropped from the kernel's view
+
+
+def _pow2(n: int) -> bool:
+    return n >= 16 and n & (n - 1) == 0
+
+
+def supported(t: int, head_dim: int, cache_len: int, block_k: int = BLOCK_K) -> bool:
+    """Whether the kernel takes these shapes (else the caller uses XLA's attention)."""
+    return _pow2(t) and _pow2(head_dim) and _pow2(block_k) and cache_len % block_k == 0 and cache_len > 0
+
+
+def pad_cache(k: Array, v: Array, valid: Bool[Array, "b s"], block_k: int = BLOCK_K, axis: int = 2):
+    """Zero keys/values and ``False`` validity appended along ``axis`` (the sequence axis of the stacked cache
+    ``[depth, b, s, kv, h]``) up to a multiple of ``block_k``; masked keys change no output."""
+    s = k.shape[axis]
+    extra = -s % block_k
+    if not extra:
+        return k, v, valid
+    widths = [(0, 0)] * k.ndim
+    widths[axis] = (0, extra)
+    return jnp.pad(k, widths), jnp.pad(v, widths), jnp.pad(valid, ((0, 0), (0, extra)))
+
+
+def mask_to_bias(mask: Bool[Array, "b t s"]) -> Float[Array, "b t s"]:
+    """Additive float32 logit bias of a boolean attention mask (computed once per call, shared by every layer)."""
+    return jnp.where(mask, 0.0, BIG_NEG).astype(jnp.float32)
+
+
+def _kernel(q_ref, kc_ref, vc_ref, kn_ref, vn_ref, bc_ref, bn_ref, *out_refs, block_k: int, chunks: int,
+            num_splits: int):
+    split = pl.program_id(2)
+    q = q_ref[...]
+    t, h = q.shape
+
+    def update(carry, k, v, bias):
+        m, l, acc = carry
+        s = jax.lax.dot_general(q, k, (((1,), (1,)), ((), ())), preferred_element_type=jnp.float32) + bias
+        m_new = jnp.maximum(m, jnp.max(s, axis=1))
+        alpha = jnp.exp(m - m_new)
+        p = jnp.exp(s - m_new[:, None])
+        l = alpha * l + jnp.sum(p, axis=1)
+        acc = alpha[:, None] * acc + jnp.dot(p.astype(v.dtype), v, preferred_element_type=jnp.float32)
+        return m_new, l, acc
+
+    carry = (jnp.full((t,), BIG_NEG, jnp.float32), jnp.zeros((t,), jnp.float32), jnp.zeros((t, h), jnp.float32))
+    # The new tokens belong to split 0 (other splits see them fully masked): every query sees at least itself, so
+    # split 0's running max is a real logit, and a split whose keys are all masked gets weight 0 in the combine.
+    own = jnp.where(split == 0, 0.0, BIG_NEG).astype(jnp.float32)
+    carry = update(carry, kn_ref[...].astype(q.dtype), vn_ref[...].astype(q.dtype), bn_ref[...] + own)
+    per_split = chunks // num_splits
+
+    def body(i, carry):
+        start = pl.multiple_of((split * per_split + i) * block_k, block_k)
+        sl = pl.ds(start, block_k)
+        return update(carry, kc_ref[sl, :].astype(q.dtype), vc_ref[sl, :].astype(q.dtype), bc_ref[:, sl])
+
+    m, l, acc = jax.lax.fori_loop(0, per_split, body, carry)
+    if num_splits == 1:
+        (o_ref,) = out_refs
+        o_ref[...] = (acc / l[:, None]).astype(o_ref.dtype)
+    else:
+        acc_ref, m_ref, l_ref = out_refs
+        acc_ref[...] = acc
+        m_ref[...] = m
+        l_ref[...] = l
+
+
+def _splits(chunks: int, num_splits: int) -> int:
+    """The largest divisor of ``chunks`` not above ``num_splits`` (each split runs the same number of blocks)."""
+    return max(d for d in range(1, min(num_splits, chunks) + 1) if chunks % d == 0)
+
+
+@functools.partial(jax.jit, static_argnames=("layer", "block_k", "num_splits", "interpret", "num_warps"))
+def cached_attention(
+    q: Float[Array, "b t n h"],
+    k_new: Float[Array, "b t kv h"],
+    v_new: Float[Array, "b t kv h"],
+    k_cache: Float[Array, "depth b s kv h"],
+    v_cache: Float[Array, "depth b s kv h"],
+    bias_cache: Float[Array, "b t s"],
+    bias_new: Float[Array, "b t t"],
+    *,
+    layer: int,
+    block_k: int = BLOCK_K,
+    num_splits: int = 1,
+    interpret: bool | None = None,
+    num_warps: int = 4,
+) -> Float[Array, "b t n h"]:
+    """Attention of the new tokens' queries over ``[cache layer ; new tokens]``; output in ``q``'s dtype.
+
+    ``k_cache``/``v_cache`` are the whole stacked cache: the kernel reads layer ``layer``'s slice in place.
+    ``num_splits`` > 1 splits the cached keys over more programs (flash-decoding) and merges the partial softmaxes
+    with a small XLA reduction; 1 keeps it one kernel. Grouped-query heads (``n`` a multiple of ``kv``) share
+    their group's keys.
+    """
+    b, t, n, h = q.shape
+    depth, _, s, kvh, _ = k_cache.shape
+    if not supported(t, h, s, block_k):
+        raise ValueError(f"cached_attention: q [b, t={t}, n, h={h}] with a cache of length {s}: need t, h, "
+                         f"block_k={block_k} powers of two >= 16 and the cache length a multiple of block_k "
+                         "(pad_cache)")
+    if not 0 <= layer < depth:
+        raise ValueError(f"cached_attention: layer={layer} outside the cache's depth {depth}")
+    for name, x, want in (("k_new", k_new, (b, t, kvh, h)), ("v_new", v_new, (b, t, kvh, h)),
+                          ("v_cache", v_cache, k_cache.shape), ("bias_cache", bias_cache, (b, t, s)),
+                          ("bias_new", bias_new, (b, t, t))):
+        if x.shape != want:
+            raise ValueError(f"cached_attention: {name} has shape {x.shape}, expected {want}")
+    if n % kvh:
+        raise ValueError(f"cached_attention: {n} query heads do not group over {kvh} kv heads")
+    g = n // kvh
+    chunks = s // block_k
+    splits = _splits(chunks, num_splits)
+    if interpret is None:
+        interpret = jax.default_backend() != "gpu"
+
+    in_specs = [
+        pl.BlockSpec((_SQ, t, _SQ, h), lambda bi, hi, si: (bi, 0, hi, 0)),
+        pl.BlockSpec((_SQ, _SQ, s, _SQ, h), lambda bi, hi, si: (layer, bi, 0, hi // g, 0)),
+        pl.BlockSpec((_SQ, _SQ, s, _SQ, h), lambda bi, hi, si: (layer, bi, 0, hi // g, 0)),
+        pl.BlockSpec((_SQ, t, _SQ, h), lambda bi, hi, si: (bi, 0, hi // g, 0)),
+        pl.BlockSpec((_SQ, t, _SQ, h), lambda bi, hi, si: (bi, 0, hi // g, 0)),
+        pl.BlockSpec((_SQ, t, s), lambda bi, hi, si: (bi, 0, 0)),
+        pl.BlockSpec((_SQ, t, t), lambda bi, hi, si: (bi, 0, 0)),
+    ]
+    if splits == 1:
+        out_shape = [jax.ShapeDtypeStruct((b, t, n, h), q.dtype)]
+        out_specs = [pl.BlockSpec((_SQ, t, _SQ, h), lambda bi, hi, si: (bi, 0, hi, 0))]
+    else:
+        out_shape = [jax.ShapeDtypeStruct((b, splits, t, n, h), jnp.float32),
+                     jax.ShapeDtypeStruct((b, splits, n, t), jnp.float32),
+                     jax.ShapeDtypeStruct((b, splits, n, t), jnp.float32)]
+        out_specs = [pl.BlockSpec((_SQ, _SQ, t, _SQ, h), lambda bi, hi, si: (bi, si, 0, hi, 0)),
+                     pl.BlockSpec((_SQ, _SQ, _SQ, t), lambda bi, hi, si: (bi, si, hi, 0)),
+                     pl.BlockSpec((_SQ, _SQ, _SQ, t), lambda bi, hi, si: (bi, si, hi, 0))]
+    params = {} if interpret else {"compiler_params": _triton_params(num_warps)}
+    outs = pl.pallas_call(
+        functools.partial(_kernel, block_k=block_k, chunks=chunks, num_splits=splits),
+        grid=(b, n, splits),
+        in_specs=in_specs,
+        out_specs=out_specs,
+        out_shape=out_shape,
+        interpret=interpret,
+        name="favla_cached_attention",
+        **params,
+    )(q, k_cache, v_cache, k_new, v_new, bias_cache, bias_new)
+    if splits == 1:
+        return outs[0]
+    acc, m, l = outs  # merge the splits' partial softmaxes: weights exp(m_i - max_i m_i)
+    w = jnp.exp(m - jnp.max(m, axis=1, keepdims=True))  # [b, splits, n, t]
+    denom = jnp.sum(w * l, axis=1)  # [b, n, t]
+    w_t = jnp.swapaxes(w, 2, 3)[..., None]  # [b, splits, t, n, 1]
+    out = jnp.sum(w_t * acc, axis=1) / jnp.swapaxes(denom, 1, 2)[..., None]
+    return out.astype(q.dtype)
+
+
+def _triton_params(num_warps: int):
+    from jax.experimental.pallas import triton as plgpu
+
+    return plgpu.CompilerParams(num_warps=num_warps, num_stages=2)

@@ -1,0 +1,89 @@
+"""favla.models.cached_attention: the Pallas kernel (interpreted on the CPU) is the model's attention."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from favla.models import cached_attention as ca
+from favla.models import config, model, testing
+from favla.models import transformer as tfm
+
+
+def _inputs(b=2, t=16, n=4, kv=2, h=16, s=128, depth=3, seed=0, dtype=jnp.float32):
+    r = np.random.default_rng(seed)
+    arr = lambda *shape: jnp.asarray(r.normal(size=shape), dtype)  # noqa: E731
+    q, kn, vn = arr(b, t, n, h), arr(b, t, kv, h), arr(b, t, kv, h)
+    kc, vc = arr(depth, b, s, kv, h), arr(depth, b, s, kv, h)
+    valid = r.random((b, s)) > 0.3
+    valid[1, :70] = False  # row 1: a whole 64-key block masked, and part of the next
+    new = np.tril(np.ones((t, t), bool))[None].repeat(b, 0)  # causal among the new tokens
+    mask = jnp.asarray(np.concatenate([np.broadcast_to(valid[:, None, :], (b, t, s)), new], -1))
+    return q, kn, vn, kc, vc, mask
+
+
+@pytest.mark.parametrize("splits", [1, 2, 3])
+def test_kernel_equals_masked_softmax_attention(splits):
+    """Any key split (3 does not divide the 2 blocks: the largest divisor is used), GQA, masked blocks, causal new
+    tokens: the output is transformer.attention's over the concatenated keys."""
+    q, kn, vn, kc, vc, mask = _inputs()
+    s = kc.shape[2]
+    for layer in (0, 2):
+        want = tfm.attention(q, jnp.concatenate([kc[layer], kn], 1), jnp.concatenate([vc[layer], vn], 1), mask)
+        got = ca.cached_attention(q, kn, vn, kc, vc, ca.mask_to_bias(mask[..., :s]), ca.mask_to_bias(mask[..., s:]),
+                                  layer=layer, num_splits=splits)
+        assert got.shape == want.shape and got.dtype == q.dtype
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-5)
+
+
+def test_pad_cache_changes_nothing():
+    q, kn, vn, kc, vc, mask = _inputs(s=100)
+    valid = mask[:, 0, :100]
+    kp, vp, validp = ca.pad_cache(kc, vc, valid)
+    assert kp.shape[2] == 128 and not bool(validp[:, 100:].any())
+    assert ca.pad_cache(kp, vp, validp)[0] is kp  # already a multiple: returned as is
+    maskp = jnp.concatenate([jnp.broadcast_to(validp[:, None, :], (2, 16, 128)), mask[..., 100:]], -1)
+    want = tfm.attention(q, jnp.concatenate([kc[1], kn], 1), jnp.concatenate([vc[1], vn], 1), mask)
+    got = ca.cached_attention(q, kn, vn, kp, vp, ca.mask_to_bias(maskp[..., :128]), ca.mask_to_bias(maskp[..., 128:]),
+                              layer=1)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-5)
+
+
+def test_kernel_rejects_shapes_it_cannot_take():
+    q, kn, vn, kc, vc, mask = _inputs()
+    bc, bn = ca.mask_to_bias(mask[..., :128]), ca.mask_to_bias(mask[..., 128:])
+    with pytest.raises(ValueError, match="cache length a multiple of block_k"):
+        ca.cached_attention(q, kn, vn, kc[:, :, :100], vc[:, :, :100], bc[..., :100], bn, layer=0)
+    with pytest.raises(ValueError, match="layer=3 outside"):
+        ca.cached_attention(q, kn, vn, kc, vc, bc, bn, layer=3)
+    with pytest.raises(ValueError, match="bias_new has shape"):
+        ca.cached_attention(q, kn, vn, kc, vc, bc, bn[:, :8], layer=0)
+    assert not ca.supported(33, 256, 576) and not ca.supported(32, 256, 570) and ca.supported(32, 256, 576)
+
+
+@pytest.mark.parametrize("variant", ["favla", "ta_vla"])
+def test_denoise_with_the_kernel_gives_the_same_actions(variant):
+    """End to end: prepared params, the later Euler steps through the kernel (checked in the jaxpr), the cache
+    padded to the key block; actions equal XLA's attention path's."""
+    cfg = config.get_model_config(f"{variant}_tiny", action_horizon=16)
+    params = model.prepare_inference_params(model.init_params(cfg, jax.random.key(0)), cfg)
+    obs = testing.make_obs(cfg, 2)
+    cache = jax.jit(model.prefill, static_argnums=1)(params, cfg, obs)
+    noise = model.make_noise(cfg, jax.random.key(1), 2)
+    outs = {}
+    for impl, splits in (("xla", 1), ("pallas", 1), ("pallas", 2)):
+        c = dataclasses.replace(cfg, suffix_attention=impl, suffix_attention_splits=splits)
+        fn = lambda p, k, o, n, c=c: model.denoise(p, c, k, o, n)  # noqa: E731
+        assert ("pallas_call" in str(jax.make_jaxpr(fn)(params, cache, obs, noise))) == (impl == "pallas")
+        outs[impl, splits] = np.asarray(jax.jit(fn)(params, cache, obs, noise))
+    for key, out in outs.items():
+        np.testing.assert_allclose(out, outs["xla", 1], rtol=1e-5, atol=1e-5, err_msg=str(key))
+
+
+def test_config_rejects_unknown_suffix_attention():
+    with pytest.raises(ValueError, match="suffix_attention"):
+        config.get_model_config("favla_tiny", suffix_attention="cudnn")
+    with pytest.raises(ValueError, match="suffix_attention_splits"):
+        config.get_model_config("favla_tiny", suffix_attention_splits=0)
