@@ -21,6 +21,7 @@ from favla.models import config as mcfg
 
 REPO = pathlib.Path(__file__).resolve().parents[2]
 OUT = REPO / "experiments" / "results" / "gpu_full.json"
+ACTIONS_TOL = 0.05  # max |actions - first variant's| (normalized units, bf16 model) for a run to count
 TARGETS = {"prefill_ms": 8.0, "denoise_ms": 4.0, "train_samples_per_s": 50.0}
 
 
@@ -28,25 +29,36 @@ def _load(path: pathlib.Path):
     return json.loads(path.read_text()) if path.is_file() else None
 
 
+def _variant(r: dict) -> str:
+    """``preset`` or ``preset+suffix attention`` (the latter where it is not XLA's)."""
+    att = r.get("suffix_attention", "xla")
+    return r.get("compiler_options", "default") + ("" if att == "xla" else f"+{att}")
+
+
 def build(call_dir: pathlib.Path, label: str, command: str, previous: dict | None) -> dict:
     roof = _load(call_dir / "roofline.json")
     tf, bw = roof["matmul"]["tflops"], roof["copy"]["tb_s"]
     recs = [r for r in _load(call_dir / "bench_model_gpu.json") if r["batch_size"] == 1]
-    best = min(recs, key=lambda r: r["cycles"]["4"]["median_ms"])
+    # a variant whose actions drift from the first variant's (bf16 rounding aside) cannot be the best run
+    ok = [r for r in recs if r.get("actions_max_abs_diff_vs_first_variant", 0.0) <= ACTIONS_TOL]
+    best = min(ok, key=lambda r: r["cycles"]["4"]["median_ms"])
     cfg = mcfg.get_model_config(best["config"], dtype=best["dtype"], param_dtype=best["dtype"])
     rep = flops.report(cfg, [1], tf, bw)["paths"]["1"]
     out = {
         "card": roof["device"], "commit": best["commit"], "date": best["date"], "command": command,
         "call": label, "params_layout": best.get("params_layout"), "compiler_options": best.get("compiler_options"),
+        "suffix_attention": best.get("suffix_attention", "xla"),
         "matmul_tflops": tf, "hbm_tb_s": bw,
         "prefill_ms": best["prefill"]["median_ms"], "denoise_ms": best["denoise"]["median_ms"],
         "cycle_ms_n4": best["cycles"]["4"]["median_ms"],
         "cycle_ms": {k: v["median_ms"] for k, v in best["cycles"].items()},
         "floors_ms_this_card": {"prefill_b1": rep["prefill"]["floor_ms"], "denoise_b1": rep["denoise"]["floor_ms"],
                                 **{f"cycle_n{n}_b1": rep[f"cycle_n{n}"]["floor_ms"] for n in (1, 4, 8)}},
-        "presets_b1": {r.get("compiler_options", "default"): {"prefill_ms": r["prefill"]["median_ms"],
-                                                             "denoise_ms": r["denoise"]["median_ms"],
-                                                             "cycle_ms_n4": r["cycles"]["4"]["median_ms"]}
+        "presets_b1": {_variant(r): {"prefill_ms": r["prefill"]["median_ms"],
+                                     "denoise_ms": r["denoise"]["median_ms"],
+                                     "cycle_ms_n4": r["cycles"]["4"]["median_ms"],
+                                     "actions_max_abs_diff_vs_first_variant":
+                                         r.get("actions_max_abs_diff_vs_first_variant")}
                        for r in recs},
         "targets": TARGETS,
     }
