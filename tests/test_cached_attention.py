@@ -87,3 +87,23 @@ def test_config_rejects_unknown_suffix_attention():
         config.get_model_config("favla_tiny", suffix_attention="cudnn")
     with pytest.raises(ValueError, match="suffix_attention_splits"):
         config.get_model_config("favla_tiny", suffix_attention_splits=0)
+
+
+def test_full_size_denoise_lowers_to_triton_kernels_for_cuda():
+    """The Triton lowering (not the interpreter) at favla_full's shapes, checked without a GPU: denoise lowered for
+    CUDA holds one Triton kernel per expert layer (the later Euler steps call them; 565 cached keys padded to 576)."""
+    cfg = config.get_model_config("favla_full", dtype="bfloat16", param_dtype="bfloat16", suffix_attention="pallas",
+                                  suffix_attention_splits=4)
+
+    def parts(k):
+        fast = model.prepare_inference_params(model.init_params(cfg, k), cfg)
+        return model.entry_params(fast, "prefill"), model.entry_params(fast, "denoise")
+
+    pre_p, den_p = jax.eval_shape(parts, jax.random.key(0))
+    obs = jax.eval_shape(lambda: testing.make_obs(cfg, 1))
+    cache = jax.eval_shape(lambda p, o: model.prefill(p, cfg, o), pre_p, obs)
+    noise = jax.ShapeDtypeStruct((1, cfg.action_horizon, cfg.action_dim), jnp.float32)
+    text = jax.jit(model.denoise, static_argnums=1).trace(den_p, cfg, cache, obs, noise).lower(
+        lowering_platforms=("cuda",)).as_text()
+    assert text.count("xla.gpu.triton") == cfg.expert.depth
+    assert "tensor<18x1x576x1x256xbf16>" in text

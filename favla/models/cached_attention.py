@@ -14,7 +14,9 @@ in float32. ``q`` is already scaled and RoPE'd.
 
 Shapes the Triton backend needs (:func:`supported`): the query and key-block lengths and the head dimension are
 powers of two (>= 16) and the cache length is a multiple of the key block (``pad_cache`` pads it once per call).
-On backends other than CUDA the kernel runs in Pallas' interpreter (for tests; slow).
+Lowered for CUDA it is a Triton kernel; for any other platform it runs in Pallas' interpreter (tests, slow). Lowering
+for CUDA works on a machine without a GPU (``jit(...).trace(...).lower(lowering_platforms=("cuda",))``), which is
+how the tests check the Triton lowering at the full model's shapes.
 """
 
 from __future__ import annotations
@@ -78,7 +80,7 @@ def _kernel(q_ref, kc_ref, vc_ref, kn_ref, vn_ref, bc_ref, bn_ref, *out_refs, bl
     carry = (jnp.full((t,), BIG_NEG, jnp.float32), jnp.zeros((t,), jnp.float32), jnp.zeros((t, h), jnp.float32))
     # The new tokens belong to split 0 (other splits see them fully masked): every query sees at least itself, so
     # split 0's running max is a real logit, and a split whose keys are all masked gets weight 0 in the combine.
-    own = jnp.where(split == 0, 0.0, BIG_NEG).astype(jnp.float32)
+    own = (split != 0).astype(jnp.float32) * BIG_NEG
     carry = update(carry, kn_ref[...].astype(q.dtype), vn_ref[...].astype(q.dtype), bn_ref[...] + own)
     per_split = chunks // num_splits
 
@@ -144,8 +146,6 @@ def cached_attention(
     g = n // kvh
     chunks = s // block_k
     splits = _splits(chunks, num_splits)
-    if interpret is None:
-        interpret = jax.default_backend() != "gpu"
 
     in_specs = [
         pl.BlockSpec((_SQ, t, _SQ, h), lambda bi, hi, si: (bi, 0, hi, 0)),
@@ -166,17 +166,25 @@ def cached_attention(
         out_specs = [pl.BlockSpec((_SQ, _SQ, t, _SQ, h), lambda bi, hi, si: (bi, si, 0, hi, 0)),
                      pl.BlockSpec((_SQ, _SQ, _SQ, t), lambda bi, hi, si: (bi, si, hi, 0)),
                      pl.BlockSpec((_SQ, _SQ, _SQ, t), lambda bi, hi, si: (bi, si, hi, 0))]
-    params = {} if interpret else {"compiler_params": _triton_params(num_warps)}
-    outs = pl.pallas_call(
-        functools.partial(_kernel, block_k=block_k, chunks=chunks, num_splits=splits),
-        grid=(b, n, splits),
-        in_specs=in_specs,
-        out_specs=out_specs,
-        out_shape=out_shape,
-        interpret=interpret,
-        name="favla_cached_attention",
-        **params,
-    )(q, k_cache, v_cache, k_new, v_new, bias_cache, bias_new)
+
+    def call(interp: bool, *operands):
+        return pl.pallas_call(
+            functools.partial(_kernel, block_k=block_k, chunks=chunks, num_splits=splits),
+            grid=(b, n, splits),
+            in_specs=in_specs,
+            out_specs=out_specs,
+            out_shape=out_shape,
+            interpret=interp,
+            name="favla_cached_attention",
+            **({} if interp else {"compiler_params": _triton_params(num_warps)}),
+        )(*operands)
+
+    operands = (q, k_cache, v_cache, k_new, v_new, bias_cache, bias_new)
+    if interpret is None:  # chosen when lowering: Triton for CUDA, the interpreter elsewhere
+        outs = jax.lax.platform_dependent(*operands, cuda=functools.partial(call, False),
+                                          default=functools.partial(call, True))
+    else:
+        outs = call(interpret, *operands)
     if splits == 1:
         return outs[0]
     acc, m, l = outs  # merge the splits' partial softmaxes: weights exp(m_i - max_i m_i)
