@@ -60,8 +60,9 @@ case "$step" in
   train) bench_train 260 --batch-size 8 max --model-overrides remat=False ;;
   train_remat) bench_train 150 --batch-size 8 ;;
   model_train) bench_model 90 --batch-sizes 1 --compiler-options default; echo "model exit $?"
-    bench_model 210 --batch-sizes 1 --compiler-options prefill_no_graphs --suffix-attention xla pallas pallas:4
-    echo "model exit $?"; date -u +%FT%TZ; bench_train 200 --batch-size 8 max --model-overrides remat=False ;;
+    bench_model 240 --batch-sizes 1 --compiler-options prefill_no_graphs --suffix-attention xla pallas pallas:4 \
+      --profile; echo "model exit $?"; date -u +%FT%TZ
+    bench_train 190 --batch-size 8 max --model-overrides remat=False ;;
   sim_both) SIM_PROFILE=1 sim_row 170 mjx_jax usb gear; echo "sim jax exit $?"; date -u +%FT%TZ
     warp_install && SIM_TASK_S=120 sim_row 300 mjx_warp usb gear ;;
   graphs) bench_model 150 --batch-sizes 1 --compiler-options cuda_graphs ;;
