@@ -11,6 +11,8 @@
 #   graphs      bench.model b1 under cuda_graphs
 #   model_train prefill command-buffer A/B at b1 (default, then prefill_no_graphs with denoise's suffix attention
 #               xla / pallas / pallas:4), then bench.train b8 + the largest batch (one start, three targets)
+#   lean        model_train in one bench.model process (presets x suffix attentions share compiles through the
+#               persistent cache), no profile: for a budget of ~8 minutes
 #   sim_both    MJX-JAX then MJX-Warp, usb/gear at 4096 worlds (needs the .wheels/warp parts)
 # Carry .wheels/sim for the sim steps (experiments/gpu/fetch_sim_wheels.sh). sim_warp needs the three .wheels/warp
 # parts on the machine: carry part00 with an earlier call's .wheels/sim, part01 + part02 with this one (same warm
@@ -63,6 +65,9 @@ case "$step" in
     bench_model 240 --batch-sizes 1 --compiler-options prefill_no_graphs --suffix-attention xla pallas pallas:4 \
       --profile; echo "model exit $?"; date -u +%FT%TZ
     bench_train 190 --batch-size 8 max --model-overrides remat=False ;;
+  lean) bench_model 250 --batch-sizes 1 --compiler-options default prefill_no_graphs \
+      --suffix-attention xla pallas pallas:4; echo "model exit $?"; date -u +%FT%TZ
+    bench_train 200 --batch-size 8 max --model-overrides remat=False ;;
   sim_both) SIM_PROFILE=1 sim_row 170 mjx_jax usb gear; echo "sim jax exit $?"; date -u +%FT%TZ
     warp_install && SIM_TASK_S=120 sim_row 300 mjx_warp usb gear ;;
   graphs) bench_model 150 --batch-sizes 1 --compiler-options cuda_graphs ;;
