@@ -13,6 +13,8 @@
 #               xla / pallas / pallas:4), then bench.train b8 + the largest batch (one start, three targets)
 #   lean        model_train in one bench.model process (presets x suffix attentions share compiles through the
 #               persistent cache), no profile: for a budget of ~8 minutes
+#   mini        lean cut to ~5 minutes: presets default / prefill_no_graphs x suffix attention xla / pallas:4, then
+#               bench.train batch 8 only
 #   sim_both    MJX-JAX then MJX-Warp, usb/gear at 4096 worlds (needs the .wheels/warp parts)
 # Carry .wheels/sim for the sim steps (experiments/gpu/fetch_sim_wheels.sh). sim_warp needs the three .wheels/warp
 # parts on the machine: carry part00 with an earlier call's .wheels/sim, part01 + part02 with this one (same warm
@@ -68,6 +70,9 @@ case "$step" in
   lean) bench_model 250 --batch-sizes 1 --compiler-options default prefill_no_graphs \
       --suffix-attention xla pallas pallas:4; echo "model exit $?"; date -u +%FT%TZ
     bench_train 200 --batch-size 8 max --model-overrides remat=False ;;
+  mini) bench_model 150 --runs 10 --batch-sizes 1 --compiler-options default prefill_no_graphs \
+      --suffix-attention xla pallas:4; echo "model exit $?"; date -u +%FT%TZ
+    bench_train 130 --batch-size 8 --model-overrides remat=False ;;
   sim_both) SIM_PROFILE=1 sim_row 170 mjx_jax usb gear; echo "sim jax exit $?"; date -u +%FT%TZ
     warp_install && SIM_TASK_S=120 sim_row 300 mjx_warp usb gear ;;
   graphs) bench_model 150 --batch-sizes 1 --compiler-options cuda_graphs ;;
