@@ -219,6 +219,9 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
                         help="denoise's attention over the KV cache, each timed at every preset and batch size: xla, "
                              "pallas or pallas:SPLITS (favla.models.cached_attention); variants after the first "
                              "also record their actions' largest difference from the first's")
+    parser.add_argument("--adapter-impl", nargs="+", default=["xla"], choices=["xla", "pallas"],
+                        help="denoise's force-adapter update: XLA's ops or one Pallas kernel per layer-step "
+                             "(favla.models.adapter_kernel); each timed with every suffix attention")
     parser.add_argument("--profile", action="store_true",
                         help="also record a kernel summary of prefill and denoise (favla.bench.profile)")
     args = parser.parse_args(argv)
@@ -261,15 +264,15 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     print(f"{'config':>14s} {'dtype':>9s} {'b':>3s} {'prefill ms':>11s} {'denoise ms':>11s} {'cycle ms':>9s} "
           f"{'compile s':>9s}  device={common['device']}")
     first_actions: dict[tuple, np.ndarray] = {}
-    for (impl, splits), opt_name, b in itertools.product(args.suffix_attention, args.compiler_options,
-                                                          args.batch_sizes):
-        label = impl if impl == "xla" else f"{impl}:{splits}"
-        vcfg = dataclasses.replace(cfg, suffix_attention=impl, suffix_attention_splits=splits)
+    for (impl, splits), adapter, opt_name, b in itertools.product(args.suffix_attention, args.adapter_impl,
+                                                                   args.compiler_options, args.batch_sizes):
+        label = (impl if impl == "xla" else f"{impl}:{splits}") + ("" if adapter == "xla" else f"+adapter:{adapter}")
+        vcfg = dataclasses.replace(cfg, suffix_attention=impl, suffix_attention_splits=splits, adapter_impl=adapter)
         try:
             one = bench_one(vcfg, b, args.runs, args.warmup, params, tuple(args.cycle_n), args.profile, opt_name,
                             entry_params=not args.whole_params)
         except Exception as e:  # a kernel that does not lower on this backend: report it, time the other variants
-            if impl == "xla":
+            if impl == "xla" and adapter == "xla":
                 raise
             print(f"suffix attention {label}, batch {b}, {opt_name}: FAILED {type(e).__name__}: "
                   f"{str(e)[:2000]}", flush=True)

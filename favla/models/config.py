@@ -123,6 +123,9 @@ class ModelConfig:
     # per layer-step ("pallas", favla.models.cached_attention; interpreted off CUDA), with its key splits.
     suffix_attention: str = "xla"
     suffix_attention_splits: int = 1
+    # denoise: the force adapter's update (query norm, both folded products, softmax, residual add) as XLA's ops or
+    # one Pallas kernel per layer-step ("pallas", favla.models.adapter_kernel), where every expert layer is adapted.
+    adapter_impl: str = "xla"
     lora: LoRAConfig | None = None
     # Variant flags (set from ``variant`` by get_model_config; overridable for experiments).
     use_prefix_force: bool = True
@@ -155,6 +158,8 @@ class ModelConfig:
             raise ValueError(f"adapter_layers: indices must lie in [0, {self.expert.depth})")
         if self.suffix_attention not in ("xla", "pallas"):
             raise ValueError(f"suffix_attention: expected 'xla' or 'pallas', got {self.suffix_attention!r}")
+        if self.adapter_impl not in ("xla", "pallas"):
+            raise ValueError(f"adapter_impl: expected 'xla' or 'pallas', got {self.adapter_impl!r}")
         if self.suffix_attention_splits < 1:
             raise ValueError(f"suffix_attention_splits: expected >= 1, got {self.suffix_attention_splits}")
         if self.use_variance_head and self.variance_readout_layers > self.vlm.depth:

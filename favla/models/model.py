@@ -92,7 +92,7 @@ from jaxtyping import Array, Bool, Float
 
 from favla import types
 from favla.models import force as force_mod
-from favla.models import cached_attention, heads, init, lora, packing, transformer as tfm, vision
+from favla.models import adapter_kernel, cached_attention, heads, init, lora, packing, transformer as tfm, vision
 from favla.models.config import ModelConfig
 from favla.types import Batch, InputError, Observation, PyTree
 
@@ -468,8 +468,15 @@ def _adapter_hook(params: PyTree, cfg: ModelConfig, force_tokens: Array | None, 
     p, gate, pre_layers = pre if pre is not None else (*_adapter_params(params, cfg), None)
     h = cfg.action_horizon
 
+    e = cfg.expert
+
     def hook(xs_l, x):
         p_l, g, pre_l = xs_l
+        if (cfg.adapter_impl == "pallas" and pre_l is not None and g is None and x.shape[1] == h
+                and adapter_kernel.supported(h, e.width, e.num_heads, pre_l["qk"].shape[-1] // e.num_heads)):
+            # the later Euler steps (only the action tokens run): norm, both products and residual in one kernel
+            return adapter_kernel.adapter_residual(x, p_l["query_norm"]["scale"], pre_l["qk"], pre_l["vo"],
+                                                   num_heads=e.num_heads)
         if pre_l is None:
             upd = force_mod.adapter_apply(p_l, cfg.expert, x[:, -h:], force_tokens)
         else:
