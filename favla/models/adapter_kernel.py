@@ -20,20 +20,16 @@ import jax.numpy as jnp
 from jax.experimental import pallas as pl
 from jaxtyping import Array, Float
 
+from favla.models.pallas_common import SQUEEZED as _SQ
+from favla.models.pallas_common import pallas_run, pow2
+
 BLOCK_D = 128
 """Output columns per program (8 programs per batch row at the expert's width 1024)."""
-
-_SQ = getattr(pl, "squeezed", None)
-
-
-def _pow2(n: int, least: int = 16) -> bool:
-    return n >= least and n & (n - 1) == 0
-
 
 def supported(t: int, width: int, num_heads: int, num_force_tokens: int, block_d: int = BLOCK_D) -> bool:
     """Whether the kernel takes these shapes (else the caller uses XLA's ops)."""
     m = num_heads * num_force_tokens
-    return (_pow2(t) and _pow2(width) and _pow2(m) and _pow2(num_force_tokens, 1) and _pow2(block_d)
+    return (pow2(t) and pow2(width) and pow2(m) and pow2(num_force_tokens, 1) and pow2(block_d)
             and width % block_d == 0)
 
 
@@ -77,29 +73,12 @@ def adapter_residual(
         raise ValueError(f"adapter_residual: t={t}, d={d}, m={m} over {num_heads} heads: need t, d, m powers of "
                          f"two >= 16, m / heads a power of two and d a multiple of block_d={block_d}")
 
-    def call(interp: bool, *operands):
-        return pl.pallas_call(
-            functools.partial(_kernel, num_heads=num_heads, block_d=block_d),
-            grid=(b, d // block_d),
-            in_specs=[pl.BlockSpec((_SQ, t, d), lambda bi, j: (bi, 0, 0)),
-                      pl.BlockSpec((d,), lambda bi, j: (0,)),
-                      pl.BlockSpec((_SQ, d, m), lambda bi, j: (bi, 0, 0)),
-                      pl.BlockSpec((_SQ, m, d), lambda bi, j: (bi, 0, 0))],
-            out_specs=pl.BlockSpec((_SQ, t, block_d), lambda bi, j: (bi, 0, j)),
-            out_shape=jax.ShapeDtypeStruct(x.shape, x.dtype),
-            interpret=interp,
-            name="favla_adapter_residual",
-            **({} if interp else {"compiler_params": _triton_params(num_warps)}),
-        )(*operands)
-
-    operands = (x, norm_scale, qk, vo)
-    if interpret is None:  # chosen when lowering: Triton for CUDA, the interpreter elsewhere
-        return jax.lax.platform_dependent(*operands, cuda=functools.partial(call, False),
-                                          default=functools.partial(call, True))
-    return call(interpret, *operands)
-
-
-def _triton_params(num_warps: int):
-    from jax.experimental.pallas import triton as plgpu
-
-    return plgpu.CompilerParams(num_warps=num_warps, num_stages=2)
+    return pallas_run(functools.partial(_kernel, num_heads=num_heads, block_d=block_d), (x, norm_scale, qk, vo),
+                      grid=(b, d // block_d),
+                      in_specs=[pl.BlockSpec((_SQ, t, d), lambda bi, j: (bi, 0, 0)),
+                                pl.BlockSpec((d,), lambda bi, j: (0,)),
+                                pl.BlockSpec((_SQ, d, m), lambda bi, j: (bi, 0, 0)),
+                                pl.BlockSpec((_SQ, m, d), lambda bi, j: (bi, 0, 0))],
+                      out_specs=pl.BlockSpec((_SQ, t, block_d), lambda bi, j: (bi, 0, j)),
+                      out_shape=jax.ShapeDtypeStruct(x.shape, x.dtype), name="favla_adapter_residual",
+                      interpret=interpret, num_warps=num_warps)

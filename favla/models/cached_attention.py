@@ -14,7 +14,7 @@ in float32. ``q`` is already scaled and RoPE'd.
 
 Shapes the Triton backend needs (:func:`supported`): the query and key-block lengths and the head dimension are
 powers of two (>= 16) and the cache length is a multiple of the key block (``pad_cache`` pads it once per call).
-Lowered for CUDA it is a Triton kernel; for any other platform it runs in Pallas' interpreter (tests, slow). Lowering
+Lowered for CUDA it is a Triton kernel, elsewhere Pallas' interpreter (tests, slow; :mod:`pallas_common`). Lowering
 for CUDA works on a machine without a GPU (``jit(...).trace(...).lower(lowering_platforms=("cuda",))``), which is
 how the tests check the Triton lowering at the full model's shapes.
 """
@@ -28,20 +28,16 @@ import jax.numpy as jnp
 from jax.experimental import pallas as pl
 from jaxtyping import Array, Bool, Float
 
+from favla.models.pallas_common import SQUEEZED as _SQ
+from favla.models.pallas_common import pallas_run, pow2
+
 BIG_NEG = -2.3819763e38  # transformer.BIG_NEG: finite, so fully masked blocks give exp(0) = 1, never NaN
 BLOCK_K = 64
 """Keys per inner step: [32, 256] x [256, 64] logits and a [64, 256] value block per iteration."""
 
-_SQ = getattr(pl, "squeezed", None)  # a size-1 block dimension dropped from the kernel's view
-
-
-def _pow2(n: int) -> bool:
-    return n >= 16 and n & (n - 1) == 0
-
-
 def supported(t: int, head_dim: int, cache_len: int, block_k: int = BLOCK_K) -> bool:
     """Whether the kernel takes these shapes (else the caller uses XLA's attention)."""
-    return _pow2(t) and _pow2(head_dim) and _pow2(block_k) and cache_len % block_k == 0 and cache_len > 0
+    return pow2(t) and pow2(head_dim) and pow2(block_k) and cache_len % block_k == 0 and cache_len > 0
 
 
 def pad_cache(k: Array, v: Array, valid: Bool[Array, "b s"], block_k: int = BLOCK_K, axis: int = 2):
@@ -167,24 +163,10 @@ def cached_attention(
                      pl.BlockSpec((_SQ, _SQ, _SQ, t), lambda bi, hi, si: (bi, si, hi, 0)),
                      pl.BlockSpec((_SQ, _SQ, _SQ, t), lambda bi, hi, si: (bi, si, hi, 0))]
 
-    def call(interp: bool, *operands):
-        return pl.pallas_call(
-            functools.partial(_kernel, block_k=block_k, chunks=chunks, num_splits=splits),
-            grid=(b, n, splits),
-            in_specs=in_specs,
-            out_specs=out_specs,
-            out_shape=out_shape,
-            interpret=interp,
-            name="favla_cached_attention",
-            **({} if interp else {"compiler_params": _triton_params(num_warps)}),
-        )(*operands)
-
-    operands = (q, k_cache, v_cache, k_new, v_new, bias_cache, bias_new)
-    if interpret is None:  # chosen when lowering: Triton for CUDA, the interpreter elsewhere
-        outs = jax.lax.platform_dependent(*operands, cuda=functools.partial(call, False),
-                                          default=functools.partial(call, True))
-    else:
-        outs = call(interpret, *operands)
+    outs = pallas_run(functools.partial(_kernel, block_k=block_k, chunks=chunks, num_splits=splits),
+                      (q, k_cache, v_cache, k_new, v_new, bias_cache, bias_new), grid=(b, n, splits),
+                      in_specs=in_specs, out_specs=out_specs, out_shape=out_shape, name="favla_cached_attention",
+                      interpret=interpret, num_warps=num_warps)
     if splits == 1:
         return outs[0]
     acc, m, l = outs  # merge the splits' partial softmaxes: weights exp(m_i - max_i m_i)
@@ -194,8 +176,3 @@ def cached_attention(
     out = jnp.sum(w_t * acc, axis=1) / jnp.swapaxes(denom, 1, 2)[..., None]
     return out.astype(q.dtype)
 
-
-def _triton_params(num_warps: int):
-    from jax.experimental.pallas import triton as plgpu
-
-    return plgpu.CompilerParams(num_warps=num_warps, num_stages=2)
