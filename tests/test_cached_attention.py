@@ -107,3 +107,20 @@ def test_full_size_denoise_lowers_to_triton_kernels_for_cuda():
         lowering_platforms=("cuda",)).as_text()
     assert text.count("xla.gpu.triton") == cfg.expert.depth
     assert "tensor<18x1x576x1x256xbf16>" in text
+
+
+def test_bench_model_times_denoise_variants_and_compares_their_actions():
+    import argparse
+
+    from favla.bench import model as bench_model
+
+    assert bench_model._suffix_attention("pallas:4+adapter") == ("pallas:4+adapter", "pallas", 4, "pallas")
+    assert bench_model._suffix_attention("xla") == ("xla", "xla", 1, "xla")
+    for bad in ("cudnn", "xla:2", "pallas:x", "pallas+norm"):
+        with pytest.raises(argparse.ArgumentTypeError, match="--suffix-attention"):
+            bench_model._suffix_attention(bad)
+    recs = bench_model.main(["--config", "favla_tiny", "--batch-sizes", "1", "--runs", "1", "--warmup", "1",
+                             "--cycle-n", "1", "--no-write", "--suffix-attention", "xla", "pallas:2+adapter"])
+    assert [r["suffix_attention"] for r in recs] == ["xla", "pallas:2+adapter"]
+    assert "actions_max_abs_diff_vs_first_variant" not in recs[0]
+    assert recs[1]["actions_max_abs_diff_vs_first_variant"] < 1e-4

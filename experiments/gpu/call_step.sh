@@ -9,11 +9,11 @@
 #   sim_model   the usb/gear sim row, then the model step (call_short.sh runs it)
 #   train       bench.train b8 + the largest batch, no remat;  train_remat  b8 with remat
 #   graphs      bench.model b1 under cuda_graphs
-#   model_train prefill command-buffer A/B at b1 (default, then prefill_no_graphs with denoise's suffix attention
-#               xla / pallas / pallas:4), then bench.train b8 + the largest batch (one start, three targets)
+#   model_train prefill command-buffer A/B at b1 (default, then prefill_no_graphs with denoise's variants xla /
+#               pallas / pallas:4+adapter, profiled), then bench.train b8 + the largest batch (three targets)
 #   lean        model_train in one bench.model process (presets x suffix attentions share compiles through the
 #               persistent cache), no profile: for a budget of ~8 minutes
-#   mini        lean cut to ~5 minutes: presets default / prefill_no_graphs x suffix attention xla / pallas:4, then
+#   mini        lean cut to ~5 minutes: presets default / prefill_no_graphs x denoise xla / pallas:4+adapter, then
 #               bench.train batch 8 only
 #   sim_both    MJX-JAX then MJX-Warp, usb/gear at 4096 worlds (needs the .wheels/warp parts)
 # Carry .wheels/sim for the sim steps (experiments/gpu/fetch_sim_wheels.sh). sim_warp needs the three .wheels/warp
@@ -64,14 +64,14 @@ case "$step" in
   train) bench_train 260 --batch-size 8 max --model-overrides remat=False ;;
   train_remat) bench_train 150 --batch-size 8 ;;
   model_train) bench_model 90 --batch-sizes 1 --compiler-options default; echo "model exit $?"
-    bench_model 240 --batch-sizes 1 --compiler-options prefill_no_graphs --suffix-attention xla pallas pallas:4 \
-      --profile; echo "model exit $?"; date -u +%FT%TZ
+    bench_model 240 --batch-sizes 1 --compiler-options prefill_no_graphs --suffix-attention xla pallas \
+      pallas:4+adapter --profile; echo "model exit $?"; date -u +%FT%TZ
     bench_train 190 --batch-size 8 max --model-overrides remat=False ;;
   lean) bench_model 250 --batch-sizes 1 --compiler-options default prefill_no_graphs \
-      --suffix-attention xla pallas pallas:4; echo "model exit $?"; date -u +%FT%TZ
+      --suffix-attention xla pallas:4 pallas:4+adapter; echo "model exit $?"; date -u +%FT%TZ
     bench_train 200 --batch-size 8 max --model-overrides remat=False ;;
   mini) bench_model 150 --runs 10 --batch-sizes 1 --compiler-options default prefill_no_graphs \
-      --suffix-attention xla pallas:4; echo "model exit $?"; date -u +%FT%TZ
+      --suffix-attention xla pallas:4+adapter; echo "model exit $?"; date -u +%FT%TZ
     bench_train 130 --batch-size 8 --model-overrides remat=False ;;
   sim_both) SIM_PROFILE=1 sim_row 170 mjx_jax usb gear; echo "sim jax exit $?"; date -u +%FT%TZ
     warp_install && SIM_TASK_S=120 sim_row 300 mjx_warp usb gear ;;

@@ -216,12 +216,11 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
                         help="favla.xla_options presets to time, each at every batch size (cuda_graphs: XLA command "
                              "buffers)")
     parser.add_argument("--suffix-attention", nargs="+", default=["xla"], type=_suffix_attention,
-                        help="denoise's attention over the KV cache, each timed at every preset and batch size: xla, "
-                             "pallas or pallas:SPLITS (favla.models.cached_attention); variants after the first "
-                             "also record their actions' largest difference from the first's")
-    parser.add_argument("--adapter-impl", nargs="+", default=["xla"], choices=["xla", "pallas"],
-                        help="denoise's force-adapter update: XLA's ops or one Pallas kernel per layer-step "
-                             "(favla.models.adapter_kernel); each timed with every suffix attention")
+                        help="denoise variants, each timed at every preset and batch size: the attention over the KV "
+                             "cache as xla, pallas or pallas:SPLITS (favla.models.cached_attention), optionally "
+                             "+adapter (the force adapter as favla.models.adapter_kernel), e.g. xla pallas:4 "
+                             "pallas:4+adapter; variants after the first also record their actions' largest "
+                             "difference from the first's")
     parser.add_argument("--profile", action="store_true",
                         help="also record a kernel summary of prefill and denoise (favla.bench.profile)")
     args = parser.parse_args(argv)
@@ -264,9 +263,8 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     print(f"{'config':>14s} {'dtype':>9s} {'b':>3s} {'prefill ms':>11s} {'denoise ms':>11s} {'cycle ms':>9s} "
           f"{'compile s':>9s}  device={common['device']}")
     first_actions: dict[tuple, np.ndarray] = {}
-    for (impl, splits), adapter, opt_name, b in itertools.product(args.suffix_attention, args.adapter_impl,
-                                                                   args.compiler_options, args.batch_sizes):
-        label = (impl if impl == "xla" else f"{impl}:{splits}") + ("" if adapter == "xla" else f"+adapter:{adapter}")
+    for (label, impl, splits, adapter), opt_name, b in itertools.product(args.suffix_attention,
+                                                                          args.compiler_options, args.batch_sizes):
         vcfg = dataclasses.replace(cfg, suffix_attention=impl, suffix_attention_splits=splits, adapter_impl=adapter)
         try:
             one = bench_one(vcfg, b, args.runs, args.warmup, params, tuple(args.cycle_n), args.profile, opt_name,
@@ -305,11 +303,17 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     return records
 
 
-def _suffix_attention(value: str) -> tuple[str, int]:
-    impl, _, splits = value.partition(":")
-    if impl not in ("xla", "pallas") or (splits and not splits.isdigit()) or (impl == "xla" and splits):
-        raise argparse.ArgumentTypeError(f"--suffix-attention: {value!r}; expected xla, pallas or pallas:SPLITS")
-    return impl, int(splits or 1)
+def _suffix_attention(value: str) -> tuple[str, str, int, str]:
+    """``ATTENTION[:SPLITS][+adapter]`` -> (label, suffix_attention, splits, adapter_impl)."""
+    spec, plus, extra = value.partition("+")
+    impl, _, splits = spec.partition(":")
+    if (impl not in ("xla", "pallas") or (splits and not splits.isdigit()) or (impl == "xla" and splits)
+            or (plus and extra != "adapter")):
+        raise argparse.ArgumentTypeError(f"--suffix-attention: {value!r}; expected xla, pallas or pallas:SPLITS, "
+                                         "optionally followed by +adapter")
+    splits_n = int(splits or 1)
+    label = (impl if impl == "xla" else f"{impl}:{splits_n}") + ("+adapter" if plus else "")
+    return label, impl, splits_n, "pallas" if plus else "xla"
 
 
 if __name__ == "__main__":
