@@ -307,7 +307,7 @@ def _suffix_attention(value: str) -> tuple[str, str, int, str]:
     """``ATTENTION[:SPLITS][+adapter]`` -> (label, suffix_attention, splits, adapter_impl)."""
     spec, plus, extra = value.partition("+")
     impl, _, splits = spec.partition(":")
-    if (impl not in ("xla", "pallas") or (splits and not splits.isdigit()) or (impl == "xla" and splits)
+    if (impl not in mcfg.KERNEL_IMPLS or (splits and not splits.isdigit()) or (impl == "xla" and splits)
             or (plus and extra != "adapter")):
         raise argparse.ArgumentTypeError(f"--suffix-attention: {value!r}; expected xla, pallas or pallas:SPLITS, "
                                          "optionally followed by +adapter")

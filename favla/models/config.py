@@ -28,6 +28,8 @@ from typing import Any
 VARIANTS = ("favla", "favla_adapter_only", "pi0", "pi0_force", "ta_vla", "forcevla")
 SIZES = ("full", "small", "tiny")
 DTYPES = ("float32", "bfloat16")
+KERNEL_IMPLS = ("xla", "pallas")
+"""How ``denoise`` runs a piece that has a Pallas kernel (``suffix_attention``, ``adapter_impl``)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -156,10 +158,9 @@ class ModelConfig:
             raise ValueError("padded_action_dim must be >= action_dim and state_dim")
         if self.adapter_layers is not None and any(not 0 <= i < self.expert.depth for i in self.adapter_layers):
             raise ValueError(f"adapter_layers: indices must lie in [0, {self.expert.depth})")
-        if self.suffix_attention not in ("xla", "pallas"):
-            raise ValueError(f"suffix_attention: expected 'xla' or 'pallas', got {self.suffix_attention!r}")
-        if self.adapter_impl not in ("xla", "pallas"):
-            raise ValueError(f"adapter_impl: expected 'xla' or 'pallas', got {self.adapter_impl!r}")
+        for name in ("suffix_attention", "adapter_impl"):
+            if getattr(self, name) not in KERNEL_IMPLS:
+                raise ValueError(f"{name}: expected one of {KERNEL_IMPLS}, got {getattr(self, name)!r}")
         if self.suffix_attention_splits < 1:
             raise ValueError(f"suffix_attention_splits: expected >= 1, got {self.suffix_attention_splits}")
         if self.use_variance_head and self.variance_readout_layers > self.vlm.depth:

@@ -29,23 +29,19 @@ def mode_for(rng: jax.Array):
         _EAGER.reset(token)
 
 
-def _to_device(x: np.ndarray) -> jax.Array:
-    # a plain transfer: jnp.asarray of a NumPy array runs (and compiles, once per shape) an identity program
-    return jax.device_put(x)
-
-
 def normal(rng: jax.Array, shape: tuple[int, ...], fan_in: float, dtype) -> jax.Array:
     """N(0, 1/fan_in) of ``shape`` in ``dtype``."""
     if _EAGER.get() and not isinstance(rng, jax.core.Tracer):
         seed = np.asarray(jax.random.key_data(rng)).astype(np.uint64).ravel().tolist()
         x = np.random.default_rng(seed).standard_normal(shape, dtype=np.float32) / np.float32(np.sqrt(fan_in))
-        return _to_device(x.astype(jnp.dtype(dtype)))
+        # device_put, not jnp.asarray: the latter runs (and compiles, once per shape) an identity program
+        return jax.device_put(x.astype(jnp.dtype(dtype)))
     return (jax.random.normal(rng, shape, jnp.float32) / jnp.sqrt(float(fan_in))).astype(dtype)
 
 
 def full(shape: tuple[int, ...], value: float, dtype) -> jax.Array:
     if _EAGER.get():
-        return _to_device(np.full(shape, value, dtype=jnp.dtype(dtype)))
+        return jax.device_put(np.full(shape, value, dtype=jnp.dtype(dtype)))
     return jnp.full(shape, value, dtype)
 
 

@@ -36,7 +36,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
 from favla.models import cached_attention, init, lora
-from favla.models.config import GemmaConfig
+from favla.models.config import KERNEL_IMPLS, GemmaConfig
 
 BIG_NEG = -2.3819763e38  # the same large negative logit openpi/big_vision use for masked positions
 
@@ -89,10 +89,6 @@ def attention(
     probs = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
     out = jnp.einsum("bkgts,bskh->btkgh", probs, v)
     return out.reshape(b, t, n, h)
-
-
-ATTENTION_IMPLS = ("xla", "pallas")
-"""``forward``'s attention over a KV cache: XLA's ops, or the :mod:`cached_attention` kernel where it applies."""
 
 
 # ------------------------------------------------------------------------------------------------------------ init
@@ -237,8 +233,8 @@ def forward(
     Returns:
       (final-normed outputs per expert (None where absent), (k, v) of the new tokens stacked over depth, collected).
     """
-    if attn_impl not in ATTENTION_IMPLS:
-        raise ValueError(f"forward: attn_impl={attn_impl!r}; expected one of {ATTENTION_IMPLS}")
+    if attn_impl not in KERNEL_IMPLS:
+        raise ValueError(f"forward: attn_impl={attn_impl!r}; expected one of {KERNEL_IMPLS}")
     present = [i for i, e in enumerate(embeds) if e is not None]
     lens = [embeds[i].shape[1] for i in present]
     last = present[-1]
