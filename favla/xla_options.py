@@ -23,6 +23,10 @@ _ALL_GRAPHS = MappingProxyType({"xla_gpu_enable_command_buffer": _COMMAND_BUFFER
                                 "xla_gpu_graph_min_graph_size": "1"})
 _NO_GRAPHS = MappingProxyType({"xla_gpu_enable_command_buffer": ""})  # every kernel launched on its own
 _NONE = MappingProxyType({})
+# XLA's Triton GEMM emitter for every dot, not only where its heuristics pick it: a Triton GEMM fusion can take
+# the elementwise producers and consumers of a dot (RMSNorm scale, GeGLU, residual add) into the GEMM's own
+# kernel, where cuBLAS leaves each as a separate ~1.8 us fusion (call 3's denoise profile: ~16 per layer-step).
+_TRITON_GEMM = MappingProxyType({"xla_gpu_triton_gemm_any": True})
 
 
 def _per_entry(prefill: Mapping[str, str | bool], denoise: Mapping[str, str | bool]):
@@ -39,6 +43,8 @@ PRESETS: Mapping[str, Mapping[str, Mapping[str, str | bool]]] = MappingProxyType
     # with prefill's ~9 us mean kernel. denoise's mean kernel (~2.7 us) is shorter than a launch, so it keeps them.
     "no_graphs": _per_entry(_NO_GRAPHS, _NO_GRAPHS),
     "prefill_no_graphs": _per_entry(_NO_GRAPHS, _NONE),
+    "triton_gemm": _per_entry(_TRITON_GEMM, _TRITON_GEMM),
+    "prefill_no_graphs_triton_gemm": _per_entry(MappingProxyType({**_NO_GRAPHS, **_TRITON_GEMM}), _TRITON_GEMM),
 })
 
 

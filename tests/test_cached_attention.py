@@ -119,8 +119,20 @@ def test_bench_model_times_denoise_variants_and_compares_their_actions():
     for bad in ("cudnn", "xla:2", "pallas:x", "pallas+norm"):
         with pytest.raises(argparse.ArgumentTypeError, match="--suffix-attention"):
             bench_model._suffix_attention(bad)
+    xla = ("xla", "xla", 1, "xla")
+    assert bench_model.parse_args([])[1] == [("default", xla)]  # no flag: XLA's attention under XLA's defaults
+    args, variants = bench_model.parse_args(["--compiler-options", "default", "triton_gemm",
+                                             "--suffix-attention", "xla", "pallas"])
+    assert [(o, a[0]) for o, a in variants] == [("default", "xla"), ("triton_gemm", "xla"), ("default", "pallas:1"),
+                                                ("triton_gemm", "pallas:1")]
+    for bad in (["--variants", "nopreset/xla"], ["--variants", "default"], ["--variants", "default/cudnn"],
+                ["--variants", "default/xla", "--compiler-options", "triton_gemm"]):
+        with pytest.raises(SystemExit):
+            bench_model.parse_args(bad)
     recs = bench_model.main(["--config", "favla_tiny", "--batch-sizes", "1", "--runs", "1", "--warmup", "1",
-                             "--cycle-n", "1", "--no-write", "--suffix-attention", "xla", "pallas:2+adapter"])
-    assert [r["suffix_attention"] for r in recs] == ["xla", "pallas:2+adapter"]
+                             "--cycle-n", "1", "--no-write", "--variants", "default/xla",
+                             "prefill_no_graphs_triton_gemm/pallas:2+adapter"])
+    assert [(r["compiler_options"], r["suffix_attention"]) for r in recs] == [
+        ("default", "xla"), ("prefill_no_graphs_triton_gemm", "pallas:2+adapter")]
     assert "actions_max_abs_diff_vs_first_variant" not in recs[0]
-    assert recs[1]["actions_max_abs_diff_vs_first_variant"] < 1e-4
+    assert recs[1]["actions_max_abs_diff_vs_first_variant"] < 1e-4  # another preset and both kernels: same actions

@@ -329,6 +329,9 @@ def test_compiler_options_presets_set_prefill_and_denoise_apart():
 
     assert compiler_options("prefill_no_graphs", "prefill") == {"xla_gpu_enable_command_buffer": ""}
     assert compiler_options("prefill_no_graphs", "denoise") == {}
+    assert compiler_options("prefill_no_graphs_triton_gemm", "prefill") == {"xla_gpu_enable_command_buffer": "",
+                                                                          "xla_gpu_triton_gemm_any": True}
+    assert compiler_options("prefill_no_graphs_triton_gemm", "denoise") == compiler_options("triton_gemm", "denoise")
     assert compiler_options("cuda_graphs", "prefill") == compiler_options("cuda_graphs", "denoise")
     opts = compiler_options("no_graphs", "denoise")
     opts["x"] = 1  # a fresh dict: the preset itself is unchanged

@@ -15,6 +15,8 @@
 #               persistent cache), no profile: for a budget of ~8 minutes
 #   mini        lean cut to ~5 minutes: presets default / prefill_no_graphs x denoise xla / pallas:4+adapter, then
 #               bench.train batch 8 only
+#   kernels     one bench.model process, profiled: default/xla (this card's baseline), prefill_no_graphs with both
+#               denoise kernels, the same under XLA's Triton GEMMs, triton_gemm/xla; then bench.train b8 + max
 #   sim_both    MJX-JAX then MJX-Warp, usb/gear at 4096 worlds (needs the .wheels/warp parts)
 # Carry .wheels/sim for the sim steps (experiments/gpu/fetch_sim_wheels.sh). sim_warp needs the three .wheels/warp
 # parts on the machine: carry part00 with an earlier call's .wheels/sim, part01 + part02 with this one (same warm
@@ -75,6 +77,9 @@ case "$step" in
     bench_train 130 --batch-size 8 --model-overrides remat=False ;;
   sim_both) SIM_PROFILE=1 sim_row 170 mjx_jax usb gear; echo "sim jax exit $?"; date -u +%FT%TZ
     warp_install && SIM_TASK_S=120 sim_row 300 mjx_warp usb gear ;;
+  kernels) bench_model 320 --batch-sizes 1 --profile --variants default/xla prefill_no_graphs/pallas:4+adapter \
+      prefill_no_graphs_triton_gemm/pallas:4+adapter triton_gemm/xla; echo "model exit $?"; date -u +%FT%TZ
+    bench_train 200 --batch-size 8 max --model-overrides remat=False ;;
   graphs) bench_model 150 --batch-sizes 1 --compiler-options cuda_graphs ;;
   *) echo "unknown step $step" >&2; exit 2 ;;
 esac

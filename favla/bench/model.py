@@ -193,7 +193,8 @@ def markdown_table(records: list[dict[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
+def parse_args(argv: list[str] | None = None) -> tuple[argparse.Namespace, list[tuple[str, tuple[str, str, int, str]]]]:
+    """The command line, and the (preset, denoise variant) pairs it asks for, in timing order."""
     parser = argparse.ArgumentParser(description="FAVLA model latency benchmark")
     parser.add_argument("--config", default="favla_small")
     parser.add_argument("--dtype", choices=mcfg.DTYPES, default=None, help="compute + param dtype (default: config's)")
@@ -215,15 +216,28 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     parser.add_argument("--compiler-options", nargs="+", default=["default"], choices=sorted(PRESETS),
                         help="favla.xla_options presets to time, each at every batch size (cuda_graphs: XLA command "
                              "buffers)")
-    parser.add_argument("--suffix-attention", nargs="+", default=["xla"], type=_suffix_attention,
+    parser.add_argument("--suffix-attention", nargs="+", default=[_suffix_attention("xla")], type=_suffix_attention,
                         help="denoise variants, each timed at every preset and batch size: the attention over the KV "
                              "cache as xla, pallas or pallas:SPLITS (favla.models.cached_attention), optionally "
                              "+adapter (the force adapter as favla.models.adapter_kernel), e.g. xla pallas:4 "
                              "pallas:4+adapter; variants after the first also record their actions' largest "
                              "difference from the first's")
+    parser.add_argument("--variants", nargs="+", default=None, type=_variant, metavar="PRESET/ATTENTION",
+                        help="explicit (preset, denoise variant) pairs to time, in order, instead of every "
+                             "--compiler-options x --suffix-attention combination, e.g. default/xla "
+                             "prefill_no_graphs/pallas:4+adapter; the first pair is the reference for actions")
     parser.add_argument("--profile", action="store_true",
                         help="also record a kernel summary of prefill and denoise (favla.bench.profile)")
     args = parser.parse_args(argv)
+    if args.variants is not None and (args.compiler_options != ["default"]
+                                      or args.suffix_attention != [_suffix_attention("xla")]):
+        parser.error("--variants replaces --compiler-options and --suffix-attention; give one or the other")
+    return args, args.variants or [(o, a) for a, o in itertools.product(args.suffix_attention, args.compiler_options)]
+
+
+def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
+    """Time prefill, ``denoise`` and fast-slow cycles for each variant and batch size; print a table, write JSON."""
+    args, variants = parse_args(argv)
 
     from favla.cache import enable_compilation_cache
 
@@ -262,22 +276,21 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     records = []
     print(f"{'config':>14s} {'dtype':>9s} {'b':>3s} {'prefill ms':>11s} {'denoise ms':>11s} {'cycle ms':>9s} "
           f"{'compile s':>9s}  device={common['device']}")
-    first_actions: dict[tuple, np.ndarray] = {}
-    for (label, impl, splits, adapter), opt_name, b in itertools.product(args.suffix_attention,
-                                                                          args.compiler_options, args.batch_sizes):
+    first_actions: dict[int, np.ndarray] = {}  # per batch size: the first variant timed
+    for (opt_name, (label, impl, splits, adapter)), b in itertools.product(variants, args.batch_sizes):
         vcfg = dataclasses.replace(cfg, suffix_attention=impl, suffix_attention_splits=splits, adapter_impl=adapter)
         try:
             one = bench_one(vcfg, b, args.runs, args.warmup, params, tuple(args.cycle_n), args.profile, opt_name,
                             entry_params=not args.whole_params)
-        except Exception as e:  # a kernel that does not lower on this backend: report it, time the other variants
-            if impl == "xla" and adapter == "xla":
+        except Exception as e:  # a kernel or an option this backend rejects: report it, time the other variants
+            if impl == "xla" and adapter == "xla" and opt_name == "default":
                 raise
-            print(f"suffix attention {label}, batch {b}, {opt_name}: FAILED {type(e).__name__}: "
+            print(f"variant {opt_name}/{label}, batch {b}: FAILED {type(e).__name__}: "
                   f"{str(e)[:2000]}", flush=True)
             continue
         rec = {**common, "suffix_attention": label, **one}
         actions = rec.pop("_actions")
-        ref = first_actions.setdefault((opt_name, b), actions)
+        ref = first_actions.setdefault(b, actions)
         if ref is not actions:
             rec["actions_max_abs_diff_vs_first_variant"] = float(np.max(np.abs(actions - ref)))
         records.append(rec)
@@ -301,6 +314,15 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     if not args.no_write:
         print(f"wrote {out} and {out.with_suffix('.md')}")
     return records
+
+
+def _variant(value: str) -> tuple[str, tuple[str, str, int, str]]:
+    """``PRESET/ATTENTION`` -> (preset, :func:`_suffix_attention`'s tuple)."""
+    preset, slash, attention = value.partition("/")
+    if not slash or preset not in PRESETS:
+        raise argparse.ArgumentTypeError(f"--variants: {value!r}; expected PRESET/ATTENTION with PRESET one of "
+                                         f"{sorted(PRESETS)}, e.g. default/xla")
+    return preset, _suffix_attention(attention)
 
 
 def _suffix_attention(value: str) -> tuple[str, str, int, str]:
