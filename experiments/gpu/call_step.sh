@@ -17,7 +17,9 @@
 #               bench.train batch 8 only
 #   kernels     one bench.model process, profiled: default/xla (this card's baseline), prefill_no_graphs with both
 #               denoise kernels, the same under XLA's Triton GEMMs, triton_gemm/xla; then bench.train b8 + max
-#   sim_both    MJX-JAX then MJX-Warp, usb/gear at 4096 worlds (needs the .wheels/warp parts)
+#   sim_both    MJX-Warp (when the three .wheels/warp parts are there), then MJX-JAX, usb/gear at 4096 worlds.
+#               Two calls to one warm machine (idle release 30 s): first any model step carrying parts 00 + 01
+#               (53 MB), then sim_both carrying .wheels/sim + part 02 (55 MB); on a fresh machine it runs MJX-JAX only
 # Carry .wheels/sim for the sim steps (experiments/gpu/fetch_sim_wheels.sh). sim_warp needs the three .wheels/warp
 # parts on the machine: carry part00 with an earlier call's .wheels/sim, part01 + part02 with this one (same warm
 # machine: ignored files stay there between calls).
@@ -75,8 +77,8 @@ case "$step" in
   mini) bench_model 150 --runs 10 --batch-sizes 1 --compiler-options default prefill_no_graphs \
       --suffix-attention xla pallas:4+adapter; echo "model exit $?"; date -u +%FT%TZ
     bench_train 130 --batch-size 8 --model-overrides remat=False ;;
-  sim_both) SIM_PROFILE=1 sim_row 170 mjx_jax usb gear; echo "sim jax exit $?"; date -u +%FT%TZ
-    warp_install && SIM_TASK_S=120 sim_row 300 mjx_warp usb gear ;;
+  sim_both) if warp_install; then SIM_TASK_S=150 sim_row 330 mjx_warp usb gear; echo "sim warp exit $?"; fi
+    date -u +%FT%TZ; SIM_PROFILE=1 sim_row 170 mjx_jax usb gear ;;
   kernels) bench_model 320 --batch-sizes 1 --profile --variants default/xla prefill_no_graphs/pallas:4+adapter \
       prefill_no_graphs_triton_gemm/pallas:4+adapter triton_gemm/xla; echo "model exit $?"; date -u +%FT%TZ
     bench_train 200 --batch-size 8 max --model-overrides remat=False ;;
