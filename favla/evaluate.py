@@ -40,7 +40,7 @@ from favla.policy import report  # noqa: E402
 from favla.policy.config import RuntimeConfig  # noqa: E402
 from favla.policy.record import stack_cycles  # noqa: E402
 from favla.policy.stats import summarize_setting  # noqa: E402
-from favla.xla_options import PRESETS  # noqa: E402
+from favla.xla_options import PRESETS, preset_arg  # noqa: E402
 
 
 @dataclasses.dataclass(frozen=True)
@@ -335,8 +335,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-ensemble", action="store_true", help="execute the newest chunk (no temporal ensemble)")
     p.add_argument("--ensemble-m", type=float, default=0.01)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--compiler-options", default="default", choices=sorted(PRESETS),
-                   help="XLA preset of the policy's jitted steps (favla.xla_options; cuda_graphs on a GPU)")
+    p.add_argument("--compiler-options", default="default", type=preset_arg,
+                   help=f"XLA preset of the policy's jitted steps, one of {sorted(PRESETS)} or several joined by '+' "
+                        "(favla.xla_options)")
     p.add_argument("--backend", default="cpu", choices=["cpu", "mjx_jax", "mjx_warp"])
     p.add_argument("--image-size", type=int, default=None, help="render size (default: the model's image size)")
     p.add_argument("--variant", default="default", help="sim task variant")

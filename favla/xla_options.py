@@ -12,6 +12,7 @@ ignored by the CPU backend.
 
 from __future__ import annotations
 
+import argparse
 from types import MappingProxyType
 from typing import Mapping
 
@@ -27,6 +28,13 @@ _NONE = MappingProxyType({})
 # the elementwise producers and consumers of a dot (RMSNorm scale, GeGLU, residual add) into the GEMM's own
 # kernel, where cuBLAS leaves each as a separate ~1.8 us fusion (call 3's denoise profile: ~16 per layer-step).
 _TRITON_GEMM = MappingProxyType({"xla_gpu_triton_gemm_any": True})
+# Programmatic dependent launch (Hopper): a kernel may start its prologue while the one before it drains. denoise is
+# ~4500 kernels of ~2.7 us, so the gap between two kernels is a large part of each.
+_PDL = MappingProxyType({"xla_gpu_enable_pdl": True})
+# Every fusion emitted through XLA's Triton path, which may fuse producers into reductions ("heroless" priority
+# fusion) where the default emitter would launch one kernel per reduce/elementwise group.
+_TRITON_FUSIONS = MappingProxyType({"xla_gpu_experimental_all_fusions_with_triton": True,
+                                    "xla_gpu_experimental_enable_triton_heroless_priority_fusion": True})
 
 
 def _per_entry(prefill: Mapping[str, str | bool], denoise: Mapping[str, str | bool]):
@@ -44,15 +52,40 @@ PRESETS: Mapping[str, Mapping[str, Mapping[str, str | bool]]] = MappingProxyType
     "no_graphs": _per_entry(_NO_GRAPHS, _NO_GRAPHS),
     "prefill_no_graphs": _per_entry(_NO_GRAPHS, _NONE),
     "triton_gemm": _per_entry(_TRITON_GEMM, _TRITON_GEMM),
-    "prefill_no_graphs_triton_gemm": _per_entry(MappingProxyType({**_NO_GRAPHS, **_TRITON_GEMM}), _TRITON_GEMM),
+    "pdl": _per_entry(_PDL, _PDL),
+    "triton_fusions": _per_entry(_TRITON_FUSIONS, _TRITON_FUSIONS),
 })
 
 
+def check_preset(name: str, field: str = "compiler_options") -> str:
+    """``name`` if it names a preset or a ``+``-joined combination of presets (``prefill_no_graphs+pdl``) whose
+    options do not contradict each other; else ``ValueError`` naming ``field``."""
+    parts = name.split("+")
+    unknown = [p for p in parts if p not in PRESETS]
+    if unknown:
+        raise ValueError(f"{field}: unknown preset {unknown[0]!r} in {name!r}; expected one of {sorted(PRESETS)} "
+                         "or several joined by '+'")
+    for entry in ENTRIES:
+        merged: dict[str, str | bool] = {}
+        for p in parts:
+            for k, v in PRESETS[p][entry].items():
+                if merged.setdefault(k, v) != v:
+                    raise ValueError(f"{field}: {name!r} sets {k} to both {merged[k]!r} and {v!r} for {entry}")
+    return name
+
+
+def preset_arg(value: str) -> str:
+    """argparse ``type=`` for a ``--compiler-options`` value (:func:`check_preset`, as a usage error)."""
+    try:
+        return check_preset(value, "--compiler-options")
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
 def compiler_options(name: str, entry: str) -> dict[str, str | bool]:
-    """The compiler options of preset ``name`` for ``entry`` (one of :data:`ENTRIES`; a fresh dict, safe to pass
-    to ``compile``)."""
-    if name not in PRESETS:
-        raise ValueError(f"compiler_options: unknown preset {name!r}; expected one of {sorted(PRESETS)}")
+    """The compiler options of preset ``name`` (or a ``+``-joined combination, see :func:`check_preset`) for
+    ``entry`` (one of :data:`ENTRIES`; a fresh dict, safe to pass to ``compile``)."""
+    check_preset(name, "compiler_options")
     if entry not in ENTRIES:
         raise ValueError(f"compiler_options: entry={entry!r}; expected one of {ENTRIES}")
-    return dict(PRESETS[name][entry])
+    return {k: v for p in name.split("+") for k, v in PRESETS[p][entry].items()}

@@ -126,13 +126,14 @@ def test_bench_model_times_denoise_variants_and_compares_their_actions():
     assert [(o, a[0]) for o, a in variants] == [("default", "xla"), ("triton_gemm", "xla"), ("default", "pallas:1"),
                                                 ("triton_gemm", "pallas:1")]
     for bad in (["--variants", "nopreset/xla"], ["--variants", "default"], ["--variants", "default/cudnn"],
+                ["--variants", "cuda_graphs+no_graphs/xla"], ["--compiler-options", "pdl+"],
                 ["--variants", "default/xla", "--compiler-options", "triton_gemm"]):
         with pytest.raises(SystemExit):
             bench_model.parse_args(bad)
     recs = bench_model.main(["--config", "favla_tiny", "--batch-sizes", "1", "--runs", "1", "--warmup", "1",
                              "--cycle-n", "1", "--no-write", "--variants", "default/xla",
-                             "prefill_no_graphs_triton_gemm/pallas:2+adapter"])
+                             "prefill_no_graphs+triton_gemm/pallas:2+adapter"])
     assert [(r["compiler_options"], r["suffix_attention"]) for r in recs] == [
-        ("default", "xla"), ("prefill_no_graphs_triton_gemm", "pallas:2+adapter")]
+        ("default", "xla"), ("prefill_no_graphs+triton_gemm", "pallas:2+adapter")]
     assert "actions_max_abs_diff_vs_first_variant" not in recs[0]
     assert recs[1]["actions_max_abs_diff_vs_first_variant"] < 1e-4  # another preset and both kernels: same actions

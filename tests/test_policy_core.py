@@ -329,9 +329,14 @@ def test_compiler_options_presets_set_prefill_and_denoise_apart():
 
     assert compiler_options("prefill_no_graphs", "prefill") == {"xla_gpu_enable_command_buffer": ""}
     assert compiler_options("prefill_no_graphs", "denoise") == {}
-    assert compiler_options("prefill_no_graphs_triton_gemm", "prefill") == {"xla_gpu_enable_command_buffer": "",
-                                                                          "xla_gpu_triton_gemm_any": True}
-    assert compiler_options("prefill_no_graphs_triton_gemm", "denoise") == compiler_options("triton_gemm", "denoise")
+    # presets compose with '+': each entry gets the union of its parts' options
+    assert compiler_options("prefill_no_graphs+pdl", "prefill") == {"xla_gpu_enable_command_buffer": "",
+                                                                  "xla_gpu_enable_pdl": True}
+    assert compiler_options("prefill_no_graphs+pdl", "denoise") == compiler_options("pdl", "denoise")
+    with pytest.raises(ValueError, match="sets xla_gpu_enable_command_buffer to both"):
+        compiler_options("cuda_graphs+no_graphs", "denoise")
+    with pytest.raises(ValueError, match="RuntimeConfig.compiler_options: unknown preset 'pdll'"):
+        RuntimeConfig(compiler_options="default+pdll")
     assert compiler_options("cuda_graphs", "prefill") == compiler_options("cuda_graphs", "denoise")
     opts = compiler_options("no_graphs", "denoise")
     opts["x"] = 1  # a fresh dict: the preset itself is unchanged

@@ -36,7 +36,7 @@ from favla.bench import REPO, device_memory_stat, git_commit, merge_records, qua
 from favla.models import config as mcfg
 from favla.models import model, packing
 from favla.models.testing import make_obs
-from favla.xla_options import PRESETS
+from favla.xla_options import PRESETS, preset_arg
 from favla.xla_options import compiler_options as xla_compiler_options
 
 
@@ -213,9 +213,9 @@ def parse_args(argv: list[str] | None = None) -> tuple[argparse.Namespace, list[
                         help="prepared layout without fused [in, out] projections (prepare_inference_params fuse=False)")
     parser.add_argument("--cycle-n", type=int, nargs="*", default=[1, 4, 8],
                         help="action-expert calls per cycle to time (prefill + n denoise calls)")
-    parser.add_argument("--compiler-options", nargs="+", default=["default"], choices=sorted(PRESETS),
-                        help="favla.xla_options presets to time, each at every batch size (cuda_graphs: XLA command "
-                             "buffers)")
+    parser.add_argument("--compiler-options", nargs="+", default=["default"], type=preset_arg,
+                        help=f"favla.xla_options presets to time, each at every batch size: {sorted(PRESETS)}, or "
+                             "several joined by '+' (prefill_no_graphs+pdl)")
     parser.add_argument("--suffix-attention", nargs="+", default=[_suffix_attention("xla")], type=_suffix_attention,
                         help="denoise variants, each timed at every preset and batch size: the attention over the KV "
                              "cache as xla, pallas or pallas:SPLITS (favla.models.cached_attention), optionally "
@@ -319,10 +319,10 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
 def _variant(value: str) -> tuple[str, tuple[str, str, int, str]]:
     """``PRESET/ATTENTION`` -> (preset, :func:`_suffix_attention`'s tuple)."""
     preset, slash, attention = value.partition("/")
-    if not slash or preset not in PRESETS:
-        raise argparse.ArgumentTypeError(f"--variants: {value!r}; expected PRESET/ATTENTION with PRESET one of "
-                                         f"{sorted(PRESETS)}, e.g. default/xla")
-    return preset, _suffix_attention(attention)
+    if not slash:
+        raise argparse.ArgumentTypeError(f"--variants: {value!r}; expected PRESET/ATTENTION, e.g. default/xla or "
+                                         "prefill_no_graphs+pdl/pallas:4+adapter")
+    return preset_arg(preset), _suffix_attention(attention)
 
 
 def _suffix_attention(value: str) -> tuple[str, str, int, str]:

@@ -46,11 +46,9 @@ class RuntimeConfig:
     compiler_options: str = "default"
 
     def __post_init__(self) -> None:
-        from favla.xla_options import PRESETS
+        from favla.xla_options import check_preset
 
-        if self.compiler_options not in PRESETS:
-            raise ValueError(f"RuntimeConfig.compiler_options: expected one of {sorted(PRESETS)}, "
-                             f"got {self.compiler_options!r}")
+        check_preset(self.compiler_options, "RuntimeConfig.compiler_options")
         if self.mode not in ("adaptive", "static"):
             raise ValueError(f"RuntimeConfig.mode: expected 'adaptive' or 'static', got {self.mode!r}")
         if self.cycle_length < 1:
