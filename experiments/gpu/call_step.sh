@@ -17,7 +17,8 @@
 #               bench.train batch 8 only
 #   kernels     one bench.model process, profiled: default/xla (this card's baseline), then prefill_no_graphs with
 #               both denoise kernels, alone, with programmatic dependent launch (+pdl) and with XLA's experimental
-#               Triton fusions (+triton_fusions, last: the likeliest to fail); then bench.train b8 + max
+#               Triton fusions (+triton_fusions, last and on its own: the likeliest to fail), bench.train b8 + max
+#               between them
 #   sim_both    MJX-Warp (when the three .wheels/warp parts are there), then MJX-JAX, usb/gear at 4096 worlds.
 #               Two calls to one warm machine (idle release 30 s): first any model step carrying parts 00 + 01
 #               (53 MB), then sim_both carrying .wheels/sim + part 02 (55 MB); on a fresh machine it runs MJX-JAX only
@@ -80,10 +81,11 @@ case "$step" in
     bench_train 130 --batch-size 8 --model-overrides remat=False ;;
   sim_both) if warp_install; then SIM_TASK_S=150 sim_row 330 mjx_warp usb gear; echo "sim warp exit $?"; fi
     date -u +%FT%TZ; SIM_PROFILE=1 sim_row 170 mjx_jax usb gear ;;
-  kernels) bench_model 320 --batch-sizes 1 --profile --variants default/xla prefill_no_graphs/pallas:4+adapter \
-      prefill_no_graphs+pdl/pallas:4+adapter prefill_no_graphs+triton_fusions/pallas:4+adapter
-    echo "model exit $?"; date -u +%FT%TZ
-    bench_train 200 --batch-size 8 max --model-overrides remat=False ;;
+  kernels) bench_model 250 --batch-sizes 1 --profile --variants default/xla prefill_no_graphs/pallas:4+adapter \
+      prefill_no_graphs+pdl/pallas:4+adapter; echo "model exit $?"; date -u +%FT%TZ
+    bench_train 190 --batch-size 8 max --model-overrides remat=False; echo "train exit $?"; date -u +%FT%TZ
+    timeout 120 python -m favla.bench.model --config favla_full --dtype bfloat16 --runs 15 --batch-sizes 1 \
+      --out "$OUT/bench_model_gpu_triton_fusions.json" --variants prefill_no_graphs+triton_fusions/pallas:4+adapter ;;
   graphs) bench_model 150 --batch-sizes 1 --compiler-options cuda_graphs ;;
   *) echo "unknown step $step" >&2; exit 2 ;;
 esac
