@@ -85,7 +85,8 @@ case "$step" in
       prefill_no_graphs+pdl/pallas:4+adapter; echo "model exit $?"; date -u +%FT%TZ
     bench_train 190 --batch-size 8 max --model-overrides remat=False; echo "train exit $?"; date -u +%FT%TZ
     timeout 120 python -m favla.bench.model --config favla_full --dtype bfloat16 --runs 15 --batch-sizes 1 \
-      --out "$OUT/bench_model_gpu_triton_fusions.json" --variants prefill_no_graphs+triton_fusions/pallas:4+adapter ;;
+      --out "$OUT/bench_model_gpu_triton_fusions.json" --variants default/xla \
+      prefill_no_graphs+triton_fusions/pallas:4+adapter ;;  # default/xla again: the actions reference (cached compile)
   graphs) bench_model 150 --batch-sizes 1 --compiler-options cuda_graphs ;;
   *) echo "unknown step $step" >&2; exit 2 ;;
 esac
