@@ -60,16 +60,23 @@ def run_task(task: str, episodes: int, *, variant: str = "default", batch: int =
             "wall_s": time.time() - t0}
 
 
-def machine_info() -> dict:
+def _commit() -> str:
+    # A copied tree (a GPU host) may carry a stale .git or none: there the caller names the commit in FAVLA_COMMIT.
+    if os.environ.get("FAVLA_COMMIT"):
+        return os.environ["FAVLA_COMMIT"]
     here = pathlib.Path(__file__).parent
-    try:  # a copy of the tree without git (e.g. on a GPU host) still runs
+    try:
         commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, cwd=here).stdout.strip()
         dirty = subprocess.run(["git", "status", "--porcelain", "--", "."], capture_output=True, text=True,
                                cwd=here).stdout.strip()
-        commit = (commit or "unknown") + (" + uncommitted sim_tasks changes" if dirty and commit else "")
+        return (commit or "unknown") + (" + uncommitted sim_tasks changes" if dirty and commit else "")
     except OSError:
-        commit = "unknown (no git)"
-    return {"commit": commit, "machine": f"{platform.node()} {platform.processor() or platform.machine()} "
+        return "unknown (no git)"
+
+
+def machine_info() -> dict:
+    """Commit, machine, Python and date for a result file."""
+    return {"commit": _commit(), "machine": f"{platform.node()} {platform.processor() or platform.machine()} "
             f"({os.cpu_count()} cores)", "python": platform.python_version(),
             "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
 
