@@ -38,6 +38,8 @@ import time
 
 import numpy as np
 
+from sim_tasks.mjx_backend import WARP_GRAPH_MODES
+
 BACKENDS = ("cpu", "mjx_jax", "mjx_warp")
 
 
@@ -149,15 +151,19 @@ def bench_cpu(task, worlds, actions, model, snaps, *, frames, rounds=3, render=F
     return out
 
 
-def bench_mjx(task, backend, worlds, actions, *, frames, fast_compile=False, device_frames=None, profile=False):
+def bench_mjx(task, backend, worlds, actions, *, frames, fast_compile=False, device_frames=None, profile=False,
+              warp_graph_mode="jax"):
     """MJX row: compile time, API and device-only physics steps/s, device peak memory; with ``profile``, also the
-    kernel summary of one jitted control step (``favla.bench.profile``: kernel count, busy vs span, top kernels)."""
+    kernel summary of one jitted control step (``favla.bench.profile``: kernel count, busy vs span, top kernels).
+    ``warp_graph_mode``: MJX-Warp's CUDA-graph mode (:mod:`sim_tasks.mjx_backend`)."""
     import jax
 
     from sim_tasks import core, make_env
     from sim_tasks.robot import SUBSTEPS
 
     kw = {"mjx_fast_compile": True} if fast_compile else {}
+    if backend == "mjx_warp":
+        kw["warp_graph_mode"] = warp_graph_mode
     t0 = time.perf_counter()
     env = make_env(task, num_worlds=worlds, backend=backend, render=False, **kw)
     make_s = time.perf_counter() - t0
@@ -193,12 +199,18 @@ def bench_mjx(task, backend, worlds, actions, *, frames, fast_compile=False, dev
            "device_peak_mb": _device_peak_mb(), "rss_mb": _rss_mb()}
     if backend == "mjx_jax":
         out["contact_slots_per_world"] = stepper.ncon
+    else:
+        out["warp_graph_mode"] = warp_graph_mode
     if profile:
         from favla.bench.profile import profile_calls
 
         out["profile"] = profile_calls(lambda: stepper.raw_frame(*args), f"{task}_frame", calls=1)
     env.close()
     return out
+
+
+def _label(r: dict) -> str:
+    return r["backend"] + (f" ({r['warp_graph_mode']} graphs)" if r.get("warp_graph_mode") else "")
 
 
 def write_table(rows, meta, image_size, out) -> str:
@@ -222,14 +234,14 @@ def write_table(rows, meta, image_size, out) -> str:
         for r in res["runs"]:
             if "skipped" in r or "error" in r:
                 why = r.get("skipped") or r.get("error")
-                lines.append(f"| {res['task']} | {r['backend']} | {r['worlds']} | not run: {why} | | | | | | | |")
+                lines.append(f"| {res['task']} | {_label(r)} | {r['worlds']} | not run: {why} | | | | | | | |")
                 continue
             ratio = (f"{r['ratio_to_mujoco_c']:.2f} (C {r['mujoco_c_steps_per_s_same_time']:.0f})"
                      if "ratio_to_mujoco_c" in r else "")
             if len(r.get("rounds", ())) > 1:
                 ratio += " rounds " + "/".join(f"{q['ratio']:.2f}" for q in r["rounds"])
             peak = r.get("device_peak_mb")
-            lines.append(f"| {res['task']} | {r['backend']} | {r['worlds']} | {r['physics_steps_per_s']:.0f} | {ratio} | "
+            lines.append(f"| {res['task']} | {_label(r)} | {r['worlds']} | {r['physics_steps_per_s']:.0f} | {ratio} | "
                          f"{r['control_steps_per_s']:.1f} | {r.get('rendered_images_per_s', nan):.0f} | "
                          f"{r.get('device_physics_steps_per_s', nan):.0f} | {r.get('compile_s', nan):.1f} | "
                          f"{'' if peak is None else f'{peak:.0f}'} | {r['rss_mb']:.0f} |")
@@ -264,6 +276,9 @@ def main(argv=None) -> int:
                    help="skip a task's next row when time used + its previous row's duration exceed this")
     p.add_argument("--profile", action="store_true",
                    help="MJX rows: also trace one control step and record its kernel summary")
+    p.add_argument("--warp-graph-mode", nargs="+", default=["jax"], choices=WARP_GRAPH_MODES,
+                   help="mjx_warp rows: Warp's CUDA-graph mode(s), one row each (sim_tasks.mjx_backend; MJX's own "
+                        "GPU default 'warp' re-captures whenever buffer addresses change)")
     p.add_argument("--mjx-fast-compile", action="store_true",
                    help="XLA opt level 0 for MJX (minutes less compile on a small CPU, slower steps)")
     a = p.parse_args(argv)
@@ -285,20 +300,21 @@ def main(argv=None) -> int:
                "jax_devices": [str(d) for d in jax.devices()]}
         out = pathlib.Path(f"{a.out}_{task}.json")
         out.parent.mkdir(parents=True, exist_ok=True)
-        jobs = [("cpu", w) for w in (a.worlds if "cpu" in backends else [])]
+        jobs = [("cpu", w, None) for w in (a.worlds if "cpu" in backends else [])]
         for be in ("mjx_jax", "mjx_warp"):
             if be not in backends:
                 continue
             if be == "mjx_warp" and not _warp_available():
                 res["mjx_warp"] = "not run: warp-lang not installed (pip install -e .[warp])"
                 continue
-            jobs += [(be, w) for w in a.mjx_worlds]
-        last = {}  # backend -> wall time of its previous row (compile dominated for MJX): predicts the next row
-        for be, w in jobs:
+            modes = a.warp_graph_mode if be == "mjx_warp" else [None]
+            jobs += [(be, w, gm) for gm in modes for w in a.mjx_worlds]
+        last = {}  # (backend, graph mode) -> wall time of its previous row (compile dominated for MJX)
+        for be, w, gm in jobs:
             used = time.perf_counter() - t_task
-            need = last.get(be, 0.0)
+            need = last.get((be, gm), 0.0)
             if a.max_seconds_per_task is not None and used + need > a.max_seconds_per_task:
-                r = {"backend": be, "worlds": w,
+                r = {"backend": be, "worlds": w, "warp_graph_mode": gm,
                      "skipped": f"task budget {a.max_seconds_per_task:.0f} s: {used:.0f} s used, previous row took "
                                 f"{need:.0f} s"}
             else:
@@ -312,12 +328,13 @@ def main(argv=None) -> int:
                         c_now = bench_mujoco_c(model, snaps[:4])
                         r = bench_mjx(task, be, w, actions, frames=3 if on_cpu else 10,
                                       fast_compile=a.mjx_fast_compile, device_frames=3 if on_cpu else 20,
-                                      profile=a.profile)
+                                      profile=a.profile, warp_graph_mode=gm or "jax")
                         r["mujoco_c_steps_per_s_same_time"] = c_now
                         r["ratio_to_mujoco_c"] = r["physics_steps_per_s"] / c_now
                 except Exception as e:  # noqa: BLE001  (record and go on: a GPU call must return what it measured)
-                    r = {"backend": be, "worlds": w, "error": f"{type(e).__name__}: {str(e)[:300]}"}
-                last[be] = r["row_s"] = time.perf_counter() - t_row
+                    r = {"backend": be, "worlds": w, "warp_graph_mode": gm,
+                         "error": f"{type(e).__name__}: {str(e)[:300]}"}
+                last[(be, gm)] = r["row_s"] = time.perf_counter() - t_row
             r["task_elapsed_s"] = time.perf_counter() - t_task
             res["runs"].append(r)
             print(json.dumps({"task": task, **r}), flush=True)

@@ -64,13 +64,17 @@ class Env:
     def __init__(self, spec: core.TaskSpec, *, num_worlds: int = 1, backend: str = "cpu", image_size: int = 96,
                  variant: str = "default", render: bool = True, ft_noise: tuple[float, float] = (0.05, 0.002),
                  num_threads: int = 1, naconmax: int | None = None, njmax: int | None = None,
-                 model_xml: str | None = None, mjx_fast_compile: bool = False):
+                 model_xml: str | None = None, mjx_fast_compile: bool = False, warp_graph_mode: str = "jax"):
         import mujoco
 
         if variant not in spec.variants:
             raise ValueError(f"variant={variant!r} unknown for task {spec.name!r}; expected one of {spec.variants}")
         if backend not in ("cpu", "mjx_jax", "mjx_warp"):
             raise ValueError(f"backend={backend!r}; expected 'cpu', 'mjx_jax' or 'mjx_warp'")
+        if backend == "mjx_warp":  # checked before any scene is built (the warp import comes later)
+            from sim_tasks.mjx_backend import check_warp_graph_mode
+
+            check_warp_graph_mode(warp_graph_mode)
         if num_worlds < 1:
             raise ValueError(f"num_worlds={num_worlds} must be >= 1")
         if image_size < 8:
@@ -113,7 +117,7 @@ class Env:
             from sim_tasks import mjx_backend
 
             self._mjx = mjx_backend.MjxStepper(self, impl=backend.split("_")[1], naconmax=naconmax, njmax=njmax,
-                                               fast_compile=mjx_fast_compile)
+                                               fast_compile=mjx_fast_compile, warp_graph_mode=warp_graph_mode)
 
     # ------------------------------------------------------------------ reset
     def reset(self, seed: int) -> tuple[EnvState, dict]:

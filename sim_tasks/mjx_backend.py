@@ -14,6 +14,15 @@ after every control step; any buffer overflow (every bit but the solver's iterat
 :class:`ContactOverflowError` instead of silently dropping contacts. The MuJoCo C path checks
 ``mjData.warning`` (contact / constraint buffer full) the same way.
 
+CUDA graphs (``impl="warp"``, ``warp_graph_mode``). MJX's default on a GPU, Warp's ``WARP`` mode, captures a graph
+per set of buffer addresses and replays it only when a call sees the same addresses again. ``env.step`` hands the
+jitted step new input buffers every control step, so that mode re-captures every step (call 6, H100, usb at 4096
+worlds: 795k physics steps/s through ``env.step`` against 1.51M for the same jitted step called on unchanged
+buffers), keeps every capture in an LRU, and failed outright on the process's second scene ("Warp error: unknown
+stream"). The default here is ``JAX``: XLA records Warp's kernels in its own command buffers (or launches them),
+whatever the addresses, as MJX already does on the CPU. ``warp_staged`` (copy into fixed staging buffers, replay one
+graph) and ``warp`` stay selectable for A/B runs (``sim_tasks.bench --warp-graph-mode``).
+
 Rendering: states are copied back into ``MjData`` and rendered with the CPU renderer (see :mod:`sim_tasks.env`);
 with warp installed, ``mjx.create_render_context``/``mjx.render`` can render on the device instead.
 """
@@ -52,9 +61,20 @@ def _warp_buffer_overflow_mask() -> int:
         return 0b1001_1111_1111
 
 
+WARP_GRAPH_MODES = ("jax", "warp", "warp_staged", "warp_staged_ex", "none")
+"""``warp_graph_mode`` values: the members of ``warp.JaxCallableGraphMode``, lower case (module docstring)."""
+
+
+def check_warp_graph_mode(name: str) -> str:
+    """``name`` if it is one of :data:`WARP_GRAPH_MODES`, else ``ValueError`` naming the field."""
+    if name not in WARP_GRAPH_MODES:
+        raise ValueError(f"warp_graph_mode={name!r}; expected one of {WARP_GRAPH_MODES}")
+    return name
+
+
 class MjxStepper:
     def __init__(self, env, *, impl: str, naconmax: int | None = None, njmax: int | None = None,
-                 fast_compile: bool = False):
+                 fast_compile: bool = False, warp_graph_mode: str = "jax"):
         import jax
         import jax.numpy as jnp
 
@@ -74,7 +94,14 @@ class MjxStepper:
         b = env.num_worlds
         self.naconmax = naconmax or 64 * b
         self.njmax = njmax or 512
-        self.mx = mjx.put_model(m, impl=impl)
+        check_warp_graph_mode(warp_graph_mode)
+        self.warp_graph_mode = warp_graph_mode if impl == "warp" else None
+        if impl == "warp":
+            import warp as wp
+
+            self.mx = mjx.put_model(m, impl=impl, graph_mode=wp.JaxCallableGraphMode[warp_graph_mode.upper()])
+        else:
+            self.mx = mjx.put_model(m, impl=impl)
         ids = env.ids
 
         mx = self.mx

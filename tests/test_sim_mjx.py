@@ -128,7 +128,13 @@ def _check_matches_mujoco_c(task, backend):
 def test_mjx_warp_overflow_is_detected():
     from sim_tasks.mjx_backend import ContactOverflowError
 
+    import warp
+
+    with pytest.raises(ValueError, match=r"warp_graph_mode='graphs'; expected one of \('jax'"):
+        make_env("gear", num_worlds=2, backend="mjx_warp", render=False, warp_graph_mode="graphs")
     env = make_env("gear", num_worlds=2, backend="mjx_warp", render=False, naconmax=1, njmax=8)
+    # XLA's graphs, not Warp's per-address captures (MJX's GPU default), whatever the platform
+    assert env._mjx.mx.opt._impl.graph_mode == warp.JaxCallableGraphMode.JAX
     state, obs = env.reset(seed=0)
     with pytest.raises(ContactOverflowError):
         for _ in range(150):
@@ -136,3 +142,25 @@ def test_mjx_warp_overflow_is_detected():
             a[:, 2] = -0.01
             a[:, 6] = 0.034
             state, obs = env.step(state, a)
+
+
+@pytest.mark.mjx
+def test_sim_bench_mjx_warp_row(tmp_path):
+    """``python -m sim_tasks.bench`` (issue 3's throughput command): an MJX-Warp row per graph mode, in JSON and in
+    the markdown table, a rejected mode as a usage error."""
+    import json
+
+    from sim_tasks import bench
+
+    with pytest.raises(SystemExit):
+        bench.main(["--tasks", "usb", "--backends", "mjx_warp", "--warp-graph-mode", "graphs"])
+    out = tmp_path / "sb"
+    assert bench.main(["--tasks", "usb", "--backends", "mjx_warp", "--mjx-worlds", "2", "--mjx-fast-compile",
+                       "--out", str(out)]) == 0
+    rec = json.loads((tmp_path / "sb_usb.json").read_text())
+    (row,) = rec["runs"]
+    assert "error" not in row, row
+    assert row["warp_graph_mode"] == "jax" and row["worlds"] == 2
+    assert row["physics_steps_per_s"] > 0 and row["device_physics_steps_per_s"] > 0
+    assert rec["mujoco_c_steps_per_s"] > 0
+    assert "| usb | mjx_warp (jax graphs) | 2 |" in (tmp_path / "sb.md").read_text()

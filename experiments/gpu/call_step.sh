@@ -19,6 +19,8 @@
 #               both denoise kernels, alone, with programmatic dependent launch (+pdl) and with XLA's experimental
 #               Triton fusions (+triton_fusions, last and on its own: the likeliest to fail), bench.train b8 + max
 #               between them
+#   warp_modes  MJX-Warp (XLA-captured graphs) on all four tasks, then usb under Warp's staged graphs (needs the
+#               three .wheels/warp parts and .wheels/sim: two calls, as sim_both)
 #   sim_both    MJX-Warp (when the three .wheels/warp parts are there), then MJX-JAX, usb/gear at 4096 worlds.
 #               Two calls to one warm machine (idle release 30 s): first any model step carrying parts 00 + 01
 #               (53 MB), then sim_both carrying .wheels/sim + part 02 (55 MB); on a fresh machine it runs MJX-JAX only
@@ -32,7 +34,7 @@ sim_row() {  # time limit, MJX impl (mjx_jax / mjx_warp), then tasks: physics at
   local limit=$1 backend=$2; shift 2
   PYTHONPATH=/tmp/site MUJOCO_GL=disable timeout "$limit" python -m sim_tasks.bench --tasks "$@" \
     --backends "$backend" --mjx-worlds 4096 --max-seconds-per-task "${SIM_TASK_S:-60}" \
-    --out "$OUT/sim_bench_gpu_${backend#mjx_}" ${SIM_PROFILE:+--profile}
+    --out "$OUT/sim_bench_gpu_${backend#mjx_}${SIM_TAG:-}" ${SIM_PROFILE:+--profile} ${SIM_EXTRA:-}
 }
 warp_install() {  # warp-lang is over one call's carry: .wheels/warp holds it split (fetch_sim_wheels.sh --warp),
   # carried over consecutive calls to a warm machine; its parts stay there as ignored files
@@ -87,6 +89,10 @@ case "$step" in
     timeout 120 python -m favla.bench.model --config favla_full --dtype bfloat16 --runs 15 --batch-sizes 1 \
       --out "$OUT/bench_model_gpu_triton_fusions.json" --variants default/xla \
       prefill_no_graphs+triton_fusions/pallas:4+adapter ;;  # default/xla again: the actions reference (cached compile)
+  warp_modes) warp_install || exit 1  # MJX-Warp under XLA's graphs (the default now) on all four tasks, then
+    # the usb row under Warp's staged graphs (A/B); call 6 ran Warp's per-address captures (MJX's GPU default)
+    SIM_TASK_S=110 sim_row 420 mjx_warp usb gear box wipe; echo "sim warp exit $?"; date -u +%FT%TZ
+    SIM_TAG=_staged SIM_EXTRA="--warp-graph-mode warp_staged" SIM_TASK_S=100 sim_row 110 mjx_warp usb ;;
   graphs) bench_model 150 --batch-sizes 1 --compiler-options cuda_graphs ;;
   *) echo "unknown step $step" >&2; exit 2 ;;
 esac

@@ -4,8 +4,8 @@ run) and keep the previous summary under ``history``.
     python experiments/gpu/update_gpu_full.py --call-dir experiments/results/gpu_2026-12-14_call3 \
         --label call3 --command "bash experiments/gpu/call_session3.sh"
 
-Reads ``roofline.json`` (card ceilings), ``bench_model_gpu.json`` (favla.bench.model records, batch 1, one per
-compiler preset) and, when present, ``bench_train_gpu.json`` (favla.bench.train records). Floors come from
+Reads ``roofline.json`` (card ceilings), ``bench_model_gpu*.json`` (favla.bench.model records, batch 1, one per
+variant, from each bench.model process of the call) and, when present, ``bench_train_gpu.json`` (favla.bench.train records). Floors come from
 ``favla.bench.flops`` with this card's measured ceilings. The best run is the preset with the lowest n=4 cycle.
 """
 
@@ -35,10 +35,25 @@ def _variant(r: dict) -> str:
     return r.get("compiler_options", "default") + ("" if att == "xla" else f"+{att}")
 
 
+def _by_variant(recs: list[dict]) -> dict[str, dict]:
+    """Batch-1 figures per variant; a variant timed again in a later process gets `` (run 2)`` and so on."""
+    out: dict[str, dict] = {}
+    for r in recs:
+        key, n = _variant(r), 1
+        while (key if n == 1 else f"{key} (run {n})") in out:
+            n += 1
+        out[key if n == 1 else f"{key} (run {n})"] = {
+            "prefill_ms": r["prefill"]["median_ms"], "denoise_ms": r["denoise"]["median_ms"],
+            "cycle_ms_n4": r["cycles"]["4"]["median_ms"],
+            "actions_max_abs_diff_vs_first_variant": r.get("actions_max_abs_diff_vs_first_variant")}
+    return out
+
+
 def build(call_dir: pathlib.Path, label: str, command: str, previous: dict | None) -> dict:
     roof = _load(call_dir / "roofline.json")
     tf, bw = roof["matmul"]["tflops"], roof["copy"]["tb_s"]
-    recs = [r for r in _load(call_dir / "bench_model_gpu.json") if r["batch_size"] == 1]
+    # every bench.model process of the call (bench_model_gpu*.json), each with its own actions reference
+    recs = [r for f in sorted(call_dir.glob("bench_model_gpu*.json")) for r in _load(f) if r["batch_size"] == 1]
     # a variant whose actions drift from the first variant's (bf16 rounding aside) cannot be the best run
     ok = [r for r in recs if r.get("actions_max_abs_diff_vs_first_variant", 0.0) <= ACTIONS_TOL]
     best = min(ok, key=lambda r: r["cycles"]["4"]["median_ms"])
@@ -54,12 +69,7 @@ def build(call_dir: pathlib.Path, label: str, command: str, previous: dict | Non
         "cycle_ms": {k: v["median_ms"] for k, v in best["cycles"].items()},
         "floors_ms_this_card": {"prefill_b1": rep["prefill"]["floor_ms"], "denoise_b1": rep["denoise"]["floor_ms"],
                                 **{f"cycle_n{n}_b1": rep[f"cycle_n{n}"]["floor_ms"] for n in (1, 4, 8)}},
-        "presets_b1": {_variant(r): {"prefill_ms": r["prefill"]["median_ms"],
-                                     "denoise_ms": r["denoise"]["median_ms"],
-                                     "cycle_ms_n4": r["cycles"]["4"]["median_ms"],
-                                     "actions_max_abs_diff_vs_first_variant":
-                                         r.get("actions_max_abs_diff_vs_first_variant")}
-                       for r in recs},
+        "presets_b1": _by_variant(recs),
         "targets": TARGETS,
     }
     train = _load(call_dir / "bench_train_gpu.json") or []
