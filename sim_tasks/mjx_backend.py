@@ -15,13 +15,14 @@ after every control step; any buffer overflow (every bit but the solver's iterat
 ``mjData.warning`` (contact / constraint buffer full) the same way.
 
 CUDA graphs (``impl="warp"``, ``warp_graph_mode``). MJX's default on a GPU, Warp's ``WARP`` mode, captures a graph
-per set of buffer addresses and replays it only when a call sees the same addresses again. ``env.step`` hands the
-jitted step new input buffers every control step, so that mode re-captures every step (call 6, H100, usb at 4096
-worlds: 795k physics steps/s through ``env.step`` against 1.51M for the same jitted step called on unchanged
-buffers), keeps every capture in an LRU, and failed outright on the process's second scene ("Warp error: unknown
-stream"). The default here is ``JAX``: XLA records Warp's kernels in its own command buffers (or launches them),
-whatever the addresses, as MJX already does on the CPU. ``warp_staged`` (copy into fixed staging buffers, replay one
-graph) and ``warp`` stay selectable for A/B runs (``sim_tasks.bench --warp-graph-mode``).
+keyed by the call's buffer addresses and replays it only for the same addresses (``warp/_src/jax/ffi.py``).
+``env.step`` hands the jitted step new input buffers every control step, so under that mode a step most likely
+re-captures. Measured under it (call 6, H100, usb at 4096 worlds): 795k physics steps/s through ``env.step``
+against 1.51M for the same jitted step called again on unchanged buffers, and the process's second scene (gear)
+failed with "Warp error: unknown stream" when it began a capture. The default here is ``JAX``: XLA records Warp's
+kernels in its own command buffers (or launches them), whatever the addresses, as MJX already does on the CPU. Not
+yet timed on a GPU; ``warp_staged`` (fixed staging buffers, one graph replayed) and ``warp`` stay selectable for the
+A/B (``sim_tasks.bench --warp-graph-mode``).
 
 Rendering: states are copied back into ``MjData`` and rendered with the CPU renderer (see :mod:`sim_tasks.env`);
 with warp installed, ``mjx.create_render_context``/``mjx.render`` can render on the device instead.
