@@ -101,7 +101,8 @@ def _splits(chunks: int, num_splits: int) -> int:
     return max(d for d in range(1, min(num_splits, chunks) + 1) if chunks % d == 0)
 
 
-@functools.partial(jax.jit, static_argnames=("layer", "block_k", "num_splits", "interpret", "num_warps"))
+@functools.partial(jax.jit, static_argnames=("layer", "block_k", "num_splits", "interpret", "num_warps",
+                                             "num_stages"))
 def cached_attention(
     q: Float[Array, "b t n h"],
     k_new: Float[Array, "b t kv h"],
@@ -116,13 +117,14 @@ def cached_attention(
     num_splits: int = 1,
     interpret: bool | None = None,
     num_warps: int = 4,
+    num_stages: int = 2,
 ) -> Float[Array, "b t n h"]:
     """Attention of the new tokens' queries over ``[cache layer ; new tokens]``; output in ``q``'s dtype.
 
     ``k_cache``/``v_cache`` are the whole stacked cache: the kernel reads layer ``layer``'s slice in place.
     ``num_splits`` > 1 splits the cached keys over more programs (flash-decoding) and merges the partial softmaxes
     with a small XLA reduction; 1 keeps it one kernel. Grouped-query heads (``n`` a multiple of ``kv``) share
-    their group's keys.
+    their group's keys. ``num_warps`` / ``num_stages``: Triton's (``favla.bench.kernels`` sweeps them).
     """
     b, t, n, h = q.shape
     depth, _, s, kvh, _ = k_cache.shape
@@ -166,7 +168,7 @@ def cached_attention(
     outs = pallas_run(functools.partial(_kernel, block_k=block_k, chunks=chunks, num_splits=splits),
                       (q, k_cache, v_cache, k_new, v_new, bias_cache, bias_new), grid=(b, n, splits),
                       in_specs=in_specs, out_specs=out_specs, out_shape=out_shape, name="favla_cached_attention",
-                      interpret=interpret, num_warps=num_warps)
+                      interpret=interpret, num_warps=num_warps, num_stages=num_stages)
     if splits == 1:
         return outs[0]
     acc, m, l = outs  # merge the splits' partial softmaxes: weights exp(m_i - max_i m_i)

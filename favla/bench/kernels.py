@@ -1,0 +1,281 @@
+"""Kernel sweep (not a test): the ``denoise`` Pallas kernels alone, against XLA's ops, at a config's real shapes.
+
+    python -m favla.bench.kernels --config favla_full --dtype bfloat16
+    python -m favla.bench.kernels --config favla_full --dtype bfloat16 --attention 64:3:4:2 32:6:8:2 --adapter 64:128:4:2
+
+Why: a ``denoise`` compile at full size takes ~40 s on an H100 host, one kernel compiles in about a second. So the
+kernels' block sizes, key splits and Triton warps/stages are chosen here, in one short device call, and only the
+winners go through ``favla.bench.model``. Call 5 (experiments/results/gpu_full.md) is why: both kernels lost to
+XLA's ops end to end, the attention kernel at 11.9 us and the adapter kernel at 10.7 us per layer-step.
+
+Each variant runs ``--repeat`` times back to back in one jitted program (the output of one call is the next call's
+input, as consecutive layer-steps are), so the time per call includes the launch gaps a ``denoise`` layer-step sees
+inside XLA's command buffers; it is the wall time of the program over ``--repeat``, median over ``--runs``.
+
+- attention: the action tokens' attention over one layer's slice of the stacked KV cache plus the new tokens'
+  keys (:mod:`favla.models.cached_attention`) against XLA's concatenation + :func:`transformer.attention`;
+  configs ``BLOCK_K:SPLITS:WARPS:STAGES`` (splits are rounded down to a divisor of the key blocks).
+- adapter: the force adapter's residual update (:mod:`favla.models.adapter_kernel`) against XLA's
+  ``x + adapter_apply_precomputed``; configs ``BLOCK_D:CHUNK:WARPS:STAGES``.
+
+Every variant records its output's max |diff| from XLA's. Prints a table and writes JSON (atomic) and Markdown.
+Off CUDA the kernels run in Pallas' interpreter: numbers there check the command, not the speed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import pathlib
+import statistics
+import sys
+import time
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from favla.bench import REPO, git_commit
+from favla.io import write_text_atomic
+from favla.models import adapter_kernel, cached_attention
+from favla.models import config as mcfg
+from favla.models import force as force_mod
+from favla.models import model
+from favla.models import transformer as tfm
+from favla.models.testing import make_obs
+
+DEFAULT_ATTENTION = ("64:1:4:2", "64:3:4:2", "64:9:4:2", "64:3:8:2", "64:9:8:2", "32:6:4:2", "32:18:4:2",
+                     "32:9:8:2", "64:3:4:3", "16:18:4:2")
+DEFAULT_ADAPTER = ("128:128:4:2", "64:128:4:2", "32:128:4:2", "64:256:4:2", "64:64:4:2", "64:128:8:2",
+                   "32:128:2:2", "128:256:8:2")
+
+
+def _config(value: str, what: str) -> tuple[int, int, int, int]:
+    parts = value.split(":")
+    if len(parts) != 4 or not all(p.isdigit() and int(p) > 0 for p in parts):
+        raise argparse.ArgumentTypeError(f"--{what}: {value!r}; expected four positive integers A:B:WARPS:STAGES")
+    a, b, w, s = (int(p) for p in parts)
+    return a, b, w, s
+
+
+def _shapes(cfg: mcfg.ModelConfig, b: int) -> dict[str, int]:
+    """Batch, action tokens, heads, kv heads, head dim, width, force tokens, depth and the prefix cache length that
+    ``model.prefill`` gives this config (from shapes alone: nothing is computed)."""
+    params = jax.eval_shape(lambda k: model.init_params(cfg, k), jax.random.key(0))
+    obs = jax.eval_shape(lambda: make_obs(cfg, b))
+    cache = jax.eval_shape(lambda p, o: model.prefill(p, cfg, o), params, obs)
+    (cache_len,) = {x.shape[2] for x in jax.tree.leaves(cache) if x.ndim == 5}  # [depth, b, s, kv, h]
+    e = cfg.expert
+    return {"b": b, "t": cfg.action_horizon, "n": e.num_heads, "kv": e.num_kv_heads, "h": e.head_dim,
+            "d": e.width, "force_tokens": cfg.force.num_tokens, "depth": e.depth, "cache_len": cache_len}
+
+
+def _time(fn: Callable[..., Any], args: tuple, runs: int) -> tuple[float, float]:
+    """(median wall ms over ``runs`` calls after one warm call, compile s)."""
+    t0 = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    compile_s = time.perf_counter() - t0
+    jax.block_until_ready(compiled(*args))
+    samples = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        jax.block_until_ready(compiled(*args))
+        samples.append((time.perf_counter() - t0) * 1e3)
+    return statistics.median(samples), compile_s
+
+
+def _chain(step: Callable[[jax.Array], jax.Array], repeat: int) -> Callable[[jax.Array], jax.Array]:
+    """``step`` applied ``repeat`` times, each call's output the next one's input (unrolled: one program)."""
+
+    def run(x):
+        for _ in range(repeat):
+            x = step(x)
+        return x
+
+    return run
+
+
+def attention_inputs(s: dict[str, int], dtype, seed: int = 0) -> dict[str, jax.Array]:
+    """Random q / new-token K, V / stacked cache at ``s``'s shapes; the last 3% of cache keys are padding."""
+    ks = jax.random.split(jax.random.key(seed), 5)
+    b, t, n, kv, h, depth, cl = (s[k] for k in ("b", "t", "n", "kv", "h", "depth", "cache_len"))
+    q = (jax.random.normal(ks[0], (b, t, n, h)) * h ** -0.5).astype(dtype)
+    k_new = jax.random.normal(ks[1], (b, t, kv, h)).astype(dtype)
+    v_new = jax.random.normal(ks[2], (b, t, kv, h)).astype(dtype)
+    k_cache = jax.random.normal(ks[3], (depth, b, cl, kv, h)).astype(dtype)
+    v_cache = jax.random.normal(ks[4], (depth, b, cl, kv, h)).astype(dtype)
+    valid = jnp.broadcast_to(jnp.arange(cl) < cl - max(1, cl // 32), (b, cl))
+    return {"q": q, "k_new": k_new, "v_new": v_new, "k_cache": k_cache, "v_cache": v_cache, "valid": valid}
+
+
+def _mask(valid: jax.Array, t: int) -> jax.Array:
+    b, cl = valid.shape
+    return jnp.concatenate([jnp.broadcast_to(valid[:, None, :], (b, t, cl)), jnp.ones((b, t, t), bool)], axis=2)
+
+
+def attention_variants(inp: dict[str, jax.Array], configs, layer: int, interpret: bool | None):
+    """name -> (step q -> out, config dict): XLA's path and one kernel per config."""
+    t = inp["q"].shape[1]
+
+    def xla(q):
+        k = jnp.concatenate([inp["k_cache"][layer], inp["k_new"]], axis=1)
+        v = jnp.concatenate([inp["v_cache"][layer], inp["v_new"]], axis=1)
+        return tfm.attention(q, k, v, _mask(inp["valid"], t))
+
+    out = {"xla": (xla, {})}
+    for bk, splits, warps, stages in configs:
+        kc, vc, valid = cached_attention.pad_cache(inp["k_cache"], inp["v_cache"], inp["valid"], bk)
+        mask = _mask(valid, t)
+        cl = kc.shape[2]
+        if not cached_attention.supported(t, inp["q"].shape[3], cl, bk):
+            continue
+        bias_c, bias_n = cached_attention.mask_to_bias(mask[..., :cl]), cached_attention.mask_to_bias(mask[..., cl:])
+        eff = cached_attention._splits(cl // bk, splits)
+
+        def kern(q, kc=kc, vc=vc, bias_c=bias_c, bias_n=bias_n, bk=bk, eff=eff, warps=warps, stages=stages):
+            return cached_attention.cached_attention(q, inp["k_new"], inp["v_new"], kc, vc, bias_c, bias_n,
+                                                     layer=layer, block_k=bk, num_splits=eff, num_warps=warps,
+                                                     num_stages=stages, interpret=interpret)
+
+        name = f"pallas bk{bk} s{eff} w{warps} st{stages}"
+        out.setdefault(name, (kern, {"block_k": bk, "splits": eff, "num_warps": warps, "num_stages": stages}))
+    return out
+
+
+def adapter_inputs(s: dict[str, int], dtype, seed: int = 0) -> dict[str, jax.Array]:
+    """Random action-token activations, query-norm scale and folded ``qk`` / ``vo`` at ``s``'s shapes."""
+    ks = jax.random.split(jax.random.key(seed), 4)
+    b, t, d, m = s["b"], s["t"], s["d"], s["n"] * s["force_tokens"]
+    return {"x": jax.random.normal(ks[0], (b, t, d)).astype(dtype),
+            "scale": (0.1 * jax.random.normal(ks[1], (d,))).astype(dtype),
+            "qk": (jax.random.normal(ks[2], (b, d, m)) * d ** -0.5).astype(dtype),
+            "vo": (0.02 * jax.random.normal(ks[3], (b, m, d))).astype(dtype)}
+
+
+def adapter_variants(inp: dict[str, jax.Array], configs, num_heads: int, interpret: bool | None):
+    """name -> (step x -> x + update, config dict): XLA's path and one kernel per config."""
+    e = _HeadsOnly(num_heads)
+    p = {"query_norm": {"scale": inp["scale"]}}
+
+    def xla(x):
+        return x + force_mod.adapter_apply_precomputed(p, {"qk": inp["qk"], "vo": inp["vo"]}, e, x)
+
+    out = {"xla": (xla, {})}
+    b, t, d = inp["x"].shape
+    m = inp["qk"].shape[2]
+    for bd, chunk, warps, stages in configs:
+        if not adapter_kernel.supported(t, d, num_heads, m // num_heads, bd, chunk):
+            continue
+
+        def kern(x, bd=bd, chunk=chunk, warps=warps, stages=stages):
+            return adapter_kernel.adapter_residual(x, inp["scale"], inp["qk"], inp["vo"], num_heads=num_heads,
+                                                   block_d=bd, chunk=chunk, num_warps=warps, num_stages=stages,
+                                                   interpret=interpret)
+
+        out[f"pallas bd{bd} c{chunk} w{warps} st{stages}"] = (kern, {"block_d": bd, "chunk": chunk,
+                                                                    "num_warps": warps, "num_stages": stages})
+    return out
+
+
+class _HeadsOnly:
+    """The one expert-config field ``adapter_apply_precomputed`` reads."""
+
+    def __init__(self, num_heads: int):
+        self.num_heads = num_heads
+
+
+def sweep(kind: str, variants: dict, x0: jax.Array, *, repeat: int, runs: int) -> list[dict[str, Any]]:
+    """Time each variant (``repeat`` chained calls per program) and compare one call's output with XLA's."""
+    ref = np.asarray(jax.jit(variants["xla"][0])(x0), np.float32)
+    rows = []
+    for name, (step, conf) in variants.items():
+        row: dict[str, Any] = {"kernel": kind, "variant": name, **conf}
+        try:
+            got = np.asarray(jax.jit(step)(x0), np.float32)
+            row["max_abs_diff_vs_xla"] = float(np.max(np.abs(got - ref)))
+            ms, cs = _time(_chain(step, repeat), (x0,), runs)
+        except Exception as e:  # a config Triton rejects (registers, shared memory): report it, go on
+            row["error"] = f"{type(e).__name__}: {str(e)[:300]}"
+            print(f"{kind:>9s} {name:<28s} FAILED {row['error']}", flush=True)
+            rows.append(row)
+            continue
+        row.update(us_per_call=ms * 1e3 / repeat, compile_s=cs, repeat=repeat, runs=runs)
+        rows.append(row)
+        print(f"{kind:>9s} {name:<28s} {row['us_per_call']:9.2f} us/call   max|diff| vs xla "
+              f"{row['max_abs_diff_vs_xla']:.3g}   compile {cs:.1f} s", flush=True)
+    return rows
+
+
+def markdown(records: list[dict[str, Any]], meta: dict[str, Any]) -> str:
+    lines = [f"# Kernel sweep (`python -m favla.bench.kernels`), {meta['device']}, commit `{meta['commit']}`, "
+             f"{meta['date']}", "", f"Command: `{meta['command']}`. Shapes: {json.dumps(meta['shapes'])}. "
+             f"Time per call = wall of {meta['repeat']} chained calls in one program / {meta['repeat']}, median of "
+             f"{meta['runs']} runs.", "", "| kernel | variant | us / call | vs xla | max abs diff vs xla |",
+             "|---|---|---|---|---|"]
+    base = {r["kernel"]: r.get("us_per_call") for r in records if r["variant"] == "xla"}
+    for r in records:
+        if "error" in r:
+            lines.append(f"| {r['kernel']} | {r['variant']} | failed: {r['error'][:80]} | | |")
+            continue
+        ratio = r["us_per_call"] / base[r["kernel"]] if base.get(r["kernel"]) else float("nan")
+        lines.append(f"| {r['kernel']} | {r['variant']} | {r['us_per_call']:.2f} | {ratio:.2f}x | "
+                     f"{r['max_abs_diff_vs_xla']:.3g} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    """Run the sweep; print the table; write ``--out`` (JSON) and its ``.md``."""
+    ap = argparse.ArgumentParser(description="denoise kernel sweep against XLA's ops")
+    ap.add_argument("--config", default="favla_full")
+    ap.add_argument("--dtype", choices=mcfg.DTYPES, default="bfloat16")
+    ap.add_argument("--batch-size", type=int, default=1)
+    ap.add_argument("--model-overrides", nargs="*", default=(), help="ModelConfig fields as key=value")
+    ap.add_argument("--attention", nargs="*", type=lambda v: _config(v, "attention"), default=None,
+                    help=f"BLOCK_K:SPLITS:WARPS:STAGES configs (default {' '.join(DEFAULT_ATTENTION)})")
+    ap.add_argument("--adapter", nargs="*", type=lambda v: _config(v, "adapter"), default=None,
+                    help=f"BLOCK_D:CHUNK:WARPS:STAGES configs (default {' '.join(DEFAULT_ADAPTER)})")
+    ap.add_argument("--repeat", type=int, default=36, help="chained calls per timed program (2 x expert depth)")
+    ap.add_argument("--runs", type=int, default=20)
+    ap.add_argument("--out", default=None, help="JSON path (default experiments/results/bench_kernels_<platform>.json)")
+    a = ap.parse_args(argv)
+    if a.repeat < 1 or a.runs < 1 or a.batch_size < 1:
+        ap.error("--repeat, --runs and --batch-size must be >= 1")
+    from favla.cache import enable_compilation_cache
+
+    enable_compilation_cache()
+    from favla.training.config import parse_overrides
+
+    cfg = mcfg.get_model_config(a.config, dtype=a.dtype, param_dtype=a.dtype,
+                                **parse_overrides(tuple(a.model_overrides)))
+    dtype = jnp.dtype(a.dtype)
+    s = _shapes(cfg, a.batch_size)
+    dev = jax.devices()[0]
+    interpret = None if dev.platform == "gpu" else True
+    att = a.attention if a.attention is not None else [_config(v, "attention") for v in DEFAULT_ATTENTION]
+    ada = a.adapter if a.adapter is not None else [_config(v, "adapter") for v in DEFAULT_ADAPTER]
+    print(f"shapes {s}  device={dev.platform}:{getattr(dev, 'device_kind', '')}", flush=True)
+    ai = attention_inputs(s, dtype)
+    records = sweep("attention", attention_variants(ai, att, layer=s["depth"] // 2, interpret=interpret), ai["q"],
+                    repeat=a.repeat, runs=a.runs)
+    di = adapter_inputs(s, dtype)
+    records += sweep("adapter", adapter_variants(di, ada, s["n"], interpret=interpret), di["x"],
+                     repeat=a.repeat, runs=a.runs)
+    meta = {"config": a.config, "dtype": a.dtype, "shapes": s,
+            "device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}",
+            "jax_version": jax.__version__, "commit": git_commit(), "repeat": a.repeat, "runs": a.runs,
+            "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+            "command": "python -m favla.bench.kernels " + " ".join(argv if argv is not None else sys.argv[1:])}
+    result = {**meta, "records": records}
+    out = pathlib.Path(a.out or REPO / "experiments" / "results" / f"bench_kernels_{dev.platform}.json")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(out, json.dumps(result, indent=1) + "\n")
+    table = markdown(records, meta)
+    write_text_atomic(out.with_suffix(".md"), table)
+    print(table)
+    return result
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,38 @@
+"""``python -m favla.bench.kernels``: the denoise kernels' sweep against XLA's ops (interpreted on the CPU)."""
+
+from __future__ import annotations
+
+import json
+
+import jax.numpy as jnp
+import pytest
+
+from favla.bench import kernels as bk
+
+
+def test_sweep_cli_times_attention_configs_and_checks_them_against_xla(tmp_path):
+    out = tmp_path / "k.json"
+    res = bk.main(["--config", "favla_tiny", "--dtype", "float32", "--model-overrides", "action_horizon=16",
+                   "--attention", "16:2:4:2", "32:1:8:3", "--adapter", "--repeat", "2", "--runs", "1",
+                   "--out", str(out)])
+    assert res["shapes"]["t"] == 16 and res["shapes"]["cache_len"] > 0
+    att = [r for r in res["records"] if r["kernel"] == "attention"]
+    assert [r["variant"] for r in att] == ["xla", "pallas bk16 s2 w4 st2", "pallas bk32 s1 w8 st3"]
+    for r in att:
+        assert "error" not in r and r["us_per_call"] > 0
+        assert r["max_abs_diff_vs_xla"] < 1e-5  # same masked attention (padding keys masked)
+    assert [r["variant"] for r in res["records"] if r["kernel"] == "adapter"] == ["xla"]
+    assert json.loads(out.read_text())["records"] == res["records"]
+    assert "| attention | pallas bk16 s2 w4 st2 |" in out.with_suffix(".md").read_text()
+    with pytest.raises(SystemExit):
+        bk.main(["--attention", "64:3:4", "--out", str(out)])
+
+
+def test_adapter_configs_match_xla():
+    s = {"b": 2, "t": 16, "d": 128, "n": 4, "force_tokens": 4}
+    inp = bk.adapter_inputs(s, jnp.float32)
+    variants = bk.adapter_variants(inp, [(32, 64, 4, 2), (64, 32, 2, 1), (64, 48, 4, 2)], s["n"], interpret=True)
+    assert list(variants) == ["xla", "pallas bd32 c64 w4 st2", "pallas bd64 c32 w2 st1"]  # chunk 48: not a power of 2
+    rows = bk.sweep("adapter", variants, inp["x"], repeat=2, runs=1)
+    for r in rows:
+        assert "error" not in r and r["max_abs_diff_vs_xla"] < 1e-5, r
