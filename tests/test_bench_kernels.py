@@ -36,3 +36,20 @@ def test_adapter_configs_match_xla():
     rows = bk.sweep("adapter", variants, inp["x"], repeat=2, runs=1)
     for r in rows:
         assert "error" not in r and r["max_abs_diff_vs_xla"] < 1e-5, r
+
+
+def test_best_overrides_pick_the_fastest_agreeing_kernel_that_beats_xla():
+    rec = lambda kind, v, us, diff=0.0, **c: {"kernel": kind, "variant": v, "us_per_call": us,  # noqa: E731
+                                              "max_abs_diff_vs_xla": diff, **c}
+    att = dict(block_k=32, splits=6, num_warps=8)
+    records = [rec("attention", "xla", 20.0), rec("attention", "a", 5.0, 0.5, **att),  # fastest, but wrong output
+               rec("attention", "b", 7.0, 0.01, **att), rec("attention", "c", 9.0, **att),
+               rec("adapter", "xla", 6.0), rec("adapter", "d", 8.0, block_d=64, num_warps=4),
+               {"kernel": "adapter", "variant": "e", "error": "Triton: out of resources"}]
+    best = bk.best_overrides(records)
+    assert best["attention"]["variant"] == "b"
+    assert best["attention"]["model_overrides"] == ["suffix_attention_block_k=32", "suffix_attention_splits=6",
+                                                    "suffix_attention_warps=8"]
+    assert best["adapter"] is None  # XLA's ops stay faster
+    assert best["denoise_variant"] == "pallas:6"
+    assert bk.best_overrides(records[:1] + records[4:])["denoise_variant"] == "xla"

@@ -73,13 +73,18 @@ def test_denoise_with_the_kernel_gives_the_same_actions(variant):
     cache = jax.jit(model.prefill, static_argnums=1)(params, cfg, obs)
     noise = model.make_noise(cfg, jax.random.key(1), 2)
     outs = {}
-    for impl, splits in (("xla", 1), ("pallas", 1), ("pallas", 2)):
-        c = dataclasses.replace(cfg, suffix_attention=impl, suffix_attention_splits=splits)
+    for impl, splits, block_k in (("xla", 1, 64), ("pallas", 1, 64), ("pallas", 2, 64), ("pallas", 3, 16)):
+        c = dataclasses.replace(cfg, suffix_attention=impl, suffix_attention_splits=splits,
+                                suffix_attention_block_k=block_k, suffix_attention_warps=8)
         fn = lambda p, k, o, n, c=c: model.denoise(p, c, k, o, n)  # noqa: E731
-        assert ("pallas_call" in str(jax.make_jaxpr(fn)(params, cache, obs, noise))) == (impl == "pallas")
-        outs[impl, splits] = np.asarray(jax.jit(fn)(params, cache, obs, noise))
+        jaxpr = str(jax.make_jaxpr(fn)(params, cache, obs, noise))
+        assert ("pallas_call" in jaxpr) == (impl == "pallas")
+        if impl == "pallas":  # the cache padded to the configured key block
+            pad = -(-(cache.k.shape[2] + 1 + (variant == "ta_vla")) // block_k) * block_k
+            assert f"{cfg.expert.depth},2,{pad}," in jaxpr.replace(" ", ""), (block_k, pad)
+        outs[impl, splits, block_k] = np.asarray(jax.jit(fn)(params, cache, obs, noise))
     for key, out in outs.items():
-        np.testing.assert_allclose(out, outs["xla", 1], rtol=1e-5, atol=1e-5, err_msg=str(key))
+        np.testing.assert_allclose(out, outs["xla", 1, 64], rtol=1e-5, atol=1e-5, err_msg=str(key))
 
 
 def test_config_rejects_unknown_suffix_attention():
@@ -87,6 +92,10 @@ def test_config_rejects_unknown_suffix_attention():
         config.get_model_config("favla_tiny", suffix_attention="cudnn")
     with pytest.raises(ValueError, match="suffix_attention_splits"):
         config.get_model_config("favla_tiny", suffix_attention_splits=0)
+    for name, bad in (("suffix_attention_block_k", 48), ("suffix_attention_block_k", 8), ("adapter_block_d", 100),
+                      ("suffix_attention_warps", 3), ("adapter_warps", 0)):
+        with pytest.raises(ValueError, match=f"{name}: expected a power of two"):
+            config.get_model_config("favla_tiny", **{name: bad})
 
 
 def test_full_size_denoise_lowers_to_triton_kernels_for_cuda():

@@ -19,6 +19,9 @@
 #               both denoise kernels, alone, with programmatic dependent launch (+pdl) and with XLA's experimental
 #               Triton fusions (+triton_fusions, last and on its own: the likeliest to fail), bench.train b8 + max
 #               between them
+#   sweep       favla.bench.kernels (the two denoise kernels' configs alone, ~1 min), then bench.model b1
+#               default/xla, triton_fusions/xla and, where a kernel config beat XLA's ops, the same with the
+#               sweep's winners (profiled); then bench.train at batch 20 (b16 peaked at 62 GB in call 5)
 #   warp_modes  MJX-Warp (XLA-captured graphs) on all four tasks, then usb under Warp's staged graphs (needs the
 #               three .wheels/warp parts and .wheels/sim: two calls, as sim_both)
 #   sim_both    MJX-Warp (when the three .wheels/warp parts are there), then MJX-JAX, usb/gear at 4096 worlds.
@@ -93,6 +96,15 @@ case "$step" in
     # the usb row under Warp's staged graphs (A/B); call 6 ran Warp's per-address captures (MJX's GPU default)
     SIM_TASK_S=110 sim_row 420 mjx_warp usb gear box wipe; echo "sim warp exit $?"; date -u +%FT%TZ
     SIM_TAG=_staged SIM_EXTRA="--warp-graph-mode warp_staged" SIM_TASK_S=100 sim_row 110 mjx_warp usb ;;
+  sweep) timeout 150 python -m favla.bench.kernels --config favla_full --dtype bfloat16 \
+      --out "$OUT/bench_kernels_gpu.json"; echo "kernels exit $?"; date -u +%FT%TZ
+    best() { python3 -c "import json, sys; b = json.load(open('$OUT/bench_kernels_gpu.json'))['best']
+print(b['denoise_variant'] if sys.argv[1] == 'variant' else ' '.join(o for k in ('attention', 'adapter') if b.get(k)
+      for o in b[k]['model_overrides']))" "$1" 2>/dev/null; }
+    var=$(best variant); var=${var:-xla}; ovr=$(best overrides); echo "sweep's best: $var $ovr"
+    vs="default/xla triton_fusions/xla"; [ "$var" != xla ] && vs="$vs triton_fusions/$var default/$var"
+    bench_model 300 --batch-sizes 1 --profile --model-overrides $ovr --variants $vs; echo "model exit $?"
+    date -u +%FT%TZ; bench_train 150 --batch-size 20 --model-overrides remat=False ;;
   graphs) bench_model 150 --batch-sizes 1 --compiler-options cuda_graphs ;;
   *) echo "unknown step $step" >&2; exit 2 ;;
 esac

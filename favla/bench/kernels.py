@@ -208,6 +208,32 @@ def sweep(kind: str, variants: dict, x0: jax.Array, *, repeat: int, runs: int) -
     return rows
 
 
+_OVERRIDES = {"attention": {"block_k": "suffix_attention_block_k", "splits": "suffix_attention_splits",
+                             "num_warps": "suffix_attention_warps"},
+              "adapter": {"block_d": "adapter_block_d", "num_warps": "adapter_warps"}}
+
+
+def best_overrides(records: list[dict[str, Any]], tol: float = 0.05) -> dict[str, Any]:
+    """Per kernel, the fastest config whose output agrees with XLA's (max |diff| <= ``tol``) and that beats XLA,
+    as ``ModelConfig`` overrides (``key=value`` strings for ``favla.bench.model --model-overrides``); ``None`` where
+    XLA's ops stay fastest."""
+    out: dict[str, Any] = {}
+    for kind, fields in _OVERRIDES.items():
+        rows = [r for r in records if r["kernel"] == kind and "us_per_call" in r]
+        xla = next((r["us_per_call"] for r in rows if r["variant"] == "xla"), None)
+        ok = [r for r in rows if r["variant"] != "xla" and r["max_abs_diff_vs_xla"] <= tol]
+        top = min(ok, key=lambda r: r["us_per_call"], default=None)
+        if top is None or xla is None or top["us_per_call"] >= xla:
+            out[kind] = None
+            continue
+        out[kind] = {"variant": top["variant"], "us_per_call": top["us_per_call"], "xla_us_per_call": xla,
+                     "model_overrides": [f"{fields[k]}={top[k]}" for k in fields]}
+    att = f"pallas:{out['attention']['model_overrides'][1].split('=')[1]}" if out.get("attention") else "xla"
+    # favla.bench.model's --suffix-attention / --variants spelling of the winners
+    out["denoise_variant"] = att + ("+adapter" if out.get("adapter") else "")
+    return out
+
+
 def markdown(records: list[dict[str, Any]], meta: dict[str, Any]) -> str:
     lines = [f"# Kernel sweep (`python -m favla.bench.kernels`), {meta['device']}, commit `{meta['commit']}`, "
              f"{meta['date']}", "", f"Command: `{meta['command']}`. Shapes: {json.dumps(meta['shapes'])}. "
@@ -267,7 +293,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             "jax_version": jax.__version__, "commit": git_commit(), "repeat": a.repeat, "runs": a.runs,
             "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
             "command": "python -m favla.bench.kernels " + " ".join(argv if argv is not None else sys.argv[1:])}
-    result = {**meta, "records": records}
+    result = {**meta, "records": records, "best": best_overrides(records)}
     out = pathlib.Path(a.out or REPO / "experiments" / "results" / f"bench_kernels_{dev.platform}.json")
     out.parent.mkdir(parents=True, exist_ok=True)
     write_text_atomic(out, json.dumps(result, indent=1) + "\n")

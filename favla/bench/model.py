@@ -226,6 +226,9 @@ def parse_args(argv: list[str] | None = None) -> tuple[argparse.Namespace, list[
                         help="explicit (preset, denoise variant) pairs to time, in order, instead of every "
                              "--compiler-options x --suffix-attention combination, e.g. default/xla "
                              "prefill_no_graphs/pallas:4+adapter; the first pair is the reference for actions")
+    parser.add_argument("--model-overrides", nargs="*", default=(),
+                        help="ModelConfig fields as key=value, e.g. the kernels' tuning from favla.bench.kernels "
+                             "(suffix_attention_block_k=32 adapter_block_d=64)")
     parser.add_argument("--profile", action="store_true",
                         help="also record a kernel summary of prefill and denoise (favla.bench.profile)")
     args = parser.parse_args(argv)
@@ -247,6 +250,9 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         overrides.update(dtype=args.dtype, param_dtype=args.dtype)
     if args.denoise_steps:
         overrides["num_denoise_steps"] = args.denoise_steps
+    from favla.training.config import parse_overrides
+
+    overrides.update(parse_overrides(tuple(args.model_overrides)))
     cfg = mcfg.get_model_config(args.config, **overrides)
     dev = jax.devices()[0]
     common = {

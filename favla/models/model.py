@@ -473,10 +473,12 @@ def _adapter_hook(params: PyTree, cfg: ModelConfig, force_tokens: Array | None, 
     def hook(xs_l, x):
         p_l, g, pre_l = xs_l
         if (cfg.adapter_impl == "pallas" and pre_l is not None and g is None and x.shape[1] == h
-                and adapter_kernel.supported(h, e.width, e.num_heads, pre_l["qk"].shape[-1] // e.num_heads)):
+                and adapter_kernel.supported(h, e.width, e.num_heads, pre_l["qk"].shape[-1] // e.num_heads,
+                                             cfg.adapter_block_d)):
             # the later Euler steps (only the action tokens run): norm, both products and residual in one kernel
             return adapter_kernel.adapter_residual(x, p_l["query_norm"]["scale"], pre_l["qk"], pre_l["vo"],
-                                                   num_heads=e.num_heads)
+                                                   num_heads=e.num_heads, block_d=cfg.adapter_block_d,
+                                                   num_warps=cfg.adapter_warps)
         if pre_l is None:
             upd = force_mod.adapter_apply(p_l, cfg.expert, x[:, -h:], force_tokens)
         else:
@@ -519,7 +521,8 @@ def _velocity_cached(params, cfg, cache: PrefixCache, ctx: _SuffixContext, x_t, 
         hook_xs=hook_xs,
         remat=False,
         attn_impl=cfg.suffix_attention,
-        attn_splits=cfg.suffix_attention_splits,
+        attn_kernel={"num_splits": cfg.suffix_attention_splits, "block_k": cfg.suffix_attention_block_k,
+                     "num_warps": cfg.suffix_attention_warps},
     )
     v = _action_out(params, cfg, out, cache.forcevla)
     return (v, kv) if with_kv else v
@@ -647,9 +650,10 @@ def denoise(
         # the H action tokens alone against them (one token fewer per matmul at every layer and step).
         v1, kv = _velocity_cached(params, cfg, cache, ctx, x1, jnp.ones((b,), jnp.float32), with_kv=True)
         x1 = _euler_update(cfg, x1, v1)
+        bk = cfg.suffix_attention_block_k
         kernel = cfg.suffix_attention == "pallas" and cached_attention.supported(
-            cfg.action_horizon, cfg.expert.head_dim, cached_attention.BLOCK_K)
-        pad = cached_attention.BLOCK_K if kernel else 1
+            cfg.action_horizon, cfg.expert.head_dim, bk, bk)
+        pad = bk if kernel else 1
         cache, ctx = _with_context_cached(cache, ctx, kv, pad)
         first = 1
     x0 = euler_integrate(lambda x, t: _velocity_cached(params, cfg, cache, ctx, x, t), x1, cfg,

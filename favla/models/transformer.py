@@ -29,7 +29,7 @@ Param layout of one expert (shapes as openpi's, leading ``depth`` axis on everyt
 
 from __future__ import annotations
 
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -208,7 +208,7 @@ def forward(
     collect_index: int | None = None,
     remat: bool = False,
     attn_impl: str = "xla",
-    attn_splits: int = 1,
+    attn_kernel: Mapping[str, int] | None = None,
 ) -> tuple[list[Array | None], tuple[Array, Array], Array | None]:
     """Run the shared-attention decoder over the tokens of the experts that are present.
 
@@ -228,7 +228,8 @@ def forward(
       attn_impl: ``"pallas"`` runs the attention over ``kv_cache`` as one :mod:`cached_attention` kernel (cache read
         in place, no concatenation) when the layers are per-layer lists and the shapes suit the kernel
         (:func:`cached_attention.supported`); otherwise, and with ``"xla"``, XLA's ops. Same math either way.
-      attn_splits: the kernel's key splits (``cached_attention.cached_attention``'s ``num_splits``).
+      attn_kernel: the kernel's options (``cached_attention.cached_attention``'s ``num_splits``, ``block_k``,
+        ``num_warps``, ``num_stages``; its defaults where absent).
 
     Returns:
       (final-normed outputs per expert (None where absent), (k, v) of the new tokens stacked over depth, collected).
@@ -242,8 +243,10 @@ def forward(
     head_dim = cfgs[present[0]].head_dim
     layer_params = tuple(experts[i]["layers"] for i in present)
     unrolled = isinstance(layer_params[0], list)
+    attn_kernel = dict(attn_kernel or {})
     kernel = (attn_impl == "pallas" and unrolled and kv_cache is not None
-              and cached_attention.supported(sum(lens), head_dim, kv_cache[0].shape[2]))
+              and cached_attention.supported(sum(lens), head_dim, kv_cache[0].shape[2],
+                                             attn_kernel.get("block_k", cached_attention.BLOCK_K)))
     if kernel:  # one bias for all layers; the kernel reads each layer's cache slice in place
         s_cache = kv_cache[0].shape[2]
         bias_cache = cached_attention.mask_to_bias(mask[..., :s_cache])
@@ -252,7 +255,7 @@ def forward(
     def attend(q, k, v, cache_l):
         if isinstance(cache_l, int):  # the kernel path: cache_l is the layer index into the stacked cache
             return cached_attention.cached_attention(q, k, v, kv_cache[0], kv_cache[1], bias_cache, bias_new,
-                                                     layer=cache_l, num_splits=attn_splits)
+                                                     layer=cache_l, **attn_kernel)
         if cache_l is not None:
             k = jnp.concatenate([cache_l[0].astype(k.dtype), k], axis=1)
             v = jnp.concatenate([cache_l[1].astype(v.dtype), v], axis=1)
