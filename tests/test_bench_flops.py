@@ -182,3 +182,19 @@ def test_bench_train_max_batch_needs_a_memory_limit_before_compiling(capsys):
         btrain.main(["--config", "gear", "--model-size", "tiny", "--batch-size", "2", "max"])
     with pytest.raises(SystemExit, match="positive integers"):
         btrain.main(["--config", "gear", "--batch-size", "8", "huge"])
+
+
+def test_bench_train_times_the_trainers_step_and_profiles_it(tmp_path):
+    """``favla.bench.train`` end to end at the tiny size: one row per batch size in JSON, the throughput consistent
+    with the step time, and with ``--profile`` a kernel summary of one more step."""
+    import json
+
+    from favla.bench import train as btrain
+
+    out = tmp_path / "t.json"
+    (rec,) = btrain.main(["--config", "gear", "--model-size", "tiny", "--batch-size", "2", "--steps", "1",
+                          "--warmup", "1", "--profile", "--out", str(out)])
+    assert rec["batch_size"] == 2 and rec["steps_timed"] == 1
+    assert rec["samples_per_s"] == pytest.approx(2e3 / rec["step_ms_median"])
+    assert rec["profile"]["calls"] == 1 and rec["profile"]["/host:CPU"]["n_events"] > 0
+    assert json.loads(out.read_text())[0]["profile"]["calls"] == 1

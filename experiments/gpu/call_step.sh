@@ -104,7 +104,7 @@ print(b['denoise_variant'] if sys.argv[1] == 'variant' else ' '.join(o for k in 
     var=$(best variant); var=${var:-xla}; ovr=$(best overrides); echo "sweep's best: $var $ovr"
     vs="default/xla triton_fusions/xla"; [ "$var" != xla ] && vs="$vs triton_fusions/$var default/$var"
     bench_model 300 --batch-sizes 1 --profile --model-overrides $ovr --variants $vs; echo "model exit $?"
-    date -u +%FT%TZ; bench_train 150 --batch-size 20 --model-overrides remat=False ;;
+    date -u +%FT%TZ; bench_train 150 --batch-size 20 --model-overrides remat=False --profile ;;
   graphs) bench_model 150 --batch-sizes 1 --compiler-options cuda_graphs ;;
   *) echo "unknown step $step" >&2; exit 2 ;;
 esac

@@ -103,7 +103,7 @@ def _parse_batch_sizes(vals: list[str] | None) -> tuple[list[int], bool]:
     return sizes, want_max
 
 
-def bench(cfg, *, steps: int, warmup: int, data_dir: str | None = None) -> dict[str, Any]:
+def bench(cfg, *, steps: int, warmup: int, data_dir: str | None = None, profile: bool = False) -> dict[str, Any]:
     import jax
     import numpy as np
 
@@ -166,6 +166,17 @@ def bench(cfg, *, steps: int, warmup: int, data_dir: str | None = None) -> dict[
         if i > warmup:
             times.append(time.perf_counter() - t0)
     loss = float(m["loss"])
+    prof = None
+    if profile:  # one more step under the profiler: which kernels a training step spends its time in
+        from favla.bench.profile import profile_calls
+
+        held = {"state": state}
+
+        def one_step():
+            held["state"], mm = trainer.step(held["state"], batches[0], warmup + steps + 1)
+            return mm
+
+        prof = profile_calls(one_step, "train_step", calls=1, top=30)
     dev = jax.devices()[0]
     peak_dev = device_memory_stat("peak_bytes_in_use")
     med = statistics.median(times)
@@ -205,6 +216,7 @@ def bench(cfg, *, steps: int, warmup: int, data_dir: str | None = None) -> dict[
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "load_avg_1m": os.getloadavg()[0],
         "cpu_count": os.cpu_count(),
+        **({"profile": prof} if prof is not None else {}),
     }
 
 
@@ -263,6 +275,8 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     p.add_argument("--steps", type=int, default=10)
     p.add_argument("--warmup", type=int, default=2)
     p.add_argument("--out", type=pathlib.Path, default=None, help="JSON results file to merge into")
+    p.add_argument("--profile", action="store_true",
+                   help="also record a kernel summary of one training step (favla.bench.profile)")
     a = p.parse_args(argv)
 
     from favla.cache import enable_compilation_cache
@@ -295,7 +309,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     def run(b: int, note: str | None = None) -> bool:
         cfg = dataclasses.replace(base, batch_size=b, **repl)
         try:
-            r = bench(cfg, steps=a.steps, warmup=a.warmup, data_dir=a.data_dir)
+            r = bench(cfg, steps=a.steps, warmup=a.warmup, data_dir=a.data_dir, profile=a.profile)
         except Exception as e:  # "the largest batch that fits" is found by trying: report and go on
             if not _is_out_of_memory(e):
                 raise
@@ -305,6 +319,11 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
             r["batch_search"] = note
         records.append(r)
         print(markdown([r]).splitlines()[-1], flush=True)
+        for proc, v in (r.get("profile") or {}).items():
+            if isinstance(v, dict) and "top" in v and "GPU" in proc:
+                print(f"  train step {proc}: {v['n_events']} kernels, {v['total_us'] / 1e3:.1f} ms busy; top: "
+                      + ", ".join(f"{t['name'][:40]} x{t['count']} {t['us']:.0f}us" for t in v["top"][:10]),
+                      flush=True)
         if a.out is not None:  # after every batch size: a later OOM or timeout keeps the rows measured so far
             write([r], a.out)
         return True
