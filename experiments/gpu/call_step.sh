@@ -94,7 +94,7 @@ case "$step" in
       prefill_no_graphs+triton_fusions/pallas:4+adapter ;;  # default/xla again: the actions reference (cached compile)
   warp_modes) warp_install || exit 1  # MJX-Warp under XLA's graphs (the default now) on all four tasks, then
     # the usb row under Warp's staged graphs (A/B); call 6 ran Warp's per-address captures (MJX's GPU default)
-    SIM_TASK_S=110 sim_row 420 mjx_warp usb gear box wipe; echo "sim warp exit $?"; date -u +%FT%TZ
+    SIM_TASK_S=110 sim_row 450 mjx_warp usb gear box wipe; echo "sim warp exit $?"; date -u +%FT%TZ
     SIM_TAG=_staged SIM_EXTRA="--warp-graph-mode warp_staged" SIM_TASK_S=100 sim_row 110 mjx_warp usb ;;
   sweep) timeout 150 python -m favla.bench.kernels --config favla_full --dtype bfloat16 \
       --out "$OUT/bench_kernels_gpu.json"; echo "kernels exit $?"; date -u +%FT%TZ
@@ -103,8 +103,8 @@ print(b['denoise_variant'] if sys.argv[1] == 'variant' else ' '.join(o for k in 
       for o in b[k]['model_overrides']))" "$1" 2>/dev/null; }
     var=$(best variant); var=${var:-xla}; ovr=$(best overrides); echo "sweep's best: $var $ovr"
     vs="default/xla triton_fusions/xla"; [ "$var" != xla ] && vs="$vs triton_fusions/$var default/$var"
-    bench_model 300 --batch-sizes 1 --profile --model-overrides $ovr --variants $vs; echo "model exit $?"
-    date -u +%FT%TZ; bench_train 150 --batch-size 20 --model-overrides remat=False --profile ;;
+    bench_model 270 --batch-sizes 1 --profile --model-overrides $ovr --variants $vs; echo "model exit $?"
+    date -u +%FT%TZ; bench_train 140 --batch-size 20 --model-overrides remat=False --profile ;;
   graphs) bench_model 150 --batch-sizes 1 --compiler-options cuda_graphs ;;
   *) echo "unknown step $step" >&2; exit 2 ;;
 esac
