@@ -86,12 +86,13 @@ def _time(fn: Callable[..., Any], args: tuple, runs: int) -> tuple[float, float]
     return statistics.median(samples), compile_s
 
 
-def _chain(step: Callable[[jax.Array], jax.Array], repeat: int) -> Callable[[jax.Array], jax.Array]:
-    """``step`` applied ``repeat`` times, each call's output the next one's input (unrolled: one program)."""
+def _chain(step: Callable[[jax.Array, dict], jax.Array], repeat: int) -> Callable[[jax.Array, dict], jax.Array]:
+    """``step`` applied ``repeat`` times, each call's output the next one's input (unrolled: one program). The
+    other operands are arguments, not closed-over constants, so XLA cannot fold work on them at compile time."""
 
-    def run(x):
+    def run(x, args):
         for _ in range(repeat):
-            x = step(x)
+            x = step(x, args)
         return x
 
     return run
@@ -116,31 +117,34 @@ def _mask(valid: jax.Array, t: int) -> jax.Array:
 
 
 def attention_variants(inp: dict[str, jax.Array], configs, layer: int, interpret: bool | None):
-    """name -> (step q -> out, config dict): XLA's path and one kernel per config."""
+    """name -> (step(q, args) -> out, config dict, args): XLA's path and one kernel per config."""
     t = inp["q"].shape[1]
 
-    def xla(q):
-        k = jnp.concatenate([inp["k_cache"][layer], inp["k_new"]], axis=1)
-        v = jnp.concatenate([inp["v_cache"][layer], inp["v_new"]], axis=1)
-        return tfm.attention(q, k, v, _mask(inp["valid"], t))
+    def xla(q, a):
+        k = jnp.concatenate([a["k_cache"][layer], a["k_new"]], axis=1)
+        v = jnp.concatenate([a["v_cache"][layer], a["v_new"]], axis=1)
+        return tfm.attention(q, k, v, _mask(a["valid"], t))
 
-    out = {"xla": (xla, {})}
+    out = {"xla": (xla, {}, {k: inp[k] for k in ("k_new", "v_new", "k_cache", "v_cache", "valid")})}
     for bk, splits, warps, stages in configs:
         kc, vc, valid = cached_attention.pad_cache(inp["k_cache"], inp["v_cache"], inp["valid"], bk)
         mask = _mask(valid, t)
         cl = kc.shape[2]
         if not cached_attention.supported(t, inp["q"].shape[3], cl, bk):
             continue
-        bias_c, bias_n = cached_attention.mask_to_bias(mask[..., :cl]), cached_attention.mask_to_bias(mask[..., cl:])
+        args = {"k_new": inp["k_new"], "v_new": inp["v_new"], "k_cache": kc, "v_cache": vc,
+                "bias_cache": cached_attention.mask_to_bias(mask[..., :cl]),
+                "bias_new": cached_attention.mask_to_bias(mask[..., cl:])}
         eff = cached_attention._splits(cl // bk, splits)
 
-        def kern(q, kc=kc, vc=vc, bias_c=bias_c, bias_n=bias_n, bk=bk, eff=eff, warps=warps, stages=stages):
-            return cached_attention.cached_attention(q, inp["k_new"], inp["v_new"], kc, vc, bias_c, bias_n,
-                                                     layer=layer, block_k=bk, num_splits=eff, num_warps=warps,
-                                                     num_stages=stages, interpret=interpret)
+        def kern(q, a, bk=bk, eff=eff, warps=warps, stages=stages):
+            return cached_attention.cached_attention(q, a["k_new"], a["v_new"], a["k_cache"], a["v_cache"],
+                                                     a["bias_cache"], a["bias_new"], layer=layer, block_k=bk,
+                                                     num_splits=eff, num_warps=warps, num_stages=stages,
+                                                     interpret=interpret)
 
         name = f"pallas bk{bk} s{eff} w{warps} st{stages}"
-        out.setdefault(name, (kern, {"block_k": bk, "splits": eff, "num_warps": warps, "num_stages": stages}))
+        out.setdefault(name, (kern, {"block_k": bk, "splits": eff, "num_warps": warps, "num_stages": stages}, args))
     return out
 
 
@@ -155,27 +159,28 @@ def adapter_inputs(s: dict[str, int], dtype, seed: int = 0) -> dict[str, jax.Arr
 
 
 def adapter_variants(inp: dict[str, jax.Array], configs, num_heads: int, interpret: bool | None):
-    """name -> (step x -> x + update, config dict): XLA's path and one kernel per config."""
+    """name -> (step(x, args) -> x + update, config dict, args): XLA's path and one kernel per config."""
     e = _HeadsOnly(num_heads)
-    p = {"query_norm": {"scale": inp["scale"]}}
+    args = {k: inp[k] for k in ("scale", "qk", "vo")}
 
-    def xla(x):
-        return x + force_mod.adapter_apply_precomputed(p, {"qk": inp["qk"], "vo": inp["vo"]}, e, x)
+    def xla(x, a):
+        return x + force_mod.adapter_apply_precomputed({"query_norm": {"scale": a["scale"]}},
+                                                       {"qk": a["qk"], "vo": a["vo"]}, e, x)
 
-    out = {"xla": (xla, {})}
+    out = {"xla": (xla, {}, args)}
     b, t, d = inp["x"].shape
     m = inp["qk"].shape[2]
     for bd, chunk, warps, stages in configs:
         if not adapter_kernel.supported(t, d, num_heads, m // num_heads, bd, chunk):
             continue
 
-        def kern(x, bd=bd, chunk=chunk, warps=warps, stages=stages):
-            return adapter_kernel.adapter_residual(x, inp["scale"], inp["qk"], inp["vo"], num_heads=num_heads,
+        def kern(x, a, bd=bd, chunk=chunk, warps=warps, stages=stages):
+            return adapter_kernel.adapter_residual(x, a["scale"], a["qk"], a["vo"], num_heads=num_heads,
                                                    block_d=bd, chunk=chunk, num_warps=warps, num_stages=stages,
                                                    interpret=interpret)
 
         out[f"pallas bd{bd} c{chunk} w{warps} st{stages}"] = (kern, {"block_d": bd, "chunk": chunk,
-                                                                    "num_warps": warps, "num_stages": stages})
+                                                                    "num_warps": warps, "num_stages": stages}, args)
     return out
 
 
@@ -188,14 +193,15 @@ class _HeadsOnly:
 
 def sweep(kind: str, variants: dict, x0: jax.Array, *, repeat: int, runs: int) -> list[dict[str, Any]]:
     """Time each variant (``repeat`` chained calls per program) and compare one call's output with XLA's."""
-    ref = np.asarray(jax.jit(variants["xla"][0])(x0), np.float32)
+    step, _, args = variants["xla"]
+    ref = np.asarray(jax.jit(step)(x0, args), np.float32)
     rows = []
-    for name, (step, conf) in variants.items():
+    for name, (step, conf, args) in variants.items():
         row: dict[str, Any] = {"kernel": kind, "variant": name, **conf}
         try:
-            got = np.asarray(jax.jit(step)(x0), np.float32)
+            got = np.asarray(jax.jit(step)(x0, args), np.float32)
             row["max_abs_diff_vs_xla"] = float(np.max(np.abs(got - ref)))
-            ms, cs = _time(_chain(step, repeat), (x0,), runs)
+            ms, cs = _time(_chain(step, repeat), (x0, args), runs)
         except Exception as e:  # a config Triton rejects (registers, shared memory): report it, go on
             row["error"] = f"{type(e).__name__}: {str(e)[:300]}"
             print(f"{kind:>9s} {name:<28s} FAILED {row['error']}", flush=True)
