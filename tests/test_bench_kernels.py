@@ -13,11 +13,13 @@ from favla.bench import kernels as bk
 def test_sweep_cli_times_attention_configs_and_checks_them_against_xla(tmp_path):
     out = tmp_path / "k.json"
     res = bk.main(["--config", "favla_tiny", "--dtype", "float32", "--model-overrides", "action_horizon=16",
-                   "--attention", "16:2:4:2", "32:1:8:3", "--adapter", "--repeat", "2", "--runs", "1",
+                   "--attention", "16:2:4:2", "32:1:8:3", "16:2:4:2:2", "--adapter", "--repeat", "2", "--runs", "1",
                    "--out", str(out)])
     assert res["shapes"]["t"] == 16 and res["shapes"]["cache_len"] > 0
     att = [r for r in res["records"] if r["kernel"] == "attention"]
-    assert [r["variant"] for r in att] == ["xla", "pallas bk16 s2 w4 st2", "pallas bk32 s1 w8 st3"]
+    # favla_tiny has 2 query heads per kv head: the third config runs both in one program
+    assert [r["variant"] for r in att] == ["xla", "pallas bk16 s2 w4 st2", "pallas bk32 s1 w8 st3",
+                                           "pallas bk16 s2 w4 st2 hp2"]
     for r in att:
         assert "error" not in r and r["us_per_call"] > 0
         assert r["max_abs_diff_vs_xla"] < 1e-5  # same masked attention (padding keys masked)
@@ -26,6 +28,8 @@ def test_sweep_cli_times_attention_configs_and_checks_them_against_xla(tmp_path)
     assert "| attention | pallas bk16 s2 w4 st2 |" in out.with_suffix(".md").read_text()
     with pytest.raises(SystemExit):
         bk.main(["--attention", "64:3:4", "--out", str(out)])
+    with pytest.raises(SystemExit):
+        bk.main(["--adapter", "64:128:4:2:2", "--out", str(out)])
 
 
 def test_adapter_configs_match_xla():
@@ -41,7 +45,7 @@ def test_adapter_configs_match_xla():
 def test_best_overrides_pick_the_fastest_agreeing_kernel_that_beats_xla():
     rec = lambda kind, v, us, diff=0.0, **c: {"kernel": kind, "variant": v, "us_per_call": us,  # noqa: E731
                                               "max_abs_diff_vs_xla": diff, **c}
-    att = dict(block_k=32, splits=6, num_warps=8)
+    att = dict(block_k=32, splits=6, num_warps=8, heads_per_program=2)
     records = [rec("attention", "xla", 20.0), rec("attention", "a", 5.0, 0.5, **att),  # fastest, but wrong output
                rec("attention", "b", 7.0, 0.01, **att), rec("attention", "c", 9.0, **att),
                rec("adapter", "xla", 6.0), rec("adapter", "d", 8.0, block_d=64, num_warps=4),
@@ -49,7 +53,7 @@ def test_best_overrides_pick_the_fastest_agreeing_kernel_that_beats_xla():
     best = bk.best_overrides(records)
     assert best["attention"]["variant"] == "b"
     assert best["attention"]["model_overrides"] == ["suffix_attention_block_k=32", "suffix_attention_splits=6",
-                                                    "suffix_attention_warps=8"]
+                                                    "suffix_attention_warps=8", "suffix_attention_heads=2"]
     assert best["adapter"] is None  # XLA's ops stay faster
     assert best["denoise_variant"] == "pallas:6"
     assert bk.best_overrides(records[:1] + records[4:])["denoise_variant"] == "xla"

@@ -24,16 +24,17 @@ def _inputs(b=2, t=16, n=4, kv=2, h=16, s=128, depth=3, seed=0, dtype=jnp.float3
     return q, kn, vn, kc, vc, mask
 
 
-@pytest.mark.parametrize("splits", [1, 2, 3])
-def test_kernel_equals_masked_softmax_attention(splits):
-    """Any key split (3 does not divide the 2 blocks: the largest divisor is used), GQA, masked blocks, causal new
-    tokens: the output is transformer.attention's over the concatenated keys."""
-    q, kn, vn, kc, vc, mask = _inputs()
+@pytest.mark.parametrize("splits,heads", [(1, 1), (2, 1), (3, 1), (1, 2), (2, 4)])
+def test_kernel_equals_masked_softmax_attention(splits, heads):
+    """Any key split (3 does not divide the 2 blocks: the largest divisor is used), GQA (4 query heads per kv head,
+    1, 2 or 4 of them per program), masked blocks, causal new tokens: the output is transformer.attention's over the
+    concatenated keys."""
+    q, kn, vn, kc, vc, mask = _inputs(n=8)
     s = kc.shape[2]
     for layer in (0, 2):
         want = tfm.attention(q, jnp.concatenate([kc[layer], kn], 1), jnp.concatenate([vc[layer], vn], 1), mask)
         got = ca.cached_attention(q, kn, vn, kc, vc, ca.mask_to_bias(mask[..., :s]), ca.mask_to_bias(mask[..., s:]),
-                                  layer=layer, num_splits=splits)
+                                  layer=layer, num_splits=splits, heads_per_program=heads)
         assert got.shape == want.shape and got.dtype == q.dtype
         np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-5)
 
@@ -58,6 +59,8 @@ def test_kernel_rejects_shapes_it_cannot_take():
         ca.cached_attention(q, kn, vn, kc[:, :, :100], vc[:, :, :100], bc[..., :100], bn, layer=0)
     with pytest.raises(ValueError, match="layer=3 outside"):
         ca.cached_attention(q, kn, vn, kc, vc, bc, bn, layer=3)
+    with pytest.raises(ValueError, match="heads_per_program=4 must be 1 or a power of two dividing the 2"):
+        ca.cached_attention(q, kn, vn, kc, vc, bc, bn, layer=0, heads_per_program=4)
     with pytest.raises(ValueError, match="bias_new has shape"):
         ca.cached_attention(q, kn, vn, kc, vc, bc, bn[:, :8], layer=0)
     assert not ca.supported(33, 256, 576) and not ca.supported(32, 256, 570) and ca.supported(32, 256, 576)
@@ -73,18 +76,20 @@ def test_denoise_with_the_kernel_gives_the_same_actions(variant):
     cache = jax.jit(model.prefill, static_argnums=1)(params, cfg, obs)
     noise = model.make_noise(cfg, jax.random.key(1), 2)
     outs = {}
-    for impl, splits, block_k in (("xla", 1, 64), ("pallas", 1, 64), ("pallas", 2, 64), ("pallas", 3, 16)):
+    for impl, splits, block_k, heads in (("xla", 1, 64, 1), ("pallas", 1, 64, 1), ("pallas", 2, 64, 1),
+                                         ("pallas", 3, 16, 2)):
         c = dataclasses.replace(cfg, suffix_attention=impl, suffix_attention_splits=splits,
-                                suffix_attention_block_k=block_k, suffix_attention_warps=8)
+                                suffix_attention_block_k=block_k, suffix_attention_warps=8,
+                                suffix_attention_heads=heads)
         fn = lambda p, k, o, n, c=c: model.denoise(p, c, k, o, n)  # noqa: E731
         jaxpr = str(jax.make_jaxpr(fn)(params, cache, obs, noise))
         assert ("pallas_call" in jaxpr) == (impl == "pallas")
         if impl == "pallas":  # the cache padded to the configured key block
             pad = -(-(cache.k.shape[2] + 1 + (variant == "ta_vla")) // block_k) * block_k
             assert f"{cfg.expert.depth},2,{pad}," in jaxpr.replace(" ", ""), (block_k, pad)
-        outs[impl, splits, block_k] = np.asarray(jax.jit(fn)(params, cache, obs, noise))
+        outs[impl, splits, block_k, heads] = np.asarray(jax.jit(fn)(params, cache, obs, noise))
     for key, out in outs.items():
-        np.testing.assert_allclose(out, outs["xla", 1, 64], rtol=1e-5, atol=1e-5, err_msg=str(key))
+        np.testing.assert_allclose(out, outs["xla", 1, 64, 1], rtol=1e-5, atol=1e-5, err_msg=str(key))
 
 
 def test_config_rejects_unknown_suffix_attention():
@@ -93,9 +98,11 @@ def test_config_rejects_unknown_suffix_attention():
     with pytest.raises(ValueError, match="suffix_attention_splits"):
         config.get_model_config("favla_tiny", suffix_attention_splits=0)
     for name, bad in (("suffix_attention_block_k", 48), ("suffix_attention_block_k", 8), ("adapter_block_d", 100),
-                      ("suffix_attention_warps", 3), ("adapter_warps", 0)):
+                      ("suffix_attention_warps", 3), ("adapter_warps", 0), ("suffix_attention_heads", 3)):
         with pytest.raises(ValueError, match=f"{name}: expected a power of two"):
             config.get_model_config("favla_tiny", **{name: bad})
+    with pytest.raises(ValueError, match="suffix_attention_heads: 4 must divide the expert's 2 query heads"):
+        config.get_model_config("favla_tiny", suffix_attention_heads=4)
 
 
 def test_full_size_denoise_lowers_to_triton_kernels_for_cuda():

@@ -14,7 +14,8 @@ inside XLA's command buffers; it is the wall time of the program over ``--repeat
 
 - attention: the action tokens' attention over one layer's slice of the stacked KV cache plus the new tokens'
   keys (:mod:`favla.models.cached_attention`) against XLA's concatenation + :func:`transformer.attention`;
-  configs ``BLOCK_K:SPLITS:WARPS:STAGES`` (splits are rounded down to a divisor of the key blocks).
+  configs ``BLOCK_K:SPLITS:WARPS:STAGES[:HEADS]`` (splits are rounded down to a divisor of the key blocks; HEADS
+  query heads of one kv group per program).
 - adapter: the force adapter's residual update (:mod:`favla.models.adapter_kernel`) against XLA's
   ``x + adapter_apply_precomputed``; configs ``BLOCK_D:CHUNK:WARPS:STAGES``.
 
@@ -47,17 +48,20 @@ from favla.models import transformer as tfm
 from favla.models.testing import make_obs
 
 DEFAULT_ATTENTION = ("64:1:4:2", "64:3:4:2", "64:9:4:2", "64:3:8:2", "64:9:8:2", "32:6:4:2", "32:18:4:2",
-                     "32:9:8:2", "64:3:4:3", "16:18:4:2")
+                     "32:9:8:2", "64:3:4:3", "16:18:4:2", "64:9:4:2:2", "64:9:8:2:4", "32:18:8:2:2", "64:3:8:2:8")
 DEFAULT_ADAPTER = ("128:128:4:2", "64:128:4:2", "32:128:4:2", "64:256:4:2", "64:64:4:2", "64:128:8:2",
                    "32:128:2:2", "128:256:8:2")
 
 
-def _config(value: str, what: str) -> tuple[int, int, int, int]:
+def _config(value: str, what: str) -> tuple[int, ...]:
+    """``A:B:WARPS:STAGES`` (attention: an optional fifth field, query heads per program, default 1)."""
     parts = value.split(":")
-    if len(parts) != 4 or not all(p.isdigit() and int(p) > 0 for p in parts):
-        raise argparse.ArgumentTypeError(f"--{what}: {value!r}; expected four positive integers A:B:WARPS:STAGES")
-    a, b, w, s = (int(p) for p in parts)
-    return a, b, w, s
+    n_ok = (4, 5) if what == "attention" else (4,)
+    if len(parts) not in n_ok or not all(p.isdigit() and int(p) > 0 for p in parts):
+        extra = "[:HEADS]" if what == "attention" else ""
+        raise argparse.ArgumentTypeError(f"--{what}: {value!r}; expected positive integers A:B:WARPS:STAGES{extra}")
+    vals = tuple(int(p) for p in parts)
+    return vals + (1,) if what == "attention" and len(vals) == 4 else vals
 
 
 def _shapes(cfg: mcfg.ModelConfig, b: int) -> dict[str, int]:
@@ -126,7 +130,10 @@ def attention_variants(inp: dict[str, jax.Array], configs, layer: int, interpret
         return tfm.attention(q, k, v, _mask(a["valid"], t))
 
     out = {"xla": (xla, {}, {k: inp[k] for k in ("k_new", "v_new", "k_cache", "v_cache", "valid")})}
-    for bk, splits, warps, stages in configs:
+    g = inp["q"].shape[2] // inp["k_new"].shape[2]
+    for bk, splits, warps, stages, heads in configs:
+        if g % heads:
+            continue
         kc, vc, valid = cached_attention.pad_cache(inp["k_cache"], inp["v_cache"], inp["valid"], bk)
         mask = _mask(valid, t)
         cl = kc.shape[2]
@@ -137,14 +144,15 @@ def attention_variants(inp: dict[str, jax.Array], configs, layer: int, interpret
                 "bias_new": cached_attention.mask_to_bias(mask[..., cl:])}
         eff = cached_attention._splits(cl // bk, splits)
 
-        def kern(q, a, bk=bk, eff=eff, warps=warps, stages=stages):
+        def kern(q, a, bk=bk, eff=eff, warps=warps, stages=stages, heads=heads):
             return cached_attention.cached_attention(q, a["k_new"], a["v_new"], a["k_cache"], a["v_cache"],
                                                      a["bias_cache"], a["bias_new"], layer=layer, block_k=bk,
-                                                     num_splits=eff, num_warps=warps, num_stages=stages,
-                                                     interpret=interpret)
+                                                     num_splits=eff, heads_per_program=heads, num_warps=warps,
+                                                     num_stages=stages, interpret=interpret)
 
-        name = f"pallas bk{bk} s{eff} w{warps} st{stages}"
-        out.setdefault(name, (kern, {"block_k": bk, "splits": eff, "num_warps": warps, "num_stages": stages}, args))
+        name = f"pallas bk{bk} s{eff} w{warps} st{stages}" + (f" hp{heads}" if heads > 1 else "")
+        out.setdefault(name, (kern, {"block_k": bk, "splits": eff, "num_warps": warps, "num_stages": stages,
+                                     "heads_per_program": heads}, args))
     return out
 
 
@@ -215,7 +223,7 @@ def sweep(kind: str, variants: dict, x0: jax.Array, *, repeat: int, runs: int) -
 
 
 _OVERRIDES = {"attention": {"block_k": "suffix_attention_block_k", "splits": "suffix_attention_splits",
-                             "num_warps": "suffix_attention_warps"},
+                             "num_warps": "suffix_attention_warps", "heads_per_program": "suffix_attention_heads"},
               "adapter": {"block_d": "adapter_block_d", "num_warps": "adapter_warps"}}
 
 
@@ -265,7 +273,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--batch-size", type=int, default=1)
     ap.add_argument("--model-overrides", nargs="*", default=(), help="ModelConfig fields as key=value")
     ap.add_argument("--attention", nargs="*", type=lambda v: _config(v, "attention"), default=None,
-                    help=f"BLOCK_K:SPLITS:WARPS:STAGES configs (default {' '.join(DEFAULT_ATTENTION)})")
+                    help=f"BLOCK_K:SPLITS:WARPS:STAGES[:HEADS] configs (default {' '.join(DEFAULT_ATTENTION)})")
     ap.add_argument("--adapter", nargs="*", type=lambda v: _config(v, "adapter"), default=None,
                     help=f"BLOCK_D:CHUNK:WARPS:STAGES configs (default {' '.join(DEFAULT_ADAPTER)})")
     ap.add_argument("--repeat", type=int, default=36, help="chained calls per timed program (2 x expert depth)")

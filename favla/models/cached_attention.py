@@ -58,14 +58,21 @@ def mask_to_bias(mask: Bool[Array, "b t s"]) -> Float[Array, "b t s"]:
 
 
 def _kernel(q_ref, kc_ref, vc_ref, kn_ref, vn_ref, bc_ref, bn_ref, *out_refs, block_k: int, chunks: int,
-            num_splits: int):
+            num_splits: int, heads: int):
     split = pl.program_id(2)
-    q = q_ref[...]
-    t, h = q.shape
+    q = q_ref[...]  # [t, h], or [t, heads, h] for a program over several query heads of one kv group
+    t, h = q.shape[0], q.shape[-1]
+    rows = t * heads
+    q = q.reshape(rows, h)  # row = token * heads + head
+
+    def rows_bias(bias):  # [t, keys] -> [rows, keys]: every head of a token sees the token's mask
+        if heads == 1:
+            return bias
+        return jnp.broadcast_to(bias[:, None, :], (t, heads, bias.shape[1])).reshape(rows, bias.shape[1])
 
     def update(carry, k, v, bias):
         m, l, acc = carry
-        s = jax.lax.dot_general(q, k, (((1,), (1,)), ((), ())), preferred_element_type=jnp.float32) + bias
+        s = jax.lax.dot_general(q, k, (((1,), (1,)), ((), ())), preferred_element_type=jnp.float32) + rows_bias(bias)
         m_new = jnp.maximum(m, jnp.max(s, axis=1))
         alpha = jnp.exp(m - m_new)
         p = jnp.exp(s - m_new[:, None])
@@ -73,7 +80,8 @@ def _kernel(q_ref, kc_ref, vc_ref, kn_ref, vn_ref, bc_ref, bn_ref, *out_refs, bl
         acc = alpha[:, None] * acc + jnp.dot(p.astype(v.dtype), v, preferred_element_type=jnp.float32)
         return m_new, l, acc
 
-    carry = (jnp.full((t,), BIG_NEG, jnp.float32), jnp.zeros((t,), jnp.float32), jnp.zeros((t, h), jnp.float32))
+    carry = (jnp.full((rows,), BIG_NEG, jnp.float32), jnp.zeros((rows,), jnp.float32),
+             jnp.zeros((rows, h), jnp.float32))
     # The new tokens belong to split 0 (other splits see them fully masked): every query sees at least itself, so
     # split 0's running max is a real logit, and a split whose keys are all masked gets weight 0 in the combine.
     own = (split != 0).astype(jnp.float32) * BIG_NEG
@@ -86,14 +94,15 @@ def _kernel(q_ref, kc_ref, vc_ref, kn_ref, vn_ref, bc_ref, bn_ref, *out_refs, bl
         return update(carry, kc_ref[sl, :].astype(q.dtype), vc_ref[sl, :].astype(q.dtype), bc_ref[:, sl])
 
     m, l, acc = jax.lax.fori_loop(0, per_split, body, carry)
+    shape = (t, h) if heads == 1 else (t, heads, h)
     if num_splits == 1:
         (o_ref,) = out_refs
-        o_ref[...] = (acc / l[:, None]).astype(o_ref.dtype)
+        o_ref[...] = (acc / l[:, None]).reshape(shape).astype(o_ref.dtype)
     else:
         acc_ref, m_ref, l_ref = out_refs
-        acc_ref[...] = acc
-        m_ref[...] = m
-        l_ref[...] = l
+        acc_ref[...] = acc.reshape(shape)
+        m_ref[...] = m.reshape(shape[:-1])
+        l_ref[...] = l.reshape(shape[:-1])
 
 
 def _splits(chunks: int, num_splits: int) -> int:
@@ -101,8 +110,8 @@ def _splits(chunks: int, num_splits: int) -> int:
     return max(d for d in range(1, min(num_splits, chunks) + 1) if chunks % d == 0)
 
 
-@functools.partial(jax.jit, static_argnames=("layer", "block_k", "num_splits", "interpret", "num_warps",
-                                             "num_stages"))
+@functools.partial(jax.jit, static_argnames=("layer", "block_k", "num_splits", "heads_per_program", "interpret",
+                                             "num_warps", "num_stages"))
 def cached_attention(
     q: Float[Array, "b t n h"],
     k_new: Float[Array, "b t kv h"],
@@ -115,6 +124,7 @@ def cached_attention(
     layer: int,
     block_k: int = BLOCK_K,
     num_splits: int = 1,
+    heads_per_program: int = 1,
     interpret: bool | None = None,
     num_warps: int = 4,
     num_stages: int = 2,
@@ -124,7 +134,9 @@ def cached_attention(
     ``k_cache``/``v_cache`` are the whole stacked cache: the kernel reads layer ``layer``'s slice in place.
     ``num_splits`` > 1 splits the cached keys over more programs (flash-decoding) and merges the partial softmaxes
     with a small XLA reduction; 1 keeps it one kernel. Grouped-query heads (``n`` a multiple of ``kv``) share
-    their group's keys. ``num_warps`` / ``num_stages``: Triton's (``favla.bench.kernels`` sweeps them).
+    their group's keys; ``heads_per_program`` > 1 runs that many heads of one group in one program, so each key
+    block is loaded once for all of them and the products have ``t x heads`` rows. ``num_warps`` /
+    ``num_stages``: Triton's (``favla.bench.kernels`` sweeps them).
     """
     b, t, n, h = q.shape
     depth, _, s, kvh, _ = k_cache.shape
@@ -142,39 +154,42 @@ def cached_attention(
     if n % kvh:
         raise ValueError(f"cached_attention: {n} query heads do not group over {kvh} kv heads")
     g = n // kvh
+    hp = heads_per_program
+    if hp < 1 or g % hp or (hp > 1 and not pow2(hp, 2)):
+        raise ValueError(f"cached_attention: heads_per_program={hp} must be 1 or a power of two dividing the "
+                         f"{g} query heads per kv head")
     chunks = s // block_k
     splits = _splits(chunks, num_splits)
+    hd = _SQ if hp == 1 else hp  # the head axis of a program's blocks (dropped for one head)
 
     in_specs = [
-        pl.BlockSpec((_SQ, t, _SQ, h), lambda bi, hi, si: (bi, 0, hi, 0)),
-        pl.BlockSpec((_SQ, _SQ, s, _SQ, h), lambda bi, hi, si: (layer, bi, 0, hi // g, 0)),
-        pl.BlockSpec((_SQ, _SQ, s, _SQ, h), lambda bi, hi, si: (layer, bi, 0, hi // g, 0)),
-        pl.BlockSpec((_SQ, t, _SQ, h), lambda bi, hi, si: (bi, 0, hi // g, 0)),
-        pl.BlockSpec((_SQ, t, _SQ, h), lambda bi, hi, si: (bi, 0, hi // g, 0)),
+        pl.BlockSpec((_SQ, t, hd, h), lambda bi, hi, si: (bi, 0, hi, 0)),
+        pl.BlockSpec((_SQ, _SQ, s, _SQ, h), lambda bi, hi, si: (layer, bi, 0, hi * hp // g, 0)),
+        pl.BlockSpec((_SQ, _SQ, s, _SQ, h), lambda bi, hi, si: (layer, bi, 0, hi * hp // g, 0)),
+        pl.BlockSpec((_SQ, t, _SQ, h), lambda bi, hi, si: (bi, 0, hi * hp // g, 0)),
+        pl.BlockSpec((_SQ, t, _SQ, h), lambda bi, hi, si: (bi, 0, hi * hp // g, 0)),
         pl.BlockSpec((_SQ, t, s), lambda bi, hi, si: (bi, 0, 0)),
         pl.BlockSpec((_SQ, t, t), lambda bi, hi, si: (bi, 0, 0)),
     ]
     if splits == 1:
         out_shape = [jax.ShapeDtypeStruct((b, t, n, h), q.dtype)]
-        out_specs = [pl.BlockSpec((_SQ, t, _SQ, h), lambda bi, hi, si: (bi, 0, hi, 0))]
+        out_specs = [pl.BlockSpec((_SQ, t, hd, h), lambda bi, hi, si: (bi, 0, hi, 0))]
     else:
         out_shape = [jax.ShapeDtypeStruct((b, splits, t, n, h), jnp.float32),
-                     jax.ShapeDtypeStruct((b, splits, n, t), jnp.float32),
-                     jax.ShapeDtypeStruct((b, splits, n, t), jnp.float32)]
-        out_specs = [pl.BlockSpec((_SQ, _SQ, t, _SQ, h), lambda bi, hi, si: (bi, si, 0, hi, 0)),
-                     pl.BlockSpec((_SQ, _SQ, _SQ, t), lambda bi, hi, si: (bi, si, hi, 0)),
-                     pl.BlockSpec((_SQ, _SQ, _SQ, t), lambda bi, hi, si: (bi, si, hi, 0))]
+                     jax.ShapeDtypeStruct((b, splits, t, n), jnp.float32),
+                     jax.ShapeDtypeStruct((b, splits, t, n), jnp.float32)]
+        out_specs = [pl.BlockSpec((_SQ, _SQ, t, hd, h), lambda bi, hi, si: (bi, si, 0, hi, 0)),
+                     pl.BlockSpec((_SQ, _SQ, t, hd), lambda bi, hi, si: (bi, si, 0, hi)),
+                     pl.BlockSpec((_SQ, _SQ, t, hd), lambda bi, hi, si: (bi, si, 0, hi))]
 
-    outs = pallas_run(functools.partial(_kernel, block_k=block_k, chunks=chunks, num_splits=splits),
-                      (q, k_cache, v_cache, k_new, v_new, bias_cache, bias_new), grid=(b, n, splits),
+    outs = pallas_run(functools.partial(_kernel, block_k=block_k, chunks=chunks, num_splits=splits, heads=hp),
+                      (q, k_cache, v_cache, k_new, v_new, bias_cache, bias_new), grid=(b, n // hp, splits),
                       in_specs=in_specs, out_specs=out_specs, out_shape=out_shape, name="favla_cached_attention",
                       interpret=interpret, num_warps=num_warps, num_stages=num_stages)
     if splits == 1:
         return outs[0]
     acc, m, l = outs  # merge the splits' partial softmaxes: weights exp(m_i - max_i m_i)
-    w = jnp.exp(m - jnp.max(m, axis=1, keepdims=True))  # [b, splits, n, t]
-    denom = jnp.sum(w * l, axis=1)  # [b, n, t]
-    w_t = jnp.swapaxes(w, 2, 3)[..., None]  # [b, splits, t, n, 1]
-    out = jnp.sum(w_t * acc, axis=1) / jnp.swapaxes(denom, 1, 2)[..., None]
+    w = jnp.exp(m - jnp.max(m, axis=1, keepdims=True))  # [b, splits, t, n]
+    out = jnp.sum(w[..., None] * acc, axis=1) / jnp.sum(w * l, axis=1)[..., None]
     return out.astype(q.dtype)
 

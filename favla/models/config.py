@@ -128,6 +128,7 @@ class ModelConfig:
     # the kernel's keys per block and Triton warps (`python -m favla.bench.kernels` sweeps them on a GPU)
     suffix_attention_block_k: int = 64
     suffix_attention_warps: int = 4
+    suffix_attention_heads: int = 1  # query heads of one kv group per program
     # denoise: the force adapter's update (query norm, both folded products, softmax, residual add) as XLA's ops or
     # one Pallas kernel per layer-step ("pallas", favla.models.adapter_kernel), where every expert layer is adapted;
     # its output columns per program and Triton warps.
@@ -169,10 +170,15 @@ class ModelConfig:
                 raise ValueError(f"{name}: expected one of {KERNEL_IMPLS}, got {getattr(self, name)!r}")
         if self.suffix_attention_splits < 1:
             raise ValueError(f"suffix_attention_splits: expected >= 1, got {self.suffix_attention_splits}")
-        for name in ("suffix_attention_block_k", "adapter_block_d", "suffix_attention_warps", "adapter_warps"):
-            v, least = getattr(self, name), (1 if name.endswith("warps") else 16)
+        for name in ("suffix_attention_block_k", "adapter_block_d", "suffix_attention_warps", "adapter_warps",
+                     "suffix_attention_heads"):
+            v, least = getattr(self, name), (1 if name.endswith(("warps", "heads")) else 16)
             if not (isinstance(v, int) and v >= least and v & (v - 1) == 0):
                 raise ValueError(f"{name}: expected a power of two >= {least}, got {v!r}")
+        group = self.expert.num_heads // self.expert.num_kv_heads
+        if group % self.suffix_attention_heads:
+            raise ValueError(f"suffix_attention_heads: {self.suffix_attention_heads} must divide the expert's {group} "
+                             "query heads per kv head")
         if self.use_variance_head and self.variance_readout_layers > self.vlm.depth:
             raise ValueError("variance_readout_layers must be <= vlm.depth")
 
