@@ -92,8 +92,10 @@ case "$step" in
     timeout 120 python -m favla.bench.model --config favla_full --dtype bfloat16 --runs 15 --batch-sizes 1 \
       --out "$OUT/bench_model_gpu_triton_fusions.json" --variants default/xla \
       prefill_no_graphs+triton_fusions/pallas:4+adapter ;;  # default/xla again: the actions reference (cached compile)
-  warp_modes) warp_install || exit 1  # MJX-Warp under XLA's graphs (the default now) on all four tasks, then
-    # the usb row under Warp's staged graphs (A/B); call 6 ran Warp's per-address captures (MJX's GPU default)
+  warp_modes) # MJX-Warp under XLA's graphs (the default now) on all four tasks, then the usb row under Warp's
+    # staged graphs (A/B); call 6 ran Warp's per-address captures (MJX's GPU default). A fresh machine without the
+    # warp parts runs the MJX-JAX row of all four tasks instead.
+    warp_install || { echo "no warp: MJX-JAX instead"; sim_row 290 mjx_jax usb gear box wipe; exit; }
     SIM_TASK_S=110 sim_row 450 mjx_warp usb gear box wipe; echo "sim warp exit $?"; date -u +%FT%TZ
     SIM_TAG=_staged SIM_EXTRA="--warp-graph-mode warp_staged" SIM_TASK_S=100 sim_row 110 mjx_warp usb ;;
   sweep) timeout 150 python -m favla.bench.kernels --config favla_full --dtype bfloat16 \
