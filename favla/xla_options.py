@@ -57,20 +57,28 @@ PRESETS: Mapping[str, Mapping[str, Mapping[str, str | bool]]] = MappingProxyType
 })
 
 
-def check_preset(name: str, field: str = "compiler_options") -> str:
-    """``name`` if it names a preset or a ``+``-joined combination of presets (``prefill_no_graphs+pdl``) whose
-    options do not contradict each other; else ``ValueError`` naming ``field``."""
+def _merged(name: str, field: str) -> dict[str, dict[str, str | bool]]:
+    """Per entry, the union of the options of the ``+``-joined presets in ``name``; ``ValueError`` naming ``field``
+    for an unknown preset or two presets that set one option differently."""
     parts = name.split("+")
     unknown = [p for p in parts if p not in PRESETS]
     if unknown:
         raise ValueError(f"{field}: unknown preset {unknown[0]!r} in {name!r}; expected one of {sorted(PRESETS)} "
                          "or several joined by '+'")
+    out: dict[str, dict[str, str | bool]] = {}
     for entry in ENTRIES:
-        merged: dict[str, str | bool] = {}
+        merged = out[entry] = {}
         for p in parts:
             for k, v in PRESETS[p][entry].items():
                 if merged.setdefault(k, v) != v:
                     raise ValueError(f"{field}: {name!r} sets {k} to both {merged[k]!r} and {v!r} for {entry}")
+    return out
+
+
+def check_preset(name: str, field: str = "compiler_options") -> str:
+    """``name`` if it names a preset or a ``+``-joined combination of presets (``prefill_no_graphs+pdl``) whose
+    options do not contradict each other; else ``ValueError`` naming ``field``."""
+    _merged(name, field)
     return name
 
 
@@ -85,7 +93,7 @@ def preset_arg(value: str) -> str:
 def compiler_options(name: str, entry: str) -> dict[str, str | bool]:
     """The compiler options of preset ``name`` (or a ``+``-joined combination, see :func:`check_preset`) for
     ``entry`` (one of :data:`ENTRIES`; a fresh dict, safe to pass to ``compile``)."""
-    check_preset(name, "compiler_options")
+    merged = _merged(name, "compiler_options")
     if entry not in ENTRIES:
         raise ValueError(f"compiler_options: entry={entry!r}; expected one of {ENTRIES}")
-    return {k: v for p in name.split("+") for k, v in PRESETS[p][entry].items()}
+    return merged[entry]

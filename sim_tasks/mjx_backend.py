@@ -95,7 +95,6 @@ class MjxStepper:
         b = env.num_worlds
         self.naconmax = naconmax or 64 * b
         self.njmax = njmax or 512
-        check_warp_graph_mode(warp_graph_mode)
         self.warp_graph_mode = warp_graph_mode if impl == "warp" else None
         if impl == "warp":
             import warp as wp

@@ -29,9 +29,9 @@ import argparse
 import datetime
 import json
 import pathlib
-import statistics
 import sys
 import time
+import types
 from typing import Any, Callable
 
 import jax
@@ -39,6 +39,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from favla.bench import REPO, git_commit
+from favla.bench.model import time_fn
 from favla.io import write_text_atomic
 from favla.models import adapter_kernel, cached_attention
 from favla.models import config as mcfg
@@ -81,13 +82,7 @@ def _time(fn: Callable[..., Any], args: tuple, runs: int) -> tuple[float, float]
     t0 = time.perf_counter()
     compiled = jax.jit(fn).lower(*args).compile()
     compile_s = time.perf_counter() - t0
-    jax.block_until_ready(compiled(*args))
-    samples = []
-    for _ in range(runs):
-        t0 = time.perf_counter()
-        jax.block_until_ready(compiled(*args))
-        samples.append((time.perf_counter() - t0) * 1e3)
-    return statistics.median(samples), compile_s
+    return time_fn(lambda: compiled(*args), runs, warmup=1)["median_ms"], compile_s
 
 
 def _chain(step: Callable[[jax.Array, dict], jax.Array], repeat: int) -> Callable[[jax.Array, dict], jax.Array]:
@@ -168,7 +163,7 @@ def adapter_inputs(s: dict[str, int], dtype, seed: int = 0) -> dict[str, jax.Arr
 
 def adapter_variants(inp: dict[str, jax.Array], configs, num_heads: int, interpret: bool | None):
     """name -> (step(x, args) -> x + update, config dict, args): XLA's path and one kernel per config."""
-    e = _HeadsOnly(num_heads)
+    e = types.SimpleNamespace(num_heads=num_heads)  # the one expert-config field adapter_apply_precomputed reads
     args = {k: inp[k] for k in ("scale", "qk", "vo")}
 
     def xla(x, a):
@@ -190,13 +185,6 @@ def adapter_variants(inp: dict[str, jax.Array], configs, num_heads: int, interpr
         out[f"pallas bd{bd} c{chunk} w{warps} st{stages}"] = (kern, {"block_d": bd, "chunk": chunk,
                                                                     "num_warps": warps, "num_stages": stages}, args)
     return out
-
-
-class _HeadsOnly:
-    """The one expert-config field ``adapter_apply_precomputed`` reads."""
-
-    def __init__(self, num_heads: int):
-        self.num_heads = num_heads
 
 
 def sweep(kind: str, variants: dict, x0: jax.Array, *, repeat: int, runs: int) -> list[dict[str, Any]]:
