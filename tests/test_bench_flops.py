@@ -197,4 +197,5 @@ def test_bench_train_times_the_trainers_step_and_profiles_it(tmp_path):
     assert rec["batch_size"] == 2 and rec["steps_timed"] == 1
     assert rec["samples_per_s"] == pytest.approx(2e3 / rec["step_ms_median"])
     assert rec["profile"]["calls"] == 1 and rec["profile"]["/host:CPU"]["n_events"] > 0
+    assert rec["profile"]["hlo_available"]  # the step's optimized HLO, to name GPU kernels' ops and source lines
     assert json.loads(out.read_text())[0]["profile"]["calls"] == 1

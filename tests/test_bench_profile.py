@@ -43,3 +43,73 @@ def test_summarize_trace_aggregates_by_name(tmp_path):
     assert gpu["top"][0] == {"name": "gemm", "count": 2, "us": 20.0, "frac": 0.8}
     assert gpu["per_thread"]["7"] == {"n": 3, "span_us": 45, "busy_us": 25}
     assert "error" in profile.summarize_trace(str(tmp_path / "none"))
+
+
+def _tanh_matmul(x, w):
+    return jnp.tanh(x @ w).sum(0)  # the fusion's source line below
+
+
+def test_hlo_sources_name_fused_ops_and_the_model_line():
+    """A compiled program's fusion is traced back to the ops it fused and the Python line that made them."""
+    x = jnp.ones((64, 64))
+    text = jax.jit(_tanh_matmul).lower(x, x).compile().as_text()
+    src = profile.hlo_sources(text)
+    fusions = {n: r for n, r in src.items() if r["opcode"] == "fusion"}
+    assert fusions, sorted(src)
+    rec = next(r for r in fusions.values() if "dot" in r.get("fused", []))
+    assert {"dot", "tanh", "reduce"} <= set(rec["fused"]), rec
+    assert rec["source"].startswith(__file__) or "test_bench_profile.py:" in rec["source"], rec
+    line = int(rec["source"].split(":")[1].split()[0])
+    assert "the fusion's source line" in open(__file__).read().splitlines()[line - 1]
+    assert "_tanh_matmul" in rec["source"]
+    assert rec["op_name"].startswith("jit(_tanh_matmul)/")
+
+
+def test_summarize_trace_names_each_kernels_hlo_instruction(tmp_path):
+    """Kernel names are matched to HLO instructions by XLA's naming ('.' -> '_'), or by the event's hlo_op."""
+    hlo = """HloModule m
+
+FileNames
+1 "model.py"
+
+FunctionNames
+1 "attend"
+
+FileLocations
+1 {file_name_id=1 function_name_id=1 line=42 end_line=42 column=1 end_column=9}
+
+StackFrames
+1 {file_location_id=1 parent_frame_id=1}
+
+%fused_pad (param_0: bf16[4,3]) -> bf16[4,8] {
+  %param_0 = bf16[4,3]{1,0} parameter(0)
+  %constant.1 = bf16[] constant(0)
+  %convert.2 = f32[4,3]{1,0} convert(%param_0)
+  ROOT %pad.3 = f32[4,8]{1,0} pad(%convert.2, %constant.1), padding=0_0x0_5
+}
+
+ENTRY %main.9 (p: bf16[4,3]) -> f32[4,8] {
+  %p = bf16[4,3]{1,0} parameter(0)
+  %loop_pad_fusion.323 = f32[4,8]{1,0} fusion(%p), kind=kLoop, calls=%fused_pad, metadata={op_name="jit(f)/pad" stack_frame_id=1}
+  ROOT %custom-call.7 = f32[4,8]{1,0} custom-call(%loop_pad_fusion.323), custom_call_target="__cublas$gemm"
+}
+"""
+    ev = [
+        {"ph": "M", "name": "process_name", "pid": 1, "args": {"name": "/device:GPU:0"}},
+        {"ph": "X", "pid": 1, "tid": 7, "name": "loop_pad_fusion_323", "ts": 0, "dur": 3},
+        {"ph": "X", "pid": 1, "tid": 7, "name": "nvjet_sm90_tst", "ts": 5, "dur": 9, "args": {"hlo_op": "custom-call.7"}},
+        {"ph": "X", "pid": 1, "tid": 7, "name": "memcpy", "ts": 20, "dur": 1},
+    ]
+    d = tmp_path / "plugins" / "profile" / "run"
+    d.mkdir(parents=True)
+    with gzip.open(d / "perfetto_trace.json.gz", "wt") as f:
+        json.dump({"traceEvents": ev}, f)
+    top = {t["name"]: t for t in profile.summarize_trace(str(tmp_path), hlo_text=hlo)["/device:GPU:0"]["top"]}
+    assert top["loop_pad_fusion_323"]["hlo"] == {
+        "instruction": "loop_pad_fusion.323", "opcode": "fusion", "op_name": "jit(f)/pad",
+        "source": "model.py:42 (attend)", "fused": ["convert", "pad"]}
+    assert top["nvjet_sm90_tst"]["hlo"]["instruction"] == "custom-call.7"
+    assert top["nvjet_sm90_tst"]["hlo"]["opcode"] == "custom-call"
+    assert "hlo" not in top["memcpy"]  # no instruction of that name: nothing guessed
+    # without the HLO text the rows are as before
+    assert "hlo" not in profile.summarize_trace(str(tmp_path))["/device:GPU:0"]["top"][0]

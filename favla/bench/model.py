@@ -140,8 +140,9 @@ def bench_one(cfg: mcfg.ModelConfig, b: int, runs: int, warmup: int, params=None
         from favla.bench.profile import profile_calls
 
         rec["profile"] = {
-            "prefill": profile_calls(lambda: c_prefill(pp, obs), "prefill"),
-            "denoise": profile_calls(lambda: c_denoise(dp, cache, obs, noise), "denoise"),
+            "prefill": profile_calls(lambda: c_prefill(pp, obs), "prefill", hlo_text=c_prefill.as_text()),
+            "denoise": profile_calls(lambda: c_denoise(dp, cache, obs, noise), "denoise",
+                                     hlo_text=c_denoise.as_text()),
         }
     rec["memory"] = {
         "params_bytes": _nbytes(whole),
@@ -315,6 +316,12 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
                               f"{v['total_us'] / prof['calls'] / 1e3:.2f} ms busy/call; top: "
                               + ", ".join(f"{t['name'][:40]} x{t['count'] // prof['calls']} "
                                           f"{t['us'] / prof['calls']:.0f}us" for t in v["top"][:8]), flush=True)
+                        for t in v["top"][:12]:  # which model line each of the costliest kernels comes from
+                            if "hlo" in t:
+                                h = t["hlo"]
+                                print(f"    {t['name'][:40]:40s} {t['us'] / prof['calls']:7.0f}us "
+                                      f"{','.join(h.get('fused', [])) or h['opcode']} <- {h.get('source', '?')}",
+                                      flush=True)
         if not args.no_write:  # after every record: a run cut short by a time limit keeps what it measured
             write_results(records, out)
     if not args.no_write:

@@ -4,7 +4,10 @@
     summary["/device:GPU:0"]["top"]                                  # [{name, count, us, frac}, ...]
 
 Used by ``favla.bench.model --profile`` to show where a path's time goes (e.g. per-layer weight copies or many tiny
-element-wise kernels) next to its timing. Reads the Perfetto trace that ``jax.profiler.trace`` writes.
+element-wise kernels) next to its timing. Reads the Perfetto trace that ``jax.profiler.trace`` writes. Given the
+compiled program's optimized HLO (``compiled.as_text()``), each top kernel also names the HLO instruction it runs,
+the ops fused into it and the model source line they come from (:func:`hlo_sources`): a kernel name such as
+``loop_pad_fusion_323`` alone does not say which line of the model made it.
 """
 
 from __future__ import annotations
@@ -12,15 +15,91 @@ from __future__ import annotations
 import glob
 import gzip
 import json
+import re
 import tempfile
 from typing import Any, Callable
 
 import jax
 
 
-def summarize_trace(log_dir: str, top: int = 40) -> dict[str, Any]:
+_INSTR = re.compile(r"^\s*(?:ROOT )?%([\w.\-]+) = (.*)$")
+_OPCODE = re.compile(r"^(?:\([^=]*?\)|\S+) ([\w\-]+)\(")  # after "name = ": the result shape, then the opcode
+_FILE_LOC = re.compile(r"^(\d+) \{file_name_id=(\d+) function_name_id=(\d+) line=(\d+)")
+_FRAME = re.compile(r"^(\d+) \{file_location_id=(\d+)")
+_SKIP_OPS = {"parameter", "constant", "get-tuple-element", "tuple", "bitcast", "broadcast", "reshape"}
+
+
+def hlo_sources(hlo_text: str) -> dict[str, dict[str, Any]]:
+    """Optimized HLO text -> {instruction name: {"opcode", "op_name", "source", "fused"}} for every instruction.
+
+    ``source`` is ``file:line (function)`` of the instruction's innermost stack frame (the HLO's ``StackFrames``
+    tables); ``fused`` lists the distinct ops of a fusion's computation (its called computation, parameters,
+    constants and pure layout ops left out), so ``loop_pad_fusion.3`` reads e.g. ``pad, concatenate, convert``.
+    """
+    files: dict[str, str] = {}
+    funcs: dict[str, str] = {}
+    locs: dict[str, str] = {}
+    frames: dict[str, str] = {}
+    comps: dict[str, list[str]] = {}  # computation name -> its instructions' opcodes
+    instrs: dict[str, tuple[str, str, str]] = {}  # name -> (opcode, rest of line, called computation)
+    section, comp = None, None
+    for line in hlo_text.splitlines():
+        stripped = line.strip()
+        if stripped in ("FileNames", "FunctionNames", "FileLocations", "StackFrames"):
+            section = stripped
+            continue
+        if section and stripped and not stripped.startswith("%") and not stripped.startswith("ENTRY"):
+            if section in ("FileNames", "FunctionNames"):
+                idx, _, name = stripped.partition(" ")
+                (files if section == "FileNames" else funcs)[idx] = name.strip('"')
+            elif section == "FileLocations" and (m := _FILE_LOC.match(stripped)):
+                locs[m[1]] = f"{files.get(m[2], '?')}:{m[4]} ({funcs.get(m[3], '?')})"
+            elif section == "StackFrames" and (m := _FRAME.match(stripped)):
+                frames[m[1]] = locs.get(m[2], "?")
+            continue
+        section = None
+        if stripped.endswith("{") and ("%" in stripped.split("(")[0] or stripped.startswith("ENTRY")):
+            comp = stripped.split()[1 if stripped.startswith("ENTRY") else 0].lstrip("%")
+            comps[comp] = []
+            continue
+        m = _INSTR.match(line)
+        if not m:
+            continue
+        name, rest = m[1], m[2]
+        op = _OPCODE.match(rest)
+        opcode = op[1] if op else "?"
+        if comp is not None:
+            comps[comp].append(opcode)
+        called = re.search(r"calls=%([\w.\-]+)", rest)
+        instrs[name] = (opcode, rest, called[1] if called else "")
+    out: dict[str, dict[str, Any]] = {}
+    for name, (opcode, rest, called) in instrs.items():
+        op_name = re.search(r'op_name="([^"]*)"', rest)
+        frame = re.search(r"stack_frame_id=(\d+)", rest)
+        src = re.search(r'source_file="([^"]*)" source_line=(\d+)', rest)  # older HLO metadata
+        rec: dict[str, Any] = {"opcode": opcode, "op_name": op_name[1] if op_name else ""}
+        if frame:
+            rec["source"] = frames.get(frame[1], "?")
+        elif src:
+            rec["source"] = f"{src[1]}:{src[2]}"
+        if called and called in comps:
+            rec["fused"] = sorted({o for o in comps[called] if o not in _SKIP_OPS})
+        out[name] = rec
+    return out
+
+
+def _kernel_instruction(kernel: str, args: dict[str, Any], names: dict[str, str]) -> str | None:
+    """The HLO instruction a GPU kernel event ran: the event's ``hlo_op`` argument when the trace has it, else the
+    instruction whose name with '.' and '-' as '_' is the kernel's name (XLA names a fusion's kernel that way)."""
+    op = args.get("hlo_op")
+    if op:
+        return str(op)
+    return names.get(kernel)
+
+
+def summarize_trace(log_dir: str, top: int = 40, hlo_text: str | None = None) -> dict[str, Any]:
     """Per process (GPU stream group / host threads): kernel count, busy and span time, and the ``top`` kernels by
-    total time."""
+    total time; with ``hlo_text``, each top row gains ``hlo`` (:func:`hlo_sources` of the instruction it ran)."""
     files = glob.glob(f"{log_dir}/**/perfetto_trace.json.gz", recursive=True)
     if not files:
         return {"error": f"no perfetto trace under {log_dir}"}
@@ -33,13 +112,17 @@ def summarize_trace(log_dir: str, top: int = 40) -> dict[str, Any]:
     for e in ev:
         if e.get("ph") == "X":
             by_pid.setdefault(e["pid"], []).append(e)
+    sources = hlo_sources(hlo_text) if hlo_text else {}
+    kernel_names = {re.sub(r"[.\-]", "_", n): n for n in sources}
     for pid, xs in by_pid.items():
         agg: dict[str, list] = {}
+        first_args: dict[str, dict] = {}
         tids: dict[Any, list] = {}
         for e in xs:
             a = agg.setdefault(e["name"], [0, 0.0])
             a[0] += 1
             a[1] += float(e.get("dur", 0))
+            first_args.setdefault(e["name"], e.get("args") or {})
             tids.setdefault(e["tid"], []).append(e)
         per_tid = {}
         for tid, es in tids.items():
@@ -48,22 +131,31 @@ def summarize_trace(log_dir: str, top: int = 40) -> dict[str, Any]:
             per_tid[str(tid)] = {"n": len(es), "span_us": span, "busy_us": sum(e.get("dur", 0) for e in es)}
         tot = sum(a[1] for a in agg.values())
         rows = sorted(agg.items(), key=lambda kv: -kv[1][1])[:top]
+        top_rows = []
+        for k, (c, u) in rows:
+            row: dict[str, Any] = {"name": k[:160], "count": c, "us": u, "frac": u / tot if tot else 0.0}
+            instr = _kernel_instruction(k, first_args[k], kernel_names) if sources else None
+            if instr is not None:
+                row["hlo"] = {"instruction": instr, **sources.get(instr, {})}
+            top_rows.append(row)
         out[pname.get(pid, str(pid))] = {
             "total_us": tot,
             "n_events": len(xs),
             "per_thread": per_tid,
-            "top": [{"name": k[:160], "count": c, "us": u, "frac": u / tot if tot else 0.0} for k, (c, u) in rows],
+            "top": top_rows,
         }
     return out
 
 
-def profile_calls(fn: Callable[[], Any], name: str, calls: int = 2, top: int = 40) -> dict[str, Any]:
-    """Run ``fn`` once untraced (warm), then ``calls`` times under the profiler; return :func:`summarize_trace`."""
+def profile_calls(fn: Callable[[], Any], name: str, calls: int = 2, top: int = 40,
+                  hlo_text: str | None = None) -> dict[str, Any]:
+    """Run ``fn`` once untraced (warm), then ``calls`` times under the profiler; return :func:`summarize_trace`
+    (``hlo_text``: the compiled program's ``as_text()``, to name each top kernel's HLO ops and source line)."""
     jax.block_until_ready(fn())
     with tempfile.TemporaryDirectory(prefix=f"favla-trace-{name}-") as d:
         with jax.profiler.trace(d, create_perfetto_trace=True):
             for _ in range(calls):
                 jax.block_until_ready(fn())
-        s = summarize_trace(d, top)
+        s = summarize_trace(d, top, hlo_text)
     s["calls"] = calls
     return s

@@ -176,7 +176,13 @@ def bench(cfg, *, steps: int, warmup: int, data_dir: str | None = None, profile:
             held["state"], mm = trainer.step(held["state"], batches[0], warmup + steps + 1)
             return mm
 
-        prof = profile_calls(one_step, "train_step", calls=1, top=30)
+        try:  # the step's optimized HLO names each kernel's ops and model line; a persistent-cache hit here
+            hlo = trainer.compiled_step_text(held["state"], batches[0], warmup + steps + 1)
+        except Exception as e:  # noqa: BLE001 -- the kernel summary is still worth having without it
+            hlo = None
+            print(f"profile: no HLO text for the training step ({type(e).__name__}: {str(e)[:120]})")
+        prof = profile_calls(one_step, "train_step", calls=1, top=30, hlo_text=hlo)
+        prof["hlo_available"] = hlo is not None
     dev = jax.devices()[0]
     peak_dev = device_memory_stat("peak_bytes_in_use")
     med = statistics.median(times)

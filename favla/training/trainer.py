@@ -195,6 +195,14 @@ class Trainer:
         lr = np.float32(self.lr_at(step))
         return self._jit_step(state, batch, lr)
 
+    def compiled_step_text(self, state: tstate.TrainState, batch: Any, step: int) -> str:
+        """The optimized HLO of :meth:`step` for these arguments (a profile reads kernel names against it); lowering
+        does not consume the donated ``state``, and the compile is a persistent-cache hit after a first step."""
+        if self._jit_step is None:
+            raise RuntimeError("compiled_step_text: call step() once first (it builds the jitted step)")
+        batch = shard.shard_batch(batch, self.mesh)
+        return self._jit_step.lower(state, batch, np.float32(self.lr_at(step))).compile().as_text()
+
     def config_json(self) -> dict[str, Any]:
         resolved = dataclasses.replace(self.cfg, dtype=self.model_kwargs["dtype"])
         return {
