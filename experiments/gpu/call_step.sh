@@ -21,7 +21,8 @@
 #               between them
 #   sweep       favla.bench.kernels (the two denoise kernels' configs alone, ~1 min), then bench.model b1
 #               default/xla, triton_fusions/xla and, where a kernel config beat XLA's ops, the same with the
-#               sweep's winners (profiled); then bench.train at batch 20 (b16 peaked at 62 GB in call 5)
+#               sweep's winners (profiled); then bench.train at batch 20 (b16 peaked at 62 GB in call 5).
+#               SWEEP_KERNELS=0 leaves out the kernel sweep (~2.5 minutes less)
 #   warp_modes  MJX-Warp (XLA-captured graphs) on all four tasks, then usb under Warp's staged graphs (needs the
 #               three .wheels/warp parts and .wheels/sim: two calls, as sim_both)
 #   sim_both    MJX-Warp (when the three .wheels/warp parts are there), then MJX-JAX, usb/gear at 4096 worlds.
@@ -98,8 +99,8 @@ case "$step" in
     warp_install || { echo "no warp: MJX-JAX instead"; sim_row 290 mjx_jax usb gear box wipe; exit; }
     SIM_TASK_S=110 sim_row 450 mjx_warp usb gear box wipe; echo "sim warp exit $?"; date -u +%FT%TZ
     SIM_TAG=_staged SIM_EXTRA="--warp-graph-mode warp_staged" SIM_TASK_S=100 sim_row 110 mjx_warp usb ;;
-  sweep) timeout 150 python -m favla.bench.kernels --config favla_full --dtype bfloat16 \
-      --out "$OUT/bench_kernels_gpu.json"; echo "kernels exit $?"; date -u +%FT%TZ
+  sweep) if [ "${SWEEP_KERNELS:-1}" = 1 ]; then timeout 150 python -m favla.bench.kernels --config favla_full \
+      --dtype bfloat16 --out "$OUT/bench_kernels_gpu.json"; echo "kernels exit $?"; date -u +%FT%TZ; fi
     best() { python3 -c "import json, sys; b = json.load(open('$OUT/bench_kernels_gpu.json'))['best']
 print(b['denoise_variant'] if sys.argv[1] == 'variant' else ' '.join(o for k in ('attention', 'adapter') if b.get(k)
       for o in b[k]['model_overrides']))" "$1" 2>/dev/null; }
