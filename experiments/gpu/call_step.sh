@@ -23,6 +23,8 @@
 #               default/xla, triton_fusions/xla and, where a kernel config beat XLA's ops, the same with the
 #               sweep's winners (profiled); then bench.train at batch 20 (b16 peaked at 62 GB in call 5).
 #               SWEEP_KERNELS=0 leaves out the kernel sweep (~2.5 minutes less)
+#   fusions     bench.model b1, profiled: default/xla, then XLA's Triton fusions with graphs (~3 minutes; the
+#               short first call before warp_modes)
 #   warp_modes  MJX-Warp (XLA-captured graphs) on all four tasks, then usb under Warp's staged graphs (needs the
 #               three .wheels/warp parts and .wheels/sim: two calls, as sim_both)
 #   sim_both    MJX-Warp (when the three .wheels/warp parts are there), then MJX-JAX, usb/gear at 4096 worlds.
@@ -108,6 +110,7 @@ print(b['denoise_variant'] if sys.argv[1] == 'variant' else ' '.join(o for k in 
     vs="default/xla triton_fusions/xla"; [ "$var" != xla ] && vs="$vs triton_fusions/$var default/$var"
     bench_model 270 --batch-sizes 1 --profile --model-overrides $ovr --variants $vs; echo "model exit $?"
     date -u +%FT%TZ; bench_train 140 --batch-size 20 --model-overrides remat=False --profile ;;
+  fusions) bench_model 200 --batch-sizes 1 --profile --variants default/xla triton_fusions/xla ;;
   graphs) bench_model 150 --batch-sizes 1 --compiler-options cuda_graphs ;;
   *) echo "unknown step $step" >&2; exit 2 ;;
 esac
