@@ -120,7 +120,11 @@ class MjxStepper:
             d = mjx.kinematics(mx, d)  # final-state poses for the task logic and the renderer (as mj_kinematics)
             return d, rec
 
+        grasp_eq = ids.grasp_eq if ids.held_body >= 0 else None
+
         def frame(d, prev_t, new_t, prev_g, new_g, fracs, held):
+            if grasp_eq is not None:  # the grasp weld follows `held` (released once the gripper opens)
+                d = d.replace(eq_active=d.eq_active.at[:, grasp_eq].set(held.astype(d.eq_active.dtype)))
             d, (sd, xip, sp, sm) = jax.vmap(world_frame, in_axes=(0, 0, 0, 0, 0, None))(
                 d, prev_t, new_t, prev_g, new_g, fracs)
             bsz, ns = sd.shape[:2]
@@ -186,10 +190,6 @@ class MjxStepper:
     def frame_args(self, state, new_target, grip, held, plan: core.FramePlan) -> tuple:
         """Device inputs of the jitted control step (``raw_frame``) for one :meth:`advance`."""
         d = state.data
-        if self.env.ids.held_body >= 0:
-            eq = np.asarray(d.eq_active).copy()
-            eq[:, self.env.ids.grasp_eq] = held
-            d = d.replace(eq_active=_to_device(eq))
         # per-substep ramp fraction: constant within a sampling chunk, as the MuJoCo C path sets ctrl per chunk
         return (d, *(_to_device(x) for x in (state.target, new_target, state.grip_target, grip, plan.substep_fracs,
                                                held)))

@@ -122,6 +122,12 @@ def _check_matches_mujoco_c(task, backend):
     assert abs(pc - pj) < max(1.0, 0.15 * pc), (pc, pj)
     for key in ("success", "failed", "failure_reason"):
         assert state.metrics[key][0] == cs.metrics[key][0], key
+    if env.ids.held_body >= 0:  # opening the gripper releases the grasp weld inside the jitted step
+        assert np.asarray(state.data.eq_active)[0, env.ids.grasp_eq]
+        a = np.array(rec.acts[end - 1], np.float32)
+        a[:, 6] = env.action_limits[1][6]
+        state, obs = env.step(state, a)
+        assert not state.held[0] and not np.asarray(state.data.eq_active)[0, env.ids.grasp_eq]
 
 
 @pytest.mark.mjx
