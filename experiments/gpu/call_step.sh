@@ -25,6 +25,7 @@
 #               SWEEP_KERNELS=0 leaves out the kernel sweep (~2.5 minutes less)
 #   fusions     bench.model b1, profiled: default/xla, then XLA's Triton fusions with graphs (~3 minutes; the
 #               short first call before warp_modes)
+#   carry       the prelude only (the card's ceilings): the shortest first call that brings warp parts 00 + 01
 #   warp_modes  MJX-Warp (XLA-captured graphs) on all four tasks, then usb under Warp's staged graphs (needs the
 #               three .wheels/warp parts and .wheels/sim: two calls, as sim_both)
 #   sim_both    MJX-Warp (when the three .wheels/warp parts are there), then MJX-JAX, usb/gear at 4096 worlds.
@@ -111,6 +112,7 @@ print(b['denoise_variant'] if sys.argv[1] == 'variant' else ' '.join(o for k in 
     bench_model 270 --batch-sizes 1 --profile --model-overrides $ovr --variants $vs; echo "model exit $?"
     date -u +%FT%TZ; bench_train 140 --batch-size 20 --model-overrides remat=False --profile ;;
   fusions) bench_model 200 --batch-sizes 1 --profile --variants default/xla triton_fusions/xla ;;
+  carry) ls -la .wheels/warp ;;  # the card's ceilings (prelude) and the carried warp parts, for warp_modes next
   graphs) bench_model 150 --batch-sizes 1 --compiler-options cuda_graphs ;;
   *) echo "unknown step $step" >&2; exit 2 ;;
 esac
