@@ -102,6 +102,7 @@ case "$step" in
     warp_install || { echo "no warp: MJX-JAX instead"; sim_row 290 mjx_jax usb gear box wipe; exit; }
     tasks=${WARP_TASKS:-usb gear box wipe}; n=$(wc -w <<< "$tasks")  # WARP_TASKS: fewer tasks for a short budget
     SIM_TASK_S=110 sim_row $((60 + 100 * n)) mjx_warp $tasks; echo "sim warp exit $?"; date -u +%FT%TZ
+    [ "${WARP_STAGED:-1}" = 1 ] || exit  # WARP_STAGED=0: no staged-graph A/B row (~2 minutes less)
     SIM_TAG=_staged SIM_EXTRA="--warp-graph-mode warp_staged" SIM_TASK_S=100 sim_row 110 mjx_warp usb ;;
   sweep) if [ "${SWEEP_KERNELS:-1}" = 1 ]; then timeout 150 python -m favla.bench.kernels --config favla_full \
       --dtype bfloat16 --out "$OUT/bench_kernels_gpu.json"; echo "kernels exit $?"; date -u +%FT%TZ; fi
