@@ -113,7 +113,8 @@ print(b['denoise_variant'] if sys.argv[1] == 'variant' else ' '.join(o for k in 
     vs="default/xla triton_fusions/xla"; [ "$var" != xla ] && vs="$vs triton_fusions/$var default/$var"
     bench_model 270 --batch-sizes 1 --profile --model-overrides $ovr --variants $vs; echo "model exit $?"
     date -u +%FT%TZ; bench_train 140 --batch-size 20 --model-overrides remat=False --profile ;;
-  fusions) bench_model 200 --batch-sizes 1 --profile --variants default/xla triton_fusions/xla ;;
+  fusions) bench_model "${FUSIONS_S:-200}" --batch-sizes 1 --runs "${FUSIONS_RUNS:-15}" --profile \
+      --variants default/xla triton_fusions/xla ;;
   carry) ls -la .wheels/warp ;;  # the card's ceilings (prelude) and the carried warp parts, for warp_modes next
   graphs) bench_model 150 --batch-sizes 1 --compiler-options cuda_graphs ;;
   *) echo "unknown step $step" >&2; exit 2 ;;
