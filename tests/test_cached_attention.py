@@ -92,6 +92,32 @@ def test_denoise_with_the_kernel_gives_the_same_actions(variant):
         np.testing.assert_allclose(out, outs["xla", 1, 64, 1], rtol=1e-5, atol=1e-5, err_msg=str(key))
 
 
+def test_xla_denoise_pads_the_cached_keys_to_the_key_multiple():
+    """XLA's attention path: after the first Euler step the action tokens read prefix + context keys padded with
+    masked zero keys to ``suffix_key_multiple`` (checked in the jaxpr); the actions do not change."""
+    cfg = config.get_model_config("favla_tiny", action_horizon=16)
+    params = model.prepare_inference_params(model.init_params(cfg, jax.random.key(0)), cfg)
+    obs = testing.make_obs(cfg, 2)
+    cache = jax.jit(model.prefill, static_argnums=1)(params, cfg, obs)
+    noise = model.make_noise(cfg, jax.random.key(1), 2)
+    s = cache.k.shape[2] + 1  # prefix + the state token
+    outs = {}
+    for mult in (1, 8, 64):
+        c = dataclasses.replace(cfg, suffix_key_multiple=mult)
+        fn = lambda p, k, o, n, c=c: model.denoise(p, c, k, o, n)  # noqa: E731
+        jaxpr = str(jax.make_jaxpr(fn)(params, cache, obs, noise)).replace(" ", "")
+        keys = -(-s // mult) * mult
+        assert f"{cfg.expert.depth},2,{keys}," in jaxpr, (mult, keys)
+        if keys != s:
+            assert f"{cfg.expert.depth},2,{s}," in jaxpr  # before the padding
+        outs[mult] = np.asarray(jax.jit(fn)(params, cache, obs, noise))
+    assert s % 8, "the test needs a prefix that 8 does not divide"
+    for mult in (8, 64):
+        np.testing.assert_allclose(outs[mult], outs[1], rtol=1e-6, atol=1e-6, err_msg=str(mult))
+    with pytest.raises(ValueError, match="suffix_key_multiple: expected an integer >= 1"):
+        config.get_model_config("favla_tiny", suffix_key_multiple=0)
+
+
 def test_config_rejects_unknown_suffix_attention():
     with pytest.raises(ValueError, match="suffix_attention"):
         config.get_model_config("favla_tiny", suffix_attention="cudnn")
@@ -136,20 +162,26 @@ def test_bench_model_times_denoise_variants_and_compares_their_actions():
         with pytest.raises(argparse.ArgumentTypeError, match="--suffix-attention"):
             bench_model._suffix_attention(bad)
     xla = ("xla", "xla", 1, "xla")
-    assert bench_model.parse_args([])[1] == [("default", xla)]  # no flag: XLA's attention under XLA's defaults
+    assert bench_model.parse_args([])[1] == [("default", xla, {})]  # no flag: XLA's attention, XLA's defaults
     args, variants = bench_model.parse_args(["--compiler-options", "default", "triton_gemm",
                                              "--suffix-attention", "xla", "pallas"])
-    assert [(o, a[0]) for o, a in variants] == [("default", "xla"), ("triton_gemm", "xla"), ("default", "pallas:1"),
-                                                ("triton_gemm", "pallas:1")]
+    assert [(o, a[0]) for o, a, _ in variants] == [("default", "xla"), ("triton_gemm", "xla"),
+                                                   ("default", "pallas:1"), ("triton_gemm", "pallas:1")]
+    assert bench_model.parse_args(["--variants", "default/xla@suffix_key_multiple=1,adapter_warps=8"])[1] == [
+        ("default", xla, {"suffix_key_multiple": 1, "adapter_warps": 8})]
     for bad in (["--variants", "nopreset/xla"], ["--variants", "default"], ["--variants", "default/cudnn"],
                 ["--variants", "cuda_graphs+no_graphs/xla"], ["--compiler-options", "pdl+"],
-                ["--variants", "default/xla", "--compiler-options", "triton_gemm"]):
+                ["--variants", "default/xla", "--compiler-options", "triton_gemm"], ["--variants", "default/xla@"],
+                ["--variants", "default/xla@no_such_field=1"], ["--variants", "default/xla@suffix_key_multiple=0"]):
         with pytest.raises(SystemExit):
             bench_model.parse_args(bad)
     recs = bench_model.main(["--config", "favla_tiny", "--batch-sizes", "1", "--runs", "1", "--warmup", "1",
                              "--cycle-n", "1", "--no-write", "--variants", "default/xla",
-                             "prefill_no_graphs+triton_gemm/pallas:2+adapter"])
+                             "prefill_no_graphs+triton_gemm/pallas:2+adapter", "default/xla@suffix_key_multiple=1"])
     assert [(r["compiler_options"], r["suffix_attention"]) for r in recs] == [
-        ("default", "xla"), ("prefill_no_graphs+triton_gemm", "pallas:2+adapter")]
+        ("default", "xla"), ("prefill_no_graphs+triton_gemm", "pallas:2+adapter"),
+        ("default", "xla@suffix_key_multiple=1")]
+    assert recs[2]["variant_overrides"] == {"suffix_key_multiple": 1} and "variant_overrides" not in recs[0]
     assert "actions_max_abs_diff_vs_first_variant" not in recs[0]
-    assert recs[1]["actions_max_abs_diff_vs_first_variant"] < 1e-4  # another preset and both kernels: same actions
+    for r in recs[1:]:  # another preset, both kernels, unpadded keys: the same actions
+        assert r["actions_max_abs_diff_vs_first_variant"] < 1e-4

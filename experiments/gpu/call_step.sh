@@ -23,8 +23,8 @@
 #               default/xla, triton_fusions/xla and, where a kernel config beat XLA's ops, the same with the
 #               sweep's winners (profiled); then bench.train at batch 20 (b16 peaked at 62 GB in call 5).
 #               SWEEP_KERNELS=0 leaves out the kernel sweep (~2.5 minutes less)
-#   fusions     bench.model b1, profiled: default/xla, then XLA's Triton fusions with graphs (~3 minutes; the
-#               short first call before warp_modes)
+#   fusions     bench.model b1, profiled: default/xla with the cached keys unpadded (sessions 1-9), padded to a
+#               multiple of 8 (the default since session 10), then XLA's Triton fusions with graphs (~4 minutes)
 #   carry       the prelude only (the card's ceilings): the shortest first call that brings warp parts 00 + 01
 #   warp_modes  MJX-Warp (XLA-captured graphs) on all four tasks, then usb under Warp's staged graphs (needs the
 #               three .wheels/warp parts and .wheels/sim: two calls, as sim_both)
@@ -110,11 +110,11 @@ case "$step" in
 print(b['denoise_variant'] if sys.argv[1] == 'variant' else ' '.join(o for k in ('attention', 'adapter') if b.get(k)
       for o in b[k]['model_overrides']))" "$1" 2>/dev/null; }
     var=$(best variant); var=${var:-xla}; ovr=$(best overrides); echo "sweep's best: $var $ovr"
-    vs="default/xla triton_fusions/xla"; [ "$var" != xla ] && vs="$vs triton_fusions/$var default/$var"
+    vs="default/xla@suffix_key_multiple=1 default/xla triton_fusions/xla"; [ "$var" != xla ] && vs="$vs triton_fusions/$var default/$var"
     bench_model 270 --batch-sizes 1 --profile --model-overrides $ovr --variants $vs; echo "model exit $?"
     date -u +%FT%TZ; bench_train 140 --batch-size 20 --model-overrides remat=False --profile ;;
   fusions) bench_model "${FUSIONS_S:-200}" --batch-sizes 1 --runs "${FUSIONS_RUNS:-15}" --profile \
-      --variants default/xla triton_fusions/xla ;;
+      --variants default/xla@suffix_key_multiple=1 default/xla triton_fusions/xla ;;
   carry) ls -la .wheels/warp ;;  # the card's ceilings (prelude) and the carried warp parts, for warp_modes next
   graphs) bench_model 150 --batch-sizes 1 --compiler-options cuda_graphs ;;
   *) echo "unknown step $step" >&2; exit 2 ;;

@@ -226,7 +226,9 @@ def parse_args(argv: list[str] | None = None) -> tuple[argparse.Namespace, list[
     parser.add_argument("--variants", nargs="+", default=None, type=_variant, metavar="PRESET/ATTENTION",
                         help="explicit (preset, denoise variant) pairs to time, in order, instead of every "
                              "--compiler-options x --suffix-attention combination, e.g. default/xla "
-                             "prefill_no_graphs/pallas:4+adapter; the first pair is the reference for actions")
+                             "prefill_no_graphs/pallas:4+adapter; @FIELD=VALUE[,...] adds ModelConfig overrides "
+                             "for that variant alone (default/xla@suffix_key_multiple=1); the first pair is the "
+                             "reference for actions")
     parser.add_argument("--model-overrides", nargs="*", default=(),
                         help="ModelConfig fields as key=value, e.g. the kernels' tuning from favla.bench.kernels "
                              "(suffix_attention_block_k=32 adapter_block_d=64)")
@@ -236,7 +238,8 @@ def parse_args(argv: list[str] | None = None) -> tuple[argparse.Namespace, list[
     if args.variants is not None and (args.compiler_options != ["default"]
                                       or args.suffix_attention != [_suffix_attention("xla")]):
         parser.error("--variants replaces --compiler-options and --suffix-attention; give one or the other")
-    return args, args.variants or [(o, a) for a, o in itertools.product(args.suffix_attention, args.compiler_options)]
+    return args, args.variants or [(o, a, {})
+                                   for a, o in itertools.product(args.suffix_attention, args.compiler_options)]
 
 
 def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
@@ -284,8 +287,11 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     print(f"{'config':>14s} {'dtype':>9s} {'b':>3s} {'prefill ms':>11s} {'denoise ms':>11s} {'cycle ms':>9s} "
           f"{'compile s':>9s}  device={common['device']}")
     first_actions: dict[int, np.ndarray] = {}  # per batch size: the first variant timed
-    for (opt_name, (label, impl, splits, adapter)), b in itertools.product(variants, args.batch_sizes):
-        vcfg = dataclasses.replace(cfg, suffix_attention=impl, suffix_attention_splits=splits, adapter_impl=adapter)
+    for (opt_name, (label, impl, splits, adapter), vover), b in itertools.product(variants, args.batch_sizes):
+        vcfg = dataclasses.replace(mcfg.get_model_config(args.config, **{**overrides, **vover}) if vover else cfg,
+                                   suffix_attention=impl, suffix_attention_splits=splits, adapter_impl=adapter)
+        if vover:
+            label = label + "@" + ",".join(f"{k}={v}" for k, v in vover.items())
         try:
             one = bench_one(vcfg, b, args.runs, args.warmup, params, tuple(args.cycle_n), args.profile, opt_name,
                             entry_params=not args.whole_params)
@@ -295,7 +301,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
             print(f"variant {opt_name}/{label}, batch {b}: FAILED {type(e).__name__}: "
                   f"{str(e)[:2000]}", flush=True)
             continue
-        rec = {**common, "suffix_attention": label, **one}
+        rec = {**common, "suffix_attention": label, **({"variant_overrides": vover} if vover else {}), **one}
         actions = rec.pop("_actions")
         ref = first_actions.setdefault(b, actions)
         if ref is not actions:
@@ -329,13 +335,24 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     return records
 
 
-def _variant(value: str) -> tuple[str, tuple[str, str, int, str]]:
-    """``PRESET/ATTENTION`` -> (preset, :func:`_suffix_attention`'s tuple)."""
-    preset, slash, attention = value.partition("/")
-    if not slash:
-        raise argparse.ArgumentTypeError(f"--variants: {value!r}; expected PRESET/ATTENTION, e.g. default/xla or "
-                                         "prefill_no_graphs+pdl/pallas:4+adapter")
-    return preset_arg(preset), _suffix_attention(attention)
+def _variant(value: str) -> tuple[str, tuple[str, str, int, str], dict[str, Any]]:
+    """``PRESET/ATTENTION[@FIELD=VALUE,...]`` -> (preset, :func:`_suffix_attention`'s tuple, ModelConfig overrides of
+    this variant alone)."""
+    spec, at, fields = value.partition("@")
+    preset, slash, attention = spec.partition("/")
+    if not slash or (at and not fields):
+        raise argparse.ArgumentTypeError(f"--variants: {value!r}; expected PRESET/ATTENTION[@FIELD=VALUE,...], e.g. "
+                                         "default/xla, prefill_no_graphs+pdl/pallas:4+adapter or "
+                                         "default/xla@suffix_key_multiple=1")
+    from favla.training.config import parse_overrides
+
+    try:
+        overrides = parse_overrides(tuple(fields.split(","))) if at else {}
+        if overrides:
+            mcfg.get_model_config("favla_tiny", **overrides)  # unknown or invalid fields fail here, not mid-run
+    except (TypeError, ValueError) as e:
+        raise argparse.ArgumentTypeError(f"--variants: {value!r}: {e}") from e
+    return preset_arg(preset), _suffix_attention(attention), overrides
 
 
 def _suffix_attention(value: str) -> tuple[str, str, int, str]:

@@ -129,6 +129,11 @@ class ModelConfig:
     suffix_attention_block_k: int = 64
     suffix_attention_warps: int = 4
     suffix_attention_heads: int = 1  # query heads of one kv group per program
+    # denoise with XLA's attention: the keys the action tokens read after the first Euler step (prefix + context
+    # tokens) are padded with masked zero keys to a multiple of this, so that prefix + horizon keys need no padding
+    # of their own: XLA pads bf16 GEMM dimensions to multiples of 8, and with 566 + 32 keys call 5's denoise profile
+    # (H100) shows two pad kernels per layer and Euler step (~0.6 ms of 12.9). Masked keys change no output; 1 = off.
+    suffix_key_multiple: int = 8
     # denoise: the force adapter's update (query norm, both folded products, softmax, residual add) as XLA's ops or
     # one Pallas kernel per layer-step ("pallas", favla.models.adapter_kernel), where every expert layer is adapted;
     # its output columns per program and Triton warps.
@@ -175,6 +180,8 @@ class ModelConfig:
             v, least = getattr(self, name), (1 if name.endswith(("warps", "heads")) else 16)
             if not (isinstance(v, int) and v >= least and v & (v - 1) == 0):
                 raise ValueError(f"{name}: expected a power of two >= {least}, got {v!r}")
+        if not (isinstance(self.suffix_key_multiple, int) and self.suffix_key_multiple >= 1):
+            raise ValueError(f"suffix_key_multiple: expected an integer >= 1, got {self.suffix_key_multiple!r}")
         group = self.expert.num_heads // self.expert.num_kv_heads
         if group % self.suffix_attention_heads:
             raise ValueError(f"suffix_attention_heads: {self.suffix_attention_heads} must divide the expert's {group} "

@@ -533,7 +533,7 @@ def _with_context_cached(cache: PrefixCache, ctx: _SuffixContext, kv: tuple[Arra
     the suffix's ``kv``) appended to the prefix cache as always-visible keys, and no context tokens left to embed.
     The action tokens keep their RoPE positions (prefix length + n_ctx + j) and see the same keys in the same
     order, so the velocity is the one the full suffix gives. ``pad_to``: masked zero keys appended up to a multiple
-    of it (the Pallas kernel's key block; no output changes)."""
+    of it (the Pallas kernel's key block, or ``suffix_key_multiple`` for XLA's GEMMs; no output changes)."""
     n = ctx.tokens.shape[1]
     k = jnp.concatenate([cache.k, kv[0][:, :, :n].astype(cache.k.dtype)], axis=2)
     v = jnp.concatenate([cache.v, kv[1][:, :, :n].astype(cache.v.dtype)], axis=2)
@@ -653,7 +653,7 @@ def denoise(
         bk = cfg.suffix_attention_block_k
         kernel = cfg.suffix_attention == "pallas" and cached_attention.supported(
             cfg.action_horizon, cfg.expert.head_dim, bk, bk)
-        pad = bk if kernel else 1
+        pad = bk if kernel else cfg.suffix_key_multiple
         cache, ctx = _with_context_cached(cache, ctx, kv, pad)
         first = 1
     x0 = euler_integrate(lambda x, t: _velocity_cached(params, cfg, cache, ctx, x, t), x1, cfg,
