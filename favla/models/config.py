@@ -131,8 +131,9 @@ class ModelConfig:
     suffix_attention_heads: int = 1  # query heads of one kv group per program
     # denoise with XLA's attention: the keys the action tokens read after the first Euler step (prefix + context
     # tokens) are padded with masked zero keys to a multiple of this, so that prefix + horizon keys need no padding
-    # of their own: XLA pads bf16 GEMM dimensions to multiples of 8, and with 566 + 32 keys call 5's denoise profile
-    # (H100) shows two pad kernels per layer and Euler step (~0.6 ms of 12.9). Masked keys change no output; 1 = off.
+    # of their own. Call 5's denoise profile (H100, 566 + 32 keys) shows two pad kernels per layer and later Euler
+    # step (~0.6 ms of 12.9), most likely XLA padding the bf16 attention GEMMs' key dimension to a multiple of 8.
+    # Masked keys change no output; 1 = off (the layout before session 10).
     suffix_key_multiple: int = 8
     # denoise: the force adapter's update (query norm, both folded products, softmax, residual add) as XLA's ops or
     # one Pallas kernel per layer-step ("pallas", favla.models.adapter_kernel), where every expert layer is adapted;
