@@ -83,11 +83,13 @@ def attention(
     b, t, n, h = q.shape
     kvh = k.shape[2]
     qg = q.reshape(b, t, kvh, n // kvh, h)
-    logits = jnp.einsum("btkgh,bskh->bkgts", qg, k, preferred_element_type=jnp.float32)
+    # Logits keep q's (t, g) order: with one kv head (Gemma 2B / 300M) both products then read and write their
+    # operands as laid out, where a (g, t) order makes XLA transpose q or the output at every layer.
+    logits = jnp.einsum("btkgh,bskh->bktgs", qg, k, preferred_element_type=jnp.float32)
     if mask is not None:
-        logits = jnp.where(mask[:, None, None, :, :], logits, BIG_NEG)
+        logits = jnp.where(mask[:, None, :, None, :], logits, BIG_NEG)
     probs = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
-    out = jnp.einsum("bkgts,bskh->btkgh", probs, v)
+    out = jnp.einsum("bktgs,bskh->btkgh", probs, v)
     return out.reshape(b, t, n, h)
 
 
