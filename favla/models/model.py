@@ -612,6 +612,15 @@ def _expand_noise(cfg: ModelConfig, noise: Array, b: int) -> Array:
     return noise * _channel_mask(cfg)
 
 
+def context_key_multiple(cfg: ModelConfig) -> int:
+    """What ``denoise`` pads the later Euler steps' cached keys (prefix + context tokens) to a multiple of: the
+    Pallas attention kernel's key block where it runs, else ``cfg.suffix_key_multiple`` (masked zero keys)."""
+    bk = cfg.suffix_attention_block_k
+    kernel = cfg.suffix_attention == "pallas" and cached_attention.supported(
+        cfg.action_horizon, cfg.expert.head_dim, bk, bk)
+    return bk if kernel else cfg.suffix_key_multiple
+
+
 def _euler_update(cfg: ModelConfig, x: Array, v: Array) -> Array:
     """x + dt v with dt = -1/K, padding channels held at 0."""
     return (x + (-1.0 / cfg.num_denoise_steps) * v) * _channel_mask(cfg)
@@ -650,11 +659,7 @@ def denoise(
         # the H action tokens alone against them (one token fewer per matmul at every layer and step).
         v1, kv = _velocity_cached(params, cfg, cache, ctx, x1, jnp.ones((b,), jnp.float32), with_kv=True)
         x1 = _euler_update(cfg, x1, v1)
-        bk = cfg.suffix_attention_block_k
-        kernel = cfg.suffix_attention == "pallas" and cached_attention.supported(
-            cfg.action_horizon, cfg.expert.head_dim, bk, bk)
-        pad = bk if kernel else cfg.suffix_key_multiple
-        cache, ctx = _with_context_cached(cache, ctx, kv, pad)
+        cache, ctx = _with_context_cached(cache, ctx, kv, context_key_multiple(cfg))
         first = 1
     x0 = euler_integrate(lambda x, t: _velocity_cached(params, cfg, cache, ctx, x, t), x1, cfg,
                          unroll=is_prepared(params), first_step=first)
