@@ -84,24 +84,20 @@ class MjxStepper:
         warp_kernel_cache_dir()  # Warp's kernel cache under the project cache (read when warp initializes)
         from mujoco import mjx
 
+        put_kw = {}
         if impl == "warp":
             try:
-                import warp  # noqa: F401
+                import warp as wp
             except ImportError as e:  # optional extra
                 raise ImportError("backend='mjx_warp' needs warp-lang: pip install -e .[warp]") from e
+            put_kw["graph_mode"] = wp.JaxCallableGraphMode[warp_graph_mode.upper()]
         self.env = env
         self.impl = impl
         m = env.model
         b = env.num_worlds
         self.naconmax = naconmax or 64 * b
         self.njmax = njmax or 512
-        self.warp_graph_mode = warp_graph_mode if impl == "warp" else None
-        if impl == "warp":
-            import warp as wp
-
-            self.mx = mjx.put_model(m, impl=impl, graph_mode=wp.JaxCallableGraphMode[warp_graph_mode.upper()])
-        else:
-            self.mx = mjx.put_model(m, impl=impl)
+        self.mx = mjx.put_model(m, impl=impl, **put_kw)
         ids = env.ids
 
         mx = self.mx

@@ -111,5 +111,8 @@ ENTRY %main.9 (p: bf16[4,3]) -> f32[4,8] {
     assert top["nvjet_sm90_tst"]["hlo"]["instruction"] == "custom-call.7"
     assert top["nvjet_sm90_tst"]["hlo"]["opcode"] == "custom-call"
     assert "hlo" not in top["memcpy"]  # no instruction of that name: nothing guessed
+    lines = profile.gpu_summary_lines({**profile.summarize_trace(str(tmp_path), hlo_text=hlo), "calls": 1}, "denoise")
+    assert lines[0].startswith("  denoise /device:GPU:0: 3 kernels/call")
+    assert any("loop_pad_fusion_323" in ln and "convert,pad <- model.py:42 (attend)" in ln for ln in lines), lines
     # without the HLO text the rows are as before
     assert "hlo" not in profile.summarize_trace(str(tmp_path))["/device:GPU:0"]["top"][0]

@@ -315,19 +315,11 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
                  if "actions_max_abs_diff_vs_first_variant" in rec else ""),
               flush=True)
         if "profile" in rec:
+            from favla.bench.profile import gpu_summary_lines
+
             for path, prof in rec["profile"].items():
-                for proc, v in prof.items():
-                    if isinstance(v, dict) and "top" in v and "GPU" in proc:
-                        print(f"  {path} {proc}: {v['n_events'] / prof['calls']:.0f} kernels/call, "
-                              f"{v['total_us'] / prof['calls'] / 1e3:.2f} ms busy/call; top: "
-                              + ", ".join(f"{t['name'][:40]} x{t['count'] // prof['calls']} "
-                                          f"{t['us'] / prof['calls']:.0f}us" for t in v["top"][:8]), flush=True)
-                        for t in v["top"][:12]:  # which model line each of the costliest kernels comes from
-                            if "hlo" in t:
-                                h = t["hlo"]
-                                print(f"    {t['name'][:40]:40s} {t['us'] / prof['calls']:7.0f}us "
-                                      f"{','.join(h.get('fused', [])) or h['opcode']} <- {h.get('source', '?')}",
-                                      flush=True)
+                for line in gpu_summary_lines(prof, path):
+                    print(line, flush=True)
         if not args.no_write:  # after every record: a run cut short by a time limit keeps what it measured
             write_results(records, out)
     if not args.no_write:

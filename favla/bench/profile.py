@@ -159,3 +159,23 @@ def profile_calls(fn: Callable[[], Any], name: str, calls: int = 2, top: int = 4
         s = summarize_trace(d, top, hlo_text)
     s["calls"] = calls
     return s
+
+
+def gpu_summary_lines(prof: dict[str, Any], label: str, top: int = 8, sources: int = 12) -> list[str]:
+    """Console lines for a :func:`profile_calls` result: per GPU process, kernels and busy time per call and the
+    ``top`` kernels, then the ``sources`` costliest kernels with their fused ops and model line (where known)."""
+    calls = prof.get("calls", 1)
+    lines = []
+    for proc, v in prof.items():
+        if not (isinstance(v, dict) and "top" in v and "GPU" in proc):
+            continue
+        lines.append(f"  {label} {proc}: {v['n_events'] / calls:.0f} kernels/call, "
+                     f"{v['total_us'] / calls / 1e3:.2f} ms busy/call; top: "
+                     + ", ".join(f"{t['name'][:40]} x{t['count'] // calls} {t['us'] / calls:.0f}us"
+                                 for t in v["top"][:top]))
+        for t in v["top"][:sources]:
+            if "hlo" in t:
+                h = t["hlo"]
+                lines.append(f"    {t['name'][:40]:40s} {t['us'] / calls:7.0f}us "
+                             f"{','.join(h.get('fused', [])) or h['opcode']} <- {h.get('source', '?')}")
+    return lines

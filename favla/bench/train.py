@@ -325,11 +325,11 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
             r["batch_search"] = note
         records.append(r)
         print(markdown([r]).splitlines()[-1], flush=True)
-        for proc, v in (r.get("profile") or {}).items():
-            if isinstance(v, dict) and "top" in v and "GPU" in proc:
-                print(f"  train step {proc}: {v['n_events']} kernels, {v['total_us'] / 1e3:.1f} ms busy; top: "
-                      + ", ".join(f"{t['name'][:40]} x{t['count']} {t['us']:.0f}us" for t in v["top"][:10]),
-                      flush=True)
+        if "profile" in r:
+            from favla.bench.profile import gpu_summary_lines
+
+            for line in gpu_summary_lines(r["profile"], "train step", top=10):
+                print(line, flush=True)
         if a.out is not None:  # after every batch size: a later OOM or timeout keeps the rows measured so far
             write([r], a.out)
         return True

@@ -182,7 +182,7 @@ class Trainer:
 
     def step(self, state: tstate.TrainState, batch: Any, step: int) -> tuple[tstate.TrainState, dict[str, jax.Array]]:
         """One optimizer step (number ``step`` = ``state.step``) on a batch (sharded onto the mesh here)."""
-        batch = shard.shard_batch(batch, self.mesh)
+        batch, lr = self._step_args(batch, step)
         if self._jit_step is None:
             batch_sh = jax.tree.map(lambda x: x.sharding, batch)
             rep = shard.replicated(self.mesh)
@@ -192,16 +192,18 @@ class Trainer:
                 out_shardings=(self.state_sh, rep),
                 donate_argnums=0,
             )
-        lr = np.float32(self.lr_at(step))
         return self._jit_step(state, batch, lr)
+
+    def _step_args(self, batch: Any, step: int) -> tuple[Any, np.ndarray]:
+        """The jitted step's batch (sharded onto the mesh) and learning rate for optimizer step ``step``."""
+        return shard.shard_batch(batch, self.mesh), np.float32(self.lr_at(step))
 
     def compiled_step_text(self, state: tstate.TrainState, batch: Any, step: int) -> str:
         """The optimized HLO of :meth:`step` for these arguments (a profile reads kernel names against it); lowering
         does not consume the donated ``state``, and the compile is a persistent-cache hit after a first step."""
         if self._jit_step is None:
             raise RuntimeError("compiled_step_text: call step() once first (it builds the jitted step)")
-        batch = shard.shard_batch(batch, self.mesh)
-        return self._jit_step.lower(state, batch, np.float32(self.lr_at(step))).compile().as_text()
+        return self._jit_step.lower(state, *self._step_args(batch, step)).compile().as_text()
 
     def config_json(self) -> dict[str, Any]:
         resolved = dataclasses.replace(self.cfg, dtype=self.model_kwargs["dtype"])
