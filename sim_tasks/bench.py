@@ -17,8 +17,9 @@ Per task it measures, on this machine:
 - ``mjx_jax`` / ``mjx_warp`` (``mjx_warp`` only when warp is installed) at each ``--mjx-worlds`` count: the JAX
   device (platform, device_kind), compile time of the control step (first reset - second reset: the same work
   minus the compile; a persistent-cache hit shows as a small number), physics steps/s through ``env.step``
-  (host task logic and transfers included) and of the jitted control step alone (``device_physics_steps_per_s``,
-  timed after compile with ``block_until_ready``), and the device's peak memory (``memory_stats``, GPU only);
+  (each step waits for its observation on the host) and of the jitted control step alone, dispatched back to back
+  on the same inputs (``device_physics_steps_per_s``, timed after compile with ``block_until_ready``), and the
+  device's peak memory (``memory_stats``, GPU only);
 - peak resident memory (RSS) of the benchmark process so far (cumulative: later rows include earlier ones).
 
 ``--max-seconds-per-task``: a task's next row is skipped (recorded with the reason) when the time the task has used
@@ -158,7 +159,7 @@ def bench_mjx(task, backend, worlds, actions, *, frames, fast_compile=False, dev
     ``warp_graph_mode``: MJX-Warp's CUDA-graph mode (:mod:`sim_tasks.mjx_backend`)."""
     import jax
 
-    from sim_tasks import core, make_env
+    from sim_tasks import make_env
     from sim_tasks.robot import SUBSTEPS
 
     kw = {"mjx_fast_compile": True} if fast_compile else {}
@@ -179,16 +180,15 @@ def bench_mjx(task, backend, worlds, actions, *, frames, fast_compile=False, dev
     for k in range(1, frames + 1):
         state, obs = env.step(state, acts[k % len(acts)])  # host copies of the state block on the device
     dt = time.perf_counter() - t0
-    # the jitted control step alone, device-resident (no host task logic / transfers), same inputs each call
+    # the jitted control step alone (controller, physics, task logic), on the same device inputs each call, with
+    # nothing copied back: the device's throughput without env.step's per-step wait for the observation
     stepper = env._mjx
-    plan = core.frame_plan(state.frame)
-    held = np.asarray(state.held)
-    args = stepper.frame_args(state, state.target, state.grip_target, held, plan)
-    jax.block_until_ready(stepper.raw_frame(*args))
+    args = stepper.step_inputs(state, np.zeros((worlds, 6)), np.asarray(state.grip_target))
+    jax.block_until_ready(stepper.raw_step(*args))
     nd = device_frames or frames
     t0 = time.perf_counter()
     for _ in range(nd):
-        res = stepper.raw_frame(*args)
+        res = stepper.raw_step(*args)
     jax.block_until_ready(res)
     ddt = time.perf_counter() - t0
     out = {"backend": backend, "worlds": worlds, "frames": frames, "seconds": dt, "device": jax_device_info(),
@@ -204,7 +204,7 @@ def bench_mjx(task, backend, worlds, actions, *, frames, fast_compile=False, dev
     if profile:
         from favla.bench.profile import profile_calls
 
-        out["profile"] = profile_calls(lambda: stepper.raw_frame(*args), f"{task}_frame", calls=1)
+        out["profile"] = profile_calls(lambda: stepper.raw_step(*args), f"{task}_frame", calls=1)
     env.close()
     return out
 
@@ -222,7 +222,8 @@ def write_table(rows, meta, image_size, out) -> str:
              "single-thread `mj_step` on the same scene and states, measured right before each run (cpu rows: median "
              "of interleaved rounds, the CPU is shared so absolute numbers drift with load). Rendering: both cameras "
              f"at {image_size}px through the API (EGL). MJX rows: `device steps/s` = the jitted control step alone "
-             "(block_until_ready), `physics steps/s` = through `env.step` (host task logic + transfers); compile s = "
+             "(back to back, block_until_ready), `physics steps/s` = through `env.step` (observation copied to the "
+             "host every step); compile s = "
              "first reset - second reset.", "",
              "| task | backend | worlds | physics steps/s | vs C | control steps/s | rendered images/s | device steps/s "
              "| compile s | device peak MB | RSS MB |",

@@ -257,6 +257,40 @@ def merge_metrics(xp, prev, *, success, fail_code, frame_peak, time, safety_limi
     }
 
 
+def finish_frame(xp, spec: TaskSpec, ids: ModelIds, params: dict, *, view: dict, ft: Float[Array, "b s 6"], n,
+                 held: Bool[Array, " b"], info: dict, metrics: dict, time, settle, noise=None, max_time: float):
+    """Everything of a control step after the physics, for every backend: frame force statistics, task logic
+    (``spec.evaluate``), metric latching (:func:`merge_metrics`) and the observation's state and force arrays.
+
+    ft: compensated F/T samples [B, MAX_SAMPLES, 6], zero beyond the frame's ``n`` samples (``n``: int, or a traced
+    scalar on the device); noise: None or an array like ``ft`` (zero beyond ``n``) added to the observed force only;
+    settle: bool, or a traced bool (reset's settle frame: metrics unchanged); time: episode time after the frame.
+    Zero padding leaves the statistics exact (norms are >= 0 and zeros add nothing), so one formulation serves a
+    NumPy frame with a static ``n`` and a jitted one whose ``n`` follows the traced frame index.
+    Returns (view with the frame statistics added, info, metrics, state f32[B, 7], force f32[B, MAX_SAMPLES, 6]).
+    """
+    if isinstance(n, (int, np.integer)):
+        last, count = max(int(n) - 1, 0), max(int(n), 1)
+    else:
+        last, count = xp.maximum(n - 1, 0), xp.maximum(n, 1)
+    f3 = ft[..., :3]
+    fnorm = xp.sqrt((f3 * f3).sum(-1))  # [B, S]
+    view = {**view, "held": held, "frame_peak": fnorm.max(axis=1), "frame_force": fnorm[:, last], "ft": ft,
+            "frame_fz": ft[:, :, 2].sum(axis=1) / count}
+    qpos = view["qpos"]
+    view["ee_pose"] = ee_pose = qpos[:, ids.ee_qpos]
+    success, fail, info = spec.evaluate(xp, ids, view, info, params)
+    if not (isinstance(settle, bool) and settle):
+        merged = merge_metrics(xp, metrics, success=xp.asarray(success), fail_code=xp.asarray(fail),
+                               frame_peak=view["frame_peak"], time=time, safety_limit=spec.safety_limit,
+                               max_time=max_time)
+        metrics = merged if isinstance(settle, bool) else {k: xp.where(settle, metrics[k], merged[k]) for k in merged}
+    width = qpos[:, ids.finger_qpos[0]] + qpos[:, ids.finger_qpos[1]]
+    state = xp.concatenate([ee_pose, width[:, None]], axis=-1).astype(np.float32)
+    force = ft if noise is None else ft + noise
+    return view, info, metrics, state, force
+
+
 def fixture(info: dict, compute: Callable[[], Any]):
     """Per-episode constants of a task's fixture (a mocap body placed at reset and never moved afterwards, e.g. the
     USB port or the gear base): ``compute()`` on the first (settle) frame, afterwards ``info["fixture"]``. The

@@ -4,11 +4,14 @@ Backends
 --------
 - ``cpu``: MuJoCo C physics (``mujoco.mj_step``) on one ``MjData`` per world, optionally split over threads
   (``num_threads``; ``mj_step`` releases the GIL). Fastest on a CPU-only machine and the default when JAX has no GPU.
-- ``mjx_jax`` / ``mjx_warp``: MJX (``mjx.put_model(impl=...)``); the 20 substeps of a control step are one jitted
-  ``lax.scan`` over ``vmap``-ed worlds, see :mod:`sim_tasks.mjx_backend`.
+- ``mjx_jax`` / ``mjx_warp``: MJX (``mjx.put_model(impl=...)``); a whole control step of all worlds (controller,
+  20 physics substeps as a ``lax.scan`` over ``vmap``-ed worlds, F/T, task logic, metrics) is one jitted program and
+  the episode state stays on the device, see :mod:`sim_tasks.mjx_backend`. ``env.metrics`` / ``env.privileged``
+  return host copies.
 
 All backends share the scene MJCF, the controller (:func:`sim_tasks.core.update_targets` + per-substep target
-ramp), F/T compensation, sampling schedule and the task logic (``TaskSpec.evaluate``), written over ``xp``.
+ramp), F/T compensation, sampling schedule, the task logic (``TaskSpec.evaluate``) and the frame bookkeeping
+(:func:`sim_tasks.core.finish_frame`), written over ``xp``.
 
 Rendering
 ---------
@@ -56,6 +59,7 @@ class EnvState:
     info: dict[str, Any]
     noise_rng: np.random.Generator
     view: dict[str, np.ndarray] | None = None
+    noise_key: Any = None  # MJX: the device noise stream (a jax.random key), derived from noise_rng on first use
 
 
 class Env:
@@ -145,9 +149,22 @@ class Env:
                          noise_rng=np.random.default_rng([int(seed), 1_000_003]))
         if self._mjx is not None:
             state.data = self._mjx.put(datas)
+            state.info = self._prime_info(datas, held, state.info)
         # One settle frame with the targets held: lets the weld/contacts settle and yields the first F/T window.
         state, obs = self._advance(state, np.zeros((b, 6)), grip, settle=True)
         return state, obs
+
+    def _prime_info(self, datas, held, info: dict) -> dict:
+        """The episode info with the keys the task's ``evaluate`` adds on its first frame (its fixture, ...), computed
+        on the host from the reset state: the jitted MJX step needs the info's final structure from its first call
+        (mocap fixtures never move, so the settle frame would compute the same values); existing keys are kept."""
+        b, ids = self.num_worlds, self.ids
+        view = {k: np.stack([np.asarray(getattr(d, k)) for d in datas]) for k in self._view_keys}
+        zeros = np.zeros(b)
+        view.update(held=held, frame_peak=zeros, frame_force=zeros, frame_fz=zeros, ee_pose=view["qpos"][:, ids.ee_qpos],
+                    ft=np.zeros((b, robot.MAX_SAMPLES, 6), np.float32))
+        _, _, primed = self.spec.evaluate(np, ids, view, info, self.params)
+        return {**primed, **info}
 
     def _apply_init(self, d, init: dict) -> None:
         import mujoco
@@ -200,49 +217,31 @@ class Env:
         # Runs once per control step for all worlds. At 1 world its Python/NumPy overhead competes with ~0.6 ms of
         # physics (every NumPy call on a tiny array costs ~1 us), so everything static (sampling plan, index arrays,
         # noise scale) is precomputed and the per-step array ops are kept few; see sim_tasks.bench.
+        if self._mjx is not None:  # the whole control step is one jitted program (sim_tasks.mjx_backend)
+            new, obs = self._mjx.control_step(state, delta, grip, settle)
+            obs["images"] = self._render(new) if self.render_enabled else {}
+            obs["force_count"] = self._counts[core.frame_plan(state.frame).n].copy()
+            return new, obs
         ids, b = self.ids, self.num_worlds
         grip = np.asarray(grip, np.float64)
         new_target = state.target if settle else core.update_targets(np, state.target, self._pose(state), delta)
         held = state.held & (grip <= robot.RELEASE_WIDTH) if ids.held_body >= 0 else state.held
         plan = core.frame_plan(state.frame)
-        if self._mjx is not None:
-            data, view, ft = self._mjx.advance(state, new_target, grip, held, plan)
-        else:
-            ft, view = self._advance_cpu(state, new_target, grip, held, plan)
-            data = state.data
+        ft, view = self._advance_cpu(state, new_target, grip, held, plan)
         n = plan.n
-        if n:
-            f3 = ft[..., :3]
-            fnorm = np.sqrt(np.add.reduce(f3 * f3, axis=-1))  # [B, n] = np.linalg.norm(ft[..., :3], axis=-1)
-            frame_peak = np.maximum.reduce(fnorm, axis=1)
-            frame_force = fnorm[:, -1]
-            frame_fz = np.add.reduce(ft[:, :, 2], axis=1) / n  # = mean (float32)
-        else:
-            frame_peak = frame_force = frame_fz = np.zeros(b)
-        steps = state.steps if settle else state.steps + 1
-        view["held"] = held
-        view["frame_peak"] = frame_peak
-        view["frame_force"] = frame_force
-        view["ft"] = ft
-        view["frame_fz"] = frame_fz
-        view["ee_pose"] = ee_pose = view["qpos"][:, ids.ee_qpos]
-        success, fail, info = self.spec.evaluate(np, ids, view, state.info, self.params)
-        metrics = state.metrics
-        if not settle:
-            metrics = core.merge_metrics(np, metrics, success=np.asarray(success), fail_code=np.asarray(fail),
-                                         frame_peak=frame_peak, time=np.float32(steps / robot.CONTROL_HZ),
-                                         safety_limit=self.spec.safety_limit, max_time=self._max_time)
-        new = EnvState(data=data, target=new_target, grip_target=grip, held=held,
-                       frame=state.frame + 1, steps=steps, metrics=metrics, info=info, noise_rng=state.noise_rng,
-                       view=view)
-        force = np.zeros((b, robot.MAX_SAMPLES, 6), np.float32)  # zero padded to MAX_SAMPLES
-        force[:, :n] = ft
+        padded = np.zeros((b, robot.MAX_SAMPLES, 6), np.float32)  # zero padded to MAX_SAMPLES
+        padded[:, :n] = ft
+        noise = None
         if self._noise_sd is not None:
-            force[:, :n] += (state.noise_rng.standard_normal((b, n, 6)) * self._noise_sd).astype(np.float32)
-        vec = np.empty((b, 7), np.float32)  # EE pose + gripper width
-        vec[:, :6] = ee_pose
-        qpos = view["qpos"]
-        vec[:, 6] = qpos[:, ids.finger_qpos[0]] + qpos[:, ids.finger_qpos[1]]
+            noise = np.zeros_like(padded)
+            noise[:, :n] = (state.noise_rng.standard_normal((b, n, 6)) * self._noise_sd).astype(np.float32)
+        steps = state.steps if settle else state.steps + 1
+        view, info, metrics, vec, force = core.finish_frame(
+            np, self.spec, ids, self.params, view=view, ft=padded, n=n, held=held, info=state.info,
+            metrics=state.metrics, time=np.float32(steps / robot.CONTROL_HZ), settle=settle, noise=noise,
+            max_time=self._max_time)
+        new = EnvState(data=state.data, target=new_target, grip_target=grip, held=held, frame=state.frame + 1,
+                       steps=steps, metrics=metrics, info=info, noise_rng=state.noise_rng, view=view)
         obs = {
             "images": self._render(new) if self.render_enabled else {},
             "state": vec,
@@ -254,8 +253,6 @@ class Env:
     def _pose(self, state: EnvState) -> np.ndarray:
         if state.view is not None:
             return state.view["ee_pose"]
-        if self._mjx is not None:
-            return self._mjx.pose(state)
         return np.stack([d.qpos[self.ids.ee_qpos] for d in state.data])
 
     def _advance_cpu(self, state, new_target, grip, held, plan: core.FramePlan):
@@ -340,17 +337,22 @@ class Env:
 
     # ------------------------------------------------------------------ metrics / render
     def metrics(self, state: EnvState) -> dict[str, np.ndarray]:
-        return state.metrics
+        """Per-world episode metrics (host arrays): success, failed, failure_reason, peak_force, safety_stop, done,
+        time."""
+        return self._host(state.metrics)
+
+    def _host(self, tree):
+        return tree if self._mjx is None else self._mjx.to_host(tree)
 
     def privileged(self, state: EnvState) -> dict[str, np.ndarray]:
         """Simulator-state quantities for scripted experts (not available to learned policies)."""
-        view = dict(state.view)
+        view, target, held, info = self._host((dict(state.view), state.target, state.held, state.info))
         out = self.spec.privileged(np, self.ids, view) if getattr(self.spec, "privileged", None) else {}
         out["ee_pose"] = view["qpos"][:, self.ids.ee_qpos]
-        out["target"] = state.target
-        out["held"] = state.held
+        out["target"] = target
+        out["held"] = held
         out["time"] = np.full(self.num_worlds, state.steps / robot.CONTROL_HZ)
-        out["info"] = state.info
+        out["info"] = info
         return out
 
     def _render(self, state: EnvState) -> dict[str, np.ndarray]:
@@ -364,9 +366,10 @@ class Env:
         datas = state.data if self._mjx is None else self._mjx.to_mjdata(state)
         out = {c: np.empty((self.num_worlds, self.image_size, self.image_size, 3), np.uint8) for c in ("head", "wrist")}
         hook = self.spec.render_hook
+        info = self._host(state.info) if hook is not None else None
         for i, d in enumerate(datas):
             if hook is not None:
-                hook(self.model, self.ids, state.info, i)
+                hook(self.model, self.ids, info, i)
             for cam in ("head", "wrist"):
                 self._renderer.update_scene(d, camera=cam, scene_option=self._scene_opt)
                 out[cam][i] = self._renderer.render()

@@ -1,10 +1,14 @@
 """MJX physics behind the :class:`sim_tasks.env.Env` API (``backend="mjx_jax"`` or ``"mjx_warp"``).
 
-One jitted function advances all worlds by one control step: ``vmap`` over worlds of a ``lax.scan`` over the 20
-physics substeps (``mjx.step``), with the same per-substep controller-target ramp as the MuJoCo C path, recording
-the raw F/T sensor after every substep; the 200 Hz samples are then picked on the host with the same global sampling
-schedule, and the tool-weight compensation runs in-jit with :func:`sim_tasks.core.compensate_ft` (``xp=jnp``).
-Task logic (``TaskSpec.evaluate``) runs on the host copy of the state, i.e. the same code as the CPU backend.
+One jitted function (``control_step``) is the whole control step of all worlds: the controller target update,
+``vmap`` over worlds of a ``lax.scan`` over the 20 physics substeps (``mjx.step``) with the same per-substep target
+ramp as the MuJoCo C path, the tool-weight compensation of the F/T samples picked on the global 200 Hz grid (the
+frame's sampling plan is looked up by its traced phase), the sensor noise, and the task logic and metrics
+(:func:`sim_tasks.core.finish_frame` with ``xp=jnp``: the same code as the CPU backend's). The episode state
+stays on the device between control steps; each step copies back only the observation's state and force (and
+MJX-Warp's overflow mask), so the host work per step is one dispatch and one small transfer. Sensor noise comes
+from a ``jax.random`` key seeded from the episode's NumPy Generator: the same distribution as the CPU backend's,
+not the same draws.
 
 Contact buffers. ``impl="jax"``: MJX-JAX allocates a fixed contact slot for every explicit ``<pair>`` (plus the
 filtered geom pairs; our scenes use explicit pairs only), so contacts cannot be dropped; the size is reported as
@@ -30,11 +34,12 @@ with warp installed, ``mjx.create_render_context``/``mjx.render`` can render on 
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import numpy as np
 
-from sim_tasks import core
+from sim_tasks import core, robot
 
 
 def _to_device(x: np.ndarray):
@@ -101,7 +106,6 @@ class MjxStepper:
         ids = env.ids
 
         mx = self.mx
-        adr = ids.ft_sensor_adr
         site = ids.ft_site
 
         def world_frame(d, prev_t, new_t, prev_g, new_g, fracs):
@@ -118,7 +122,7 @@ class MjxStepper:
 
         grasp_eq = ids.grasp_eq if ids.held_body >= 0 else None
 
-        def frame(d, prev_t, new_t, prev_g, new_g, fracs, held):
+        def physics(d, prev_t, new_t, prev_g, new_g, fracs, held):
             if grasp_eq is not None:  # the grasp weld follows `held` (released once the gripper opens)
                 d = d.replace(eq_active=d.eq_active.at[:, grasp_eq].set(held.astype(d.eq_active.dtype)))
             d, (sd, xip, sp, sm) = jax.vmap(world_frame, in_axes=(0, 0, 0, 0, 0, None))(
@@ -130,12 +134,49 @@ class MjxStepper:
                     "mocap_quat": d.mocap_quat}
             return d, ft.reshape(bsz, ns, 6), view
 
+        # the sampling plan of each frame phase as tables indexed by the traced phase: per-substep ramp fraction,
+        # the substeps sampled (padded to MAX_SAMPLES with a mask) and the sample count
+        plans = [core.frame_plan(p) for p in range(core.PLAN_PERIOD)]
+        fracs_tab = np.stack([p.substep_fracs for p in plans]).astype(np.float32)
+        idx_tab = np.zeros((core.PLAN_PERIOD, robot.MAX_SAMPLES), np.int32)
+        valid_tab = np.zeros((core.PLAN_PERIOD, robot.MAX_SAMPLES), np.float32)
+        for p, plan in enumerate(plans):
+            idx_tab[p, : plan.n] = plan.sample_idx
+            valid_tab[p, : plan.n] = 1
+        n_tab = np.array([p.n for p in plans], np.int32)
+        noise_sd = env._noise_sd
+        spec, params, max_time = env.spec, env.params, env._max_time
+        release = ids.held_body >= 0
+
+        def control_step(d, target, grip_t, held, info, metrics, key, action, ctl):
+            """One 30 Hz control step of all worlds, as :meth:`sim_tasks.env.Env._advance` on the host: ctl =
+            int32 [frame phase, steps after the frame, settle]; action f32[B, 7] (pose delta, gripper width)."""
+            phase, steps, settle = ctl[0], ctl[1], ctl[2] > 0
+            delta, grip = action[:, :6], action[:, 6]
+            pose = d.qpos[:, ids.ee_qpos]
+            new_t = jnp.where(settle, target, core.update_targets(jnp, target, pose, delta))
+            if release:
+                held = held & (grip <= robot.RELEASE_WIDTH)
+            d, ft_all, view = physics(d, target, new_t, grip_t, grip, jnp.asarray(fracs_tab)[phase], held)
+            valid = jnp.asarray(valid_tab)[phase][None, :, None]
+            ft = ft_all[:, jnp.asarray(idx_tab)[phase]] * valid  # [B, MAX_SAMPLES, 6], zero padded
+            noise = None
+            if noise_sd is not None:
+                key, sub = jax.random.split(key)
+                noise = jax.random.normal(sub, ft.shape, ft.dtype) * jnp.asarray(noise_sd) * valid
+            view, info, metrics, vec, force = core.finish_frame(
+                jnp, spec, ids, params, view=view, ft=ft, n=jnp.asarray(n_tab)[phase], held=held, info=info,
+                metrics=metrics, time=steps.astype(jnp.float32) / robot.CONTROL_HZ, settle=settle, noise=noise,
+                max_time=max_time)
+            overflow = getattr(getattr(d, "_impl", None), "overflow", None)
+            return d, new_t, grip, held, info, metrics, key, view, vec, force, overflow
+
         # fast_compile: XLA CPU backend at optimization level 0 — compiles several times faster, runs slower; used by
         # the tests on a small CPU machine (numerics are the same float32 physics)
         opts = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True} if fast_compile else None
-        self._frame = jax.jit(frame, compiler_options=opts) if opts else jax.jit(frame)
+        self._step = jax.jit(control_step, compiler_options=opts) if opts else jax.jit(control_step)
+        self._device = jax.devices()[0]
         self._mjx = mjx
-        del adr
 
     # --------------------------------------------------------------- host <-> device
     def put(self, datas):
@@ -163,9 +204,6 @@ class MjxStepper:
             self.ncon = int(batched._impl.contact.dist.shape[1])
         return batched
 
-    def pose(self, state) -> np.ndarray:
-        return np.asarray(state.data.qpos)[:, self.env.ids.ee_qpos]
-
     def to_mjdata(self, state):
         import mujoco
 
@@ -183,29 +221,55 @@ class MjxStepper:
         return out
 
     # --------------------------------------------------------------- step
-    def frame_args(self, state, new_target, grip, held, plan: core.FramePlan) -> tuple:
-        """Device inputs of the jitted control step (``raw_frame``) for one :meth:`advance`."""
-        d = state.data
-        # per-substep ramp fraction: constant within a sampling chunk, as the MuJoCo C path sets ctrl per chunk
-        return (d, *(_to_device(x) for x in (state.target, new_target, state.grip_target, grip, plan.substep_fracs,
-                                               held)))
+    def step_inputs(self, state, delta, grip, settle: bool = False) -> tuple:
+        """Committed device inputs of the jitted control step (``raw_step``) for the control step after ``state``
+        (a state built by another backend, e.g. MuJoCo C's, is accepted: its host arrays are transferred, its noise
+        key derived from its ``noise_rng``)."""
+        import jax
 
-    def raw_frame(self, *args):
-        """The jitted control step on device arrays: (data, ft [B, SUBSTEPS, 6], view dict), nothing copied back."""
-        return self._frame(*args)
+        key = state.noise_key
+        if key is None:  # the episode's device noise stream, seeded once from its host Generator
+            key = jax.random.key(int(state.noise_rng.integers(2**31)))
+        info = {k: v for k, v in state.info.items() if k != "init"}  # "init": per-world host dicts from reset
+        steps = state.steps if settle else state.steps + 1
+        ctl = np.array([state.frame % core.PLAN_PERIOD, steps, settle], np.int32)
+        action = np.concatenate([np.asarray(delta, np.float32), np.asarray(grip, np.float32)[:, None]], axis=-1)
+        # committed like the step's outputs (uncommitted host inputs would compile the step a second time)
+        host = jax.device_put((state.target, state.grip_target, state.held, info, state.metrics, key, action, ctl),
+                              self._device)
+        return (state.data, *host)
 
-    def advance(self, state, new_target, grip, held, plan: core.FramePlan | None = None):
-        plan = plan or core.frame_plan(state.frame)
-        d, ft, view = self._frame(*self.frame_args(state, new_target, grip, held, plan))
-        self.check_overflow(d)
-        ft = np.asarray(ft, np.float64)
-        view = {k: np.asarray(v, np.float64) for k, v in view.items()}
-        return d, view, ft[:, plan.sample_idx].astype(np.float32)
+    def raw_step(self, *args):
+        """The jitted control step on :meth:`step_inputs`: every output stays on the device."""
+        return self._step(*args)
 
-    def check_overflow(self, d) -> None:
-        impl = getattr(d, "_impl", None)
-        ov = getattr(impl, "overflow", None)
-        if ov is not None and np.any(np.asarray(ov) & _warp_buffer_overflow_mask()):
+    def control_step(self, state, delta, grip, settle: bool = False):
+        """Advance all worlds one control step on the device; returns the new state (its arrays on the device) and
+        the observation's ``state`` and ``force`` as host arrays (one transfer, which waits for the step)."""
+        import jax
+
+        d, target, grip_t, held, info, metrics, key, view, vec, force, overflow = self._step(
+            *self.step_inputs(state, delta, grip, settle))
+        vec, force, overflow = jax.device_get((vec, force, overflow))
+        self.check_overflow(overflow)
+        if "init" in state.info:
+            info = {**info, "init": state.info["init"]}
+        new = dataclasses.replace(state, data=d, target=target, grip_target=grip_t, held=held,
+                                  frame=state.frame + 1, steps=state.steps if settle else state.steps + 1,
+                                  metrics=metrics, info=info, noise_key=key, view=view)
+        return new, {"state": vec, "force": force}
+
+    @staticmethod
+    def to_host(tree):
+        """A pytree of device arrays as NumPy arrays (one batched transfer)."""
+        import jax
+
+        return jax.device_get(tree)
+
+    def check_overflow(self, overflow) -> None:
+        """Raise :class:`ContactOverflowError` if a host copy of MJX-Warp's per-world ``overflow`` bitmask (None for
+        MJX-JAX, whose contact slots are fixed) shows a full buffer."""
+        if overflow is not None and np.any(np.asarray(overflow) & _warp_buffer_overflow_mask()):
             raise ContactOverflowError(
-                f"MJX-{self.impl} contact/constraint buffer overflow (bitmask {np.asarray(ov).tolist()}): raise "
+                f"MJX-{self.impl} contact/constraint buffer overflow (bitmask {np.asarray(overflow).tolist()}): raise "
                 f"naconmax (now {self.naconmax}) / njmax (now {self.njmax}) in make_env(...)")

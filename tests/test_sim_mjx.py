@@ -122,12 +122,51 @@ def _check_matches_mujoco_c(task, backend):
     assert abs(pc - pj) < max(1.0, 0.15 * pc), (pc, pj)
     for key in ("success", "failed", "failure_reason"):
         assert state.metrics[key][0] == cs.metrics[key][0], key
+    # one program for reset's settle frame, every later frame phase and a state handed over from MuJoCo C
+    assert env._mjx._step._cache_size() == 1
     if env.ids.held_body >= 0:  # opening the gripper releases the grasp weld inside the jitted step
         assert np.asarray(state.data.eq_active)[0, env.ids.grasp_eq]
         a = np.array(rec.acts[end - 1], np.float32)
         a[:, 6] = env.action_limits[1][6]
         state, obs = env.step(state, a)
         assert not state.held[0] and not np.asarray(state.data.eq_active)[0, env.ids.grasp_eq]
+
+
+@pytest.mark.mjx
+def test_mjx_sensor_noise_is_drawn_on_the_device():
+    """MJX draws the F/T noise inside the jitted step (a ``jax.random`` stream seeded from the episode's Generator):
+    it changes the observed force only, only on real samples (the padding stays zero), with the configured spread,
+    and the same seed repeats it."""
+    kw = dict(num_worlds=1, backend="mjx_jax", render=False, mjx_fast_compile=True)
+    sd = (0.5, 0.02)
+    quiet, noisy = make_env("usb", ft_noise=None, **kw), make_env("usb", ft_noise=sd, **kw)
+
+    def run(env, seed):
+        state, obs = env.reset(seed=seed)
+        out = [obs]
+        for t in range(6):
+            state, obs = env.step(state, _record("usb").acts[t])
+            out.append(obs)
+        return out, env.metrics(state)
+
+    q, qm = run(quiet, 2)
+    a, am = run(noisy, 2)
+    b, _ = run(noisy, 2)
+    c, _ = run(noisy, 3)
+    diffs = []
+    for oq, oa, ob in zip(q, a, b):
+        np.testing.assert_array_equal(oa["state"], oq["state"])  # the noise never reaches the physics
+        np.testing.assert_array_equal(oa["force"], ob["force"])  # same seed, same draws
+        n = oq["force_count"][0]
+        np.testing.assert_array_equal(oa["force"][:, n:], 0)  # padding stays zero
+        diffs.append((oa["force"] - oq["force"])[0, :n])
+    d = np.concatenate(diffs)  # [samples, 6]
+    assert d.shape[0] >= 40
+    np.testing.assert_allclose(d[:, :3].std(), sd[0], rtol=0.25)
+    np.testing.assert_allclose(d[:, 3:].std(), sd[1], rtol=0.25)
+    assert not np.array_equal(a[-1]["force"], c[-1]["force"])
+    for key, v in qm.items():  # metrics come from the noise-free force
+        np.testing.assert_array_equal(am[key], v, err_msg=key)
 
 
 @pytest.mark.mjx
