@@ -124,6 +124,13 @@ def _check_matches_mujoco_c(task, backend):
         assert state.metrics[key][0] == cs.metrics[key][0], key
     # one program for reset's settle frame, every later frame phase and a state handed over from MuJoCo C
     assert env._mjx._step._cache_size() == 1
+    # what an expert reads: host arrays, the same as MuJoCo C's within the pose tolerance
+    cpriv = make_env(task, num_worlds=1, backend="cpu", render=False).privileged(cs)
+    priv = env.privileged(state)
+    for key, want in cpriv.items():
+        if isinstance(want, np.ndarray) and want.dtype.kind == "f":
+            assert isinstance(priv[key], np.ndarray), key
+            np.testing.assert_allclose(priv[key], want, atol=2e-2 if "yaw" in key else 2e-3, err_msg=key)
     if env.ids.held_body >= 0:  # opening the gripper releases the grasp weld inside the jitted step
         assert np.asarray(state.data.eq_active)[0, env.ids.grasp_eq]
         a = np.array(rec.acts[end - 1], np.float32)
