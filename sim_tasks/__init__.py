@@ -12,7 +12,8 @@ Quick start::
         action, es = expert(obs, es, env.privileged(state))
         state, obs = env.step(state, action)
 
-API (all arrays numpy, leading dim B = ``num_worlds``):
+API (arrays numpy, leading dim B = ``num_worlds``; on MJX the ``state`` object's arrays live on the device, and
+``obs``, ``env.metrics`` and ``env.privileged`` are host copies):
 
 - ``make_env(task, num_worlds=1, backend=None, image_size=96, variant="default", render=True, *, ft_noise=(0.05,
   0.002), num_threads=1, naconmax=None, njmax=None, model_xml=None, mjx_fast_compile=False,
