@@ -280,9 +280,15 @@ def main(argv=None) -> int:
     p.add_argument("--warp-graph-mode", nargs="+", default=["jax"], choices=WARP_GRAPH_MODES,
                    help="mjx_warp rows: Warp's CUDA-graph mode(s), one row each (sim_tasks.mjx_backend; MJX's own "
                         "GPU default 'warp' re-captures whenever buffer addresses change)")
+    p.add_argument("--mjx-frames", type=int, default=None,
+                   help="control steps timed through env.step per MJX row, from reset along the expert's actions "
+                        "(default 10 on an accelerator, 3 on a CPU; the first frames are the approach, usb / gear / "
+                        "box / wipe touch at frames ~30 / 27 / 31 / 20); at most 148")
     p.add_argument("--mjx-fast-compile", action="store_true",
                    help="XLA opt level 0 for MJX (minutes less compile on a small CPU, slower steps)")
     a = p.parse_args(argv)
+    if a.mjx_frames is not None and not 1 <= a.mjx_frames <= 148:
+        p.error(f"--mjx-frames {a.mjx_frames}: expected 1..148 (the recorded expert actions cover 150 frames)")
     from favla.cache import enable_compilation_cache, warp_kernel_cache_dir
 
     warp_kernel_cache_dir()
@@ -327,7 +333,7 @@ def main(argv=None) -> int:
                                       image_size=a.image_size)
                     else:
                         c_now = bench_mujoco_c(model, snaps[:4])
-                        r = bench_mjx(task, be, w, actions, frames=3 if on_cpu else 10,
+                        r = bench_mjx(task, be, w, actions, frames=a.mjx_frames or (3 if on_cpu else 10),
                                       fast_compile=a.mjx_fast_compile, device_frames=3 if on_cpu else 20,
                                       profile=a.profile, warp_graph_mode=gm or "jax")
                         r["mujoco_c_steps_per_s_same_time"] = c_now

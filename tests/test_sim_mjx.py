@@ -206,13 +206,15 @@ def test_sim_bench_mjx_warp_row(tmp_path):
 
     with pytest.raises(SystemExit):
         bench.main(["--tasks", "usb", "--backends", "mjx_warp", "--warp-graph-mode", "graphs"])
+    with pytest.raises(SystemExit):
+        bench.main(["--tasks", "usb", "--backends", "mjx_warp", "--mjx-frames", "0"])
     out = tmp_path / "sb"
     assert bench.main(["--tasks", "usb", "--backends", "mjx_warp", "--mjx-worlds", "2", "--mjx-fast-compile",
-                       "--out", str(out)]) == 0
+                       "--mjx-frames", "4", "--out", str(out)]) == 0
     rec = json.loads((tmp_path / "sb_usb.json").read_text())
     (row,) = rec["runs"]
     assert "error" not in row, row
-    assert row["warp_graph_mode"] == "jax" and row["worlds"] == 2
+    assert row["warp_graph_mode"] == "jax" and row["worlds"] == 2 and row["frames"] == 4
     assert row["physics_steps_per_s"] > 0 and row["device_physics_steps_per_s"] > 0
     assert rec["mujoco_c_steps_per_s"] > 0
     assert "| usb | mjx_warp (jax graphs) | 2 |" in (tmp_path / "sb.md").read_text()
