@@ -37,10 +37,11 @@
 step=${1:?step: see the usage line}
 if [ "${2:-}" = "--no-roofline" ]; then export FAVLA_SKIP_ROOFLINE=1; fi
 source "$(dirname "$0")/call_prelude.sh"
-sim_row() {  # time limit, MJX impl (mjx_jax / mjx_warp), then tasks: physics at 4096 worlds
+sim_row() {  # time limit, MJX impl (mjx_jax / mjx_warp), then tasks: physics at 4096 worlds; env.step timed over
+  # SIM_FRAMES control steps from reset (40: through usb's first contact at ~30; call 7 timed 10, the approach only)
   local limit=$1 backend=$2; shift 2
   PYTHONPATH=/tmp/site MUJOCO_GL=disable timeout "$limit" python -m sim_tasks.bench --tasks "$@" \
-    --backends "$backend" --mjx-worlds 4096 --max-seconds-per-task "${SIM_TASK_S:-60}" \
+    --backends "$backend" --mjx-worlds 4096 --max-seconds-per-task "${SIM_TASK_S:-60}" --mjx-frames "${SIM_FRAMES:-40}" \
     --out "$OUT/sim_bench_gpu_${backend#mjx_}${SIM_TAG:-}" ${SIM_PROFILE:+--profile} ${SIM_EXTRA:-}
 }
 warp_install() {  # warp-lang is over one call's carry: .wheels/warp holds it split (fetch_sim_wheels.sh --warp),
