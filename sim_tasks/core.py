@@ -287,7 +287,7 @@ def finish_frame(xp, spec: TaskSpec, ids: ModelIds, params: dict, *, view: dict,
         metrics = merged if isinstance(settle, bool) else {k: xp.where(settle, metrics[k], merged[k]) for k in merged}
     width = qpos[:, ids.finger_qpos[0]] + qpos[:, ids.finger_qpos[1]]
     state = xp.concatenate([ee_pose, width[:, None]], axis=-1).astype(np.float32)
-    force = ft if noise is None else ft + noise
+    force = xp.array(ft) if noise is None else ft + noise  # a copy: the observation must not alias view["ft"]
     return view, info, metrics, state, force
 
 
