@@ -270,3 +270,50 @@ def test_collect_interrupted_leaves_no_partial_episode(tmp_path):
     for f in (out / "data" / "chunk-000").iterdir():
         # only listed episodes, hidden temp files, or (killed between rename and meta update) a complete next one
         assert f.name in listed or f.name.startswith(".") or f.name == f"episode_{len(eps):06d}.parquet"
+
+
+@pytest.mark.parametrize("task", ["gear", "wipe"])
+def test_finish_frame_numpy_and_jitted_agree(task):
+    """``core.finish_frame`` is the post-physics step of both backends: NumPy with a static sample count on the
+    MuJoCo C path, jnp with the count and the settle flag traced inside the MJX step. Same inputs, same frame
+    statistics, task info, metrics and observation (float32 vs float64 rounding), whatever the sample count."""
+    import jax
+    import jax.numpy as jnp
+
+    from sim_tasks import core
+
+    env = make_env(task, num_worlds=3, backend="cpu", render=False, ft_noise=None)
+    state, _ = env.reset(seed=1)
+    rng = np.random.default_rng(0)
+    base = {k: v for k, v in state.view.items() if k in env._view_keys}
+    info = {k: v for k, v in state.info.items() if k != "init"}
+    metrics = {**state.metrics, "peak_force": np.array([0.0, 50.0, 0.0], np.float32)}
+    jitted = jax.jit(lambda view, ft, n, held, info, metrics, settle: core.finish_frame(
+        jnp, env.spec, env.ids, env.params, view=view, ft=ft, n=n, held=held, info=info, metrics=metrics,
+        time=jnp.float32(0.5), settle=settle, max_time=env._max_time))
+    stopped = False
+    for n, settle in ((6, False), (7, False), (7, True)):
+        ft = np.zeros((3, robot.MAX_SAMPLES, 6), np.float32)
+        ft[:, :n] = rng.normal(0, 5, (3, n, 6))
+        ft[0, n - 1, 2] = 40.0  # world 0 presses past gear's 30 N safety limit on the frame's last sample
+        held = np.array([True, False, True])
+        want = core.finish_frame(np, env.spec, env.ids, env.params, view=base, ft=ft, n=n, held=held, info=info,
+                                 metrics=metrics, time=np.float32(0.5), settle=settle, max_time=env._max_time)
+        got = jax.device_get(jitted(base, ft, np.int32(n), held, info, metrics, np.bool_(settle)))
+        wview, winfo, wmetrics, wvec, wforce = want
+        gview, ginfo, gmetrics, gvec, gforce = got
+        for key in ("frame_peak", "frame_force", "frame_fz", "ee_pose"):
+            np.testing.assert_allclose(gview[key], wview[key], rtol=1e-5, atol=1e-6, err_msg=key)
+        np.testing.assert_allclose(wview["frame_force"], np.linalg.norm(ft[:, n - 1, :3], axis=-1), rtol=1e-6)
+        for key, v in wmetrics.items():
+            np.testing.assert_allclose(gmetrics[key], v, rtol=1e-5, err_msg=key)
+        assert wmetrics is metrics if settle else set(wmetrics) == set(metrics)
+        wl, gl = jax.tree_util.tree_leaves(winfo), jax.tree_util.tree_leaves(ginfo)  # incl. the fixture's tuple
+        assert len(wl) == len(gl) and sorted(winfo) == sorted(ginfo)
+        for w, g in zip(wl, gl):
+            np.testing.assert_allclose(np.asarray(g, float), np.asarray(w, float), rtol=1e-5, atol=1e-6)
+        stopped |= (not settle) and bool(wmetrics["safety_stop"].any())
+        np.testing.assert_allclose(gvec, wvec, rtol=1e-6, atol=1e-7)
+        np.testing.assert_array_equal(gforce, wforce)
+        assert not np.shares_memory(wforce, ft)
+    assert stopped == (env.spec.safety_limit is not None)  # gear's 30 N stop latched in a merged frame; wipe has none
