@@ -122,14 +122,15 @@ class MjxStepper:
 
         grasp_eq = ids.grasp_eq if ids.held_body >= 0 else None
 
-        def physics(d, prev_t, new_t, prev_g, new_g, fracs, held):
+        def physics(d, prev_t, new_t, prev_g, new_g, fracs, held, idx):
+            """The 20 substeps of all worlds, then the compensated F/T at the substeps ``idx`` [MAX_SAMPLES]."""
             if grasp_eq is not None:  # the grasp weld follows `held` (released once the gripper opens)
                 d = d.replace(eq_active=d.eq_active.at[:, grasp_eq].set(held.astype(d.eq_active.dtype)))
-            d, (sd, xip, sp, sm) = jax.vmap(world_frame, in_axes=(0, 0, 0, 0, 0, None))(
-                d, prev_t, new_t, prev_g, new_g, fracs)
-            bsz, ns = sd.shape[:2]
-            flat = lambda x: x.reshape((bsz * ns,) + x.shape[2:])  # noqa: E731
-            ft = core.compensate_ft(jnp, ids, flat(sd), flat(xip), flat(sp), flat(sm), jnp.repeat(held, ns))
+            d, rec = jax.vmap(world_frame, in_axes=(0, 0, 0, 0, 0, None))(d, prev_t, new_t, prev_g, new_g, fracs)
+            bsz, ns = rec[0].shape[0], idx.shape[0]
+            # only the sampled substeps are compensated (7 of 20)
+            sd, xip, sp, sm = (x[:, idx].reshape((bsz * ns,) + x.shape[2:]) for x in rec)
+            ft = core.compensate_ft(jnp, ids, sd, xip, sp, sm, jnp.repeat(held, ns))
             view = {"qpos": d.qpos, "qvel": d.qvel, "xpos": d.xpos, "xquat": d.xquat, "mocap_pos": d.mocap_pos,
                     "mocap_quat": d.mocap_quat}
             return d, ft.reshape(bsz, ns, 6), view
@@ -157,9 +158,10 @@ class MjxStepper:
             new_t = jnp.where(settle, target, core.update_targets(jnp, target, pose, delta))
             if release:
                 held = held & (grip <= robot.RELEASE_WIDTH)
-            d, ft_all, view = physics(d, target, new_t, grip_t, grip, jnp.asarray(fracs_tab)[phase], held)
+            d, ft, view = physics(d, target, new_t, grip_t, grip, jnp.asarray(fracs_tab)[phase], held,
+                                  jnp.asarray(idx_tab)[phase])
             valid = jnp.asarray(valid_tab)[phase][None, :, None]
-            ft = ft_all[:, jnp.asarray(idx_tab)[phase]] * valid  # [B, MAX_SAMPLES, 6], zero padded
+            ft = ft * valid  # [B, MAX_SAMPLES, 6], zero padded
             noise = None
             if noise_sd is not None:
                 key, sub = jax.random.split(key)
