@@ -6,14 +6,22 @@ export FAVLA_CACHE_DIR ?= $(CURDIR)/.cache
 export WANDB_MODE ?= offline
 export MUJOCO_GL ?= egl
 
-.PHONY: setup demo test bench-model bench-sim bench-train clean
+.PHONY: setup lock demo test bench-model bench-sim bench-train clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --upgrade pip
 
+# constraints.txt pins the development / CI environment to the versions the suite last passed with.
 setup: $(BIN)/python
-	$(BIN)/pip install -e ".[test]"
+	$(BIN)/pip install -c constraints.txt -e ".[test]"
+
+# Re-resolve the newest versions pyproject.toml allows in a scratch venv and pin them (then `make test`, commit both).
+lock:
+	rm -rf .lock-venv && $(PYTHON) -m venv .lock-venv && .lock-venv/bin/pip install -q --upgrade pip
+	.lock-venv/bin/pip install -q -e ".[test]"
+	{ grep '^#' constraints.txt; .lock-venv/bin/pip freeze --exclude-editable; } > constraints.txt.tmp
+	mv constraints.txt.tmp constraints.txt && rm -rf .lock-venv
 
 demo: setup
 	$(BIN)/python -m favla.demo
