@@ -116,7 +116,7 @@ print(b['denoise_variant'] if sys.argv[1] == 'variant' else ' '.join(o for k in 
     date -u +%FT%TZ; bench_train 140 --batch-size 20 --model-overrides remat=False --profile ;;
   fusions) bench_model "${FUSIONS_S:-200}" --batch-sizes 1 --runs "${FUSIONS_RUNS:-15}" --profile \
       --variants default/xla@suffix_key_multiple=1 default/xla triton_fusions/xla ;;
-  carry) ls -la .wheels/warp ;;  # the card's ceilings (prelude) and the carried warp parts, for warp_modes next
+  carry) ls -la .wheels/warp; python3 -m pip list 2>/dev/null | grep -i -E "^(warp|mujoco|jax)" ;;  # the card's ceilings (prelude) and the carried warp parts, for warp_modes next
   graphs) bench_model 150 --batch-sizes 1 --compiler-options cuda_graphs ;;
   *) echo "unknown step $step" >&2; exit 2 ;;
 esac
