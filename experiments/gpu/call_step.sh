@@ -25,6 +25,7 @@
 #               SWEEP_KERNELS=0 leaves out the kernel sweep (~2.5 minutes less)
 #   fusions     bench.model b1, profiled: default/xla with the cached keys unpadded (sessions 1-9), padded to a
 #               multiple of 8 (the default since session 10), then XLA's Triton fusions with graphs (~4 minutes)
+#   one_call    fusions on an H100, else the MJX-JAX usb/gear row (a budget's last short call)
 #   carry       the prelude only (the card's ceilings): the shortest first call that brings warp parts 00 + 01
 #   warp_modes  MJX-Warp (XLA-captured graphs) on all four tasks, then usb under Warp's staged graphs (needs the
 #               three .wheels/warp parts and .wheels/sim: two calls, as sim_both)
@@ -116,6 +117,11 @@ print(b['denoise_variant'] if sys.argv[1] == 'variant' else ' '.join(o for k in 
     date -u +%FT%TZ; bench_train 140 --batch-size 20 --model-overrides remat=False --profile ;;
   fusions) bench_model "${FUSIONS_S:-200}" --batch-sizes 1 --runs "${FUSIONS_RUNS:-15}" --profile \
       --variants default/xla@suffix_key_multiple=1 default/xla triton_fusions/xla ;;
+  one_call) # the budget's last call: issue 6's fusions A/B on an H100 (its targets are the H100's); on another card
+    # the MJX-JAX usb/gear row over 40 control steps (issue 3's target is any one GPU)
+    if nvidia-smi -L | grep -q H100; then bench_model "${FUSIONS_S:-170}" --batch-sizes 1 --runs "${FUSIONS_RUNS:-15}" \
+      --profile --variants default/xla@suffix_key_multiple=1 default/xla triton_fusions/xla
+    else SIM_TASK_S=70 sim_row 170 mjx_jax usb gear; fi ;;
   carry) ls -la .wheels/warp; python3 -m pip list 2>/dev/null | grep -i -E "^(warp|mujoco|jax)" ;;  # the card's ceilings (prelude) and the carried warp parts, for warp_modes next
   graphs) bench_model 150 --batch-sizes 1 --compiler-options cuda_graphs ;;
   *) echo "unknown step $step" >&2; exit 2 ;;
