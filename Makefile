@@ -16,7 +16,8 @@ $(BIN)/python:
 setup: $(BIN)/python
 	$(BIN)/pip install -c constraints.txt -e ".[test]"
 
-# Re-resolve the newest versions pyproject.toml allows in a scratch venv and pin them (then `make test`, commit both).
+# Re-resolve the newest versions pyproject.toml allows in a scratch venv and pin them (then `make test`, bring
+# constraints.txt's header up to date, commit both).
 lock:
 	rm -rf .lock-venv && $(PYTHON) -m venv .lock-venv && .lock-venv/bin/pip install -q --upgrade pip
 	.lock-venv/bin/pip install -q -e ".[test]"
