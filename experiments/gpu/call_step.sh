@@ -68,6 +68,10 @@ bench_train() {  # time limit, then extra favla.bench.train arguments
   timeout "$limit" python -m favla.bench.train --config gear_paper --steps 5 --warmup 2 \
     --out "$OUT/bench_train_gpu.json" "$@"
 }
+fusions_row() {  # time limit: bench.model b1, profiled, cached keys unpadded / padded to 8 / XLA's Triton fusions
+  bench_model "$1" --batch-sizes 1 --runs "${FUSIONS_RUNS:-15}" --profile \
+    --variants default/xla@suffix_key_multiple=1 default/xla triton_fusions/xla
+}
 model_presets() { bench_model 240 --batch-sizes 1 --compiler-options default no_graphs prefill_no_graphs; }
 case "$step" in
   model) model_presets ;;
@@ -115,14 +119,12 @@ print(b['denoise_variant'] if sys.argv[1] == 'variant' else ' '.join(o for k in 
     vs="default/xla@suffix_key_multiple=1 default/xla triton_fusions/xla"; [ "$var" != xla ] && vs="$vs triton_fusions/$var default/$var"
     bench_model 270 --batch-sizes 1 --profile --model-overrides $ovr --variants $vs; echo "model exit $?"
     date -u +%FT%TZ; bench_train 140 --batch-size 20 --model-overrides remat=False --profile ;;
-  fusions) bench_model "${FUSIONS_S:-200}" --batch-sizes 1 --runs "${FUSIONS_RUNS:-15}" --profile \
-      --variants default/xla@suffix_key_multiple=1 default/xla triton_fusions/xla ;;
+  fusions) fusions_row "${FUSIONS_S:-200}" ;;
   one_call) # the budget's last call: issue 6's fusions A/B on an H100 (its targets are the H100's); on another card
     # the MJX-JAX usb/gear row over 40 control steps (issue 3's target is any one GPU)
-    if nvidia-smi -L | grep -q H100; then bench_model "${FUSIONS_S:-170}" --batch-sizes 1 --runs "${FUSIONS_RUNS:-15}" \
-      --profile --variants default/xla@suffix_key_multiple=1 default/xla triton_fusions/xla
-    else SIM_TASK_S=70 sim_row 170 mjx_jax usb gear; fi ;;
-  carry) ls -la .wheels/warp; python3 -m pip list 2>/dev/null | grep -i -E "^(warp|mujoco|jax)" ;;  # the card's ceilings (prelude) and the carried warp parts, for warp_modes next
+    if nvidia-smi -L | grep -q H100; then fusions_row "${FUSIONS_S:-170}"; else SIM_TASK_S=70 sim_row 170 mjx_jax usb gear; fi ;;
+  carry) # the card's ceilings (prelude), the carried warp parts (for warp_modes next) and the image's versions
+    ls -la .wheels/warp; python3 -m pip list 2>/dev/null | grep -i -E "^(warp|mujoco|jax)" ;;
   graphs) bench_model 150 --batch-sizes 1 --compiler-options cuda_graphs ;;
   *) echo "unknown step $step" >&2; exit 2 ;;
 esac
