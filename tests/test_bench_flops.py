@@ -184,13 +184,16 @@ def test_bench_train_max_batch_needs_a_memory_limit_before_compiling(capsys):
         btrain.main(["--config", "gear", "--batch-size", "8", "huge"])
 
 
-def test_bench_train_times_the_trainers_step_and_profiles_it(tmp_path):
+def test_bench_train_times_the_trainers_step_and_profiles_it(tmp_path, monkeypatch):
     """``favla.bench.train`` end to end at the tiny size: one row per batch size in JSON, the throughput consistent
-    with the step time, and with ``--profile`` a kernel summary of one more step."""
+    with the step time, and with ``--profile`` a kernel summary of one more step. The row records ``XLA_FLAGS``
+    (a GPU flag A/B), which keeps rows that differ only in it apart."""
     import json
 
     from favla.bench import train as btrain
 
+    flag = "--xla_gpu_enable_dynamic_slice_fusion=true"  # read by the record only: the backend is already up
+    monkeypatch.setenv("XLA_FLAGS", flag)
     out = tmp_path / "t.json"
     (rec,) = btrain.main(["--config", "gear", "--model-size", "tiny", "--batch-size", "2", "--steps", "1",
                           "--warmup", "1", "--profile", "--out", str(out)])
@@ -199,3 +202,5 @@ def test_bench_train_times_the_trainers_step_and_profiles_it(tmp_path):
     assert rec["profile"]["calls"] == 1 and rec["profile"]["/host:CPU"]["n_events"] > 0
     assert rec["profile"]["hlo_available"]  # the step's optimized HLO, to name GPU kernels' ops and source lines
     assert json.loads(out.read_text())[0]["profile"]["calls"] == 1
+    assert rec["xla_flags"] == flag and flag in btrain.markdown([rec])
+    assert btrain._key(rec) != btrain._key(dict(rec, xla_flags=None))

@@ -26,6 +26,9 @@
 #   fusions     bench.model b1, profiled: default/xla with the cached keys unpadded (sessions 1-9), padded to a
 #               multiple of 8 (the default since session 10), then XLA's Triton fusions with graphs (~4 minutes)
 #   one_call    fusions on an H100, else the MJX-JAX usb/gear row (a budget's last short call)
+#   train20     bench.train at batch 20 without remat, profiled, then the same under XLA's dynamic-slice fusion
+#               (cuBLAS reads each layer's weights in place from the stacked scan operand instead of a copy per
+#               layer, forward and backward); ~5 minutes
 #   carry       the prelude only (the card's ceilings): the shortest first call that brings warp parts 00 + 01
 #   warp_modes  MJX-Warp (XLA-captured graphs) on all four tasks, then usb under Warp's staged graphs (needs the
 #               three .wheels/warp parts and .wheels/sim: two calls, as sim_both)
@@ -120,6 +123,10 @@ print(b['denoise_variant'] if sys.argv[1] == 'variant' else ' '.join(o for k in 
     bench_model 270 --batch-sizes 1 --profile --model-overrides $ovr --variants $vs; echo "model exit $?"
     date -u +%FT%TZ; bench_train 140 --batch-size 20 --model-overrides remat=False --profile ;;
   fusions) fusions_row "${FUSIONS_S:-200}" ;;
+  train20) bench_train 170 --batch-size 20 --model-overrides remat=False --profile; echo "train exit $?"
+    date -u +%FT%TZ
+    XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_dynamic_slice_fusion=true" bench_train 130 --batch-size 20 \
+      --model-overrides remat=False --out "$OUT/bench_train_gpu_dsf.json" ;;
   one_call) # the budget's last call: issue 6's fusions A/B on an H100 (its targets are the H100's); on another card
     # the MJX-JAX usb/gear row over 40 control steps (issue 3's target is any one GPU)
     if nvidia-smi -L | grep -q H100; then fusions_row "${FUSIONS_S:-170}"; else SIM_TASK_S=70 sim_row 170 mjx_jax usb gear; fi ;;
