@@ -1,12 +1,12 @@
 #!/usr/bin/env bash
-# One step of call_session3.sh per device call, so that a machine taken back mid-call loses one step, not all.
+# The device calls, one step per call, so that a machine taken back mid-call loses one step, not all.
 # usage: FAVLA_COMMIT=<hash> bash <this> STEP [--no-roofline]
 #   ab_sim      prefill command-buffer A/B at b1, then MJX-JAX usb/gear (the smallest budget)
 #   model       bench.model b1 under the default / no_graphs / prefill_no_graphs presets
 #   model_b8    bench.model b1 + b8 with kernel profiles
 #   sim         MJX-JAX usb/gear at 4096 worlds with a kernel profile of one control step
 #   sim_all     MJX-JAX, all four tasks;  sim_warp  MJX-Warp, all four tasks (needs the .wheels/warp parts)
-#   sim_model   the usb/gear sim row, then the model step (call_short.sh runs it)
+#   sim_model   the usb/gear sim row, then the model step
 #   train       bench.train b8 + the largest batch, no remat;  train_remat  b8 with remat
 #   graphs      bench.model b1 under cuda_graphs
 #   model_train prefill command-buffer A/B at b1 (default, then prefill_no_graphs with denoise's variants xla /

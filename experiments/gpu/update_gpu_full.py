@@ -2,7 +2,7 @@
 run) and keep the previous summary under ``history``.
 
     python experiments/gpu/update_gpu_full.py --call-dir experiments/results/gpu_2026-12-14_call3 \
-        --label call3 --command "bash experiments/gpu/call_session3.sh"
+        --label call3 --command "FAVLA_COMMIT=<hash> bash experiments/gpu/call_step.sh model_train"
 
 Reads ``roofline.json`` (card ceilings), ``bench_model_gpu*.json`` (favla.bench.model records, batch 1, one per
 variant, from each bench.model process of the call) and, when present, ``bench_train_gpu.json`` (favla.bench.train records). Floors come from

@@ -106,15 +106,21 @@ def fuse_layer(lp: dict[str, Any], mlp_multiple: int = 128) -> dict[str, Any]:
     return {**lp, "attn": {"qkv": qkv, "out": out}, "mlp": mlp}
 
 
-def encode(params: dict[str, Any], cfg: VisionConfig, images: Float[Array, "b hh ww 3"], dtype) -> Array:
-    """Images in [-1, 1] -> ``[b, tokens, D_vlm]`` patch tokens."""
+def patch_embed(params: dict[str, Any], cfg: VisionConfig, images: Float[Array, "b hh ww 3"],
+                dtype) -> Float[Array, "b tokens width"]:
+    """Non-overlapping ``patch_size`` patches, linearly embedded, plus the learned position embedding."""
     b, hh, ww, c = images.shape
     p = cfg.patch_size
     x = images.astype(dtype).reshape(b, hh // p, p, ww // p, p, c).transpose(0, 1, 3, 2, 4, 5)
     x = x.reshape(b, (hh // p) * (ww // p), p * p * c)
     kernel = params["embedding"]["kernel"].reshape(p * p * c, -1).astype(dtype)
     x = x @ kernel + params["embedding"]["bias"].astype(dtype)
-    x = x + params["pos_embedding"].astype(dtype)
+    return x + params["pos_embedding"].astype(dtype)
+
+
+def encode(params: dict[str, Any], cfg: VisionConfig, images: Float[Array, "b hh ww 3"], dtype) -> Array:
+    """Images in [-1, 1] -> ``[b, tokens, D_vlm]`` patch tokens."""
+    x = patch_embed(params, cfg, images, dtype)
     n = cfg.num_heads
     scale = (cfg.width // n) ** -0.5
 
