@@ -75,6 +75,7 @@ fusions_row() {  # time limit: bench.model b1, profiled, cached keys unpadded / 
   bench_model "$1" --batch-sizes 1 --runs "${FUSIONS_RUNS:-15}" --profile \
     --variants default/xla@suffix_key_multiple=1 default/xla triton_fusions/xla
 }
+train_b20() { local limit=$1; shift; bench_train "$limit" --batch-size 20 --model-overrides remat=False "$@"; }
 model_presets() { bench_model 240 --batch-sizes 1 --compiler-options default no_graphs prefill_no_graphs; }
 case "$step" in
   model) model_presets ;;
@@ -121,12 +122,11 @@ print(b['denoise_variant'] if sys.argv[1] == 'variant' else ' '.join(o for k in 
     var=$(best variant); var=${var:-xla}; ovr=$(best overrides); echo "sweep's best: $var $ovr"
     vs="default/xla@suffix_key_multiple=1 default/xla triton_fusions/xla"; [ "$var" != xla ] && vs="$vs triton_fusions/$var default/$var"
     bench_model 270 --batch-sizes 1 --profile --model-overrides $ovr --variants $vs; echo "model exit $?"
-    date -u +%FT%TZ; bench_train 140 --batch-size 20 --model-overrides remat=False --profile ;;
+    date -u +%FT%TZ; train_b20 140 --profile ;;
   fusions) fusions_row "${FUSIONS_S:-200}" ;;
-  train20) bench_train 170 --batch-size 20 --model-overrides remat=False --profile; echo "train exit $?"
-    date -u +%FT%TZ
-    XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_dynamic_slice_fusion=true" bench_train 130 --batch-size 20 \
-      --model-overrides remat=False --out "$OUT/bench_train_gpu_dsf.json" ;;
+  train20) train_b20 170 --profile; echo "train exit $?"; date -u +%FT%TZ
+    XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_dynamic_slice_fusion=true" train_b20 130 \
+      --out "$OUT/bench_train_gpu_dsf.json" ;;
   one_call) # the budget's last call: issue 6's fusions A/B on an H100 (its targets are the H100's); on another card
     # the MJX-JAX usb/gear row over 40 control steps (issue 3's target is any one GPU)
     if nvidia-smi -L | grep -q H100; then fusions_row "${FUSIONS_S:-170}"; else SIM_TASK_S=70 sim_row 170 mjx_jax usb gear; fi ;;

@@ -1,7 +1,7 @@
 """Benchmarks: analytical FLOPs/bytes (flops), hardware ceilings (roofline), model and training speed.
 
-Shared record helpers: :func:`git_commit` (the commit a record is stamped with), :func:`quantile` and
-:func:`device_memory_stat`.
+Shared record helpers: :func:`git_commit` (the commit a record is stamped with), :func:`xla_flags`, :func:`quantile`
+and :func:`device_memory_stat`.
 """
 
 from __future__ import annotations
@@ -23,6 +23,12 @@ def git_commit() -> str | None:
         return r.stdout.strip() or None
     except (OSError, subprocess.SubprocessError):
         return None
+
+
+def xla_flags() -> str | None:
+    """The process's ``XLA_FLAGS`` (None when unset or blank): records of a compiler-flag A/B must say which side
+    they are."""
+    return os.environ.get("XLA_FLAGS", "").strip() or None
 
 
 def quantile(xs: list[float], q: float) -> float:

@@ -32,7 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from favla.bench import REPO, device_memory_stat, git_commit, merge_records, quantile
+from favla.bench import REPO, device_memory_stat, git_commit, merge_records, quantile, xla_flags
 from favla.models import config as mcfg
 from favla.models import model, packing
 from favla.models.testing import make_obs
@@ -268,7 +268,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         "cpu_count": os.cpu_count(),
         "load_avg_1min_at_start": os.getloadavg()[0],  # the CPU is shared: high load inflates CPU timings
         "jax_version": jax.__version__,
-        "xla_flags": os.environ.get("XLA_FLAGS", "").strip() or None,
+        "xla_flags": xla_flags(),
         "commit": git_commit(),
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
     }

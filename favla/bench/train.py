@@ -43,7 +43,7 @@ import tempfile
 import time
 from typing import Any
 
-from favla.bench import device_memory_stat, git_commit, merge_records, quantile
+from favla.bench import device_memory_stat, git_commit, merge_records, quantile, xla_flags
 
 
 MAX_BATCH = "max"
@@ -218,7 +218,7 @@ def bench(cfg, *, steps: int, warmup: int, data_dir: str | None = None, profile:
         "device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}",
         "n_devices": len(jax.devices()),
         "jax": jax.__version__,
-        "xla_flags": os.environ.get("XLA_FLAGS", "").strip() or None,  # e.g. an A/B of one GPU compiler flag
+        "xla_flags": xla_flags(),
         "commit": git_commit(),
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "load_avg_1m": os.getloadavg()[0],
