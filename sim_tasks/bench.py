@@ -153,16 +153,19 @@ def bench_cpu(task, worlds, actions, model, snaps, *, frames, rounds=3, render=F
 
 
 def bench_mjx(task, backend, worlds, actions, *, frames, fast_compile=False, device_frames=None, profile=False,
-              warp_graph_mode="jax"):
+              warp_graph_mode="jax", ls_iterations=None):
     """MJX row: compile time, API and device-only physics steps/s, device peak memory; with ``profile``, also the
     kernel summary of one jitted control step (``favla.bench.profile``: kernel count, busy vs span, top kernels).
-    ``warp_graph_mode``: MJX-Warp's CUDA-graph mode (:mod:`sim_tasks.mjx_backend`)."""
+    ``warp_graph_mode``: MJX-Warp's CUDA-graph mode (:mod:`sim_tasks.mjx_backend`); ``ls_iterations``: the device
+    model's line-search cap (None: the backend's default, ``robot.MJX_JAX_LS_ITERATIONS`` for impl jax)."""
     import jax
 
     from sim_tasks import make_env
     from sim_tasks.robot import SUBSTEPS
 
     kw = {"mjx_fast_compile": True} if fast_compile else {}
+    if ls_iterations is not None:
+        kw["mjx_ls_iterations"] = ls_iterations
     if backend == "mjx_warp":
         kw["warp_graph_mode"] = warp_graph_mode
     t0 = time.perf_counter()
@@ -196,7 +199,7 @@ def bench_mjx(task, backend, worlds, actions, *, frames, fast_compile=False, dev
            "device_frames": nd, "device_physics_steps_per_s": worlds * SUBSTEPS * nd / ddt,
            "make_env_s": make_s, "reset_incl_compile_s": reset1, "reset_s": reset2,
            "compile_s": max(reset1 - reset2, 0.0), "fast_compile": fast_compile,
-           "device_peak_mb": _device_peak_mb(), "rss_mb": _rss_mb()}
+           "device_peak_mb": _device_peak_mb(), "rss_mb": _rss_mb(), "ls_iterations": stepper.ls_iterations}
     if backend == "mjx_jax":
         out["contact_slots_per_world"] = stepper.ncon
     else:
@@ -210,7 +213,9 @@ def bench_mjx(task, backend, worlds, actions, *, frames, fast_compile=False, dev
 
 
 def _label(r: dict) -> str:
-    return r["backend"] + (f" ({r['warp_graph_mode']} graphs)" if r.get("warp_graph_mode") else "")
+    opts = [f"{r['warp_graph_mode']} graphs"] if r.get("warp_graph_mode") else []
+    opts += [f"ls {r['ls_iterations']}"] if r.get("ls_iterations") is not None else []
+    return r["backend"] + (f" ({', '.join(opts)})" if opts else "")
 
 
 def write_table(rows, meta, image_size, out) -> str:
@@ -280,6 +285,9 @@ def main(argv=None) -> int:
     p.add_argument("--warp-graph-mode", nargs="+", default=["jax"], choices=WARP_GRAPH_MODES,
                    help="mjx_warp rows: Warp's CUDA-graph mode(s), one row each (sim_tasks.mjx_backend; MJX's own "
                         "GPU default 'warp' re-captures whenever buffer addresses change)")
+    p.add_argument("--mjx-ls-iterations", nargs="+", type=int, default=[None], metavar="N",
+                   help="MJX rows: the device model's line-search cap(s), one row each (default: the backend's, "
+                        "sim_tasks.robot.MJX_JAX_LS_ITERATIONS for mjx_jax, the MJCF's for mjx_warp)")
     p.add_argument("--mjx-frames", type=int, default=None,
                    help="control steps timed through env.step per MJX row, from reset along the expert's actions "
                         "(default 10 on an accelerator, 3 on a CPU; the first frames are the approach, usb / gear / "
@@ -289,6 +297,8 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     if a.mjx_frames is not None and not 1 <= a.mjx_frames <= 148:
         p.error(f"--mjx-frames {a.mjx_frames}: expected 1..148 (the recorded expert actions cover 150 frames)")
+    if any(n is not None and n < 1 for n in a.mjx_ls_iterations):
+        p.error(f"--mjx-ls-iterations {a.mjx_ls_iterations}: expected ints >= 1")
     from favla.cache import enable_compilation_cache, warp_kernel_cache_dir
 
     warp_kernel_cache_dir()
@@ -307,7 +317,7 @@ def main(argv=None) -> int:
                "jax_devices": [str(d) for d in jax.devices()]}
         out = pathlib.Path(f"{a.out}_{task}.json")
         out.parent.mkdir(parents=True, exist_ok=True)
-        jobs = [("cpu", w, None) for w in (a.worlds if "cpu" in backends else [])]
+        jobs = [("cpu", w, None, None) for w in (a.worlds if "cpu" in backends else [])]
         for be in ("mjx_jax", "mjx_warp"):
             if be not in backends:
                 continue
@@ -315,13 +325,13 @@ def main(argv=None) -> int:
                 res["mjx_warp"] = "not run: warp-lang not installed (pip install -e .[warp])"
                 continue
             modes = a.warp_graph_mode if be == "mjx_warp" else [None]
-            jobs += [(be, w, gm) for gm in modes for w in a.mjx_worlds]
-        last = {}  # (backend, graph mode) -> wall time of its previous row (compile dominated for MJX)
-        for be, w, gm in jobs:
+            jobs += [(be, w, gm, ls) for gm in modes for ls in a.mjx_ls_iterations for w in a.mjx_worlds]
+        last = {}  # (backend, graph mode, ls cap) -> wall time of its previous row (compile dominated for MJX)
+        for be, w, gm, ls in jobs:
             used = time.perf_counter() - t_task
-            need = last.get((be, gm), 0.0)
+            need = last.get((be, gm, ls), 0.0)
             if a.max_seconds_per_task is not None and used + need > a.max_seconds_per_task:
-                r = {"backend": be, "worlds": w, "warp_graph_mode": gm,
+                r = {"backend": be, "worlds": w, "warp_graph_mode": gm, "ls_iterations": ls,
                      "skipped": f"task budget {a.max_seconds_per_task:.0f} s: {used:.0f} s used, previous row took "
                                 f"{need:.0f} s"}
             else:
@@ -335,13 +345,13 @@ def main(argv=None) -> int:
                         c_now = bench_mujoco_c(model, snaps[:4])
                         r = bench_mjx(task, be, w, actions, frames=a.mjx_frames or (3 if on_cpu else 10),
                                       fast_compile=a.mjx_fast_compile, device_frames=3 if on_cpu else 20,
-                                      profile=a.profile, warp_graph_mode=gm or "jax")
+                                      profile=a.profile, warp_graph_mode=gm or "jax", ls_iterations=ls)
                         r["mujoco_c_steps_per_s_same_time"] = c_now
                         r["ratio_to_mujoco_c"] = r["physics_steps_per_s"] / c_now
                 except Exception as e:  # noqa: BLE001  (record and go on: a GPU call must return what it measured)
-                    r = {"backend": be, "worlds": w, "warp_graph_mode": gm,
+                    r = {"backend": be, "worlds": w, "warp_graph_mode": gm, "ls_iterations": ls,
                          "error": f"{type(e).__name__}: {str(e)[:300]}"}
-                last[(be, gm)] = r["row_s"] = time.perf_counter() - t_row
+                last[(be, gm, ls)] = r["row_s"] = time.perf_counter() - t_row
             r["task_elapsed_s"] = time.perf_counter() - t_task
             res["runs"].append(r)
             print(json.dumps({"task": task, **r}), flush=True)

@@ -68,7 +68,8 @@ class Env:
     def __init__(self, spec: core.TaskSpec, *, num_worlds: int = 1, backend: str = "cpu", image_size: int = 96,
                  variant: str = "default", render: bool = True, ft_noise: tuple[float, float] = (0.05, 0.002),
                  num_threads: int = 1, naconmax: int | None = None, njmax: int | None = None,
-                 model_xml: str | None = None, mjx_fast_compile: bool = False, warp_graph_mode: str = "jax"):
+                 model_xml: str | None = None, mjx_fast_compile: bool = False, warp_graph_mode: str = "jax",
+                 mjx_ls_iterations: int | None = None):
         import mujoco
 
         if variant not in spec.variants:
@@ -81,6 +82,10 @@ class Env:
             check_warp_graph_mode(warp_graph_mode)
         if num_worlds < 1:
             raise ValueError(f"num_worlds={num_worlds} must be >= 1")
+        if mjx_ls_iterations is not None and (isinstance(mjx_ls_iterations, bool)
+                                              or not isinstance(mjx_ls_iterations, int) or mjx_ls_iterations < 1):
+            raise ValueError(f"mjx_ls_iterations={mjx_ls_iterations!r}: expected None (the backend's default) or an "
+                             "int >= 1")
         if image_size < 8:
             raise ValueError(f"image_size={image_size} must be >= 8")
         self.spec = spec
@@ -121,7 +126,8 @@ class Env:
             from sim_tasks import mjx_backend
 
             self._mjx = mjx_backend.MjxStepper(self, impl=backend.split("_")[1], naconmax=naconmax, njmax=njmax,
-                                               fast_compile=mjx_fast_compile, warp_graph_mode=warp_graph_mode)
+                                               fast_compile=mjx_fast_compile, warp_graph_mode=warp_graph_mode,
+                                               ls_iterations=mjx_ls_iterations)
 
     # ------------------------------------------------------------------ reset
     def reset(self, seed: int) -> tuple[EnvState, dict]:

@@ -34,6 +34,7 @@ with warp installed, ``mjx.create_render_context``/``mjx.render`` can render on 
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import functools
 
@@ -80,7 +81,7 @@ def check_warp_graph_mode(name: str) -> str:
 
 class MjxStepper:
     def __init__(self, env, *, impl: str, naconmax: int | None = None, njmax: int | None = None,
-                 fast_compile: bool = False, warp_graph_mode: str = "jax"):
+                 fast_compile: bool = False, warp_graph_mode: str = "jax", ls_iterations: int | None = None):
         import jax
         import jax.numpy as jnp
 
@@ -102,7 +103,14 @@ class MjxStepper:
         b = env.num_worlds
         self.naconmax = naconmax or 64 * b
         self.njmax = njmax or 512
-        self.mx = mjx.put_model(m, impl=impl, **put_kw)
+        if ls_iterations is None and impl == "jax":
+            ls_iterations = robot.MJX_JAX_LS_ITERATIONS
+        put_m = m
+        if ls_iterations is not None and ls_iterations != m.opt.ls_iterations:
+            put_m = copy.copy(m)  # the device model's own cap; env.model (and the MuJoCo C path) keep the MJCF's
+            put_m.opt.ls_iterations = ls_iterations
+        self.mx = mjx.put_model(put_m, impl=impl, **put_kw)
+        self.ls_iterations = int(put_m.opt.ls_iterations)
         ids = env.ids
 
         mx = self.mx

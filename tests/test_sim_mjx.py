@@ -177,6 +177,23 @@ def test_mjx_sensor_noise_is_drawn_on_the_device():
 
 
 @pytest.mark.mjx
+def test_mjx_jax_line_search_cap():
+    """MJX-JAX's device model carries its own line-search cap (``robot.MJX_JAX_LS_ITERATIONS``; the replays above run
+    under it) while ``env.model``, and so the MuJoCo C path, keep the MJCF's; an explicit cap overrides it and a bad
+    one is refused naming the field."""
+    from sim_tasks import robot
+
+    kw = dict(backend="mjx_jax", render=False)
+    env = make_env("usb", **kw)
+    assert env._mjx.ls_iterations == env._mjx.mx.opt.ls_iterations == robot.MJX_JAX_LS_ITERATIONS
+    assert robot.MJX_JAX_LS_ITERATIONS < robot.LS_ITERATIONS == env.model.opt.ls_iterations
+    assert make_env("usb", mjx_ls_iterations=7, **kw)._mjx.mx.opt.ls_iterations == 7
+    for bad in (0, 2.5, True):
+        with pytest.raises(ValueError, match=r"mjx_ls_iterations=.*expected None .* or an int >= 1"):
+            make_env("usb", mjx_ls_iterations=bad, **kw)
+
+
+@pytest.mark.mjx
 def test_mjx_warp_overflow_is_detected():
     from sim_tasks.mjx_backend import ContactOverflowError
 
@@ -187,6 +204,9 @@ def test_mjx_warp_overflow_is_detected():
     env = make_env("gear", num_worlds=2, backend="mjx_warp", render=False, naconmax=1, njmax=8)
     # XLA's graphs, not Warp's per-address captures (MJX's GPU default), whatever the platform
     assert env._mjx.mx.opt._impl.graph_mode == warp.JaxCallableGraphMode.JAX
+    from sim_tasks import robot
+
+    assert env._mjx.ls_iterations == robot.LS_ITERATIONS  # the MJCF's: MJX-JAX's own cap is not Warp's
     state, obs = env.reset(seed=0)
     with pytest.raises(ContactOverflowError):
         for _ in range(150):
@@ -208,6 +228,8 @@ def test_sim_bench_mjx_warp_row(tmp_path):
         bench.main(["--tasks", "usb", "--backends", "mjx_warp", "--warp-graph-mode", "graphs"])
     with pytest.raises(SystemExit):
         bench.main(["--tasks", "usb", "--backends", "mjx_warp", "--mjx-frames", "0"])
+    with pytest.raises(SystemExit):
+        bench.main(["--tasks", "usb", "--backends", "mjx_warp", "--mjx-ls-iterations", "0"])
     out = tmp_path / "sb"
     assert bench.main(["--tasks", "usb", "--backends", "mjx_warp", "--mjx-worlds", "2", "--mjx-fast-compile",
                        "--mjx-frames", "4", "--out", str(out)]) == 0
@@ -217,4 +239,5 @@ def test_sim_bench_mjx_warp_row(tmp_path):
     assert row["warp_graph_mode"] == "jax" and row["worlds"] == 2 and row["frames"] == 4
     assert row["physics_steps_per_s"] > 0 and row["device_physics_steps_per_s"] > 0
     assert rec["mujoco_c_steps_per_s"] > 0
-    assert "| usb | mjx_warp (jax graphs) | 2 |" in (tmp_path / "sb.md").read_text()
+    assert row["ls_iterations"] == 10
+    assert "| usb | mjx_warp (jax graphs, ls 10) | 2 |" in (tmp_path / "sb.md").read_text()
