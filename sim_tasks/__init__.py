@@ -17,7 +17,7 @@ API (arrays numpy, leading dim B = ``num_worlds``; on MJX the ``state`` object's
 
 - ``make_env(task, num_worlds=1, backend=None, image_size=96, variant="default", render=True, *, ft_noise=(0.05,
   0.002), num_threads=1, naconmax=None, njmax=None, model_xml=None, mjx_fast_compile=False,
-  warp_graph_mode="jax") -> Env``;
+  warp_graph_mode="jax", mjx_ls_iterations=None) -> Env``;
   ``backend=None`` picks ``default_backend()`` (``cpu`` unless JAX has an accelerator).
 - ``env.reset(seed) -> (state, obs)``; ``env.step(state, action f32[B, 7]) -> (state, obs)``; ``env.metrics(state)``;
   ``env.privileged(state)`` (simulator quantities for experts only); ``env.instruction``, ``env.max_episode_steps``,

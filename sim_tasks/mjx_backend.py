@@ -18,6 +18,13 @@ after every control step; any buffer overflow (every bit but the solver's iterat
 :class:`ContactOverflowError` instead of silently dropping contacts. The MuJoCo C path checks
 ``mjData.warning`` (contact / constraint buffer full) the same way.
 
+Line search (``impl="jax"``). MJX-JAX runs its line search as a fixed-length scan of ``opt.ls_iterations`` steps of
+three cost evaluations each; under ``vmap`` each step's "already converged" branch becomes a select, so every step
+runs in every Newton iteration of every world. The device model therefore carries its own cap,
+``robot.MJX_JAX_LS_ITERATIONS`` (4: bit-identical results on the experts' rollouts), instead of the MJCF's 10, which MuJoCo C and MJX-Warp keep (their searches stop
+when they converge). ``Env(mjx_ls_iterations=N)`` overrides it for either impl (``sim_tasks.bench
+--mjx-ls-iterations``); ``experiments/gpu/ls_cap.py`` measures what a cap does to the experts' trajectories.
+
 CUDA graphs (``impl="warp"``, ``warp_graph_mode``). MJX's default on a GPU, Warp's ``WARP`` mode, captures a graph
 keyed by the call's buffer addresses and replays it only for the same addresses (``warp/_src/jax/ffi.py``).
 ``env.step`` hands the jitted step new input buffers every control step, so under that mode a step most likely

@@ -38,10 +38,11 @@ SOLVER_ITERATIONS = 10
 LS_ITERATIONS = 10
 # MJX-JAX's own line-search cap (MuJoCo C and MJX-Warp keep LS_ITERATIONS). Each of its steps evaluates three
 # points (lo/hi Newton steps and the midpoint), and under vmap all steps run in every Newton iteration: at 10 the
-# line search was ~40 % of the GPU time of a control step (experiments/gpu/NOTES.md, session 13). On the experts'
-# rollouts through contact, 3 steps leave the trajectory within ~3e-5 of 10's, far inside MJX-JAX's agreement with
-# MuJoCo C; 2 moves it by ~1e-3 and 1 breaks it (experiments/gpu/ls_cap.py, experiments/results/ls_cap_cpu.md).
-MJX_JAX_LS_ITERATIONS = 3
+# line search was ~40 % of the GPU time of a control step (experiments/gpu/NOTES.md, session 13). Replaying the
+# experts' actions through contact on all four tasks, caps 4 and 5 give results bit-identical to 10's (no search
+# reached its 5th step); 3 moves the trajectory by ~1e-5 and 2 by ~1e-3 (experiments/gpu/ls_cap.py,
+# experiments/results/ls_cap_cpu.md).
+MJX_JAX_LS_ITERATIONS = 4
 
 # Impedance gains: translational 1000 N/m (compliant, like a real Cartesian impedance mode), rotational 20 N m/rad.
 KP_POS = 1000.0

@@ -29,7 +29,7 @@
 #   train20     bench.train at batch 20 without remat, profiled, then the same under XLA's dynamic-slice fusion
 #               (cuBLAS reads each layer's weights in place from the stacked scan operand instead of a copy per
 #               layer, forward and backward); ~5 minutes
-#   ls_cap      MJX-JAX usb/gear at 4096 worlds under line-search caps 3 (robot.MJX_JAX_LS_ITERATIONS) and 10 (the
+#   ls_cap      MJX-JAX usb/gear at 4096 worlds under line-search caps 4 (robot.MJX_JAX_LS_ITERATIONS) and 10 (the
 #               MJCF's, every MJX-JAX row before session 14), 40 frames through usb's first contact; ~5 minutes
 #   carry       the prelude only (the card's ceilings): the shortest first call that brings warp parts 00 + 01
 #   warp_modes  MJX-Warp (XLA-captured graphs) on all four tasks, then usb under Warp's staged graphs (needs the
@@ -131,8 +131,8 @@ print(b['denoise_variant'] if sys.argv[1] == 'variant' else ' '.join(o for k in 
       --out "$OUT/bench_train_gpu_dsf.json" ;;
   one_call) # the budget's last call: issue 6's fusions A/B on an H100 (its targets are the H100's); on another card
     # the MJX-JAX usb/gear row over 40 control steps (issue 3's target is any one GPU)
-    if nvidia-smi -L | grep -q H100; then fusions_row "${FUSIONS_S:-170}"; else SIM_EXTRA="--mjx-ls-iterations 3 10" SIM_TASK_S=85 sim_row 170 mjx_jax usb gear; fi ;;
-  ls_cap) SIM_EXTRA="--mjx-ls-iterations 3 10" SIM_TASK_S=170 sim_row 350 mjx_jax usb gear ;;
+    if nvidia-smi -L | grep -q H100; then fusions_row "${FUSIONS_S:-170}"; else SIM_EXTRA="--mjx-ls-iterations 4 10" SIM_TASK_S=85 sim_row 170 mjx_jax usb gear; fi ;;
+  ls_cap) SIM_EXTRA="--mjx-ls-iterations 4 10" SIM_TASK_S=170 sim_row 350 mjx_jax usb gear ;;
   carry) # the card's ceilings (prelude), the carried warp parts (for warp_modes next) and the image's versions
     ls -la .wheels/warp; python3 -m pip list 2>/dev/null | grep -i -E "^(warp|mujoco|jax)" ;;
   graphs) bench_model 150 --batch-sizes 1 --compiler-options cuda_graphs ;;
