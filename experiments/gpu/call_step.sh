@@ -132,7 +132,8 @@ print(b['denoise_variant'] if sys.argv[1] == 'variant' else ' '.join(o for k in 
   one_call) # the budget's last call: issue 6's fusions A/B on an H100 (its targets are the H100's); on another card
     # the MJX-JAX usb/gear row over 40 control steps (issue 3's target is any one GPU)
     if nvidia-smi -L | grep -q H100; then fusions_row "${FUSIONS_S:-170}"; else SIM_EXTRA="--mjx-ls-iterations 4 10" SIM_TASK_S=85 sim_row 170 mjx_jax usb gear; fi ;;
-  ls_cap) SIM_EXTRA="--mjx-ls-iterations 4 10" SIM_TASK_S=170 sim_row 350 mjx_jax usb gear ;;
+  ls_cap) # LS_TASKS="usb" for a short budget (~2.5 minutes)
+    SIM_EXTRA="--mjx-ls-iterations 4 10" SIM_TASK_S=170 sim_row "${LS_LIMIT:-350}" mjx_jax ${LS_TASKS:-usb gear} ;;
   carry) # the card's ceilings (prelude), the carried warp parts (for warp_modes next) and the image's versions
     ls -la .wheels/warp; python3 -m pip list 2>/dev/null | grep -i -E "^(warp|mujoco|jax)" ;;
   graphs) bench_model 150 --batch-sizes 1 --compiler-options cuda_graphs ;;
