@@ -179,18 +179,32 @@ def test_mjx_sensor_noise_is_drawn_on_the_device():
 @pytest.mark.mjx
 def test_mjx_jax_line_search_cap():
     """MJX-JAX's device model carries its own line-search cap (``robot.MJX_JAX_LS_ITERATIONS``; the replays above run
-    under it) while ``env.model``, and so the MuJoCo C path, keep the MJCF's; an explicit cap overrides it and a bad
-    one is refused naming the field."""
+    under it) while ``env.model``, and so the MuJoCo C path, keep the MJCF's; an explicit cap overrides it, a bad one is refused naming the field;
+    on gear's contact piece the default cap gives the MJCF cap's trajectory and forces."""
     from sim_tasks import robot
 
     kw = dict(backend="mjx_jax", render=False)
     env = make_env("usb", **kw)
     assert env._mjx.ls_iterations == env._mjx.mx.opt.ls_iterations == robot.MJX_JAX_LS_ITERATIONS
     assert robot.MJX_JAX_LS_ITERATIONS < robot.LS_ITERATIONS == env.model.opt.ls_iterations
-    assert make_env("usb", mjx_ls_iterations=7, **kw)._mjx.mx.opt.ls_iterations == 7
     for bad in (0, 2.5, True):
         with pytest.raises(ValueError, match=r"mjx_ls_iterations=.*expected None .* or an int >= 1"):
             make_env("usb", mjx_ls_iterations=bad, **kw)
+    # through gear's contact piece the default cap gives the MJCF cap's trajectory and forces (a cap of 1 moves them
+    # by ~3e-5 here); telling caps 2-4 apart takes more worlds and frames: experiments/gpu/ls_cap.py
+    rec, (k, end) = _record("gear"), CONTACT["gear"]
+    runs = []
+    for cap in (None, robot.LS_ITERATIONS):
+        env = make_env("gear", num_worlds=1, ft_noise=None, mjx_fast_compile=True, mjx_ls_iterations=cap, **kw)
+        assert env._mjx.mx.opt.ls_iterations == (cap or robot.MJX_JAX_LS_ITERATIONS)
+        state = dataclasses.replace(rec.start, data=env._mjx.put(rec.start.data))
+        out = []
+        for a in rec.acts[k:end]:
+            state, obs = env.step(state, a)
+            out.append(np.concatenate([obs["state"].ravel(), obs["force"].ravel()]))
+        runs.append(np.stack(out))
+    assert np.abs(runs[0][:, 7:]).max() > 1.5  # the piece is in contact
+    np.testing.assert_allclose(runs[0], runs[1], rtol=0, atol=1e-6)
 
 
 @pytest.mark.mjx
