@@ -21,9 +21,10 @@ after every control step; any buffer overflow (every bit but the solver's iterat
 Line search (``impl="jax"``). MJX-JAX runs its line search as a fixed-length scan of ``opt.ls_iterations`` steps of
 three cost evaluations each; under ``vmap`` each step's "already converged" branch becomes a select, so every step
 runs in every Newton iteration of every world. The device model therefore carries its own cap,
-``robot.MJX_JAX_LS_ITERATIONS`` (4: bit-identical results on the experts' rollouts), instead of the MJCF's 10, which MuJoCo C and MJX-Warp keep (their searches stop
-when they converge). ``Env(mjx_ls_iterations=N)`` overrides it for either impl (``sim_tasks.bench
---mjx-ls-iterations``); ``experiments/gpu/ls_cap.py`` measures what a cap does to the experts' trajectories.
+``robot.MJX_JAX_LS_ITERATIONS`` (4: bit-identical results on the experts' rollouts), instead of the MJCF's 10, which
+MuJoCo C and MJX-Warp keep (their searches stop when they converge). ``Env(mjx_ls_iterations=N)`` overrides it for
+either impl (``sim_tasks.bench --mjx-ls-iterations``); ``experiments/gpu/ls_cap.py`` measures what a cap does to
+the experts' trajectories.
 
 CUDA graphs (``impl="warp"``, ``warp_graph_mode``). MJX's default on a GPU, Warp's ``WARP`` mode, captures a graph
 keyed by the call's buffer addresses and replays it only for the same addresses (``warp/_src/jax/ffi.py``).
@@ -117,7 +118,6 @@ class MjxStepper:
             put_m = copy.copy(m)  # the device model's own cap; env.model (and the MuJoCo C path) keep the MJCF's
             put_m.opt.ls_iterations = ls_iterations
         self.mx = mjx.put_model(put_m, impl=impl, **put_kw)
-        self.ls_iterations = int(put_m.opt.ls_iterations)
         ids = env.ids
 
         mx = self.mx
@@ -194,6 +194,11 @@ class MjxStepper:
         self._step = jax.jit(control_step, compiler_options=opts) if opts else jax.jit(control_step)
         self._device = jax.devices()[0]
         self._mjx = mjx
+
+    @property
+    def ls_iterations(self) -> int:
+        """The device model's line-search cap (module docstring, "Line search")."""
+        return int(self.mx.opt.ls_iterations)
 
     # --------------------------------------------------------------- host <-> device
     def put(self, datas):

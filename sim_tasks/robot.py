@@ -40,7 +40,7 @@ LS_ITERATIONS = 10
 # points (lo/hi Newton steps and the midpoint), and under vmap all steps run in every Newton iteration: at 10 the
 # line search was ~40 % of the GPU time of a control step (experiments/gpu/NOTES.md, session 13). Replaying the
 # experts' actions through contact on all four tasks, caps 4 and 5 give results bit-identical to 10's (no search
-# reached its 5th step); 3 moves the trajectory by ~1e-5 and 2 by ~1e-3 (experiments/gpu/ls_cap.py,
+# reached its 5th step); 3 moves EE positions by up to 7e-6 m and 2 by up to 1.4e-4 m (experiments/gpu/ls_cap.py,
 # experiments/results/ls_cap_cpu.md).
 MJX_JAX_LS_ITERATIONS = 4
 
