@@ -31,7 +31,9 @@ from jaxtyping import Array, Bool, Float
 from favla.models.pallas_common import SQUEEZED as _SQ
 from favla.models.pallas_common import pallas_run, pow2
 
-BIG_NEG = -2.3819763e38  # transformer.BIG_NEG: finite, so fully masked blocks give exp(0) = 1, never NaN
+BIG_NEG = -2.3819763e38
+"""The masked-logit value of every attention path (openpi / big_vision's; ``transformer.BIG_NEG`` is this one):
+finite, so a fully masked block gives exp(0) = 1 in the online softmax, never NaN."""
 BLOCK_K = 64
 """Keys per inner step: [32, 256] x [256, 64] logits and a [64, 256] value block per iteration."""
 

@@ -38,7 +38,7 @@ from jaxtyping import Array, Bool, Float, Int
 from favla.models import cached_attention, init, lora
 from favla.models.config import KERNEL_IMPLS, GemmaConfig
 
-BIG_NEG = -2.3819763e38  # the same large negative logit openpi/big_vision use for masked positions
+BIG_NEG = cached_attention.BIG_NEG  # the large negative logit openpi/big_vision use for masked positions
 
 
 # ----------------------------------------------------------------------------------------------------------- pieces
