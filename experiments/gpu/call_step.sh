@@ -31,6 +31,7 @@
 #               layer, forward and backward); ~5 minutes
 #   ls_cap      MJX-JAX usb/gear at 4096 worlds under line-search caps 4 (robot.MJX_JAX_LS_ITERATIONS) and 10 (the
 #               MJCF's, every MJX-JAX row before session 14), 40 frames through usb's first contact; ~5 minutes
+#   first       the usb line-search A/B (ls_cap's, usb alone), then on an H100 fusions: ~6 minutes, the first call
 #   carry       the prelude only (the card's ceilings): the shortest first call that brings warp parts 00 + 01
 #   warp_modes  MJX-Warp (XLA-captured graphs) on all four tasks, then usb under Warp's staged graphs (needs the
 #               three .wheels/warp parts and .wheels/sim: two calls, as sim_both)
@@ -132,6 +133,10 @@ print(b['denoise_variant'] if sys.argv[1] == 'variant' else ' '.join(o for k in 
   one_call) # the budget's last call: issue 6's fusions A/B on an H100 (its targets are the H100's); on another card
     # the MJX-JAX usb/gear row over 40 control steps (issue 3's target is any one GPU)
     if nvidia-smi -L | grep -q H100; then fusions_row "${FUSIONS_S:-170}"; else SIM_EXTRA="--mjx-ls-iterations 4 10" SIM_TASK_S=85 sim_row 170 mjx_jax usb gear; fi ;;
+  first) # a session's first call, most value per second of a machine that may be taken back: issue 3's usb A/B
+    # (caps 4 / 10, ~2.5 minutes), then on an H100 issue 6's fusions row (~3 minutes)
+    SIM_EXTRA="--mjx-ls-iterations 4 10" SIM_TASK_S=120 sim_row 150 mjx_jax usb; echo "sim exit $?"; date -u +%FT%TZ
+    if nvidia-smi -L | grep -q H100; then fusions_row "${FUSIONS_S:-170}"; fi ;;
   ls_cap) # LS_TASKS="usb" for a short budget (~2.5 minutes)
     SIM_EXTRA="--mjx-ls-iterations 4 10" SIM_TASK_S=170 sim_row "${LS_LIMIT:-350}" mjx_jax ${LS_TASKS:-usb gear} ;;
   carry) # the card's ceilings (prelude), the carried warp parts (for warp_modes next) and the image's versions
