@@ -78,6 +78,12 @@ fusions_row() {  # time limit: bench.model b1, profiled, cached keys unpadded / 
   bench_model "$1" --batch-sizes 1 --runs "${FUSIONS_RUNS:-15}" --profile \
     --variants default/xla@suffix_key_multiple=1 default/xla triton_fusions/xla
 }
+ls_row() {  # time limit, per-task budget, then tasks: MJX-JAX under line-search caps 4 (robot.MJX_JAX_LS_ITERATIONS)
+  # and 10 (the MJCF's) in one process
+  local limit=$1 task_s=$2; shift 2
+  SIM_EXTRA="--mjx-ls-iterations 4 10" SIM_TASK_S=$task_s sim_row "$limit" mjx_jax "$@"
+}
+on_h100() { nvidia-smi -L | grep -q H100; }  # issue 6's targets are the H100's
 train_b20() { local limit=$1; shift; bench_train "$limit" --batch-size 20 --model-overrides remat=False "$@"; }
 model_presets() { bench_model 240 --batch-sizes 1 --compiler-options default no_graphs prefill_no_graphs; }
 case "$step" in
@@ -132,13 +138,13 @@ print(b['denoise_variant'] if sys.argv[1] == 'variant' else ' '.join(o for k in 
       --out "$OUT/bench_train_gpu_dsf.json" ;;
   one_call) # the budget's last call: issue 6's fusions A/B on an H100 (its targets are the H100's); on another card
     # the MJX-JAX usb/gear row over 40 control steps (issue 3's target is any one GPU)
-    if nvidia-smi -L | grep -q H100; then fusions_row "${FUSIONS_S:-170}"; else SIM_EXTRA="--mjx-ls-iterations 4 10" SIM_TASK_S=85 sim_row 170 mjx_jax usb gear; fi ;;
+    if on_h100; then fusions_row "${FUSIONS_S:-170}"; else ls_row 170 85 usb gear; fi ;;
   first) # a session's first call, most value per second of a machine that may be taken back: issue 3's usb A/B
     # (caps 4 / 10, ~2.5 minutes), then on an H100 issue 6's fusions row (~3 minutes)
-    SIM_EXTRA="--mjx-ls-iterations 4 10" SIM_TASK_S=120 sim_row 150 mjx_jax usb; echo "sim exit $?"; date -u +%FT%TZ
-    if nvidia-smi -L | grep -q H100; then fusions_row "${FUSIONS_S:-170}"; fi ;;
+    ls_row 150 120 usb; echo "sim exit $?"; date -u +%FT%TZ
+    if on_h100; then fusions_row "${FUSIONS_S:-170}"; fi ;;
   ls_cap) # LS_TASKS="usb" for a short budget (~2.5 minutes)
-    SIM_EXTRA="--mjx-ls-iterations 4 10" SIM_TASK_S=170 sim_row "${LS_LIMIT:-350}" mjx_jax ${LS_TASKS:-usb gear} ;;
+    ls_row "${LS_LIMIT:-350}" 170 ${LS_TASKS:-usb gear} ;;
   carry) # the card's ceilings (prelude), the carried warp parts (for warp_modes next) and the image's versions
     ls -la .wheels/warp; python3 -m pip list 2>/dev/null | grep -i -E "^(warp|mujoco|jax)" ;;
   graphs) bench_model 150 --batch-sizes 1 --compiler-options cuda_graphs ;;
