@@ -320,7 +320,8 @@ def build_parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
     p.add_argument("--config", default=None, help="training config name (configs.get_config); gives the task and "
                    "the default checkpoint dir")
-    p.add_argument("--checkpoint", default=None, help="checkpoint directory (default: the config's checkpoint_dir)")
+    p.add_argument("--checkpoint", default=None, help="checkpoint directory (default: where the config trains to, "
+                   "./checkpoints/<config> unless it sets checkpoint_dir)")
     p.add_argument("--step", type=int, default=None, help="checkpoint step (default: latest)")
     p.add_argument("--task", default=None, help="sim task (default: the checkpoint's training task)")
     p.add_argument("--trials", type=int, default=100)
@@ -358,8 +359,12 @@ def main(argv: Sequence[str] | None = None) -> dict:
         import configs
 
         tc = configs.get_config(args.config)
-        checkpoint = checkpoint or tc.checkpoint_dir
         task = task or tc.task
+        if checkpoint is None:  # where `python -m favla.train --config NAME` writes (./checkpoints/NAME by default)
+            checkpoint = str(tc.resolved_checkpoint_dir)
+            if not pathlib.Path(checkpoint).is_dir():
+                raise SystemExit(f"evaluate: config {args.config!r} has no checkpoint at {checkpoint}; train it with "
+                                 f"`python -m favla.train --config {args.config}` or give --checkpoint DIR")
     if checkpoint is None:
         raise SystemExit("evaluate: give --checkpoint DIR or --config NAME")
     from favla.policy.loading import peek_model_config

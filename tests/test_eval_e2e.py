@@ -56,3 +56,19 @@ def test_same_seeds_same_initial_states(tiny_favla_checkpoint):
     np.testing.assert_array_equal(o1["state"], o2["state"])
     np.testing.assert_array_equal(o1["images"]["head"], o2["images"]["head"])
     assert not np.array_equal(o1["images"]["head"], o3["images"]["head"])
+
+
+def test_evaluate_config_finds_the_checkpoint_training_wrote(tiny_favla_checkpoint, tmp_path, monkeypatch):
+    """``--config NAME`` alone reads the checkpoint where ``python -m favla.train --config NAME`` writes it
+    (./checkpoints/NAME), and says how to make one when there is none."""
+    import pytest
+
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit, match=r"config 'gear' has no checkpoint at checkpoints/gear; train it with "
+                                         r"`python -m favla\.train --config gear`"):
+        evaluate.main(["--config", "gear", "--n-max", "1"])
+    (tmp_path / "checkpoints").mkdir()
+    (tmp_path / "checkpoints" / "gear").symlink_to(tiny_favla_checkpoint["checkpoint"], target_is_directory=True)
+    # the checkpoint was found and read: the tiny model's cycle length bounds --n-max
+    with pytest.raises(SystemExit, match=r"--n-max/--adaptive-n-max value 99 must be in \[1, cycle length \d+\]"):
+        evaluate.main(["--config", "gear", "--n-max", "99"])
