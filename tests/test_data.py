@@ -447,7 +447,7 @@ def test_loader_action_chunk_mask_and_targets(ds, stats):
     jax.tree.map(np.testing.assert_array_equal, b.obs, ref)
 
 
-def test_stats_cli_with_config(ds_path, tmp_path, capsys):
+def test_stats_cli_with_config(ds_path, tmp_path, capsys, monkeypatch):
     import configs
     from favla.data import stats as cli
 
@@ -457,6 +457,12 @@ def test_stats_cli_with_config(ds_path, tmp_path, capsys):
     summary = json.loads(capsys.readouterr().out)
     assert summary["labels"]["config"]["window"] == cli.label_config_from_train_config(cfg).window
     assert out.is_file()
+    # the config's own data_dir (./data/<task>) missing: the error gives the command that collects it
+    monkeypatch.chdir(tmp_path)
+    assert cli.main(["--config", "gear"]) == 2
+    err = capsys.readouterr().err
+    assert "data/gear: dataset directory does not exist" in err
+    assert f"create it with: {configs.get_config('gear').collect_command()}" in err
 
 
 def test_norm_stats_recomputed_when_dataset_changes(tmp_path):

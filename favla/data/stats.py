@@ -25,7 +25,7 @@ import numpy as np
 
 from favla.data import labels as labels_lib
 from favla.data import normalize
-from favla.data.lerobot import DatasetError, DatasetKeys, LeRobotDataset
+from favla.data.lerobot import DatasetError, DatasetKeys, DatasetNotFoundError, LeRobotDataset
 
 
 def label_config_from_train_config(cfg: Any) -> labels_lib.LabelConfig:
@@ -45,17 +45,6 @@ def label_config_from_train_config(cfg: Any) -> labels_lib.LabelConfig:
         if value is not None:
             kw[key] = tuple(value) if key == "weights" else float(value)
     return labels_lib.LabelConfig(**kw)
-
-
-def _resolve_config(name: str) -> tuple[pathlib.Path, labels_lib.LabelConfig]:
-    import configs
-
-    cfg = configs.get_config(name)
-    data_dir = getattr(cfg, "resolved_data_dir", None)
-    data_dir = data_dir() if callable(data_dir) else data_dir
-    if data_dir is None:
-        data_dir = cfg.data_dir if cfg.data_dir is not None else f"./data/{cfg.task}"
-    return pathlib.Path(data_dir), label_config_from_train_config(cfg)
 
 
 def run(data_dir: pathlib.Path, out: pathlib.Path | None, mode: str, label_cfg: labels_lib.LabelConfig | None,
@@ -92,16 +81,23 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.config is None and args.data_dir is None:
         p.error("give --config NAME or --data-dir DIR")
-    data_dir, label_cfg = args.data_dir, labels_lib.LabelConfig()
+    data_dir, label_cfg, hint = args.data_dir, labels_lib.LabelConfig(), ""
     if args.config is not None:
-        cfg_dir, label_cfg = _resolve_config(args.config)
-        data_dir = data_dir if data_dir is not None else cfg_dir
+        import configs
+
+        cfg = configs.get_config(args.config)
+        label_cfg = label_config_from_train_config(cfg)
+        if data_dir is None:
+            data_dir, hint = cfg.resolved_data_dir, f"\ncreate it with: {cfg.collect_command()}"
     try:
         keys = DatasetKeys.from_dict(json.loads(args.keys)) if args.keys else DatasetKeys()
     except (json.JSONDecodeError, TypeError) as e:
         p.error(f"--keys: {e}")
     try:
         summary = run(data_dir, args.out, args.mode, None if args.no_labels else label_cfg, keys)
+    except DatasetNotFoundError as e:
+        print(f"error: {e}{hint}", file=sys.stderr)
+        return 2
     except DatasetError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
