@@ -268,6 +268,13 @@ def test_summarize_setting():
     assert s["peak_force_mean"] == 5.0 and abs(s["peak_force_std"] - np.std([2, 4, 6, 8], ddof=1)) < 1e-9
     assert s["failure_reasons"] == {"excess_force": 1, "timeout": 1}
     assert s["safety_stop_rate"] == 0.25 and s["ae_calls_per_cycle_mean"] == 2.0
+    # an unsuccessful trial without a failure reason was cut short, not failed
+    s = summarize_setting(
+        success=np.array([1, 0, 0], bool), peak_force=np.ones(3), safety_stop=np.zeros(3, bool),
+        failure_reason=np.array([0, 0, 1]), failure_names=["none", "timeout"], ae_calls_per_cycle=np.ones(3),
+        policy_s_per_episode=np.ones(3),
+    )
+    assert s["failure_reasons"] == {"timeout": 1, "unfinished": 1}
 
 
 def test_per_frame_force_and_report_writers(tmp_path):

@@ -48,6 +48,8 @@ def summarize_setting(
 
     ``ae_calls_per_cycle``: per trial, the mean number of AE calls per visual cycle;
     ``policy_s_per_episode``: per trial, the policy's compute attributed to that episode (batch wall time / b).
+    ``failure_reasons`` counts the unsuccessful trials by name; one that ended without success or failure (reason
+    ``"none"``: stopped by a step cap before the task's own time limit) counts as ``"unfinished"``.
     """
     success = np.asarray(success, bool).ravel()
     n = int(success.size)
@@ -61,6 +63,8 @@ def summarize_setting(
     counts: dict[str, int] = {}
     for r in reasons[~success]:
         name = failure_names[r] if 0 <= r < len(failure_names) else f"reason_{r}"
+        if name == "none":  # neither success nor a failure: the episode was cut short (--max-steps)
+            name = "unfinished"
         counts[name] = counts.get(name, 0) + 1
     calls_mean, calls_std = mean_std(ae_calls_per_cycle)
     pol_mean, pol_std = mean_std(policy_s_per_episode)
