@@ -68,7 +68,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     last = result.history[-1] if result.history else {}
     summary = ", ".join(f"{k}={last[k]:.4g}" for k in ("loss", "action_loss", "variance_loss") if k in last)
-    print(f"done: {cfg.name} step {int(result.state.step)} ({summary}); checkpoints in {result.checkpoint_dir}")
+    summary = f" ({summary})" if summary else " (no steps left to run)"  # e.g. --resume of a finished run
+    print(f"done: {cfg.name} step {int(result.state.step)}{summary}; checkpoints in {result.checkpoint_dir}")
     return 0
 
 
