@@ -95,11 +95,8 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--keys: {e}")
     try:
         summary = run(data_dir, args.out, args.mode, None if args.no_labels else label_cfg, keys)
-    except DatasetNotFoundError as e:
-        print(f"error: {e}{hint}", file=sys.stderr)
-        return 2
     except DatasetError as e:
-        print(f"error: {e}", file=sys.stderr)
+        print(f"error: {e}{hint if isinstance(e, DatasetNotFoundError) else ''}", file=sys.stderr)
         return 2
     print(json.dumps(summary, indent=1, default=str))
     return 0
