@@ -43,6 +43,20 @@ def parse_args(argv: list[str] | None = None):
     return cfg, False
 
 
+def config_table() -> str:
+    """The registry as an aligned table: what each named config trains, on what data, for how long."""
+    import configs
+
+    header = ("name", "task", "variant", "model", "lora", "batch", "steps", "peak_lr", "data")
+    rows = [header]
+    for name in configs.list_configs():
+        c = configs.get_config(name)
+        rows.append((name, c.task, c.variant, c.model_size, c.lora, str(c.batch_size), str(c.num_train_steps),
+                     f"{c.peak_lr:g}", str(c.resolved_data_dir)))
+    widths = [max(len(r[i]) for r in rows) for i in range(len(header))]
+    return "\n".join("  ".join(v.ljust(w) for v, w in zip(r, widths)).rstrip() for r in rows)
+
+
 def main(argv: list[str] | None = None) -> int:
     from favla.cache import enable_compilation_cache
     from favla.training.config import ConfigError
@@ -53,9 +67,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     if list_only:
-        import configs
-
-        print("\n".join(configs.list_configs()))
+        print(config_table())
         return 0
     enable_compilation_cache()
     from favla.training import data as tdata

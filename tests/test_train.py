@@ -22,6 +22,7 @@ import numpy as np
 import pytest
 
 import configs
+from favla import train as train_cli
 from favla.data.synthetic import make_synthetic_dataset
 from favla.models import config as mcfg
 from favla.models import model as fmodel
@@ -76,6 +77,16 @@ def test_registry_has_every_task_variant_and_demo():
     # Every preset builds a valid model config (cheap: no arrays).
     for n in sorted(names):
         build_model_config(configs.get_config(n), platform="cpu")
+
+
+def test_list_prints_each_config_with_what_it_trains(capsys):
+    assert train_cli.main(["--list"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].split() == ["name", "task", "variant", "model", "lora", "batch", "steps", "peak_lr", "data"]
+    rows = {ln.split()[0]: ln.split() for ln in lines[1:]}
+    assert set(rows) == set(configs.list_configs())
+    assert rows["gear_paper"][1:8] == ["gear", "favla", "full", "on", "8", "30000", "2.5e-05"]
+    assert rows["wipe_ta_vla"][1:3] == ["wipe", "ta_vla"] and rows["demo"][-1] == "data/demo"
 
 
 def test_cli_flags_override_fields_and_model(tmp_path):
