@@ -41,6 +41,7 @@ from favla.policy.config import RuntimeConfig  # noqa: E402
 from favla.policy.record import stack_cycles  # noqa: E402
 from favla.policy.stats import summarize_setting  # noqa: E402
 from favla.xla_options import PRESETS, preset_arg  # noqa: E402
+from sim_tasks.core import VARIANTS  # noqa: E402
 
 
 @dataclasses.dataclass(frozen=True)
@@ -317,14 +318,15 @@ def run_evaluation(
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m favla.evaluate", description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
+                                formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog=__doc__.split("\n\n", 1)[1])
     p.add_argument("--config", default=None, help="training config name (configs.get_config); gives the task and "
                    "the default checkpoint dir")
     p.add_argument("--checkpoint", default=None, help="checkpoint directory (default: where the config trains to, "
                    "./checkpoints/<config> unless it sets checkpoint_dir)")
     p.add_argument("--step", type=int, default=None, help="checkpoint step (default: latest)")
     p.add_argument("--task", default=None, help="sim task (default: the checkpoint's training task)")
-    p.add_argument("--trials", type=int, default=100)
+    p.add_argument("--trials", type=int, default=100, help="seeded episodes per setting (default: 100)")
     p.add_argument("--num-worlds", type=int, default=25, help="worlds per batched rollout")
     p.add_argument("--n-max", type=int, nargs="*", default=[1], help="static settings: n AE calls per cycle")
     p.add_argument("--adaptive", action="store_true", help="add the force-adaptive setting")
@@ -332,16 +334,20 @@ def build_parser() -> argparse.ArgumentParser:
                    help="N_max of the adaptive setting(s) (default: max of --n-max)")
     p.add_argument("--cycle-length", type=int, default=None,
                    help="control steps per visual cycle (default: min(8, H/2): each step is covered by chunks of >= 2 cycles)")
-    p.add_argument("--execution-horizon", type=int, default=None)
+    p.add_argument("--execution-horizon", type=int, default=None,
+                   help="leading actions of each chunk that may be executed or ensembled (default: the model's H)")
     p.add_argument("--no-ensemble", action="store_true", help="execute the newest chunk (no temporal ensemble)")
-    p.add_argument("--ensemble-m", type=float, default=0.01)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--ensemble-m", type=float, default=0.01,
+                   help="temporal-ensemble weights exp(-m*i), i = 0 for the oldest prediction (default: 0.01)")
+    p.add_argument("--seed", type=int, default=0, help="seeds the episodes' initial states and the policy noise")
     p.add_argument("--compiler-options", default="default", type=preset_arg,
                    help=f"XLA preset of the policy's jitted steps, one of {sorted(PRESETS)} or several joined by '+' "
                         "(favla.xla_options)")
-    p.add_argument("--backend", default="cpu", choices=["cpu", "mjx_jax", "mjx_warp"])
+    p.add_argument("--backend", default="cpu", choices=["cpu", "mjx_jax", "mjx_warp"],
+                   help="physics: MuJoCo C in threads (cpu, default) or MJX (mjx_jax / mjx_warp, for GPUs)")
     p.add_argument("--image-size", type=int, default=None, help="render size (default: the model's image size)")
-    p.add_argument("--variant", default="default", help="sim task variant")
+    p.add_argument("--variant", default="default", choices=VARIANTS,
+                   help="sim task variant: default (the training distribution) or a generalization shift")
     p.add_argument("--max-steps", type=int, default=None, help="cap on control steps per episode")
     p.add_argument("--trace", action="store_true", help="write the frequency-trace figure (adaptive setting)")
     p.add_argument("--json", default=None, help="output JSON path (default: runs/eval/<name>.json)")

@@ -31,6 +31,8 @@ import time
 
 import numpy as np
 
+from sim_tasks.core import VARIANTS
+
 STATE_NAMES = ["x", "y", "z", "roll", "pitch", "yaw", "gripper"]
 ACTION_NAMES = ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"]
 FORCE_NAMES = ["fx", "fy", "fz", "tx", "ty", "tz"]
@@ -323,7 +325,8 @@ def main(argv=None) -> int:
     p.add_argument("--out", required=True)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--image-size", type=int, default=96)
-    p.add_argument("--variant", default="default")
+    p.add_argument("--variant", default="default", choices=VARIANTS,
+                   help="scene variant: default (the training distribution) or a generalization shift")
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--keep-failed", action="store_true")
     p.add_argument("--overwrite", action="store_true")

@@ -21,6 +21,9 @@ from sim_tasks import robot
 FAILURE_REASONS = ["none", "safety_stop", "timeout", "released_early", "dropped", "slipped", "damage"]
 FAIL = {name: i for i, name in enumerate(FAILURE_REASONS)}
 GRAVITY = 9.81
+# Scene variants every task implements: the training distribution and the three generalization shifts (unseen
+# colours, object size, fixture rotation). A task's ``TaskSpec.variants`` lists what it supports.
+VARIANTS = ("default", "color", "size", "rotation")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -16,6 +16,8 @@ import sys
 
 import numpy as np
 
+from sim_tasks.core import VARIANTS
+
 
 def rollout(task: str, *, seed: int = 0, variant: str = "default", image_size: int = 128, policy=None,
             max_steps: int | None = None) -> dict:
@@ -118,7 +120,8 @@ def main(argv=None) -> int:
     p.add_argument("--task", required=True, choices=["usb", "gear", "box", "wipe"])
     p.add_argument("--out", required=True)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--variant", default="default")
+    p.add_argument("--variant", default="default", choices=VARIANTS,
+                   help="scene variant: default (the training distribution) or a generalization shift")
     p.add_argument("--frames", type=int, default=8)
     p.add_argument("--image-size", type=int, default=128)
     p.add_argument("--policy", default=None, help="module:function mapping obs -> action [1, 7]")

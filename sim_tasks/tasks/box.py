@@ -141,7 +141,7 @@ SPEC = core.TaskSpec(
     sample_init=sample_init,
     evaluate=evaluate,
     init_info=init_info,
-    variants=("default", "color", "size", "rotation"),
+    variants=core.VARIANTS,
     params=params,
     privileged=privileged,
 )

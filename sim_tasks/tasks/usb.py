@@ -140,6 +140,6 @@ SPEC = core.TaskSpec(
     build_xml=build_xml,
     sample_init=sample_init,
     evaluate=evaluate,
-    variants=("default", "color", "size", "rotation"),
+    variants=core.VARIANTS,
     privileged=privileged,
 )
