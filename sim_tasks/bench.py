@@ -40,6 +40,7 @@ import time
 import numpy as np
 
 from sim_tasks.mjx_backend import WARP_GRAPH_MODES
+from sim_tasks.tasks import TASK_NAMES
 
 BACKENDS = ("cpu", "mjx_jax", "mjx_warp")
 
@@ -267,8 +268,8 @@ def _warp_available() -> bool:
 def main(argv=None) -> int:
     from sim_tasks.expert_success import machine_info
 
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--tasks", nargs="+", default=["gear", "usb", "box", "wipe"])
+    p = argparse.ArgumentParser(prog="python -m sim_tasks.bench", description=__doc__.split("\n\n")[0])
+    p.add_argument("--tasks", nargs="+", default=["gear", "usb", "box", "wipe"], choices=TASK_NAMES)
     p.add_argument("--backends", nargs="+", choices=BACKENDS, default=list(BACKENDS),
                    help="rows to run (default all; mjx_warp only runs when warp is installed)")
     p.add_argument("--worlds", nargs="+", type=int, default=[1, 16, 256], help="world counts of the cpu rows")

@@ -32,6 +32,7 @@ import time
 import numpy as np
 
 from sim_tasks.core import VARIANTS
+from sim_tasks.tasks import TASK_NAMES
 
 STATE_NAMES = ["x", "y", "z", "roll", "pitch", "yaw", "gripper"]
 ACTION_NAMES = ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"]
@@ -319,17 +320,17 @@ def collect(task: str, episodes: int, out, *, seed: int = 0, image_size: int = 9
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--task", required=True, choices=["usb", "gear", "box", "wipe"])
-    p.add_argument("--episodes", type=int, required=True)
-    p.add_argument("--out", required=True)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--image-size", type=int, default=96)
+    p = argparse.ArgumentParser(prog="python -m sim_tasks.collect", description=__doc__.split("\n\n")[0])
+    p.add_argument("--task", required=True, choices=TASK_NAMES)
+    p.add_argument("--episodes", type=int, required=True, help="successful demonstrations to write")
+    p.add_argument("--out", required=True, help="dataset root (LeRobot v2.1 layout)")
+    p.add_argument("--seed", type=int, default=0, help="dataset seed: attempt a runs from seed * 100003 + a (default: 0)")
+    p.add_argument("--image-size", type=int, default=96, help="square camera images, pixels (default: 96)")
     p.add_argument("--variant", default="default", choices=VARIANTS,
                    help="scene variant: default (the training distribution) or a generalization shift")
-    p.add_argument("--workers", type=int, default=1)
-    p.add_argument("--keep-failed", action="store_true")
-    p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--workers", type=int, default=1, help="processes stepping episodes in parallel (default: 1)")
+    p.add_argument("--keep-failed", action="store_true", help="also write the expert's failed episodes")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing dataset at --out")
     a = p.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
     summary = collect(a.task, a.episodes, a.out, seed=a.seed, image_size=a.image_size, variant=a.variant,

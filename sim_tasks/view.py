@@ -17,6 +17,7 @@ import sys
 import numpy as np
 
 from sim_tasks.core import VARIANTS
+from sim_tasks.tasks import TASK_NAMES
 
 
 def rollout(task: str, *, seed: int = 0, variant: str = "default", image_size: int = 128, policy=None,
@@ -116,14 +117,14 @@ def render_episode(ep: dict, out: str, frames: int = 8) -> str:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--task", required=True, choices=["usb", "gear", "box", "wipe"])
-    p.add_argument("--out", required=True)
-    p.add_argument("--seed", type=int, default=0)
+    p = argparse.ArgumentParser(prog="python -m sim_tasks.view", description=__doc__.split("\n\n")[0])
+    p.add_argument("--task", required=True, choices=TASK_NAMES)
+    p.add_argument("--out", required=True, help="output image (PNG)")
+    p.add_argument("--seed", type=int, default=0, help="the episode's reset seed")
     p.add_argument("--variant", default="default", choices=VARIANTS,
                    help="scene variant: default (the training distribution) or a generalization shift")
-    p.add_argument("--frames", type=int, default=8)
-    p.add_argument("--image-size", type=int, default=128)
+    p.add_argument("--frames", type=int, default=8, help="evenly spaced frames in the strip (default: 8)")
+    p.add_argument("--image-size", type=int, default=128, help="camera images, pixels (default: 128)")
     p.add_argument("--policy", default=None, help="module:function mapping obs -> action [1, 7]")
     a = p.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
