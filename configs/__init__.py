@@ -35,10 +35,13 @@ def default_episodes(task: str) -> int:
     return _EPISODES.get(task, 80)
 
 
-# Label sigma (N) per task: with favla.data's default (2 N) the box and wipe labels saturate near 1 through contact;
-# these map each task's 90th percentile of sqrt(EMA variance) on expert data to ~0.76 (`python -m favla.data.stats`
-# prints the suggestion for any dataset). None = the data pipeline's default.
-_LABEL_SIGMA = {"box": 7.5, "wipe": 4.3}
+# Label sigma (N) per task: the value that maps the task's 90th percentile of sqrt(EMA force variance) on expert
+# demonstrations to tanh(1) = 0.76 (W = 32), as `python -m favla.data.stats` suggests: box 0.916 (60 episodes), wipe
+# 4.52, usb 2.01, gear 2.18 (30 each). usb and gear keep the data pipeline's default of 2 N (None).
+# tests/test_data_sim.py re-measures these on fresh expert episodes so a change to a scene or an expert that moves
+# the force statistics cannot silently flatten (box used to be 7.5: labels <= 0.15, adaptive n stuck at 1) or
+# saturate the labels.
+_LABEL_SIGMA = {"box": 0.92, "wipe": 4.5}
 
 
 def _task_preset(task: str) -> TrainConfig:

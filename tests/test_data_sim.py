@@ -99,3 +99,27 @@ def test_every_task_instruction_fits_the_byte_tokenizer(size):
         ids, mask = ByteTokenizer().encode(spec.instruction, L)
         assert ByteTokenizer().decode(ids[mask]) == spec.instruction, (name, spec.instruction, L)
         assert not mask.all(), f"{name}: {spec.instruction!r} fills all {L} tokens (EOS cut)"
+
+
+@pytest.mark.parametrize("task", ["usb", "gear", "box", "wipe"])
+def test_task_preset_label_sigma_fits_the_experts_force_variance(task):
+    """The preset's label sigma must keep the variance labels informative on that task's demonstrations.
+
+    Eight fresh expert episodes (no rendering) give the sigma that maps their p90 of sqrt(EMA force variance) to
+    tanh(1); the preset's sigma (``configs``, window = the small model's chunk) must be within 1.5x of it. On 8-episode
+    subsets of 30-60 episodes that estimate varies by ~5-10 % (gear's 95th percentile: +40 %), so this fails only when
+    a scene or expert change moved the forces (or a preset was mistyped), e.g. box at sigma 7.5 against 0.92.
+    """
+    import configs
+    from favla.data.stats import label_config_from_train_config
+    from sim_tasks import collect
+
+    lc = label_config_from_train_config(configs.get_config(task))
+    ema = []
+    for seed in range(8):
+        frames = collect.run_episode(task, seed, render=False)["frames"]
+        nu = labels.raw_variance(np.stack(frames["force"]), np.asarray(frames["force_count"]), window=lc.window,
+                                 weights=lc.weights, sensor_rate=lc.sensor_rate)
+        ema.append(labels.ema(nu, lc.alpha))
+    suggested = labels.pick_sigma(np.concatenate(ema), percentile=lc.percentile, target=lc.target)
+    assert lc.window == 32 and 1 / 1.5 <= lc.sigma / suggested <= 1.5, (task, lc.sigma, suggested)

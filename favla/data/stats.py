@@ -10,7 +10,8 @@ Stats go to ``<data_dir>/meta/favla_norm_stats.json`` unless ``--out`` is given;
 (``label_window/label_weights/label_alpha/label_sigma``; window defaults to the model's action horizon).
 Prints a JSON summary (paths, frames, per-key mean/std, label sigma, label quantiles, and ``suggested_sigma``: the
 sigma that maps this dataset's 90th percentile of sqrt(EMA variance) to tanh(1) = 0.76; set it as the config's
-``label_sigma`` when the default saturates, e.g. box flipping, whose contact forces vary ~4x more than gear's).
+``label_sigma`` when the default saturates or flattens the labels: board wiping's forces vary ~2x more than gear's,
+box flipping's ~2x less).
 """
 
 from __future__ import annotations
