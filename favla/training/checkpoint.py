@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import pathlib
 import warnings
 from typing import Any
@@ -49,7 +50,8 @@ def make_manager(ckpt_dir: str | pathlib.Path, *, max_to_keep: int | None = 3, r
                  ) -> ocp.CheckpointManager:
     ckpt_dir = pathlib.Path(ckpt_dir).absolute()
     options = ocp.CheckpointManagerOptions(
-        max_to_keep=max_to_keep,
+        max_to_keep=None if read_only else max_to_keep,
+        save_interval_steps=0 if read_only else 1,
         create=not read_only,
         read_only=read_only,
         # Synchronous saves: the train loop is not I/O bound at these model sizes, and a finished save() call
@@ -57,7 +59,16 @@ def make_manager(ckpt_dir: str | pathlib.Path, *, max_to_keep: int | None = 3, r
         enable_async_checkpointing=False,
         cleanup_tmp_directories=not read_only,
     )
-    return ocp.CheckpointManager(ckpt_dir, options=options, item_names=ITEMS)
+    if not read_only:
+        return ocp.CheckpointManager(ckpt_dir, options=options, item_names=ITEMS)
+    # orbax warns "Given directory is read only" on every read-only open, which is what evaluation asks for.
+    absl_logger = logging.getLogger("absl")
+    level = absl_logger.level
+    absl_logger.setLevel(logging.ERROR)
+    try:
+        return ocp.CheckpointManager(ckpt_dir, options=options, item_names=ITEMS)
+    finally:
+        absl_logger.setLevel(level)
 
 
 def _jsonable(x: Any) -> Any:
