@@ -24,6 +24,7 @@ GRAVITY = 9.81
 # Scene variants every task implements: the training distribution and the three generalization shifts (unseen
 # colours, object size, fixture rotation). A task's ``TaskSpec.variants`` lists what it supports.
 VARIANTS = ("default", "color", "size", "rotation")
+VARIANT_HELP = "scene variant: default (the training distribution) or a generalization shift"
 
 
 @dataclasses.dataclass(frozen=True)

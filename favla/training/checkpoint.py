@@ -23,6 +23,7 @@ as the latest complete checkpoint.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import logging
@@ -59,16 +60,20 @@ def make_manager(ckpt_dir: str | pathlib.Path, *, max_to_keep: int | None = 3, r
         enable_async_checkpointing=False,
         cleanup_tmp_directories=not read_only,
     )
-    if not read_only:
-        return ocp.CheckpointManager(ckpt_dir, options=options, item_names=ITEMS)
     # orbax warns "Given directory is read only" on every read-only open, which is what evaluation asks for.
-    absl_logger = logging.getLogger("absl")
-    level = absl_logger.level
-    absl_logger.setLevel(logging.ERROR)
-    try:
+    with _absl_quiet() if read_only else contextlib.nullcontext():
         return ocp.CheckpointManager(ckpt_dir, options=options, item_names=ITEMS)
+
+
+@contextlib.contextmanager
+def _absl_quiet():
+    logger = logging.getLogger("absl")
+    level = logger.level
+    logger.setLevel(logging.ERROR)
+    try:
+        yield
     finally:
-        absl_logger.setLevel(level)
+        logger.setLevel(level)
 
 
 def _jsonable(x: Any) -> Any:
