@@ -120,7 +120,8 @@ def plot_grouped(
     groups = list(values)
     series = list(dict.fromkeys(s for g in groups for s in values[g]))
     width = 0.8 / max(1, len(series))
-    fig, ax = plt.subplots(figsize=(max(5.0, 1.6 * len(groups) + 2), 3.4))
+    # The legend sits right of the axes: inside, it covered the tallest bars' error caps.
+    fig, ax = plt.subplots(figsize=(max(5.0, 1.6 * len(groups) + 2) + 1.6, 3.4))
     x = np.arange(len(groups))
     for i, s in enumerate(series):
         v = np.array([values[g].get(s, np.nan) for g in groups], float)
@@ -133,7 +134,7 @@ def plot_grouped(
     ax.set_xticks(x, groups)
     ax.set_ylabel(ylabel)
     ax.set_title(title, fontsize=9)
-    ax.legend(fontsize=7, ncol=min(len(series), 3))
+    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5), frameon=False)
     fig.tight_layout()
     return _save(fig, path)
 
