@@ -41,7 +41,7 @@ from favla.policy.config import RuntimeConfig  # noqa: E402
 from favla.policy.record import stack_cycles  # noqa: E402
 from favla.policy.stats import summarize_setting  # noqa: E402
 from favla.xla_options import PRESETS, preset_arg  # noqa: E402
-from sim_tasks.core import VARIANT_HELP, VARIANTS  # noqa: E402
+from sim_tasks.core import add_variant_argument  # noqa: E402
 
 
 @dataclasses.dataclass(frozen=True)
@@ -346,8 +346,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--backend", default="cpu", choices=["cpu", "mjx_jax", "mjx_warp"],
                    help="physics: MuJoCo C in threads (cpu, default) or MJX (mjx_jax / mjx_warp, for GPUs)")
     p.add_argument("--image-size", type=int, default=None, help="render size (default: the model's image size)")
-    p.add_argument("--variant", default="default", choices=VARIANTS,
-                   help=VARIANT_HELP)
+    add_variant_argument(p)
     p.add_argument("--max-steps", type=int, default=None, help="cap on control steps per episode")
     p.add_argument("--trace", action="store_true", help="write the frequency-trace figure (adaptive setting)")
     p.add_argument("--json", default=None, help="output JSON path (default: runs/eval/<name>.json)")

@@ -24,7 +24,12 @@ GRAVITY = 9.81
 # Scene variants every task implements: the training distribution and the three generalization shifts (unseen
 # colours, object size, fixture rotation). A task's ``TaskSpec.variants`` lists what it supports.
 VARIANTS = ("default", "color", "size", "rotation")
-VARIANT_HELP = "scene variant: default (the training distribution) or a generalization shift"
+
+
+def add_variant_argument(parser) -> None:
+    """``--variant`` for the CLIs that build one scene (collect, view, evaluate)."""
+    parser.add_argument("--variant", default="default", choices=VARIANTS,
+                        help="scene variant: default (the training distribution) or a generalization shift")
 
 
 @dataclasses.dataclass(frozen=True)

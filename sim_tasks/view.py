@@ -16,7 +16,7 @@ import sys
 
 import numpy as np
 
-from sim_tasks.core import VARIANT_HELP, VARIANTS
+from sim_tasks.core import add_variant_argument
 from sim_tasks.tasks import TASK_NAMES
 
 
@@ -121,8 +121,7 @@ def main(argv=None) -> int:
     p.add_argument("--task", required=True, choices=TASK_NAMES)
     p.add_argument("--out", required=True, help="output image (PNG)")
     p.add_argument("--seed", type=int, default=0, help="the episode's reset seed")
-    p.add_argument("--variant", default="default", choices=VARIANTS,
-                   help=VARIANT_HELP)
+    add_variant_argument(p)
     p.add_argument("--frames", type=int, default=8, help="evenly spaced frames in the strip (default: 8)")
     p.add_argument("--image-size", type=int, default=128, help="camera images, pixels (default: 128)")
     p.add_argument("--policy", default=None, help="module:function mapping obs -> action [1, 7]")
