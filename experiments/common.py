@@ -120,22 +120,37 @@ def checkpoint_for(args, task: str, variant: str) -> pathlib.Path:
                             model_size="tiny", wandb_mode="disabled", progress_bar=False, log=log)
 
 
-def _slug(s: str) -> str:
+def slug(s: str) -> str:
     return re.sub(r"[^A-Za-z0-9]+", "_", s).strip("_")
 
 
-def evaluate(args, task: str, variant: str, settings: Sequence[Setting]) -> dict[str, dict]:
-    """Summaries per setting label for (task, variant), from the cache or by running the evaluation."""
+def _stale(cached: dict, ckpt: pathlib.Path) -> bool:
+    """Whether a cached summary came from another checkpoint that exists on this machine. A cached path that does
+    not exist here (results committed from another clone) is trusted, so committed tables re-plot without their
+    checkpoints."""
+    src = cached.get("checkpoint")
+    return bool(src) and pathlib.Path(src).is_dir() and ckpt.is_dir() and pathlib.Path(src).resolve() != ckpt
+
+
+def evaluate(args, task: str, variant: str, settings: Sequence[Setting],
+             evals_dir: pathlib.Path | None = None) -> dict[str, dict]:
+    """Summaries per setting label for (task, variant), from the cache (``evals_dir``, default ``<out>/evals``)
+    or by running the evaluation. A cached summary of a different checkpoint on this machine is re-evaluated."""
     name = config_name(task, variant)
     trials = trials_for(args, task)
-    cache_dir = pathlib.Path(args.out) / "evals" / name
+    cache_dir = pathlib.Path(evals_dir or pathlib.Path(args.out) / "evals") / name
     key = f"t{trials}_s{args.seed}_m{args.max_steps}"
+    want = (pathlib.Path(args.checkpoint_root) / name).resolve()
     out: dict[str, dict] = {}
     todo = []
     for s in settings:
-        path = cache_dir / f"{_slug(s.label)}__{key}.json"
-        if path.is_file() and not args.no_cache:
-            out[s.label] = json.loads(path.read_text())
+        path = cache_dir / f"{slug(s.label)}__{key}.json"
+        cached = json.loads(path.read_text()) if path.is_file() and not args.no_cache else None
+        if cached is not None and _stale(cached, want):
+            log(f"cached {path} is from {cached['checkpoint']}, not {want}: re-evaluating")
+            cached = None
+        if cached is not None:
+            out[s.label] = cached
         else:
             todo.append((s, path))
     if todo:

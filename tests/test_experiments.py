@@ -1,0 +1,71 @@
+"""The experiment scripts' shared machinery on the session's tiny checkpoint: the evaluation cache's checkpoint
+guard and ``experiments.seed_spread`` over two training roots (2 trials, short episodes)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+
+import pytest
+
+from experiments import common as C
+from experiments import seed_spread
+from favla.policy.stats import wilson_interval
+
+
+@pytest.fixture(scope="module")
+def two_roots(tiny_favla_checkpoint, tmp_path_factory):
+    """Two checkpoint roots holding the same FAVLA weights as ``gear`` (copies, so they are distinct dirs)."""
+    base = tmp_path_factory.mktemp("roots")
+    for name in ("a", "b"):
+        shutil.copytree(tiny_favla_checkpoint["checkpoint"], base / name / "gear")
+    return base / "a", base / "b"
+
+
+def _args(root, out, **kw):
+    args = C.parser("t").parse_args(["--checkpoint-root", str(root), "--out", str(out), "--trials", "2",
+                                     "--num-worlds", "2", "--max-steps", "8"])
+    return argparse.Namespace(**{**vars(args), **kw})
+
+
+def test_evaluation_cache_rejects_another_checkpoint(two_roots, tmp_path):
+    """A cached summary from a different checkpoint on this machine is re-evaluated; one whose checkpoint is not
+    here (committed from another clone) is read as it is."""
+    a, b = two_roots
+    s = C.static_setting(_args(a, tmp_path), 1, 4)
+    cache = tmp_path / "evals" / "gear" / f"{C.slug(s.label)}__t2_s0_m8.json"
+    cache.parent.mkdir(parents=True)
+    planted = {"trials": 2, "successes": 2, "success_rate": 1.0, "marker": "planted"}
+    cache.write_text(json.dumps({**planted, "checkpoint": str((tmp_path / "elsewhere" / "gear").resolve())}))
+    assert C.evaluate(_args(b, tmp_path), "gear", "favla", [s])[s.label]["marker"] == "planted"
+    cache.write_text(json.dumps({**planted, "checkpoint": str((a / "gear").resolve())}))
+    fresh = C.evaluate(_args(b, tmp_path), "gear", "favla", [s])[s.label]
+    assert "marker" not in fresh and fresh["checkpoint"] == str((b / "gear").resolve()) and fresh["trials"] == 2
+    # and the cache now holds b's evaluation, which a second call reads back
+    assert C.evaluate(_args(b, tmp_path), "gear", "favla", [s])[s.label] == fresh
+
+
+def test_seed_spread_pools_runs(two_roots, tmp_path):
+    a, b = two_roots
+    common = ["--tasks", "gear", "--methods", "FAVLA", "--trials", "2", "--num-worlds", "2", "--max-steps", "8",
+              "--out", str(tmp_path)]
+    seed_spread.main(["--checkpoint-roots", str(a), str(b), *common])
+    data = json.loads((tmp_path / "seed_spread.json").read_text())
+    # both roots hold training seed 0, so the columns fall back to the roots' names
+    assert data["labels"] == ["a", "b"]
+    runs = data["results"]["FAVLA"]["gear"]
+    st = data["spread"]["FAVLA"]["gear"]
+    # same weights, same seeded trials: the two runs' evaluations agree trial by trial
+    assert runs["a"]["per_trial"] == runs["b"]["per_trial"]
+    assert st["success_std_over_runs"] == 0.0
+    assert st["pooled_trials"] == 4 and st["pooled_successes"] == 2 * runs["a"]["successes"]
+    assert st["pooled_ci95"] == list(wilson_interval(st["pooled_successes"], 4))
+    assert (tmp_path / "evals" / "a" / "gear").is_dir() and (tmp_path / "evals" / "b" / "gear").is_dir()
+    md = (tmp_path / "seed_spread.md").read_text()
+    assert "| FAVLA | gear |" in md and "pooled [95% CI]" in md
+    assert (tmp_path / "seed_spread.png").stat().st_size > 0
+    with pytest.raises(SystemExit, match="--labels: expected 2 distinct labels"):
+        seed_spread.main(["--checkpoint-roots", str(a), str(b), "--labels", "only", *common])
+    with pytest.raises(SystemExit, match="at least 2 roots"):
+        seed_spread.main(["--checkpoint-roots", str(a), *common])
