@@ -69,3 +69,19 @@ def test_seed_spread_pools_runs(two_roots, tmp_path):
         seed_spread.main(["--checkpoint-roots", str(a), str(b), "--labels", "only", *common])
     with pytest.raises(SystemExit, match="at least 2 roots"):
         seed_spread.main(["--checkpoint-roots", str(a), *common])
+
+
+def test_seed_spread_labels(tmp_path):
+    """Columns are named by training seed when every root has its own, else by directory, else by --labels."""
+    def root(name, seed):
+        d = tmp_path / name / "wipe"
+        d.mkdir(parents=True)
+        (d / "train_config.json").write_text(json.dumps({"train_config": {"seed": seed}}))
+        return tmp_path / name
+
+    r0, r1, r1b = root("ckpt", 0), root("s1", 1), root("again", 1)
+    assert seed_spread.root_labels([r0, r1], ["wipe"], None) == ["seed 0", "seed 1"]
+    assert seed_spread.root_labels([r1, r1b], ["wipe"], None) == ["s1", "again"]
+    assert seed_spread.root_labels([r0, r1], ["wipe"], ["x", "y"]) == ["x", "y"]
+    with pytest.raises(SystemExit, match="distinct labels"):
+        seed_spread.root_labels([r0, r1], ["wipe"], ["x", "x"])
