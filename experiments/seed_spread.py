@@ -4,10 +4,11 @@ A method's Wilson interval covers only the evaluation's randomness (which initia
 config again with another ``--seed`` (initialisation, batch order, dropout) is a second draw of the method, and at
 small scale it can move the success rate more than the trials do. This script puts both side by side: per method
 and task, the success rate of each training run, their mean ± std over runs, the binomial standard deviation of a
-single run's estimate, and the rate pooled over all runs' trials with its Wilson interval.
+single run's estimate, and the rate pooled over all runs' trials with its Wilson interval. ``--favla-static 1``
+adds FAVLA's checkpoints at static n = 1, so the adaptive-vs-static question is asked of every run.
 
     python -m experiments.seed_spread --checkpoint-roots runs/s0 runs/s1 runs/s2 [--tasks wipe] \\
-        [--methods pi0+Force FAVLA] [--trials 100]
+        [--methods pi0+Force FAVLA] [--favla-static 1] [--trials 100]
 
 Each root holds one checkpoint dir per config, as ``--checkpoint-root`` of the other scripts (``favla.train
 --seed S --checkpoint-dir ROOT/CONFIG``). A root's column is labelled with its training seed (read from the
@@ -86,32 +87,41 @@ def main(argv=None) -> None:
     p.add_argument("--labels", nargs="+", default=None, help="column label per root (default: training seeds)")
     p.add_argument("--tasks", nargs="+", default=["wipe"])
     p.add_argument("--methods", nargs="+", default=["pi0+Force", "FAVLA"], choices=list(C.METHODS))
+    p.add_argument("--favla-static", type=int, nargs="+", default=[], metavar="N",
+                   help="also FAVLA's checkpoints at static n = N (the frequency ablation's rows, per run)")
     args = C.finalize_args(p.parse_args(argv))
     if args.quick:
         raise SystemExit("--quick: seed_spread compares trained runs; train them first (see the module docstring)")
     if len(args.checkpoint_roots) < 2:
         raise SystemExit(f"--checkpoint-roots: a spread needs at least 2 roots, got {args.checkpoint_roots}")
     roots = [pathlib.Path(r) for r in args.checkpoint_roots]
-    configs = [C.config_name(t, C.METHODS[m]) for t in args.tasks for m in args.methods]
+    # rows: (label, variant, static n or None for the method's own setting)
+    entries = [(m, C.METHODS[m], None) for m in args.methods]
+    entries += [(f"FAVLA static n={n}", "favla", n) for n in args.favla_static]
+    configs = sorted({C.config_name(t, v) for t in args.tasks for _, v, _ in entries})
     labels = root_labels(roots, configs, args.labels)
     # The visual cycle follows each root's own checkpoint; one table needs one cycle for every column.
     cycles = {lab: C.cycle_length(_for_root(args, r), (args.tasks[0], "favla")) for lab, r in zip(labels, roots)}
     if len(set(cycles.values())) != 1:
         raise SystemExit(f"--checkpoint-roots: the roots' FAVLA checkpoints have different visual cycles {cycles}")
     cycle = next(iter(cycles.values()))
+    if any(n > cycle for n in args.favla_static):
+        raise SystemExit(f"--favla-static: n must be <= the visual cycle ({cycle} control steps), got "
+                         f"{args.favla_static}")
     per_run: dict[str, dict[str, dict[str, dict]]] = {}  # method -> task -> label -> summary
     for lab, root in zip(labels, roots):
         rargs = _for_root(args, root)
         evals = pathlib.Path(args.out) / "evals" / C.slug(lab)
         for task in args.tasks:
-            for m in args.methods:
-                s = method_setting(rargs, C.METHODS[m], cycle)
-                summ = C.evaluate(rargs, task, C.METHODS[m], [s], evals_dir=evals)[s.label]
+            for m, v, n in entries:
+                s = method_setting(rargs, v, cycle) if n is None else C.static_setting(rargs, n, cycle)
+                summ = C.evaluate(rargs, task, v, [s], evals_dir=evals)[s.label]
                 per_run.setdefault(m, {}).setdefault(task, {})[lab] = summ
-    stats = {m: {t: spread([per_run[m][t][lab] for lab in labels]) for t in args.tasks} for m in args.methods}
+    names = [m for m, _, _ in entries]
+    stats = {m: {t: spread([per_run[m][t][lab] for lab in labels]) for t in args.tasks} for m in names}
 
     rows, force_rows, rates, errs = [], [], {}, {}
-    for m in args.methods:
+    for m in names:
         for t in args.tasks:
             st, runs = stats[m][t], per_run[m][t]
             lo, hi = st["pooled_ci95"]

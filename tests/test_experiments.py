@@ -50,7 +50,7 @@ def test_seed_spread_pools_runs(two_roots, tmp_path):
     a, b = two_roots
     common = ["--tasks", "gear", "--methods", "FAVLA", "--trials", "2", "--num-worlds", "2", "--max-steps", "8",
               "--out", str(tmp_path)]
-    seed_spread.main(["--checkpoint-roots", str(a), str(b), *common])
+    seed_spread.main(["--checkpoint-roots", str(a), str(b), "--favla-static", "1", *common])
     data = json.loads((tmp_path / "seed_spread.json").read_text())
     # both roots hold training seed 0, so the columns fall back to the roots' names
     assert data["labels"] == ["a", "b"]
@@ -62,11 +62,17 @@ def test_seed_spread_pools_runs(two_roots, tmp_path):
     assert st["pooled_trials"] == 4 and st["pooled_successes"] == 2 * runs["a"]["successes"]
     assert st["pooled_ci95"] == list(wilson_interval(st["pooled_successes"], 4))
     assert (tmp_path / "evals" / "a" / "gear").is_dir() and (tmp_path / "evals" / "b" / "gear").is_dir()
+    static = data["results"]["FAVLA static n=1"]["gear"]
+    assert static["a"]["per_trial"] == static["b"]["per_trial"]
+    assert static["a"]["ae_calls_per_cycle_mean"] == 1.0 and static["a"]["runtime"]["mode"] == "static"
+    assert data["spread"]["FAVLA static n=1"]["gear"]["pooled_trials"] == 4
     md = (tmp_path / "seed_spread.md").read_text()
     assert "| FAVLA | gear |" in md and "pooled [95% CI]" in md
     assert (tmp_path / "seed_spread.png").stat().st_size > 0
     with pytest.raises(SystemExit, match="--labels: expected 2 distinct labels"):
         seed_spread.main(["--checkpoint-roots", str(a), str(b), "--labels", "only", *common])
+    with pytest.raises(SystemExit, match="--favla-static: n must be <= the visual cycle"):
+        seed_spread.main(["--checkpoint-roots", str(a), str(b), "--favla-static", "99", *common])
     with pytest.raises(SystemExit, match="at least 2 roots"):
         seed_spread.main(["--checkpoint-roots", str(a), *common])
 
