@@ -26,7 +26,7 @@ import pathlib
 
 from experiments import common as C
 from experiments.main_comparison import method_setting
-from favla.policy.stats import mean_std, wilson_interval
+from favla.policy.stats import mcnemar_exact, mean_std, wilson_interval
 
 
 def train_seed(root: pathlib.Path, configs: list[str]) -> int | None:
@@ -69,6 +69,22 @@ def spread(runs: list[dict]) -> dict:
         "pooled_successes": k, "pooled_trials": n, "pooled_rate": k / n, "pooled_ci95": list(wilson_interval(k, n)),
         "peak_force_means": [r["peak_force_mean"] for r in runs],
     }
+
+
+def paired(first: list[dict], second: list[dict]) -> dict:
+    """Two settings evaluated on the same checkpoint and the same seeded trials, run by run: per-run success
+    difference (first - second) and, pooled over runs, the discordant trials and their exact McNemar p-value."""
+    diffs, b, c = [], 0, 0
+    for x, y in zip(first, second, strict=True):
+        sx, sy = x["per_trial"]["success"], y["per_trial"]["success"]
+        if len(sx) != len(sy):
+            raise ValueError(f"paired: runs have {len(sx)} and {len(sy)} trials; pairing needs the same trials")
+        diffs.append(x["success_rate"] - y["success_rate"])
+        b += sum(1 for u, v in zip(sx, sy) if u and not v)
+        c += sum(1 for u, v in zip(sx, sy) if v and not u)
+    mu, sd = mean_std(diffs)
+    return {"diffs": diffs, "diff_mean": mu, "diff_std": sd, "only_first": b, "only_second": c,
+            "mcnemar_p": mcnemar_exact(b, c)}
 
 
 def _for_root(args, root: pathlib.Path):
@@ -138,6 +154,22 @@ def main(argv=None) -> None:
          "pooled [95% CI]"], rows)
     table += "\nPeak contact force per run (N, mean ± std over trials):\n\n" + C.report.markdown_table(
         ["method", "task", *labels], force_rows)
+    pairs: dict[str, dict[str, dict]] = {}
+    if "FAVLA" in names:
+        prow = []
+        for n in args.favla_static:
+            other = f"FAVLA static n={n}"
+            for t in args.tasks:
+                pr = paired([per_run["FAVLA"][t][lab] for lab in labels], [per_run[other][t][lab] for lab in labels])
+                pairs.setdefault(f"FAVLA - {other}", {})[t] = pr
+                prow.append([f"FAVLA (adaptive) - {other}", t, *[f"{100 * d:+.0f}" for d in pr["diffs"]],
+                             f"{100 * pr['diff_mean']:+.1f} ± {100 * pr['diff_std']:.1f}",
+                             f"{pr['only_first']} / {pr['only_second']}", f"{pr['mcnemar_p']:.3f}"])
+        if prow:
+            table += ("\nPaired: the same checkpoint and the same trials under two settings (points per run; "
+                      "discordant trials pooled over runs, exact McNemar test):\n\n" + C.report.markdown_table(
+                          ["difference", "task", *labels, "mean ± std", "only adaptive / only static succeeded",
+                           "McNemar p"], prow))
     trials = {t: C.trials_for(args, t) for t in args.tasks}
     notes = (f"{len(roots)} training runs per method ({', '.join(labels)}), each evaluated on the same {trials} "
              f"seeded trials (evaluation seed {args.seed}); FAVLA adaptive N_max={args.n_max}, baselines static "
@@ -145,7 +177,7 @@ def main(argv=None) -> None:
     C.write_outputs(args, "seed_spread", title="Training-seed spread: success rate per training run",
                     table_md=table, notes=notes,
                     data={"labels": labels, "roots": [str(r) for r in roots], "cycle_length": cycle,
-                          "spread": stats, "results": per_run})
+                          "spread": stats, "paired": pairs, "results": per_run})
     C.report.plot_grouped(rates, f"{args.out}/seed_spread.png", ylabel="success rate (%)", errors=errs,
                           title="Success per training run (95% Wilson CI)"
                                 + (" — TINY-SCALE SMOKE RUN" if args.quick else ""))

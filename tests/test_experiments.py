@@ -11,7 +11,7 @@ import pytest
 
 from experiments import common as C
 from experiments import seed_spread
-from favla.policy.stats import wilson_interval
+from favla.policy.stats import mcnemar_exact, wilson_interval
 
 
 @pytest.fixture(scope="module")
@@ -66,6 +66,12 @@ def test_seed_spread_pools_runs(two_roots, tmp_path):
     assert static["a"]["per_trial"] == static["b"]["per_trial"]
     assert static["a"]["ae_calls_per_cycle_mean"] == 1.0 and static["a"]["runtime"]["mode"] == "static"
     assert data["spread"]["FAVLA static n=1"]["gear"]["pooled_trials"] == 4
+    pr = data["paired"]["FAVLA - FAVLA static n=1"]["gear"]
+    adaptive = [data["results"]["FAVLA"]["gear"][lab]["per_trial"]["success"] for lab in ("a", "b")]
+    only_adaptive = sum(u and not v for run, st in zip(adaptive, (static["a"], static["b"]))
+                        for u, v in zip(run, st["per_trial"]["success"]))
+    assert pr["only_first"] == only_adaptive and len(pr["diffs"]) == 2
+    assert pr["mcnemar_p"] == mcnemar_exact(pr["only_first"], pr["only_second"])
     md = (tmp_path / "seed_spread.md").read_text()
     assert "| FAVLA | gear |" in md and "pooled [95% CI]" in md
     assert (tmp_path / "seed_spread.png").stat().st_size > 0
@@ -91,3 +97,13 @@ def test_seed_spread_labels(tmp_path):
     assert seed_spread.root_labels([r0, r1], ["wipe"], ["x", "y"]) == ["x", "y"]
     with pytest.raises(SystemExit, match="distinct labels"):
         seed_spread.root_labels([r0, r1], ["wipe"], ["x", "x"])
+
+
+def test_mcnemar_exact():
+    """Known values: no discordant pairs -> 1; 10 one way, 0 the other -> 2 / 2^10; symmetric in b and c."""
+    assert mcnemar_exact(0, 0) == 1.0
+    assert mcnemar_exact(10, 0) == pytest.approx(2 / 2 ** 10)
+    assert mcnemar_exact(3, 7) == mcnemar_exact(7, 3) == pytest.approx(2 * (1 + 10 + 45 + 120) / 2 ** 10)
+    assert mcnemar_exact(5, 5) == 1.0
+    with pytest.raises(ValueError, match="discordant counts"):
+        mcnemar_exact(-1, 2)

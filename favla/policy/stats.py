@@ -25,6 +25,19 @@ def wilson_interval(successes: int, trials: int, z: float = 1.959963984540054) -
     return max(0.0, center - half), min(1.0, center + half)
 
 
+def mcnemar_exact(b: int, c: int) -> float:
+    """Two-sided exact McNemar p-value for paired trials: ``b`` pairs where only the first setting succeeded, ``c``
+    where only the second did (the pairs that agree carry no information). Under the null each discordant pair is
+    a fair coin: p = min(1, 2·P[Binomial(b + c, ½) ≤ min(b, c)])."""
+    if b < 0 or c < 0:
+        raise ValueError(f"mcnemar_exact: discordant counts must be >= 0, got b={b}, c={c}")
+    n, k = b + c, min(b, c)
+    if n == 0:
+        return 1.0
+    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2.0 ** n
+    return min(1.0, 2.0 * tail)
+
+
 def mean_std(x: Sequence[float] | np.ndarray) -> tuple[float, float]:
     """Mean and sample standard deviation (ddof=1; 0 for a single value); NaN for no values."""
     x = np.asarray(x, np.float64).ravel()
