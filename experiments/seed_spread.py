@@ -34,7 +34,7 @@ def train_seed(root: pathlib.Path, configs: list[str]) -> int | None:
     seeds = set()
     for name in configs:
         f = root / name / "train_config.json"
-        seeds.add(json.loads(f.read_text())["train_config"].get("seed") if f.is_file() else None)
+        seeds.add(json.loads(f.read_text()).get("train_config", {}).get("seed") if f.is_file() else None)
     return seeds.pop() if len(seeds) == 1 else None
 
 
