@@ -145,15 +145,19 @@ def main(argv=None) -> None:
                          f"{100 * st['success_mean']:.1f} ± {100 * st['success_std_over_runs']:.1f}",
                          f"{100 * st['binomial_std_one_run']:.1f}",
                          f"{100 * st['pooled_rate']:.1f}% [{100 * lo:.1f}, {100 * hi:.1f}]"])
-            force_rows.append([m, t, *[C.report.fmt_force(runs[lab]) for lab in labels]])
+            stops = [runs[lab]["safety_stop_rate"] for lab in labels]
+            force_rows.append([m, t, *[C.report.fmt_force(runs[lab]) for lab in labels],
+                               *[f"{100 * x:.0f}%" for x in stops]])
             group = m if len(args.tasks) == 1 else f"{m} ({t})"
             rates[group] = {lab: 100 * runs[lab]["success_rate"] for lab in labels}
             errs[group] = {lab: tuple(100 * x for x in runs[lab]["success_ci95"]) for lab in labels}
     table = C.report.markdown_table(
         ["method", "task", *labels, "mean ± std over runs (%)", "binomial std of one run (%)",
          "pooled [95% CI]"], rows)
-    table += "\nPeak contact force per run (N, mean ± std over trials):\n\n" + C.report.markdown_table(
-        ["method", "task", *labels], force_rows)
+    table += ("\nPeak contact force per run (N, mean ± std over trials) and safety stops (the task's force limit "
+              "exceeded; the episode fails):\n\n" + C.report.markdown_table(
+                  ["method", "task", *[f"{lab} peak force" for lab in labels],
+                   *[f"{lab} safety stops" for lab in labels]], force_rows))
     pairs: dict[str, dict[str, dict]] = {}
     if "FAVLA" in names:
         prow = []

@@ -73,7 +73,7 @@ def test_seed_spread_pools_runs(two_roots, tmp_path):
     assert pr["only_first"] == only_adaptive and len(pr["diffs"]) == 2
     assert pr["mcnemar_p"] == mcnemar_exact(pr["only_first"], pr["only_second"])
     md = (tmp_path / "seed_spread.md").read_text()
-    assert "| FAVLA | gear |" in md and "pooled [95% CI]" in md
+    assert "| FAVLA | gear |" in md and "pooled [95% CI]" in md and "a safety stops" in md
     assert (tmp_path / "seed_spread.png").stat().st_size > 0
     with pytest.raises(SystemExit, match="--labels: expected 2 distinct labels"):
         seed_spread.main(["--checkpoint-roots", str(a), str(b), "--labels", "only", *common])
