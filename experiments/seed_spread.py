@@ -183,8 +183,7 @@ def main(argv=None) -> None:
                     data={"labels": labels, "roots": [str(r) for r in roots], "cycle_length": cycle,
                           "spread": stats, "paired": pairs, "results": per_run})
     C.report.plot_grouped(rates, f"{args.out}/seed_spread.png", ylabel="success rate (%)", errors=errs,
-                          title="Success per training run (95% Wilson CI)"
-                                + (" — TINY-SCALE SMOKE RUN" if args.quick else ""))
+                          title="Success per training run (95% Wilson CI)")
     print(table)
 
 

@@ -3,7 +3,6 @@ guard and ``experiments.seed_spread`` over two training roots (2 trials, short e
 
 from __future__ import annotations
 
-import argparse
 import json
 import shutil
 
@@ -23,10 +22,9 @@ def two_roots(tiny_favla_checkpoint, tmp_path_factory):
     return base / "a", base / "b"
 
 
-def _args(root, out, **kw):
-    args = C.parser("t").parse_args(["--checkpoint-root", str(root), "--out", str(out), "--trials", "2",
+def _args(root, out):
+    return C.parser("t").parse_args(["--checkpoint-root", str(root), "--out", str(out), "--trials", "2",
                                      "--num-worlds", "2", "--max-steps", "8"])
-    return argparse.Namespace(**{**vars(args), **kw})
 
 
 def test_evaluation_cache_rejects_another_checkpoint(two_roots, tmp_path):
