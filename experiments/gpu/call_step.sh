@@ -31,6 +31,8 @@
 #               layer, forward and backward); ~5 minutes
 #   ls_cap      MJX-JAX usb/gear at 4096 worlds under line-search caps 4 (robot.MJX_JAX_LS_ITERATIONS) and 10 (the
 #               MJCF's, every MJX-JAX row before session 14), 40 frames through usb's first contact; ~5 minutes
+#   ls4         usb alone at 4096 worlds under line-search cap 4 only, 40 frames: the shortest call that can
+#               decide issue 3's GPU target (~1.5 minutes; a budget just above the 4-minute floor)
 #   first       the usb line-search A/B (ls_cap's, usb alone), then on an H100 fusions: ~6 minutes, the first call
 #   carry       the prelude only (the card's ceilings): the shortest first call that brings warp parts 00 + 01
 #   warp_modes  MJX-Warp (XLA-captured graphs) on all four tasks, then usb under Warp's staged graphs (needs the
@@ -143,6 +145,7 @@ print(b['denoise_variant'] if sys.argv[1] == 'variant' else ' '.join(o for k in 
     # (caps 4 / 10, ~2.5 minutes), then on an H100 issue 6's fusions row (~3 minutes)
     ls_row 150 120 usb; echo "sim exit $?"; date -u +%FT%TZ
     if on_h100; then fusions_row "${FUSIONS_S:-170}"; fi ;;
+  ls4) SIM_EXTRA="--mjx-ls-iterations 4" SIM_TASK_S=60 sim_row 110 mjx_jax usb ;;
   ls_cap) # LS_TASKS="usb" for a short budget (~2.5 minutes)
     ls_row "${LS_LIMIT:-350}" 170 ${LS_TASKS:-usb gear} ;;
   carry) # the card's ceilings (prelude), the carried warp parts (for warp_modes next) and the image's versions
