@@ -58,6 +58,23 @@ def test_same_seeds_same_initial_states(tiny_favla_checkpoint):
     assert not np.array_equal(o1["images"]["head"], o3["images"]["head"])
 
 
+def test_evaluation_repeats_bit_for_bit(tiny_favla_checkpoint, tmp_path):
+    """The same checkpoint and seed give the same per-trial outcomes (success, peak force, failure reason, steps,
+    AE calls): the paired comparisons (McNemar, adaptive vs static on the same trials) rest on this."""
+    args = ["--checkpoint", str(tiny_favla_checkpoint["checkpoint"]), "--trials", "2", "--num-worlds", "2",
+            "--n-max", "2", "--adaptive", "--max-steps", "24"]
+
+    def per_trial(seed: int, name: str) -> dict:
+        out = tmp_path / f"{name}.json"
+        evaluate.main(args + ["--seed", str(seed), "--json", str(out)])
+        return {label: s["per_trial"] for label, s in json.loads(out.read_text())["settings"].items()}
+
+    a, b, c = per_trial(3, "a"), per_trial(3, "b"), per_trial(4, "c")
+    assert list(a) == ["static n=2", "adaptive N_max=2"]
+    assert a == b  # exact: JSON floats hold every bit of the float32 peak forces
+    assert c["static n=2"]["peak_force"] != a["static n=2"]["peak_force"]  # another seed, other episodes
+
+
 def test_evaluate_config_finds_the_checkpoint_training_wrote(tiny_favla_checkpoint, tmp_path, monkeypatch):
     """``--config NAME`` alone reads the checkpoint where ``python -m favla.train --config NAME`` writes it
     (./checkpoints/NAME), and says how to make one when there is none."""

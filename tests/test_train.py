@@ -154,13 +154,13 @@ def test_tiny_model_overfits_tiny_dataset(tmp_path, tiny_data):
         assert k in res.history[0]
 
 
-def test_resume_after_crash_reproduces_uninterrupted_losses(tmp_path, tiny_data):
+def test_resume_after_crash_reproduces_uninterrupted_run_bit_for_bit(tmp_path, tiny_data):
     n = 6
     straight = train(std_cfg(tmp_path / "a", tiny_data, num_train_steps=n, save_interval=3))
     # "Crash" after 5 steps: the last checkpoint is step 3, steps 4-5 are lost and must be recomputed identically.
     crashed = std_cfg(tmp_path / "b", tiny_data, num_train_steps=n, save_interval=3)
     first = train(crashed, stop_after=5)
-    assert [round(h["loss"], 7) for h in first.history] == [round(h["loss"], 7) for h in straight.history[:5]]
+    assert [h["loss"] for h in first.history] == [h["loss"] for h in straight.history[:5]]
     assert ckpt.checkpoint_steps(crashed.resolved_checkpoint_dir) == [3]
     with pytest.raises(ConfigError, match="--resume"):
         train(crashed)  # an existing run is never silently mixed with a new one
@@ -168,9 +168,9 @@ def test_resume_after_crash_reproduces_uninterrupted_losses(tmp_path, tiny_data)
     assert resumed.start_step == 3 and int(resumed.state.step) == n
     a = np.array([h["loss"] for h in straight.history[3:]])
     b = np.array([h["loss"] for h in resumed.history])
-    np.testing.assert_allclose(b, a, rtol=0, atol=1e-6)
+    np.testing.assert_array_equal(b, a)  # bit for bit: resuming changes nothing, not even the last ulp
     for x, y in zip(jax.tree.leaves(straight.state), jax.tree.leaves(resumed.state)):
-        np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=0, atol=1e-6)
+        np.testing.assert_array_equal(np.asarray(y), np.asarray(x))
 
 
 def test_lora_keeps_frozen_weights_bit_identical():
