@@ -26,8 +26,6 @@ import dataclasses
 import datetime
 import os
 import pathlib
-import platform
-import sys
 import time
 from typing import Any, Callable, Sequence
 
@@ -259,8 +257,17 @@ def git_commit() -> str:
 
 
 def machine_info() -> dict:
-    return {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
-            "cpus": os.cpu_count(), "python": sys.version.split()[0]}
+    """The evaluating machine (``favla.bench.host_info``)."""
+    from favla.bench import host_info
+
+    return host_info()
+
+
+def trained_on(checkpoint: str | os.PathLike, step: int | None = None) -> dict | None:
+    """The machine that trained ``checkpoint`` (None for checkpoints written before it was recorded)."""
+    from favla.training.checkpoint import read_config
+
+    return read_config(checkpoint, step)[1].get("trained_on")
 
 
 def run_evaluation(
@@ -297,7 +304,7 @@ def run_evaluation(
         "task": task, "checkpoint": str(checkpoint), "model": parts.model_name, "trials": trials,
         "num_worlds": num_worlds, "seed": seed, "backend": backend, "image_size": size,
         "commit": git_commit(), "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "machine": machine_info(), "settings": results,
+        "machine": machine_info(), "trained_on": trained_on(checkpoint, step), "settings": results,
     }
     table = report.settings_table(results)
     out["markdown"] = table

@@ -18,6 +18,10 @@ def test_evaluate_cli_two_trials(tiny_favla_checkpoint, tmp_path):
     ])
     data = json.loads(out.read_text())
     assert data["task"] == "gear" and data["trials"] == 2
+    # both machines are on record (bit-for-bit comparisons hold only on one CPU model / SIMD level / core count)
+    for machine in (data["machine"], data["trained_on"]):
+        assert machine["cpus"] >= 1 and machine["processor"]
+        assert set(machine) >= {"cpu_model", "simd", "python", "xla_flags"}
     labels = list(data["settings"])
     assert labels == ["static n=1", "static n=2", "adaptive N_max=2"]
     for label, s in data["settings"].items():

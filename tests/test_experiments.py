@@ -105,3 +105,43 @@ def test_mcnemar_exact():
     assert mcnemar_exact(5, 5) == 1.0
     with pytest.raises(ValueError, match="discordant counts"):
         mcnemar_exact(-1, 2)
+
+
+def _setting(success, steps, peak):
+    n = len(success)
+    return {"trials": n, "successes": sum(success), "per_trial": {
+        "success": success, "steps": steps, "peak_force": peak, "failure_reason": [0] * n,
+        "ae_calls_per_cycle": [1.0] * n, "ae_calls_per_episode": steps}}
+
+
+def test_compare_evals_counts_discordant_trials_and_bit_identity(tmp_path, capsys):
+    """``experiments.compare_evals`` pairs trials by index: outcome agreement, the discordant split and its McNemar
+    p, equal episode lengths, and bit identity of every per-trial record; a trial-count mismatch is an error."""
+    from experiments import compare_evals
+
+    a = _setting([True, True, False, False, True], [10, 20, 30, 40, 50], [1.0, 2.0, 3.0, 4.0, 5.0])
+    b = _setting([True, False, True, True, True], [10, 21, 30, 41, 50], [1.0, 2.0, 3.0, 4.0, 5.0])
+    files = {}
+    for name, settings in (("a", {"static n=1": a, "adaptive N_max=4": a}), ("b", {"static n=1": b}),
+                           ("same", {"static n=1": json.loads(json.dumps(a))})):
+        files[name] = tmp_path / f"{name}.json"
+        files[name].write_text(json.dumps({"machine": {"cpus": 2}, "settings": settings}))
+    (row,) = compare_evals.main([str(files["a"]), str(files["b"])])  # only the shared setting
+    assert (row["setting"], row["successes"], row["same_outcome"], row["only_a"], row["only_b"], row["same_steps"],
+            row["identical"]) == ("static n=1", [3, 4], 2, 1, 2, 3, False)
+    assert row["mcnemar_p"] == mcnemar_exact(1, 2)
+    assert "| static n=1 | 5 | 3 / 4 | 2 | 1 / 2 |" in capsys.readouterr().out
+    (same,) = compare_evals.main([str(files["a"]), str(files["same"])])
+    assert same["identical"] and same["same_outcome"] == same["same_steps"] == 5
+    single = tmp_path / "single.json"  # an evaluation-cache summary pairs with the other file's one setting
+    single.write_text(json.dumps(b))
+    (row2,) = compare_evals.main([str(files["same"]), str(single)])
+    assert row2["setting"] == "static n=1" and row2["only_b"] == 2
+    short = tmp_path / "short.json"
+    short.write_text(json.dumps(_setting([True], [1], [1.0])))
+    with pytest.raises(SystemExit, match=r"per_trial.success has 5 trials in one file and 1 in the other"):
+        compare_evals.main([str(files["same"]), str(short)])
+    bad = tmp_path / "bad.json"
+    bad.write_text("{}")
+    with pytest.raises(SystemExit, match="neither a favla.evaluate output"):
+        compare_evals.main([str(files["a"]), str(bad)])

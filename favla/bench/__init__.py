@@ -1,7 +1,7 @@
 """Benchmarks: analytical FLOPs/bytes (flops), hardware ceilings (roofline), model and training speed.
 
-Shared record helpers: :func:`git_commit` (the commit a record is stamped with), :func:`xla_flags`, :func:`quantile`
-and :func:`device_memory_stat`.
+Shared record helpers: :func:`git_commit` (the commit a record is stamped with), :func:`xla_flags`,
+:func:`host_info`, :func:`quantile` and :func:`device_memory_stat`.
 """
 
 from __future__ import annotations
@@ -29,6 +29,39 @@ def xla_flags() -> str | None:
     """The process's ``XLA_FLAGS`` (None when unset or blank): records of a compiler-flag A/B must say which side
     they are."""
     return os.environ.get("XLA_FLAGS", "").strip() or None
+
+
+# Widest first: XLA's CPU backend compiles for the host's widest vector extension, so this names the code path.
+_SIMD_LEVELS = (("avx512f", "avx512"), ("avx2", "avx2"), ("avx", "avx"), ("sse4_2", "sse4.2"), ("asimd", "neon"))
+
+
+def host_info() -> dict:
+    """The machine a result came from: OS, CPU model, widest SIMD extension, core count, Python, ``XLA_FLAGS``.
+
+    CPU results repeat bit for bit on one machine but not across machines: XLA:CPU compiles for the host's SIMD
+    extension (``--xla_cpu_max_isa``) and splits work by its thread count, and both change the float rounding of
+    every training step (``experiments/results/cpu_scale/reproducibility.md``). So two records can be compared bit
+    for bit only where ``cpu_model``, ``simd`` and ``cpus`` agree.
+    """
+    import platform
+    import sys
+
+    model, flags = None, set()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                key = key.strip()
+                if key in ("model name", "Model") and model is None:
+                    model = value.strip()
+                elif key in ("flags", "Features") and not flags:
+                    flags = set(value.split())
+    except OSError:  # not Linux: the platform module's processor string is all there is
+        pass
+    simd = next((name for flag, name in _SIMD_LEVELS if flag in flags), None)
+    return {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
+            "cpu_model": model, "simd": simd, "cpus": os.cpu_count(), "python": sys.version.split()[0],
+            "xla_flags": xla_flags()}
 
 
 def quantile(xs: list[float], q: float) -> float:

@@ -206,12 +206,16 @@ class Trainer:
         return self._jit_step.lower(state, *self._step_args(batch, step)).compile().as_text()
 
     def config_json(self) -> dict[str, Any]:
+        from favla.bench import host_info
+
         resolved = dataclasses.replace(self.cfg, dtype=self.model_kwargs["dtype"])
         return {
             "train_config": resolved.to_dict(),
             "model_config_name": self.cfg.model_config_name,
             "model_config_kwargs": self.model_kwargs,
             "model_config": dataclasses.asdict(self.model_cfg),
+            # the machine that wrote this step: the same recipe on another CPU gives other weights (host_info)
+            "trained_on": host_info(),
         }
 
     # ------------------------------------------------------------------ loop
