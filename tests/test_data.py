@@ -162,6 +162,34 @@ def test_stats_cli(ds_path, tmp_path, capsys):
     assert cli.main(["--data-dir", str(tmp_path / "missing")]) == 2
 
 
+def test_content_digest_follows_the_values_not_the_files(tmp_path, ds_path, capsys):
+    """Equal tables give one digest however they were written (row groups, compression); one changed value (or
+    one changed image byte) gives another. ``--digest`` prints it."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from favla.data import stats as cli
+
+    ref = lerobot.LeRobotDataset(ds_path).content_digest()
+    root, path = _broken_copy(tmp_path, ds_path)
+    table = pq.read_table(path)
+    pq.write_table(table, path, row_group_size=7, compression="zstd")
+    assert path.read_bytes() != (ds_path / path.relative_to(root)).read_bytes()
+    assert lerobot.LeRobotDataset(root).content_digest() == ref
+    assert cli.main(["--data-dir", str(root), "--digest"]) == 0
+    assert json.loads(capsys.readouterr().out)["content_digest"] == ref
+    for column, change in (("observation.state", lambda rows: [[rows[0][0] + 1e-6] + rows[0][1:]] + rows[1:]),
+                           ("observation.images.head", lambda rows: [{**rows[0], "bytes": rows[0]["bytes"][:-1]
+                                                                      + bytes([rows[0]["bytes"][-1] ^ 1])}] + rows[1:])):
+        col = table.column(column)
+        changed = table.set_column(table.schema.get_field_index(column), column,
+                                   pa.array(change(col.to_pylist()), type=col.type))
+        pq.write_table(changed, path)
+        assert lerobot.LeRobotDataset(root).content_digest() != ref, column
+    pq.write_table(table, path)
+    assert lerobot.LeRobotDataset(root).content_digest() == ref
+
+
 # ------------------------------------------------------------------------------------------------ tokenizer
 def test_byte_tokenizer_padding_truncation():
     tok = tokenizer.make_tokenizer()

@@ -376,7 +376,7 @@ class LeRobotDataset:
                 )
             self.parquet_paths.append(path)
 
-    def _read_columns(self, ep: int, columns: list[str]) -> pa.Table:
+    def _read_columns(self, ep: int, columns: list[str] | None) -> pa.Table:
         path = self.parquet_paths[ep]
         try:
             return pq.read_table(path, columns=columns)
@@ -515,6 +515,20 @@ class LeRobotDataset:
         """Map a global frame index (0..total_frames-1) to ``(episode, frame)``."""
         ep = int(np.searchsorted(self.episode_starts, global_index, side="right") - 1)
         return ep, int(global_index - self.episode_starts[ep])
+
+    def content_digest(self) -> str:
+        """SHA-256 (16 hex digits) of every value of every episode table, images included, in episode and column
+        order. Unlike ``fingerprint`` it reads all the data, and it does not depend on how the parquet files were
+        written (pyarrow version, row groups): two collections agree on it exactly when their tables are equal, so
+        it tells whether a collection on another machine gave the same demonstrations."""
+        h = hashlib.sha256()
+        for ep, path in enumerate(self.parquet_paths):
+            table = self._read_columns(ep, None)
+            for name in sorted(table.column_names):
+                h.update(f"{ep}:{name}:".encode())
+                for value in table[name].to_pylist():
+                    h.update(repr(value).encode())  # repr: bytes exactly, floats by their shortest exact form
+        return h.hexdigest()[:16]
 
     def fingerprint(self) -> str:
         """Hash of the metadata, column mapping, and parquet file sizes: changes when the data changes."""

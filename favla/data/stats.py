@@ -4,6 +4,7 @@
     python -m favla.data.stats --data-dir DIR [--out FILE] [--mode zscore|quantile] [--no-labels]
     python -m favla.data.stats --config demo --data-dir DIR  # the config's label settings, another dataset
     python -m favla.data.stats --data-dir DIR --keys '{"images": {"head": "observation.images.top"}}'  # other layout
+    python -m favla.data.stats --data-dir DIR --digest     # only the content digest: are two collections equal?
 
 Stats go to ``<data_dir>/meta/favla_norm_stats.json`` unless ``--out`` is given; labels to
 ``<data_dir>/meta/favla_labels_<hash>.parquet`` (``favla.data.labels``) with the config's label settings
@@ -77,6 +78,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=pathlib.Path, default=None, help="stats JSON path (default <data>/meta/favla_norm_stats.json)")
     p.add_argument("--mode", choices=normalize.MODES, default="zscore")
     p.add_argument("--no-labels", action="store_true", help="do not compute the force-variance labels")
+    p.add_argument("--digest", action="store_true",
+                   help="print only the dataset's content digest (LeRobotDataset.content_digest) and exit")
     p.add_argument("--keys", default=None, help='column mapping as JSON (DatasetKeys fields), e.g. '
                    '\'{"images": {"head": "observation.images.top"}, "force": "observation.state[7:13]", "force_count": null}\'')
     args = p.parse_args(argv)
@@ -95,7 +98,12 @@ def main(argv: list[str] | None = None) -> int:
     except (json.JSONDecodeError, TypeError) as e:
         p.error(f"--keys: {e}")
     try:
-        summary = run(data_dir, args.out, args.mode, None if args.no_labels else label_cfg, keys)
+        if args.digest:
+            ds = LeRobotDataset(data_dir, keys=keys)
+            summary = {"data_dir": str(data_dir), "episodes": ds.num_episodes, "frames": ds.total_frames,
+                       "content_digest": ds.content_digest()}
+        else:
+            summary = run(data_dir, args.out, args.mode, None if args.no_labels else label_cfg, keys)
     except DatasetError as e:
         print(f"error: {e}{hint if isinstance(e, DatasetNotFoundError) else ''}", file=sys.stderr)
         return 2
