@@ -380,8 +380,12 @@ def main(argv: Sequence[str] | None = None) -> dict:
     if checkpoint is None:
         raise SystemExit("evaluate: give --checkpoint DIR or --config NAME")
     from favla.policy.loading import peek_model_config
+    from favla.training.checkpoint import CheckpointError
 
-    mcfg = peek_model_config(checkpoint, step=args.step)
+    try:
+        mcfg = peek_model_config(checkpoint, step=args.step)
+    except CheckpointError as e:  # a missing / unfinished / foreign dir: one line, not a traceback
+        raise SystemExit(f"evaluate: --checkpoint {e}") from None
     cycle = args.cycle_length or min(8, max(1, mcfg.action_horizon // 2))
     static_n = args.n_max or []
     adaptive = (args.adaptive_n_max or [max(static_n or [cycle])]) if args.adaptive else []

@@ -35,7 +35,7 @@ API (arrays numpy, leading dim B = ``num_worlds``; on MJX the ``state`` object's
   Limits ±1 cm, ±0.05 rad, width [0, 0.08]. A width above 5 cm releases a held object for the rest of the episode.
 
 CLIs: ``python -m sim_tasks.collect`` (LeRobot v2.1 demos), ``python -m sim_tasks.view`` (episode strip/video with
-the force trace), ``python -m sim_tasks.bench`` (throughput), ``python -m sim_tasks.expert_success``.
+the force trace; a trained checkpoint: ``python -m favla.view``), ``python -m sim_tasks.bench`` (throughput), ``python -m sim_tasks.expert_success``.
 See :mod:`sim_tasks.env` (backends, rendering, step semantics), :mod:`sim_tasks.robot` (controller, sensor, grasp),
 :mod:`sim_tasks.mjx_backend` (MJX, contact buffers) and :mod:`sim_tasks.tasks` (each task's physics and rules).
 """

@@ -4,7 +4,9 @@
     python -m sim_tasks.view --task usb --out usb.mp4          # .mp4/.gif: every frame, force plot with a cursor
 
 ``--policy module:function`` loads ``function(obs) -> action f32[1, 7]`` instead of the expert (``obs`` as returned
-by ``env.step``); from Python call :func:`render_episode` with any callable.
+by ``env.step``); from Python call :func:`rollout` with any callable (or ``make_policy(env)``, which builds one
+from the env) and :func:`render_episode`. A trained checkpoint: ``python -m favla.view``. ``.mp4`` needs
+imageio-ffmpeg (``pip install -e .[video]``); ``.png`` and ``.gif`` need nothing more.
 """
 
 from __future__ import annotations
@@ -20,14 +22,35 @@ from sim_tasks.core import add_variant_argument
 from sim_tasks.tasks import TASK_NAMES
 
 
+FORMATS = (".png", ".gif", ".mp4")
+
+
+def check_output(out: str) -> None:
+    """Fail before any simulation when ``out`` cannot be written: unknown extension, or .mp4 without its encoder."""
+    ext = os.path.splitext(out)[1].lower()
+    if ext not in FORMATS:
+        raise SystemExit(f"--out {out}: the extension must be one of {', '.join(FORMATS)} (a strip or a video)")
+    if ext == ".mp4":
+        try:
+            import imageio_ffmpeg  # noqa: F401
+        except ImportError:
+            raise SystemExit(f"--out {out}: .mp4 needs imageio-ffmpeg (pip install -e .[video]); or write a .gif") \
+                from None
+
+
 def rollout(task: str, *, seed: int = 0, variant: str = "default", image_size: int = 128, policy=None,
-            max_steps: int | None = None) -> dict:
-    """Run one episode; returns images [T, 2, h, w, 3], 200 Hz force samples [N, 6] with times, metrics."""
+            make_policy=None, max_steps: int | None = None) -> dict:
+    """Run one episode; returns images [T, 2, h, w, 3], 200 Hz force samples [N, 6] with times, metrics.
+
+    The actor is the task's scripted expert, ``policy(obs) -> action [1, 7]``, or ``make_policy(env)``'s callable
+    (built after the env exists, e.g. a trained policy that needs its instruction and action limits)."""
     from sim_tasks import make_env
     from sim_tasks.experts import make_expert
 
     env = make_env(task, num_worlds=1, backend="cpu", image_size=image_size, variant=variant, render=True)
     state, obs = env.reset(seed)
+    if make_policy is not None:
+        policy = make_policy(env)
     expert = None
     if policy is None:
         expert = make_expert(task)
@@ -72,6 +95,13 @@ def _force_figure(ep, width_px, height_px, cursor=None):
     ax.plot(t, np.linalg.norm(f[:, :3], axis=-1), "k", lw=1.2, label="|F|")
     if cursor is not None:
         ax.axvline(cursor, color="r", lw=1)
+    if ep.get("traces"):  # [(times, values in [0, 1], label)], e.g. a policy's predicted variance and AE-call rate
+        ax2 = ax.twinx()
+        for (tt, v, label), color in zip(ep["traces"], ("tab:purple", "tab:olive", "tab:cyan")):
+            ax2.step(tt, v, where="post", color=color, lw=1.2, label=label)
+        ax2.set_ylim(-0.05, 1.05)
+        ax2.tick_params(labelsize=6)
+        ax2.legend(fontsize=6, loc="upper right")
     m = ep["metrics"]
     ax.set_title(f"{ep['task']}: success={m['success']} failure={m['failure_reason_name']} "
                  f"peak={m['peak_force']:.1f} N", fontsize=8)
@@ -99,7 +129,9 @@ def render_episode(ep: dict, out: str, frames: int = 8) -> str:
         frames_out = []
         for k in range(T):
             top = np.concatenate([imgs[k, 0], imgs[k, 1]], axis=1)
-            plot = np.asarray(Image.fromarray(_force_figure(ep, 2 * w * 3, plot_h * 3, cursor=k / 30)).resize((2 * w, plot_h)))
+            # drawn at >= 480 x 240 px (room for the labels), then fitted under the frames
+            fig = _force_figure(ep, max(2 * w * 3, 480), max(plot_h * 3, 240), cursor=k / 30)
+            plot = np.asarray(Image.fromarray(fig).resize((2 * w, plot_h)))
             frames_out.append(np.concatenate([top, plot], axis=0))
         if ext == ".gif":
             imageio.mimsave(out, frames_out, duration=1 / 30)
@@ -110,8 +142,9 @@ def render_episode(ep: dict, out: str, frames: int = 8) -> str:
     head = np.concatenate([imgs[k, 0] for k in idx], axis=1)
     wrist = np.concatenate([imgs[k, 1] for k in idx], axis=1)
     strip = np.concatenate([head, wrist], axis=0)
-    plot = _force_figure(ep, strip.shape[1], max(200, strip.shape[0] // 2))
-    plot = np.asarray(Image.fromarray(plot).resize((strip.shape[1], plot.shape[0])))
+    plot_w, plot_h = strip.shape[1], max(200, strip.shape[0] // 2)
+    plot = _force_figure(ep, max(plot_w, 480), plot_h)  # room for the labels, then fitted to the strip
+    plot = np.asarray(Image.fromarray(plot).resize((plot_w, plot_h)))
     Image.fromarray(np.concatenate([strip, plot], axis=0)).save(out)
     return out
 
@@ -119,19 +152,27 @@ def render_episode(ep: dict, out: str, frames: int = 8) -> str:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m sim_tasks.view", description=__doc__.split("\n\n")[0])
     p.add_argument("--task", required=True, choices=TASK_NAMES)
-    p.add_argument("--out", required=True, help="output image (PNG)")
+    p.add_argument("--out", required=True, help="output: .png (frame strip + force plot), .gif or .mp4 (every frame)")
     p.add_argument("--seed", type=int, default=0, help="the episode's reset seed")
     add_variant_argument(p)
     p.add_argument("--frames", type=int, default=8, help="evenly spaced frames in the strip (default: 8)")
     p.add_argument("--image-size", type=int, default=128, help="camera images, pixels (default: 128)")
     p.add_argument("--policy", default=None, help="module:function mapping obs -> action [1, 7]")
+    p.add_argument("--max-steps", type=int, default=None, help="cut the episode after this many control steps")
     a = p.parse_args(argv)
+    check_output(a.out)
     os.environ.setdefault("MUJOCO_GL", "egl")
     policy = None
     if a.policy:
-        mod, fn = a.policy.split(":")
-        policy = getattr(importlib.import_module(mod), fn)
-    ep = rollout(a.task, seed=a.seed, variant=a.variant, image_size=a.image_size, policy=policy)
+        mod, sep, fn = a.policy.partition(":")
+        if not sep or not mod or not fn:
+            p.error(f"--policy {a.policy!r}: expected module:function, e.g. mypkg.policies:act")
+        try:
+            policy = getattr(importlib.import_module(mod), fn)
+        except (ImportError, AttributeError) as e:
+            p.error(f"--policy {a.policy!r}: {e}")
+    ep = rollout(a.task, seed=a.seed, variant=a.variant, image_size=a.image_size, policy=policy,
+                 max_steps=a.max_steps)
     render_episode(ep, a.out, frames=a.frames)
     print(f"wrote {a.out}: {len(ep['images'])} frames, metrics {ep['metrics']}")
     return 0

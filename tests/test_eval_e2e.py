@@ -88,6 +88,8 @@ def test_evaluate_config_finds_the_checkpoint_training_wrote(tiny_favla_checkpoi
     with pytest.raises(SystemExit, match=r"config 'gear' has no checkpoint at checkpoints/gear; train it with "
                                          r"`python -m favla\.train --config gear`"):
         evaluate.main(["--config", "gear", "--n-max", "1"])
+    with pytest.raises(SystemExit, match=r"evaluate: --checkpoint .*nowhere: checkpoint directory does not exist"):
+        evaluate.main(["--checkpoint", str(tmp_path / "nowhere"), "--n-max", "1"])
     (tmp_path / "checkpoints").mkdir()
     (tmp_path / "checkpoints" / "gear").symlink_to(tiny_favla_checkpoint["checkpoint"], target_is_directory=True)
     # the checkpoint was found and read: the tiny model's cycle length bounds --n-max

@@ -1,0 +1,61 @@
+"""Episode viewers: ``sim_tasks.view`` (scripted expert or any callable) and ``favla.view`` (a trained checkpoint, with
+its ν̃ / n schedule), written as a .png strip, a .gif and an .mp4 that are read back."""
+
+from __future__ import annotations
+
+import json
+
+import imageio.v3 as iio
+import numpy as np
+import pytest
+from PIL import Image
+
+from favla import evaluate
+from favla import view as favla_view
+from favla.policy.loading import peek_model_config
+from sim_tasks import view as sim_view
+
+
+def test_sim_view_writes_a_strip_a_gif_and_an_mp4(tmp_path, capsys):
+    steps, size = 12, 32
+    for ext in ("png", "gif", "mp4"):
+        out = tmp_path / f"usb.{ext}"
+        assert sim_view.main(["--task", "usb", "--out", str(out), "--image-size", str(size), "--max-steps",
+                              str(steps), "--frames", "4"]) == 0
+        assert f"{steps + 1} frames" in capsys.readouterr().out  # the reset frame + one per control step
+        if ext == "png":
+            w, h = Image.open(out).size
+            assert w == 4 * size and h > 2 * size  # head row, wrist row, force plot
+        else:
+            frames = iio.imread(out, index=None)
+            assert frames.shape == (steps + 1, 2 * size, 2 * size, 3)  # [head | wrist] over the force plot
+    with pytest.raises(SystemExit, match=r"the extension must be one of \.png, \.gif, \.mp4"):
+        sim_view.main(["--task", "usb", "--out", str(tmp_path / "usb.jpg")])
+    with pytest.raises(SystemExit):
+        sim_view.main(["--task", "usb", "--out", str(tmp_path / "x.png"), "--policy", "no_colon"])
+    assert "expected module:function" in capsys.readouterr().err
+
+
+def test_favla_view_replays_the_evaluated_episode_with_its_schedule(tiny_favla_checkpoint, tmp_path):
+    """``favla.view`` runs the evaluation's policy on the evaluation's episode (seed s, one world): the same peak
+    force and success as ``favla.evaluate --trials 1 --num-worlds 1 --seed s``; its traces are the cycles' ν̃ and
+    n / N_max."""
+    ck, steps, seed = str(tiny_favla_checkpoint["checkpoint"]), 16, 2
+    res = favla_view.main(["--checkpoint", ck, "--out", str(tmp_path / "ep.png"), "--n-max", "2",
+                           "--max-steps", str(steps), "--seed", str(seed), "--scale", "3"])
+    ep, records = res["episode"], res["records"]
+    assert res["setting"].label == "adaptive N_max=2"
+    evaluate.main(["--checkpoint", ck, "--trials", "1", "--num-worlds", "1", "--adaptive", "--adaptive-n-max", "2",
+                   "--max-steps", str(steps), "--seed", str(seed), "--json", str(tmp_path / "eval.json")])
+    trial = json.loads((tmp_path / "eval.json").read_text())["settings"]["adaptive N_max=2"]["per_trial"]
+    assert trial["peak_force"] == [ep["metrics"]["peak_force"]]
+    assert trial["success"] == [ep["metrics"]["success"]]
+    (t_nu, nu, _), (t_n, n, _) = ep["traces"]
+    assert len(nu) == len(records) + 1 and np.all((0 <= nu) & (nu <= 1))
+    np.testing.assert_array_equal(n[:-1], [int(r.n[0]) / 2 for r in records])
+    np.testing.assert_array_equal(nu[:-1], np.array([r.nu[0] for r in records], np.float32).astype(float))
+    size = 3 * peek_model_config(ck).image_size  # the policy's own frames, enlarged 3x
+    assert ep["images"].shape[2:4] == (size, size) and Image.open(tmp_path / "ep.png").size[0] == 8 * size
+    with pytest.raises(SystemExit, match="view: --checkpoint .*nowhere: checkpoint directory does not exist"):
+        favla_view.main(["--checkpoint", str(tmp_path / "nowhere"), "--out", str(tmp_path / "x.png")])
+
