@@ -79,24 +79,18 @@ def main(argv: list[str] | None = None) -> dict:
     n = static if static is not None else args.n_max
     if not 1 <= n <= cycle:
         p.error(f"--n-max/--static-n value {n} must be in [1, cycle length {cycle}]")
-    (setting,) = make_settings([static] if static is not None else [], [] if static is not None else [n],
-                               cycle_length=cycle, seed=args.seed)
-    held = {}
+    static_n, adaptive_n_max = ([static], []) if static is not None else ([], [n])
+    (setting,) = make_settings(static_n, adaptive_n_max, cycle_length=cycle, seed=args.seed)
+    policies = []
 
-    def build(env):
-        policy = held["policy"] = make_policy(setting.runtime, env)
-
-        def act(obs):
-            if "started" not in held:
-                policy.reset(obs, episode_seed=args.seed)
-                held["started"] = True
-            return policy.step(obs)
-
-        return act
+    def build(env, obs):  # as favla.evaluate's rollout_batch: the episode's noise stream is its reset seed
+        policies.append(make_policy(setting.runtime, env))
+        policies[0].reset(obs, episode_seed=args.seed)
+        return policies[0].step
 
     ep = sim_view.rollout(task, seed=args.seed, variant=args.variant, image_size=cfg.image_size,
                           make_policy=build, max_steps=args.max_steps)
-    records = held["policy"].records
+    records = policies[0].records
     ep["traces"] = schedule_traces(records, n, cycle)
     ep["task"] = f"{task} / {pathlib.Path(checkpoint).name} [{setting.label}]"
     scale = args.scale or max(1, -(-128 // cfg.image_size))

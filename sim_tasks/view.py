@@ -4,8 +4,8 @@
     python -m sim_tasks.view --task usb --out usb.mp4          # .mp4/.gif: every frame, force plot with a cursor
 
 ``--policy module:function`` loads ``function(obs) -> action f32[1, 7]`` instead of the expert (``obs`` as returned
-by ``env.step``); from Python call :func:`rollout` with any callable (or ``make_policy(env)``, which builds one
-from the env) and :func:`render_episode`. A trained checkpoint: ``python -m favla.view``. ``.mp4`` needs
+by ``env.step``); from Python call :func:`rollout` with any callable (or ``make_policy(env, obs)``, which builds
+one after the reset) and :func:`render_episode`. A trained checkpoint: ``python -m favla.view``. ``.mp4`` needs
 imageio-ffmpeg (``pip install -e .[video]``); ``.png`` and ``.gif`` need nothing more.
 """
 
@@ -42,15 +42,16 @@ def rollout(task: str, *, seed: int = 0, variant: str = "default", image_size: i
             make_policy=None, max_steps: int | None = None) -> dict:
     """Run one episode; returns images [T, 2, h, w, 3], 200 Hz force samples [N, 6] with times, metrics.
 
-    The actor is the task's scripted expert, ``policy(obs) -> action [1, 7]``, or ``make_policy(env)``'s callable
-    (built after the env exists, e.g. a trained policy that needs its instruction and action limits)."""
+    The actor is the task's scripted expert, ``policy(obs) -> action [1, 7]``, or ``make_policy(env, obs)``'s
+    callable, built after the reset (a trained policy needs the env's instruction and action limits, and starts its
+    episode from the first observation)."""
     from sim_tasks import make_env
     from sim_tasks.experts import make_expert
 
     env = make_env(task, num_worlds=1, backend="cpu", image_size=image_size, variant=variant, render=True)
     state, obs = env.reset(seed)
     if make_policy is not None:
-        policy = make_policy(env)
+        policy = make_policy(env, obs)
     expert = None
     if policy is None:
         expert = make_expert(task)
