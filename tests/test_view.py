@@ -16,6 +16,9 @@ from favla.policy.loading import peek_model_config
 from sim_tasks import view as sim_view
 
 
+# imageio-ffmpeg starts ffmpeg through subprocess (fork + exec at once, no Python runs in the child), which JAX's
+# fork hook warns about all the same.
+@pytest.mark.filterwarnings(r"ignore:os\.fork\(\) was called:RuntimeWarning")
 def test_sim_view_writes_a_strip_a_gif_and_an_mp4(tmp_path, capsys):
     steps, size = 12, 32
     for ext in ("png", "gif", "mp4"):
