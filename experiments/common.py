@@ -40,6 +40,7 @@ enable_compilation_cache()  # every script reuses compiled train steps / policie
 
 from favla.evaluate import Setting, git_commit, machine_info, make_settings, run_evaluation  # noqa: E402
 from favla.policy import report  # noqa: E402
+from favla.policy.config import default_cycle_length  # noqa: E402
 
 TASKS = ("usb", "gear", "box", "wipe")
 # Paper trial counts (Experiments, "Evaluation Metrics").
@@ -172,7 +173,7 @@ def cycle_length(args, variant_task=("gear", "favla")) -> int:
     from favla.policy.loading import peek_model_config
 
     mc = peek_model_config(checkpoint_for(args, *variant_task))
-    return min(8, max(1, mc.action_horizon // 2))
+    return default_cycle_length(mc.action_horizon)
 
 
 def static_setting(args, n: int, cycle: int) -> Setting:

@@ -156,8 +156,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     t0 = time.time()
     _log("== 3/3 evaluate: adaptive vs static n=1 ==")
     from favla.evaluate import make_settings, run_evaluation
+    from favla.policy.config import default_cycle_length
 
-    cycle = min(8, model_cfg.action_horizon // 2)
+    cycle = default_cycle_length(model_cfg.action_horizon)
     n_max = min(args.n_max, cycle)
     settings = make_settings([1], [n_max], cycle_length=cycle, seed=args.seed)
     res = run_evaluation(checkpoint=ckpt, settings=settings, task=tc.task, trials=args.trials,

@@ -35,7 +35,7 @@ import numpy as np
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from favla.policy import report  # noqa: E402
-from favla.policy.config import RuntimeConfig  # noqa: E402
+from favla.policy.config import RuntimeConfig, default_cycle_length  # noqa: E402
 from favla.policy.record import stack_cycles  # noqa: E402
 from favla.policy.stats import summarize_setting  # noqa: E402
 from favla.xla_options import PRESETS, preset_arg  # noqa: E402
@@ -263,6 +263,26 @@ def machine_info() -> dict:
     return host_info()
 
 
+def resolve_checkpoint(config: str | None, checkpoint: str | None, task: str | None, *, prog: str
+                       ) -> tuple[str, str | None]:
+    """``(checkpoint, task)`` from the CLIs' ``--config`` / ``--checkpoint`` / ``--task``: a config names where
+    ``python -m favla.train --config NAME`` writes (./checkpoints/NAME by default) and its task; explicit flags win.
+    Exits with the command that trains the missing checkpoint."""
+    if config is not None:
+        import configs
+
+        tc = configs.get_config(config)
+        task = task or tc.task
+        if checkpoint is None:
+            checkpoint = str(tc.resolved_checkpoint_dir)
+            if not pathlib.Path(checkpoint).is_dir():
+                raise SystemExit(f"{prog}: config {config!r} has no checkpoint at {checkpoint}; train it with "
+                                 f"`python -m favla.train --config {config}` or give --checkpoint DIR")
+    if checkpoint is None:
+        raise SystemExit(f"{prog}: give --checkpoint DIR or --config NAME")
+    return checkpoint, task
+
+
 def trained_on(checkpoint: str | os.PathLike, step: int | None = None) -> dict | None:
     """The machine that trained ``checkpoint`` (None for checkpoints written before it was recorded)."""
     from favla.training.checkpoint import read_config
@@ -365,20 +385,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
 
     enable_compilation_cache()
     args = build_parser().parse_args(argv)
-    checkpoint = args.checkpoint
-    task = args.task
-    if args.config is not None:
-        import configs
-
-        tc = configs.get_config(args.config)
-        task = task or tc.task
-        if checkpoint is None:  # where `python -m favla.train --config NAME` writes (./checkpoints/NAME by default)
-            checkpoint = str(tc.resolved_checkpoint_dir)
-            if not pathlib.Path(checkpoint).is_dir():
-                raise SystemExit(f"evaluate: config {args.config!r} has no checkpoint at {checkpoint}; train it with "
-                                 f"`python -m favla.train --config {args.config}` or give --checkpoint DIR")
-    if checkpoint is None:
-        raise SystemExit("evaluate: give --checkpoint DIR or --config NAME")
+    checkpoint, task = resolve_checkpoint(args.config, args.checkpoint, args.task, prog="evaluate")
     from favla.policy.loading import peek_model_config
     from favla.training.checkpoint import CheckpointError
 
@@ -386,7 +393,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
         mcfg = peek_model_config(checkpoint, step=args.step)
     except CheckpointError as e:  # a missing / unfinished / foreign dir: one line, not a traceback
         raise SystemExit(f"evaluate: --checkpoint {e}") from None
-    cycle = args.cycle_length or min(8, max(1, mcfg.action_horizon // 2))
+    cycle = args.cycle_length or default_cycle_length(mcfg.action_horizon)
     static_n = args.n_max or []
     adaptive = (args.adaptive_n_max or [max(static_n or [cycle])]) if args.adaptive else []
     for n in list(static_n) + list(adaptive):

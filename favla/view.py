@@ -56,25 +56,18 @@ def main(argv: list[str] | None = None) -> dict:
     sim_view.check_output(args.out)
     os.environ.setdefault("MUJOCO_GL", "egl")
 
-    from favla.evaluate import make_settings, policy_factory
+    from favla.evaluate import make_settings, policy_factory, resolve_checkpoint
+    from favla.policy.config import default_cycle_length
     from favla.training.checkpoint import CheckpointError
 
-    checkpoint, task = args.checkpoint, args.task
-    if args.config is not None:
-        import configs
-
-        tc = configs.get_config(args.config)
-        task = task or tc.task
-        checkpoint = checkpoint or str(tc.resolved_checkpoint_dir)
-    if checkpoint is None:
-        p.error("give --checkpoint DIR or --config NAME")
+    checkpoint, task = resolve_checkpoint(args.config, args.checkpoint, args.task, prog="view")
     try:
         make_policy, parts = policy_factory(checkpoint, step=args.step)
     except CheckpointError as e:
         raise SystemExit(f"view: --checkpoint {e}") from None
     cfg = parts.model_cfg
     task = task or parts.train_cfg.task
-    cycle = args.cycle_length or min(8, max(1, cfg.action_horizon // 2))
+    cycle = args.cycle_length or default_cycle_length(cfg.action_horizon)
     static = args.static_n if args.static_n is not None else (None if cfg.has_variance_head else 1)
     n = static if static is not None else args.n_max
     if not 1 <= n <= cycle:

@@ -82,14 +82,17 @@ def rollout(task: str, *, seed: int = 0, variant: str = "default", image_size: i
             "metrics": m, "task": task, "instruction": env.instruction}
 
 
-def _force_figure(ep, width_px, height_px, cursor=None):
+def _force_figure(ep, width_px, height_px, cursor=None, supersample=1):
+    """The force plot as an RGB image of exactly ``width_px`` x ``height_px``: drawn ``supersample`` times larger
+    and at least 480 x 200 px (room for the labels), then fitted."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from PIL import Image
 
     dpi = 100
-    fig, ax = plt.subplots(figsize=(width_px / dpi, height_px / dpi), dpi=dpi)
+    fig, ax = plt.subplots(figsize=(max(width_px * supersample, 480) / dpi, max(height_px * supersample, 200) / dpi), dpi=dpi)
     f, t = ep["force"], ep["force_t"]
     for j, name in enumerate(["fx", "fy", "fz"]):
         ax.plot(t, f[:, j], lw=1, label=name)
@@ -114,7 +117,7 @@ def _force_figure(ep, width_px, height_px, cursor=None):
     fig.canvas.draw()
     img = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
     plt.close(fig)
-    return img
+    return np.asarray(Image.fromarray(img).resize((width_px, height_px)))
 
 
 def render_episode(ep: dict, out: str, frames: int = 8) -> str:
@@ -130,9 +133,7 @@ def render_episode(ep: dict, out: str, frames: int = 8) -> str:
         frames_out = []
         for k in range(T):
             top = np.concatenate([imgs[k, 0], imgs[k, 1]], axis=1)
-            # drawn at >= 480 x 240 px (room for the labels), then fitted under the frames
-            fig = _force_figure(ep, max(2 * w * 3, 480), max(plot_h * 3, 240), cursor=k / 30)
-            plot = np.asarray(Image.fromarray(fig).resize((2 * w, plot_h)))
+            plot = _force_figure(ep, 2 * w, plot_h, cursor=k / 30, supersample=3)
             frames_out.append(np.concatenate([top, plot], axis=0))
         if ext == ".gif":
             imageio.mimsave(out, frames_out, duration=1 / 30)
@@ -143,9 +144,7 @@ def render_episode(ep: dict, out: str, frames: int = 8) -> str:
     head = np.concatenate([imgs[k, 0] for k in idx], axis=1)
     wrist = np.concatenate([imgs[k, 1] for k in idx], axis=1)
     strip = np.concatenate([head, wrist], axis=0)
-    plot_w, plot_h = strip.shape[1], max(200, strip.shape[0] // 2)
-    plot = _force_figure(ep, max(plot_w, 480), plot_h)  # room for the labels, then fitted to the strip
-    plot = np.asarray(Image.fromarray(plot).resize((plot_w, plot_h)))
+    plot = _force_figure(ep, strip.shape[1], max(200, strip.shape[0] // 2))
     Image.fromarray(np.concatenate([strip, plot], axis=0)).save(out)
     return out
 

@@ -71,11 +71,12 @@ def main(argv=None) -> dict:
     import sim_tasks
     from favla.evaluate import git_commit, machine_info, make_settings, rollout_batch
     from favla.policy import report
+    from favla.policy.config import default_cycle_length
     from favla.policy.loading import load_policy_parts
 
     parts = load_policy_parts(args.checkpoint) if args.checkpoint else random_parts(args.model, args.seed)
     cfg = parts.model_cfg
-    cycle = args.cycle_length or min(8, max(1, cfg.action_horizon // 2))
+    cycle = args.cycle_length or default_cycle_length(cfg.action_horizon)
     static_n = [int(s.split(":")[1]) for s in args.settings if s.startswith("static:")]
     adaptive = [int(s.split(":")[1]) for s in args.settings if s.startswith("adaptive:")]
     if adaptive and not cfg.has_variance_head:

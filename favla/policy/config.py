@@ -94,3 +94,9 @@ class RuntimeConfig:
         """Short human label, e.g. ``adaptive(N_max=4)`` or ``static(n=2)`` (+ ``, no-ens``)."""
         base = f"adaptive(N_max={self.n_max})" if self.mode == "adaptive" else f"static(n={self.static_n})"
         return base if self.temporal_ensemble else base + ", no-ens"
+
+
+def default_cycle_length(action_horizon: int) -> int:
+    """The visual cycle a model is run with unless one is given: min(8, H/2) control steps, so every step is
+    covered by the chunks of at least two cycles (temporal ensembling has something to blend)."""
+    return min(8, max(1, int(action_horizon) // 2))
