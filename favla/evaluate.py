@@ -1,11 +1,14 @@
 """Closed-loop batched evaluation of a trained policy in the sim, over inference settings.
 
-    python -m favla.evaluate --config gear --checkpoint DIR --trials 100 --n-max 1 2 4 8 --adaptive --json OUT
+    python -m favla.evaluate --config gear --checkpoint DIR --trials 100 --static-n 1 2 4 --n-max 2 4 8 --json OUT
 
-Settings: every value of ``--n-max`` gives a STATIC setting with n = that many AE calls per visual cycle
-(``static(n=1)`` is plain chunked execution); ``--adaptive`` adds the force-adaptive setting with
-N_max = ``--adaptive-n-max`` (default: the largest ``--n-max``; several values allowed). Values above the cycle length
-are rejected (at most one AE call per control step). ``--no-ensemble`` turns the ACT temporal ensemble off.
+Settings (the same flags as ``favla.view`` and the ``experiments`` scripts): every value of ``--static-n`` gives a
+STATIC setting with n = that many AE calls per visual cycle (``static n=1`` is plain chunked execution; default 1);
+every value of ``--n-max`` gives a FORCE-ADAPTIVE setting with that N_max (default: N_max = 4 for a model with a
+variance head, none otherwise). ``--static-n`` / ``--n-max`` with no values leave that kind out. Values above the
+cycle length are rejected (at most one AE call per control step; the cycle is min(8, H/2) unless
+``--cycle-length`` says otherwise: 4 for the tiny models' H = 8). ``--no-ensemble`` turns the ACT temporal ensemble
+off. A sweep over N_max: ``--static-n --n-max 1 2 4 8``.
 
 Episodes: trials are split into batches of ``--num-worlds`` worlds; batch j resets the env with seed
 ``--seed + j``, so every setting and every checkpoint sees exactly the same randomized initial states. The per-cycle
@@ -26,6 +29,8 @@ import dataclasses
 import datetime
 import os
 import pathlib
+import shlex
+import sys
 import time
 from typing import Any, Callable, Sequence
 
@@ -39,7 +44,7 @@ from favla.policy.config import RuntimeConfig, default_cycle_length  # noqa: E40
 from favla.policy.record import stack_cycles  # noqa: E402
 from favla.policy.stats import summarize_setting  # noqa: E402
 from favla.xla_options import PRESETS, preset_arg  # noqa: E402
-from sim_tasks.core import add_variant_argument  # noqa: E402
+from sim_tasks.core import add_variant_argument, positive_int  # noqa: E402
 
 
 @dataclasses.dataclass(frozen=True)
@@ -104,6 +109,8 @@ def rollout_batch(env, policy, *, seed: int, max_steps: int | None = None, trace
         policy._warm = True
     policy.reset(obs, episode_seed=seed)
     T = int(max_steps if max_steps is not None else env.max_episode_steps)
+    if T < 1:
+        raise ValueError(f"rollout_batch: max_steps must be >= 1, got {T}")
     b = np.asarray(obs["state"]).shape[0]
     done_at = np.full(b, T, np.int64)
     forces, counts, frame_latest = [], [], []
@@ -233,6 +240,7 @@ def evaluate_setting(make_env: Callable[[int], Any], make_policy: Callable[[Runt
         "per_trial": {"success": cat["success"], "peak_force": cat["peak_force"],
                       "failure_reason": cat["failure_reason"], "steps": cat["steps"],
                       "ae_calls_per_cycle": cat["ae"], "ae_calls_per_episode": cat["ae_ep"]},
+        "failure_code_names": failure_names,  # per_trial.failure_reason's codes by name (0 = "none")
     })
     return {"summary": summary, "trace_result": traces}
 
@@ -268,10 +276,15 @@ def resolve_checkpoint(config: str | None, checkpoint: str | None, task: str | N
     """``(checkpoint, task)`` from the CLIs' ``--config`` / ``--checkpoint`` / ``--task``: a config names where
     ``python -m favla.train --config NAME`` writes (./checkpoints/NAME by default) and its task; explicit flags win.
     Exits with the command that trains the missing checkpoint."""
+    check_task(task, prog)
     if config is not None:
         import configs
+        from favla.training.config import ConfigError
 
-        tc = configs.get_config(config)
+        try:
+            tc = configs.get_config(config)
+        except ConfigError as e:
+            raise SystemExit(f"{prog}: --{e}") from None
         task = task or tc.task
         if checkpoint is None:
             checkpoint = str(tc.resolved_checkpoint_dir)
@@ -283,11 +296,13 @@ def resolve_checkpoint(config: str | None, checkpoint: str | None, task: str | N
     return checkpoint, task
 
 
-def trained_on(checkpoint: str | os.PathLike, step: int | None = None) -> dict | None:
-    """The machine that trained ``checkpoint`` (None for checkpoints written before it was recorded)."""
+def trained_on(checkpoint: str | os.PathLike, step: int | None = None) -> tuple[int, dict | None]:
+    """(the step read, the machine that trained ``checkpoint``: None for checkpoints written before it was
+    recorded)."""
     from favla.training.checkpoint import read_config
 
-    return read_config(checkpoint, step)[1].get("trained_on")
+    step, stored = read_config(checkpoint, step)
+    return step, stored.get("trained_on")
 
 
 def run_evaluation(
@@ -295,9 +310,12 @@ def run_evaluation(
     num_worlds: int = 25, seed: int = 0, backend: str = "cpu", image_size: int | None = None,
     variant: str = "default", max_steps: int | None = None, trace: bool = False, out_json: str | os.PathLike | None,
     title: str | None = None, log: Callable[[str], None] = print, step: int | None = None,
-    make_env: Callable[[int], Any] | None = None,
+    make_env: Callable[[int], Any] | None = None, command: str | None = None,
 ) -> dict[str, Any]:
-    """Evaluate ``checkpoint`` under every setting; write JSON / markdown / plots when ``out_json`` is given."""
+    """Evaluate ``checkpoint`` under every setting; write JSON / markdown / plots when ``out_json`` is given.
+
+    The JSON records what reproduces it: the checkpoint step read, the task, scene variant, trials, seed, step cap
+    and ``command`` (the CLI's command line) next to the commit and the evaluating / training machines."""
     import sim_tasks
 
     make_policy, parts = policy_factory(checkpoint, step=step)
@@ -320,11 +338,13 @@ def run_evaluation(
         sm = r["summary"]
         log(f"  {s.label}: success {report.fmt_rate(sm)}, peak force {report.fmt_force(sm)} N, "
             f"AE calls/cycle {sm['ae_calls_per_cycle_mean']:.2f}, {sm['episodes_per_min']:.1f} episodes/min")
+    step_read, trainer_machine = trained_on(checkpoint, step)
     out = {
-        "task": task, "checkpoint": str(checkpoint), "model": parts.model_name, "trials": trials,
-        "num_worlds": num_worlds, "seed": seed, "backend": backend, "image_size": size,
-        "commit": git_commit(), "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "machine": machine_info(), "trained_on": trained_on(checkpoint, step), "settings": results,
+        "task": task, "variant": variant, "checkpoint": str(checkpoint), "step": step_read, "model": parts.model_name,
+        "trials": trials, "num_worlds": num_worlds, "seed": seed, "max_steps": max_steps, "backend": backend,
+        "image_size": size, "command": command, "commit": git_commit(),
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "machine": machine_info(), "trained_on": trainer_machine, "settings": results,
     }
     table = report.settings_table(results)
     out["markdown"] = table
@@ -332,7 +352,9 @@ def run_evaluation(
         out_json = pathlib.Path(out_json)
         stem = out_json.with_suffix("")
         report.write_json(out_json, out)
-        head = f"## {title or f'{task}: {parts.model_name}'}\n\n{trials} trials per setting, seed {seed}.\n\n"
+        cap = f", episodes capped at {max_steps} control steps (unfinished: cut by the cap)" if max_steps else ""
+        head = (f"## {title or f'{task}: {parts.model_name}'}\n\n{trials} trials per setting, seed {seed}, "
+                f"checkpoint step {step_read}{cap}.\n\n")
         report.write_text_atomic(out_json.with_suffix(".md"), head + table)
         report.plot_success(results, f"{stem}_success.png", title=f"{task}: success rate (95% Wilson CI)")
         report.plot_peak_force(results, f"{stem}_peak_force.png", title=f"{task}: average peak contact force")
@@ -341,6 +363,25 @@ def run_evaluation(
             report.write_json(f"{stem}_trace.json", trace_data)
     out["trace"] = trace_data
     return out
+
+
+class _Removed(argparse.Action):
+    """A flag that was renamed: fail with the new spelling instead of argparse's bare "unrecognized arguments"."""
+
+    def __init__(self, option_strings, dest, hint: str = "", **kw):
+        super().__init__(option_strings, dest, **kw)
+        self.hint = hint
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        parser.error(f"{option_string} was removed: {self.hint}")
+
+
+def check_task(task: str | None, prog: str) -> None:
+    """Exit with the known names for an unknown ``--task`` (before any checkpoint is loaded)."""
+    from sim_tasks.tasks import TASK_NAMES
+
+    if task is not None and task not in TASK_NAMES:
+        raise SystemExit(f"{prog}: --task {task!r} unknown; expected one of {', '.join(TASK_NAMES)}")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -353,15 +394,19 @@ def build_parser() -> argparse.ArgumentParser:
                    "./checkpoints/<config> unless it sets checkpoint_dir)")
     p.add_argument("--step", type=int, default=None, help="checkpoint step (default: latest)")
     p.add_argument("--task", default=None, help="sim task (default: the checkpoint's training task)")
-    p.add_argument("--trials", type=int, default=100, help="seeded episodes per setting (default: 100)")
-    p.add_argument("--num-worlds", type=int, default=25, help="worlds per batched rollout")
-    p.add_argument("--n-max", type=int, nargs="*", default=[1], help="static settings: n AE calls per cycle")
-    p.add_argument("--adaptive", action="store_true", help="add the force-adaptive setting")
-    p.add_argument("--adaptive-n-max", type=int, nargs="+", default=None,
-                   help="N_max of the adaptive setting(s) (default: max of --n-max)")
-    p.add_argument("--cycle-length", type=int, default=None,
+    p.add_argument("--trials", type=positive_int, default=100, help="seeded episodes per setting (default: 100)")
+    p.add_argument("--num-worlds", type=positive_int, default=25, help="worlds per batched rollout")
+    p.add_argument("--static-n", type=positive_int, nargs="*", default=None,
+                   help="static settings: n AE calls per cycle, one setting per value (default: 1)")
+    p.add_argument("--n-max", type=positive_int, nargs="*", default=None,
+                   help="force-adaptive settings: N_max, one setting per value (default: 4 where the model has a "
+                        "variance head)")
+    for old, hint in (("--adaptive", "the adaptive settings are --n-max's values now"),
+                      ("--adaptive-n-max", "give the N_max values to --n-max (and the static n to --static-n)")):
+        p.add_argument(old, nargs="*", action=_Removed, hint=hint, help=argparse.SUPPRESS)
+    p.add_argument("--cycle-length", type=positive_int, default=None,
                    help="control steps per visual cycle (default: min(8, H/2): each step is covered by chunks of >= 2 cycles)")
-    p.add_argument("--execution-horizon", type=int, default=None,
+    p.add_argument("--execution-horizon", type=positive_int, default=None,
                    help="leading actions of each chunk that may be executed or ensembled (default: the model's H)")
     p.add_argument("--no-ensemble", action="store_true", help="execute the newest chunk (no temporal ensemble)")
     p.add_argument("--ensemble-m", type=float, default=0.01,
@@ -374,7 +419,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="physics: MuJoCo C in threads (cpu, default) or MJX (mjx_jax / mjx_warp, for GPUs)")
     p.add_argument("--image-size", type=int, default=None, help="render size (default: the model's image size)")
     add_variant_argument(p)
-    p.add_argument("--max-steps", type=int, default=None, help="cap on control steps per episode")
+    p.add_argument("--max-steps", type=positive_int, default=None, help="cap on control steps per episode")
     p.add_argument("--trace", action="store_true", help="write the frequency-trace figure (adaptive setting)")
     p.add_argument("--json", default=None, help="output JSON path (default: runs/eval/<name>.json)")
     return p
@@ -384,7 +429,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
     from favla.cache import enable_compilation_cache
 
     enable_compilation_cache()
-    args = build_parser().parse_args(argv)
+    argv_list = list(sys.argv[1:] if argv is None else argv)
+    args = build_parser().parse_args(argv_list)
     checkpoint, task = resolve_checkpoint(args.config, args.checkpoint, args.task, prog="evaluate")
     from favla.policy.loading import peek_model_config
     from favla.training.checkpoint import CheckpointError
@@ -394,23 +440,33 @@ def main(argv: Sequence[str] | None = None) -> dict:
     except CheckpointError as e:  # a missing / unfinished / foreign dir: one line, not a traceback
         raise SystemExit(f"evaluate: --checkpoint {e}") from None
     cycle = args.cycle_length or default_cycle_length(mcfg.action_horizon)
-    static_n = args.n_max or []
-    adaptive = (args.adaptive_n_max or [max(static_n or [cycle])]) if args.adaptive else []
-    for n in list(static_n) + list(adaptive):
-        if not 1 <= n <= cycle:
-            raise SystemExit(f"evaluate: --n-max/--adaptive-n-max value {n} must be in [1, cycle length {cycle}]")
+    static_n = [1] if args.static_n is None else args.static_n
+    adaptive = ([min(4, cycle)] if mcfg.has_variance_head else []) if args.n_max is None else args.n_max
+    for flag, values in (("--static-n", static_n), ("--n-max", adaptive)):
+        for n in values:
+            if not 1 <= n <= cycle:
+                raise SystemExit(f"evaluate: {flag} value {n} must be in [1, cycle length {cycle}]")
     if adaptive and not mcfg.has_variance_head:
-        raise SystemExit(f"evaluate: --adaptive needs a model with a variance head; {mcfg.name} has none")
-    settings = make_settings(static_n, adaptive, cycle_length=cycle, execution_horizon=args.execution_horizon,
-                             temporal_ensemble=not args.no_ensemble, ensemble_m=args.ensemble_m, seed=args.seed,
-                             compiler_options=args.compiler_options)
+        raise SystemExit(f"evaluate: --n-max (force-adaptive settings) needs a model with a variance head; "
+                         f"{mcfg.name} has none (use --static-n)")
+    try:
+        settings = make_settings(static_n, adaptive, cycle_length=cycle, execution_horizon=args.execution_horizon,
+                                 temporal_ensemble=not args.no_ensemble, ensemble_m=args.ensemble_m, seed=args.seed,
+                                 compiler_options=args.compiler_options)
+    except ValueError as e:  # RuntimeConfig's range checks (execution horizon against the cycle, ensemble_m)
+        raise SystemExit(f"evaluate: {e}") from None
     if not settings:
-        raise SystemExit("evaluate: no settings (give --n-max and/or --adaptive)")
+        raise SystemExit("evaluate: no settings (give values to --static-n and/or --n-max)")
+    try:
+        settings[0].runtime.horizon(mcfg.action_horizon)
+    except ValueError as e:
+        raise SystemExit(f"evaluate: {e}") from None
     out_json = args.json or f"runs/eval/{args.config or pathlib.Path(checkpoint).name}.json"
     res = run_evaluation(checkpoint=checkpoint, settings=settings, task=task, trials=args.trials,
                          num_worlds=min(args.num_worlds, args.trials), seed=args.seed, backend=args.backend,
                          image_size=args.image_size, variant=args.variant, max_steps=args.max_steps,
-                         trace=args.trace, out_json=out_json, step=args.step)
+                         trace=args.trace, out_json=out_json, step=args.step,
+                         command=shlex.join(["python", "-m", "favla.evaluate", *argv_list]))
     print()
     print(res["markdown"])
     print(f"wrote {out_json} (+ .md, plots)")

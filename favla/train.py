@@ -70,17 +70,19 @@ def main(argv: list[str] | None = None) -> int:
         print(config_table())
         return 0
     enable_compilation_cache()
+    from favla.data.lerobot import DatasetError
     from favla.training import data as tdata
     from favla.training.trainer import train
 
     try:
         result = train(cfg)
-    except (ConfigError, tdata.MissingDatasetError) as e:
+    except (ConfigError, tdata.MissingDatasetError, DatasetError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     last = result.history[-1] if result.history else {}
     summary = ", ".join(f"{k}={last[k]:.4g}" for k in ("loss", "action_loss", "variance_loss") if k in last)
-    summary = f" ({summary})" if summary else " (no steps left to run)"  # e.g. --resume of a finished run
+    # the last step's own losses (the progress bar and wandb show means over each log interval)
+    summary = f" (last step: {summary})" if summary else " (no steps left to run)"  # e.g. --resume of a finished run
     print(f"done: {cfg.name} step {int(result.state.step)}{summary}; checkpoints in {result.checkpoint_dir}")
     return 0
 

@@ -34,7 +34,7 @@ def schedule_traces(records, n_max: int, cycle_length: int) -> list[tuple[np.nda
 
 def main(argv: list[str] | None = None) -> dict:
     from sim_tasks import view as sim_view
-    from sim_tasks.core import add_variant_argument
+    from sim_tasks.core import add_variant_argument, positive_int
 
     p = argparse.ArgumentParser(prog="python -m favla.view", description=__doc__.split("\n\n")[0])
     p.add_argument("--checkpoint", help="checkpoint directory written by favla.train")
@@ -44,13 +44,13 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--task", default=None, help="sim task (default: the checkpoint's training task)")
     add_variant_argument(p)
     p.add_argument("--seed", type=int, default=0, help="the episode's reset seed (also the policy noise stream)")
-    p.add_argument("--n-max", type=int, default=4, help="N_max of adaptive inference (default 4)")
-    p.add_argument("--static-n", type=int, default=None,
+    p.add_argument("--n-max", type=positive_int, default=4, help="N_max of adaptive inference (default 4)")
+    p.add_argument("--static-n", type=positive_int, default=None,
                    help="static n AE calls per cycle instead of adaptive (models without a variance head: 1)")
-    p.add_argument("--cycle-length", type=int, default=None, help="control steps per visual cycle (as evaluate)")
-    p.add_argument("--max-steps", type=int, default=None, help="cut the episode after this many control steps")
-    p.add_argument("--frames", type=int, default=8, help="frames in a .png strip (default 8)")
-    p.add_argument("--scale", type=int, default=None,
+    p.add_argument("--cycle-length", type=positive_int, default=None, help="control steps per visual cycle (as evaluate)")
+    p.add_argument("--max-steps", type=positive_int, default=None, help="cut the episode after this many control steps")
+    p.add_argument("--frames", type=positive_int, default=8, help="frames in a .png strip (default 8)")
+    p.add_argument("--scale", type=positive_int, default=None,
                    help="enlarge frames by this integer factor (default: to at least 128 px)")
     args = p.parse_args(argv)
     sim_view.check_output(args.out)

@@ -31,7 +31,7 @@ import time
 
 import numpy as np
 
-from sim_tasks.core import add_variant_argument
+from sim_tasks.core import add_variant_argument, positive_int
 from sim_tasks.tasks import TASK_NAMES
 
 STATE_NAMES = ["x", "y", "z", "roll", "pitch", "yaw", "gripper"]
@@ -322,12 +322,12 @@ def collect(task: str, episodes: int, out, *, seed: int = 0, image_size: int = 9
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m sim_tasks.collect", description=__doc__.split("\n\n")[0])
     p.add_argument("--task", required=True, choices=TASK_NAMES)
-    p.add_argument("--episodes", type=int, required=True, help="successful demonstrations to write")
+    p.add_argument("--episodes", type=positive_int, required=True, help="successful demonstrations to write")
     p.add_argument("--out", required=True, help="dataset root (LeRobot v2.1 layout)")
     p.add_argument("--seed", type=int, default=0, help="dataset seed: attempt a runs from seed * 100003 + a (default: 0)")
-    p.add_argument("--image-size", type=int, default=96, help="square camera images, pixels (default: 96)")
+    p.add_argument("--image-size", type=positive_int, default=96, help="square camera images, pixels (default: 96)")
     add_variant_argument(p)
-    p.add_argument("--workers", type=int, default=1, help="processes stepping episodes in parallel (default: 1)")
+    p.add_argument("--workers", type=positive_int, default=1, help="processes stepping episodes in parallel (default: 1)")
     p.add_argument("--keep-failed", action="store_true", help="also write the expert's failed episodes")
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset at --out")
     a = p.parse_args(argv)

@@ -23,7 +23,7 @@ import time
 
 import numpy as np
 
-from sim_tasks.core import VARIANTS
+from sim_tasks.core import VARIANTS, positive_int
 from sim_tasks.tasks import TASK_NAMES
 
 
@@ -86,11 +86,11 @@ def machine_info() -> dict:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m sim_tasks.expert_success", description=__doc__.split("\n\n")[0])
-    p.add_argument("--episodes", type=int, default=100, help="seeded episodes per task (default variant)")
+    p.add_argument("--episodes", type=positive_int, default=100, help="seeded episodes per task (default variant)")
     p.add_argument("--tasks", nargs="+", default=list(TASK_NAMES), choices=TASK_NAMES)
     p.add_argument("--variants", nargs="+", default=["default"], choices=VARIANTS)
-    p.add_argument("--variant-episodes", type=int, default=None, help="episodes for non-default variants")
-    p.add_argument("--batch", type=int, default=50, help="worlds stepped together (default: 50)")
+    p.add_argument("--variant-episodes", type=positive_int, default=None, help="episodes for non-default variants")
+    p.add_argument("--batch", type=positive_int, default=50, help="worlds stepped together (default: 50)")
     p.add_argument("--out", default="experiments/results/sim_expert_success", help="writes OUT.json and OUT.md")
     a = p.parse_args(argv)
     rows = []

@@ -18,7 +18,7 @@ import sys
 
 import numpy as np
 
-from sim_tasks.core import add_variant_argument
+from sim_tasks.core import add_variant_argument, positive_int
 from sim_tasks.tasks import TASK_NAMES
 
 
@@ -140,7 +140,7 @@ def render_episode(ep: dict, out: str, frames: int = 8) -> str:
         else:
             imageio.mimsave(out, frames_out, fps=30)
         return out
-    idx = np.linspace(0, T - 1, frames).astype(int)
+    idx = np.linspace(0, T - 1, min(frames, T)).astype(int)  # a short episode: each frame once, not repeated
     head = np.concatenate([imgs[k, 0] for k in idx], axis=1)
     wrist = np.concatenate([imgs[k, 1] for k in idx], axis=1)
     strip = np.concatenate([head, wrist], axis=0)
@@ -155,10 +155,10 @@ def main(argv=None) -> int:
     p.add_argument("--out", required=True, help="output: .png (frame strip + force plot), .gif or .mp4 (every frame)")
     p.add_argument("--seed", type=int, default=0, help="the episode's reset seed")
     add_variant_argument(p)
-    p.add_argument("--frames", type=int, default=8, help="evenly spaced frames in the strip (default: 8)")
-    p.add_argument("--image-size", type=int, default=128, help="camera images, pixels (default: 128)")
+    p.add_argument("--frames", type=positive_int, default=8, help="evenly spaced frames in the strip (default: 8)")
+    p.add_argument("--image-size", type=positive_int, default=128, help="camera images, pixels (default: 128)")
     p.add_argument("--policy", default=None, help="module:function mapping obs -> action [1, 7]")
-    p.add_argument("--max-steps", type=int, default=None, help="cut the episode after this many control steps")
+    p.add_argument("--max-steps", type=positive_int, default=None, help="cut the episode after this many control steps")
     a = p.parse_args(argv)
     check_output(a.out)
     os.environ.setdefault("MUJOCO_GL", "egl")

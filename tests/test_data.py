@@ -190,6 +190,29 @@ def test_content_digest_follows_the_values_not_the_files(tmp_path, ds_path, caps
     assert lerobot.LeRobotDataset(root).content_digest() == ref
 
 
+def test_stats_cli_reads_every_value_and_image(tmp_path, ds_path, capsys):
+    """Opening a dataset checks its schema; ``favla.data.stats`` (via ``verify``) also reads every value and decodes
+    every image, so a corrupt PNG in a valid parquet file fails there, in one line naming file, column and frame,
+    instead of when training first samples that episode. ``--no-verify`` skips the read."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from favla.data import stats as cli
+
+    assert lerobot.LeRobotDataset(ds_path).verify() == lerobot.LeRobotDataset(ds_path).total_frames
+    root, path = _broken_copy(tmp_path, ds_path)
+    table, name = pq.read_table(path), "observation.images.wrist"
+    col = table.column(name)
+    rows = col.to_pylist()
+    rows[3] = {**rows[3], "bytes": rows[3]["bytes"][:20]}  # a truncated PNG in frame 3
+    pq.write_table(table.set_column(table.schema.get_field_index(name), name, pa.array(rows, type=col.type)), path)
+    lerobot.LeRobotDataset(root)  # the schema is fine
+    assert cli.main(["--data-dir", str(root), "--no-labels"]) == 2
+    err = capsys.readouterr().err
+    assert f"{path}: column 'observation.images.wrist' frame 3: cannot decode image" in err
+    assert cli.main(["--data-dir", str(root), "--no-labels", "--no-verify", "--out", str(tmp_path / "s.json")]) == 0
+
+
 # ------------------------------------------------------------------------------------------------ tokenizer
 def test_byte_tokenizer_padding_truncation():
     tok = tokenizer.make_tokenizer()

@@ -14,10 +14,14 @@ def test_evaluate_cli_two_trials(tiny_favla_checkpoint, tmp_path):
     out = tmp_path / "eval" / "gear.json"
     res = evaluate.main([
         "--checkpoint", str(tiny_favla_checkpoint["checkpoint"]), "--trials", "2", "--num-worlds", "2",
-        "--n-max", "1", "2", "--adaptive", "--max-steps", "24", "--trace", "--json", str(out),
+        "--static-n", "1", "2", "--n-max", "2", "--max-steps", "24", "--trace", "--json", str(out),
     ])
     data = json.loads(out.read_text())
     assert data["task"] == "gear" and data["trials"] == 2
+    # what reproduces it: the step read, the step cap, the scene variant and the command line
+    assert data["step"] == 2 and data["max_steps"] == 24  # the fixture's 2-step checkpoint
+    assert data["variant"] == "default" and data["command"].startswith("python -m favla.evaluate --checkpoint ")
+    assert "--static-n 1 2 --n-max 2" in data["command"]
     # both machines are on record (bit-for-bit comparisons hold only on one CPU model / SIMD level / core count)
     for machine in (data["machine"], data["trained_on"]):
         assert machine["cpus"] >= 1 and machine["processor"]
@@ -31,12 +35,15 @@ def test_evaluate_cli_two_trials(tiny_favla_checkpoint, tmp_path):
         assert s["policy_s_per_episode_mean"] > 0
         assert 0 < s["policy_share"] < 1
         assert 1 <= min(s["per_trial"]["steps"]) and max(s["per_trial"]["steps"]) <= 24
+        names = s["failure_code_names"]  # per-trial codes -> the names failure_reasons counts by
+        assert names[0] == "none" and all(0 <= c < len(names) for c in s["per_trial"]["failure_reason"])
     assert data["settings"]["static n=1"]["ae_calls_per_cycle_mean"] == 1.0
     assert data["settings"]["static n=2"]["ae_calls_per_cycle_mean"] == 2.0
     assert 1.0 <= data["settings"]["adaptive N_max=2"]["ae_calls_per_cycle_mean"] <= 2.0
     # the markdown table, the plots and the trace were written next to the JSON
     md = out.with_suffix(".md").read_text()
     assert "| static n=1 |" in md and "adaptive N_max=2" in md
+    assert "episodes capped at 24 control steps" in md
     for suffix in ("_success.png", "_peak_force.png", "_trace.png", "_trace.json"):
         assert (out.parent / f"gear{suffix}").stat().st_size > 0
     trace = json.loads((out.parent / "gear_trace.json").read_text())
@@ -66,7 +73,7 @@ def test_evaluation_repeats_bit_for_bit(tiny_favla_checkpoint, tmp_path):
     """The same checkpoint and seed give the same per-trial outcomes (success, peak force, failure reason, steps,
     AE calls): the paired comparisons (McNemar, adaptive vs static on the same trials) rest on this."""
     args = ["--checkpoint", str(tiny_favla_checkpoint["checkpoint"]), "--trials", "2", "--num-worlds", "2",
-            "--n-max", "2", "--adaptive", "--max-steps", "24"]
+            "--static-n", "2", "--n-max", "2", "--max-steps", "24"]
 
     def per_trial(seed: int, name: str) -> dict:
         out = tmp_path / f"{name}.json"
@@ -90,8 +97,63 @@ def test_evaluate_config_finds_the_checkpoint_training_wrote(tiny_favla_checkpoi
         evaluate.main(["--config", "gear", "--n-max", "1"])
     with pytest.raises(SystemExit, match=r"evaluate: --checkpoint .*nowhere: checkpoint directory does not exist"):
         evaluate.main(["--checkpoint", str(tmp_path / "nowhere"), "--n-max", "1"])
+    with pytest.raises(SystemExit, match=r"evaluate: --config: unknown name 'gaer'"):
+        evaluate.main(["--config", "gaer"])
+    with pytest.raises(SystemExit, match=r"evaluate: --task 'usbb' unknown; expected one of usb, gear, box, wipe"):
+        evaluate.main(["--checkpoint", str(tiny_favla_checkpoint["checkpoint"]), "--task", "usbb"])
     (tmp_path / "checkpoints").mkdir()
     (tmp_path / "checkpoints" / "gear").symlink_to(tiny_favla_checkpoint["checkpoint"], target_is_directory=True)
     # the checkpoint was found and read: the tiny model's cycle length bounds --n-max
-    with pytest.raises(SystemExit, match=r"--n-max/--adaptive-n-max value 99 must be in \[1, cycle length \d+\]"):
+    with pytest.raises(SystemExit, match=r"--n-max value 99 must be in \[1, cycle length \d+\]"):
         evaluate.main(["--config", "gear", "--n-max", "99"])
+    with pytest.raises(SystemExit, match=r"--static-n value 99 must be in \[1, cycle length \d+\]"):
+        evaluate.main(["--config", "gear", "--static-n", "99"])
+    with pytest.raises(SystemExit, match=r"execution_horizon: expected >= cycle_length"):
+        evaluate.main(["--config", "gear", "--cycle-length", "4", "--execution-horizon", "2"])
+    with pytest.raises(SystemExit, match="no settings"):
+        evaluate.main(["--config", "gear", "--static-n", "--n-max"])
+
+
+def test_evaluate_flags_fail_in_one_line(capsys):
+    """Counts must be >= 1 and the renamed flags say what replaced them (argparse exits 2 with one message line,
+    before any checkpoint is read)."""
+    import pytest
+
+    cases = [(["--trials", "0"], "argument --trials: expected an integer >= 1, got 0"),
+             (["--num-worlds", "0"], "argument --num-worlds: expected an integer >= 1, got 0"),
+             (["--max-steps", "0"], "argument --max-steps: expected an integer >= 1, got 0"),
+             (["--n-max", "0"], "argument --n-max: expected an integer >= 1, got 0"),
+             (["--static-n", "x"], "argument --static-n: expected an integer >= 1, got 'x'"),
+             (["--adaptive"], "--adaptive was removed: the adaptive settings are --n-max's values now"),
+             (["--adaptive-n-max", "4"], "--adaptive-n-max was removed: give the N_max values to --n-max")]
+    for argv, message in cases:
+        with pytest.raises(SystemExit) as e:
+            evaluate.main(["--checkpoint", "unused"] + argv)
+        assert e.value.code == 2
+        assert message in capsys.readouterr().err
+
+
+def test_evaluate_default_settings_follow_the_model(tiny_favla_checkpoint, monkeypatch):
+    """No --static-n / --n-max: static n = 1 plus adaptive N_max = min(4, cycle) for a model with a variance head,
+    static n = 1 alone for one without (pi0's tiny config); --n-max on such a model is an error naming it."""
+    import pytest
+
+    from favla.models.config import get_model_config
+    from favla.policy import loading
+
+    seen = {}
+    monkeypatch.setattr(evaluate, "run_evaluation", lambda **kw: seen.update(kw) or {"markdown": ""})
+    ck = str(tiny_favla_checkpoint["checkpoint"])
+    evaluate.main(["--checkpoint", ck])
+    cycle = seen["settings"][0].runtime.cycle_length
+    assert [s.label for s in seen["settings"]] == ["static n=1", f"adaptive N_max={min(4, cycle)}"]
+    evaluate.main(["--checkpoint", ck, "--static-n", "--n-max", "1", "2"])
+    assert [s.label for s in seen["settings"]] == ["adaptive N_max=1", "adaptive N_max=2"]
+    pi0 = get_model_config("pi0_tiny")
+    assert not pi0.has_variance_head
+    monkeypatch.setattr(loading, "peek_model_config", lambda *a, **k: pi0)
+    evaluate.main(["--checkpoint", ck])
+    assert [s.label for s in seen["settings"]] == ["static n=1"]
+    with pytest.raises(SystemExit, match=r"--n-max \(force-adaptive settings\) needs a model with a variance head; "
+                                         r"pi0_tiny has none"):
+        evaluate.main(["--checkpoint", ck, "--n-max", "2"])

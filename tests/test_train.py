@@ -72,6 +72,8 @@ def test_registry_has_every_task_variant_and_demo():
         TrainConfig(batch_size=0)
     with pytest.raises(ConfigError, match="model_overrides"):
         TrainConfig(model_overrides=("no_equals_sign",))
+    with pytest.raises(ConfigError, match=r"task: expected one of \('usb', 'gear', 'box', 'wipe'\), got 'usbb'"):
+        TrainConfig(task="usbb")
     g = configs.get_config("gear")
     assert str(g.resolved_data_dir) == "data/gear" and str(g.resolved_checkpoint_dir) == "checkpoints/gear"
     # Every preset builds a valid model config (cheap: no arrays).
@@ -142,6 +144,22 @@ def test_missing_dataset_error_names_the_collect_command(tmp_path, capsys):
     assert rc == 2 and cmd in capsys.readouterr().err
 
 
+def test_dataset_errors_are_one_line_and_name_the_task(tmp_path, capsys):
+    """A dataset collected for another sim task, or a corrupt one, stops training before any compile with one line
+    (exit 2) naming the dataset and what is wrong."""
+    from favla.train import main
+
+    usb = make_synthetic_dataset(tmp_path / "usb", num_episodes=1, lengths=[8], image_size=32, task="usb")
+    args = ["--config", "demo", "--checkpoint-dir", str(tmp_path / "c"), "--wandb-mode", "disabled"]
+    assert main(args + ["--data-dir", str(usb)]) == 2
+    assert f"task: 'gear', but {usb} holds 'usb' demonstrations (meta/info.json); pass --task usb" in \
+        capsys.readouterr().err
+    (usb / "meta" / "info.json").write_text("{not json")
+    assert main(args + ["--data-dir", str(usb), "--task", "usb"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "info.json: invalid JSON" in err and len(err.strip().splitlines()) == 1
+
+
 # --------------------------------------------------------------------------------------------------- training
 def test_tiny_model_overfits_tiny_dataset(tmp_path, tiny_data):
     cfg = std_cfg(tmp_path, tiny_data, num_train_steps=800, peak_lr=3e-3, end_lr=3e-3, warmup_steps=10)
@@ -164,6 +182,10 @@ def test_resume_after_crash_reproduces_uninterrupted_run_bit_for_bit(tmp_path, t
     assert ckpt.checkpoint_steps(crashed.resolved_checkpoint_dir) == [3]
     with pytest.raises(ConfigError, match="--resume"):
         train(crashed)  # an existing run is never silently mixed with a new one
+    # a resume that would not continue the same run is refused, naming what changed
+    with pytest.raises(ConfigError, match=r"resume: .*trained with other settings \(batch_size: saved 8, now 4; "
+                                          r"seed: saved 0, now 1\)"):
+        train(dataclasses.replace(crashed, resume=True, batch_size=4, seed=1))
     resumed = train(dataclasses.replace(crashed, resume=True))
     assert resumed.start_step == 3 and int(resumed.state.step) == n
     a = np.array([h["loss"] for h in straight.history[3:]])
@@ -349,7 +371,7 @@ def collected(tmp_path_factory) -> pathlib.Path:
 def test_cli_demo_writes_checkpoint_that_load_for_inference_reads(tmp_path, collected):
     ck = tmp_path / "ck"
     env = dict(os.environ, WANDB_MODE="offline")
-    r = subprocess.run([sys.executable, "-m", "favla.train", "--config", "demo", "--num-train-steps", "2",
+    r = subprocess.run([sys.executable, "-m", "favla.train", "--config", "demo", "--task", "usb", "--num-train-steps", "2",
                         "--no-augment", "--data-dir", str(collected), "--checkpoint-dir", str(ck),
                         "--save-interval", "1", "--log-interval", "1"],
                        cwd=REPO, env=env, capture_output=True, text=True, timeout=600)

@@ -29,9 +29,23 @@ def test_sim_view_writes_a_strip_a_gif_and_an_mp4(tmp_path, capsys):
         if ext == "png":
             w, h = Image.open(out).size
             assert w == 4 * size and h > 2 * size  # head row, wrist row, force plot
+            # more panels asked for than the episode has frames: each frame once, none repeated
+            assert sim_view.main(["--task", "usb", "--out", str(out), "--image-size", str(size), "--max-steps",
+                                  str(steps), "--frames", "40"]) == 0
+            assert Image.open(out).size[0] == (steps + 1) * size
+            capsys.readouterr()
         else:
             frames = iio.imread(out, index=None)
             assert frames.shape == (steps + 1, 2 * size, 2 * size, 3)  # [head | wrist] over the force plot
+    for argv, flag in ((["--max-steps", "0"], "--max-steps"), (["--frames", "-1"], "--frames")):
+        with pytest.raises(SystemExit) as e:
+            sim_view.main(["--task", "usb", "--out", str(tmp_path / "x.png")] + argv)
+        assert e.value.code == 2 and f"argument {flag}: expected an integer >= 1" in capsys.readouterr().err
+    from sim_tasks import collect
+
+    with pytest.raises(SystemExit) as e:
+        collect.main(["--task", "gear", "--episodes", "0", "--out", str(tmp_path / "d")])
+    assert e.value.code == 2 and "argument --episodes: expected an integer >= 1, got 0" in capsys.readouterr().err
     with pytest.raises(SystemExit, match=r"the extension must be one of \.png, \.gif, \.mp4"):
         sim_view.main(["--task", "usb", "--out", str(tmp_path / "usb.jpg")])
     with pytest.raises(SystemExit):
@@ -48,7 +62,7 @@ def test_favla_view_replays_the_evaluated_episode_with_its_schedule(tiny_favla_c
                            "--max-steps", str(steps), "--seed", str(seed), "--scale", "3"])
     ep, records = res["episode"], res["records"]
     assert res["setting"].label == "adaptive N_max=2"
-    evaluate.main(["--checkpoint", ck, "--trials", "1", "--num-worlds", "1", "--adaptive", "--adaptive-n-max", "2",
+    evaluate.main(["--checkpoint", ck, "--trials", "1", "--num-worlds", "1", "--static-n", "--n-max", "2",
                    "--max-steps", str(steps), "--seed", str(seed), "--json", str(tmp_path / "eval.json")])
     trial = json.loads((tmp_path / "eval.json").read_text())["settings"]["adaptive N_max=2"]["per_trial"]
     assert trial["peak_force"] == [ep["metrics"]["peak_force"]]
@@ -58,7 +72,7 @@ def test_favla_view_replays_the_evaluated_episode_with_its_schedule(tiny_favla_c
     np.testing.assert_array_equal(n[:-1], [int(r.n[0]) / 2 for r in records])
     np.testing.assert_array_equal(nu[:-1], np.array([r.nu[0] for r in records], np.float32).astype(float))
     size = 3 * peek_model_config(ck).image_size  # the policy's own frames, enlarged 3x
-    assert ep["images"].shape[2:4] == (size, size) and Image.open(tmp_path / "ep.png").size[0] == 8 * size
+    assert ep["images"].shape[2:4] == (size, size) and Image.open(tmp_path / "ep.png").size[0] == min(8, len(ep["images"])) * size
     with pytest.raises(SystemExit, match="view: --checkpoint .*nowhere: checkpoint directory does not exist"):
         favla_view.main(["--checkpoint", str(tmp_path / "nowhere"), "--out", str(tmp_path / "x.png")])
 

@@ -516,6 +516,19 @@ class LeRobotDataset:
         ep = int(np.searchsorted(self.episode_starts, global_index, side="right") - 1)
         return ep, int(global_index - self.episode_starts[ep])
 
+    def verify(self) -> int:
+        """Read every column of every episode and decode every image; returns the frames checked.
+
+        Opening a dataset checks its metadata and schema only, so a corrupt page inside a parquet file (or a bad
+        PNG) would otherwise surface when training first samples that episode, possibly hours in. Raises
+        ``DatasetError`` naming the file, column and frame."""
+        for ep in range(self.num_episodes):
+            self._read_columns(ep, None)
+            for cam in self.camera_names:
+                for t in range(int(self.episode_lengths[ep])):
+                    self.image(ep, cam, t)
+        return int(self.total_frames)
+
     def content_digest(self) -> str:
         """SHA-256 (16 hex digits) of every value of every episode table, images included, in episode and column
         order. Unlike ``fingerprint`` it reads all the data, and it does not depend on how the parquet files were

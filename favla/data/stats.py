@@ -6,7 +6,9 @@
     python -m favla.data.stats --data-dir DIR --keys '{"images": {"head": "observation.images.top"}}'  # other layout
     python -m favla.data.stats --data-dir DIR --digest     # only the content digest: are two collections equal?
 
-Stats go to ``<data_dir>/meta/favla_norm_stats.json`` unless ``--out`` is given; labels to
+The dataset is validated first: metadata and schema, then every value read and every image decoded
+(``--no-verify``: metadata and schema only; training itself checks only those when it opens a dataset). Stats go to
+``<data_dir>/meta/favla_norm_stats.json`` unless ``--out`` is given; labels to
 ``<data_dir>/meta/favla_labels_<hash>.parquet`` (``favla.data.labels``) with the config's label settings
 (``label_window/label_weights/label_alpha/label_sigma``; window defaults to the model's action horizon).
 Prints a JSON summary (paths, frames, per-key mean/std, label sigma, label quantiles, and ``suggested_sigma``: the
@@ -50,8 +52,10 @@ def label_config_from_train_config(cfg: Any) -> labels_lib.LabelConfig:
 
 
 def run(data_dir: pathlib.Path, out: pathlib.Path | None, mode: str, label_cfg: labels_lib.LabelConfig | None,
-        keys: DatasetKeys = DatasetKeys()) -> dict:
+        keys: DatasetKeys = DatasetKeys(), verify: bool = True) -> dict:
     ds = LeRobotDataset(data_dir, keys=keys)
+    if verify:  # every byte read and every image decoded: a corrupt file fails here, not hours into training
+        ds.verify()
     stats = normalize.compute_norm_stats(ds, mode=mode)
     path = normalize.save(stats, out if out is not None else normalize.default_path(data_dir))
     summary: dict[str, Any] = {
@@ -78,6 +82,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=pathlib.Path, default=None, help="stats JSON path (default <data>/meta/favla_norm_stats.json)")
     p.add_argument("--mode", choices=normalize.MODES, default="zscore")
     p.add_argument("--no-labels", action="store_true", help="do not compute the force-variance labels")
+    p.add_argument("--no-verify", action="store_true",
+                   help="check the metadata and schema only (default: also read every value and decode every image)")
     p.add_argument("--digest", action="store_true",
                    help="print only the dataset's content digest (LeRobotDataset.content_digest) and exit")
     p.add_argument("--keys", default=None, help='column mapping as JSON (DatasetKeys fields), e.g. '
@@ -89,7 +95,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.config is not None:
         import configs
 
-        cfg = configs.get_config(args.config)
+        from favla.training.config import ConfigError
+
+        try:
+            cfg = configs.get_config(args.config)
+        except ConfigError as e:
+            p.error(str(e))
         label_cfg = label_config_from_train_config(cfg)
         if data_dir is None:
             data_dir, hint = cfg.resolved_data_dir, f"\ncreate it with: {cfg.collect_command()}"
@@ -103,7 +114,8 @@ def main(argv: list[str] | None = None) -> int:
             summary = {"data_dir": str(data_dir), "episodes": ds.num_episodes, "frames": ds.total_frames,
                        "content_digest": ds.content_digest()}
         else:
-            summary = run(data_dir, args.out, args.mode, None if args.no_labels else label_cfg, keys)
+            summary = run(data_dir, args.out, args.mode, None if args.no_labels else label_cfg, keys,
+                          verify=not args.no_verify)
     except DatasetError as e:
         print(f"error: {e}{hint if isinstance(e, DatasetNotFoundError) else ''}", file=sys.stderr)
         return 2

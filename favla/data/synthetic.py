@@ -183,10 +183,11 @@ def synthetic_episode(rng: np.random.Generator, length: int, image_size: int, co
 
 def make_synthetic_dataset(
     root: str | os.PathLike, *, num_episodes: int = 3, lengths: Sequence[int] | None = None, image_size: int = 32,
-    seed: int = 0, instruction: str = "press the peg onto the plate",
+    seed: int = 0, instruction: str = "press the peg onto the plate", task: str = "synthetic",
 ) -> pathlib.Path:
-    """Write a small synthetic dataset (contract layout, real parquet) and return its path."""
+    """Write a small synthetic dataset (contract layout, real parquet) and return its path; ``task`` is the sim task
+    ``meta/info.json`` names (none of the four by default)."""
     rng = np.random.default_rng(seed)
     lengths = list(lengths) if lengths is not None else [40 + 10 * i for i in range(num_episodes)]
     eps = [synthetic_episode(rng, n, image_size) for n in lengths]
-    return write_dataset(root, eps, task_names=[instruction], extras={"task": "synthetic", "image_size": image_size})
+    return write_dataset(root, eps, task_names=[instruction], extras={"task": task, "image_size": image_size})

@@ -20,6 +20,7 @@ import json
 import pathlib
 from typing import Any, Literal
 
+Task = Literal["usb", "gear", "box", "wipe"]
 Variant = Literal["favla", "favla_adapter_only", "pi0", "pi0_force", "ta_vla", "forcevla"]
 ModelSize = Literal["full", "small", "tiny"]
 WandbMode = Literal["offline", "online", "disabled"]
@@ -39,7 +40,7 @@ class TrainConfig:
     # --- identity -----------------------------------------------------------------------------------------------
     name: str = "gear"
     """Run name: default checkpoint dir is ./checkpoints/<name>; also the wandb run name."""
-    task: str = "gear"
+    task: Task = "gear"
     """Simulated task whose dataset is trained on (usb, gear, box, wipe)."""
     variant: Variant = "favla"
     """Model variant (FAVLA or a baseline/ablation)."""
@@ -78,19 +79,29 @@ class TrainConfig:
 
     # --- optimization ---------------------------------------------------------------------------------------------
     batch_size: int = 8
+    """Global batch size (samples per optimizer step, summed over the devices)."""
     num_train_steps: int = 30_000
+    """Optimizer steps of the whole run (a resumed run continues to this step)."""
     peak_lr: float = 2.5e-5
+    """Learning rate at the end of the linear warmup (then cosine decay to end_lr)."""
     end_lr: float = 1e-6
+    """Learning rate at the end of the cosine decay."""
     warmup_steps: int = 1_000
+    """Linear warmup steps from 0 to peak_lr."""
     decay_steps: int | None = None
     """Cosine decay length (warmup included); None = num_train_steps."""
     b1: float = 0.9
+    """AdamW beta1."""
     b2: float = 0.95
+    """AdamW beta2."""
     weight_decay: float = 1e-10
+    """AdamW decoupled weight decay."""
     clip_grad_norm: float = 1.0
+    """Global gradient-norm clip."""
     ema_decay: float | None = None
     """EMA of the trainable parameters (e.g. 0.99); None = off. Inference loads the EMA weights when present."""
     seed: int = 0
+    """Seeds the initialisation, the batch order, dropout and the flow-matching noise."""
 
     # --- initialization -------------------------------------------------------------------------------------------
     init_from: str | None = None
@@ -100,6 +111,7 @@ class TrainConfig:
     checkpoint_dir: str | None = None
     """Default ./checkpoints/<name>."""
     save_interval: int = 1_000
+    """Steps between checkpoints (one is also written at the last step)."""
     max_to_keep: int | None = 3
     """Checkpoints kept (oldest deleted first); None keeps all."""
     resume: bool = False
@@ -107,11 +119,15 @@ class TrainConfig:
     overwrite: bool = False
     """Delete an existing checkpoint_dir before training (otherwise an existing one without --resume is an error)."""
     log_interval: int = 50
+    """Steps between logged metrics (their mean over the interval)."""
     wandb_mode: WandbMode = "offline"
+    """wandb: offline (the default: files only, no network), online (uploads) or disabled."""
     wandb_project: str = "favla"
+    """wandb project name."""
     wandb_dir: str | None = None
     """Parent dir of wandb's run files (wandb writes <wandb_dir>/wandb/...); default <checkpoint_dir>."""
     progress_bar: bool = True
+    """Show a tqdm progress bar (steps, mean loss since the last log)."""
 
     # --- devices --------------------------------------------------------------------------------------------------
     fsdp_devices: int = 1
@@ -130,6 +146,8 @@ class TrainConfig:
             raise ConfigError(f"ema_decay: expected in (0, 1) or None, got {self.ema_decay}")
         if self.label_weights is not None and len(self.label_weights) != 6:
             raise ConfigError(f"label_weights: expected 6 values (fx fy fz tx ty tz), got {len(self.label_weights)}")
+        if self.task not in TASKS:
+            raise ConfigError(f"task: expected one of {TASKS}, got {self.task!r}")
         if self.variant not in VARIANTS:
             raise ConfigError(f"variant: expected one of {VARIANTS}, got {self.variant!r}")
         parse_overrides(self.model_overrides)  # fail early on malformed key=value

@@ -90,6 +90,31 @@ def _prepare_checkpoint_dir(cfg: TrainConfig) -> tuple[pathlib.Path, bool]:
     return path, bool(steps) and cfg.resume
 
 
+# What a run's trajectory depends on: resuming with any of these changed would not continue the same run (paths,
+# logging, save cadence, loader threads, sharding and num_train_steps may change; init_from is read only at step 0).
+RESUME_FIXED = ("task", "variant", "model_size", "model_overrides", "dtype", "frozen_in_compute_dtype", "lora",
+                "augment", "label_window", "label_weights", "label_alpha", "label_sigma", "tokenizer_path",
+                "batch_size", "peak_lr", "end_lr", "warmup_steps", "decay_steps", "b1", "b2", "weight_decay",
+                "clip_grad_norm", "ema_decay", "seed")
+
+
+def check_resume_config(cfg: TrainConfig, stored: dict[str, Any], ckpt_dir: pathlib.Path) -> list[str]:
+    """Raise ``ConfigError`` naming every ``RESUME_FIXED`` field that differs from the checkpoint's saved config;
+    returns notes on allowed changes that still alter the run (a longer ``num_train_steps`` stretches the cosine
+    decay when ``decay_steps`` is unset)."""
+    saved = TrainConfig.from_dict(stored["train_config"])
+    diffs = [f"{k}: saved {getattr(saved, k)!r}, now {getattr(cfg, k)!r}" for k in RESUME_FIXED
+             if getattr(saved, k) != getattr(cfg, k)]
+    if diffs:
+        raise ConfigError(f"resume: {ckpt_dir} was trained with other settings ({'; '.join(diffs)}); resume with "
+                          "the saved values, or start a new run (--overwrite or another --checkpoint-dir)")
+    notes = []
+    if saved.num_train_steps != cfg.num_train_steps and cfg.decay_steps is None:
+        notes.append(f"num_train_steps {saved.num_train_steps} -> {cfg.num_train_steps}: the cosine decay now ends "
+                     f"at step {cfg.num_train_steps} (set --decay-steps to keep the old schedule)")
+    return notes
+
+
 class Trainer:
     """Holds everything built for one run; ``run()`` trains. Built by ``train(cfg)``."""
 
@@ -226,6 +251,10 @@ class Trainer:
 
         cfg = self.cfg
         ckpt_dir, resuming = _prepare_checkpoint_dir(cfg)
+        if resuming:
+            resolved = dataclasses.replace(cfg, dtype=self.model_kwargs["dtype"])  # the saved dtype is resolved
+            for note in check_resume_config(resolved, ckpt.read_config(ckpt_dir)[1], ckpt_dir):
+                print(f"resume: {note}")
         mngr = ckpt.make_manager(ckpt_dir, max_to_keep=cfg.max_to_keep)
         state = self.restore_state(mngr) if resuming else self.init_state()
         start = int(jax.device_get(state.step))
