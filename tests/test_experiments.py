@@ -145,3 +145,22 @@ def test_compare_evals_counts_discordant_trials_and_bit_identity(tmp_path, capsy
     bad.write_text("{}")
     with pytest.raises(SystemExit, match="neither a favla.evaluate output"):
         compare_evals.main([str(files["a"]), str(bad)])
+
+
+def test_n_max_sweep_adaptive_one_is_static_one(two_roots, tmp_path):
+    """``experiments.n_max_sweep``: N_max = 1 schedules one AE call per cycle, the same schedule as static n = 1, so
+    the two settings agree trial by trial; N_max values above the cycle are left out; table, data and plot written."""
+    from experiments import n_max_sweep
+
+    a, _ = two_roots
+    n_max_sweep.main(["--checkpoint-root", str(a), "--out", str(tmp_path), "--trials", "2", "--num-worlds", "2",
+                      "--max-steps", "8", "--values", "1", "2", "99"])
+    data = json.loads((tmp_path / "n_max_sweep.json").read_text())
+    assert data["n_max"] == [1, 2] and data["cycle_length"] >= 2
+    res = data["results"]["gear"]
+    assert list(res) == ["static n=1", "adaptive N_max=1", "adaptive N_max=2"]
+    assert res["adaptive N_max=1"]["per_trial"] == res["static n=1"]["per_trial"]
+    assert res["adaptive N_max=1"]["ae_calls_per_cycle_mean"] == 1.0
+    assert 1.0 <= res["adaptive N_max=2"]["ae_calls_per_cycle_mean"] <= 2.0
+    assert "| gear | adaptive N_max=2 |" in (tmp_path / "n_max_sweep.md").read_text()
+    assert (tmp_path / "n_max_sweep_gear.png").stat().st_size > 0

@@ -139,6 +139,39 @@ def plot_grouped(
     return _save(fig, path)
 
 
+def plot_n_max_sweep(n_max: Sequence[int], results: Sequence[dict], path: str | os.PathLike, *,
+                     reference: dict | None = None, reference_label: str = "static n=1",
+                     title: str = "Force-adaptive inference over N_max") -> pathlib.Path:
+    """Success rate (95% Wilson band) and mean AE calls per cycle against N_max, one point per adaptive setting;
+    ``reference`` (a static setting) is drawn as a horizontal line with its own band."""
+    plt = _plt()
+    x = np.asarray(n_max, float)
+    rate = np.array([r["success_rate"] for r in results]) * 100
+    lo, hi = (np.array([r["success_ci95"][i] for r in results]) * 100 for i in (0, 1))
+    fig, ax = plt.subplots(figsize=(5.0, 3.2))
+    ax.errorbar(x, rate, yerr=[rate - lo, hi - rate], marker="o", capsize=4, color="tab:orange",
+                label="adaptive: success")
+    if reference is not None:
+        r0 = 100 * reference["success_rate"]
+        ax.axhline(r0, color="tab:blue", lw=1, label=f"{reference_label}: success")
+        ax.axhspan(*(100 * np.asarray(reference["success_ci95"])), color="tab:blue", alpha=0.12)
+    ax.set_xlabel("N_max")
+    ax.set_xticks(x)
+    ax.set_ylabel("success rate (%)")
+    ax.set_ylim(0, 105)
+    calls = ax.twinx()
+    calls.plot(x, [r["ae_calls_per_cycle_mean"] for r in results], "s--", color="tab:olive",
+               label="adaptive: AE calls / cycle")
+    calls.plot(x, x, ":", color="0.6", lw=1, label="N_max (static n = N_max's calls)")
+    calls.set_ylabel("AE calls per cycle")
+    calls.set_ylim(0, max(x) + 0.5)
+    handles = ax.get_legend_handles_labels()[0] + calls.get_legend_handles_labels()[0]
+    ax.legend(handles, [h.get_label() for h in handles], fontsize=7, loc="lower right")
+    ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
 def plot_frequency_trace(
     trace: dict[str, np.ndarray], path: str | os.PathLike, title: str = "Adaptive frequency (one episode)"
 ) -> pathlib.Path:
