@@ -166,7 +166,7 @@ def plot_n_max_sweep(n_max: Sequence[int], results: Sequence[dict], path: str | 
     calls.set_ylabel("AE calls per cycle")
     calls.set_ylim(0, max(x) + 0.5)
     handles = ax.get_legend_handles_labels()[0] + calls.get_legend_handles_labels()[0]
-    ax.legend(handles, [h.get_label() for h in handles], fontsize=7, loc="lower right")
+    ax.legend(handles, [h.get_label() for h in handles], fontsize=7, loc="upper left")
     ax.set_title(title, fontsize=9)
     fig.tight_layout()
     return _save(fig, path)
