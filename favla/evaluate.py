@@ -4,11 +4,11 @@
 
 Settings (the same flags as ``favla.view`` and the ``experiments`` scripts): every value of ``--static-n`` gives a
 STATIC setting with n = that many AE calls per visual cycle (``static n=1`` is plain chunked execution; default 1);
-every value of ``--n-max`` gives a FORCE-ADAPTIVE setting with that N_max (default: N_max = 4 for a model with a
-variance head, none otherwise). ``--static-n`` / ``--n-max`` with no values leave that kind out. Values above the
-cycle length are rejected (at most one AE call per control step; the cycle is min(8, H/2) unless
+every value of ``--n-max`` gives a FORCE-ADAPTIVE setting with that N_max (default: N_max = min(4, cycle length) for
+a model with a variance head, none otherwise). ``--static-n`` / ``--n-max`` with no values leave that kind out.
+Values above the cycle length are rejected (at most one AE call per control step; the cycle is min(8, H/2) unless
 ``--cycle-length`` says otherwise: 4 for the tiny models' H = 8). ``--no-ensemble`` turns the ACT temporal ensemble
-off. A sweep over N_max: ``--static-n --n-max 1 2 4 8``.
+off. A sweep over N_max: ``--static-n --n-max 1 2 4 8`` (``experiments.n_max_sweep`` tabulates and plots one).
 
 Episodes: trials are split into batches of ``--num-worlds`` worlds; batch j resets the env with seed
 ``--seed + j``, so every setting and every checkpoint sees exactly the same randomized initial states. The per-cycle
@@ -399,8 +399,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--static-n", type=positive_int, nargs="*", default=None,
                    help="static settings: n AE calls per cycle, one setting per value (default: 1)")
     p.add_argument("--n-max", type=positive_int, nargs="*", default=None,
-                   help="force-adaptive settings: N_max, one setting per value (default: 4 where the model has a "
-                        "variance head)")
+                   help="force-adaptive settings: N_max, one setting per value (default: min(4, cycle length) where "
+                        "the model has a variance head)")
     for old, hint in (("--adaptive", "the adaptive settings are --n-max's values now"),
                       ("--adaptive-n-max", "give the N_max values to --n-max (and the static n to --static-n)")):
         p.add_argument(old, nargs="*", action=_Removed, hint=hint, help=argparse.SUPPRESS)
