@@ -13,6 +13,7 @@ import dataclasses
 import json
 import os
 import pathlib
+import re
 import subprocess
 import sys
 
@@ -193,6 +194,25 @@ def test_resume_after_crash_reproduces_uninterrupted_run_bit_for_bit(tmp_path, t
     np.testing.assert_array_equal(b, a)  # bit for bit: resuming changes nothing, not even the last ulp
     for x, y in zip(jax.tree.leaves(straight.state), jax.tree.leaves(resumed.state)):
         np.testing.assert_array_equal(np.asarray(y), np.asarray(x))
+
+
+def test_resume_check_allows_only_what_continues_the_run(tmp_path):
+    """``check_resume_config``: paths and logging may change; a longer run stretches an unset decay (noted) or keeps
+    the saved one with ``--decay-steps`` equal to it; any other schedule, batch, seed or model change is refused."""
+    from favla.training.trainer import check_resume_config
+
+    saved = TrainConfig(**dict(_STD, num_train_steps=6, warmup_steps=2))
+    stored = {"train_config": saved.to_dict()}
+    assert check_resume_config(dataclasses.replace(saved, log_interval=7, checkpoint_dir="x"), stored, tmp_path) == []
+    (note,) = check_resume_config(dataclasses.replace(saved, num_train_steps=10), stored, tmp_path)
+    assert "cosine decay now ends at step 10 (--decay-steps 6 keeps the saved schedule)" in note
+    assert check_resume_config(dataclasses.replace(saved, num_train_steps=10, decay_steps=6), stored, tmp_path) == []
+    for change, message in (({"decay_steps": 8}, "decay length: saved 6, now 8"),
+                            ({"batch_size": 4}, "batch_size: saved 8, now 4"),
+                            ({"model_overrides": ()}, "model_overrides: saved ('remat=False',), now ()"),
+                            ({"peak_lr": 1.0}, "peak_lr: saved")):
+        with pytest.raises(ConfigError, match=re.escape(message)):
+            check_resume_config(dataclasses.replace(saved, **change), stored, tmp_path)
 
 
 def test_lora_keeps_frozen_weights_bit_identical():

@@ -94,24 +94,29 @@ def _prepare_checkpoint_dir(cfg: TrainConfig) -> tuple[pathlib.Path, bool]:
 # logging, save cadence, loader threads, sharding and num_train_steps may change; init_from is read only at step 0).
 RESUME_FIXED = ("task", "variant", "model_size", "model_overrides", "dtype", "frozen_in_compute_dtype", "lora",
                 "augment", "label_window", "label_weights", "label_alpha", "label_sigma", "tokenizer_path",
-                "batch_size", "peak_lr", "end_lr", "warmup_steps", "decay_steps", "b1", "b2", "weight_decay",
-                "clip_grad_norm", "ema_decay", "seed")
+                "batch_size", "peak_lr", "end_lr", "warmup_steps", "b1", "b2", "weight_decay", "clip_grad_norm",
+                "ema_decay", "seed")
 
 
 def check_resume_config(cfg: TrainConfig, stored: dict[str, Any], ckpt_dir: pathlib.Path) -> list[str]:
     """Raise ``ConfigError`` naming every ``RESUME_FIXED`` field that differs from the checkpoint's saved config;
-    returns notes on allowed changes that still alter the run (a longer ``num_train_steps`` stretches the cosine
-    decay when ``decay_steps`` is unset)."""
+    returns notes on allowed changes that still alter the run. The cosine decay's length may change only with
+    ``num_train_steps`` while ``decay_steps`` stays unset (a longer run stretches it: noted); ``--decay-steps`` set
+    to the saved run's decay length keeps the old schedule for a longer run."""
     saved = TrainConfig.from_dict(stored["train_config"])
     diffs = [f"{k}: saved {getattr(saved, k)!r}, now {getattr(cfg, k)!r}" for k in RESUME_FIXED
              if getattr(saved, k) != getattr(cfg, k)]
+    stretched = saved.decay_steps is None and cfg.decay_steps is None
+    if not stretched and saved.resolved_decay_steps != cfg.resolved_decay_steps:
+        diffs.append(f"decay length: saved {saved.resolved_decay_steps}, now {cfg.resolved_decay_steps} "
+                     f"(--decay-steps {saved.resolved_decay_steps} keeps the saved schedule)")
     if diffs:
         raise ConfigError(f"resume: {ckpt_dir} was trained with other settings ({'; '.join(diffs)}); resume with "
                           "the saved values, or start a new run (--overwrite or another --checkpoint-dir)")
     notes = []
-    if saved.num_train_steps != cfg.num_train_steps and cfg.decay_steps is None:
+    if stretched and saved.num_train_steps != cfg.num_train_steps:
         notes.append(f"num_train_steps {saved.num_train_steps} -> {cfg.num_train_steps}: the cosine decay now ends "
-                     f"at step {cfg.num_train_steps} (set --decay-steps to keep the old schedule)")
+                     f"at step {cfg.num_train_steps} (--decay-steps {saved.num_train_steps} keeps the saved schedule)")
     return notes
 
 
