@@ -8,7 +8,8 @@ Names
 - ``<task>_<variant>`` for the baselines and the ablation: ``pi0``, ``pi0_force``, ``ta_vla``, ``forcevla``,
   ``favla_adapter_only`` (e.g. ``gear_pi0``, ``wipe_forcevla``). Same data, schedule and seed as the FAVLA preset of
   the task, so that runs differ only in the model.
-- ``<task>_paper``: the paper's recipe (full-size model, LoRA, pi0 initialization required via ``--init-from``,
+- ``<task>_paper``: the paper's recipe (full-size model, LoRA, pi0 initialization expected via ``--init-from``
+  (without it the full model starts from random weights, as ``favla.bench.train`` uses it),
   batch 8, 30k steps, 2.5e-5 -> 1e-6 cosine). For a GPU with a pi0 checkpoint in openpi's layout.
 - ``demo``: a tiny model for ``make demo`` and smoke tests (few minutes on a laptop CPU).
 

@@ -7,7 +7,7 @@
    seeded trials (``favla.evaluate``); print the table and write ``runs/demo/eval.{json,md}``, the success /
    peak-force plots and the frequency-trace figure ``runs/demo/frequency_trace.png``.
 
-Budget on 2 CPU cores: collect ~2 min, train ~5 min, evaluate ~3 min (first run includes JAX compiles; they are
+Budget on 2 CPU cores: about 80 s from an empty compile cache, 50 s when re-run (README; the compiles are
 cached under ``.cache/jax`` for the next run). Progress is printed throughout. Re-running reuses the dataset and the
 checkpoint when they exist (``--fresh`` starts over). A tiny model trained for minutes is a smoke test of the
 pipeline, not a good policy: expect low success rates.

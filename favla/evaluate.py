@@ -2,7 +2,7 @@
 
     python -m favla.evaluate --config gear --checkpoint DIR --trials 100 --static-n 1 2 4 --n-max 2 4 8 --json OUT
 
-Settings (the same flags as ``favla.view`` and the ``experiments`` scripts): every value of ``--static-n`` gives a
+Settings (the flags of ``favla.view`` and the ``experiments`` scripts, which take one value each): every value of ``--static-n`` gives a
 STATIC setting with n = that many AE calls per visual cycle (``static n=1`` is plain chunked execution; default 1);
 every value of ``--n-max`` gives a FORCE-ADAPTIVE setting with that N_max (default: N_max = min(4, cycle length) for
 a model with a variance head, none otherwise). ``--static-n`` / ``--n-max`` with no values leave that kind out.

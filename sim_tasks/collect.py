@@ -1,6 +1,6 @@
 """Collect scripted-expert demonstrations as a LeRobot v2.1 dataset.
 
-    python -m sim_tasks.collect --task gear --episodes 80 --out data/gear [--seed 0] [--image-size 96] [--workers 2]
+    python -m sim_tasks.collect --task gear --episodes 80 --out data/gear [--seed 0] [--image-size 96] [--workers 1]
 
 Layout (``DIR``): ``meta/info.json``, ``meta/episodes.jsonl``, ``meta/tasks.jsonl``, ``meta/episodes_stats.jsonl``,
 ``data/chunk-000/episode_000000.parquet``. Per-frame columns: ``observation.images.{head,wrist}`` (struct

@@ -3,9 +3,9 @@
     python -m sim_tasks.expert_success --episodes 100 [--tasks usb gear box wipe] [--variants default ...]
         [--out experiments/results/sim_expert_success]
 
-Episodes run batched (``--batch`` worlds per env, world i of batch k uses seed ``seed + k`` world i). Writes
-``OUT.json`` and ``OUT.md`` with the command, git commit, machine, date, per-task/variant success rate, failure
-reasons, mean episode length and peak force.
+Episodes run batched (``--batch`` worlds per env; batch k is reset with seed 1000 + k). Writes ``OUT.json`` and
+``OUT.md`` with the command, git commit, machine, date, per-task/variant success rate, failure reasons, mean
+episode length and peak force.
 """
 
 from __future__ import annotations
