@@ -6,7 +6,7 @@ export FAVLA_CACHE_DIR ?= $(CURDIR)/.cache
 export WANDB_MODE ?= offline
 export MUJOCO_GL ?= egl
 
-.PHONY: setup lock demo test bench-model bench-sim bench-train clean
+.PHONY: setup lock demo test notebook clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -35,6 +35,12 @@ TEST_WORKERS ?= 2
 
 test: setup
 	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile tests
+
+# The frequency-trace notebook in JupyterLab, on FAVLA_CHECKPOINT (default checkpoints/gear: `python -m favla.train
+# --config gear`; runs/demo/checkpoint after `make demo`). The test suite executes the same notebook headless.
+notebook: setup
+	$(BIN)/pip install -c constraints.txt -e ".[notebook]"
+	$(BIN)/jupyter lab experiments/notebooks/frequency_traces.ipynb
 
 clean:
 	rm -rf .cache data checkpoints wandb runs
