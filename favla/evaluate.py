@@ -160,15 +160,24 @@ def rollout_batch(env, policy, *, seed: int, max_steps: int | None = None, trace
     return out
 
 
-def trace_for_world(result: dict, world: int = 0, *, label_cfg=None) -> dict[str, np.ndarray]:
+def trace_for_world(result: dict, world: int = 0, *, label_cfg) -> dict[str, np.ndarray]:
     """The frequency-trace data of one world: time, per-frame force, the future force variance computed from the
-    recorded force (the training label's formula, ``favla.data.labels``), and the predicted ν̃ / n per step."""
+    recorded force (the training label's formula, ``favla.data.labels``), and the predicted ν̃ / n per step.
+
+    ``result``: from ``rollout_batch(..., trace=True)``. ``label_cfg``: the label settings the checkpoint was trained
+    with, ``PolicyParts.label_config()`` (window W = its horizon, its sigma), so the trace shows what ν̃ was trained
+    to predict."""
     from favla.data import labels as L
 
+    if "trace" not in result:
+        raise ValueError("trace_for_world: result has no trace; run rollout_batch(..., trace=True)")
+    b = len(result["steps"])
+    if not 0 <= world < b:
+        raise ValueError(f"trace_for_world: world {world} out of range; the result has {b} worlds")
     tr = result["trace"]
     T = int(result["steps"][world])
     force, count = tr["force_raw"][world, :T], tr["force_count"][world, :T]
-    cfg = label_cfg or L.LabelConfig()
+    cfg = label_cfg
     raw = L.raw_variance(force, count, window=cfg.window, weights=cfg.weights, sensor_rate=cfg.sensor_rate)
     sigma = cfg.sigma if cfg.sigma is not None else 2.0
     label = np.tanh(np.sqrt(L.ema(raw, cfg.alpha)) / sigma)

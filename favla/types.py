@@ -88,9 +88,13 @@ def validate_observation(
     force_latest_len: int,
     max_token_len: int,
     force_dim: int = 6,
+    vocab_size: int | None = None,
 ) -> None:
-    """Check every field's shape, dtype and finiteness; raise ``InputError`` naming the first bad field."""
-    b = obs.state.shape[0] if hasattr(obs.state, "shape") and obs.state.ndim >= 1 else None
+    """Check every field's shape, dtype and finiteness (and, given ``vocab_size``, that the prompt's token ids are
+    in ``[0, vocab_size)``: an embedding lookup outside it gives NaN or wraps, silently); raise ``InputError``
+    naming the first bad field. Value checks run on concrete arrays only (not on tracers inside ``jax.jit``)."""
+    _check_array("state", obs.state, (None, state_dim), "float", True)  # first: it fixes the batch size b
+    b = obs.state.shape[0]
     for name in camera_names:
         if name not in obs.images:
             raise InputError(f"images: missing camera {name!r}; expected cameras {list(camera_names)}")
@@ -105,4 +109,9 @@ def validate_observation(
     _check_array("force_history", obs.force_history, (b, force_history_len, force_dim), "float", True)
     _check_array("force_latest", obs.force_latest, (b, force_latest_len, force_dim), "float", True)
     _check_array("tokenized_prompt", obs.tokenized_prompt, (b, max_token_len), "int", False)
+    if vocab_size is not None and not isinstance(obs.tokenized_prompt, jax.core.Tracer):
+        ids = np.asarray(obs.tokenized_prompt)
+        if ids.size and not (0 <= ids.min() and ids.max() < vocab_size):
+            raise InputError(f"tokenized_prompt: token ids must be in [0, {vocab_size}) (the model's vocab_size), "
+                             f"got min {ids.min()}, max {ids.max()}")
     _check_array("tokenized_prompt_mask", obs.tokenized_prompt_mask, (b, max_token_len), "bool", False)

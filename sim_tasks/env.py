@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import weakref
 from concurrent.futures import ThreadPoolExecutor
 from typing import TYPE_CHECKING, Any
 
@@ -367,6 +368,9 @@ class Env:
         if self._renderer is None:
             os.environ.setdefault("MUJOCO_GL", "egl")
             self._renderer = mujoco.Renderer(self.model, self.image_size, self.image_size)
+            # freed at interpreter exit too, before the modules its __del__ needs are torn down (an env nobody
+            # closed otherwise prints a TypeError traceback at exit); close() is idempotent
+            weakref.finalize(self, self._renderer.close)
             self._scene_opt = mujoco.MjvOption()
             self._scene_opt.sitegroup[:] = 0  # hide sites (the F/T marker) in images
         datas = state.data if self._mjx is None else self._mjx.to_mjdata(state)

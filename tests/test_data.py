@@ -479,6 +479,30 @@ def test_loader_determinism_and_resume(ds, stats):
                          force_history_len=10, force_latest_len=10, max_token_len=CFG.max_token_len)
 
 
+def test_loader_labels_default_to_the_model_horizon(ds, stats):
+    """Without a label_config the variance labels use W = the model's action horizon (what training uses), not the
+    LabelConfig class default."""
+    dl = loader.DataLoader(ds, CFG, stats, batch_size=2, seed=0)
+    assert dl.labels.config.window == CFG.action_horizon != labels.LabelConfig().window
+    ref = loader.DataLoader(ds, CFG, stats, batch_size=2, seed=0, label_config=labels.LabelConfig(window=8))
+    np.testing.assert_array_equal(dl.batch(0).variance_target, ref.batch(0).variance_target)
+
+
+def test_dataset_indices_are_bounds_checked(ds):
+    """A negative frame would wrap silently in numpy; every out-of-range index names the valid range."""
+    n0 = int(ds.episode_lengths[0])
+    for call, message in ((lambda: ds.image(0, "head", -1), rf"frame -1 out of range \[0, {n0}\) of episode 0"),
+                          (lambda: ds.image(0, "head", 10**5), r"frame 100000 out of range"),
+                          (lambda: ds.image(3, "head", 0), r"episode 3 out of range \[0, 3\)"),
+                          (lambda: ds.image(0, "front", 0), r"no camera 'front'; cameras are \['head', 'wrist'\]"),
+                          (lambda: ds.lowdim(-1), r"episode -1 out of range"),
+                          (lambda: ds.locate(-1), r"frame index -1 out of range \[0, 96\)"),
+                          (lambda: ds.locate(96), r"frame index 96 out of range")):
+        with pytest.raises(lerobot.DatasetError, match=message):
+            call()
+    assert ds.locate(95) == (2, 24) and ds.locate(30) == (1, 0)
+
+
 def test_loader_action_chunk_mask_and_targets(ds, stats):
     dl = loader.DataLoader(ds, CFG, stats, batch_size=2, seed=0, label_config=labels.LabelConfig(window=8))
     T = ds.episode_lengths[1]

@@ -157,3 +157,14 @@ def test_evaluate_default_settings_follow_the_model(tiny_favla_checkpoint, monke
     with pytest.raises(SystemExit, match=r"--n-max \(force-adaptive settings\) needs a model with a variance head; "
                                          r"pi0_tiny has none"):
         evaluate.main(["--checkpoint", ck, "--n-max", "2"])
+
+
+def test_trace_for_world_names_what_is_missing():
+    import pytest
+
+    from favla.data.labels import LabelConfig
+
+    with pytest.raises(ValueError, match=r"result has no trace; run rollout_batch\(\.\.\., trace=True\)"):
+        evaluate.trace_for_world({"steps": np.array([3])}, 0, label_cfg=LabelConfig(window=8))
+    with pytest.raises(ValueError, match="world 5 out of range; the result has 2 worlds"):
+        evaluate.trace_for_world({"steps": np.array([3, 3]), "trace": {}}, 5, label_cfg=LabelConfig(window=8))

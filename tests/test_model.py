@@ -273,7 +273,7 @@ def test_trainable_mask_without_lora_is_all_true(setups):
 @pytest.mark.parametrize(
     "field, make_bad, match",
     [
-        ("state", lambda o: _replace_obs(o, state=o.state[:, :5]), r"state: expected shape \(2, 7\)"),
+        ("state", lambda o: _replace_obs(o, state=o.state[:, :5]), r"state: expected shape \(\?, 7\), got \(2, 5\)"),
         ("state", lambda o: _replace_obs(o, state=o.state.at[0, 0].set(jnp.nan)), r"state: contains NaN"),
         ("state", lambda o: _replace_obs(o, state=o.state.astype(jnp.int32)), r"state: expected a float array"),
         ("force_history", lambda o: _replace_obs(o, force_history=o.force_history.at[1, 2, 3].set(jnp.inf)),
@@ -282,6 +282,13 @@ def test_trainable_mask_without_lora_is_all_true(setups):
         ("images", lambda o: _replace_obs(o, images={k: v[:, :8] for k, v in o.images.items()}), r"images\['head'\]"),
         ("tokenized_prompt", lambda o: _replace_obs(o, tokenized_prompt=o.tokenized_prompt.astype(jnp.float32)),
          r"tokenized_prompt: expected a int array"),
+        # ids of another tokenizer: the embedding lookup would give NaN (>= vocab) or wrap (< 0) without an error
+        ("tokenized_prompt", lambda o: _replace_obs(o, tokenized_prompt=o.tokenized_prompt.at[0, 0].set(10**6)),
+         r"tokenized_prompt: token ids must be in \[0, \d+\) \(the model's vocab_size\), got min \d+, max 1000000"),
+        ("tokenized_prompt", lambda o: _replace_obs(o, tokenized_prompt=o.tokenized_prompt.at[1, 3].set(-1)),
+         r"tokenized_prompt: token ids must be in \[0, \d+\).*got min -1"),
+        # an unbatched observation is reported at the state, which fixes the batch size
+        ("state", lambda o: _replace_obs(o, state=o.state[0]), r"state: expected shape \(\?, 7\), got \(7,\)"),
     ],
 )
 def test_bad_observation_raises_input_error(setups, field, make_bad, match):
@@ -312,6 +319,9 @@ def test_bad_noise_and_batch_raise_input_error(setups):
     with pytest.raises(InputError, match="variance_target: contains NaN"):
         model.compute_loss(params, cfg, jax.random.key(0),
                            dataclasses.replace(batch, variance_target=batch.variance_target.at[0].set(jnp.nan)))
+    with pytest.raises(InputError, match=r"variance_target: expected values in \[0, 1\].*max 5.0"):
+        model.compute_loss(params, cfg, jax.random.key(0),
+                           dataclasses.replace(batch, variance_target=batch.variance_target.at[0].set(5.0)))
 
 
 def test_config_names_and_overrides():

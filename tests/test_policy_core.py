@@ -55,6 +55,16 @@ def test_runtime_config_errors():
         RuntimeConfig(cycle_length=8, execution_horizon=4)
     with pytest.raises(ValueError, match="execution_horizon"):
         RuntimeConfig(execution_horizon=40).horizon(32)
+    with pytest.raises(ValueError, match=r"RuntimeConfig.n_max: expected an integer >= 1, got 2.5"):
+        RuntimeConfig(n_max=2.5)
+    # n_max bounds the adaptive schedule only: a static config does not read it
+    assert RuntimeConfig(mode="static", static_n=2, n_max=9, cycle_length=8).max_calls == 2
+    # cycle_length=None is the model's default_cycle_length, min(8, H/2), as every CLI uses
+    assert RuntimeConfig().resolved(8).cycle_length == 4 and RuntimeConfig().resolved(32).cycle_length == 8
+    assert RuntimeConfig(cycle_length=6).resolved(8).cycle_length == 6
+    with pytest.raises(ValueError, match=r"n_max: expected 1 <= n_max <= cycle_length=4"):
+        RuntimeConfig(n_max=8).resolved(8)
+    assert RuntimeConfig(cycle_length=None).horizon(8) == 8
 
 
 # ----------------------------------------------------------------------------- ensemble
@@ -182,8 +192,8 @@ def test_ae_calls_follow_adaptive_schedule_and_latest_state():
     assert tr["ae_call"].sum(axis=0).tolist() == [2, 4, 8]
     # fix_state_within_cycle: every call of a cycle reads the cycle-start state
     pol2 = FastSlowPolicy({"scale": jnp.float32(0.0)}, STUB,
-                          StubBuilder(), RuntimeConfig(n_max=4, execution_horizon=H, temporal_ensemble=False,
-                                                       fix_state_within_cycle=True))
+                          StubBuilder(), RuntimeConfig(n_max=4, cycle_length=8, execution_horizon=H,
+                                                       temporal_ensemble=False, fix_state_within_cycle=True))
     raw = _raw(3, nu)
     pol2.reset(raw)
     ex2 = []
@@ -198,7 +208,7 @@ def test_static_and_adaptive_share_one_compilation():
     _prefill_step._clear_cache()
     for cfg in [RuntimeConfig(mode="static", static_n=1), RuntimeConfig(mode="static", static_n=2),
                 RuntimeConfig(mode="adaptive", n_max=8)]:
-        cfg = RuntimeConfig(**{**cfg.__dict__, "execution_horizon": H})
+        cfg = RuntimeConfig(**{**cfg.__dict__, "cycle_length": 8, "execution_horizon": H})
         pol = FastSlowPolicy({"scale": jnp.float32(1.0)}, STUB, StubBuilder(), cfg)
         pol.reset(_raw(2, 0.5))
         pol.step(_raw(2, 0.5))
@@ -352,3 +362,16 @@ def test_compiler_options_presets_set_prefill_and_denoise_apart():
         compiler_options("default", "ae")
     with pytest.raises(ValueError, match="unknown preset 'graphs'"):
         compiler_options("graphs", "prefill")
+
+
+def test_action_limits_are_checked():
+    """A swapped (high, low) pair would clip every action to one bound; a wrong shape names the argument."""
+    from favla.types import InputError
+
+    lo, hi = -np.ones(A, np.float32), np.ones(A, np.float32)
+    cfg = RuntimeConfig(mode="static", static_n=1, cycle_length=8, execution_horizon=H)
+    FastSlowPolicy({"scale": jnp.float32(1.0)}, STUB, StubBuilder(), cfg, action_limits=(lo, hi))
+    with pytest.raises(InputError, match=r"action_limits: expected low <= high, violated at action dims \[0, 1, 2"):
+        FastSlowPolicy({"scale": jnp.float32(1.0)}, STUB, StubBuilder(), cfg, action_limits=(hi, lo))
+    with pytest.raises(InputError, match=rf"action_limits: expected \(low, high\) of shape \({A},\) each, got \(6,\)"):
+        FastSlowPolicy({"scale": jnp.float32(1.0)}, STUB, StubBuilder(), cfg, action_limits=(lo[:6], hi))

@@ -453,6 +453,7 @@ class LeRobotDataset:
 
     def lowdim(self, ep: int) -> LowDim:
         """Low-dimensional arrays of episode ``ep`` (position in ``self.episodes``, sorted by episode_index)."""
+        self._check_index(ep)
         return self._lowdim[ep]
 
     def instruction(self, ep: int) -> str:
@@ -478,8 +479,19 @@ class LeRobotDataset:
         self._bytes.put(key, items, sum(len(b) if isinstance(b, bytes) else 64 for b in items if b is not None) + 64)
         return items
 
+    def _check_index(self, ep: int, t: int | None = None, cam: str | None = None) -> None:
+        """Episode positions, frames and camera names in range (numpy would wrap a negative index silently)."""
+        if not 0 <= ep < self.num_episodes:
+            raise DatasetError(f"{self.root}: episode {ep} out of range [0, {self.num_episodes})")
+        if t is not None and not 0 <= t < int(self.episode_lengths[ep]):
+            raise DatasetError(f"{self.root}: frame {t} out of range [0, {int(self.episode_lengths[ep])}) of "
+                               f"episode {ep}")
+        if cam is not None and cam not in self.image_shapes:
+            raise DatasetError(f"{self.root}: no camera {cam!r}; cameras are {list(self.image_shapes)}")
+
     def image(self, ep: int, cam: str, t: int) -> UInt8[np.ndarray, "h w 3"]:
         """Decoded uint8 ``[H, W, 3]`` frame ``t`` of camera ``cam`` in episode ``ep`` (LRU cached)."""
+        self._check_index(ep, t, cam)
         key = (ep, cam, int(t))
         hit = self._frames.get(key)
         if hit is not None:
@@ -513,6 +525,8 @@ class LeRobotDataset:
 
     def locate(self, global_index: int) -> tuple[int, int]:
         """Map a global frame index (0..total_frames-1) to ``(episode, frame)``."""
+        if not 0 <= global_index < self.total_frames:
+            raise DatasetError(f"{self.root}: frame index {global_index} out of range [0, {self.total_frames})")
         ep = int(np.searchsorted(self.episode_starts, global_index, side="right") - 1)
         return ep, int(global_index - self.episode_starts[ep])
 

@@ -41,7 +41,9 @@ class DataLoader:
       model_cfg: model config (camera_names, image_size, state_dim, action_dim, action_horizon, force windows...).
       norm_stats: ``NormStats`` with ``state``, ``actions``, ``force``.
       batch_size, seed: the order is a pure function of these and the step.
-      label_config: force-variance label settings (labels loaded from / stored to the dataset's meta dir).
+      label_config: force-variance label settings (labels loaded from / stored to the dataset's meta dir); None =
+        the defaults with window W = ``model_cfg.action_horizon`` (the paper's W = H, what training uses unless a
+        config sets ``label_*``).
       tokenizer: default ``ByteTokenizer``.
       prefetch: batches computed ahead in ``iterate``; num_workers: background threads.
       put_fn: applied to each batch in the background (device transfer / sharding).
@@ -50,7 +52,7 @@ class DataLoader:
     """
 
     def __init__(self, dataset: LeRobotDataset, model_cfg: Any, norm_stats: norm_lib.NormStats, batch_size: int,
-                 seed: int = 0, *, label_config: labels_lib.LabelConfig = labels_lib.LabelConfig(),
+                 seed: int = 0, *, label_config: labels_lib.LabelConfig | None = None,
                  tokenizer: Tokenizer | None = None, prefetch: int = 4, num_workers: int = 2,
                  put_fn: Callable[[Batch], Any] | None = None, episodes: Any = None):
         if batch_size < 1:
@@ -77,6 +79,8 @@ class DataLoader:
                 f"{dataset.info_path}: action dim {dataset.action_dim}, model_cfg.action_dim = {model_cfg.action_dim}"
             )
         self.builder = ObservationBuilder(model_cfg, norm_stats, tokenizer)
+        if label_config is None:
+            label_config = labels_lib.LabelConfig(window=self.horizon)
         self.labels = labels_lib.load_or_compute_labels(dataset, label_config)
         self._ep_force: list[EpisodeForce] = []
         for ep in range(dataset.num_episodes):

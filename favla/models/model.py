@@ -87,6 +87,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 from jaxtyping import Array, Bool, Float
 
@@ -305,6 +306,7 @@ def _validate_obs(cfg: ModelConfig, obs: Observation) -> None:
         force_latest_len=cfg.force_latest_len,
         max_token_len=cfg.max_token_len,
         force_dim=cfg.force_dim,
+        vocab_size=cfg.vocab_size,
     )
 
 
@@ -686,6 +688,11 @@ def _validate_batch(cfg: ModelConfig, batch: Batch) -> None:
     _check("actions", batch.actions, (b, h, cfg.action_dim))
     _check("action_mask", batch.action_mask, (b, h), "bool", False)
     _check("variance_target", batch.variance_target, (b,))
+    if not isinstance(batch.variance_target, jax.core.Tracer):
+        v = np.asarray(batch.variance_target)
+        if v.size and not (v.min() >= 0.0 and v.max() <= 1.0):
+            raise InputError(f"variance_target: expected values in [0, 1] (the label nu~), got min {v.min()}, "
+                             f"max {v.max()}")
     _check("future_force", batch.future_force, (b, h, cfg.force_dim))
 
 

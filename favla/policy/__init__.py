@@ -6,10 +6,10 @@ Timing model
   substeps). a_t is computed from observation o_t, the env observation returned after step t-1 (o_0 from reset).
   The sim waits for the policy (synchronous execution), so compute time never delays an action in sim time; the
   per-cycle records still measure the wall time of every prefill and AE call.
-- A visual cycle is C = ``RuntimeConfig.cycle_length`` control steps (default 8 → 3.75 Hz VLM rate). Cycle c covers
-  steps cC .. cC+C-1. At its first step the VLM runs ONE ``prefill`` on o_{cC} (latest images, instruction, force
-  history) → KV cache and ν̃_c; the schedule n_c = max(1, ⌈ν̃_c · N_max⌉) (adaptive) or n (static) is fixed for the
-  cycle, and one noise sample ε_c ~ N(0, I) of shape [H, a] is drawn per world (fresh every cycle).
+- A visual cycle is C = ``RuntimeConfig.cycle_length`` control steps (default min(8, H/2): 8 → 3.75 Hz VLM rate for
+  H=32). Cycle c covers steps cC .. cC+C-1. At its first step the VLM runs ONE ``prefill`` on o_{cC} (latest images,
+  instruction, force history) → KV cache and ν̃_c; the schedule n_c = max(1, ⌈ν̃_c · N_max⌉) (adaptive) or n (static)
+  is fixed for the cycle, and one noise sample ε_c ~ N(0, I) of shape [H, a] is drawn per world (fresh every cycle).
 - The action expert (``denoise``) runs n_c times, at cycle offsets floor(j·C/n_c), j = 0..n_c-1 (evenly spaced;
   offset 0 always), e.g. C=8: n=1 → {0}; n=2 → {0,4}; n=3 → {0,2,5}; n=4 → {0,2,4,6}; n=8 → every step. Each call
   at step k reads the KV cache of the cycle, the LATEST state and force window (o_k; ``fix_state_within_cycle``

@@ -18,6 +18,8 @@ class RuntimeConfig:
             ≤ ``cycle_length``: at most one AE call per control step.
         static_n: n in static mode (1 = plain chunked execution: one prefill + one denoise per cycle).
         cycle_length: control steps per visual cycle (one prefill each). 8 steps at 30 Hz = 3.75 visual Hz.
+            ``None`` (default) = :func:`default_cycle_length` of the model's horizon, min(8, H/2), the value every
+            CLI uses; :meth:`resolved` fills it in when the policy is built.
         execution_horizon: how many leading actions of each predicted chunk may be executed / ensembled
             (``cycle_length ≤ execution_horizon ≤ action_horizon``). ``None`` = the model's full horizon H.
         temporal_ensemble: ACT temporal ensemble over every chunk that covers a step (across AE calls and cycles).
@@ -36,7 +38,7 @@ class RuntimeConfig:
     mode: Literal["adaptive", "static"] = "adaptive"
     n_max: int = 4
     static_n: int = 1
-    cycle_length: int = 8
+    cycle_length: int | None = None
     execution_horizon: int | None = None
     temporal_ensemble: bool = True
     ensemble_m: float = 0.01
@@ -51,14 +53,19 @@ class RuntimeConfig:
         check_preset(self.compiler_options, "RuntimeConfig.compiler_options")
         if self.mode not in ("adaptive", "static"):
             raise ValueError(f"RuntimeConfig.mode: expected 'adaptive' or 'static', got {self.mode!r}")
-        if self.cycle_length < 1:
-            raise ValueError(f"RuntimeConfig.cycle_length: expected >= 1, got {self.cycle_length}")
-        if not 1 <= self.n_max <= self.cycle_length:
+        for name in ("n_max", "static_n", "cycle_length", "execution_horizon"):
+            v = getattr(self, name)
+            if v is not None and (not isinstance(v, int) or isinstance(v, bool) or v < 1):
+                raise ValueError(f"RuntimeConfig.{name}: expected an integer >= 1, got {v!r}")
+        if self.cycle_length is None:
+            return  # the cycle-bound checks run in resolved(), once the model's horizon is known
+        # n_max bounds only the adaptive schedule, static_n only the static one
+        if self.mode == "adaptive" and self.n_max > self.cycle_length:
             raise ValueError(
                 f"RuntimeConfig.n_max: expected 1 <= n_max <= cycle_length={self.cycle_length} "
                 f"(at most one AE call per control step), got {self.n_max}"
             )
-        if not 1 <= self.static_n <= self.cycle_length:
+        if self.mode == "static" and self.static_n > self.cycle_length:
             raise ValueError(
                 f"RuntimeConfig.static_n: expected 1 <= static_n <= cycle_length={self.cycle_length}, "
                 f"got {self.static_n}"
@@ -76,8 +83,17 @@ class RuntimeConfig:
         """Upper bound on AE calls per cycle in this mode (sizes the static schedule arrays)."""
         return self.n_max if self.mode == "adaptive" else self.static_n
 
+    def resolved(self, action_horizon: int) -> "RuntimeConfig":
+        """This config with ``cycle_length`` set (the model's :func:`default_cycle_length` when None), every bound
+        checked against it."""
+        if self.cycle_length is not None:
+            return self
+        return dataclasses.replace(self, cycle_length=default_cycle_length(action_horizon))
+
     def horizon(self, action_horizon: int) -> int:
         """The execution horizon E for a model with chunk length ``action_horizon``; validated against it."""
+        if self.cycle_length is None:
+            return self.resolved(action_horizon).horizon(action_horizon)
         e = action_horizon if self.execution_horizon is None else self.execution_horizon
         if e > action_horizon:
             raise ValueError(

@@ -135,7 +135,11 @@ class PolicyParts:
 
     def make(self, runtime: RuntimeConfig, *, instruction: str, action_limits=None,
              validate_inputs: bool = True) -> FastSlowPolicy:
-        """A policy for one setting (shares params and compiled functions with every other policy of these parts)."""
+        """A policy for one setting (shares params and compiled functions with every other policy of these parts).
+
+        ``runtime.cycle_length=None`` becomes the model's ``default_cycle_length`` (what the CLIs use);
+        ``action_limits`` is the env's ``(low, high)``. The first ``step`` of a fresh policy compiles: call
+        ``policy.warmup(obs)`` first when timing (``CycleRecord`` wall times otherwise include the compile)."""
         from favla.data.transforms import ObservationBuilder
 
         from favla.data.tokenizer import make_tokenizer
@@ -149,7 +153,8 @@ class PolicyParts:
         if validate_inputs:
             validate = dict(camera_names=tuple(cfg.camera_names), image_size=(cfg.image_size, cfg.image_size),
                             state_dim=cfg.state_dim, force_history_len=cfg.force_history_len,
-                            force_latest_len=cfg.force_latest_len, max_token_len=cfg.max_token_len)
+                            force_latest_len=cfg.force_latest_len, max_token_len=cfg.max_token_len,
+                            vocab_size=cfg.vocab_size)
         return FastSlowPolicy(self.params, self.pmodel, builder, runtime, action_scale=scale, action_offset=offset,
                               action_limits=action_limits, camera_names=tuple(cfg.camera_names),
                               state_dim=int(cfg.state_dim), validate=validate)

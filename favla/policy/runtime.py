@@ -154,6 +154,20 @@ def check_raw_obs(raw_obs: dict, *, camera_names: tuple[str, ...], state_dim: in
     return b
 
 
+def _action_limits(limits: Any, a: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(low, high)`` float32 ``[a]`` each, ``low <= high`` (a swapped pair would pin every action to one bound)."""
+    try:
+        low, high = (np.asarray(x, np.float32) for x in limits)
+    except (TypeError, ValueError):
+        raise InputError(f"action_limits: expected a pair (low, high) of shape ({a},) each") from None
+    if low.shape != (a,) or high.shape != (a,):
+        raise InputError(f"action_limits: expected (low, high) of shape ({a},) each, got {low.shape} and {high.shape}")
+    if not np.all(low <= high):
+        bad = np.flatnonzero(~(low <= high)).tolist()
+        raise InputError(f"action_limits: expected low <= high, violated at action dims {bad} (swapped?)")
+    return low, high
+
+
 class FastSlowPolicy:
     """Closed-loop fast–slow policy over a batch of worlds.
 
@@ -192,6 +206,7 @@ class FastSlowPolicy:
         self._prefill_params, self._denoise_params = split(params, "prefill"), split(params, "denoise")
         self.model = model
         self.builder = obs_builder
+        config = config.resolved(model.action_horizon)  # cycle_length=None: the model's default_cycle_length
         self.config = config
         self.horizon = config.horizon(model.action_horizon)
         self.spec = _Spec(model, config.cycle_length, self.horizon, float(config.ensemble_m), config.temporal_ensemble)
@@ -202,7 +217,7 @@ class FastSlowPolicy:
         if action_limits is None:
             low, high, clip = np.full(a, -np.inf), np.full(a, np.inf), False
         else:
-            low, high = (np.asarray(x, np.float32).reshape(a) for x in action_limits)
+            low, high = _action_limits(action_limits, a)
             clip = config.clip_actions
         self._low, self._high = jnp.asarray(low, jnp.float32), jnp.asarray(high, jnp.float32)
         self._clip = jnp.asarray(bool(clip))
