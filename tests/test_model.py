@@ -324,6 +324,18 @@ def test_bad_noise_and_batch_raise_input_error(setups):
                            dataclasses.replace(batch, variance_target=batch.variance_target.at[0].set(5.0)))
 
 
+def test_params_of_another_entry_or_variant_are_named(setups):
+    """The other entry point's ``entry_params`` (or another variant's tree) fails with the missing entry named."""
+    cfg, params = setups["favla"]
+    obs = make_obs(cfg, B)
+    with pytest.raises(InputError, match=r"params: no entry 'vision' that prefill of favla_tiny reads .*entry_params"):
+        model.prefill(model.entry_params(params, "denoise"), cfg, obs)
+    cache = prefill(params, cfg, obs)
+    with pytest.raises(InputError,
+                       match=r"params: no entry 'action_io' that denoise of favla_tiny reads \(params have \["):
+        model.denoise(model.entry_params(params, "prefill"), cfg, cache, obs, _noise(cfg))
+
+
 def test_config_names_and_overrides():
     cfg = mcfg.get_model_config("forcevla_small", dtype="bfloat16", vlm={"depth": 2}, expert={"depth": 2})
     assert (cfg.variant, cfg.size, cfg.vlm.depth, cfg.dtype, cfg.use_forcevla) == ("forcevla", "small", 2, "bfloat16",

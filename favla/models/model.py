@@ -360,6 +360,25 @@ def _prefix_heads(params, cfg, obs, vlm_out, prefix_mask, readout, *, rng=None, 
     return variance, fvla
 
 
+def _names_missing_params(fn):
+    """A params tree of another model (or the other entry point's ``entry_params``) fails with a ``KeyError`` deep
+    in the forward pass; say which entry is missing and what that usually means instead."""
+
+    @functools.wraps(fn)
+    def wrapped(params, cfg, *args, **kwargs):
+        try:
+            return fn(params, cfg, *args, **kwargs)
+        except KeyError as e:
+            tree = packing.unpack(params)
+            have = sorted(tree) if isinstance(tree, dict) else type(tree).__name__
+            raise InputError(
+                f"params: no entry {e.args[0]!r} that {fn.__name__} of {cfg.name} reads (params have {have}); "
+                f"params of another variant, or entry_params for the other entry point?") from e
+
+    return wrapped
+
+
+@_names_missing_params
 def prefill(params: PyTree, cfg: ModelConfig, obs: Observation) -> PrefixCache:
     """Run the slow VLM over the prefix once: per-layer K/V cache, nu_hat (favla) and ForceVLA's fusion output."""
     _validate_obs(cfg, obs)
@@ -642,6 +661,7 @@ def euler_integrate(velocity_fn, x1: Array, cfg: ModelConfig, unroll: bool = Fal
     return jax.lax.fori_loop(first_step, k, step, x1, **({"unroll": True} if unroll else {}))
 
 
+@_names_missing_params
 def denoise(
     params: PyTree, cfg: ModelConfig, cache: PrefixCache, obs: Observation, noise: Float[Array, "b h a"]
 ) -> Float[Array, "b h a"]:
@@ -696,6 +716,7 @@ def _validate_batch(cfg: ModelConfig, batch: Batch) -> None:
     _check("future_force", batch.future_force, (b, h, cfg.force_dim))
 
 
+@_names_missing_params
 def compute_loss(
     params: PyTree, cfg: ModelConfig, rng: jax.Array, batch: Batch, train: bool = True
 ) -> tuple[Float[Array, ""], dict[str, Array]]:
