@@ -241,6 +241,10 @@ def test_adaptive_requires_variance_head_and_input_errors():
     bad["force_count"][0] = 9
     with pytest.raises(InputError, match="force_count"):
         pol.step(bad)
+    bad = _raw(2, 0.0)
+    bad["force_count"] = bad["force_count"].astype(np.float32) + 0.5
+    with pytest.raises(InputError, match=r"force_count'\]: expected integer sample counts, got dtype float32"):
+        pol.step(bad)
 
 
 def test_action_unnormalize_and_clip():

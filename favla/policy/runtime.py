@@ -140,6 +140,8 @@ def check_raw_obs(raw_obs: dict, *, camera_names: tuple[str, ...], state_dim: in
     count = np.asarray(raw_obs["force_count"])
     if count.shape != (b,):
         raise InputError(f"obs['force_count']: expected shape ({b},), got {count.shape}")
+    if not np.issubdtype(count.dtype, np.integer):
+        raise InputError(f"obs['force_count']: expected integer sample counts, got dtype {count.dtype}")
     if np.any(count < 0) or np.any(count > force.shape[1]):
         raise InputError(f"obs['force_count']: expected values in [0, {force.shape[1]}], got {count.tolist()}")
     images = raw_obs["images"]
