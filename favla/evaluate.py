@@ -99,6 +99,9 @@ def rollout_batch(env, policy, *, seed: int, max_steps: int | None = None, trace
     steps until done), ``ae_calls_per_cycle`` [b] (mean scheduled n_t over the cycles that started before the world was done), ``ae_calls_per_episode`` [b],
     ``policy_wall_s``/``env_wall_s`` (whole batch) and, with ``trace``, per-step force / ν̃ / n arrays.
     """
+    T = int(max_steps if max_steps is not None else env.max_episode_steps)
+    if T < 1:
+        raise ValueError(f"rollout_batch: max_steps must be >= 1, got {T}")
     t_env = time.perf_counter()
     state, obs = env.reset(seed)
     env_wall = time.perf_counter() - t_env
@@ -108,9 +111,6 @@ def rollout_batch(env, policy, *, seed: int, max_steps: int | None = None, trace
         compile_s = policy.warmup(obs)
         policy._warm = True
     policy.reset(obs, episode_seed=seed)
-    T = int(max_steps if max_steps is not None else env.max_episode_steps)
-    if T < 1:
-        raise ValueError(f"rollout_batch: max_steps must be >= 1, got {T}")
     b = np.asarray(obs["state"]).shape[0]
     done_at = np.full(b, T, np.int64)
     forces, counts, frame_latest = [], [], []
@@ -177,10 +177,10 @@ def trace_for_world(result: dict, world: int = 0, *, label_cfg) -> dict[str, np.
     tr = result["trace"]
     T = int(result["steps"][world])
     force, count = tr["force_raw"][world, :T], tr["force_count"][world, :T]
-    cfg = label_cfg
-    raw = L.raw_variance(force, count, window=cfg.window, weights=cfg.weights, sensor_rate=cfg.sensor_rate)
-    sigma = cfg.sigma if cfg.sigma is not None else 2.0
-    label = np.tanh(np.sqrt(L.ema(raw, cfg.alpha)) / sigma)
+    raw = L.raw_variance(force, count, window=label_cfg.window, weights=label_cfg.weights,
+                         sensor_rate=label_cfg.sensor_rate)
+    sigma = label_cfg.sigma if label_cfg.sigma is not None else 2.0
+    label = np.tanh(np.sqrt(L.ema(raw, label_cfg.alpha)) / sigma)
     return {
         "time": np.arange(T) / 30.0,
         "force": tr["force_frame"][world, :T],

@@ -536,8 +536,10 @@ class LeRobotDataset:
         Opening a dataset checks its metadata and schema only, so a corrupt page inside a parquet file (or a bad
         PNG) would otherwise surface when training first samples that episode, possibly hours in. Raises
         ``DatasetError`` naming the file, column and frame."""
-        for ep in range(self.num_episodes):
-            self._read_columns(ep, None)
+        image_cols = {col for _, col in self.keys.images}  # read (once) by image() below
+        for ep, path in enumerate(self.parquet_paths):
+            other = [c for c in pq.ParquetFile(path).schema_arrow.names if c not in image_cols]
+            self._read_columns(ep, other)
             for cam in self.camera_names:
                 for t in range(int(self.episode_lengths[ep])):
                     self.image(ep, cam, t)

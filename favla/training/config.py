@@ -18,15 +18,15 @@ import ast
 import dataclasses
 import json
 import pathlib
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 Task = Literal["usb", "gear", "box", "wipe"]
 Variant = Literal["favla", "favla_adapter_only", "pi0", "pi0_force", "ta_vla", "forcevla"]
 ModelSize = Literal["full", "small", "tiny"]
 WandbMode = Literal["offline", "online", "disabled"]
 
-VARIANTS: tuple[str, ...] = ("favla", "favla_adapter_only", "pi0", "pi0_force", "ta_vla", "forcevla")
-TASKS: tuple[str, ...] = ("usb", "gear", "box", "wipe")
+VARIANTS: tuple[str, ...] = get_args(Variant)
+TASKS: tuple[str, ...] = get_args(Task)
 
 
 class ConfigError(ValueError):
