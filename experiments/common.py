@@ -41,6 +41,7 @@ enable_compilation_cache()  # every script reuses compiled train steps / policie
 from favla.evaluate import Setting, git_commit, machine_info, make_settings, run_evaluation  # noqa: E402
 from favla.policy import report  # noqa: E402
 from favla.policy.config import default_cycle_length  # noqa: E402
+from sim_tasks.core import positive_int  # noqa: E402
 
 TASKS = ("usb", "gear", "box", "wipe")
 # Paper trial counts (Experiments, "Evaluation Metrics").
@@ -68,6 +69,8 @@ def parser(description: str) -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="tiny-scale smoke run (creates tiny checkpoints if missing)")
     p.add_argument("--trials", type=int, default=None, help="trials per setting (default: paper's count per task)")
     p.add_argument("--num-worlds", type=int, default=25)
+    p.add_argument("--sim-threads", type=positive_int, default=1,
+                   help="threads that step and render a batch's worlds (favla.evaluate --sim-threads)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--n-max", type=int, default=4, help="N_max of adaptive inference")
     p.add_argument("--static-n", type=int, default=1, help="n of the non-adaptive methods (1 = chunked execution)")
@@ -140,7 +143,7 @@ def evaluate(args, task: str, variant: str, settings: Sequence[Setting],
     name = config_name(task, variant)
     trials = trials_for(args, task)
     cache_dir = pathlib.Path(evals_dir or pathlib.Path(args.out) / "evals") / name
-    key = f"t{trials}_s{args.seed}_m{args.max_steps}"
+    key = f"t{trials}_s{args.seed}_m{args.max_steps}" + (f"_th{args.sim_threads}" if args.sim_threads > 1 else "")
     want = (pathlib.Path(args.checkpoint_root) / name).resolve()
     out: dict[str, dict] = {}
     todo = []
@@ -158,7 +161,7 @@ def evaluate(args, task: str, variant: str, settings: Sequence[Setting],
         ckpt = checkpoint_for(args, task, variant)
         res = run_evaluation(checkpoint=ckpt, settings=[s for s, _ in todo], task=task, trials=trials,
                              num_worlds=min(args.num_worlds, trials), seed=args.seed, backend=args.backend,
-                             max_steps=args.max_steps, out_json=None, log=log)
+                             sim_threads=args.sim_threads, max_steps=args.max_steps, out_json=None, log=log)
         for s, path in todo:
             summary = dict(res["settings"][s.label], checkpoint=str(ckpt), model=res["model"], commit=res["commit"])
             report.write_json(path, summary)

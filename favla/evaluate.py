@@ -316,7 +316,7 @@ def trained_on(checkpoint: str | os.PathLike, step: int | None = None) -> tuple[
 
 def run_evaluation(
     *, checkpoint: str | os.PathLike, settings: Sequence[Setting], task: str | None = None, trials: int = 100,
-    num_worlds: int = 25, seed: int = 0, backend: str = "cpu", image_size: int | None = None,
+    num_worlds: int = 25, seed: int = 0, backend: str = "cpu", image_size: int | None = None, sim_threads: int = 1,
     variant: str = "default", max_steps: int | None = None, trace: bool = False, out_json: str | os.PathLike | None,
     title: str | None = None, log: Callable[[str], None] = print, step: int | None = None,
     make_env: Callable[[int], Any] | None = None, command: str | None = None,
@@ -332,7 +332,8 @@ def run_evaluation(
     size = image_size or parts.image_size
     if make_env is None:
         def make_env(b: int):
-            return sim_tasks.make_env(task, num_worlds=b, backend=backend, image_size=size, variant=variant)
+            return sim_tasks.make_env(task, num_worlds=b, backend=backend, image_size=size, variant=variant,
+                                      num_threads=sim_threads)
     log(f"evaluate {checkpoint} ({parts.model_name}) on {task}: {trials} trials x {len(settings)} settings, "
         f"{num_worlds} worlds/batch, seed {seed}")
     results: dict[str, dict] = {}
@@ -351,7 +352,7 @@ def run_evaluation(
     out = {
         "task": task, "variant": variant, "checkpoint": str(checkpoint), "step": step_read, "model": parts.model_name,
         "trials": trials, "num_worlds": num_worlds, "seed": seed, "max_steps": max_steps, "backend": backend,
-        "image_size": size, "command": command, "commit": git_commit(),
+        "sim_threads": sim_threads, "image_size": size, "command": command, "commit": git_commit(),
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "machine": machine_info(), "trained_on": trainer_machine, "settings": results,
     }
@@ -425,7 +426,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"XLA preset of the policy's jitted steps, one of {sorted(PRESETS)} or several joined by '+' "
                         "(favla.xla_options)")
     p.add_argument("--backend", default="cpu", choices=["cpu", "mjx_jax", "mjx_warp"],
-                   help="physics: MuJoCo C in threads (cpu, default) or MJX (mjx_jax / mjx_warp, for GPUs)")
+                   help="physics: MuJoCo C (cpu, default) or MJX (mjx_jax / mjx_warp, for GPUs)")
+    p.add_argument("--sim-threads", type=positive_int, default=1,
+                   help="threads that step (cpu backend) and render the worlds of a batch (default: 1). Faster on "
+                        "a multi-core CPU; a world's images then move by a few edge pixels (their place in the "
+                        "framebuffer changes), so results compare only at the same count")
     p.add_argument("--image-size", type=int, default=None, help="render size (default: the model's image size)")
     add_variant_argument(p)
     p.add_argument("--max-steps", type=positive_int, default=None, help="cap on control steps per episode")
@@ -473,8 +478,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
     out_json = args.json or f"runs/eval/{args.config or pathlib.Path(checkpoint).name}.json"
     res = run_evaluation(checkpoint=checkpoint, settings=settings, task=task, trials=args.trials,
                          num_worlds=min(args.num_worlds, args.trials), seed=args.seed, backend=args.backend,
-                         image_size=args.image_size, variant=args.variant, max_steps=args.max_steps,
-                         trace=args.trace, out_json=out_json, step=args.step,
+                         image_size=args.image_size, sim_threads=args.sim_threads, variant=args.variant,
+                         max_steps=args.max_steps, trace=args.trace, out_json=out_json, step=args.step,
                          command=shlex.join(["python", "-m", "favla.evaluate", *argv_list]))
     print()
     print(res["markdown"])

@@ -31,13 +31,14 @@ import time
 
 import numpy as np
 
+from sim_tasks import robot
 from sim_tasks.core import add_variant_argument, positive_int
 from sim_tasks.tasks import TASK_NAMES
 
 STATE_NAMES = ["x", "y", "z", "roll", "pitch", "yaw", "gripper"]
 ACTION_NAMES = ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"]
 FORCE_NAMES = ["fx", "fy", "fz", "tx", "ty", "tz"]
-CAMERAS = ("head", "wrist")
+CAMERAS = robot.CAMERAS
 CHUNKS_SIZE = 1000
 FPS = 30
 
@@ -225,7 +226,6 @@ class DatasetWriter:
         self._write_meta()
 
     def _write_meta(self) -> None:
-        from sim_tasks import robot
 
         n = len(self.episodes)
         info = {

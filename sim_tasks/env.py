@@ -15,9 +15,11 @@ ramp), F/T compensation, sampling schedule, the task logic (``TaskSpec.evaluate`
 
 Rendering
 ---------
-- CPU: one ``mujoco.Renderer`` (EGL offscreen, ``MUJOCO_GL=egl``; Mesa llvmpipe on a CPU-only machine) reused for all
-  worlds and both cameras, rendering only at 30 Hz at ``image_size`` (default 96) with shadows/reflections off.
-- GPU/MJX-warp: the MJX state is copied back to an ``MjData`` per world and rendered with the same renderer; with
+- CPU: :class:`sim_tasks.render.BatchRenderer` (EGL offscreen, ``MUJOCO_GL=egl``; Mesa llvmpipe on a CPU-only
+  machine) draws every world's two cameras as tiles of one framebuffer and reads the pixels back once per frame,
+  only at 30 Hz, at ``image_size`` (default 96) with shadows/reflections off. With ``num_threads > 1`` the worlds
+  are split into that many shards, which render in parallel as they step.
+- GPU/MJX: the MJX state is copied back to an ``MjData`` per world and rendered with the same renderer; with
   ``warp-lang`` installed, ``mjx.create_render_context`` / ``mjx.render`` can render all worlds on the device
   (optional extra ``pip install -e .[warp]``), not required by the core.
 
@@ -34,7 +36,6 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import weakref
 from concurrent.futures import ThreadPoolExecutor
 from typing import TYPE_CHECKING, Any
 
@@ -363,27 +364,19 @@ class Env:
         return out
 
     def _render(self, state: EnvState) -> dict[str, np.ndarray]:
-        import mujoco
-
         if self._renderer is None:
-            os.environ.setdefault("MUJOCO_GL", "egl")
-            self._renderer = mujoco.Renderer(self.model, self.image_size, self.image_size)
-            # freed at interpreter exit too, before the modules its __del__ needs are torn down (an env nobody
-            # closed otherwise prints a TypeError traceback at exit); close() is idempotent
-            weakref.finalize(self, self._renderer.close)
-            self._scene_opt = mujoco.MjvOption()
-            self._scene_opt.sitegroup[:] = 0  # hide sites (the F/T marker) in images
+            from sim_tasks.render import BatchRenderer
+
+            self._renderer = BatchRenderer(self.model, self.num_worlds, self.image_size, robot.CAMERAS,
+                                           num_threads=self.num_threads)
         datas = state.data if self._mjx is None else self._mjx.to_mjdata(state)
-        out = {c: np.empty((self.num_worlds, self.image_size, self.image_size, 3), np.uint8) for c in ("head", "wrist")}
-        hook = self.spec.render_hook
-        info = self._host(state.info) if hook is not None else None
-        for i, d in enumerate(datas):
-            if hook is not None:
-                hook(self.model, self.ids, info, i)
-            for cam in ("head", "wrist"):
-                self._renderer.update_scene(d, camera=cam, scene_option=self._scene_opt)
-                out[cam][i] = self._renderer.render()
-        return out
+        hook = None
+        if self.spec.render_hook is not None:
+            info = self._host(state.info)
+
+            def hook(model, world):
+                self.spec.render_hook(model, self.ids, info, world)
+        return self._renderer.render(datas, hook)
 
     def close(self):
         if self._renderer is not None:

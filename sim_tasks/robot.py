@@ -69,6 +69,9 @@ EE_JOINTS = ("ee_x", "ee_y", "ee_z", "ee_roll", "ee_pitch", "ee_yaw")  # pose or
 FINGER_JOINTS = ("finger_l", "finger_r")
 
 
+CAMERAS = ("head", "wrist")  # every scene's cameras, in the order datasets and policies list them
+
+
 def look_at(pos, target, up=(0.0, 0.0, 1.0)) -> str:
     """``xyaxes`` attribute for a camera at ``pos`` looking at ``target`` (same frame)."""
     pos, target, up = (np.asarray(v, float) for v in (pos, target, up))

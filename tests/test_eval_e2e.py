@@ -15,11 +15,13 @@ def test_evaluate_cli_two_trials(tiny_favla_checkpoint, tmp_path):
     res = evaluate.main([
         "--checkpoint", str(tiny_favla_checkpoint["checkpoint"]), "--trials", "2", "--num-worlds", "2",
         "--static-n", "1", "2", "--n-max", "2", "--max-steps", "24", "--trace", "--json", str(out),
+        "--sim-threads", "2",  # one world per thread: physics and rendering split over two threads
     ])
     data = json.loads(out.read_text())
     assert data["task"] == "gear" and data["trials"] == 2
     # what reproduces it: the step read, the step cap, the scene variant and the command line
     assert data["step"] == 2 and data["max_steps"] == 24  # the fixture's 2-step checkpoint
+    assert data["sim_threads"] == 2
     assert data["variant"] == "default" and data["command"].startswith("python -m favla.evaluate --checkpoint ")
     assert "--static-n 1 2 --n-max 2" in data["command"]
     # both machines are on record (bit-for-bit comparisons hold only on one CPU model / SIMD level / core count)
@@ -122,6 +124,7 @@ def test_evaluate_flags_fail_in_one_line(capsys):
     cases = [(["--trials", "0"], "argument --trials: expected an integer >= 1, got 0"),
              (["--num-worlds", "0"], "argument --num-worlds: expected an integer >= 1, got 0"),
              (["--max-steps", "0"], "argument --max-steps: expected an integer >= 1, got 0"),
+             (["--sim-threads", "0"], "argument --sim-threads: expected an integer >= 1, got 0"),
              (["--n-max", "0"], "argument --n-max: expected an integer >= 1, got 0"),
              (["--static-n", "x"], "argument --static-n: expected an integer >= 1, got 'x'"),
              (["--adaptive"], "--adaptive was removed: the adaptive settings are --n-max's values now"),
