@@ -17,7 +17,6 @@ import json
 import os
 import pathlib
 import platform
-import subprocess
 import sys
 import time
 
@@ -64,17 +63,9 @@ def run_task(task: str, episodes: int, *, variant: str = "default", batch: int =
 
 
 def _commit() -> str:
-    # A copied tree (a GPU host) may carry a stale .git or none: there the caller names the commit in FAVLA_COMMIT.
-    if os.environ.get("FAVLA_COMMIT"):
-        return os.environ["FAVLA_COMMIT"]
-    here = pathlib.Path(__file__).parent
-    try:
-        commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, cwd=here).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--", "."], capture_output=True, text=True,
-                               cwd=here).stdout.strip()
-        return (commit or "unknown") + (" + uncommitted sim_tasks changes" if dirty and commit else "")
-    except OSError:
-        return "unknown (no git)"
+    from favla.bench import git_commit
+
+    return git_commit() or "unknown (no git)"
 
 
 def machine_info() -> dict:

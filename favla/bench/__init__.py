@@ -14,15 +14,19 @@ REPO = pathlib.Path(__file__).resolve().parents[2]
 
 
 def git_commit() -> str | None:
-    """HEAD's short hash; ``FAVLA_COMMIT`` overrides it (a copied tree on a remote machine may carry a stale .git)."""
+    """HEAD's short hash, plus " + uncommitted changes" when the code (``favla/``, ``sim_tasks/``, ``configs/``)
+    differs from it; ``FAVLA_COMMIT`` overrides it (a copied tree on a remote machine may carry a stale .git)."""
     if os.environ.get("FAVLA_COMMIT"):
         return os.environ["FAVLA_COMMIT"]
     try:
         r = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True,
                            timeout=10)
-        return r.stdout.strip() or None
+        dirty = subprocess.run(["git", "status", "--porcelain", "--", "favla", "sim_tasks", "configs"], cwd=REPO,
+                               capture_output=True, text=True, timeout=10).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         return None
+    commit = r.stdout.strip()
+    return (commit + " + uncommitted changes" if dirty else commit) or None
 
 
 def xla_flags() -> str | None:
