@@ -26,6 +26,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np  # noqa: E402
 
+from sim_tasks.core import positive_int  # noqa: E402
+
 
 def random_parts(model_name: str, seed: int = 0):
     """PolicyParts with randomly initialized weights and unit normalization (for compute benchmarks)."""
@@ -62,6 +64,8 @@ def main(argv=None) -> dict:
     p.add_argument("--max-steps", type=int, default=None)
     p.add_argument("--image-size", type=int, default=None, help="render size (default: the model's)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--sim-threads", type=positive_int, default=1,
+                   help="threads that step and render a batch's worlds (favla.evaluate --sim-threads)")
     p.add_argument("--json", default="experiments/results/bench_eval_cpu.json")
     args = p.parse_args(argv)
 
@@ -85,7 +89,8 @@ def main(argv=None) -> dict:
     size = args.image_size or cfg.image_size
     nw = min(args.num_worlds, args.trials)
     batches = [min(nw, args.trials - i) for i in range(0, args.trials, nw)]
-    envs = {b: sim_tasks.make_env(args.task, num_worlds=b, backend="cpu", image_size=size) for b in set(batches)}
+    envs = {b: sim_tasks.make_env(args.task, num_worlds=b, backend="cpu", image_size=size, num_threads=args.sim_threads)
+            for b in set(batches)}
     results = {}
     for st in settings:
         pols = {b: parts.make(st.runtime, instruction=envs[b].instruction, action_limits=envs[b].action_limits)
@@ -125,7 +130,7 @@ def main(argv=None) -> dict:
         "commit": git_commit(), "machine": machine_info(), "loadavg_at_end": list(os.getloadavg()),
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "model": cfg.name, "weights": args.checkpoint or "random init", "task": args.task, "image_size": size,
-        "trials": args.trials, "num_worlds": nw, "cycle_length": cycle, "full_length_episodes": True,
+        "sim_threads": args.sim_threads, "trials": args.trials, "num_worlds": nw, "cycle_length": cycle, "full_length_episodes": True,
         "max_steps": args.max_steps or envs[batches[0]].max_episode_steps, "results": results,
     }
     header = ["setting", "episodes/min", "wall s", "policy s", "env s", "policy share", "prefill ms",
@@ -139,7 +144,8 @@ def main(argv=None) -> dict:
                      f"{r['compile_s']:.1f}"])
     md = (f"# Evaluation throughput on CPU ({cfg.name}, {out['weights']})\n\n"
           f"{args.trials} episodes of {out['max_steps']} control steps per setting (full length, no early stop), "
-          f"task {args.task}, {nw} worlds per batch, {size}px rendering (MuJoCo C + EGL), visual cycle {cycle}.\n\n"
+          f"task {args.task}, {nw} worlds per batch, {size}px rendering (MuJoCo C + EGL, `sim_tasks.render.BatchRenderer`), "
+          f"{args.sim_threads} sim thread{'s' * (args.sim_threads > 1)}, visual cycle {cycle}.\n\n"
           + report.markdown_table(header, rows)
           + f"\nLatencies are per control step for the whole batch of {nw} worlds.\n\n"
           f"Command: `{out['command']}` — commit {out['commit']}, {out['date']}, {out['machine']['platform']}, "
