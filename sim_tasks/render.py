@@ -1,11 +1,10 @@
 """Batched offscreen rendering of many worlds with MuJoCo's OpenGL renderer.
 
 Per frame, every world is rendered from every camera into its own viewport ("tile") of one large offscreen
-framebuffer, and the pixels are read back once per pass instead of once per image. On a CPU-only machine (EGL on
-Mesa llvmpipe) ``glReadPixels`` and the per-call context setup of :class:`mujoco.Renderer` dominated small images:
-gear at 50 worlds, 32 px, 171 -> 129 ms per frame; at 96 px, 289 -> 139 ms (one thread, 2-core machine). The pixels
-agree with :class:`mujoco.Renderer` to 1 intensity level on a few pixels (the rasterizer's sample positions depend
-on the tile's place in the buffer).
+framebuffer, and the pixels are read back once per pass, where :class:`mujoco.Renderer` reads back (and so waits
+for) every image on its own. With EGL on Mesa llvmpipe (a CPU-only machine) that is 1.3-1.8x faster per frame at
+50 worlds, the same at one world (``experiments/results/render_cpu/``). A tile's place in the framebuffer moves
+the rasterizer's coverage of a few edge pixels: at most 4 of a 96 x 96 image differ from ``mujoco.Renderer``'s.
 
 ``num_threads > 1`` splits the worlds into contiguous shards, each with its own thread, GL context, scene and model
 copy: MuJoCo's render calls release the GIL, and a task's ``render_hook`` writes per-world visuals (geom colours)
@@ -17,16 +16,17 @@ from __future__ import annotations
 import copy
 import math
 import os
-import weakref
 import queue
 import threading
+import weakref
 from concurrent.futures import Future
 from typing import Any, Callable, Sequence
 
 import numpy as np
 
-# the offscreen buffer's side, in pixels: 2048^2 RGB + depth is ~28 MB per shard, far below every GL's maximum
-# renderbuffer size (llvmpipe 16384), and 4096 tiles of 32 px or 441 of 96 px per read-back
+# the offscreen buffer's largest side, in pixels: 2048^2 RGB + depth is ~28 MB per shard (the scenes render without
+# multisampling), far below every GL's maximum renderbuffer size (llvmpipe 16384), and holds 4096 tiles of 32 px
+# or 441 of 96 px per read-back
 MAX_BUFFER_SIDE = 2048
 
 
