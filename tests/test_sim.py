@@ -161,6 +161,30 @@ def test_gear_excess_force_triggers_safety_stop():
     assert m["peak_force"][0] > 30.0
 
 
+def test_threads_step_the_same_physics():
+    """``num_threads`` (``--sim-threads``) splits the worlds over threads: every world's physics, force and outcome
+    are bit-identical to one thread's (only the images' tile places differ, see tests/test_render.py)."""
+    runs = []
+    for threads in (1, 2):
+        env = make_env("gear", num_worlds=3, backend="cpu", render=False, num_threads=threads)
+        state, obs = env.reset(seed=2)
+        expert = make_expert("gear")
+        es = expert.init(env, state, 2)
+        forces = []
+        for _ in range(60):  # through the approach into first contact
+            action, es = expert(obs, es, env.privileged(state))
+            state, obs = env.step(state, action)
+            forces.append(obs["force"])
+        runs.append((np.stack([d.qpos.copy() for d in state.data]), np.stack(forces), env.metrics(state)))
+        env.close()
+    (q1, f1, m1), (q2, f2, m2) = runs
+    np.testing.assert_array_equal(q1, q2)
+    np.testing.assert_array_equal(f1, f2)
+    assert np.abs(f1).max() > 0.5  # contact happened, so the comparison covers it
+    for k in m1:
+        np.testing.assert_array_equal(m1[k], m2[k], err_msg=k)
+
+
 @pytest.mark.parametrize("task", TASK_NAMES)
 def test_expert_solves_task(task):
     env = make_env(task, num_worlds=4, backend="cpu", render=False)
