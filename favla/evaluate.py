@@ -91,8 +91,12 @@ def per_frame_force(force: np.ndarray, count: np.ndarray) -> np.ndarray:
 
 
 def rollout_batch(env, policy, *, seed: int, max_steps: int | None = None, trace: bool = False,
-                  progress: Callable[[int, int], None] | None = None, stop_when_done: bool = True) -> dict[str, Any]:
+                  progress: Callable[[int, int], None] | None = None, stop_when_done: bool = True,
+                  render_every_step: bool = False) -> dict[str, Any]:
     """Run one batch of episodes (all worlds of ``env``) to the end; returns per-world results.
+
+    The env renders only the frames whose images the policy reads (``policy.needs_images``: a visual cycle's first
+    step), the same results at a fraction of the rendering; ``render_every_step`` renders every frame.
 
     Worlds that finished keep receiving (ignored) actions until every world is done or ``max_steps`` is reached:
     the env latches metrics at the first terminal event. Returns metrics (numpy [b] each), ``steps`` [b] (control
@@ -121,7 +125,7 @@ def rollout_batch(env, policy, *, seed: int, max_steps: int | None = None, trace
             frame_latest.append(per_frame_force(obs["force"], obs["force_count"]))
         action = policy.step(obs)
         t0 = time.perf_counter()
-        state, obs = env.step(state, action)
+        state, obs = env.step(state, action, render=render_every_step or getattr(policy, "needs_images", True))
         m = env.metrics(state)
         done = np.asarray(m["done"])
         env_wall += time.perf_counter() - t0

@@ -211,23 +211,28 @@ class Env:
             mujoco.mj_forward(m, d)
 
     # ------------------------------------------------------------------ step
-    def step(self, state: EnvState, action: Float[np.ndarray, "b 7"]) -> tuple[EnvState, dict]:
-        """Advance all worlds by one 30 Hz control step (20 physics substeps)."""
+    def step(self, state: EnvState, action: Float[np.ndarray, "b 7"], *, render: bool = True
+             ) -> tuple[EnvState, dict]:
+        """Advance all worlds by one 30 Hz control step (20 physics substeps).
+
+        ``render=False`` skips this frame's images (``obs["images"]`` is ``{}``, as for an env made with
+        ``render=False``); the physics, force and metrics are the same. A fast-slow policy reads images only when
+        a visual cycle starts (``FastSlowPolicy.needs_images``)."""
         a = np.asarray(action, np.float64)
         if a.shape != (self.num_worlds, 7):
             raise ValueError(f"action has shape {a.shape}; expected ({self.num_worlds}, 7) = [num_worlds, 7]")
         if not np.isfinite(a).all():
             raise ValueError("action contains NaN/inf")
         a = core.clip_action(np, a)
-        return self._advance(state, a[:, :6], a[:, 6])
+        return self._advance(state, a[:, :6], a[:, 6], render=render)
 
-    def _advance(self, state: EnvState, delta, grip, settle: bool = False):
+    def _advance(self, state: EnvState, delta, grip, settle: bool = False, render: bool = True):
         # Runs once per control step for all worlds. At 1 world its Python/NumPy overhead competes with ~0.6 ms of
         # physics (every NumPy call on a tiny array costs ~1 us), so everything static (sampling plan, index arrays,
         # noise scale) is precomputed and the per-step array ops are kept few; see sim_tasks.bench.
         if self._mjx is not None:  # the whole control step is one jitted program (sim_tasks.mjx_backend)
             new, obs = self._mjx.control_step(state, delta, grip, settle)
-            obs["images"] = self._render(new) if self.render_enabled else {}
+            obs["images"] = self._render(new) if self.render_enabled and render else {}
             obs["force_count"] = self._counts[core.frame_plan(state.frame).n].copy()
             return new, obs
         ids, b = self.ids, self.num_worlds
@@ -251,7 +256,7 @@ class Env:
         new = EnvState(data=state.data, target=new_target, grip_target=grip, held=held, frame=state.frame + 1,
                        steps=steps, metrics=metrics, info=info, noise_rng=state.noise_rng, view=view)
         obs = {
-            "images": self._render(new) if self.render_enabled else {},
+            "images": self._render(new) if self.render_enabled and render else {},
             "state": vec,
             "force": force,
             "force_count": self._counts[n].copy(),

@@ -88,6 +88,36 @@ def test_evaluation_repeats_bit_for_bit(tiny_favla_checkpoint, tmp_path):
     assert c["static n=2"]["peak_force"] != a["static n=2"]["peak_force"]  # another seed, other episodes
 
 
+def test_rendering_only_cycle_frames_changes_nothing(tiny_favla_checkpoint):
+    """rollout_batch renders only the frames that start a visual cycle (the policy's prefill reads images, its AE
+    calls read state and force): every action, ν̃, n and outcome equals rendering every frame, while the env
+    renders one frame in C."""
+    from sim_tasks import make_env
+
+    make_policy, parts = evaluate.policy_factory(tiny_favla_checkpoint["checkpoint"])
+    adaptive = evaluate.make_settings((), (2,), cycle_length=4)[0]
+    env = make_env("gear", num_worlds=2, backend="cpu", image_size=parts.image_size)
+    renders = []
+    render = env._render
+    env._render = lambda state: (renders.append(state.frame), render(state))[1]
+    runs = {}
+    for every in (True, False):
+        renders.clear()
+        policy = make_policy(adaptive.runtime, env)
+        res = evaluate.rollout_batch(env, policy, seed=1, max_steps=13, stop_when_done=False,
+                                     render_every_step=every)
+        runs[every] = (res, len(renders))
+    env.close()
+    (full, n_full), (lazy, n_lazy) = runs[True], runs[False]
+    assert n_full == 1 + 13 and n_lazy == 1 + 3  # reset + every step, against reset + the steps before t = 4, 8, 12
+    for a, b in zip(full["records"], lazy["records"], strict=True):
+        np.testing.assert_array_equal(a.actions, b.actions)
+        np.testing.assert_array_equal(a.nu, b.nu)
+        np.testing.assert_array_equal(a.call_mask, b.call_mask)
+    for k in full["metrics"]:
+        np.testing.assert_array_equal(full["metrics"][k], lazy["metrics"][k], err_msg=k)
+
+
 def test_evaluate_config_finds_the_checkpoint_training_wrote(tiny_favla_checkpoint, tmp_path, monkeypatch):
     """``--config NAME`` alone reads the checkpoint where ``python -m favla.train --config NAME`` writes it
     (./checkpoints/NAME), and says how to make one when there is none."""

@@ -227,10 +227,21 @@ def test_adaptive_requires_variance_head_and_input_errors():
     bad["state"][1, 3] = np.nan
     with pytest.raises(InputError, match=r"state.*NaN"):
         pol.step(bad)
+    # only a cycle's first step reads images: the other steps take an obs without them (an env that skipped
+    # rendering, Env.step(render=policy.needs_images)), the first step of a cycle names the missing camera
+    assert not pol.needs_images
+    no_images = _raw(2, 0.0)
+    del no_images["images"]
+    pol.step(no_images)
     bad = _raw(2, 0.0)
     del bad["images"]["wrist"]
-    with pytest.raises(InputError, match="wrist"):
+    pol.step(bad)
+    pol.step(_raw(2, 0.0))
+    assert pol.t == 4 and pol.needs_images  # cycle length 4 (the default for H = 8)
+    with pytest.raises(InputError, match="missing camera 'wrist'"):
         pol.step(bad)
+    with pytest.raises(InputError, match="missing key 'images'"):
+        pol.step(no_images)
     bad = _raw(2, 0.0)
     bad["images"]["head"] = bad["images"]["head"].astype(np.float32)
     with pytest.raises(InputError, match="uint8"):

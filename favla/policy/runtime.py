@@ -113,16 +113,18 @@ def _jitted_steps(preset: str) -> tuple[Callable, Callable, Callable]:
     return jit(_prefill_step, "prefill"), jit(_ae_step, "denoise"), jit(_act_step, "denoise")
 
 
-def check_raw_obs(raw_obs: dict, *, camera_names: tuple[str, ...], state_dim: int, num_worlds: int | None) -> int:
+def check_raw_obs(raw_obs: dict, *, camera_names: tuple[str, ...], state_dim: int, num_worlds: int | None,
+                  images_required: bool = True) -> int:
     """Validate a raw env observation batch (the sim API's obs dict); returns the batch size.
 
     Raises ``InputError`` naming the field: missing cameras, wrong shapes/dtypes, NaN/Inf in state or force,
-    force_count outside [0, rows].
+    force_count outside [0, rows]. ``images_required=False`` (a step that starts no visual cycle) accepts an obs
+    without ``images`` or with some cameras missing; the images it has are still checked.
     """
     if not isinstance(raw_obs, dict):
         raise InputError(f"obs: expected a dict with images/state/force/force_count, got {type(raw_obs).__name__}")
     for key in ("images", "state", "force", "force_count"):
-        if key not in raw_obs:
+        if key not in raw_obs and (key != "images" or images_required):
             raise InputError(f"obs: missing key {key!r}; expected images, state, force, force_count")
     state = np.asarray(raw_obs["state"])
     if state.ndim != 2 or state.shape[1] != state_dim:
@@ -144,9 +146,11 @@ def check_raw_obs(raw_obs: dict, *, camera_names: tuple[str, ...], state_dim: in
         raise InputError(f"obs['force_count']: expected integer sample counts, got dtype {count.dtype}")
     if np.any(count < 0) or np.any(count > force.shape[1]):
         raise InputError(f"obs['force_count']: expected values in [0, {force.shape[1]}], got {count.tolist()}")
-    images = raw_obs["images"]
+    images = raw_obs.get("images", {})
     for cam in camera_names:
         if cam not in images:
+            if not images_required:
+                continue
             raise InputError(f"obs['images']: missing camera {cam!r}; the model expects {list(camera_names)}")
         img = np.asarray(images[cam])
         if img.ndim != 4 or img.shape[0] != b or img.shape[3] != 3:
@@ -271,14 +275,16 @@ class FastSlowPolicy:
         """The action (f32[b, action_dim], unnormalized, clipped to the limits) to execute at the current step."""
         if self._b is None:
             raise RuntimeError("FastSlowPolicy.step called before reset")
-        check_raw_obs(raw_obs, camera_names=self.camera_names, state_dim=self.state_dim, num_worlds=self._b)
         cfg = self.config
+        s = self.t % cfg.cycle_length
+        check_raw_obs(raw_obs, camera_names=self.camera_names, state_dim=self.state_dim, num_worlds=self._b,
+                      images_required=s == 0)
         t0 = time.perf_counter()
-        obs = self.builder(raw_obs)
+        # only a cycle's prefill reads the images (the AE reads state and force): other steps build blank ones
+        obs = self.builder(raw_obs if s == 0 else {**raw_obs, "images": {}})
         if self._validate is not None:
             validate_observation(obs, **self._validate)
         obs_wall = time.perf_counter() - t0
-        s = self.t % cfg.cycle_length
         if s == 0:
             self._new_cycle(obs)
         rec = self._cur
@@ -305,6 +311,13 @@ class FastSlowPolicy:
             raise RuntimeError(f"step {self.t}: no chunk covers this step for worlds {np.flatnonzero(count == 0)}")
         self.t += 1
         return np.asarray(action, np.float32)
+
+    @property
+    def needs_images(self) -> bool:
+        """Whether the next ``step`` reads camera images: it starts a visual cycle (or the episode is not reset).
+        An env may skip rendering the frames before other steps (``Env.step(..., render=policy.needs_images)``);
+        their obs may lack ``images``."""
+        return self._b is None or self.t % self.config.cycle_length == 0
 
     def warmup(self, raw_obs: dict) -> float:
         """Compile (or load from the persistent cache) every jitted function on this batch shape, outside any
