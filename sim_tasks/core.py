@@ -83,6 +83,11 @@ def model_ids(m, held_body: str | None) -> ModelIds:
     assert m.sensor_adr[t_sensor] == m.sensor_adr[f_sensor] + 3
     hb = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, held_body) if held_body else -1
     eq = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_EQUALITY, "grasp") if held_body else -1
+    if held_body and (hb < 0 or eq < 0):
+        missing = f"no body named {held_body!r}" if hb < 0 else "no equality constraint named 'grasp'"
+        raise ValueError(f"TaskSpec.held_body={held_body!r}: the scene has {missing}; a held object needs a body "
+                         "of that name and a weld <equality><weld name=\"grasp\" .../></equality> to the tool "
+                         "(as sim_tasks/tasks/gear.py)")
     bodies = {m.body(i).name: i for i in range(m.nbody)}
     geoms = {m.geom(i).name: i for i in range(m.ngeom) if m.geom(i).name}
     free = [j for j in range(m.njnt) if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE]

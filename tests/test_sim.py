@@ -161,6 +161,16 @@ def test_gear_excess_force_triggers_safety_stop():
     assert m["peak_force"][0] > 30.0
 
 
+def test_held_object_needs_its_grasp_weld():
+    """A scene whose held body has no ``grasp`` weld is refused when the env is built (the grasp toggle would
+    otherwise index equality -1: the last constraint, or none)."""
+    env = make_env("gear", num_worlds=1, backend="cpu", render=False)
+    xml = env.xml
+    env.close()
+    with pytest.raises(ValueError, match="held_body='gear': the scene has no equality constraint named 'grasp'"):
+        make_env("gear", num_worlds=1, backend="cpu", render=False, model_xml=xml.replace('name="grasp"', 'name="g"'))
+
+
 def test_threads_step_the_same_physics():
     """``num_threads`` (``--sim-threads``) splits the worlds over threads: every world's physics, force and outcome
     are bit-identical to one thread's (only the images' tile places differ, see tests/test_render.py)."""

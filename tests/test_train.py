@@ -155,6 +155,10 @@ def test_dataset_errors_are_one_line_and_name_the_task(tmp_path, capsys):
     assert main(args + ["--data-dir", str(usb)]) == 2
     assert f"task: 'gear', but {usb} holds 'usb' demonstrations (meta/info.json); pass --task usb" in \
         capsys.readouterr().err
+    # a task favla's configs do not know yet (one being added to sim_tasks) is a mismatch too, not a pass
+    peg = make_synthetic_dataset(tmp_path / "peg", num_episodes=1, lengths=[8], image_size=32, task="peg")
+    assert main(args + ["--data-dir", str(peg)]) == 2
+    assert f"task: 'gear', but {peg} holds 'peg' demonstrations" in capsys.readouterr().err
     (usb / "meta" / "info.json").write_text("{not json")
     assert main(args + ["--data-dir", str(usb), "--task", "usb"]) == 2
     err = capsys.readouterr().err

@@ -12,7 +12,7 @@ import dataclasses
 from collections.abc import Callable, Iterator
 from typing import Any
 
-from favla.training.config import TASKS, ConfigError, TrainConfig
+from favla.training.config import ConfigError, TrainConfig
 
 
 class MissingDatasetError(FileNotFoundError):
@@ -75,8 +75,9 @@ def make_train_data(cfg: TrainConfig, model_cfg: Any, *, put_fn: Callable[[Any],
 
     check_dataset(cfg)
     dataset = lerobot.LeRobotDataset(cfg.resolved_data_dir)
-    collected_for = dataset.extras.get("task")  # sim_tasks.collect records it (synthetic / foreign data: no sim task)
-    if collected_for in TASKS and collected_for != cfg.task:
+    # sim_tasks.collect records the task; synthetic data says "synthetic" and foreign data may say nothing
+    collected_for = dataset.extras.get("task")
+    if collected_for not in (None, "synthetic") and collected_for != cfg.task:
         raise ConfigError(f"task: {cfg.task!r}, but {cfg.resolved_data_dir} holds {collected_for!r} demonstrations "
                           f"(meta/info.json); pass --task {collected_for} or the {cfg.task} dataset's --data-dir")
     stats = normalize.load_or_compute(dataset)
