@@ -44,7 +44,7 @@ from favla.policy.config import RuntimeConfig, default_cycle_length  # noqa: E40
 from favla.policy.record import stack_cycles  # noqa: E402
 from favla.policy.stats import summarize_setting  # noqa: E402
 from favla.xla_options import PRESETS, preset_arg  # noqa: E402
-from sim_tasks.core import add_variant_argument, positive_int  # noqa: E402
+from sim_tasks.core import add_variant_argument, positive_int, scene_error  # noqa: E402
 
 
 @dataclasses.dataclass(frozen=True)
@@ -450,13 +450,16 @@ def main(argv: Sequence[str] | None = None) -> dict:
     argv_list = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv_list)
     checkpoint, task = resolve_checkpoint(args.config, args.checkpoint, args.task, prog="evaluate")
-    from favla.policy.loading import peek_model_config
+    from favla.policy.loading import peek_model_config, peek_task
     from favla.training.checkpoint import CheckpointError
 
     try:
         mcfg = peek_model_config(checkpoint, step=args.step)
+        task = task or peek_task(checkpoint, step=args.step)
     except CheckpointError as e:  # a missing / unfinished / foreign dir: one line, not a traceback
         raise SystemExit(f"evaluate: --checkpoint {e}") from None
+    if (why := scene_error(task, args.variant)) is not None:
+        raise SystemExit(f"evaluate: {why}")
     cycle = args.cycle_length or default_cycle_length(mcfg.action_horizon)
     static_n = [1] if args.static_n is None else args.static_n
     adaptive = ([min(4, cycle)] if mcfg.has_variance_head else []) if args.n_max is None else args.n_max

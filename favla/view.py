@@ -34,7 +34,7 @@ def schedule_traces(records, n_max: int, cycle_length: int) -> list[tuple[np.nda
 
 def main(argv: list[str] | None = None) -> dict:
     from sim_tasks import view as sim_view
-    from sim_tasks.core import add_variant_argument, positive_int
+    from sim_tasks.core import add_variant_argument, positive_int, scene_error
 
     p = argparse.ArgumentParser(prog="python -m favla.view", description=__doc__.split("\n\n")[0])
     p.add_argument("--checkpoint", help="checkpoint directory written by favla.train")
@@ -67,6 +67,8 @@ def main(argv: list[str] | None = None) -> dict:
         raise SystemExit(f"view: --checkpoint {e}") from None
     cfg = parts.model_cfg
     task = task or parts.train_cfg.task
+    if (why := scene_error(task, args.variant)) is not None:
+        p.error(why)
     cycle = args.cycle_length or default_cycle_length(cfg.action_horizon)
     static = args.static_n if args.static_n is not None else (None if cfg.has_variance_head else 1)
     n = static if static is not None else args.n_max

@@ -32,7 +32,7 @@ import time
 import numpy as np
 
 from sim_tasks import robot
-from sim_tasks.core import add_variant_argument, positive_int
+from sim_tasks.core import add_variant_argument, positive_int, scene_error
 from sim_tasks.tasks import TASK_NAMES
 
 STATE_NAMES = ["x", "y", "z", "roll", "pitch", "yaw", "gripper"]
@@ -267,10 +267,12 @@ def collect(task: str, episodes: int, out, *, seed: int = 0, image_size: int = 9
     from tqdm import tqdm
 
     from sim_tasks import get_spec
+    from sim_tasks.experts import make_expert
 
     if episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {episodes}")
     spec = get_spec(task)
+    make_expert(task)  # no expert for the task: fail before the writer creates the dataset's directories
     writer = DatasetWriter(out, task=task, instruction=spec.instruction, image_size=image_size, variant=variant,
                            extra={"seed": seed}, overwrite=overwrite)
     max_attempts = max_attempts or episodes * 3
@@ -331,9 +333,14 @@ def main(argv=None) -> int:
     p.add_argument("--keep-failed", action="store_true", help="also write the expert's failed episodes")
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset at --out")
     a = p.parse_args(argv)
+    if (why := scene_error(a.task, a.variant, expert=True)) is not None:
+        p.error(why)
     os.environ.setdefault("MUJOCO_GL", "egl")
-    summary = collect(a.task, a.episodes, a.out, seed=a.seed, image_size=a.image_size, variant=a.variant,
-                      workers=a.workers, keep_failed=a.keep_failed, overwrite=a.overwrite)
+    try:
+        summary = collect(a.task, a.episodes, a.out, seed=a.seed, image_size=a.image_size, variant=a.variant,
+                          workers=a.workers, keep_failed=a.keep_failed, overwrite=a.overwrite)
+    except FileExistsError as e:  # --out holds data and no --overwrite: one line, nothing touched
+        p.error(str(e))
     print(json.dumps(summary))
     return 0
 

@@ -32,6 +32,22 @@ def add_variant_argument(parser) -> None:
                         help="scene variant: default (the training distribution) or a generalization shift")
 
 
+def scene_error(task: str, variant: str = "default", *, expert: bool = False) -> str | None:
+    """Why (task, variant) cannot run, as one line for a CLI's ``parser.error``, or None: a variant the task does
+    not define or, with ``expert``, a task without a scripted expert (``sim_tasks.experts``)."""
+    from sim_tasks.tasks import get_spec
+
+    variants = get_spec(task).variants
+    if variant not in variants:
+        return f"--variant {variant}: task {task!r} defines {list(variants)}"
+    if expert:
+        from sim_tasks.experts import expert_tasks
+
+        if task not in expert_tasks():
+            return f"--task {task}: no scripted expert (sim_tasks.experts has {list(expert_tasks())})"
+    return None
+
+
 def positive_int(text: str) -> int:
     """argparse ``type`` for counts (episodes, trials, worlds, steps): an integer >= 1; argparse turns the error
     into one line naming the flag."""

@@ -22,7 +22,7 @@ import time
 
 import numpy as np
 
-from sim_tasks.core import VARIANTS, positive_int
+from sim_tasks.core import VARIANTS, positive_int, scene_error
 from sim_tasks.tasks import TASK_NAMES
 
 
@@ -84,6 +84,10 @@ def main(argv=None) -> int:
     p.add_argument("--batch", type=positive_int, default=50, help="worlds stepped together (default: 50)")
     p.add_argument("--out", default="experiments/results/sim_expert_success", help="writes OUT.json and OUT.md")
     a = p.parse_args(argv)
+    for task in a.tasks:
+        for v in a.variants:
+            if (why := scene_error(task, v, expert=True)) is not None:
+                p.error(why)
     rows = []
     for task in a.tasks:
         for v in a.variants:

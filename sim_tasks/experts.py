@@ -418,6 +418,11 @@ class WipeExpert(Expert):
 _EXPERTS = {"gear": GearExpert, "usb": UsbExpert, "box": BoxExpert, "wipe": WipeExpert}
 
 
+def expert_tasks() -> tuple[str, ...]:
+    """The tasks with a scripted expert."""
+    return tuple(sorted(_EXPERTS))
+
+
 def make_expert(task: str) -> Expert:
     """Scripted expert for ``task``; call ``init(env, state, seed)`` then ``expert(obs, es, env.privileged(state))``."""
     if task not in _EXPERTS:

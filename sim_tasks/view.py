@@ -18,7 +18,7 @@ import sys
 
 import numpy as np
 
-from sim_tasks.core import add_variant_argument, positive_int
+from sim_tasks.core import add_variant_argument, positive_int, scene_error
 from sim_tasks.tasks import TASK_NAMES
 
 
@@ -161,6 +161,8 @@ def main(argv=None) -> int:
     p.add_argument("--max-steps", type=positive_int, default=None, help="cut the episode after this many control steps")
     a = p.parse_args(argv)
     check_output(a.out)
+    if (why := scene_error(a.task, a.variant, expert=a.policy is None)) is not None:
+        p.error(why)
     os.environ.setdefault("MUJOCO_GL", "egl")
     policy = None
     if a.policy:

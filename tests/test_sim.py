@@ -235,6 +235,39 @@ def _read_dataset(root: pathlib.Path):
     return info, eps, tables
 
 
+def test_scene_cli_errors_are_one_line_and_write_nothing(tmp_path, monkeypatch, capsys):
+    """A variant the task does not define, a task without a scripted expert, or an --out that holds data: collect /
+    view / expert_success stop with one line (exit 2) before any scene is built or any file is written."""
+    import dataclasses
+
+    from sim_tasks import collect, experts, expert_success, view
+    from sim_tasks.tasks import gear
+
+    out = tmp_path / "data"
+    monkeypatch.setattr(gear, "SPEC", dataclasses.replace(gear.SPEC, variants=("default", "size")))
+    for main, argv in ((collect.main, ["--task", "gear", "--episodes", "1", "--out", str(out)]),
+                       (view.main, ["--task", "gear", "--out", str(tmp_path / "v.png")]),
+                       (expert_success.main, ["--tasks", "gear", "--variants", "color", "--out", str(out)])):
+        with pytest.raises(SystemExit) as e:
+            main(argv + (["--variant", "color"] if main is not expert_success.main else []))
+        assert e.value.code == 2
+        assert "--variant color: task 'gear' defines ['default', 'size']" in capsys.readouterr().err
+    monkeypatch.setattr(experts, "_EXPERTS", {k: v for k, v in experts._EXPERTS.items() if k != "gear"})
+    with pytest.raises(SystemExit) as e:
+        collect.main(["--task", "gear", "--episodes", "1", "--out", str(out)])
+    assert e.value.code == 2 and "--task gear: no scripted expert" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="no scripted expert for task='gear'"):
+        collect.collect("gear", 1, out, progress=False)  # the library call, too, fails before the writer
+    assert not out.exists()
+    monkeypatch.undo()
+    out.mkdir()
+    (out / "keep.txt").write_text("data")
+    with pytest.raises(SystemExit) as e:
+        collect.main(["--task", "gear", "--episodes", "1", "--out", str(out)])
+    assert e.value.code == 2 and "exists and is not empty (pass --overwrite" in capsys.readouterr().err
+    assert sorted(p.name for p in out.iterdir()) == ["keep.txt"]
+
+
 def test_collect_writes_lerobot_v21(tmp_path):
     from sim_tasks import collect
 

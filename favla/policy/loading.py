@@ -179,6 +179,14 @@ def load_policy_parts(ckpt_dir: str | os.PathLike, step: int | None = None, *,
     return PolicyParts(params, model_cfg, norm_stats, train_cfg, policy_model(model_cfg))
 
 
+def peek_task(ckpt_dir: str | os.PathLike, step: int | None = None) -> str:
+    """The sim task the checkpoint was trained for (as ``PolicyParts.task``) without reading any arrays."""
+    from favla.training.checkpoint import read_config
+
+    _, cfg_json = read_config(ckpt_dir, step)
+    return str((cfg_json.get("train_config") or {}).get("task", "gear"))
+
+
 def peek_model_config(ckpt_dir: str | os.PathLike, step: int | None = None) -> Any:
     """The checkpoint's ModelConfig without reading any arrays."""
     from favla.training.checkpoint import model_config_from_json, read_config
