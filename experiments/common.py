@@ -42,10 +42,11 @@ from favla.evaluate import Setting, git_commit, machine_info, make_settings, run
 from favla.policy import report  # noqa: E402
 from favla.policy.config import default_cycle_length  # noqa: E402
 from sim_tasks.core import positive_int  # noqa: E402
+from sim_tasks.tasks import TASK_NAMES as TASKS  # noqa: E402
 
-TASKS = ("usb", "gear", "box", "wipe")
-# Paper trial counts (Experiments, "Evaluation Metrics").
+# Paper trial counts (Experiments, "Evaluation Metrics"); a task the paper does not have gets DEFAULT_TRIALS.
 PAPER_TRIALS = {"usb": 25, "gear": 30, "box": 20, "wipe": 10}
+DEFAULT_TRIALS = 25
 METHODS = {  # display name -> model variant (all LoRA-fine-tuned pi0 variants in the paper; here trained in sim)
     "pi0": "pi0",
     "pi0+Force": "pi0_force",
@@ -98,7 +99,7 @@ def finalize_args(args: argparse.Namespace) -> argparse.Namespace:
 
 
 def trials_for(args, task: str) -> int:
-    return args.trials if args.trials is not None else PAPER_TRIALS[task]
+    return args.trials if args.trials is not None else PAPER_TRIALS.get(task, DEFAULT_TRIALS)
 
 
 def log(msg: str) -> None:

@@ -37,13 +37,14 @@ class Expert:
         b = env.num_worlds
         rng = np.random.default_rng([seed, 77])
         return {"rng": rng, "phase": ["start"] * b, "t": np.zeros(b, int), "done": np.zeros(b, bool),
-                "speed": rng.uniform(0.7, 1.0, size=b), **self._init_extra(env, state, rng)}
+                "hold": np.zeros(b, int), "speed": rng.uniform(0.7, 1.0, size=b),
+                **self._init_extra(env, state, rng)}
 
     def _init_extra(self, env, state, rng) -> dict:
         return {}
 
     def _set(self, es, i, phase):
-        """Move world ``i`` to ``phase`` and restart its hold counter (every expert keeps ``hold`` in its state)."""
+        """Move world ``i`` to ``phase`` and restart its hold counter (``hold``: frames spent in the phase)."""
         es["phase"][i] = phase
         es["hold"][i] = 0
 
@@ -66,7 +67,7 @@ class GearExpert(Expert):
     def _init_extra(self, env, state, rng):
         b = env.num_worlds
         return {"est_noise": rng.normal(0, 0.0015, size=(b, 2)), "yaw_dir": rng.choice([-1.0, 1.0], size=b),
-                "yaw_acc": np.zeros(b), "theta": np.zeros(b), "center": np.zeros((b, 2)), "hold": np.zeros(b, int), "h0": np.zeros(b),
+                "yaw_acc": np.zeros(b), "theta": np.zeros(b), "center": np.zeros((b, 2)), "h0": np.zeros(b),
                 "f_des": rng.uniform(2.0, 3.5, size=b)}
 
     def _act(self, i, obs, es, priv, f):
@@ -164,7 +165,7 @@ class UsbExpert(Expert):
     def _init_extra(self, env, state, rng):
         b = env.num_worlds
         return {"est_noise": rng.normal(0, 0.0009, size=(b, 2)), "yaw_noise": rng.normal(0, np.deg2rad(0.15), b),
-                "theta": np.zeros(b), "center": np.zeros((b, 2)), "hold": np.zeros(b, int), "h0": np.zeros(b),
+                "theta": np.zeros(b), "center": np.zeros((b, 2)), "h0": np.zeros(b),
                 "f_des": rng.uniform(2.0, 3.5, size=b), "progress": np.zeros(b)}
 
     def _act(self, i, obs, es, priv, f):
@@ -258,7 +259,7 @@ class BoxExpert(Expert):
 
         b = env.num_worlds
         hx, hy, hz = box_task.box_half(env.variant)
-        return {"hold": np.zeros(b, int), "pen": np.full(b, -0.004), "lead": np.deg2rad(rng.uniform(0.5, 1.5, size=b)),
+        return {"pen": np.full(b, -0.004), "lead": np.deg2rad(rng.uniform(0.5, 1.5, size=b)),
                 "f_des": rng.uniform(3.0, 5.0, size=b), "s": rng.uniform(0.55, 0.8, size=b) * 2 * hz,
                 "y_off": rng.uniform(-0.4, 0.4, size=b) * hy, "stop_tilt": np.deg2rad(rng.uniform(75, 79, size=b)),
                 "half": (hx, hy, hz), "retreat_goal": np.zeros((b, 3))}
@@ -348,7 +349,7 @@ class WipeExpert(Expert):
         for k, y in enumerate(ys):
             xa, xb = (-xmax, xmax) if k % 2 == 0 else (xmax, -xmax)
             waypoints += [(xa, y), (xb, y)]
-        return {"hold": np.zeros(b, int), "wp": [list(waypoints) for _ in range(b)], "k": np.zeros(b, int),
+        return {"wp": [list(waypoints) for _ in range(b)], "k": np.zeros(b, int),
                 "f_des": rng.uniform(5.0, 9.0, size=b), "est_noise": rng.normal(0, 0.002, size=(b, 2)),
                 "v": rng.uniform(0.004, 0.006, size=b), "cells": centers}
 
