@@ -21,8 +21,9 @@ from sim_tasks import robot
 FAILURE_REASONS = ["none", "safety_stop", "timeout", "released_early", "dropped", "slipped", "damage"]
 FAIL = {name: i for i, name in enumerate(FAILURE_REASONS)}
 GRAVITY = 9.81
-# Scene variants every task implements: the training distribution and the three generalization shifts (unseen
-# colours, object size, fixture rotation). A task's ``TaskSpec.variants`` lists what it supports.
+# Scene variants: the training distribution and the three generalization shifts (unseen colours, object size,
+# fixture rotation). The four tasks implement all of them; a task's ``TaskSpec.variants`` lists what it supports
+# (a new task's default is ``("default",)``) and the CLIs refuse the others (``scene_error``).
 VARIANTS = ("default", "color", "size", "rotation")
 
 
@@ -363,9 +364,33 @@ def wrap_angle(xp, a, period=2 * np.pi):
     return (a + period / 2) % period - period / 2
 
 
+INIT_KEYS = ("ee", "gripper", "held", "mocap", "free", "qpos", "info")  # what TaskSpec.sample_init may return
+
+
 @dataclasses.dataclass(frozen=True)
 class TaskSpec:
-    """Everything task-specific. Functions take ``xp`` so every backend runs the same code."""
+    """Everything task-specific. Functions take ``xp`` (``numpy`` or ``jax.numpy``) so every backend runs the same
+    code; ``evaluate`` runs inside the jitted MJX step, so it must be traceable (no Python branches on values).
+
+    - ``instruction``: the language prompt; keep it within the models' ``max_token_len`` (48 byte tokens incl.
+      BOS/EOS), or the model sees it truncated.
+    - ``held_body``: the body the gripper starts holding, or None. The scene must weld it to the tool with
+      ``<equality><weld name="grasp" body1="tool" body2=...>`` (see ``tasks/gear.py``); the weld switches off for
+      good when the commanded width passes ``robot.RELEASE_WIDTH``.
+    - ``build_xml(variant, image_size)``: the scene MJCF, from ``robot.scene_xml`` (robot, F/T sensor, cameras).
+      Fixtures are mocap bodies (``view["mocap_pos"][:, k]``), loose objects have a free joint.
+    - ``sample_init(rng, variant)``: one world's initial state, a dict with keys from :data:`INIT_KEYS`: ``ee``
+      (6,) pose target and ``gripper`` width (required); ``held`` (bool); ``mocap`` / ``free`` {body: (pos, quat)};
+      ``qpos`` {joint: value}; ``info`` {key: array}, per-world task state stacked into the episode info.
+    - ``evaluate(xp, ids, view, info, params) -> (success, fail_code, new_info)`` per frame, all [B]: ``view`` has
+      ``qpos``, ``qvel``, ``xpos``, ``xquat``, ``mocap_pos``, ``mocap_quat``, ``held``, ``ee_pose``, ``ft`` and the
+      frame's force statistics ``frame_peak`` / ``frame_force`` / ``frame_fz``; ``fail_code`` indexes
+      :data:`FAILURE_REASONS`. The keys ``new_info`` adds on the first frame must stay the same afterwards.
+    - ``render_hook(model, ids, info, world)``: per-world visuals (geom colours) written into the renderer's model.
+    - A new task also needs its name in ``sim_tasks.tasks.TASK_NAMES``, a scripted expert in
+      ``sim_tasks.experts._EXPERTS`` (for collect / view) and, to train on it, its name in
+      ``favla.training.config.Task`` (see ``sim_tasks/tasks/__init__.py``).
+    """
 
     name: str
     instruction: str

@@ -141,6 +141,8 @@ class Env:
         for i in range(b):
             rng = np.random.default_rng([int(seed), i])
             init = self.spec.sample_init(rng, self.variant)
+            if i == 0:
+                self._check_init(init)
             d = mujoco.MjData(m)
             self._apply_init(d, init)
             datas.append(d)
@@ -173,6 +175,24 @@ class Env:
                     ft=np.zeros((b, robot.MAX_SAMPLES, 6), np.float32))
         _, _, primed = self.spec.evaluate(np, ids, view, info, self.params)
         return {**primed, **info}
+
+    def _check_init(self, init: dict) -> None:
+        """A ``sample_init`` result with an unknown key, a missing required one or a name the scene lacks fails
+        here, naming it (unknown keys would otherwise be ignored, unknown names index -1)."""
+        import mujoco
+
+        where = f"{self.task}: sample_init"
+        unknown = sorted(set(init) - set(core.INIT_KEYS))
+        if unknown or not {"ee", "gripper"} <= set(init):
+            raise ValueError(f"{where} returned keys {sorted(init)}; expected 'ee' and 'gripper', optionally "
+                             f"{[k for k in core.INIT_KEYS if k not in ('ee', 'gripper')]} (unknown: {unknown})")
+        for kind in ("mocap", "free"):
+            for name in init.get(kind, {}):
+                if name not in self.ids.bodies:
+                    raise ValueError(f"{where}[{kind!r}]: the scene has no body {name!r}")
+        for name in init.get("qpos", {}):
+            if mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, name) < 0:
+                raise ValueError(f"{where}['qpos']: the scene has no joint {name!r}")
 
     def _apply_init(self, d, init: dict) -> None:
         import mujoco

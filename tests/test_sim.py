@@ -161,6 +161,39 @@ def test_gear_excess_force_triggers_safety_stop():
     assert m["peak_force"][0] > 30.0
 
 
+@pytest.mark.parametrize("task", TASK_NAMES)
+def test_instruction_fits_the_models_prompt(task):
+    """Every instruction fits the byte tokenizer's 48 tokens (BOS + bytes + EOS) of the model configs, so no model
+    sees a truncated prompt (``TaskSpec.instruction``)."""
+    from favla.data.tokenizer import ByteTokenizer
+    from favla.models.config import SIZES, get_model_config
+    from sim_tasks import get_spec
+
+    text = get_spec(task).instruction
+    for size in SIZES:
+        limit = get_model_config(f"favla_{size}").max_token_len
+        assert ByteTokenizer().encode(text, limit + 1)[1].sum() <= limit, (size, text)
+
+
+def test_sample_init_is_checked():
+    """A ``sample_init`` result with a misspelled key or a body / joint the scene lacks fails at reset, naming it."""
+    import dataclasses
+
+    from sim_tasks import get_spec
+    from sim_tasks.env import Env
+
+    spec = get_spec("gear")
+    for bad, message in (({"mocaps": {}}, r"unknown: \['mocaps'\]"),
+                         ({"free": {"gearr": ((0, 0, 0), (1, 0, 0, 0))}}, "no body 'gearr'"),
+                         ({"qpos": {"hinge": 0.0}}, "no joint 'hinge'")):
+        def sample(rng, variant, bad=bad):
+            return {**spec.sample_init(rng, variant), **bad}
+        env = Env(dataclasses.replace(spec, sample_init=sample), num_worlds=1, render=False)
+        with pytest.raises(ValueError, match=message):
+            env.reset(0)
+        env.close()
+
+
 def test_held_object_needs_its_grasp_weld():
     """A scene whose held body has no ``grasp`` weld is refused when the env is built (the grasp toggle would
     otherwise index equality -1: the last constraint, or none)."""

@@ -60,8 +60,13 @@ def tiny_data(tmp_path_factory) -> pathlib.Path:
 
 # ----------------------------------------------------------------------------------------------- configs & CLI
 def test_registry_has_every_task_variant_and_demo():
+    from favla.training.config import TASKS
+    from sim_tasks.tasks import TASK_NAMES
+
+    # a task added to sim_tasks needs its name in favla.training.config.Task too (tyro's --task choices)
+    assert TASKS == TASK_NAMES, "favla.training.config.Task must list sim_tasks.tasks.TASK_NAMES, in order"
     names = set(configs.list_configs())
-    for task in ("usb", "gear", "box", "wipe"):
+    for task in TASK_NAMES:
         assert task in names and configs.get_config(task).variant == "favla"
         for v in ("pi0", "pi0_force", "ta_vla", "forcevla", "favla_adapter_only"):
             c = configs.get_config(f"{task}_{v}")
@@ -73,7 +78,7 @@ def test_registry_has_every_task_variant_and_demo():
         TrainConfig(batch_size=0)
     with pytest.raises(ConfigError, match="model_overrides"):
         TrainConfig(model_overrides=("no_equals_sign",))
-    with pytest.raises(ConfigError, match=r"task: expected one of \('usb', 'gear', 'box', 'wipe'\), got 'usbb'"):
+    with pytest.raises(ConfigError, match=rf"task: expected one of {re.escape(str(TASK_NAMES))}, got 'usbb'"):
         TrainConfig(task="usbb")
     g = configs.get_config("gear")
     assert str(g.resolved_data_dir) == "data/gear" and str(g.resolved_checkpoint_dir) == "checkpoints/gear"
