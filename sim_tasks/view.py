@@ -49,35 +49,37 @@ def rollout(task: str, *, seed: int = 0, variant: str = "default", image_size: i
     from sim_tasks.experts import make_expert
 
     env = make_env(task, num_worlds=1, backend="cpu", image_size=image_size, variant=variant, render=True)
-    state, obs = env.reset(seed)
-    if make_policy is not None:
-        policy = make_policy(env, obs)
-    expert = None
-    if policy is None:
-        expert = make_expert(task)
-        es = expert.init(env, state, seed)
-    imgs, forces, ftimes = [], [], []
-    t = 0.0
-    for k in range(max_steps or env.max_episode_steps):
+    try:  # the env's renderer holds a GL context and threads: freed whatever the actor raises
+        state, obs = env.reset(seed)
+        if make_policy is not None:
+            policy = make_policy(env, obs)
+        expert = None
+        if policy is None:
+            expert = make_expert(task)
+            es = expert.init(env, state, seed)
+        imgs, forces, ftimes = [], [], []
+        t = 0.0
+        for k in range(max_steps or env.max_episode_steps):
+            imgs.append(np.stack([obs["images"]["head"][0], obs["images"]["wrist"][0]]))
+            n = int(obs["force_count"][0])
+            forces.append(obs["force"][0, :n])
+            ftimes.append(t + (np.arange(n) + 1) / 200.0)
+            t = (k + 1) / 30.0
+            if expert is not None:
+                action, es = expert(obs, es, env.privileged(state))
+                stop = bool(es["done"][0])
+            else:
+                action = np.asarray(policy(obs), np.float32).reshape(1, 7)
+                stop = False
+            state, obs = env.step(state, action)
+            m = env.metrics(state)
+            if stop or m["failed"][0] or (expert is None and m["done"][0]):
+                break
         imgs.append(np.stack([obs["images"]["head"][0], obs["images"]["wrist"][0]]))
-        n = int(obs["force_count"][0])
-        forces.append(obs["force"][0, :n])
-        ftimes.append(t + (np.arange(n) + 1) / 200.0)
-        t = (k + 1) / 30.0
-        if expert is not None:
-            action, es = expert(obs, es, env.privileged(state))
-            stop = bool(es["done"][0])
-        else:
-            action = np.asarray(policy(obs), np.float32).reshape(1, 7)
-            stop = False
-        state, obs = env.step(state, action)
-        m = env.metrics(state)
-        if stop or m["failed"][0] or (expert is None and m["done"][0]):
-            break
-    imgs.append(np.stack([obs["images"]["head"][0], obs["images"]["wrist"][0]]))
-    m = {k: np.asarray(v)[0].item() for k, v in env.metrics(state).items()}
-    m["failure_reason_name"] = env.failure_reasons[int(m["failure_reason"])]
-    env.close()
+        m = {k: np.asarray(v)[0].item() for k, v in env.metrics(state).items()}
+        m["failure_reason_name"] = env.failure_reasons[int(m["failure_reason"])]
+    finally:
+        env.close()
     return {"images": np.stack(imgs), "force": np.concatenate(forces), "force_t": np.concatenate(ftimes),
             "metrics": m, "task": task, "instruction": env.instruction}
 
