@@ -13,7 +13,9 @@ Timing model
 - The action expert (``denoise``) runs n_c times, at cycle offsets floor(j·C/n_c), j = 0..n_c-1 (evenly spaced;
   offset 0 always), e.g. C=8: n=1 → {0}; n=2 → {0,4}; n=3 → {0,2,5}; n=4 → {0,2,4,6}; n=8 → every step. Each call
   at step k reads the KV cache of the cycle, the LATEST state and force window (o_k; ``fix_state_within_cycle``
-  keeps the cycle-start state instead), and ε_c — the same noise for all calls of the cycle.
+  keeps the cycle-start state instead), and ε_c — the same noise for all calls of the cycle. Only the prefill
+  reads images, so the other steps accept an observation without them (``FastSlowPolicy.needs_images``; the
+  evaluation renders one frame per cycle).
 - A chunk predicted at step k holds H actions (H = 32 by default) for steps k .. k+H-1: index 0 is the action for the
   step it was predicted at. The steps of the cycle already executed before k are not re-planned (their actions
   are history); the chunk, like the training targets (actions[k:k+H] paired with o_k), starts at the present.
