@@ -99,6 +99,8 @@ ENTRY %main.9 (p: bf16[4,3]) -> f32[4,8] {
         {"ph": "X", "pid": 1, "tid": 7, "name": "loop_pad_fusion_323", "ts": 0, "dur": 3},
         {"ph": "X", "pid": 1, "tid": 7, "name": "nvjet_sm90_tst", "ts": 5, "dur": 9, "args": {"hlo_op": "custom-call.7"}},
         {"ph": "X", "pid": 1, "tid": 7, "name": "memcpy", "ts": 20, "dur": 1},
+        # a kernel naming an instruction the HLO text lacks (on the H100 of 2026-12-21: a KeyError in the summary)
+        {"ph": "X", "pid": 1, "tid": 7, "name": "cutlass_kernel", "ts": 30, "dur": 2, "args": {"hlo_op": "gone.3"}},
     ]
     d = tmp_path / "plugins" / "profile" / "run"
     d.mkdir(parents=True)
@@ -112,7 +114,8 @@ ENTRY %main.9 (p: bf16[4,3]) -> f32[4,8] {
     assert top["nvjet_sm90_tst"]["hlo"]["opcode"] == "custom-call"
     assert "hlo" not in top["memcpy"]  # no instruction of that name: nothing guessed
     lines = profile.gpu_summary_lines({**profile.summarize_trace(str(tmp_path), hlo_text=hlo), "calls": 1}, "denoise")
-    assert lines[0].startswith("  denoise /device:GPU:0: 3 kernels/call")
+    assert lines[0].startswith("  denoise /device:GPU:0: 4 kernels/call")
+    assert any("cutlass_kernel" in ln and "gone.3 <- ?" in ln for ln in lines), lines
     assert any("loop_pad_fusion_323" in ln and "convert,pad <- model.py:42 (attend)" in ln for ln in lines), lines
     # without the HLO text the rows are as before
     assert "hlo" not in profile.summarize_trace(str(tmp_path))["/device:GPU:0"]["top"][0]

@@ -177,5 +177,6 @@ def gpu_summary_lines(prof: dict[str, Any], label: str, top: int = 8, sources: i
             if "hlo" in t:
                 h = t["hlo"]
                 lines.append(f"    {t['name'][:40]:40s} {t['us'] / calls:7.0f}us "
-                             f"{','.join(h.get('fused', [])) or h['opcode']} <- {h.get('source', '?')}")
+                             f"{','.join(h.get('fused', [])) or h.get('opcode', h['instruction'])} <- "
+                             f"{h.get('source', '?')}")
     return lines
