@@ -121,8 +121,10 @@ case "$step" in
     # staged graphs (A/B); call 6 ran Warp's per-address captures (MJX's GPU default). A fresh machine without the
     # warp parts runs the MJX-JAX row of all four tasks instead.
     warp_install || { echo "no warp: MJX-JAX instead"; sim_row 290 mjx_jax usb gear box wipe; exit; }
-    tasks=${WARP_TASKS:-usb gear box wipe}; n=$(wc -w <<< "$tasks")  # WARP_TASKS: fewer tasks for a short budget
-    SIM_TASK_S=110 sim_row $((60 + 100 * n)) mjx_warp $tasks; echo "sim warp exit $?"; date -u +%FT%TZ
+    tasks=${WARP_TASKS-usb gear box wipe}; n=$(wc -w <<< "$tasks")  # WARP_TASKS: fewer tasks ("": none)
+    if [ "$n" -gt 0 ]; then
+      SIM_TASK_S=110 sim_row $((60 + 100 * n)) mjx_warp $tasks; echo "sim warp exit $?"; date -u +%FT%TZ
+    fi
     [ "${WARP_STAGED:-1}" = 1 ] || exit  # WARP_STAGED=0: no staged-graph A/B row (~2 minutes less)
     SIM_TAG=_staged SIM_EXTRA="--warp-graph-mode warp_staged" SIM_TASK_S=100 sim_row 110 mjx_warp usb ;;
   sweep) if [ "${SWEEP_KERNELS:-1}" = 1 ]; then timeout 150 python -m favla.bench.kernels --config favla_full \
