@@ -226,7 +226,6 @@ class DatasetWriter:
         self._write_meta()
 
     def _write_meta(self) -> None:
-
         n = len(self.episodes)
         info = {
             "codebase_version": "v2.1",

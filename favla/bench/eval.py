@@ -130,7 +130,8 @@ def main(argv=None) -> dict:
         "commit": git_commit(), "machine": machine_info(), "loadavg_at_end": list(os.getloadavg()),
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "model": cfg.name, "weights": args.checkpoint or "random init", "task": args.task, "image_size": size,
-        "sim_threads": args.sim_threads, "trials": args.trials, "num_worlds": nw, "cycle_length": cycle, "full_length_episodes": True,
+        "sim_threads": args.sim_threads, "trials": args.trials, "num_worlds": nw, "cycle_length": cycle,
+        "full_length_episodes": True,
         "max_steps": args.max_steps or envs[batches[0]].max_episode_steps, "results": results,
     }
     header = ["setting", "episodes/min", "wall s", "policy s", "env s", "policy share", "prefill ms",
@@ -144,7 +145,8 @@ def main(argv=None) -> dict:
                      f"{r['compile_s']:.1f}"])
     md = (f"# Evaluation throughput on CPU ({cfg.name}, {out['weights']})\n\n"
           f"{args.trials} episodes of {out['max_steps']} control steps per setting (full length, no early stop), "
-          f"task {args.task}, {nw} worlds per batch, {size}px rendering (MuJoCo C + EGL, `sim_tasks.render.BatchRenderer`), "
+          f"task {args.task}, {nw} worlds per batch, {size}px rendering "
+          f"(MuJoCo C + EGL, `sim_tasks.render.BatchRenderer`), "
           f"{args.sim_threads} sim thread{'s' * (args.sim_threads > 1)}, visual cycle {cycle}.\n\n"
           + report.markdown_table(header, rows)
           + f"\nLatencies are per control step for the whole batch of {nw} worlds.\n\n"

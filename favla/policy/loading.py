@@ -101,6 +101,9 @@ def jax_obs(obs: Observation) -> Observation:
     return jax.tree.map(jnp.asarray, obs)
 
 
+DEFAULT_TASK = "gear"  # the task of a checkpoint whose stored config names none (written before it did)
+
+
 @dataclasses.dataclass
 class PolicyParts:
     """A loaded checkpoint, ready to build policies for any runtime setting."""
@@ -113,7 +116,7 @@ class PolicyParts:
 
     @property
     def task(self) -> str:
-        return str(getattr(self.train_cfg, "task", "gear"))
+        return str(getattr(self.train_cfg, "task", DEFAULT_TASK))
 
     @property
     def image_size(self) -> int:
@@ -184,7 +187,7 @@ def peek_task(ckpt_dir: str | os.PathLike, step: int | None = None) -> str:
     from favla.training.checkpoint import read_config
 
     _, cfg_json = read_config(ckpt_dir, step)
-    return str((cfg_json.get("train_config") or {}).get("task", "gear"))
+    return str((cfg_json.get("train_config") or {}).get("task", DEFAULT_TASK))
 
 
 def peek_model_config(ckpt_dir: str | os.PathLike, step: int | None = None) -> Any:
