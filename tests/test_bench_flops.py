@@ -196,7 +196,7 @@ def test_bench_train_times_the_trainers_step_and_profiles_it(tmp_path, monkeypat
     monkeypatch.setenv("XLA_FLAGS", flag)
     out = tmp_path / "t.json"
     (rec,) = btrain.main(["--config", "gear", "--model-size", "tiny", "--batch-size", "2", "--steps", "1",
-                          "--warmup", "1", "--profile", "--out", str(out)])
+                          "--warmup", "1", "--profile", "--model-overrides", "remat=False", "--out", str(out)])
     assert rec["batch_size"] == 2 and rec["steps_timed"] == 1
     assert rec["samples_per_s"] == pytest.approx(2e3 / rec["step_ms_median"])
     assert rec["profile"]["calls"] == 1 and rec["profile"]["/host:CPU"]["n_events"] > 0
@@ -204,3 +204,6 @@ def test_bench_train_times_the_trainers_step_and_profiles_it(tmp_path, monkeypat
     assert json.loads(out.read_text())[0]["profile"]["calls"] == 1
     assert rec["xla_flags"] == flag and flag in btrain.markdown([rec])
     assert btrain._key(rec) != btrain._key(dict(rec, xla_flags=None))
+    # an A/B of model options (e.g. vision_attention=cudnn) keeps one row per option set
+    assert rec["model_overrides"] == ["remat=False"] and "| remat=False |" in btrain.markdown([rec])
+    assert btrain._key(rec) != btrain._key(dict(rec, model_overrides=[]))

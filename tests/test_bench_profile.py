@@ -117,5 +117,26 @@ ENTRY %main.9 (p: bf16[4,3]) -> f32[4,8] {
     assert lines[0].startswith("  denoise /device:GPU:0: 4 kernels/call")
     assert any("cutlass_kernel" in ln and "gone.3 <- ?" in ln for ln in lines), lines
     assert any("loop_pad_fusion_323" in ln and "convert,pad <- model.py:42 (attend)" in ln for ln in lines), lines
-    # without the HLO text the rows are as before
-    assert "hlo" not in profile.summarize_trace(str(tmp_path))["/device:GPU:0"]["top"][0]
+    # every kernel is classed, and traced back to its model line where the HLO names one
+    gpu = profile.summarize_trace(str(tmp_path), hlo_text=hlo)["/device:GPU:0"]
+    assert gpu["by_class"] == {"gemm": {"count": 2, "us": 11.0}, "concat/pad/slice": {"count": 1, "us": 3.0},
+                               "copy/memset": {"count": 1, "us": 1.0}}
+    assert gpu["by_source"] == {"?": {"count": 3, "us": 12.0}, "model.py:42 (attend)": {"count": 1, "us": 3.0}}
+    assert any(ln.startswith("    by class: gemm x2 0.01ms") for ln in lines), lines
+    # without the HLO text the rows are as before, and there is no by_source
+    plain = profile.summarize_trace(str(tmp_path))["/device:GPU:0"]
+    assert "hlo" not in plain["top"][0] and "by_source" not in plain and plain["by_class"] == gpu["by_class"]
+
+
+def test_kernel_class_of_real_kernel_names():
+    """Names seen in the H100 profiles of prefill, denoise and training (experiments/results/gpu_*)."""
+    assert profile.kernel_class("nvjet_sm90_tst_128x288_64x4_2x1_v_bz_coopA_NNT") == "gemm"
+    assert profile.kernel_class("gemm_fusion_dot_222") == "gemm"
+    assert profile.kernel_class("cudnn_generated_fort_native_sdpa_sm90_flash_fprop") == "attention (cuDNN)"
+    assert profile.kernel_class("input_reduce_fusion_200") == "reduce"
+    assert profile.kernel_class("input_transpose_fusion_46") == "transpose"
+    assert profile.kernel_class("loop_pad_fusion_323") == "concat/pad/slice"
+    assert profile.kernel_class("loop_multiply_fusion_44") == "elementwise/other fusion"
+    assert profile.kernel_class("favla_cached_attention") == "pallas"
+    assert profile.kernel_class("memcpy128") == "copy/memset"
+    assert profile.kernel_class("Memset 0") == "copy/memset"

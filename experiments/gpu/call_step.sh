@@ -34,6 +34,9 @@
 #   ls4         usb alone at 4096 worlds under line-search cap 4 only, 40 frames: the shortest call that can
 #               decide issue 3's GPU target (~1.5 minutes; a budget just above the 4-minute floor)
 #   first       the usb line-search A/B (ls_cap's, usb alone), then on an H100 fusions: ~6 minutes, the first call
+#   profiles    bench.model b1, profiled (kernel classes and model lines of prefill / denoise): default/xla, then
+#               the SigLIP attention and then also the prefix attention as cuDNN flash attention; bench.train at
+#               batch 16 without remat, profiled, then with both cuDNN attentions (~9 minutes)
 #   carry       the prelude only (the card's ceilings): the shortest first call that brings warp parts 00 + 01
 #   warp_modes  MJX-Warp (XLA-captured graphs) on all four tasks, then usb under Warp's staged graphs (needs the
 #               three .wheels/warp parts and .wheels/sim: two calls, as sim_both)
@@ -152,6 +155,12 @@ print(b['denoise_variant'] if sys.argv[1] == 'variant' else ' '.join(o for k in 
     ls_row "${LS_LIMIT:-350}" 170 ${LS_TASKS:-usb gear} ;;
   carry) # the card's ceilings (prelude), the carried warp parts (for warp_modes next) and the image's versions
     ls -la .wheels/warp; python3 -m pip list 2>/dev/null | grep -i -E "^(warp|mujoco|jax)" ;;
+  profiles) bench_model "${PROFILES_MODEL_S:-250}" --batch-sizes 1 --profile --variants default/xla \
+      default/xla@vision_attention=cudnn default/xla@vision_attention=cudnn,prefix_attention=cudnn
+    echo "model exit $?"; date -u +%FT%TZ
+    bench_train 120 --batch-size 16 --model-overrides remat=False --profile; echo "train exit $?"; date -u +%FT%TZ
+    bench_train 110 --batch-size 16 --model-overrides remat=False vision_attention=cudnn prefix_attention=cudnn \
+      --out "$OUT/bench_train_gpu_cudnn.json" ;;
   graphs) bench_model 150 --batch-sizes 1 --compiler-options cuda_graphs ;;
   *) echo "unknown step $step" >&2; exit 2 ;;
 esac

@@ -97,9 +97,31 @@ def _kernel_instruction(kernel: str, args: dict[str, Any], names: dict[str, str]
     return names.get(kernel)
 
 
+# Kernel classes by name (XLA's fusion names, cuBLAS / cuDNN / Triton kernel names), first match wins: where a
+# training step or a prefill spends its time at a glance, when its top 30 kernels cover only part of it.
+_CLASSES = (
+    ("attention (cuDNN)", re.compile(r"cudnn|fmha|flash|sdpa", re.I)),
+    ("pallas", re.compile(r"^favla_")),
+    ("gemm", re.compile(r"gemm|nvjet|cutlass|xmma|cublas|^triton_.*dot|sm\d+_", re.I)),
+    ("copy/memset", re.compile(r"memcpy|memset|^copy", re.I)),
+    ("reduce", re.compile(r"reduce", re.I)),
+    ("transpose", re.compile(r"transpose", re.I)),
+    ("concat/pad/slice", re.compile(r"concatenate|pad|slice|dynamic_update", re.I)),
+    ("elementwise/other fusion", re.compile(r"fusion|^loop_|^input_", re.I)),
+)
+
+
+def kernel_class(name: str) -> str:
+    """The class of a GPU kernel name (:data:`_CLASSES`), ``"other"`` if none matches."""
+    return next((c for c, pattern in _CLASSES if pattern.search(name)), "other")
+
+
 def summarize_trace(log_dir: str, top: int = 40, hlo_text: str | None = None) -> dict[str, Any]:
     """Per process (GPU stream group / host threads): kernel count, busy and span time, and the ``top`` kernels by
-    total time; with ``hlo_text``, each top row gains ``hlo`` (:func:`hlo_sources` of the instruction it ran)."""
+    total time; with ``hlo_text``, each top row gains ``hlo`` (:func:`hlo_sources` of the instruction it ran).
+
+    GPU processes also get ``by_class`` (count and time per :func:`kernel_class`, all kernels) and, with
+    ``hlo_text``, ``by_source`` (the ``top`` model lines by the time of all kernels traced back to them)."""
     files = glob.glob(f"{log_dir}/**/perfetto_trace.json.gz", recursive=True)
     if not files:
         return {"error": f"no perfetto trace under {log_dir}"}
@@ -138,13 +160,31 @@ def summarize_trace(log_dir: str, top: int = 40, hlo_text: str | None = None) ->
             if instr is not None:
                 row["hlo"] = {"instruction": instr, **sources.get(instr, {})}
             top_rows.append(row)
-        out[pname.get(pid, str(pid))] = {
+        proc = pname.get(pid, str(pid))
+        out[proc] = {
             "total_us": tot,
             "n_events": len(xs),
             "per_thread": per_tid,
             "top": top_rows,
         }
+        if "GPU" in proc:
+            out[proc]["by_class"] = _grouped(agg, kernel_class)
+            if sources:
+                def source(k):
+                    instr = _kernel_instruction(k, first_args[k], kernel_names)
+                    return sources.get(instr, {}).get("source", "?") if instr is not None else "?"
+                out[proc]["by_source"] = dict(list(_grouped(agg, source).items())[:top])
     return out
+
+
+def _grouped(agg: dict[str, list], key: Callable[[str], str]) -> dict[str, dict[str, float]]:
+    """``{key(kernel): {"count", "us"}}`` over ``agg``'s ``{kernel: [count, us]}``, costliest first."""
+    groups: dict[str, list] = {}
+    for k, (c, u) in agg.items():
+        g = groups.setdefault(key(k), [0, 0.0])
+        g[0] += c
+        g[1] += u
+    return {g: {"count": c, "us": u} for g, (c, u) in sorted(groups.items(), key=lambda kv: -kv[1][1])}
 
 
 def profile_calls(fn: Callable[[], Any], name: str, calls: int = 2, top: int = 40,
@@ -173,6 +213,10 @@ def gpu_summary_lines(prof: dict[str, Any], label: str, top: int = 8, sources: i
                      f"{v['total_us'] / calls / 1e3:.2f} ms busy/call; top: "
                      + ", ".join(f"{t['name'][:40]} x{t['count'] // calls} {t['us'] / calls:.0f}us"
                                  for t in v["top"][:top]))
+        for key in ("by_class", "by_source"):
+            if key in v:
+                lines.append(f"    {key.replace('_', ' ')}: " + ", ".join(
+                    f"{c} x{g['count'] // calls} {g['us'] / calls / 1e3:.2f}ms" for c, g in list(v[key].items())[:8]))
         for t in v["top"][:sources]:
             if "hlo" in t:
                 h = t["hlo"]

@@ -199,6 +199,7 @@ def bench(cfg, *, steps: int, warmup: int, data_dir: str | None = None, profile:
         "ema": cfg.ema_decay is not None,
         "augment": cfg.augment,
         "remat": getattr(model_cfg, "remat", None),
+        "model_overrides": list(cfg.model_overrides),
         "frozen_in_compute_dtype": cfg.frozen_in_compute_dtype,
         "data": source,
         "params": n_params,
@@ -229,13 +230,14 @@ def bench(cfg, *, steps: int, warmup: int, data_dir: str | None = None, profile:
 
 def _key(r: dict[str, Any]) -> tuple:
     return (r["config"], r["model_size"], r["batch_size"], r["dtype"], r["lora"], r.get("remat"),
-            r.get("frozen_in_compute_dtype"), r["device"], r["n_devices"], r.get("xla_flags"))
+            r.get("frozen_in_compute_dtype"), r["device"], r["n_devices"], r.get("xla_flags"),
+            tuple(r.get("model_overrides") or ()))
 
 
 def markdown(records: list[dict[str, Any]]) -> str:
     head = ("| config | size | batch | dtype | LoRA | remat | frozen in compute dtype | device | params | trainable | "
             "step ms (median) | p10-p90 | samples/s | loader samples/s | compile s | XLA temp MB | peak MB | "
-            "host load (1 min) | XLA_FLAGS | commit | date |")
+            "host load (1 min) | XLA_FLAGS | model overrides | commit | date |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in records:
         mem = r.get("xla_memory_bytes") or {}
@@ -250,7 +252,8 @@ def markdown(records: list[dict[str, Any]]) -> str:
             f"{r['step_ms_p10']:.1f}-{r['step_ms_p90']:.1f} | {r['samples_per_s']:.1f} | "
             f"{r['loader_samples_per_s']:.0f} | {r['compile_plus_first_step_s']:.1f} | "
             f"{'' if temp is None else f'{temp / 2**20:.0f}'} | {peak_mb:.0f}{'' if peak else ' (host RSS)'} | "
-            f"{r['load_avg_1m']:.1f} / {r['cpu_count']} cores | {r.get('xla_flags') or '-'} | {r['commit']} | "
+            f"{r['load_avg_1m']:.1f} / {r['cpu_count']} cores | {r.get('xla_flags') or '-'} | "
+            f"{' '.join(r.get('model_overrides') or ()) or '-'} | {r['commit']} | "
             f"{r['date']} |"
         )
     return "\n".join(lines) + "\n"

@@ -30,6 +30,9 @@ SIZES = ("full", "small", "tiny")
 DTYPES = ("float32", "bfloat16")
 KERNEL_IMPLS = ("xla", "pallas")
 """How ``denoise`` runs a piece that has a Pallas kernel (``suffix_attention``, ``adapter_impl``)."""
+ATTENTION_IMPLS = ("xla", "cudnn")
+"""How the full-sequence attentions run (``vision_attention``, ``prefix_attention``): XLA's einsums, or
+``jax.nn.dot_product_attention``'s cuDNN flash attention (one fused kernel, forward and backward; CUDA only)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -141,6 +144,12 @@ class ModelConfig:
     adapter_impl: str = "xla"
     adapter_block_d: int = 128
     adapter_warps: int = 4
+    # The SigLIP encoder's attention and the joint prefix (+ training suffix) attention without a KV cache, i.e.
+    # prefill and training: "xla" (einsums, float32 logits) or "cudnn" (fused flash attention, CUDA only). Call 5's
+    # prefill profile: each SigLIP layer spends ~37 us in its attention (two GEMMs, softmax and four transposes of
+    # q/k/v into head-major order), which one cuDNN kernel on the [b, t, n, h] layout may replace.
+    vision_attention: str = "xla"
+    prefix_attention: str = "xla"
     lora: LoRAConfig | None = None
     # Variant flags (set from ``variant`` by get_model_config; overridable for experiments).
     use_prefix_force: bool = True
@@ -174,6 +183,9 @@ class ModelConfig:
         for name in ("suffix_attention", "adapter_impl"):
             if getattr(self, name) not in KERNEL_IMPLS:
                 raise ValueError(f"{name}: expected one of {KERNEL_IMPLS}, got {getattr(self, name)!r}")
+        for name in ("vision_attention", "prefix_attention"):
+            if getattr(self, name) not in ATTENTION_IMPLS:
+                raise ValueError(f"{name}: expected one of {ATTENTION_IMPLS}, got {getattr(self, name)!r}")
         if self.suffix_attention_splits < 1:
             raise ValueError(f"suffix_attention_splits: expected >= 1, got {self.suffix_attention_splits}")
         for name in ("suffix_attention_block_k", "adapter_block_d", "suffix_attention_warps", "adapter_warps",

@@ -327,7 +327,7 @@ def embed_prefix(
     b = obs.state.shape[0]
     cams = cfg.camera_names
     imgs = jnp.concatenate([obs.images[c] for c in cams], axis=0)  # one ViT pass over all cameras
-    img_tok = vision.encode(params["vision"], cfg.vision, imgs, dtype)
+    img_tok = vision.encode(params["vision"], cfg.vision, imgs, dtype, attention=cfg.vision_attention)
     img_tok = img_tok.reshape(len(cams), b, *img_tok.shape[1:])
     tokens, masks = [], []
     for i, c in enumerate(cams):
@@ -396,6 +396,7 @@ def prefill(params: PyTree, cfg: ModelConfig, obs: Observation) -> PrefixCache:
         positions,
         collect_index=collect,
         remat=False,
+        joint_attention=cfg.prefix_attention,
     )
     variance, fvla = _prefix_heads(params, cfg, obs, out, mask, readout)
     return PrefixCache(k=k, v=v, prefix_mask=mask, variance=variance, forcevla=fvla)
@@ -597,6 +598,7 @@ def full_forward(
         hook_xs=hook_xs,
         collect_index=px.shape[1] - 1 if cfg.use_variance_head else None,
         remat=cfg.remat and train,
+        joint_attention=cfg.prefix_attention,
     )
     variance, fvla = _prefix_heads(params, cfg, obs, pout, pmask, readout, rng=r_head, train=train)
     return _action_out(params, cfg, sout, fvla), variance

@@ -78,8 +78,13 @@ def attention(
     k: Float[Array, "b s kv h"],
     v: Float[Array, "b s kv h"],
     mask: Bool[Array, "b t s"] | None,
+    impl: str = "xla",
 ) -> Float[Array, "b t n h"]:
-    """Grouped-query dot-product attention (q already scaled); float32 logits/softmax."""
+    """Grouped-query dot-product attention (q already scaled); float32 logits/softmax.
+
+    ``impl="cudnn"`` runs the same attention as :func:`fused_attention`'s cuDNN kernel (CUDA only)."""
+    if impl != "xla":
+        return fused_attention(q, k, v, None if mask is None else mask[:, None], scale=1.0, implementation=impl)
     b, t, n, h = q.shape
     kvh = k.shape[2]
     qg = q.reshape(b, t, kvh, n // kvh, h)
@@ -91,6 +96,25 @@ def attention(
     probs = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
     out = jnp.einsum("bktgs,bskh->btkgh", probs, v)
     return out.reshape(b, t, n, h)
+
+
+def fused_attention(
+    q: Float[Array, "b t n h"],
+    k: Float[Array, "b s kv h"],
+    v: Float[Array, "b s kv h"],
+    mask: Bool[Array, "b #n t s"] | None,
+    *,
+    scale: float,
+    implementation: str | None,
+) -> Float[Array, "b t n h"]:
+    """``jax.nn.dot_product_attention`` on the ``[b, t, heads, head_dim]`` layout the projections produce (no
+    head-major transposes); ``implementation="cudnn"`` is one flash-attention kernel, ``"xla"`` JAX's reference
+    lowering of the same call (what the CPU tests compare with :func:`attention`)."""
+    if q.shape[-1] != k.shape[-1] or k.shape != v.shape or q.shape[2] % k.shape[2]:
+        raise ValueError(f"fused_attention: q {q.shape}, k {k.shape}, v {v.shape}; expected [b, t, n, h] and "
+                         "[b, s, kv, h] with kv dividing n")
+    return jax.nn.dot_product_attention(q, k.astype(q.dtype), v.astype(q.dtype), mask=mask, scale=scale,
+                                        implementation=implementation)
 
 
 # ------------------------------------------------------------------------------------------------------------ init
@@ -211,6 +235,7 @@ def forward(
     remat: bool = False,
     attn_impl: str = "xla",
     attn_kernel: Mapping[str, int] | None = None,
+    joint_attention: str = "xla",
 ) -> tuple[list[Array | None], tuple[Array, Array], Array | None]:
     """Run the shared-attention decoder over the tokens of the experts that are present.
 
@@ -232,6 +257,8 @@ def forward(
         (:func:`cached_attention.supported`); otherwise, and with ``"xla"``, XLA's ops. Same math either way.
       attn_kernel: the kernel's options (``cached_attention.cached_attention``'s ``num_splits``, ``block_k``,
         ``num_warps``, ``num_stages``; its defaults where absent).
+      joint_attention: :func:`attention`'s ``impl`` for the calls without ``kv_cache`` (prefill, training):
+        ``"xla"`` or ``"cudnn"``.
 
     Returns:
       (final-normed outputs per expert (None where absent), (k, v) of the new tokens stacked over depth, collected).
@@ -258,9 +285,10 @@ def forward(
         if isinstance(cache_l, int):  # the kernel path: cache_l is the layer index into the stacked cache
             return cached_attention.cached_attention(q, k, v, kv_cache[0], kv_cache[1], bias_cache, bias_new,
                                                      layer=cache_l, **attn_kernel)
-        if cache_l is not None:
-            k = jnp.concatenate([cache_l[0].astype(k.dtype), k], axis=1)
-            v = jnp.concatenate([cache_l[1].astype(v.dtype), v], axis=1)
+        if cache_l is None:
+            return attention(q, k, v, mask, impl=joint_attention)
+        k = jnp.concatenate([cache_l[0].astype(k.dtype), k], axis=1)
+        v = jnp.concatenate([cache_l[1].astype(v.dtype), v], axis=1)
         return attention(q, k, v, mask)
 
     def layer(xs, scanned):

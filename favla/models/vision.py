@@ -28,6 +28,7 @@ from jaxtyping import Array, Float
 
 from favla.models import init
 from favla.models.config import VisionConfig
+from favla.models.transformer import fused_attention
 
 
 def layer_norm(x: Array, p: dict[str, Array], eps: float = 1e-6) -> Array:
@@ -118,8 +119,10 @@ def patch_embed(params: dict[str, Any], cfg: VisionConfig, images: Float[Array, 
     return x + params["pos_embedding"].astype(dtype)
 
 
-def encode(params: dict[str, Any], cfg: VisionConfig, images: Float[Array, "b hh ww 3"], dtype) -> Array:
-    """Images in [-1, 1] -> ``[b, tokens, D_vlm]`` patch tokens."""
+def encode(params: dict[str, Any], cfg: VisionConfig, images: Float[Array, "b hh ww 3"], dtype,
+           attention: str = "xla") -> Array:
+    """Images in [-1, 1] -> ``[b, tokens, D_vlm]`` patch tokens. ``attention="cudnn"``: each layer's attention as one
+    cuDNN flash-attention kernel (``transformer.fused_attention``) instead of XLA's einsums."""
     x = patch_embed(params, cfg, images, dtype)
     n = cfg.num_heads
     scale = (cfg.width // n) ** -0.5
@@ -132,9 +135,13 @@ def encode(params: dict[str, Any], cfg: VisionConfig, images: Float[Array, "b hh
         else:
             q, k, v = (jnp.einsum("btd,dnh->btnh", y, a[name]["kernel"].astype(dtype)) + a[name]["bias"].astype(dtype)
                        for name in ("query", "key", "value"))
-        logits = jnp.einsum("btnh,bsnh->bnts", q * jnp.asarray(scale, dtype), k, preferred_element_type=jnp.float32)
-        probs = jax.nn.softmax(logits, axis=-1).astype(dtype)
-        o = jnp.einsum("bnts,bsnh->btnh", probs, v)
+        if attention == "xla":
+            logits = jnp.einsum("btnh,bsnh->bnts", q * jnp.asarray(scale, dtype), k,
+                                preferred_element_type=jnp.float32)
+            probs = jax.nn.softmax(logits, axis=-1).astype(dtype)
+            o = jnp.einsum("bnts,bsnh->btnh", probs, v)
+        else:
+            o = fused_attention(q, k, v, None, scale=scale, implementation=attention)
         if "qkv" in a:
             x = x + dense(a["out"], o.reshape(*o.shape[:2], -1))
         else:

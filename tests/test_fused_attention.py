@@ -1,0 +1,73 @@
+"""The cuDNN attention option (``vision_attention`` / ``prefix_attention``) computes what XLA's einsums compute.
+
+cuDNN itself needs CUDA; here ``jax.nn.dot_product_attention`` runs its XLA reference lowering, so these tests pin
+everything the option changes around the kernel: the ``[b, t, heads, head_dim]`` layout, grouped kv heads, the
+scale, the block-causal mask (fully masked padding rows included) and the gradient through it."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from favla.models import config as mcfg
+from favla.models import model
+from favla.models import transformer as tfm
+from favla.models.testing import make_batch, make_obs
+
+
+@pytest.fixture
+def reference_lowering(monkeypatch):
+    """``jax.nn.dot_product_attention`` with ``implementation="cudnn"`` answered by its XLA lowering (no CUDA here)."""
+    original = jax.nn.dot_product_attention
+    calls = []
+
+    def as_xla(*args, implementation=None, **kwargs):
+        calls.append(implementation)
+        return original(*args, implementation="xla", **kwargs)
+
+    monkeypatch.setattr(jax.nn, "dot_product_attention", as_xla)
+    return calls
+
+
+def test_fused_attention_equals_einsum_attention():
+    r = np.random.default_rng(0)
+    b, t, n, kv, h = 2, 7, 4, 2, 16
+    q = jnp.asarray(r.normal(size=(b, t, n, h)), jnp.float32) * h**-0.5
+    k, v = (jnp.asarray(r.normal(size=(b, t, kv, h)), jnp.float32) for _ in range(2))
+    input_mask = jnp.asarray([[True] * t, [True] * 4 + [False] * 3])  # padding rows see nothing
+    mask = tfm.make_attn_mask(input_mask, jnp.asarray([False, False, False, True, False, True, True]))
+    ref = tfm.attention(q, k, v, mask)
+    got = tfm.fused_attention(q, k, v, mask[:, None], scale=1.0, implementation="xla")
+    np.testing.assert_allclose(np.asarray(got), np.asarray(ref), atol=1e-5)
+
+
+def test_fused_attention_names_bad_shapes():
+    q = jnp.zeros((1, 3, 4, 8))
+    with pytest.raises(ValueError, match="fused_attention: q"):
+        tfm.fused_attention(q, jnp.zeros((1, 3, 3, 8)), jnp.zeros((1, 3, 3, 8)), None, scale=1.0, implementation="xla")
+
+
+def test_config_rejects_unknown_attention():
+    with pytest.raises(ValueError, match="prefix_attention: expected one of"):
+        mcfg.get_model_config("favla_tiny", prefix_attention="flash")
+
+
+def test_cudnn_option_same_prefill_and_loss_gradient(reference_lowering):
+    base = mcfg.get_model_config("favla_tiny", lora=True)
+    fused = mcfg.get_model_config("favla_tiny", lora=True, vision_attention="cudnn", prefix_attention="cudnn")
+    params = model.init_params(base, jax.random.key(0))
+    obs = make_obs(base, 2)
+    c_ref, c_got = model.prefill(params, base, obs), model.prefill(params, fused, obs)
+    assert reference_lowering == ["cudnn", "cudnn"]  # the scanned layer bodies of the vision encoder and the decoder
+    for a, b in ((c_got.k, c_ref.k), (c_got.v, c_ref.v), (c_got.variance, c_ref.variance)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=2e-5)
+    batch = make_batch(base, 2)
+
+    def grads(cfg):
+        return jax.grad(lambda p: model.compute_loss(p, cfg, jax.random.key(1), batch)[0])(params)
+
+    g_ref, g_got = grads(base), grads(fused)
+    for a, b in zip(jax.tree.leaves(g_got), jax.tree.leaves(g_ref)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=2e-5, rtol=1e-4)
