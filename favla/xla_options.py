@@ -36,6 +36,13 @@ _PDL = MappingProxyType({"xla_gpu_enable_pdl": True})
 _TRITON_FUSIONS = MappingProxyType({"xla_gpu_experimental_all_fusions_with_triton": True,
                                     "xla_gpu_experimental_enable_triton_heroless_priority_fusion": True})
 
+# Every dot as a cuBLAS / cuBLASLt call instead of XLA's Triton GEMM fusions. Session 27's prefill profile: SigLIP's
+# Triton GEMMs (512 rows: two images of 256 patches) run at ~330 TFLOP/s, half of the VLM's cuBLAS GEMMs; session 2
+# measured prefill 10.03 -> 9.36 ms with cuBLAS (denoise 15.7 -> 19.2 ms, so denoise keeps Triton's).
+_CUBLAS_GEMM = MappingProxyType({"xla_gpu_enable_triton_gemm": False})
+# cuBLASLt, whose epilogues take a dot's bias add and GELU into the GEMM.
+_CUBLASLT = MappingProxyType({"xla_gpu_enable_cublaslt": True})
+
 
 def _per_entry(prefill: Mapping[str, str | bool], denoise: Mapping[str, str | bool]):
     return MappingProxyType({"prefill": prefill, "denoise": denoise})
@@ -54,6 +61,8 @@ PRESETS: Mapping[str, Mapping[str, Mapping[str, str | bool]]] = MappingProxyType
     "triton_gemm": _per_entry(_TRITON_GEMM, _TRITON_GEMM),
     "pdl": _per_entry(_PDL, _PDL),
     "triton_fusions": _per_entry(_TRITON_FUSIONS, _TRITON_FUSIONS),
+    "prefill_cublas": _per_entry(_CUBLAS_GEMM, _NONE),
+    "cublaslt": _per_entry(_CUBLASLT, _CUBLASLT),
 })
 
 

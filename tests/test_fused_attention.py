@@ -54,9 +54,13 @@ def test_config_rejects_unknown_attention():
         mcfg.get_model_config("favla_tiny", prefix_attention="flash")
 
 
+XLA_ONLY = {"vision_attention": "xla", "prefix_attention": "xla", "train_attention": "xla"}
+CUDNN = {"vision_attention": "cudnn", "prefix_attention": "cudnn", "train_attention": "cudnn"}
+
+
 def test_cudnn_option_same_prefill_and_loss_gradient(reference_lowering):
-    base = mcfg.get_model_config("favla_tiny", lora=True)
-    fused = mcfg.get_model_config("favla_tiny", lora=True, vision_attention="cudnn", prefix_attention="cudnn")
+    base = mcfg.get_model_config("favla_tiny", lora=True, **XLA_ONLY)
+    fused = mcfg.get_model_config("favla_tiny", lora=True, **CUDNN)
     params = model.init_params(base, jax.random.key(0))
     obs = make_obs(base, 2)
     c_ref, c_got = model.prefill(params, base, obs), model.prefill(params, fused, obs)
@@ -71,3 +75,33 @@ def test_cudnn_option_same_prefill_and_loss_gradient(reference_lowering):
     g_ref, g_got = grads(base), grads(fused)
     for a, b in zip(jax.tree.leaves(g_got), jax.tree.leaves(g_ref)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=2e-5, rtol=1e-4)
+
+
+def _attend(impl, dtype):
+    r = np.random.default_rng(1)
+    q, k, v = (jnp.asarray(r.normal(size=(1, 6, 2, 8)), dtype) for _ in range(3))
+    return tfm.attention(q, k, v, jnp.ones((1, 6, 6), bool), impl=impl)
+
+
+def test_auto_takes_cudnn_only_on_a_gpu_in_half_precision(reference_lowering, monkeypatch):
+    _attend("auto", jnp.bfloat16)
+    assert reference_lowering == []  # this CPU: XLA's einsums
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    _attend("auto", jnp.float32)
+    assert reference_lowering == []  # cuDNN's kernels take bf16 / fp16 only
+    got = _attend("auto", jnp.bfloat16)
+    assert reference_lowering == ["cudnn"]
+    np.testing.assert_allclose(np.asarray(got, np.float32), np.asarray(_attend("xla", jnp.bfloat16), np.float32),
+                               atol=2e-2)
+
+
+def test_auto_falls_back_where_cudnn_rejects_the_shapes(monkeypatch):
+    def unsupported(*args, **kwargs):
+        raise NotImplementedError("Unsupported sequence length Q 6, KV 6 and head dim 8.")
+
+    monkeypatch.setattr(jax.nn, "dot_product_attention", unsupported)
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    np.testing.assert_array_equal(np.asarray(_attend("auto", jnp.bfloat16), np.float32),
+                                  np.asarray(_attend("xla", jnp.bfloat16), np.float32))
+    with pytest.raises(NotImplementedError, match="head dim"):  # asked for by name: no silent fallback
+        _attend("cudnn", jnp.bfloat16)

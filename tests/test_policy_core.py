@@ -379,6 +379,20 @@ def test_compiler_options_presets_set_prefill_and_denoise_apart():
         compiler_options("graphs", "prefill")
 
 
+def test_every_preset_names_real_compiler_options():
+    """A misspelt XLA option fails at compile time on any backend (the CPU one ignores GPU options it knows)."""
+    import jax
+
+    from favla.xla_options import ENTRIES, PRESETS, compiler_options
+
+    lowered = jax.jit(lambda x: x @ x).lower(jnp.ones((4, 4)))
+    for preset in PRESETS:
+        for entry in ENTRIES:
+            lowered.compile(compiler_options(preset, entry))
+    with pytest.raises(Exception, match="xla_gpu_enable_triton_gem"):
+        lowered.compile({"xla_gpu_enable_triton_gem": False})
+
+
 def test_action_limits_are_checked():
     """A swapped (high, low) pair would clip every action to one bound; a wrong shape names the argument."""
     from favla.types import InputError

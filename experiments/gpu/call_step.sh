@@ -37,6 +37,10 @@
 #   profiles    bench.model b1, profiled (kernel classes and model lines of prefill / denoise): default/xla, then
 #               the SigLIP attention and then also the prefix attention as cuDNN flash attention; bench.train at
 #               batch 16 without remat, profiled, then with both cuDNN attentions (~9 minutes)
+#   s27_model   bench.model at the session-27 defaults (SigLIP attention in cuDNN on a GPU): b1 under default,
+#               prefill_cublas (prefill's GEMMs in cuBLAS) and prefill_cublas+cublaslt, profiled; then b8 (~6 minutes)
+#   s27_train   bench.train at the session-27 defaults (training attention in cuDNN), batch 8, 16 and the largest
+#               predicted from both (~4 minutes)
 #   carry       the prelude only (the card's ceilings): the shortest first call that brings warp parts 00 + 01
 #   warp_modes  MJX-Warp (XLA-captured graphs) on all four tasks, then usb under Warp's staged graphs (needs the
 #               three .wheels/warp parts and .wheels/sim: two calls, as sim_both)
@@ -161,6 +165,10 @@ print(b['denoise_variant'] if sys.argv[1] == 'variant' else ' '.join(o for k in 
     bench_train 120 --batch-size 16 --model-overrides remat=False --profile; echo "train exit $?"; date -u +%FT%TZ
     bench_train 110 --batch-size 16 --model-overrides remat=False vision_attention=cudnn prefix_attention=cudnn \
       --out "$OUT/bench_train_gpu_cudnn.json" ;;
+  s27_model) bench_model 230 --batch-sizes 1 --profile --variants default/xla prefill_cublas/xla \
+      prefill_cublas+cublaslt/xla; echo "model exit $?"; date -u +%FT%TZ
+    bench_model 110 --batch-sizes 8 --compiler-options default --out "$OUT/bench_model_gpu_b8.json" ;;
+  s27_train) bench_train 270 --batch-size 8 16 max --model-overrides remat=False ;;
   graphs) bench_model 150 --batch-sizes 1 --compiler-options cuda_graphs ;;
   *) echo "unknown step $step" >&2; exit 2 ;;
 esac

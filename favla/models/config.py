@@ -30,9 +30,11 @@ SIZES = ("full", "small", "tiny")
 DTYPES = ("float32", "bfloat16")
 KERNEL_IMPLS = ("xla", "pallas")
 """How ``denoise`` runs a piece that has a Pallas kernel (``suffix_attention``, ``adapter_impl``)."""
-ATTENTION_IMPLS = ("xla", "cudnn")
-"""How the full-sequence attentions run (``vision_attention``, ``prefix_attention``): XLA's einsums, or
-``jax.nn.dot_product_attention``'s cuDNN flash attention (one fused kernel, forward and backward; CUDA only)."""
+ATTENTION_IMPLS = ("xla", "cudnn", "auto")
+"""How the full-sequence attentions run (``vision_attention``, ``prefix_attention``, ``train_attention``): XLA's
+einsums, ``jax.nn.dot_product_attention``'s cuDNN flash attention (one fused kernel, forward and backward; CUDA
+only), or ``auto``: cuDNN where it can run these shapes (a CUDA device, bf16/fp16, a head size cuDNN supports),
+XLA's einsums elsewhere (``transformer.attention``)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -144,12 +146,15 @@ class ModelConfig:
     adapter_impl: str = "xla"
     adapter_block_d: int = 128
     adapter_warps: int = 4
-    # The SigLIP encoder's attention and the joint prefix (+ training suffix) attention without a KV cache, i.e.
-    # prefill and training: "xla" (einsums, float32 logits) or "cudnn" (fused flash attention, CUDA only). Call 5's
-    # prefill profile: each SigLIP layer spends ~37 us in its attention (two GEMMs, softmax and four transposes of
-    # q/k/v into head-major order), which one cuDNN kernel on the [b, t, n, h] layout may replace.
-    vision_attention: str = "xla"
+    # The attentions over whole sequences (ATTENTION_IMPLS): the SigLIP encoder's (prefill and training), the joint
+    # prefix attention of prefill, and the joint prefix + suffix attention of training. H100, full size, session 27
+    # (experiments/results/gpu_2026-12-21_s27/): SigLIP's attention as one cuDNN kernel, in place of two GEMMs,
+    # a softmax and four head-major transposes, takes prefill 8.16 -> 7.97 ms; the 565-token prefix attention
+    # (head size 256) is slower in cuDNN at batch 1 (7.97 -> 8.94 ms), so prefill keeps XLA's; LoRA training at
+    # batch 16 with both in cuDNN: 49.2 -> 52.4 samples/s (no float32 logits stored for the backward pass).
+    vision_attention: str = "auto"
     prefix_attention: str = "xla"
+    train_attention: str = "auto"
     lora: LoRAConfig | None = None
     # Variant flags (set from ``variant`` by get_model_config; overridable for experiments).
     use_prefix_force: bool = True
@@ -183,7 +188,7 @@ class ModelConfig:
         for name in ("suffix_attention", "adapter_impl"):
             if getattr(self, name) not in KERNEL_IMPLS:
                 raise ValueError(f"{name}: expected one of {KERNEL_IMPLS}, got {getattr(self, name)!r}")
-        for name in ("vision_attention", "prefix_attention"):
+        for name in ("vision_attention", "prefix_attention", "train_attention"):
             if getattr(self, name) not in ATTENTION_IMPLS:
                 raise ValueError(f"{name}: expected one of {ATTENTION_IMPLS}, got {getattr(self, name)!r}")
         if self.suffix_attention_splits < 1:

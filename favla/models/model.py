@@ -598,7 +598,7 @@ def full_forward(
         hook_xs=hook_xs,
         collect_index=px.shape[1] - 1 if cfg.use_variance_head else None,
         remat=cfg.remat and train,
-        joint_attention=cfg.prefix_attention,
+        joint_attention=cfg.train_attention,
     )
     variance, fvla = _prefix_heads(params, cfg, obs, pout, pmask, readout, rng=r_head, train=train)
     return _action_out(params, cfg, sout, fvla), variance

@@ -82,9 +82,12 @@ def attention(
 ) -> Float[Array, "b t n h"]:
     """Grouped-query dot-product attention (q already scaled); float32 logits/softmax.
 
-    ``impl="cudnn"`` runs the same attention as :func:`fused_attention`'s cuDNN kernel (CUDA only)."""
+    ``impl`` (``config.ATTENTION_IMPLS``): ``"cudnn"`` runs the same attention as one cuDNN kernel
+    (:func:`cudnn_attention`), ``"auto"`` does so where cuDNN can."""
     if impl != "xla":
-        return fused_attention(q, k, v, None if mask is None else mask[:, None], scale=1.0, implementation=impl)
+        out = cudnn_attention(q, k, v, None if mask is None else mask[:, None], scale=1.0, impl=impl)
+        if out is not None:
+            return out
     b, t, n, h = q.shape
     kvh = k.shape[2]
     qg = q.reshape(b, t, kvh, n // kvh, h)
@@ -115,6 +118,29 @@ def fused_attention(
                          "[b, s, kv, h] with kv dividing n")
     return jax.nn.dot_product_attention(q, k.astype(q.dtype), v.astype(q.dtype), mask=mask, scale=scale,
                                         implementation=implementation)
+
+
+def cudnn_attention(
+    q: Float[Array, "b t n h"],
+    k: Float[Array, "b s kv h"],
+    v: Float[Array, "b s kv h"],
+    mask: Bool[Array, "b #n t s"] | None,
+    *,
+    scale: float,
+    impl: str,
+) -> Float[Array, "b t n h"] | None:
+    """:func:`fused_attention` as cuDNN flash attention for ``impl="cudnn"``; for ``impl="auto"`` the same where
+    cuDNN can run it, else None (the caller's XLA einsums): off CUDA, in float32 (cuDNN's kernels take bf16/fp16),
+    or where ``jax.nn.dot_product_attention`` rejects the shapes (a head size above what the GPU's cuDNN supports,
+    e.g. 256 before Hopper). Decided while tracing, so a jitted function holds one or the other."""
+    if impl == "auto" and (jax.default_backend() != "gpu" or q.dtype not in (jnp.bfloat16, jnp.float16)):
+        return None
+    try:
+        return fused_attention(q, k, v, mask, scale=scale, implementation="cudnn")
+    except (NotImplementedError, RuntimeError):
+        if impl == "cudnn":
+            raise
+        return None
 
 
 # ------------------------------------------------------------------------------------------------------------ init
@@ -258,7 +284,7 @@ def forward(
       attn_kernel: the kernel's options (``cached_attention.cached_attention``'s ``num_splits``, ``block_k``,
         ``num_warps``, ``num_stages``; its defaults where absent).
       joint_attention: :func:`attention`'s ``impl`` for the calls without ``kv_cache`` (prefill, training):
-        ``"xla"`` or ``"cudnn"``.
+        ``"xla"``, ``"cudnn"`` or ``"auto"``.
 
     Returns:
       (final-normed outputs per expert (None where absent), (k, v) of the new tokens stacked over depth, collected).

@@ -28,7 +28,7 @@ from jaxtyping import Array, Float
 
 from favla.models import init
 from favla.models.config import VisionConfig
-from favla.models.transformer import fused_attention
+from favla.models.transformer import cudnn_attention
 
 
 def layer_norm(x: Array, p: dict[str, Array], eps: float = 1e-6) -> Array:
@@ -121,8 +121,8 @@ def patch_embed(params: dict[str, Any], cfg: VisionConfig, images: Float[Array, 
 
 def encode(params: dict[str, Any], cfg: VisionConfig, images: Float[Array, "b hh ww 3"], dtype,
            attention: str = "xla") -> Array:
-    """Images in [-1, 1] -> ``[b, tokens, D_vlm]`` patch tokens. ``attention="cudnn"``: each layer's attention as one
-    cuDNN flash-attention kernel (``transformer.fused_attention``) instead of XLA's einsums."""
+    """Images in [-1, 1] -> ``[b, tokens, D_vlm]`` patch tokens. ``attention`` (``config.ATTENTION_IMPLS``): each
+    layer's attention as XLA's einsums or one cuDNN flash-attention kernel (``transformer.cudnn_attention``)."""
     x = patch_embed(params, cfg, images, dtype)
     n = cfg.num_heads
     scale = (cfg.width // n) ** -0.5
@@ -135,13 +135,12 @@ def encode(params: dict[str, Any], cfg: VisionConfig, images: Float[Array, "b hh
         else:
             q, k, v = (jnp.einsum("btd,dnh->btnh", y, a[name]["kernel"].astype(dtype)) + a[name]["bias"].astype(dtype)
                        for name in ("query", "key", "value"))
-        if attention == "xla":
+        o = None if attention == "xla" else cudnn_attention(q, k, v, None, scale=scale, impl=attention)
+        if o is None:
             logits = jnp.einsum("btnh,bsnh->bnts", q * jnp.asarray(scale, dtype), k,
                                 preferred_element_type=jnp.float32)
             probs = jax.nn.softmax(logits, axis=-1).astype(dtype)
             o = jnp.einsum("bnts,bsnh->btnh", probs, v)
-        else:
-            o = fused_attention(q, k, v, None, scale=scale, implementation=attention)
         if "qkv" in a:
             x = x + dense(a["out"], o.reshape(*o.shape[:2], -1))
         else:
