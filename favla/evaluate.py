@@ -43,7 +43,7 @@ from favla.policy import report  # noqa: E402
 from favla.policy.config import RuntimeConfig, default_cycle_length  # noqa: E402
 from favla.policy.record import stack_cycles  # noqa: E402
 from favla.policy.stats import summarize_setting  # noqa: E402
-from favla.xla_options import PRESETS, preset_arg  # noqa: E402
+from favla.xla_options import DEFAULT_PRESET, PRESETS, preset_arg  # noqa: E402
 from sim_tasks.core import add_variant_argument, positive_int, scene_error  # noqa: E402
 
 
@@ -64,7 +64,7 @@ def make_settings(
     temporal_ensemble: bool = True,
     ensemble_m: float = 0.01,
     seed: int = 0,
-    compiler_options: str = "default",
+    compiler_options: str = DEFAULT_PRESET,
 ) -> list[Setting]:
     """Static settings for each n in ``static_n`` then adaptive settings for each N_max in ``adaptive_n_max``."""
     common = dict(cycle_length=cycle_length, execution_horizon=execution_horizon,
@@ -426,7 +426,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ensemble-m", type=float, default=0.01,
                    help="temporal-ensemble weights exp(-m*i), i = 0 for the oldest prediction (default: 0.01)")
     p.add_argument("--seed", type=int, default=0, help="seeds the episodes' initial states and the policy noise")
-    p.add_argument("--compiler-options", default="default", type=preset_arg,
+    p.add_argument("--compiler-options", default=DEFAULT_PRESET, type=preset_arg,
                    help=f"XLA preset of the policy's jitted steps, one of {sorted(PRESETS)} or several joined by '+' "
                         "(favla.xla_options)")
     p.add_argument("--backend", default="cpu", choices=["cpu", "mjx_jax", "mjx_warp"],

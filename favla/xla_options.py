@@ -65,6 +65,12 @@ PRESETS: Mapping[str, Mapping[str, Mapping[str, str | bool]]] = MappingProxyType
     "cublaslt": _per_entry(_CUBLASLT, _CUBLASLT),
 })
 
+DEFAULT_PRESET = "prefill_cublas"
+"""The preset the policy runtime, ``favla.evaluate`` and ``favla.bench.model`` compile with unless told otherwise.
+H100, full size, batch 1, session 27 (experiments/results/gpu_2026-12-21_s27_call5): prefill 7.32 ms against
+7.55 under XLA's defaults (39.8 / 41.4 ms at batch 8), denoise the same (it keeps the defaults). The CPU backend
+ignores it."""
+
 
 def _merged(name: str, field: str) -> dict[str, dict[str, str | bool]]:
     """Per entry, the union of the options of the ``+``-joined presets in ``name``; ``ValueError`` naming ``field``

@@ -162,7 +162,8 @@ def test_bench_model_times_denoise_variants_and_compares_their_actions():
         with pytest.raises(argparse.ArgumentTypeError, match="--suffix-attention"):
             bench_model._suffix_attention(bad)
     xla = ("xla", "xla", 1, "xla")
-    assert bench_model.parse_args([])[1] == [("default", xla, {})]  # no flag: XLA's attention, XLA's defaults
+    # no flag: XLA's attention under the runtime's default preset
+    assert bench_model.parse_args([])[1] == [("prefill_cublas", xla, {})]
     args, variants = bench_model.parse_args(["--compiler-options", "default", "triton_gemm",
                                              "--suffix-attention", "xla", "pallas"])
     assert [(o, a[0]) for o, a, _ in variants] == [("default", "xla"), ("triton_gemm", "xla"),

@@ -204,7 +204,7 @@ def test_ae_calls_follow_adaptive_schedule_and_latest_state():
 
 
 def test_static_and_adaptive_share_one_compilation():
-    _prefill_step = _jitted_steps("default")[0]
+    _prefill_step = _jitted_steps(RuntimeConfig().compiler_options)[0]
     _prefill_step._clear_cache()
     for cfg in [RuntimeConfig(mode="static", static_n=1), RuntimeConfig(mode="static", static_n=2),
                 RuntimeConfig(mode="adaptive", n_max=8)]:
@@ -322,7 +322,7 @@ def test_per_frame_force_and_report_writers(tmp_path):
 
 
 def test_no_recompilation_after_warmup():
-    steps = _jitted_steps("default")
+    steps = _jitted_steps(RuntimeConfig().compiler_options)
     for f in steps:
         f._clear_cache()
     cfg = RuntimeConfig(mode="adaptive", n_max=4, cycle_length=4, execution_horizon=H)

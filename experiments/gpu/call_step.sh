@@ -41,6 +41,11 @@
 #               prefill_cublas (prefill's GEMMs in cuBLAS) and prefill_cublas+cublaslt, profiled; then b8 (~6 minutes)
 #   s27_train   bench.train at the session-27 defaults (training attention in cuDNN), batch 8, 16 and the largest
 #               predicted from both (~4 minutes)
+#   s27_sweep   favla.bench.kernels (the Pallas kernels' configs alone, ~1 min), then bench.model b1, profiled:
+#               prefill_cublas/xla, the same with the cached keys padded to a multiple of 16 (600 -> 608 keys: two pad
+#               kernels per layer-step remain at 8), and the sweep's best kernel variant where one beat XLA (~6 min)
+#   s27_rep     bench.model b1 + b8 under prefill_cublas and default (session 27's call 5, on a warm machine whose
+#               compile cache holds them: ~1 minute), then bench.train at batch 20 (~1 minute)
 #   carry       the prelude only (the card's ceilings): the shortest first call that brings warp parts 00 + 01
 #   warp_modes  MJX-Warp (XLA-captured graphs) on all four tasks, then usb under Warp's staged graphs (needs the
 #               three .wheels/warp parts and .wheels/sim: two calls, as sim_both)
@@ -92,6 +97,12 @@ ls_row() {  # time limit, per-task budget, then tasks: MJX-JAX under line-search
   local limit=$1 task_s=$2; shift 2
   SIM_EXTRA="--mjx-ls-iterations 4 10" SIM_TASK_S=$task_s sim_row "$limit" mjx_jax "$@"
 }
+kernel_sweep() { timeout 150 python -m favla.bench.kernels --config favla_full --dtype bfloat16 \
+    --out "$OUT/bench_kernels_gpu.json"; echo "kernels exit $?"; date -u +%FT%TZ; }
+best() {  # "variant" or "overrides": the kernel sweep's best denoise variant / its ModelConfig overrides
+  python3 -c "import json, sys; b = json.load(open('$OUT/bench_kernels_gpu.json'))['best']
+print(b['denoise_variant'] if sys.argv[1] == 'variant' else ' '.join(o for k in ('attention', 'adapter') if b.get(k)
+      for o in b[k]['model_overrides']))" "$1" 2>/dev/null; }
 on_h100() { nvidia-smi -L | grep -q H100; }  # issue 6's targets are the H100's
 train_b20() { local limit=$1; shift; bench_train "$limit" --batch-size 20 --model-overrides remat=False "$@"; }
 model_presets() { bench_model 240 --batch-sizes 1 --compiler-options default no_graphs prefill_no_graphs; }
@@ -134,11 +145,7 @@ case "$step" in
     fi
     [ "${WARP_STAGED:-1}" = 1 ] || exit  # WARP_STAGED=0: no staged-graph A/B row (~2 minutes less)
     SIM_TAG=_staged SIM_EXTRA="--warp-graph-mode warp_staged" SIM_TASK_S=100 sim_row 110 mjx_warp usb ;;
-  sweep) if [ "${SWEEP_KERNELS:-1}" = 1 ]; then timeout 150 python -m favla.bench.kernels --config favla_full \
-      --dtype bfloat16 --out "$OUT/bench_kernels_gpu.json"; echo "kernels exit $?"; date -u +%FT%TZ; fi
-    best() { python3 -c "import json, sys; b = json.load(open('$OUT/bench_kernels_gpu.json'))['best']
-print(b['denoise_variant'] if sys.argv[1] == 'variant' else ' '.join(o for k in ('attention', 'adapter') if b.get(k)
-      for o in b[k]['model_overrides']))" "$1" 2>/dev/null; }
+  sweep) if [ "${SWEEP_KERNELS:-1}" = 1 ]; then kernel_sweep; fi
     var=$(best variant); var=${var:-xla}; ovr=$(best overrides); echo "sweep's best: $var $ovr"
     vs="default/xla@suffix_key_multiple=1 default/xla triton_fusions/xla"; [ "$var" != xla ] && vs="$vs triton_fusions/$var default/$var"
     bench_model 270 --batch-sizes 1 --profile --model-overrides $ovr --variants $vs; echo "model exit $?"
@@ -169,6 +176,12 @@ print(b['denoise_variant'] if sys.argv[1] == 'variant' else ' '.join(o for k in 
       prefill_cublas+cublaslt/xla; echo "model exit $?"; date -u +%FT%TZ
     bench_model 110 --batch-sizes 8 --compiler-options default --out "$OUT/bench_model_gpu_b8.json" ;;
   s27_train) bench_train 270 --batch-size 8 16 max --model-overrides remat=False ;;
+  s27_sweep) kernel_sweep; var=$(best variant); var=${var:-xla}; ovr=$(best overrides); echo "sweep's best: $var $ovr"
+    vs="prefill_cublas/xla prefill_cublas/xla@suffix_key_multiple=16"; [ "$var" != xla ] && vs="$vs prefill_cublas/$var"
+    bench_model 240 --batch-sizes 1 --profile --model-overrides $ovr --variants $vs ;;
+  s27_rep) bench_model 150 --batch-sizes 1 8 --compiler-options prefill_cublas default \
+      --out "$OUT/bench_model_gpu_rep.json"; echo "model exit $?"
+    bench_train 120 --batch-size 20 --model-overrides remat=False --out "$OUT/bench_train_gpu_b20.json" ;;
   graphs) bench_model 150 --batch-sizes 1 --compiler-options cuda_graphs ;;
   *) echo "unknown step $step" >&2; exit 2 ;;
 esac

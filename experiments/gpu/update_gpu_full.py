@@ -49,7 +49,8 @@ def _by_variant(recs: list[dict]) -> dict[str, dict]:
     return out
 
 
-def build(call_dir: pathlib.Path, label: str, command: str, previous: dict | None) -> dict:
+def build(call_dir: pathlib.Path, label: str, command: str, previous: dict | None,
+          train_dirs: tuple[pathlib.Path, ...] = ()) -> dict:
     roof = _load(call_dir / "roofline.json")
     tf, bw = roof["matmul"]["tflops"], roof["copy"]["tb_s"]
     # every bench.model process of the call (bench_model_gpu*.json), each with its own actions reference
@@ -72,14 +73,17 @@ def build(call_dir: pathlib.Path, label: str, command: str, previous: dict | Non
         "presets_b1": _by_variant(recs),
         "targets": TARGETS,
     }
-    train = _load(call_dir / "bench_train_gpu.json") or []
+    # every bench.train file of the call and of --train-dirs (calls of the same session at the same commit)
+    train = [r for d in (call_dir, *train_dirs) for f in sorted(d.glob("bench_train_gpu*.json")) for r in _load(f)]
     if train:
         top = max(train, key=lambda r: r["samples_per_s"])
         out["train_samples_per_s"] = top["samples_per_s"]
         out["train_best"] = {k: top.get(k) for k in ("config", "batch_size", "remat", "frozen_in_compute_dtype",
-                                                     "step_ms_median", "device_peak_bytes", "commit")}
+                                                     "model_overrides", "step_ms_median", "device_peak_bytes",
+                                                     "commit")}
         out["train_runs"] = [{k: r.get(k) for k in ("batch_size", "remat", "frozen_in_compute_dtype",
-                                                   "samples_per_s", "step_ms_median", "device_peak_bytes")}
+                                                   "model_overrides", "samples_per_s", "step_ms_median",
+                                                   "device_peak_bytes", "commit")}
                              for r in train]
     elif previous and "train_samples_per_s" in previous:
         out["train_samples_per_s"] = previous["train_samples_per_s"]
@@ -97,8 +101,10 @@ def main() -> None:
     ap.add_argument("--call-dir", type=pathlib.Path, required=True)
     ap.add_argument("--label", required=True)
     ap.add_argument("--command", required=True)
+    ap.add_argument("--train-dirs", type=pathlib.Path, nargs="*", default=(),
+                    help="more call directories whose bench_train_gpu*.json records count")
     a = ap.parse_args()
-    summary = build(a.call_dir, a.label, a.command, _load(OUT))
+    summary = build(a.call_dir, a.label, a.command, _load(OUT), tuple(a.train_dirs))
     write_text_atomic(OUT, json.dumps(summary, indent=1) + "\n")
     keys = ("card", "commit", "compiler_options", "prefill_ms", "denoise_ms", "cycle_ms_n4", "train_samples_per_s",
             "matmul_tflops", "hbm_tb_s")

@@ -36,7 +36,7 @@ from favla.bench import REPO, device_memory_stat, git_commit, merge_records, qua
 from favla.models import config as mcfg
 from favla.models import model, packing
 from favla.models.testing import make_obs
-from favla.xla_options import PRESETS, preset_arg
+from favla.xla_options import DEFAULT_PRESET, PRESETS, preset_arg
 from favla.xla_options import compiler_options as xla_compiler_options
 
 
@@ -101,7 +101,7 @@ def _time_cycles(prefill, denoise, params, obs, noise, ns, runs, warmup) -> dict
 
 
 def bench_one(cfg: mcfg.ModelConfig, b: int, runs: int, warmup: int, params=None, cycle_ns=(1, 4, 8),
-              profile: bool = False, compiler_options: str = "default", entry_params: bool = True) -> dict[str, Any]:
+              profile: bool = False, compiler_options: str = DEFAULT_PRESET, entry_params: bool = True) -> dict[str, Any]:
     """Benchmark prefill / denoise / cycle (prefill + n denoise calls) for one config and batch size.
 
     ``compiler_options`` names a ``favla.xla_options`` preset applied to both compiles. ``entry_params``: each call
@@ -214,7 +214,7 @@ def parse_args(argv: list[str] | None = None) -> tuple[argparse.Namespace, list[
                         help="prepared layout without fused [in, out] projections (prepare_inference_params fuse=False)")
     parser.add_argument("--cycle-n", type=int, nargs="*", default=[1, 4, 8],
                         help="action-expert calls per cycle to time (prefill + n denoise calls)")
-    parser.add_argument("--compiler-options", nargs="+", default=["default"], type=preset_arg,
+    parser.add_argument("--compiler-options", nargs="+", default=[DEFAULT_PRESET], type=preset_arg,
                         help=f"favla.xla_options presets to time, each at every batch size: {sorted(PRESETS)}, or "
                              "several joined by '+' (prefill_no_graphs+pdl)")
     parser.add_argument("--suffix-attention", nargs="+", default=[_suffix_attention("xla")], type=_suffix_attention,
@@ -235,7 +235,7 @@ def parse_args(argv: list[str] | None = None) -> tuple[argparse.Namespace, list[
     parser.add_argument("--profile", action="store_true",
                         help="also record a kernel summary of prefill and denoise (favla.bench.profile)")
     args = parser.parse_args(argv)
-    if args.variants is not None and (args.compiler_options != ["default"]
+    if args.variants is not None and (args.compiler_options != [DEFAULT_PRESET]
                                       or args.suffix_attention != [_suffix_attention("xla")]):
         parser.error("--variants replaces --compiler-options and --suffix-attention; give one or the other")
     return args, args.variants or [(o, a, {})

@@ -5,6 +5,8 @@ from __future__ import annotations
 import dataclasses
 from typing import Literal
 
+from favla.xla_options import DEFAULT_PRESET
+
 
 @dataclasses.dataclass(frozen=True)
 class RuntimeConfig:
@@ -31,8 +33,8 @@ class RuntimeConfig:
         clip_actions: clip executed actions to the environment's action limits (when the caller supplies them).
         seed: base seed of the per-cycle noise ε (fold_in(seed, episode), then fold_in(cycle)).
         compiler_options: the ``favla.xla_options`` preset the runtime's jitted prefill / AE / ensemble steps are
-            compiled with (``"cuda_graphs"``: every kernel in XLA command buffers, for the many-kernel batch-1
-            expert on a GPU).
+            compiled with (``DEFAULT_PRESET``: prefill's GEMMs in cuBLAS; ``"default"``: XLA's defaults;
+            ``"cuda_graphs"``: every kernel in XLA command buffers).
     """
 
     mode: Literal["adaptive", "static"] = "adaptive"
@@ -45,7 +47,7 @@ class RuntimeConfig:
     fix_state_within_cycle: bool = False
     clip_actions: bool = True
     seed: int = 0
-    compiler_options: str = "default"
+    compiler_options: str = DEFAULT_PRESET
 
     def __post_init__(self) -> None:
         from favla.xla_options import check_preset
