@@ -96,7 +96,9 @@ ENTRY %main.9 (p: bf16[4,3]) -> f32[4,8] {
 """
     ev = [
         {"ph": "M", "name": "process_name", "pid": 1, "args": {"name": "/device:GPU:0"}},
-        {"ph": "X", "pid": 1, "tid": 7, "name": "loop_pad_fusion_323", "ts": 0, "dur": 3},
+        # inside a command buffer the event's hlo_op is the buffer: the kernel's name finds its instruction
+        {"ph": "X", "pid": 1, "tid": 7, "name": "loop_pad_fusion_323", "ts": 0, "dur": 3,
+         "args": {"hlo_op": "command_buffer_1"}},
         {"ph": "X", "pid": 1, "tid": 7, "name": "nvjet_sm90_tst", "ts": 5, "dur": 9, "args": {"hlo_op": "custom-call.7"}},
         {"ph": "X", "pid": 1, "tid": 7, "name": "memcpy", "ts": 20, "dur": 1},
         # a kernel naming an instruction the HLO text lacks (on the H100 of 2026-12-21: a KeyError in the summary)

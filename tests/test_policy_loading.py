@@ -19,3 +19,27 @@ def test_prepared_policy_params_match_checkpoint_params(tiny_favla_checkpoint):
     a_raw = fmodel.sample_actions(raw.params, cfg, jax.random.PRNGKey(0), obs, noise=noise)
     a_prep = fmodel.sample_actions(prepared.params, cfg, jax.random.PRNGKey(0), obs, noise=noise)
     np.testing.assert_allclose(np.asarray(a_prep), np.asarray(a_raw), rtol=1e-4, atol=1e-5)
+
+
+def test_model_config_of_an_older_checkpoint_rebuilds_quietly_and_names_real_changes():
+    """A checkpoint stored before a ModelConfig field existed rebuilds with that field's default and no warning; a
+    stored field that now rebuilds to another value is named."""
+    import dataclasses
+    import warnings
+
+    import pytest
+
+    from favla.models import config as mcfg
+    from favla.training.checkpoint import _jsonable, model_config_from_json
+
+    cfg = mcfg.get_model_config("favla_tiny")
+    stored = _jsonable(cfg)
+    del stored["train_attention"]  # as written before session 27
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        got = model_config_from_json({"model_config_name": "favla_tiny", "model_config_kwargs": {},
+                                      "model_config": stored})
+    assert got == cfg and dataclasses.asdict(got)["train_attention"] == "auto"
+    stored["num_denoise_steps"] = 5  # trained under another default
+    with pytest.warns(UserWarning, match=r"fields \['num_denoise_steps'\].*new fields at defaults: \['train_attention'\]"):
+        model_config_from_json({"model_config_name": "favla_tiny", "model_config_kwargs": {}, "model_config": stored})

@@ -89,12 +89,15 @@ def hlo_sources(hlo_text: str) -> dict[str, dict[str, Any]]:
 
 
 def _kernel_instruction(kernel: str, args: dict[str, Any], names: dict[str, str]) -> str | None:
-    """The HLO instruction a GPU kernel event ran: the event's ``hlo_op`` argument when the trace has it, else the
-    instruction whose name with '.' and '-' as '_' is the kernel's name (XLA names a fusion's kernel that way)."""
+    """The HLO instruction a GPU kernel event ran: the instruction whose name with '.' and '-' as '_' is the
+    kernel's name (XLA names a fusion's kernel that way), else the event's ``hlo_op`` argument (library calls such
+    as cuBLAS' ``nvjet_*`` kernels). The name comes first because inside XLA's command buffers ``hlo_op`` is the
+    buffer (``command_buffer_1``, hundreds of kernels: session 27's H100 profiles)."""
+    by_name = names.get(kernel)
+    if by_name is not None:
+        return by_name
     op = args.get("hlo_op")
-    if op:
-        return str(op)
-    return names.get(kernel)
+    return str(op) if op else None
 
 
 # Kernel classes by name (XLA's fusion names, cuBLAS / cuDNN / Triton kernel names), first match wins: where a

@@ -190,9 +190,15 @@ def model_config_from_json(cfg_json: dict[str, Any]):
     model_cfg = mcfg.get_model_config(cfg_json["model_config_name"], **kwargs)
     stored = cfg_json.get("model_config")
     if stored is not None and _jsonable(model_cfg) != stored:
-        diff = sorted(k for k in stored if _jsonable(getattr(model_cfg, k, None)) != stored[k])
-        warnings.warn(f"model config rebuilt from the checkpoint differs from the stored one in fields {diff} "
-                      "(model defaults changed since training?)", stacklevel=2)
+        rebuilt = _jsonable(model_cfg)
+        diff = sorted(k for k in stored if rebuilt.get(k) != stored[k])
+        new = sorted(k for k in rebuilt if k not in stored)
+        # Fields added since training only take their defaults (e.g. vision_attention, session 27); say so, and
+        # warn only where a stored field now rebuilds to another value.
+        if diff:
+            warnings.warn(f"model config rebuilt from the checkpoint differs from the stored one in fields {diff} "
+                          f"(model defaults changed since training?){f'; new fields at defaults: {new}' if new else ''}",
+                          stacklevel=2)
     return model_cfg
 
 
