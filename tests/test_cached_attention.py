@@ -1,6 +1,7 @@
 """favla.models.cached_attention: the Pallas kernel (interpreted on the CPU) is the model's attention."""
 
 import dataclasses
+import gzip
 
 import jax
 import jax.numpy as jnp
@@ -151,7 +152,7 @@ def test_full_size_denoise_lowers_to_triton_kernels_for_cuda():
     assert "tensor<18x1x576x1x256xbf16>" in text
 
 
-def test_bench_model_times_denoise_variants_and_compares_their_actions():
+def test_bench_model_times_denoise_variants_and_compares_their_actions(tmp_path):
     import argparse
 
     from favla.bench import model as bench_model
@@ -178,7 +179,8 @@ def test_bench_model_times_denoise_variants_and_compares_their_actions():
             bench_model.parse_args(bad)
     recs = bench_model.main(["--config", "favla_tiny", "--batch-sizes", "1", "--runs", "1", "--warmup", "1",
                              "--cycle-n", "1", "--no-write", "--variants", "default/xla",
-                             "prefill_no_graphs+triton_gemm/pallas:2+adapter", "default/xla@suffix_key_multiple=1"])
+                             "prefill_no_graphs+triton_gemm/pallas:2+adapter", "default/xla@suffix_key_multiple=1",
+                             "--dump-hlo", str(tmp_path / "hlo")])
     assert [(r["compiler_options"], r["suffix_attention"]) for r in recs] == [
         ("default", "xla"), ("prefill_no_graphs+triton_gemm", "pallas:2+adapter"),
         ("default", "xla@suffix_key_multiple=1")]
@@ -186,3 +188,8 @@ def test_bench_model_times_denoise_variants_and_compares_their_actions():
     assert "actions_max_abs_diff_vs_first_variant" not in recs[0]
     for r in recs[1:]:  # another preset, both kernels, unpadded keys: the same actions
         assert r["actions_max_abs_diff_vs_first_variant"] < 1e-4
+    # --dump-hlo: each variant's two compiled programs, named apart
+    names = sorted(f for r in recs for f in r["hlo_files"])
+    assert len(set(names)) == 6 and names[0] == "favla_tiny_b1_default_xla@suffix_key_multiple=1_denoise.hlo.txt.gz"
+    text = gzip.decompress((tmp_path / "hlo" / recs[0]["hlo_files"][1]).read_bytes()).decode()
+    assert text.startswith("HloModule") and "denoise" in text

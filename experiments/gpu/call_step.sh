@@ -46,6 +46,8 @@
 #               kernels per layer-step remain at 8), and the sweep's best kernel variant where one beat XLA (~6 min)
 #   s27_h100    bench.model b1, profiled (kernels now traced to model lines inside command buffers):
 #               prefill_cublas with XLA's attention and with the Pallas attention at s27_sweep's winner (~4 min)
+#   s27_hlo     bench.model b1 prefill_cublas/xla with the compiled prefill / denoise HLO written (gzipped) to
+#               $OUT/hlo: which ops each of denoise's ~21 kernels per layer-step fuses, for study off the device
 #   s27_rep     bench.model b1 + b8 under prefill_cublas and default (session 27's call 5, on a warm machine whose
 #               compile cache holds them: ~1 minute), then bench.train at batch 20 (~1 minute)
 #   carry       the prelude only (the card's ceilings): the shortest first call that brings warp parts 00 + 01
@@ -183,6 +185,8 @@ case "$step" in
     bench_model 240 --batch-sizes 1 --profile --model-overrides $ovr --variants $vs ;;
   s27_h100) bench_model 220 --batch-sizes 1 --profile --model-overrides suffix_attention_block_k=64 \
       suffix_attention_splits=9 suffix_attention_warps=4 --variants prefill_cublas/xla prefill_cublas/pallas:9 ;;
+  s27_hlo) bench_model 150 --batch-sizes 1 --runs 10 --variants prefill_cublas/xla --dump-hlo "$OUT/hlo" \
+      --out "$OUT/bench_model_gpu_hlo.json"; ls -la "$OUT/hlo" ;;
   s27_rep) bench_model 150 --batch-sizes 1 8 --compiler-options prefill_cublas default \
       --out "$OUT/bench_model_gpu_rep.json"; echo "model exit $?"
     bench_train 120 --batch-size 20 --model-overrides remat=False --out "$OUT/bench_train_gpu_b20.json" ;;

@@ -20,10 +20,12 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import datetime
+import gzip
 import itertools
 import os
 import pathlib
 import platform
+import re
 import statistics
 import time
 from typing import Any, Callable
@@ -33,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from favla.bench import REPO, device_memory_stat, git_commit, merge_records, quantile, xla_flags
+from favla.io import write_bytes_atomic
 from favla.models import config as mcfg
 from favla.models import model, packing
 from favla.models.testing import make_obs
@@ -101,12 +104,14 @@ def _time_cycles(prefill, denoise, params, obs, noise, ns, runs, warmup) -> dict
 
 
 def bench_one(cfg: mcfg.ModelConfig, b: int, runs: int, warmup: int, params=None, cycle_ns=(1, 4, 8),
-              profile: bool = False, compiler_options: str = DEFAULT_PRESET, entry_params: bool = True) -> dict[str, Any]:
+              profile: bool = False, compiler_options: str = DEFAULT_PRESET, entry_params: bool = True,
+              hlo_prefix: pathlib.Path | None = None) -> dict[str, Any]:
     """Benchmark prefill / denoise / cycle (prefill + n denoise calls) for one config and batch size.
 
     ``compiler_options`` names a ``favla.xla_options`` preset applied to both compiles. ``entry_params``: each call
     gets only its part of the tree, norms packed (``model.entry_params``, what the policy runtime passes); False
-    passes the whole tree to both.
+    passes the whole tree to both. ``hlo_prefix``: also write both compiled programs' optimized HLO text to
+    ``<prefix>_prefill.hlo.txt.gz`` / ``_denoise`` (which ops each fused kernel holds, for study off the device).
     """
     if params is None:
         params = model.init_params(cfg, jax.random.key(0))
@@ -130,6 +135,12 @@ def bench_one(cfg: mcfg.ModelConfig, b: int, runs: int, warmup: int, params=None
     c_denoise = denoise_j.lower(dp, cfg, cache, obs, noise).compile(xla_compiler_options(compiler_options, "denoise"))
     rec["compile_denoise_s"] = time.perf_counter() - t0
     rec["argument_buffers"] = {"prefill": packing.num_buffers(pp), "denoise": packing.num_buffers(dp)}
+    if hlo_prefix is not None:
+        rec["hlo_files"] = []
+        for entry, compiled in (("prefill", c_prefill), ("denoise", c_denoise)):
+            path = hlo_prefix.with_name(f"{hlo_prefix.name}_{entry}.hlo.txt.gz")
+            write_bytes_atomic(path, gzip.compress(compiled.as_text().encode()))
+            rec["hlo_files"].append(path.name)
 
     rec["_actions"] = np.asarray(c_denoise(dp, cache, obs, noise))  # for the cross-variant check; not written
     rec["prefill"] = time_fn(lambda: c_prefill(pp, obs), runs, warmup)
@@ -234,6 +245,8 @@ def parse_args(argv: list[str] | None = None) -> tuple[argparse.Namespace, list[
                              "(suffix_attention_block_k=32 adapter_block_d=64)")
     parser.add_argument("--profile", action="store_true",
                         help="also record a kernel summary of prefill and denoise (favla.bench.profile)")
+    parser.add_argument("--dump-hlo", type=pathlib.Path, metavar="DIR",
+                        help="write each variant's compiled prefill and denoise HLO (gzipped text) into DIR")
     args = parser.parse_args(argv)
     if args.variants is not None and (args.compiler_options != [DEFAULT_PRESET]
                                       or args.suffix_attention != [_suffix_attention("xla")]):
@@ -293,10 +306,14 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         if vover:
             label = label + "@" + ",".join(f"{k}={v}" for k, v in vover.items())
         try:
+            hlo = None
+            if args.dump_hlo is not None:
+                args.dump_hlo.mkdir(parents=True, exist_ok=True)
+                hlo = args.dump_hlo / re.sub(r"[^\w.=@+-]", "_", f"{args.config}_b{b}_{opt_name}_{label}")
             one = bench_one(vcfg, b, args.runs, args.warmup, params, tuple(args.cycle_n), args.profile, opt_name,
-                            entry_params=not args.whole_params)
+                            entry_params=not args.whole_params, hlo_prefix=hlo)
         except Exception as e:  # a kernel or an option this backend rejects: report it, time the other variants
-            if impl == "xla" and adapter == "xla" and opt_name == "default":
+            if impl == "xla" and adapter == "xla" and opt_name in ("default", DEFAULT_PRESET):
                 raise
             print(f"variant {opt_name}/{label}, batch {b}: FAILED {type(e).__name__}: "
                   f"{str(e)[:2000]}", flush=True)
