@@ -95,7 +95,8 @@ def test_denoise_with_the_kernel_gives_the_same_actions(variant):
 
 def test_xla_denoise_pads_the_cached_keys_to_the_key_multiple():
     """XLA's attention path: after the first Euler step the action tokens read prefix + context keys padded with
-    masked zero keys to ``suffix_key_multiple`` (checked in the jaxpr); the actions do not change."""
+    masked zero keys so that they and the action tokens' own make a multiple of ``suffix_key_multiple`` (checked in
+    the jaxpr); the actions do not change."""
     cfg = config.get_model_config("favla_tiny", action_horizon=16)
     params = model.prepare_inference_params(model.init_params(cfg, jax.random.key(0)), cfg)
     obs = testing.make_obs(cfg, 2)
@@ -107,7 +108,8 @@ def test_xla_denoise_pads_the_cached_keys_to_the_key_multiple():
         c = dataclasses.replace(cfg, suffix_key_multiple=mult)
         fn = lambda p, k, o, n, c=c: model.denoise(p, c, k, o, n)  # noqa: E731
         jaxpr = str(jax.make_jaxpr(fn)(params, cache, obs, noise)).replace(" ", "")
-        keys = -(-s // mult) * mult
+        keys = -(-(s + cfg.action_horizon) // mult) * mult - cfg.action_horizon
+        assert (keys + cfg.action_horizon) % mult == 0 and keys >= s
         assert f"{cfg.expert.depth},2,{keys}," in jaxpr, (mult, keys)
         if keys != s:
             assert f"{cfg.expert.depth},2,{s}," in jaxpr  # before the padding

@@ -48,6 +48,8 @@
 #               prefill_cublas with XLA's attention and with the Pallas attention at s27_sweep's winner (~4 min)
 #   s27_hlo     bench.model b1 prefill_cublas/xla with the compiled prefill / denoise HLO written (gzipped) to
 #               $OUT/hlo: which ops each of denoise's ~21 kernels per layer-step fuses, for study off the device
+#   s27_keys    bench.model b1, profiled: the later Euler steps' keys padded to 640 (suffix_key_multiple=128, the
+#               default since session 27) against 600 (8, as before): two pad kernels per layer-step less (~3 min)
 #   s27_rep     bench.model b1 + b8 under prefill_cublas and default (session 27's call 5, on a warm machine whose
 #               compile cache holds them: ~1 minute), then bench.train at batch 20 (~1 minute)
 #   carry       the prelude only (the card's ceilings): the shortest first call that brings warp parts 00 + 01
@@ -187,6 +189,8 @@ case "$step" in
       suffix_attention_splits=9 suffix_attention_warps=4 --variants prefill_cublas/xla prefill_cublas/pallas:9 ;;
   s27_hlo) bench_model 150 --batch-sizes 1 --runs 10 --variants prefill_cublas/xla --dump-hlo "$OUT/hlo" \
       --out "$OUT/bench_model_gpu_hlo.json"; ls -la "$OUT/hlo" ;;
+  s27_keys) bench_model 200 --batch-sizes 1 --runs 10 --profile --variants prefill_cublas/xla \
+      prefill_cublas/xla@suffix_key_multiple=8 ;;
   s27_rep) bench_model 150 --batch-sizes 1 8 --compiler-options prefill_cublas default \
       --out "$OUT/bench_model_gpu_rep.json"; echo "model exit $?"
     bench_train 120 --batch-size 20 --model-overrides remat=False --out "$OUT/bench_train_gpu_b20.json" ;;

@@ -379,14 +379,13 @@ def denoise_ledger(cfg: ModelConfig, b: int, steps: int | None = None) -> _Ledge
     if cfg.use_force_adapter:
         for _ in range(cfg.expert.depth):
             _adapter_precompute(led, cfg, b)
-    from favla.models.model import context_key_multiple
+    from favla.models.model import context_keys_padded
 
-    m = context_key_multiple(cfg)
     for t in _denoise_step_tokens(cfg, k):
         _action_in(led, cfg, b)
         # the keys are prefix + whole suffix: after step 1 the context tokens' K/V sit in the cache, which is padded
-        # with masked keys to a multiple of m (computed like any other key)
-        keys = s + ts if t == ts else -(-(s + ts - t) // m) * m + t
+        # with masked keys (computed like any other key)
+        keys = s + ts if t == ts else context_keys_padded(cfg, s + ts - t) + t
         for _ in range(cfg.expert.depth):
             _decoder_layer(led, cfg, [(1, cfg.expert, b * t)], b * t, keys, base_trainable=False, remat=False,
                            tag="expert")

@@ -42,11 +42,15 @@ def supported(t: int, head_dim: int, cache_len: int, block_k: int = BLOCK_K) -> 
     return pow2(t) and pow2(head_dim) and pow2(block_k) and cache_len % block_k == 0 and cache_len > 0
 
 
-def pad_cache(k: Array, v: Array, valid: Bool[Array, "b s"], block_k: int = BLOCK_K, axis: int = 2):
+def pad_cache(k: Array, v: Array, valid: Bool[Array, "b s"], block_k: int = BLOCK_K, axis: int = 2,
+              length: int | None = None):
     """Zero keys/values and ``False`` validity appended along ``axis`` (the sequence axis of the stacked cache
-    ``[depth, b, s, kv, h]``) up to a multiple of ``block_k``; masked keys change no output."""
+    ``[depth, b, s, kv, h]``) up to a multiple of ``block_k``, or up to ``length`` keys when given; masked keys
+    change no output."""
     s = k.shape[axis]
-    extra = -s % block_k
+    extra = -s % block_k if length is None else length - s
+    if extra < 0:
+        raise ValueError(f"pad_cache: length={length} is shorter than the {s} cached keys")
     if not extra:
         return k, v, valid
     widths = [(0, 0)] * k.ndim

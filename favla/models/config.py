@@ -134,12 +134,12 @@ class ModelConfig:
     suffix_attention_block_k: int = 64
     suffix_attention_warps: int = 4
     suffix_attention_heads: int = 1  # query heads of one kv group per program
-    # denoise with XLA's attention: the keys the action tokens read after the first Euler step (prefix + context
-    # tokens) are padded with masked zero keys to a multiple of this, so that prefix + horizon keys need no padding
-    # of their own. Call 5's denoise profile (H100, 566 + 32 keys) shows two pad kernels per layer and later Euler
-    # step (~0.6 ms of 12.9), most likely XLA padding the bf16 attention GEMMs' key dimension to a multiple of 8.
-    # Masked keys change no output; 1 = off (the layout before session 10).
-    suffix_key_multiple: int = 8
+    # denoise with XLA's attention: after the first Euler step the cached keys (prefix + context tokens) are padded
+    # with masked zero keys so that they and the action tokens' keys make a multiple of this. Session 27's H100 HLO
+    # (experiments/results/gpu_2026-12-21_s27_call8): XLA splits the probs x V product's key axis 8 ways and pads
+    # 600 keys (566 + 2 + 32, the multiple 8 of sessions 10-26) to 640 with two pad kernels per layer-step (3.5 us,
+    # ~0.55 ms per call); 640 keys from the start need neither. Masked keys change no output; 1 = off.
+    suffix_key_multiple: int = 128
     # denoise: the force adapter's update (query norm, both folded products, softmax, residual add) as XLA's ops or
     # one Pallas kernel per layer-step ("pallas", favla.models.adapter_kernel), where every expert layer is adapted;
     # its output columns per program and Triton warps.

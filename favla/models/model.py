@@ -550,17 +550,17 @@ def _velocity_cached(params, cfg, cache: PrefixCache, ctx: _SuffixContext, x_t, 
     return (v, kv) if with_kv else v
 
 
-def _with_context_cached(cache: PrefixCache, ctx: _SuffixContext, kv: tuple[Array, Array], pad_to: int = 1):
+def _with_context_cached(cache: PrefixCache, ctx: _SuffixContext, kv: tuple[Array, Array], cfg: ModelConfig):
     """(cache, ctx) for the Euler steps after the first: the context tokens' keys/values (the first ``n_ctx`` of
     the suffix's ``kv``) appended to the prefix cache as always-visible keys, and no context tokens left to embed.
     The action tokens keep their RoPE positions (prefix length + n_ctx + j) and see the same keys in the same
-    order, so the velocity is the one the full suffix gives. ``pad_to``: masked zero keys appended up to a multiple
-    of it (the Pallas kernel's key block, or ``suffix_key_multiple`` for XLA's GEMMs; no output changes)."""
+    order, so the velocity is the one the full suffix gives. Masked zero keys pad the cache to
+    :func:`context_keys_padded` (no output changes)."""
     n = ctx.tokens.shape[1]
     k = jnp.concatenate([cache.k, kv[0][:, :, :n].astype(cache.k.dtype)], axis=2)
     v = jnp.concatenate([cache.v, kv[1][:, :, :n].astype(cache.v.dtype)], axis=2)
     mask = jnp.concatenate([cache.prefix_mask, jnp.ones((cache.prefix_mask.shape[0], n), bool)], axis=1)
-    k, v, mask = cached_attention.pad_cache(k, v, mask, pad_to)
+    k, v, mask = cached_attention.pad_cache(k, v, mask, length=context_keys_padded(cfg, k.shape[2]))
     ctx = ctx.replace(tokens=ctx.tokens[:, :0], ar=())
     return cache.replace(k=k, v=v, prefix_mask=mask), ctx
 
@@ -635,13 +635,17 @@ def _expand_noise(cfg: ModelConfig, noise: Array, b: int) -> Array:
     return noise * _channel_mask(cfg)
 
 
-def context_key_multiple(cfg: ModelConfig) -> int:
-    """What ``denoise`` pads the later Euler steps' cached keys (prefix + context tokens) to a multiple of: the
-    Pallas attention kernel's key block where it runs, else ``cfg.suffix_key_multiple`` (masked zero keys)."""
+def context_keys_padded(cfg: ModelConfig, cached: int) -> int:
+    """How many cached keys (prefix + context tokens, ``cached`` before padding) the later Euler steps read, with
+    masked zero keys appended: a multiple of the Pallas attention kernel's key block where it runs (it reads the
+    cache in blocks), else so many that cache + action tokens is a multiple of ``cfg.suffix_key_multiple`` (XLA's
+    attention GEMMs then need no padding of their own)."""
     bk = cfg.suffix_attention_block_k
-    kernel = cfg.suffix_attention == "pallas" and cached_attention.supported(
-        cfg.action_horizon, cfg.expert.head_dim, bk, bk)
-    return bk if kernel else cfg.suffix_key_multiple
+    if cfg.suffix_attention == "pallas" and cached_attention.supported(cfg.action_horizon, cfg.expert.head_dim, bk,
+                                                                       bk):
+        return -(-cached // bk) * bk
+    m, h = cfg.suffix_key_multiple, cfg.action_horizon
+    return -(-(cached + h) // m) * m - h
 
 
 def _euler_update(cfg: ModelConfig, x: Array, v: Array) -> Array:
@@ -683,7 +687,7 @@ def denoise(
         # the H action tokens alone against them (one token fewer per matmul at every layer and step).
         v1, kv = _velocity_cached(params, cfg, cache, ctx, x1, jnp.ones((b,), jnp.float32), with_kv=True)
         x1 = _euler_update(cfg, x1, v1)
-        cache, ctx = _with_context_cached(cache, ctx, kv, context_key_multiple(cfg))
+        cache, ctx = _with_context_cached(cache, ctx, kv, cfg)
         first = 1
     x0 = euler_integrate(lambda x, t: _velocity_cached(params, cfg, cache, ctx, x, t), x1, cfg,
                          unroll=is_prepared(params), first_step=first)
