@@ -173,3 +173,33 @@ def test_entry_params_buffer_counts_at_full_size():
     # prefill: SigLIP 27 x (4 weights + 4 dense biases) + VLM 18 x 4 + embeddings/heads (310);
     # denoise: expert 18 x 4 + adapter 18 x 3 + io/TCN (145)
     assert counts["prefill"] <= 320 and counts["denoise"] <= 150, counts
+
+
+@pytest.mark.parametrize("variant", ["favla", "forcevla"])
+def test_prefill_padding_tokens_change_nothing(variant):
+    """``prefill_token_multiple``: prefill's masked padding tokens leave the valid tokens' K/V, nu_hat, ForceVLA's
+    fusion output and the denoised actions as they are; the cache is ``prefill_len`` long."""
+    base = mcfg.get_model_config(f"{variant}_tiny", prefill_token_multiple=1)
+    params = model.init_params(base, jax.random.key(0))
+    obs = make_obs(base, B)
+    noise = model.make_noise(base, jax.random.key(1), B)
+    ref = model.prefill(params, base, obs)
+    assert ref.k.shape[2] == base.prefix_len
+    for mult in (8, 64):
+        cfg = mcfg.get_model_config(f"{variant}_tiny", prefill_token_multiple=mult)
+        got = model.prefill(params, cfg, obs)
+        s = cfg.prefix_len
+        assert got.k.shape[2] == cfg.prefill_len and cfg.prefill_len % mult == 0 and cfg.prefill_len >= s
+        assert mult < 64 or cfg.prefill_len > s  # 64 pads both variants' tiny prefixes
+        assert not np.asarray(got.prefix_mask[:, s:]).any()
+        np.testing.assert_array_equal(np.asarray(got.prefix_mask[:, :s]), np.asarray(ref.prefix_mask))
+        # valid tokens only: an invalid token attends to nothing, so its (never read) K/V is an average over all keys
+        valid = np.asarray(ref.prefix_mask)[None, :, :, None, None]
+        for a, b in ((got.k, ref.k), (got.v, ref.v)):
+            np.testing.assert_allclose(np.where(valid, np.asarray(a[:, :, :s]), 0), np.where(valid, np.asarray(b), 0),
+                                       atol=1e-5)
+        for a, b in ((got.variance, ref.variance), (got.forcevla, ref.forcevla)):
+            if b is not None:
+                np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-5)
+        np.testing.assert_allclose(np.asarray(model.denoise(params, cfg, got, obs, noise)),
+                                   np.asarray(model.denoise(params, base, ref, obs, noise)), atol=1e-5)

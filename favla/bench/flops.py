@@ -205,8 +205,8 @@ def _suffix_context(led: _Ledger, cfg: ModelConfig, b: int) -> None:
         _tcn(led, cfg, b, cfg.force_latest_len, [d1])
 
 
-def _prefix_extras(led: _Ledger, cfg: ModelConfig, b: int) -> None:
-    """Variance head and ForceVLA fusion (run on the VLM's outputs in prefill and in the training forward)."""
+def _prefix_extras(led: _Ledger, cfg: ModelConfig, b: int, s: int) -> None:
+    """Variance head and ForceVLA fusion (run on the VLM's ``s`` outputs in prefill and in the training forward)."""
     if cfg.use_variance_head:
         dims = (cfg.variance_readout_layers * cfg.vlm.width, *cfg.variance_hidden, 1)
         for i in range(len(dims) - 1):
@@ -215,7 +215,7 @@ def _prefix_extras(led: _Ledger, cfg: ModelConfig, b: int) -> None:
         from favla.models import heads
 
         g = heads.forcevla_block_config(cfg)
-        s = cfg.prefix_len + 1
+        s = s + 1
         e, w, m = cfg.forcevla_num_experts, cfg.vlm.width, cfg.forcevla_mlp_dim
         led.mm("forcevla.force_in", b, cfg.force_dim, w, lhs_t=False)
         # ForceVLA's block is a fresh module: trainable, no LoRA.
@@ -260,7 +260,7 @@ def _param_bytes_by_group(cfg: ModelConfig, param_bytes: float) -> dict[str, flo
 
 def _kv_cache_bytes(cfg: ModelConfig, b: int, act_bytes: float) -> float:
     g = cfg.vlm
-    return g.depth * b * cfg.prefix_len * 2 * g.num_kv_heads * g.head_dim * act_bytes
+    return g.depth * b * cfg.prefill_len * 2 * g.num_kv_heads * g.head_dim * act_bytes
 
 
 # --------------------------------------------------------------------------------------- independent jaxpr count
@@ -336,10 +336,10 @@ def prefill_ledger(cfg: ModelConfig, b: int) -> _Ledger:
     _vision(led, cfg, b * len(cfg.camera_names), train_w=False)
     if cfg.use_prefix_force:
         _tcn(led, cfg, b, cfg.force_history_len, [cfg.vlm.width])
-    s = cfg.prefix_len
+    s = cfg.prefill_len
     for _ in range(cfg.vlm.depth):
         _decoder_layer(led, cfg, [(0, cfg.vlm, b * s)], b * s, s, base_trainable=False, remat=False, tag="vlm")
-    _prefix_extras(led, cfg, b)
+    _prefix_extras(led, cfg, b, s)
     return led
 
 
@@ -348,7 +348,7 @@ def prefill_cost(cfg: ModelConfig, b: int, param_bytes: float = 2.0) -> Cost:
     led = prefill_ledger(cfg, b)
     pb = _param_bytes_by_group(cfg, param_bytes)
     ab = _act_bytes(cfg)
-    s = cfg.prefix_len
+    s = cfg.prefill_len
     weights = pb["vision"] + pb["vlm_layers"] + b * cfg.max_token_len * pb["embedding_row"] + pb["variance_head"]
     weights += pb["forcevla"]
     if cfg.use_prefix_force:
@@ -374,7 +374,7 @@ def denoise_ledger(cfg: ModelConfig, b: int, steps: int | None = None) -> _Ledge
     k = cfg.num_denoise_steps if steps is None else steps
     led = _Ledger()
     _suffix_context(led, cfg, b)
-    ts, s = cfg.suffix_len, cfg.prefix_len
+    ts, s = cfg.suffix_len, cfg.prefill_len
     # Partial adapter_layers still run the adapter in every layer with a 0 gate (see model._adapter_hook).
     if cfg.use_force_adapter:
         for _ in range(cfg.expert.depth):
@@ -445,7 +445,7 @@ def train_ledger(cfg: ModelConfig, b: int) -> _Ledger:
     if cfg.use_force_adapter:
         for _ in range(cfg.expert.depth):
             _adapter(led, cfg, b, remat=remat)
-    _prefix_extras(led, cfg, b)
+    _prefix_extras(led, cfg, b, s)
     _action_out(led, cfg, b)
     return led
 

@@ -140,6 +140,11 @@ class ModelConfig:
     # 600 keys (566 + 2 + 32, the multiple 8 of sessions 10-26) to 640 with two pad kernels per layer-step (3.5 us,
     # ~0.55 ms per call); 640 keys from the start need neither. Masked keys change no output; 1 = off.
     suffix_key_multiple: int = 128
+    # prefill: masked zero tokens appended to the prefix up to a multiple of this. At batch 1 the prefix's 565 tokens
+    # are the rows (and keys) of every VLM GEMM, and XLA pads them to 568 for cuBLAS' bf16 GEMMs with five pad
+    # kernels per layer (the GeGLU output alone 18 us; session 27's prefill HLO, experiments/results/
+    # gpu_2026-12-21_s27_call8). Masked tokens change no output; training's sequence is left as it is.
+    prefill_token_multiple: int = 8
     # denoise: the force adapter's update (query norm, both folded products, softmax, residual add) as XLA's ops or
     # one Pallas kernel per layer-step ("pallas", favla.models.adapter_kernel), where every expert layer is adapted;
     # its output columns per program and Triton warps.
@@ -198,8 +203,9 @@ class ModelConfig:
             v, least = getattr(self, name), (1 if name.endswith(("warps", "heads")) else 16)
             if not (isinstance(v, int) and v >= least and v & (v - 1) == 0):
                 raise ValueError(f"{name}: expected a power of two >= {least}, got {v!r}")
-        if not (isinstance(self.suffix_key_multiple, int) and self.suffix_key_multiple >= 1):
-            raise ValueError(f"suffix_key_multiple: expected an integer >= 1, got {self.suffix_key_multiple!r}")
+        for name in ("suffix_key_multiple", "prefill_token_multiple"):
+            if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 1):
+                raise ValueError(f"{name}: expected an integer >= 1, got {getattr(self, name)!r}")
         group = self.expert.num_heads // self.expert.num_kv_heads
         if group % self.suffix_attention_heads:
             raise ValueError(f"suffix_attention_heads: {self.suffix_attention_heads} must divide the expert's {group} "
@@ -222,6 +228,12 @@ class ModelConfig:
         n += self.force.num_tokens if self.use_prefix_force else 0
         n += 1 if self.use_variance_head else 0
         return n
+
+    @property
+    def prefill_len(self) -> int:
+        """Prefill's sequence: ``prefix_len`` padded with masked tokens to a multiple of ``prefill_token_multiple``
+        (the length of the KV cache)."""
+        return -(-self.prefix_len // self.prefill_token_multiple) * self.prefill_token_multiple
 
     @property
     def suffix_len(self) -> int:

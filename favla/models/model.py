@@ -384,9 +384,13 @@ def prefill(params: PyTree, cfg: ModelConfig, obs: Observation) -> PrefixCache:
     _validate_obs(cfg, obs)
     params = packing.unpack(params)
     x, mask, ar = embed_prefix(params, cfg, obs)
+    n = x.shape[1]
+    collect = n - 1 if cfg.use_variance_head else None  # the variance token, last before any padding
+    pad = cfg.prefill_len - n
+    x = jnp.pad(x, ((0, 0), (0, pad), (0, 0)))
+    mask, ar = jnp.pad(mask, ((0, 0), (0, pad))), jnp.pad(ar, (0, pad))
     attn = tfm.make_attn_mask(mask, ar)
     positions = jnp.cumsum(mask.astype(jnp.int32), axis=1) - 1
-    collect = x.shape[1] - 1 if cfg.use_variance_head else None
     (out, _), (k, v), readout = tfm.forward(
         [params["vlm"], params.get("expert")],
         [cfg.vlm, cfg.expert],
@@ -398,7 +402,8 @@ def prefill(params: PyTree, cfg: ModelConfig, obs: Observation) -> PrefixCache:
         remat=False,
         joint_attention=cfg.prefix_attention,
     )
-    variance, fvla = _prefix_heads(params, cfg, obs, out, mask, readout)
+    # the heads see the prefix as training does (ForceVLA reads its last tokens)
+    variance, fvla = _prefix_heads(params, cfg, obs, out[:, :n], mask[:, :n], readout)
     return PrefixCache(k=k, v=v, prefix_mask=mask, variance=variance, forcevla=fvla)
 
 
