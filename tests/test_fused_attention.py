@@ -63,14 +63,15 @@ def test_cudnn_option_same_prefill_and_loss_gradient(reference_lowering):
     fused = mcfg.get_model_config("favla_tiny", lora=True, **CUDNN)
     params = model.init_params(base, jax.random.key(0))
     obs = make_obs(base, 2)
-    c_ref, c_got = model.prefill(params, base, obs), model.prefill(params, fused, obs)
+    prefill = jax.jit(model.prefill, static_argnums=1)
+    c_ref, c_got = prefill(params, base, obs), prefill(params, fused, obs)
     assert reference_lowering == ["cudnn", "cudnn"]  # the scanned layer bodies of the vision encoder and the decoder
     for a, b in ((c_got.k, c_ref.k), (c_got.v, c_ref.v), (c_got.variance, c_ref.variance)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=2e-5)
     batch = make_batch(base, 2)
 
     def grads(cfg):
-        return jax.grad(lambda p: model.compute_loss(p, cfg, jax.random.key(1), batch)[0])(params)
+        return jax.jit(jax.grad(lambda p: model.compute_loss(p, cfg, jax.random.key(1), batch)[0]))(params)
 
     g_ref, g_got = grads(base), grads(fused)
     for a, b in zip(jax.tree.leaves(g_got), jax.tree.leaves(g_ref)):
