@@ -179,18 +179,19 @@ def test_entry_params_buffer_counts_at_full_size():
 def test_prefill_padding_tokens_change_nothing(variant):
     """``prefill_token_multiple``: prefill's masked padding tokens leave the valid tokens' K/V, nu_hat, ForceVLA's
     fusion output and the denoised actions as they are; the cache is ``prefill_len`` long."""
+    full = mcfg.get_model_config(f"{variant}_full")
+    assert full.prefill_len % 8 == 0 and 0 <= full.prefill_len - full.prefix_len < 8  # favla: 565 -> 568
     base = mcfg.get_model_config(f"{variant}_tiny", prefill_token_multiple=1)
     params = model.init_params(base, jax.random.key(0))
     obs = make_obs(base, B)
     noise = model.make_noise(base, jax.random.key(1), B)
     ref = model.prefill(params, base, obs)
     assert ref.k.shape[2] == base.prefix_len
-    for mult in (8, 64):
+    for mult in (64,):  # pads both variants' tiny prefixes (85 / 80 tokens); the full size's 8 is the same code
         cfg = mcfg.get_model_config(f"{variant}_tiny", prefill_token_multiple=mult)
         got = model.prefill(params, cfg, obs)
         s = cfg.prefix_len
-        assert got.k.shape[2] == cfg.prefill_len and cfg.prefill_len % mult == 0 and cfg.prefill_len >= s
-        assert mult < 64 or cfg.prefill_len > s  # 64 pads both variants' tiny prefixes
+        assert got.k.shape[2] == cfg.prefill_len and cfg.prefill_len % mult == 0 and cfg.prefill_len > s
         assert not np.asarray(got.prefix_mask[:, s:]).any()
         np.testing.assert_array_equal(np.asarray(got.prefix_mask[:, :s]), np.asarray(ref.prefix_mask))
         # valid tokens only: an invalid token attends to nothing, so its (never read) K/V is an average over all keys
