@@ -135,11 +135,14 @@ def bench_one(cfg: mcfg.ModelConfig, b: int, runs: int, warmup: int, params=None
     c_denoise = denoise_j.lower(dp, cfg, cache, obs, noise).compile(xla_compiler_options(compiler_options, "denoise"))
     rec["compile_denoise_s"] = time.perf_counter() - t0
     rec["argument_buffers"] = {"prefill": packing.num_buffers(pp), "denoise": packing.num_buffers(dp)}
+    # the optimized HLO text (~12 MB for favla_full's denoise), read once for the profile and the dump
+    hlo = ({"prefill": c_prefill.as_text(), "denoise": c_denoise.as_text()}
+           if profile or hlo_prefix is not None else {})
     if hlo_prefix is not None:
         rec["hlo_files"] = []
-        for entry, compiled in (("prefill", c_prefill), ("denoise", c_denoise)):
+        for entry, text in hlo.items():
             path = hlo_prefix.with_name(f"{hlo_prefix.name}_{entry}.hlo.txt.gz")
-            write_bytes_atomic(path, gzip.compress(compiled.as_text().encode()))
+            write_bytes_atomic(path, gzip.compress(text.encode()))
             rec["hlo_files"].append(path.name)
 
     rec["_actions"] = np.asarray(c_denoise(dp, cache, obs, noise))  # for the cross-variant check; not written
@@ -151,9 +154,8 @@ def bench_one(cfg: mcfg.ModelConfig, b: int, runs: int, warmup: int, params=None
         from favla.bench.profile import profile_calls
 
         rec["profile"] = {
-            "prefill": profile_calls(lambda: c_prefill(pp, obs), "prefill", hlo_text=c_prefill.as_text()),
-            "denoise": profile_calls(lambda: c_denoise(dp, cache, obs, noise), "denoise",
-                                     hlo_text=c_denoise.as_text()),
+            "prefill": profile_calls(lambda: c_prefill(pp, obs), "prefill", hlo_text=hlo["prefill"]),
+            "denoise": profile_calls(lambda: c_denoise(dp, cache, obs, noise), "denoise", hlo_text=hlo["denoise"]),
         }
     rec["memory"] = {
         "params_bytes": _nbytes(whole),
@@ -306,9 +308,8 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         if vover:
             label = label + "@" + ",".join(f"{k}={v}" for k, v in vover.items())
         try:
-            hlo = None
+            hlo = None  # write_bytes_atomic creates the directory
             if args.dump_hlo is not None:
-                args.dump_hlo.mkdir(parents=True, exist_ok=True)
                 hlo = args.dump_hlo / re.sub(r"[^\w.=@+-]", "_", f"{args.config}_b{b}_{opt_name}_{label}")
             one = bench_one(vcfg, b, args.runs, args.warmup, params, tuple(args.cycle_n), args.profile, opt_name,
                             entry_params=not args.whole_params, hlo_prefix=hlo)

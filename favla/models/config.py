@@ -153,7 +153,7 @@ class ModelConfig:
     adapter_warps: int = 4
     # The attentions over whole sequences (ATTENTION_IMPLS): the SigLIP encoder's (prefill and training), the joint
     # prefix attention of prefill, and the joint prefix + suffix attention of training. H100, full size, session 27
-    # (experiments/results/gpu_2026-12-21_s27/): SigLIP's attention as one cuDNN kernel, in place of two GEMMs,
+    # (experiments/results/gpu_2026-12-21_s27_call1/): SigLIP's attention as one cuDNN kernel, in place of two GEMMs,
     # a softmax and four head-major transposes, takes prefill 8.16 -> 7.97 ms; the 565-token prefix attention
     # (head size 256) is slower in cuDNN at batch 1 (7.97 -> 8.94 ms), so prefill keeps XLA's; LoRA training at
     # batch 16 with both in cuDNN: 49.2 -> 52.4 samples/s (no float32 logits stored for the backward pass).

@@ -84,10 +84,9 @@ def attention(
 
     ``impl`` (``config.ATTENTION_IMPLS``): ``"cudnn"`` runs the same attention as one cuDNN kernel
     (:func:`cudnn_attention`), ``"auto"`` does so where cuDNN can."""
-    if impl != "xla":
-        out = cudnn_attention(q, k, v, None if mask is None else mask[:, None], scale=1.0, impl=impl)
-        if out is not None:
-            return out
+    out = cudnn_attention(q, k, v, mask, scale=1.0, impl=impl)
+    if out is not None:
+        return out
     b, t, n, h = q.shape
     kvh = k.shape[2]
     qg = q.reshape(b, t, kvh, n // kvh, h)
@@ -124,7 +123,7 @@ def cudnn_attention(
     q: Float[Array, "b t n h"],
     k: Float[Array, "b s kv h"],
     v: Float[Array, "b s kv h"],
-    mask: Bool[Array, "b #n t s"] | None,
+    mask: Bool[Array, "b t s"] | None,
     *,
     scale: float,
     impl: str,
@@ -132,11 +131,15 @@ def cudnn_attention(
     """:func:`fused_attention` as cuDNN flash attention for ``impl="cudnn"``; for ``impl="auto"`` the same where
     cuDNN can run it, else None (the caller's XLA einsums): off CUDA, in float32 (cuDNN's kernels take bf16/fp16),
     or where ``jax.nn.dot_product_attention`` rejects the shapes (a head size above what the GPU's cuDNN supports,
-    e.g. 256 before Hopper). Decided while tracing, so a jitted function holds one or the other."""
+    e.g. 256 before Hopper); always None for ``impl="xla"``. Decided while tracing, so a jitted function holds one
+    or the other."""
+    if impl == "xla":
+        return None
     if impl == "auto" and (jax.default_backend() != "gpu" or q.dtype not in (jnp.bfloat16, jnp.float16)):
         return None
     try:
-        return fused_attention(q, k, v, mask, scale=scale, implementation="cudnn")
+        return fused_attention(q, k, v, None if mask is None else mask[:, None], scale=scale,
+                               implementation="cudnn")
     except (NotImplementedError, RuntimeError):
         if impl == "cudnn":
             raise

@@ -135,7 +135,7 @@ def encode(params: dict[str, Any], cfg: VisionConfig, images: Float[Array, "b hh
         else:
             q, k, v = (jnp.einsum("btd,dnh->btnh", y, a[name]["kernel"].astype(dtype)) + a[name]["bias"].astype(dtype)
                        for name in ("query", "key", "value"))
-        o = None if attention == "xla" else cudnn_attention(q, k, v, None, scale=scale, impl=attention)
+        o = cudnn_attention(q, k, v, None, scale=scale, impl=attention)
         if o is None:
             logits = jnp.einsum("btnh,bsnh->bnts", q * jnp.asarray(scale, dtype), k,
                                 preferred_element_type=jnp.float32)
