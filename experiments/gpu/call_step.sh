@@ -52,6 +52,9 @@
 #               default since session 27) against 600 (8, as before): two pad kernels per layer-step less (~3 min)
 #   s27_rep     bench.model b1 + b8 under prefill_cublas and default (session 27's call 5, on a warm machine whose
 #               compile cache holds them: ~1 minute), then bench.train at batch 20 (~1 minute)
+#   s28_layer   favla.bench.kernels' expert-layer sweep (the four weight products as expert_kernels at each tile,
+#               against XLA's, ~3 min), then bench.model b1, profiled: prefill_cublas/xla, with expert_matmul=pallas
+#               at the default tiles, and at the sweep's best with XLA's and with the Pallas attention (~5 min)
 #   carry       the prelude only (the card's ceilings): the shortest first call that brings warp parts 00 + 01
 #   warp_modes  MJX-Warp (XLA-captured graphs) on all four tasks, then usb under Warp's staged graphs (needs the
 #               three .wheels/warp parts and .wheels/sim: two calls, as sim_both)
@@ -194,6 +197,13 @@ case "$step" in
   s27_rep) bench_model 150 --batch-sizes 1 8 --compiler-options prefill_cublas default \
       --out "$OUT/bench_model_gpu_rep.json"; echo "model exit $?"
     bench_train 120 --batch-size 20 --model-overrides remat=False --out "$OUT/bench_train_gpu_b20.json" ;;
+  s28_layer) timeout "${LAYER_SWEEP_S:-220}" python -m favla.bench.kernels --config favla_full --dtype bfloat16 \
+      --kernels layer --runs 10 --out "$OUT/bench_kernels_gpu.json"; echo "kernels exit $?"; date -u +%FT%TZ
+    lay=$(python3 -c "import json; b = json.load(open('$OUT/bench_kernels_gpu.json'))['best'].get('layer')
+print(','.join(b['model_overrides']) if b else '')" 2>/dev/null); echo "layer sweep's best: ${lay:-none}"
+    vs="prefill_cublas/xla prefill_cublas/xla@expert_matmul=pallas"
+    [ -n "$lay" ] && vs="$vs prefill_cublas/xla@$lay prefill_cublas/pallas:9@$lay"
+    bench_model "${LAYER_MODEL_S:-330}" --batch-sizes 1 --profile --variants $vs ;;
   graphs) bench_model 150 --batch-sizes 1 --compiler-options cuda_graphs ;;
   *) echo "unknown step $step" >&2; exit 2 ;;
 esac

@@ -41,7 +41,7 @@ import numpy as np
 from favla.bench import REPO, git_commit
 from favla.bench.model import time_fn
 from favla.io import write_text_atomic
-from favla.models import adapter_kernel, cached_attention
+from favla.models import adapter_kernel, cached_attention, expert_kernels
 from favla.models import config as mcfg
 from favla.models import force as force_mod
 from favla.models import model
@@ -187,8 +187,105 @@ def adapter_variants(inp: dict[str, jax.Array], configs, num_heads: int, interpr
     return out
 
 
-def sweep(kind: str, variants: dict, x0: jax.Array, *, repeat: int, runs: int) -> list[dict[str, Any]]:
-    """Time each variant (``repeat`` chained calls per program) and compare one call's output with XLA's."""
+def layer_inputs(s: dict[str, int], cfg: mcfg.ModelConfig, dtype, seed: int = 0) -> dict[str, Any]:
+    """Random action-token activations, RoPE positions and ``depth`` distinct fused layers (``fuse_layer``'s
+    layout): distinct, so that each layer's weights stream from HBM as in ``denoise`` (one layer, 33 MB at full
+    size, would sit in an H100's 50 MB L2)."""
+    e = cfg.expert
+    ks = jax.random.split(jax.random.key(seed), 2 + e.depth)
+    b, t, d, h = s["b"], s["t"], s["d"], s["h"]
+    nh = (e.num_heads + 2 * e.num_kv_heads) * h
+
+    def w(k, shape):
+        return (jax.random.normal(k, shape) * shape[0] ** -0.5).astype(dtype)
+
+    layers = []
+    for k in ks[2:]:
+        k1, k2, k3, k4, k5 = jax.random.split(k, 5)
+        layers.append({"pre_attention_norm": {"scale": (0.1 * jax.random.normal(k5, (d,))).astype(dtype)},
+                       "attn": {"qkv": {"w": w(k1, (d, nh))}, "out": {"w": w(k2, (e.num_heads * h, d))}},
+                       "pre_ffw_norm": {"scale": jnp.zeros((d,), dtype)},
+                       "mlp": {"gate_up": {"w": w(k3, (d, 2 * e.mlp_dim))}, "linear": {"w": w(k4, (e.mlp_dim, d))}}})
+    positions = jnp.broadcast_to(s["cache_len"] + jnp.arange(t, dtype=jnp.int32), (b, t))
+    return {"x": jax.random.normal(ks[0], (b, t, d)).astype(dtype), "positions": positions, "layers": layers}
+
+
+def layer_variants(inp: dict[str, Any], cfg: mcfg.ModelConfig, configs, interpret: bool | None):
+    """name -> (run(x, args) -> x after every layer, config dict, args): the expert's four weight products per layer
+    (the attention output replaced by the RoPE'd queries, no adapter) as XLA's ops, and as
+    :mod:`favla.models.expert_kernels` at each config (a ``{kind: Tile}``)."""
+    e = cfg.expert
+    n, kv, h = e.num_heads, e.num_kv_heads, e.head_dim
+
+    def xla(x, a):
+        for lp in a["layers"]:
+            q, _, _ = tfm._qkv(lp["attn"], tfm.rms_norm(x, lp["pre_attention_norm"]["scale"]), e, 1.0)
+            q = tfm.apply_rope(q, a["positions"]) * jnp.asarray(h**-0.5, x.dtype)
+            x = x + tfm._attn_out(lp["attn"], q, 1.0)
+            x = x + tfm.mlp(lp["mlp"], tfm.rms_norm(x, lp["pre_ffw_norm"]["scale"]), 1.0)
+        return x
+
+    args = {"positions": inp["positions"], "layers": inp["layers"]}
+    out = {"xla": (xla, {}, args)}
+    b, t, d = inp["x"].shape
+    for tiles in configs:
+        dims = {"qkv": (d, (n + 2 * kv) * h), "out": (n * h, d), "gate": (d, 2 * e.mlp_dim), "down": (e.mlp_dim, d)}
+        if not all(expert_kernels.supported(k, b * t, *dims[k], tiles[k], h) for k in expert_kernels.KINDS):
+            continue
+
+        def kern(x, a, tiles=tiles):
+            r = tfm.rope_radians(a["positions"], h).reshape(-1, h // 2)
+            cos, sin = jnp.cos(r), jnp.sin(r)
+            for lp in a["layers"]:
+                qkv = expert_kernels.norm_qkv_rope(x, lp["pre_attention_norm"]["scale"], lp["attn"]["qkv"]["w"], cos,
+                                                   sin, num_heads=n, num_kv_heads=kv, tile=tiles["qkv"],
+                                                   interpret=interpret)
+                x = expert_kernels.matmul_residual(qkv[:, :, :n].reshape(b, t, -1), lp["attn"]["out"]["w"], x,
+                                                   tile=tiles["out"], interpret=interpret)
+                hid = expert_kernels.norm_geglu(x, lp["pre_ffw_norm"]["scale"], lp["mlp"]["gate_up"]["w"],
+                                                tile=tiles["gate"], interpret=interpret)
+                x = expert_kernels.matmul_residual(hid, lp["mlp"]["linear"]["w"], x, tile=tiles["down"],
+                                                   interpret=interpret)
+            return x
+
+        name = "pallas " + " ".join(f"{k}={tiles[k]}" for k in expert_kernels.KINDS)
+        out.setdefault(name, (kern, {f"{k}_tile": str(tiles[k]) for k in expert_kernels.KINDS}, args))
+    return out
+
+
+def default_layer_configs() -> list[dict[str, Any]]:
+    """``expert_kernels.DEFAULT_TILES``, then each product's tile varied alone around it."""
+    base = dict(expert_kernels.DEFAULT_TILES)
+    T = expert_kernels.Tile.parse
+    alts = {"qkv": ("32:16:128:1:4:3", "32:64:128:1:4:3", "32:32:64:1:4:4", "32:32:256:1:4:3", "32:32:128:1:8:3",
+                    "32:16:256:1:4:4"),
+            "out": ("32:32:128:1:4:3", "32:16:128:2:4:3", "32:32:128:4:4:3", "32:64:128:4:4:3", "32:16:128:4:4:3",
+                    "32:32:256:2:4:3"),
+            "gate": ("32:16:128:1:4:3", "32:64:128:1:4:3", "32:32:64:1:4:4", "32:32:256:1:4:3", "32:16:256:1:4:4",
+                     "32:32:128:1:8:3"),
+            "down": ("32:32:128:2:4:3", "32:16:128:4:4:3", "32:32:128:8:4:3", "32:64:128:8:4:3", "32:16:256:8:4:3",
+                     "32:32:256:4:4:3")}
+    out = [base]
+    for kind, specs in alts.items():
+        out += [{**base, kind: T(v)} for v in specs]
+    return out
+
+
+def _layer_config(value: str) -> dict[str, Any]:
+    """``QKV/OUT/GATE/DOWN`` tiles (each ``BM:BN:BK:SPLIT:WARPS:STAGES``, empty = the default)."""
+    parts = value.split("/")
+    if len(parts) != len(expert_kernels.KINDS):
+        raise argparse.ArgumentTypeError(f"--layer: {value!r}; expected four tiles QKV/OUT/GATE/DOWN")
+    try:
+        return {k: expert_kernels.Tile.parse(p) if p else expert_kernels.DEFAULT_TILES[k]
+                for k, p in zip(expert_kernels.KINDS, parts)}
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(f"--layer: {e}") from e
+
+
+def sweep(kind: str, variants: dict, x0: jax.Array, *, repeat: int, runs: int, per: int = 1) -> list[dict[str, Any]]:
+    """Time each variant (``repeat`` chained calls per program) and compare one call's output with XLA's; ``per``:
+    the layers one call runs (times are per layer)."""
     step, _, args = variants["xla"]
     ref = np.asarray(jax.jit(step)(x0, args), np.float32)
     rows = []
@@ -203,7 +300,7 @@ def sweep(kind: str, variants: dict, x0: jax.Array, *, repeat: int, runs: int) -
             print(f"{kind:>9s} {name:<28s} FAILED {row['error']}", flush=True)
             rows.append(row)
             continue
-        row.update(us_per_call=ms * 1e3 / repeat, compile_s=cs, repeat=repeat, runs=runs)
+        row.update(us_per_call=ms * 1e3 / (repeat * per), compile_s=cs, repeat=repeat, runs=runs)
         rows.append(row)
         print(f"{kind:>9s} {name:<28s} {row['us_per_call']:9.2f} us/call   max|diff| vs xla "
               f"{row['max_abs_diff_vs_xla']:.3g}   compile {cs:.1f} s", flush=True)
@@ -212,7 +309,8 @@ def sweep(kind: str, variants: dict, x0: jax.Array, *, repeat: int, runs: int) -
 
 _OVERRIDES = {"attention": {"block_k": "suffix_attention_block_k", "splits": "suffix_attention_splits",
                              "num_warps": "suffix_attention_warps", "heads_per_program": "suffix_attention_heads"},
-              "adapter": {"block_d": "adapter_block_d", "num_warps": "adapter_warps"}}
+              "adapter": {"block_d": "adapter_block_d", "num_warps": "adapter_warps"},
+              "layer": {f"{k}_tile": f"expert_{k}_tile" for k in expert_kernels.KINDS}}
 
 
 def best_overrides(records: list[dict[str, Any]], tol: float = 0.05) -> dict[str, Any]:
@@ -233,6 +331,8 @@ def best_overrides(records: list[dict[str, Any]], tol: float = 0.05) -> dict[str
     att = f"pallas:{out['attention']['model_overrides'][1].split('=')[1]}" if out.get("attention") else "xla"
     # favla.bench.model's --suffix-attention / --variants spelling of the winners
     out["denoise_variant"] = att + ("+adapter" if out.get("adapter") else "")
+    if out.get("layer"):  # the expert kernels are a ModelConfig field, not a --suffix-attention spelling
+        out["layer"]["model_overrides"].insert(0, "expert_matmul=pallas")
     return out
 
 
@@ -264,6 +364,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                     help=f"BLOCK_K:SPLITS:WARPS:STAGES[:HEADS] configs (default {' '.join(DEFAULT_ATTENTION)})")
     ap.add_argument("--adapter", nargs="*", type=lambda v: _config(v, "adapter"), default=None,
                     help=f"BLOCK_D:CHUNK:WARPS:STAGES configs (default {' '.join(DEFAULT_ADAPTER)})")
+    ap.add_argument("--layer", nargs="*", type=_layer_config, default=None,
+                    help="expert-layer tiles QKV/OUT/GATE/DOWN, each BM:BN:BK:SPLIT:WARPS:STAGES or empty for "
+                         "the default (default: expert_kernels.DEFAULT_TILES and each tile varied alone)")
+    ap.add_argument("--kernels", nargs="+", choices=("attention", "adapter", "layer"),
+                    default=["attention", "adapter", "layer"], help="which sweeps to run")
     ap.add_argument("--repeat", type=int, default=36, help="chained calls per timed program (2 x expert depth)")
     ap.add_argument("--runs", type=int, default=20)
     ap.add_argument("--out", default=None, help="JSON path (default experiments/results/bench_kernels_<platform>.json)")
@@ -284,12 +389,20 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     att = a.attention if a.attention is not None else [_config(v, "attention") for v in DEFAULT_ATTENTION]
     ada = a.adapter if a.adapter is not None else [_config(v, "adapter") for v in DEFAULT_ADAPTER]
     print(f"shapes {s}  device={dev.platform}:{getattr(dev, 'device_kind', '')}", flush=True)
-    ai = attention_inputs(s, dtype)
-    records = sweep("attention", attention_variants(ai, att, layer=s["depth"] // 2, interpret=interpret), ai["q"],
-                    repeat=a.repeat, runs=a.runs)
-    di = adapter_inputs(s, dtype)
-    records += sweep("adapter", adapter_variants(di, ada, s["n"], interpret=interpret), di["x"],
-                     repeat=a.repeat, runs=a.runs)
+    records = []
+    if "attention" in a.kernels:
+        ai = attention_inputs(s, dtype)
+        records += sweep("attention", attention_variants(ai, att, layer=s["depth"] // 2, interpret=interpret),
+                         ai["q"], repeat=a.repeat, runs=a.runs)
+    if "adapter" in a.kernels:
+        di = adapter_inputs(s, dtype)
+        records += sweep("adapter", adapter_variants(di, ada, s["n"], interpret=interpret), di["x"],
+                         repeat=a.repeat, runs=a.runs)
+    if "layer" in a.kernels:  # one call runs every layer once (distinct weights), so no chaining on top
+        li = layer_inputs(s, cfg, dtype)
+        lay = a.layer if a.layer is not None else default_layer_configs()
+        records += sweep("layer", layer_variants(li, cfg, lay, interpret=interpret), li["x"], repeat=1,
+                         runs=a.runs, per=s["depth"])
     meta = {"config": a.config, "dtype": a.dtype, "shapes": s,
             "device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}",
             "jax_version": jax.__version__, "commit": git_commit(), "repeat": a.repeat, "runs": a.runs,

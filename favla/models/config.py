@@ -151,6 +151,15 @@ class ModelConfig:
     adapter_impl: str = "xla"
     adapter_block_d: int = 128
     adapter_warps: int = 4
+    # denoise, after the first Euler step: the action expert's four weight products per layer (RMSNorm + Q/K/V +
+    # RoPE, attention output + residual, RMSNorm + GeGLU, down projection + residual) as XLA's ops or as one
+    # Pallas kernel each ("pallas", favla.models.expert_kernels; needs the fused inference layout), with each
+    # product's tile "BM:BN:BK:SPLIT:WARPS:STAGES" ("" = expert_kernels.DEFAULT_TILES).
+    expert_matmul: str = "xla"
+    expert_qkv_tile: str = ""
+    expert_out_tile: str = ""
+    expert_gate_tile: str = ""
+    expert_down_tile: str = ""
     # The attentions over whole sequences (ATTENTION_IMPLS): the SigLIP encoder's (prefill and training), the joint
     # prefix attention of prefill, and the joint prefix + suffix attention of training. H100, full size, session 27
     # (experiments/results/gpu_2026-12-21_s27_call1/): SigLIP's attention as one cuDNN kernel, in place of two GEMMs,
@@ -190,12 +199,13 @@ class ModelConfig:
             raise ValueError("padded_action_dim must be >= action_dim and state_dim")
         if self.adapter_layers is not None and any(not 0 <= i < self.expert.depth for i in self.adapter_layers):
             raise ValueError(f"adapter_layers: indices must lie in [0, {self.expert.depth})")
-        for name in ("suffix_attention", "adapter_impl"):
+        for name in ("suffix_attention", "adapter_impl", "expert_matmul"):
             if getattr(self, name) not in KERNEL_IMPLS:
                 raise ValueError(f"{name}: expected one of {KERNEL_IMPLS}, got {getattr(self, name)!r}")
         for name in ("vision_attention", "prefix_attention", "train_attention"):
             if getattr(self, name) not in ATTENTION_IMPLS:
                 raise ValueError(f"{name}: expected one of {ATTENTION_IMPLS}, got {getattr(self, name)!r}")
+        self.expert_tiles  # noqa: B018 -- a malformed tile fails here, naming its field
         if self.suffix_attention_splits < 1:
             raise ValueError(f"suffix_attention_splits: expected >= 1, got {self.suffix_attention_splits}")
         for name in ("suffix_attention_block_k", "adapter_block_d", "suffix_attention_warps", "adapter_warps",
@@ -214,6 +224,20 @@ class ModelConfig:
             raise ValueError("variance_readout_layers must be <= vlm.depth")
 
     # ---- derived quantities ----
+    @property
+    def expert_tiles(self) -> dict:
+        """Each expert product's ``expert_kernels.Tile`` (``expert_<kind>_tile``, or the module's default)."""
+        from favla.models import expert_kernels
+
+        tiles = {}
+        for kind in expert_kernels.KINDS:
+            spec = getattr(self, f"expert_{kind}_tile")
+            try:
+                tiles[kind] = expert_kernels.Tile.parse(spec) if spec else expert_kernels.DEFAULT_TILES[kind]
+            except ValueError as e:
+                raise ValueError(f"expert_{kind}_tile: {e}") from None
+        return tiles
+
     @property
     def has_variance_head(self) -> bool:
         return self.use_variance_head

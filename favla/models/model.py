@@ -550,6 +550,7 @@ def _velocity_cached(params, cfg, cache: PrefixCache, ctx: _SuffixContext, x_t, 
         attn_impl=cfg.suffix_attention,
         attn_kernel={"num_splits": cfg.suffix_attention_splits, "block_k": cfg.suffix_attention_block_k,
                      "num_warps": cfg.suffix_attention_warps, "heads_per_program": cfg.suffix_attention_heads},
+        expert_tiles=cfg.expert_tiles if cfg.expert_matmul == "pallas" else None,
     )
     v = _action_out(params, cfg, out, cache.forcevla)
     return (v, kv) if with_kv else v

@@ -35,7 +35,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-from favla.models import cached_attention, init, lora
+from favla.models import cached_attention, expert_kernels, init, lora
 from favla.models.config import KERNEL_IMPLS, GemmaConfig
 
 BIG_NEG = cached_attention.BIG_NEG  # the large negative logit openpi/big_vision use for masked positions
@@ -50,13 +50,17 @@ def rms_norm(x: Float[Array, "... d"], scale: Float[Array, " d"]) -> Float[Array
     return y.astype(x.dtype)
 
 
+def rope_radians(positions: Int[Array, "b t"], head_dim: int, max_wavelength: float = 10_000.0
+                 ) -> Float[Array, "b t half"]:
+    """RoPE's angles: position over ``max_wavelength ** (2 i / head_dim)`` for each of the ``head_dim / 2`` pairs."""
+    freq_exponents = 2.0 * jnp.arange(head_dim // 2, dtype=jnp.float32) / head_dim
+    timescale = max_wavelength**freq_exponents
+    return positions[..., None].astype(jnp.float32) / timescale
+
+
 def apply_rope(x: Float[Array, "b t n h"], positions: Int[Array, "b t"], max_wavelength: float = 10_000.0):
     """Rotary position embedding over the head dimension (halves rotated against each other)."""
-    half = x.shape[-1] // 2
-    freq_exponents = 2.0 * jnp.arange(half, dtype=jnp.float32) / x.shape[-1]
-    timescale = max_wavelength**freq_exponents
-    radians = positions[..., None].astype(jnp.float32) / timescale  # [b, t, half]
-    radians = radians[..., None, :]  # broadcast over heads
+    radians = rope_radians(positions, x.shape[-1], max_wavelength)[..., None, :]  # broadcast over heads
     sin, cos = jnp.sin(radians), jnp.cos(radians)
     x1, x2 = jnp.split(x.astype(jnp.float32), 2, axis=-1)
     out = jnp.concatenate([x1 * cos - x2 * sin, x2 * cos + x1 * sin], axis=-1)
@@ -265,6 +269,7 @@ def forward(
     attn_impl: str = "xla",
     attn_kernel: Mapping[str, int] | None = None,
     joint_attention: str = "xla",
+    expert_tiles: Mapping[str, expert_kernels.Tile] | None = None,
 ) -> tuple[list[Array | None], tuple[Array, Array], Array | None]:
     """Run the shared-attention decoder over the tokens of the experts that are present.
 
@@ -288,6 +293,9 @@ def forward(
         ``num_warps``, ``num_stages``; its defaults where absent).
       joint_attention: :func:`attention`'s ``impl`` for the calls without ``kv_cache`` (prefill, training):
         ``"xla"``, ``"cudnn"`` or ``"auto"``.
+      expert_tiles: each product's :class:`expert_kernels.Tile` (``expert_kernels.KINDS``) to run a layer's four
+        weight products as :mod:`expert_kernels` kernels: taken where one expert runs against ``kv_cache`` with the
+        fused per-layer layout (``fuse_layer``) and every product divides into its tile, else XLA's ops. Same math.
 
     Returns:
       (final-normed outputs per expert (None where absent), (k, v) of the new tokens stacked over depth, collected).
@@ -310,6 +318,19 @@ def forward(
         bias_cache = cached_attention.mask_to_bias(mask[..., :s_cache])
         bias_new = cached_attention.mask_to_bias(mask[..., s_cache:])
 
+    tiles = None
+    if expert_tiles is not None and unrolled and kv_cache is not None and len(present) == 1:
+        c = cfgs[last]
+        m = embeds[last].shape[0] * lens[0]
+        dims = {"qkv": (c.width, (c.num_heads + 2 * c.num_kv_heads) * c.head_dim),
+                "out": (c.num_heads * c.head_dim, c.width), "gate": (c.width, 2 * c.mlp_dim),
+                "down": (c.mlp_dim, c.width)}
+        if "qkv" in layer_params[0][0]["attn"] and all(
+                expert_kernels.supported(kd, m, *dims[kd], expert_tiles[kd], c.head_dim) for kd in dims):
+            tiles = expert_tiles
+            radians = rope_radians(positions, head_dim).reshape(-1, head_dim // 2)
+            rope = (jnp.cos(radians), jnp.sin(radians))  # the same angles at every layer
+
     def attend(q, k, v, cache_l):
         if isinstance(cache_l, int):  # the kernel path: cache_l is the layer index into the stacked cache
             return cached_attention.cached_attention(q, k, v, kv_cache[0], kv_cache[1], bias_cache, bias_new,
@@ -320,8 +341,31 @@ def forward(
         v = jnp.concatenate([cache_l[1].astype(v.dtype), v], axis=1)
         return attention(q, k, v, mask)
 
+    def kernel_layer(xs, lps, cache_l, hook_l):
+        """``layer`` for one expert as four :mod:`expert_kernels` products around the attention."""
+        (lp,), c, x = lps, cfgs[last], xs[last]
+        b, t, _ = x.shape
+        dt = x.dtype
+        qkv = expert_kernels.norm_qkv_rope(x, lp["pre_attention_norm"]["scale"], lp["attn"]["qkv"]["w"].astype(dt),
+                                           *rope, num_heads=c.num_heads, num_kv_heads=c.num_kv_heads,
+                                           tile=tiles["qkv"])
+        q, k, v = jnp.split(qkv, [c.num_heads, c.num_heads + c.num_kv_heads], axis=2)
+        out = attend(q, k, v, cache_l)
+        x = expert_kernels.matmul_residual(out.reshape(b, t, -1), lp["attn"]["out"]["w"].astype(dt), x,
+                                           tile=tiles["out"])
+        if hook is not None:
+            x = hook(hook_l, x)
+        hidden = expert_kernels.norm_geglu(x, lp["pre_ffw_norm"]["scale"], lp["mlp"]["gate_up"]["w"].astype(dt),
+                                           tile=tiles["gate"])
+        x = expert_kernels.matmul_residual(hidden, lp["mlp"]["linear"]["w"].astype(dt), x, tile=tiles["down"])
+        new_xs = list(xs)
+        new_xs[last] = x
+        return new_xs, ((k, v), None)
+
     def layer(xs, scanned):
         lps, cache_l, hook_l = scanned
+        if tiles is not None:
+            return kernel_layer(xs, lps, cache_l, hook_l)
         qs, ks, vs = [], [], []
         for i, lp in zip(present, lps):
             h = rms_norm(xs[i], lp["pre_attention_norm"]["scale"])
