@@ -55,6 +55,8 @@
 #   s28_layer   favla.bench.kernels' expert-layer sweep (the four weight products as expert_kernels at each tile,
 #               against XLA's, ~3 min), then bench.model b1, profiled: prefill_cublas/xla, with expert_matmul=pallas
 #               at the default tiles, and at the sweep's best with XLA's and with the Pallas attention (~5 min)
+#   s28_products favla.bench.kernels' product sweep (each expert product alone at each tile, against XLA's, ~2
+#               min), then bench.model b1, profiled: prefill_cublas/xla and the expert kernels at the sweep's best
 #   carry       the prelude only (the card's ceilings): the shortest first call that brings warp parts 00 + 01
 #   warp_modes  MJX-Warp (XLA-captured graphs) on all four tasks, then usb under Warp's staged graphs (needs the
 #               three .wheels/warp parts and .wheels/sim: two calls, as sim_both)
@@ -204,6 +206,12 @@ print(','.join(b['model_overrides']) if b else '')" 2>/dev/null); echo "layer sw
     vs="prefill_cublas/xla prefill_cublas/xla@expert_matmul=pallas"
     [ -n "$lay" ] && vs="$vs prefill_cublas/xla@$lay prefill_cublas/pallas:9@$lay"
     bench_model "${LAYER_MODEL_S:-330}" --batch-sizes 1 --profile --variants $vs ;;
+  s28_products) timeout "${PRODUCTS_SWEEP_S:-200}" python -m favla.bench.kernels --config favla_full --dtype bfloat16 \
+      --kernels products --runs 10 --out "$OUT/bench_kernels_gpu.json"; echo "kernels exit $?"; date -u +%FT%TZ
+    ovr=$(python3 -c "import json; b = json.load(open('$OUT/bench_kernels_gpu.json'))['best']
+print(','.join(b.get('products_model_overrides', [])))" 2>/dev/null); echo "products sweep's best: ${ovr:-none}"
+    [ -n "$ovr" ] && bench_model "${PRODUCTS_MODEL_S:-200}" --batch-sizes 1 --profile --variants prefill_cublas/xla \
+      "prefill_cublas/xla@$ovr" ;;
   graphs) bench_model 150 --batch-sizes 1 --compiler-options cuda_graphs ;;
   *) echo "unknown step $step" >&2; exit 2 ;;
 esac

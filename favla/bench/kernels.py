@@ -283,14 +283,107 @@ def _layer_config(value: str) -> dict[str, Any]:
         raise argparse.ArgumentTypeError(f"--layer: {e}") from e
 
 
+def products_inputs(s: dict[str, int], cfg: mcfg.ModelConfig, dtype, seed: int = 0) -> dict[str, Any]:
+    """Per product (``expert_kernels.KINDS``): its input rows, residual and ``depth`` distinct weights (as
+    ``layer_inputs``: each call streams its weight from HBM), plus the RoPE tables and the norm gain."""
+    e = cfg.expert
+    b, t, d, h = s["b"], s["t"], s["d"], s["h"]
+    dims = {"qkv": (d, (e.num_heads + 2 * e.num_kv_heads) * h), "out": (e.num_heads * h, d),
+            "gate": (d, 2 * e.mlp_dim), "down": (e.mlp_dim, d)}
+    ks = iter(jax.random.split(jax.random.key(seed), 4 * (e.depth + 2) + 2))
+    out: dict[str, Any] = {"dims": dims}
+    for kind, (k, n) in dims.items():
+        out[kind] = {"x": jax.random.normal(next(ks), (b, t, k)).astype(dtype),
+                     "w": [(jax.random.normal(next(ks), (k, n)) * k ** -0.5).astype(dtype) for _ in range(e.depth)]}
+    out["residual"] = jax.random.normal(next(ks), (b, t, d)).astype(dtype)
+    out["scale"] = (0.1 * jax.random.normal(next(ks), (d,))).astype(dtype)
+    positions = jnp.broadcast_to(s["cache_len"] + jnp.arange(t, dtype=jnp.int32), (b, t))
+    r = tfm.rope_radians(positions, h)
+    out["positions"], out["cos"], out["sin"] = positions, jnp.cos(r).reshape(b * t, -1), jnp.sin(r).reshape(b * t, -1)
+    return out
+
+
+def _xla_product(kind: str, cfg: mcfg.ModelConfig):
+    """XLA's ops for one product, as ``transformer.forward``'s layer runs them (fused layout)."""
+    e = cfg.expert
+    n, kv, h = e.num_heads, e.num_kv_heads, e.head_dim
+
+    def run(x, w, a):
+        if kind == "qkv":
+            q, k, v = tfm._qkv({"qkv": {"w": w}}, tfm.rms_norm(x, a["scale"]), e, 1.0)
+            q = tfm.apply_rope(q, a["positions"]) * jnp.asarray(h**-0.5, x.dtype)
+            return jnp.concatenate([q, tfm.apply_rope(k, a["positions"]), v], axis=2)
+        if kind == "gate":
+            g, u = jnp.split(tfm.rms_norm(x, a["scale"]) @ w, 2, axis=-1)
+            return jax.nn.gelu(g, approximate=True) * u
+        return a["residual"] + x @ w
+
+    return run
+
+
+def products_variants(inp: dict[str, Any], cfg: mcfg.ModelConfig, configs, interpret: bool | None):
+    """kind -> {name -> (run(x, args) -> every layer's output, config dict, args)}: each product over the ``depth``
+    distinct weights, as XLA's ops and as its kernel at each ``(kind, Tile, exact_norm)`` of ``configs``."""
+    e = cfg.expert
+    out: dict[str, dict] = {}
+    for kind in expert_kernels.KINDS:
+        args = {k: inp[k] for k in ("residual", "scale", "positions", "cos", "sin")} | {"w": inp[kind]["w"]}
+        ref = _xla_product(kind, cfg)
+        variants = {"xla": (lambda x, a, ref=ref: tuple(ref(x, w, a) for w in a["w"]), {}, args)}
+        b, t, k = inp[kind]["x"].shape
+        for ck, tile, exact in configs:
+            if ck != kind or not expert_kernels.supported(kind, b * t, *inp["dims"][kind], tile, e.head_dim):
+                continue
+
+            def kern(x, a, kind=kind, tile=tile, exact=exact):
+                kw = {"tile": tile, "interpret": interpret}
+                if kind == "qkv":
+                    return tuple(expert_kernels.norm_qkv_rope(x, a["scale"], w, a["cos"], a["sin"], num_heads=e.num_heads,
+                                                              num_kv_heads=e.num_kv_heads, exact_norm=exact, **kw)
+                                 for w in a["w"])
+                if kind == "gate":
+                    return tuple(expert_kernels.norm_geglu(x, a["scale"], w, exact_norm=exact, **kw) for w in a["w"])
+                return tuple(expert_kernels.matmul_residual(x, w, a["residual"], **kw) for w in a["w"])
+
+            name = f"pallas {tile}" + (" exact" if exact else "")
+            variants.setdefault(name, (kern, {"tile": str(tile), "exact_norm": exact}, args))
+        out[kind] = variants
+    return out
+
+
+DEFAULT_PRODUCTS = (
+    "qkv=32:32:128:1:4:3", "qkv=32:32:128:1:4:3+exact", "qkv=32:32:64:1:4:4", "qkv=32:64:64:1:4:4",
+    "qkv=32:32:64:1:4:6", "qkv=32:16:64:1:4:4", "qkv=32:64:128:1:8:3", "qkv=32:32:32:1:4:8",
+    "out=32:32:128:2:4:3", "out=32:32:64:2:4:4", "out=32:16:64:4:4:4", "out=32:32:64:4:4:4", "out=32:64:64:4:4:4",
+    "out=32:32:128:1:4:4", "out=32:16:128:2:4:3", "out=32:32:32:2:4:8",
+    "gate=32:32:128:1:4:3", "gate=32:32:128:1:4:3+exact", "gate=32:32:64:1:4:4", "gate=32:16:64:1:4:4",
+    "gate=32:64:64:1:4:4", "gate=32:32:64:1:4:6", "gate=32:16:128:1:4:3", "gate=32:32:32:1:4:8",
+    "down=32:32:128:4:4:3", "down=32:32:64:4:4:4", "down=32:16:64:4:4:4", "down=32:32:64:8:4:4",
+    "down=32:64:64:8:4:4", "down=32:16:128:8:4:3", "down=32:32:128:2:4:4", "down=32:32:32:4:4:8")
+
+
+def _product_config(value: str) -> tuple[str, Any, bool]:
+    """``KIND=BM:BN:BK:SPLIT:WARPS:STAGES[+exact]`` -> (kind, Tile, exact_norm)."""
+    kind, eq, rest = value.partition("=")
+    spec, plus, flag = rest.partition("+")
+    if kind not in expert_kernels.KINDS or not eq or (plus and flag != "exact"):
+        raise argparse.ArgumentTypeError(f"--products: {value!r}; expected KIND=BM:BN:BK:SPLIT:WARPS:STAGES[+exact] "
+                                         f"with KIND one of {expert_kernels.KINDS}")
+    try:
+        return kind, expert_kernels.Tile.parse(spec), bool(plus)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(f"--products: {e}") from e
+
+
 def sweep(kind: str, variants: dict, x0: jax.Array, *, repeat: int, runs: int, per: int = 1) -> list[dict[str, Any]]:
     """Time each variant (``repeat`` chained calls per program) and compare one call's output with XLA's; ``per``:
     the layers one call runs (times are per layer)."""
     step, _, args = variants["xla"]
     ref = np.asarray(jax.jit(step)(x0, args), np.float32)
+    ref_max = float(np.max(np.abs(ref)))  # the scale the differences compare with
     rows = []
     for name, (step, conf, args) in variants.items():
-        row: dict[str, Any] = {"kernel": kind, "variant": name, **conf}
+        row: dict[str, Any] = {"kernel": kind, "variant": name, **conf, "xla_abs_max": ref_max}
         try:
             got = np.asarray(jax.jit(step)(x0, args), np.float32)
             row["max_abs_diff_vs_xla"] = float(np.max(np.abs(got - ref)))
@@ -333,14 +426,28 @@ def best_overrides(records: list[dict[str, Any]], tol: float = 0.05) -> dict[str
     out["denoise_variant"] = att + ("+adapter" if out.get("adapter") else "")
     if out.get("layer"):  # the expert kernels are a ModelConfig field, not a --suffix-attention spelling
         out["layer"]["model_overrides"].insert(0, "expert_matmul=pallas")
+    prods = {}
+    for kind in expert_kernels.KINDS:  # each product's fastest tile (one-pass norm) within 2% of XLA's output scale
+        rows = [r for r in records if r["kernel"] == kind and "us_per_call" in r]
+        xla = next((r["us_per_call"] for r in rows if r["variant"] == "xla"), None)
+        ok = [r for r in rows if r["variant"] != "xla" and not r.get("exact_norm")
+              and r["max_abs_diff_vs_xla"] <= 0.02 * max(r.get("xla_abs_max", 0.0), 1.0)]
+        top = min(ok, key=lambda r: r["us_per_call"], default=None)
+        if top is not None:
+            prods[kind] = {"tile": top["tile"], "us_per_call": top["us_per_call"], "xla_us_per_call": xla}
+    if len(prods) == len(expert_kernels.KINDS):
+        out["products"] = prods
+        out["products_model_overrides"] = ["expert_matmul=pallas"] + [f"expert_{k}_tile={v['tile']}"
+                                                                       for k, v in prods.items()]
     return out
 
 
 def markdown(records: list[dict[str, Any]], meta: dict[str, Any]) -> str:
     lines = [f"# Kernel sweep (`python -m favla.bench.kernels`), {meta['device']}, commit `{meta['commit']}`, "
              f"{meta['date']}", "", f"Command: `{meta['command']}`. Shapes: {json.dumps(meta['shapes'])}. "
-             f"Time per call = wall of {meta['repeat']} chained calls in one program / {meta['repeat']}, median of "
-             f"{meta['runs']} runs.", "", "| kernel | variant | us / call | vs xla | max abs diff vs xla |",
+             f"Time per call = wall of {meta['repeat']} chained calls in one program / {meta['repeat']} (products and "
+             f"layer: of one program over every layer's distinct weights / depth), median of {meta['runs']} runs. "
+             "The largest |output| of XLA's ops is in the JSON (`xla_abs_max`).", "", "| kernel | variant | us / call | vs xla | max abs diff vs xla |",
              "|---|---|---|---|---|"]
     base = {r["kernel"]: r.get("us_per_call") for r in records if r["variant"] == "xla"}
     for r in records:
@@ -367,8 +474,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--layer", nargs="*", type=_layer_config, default=None,
                     help="expert-layer tiles QKV/OUT/GATE/DOWN, each BM:BN:BK:SPLIT:WARPS:STAGES or empty for "
                          "the default (default: expert_kernels.DEFAULT_TILES and each tile varied alone)")
-    ap.add_argument("--kernels", nargs="+", choices=("attention", "adapter", "layer"),
-                    default=["attention", "adapter", "layer"], help="which sweeps to run")
+    ap.add_argument("--products", nargs="*", type=_product_config, default=None,
+                    help="expert products alone, KIND=BM:BN:BK:SPLIT:WARPS:STAGES[+exact] (KIND qkv, out, gate or "
+                         "down; +exact: the norm rounded as transformer.rms_norm does)")
+    ap.add_argument("--kernels", nargs="+", choices=("attention", "adapter", "products", "layer"),
+                    default=["attention", "adapter", "products", "layer"], help="which sweeps to run")
     ap.add_argument("--repeat", type=int, default=36, help="chained calls per timed program (2 x expert depth)")
     ap.add_argument("--runs", type=int, default=20)
     ap.add_argument("--out", default=None, help="JSON path (default experiments/results/bench_kernels_<platform>.json)")
@@ -398,6 +508,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         di = adapter_inputs(s, dtype)
         records += sweep("adapter", adapter_variants(di, ada, s["n"], interpret=interpret), di["x"],
                          repeat=a.repeat, runs=a.runs)
+    if "products" in a.kernels:  # each product alone, over depth distinct weights: times per product
+        pi = products_inputs(s, cfg, dtype)
+        pc = a.products if a.products is not None else [_product_config(v) for v in DEFAULT_PRODUCTS]
+        for kind, variants in products_variants(pi, cfg, pc, interpret=interpret).items():
+            records += sweep(kind, variants, pi[kind]["x"], repeat=1, runs=a.runs, per=s["depth"])
     if "layer" in a.kernels:  # one call runs every layer once (distinct weights), so no chaining on top
         li = layer_inputs(s, cfg, dtype)
         lay = a.layer if a.layer is not None else default_layer_configs()

@@ -96,20 +96,43 @@ def _inv_rms(x_ref, bk: int):
 
 def _accumulate(x_ref, loads: Sequence[Callable], width: int, bk: int, norm=None):
     """``h @ w_i`` for each ``loads[i](cols)`` (a ``[bk, width]`` weight tile), float32, over the contraction in
-    ``bk`` steps; ``h`` is ``x`` or, with ``norm = (inv_rms, scale_ref)``, its RMSNorm rounded to x's dtype."""
+    ``bk`` steps. ``h`` is ``x``; with ``norm = ("exact", inv_rms, scale_ref)`` it is x's RMSNorm rounded to x's
+    dtype, with ``norm = ("post", scale_ref)`` it is ``x * (1 + scale)`` and the row sums of squares come back too
+    (the caller scales each row of the products by its ``rsqrt(mean(x^2) + eps)``: the same loop reads x once)."""
     m, k = x_ref.shape
+    post = norm is not None and norm[0] == "post"
 
-    def body(i, accs):
+    def body(i, carry):
+        accs, ss = carry
         c = _cols(i, bk)
         h = x_ref[:, c]
         if norm is not None:
-            inv, s_ref = norm
-            h = (h.astype(jnp.float32) * inv[:, None] * (1.0 + s_ref[c].astype(jnp.float32))[None, :]).astype(h.dtype)
-        return tuple(a + jnp.dot(h, load(c).astype(h.dtype), preferred_element_type=jnp.float32)
+            gain = (1.0 + norm[-1][c].astype(jnp.float32))[None, :]
+            hf = h.astype(jnp.float32)
+            if post:
+                ss = ss + jnp.sum(hf * hf, axis=1)
+                h = (hf * gain).astype(h.dtype)
+            else:
+                h = (hf * norm[1][:, None] * gain).astype(h.dtype)
+        accs = tuple(a + jnp.dot(h, load(c).astype(h.dtype), preferred_element_type=jnp.float32)
                      for a, load in zip(accs, loads))
+        return accs, ss
 
     zeros = tuple(jnp.zeros((m, width), jnp.float32) for _ in loads)
-    return jax.lax.fori_loop(0, k // bk, body, zeros)
+    accs, ss = jax.lax.fori_loop(0, k // bk, body, (zeros, jnp.zeros((m,), jnp.float32)))
+    return accs, ss
+
+
+def _normed_products(x_ref, s_ref, loads, width: int, bk: int, exact: bool):
+    """The products of ``RMSNorm(x)`` with each weight tile: ``exact`` rounds the normed rows as
+    ``transformer.rms_norm`` does (a first pass over x for the statistics), else one pass with each row's
+    ``rsqrt(mean(x^2) + 1e-6)`` applied to the float32 products (the same function up to that rounding)."""
+    if exact:
+        accs, _ = _accumulate(x_ref, loads, width, bk, norm=("exact", _inv_rms(x_ref, bk), s_ref))
+        return accs
+    accs, ss = _accumulate(x_ref, loads, width, bk, norm=("post", s_ref))
+    inv = jax.lax.rsqrt(ss / x_ref.shape[1] + 1e-6)[:, None]
+    return tuple(a * inv for a in accs)
 
 
 def _round(a, dtype):
@@ -117,11 +140,11 @@ def _round(a, dtype):
     return a.astype(dtype).astype(jnp.float32)
 
 
-def _qkv_kernel(x_ref, s_ref, w_ref, cos_ref, sin_ref, o_ref, *, bk: int, n_rope: int, n_q: int, q_scale: float):
+def _qkv_kernel(x_ref, s_ref, w_ref, cos_ref, sin_ref, o_ref, *, bk: int, n_rope: int, n_q: int, q_scale: float,
+                exact: bool):
     head = pl.program_id(1)
-    inv = _inv_rms(x_ref, bk)
-    bn = o_ref.shape[-1]
-    a1, a2 = _accumulate(x_ref, (lambda c: w_ref[c, 0, :], lambda c: w_ref[c, 1, :]), bn, bk, norm=(inv, s_ref))
+    a1, a2 = _normed_products(x_ref, s_ref, (lambda c: w_ref[c, 0, :], lambda c: w_ref[c, 1, :]), o_ref.shape[-1],
+                              bk, exact)
     dt = o_ref.dtype
     a1, a2 = _round(a1, dt), _round(a2, dt)
     rope = head < n_rope  # value heads are not rotated: cos 1, sin 0 leaves them as they are
@@ -137,22 +160,21 @@ def _gelu_tanh(x):
     return x * (0.5 * (1.0 + jnp.tanh(math.sqrt(2.0 / math.pi) * (x + 0.044715 * (x * x * x)))))
 
 
-def _gate_kernel(x_ref, s_ref, w_ref, o_ref, *, bk: int):
-    inv = _inv_rms(x_ref, bk)
-    g, u = _accumulate(x_ref, (lambda c: w_ref[c, 0, :], lambda c: w_ref[c, 1, :]), o_ref.shape[-1], bk,
-                       norm=(inv, s_ref))
+def _gate_kernel(x_ref, s_ref, w_ref, o_ref, *, bk: int, exact: bool):
+    g, u = _normed_products(x_ref, s_ref, (lambda c: w_ref[c, 0, :], lambda c: w_ref[c, 1, :]), o_ref.shape[-1],
+                            bk, exact)
     dt = o_ref.dtype
     o_ref[...] = (_round(_gelu_tanh(_round(g, dt)), dt) * _round(u, dt)).astype(dt)
 
 
 def _residual_kernel(x_ref, w_ref, r_ref, o_ref, *, bk: int):
-    (a,) = _accumulate(x_ref, (lambda c: w_ref[c, :],), o_ref.shape[-1], bk)
+    (a,), _ = _accumulate(x_ref, (lambda c: w_ref[c, :],), o_ref.shape[-1], bk)
     dt = o_ref.dtype
     o_ref[...] = (r_ref[...].astype(jnp.float32) + _round(a, dt)).astype(dt)
 
 
 def _partial_kernel(x_ref, w_ref, o_ref, *, bk: int):
-    (a,) = _accumulate(x_ref, (lambda c: w_ref[c, :],), o_ref.shape[-1], bk)
+    (a,), _ = _accumulate(x_ref, (lambda c: w_ref[c, :],), o_ref.shape[-1], bk)
     o_ref[...] = a
 
 
@@ -186,7 +208,7 @@ def _check(name: str, kind: str, m: int, k: int, n: int, tile: Tile, head_dim: i
                          "a multiple of BN and the contraction of SPLIT x BK")
 
 
-@functools.partial(jax.jit, static_argnames=("num_heads", "num_kv_heads", "tile", "interpret"))
+@functools.partial(jax.jit, static_argnames=("num_heads", "num_kv_heads", "tile", "exact_norm", "interpret"))
 def norm_qkv_rope(
     x: Float[Array, "b t d"],
     norm_scale: Float[Array, " d"],
@@ -197,6 +219,7 @@ def norm_qkv_rope(
     num_heads: int,
     num_kv_heads: int,
     tile: Tile = DEFAULT_TILES["qkv"],
+    exact_norm: bool = False,
     interpret: bool | None = None,
 ) -> Float[Array, "b t heads h"]:
     """``RMSNorm(x) @ w`` (``w`` the fused ``qkv`` ``[D, (N + 2K) H]``) as ``[b, t, N + 2K, H]`` heads, query and key
@@ -213,7 +236,7 @@ def norm_qkv_rope(
     _check("norm_qkv_rope", "qkv", m, d, w.shape[1], tile, h)
     bm, bn = tile.block_m, tile.block_n
     kernel = functools.partial(_qkv_kernel, bk=tile.block_k, n_rope=num_heads + num_kv_heads, n_q=num_heads,
-                               q_scale=h**-0.5)
+                               q_scale=h**-0.5, exact=exact_norm)
     out = pallas_run(
         kernel, (_rows(x), norm_scale, w.reshape(d, heads, 2, h // 2), cos, sin),
         grid=(m // bm, heads, h // 2 // bn),
@@ -228,13 +251,14 @@ def norm_qkv_rope(
     return out.reshape(b, t, heads, h)
 
 
-@functools.partial(jax.jit, static_argnames=("tile", "interpret"))
+@functools.partial(jax.jit, static_argnames=("tile", "exact_norm", "interpret"))
 def norm_geglu(
     x: Float[Array, "b t d"],
     norm_scale: Float[Array, " d"],
     w: Float[Array, "d f2"],
     *,
     tile: Tile = DEFAULT_TILES["gate"],
+    exact_norm: bool = False,
     interpret: bool | None = None,
 ) -> Float[Array, "b t f"]:
     """``gelu_tanh(h @ w_gate) * (h @ w_up)`` with ``h = RMSNorm(x)`` and ``w = [w_gate | w_up]`` ``[D, 2F]``."""
@@ -246,7 +270,7 @@ def norm_geglu(
     _check("norm_geglu", "gate", m, d, w.shape[1], tile)
     bm, bn = tile.block_m, tile.block_n
     out = pallas_run(
-        functools.partial(_gate_kernel, bk=tile.block_k), (_rows(x), norm_scale, w.reshape(d, 2, f)),
+        functools.partial(_gate_kernel, bk=tile.block_k, exact=exact_norm), (_rows(x), norm_scale, w.reshape(d, 2, f)),
         grid=(m // bm, f // bn),
         in_specs=[pl.BlockSpec((bm, d), lambda i, j: (i, 0)),
                   pl.BlockSpec((d,), lambda i, j: (0,)),
