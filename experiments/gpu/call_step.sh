@@ -57,6 +57,8 @@
 #               at the default tiles, and at the sweep's best with XLA's and with the Pallas attention (~5 min)
 #   s28_products favla.bench.kernels' product sweep (each expert product alone at each tile, against XLA's, ~2
 #               min), then bench.model b1, profiled: prefill_cublas/xla and the expert kernels at the sweep's best
+#   s28_check   the products sweep at a few tiles, profiled (GPU busy per product), each kernel's output also
+#               compared with the same kernel in Pallas' interpreter on the device (~1.5 min)
 #   carry       the prelude only (the card's ceilings): the shortest first call that brings warp parts 00 + 01
 #   warp_modes  MJX-Warp (XLA-captured graphs) on all four tasks, then usb under Warp's staged graphs (needs the
 #               three .wheels/warp parts and .wheels/sim: two calls, as sim_both)
@@ -212,6 +214,10 @@ print(','.join(b['model_overrides']) if b else '')" 2>/dev/null); echo "layer sw
 print(','.join(b.get('products_model_overrides', [])))" 2>/dev/null); echo "products sweep's best: ${ovr:-none}"
     [ -n "$ovr" ] && bench_model "${PRODUCTS_MODEL_S:-200}" --batch-sizes 1 --profile --variants prefill_cublas/xla \
       "prefill_cublas/xla@$ovr" ;;
+  s28_check) timeout 200 python -m favla.bench.kernels --config favla_full --dtype bfloat16 --kernels products \
+      --runs 5 --profile --check-interpreter --products qkv=32:32:128:1:4:3 qkv=32:32:128:1:4:3+exact \
+      qkv=32:16:64:1:4:4 out=32:16:64:4:4:4 out=32:32:128:2:4:3 gate=32:32:128:1:4:3 gate=32:32:64:1:4:6 \
+      down=32:32:64:8:4:4 down=32:32:128:4:4:3 --out "$OUT/bench_kernels_gpu.json" ;;
   graphs) bench_model 150 --batch-sizes 1 --compiler-options cuda_graphs ;;
   *) echo "unknown step $step" >&2; exit 2 ;;
 esac

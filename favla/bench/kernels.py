@@ -77,12 +77,23 @@ def _shapes(cfg: mcfg.ModelConfig, b: int) -> dict[str, int]:
             "d": e.width, "force_tokens": cfg.force.num_tokens, "depth": e.depth, "cache_len": cache_len}
 
 
-def _time(fn: Callable[..., Any], args: tuple, runs: int) -> tuple[float, float]:
-    """(median wall ms over ``runs`` calls after one warm call, compile s)."""
+def _time(fn: Callable[..., Any], args: tuple, runs: int, profile: bool = False
+          ) -> tuple[float, float, dict[str, Any] | None]:
+    """(median wall ms over ``runs`` calls after one warm call, compile s, and with ``profile`` the GPU kernels of
+    two calls: ``{"busy_us": per call, "top": [(kernel, us per call), ...]}``)."""
     t0 = time.perf_counter()
     compiled = jax.jit(fn).lower(*args).compile()
     compile_s = time.perf_counter() - t0
-    return time_fn(lambda: compiled(*args), runs, warmup=1)["median_ms"], compile_s
+    ms = time_fn(lambda: compiled(*args), runs, warmup=1)["median_ms"]
+    if not profile:
+        return ms, compile_s, None
+    from favla.bench.profile import profile_calls
+
+    prof = profile_calls(lambda: compiled(*args), "kernels", calls=2, top=6)
+    gpu = next((v for k, v in prof.items() if "GPU" in k and isinstance(v, dict)), None)
+    if gpu is None:
+        return ms, compile_s, None
+    return ms, compile_s, {"busy_us": gpu["total_us"] / 2, "top": [(r["name"][:60], r["us"] / 2) for r in gpu["top"]]}
 
 
 def _chain(step: Callable[[jax.Array, dict], jax.Array], repeat: int) -> Callable[[jax.Array, dict], jax.Array]:
@@ -375,9 +386,12 @@ def _product_config(value: str) -> tuple[str, Any, bool]:
         raise argparse.ArgumentTypeError(f"--products: {e}") from e
 
 
-def sweep(kind: str, variants: dict, x0: jax.Array, *, repeat: int, runs: int, per: int = 1) -> list[dict[str, Any]]:
+def sweep(kind: str, variants: dict, x0: jax.Array, *, repeat: int, runs: int, per: int = 1, profile: bool = False,
+          interpreted: dict | None = None) -> list[dict[str, Any]]:
     """Time each variant (``repeat`` chained calls per program) and compare one call's output with XLA's; ``per``:
-    the layers one call runs (times are per layer)."""
+    the layers one call runs (times are per layer). ``profile``: also the GPU busy time per layer (no host
+    dispatch). ``interpreted``: the same variants with the kernels in Pallas' interpreter, whose outputs each
+    kernel's is compared with (on a GPU: a Triton lowering that computes something else shows here)."""
     step, _, args = variants["xla"]
     ref = np.asarray(jax.jit(step)(x0, args), np.float32)
     ref_max = float(np.max(np.abs(ref)))  # the scale the differences compare with
@@ -387,7 +401,14 @@ def sweep(kind: str, variants: dict, x0: jax.Array, *, repeat: int, runs: int, p
         try:
             got = np.asarray(jax.jit(step)(x0, args), np.float32)
             row["max_abs_diff_vs_xla"] = float(np.max(np.abs(got - ref)))
-            ms, cs = _time(_chain(step, repeat), (x0, args), runs)
+            if interpreted is not None and name != "xla" and name in interpreted:
+                istep, _, iargs = interpreted[name]
+                row["max_abs_diff_vs_interpreter"] = float(np.max(np.abs(
+                    got - np.asarray(jax.jit(istep)(x0, iargs), np.float32))))
+            ms, cs, prof = _time(_chain(step, repeat), (x0, args), runs, profile)
+            if prof is not None:
+                row["busy_us_per_call"] = prof["busy_us"] / (repeat * per)
+                row["top_kernels_us"] = prof["top"]
         except Exception as e:  # a config Triton rejects (registers, shared memory): report it, go on
             row["error"] = f"{type(e).__name__}: {str(e)[:300]}"
             print(f"{kind:>9s} {name:<28s} FAILED {row['error']}", flush=True)
@@ -395,8 +416,10 @@ def sweep(kind: str, variants: dict, x0: jax.Array, *, repeat: int, runs: int, p
             continue
         row.update(us_per_call=ms * 1e3 / (repeat * per), compile_s=cs, repeat=repeat, runs=runs)
         rows.append(row)
+        extra = (f"   busy {row['busy_us_per_call']:.2f} us" if "busy_us_per_call" in row else "") + (
+            f"   vs interpreter {row['max_abs_diff_vs_interpreter']:.3g}" if "max_abs_diff_vs_interpreter" in row else "")
         print(f"{kind:>9s} {name:<28s} {row['us_per_call']:9.2f} us/call   max|diff| vs xla "
-              f"{row['max_abs_diff_vs_xla']:.3g}   compile {cs:.1f} s", flush=True)
+              f"{row['max_abs_diff_vs_xla']:.3g}   compile {cs:.1f} s{extra}", flush=True)
     return rows
 
 
@@ -479,6 +502,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                          "down; +exact: the norm rounded as transformer.rms_norm does)")
     ap.add_argument("--kernels", nargs="+", choices=("attention", "adapter", "products", "layer"),
                     default=["attention", "adapter", "products", "layer"], help="which sweeps to run")
+    ap.add_argument("--profile", action="store_true",
+                    help="products and layer: also each variant's GPU busy time per layer (profiler, no dispatch)")
+    ap.add_argument("--check-interpreter", action="store_true",
+                    help="products: compare each kernel's output with the same kernel in Pallas' interpreter")
     ap.add_argument("--repeat", type=int, default=36, help="chained calls per timed program (2 x expert depth)")
     ap.add_argument("--runs", type=int, default=20)
     ap.add_argument("--out", default=None, help="JSON path (default experiments/results/bench_kernels_<platform>.json)")
@@ -511,13 +538,15 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if "products" in a.kernels:  # each product alone, over depth distinct weights: times per product
         pi = products_inputs(s, cfg, dtype)
         pc = a.products if a.products is not None else [_product_config(v) for v in DEFAULT_PRODUCTS]
+        interp = products_variants(pi, cfg, pc, interpret=True) if a.check_interpreter else {}
         for kind, variants in products_variants(pi, cfg, pc, interpret=interpret).items():
-            records += sweep(kind, variants, pi[kind]["x"], repeat=1, runs=a.runs, per=s["depth"])
+            records += sweep(kind, variants, pi[kind]["x"], repeat=1, runs=a.runs, per=s["depth"], profile=a.profile,
+                             interpreted=interp.get(kind))
     if "layer" in a.kernels:  # one call runs every layer once (distinct weights), so no chaining on top
         li = layer_inputs(s, cfg, dtype)
         lay = a.layer if a.layer is not None else default_layer_configs()
         records += sweep("layer", layer_variants(li, cfg, lay, interpret=interpret), li["x"], repeat=1,
-                         runs=a.runs, per=s["depth"])
+                         runs=a.runs, per=s["depth"], profile=a.profile)
     meta = {"config": a.config, "dtype": a.dtype, "shapes": s,
             "device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}",
             "jax_version": jax.__version__, "commit": git_commit(), "repeat": a.repeat, "runs": a.runs,
