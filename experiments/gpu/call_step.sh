@@ -61,6 +61,9 @@
 #               compared with the same kernel in Pallas' interpreter on the device (~1.5 min)
 #   s28_tune    experiments/gpu/qkv_check.py (where the Triton qkv kernel departs from its interpreter), then the
 #               products sweep, profiled, at deeper pipelines and more programs (~3 min)
+#   s28_pure    qkv_check, the products sweep (kernels without the RMSNorm inside), profiled and checked against
+#               the interpreter, then bench.model b1, profiled: prefill_cublas/xla and the expert kernels at the
+#               sweep's best (~5 min)
 #   carry       the prelude only (the card's ceilings): the shortest first call that brings warp parts 00 + 01
 #   warp_modes  MJX-Warp (XLA-captured graphs) on all four tasks, then usb under Warp's staged graphs (needs the
 #               three .wheels/warp parts and .wheels/sim: two calls, as sim_both)
@@ -220,13 +223,20 @@ print(','.join(b.get('products_model_overrides', [])))" 2>/dev/null); echo "prod
       --runs 5 --profile --check-interpreter --products qkv=32:32:128:1:4:3 qkv=32:32:128:1:4:3+exact \
       qkv=32:16:64:1:4:4 out=32:16:64:4:4:4 out=32:32:128:2:4:3 gate=32:32:128:1:4:3 gate=32:32:64:1:4:6 \
       down=32:32:64:8:4:4 down=32:32:128:4:4:3 --out "$OUT/bench_kernels_gpu.json" ;;
-  s28_tune) timeout 100 python experiments/gpu/qkv_check.py; echo "qkv_check exit $?"; date -u +%FT%TZ
+  s28_tune) PYTHONPATH=. timeout 100 python experiments/gpu/qkv_check.py; echo "qkv_check exit $?"; date -u +%FT%TZ
     timeout 250 python -m favla.bench.kernels --config favla_full --dtype bfloat16 --kernels products --runs 5 \
       --profile --products qkv=32:32:128:1:4:5 qkv=32:32:128:1:4:6 qkv=32:16:128:1:4:6 qkv=32:32:256:1:8:4 \
       qkv=32:16:64:1:4:8 qkv=32:64:128:1:8:4 gate=32:16:128:1:4:5 gate=32:32:128:1:4:5 gate=32:16:64:1:4:8 \
       gate=32:64:128:1:8:4 gate=32:32:256:1:8:3 gate=32:16:256:1:4:4 out=32:16:64:4:4:6 out=32:16:128:4:4:4 \
       out=32:16:64:8:4:4 out=32:32:64:8:4:4 down=32:32:64:8:4:6 down=32:16:64:8:4:4 down=32:32:128:8:4:4 \
       down=32:16:128:8:4:4 down=32:32:64:16:4:4 --out "$OUT/bench_kernels_gpu.json" ;;
+  s28_pure) PYTHONPATH=. timeout 60 python experiments/gpu/qkv_check.py; echo "qkv_check exit $?"; date -u +%FT%TZ
+    timeout 150 python -m favla.bench.kernels --config favla_full --dtype bfloat16 --kernels products --runs 5 \
+      --profile --check-interpreter --out "$OUT/bench_kernels_gpu.json"; echo "kernels exit $?"; date -u +%FT%TZ
+    ovr=$(python3 -c "import json; b = json.load(open('$OUT/bench_kernels_gpu.json'))['best']
+print(','.join(b.get('products_model_overrides', [])))" 2>/dev/null); echo "products sweep's best: ${ovr:-none}"
+    [ -n "$ovr" ] && bench_model "${PRODUCTS_MODEL_S:-220}" --batch-sizes 1 --profile --variants prefill_cublas/xla \
+      "prefill_cublas/xla@$ovr" ;;
   graphs) bench_model 150 --batch-sizes 1 --compiler-options cuda_graphs ;;
   *) echo "unknown step $step" >&2; exit 2 ;;
 esac

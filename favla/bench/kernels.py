@@ -248,13 +248,13 @@ def layer_variants(inp: dict[str, Any], cfg: mcfg.ModelConfig, configs, interpre
             r = tfm.rope_radians(a["positions"], h).reshape(-1, h // 2)
             cos, sin = jnp.cos(r), jnp.sin(r)
             for lp in a["layers"]:
-                qkv = expert_kernels.norm_qkv_rope(x, lp["pre_attention_norm"]["scale"], lp["attn"]["qkv"]["w"], cos,
-                                                   sin, num_heads=n, num_kv_heads=kv, tile=tiles["qkv"],
-                                                   interpret=interpret)
+                qkv = expert_kernels.qkv_rope(tfm.rms_norm(x, lp["pre_attention_norm"]["scale"]),
+                                              lp["attn"]["qkv"]["w"], cos, sin, num_heads=n, num_kv_heads=kv,
+                                              tile=tiles["qkv"], interpret=interpret)
                 x = expert_kernels.matmul_residual(qkv[:, :, :n].reshape(b, t, -1), lp["attn"]["out"]["w"], x,
                                                    tile=tiles["out"], interpret=interpret)
-                hid = expert_kernels.norm_geglu(x, lp["pre_ffw_norm"]["scale"], lp["mlp"]["gate_up"]["w"],
-                                                tile=tiles["gate"], interpret=interpret)
+                hid = expert_kernels.geglu(tfm.rms_norm(x, lp["pre_ffw_norm"]["scale"]), lp["mlp"]["gate_up"]["w"],
+                                           tile=tiles["gate"], interpret=interpret)
                 x = expert_kernels.matmul_residual(hid, lp["mlp"]["linear"]["w"], x, tile=tiles["down"],
                                                    interpret=interpret)
             return x
@@ -334,7 +334,7 @@ def _xla_product(kind: str, cfg: mcfg.ModelConfig):
 
 def products_variants(inp: dict[str, Any], cfg: mcfg.ModelConfig, configs, interpret: bool | None):
     """kind -> {name -> (run(x, args) -> every layer's output, config dict, args)}: each product over the ``depth``
-    distinct weights, as XLA's ops and as its kernel at each ``(kind, Tile, exact_norm)`` of ``configs``."""
+    distinct weights, as XLA's ops and as its kernel at each ``(kind, Tile)`` of ``configs``."""
     e = cfg.expert
     out: dict[str, dict] = {}
     for kind in expert_kernels.KINDS:
@@ -342,46 +342,42 @@ def products_variants(inp: dict[str, Any], cfg: mcfg.ModelConfig, configs, inter
         ref = _xla_product(kind, cfg)
         variants = {"xla": (lambda x, a, ref=ref: tuple(ref(x, w, a) for w in a["w"]), {}, args)}
         b, t, k = inp[kind]["x"].shape
-        for ck, tile, exact in configs:
+        for ck, tile in configs:
             if ck != kind or not expert_kernels.supported(kind, b * t, *inp["dims"][kind], tile, e.head_dim):
                 continue
 
-            def kern(x, a, kind=kind, tile=tile, exact=exact):
+            def kern(x, a, kind=kind, tile=tile):
                 kw = {"tile": tile, "interpret": interpret}
-                if kind == "qkv":
-                    return tuple(expert_kernels.norm_qkv_rope(x, a["scale"], w, a["cos"], a["sin"], num_heads=e.num_heads,
-                                                              num_kv_heads=e.num_kv_heads, exact_norm=exact, **kw)
-                                 for w in a["w"])
+                if kind == "qkv":  # the norm as the layer runs it: XLA's, once, before the products
+                    h = tfm.rms_norm(x, a["scale"])
+                    return tuple(expert_kernels.qkv_rope(h, w, a["cos"], a["sin"], num_heads=e.num_heads,
+                                                         num_kv_heads=e.num_kv_heads, **kw) for w in a["w"])
                 if kind == "gate":
-                    return tuple(expert_kernels.norm_geglu(x, a["scale"], w, exact_norm=exact, **kw) for w in a["w"])
+                    h = tfm.rms_norm(x, a["scale"])
+                    return tuple(expert_kernels.geglu(h, w, **kw) for w in a["w"])
                 return tuple(expert_kernels.matmul_residual(x, w, a["residual"], **kw) for w in a["w"])
 
-            name = f"pallas {tile}" + (" exact" if exact else "")
-            variants.setdefault(name, (kern, {"tile": str(tile), "exact_norm": exact}, args))
+            variants.setdefault(f"pallas {tile}", (kern, {"tile": str(tile)}, args))
         out[kind] = variants
     return out
 
 
 DEFAULT_PRODUCTS = (
-    "qkv=32:32:128:1:4:3", "qkv=32:32:128:1:4:3+exact", "qkv=32:32:64:1:4:4", "qkv=32:64:64:1:4:4",
-    "qkv=32:32:64:1:4:6", "qkv=32:16:64:1:4:4", "qkv=32:64:128:1:8:3", "qkv=32:32:32:1:4:8",
-    "out=32:32:128:2:4:3", "out=32:32:64:2:4:4", "out=32:16:64:4:4:4", "out=32:32:64:4:4:4", "out=32:64:64:4:4:4",
-    "out=32:32:128:1:4:4", "out=32:16:128:2:4:3", "out=32:32:32:2:4:8",
-    "gate=32:32:128:1:4:3", "gate=32:32:128:1:4:3+exact", "gate=32:32:64:1:4:4", "gate=32:16:64:1:4:4",
-    "gate=32:64:64:1:4:4", "gate=32:32:64:1:4:6", "gate=32:16:128:1:4:3", "gate=32:32:32:1:4:8",
-    "down=32:32:128:4:4:3", "down=32:32:64:4:4:4", "down=32:16:64:4:4:4", "down=32:32:64:8:4:4",
-    "down=32:64:64:8:4:4", "down=32:16:128:8:4:3", "down=32:32:128:2:4:4", "down=32:32:32:4:4:8")
+    "qkv=32:32:128:1:4:3", "qkv=32:16:64:1:4:4", "qkv=32:16:128:1:4:4", "qkv=32:32:64:1:4:6", "qkv=32:64:64:1:4:4",
+    "out=32:16:64:4:4:6", "out=32:16:128:4:4:4", "out=32:32:64:8:4:4", "out=32:32:128:2:4:3",
+    "gate=32:32:128:1:4:3", "gate=32:16:64:1:4:4", "gate=32:16:128:1:4:4", "gate=32:32:64:1:4:6",
+    "gate=32:64:64:1:4:4", "gate=32:64:128:1:8:3",
+    "down=32:32:64:8:4:4", "down=32:32:128:8:4:4", "down=32:32:64:8:4:6", "down=32:32:128:4:4:3")
 
 
-def _product_config(value: str) -> tuple[str, Any, bool]:
-    """``KIND=BM:BN:BK:SPLIT:WARPS:STAGES[+exact]`` -> (kind, Tile, exact_norm)."""
-    kind, eq, rest = value.partition("=")
-    spec, plus, flag = rest.partition("+")
-    if kind not in expert_kernels.KINDS or not eq or (plus and flag != "exact"):
-        raise argparse.ArgumentTypeError(f"--products: {value!r}; expected KIND=BM:BN:BK:SPLIT:WARPS:STAGES[+exact] "
-                                         f"with KIND one of {expert_kernels.KINDS}")
+def _product_config(value: str) -> tuple[str, Any]:
+    """``KIND=BM:BN:BK:SPLIT:WARPS:STAGES`` -> (kind, Tile)."""
+    kind, eq, spec = value.partition("=")
+    if kind not in expert_kernels.KINDS or not eq:
+        raise argparse.ArgumentTypeError(f"--products: {value!r}; expected KIND=BM:BN:BK:SPLIT:WARPS:STAGES with KIND "
+                                         f"one of {expert_kernels.KINDS}")
     try:
-        return kind, expert_kernels.Tile.parse(spec), bool(plus)
+        return kind, expert_kernels.Tile.parse(spec)
     except ValueError as e:
         raise argparse.ArgumentTypeError(f"--products: {e}") from e
 
@@ -450,10 +446,10 @@ def best_overrides(records: list[dict[str, Any]], tol: float = 0.05) -> dict[str
     if out.get("layer"):  # the expert kernels are a ModelConfig field, not a --suffix-attention spelling
         out["layer"]["model_overrides"].insert(0, "expert_matmul=pallas")
     prods = {}
-    for kind in expert_kernels.KINDS:  # each product's fastest tile (one-pass norm) within 2% of XLA's output scale
+    for kind in expert_kernels.KINDS:  # each product's fastest tile within 2% of XLA's output scale
         rows = [r for r in records if r["kernel"] == kind and "us_per_call" in r]
         xla = next((r["us_per_call"] for r in rows if r["variant"] == "xla"), None)
-        ok = [r for r in rows if r["variant"] != "xla" and not r.get("exact_norm")
+        ok = [r for r in rows if r["variant"] != "xla"
               and r["max_abs_diff_vs_xla"] <= 0.02 * max(r.get("xla_abs_max", 0.0), 1.0)]
         top = min(ok, key=lambda r: r["us_per_call"], default=None)
         if top is not None:
@@ -498,8 +494,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                     help="expert-layer tiles QKV/OUT/GATE/DOWN, each BM:BN:BK:SPLIT:WARPS:STAGES or empty for "
                          "the default (default: expert_kernels.DEFAULT_TILES and each tile varied alone)")
     ap.add_argument("--products", nargs="*", type=_product_config, default=None,
-                    help="expert products alone, KIND=BM:BN:BK:SPLIT:WARPS:STAGES[+exact] (KIND qkv, out, gate or "
-                         "down; +exact: the norm rounded as transformer.rms_norm does)")
+                    help="expert products alone, KIND=BM:BN:BK:SPLIT:WARPS:STAGES (KIND qkv, out, gate or down)")
     ap.add_argument("--kernels", nargs="+", choices=("attention", "adapter", "products", "layer"),
                     default=["attention", "adapter", "products", "layer"], help="which sweeps to run")
     ap.add_argument("--profile", action="store_true",

@@ -7,10 +7,13 @@ so it is bound by streaming the weights. XLA ran it as 21 kernels per layer-step
 reduce and scale, RoPE, the GeGLU product and the residual adds, each a launch of 1.5-3 us. Here each product is
 one kernel that streams its weight once and does its neighbours in registers:
 
-- :func:`norm_qkv_rope`: RMSNorm, the merged Q/K/V product, RoPE on the query and key heads, the query scale;
-- :func:`norm_geglu`: RMSNorm, the merged gate/up product, ``gelu_tanh(gate) * up``;
+- :func:`qkv_rope`: the merged Q/K/V product, RoPE on the query and key heads, the query scale;
+- :func:`geglu`: the merged gate/up product, ``gelu_tanh(gate) * up``;
 - :func:`matmul_residual`: ``residual + x @ w`` (the attention output and the MLP's down projection), with an
   optional split of the contraction over programs (``Tile.split_k``; partial sums in float32, added by XLA).
+
+The RMSNorms before ``qkv_rope`` and ``geglu`` stay XLA's (``transformer.rms_norm``, fused by XLA with the sum of
+the previous product's partials and the residual add): inside the kernels they kept the loads from pipelining.
 
 Math: what ``transformer.forward``'s layer gives with the fused inference layout (``transformer.fuse_layer``), with
 the same roundings (the normed rows and every product's output in ``x``'s dtype, products accumulated in float32),
@@ -83,56 +86,20 @@ def _cols(i, bk: int):
     return pl.ds(pl.multiple_of(i * bk, bk), bk)
 
 
-def _inv_rms(x_ref, bk: int):
-    """``rsqrt(mean(x^2) + 1e-6)`` per row (float32), one pass over the row block in ``bk``-column tiles."""
+def _accumulate(x_ref, loads: Sequence[Callable], width: int, bk: int):
+    """``x @ w_i`` for each ``loads[i](cols)`` (a ``[bk, width]`` weight tile), float32, over the contraction in
+    ``bk`` steps. Nothing but the loads feeds the products: an elementwise op on an operand inside the loop (the
+    RMSNorm of session 28's first version) kept Triton from pipelining the loads, ~15 us per call whatever the
+    tile (H200, experiments/results/gpu_2026-12-21_s28_call4)."""
     m, k = x_ref.shape
 
-    def body(i, acc):
-        xf = x_ref[:, _cols(i, bk)].astype(jnp.float32)
-        return acc + jnp.sum(xf * xf, axis=1)
-
-    return jax.lax.rsqrt(jax.lax.fori_loop(0, k // bk, body, jnp.zeros((m,), jnp.float32)) / k + 1e-6)
-
-
-def _accumulate(x_ref, loads: Sequence[Callable], width: int, bk: int, norm=None):
-    """``h @ w_i`` for each ``loads[i](cols)`` (a ``[bk, width]`` weight tile), float32, over the contraction in
-    ``bk`` steps. ``h`` is ``x``; with ``norm = ("exact", inv_rms, scale_ref)`` it is x's RMSNorm rounded to x's
-    dtype, with ``norm = ("post", scale_ref)`` it is ``x * (1 + scale)`` and the row sums of squares come back too
-    (the caller scales each row of the products by its ``rsqrt(mean(x^2) + eps)``: the same loop reads x once)."""
-    m, k = x_ref.shape
-    post = norm is not None and norm[0] == "post"
-
-    def body(i, carry):
-        accs, ss = carry
+    def body(i, accs):
         c = _cols(i, bk)
         h = x_ref[:, c]
-        if norm is not None:
-            gain = (1.0 + norm[-1][c].astype(jnp.float32))[None, :]
-            hf = h.astype(jnp.float32)
-            if post:
-                ss = ss + jnp.sum(hf * hf, axis=1)
-                h = (hf * gain).astype(h.dtype)
-            else:
-                h = (hf * norm[1][:, None] * gain).astype(h.dtype)
-        accs = tuple(a + jnp.dot(h, load(c).astype(h.dtype), preferred_element_type=jnp.float32)
+        return tuple(a + jnp.dot(h, load(c).astype(h.dtype), preferred_element_type=jnp.float32)
                      for a, load in zip(accs, loads))
-        return accs, ss
 
-    zeros = tuple(jnp.zeros((m, width), jnp.float32) for _ in loads)
-    accs, ss = jax.lax.fori_loop(0, k // bk, body, (zeros, jnp.zeros((m,), jnp.float32)))
-    return accs, ss
-
-
-def _normed_products(x_ref, s_ref, loads, width: int, bk: int, exact: bool):
-    """The products of ``RMSNorm(x)`` with each weight tile: ``exact`` rounds the normed rows as
-    ``transformer.rms_norm`` does (a first pass over x for the statistics), else one pass with each row's
-    ``rsqrt(mean(x^2) + 1e-6)`` applied to the float32 products (the same function up to that rounding)."""
-    if exact:
-        accs, _ = _accumulate(x_ref, loads, width, bk, norm=("exact", _inv_rms(x_ref, bk), s_ref))
-        return accs
-    accs, ss = _accumulate(x_ref, loads, width, bk, norm=("post", s_ref))
-    inv = jax.lax.rsqrt(ss / x_ref.shape[1] + 1e-6)[:, None]
-    return tuple(a * inv for a in accs)
+    return jax.lax.fori_loop(0, k // bk, body, tuple(jnp.zeros((m, width), jnp.float32) for _ in loads))
 
 
 def _round(a, dtype):
@@ -140,11 +107,9 @@ def _round(a, dtype):
     return a.astype(dtype).astype(jnp.float32)
 
 
-def _qkv_kernel(x_ref, s_ref, w_ref, cos_ref, sin_ref, o_ref, *, bk: int, n_rope: int, n_q: int, q_scale: float,
-                exact: bool):
+def _qkv_kernel(x_ref, w_ref, cos_ref, sin_ref, o_ref, *, bk: int, n_rope: int, n_q: int, q_scale: float):
     head = pl.program_id(1)
-    a1, a2 = _normed_products(x_ref, s_ref, (lambda c: w_ref[c, 0, :], lambda c: w_ref[c, 1, :]), o_ref.shape[-1],
-                              bk, exact)
+    a1, a2 = _accumulate(x_ref, (lambda c: w_ref[c, 0, :], lambda c: w_ref[c, 1, :]), o_ref.shape[-1], bk)
     dt = o_ref.dtype
     a1, a2 = _round(a1, dt), _round(a2, dt)
     rope = head < n_rope  # value heads are not rotated: cos 1, sin 0 leaves them as they are
@@ -160,21 +125,20 @@ def _gelu_tanh(x):
     return x * (0.5 * (1.0 + jnp.tanh(math.sqrt(2.0 / math.pi) * (x + 0.044715 * (x * x * x)))))
 
 
-def _gate_kernel(x_ref, s_ref, w_ref, o_ref, *, bk: int, exact: bool):
-    g, u = _normed_products(x_ref, s_ref, (lambda c: w_ref[c, 0, :], lambda c: w_ref[c, 1, :]), o_ref.shape[-1],
-                            bk, exact)
+def _gate_kernel(x_ref, w_ref, o_ref, *, bk: int):
+    g, u = _accumulate(x_ref, (lambda c: w_ref[c, 0, :], lambda c: w_ref[c, 1, :]), o_ref.shape[-1], bk)
     dt = o_ref.dtype
     o_ref[...] = (_round(_gelu_tanh(_round(g, dt)), dt) * _round(u, dt)).astype(dt)
 
 
 def _residual_kernel(x_ref, w_ref, r_ref, o_ref, *, bk: int):
-    (a,), _ = _accumulate(x_ref, (lambda c: w_ref[c, :],), o_ref.shape[-1], bk)
+    (a,) = _accumulate(x_ref, (lambda c: w_ref[c, :],), o_ref.shape[-1], bk)
     dt = o_ref.dtype
     o_ref[...] = (r_ref[...].astype(jnp.float32) + _round(a, dt)).astype(dt)
 
 
 def _partial_kernel(x_ref, w_ref, o_ref, *, bk: int):
-    (a,), _ = _accumulate(x_ref, (lambda c: w_ref[c, :],), o_ref.shape[-1], bk)
+    (a,) = _accumulate(x_ref, (lambda c: w_ref[c, :],), o_ref.shape[-1], bk)
     o_ref[...] = a
 
 
@@ -208,10 +172,9 @@ def _check(name: str, kind: str, m: int, k: int, n: int, tile: Tile, head_dim: i
                          "a multiple of BN and the contraction of SPLIT x BK")
 
 
-@functools.partial(jax.jit, static_argnames=("num_heads", "num_kv_heads", "tile", "exact_norm", "interpret"))
-def norm_qkv_rope(
-    x: Float[Array, "b t d"],
-    norm_scale: Float[Array, " d"],
+@functools.partial(jax.jit, static_argnames=("num_heads", "num_kv_heads", "tile", "interpret"))
+def qkv_rope(
+    h: Float[Array, "b t d"],
     w: Float[Array, "d nh"],
     cos: Float[Array, "bt half"],
     sin: Float[Array, "bt half"],
@@ -219,64 +182,59 @@ def norm_qkv_rope(
     num_heads: int,
     num_kv_heads: int,
     tile: Tile = DEFAULT_TILES["qkv"],
-    exact_norm: bool = False,
     interpret: bool | None = None,
-) -> Float[Array, "b t heads h"]:
-    """``RMSNorm(x) @ w`` (``w`` the fused ``qkv`` ``[D, (N + 2K) H]``) as ``[b, t, N + 2K, H]`` heads, query and key
-    heads RoPE'd with ``cos``/``sin`` of ``transformer.rope_radians``' angles, ``[b t, H / 2]`` float32, and the query heads scaled by ``H**-0.5``."""
-    b, t, d = x.shape
+) -> Float[Array, "b t heads hd"]:
+    """``h @ w`` (``h`` the normed rows, ``w`` the fused ``qkv`` ``[D, (N + 2K) H]``) as ``[b, t, N + 2K, H]``
+    heads, the query and key heads RoPE'd with ``cos``/``sin`` (of ``transformer.rope_radians``' angles,
+    ``[b t, H / 2]`` float32) and the query heads scaled by ``H**-0.5``."""
+    b, t, d = h.shape
     heads = num_heads + 2 * num_kv_heads
-    if w.ndim != 2 or w.shape[0] != d or w.shape[1] % heads or norm_scale.shape != (d,):
-        raise ValueError(f"norm_qkv_rope: x {x.shape}, norm_scale {norm_scale.shape}, w {w.shape}: expected "
-                         f"[b, t, d], [d] and [d, {heads} x head_dim]")
-    h = w.shape[1] // heads
+    if w.ndim != 2 or w.shape[0] != d or w.shape[1] % heads:
+        raise ValueError(f"qkv_rope: h {h.shape}, w {w.shape}: expected [b, t, d] and [d, {heads} x head_dim]")
+    hd = w.shape[1] // heads
     m = b * t
-    if cos.shape != (m, h // 2) or sin.shape != cos.shape:
-        raise ValueError(f"norm_qkv_rope: cos {cos.shape}, sin {sin.shape}: expected [{m}, {h // 2}] (float32 cos / sin of the RoPE angles)")
-    _check("norm_qkv_rope", "qkv", m, d, w.shape[1], tile, h)
+    if cos.shape != (m, hd // 2) or sin.shape != cos.shape:
+        raise ValueError(f"qkv_rope: cos {cos.shape}, sin {sin.shape}: expected [{m}, {hd // 2}] (float32 cos / sin "
+                         "of the RoPE angles)")
+    _check("qkv_rope", "qkv", m, d, w.shape[1], tile, hd)
     bm, bn = tile.block_m, tile.block_n
     kernel = functools.partial(_qkv_kernel, bk=tile.block_k, n_rope=num_heads + num_kv_heads, n_q=num_heads,
-                               q_scale=h**-0.5, exact=exact_norm)
+                               q_scale=hd**-0.5)
     out = pallas_run(
-        kernel, (_rows(x), norm_scale, w.reshape(d, heads, 2, h // 2), cos, sin),
-        grid=(m // bm, heads, h // 2 // bn),
-        in_specs=[pl.BlockSpec((bm, d), lambda i, hd, j: (i, 0)),
-                  pl.BlockSpec((d,), lambda i, hd, j: (0,)),
-                  pl.BlockSpec((d, _SQ, 2, bn), lambda i, hd, j: (0, hd, 0, j)),
-                  pl.BlockSpec((bm, bn), lambda i, hd, j: (i, j)),
-                  pl.BlockSpec((bm, bn), lambda i, hd, j: (i, j))],
-        out_specs=pl.BlockSpec((bm, _SQ, 2, bn), lambda i, hd, j: (i, hd, 0, j)),
-        out_shape=jax.ShapeDtypeStruct((m, heads, 2, h // 2), x.dtype), name="favla_norm_qkv_rope",
+        kernel, (_rows(h), w.reshape(d, heads, 2, hd // 2), cos, sin),
+        grid=(m // bm, heads, hd // 2 // bn),
+        in_specs=[pl.BlockSpec((bm, d), lambda i, j, c: (i, 0)),
+                  pl.BlockSpec((d, _SQ, 2, bn), lambda i, j, c: (0, j, 0, c)),
+                  pl.BlockSpec((bm, bn), lambda i, j, c: (i, c)),
+                  pl.BlockSpec((bm, bn), lambda i, j, c: (i, c))],
+        out_specs=pl.BlockSpec((bm, _SQ, 2, bn), lambda i, j, c: (i, j, 0, c)),
+        out_shape=jax.ShapeDtypeStruct((m, heads, 2, hd // 2), h.dtype), name="favla_qkv_rope",
         interpret=interpret, num_warps=tile.num_warps, num_stages=tile.num_stages)
-    return out.reshape(b, t, heads, h)
+    return out.reshape(b, t, heads, hd)
 
 
-@functools.partial(jax.jit, static_argnames=("tile", "exact_norm", "interpret"))
-def norm_geglu(
-    x: Float[Array, "b t d"],
-    norm_scale: Float[Array, " d"],
+@functools.partial(jax.jit, static_argnames=("tile", "interpret"))
+def geglu(
+    h: Float[Array, "b t d"],
     w: Float[Array, "d f2"],
     *,
     tile: Tile = DEFAULT_TILES["gate"],
-    exact_norm: bool = False,
     interpret: bool | None = None,
 ) -> Float[Array, "b t f"]:
-    """``gelu_tanh(h @ w_gate) * (h @ w_up)`` with ``h = RMSNorm(x)`` and ``w = [w_gate | w_up]`` ``[D, 2F]``."""
-    b, t, d = x.shape
-    if w.ndim != 2 or w.shape[0] != d or norm_scale.shape != (d,):
-        raise ValueError(f"norm_geglu: x {x.shape}, norm_scale {norm_scale.shape}, w {w.shape}: expected [b, t, d], "
-                         "[d] and [d, 2 x mlp_dim]")
+    """``gelu_tanh(h @ w_gate) * (h @ w_up)`` with ``w = [w_gate | w_up]`` ``[D, 2F]`` (``h`` the normed rows)."""
+    b, t, d = h.shape
+    if w.ndim != 2 or w.shape[0] != d:
+        raise ValueError(f"geglu: h {h.shape}, w {w.shape}: expected [b, t, d] and [d, 2 x mlp_dim]")
     m, f = b * t, w.shape[1] // 2
-    _check("norm_geglu", "gate", m, d, w.shape[1], tile)
+    _check("geglu", "gate", m, d, w.shape[1], tile)
     bm, bn = tile.block_m, tile.block_n
     out = pallas_run(
-        functools.partial(_gate_kernel, bk=tile.block_k, exact=exact_norm), (_rows(x), norm_scale, w.reshape(d, 2, f)),
+        functools.partial(_gate_kernel, bk=tile.block_k), (_rows(h), w.reshape(d, 2, f)),
         grid=(m // bm, f // bn),
         in_specs=[pl.BlockSpec((bm, d), lambda i, j: (i, 0)),
-                  pl.BlockSpec((d,), lambda i, j: (0,)),
                   pl.BlockSpec((d, 2, bn), lambda i, j: (0, 0, j))],
         out_specs=pl.BlockSpec((bm, bn), lambda i, j: (i, j)),
-        out_shape=jax.ShapeDtypeStruct((m, f), x.dtype), name="favla_norm_geglu",
+        out_shape=jax.ShapeDtypeStruct((m, f), h.dtype), name="favla_geglu",
         interpret=interpret, num_warps=tile.num_warps, num_stages=tile.num_stages)
     return out.reshape(b, t, f)
 

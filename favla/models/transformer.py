@@ -346,17 +346,16 @@ def forward(
         (lp,), c, x = lps, cfgs[last], xs[last]
         b, t, _ = x.shape
         dt = x.dtype
-        qkv = expert_kernels.norm_qkv_rope(x, lp["pre_attention_norm"]["scale"], lp["attn"]["qkv"]["w"].astype(dt),
-                                           *rope, num_heads=c.num_heads, num_kv_heads=c.num_kv_heads,
-                                           tile=tiles["qkv"])
+        qkv = expert_kernels.qkv_rope(rms_norm(x, lp["pre_attention_norm"]["scale"]), lp["attn"]["qkv"]["w"].astype(dt),
+                                      *rope, num_heads=c.num_heads, num_kv_heads=c.num_kv_heads, tile=tiles["qkv"])
         q, k, v = jnp.split(qkv, [c.num_heads, c.num_heads + c.num_kv_heads], axis=2)
         out = attend(q, k, v, cache_l)
         x = expert_kernels.matmul_residual(out.reshape(b, t, -1), lp["attn"]["out"]["w"].astype(dt), x,
                                            tile=tiles["out"])
         if hook is not None:
             x = hook(hook_l, x)
-        hidden = expert_kernels.norm_geglu(x, lp["pre_ffw_norm"]["scale"], lp["mlp"]["gate_up"]["w"].astype(dt),
-                                           tile=tiles["gate"])
+        hidden = expert_kernels.geglu(rms_norm(x, lp["pre_ffw_norm"]["scale"]), lp["mlp"]["gate_up"]["w"].astype(dt),
+                                      tile=tiles["gate"])
         x = expert_kernels.matmul_residual(hidden, lp["mlp"]["linear"]["w"].astype(dt), x, tile=tiles["down"])
         new_xs = list(xs)
         new_xs[last] = x
