@@ -64,6 +64,9 @@
 #   s28_pure    qkv_check, the products sweep (kernels without the RMSNorm inside), profiled and checked against
 #               the interpreter, then bench.model b1, profiled: prefill_cublas/xla and the expert kernels at the
 #               sweep's best (~5 min)
+#   s28_fix     qkv_check, the products sweep at the s28_pure winners' neighbours, then bench.model b1, profiled:
+#               prefill_cublas/xla, the expert kernels at the sweep's best (a product that lost stays XLA's), and
+#               the same with the Pallas attention (pallas:9) (~6 min)
 #   carry       the prelude only (the card's ceilings): the shortest first call that brings warp parts 00 + 01
 #   warp_modes  MJX-Warp (XLA-captured graphs) on all four tasks, then usb under Warp's staged graphs (needs the
 #               three .wheels/warp parts and .wheels/sim: two calls, as sim_both)
@@ -237,6 +240,16 @@ print(','.join(b.get('products_model_overrides', [])))" 2>/dev/null); echo "prod
 print(','.join(b.get('products_model_overrides', [])))" 2>/dev/null); echo "products sweep's best: ${ovr:-none}"
     [ -n "$ovr" ] && bench_model "${PRODUCTS_MODEL_S:-220}" --batch-sizes 1 --profile --variants prefill_cublas/xla \
       "prefill_cublas/xla@$ovr" ;;
+  s28_fix) PYTHONPATH=. timeout 60 python experiments/gpu/qkv_check.py; echo "qkv_check exit $?"; date -u +%FT%TZ
+    timeout 120 python -m favla.bench.kernels --config favla_full --dtype bfloat16 --kernels products --runs 5 \
+      --profile --check-interpreter --products qkv=32:16:128:1:4:4 qkv=32:16:64:1:4:4 qkv=32:32:128:1:4:3 \
+      out=32:32:64:8:4:4 out=32:16:64:4:4:6 gate=32:32:64:1:4:6 gate=32:32:64:1:4:8 gate=32:64:64:1:4:6 \
+      gate=32:32:128:1:4:6 down=32:32:128:8:4:4 down=32:32:64:8:4:6 down=32:16:128:16:4:4 \
+      --out "$OUT/bench_kernels_gpu.json"; echo "kernels exit $?"; date -u +%FT%TZ
+    ovr=$(python3 -c "import json; b = json.load(open('$OUT/bench_kernels_gpu.json'))['best']
+print(','.join(b.get('products_model_overrides', [])))" 2>/dev/null); echo "products sweep's best: ${ovr:-none}"
+    [ -n "$ovr" ] && bench_model "${FIX_MODEL_S:-280}" --batch-sizes 1 --profile --model-overrides \
+      suffix_attention_splits=9 --variants prefill_cublas/xla "prefill_cublas/xla@$ovr" "prefill_cublas/pallas:9@$ovr" ;;
   graphs) bench_model 150 --batch-sizes 1 --compiler-options cuda_graphs ;;
   *) echo "unknown step $step" >&2; exit 2 ;;
 esac

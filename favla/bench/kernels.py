@@ -446,15 +446,21 @@ def best_overrides(records: list[dict[str, Any]], tol: float = 0.05) -> dict[str
     if out.get("layer"):  # the expert kernels are a ModelConfig field, not a --suffix-attention spelling
         out["layer"]["model_overrides"].insert(0, "expert_matmul=pallas")
     prods = {}
-    for kind in expert_kernels.KINDS:  # each product's fastest tile within 2% of XLA's output scale
+    for kind in expert_kernels.KINDS:
+        # each product's fastest tile (GPU busy time where profiled) whose output is within 2% of XLA's scale, if
+        # it beats XLA's ops; else "xla" (that product stays XLA's)
         rows = [r for r in records if r["kernel"] == kind and "us_per_call" in r]
-        xla = next((r["us_per_call"] for r in rows if r["variant"] == "xla"), None)
+        if not rows:
+            continue
+        t = lambda r: r.get("busy_us_per_call", r["us_per_call"])  # noqa: E731
+        xla = next((t(r) for r in rows if r["variant"] == "xla"), None)
         ok = [r for r in rows if r["variant"] != "xla"
               and r["max_abs_diff_vs_xla"] <= 0.02 * max(r.get("xla_abs_max", 0.0), 1.0)]
-        top = min(ok, key=lambda r: r["us_per_call"], default=None)
-        if top is not None:
-            prods[kind] = {"tile": top["tile"], "us_per_call": top["us_per_call"], "xla_us_per_call": xla}
-    if len(prods) == len(expert_kernels.KINDS):
+        top = min(ok, key=t, default=None)
+        won = top is not None and (xla is None or t(top) < xla)
+        prods[kind] = {"tile": top["tile"] if won else "xla", "us_per_call": t(top) if won else xla,
+                       "xla_us_per_call": xla}
+    if prods and any(v["tile"] != "xla" for v in prods.values()):
         out["products"] = prods
         out["products_model_overrides"] = ["expert_matmul=pallas"] + [f"expert_{k}_tile={v['tile']}"
                                                                        for k, v in prods.items()]

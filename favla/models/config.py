@@ -154,7 +154,8 @@ class ModelConfig:
     # denoise, after the first Euler step: the action expert's four weight products per layer (RMSNorm + Q/K/V +
     # RoPE, attention output + residual, RMSNorm + GeGLU, down projection + residual) as XLA's ops or as one
     # Pallas kernel each ("pallas", favla.models.expert_kernels; needs the fused inference layout), with each
-    # product's tile "BM:BN:BK:SPLIT:WARPS:STAGES" ("" = expert_kernels.DEFAULT_TILES).
+    # product's tile "BM:BN:BK:SPLIT:WARPS:STAGES" ("" = expert_kernels.DEFAULT_TILES, "xla" = that product stays
+    # XLA's ops).
     expert_matmul: str = "xla"
     expert_qkv_tile: str = ""
     expert_out_tile: str = ""

@@ -30,6 +30,7 @@ from typing import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax.experimental import pallas as pl
 from jaxtyping import Array, Float
 
@@ -55,12 +56,14 @@ class Tile:
     num_stages: int = 3
 
     @classmethod
-    def parse(cls, spec: str) -> "Tile":
+    def parse(cls, spec: str) -> "Tile | None":
         """``"BM:BN:BK:SPLIT:WARPS:STAGES"`` -> Tile: block sizes powers of two >= 16 (Triton's), warps a power of
-        two, split and stages >= 1."""
+        two, split and stages >= 1. ``"xla"`` -> None: that product stays XLA's ops."""
+        if spec == "xla":
+            return None
         parts = spec.split(":")
         if len(parts) != 6 or not all(p.isdigit() and int(p) > 0 for p in parts):
-            raise ValueError(f"tile {spec!r}: expected BM:BN:BK:SPLIT:WARPS:STAGES, six positive integers")
+            raise ValueError(f"tile {spec!r}: expected BM:BN:BK:SPLIT:WARPS:STAGES (six positive integers) or xla")
         tile = cls(*map(int, parts))
         bad = [f.name for f in dataclasses.fields(tile) if f.name.startswith("block") and not pow2(getattr(tile, f.name))]
         if bad or not pow2(tile.num_warps, 1):
@@ -115,9 +118,12 @@ def _qkv_kernel(x_ref, w_ref, cos_ref, sin_ref, o_ref, *, bk: int, n_rope: int, 
     rope = head < n_rope  # value heads are not rotated: cos 1, sin 0 leaves them as they are
     cos = jnp.where(rope, cos_ref[...], 1.0)
     sin = jnp.where(rope, sin_ref[...], 0.0)
-    scale = jnp.where(head < n_q, q_scale, 1.0).astype(dt)  # q *= head_dim**-0.5, after RoPE, in x's dtype
-    o_ref[:, 0, :] = (a1 * cos - a2 * sin).astype(dt) * scale
-    o_ref[:, 1, :] = (a2 * cos + a1 * sin).astype(dt) * scale
+    # q *= head_dim**-0.5 after RoPE, as the layer does in x's dtype: the rotated value rounded, times the rounded
+    # scale (exact in float32), rounded. A bf16 scalar times a bf16 tile came out wrong from Triton (s28 call 5:
+    # every query head off by about its own size, the key and value heads right).
+    scale = jnp.where(head < n_q, q_scale, 1.0)
+    o_ref[:, 0, :] = (_round(a1 * cos - a2 * sin, dt) * scale).astype(dt)
+    o_ref[:, 1, :] = (_round(a2 * cos + a1 * sin, dt) * scale).astype(dt)
 
 
 def _gelu_tanh(x):
@@ -143,12 +149,14 @@ def _partial_kernel(x_ref, w_ref, o_ref, *, bk: int):
 
 
 # ------------------------------------------------------------------------------------------------------ wrappers
-def supported(kind: str, m: int, k: int, n: int, tile: Tile, head_dim: int | None = None) -> bool:
+def supported(kind: str, m: int, k: int, n: int, tile: Tile | None, head_dim: int | None = None) -> bool:
     """Whether ``kind``'s kernel takes ``[m, k] x [k, n]`` with ``tile`` (else the caller uses XLA's ops): the
     blocks divide the product (for ``qkv`` the half heads, for ``gate`` each half), rows and contraction split
-    evenly, and Triton's powers of two."""
+    evenly, and Triton's powers of two. ``tile=None`` (XLA's ops by choice) is always supported."""
     if kind not in KINDS:
         raise ValueError(f"expert_kernels.supported: kind {kind!r}, expected one of {KINDS}")
+    if tile is None:
+        return True
     if not (pow2(tile.block_m) and pow2(tile.block_n) and pow2(tile.block_k) and m % tile.block_m == 0):
         return False
     if kind == "qkv":
@@ -198,8 +206,9 @@ def qkv_rope(
                          "of the RoPE angles)")
     _check("qkv_rope", "qkv", m, d, w.shape[1], tile, hd)
     bm, bn = tile.block_m, tile.block_n
+    q_scale = float(np.asarray(hd**-0.5, h.dtype).astype(np.float32))  # the scale as x's dtype holds it
     kernel = functools.partial(_qkv_kernel, bk=tile.block_k, n_rope=num_heads + num_kv_heads, n_q=num_heads,
-                               q_scale=hd**-0.5)
+                               q_scale=q_scale)
     out = pallas_run(
         kernel, (_rows(h), w.reshape(d, heads, 2, hd // 2), cos, sin),
         grid=(m // bm, heads, hd // 2 // bn),

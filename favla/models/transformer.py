@@ -346,17 +346,30 @@ def forward(
         (lp,), c, x = lps, cfgs[last], xs[last]
         b, t, _ = x.shape
         dt = x.dtype
-        qkv = expert_kernels.qkv_rope(rms_norm(x, lp["pre_attention_norm"]["scale"]), lp["attn"]["qkv"]["w"].astype(dt),
-                                      *rope, num_heads=c.num_heads, num_kv_heads=c.num_kv_heads, tile=tiles["qkv"])
-        q, k, v = jnp.split(qkv, [c.num_heads, c.num_heads + c.num_kv_heads], axis=2)
-        out = attend(q, k, v, cache_l)
-        x = expert_kernels.matmul_residual(out.reshape(b, t, -1), lp["attn"]["out"]["w"].astype(dt), x,
-                                           tile=tiles["out"])
+        h = rms_norm(x, lp["pre_attention_norm"]["scale"])
+        if tiles["qkv"] is None:
+            q, k, v = _qkv(lp["attn"], h, c, 1.0)
+            q = apply_rope(q, positions) * jnp.asarray(head_dim**-0.5, dt)
+            k = apply_rope(k, positions)
+        else:
+            qkv = expert_kernels.qkv_rope(h, lp["attn"]["qkv"]["w"].astype(dt), *rope, num_heads=c.num_heads,
+                                          num_kv_heads=c.num_kv_heads, tile=tiles["qkv"])
+            q, k, v = jnp.split(qkv, [c.num_heads, c.num_heads + c.num_kv_heads], axis=2)
+        out = attend(q, k, v, cache_l).reshape(b, t, -1)
+        w_out = lp["attn"]["out"]["w"].astype(dt)
+        x = x + out @ w_out if tiles["out"] is None else expert_kernels.matmul_residual(out, w_out, x,
+                                                                                      tile=tiles["out"])
         if hook is not None:
             x = hook(hook_l, x)
-        hidden = expert_kernels.geglu(rms_norm(x, lp["pre_ffw_norm"]["scale"]), lp["mlp"]["gate_up"]["w"].astype(dt),
-                                      tile=tiles["gate"])
-        x = expert_kernels.matmul_residual(hidden, lp["mlp"]["linear"]["w"].astype(dt), x, tile=tiles["down"])
+        h = rms_norm(x, lp["pre_ffw_norm"]["scale"])
+        if tiles["gate"] is None:
+            gate, up = jnp.split(h @ lp["mlp"]["gate_up"]["w"].astype(dt), 2, axis=-1)
+            hidden = jax.nn.gelu(gate, approximate=True) * up
+        else:
+            hidden = expert_kernels.geglu(h, lp["mlp"]["gate_up"]["w"].astype(dt), tile=tiles["gate"])
+        w_down = lp["mlp"]["linear"]["w"].astype(dt)
+        x = x + hidden @ w_down if tiles["down"] is None else expert_kernels.matmul_residual(hidden, w_down, x,
+                                                                                           tile=tiles["down"])
         new_xs = list(xs)
         new_xs[last] = x
         return new_xs, ((k, v), None)
