@@ -67,6 +67,9 @@
 #   s28_fix     qkv_check, the products sweep at the s28_pure winners' neighbours, then bench.model b1, profiled:
 #               prefill_cublas/xla, the expert kernels at the sweep's best (a product that lost stays XLA's), and
 #               the same with the Pallas attention (pallas:9) (~6 min)
+#   s28_final   qkv_check, then bench.model b1, profiled: prefill_cublas/xla, the prefix unpadded
+#               (prefill_token_multiple=1, untimed since session 27) and the expert kernels for qkv / out / down
+#               (~5 min)
 #   carry       the prelude only (the card's ceilings): the shortest first call that brings warp parts 00 + 01
 #   warp_modes  MJX-Warp (XLA-captured graphs) on all four tasks, then usb under Warp's staged graphs (needs the
 #               three .wheels/warp parts and .wheels/sim: two calls, as sim_both)
@@ -250,6 +253,9 @@ print(','.join(b.get('products_model_overrides', [])))" 2>/dev/null); echo "prod
 print(','.join(b.get('products_model_overrides', [])))" 2>/dev/null); echo "products sweep's best: ${ovr:-none}"
     [ -n "$ovr" ] && bench_model "${FIX_MODEL_S:-280}" --batch-sizes 1 --profile --model-overrides \
       suffix_attention_splits=9 --variants prefill_cublas/xla "prefill_cublas/xla@$ovr" "prefill_cublas/pallas:9@$ovr" ;;
+  s28_final) PYTHONPATH=. timeout 40 python experiments/gpu/qkv_check.py; echo "qkv_check exit $?"; date -u +%FT%TZ
+    bench_model "${FINAL_MODEL_S:-300}" --batch-sizes 1 --profile --variants prefill_cublas/xla \
+      prefill_cublas/xla@prefill_token_multiple=1 "prefill_cublas/xla@expert_matmul=pallas,expert_qkv_tile=32:16:128:1:4:4,expert_out_tile=32:32:64:8:4:4,expert_gate_tile=xla,expert_down_tile=32:32:64:8:4:6" ;;
   graphs) bench_model 150 --batch-sizes 1 --compiler-options cuda_graphs ;;
   *) echo "unknown step $step" >&2; exit 2 ;;
 esac

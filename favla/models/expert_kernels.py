@@ -120,8 +120,9 @@ def _qkv_kernel(x_ref, w_ref, cos_ref, sin_ref, o_ref, *, bk: int, n_rope: int, 
     sin = jnp.where(rope, sin_ref[...], 0.0)
     # q *= head_dim**-0.5 after RoPE, as the layer does in x's dtype: the rotated value rounded, times the rounded
     # scale (exact in float32), rounded. A bf16 scalar times a bf16 tile came out wrong from Triton (s28 call 5:
-    # every query head off by about its own size, the key and value heads right).
-    scale = jnp.where(head < n_q, q_scale, 1.0)
+    # every query head off by about its own size, the key and value heads right), and a `where` between two
+    # scalars does not lower (call 6). 1 + (s - 1) is s exactly for a bf16 s >= 2**-16.
+    scale = 1.0 + (head < n_q).astype(jnp.float32) * (q_scale - 1.0)
     o_ref[:, 0, :] = (_round(a1 * cos - a2 * sin, dt) * scale).astype(dt)
     o_ref[:, 1, :] = (_round(a2 * cos + a1 * sin, dt) * scale).astype(dt)
 
