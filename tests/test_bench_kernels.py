@@ -57,3 +57,43 @@ def test_best_overrides_pick_the_fastest_agreeing_kernel_that_beats_xla():
     assert best["adapter"] is None  # XLA's ops stay faster
     assert best["denoise_variant"] == "pallas:6"
     assert bk.best_overrides(records[:1] + records[4:])["denoise_variant"] == "xla"
+
+
+def test_products_and_layer_sweeps_check_the_expert_kernels_against_xla(tmp_path):
+    out = tmp_path / "k.json"
+    res = bk.main(["--config", "favla_tiny", "--dtype", "float32", "--model-overrides", "action_horizon=16",
+                   "vlm={'head_dim': 32}", "expert={'width': 128, 'head_dim': 32}", "--kernels", "products", "layer",
+                   "--products", "qkv=16:16:32:1:4:3", "out=16:16:32:2:4:3", "gate=16:16:32:1:4:3",
+                   "down=16:16:32:1:4:3", "down=16:256:32:1:4:3", "--layer",
+                   "16:16:32:1:4:3/16:16:32:2:4:3/16:16:32:1:4:3/16:16:32:2:4:3", "--runs", "1",
+                   "--check-interpreter", "--out", str(out)])
+    rows = {(r["kernel"], r["variant"]): r for r in res["records"]}
+    # each product: XLA's ops and the one config that fits (down's 256-column block does not divide 128)
+    fits = {"qkv": "16:16:32:1:4:3", "out": "16:16:32:2:4:3", "gate": "16:16:32:1:4:3", "down": "16:16:32:1:4:3"}
+    layer = "pallas qkv=16:16:32:1:4:3 out=16:16:32:2:4:3 gate=16:16:32:1:4:3 down=16:16:32:2:4:3"
+    assert sorted(rows) == sorted([(k, v) for k, tile in fits.items() for v in ("xla", f"pallas {tile}")]
+                                  + [("layer", "xla"), ("layer", layer)])
+    for r in rows.values():
+        assert "error" not in r and r["max_abs_diff_vs_xla"] < 1e-4 and r["xla_abs_max"] > 0.1, r
+        if r["variant"] != "xla" and r["kernel"] != "layer":
+            assert r["max_abs_diff_vs_interpreter"] == 0.0  # on the CPU both are the interpreter
+    # the interpreter is slower than XLA's ops on the CPU: every product stays XLA's, so no kernel overrides
+    assert "products_model_overrides" not in res["best"]
+    with pytest.raises(SystemExit):
+        bk.main(["--products", "mlp=16:16:32:1:4:3", "--out", str(out)])
+    for bad in ("16:16:32:1:4:3", "xla///"):
+        with pytest.raises(SystemExit):
+            bk.main(["--layer", bad, "--out", str(out)])
+
+
+def test_best_products_keep_xla_where_no_kernel_beats_it():
+    rec = lambda kind, v, busy, diff=0.0, tile=None: {  # noqa: E731
+        "kernel": kind, "variant": v, "us_per_call": 99.0, "busy_us_per_call": busy, "max_abs_diff_vs_xla": diff,
+        "xla_abs_max": 4.0, **({"tile": tile} if tile else {})}
+    records = [rec("qkv", "xla", 13.7), rec("qkv", "a", 6.5, 0.3, "32:16:128:1:4:4"),  # off by 7%: refused
+               rec("qkv", "b", 8.0, 0.03, "32:16:64:1:4:4"), rec("gate", "xla", 7.1),
+               rec("gate", "c", 8.5, 0.06, "32:32:64:1:4:6")]
+    best = bk.best_overrides(records)
+    assert best["products"]["qkv"]["tile"] == "32:16:64:1:4:4" and best["products"]["gate"]["tile"] == "xla"
+    assert best["products_model_overrides"] == ["expert_matmul=pallas", "expert_qkv_tile=32:16:64:1:4:4",
+                                                "expert_gate_tile=xla"]

@@ -287,6 +287,9 @@ def _layer_config(value: str) -> dict[str, Any]:
     parts = value.split("/")
     if len(parts) != len(expert_kernels.KINDS):
         raise argparse.ArgumentTypeError(f"--layer: {value!r}; expected four tiles QKV/OUT/GATE/DOWN")
+    if "xla" in parts:
+        raise argparse.ArgumentTypeError(f"--layer: {value!r}; every product needs a tile here (XLA's whole layer is "
+                                         "the sweep's reference row)")
     try:
         return {k: expert_kernels.Tile.parse(p) if p else expert_kernels.DEFAULT_TILES[k]
                 for k, p in zip(expert_kernels.KINDS, parts)}

@@ -155,7 +155,8 @@ class ModelConfig:
     # RoPE, attention output + residual, RMSNorm + GeGLU, down projection + residual) as XLA's ops or as one
     # Pallas kernel each ("pallas", favla.models.expert_kernels; needs the fused inference layout), with each
     # product's tile "BM:BN:BK:SPLIT:WARPS:STAGES" ("" = expert_kernels.DEFAULT_TILES, "xla" = that product stays
-    # XLA's ops).
+    # XLA's ops). Off by default: on an H200 at favla_full, batch 1, the kernels take denoise 10.63 -> 10.97 ms (qkv,
+    # out, down) and 10.89 -> 10.86 (out, down); session 28, experiments/results/gpu_full.md.
     expert_matmul: str = "xla"
     expert_qkv_tile: str = ""
     expert_out_tile: str = ""

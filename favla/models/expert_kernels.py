@@ -15,6 +15,11 @@ one kernel that streams its weight once and does its neighbours in registers:
 The RMSNorms before ``qkv_rope`` and ``geglu`` stay XLA's (``transformer.rms_norm``, fused by XLA with the sum of
 the previous product's partials and the residual add): inside the kernels they kept the loads from pipelining.
 
+Measured (session 28, experiments/results/gpu_full.md): alone, ``qkv_rope`` and the split-K ``matmul_residual``
+take less GPU time than XLA's ops for the same product, but in the model XLA's GEMMs are faster than alone and the
+split-K partials still need XLA's reduction, so ``denoise`` does not get faster (10.63 -> 10.97 ms on an H200 with
+qkv / out / down as kernels). ``ModelConfig.expert_matmul`` therefore defaults to XLA's ops.
+
 Math: what ``transformer.forward``'s layer gives with the fused inference layout (``transformer.fuse_layer``), with
 the same roundings (the normed rows and every product's output in ``x``'s dtype, products accumulated in float32),
 up to the order of the float32 sums. As in :mod:`cached_attention`, each kernel is Triton when lowered for CUDA and
@@ -76,12 +81,13 @@ class Tile:
 
 
 DEFAULT_TILES = {
-    "qkv": Tile(32, 32, 128, 1, 4, 3),
-    "out": Tile(32, 32, 128, 2, 4, 3),
-    "gate": Tile(32, 32, 128, 1, 4, 3),
-    "down": Tile(32, 32, 128, 4, 4, 3),
+    "qkv": Tile(32, 16, 128, 1, 4, 4),
+    "out": Tile(32, 32, 64, 8, 4, 4),
+    "gate": Tile(32, 32, 64, 1, 4, 6),
+    "down": Tile(32, 32, 64, 8, 4, 6),
 }
-"""Each product's tile where the config names none (``ModelConfig.expert_tiles``)."""
+"""Each product's tile where the config names none (``ModelConfig.expert_tiles``): the fastest of session 28's
+products sweeps at favla_full, batch 1, on an H200 (experiments/results/gpu_2026-12-21_s28_call5, _call6)."""
 
 
 # --------------------------------------------------------------------------------------------------------- kernels
