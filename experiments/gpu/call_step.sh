@@ -70,6 +70,8 @@
 #   s28_final   qkv_check, then bench.model b1, profiled: prefill_cublas/xla, the prefix unpadded
 #               (prefill_token_multiple=1, untimed since session 27) and the expert kernels for qkv / out / down
 #               (~5 min)
+#   s28_pad     bench.model b1: prefill_cublas/xla at the defaults and with the prefix unpadded
+#               (prefill_token_multiple=1), the padding's A/B on an H100 (~3.5 min)
 #   carry       the prelude only (the card's ceilings): the shortest first call that brings warp parts 00 + 01
 #   warp_modes  MJX-Warp (XLA-captured graphs) on all four tasks, then usb under Warp's staged graphs (needs the
 #               three .wheels/warp parts and .wheels/sim: two calls, as sim_both)
@@ -256,6 +258,8 @@ print(','.join(b.get('products_model_overrides', [])))" 2>/dev/null); echo "prod
   s28_final) PYTHONPATH=. timeout 40 python experiments/gpu/qkv_check.py; echo "qkv_check exit $?"; date -u +%FT%TZ
     bench_model "${FINAL_MODEL_S:-300}" --batch-sizes 1 --profile --variants prefill_cublas/xla \
       prefill_cublas/xla@prefill_token_multiple=1 "prefill_cublas/xla@expert_matmul=pallas,expert_qkv_tile=32:16:128:1:4:4,expert_out_tile=32:32:64:8:4:4,expert_gate_tile=xla,expert_down_tile=32:32:64:8:4:6" ;;
+  s28_pad) bench_model "${PAD_MODEL_S:-230}" --batch-sizes 1 --runs 15 --variants prefill_cublas/xla \
+      prefill_cublas/xla@prefill_token_multiple=1 ;;
   graphs) bench_model 150 --batch-sizes 1 --compiler-options cuda_graphs ;;
   *) echo "unknown step $step" >&2; exit 2 ;;
 esac
