@@ -19,6 +19,18 @@ inside XLA's command buffers; it is the wall time of the program over ``--repeat
 - adapter: the force adapter's residual update (:mod:`favla.models.adapter_kernel`) against XLA's
   ``x + adapter_apply_precomputed``; configs ``BLOCK_D:CHUNK:WARPS:STAGES``.
 
+- products: each of the action expert's four weight products (:mod:`favla.models.expert_kernels`) alone, over
+  ``depth`` distinct weights, against XLA's ops; configs ``KIND=BM:BN:BK:SPLIT:WARPS:STAGES``.
+- layer: the four products of every layer in a row (the attention replaced by the queries, no adapter), configs
+  ``QKV/OUT/GATE/DOWN`` tiles.
+
+    python -m favla.bench.kernels --kernels products layer --profile --check-interpreter
+
+``--profile`` adds each variant's GPU busy time per layer (what the products' best tiles are picked by: their wall
+time is mostly host dispatch), ``--check-interpreter`` each product kernel's difference from itself in Pallas'
+interpreter on the same device (a Triton-only error shows there; session 28 found two). A product that wins here
+need not win in ``denoise``: time the winners with ``favla.bench.model --profile``.
+
 Every variant records its output's max |diff| from XLA's. Prints a table and writes JSON (atomic) and Markdown.
 Off CUDA the kernels run in Pallas' interpreter: numbers there check the command, not the speed.
 """
