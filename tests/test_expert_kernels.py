@@ -60,7 +60,8 @@ def test_shapes_that_do_not_divide_into_the_tile_are_refused_or_fall_back():
     assert not ek.supported("qkv", 32, 128, 6 * 16, T("32:16:32:1:4:3"), 16)  # half head 8 < block_n 16
     assert ek.supported("gate", 33, 1, 1, None)  # "xla": always taken (by XLA)
     with pytest.raises(ValueError, match=r"\[33, 64\] x \[64, 32\] does not divide into tile"):
-        ek.matmul_residual(jnp.zeros((1, 33, 64)), jnp.zeros((64, 32)), jnp.zeros((1, 33, 32)), tile=T("16:16:32:1:4:3"))
+        ek.matmul_residual(jnp.zeros((1, 33, 64)), jnp.zeros((64, 32)), jnp.zeros((1, 33, 32)),
+                           tile=T("16:16:32:1:4:3"))
     with pytest.raises(ValueError, match="expected"):
         ek.geglu(jnp.zeros((1, 16, 64)), jnp.zeros((32, 64)))
     with pytest.raises(ValueError, match="cos"):

@@ -252,8 +252,7 @@ def layer_variants(inp: dict[str, Any], cfg: mcfg.ModelConfig, configs, interpre
     out = {"xla": (xla, {}, args)}
     b, t, d = inp["x"].shape
     for tiles in configs:
-        dims = {"qkv": (d, (n + 2 * kv) * h), "out": (n * h, d), "gate": (d, 2 * e.mlp_dim), "down": (e.mlp_dim, d)}
-        if not all(expert_kernels.supported(k, b * t, *dims[k], tiles[k], h) for k in expert_kernels.KINDS):
+        if not expert_kernels.layer_supported(b * t, e, tiles):
             continue
 
         def kern(x, a, tiles=tiles):
@@ -314,8 +313,7 @@ def products_inputs(s: dict[str, int], cfg: mcfg.ModelConfig, dtype, seed: int =
     ``layer_inputs``: each call streams its weight from HBM), plus the RoPE tables and the norm gain."""
     e = cfg.expert
     b, t, d, h = s["b"], s["t"], s["d"], s["h"]
-    dims = {"qkv": (d, (e.num_heads + 2 * e.num_kv_heads) * h), "out": (e.num_heads * h, d),
-            "gate": (d, 2 * e.mlp_dim), "down": (e.mlp_dim, d)}
+    dims = expert_kernels.product_shapes(e)
     ks = iter(jax.random.split(jax.random.key(seed), 4 * (e.depth + 2) + 2))
     out: dict[str, Any] = {"dims": dims}
     for kind, (k, n) in dims.items():
@@ -340,8 +338,7 @@ def _xla_product(kind: str, cfg: mcfg.ModelConfig):
             q = tfm.apply_rope(q, a["positions"]) * jnp.asarray(h**-0.5, x.dtype)
             return jnp.concatenate([q, tfm.apply_rope(k, a["positions"]), v], axis=2)
         if kind == "gate":
-            g, u = jnp.split(tfm.rms_norm(x, a["scale"]) @ w, 2, axis=-1)
-            return jax.nn.gelu(g, approximate=True) * u
+            return tfm._geglu({"gate_up": {"w": w}}, tfm.rms_norm(x, a["scale"]))
         return a["residual"] + x @ w
 
     return run
@@ -427,8 +424,9 @@ def sweep(kind: str, variants: dict, x0: jax.Array, *, repeat: int, runs: int, p
             continue
         row.update(us_per_call=ms * 1e3 / (repeat * per), compile_s=cs, repeat=repeat, runs=runs)
         rows.append(row)
-        extra = (f"   busy {row['busy_us_per_call']:.2f} us" if "busy_us_per_call" in row else "") + (
-            f"   vs interpreter {row['max_abs_diff_vs_interpreter']:.3g}" if "max_abs_diff_vs_interpreter" in row else "")
+        extra = f"   busy {row['busy_us_per_call']:.2f} us" if "busy_us_per_call" in row else ""
+        if "max_abs_diff_vs_interpreter" in row:
+            extra += f"   vs interpreter {row['max_abs_diff_vs_interpreter']:.3g}"
         print(f"{kind:>9s} {name:<28s} {row['us_per_call']:9.2f} us/call   max|diff| vs xla "
               f"{row['max_abs_diff_vs_xla']:.3g}   compile {cs:.1f} s{extra}", flush=True)
     return rows
@@ -487,7 +485,8 @@ def markdown(records: list[dict[str, Any]], meta: dict[str, Any]) -> str:
              f"{meta['date']}", "", f"Command: `{meta['command']}`. Shapes: {json.dumps(meta['shapes'])}. "
              f"Time per call = wall of {meta['repeat']} chained calls in one program / {meta['repeat']} (products and "
              f"layer: of one program over every layer's distinct weights / depth), median of {meta['runs']} runs. "
-             "The largest |output| of XLA's ops is in the JSON (`xla_abs_max`).", "", "| kernel | variant | us / call | vs xla | max abs diff vs xla |",
+             "The largest |output| of XLA's ops is in the JSON (`xla_abs_max`).", "",
+             "| kernel | variant | us / call | vs xla | max abs diff vs xla |",
              "|---|---|---|---|---|"]
     base = {r["kernel"]: r.get("us_per_call") for r in records if r["variant"] == "xla"}
     for r in records:

@@ -70,7 +70,8 @@ class Tile:
         if len(parts) != 6 or not all(p.isdigit() and int(p) > 0 for p in parts):
             raise ValueError(f"tile {spec!r}: expected BM:BN:BK:SPLIT:WARPS:STAGES (six positive integers) or xla")
         tile = cls(*map(int, parts))
-        bad = [f.name for f in dataclasses.fields(tile) if f.name.startswith("block") and not pow2(getattr(tile, f.name))]
+        bad = [f.name for f in dataclasses.fields(tile)
+               if f.name.startswith("block") and not pow2(getattr(tile, f.name))]
         if bad or not pow2(tile.num_warps, 1):
             raise ValueError(f"tile {spec!r}: {', '.join(bad) or 'num_warps'} must be powers of two (block sizes "
                              ">= 16)")
@@ -173,6 +174,18 @@ def supported(kind: str, m: int, k: int, n: int, tile: Tile | None, head_dim: in
     if kind == "gate":
         return n % 2 == 0 and (n // 2) % tile.block_n == 0 and k % tile.block_k == 0
     return n % tile.block_n == 0 and k % tile.split_k == 0 and (k // tile.split_k) % tile.block_k == 0
+
+
+def product_shapes(expert) -> dict[str, tuple[int, int]]:
+    """Each product's ``(contraction, output columns)`` for an expert's ``GemmaConfig`` in the fused layout."""
+    e = expert
+    return {"qkv": (e.width, (e.num_heads + 2 * e.num_kv_heads) * e.head_dim),
+            "out": (e.num_heads * e.head_dim, e.width), "gate": (e.width, 2 * e.mlp_dim), "down": (e.mlp_dim, e.width)}
+
+
+def layer_supported(rows: int, expert, tiles) -> bool:
+    """Whether every product of a layer of ``rows`` tokens divides into its tile (``tiles``: ``{kind: Tile|None}``)."""
+    return all(supported(k, rows, *kn, tiles[k], expert.head_dim) for k, kn in product_shapes(expert).items())
 
 
 def _rows(x: Array) -> Array:

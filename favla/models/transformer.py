@@ -190,11 +190,16 @@ def embed_tokens(embedder: dict[str, Array], tokens: Int[Array, "b l"], dtype) -
 
 def mlp(p: dict[str, Any], x: Array, scale: float) -> Array:
     if "gate_up" in p:  # fused inference layout (``fuse_layer``)
-        gate, up = jnp.split(x @ p["gate_up"]["w"].astype(x.dtype), 2, axis=-1)
-        return (jax.nn.gelu(gate, approximate=True) * up) @ p["linear"]["w"].astype(x.dtype)
+        return _geglu(p, x) @ p["linear"]["w"].astype(x.dtype)
     gate_up = lora.einsum("gating_einsum", x, p["gating_einsum"], scale)
     hidden = jax.nn.gelu(gate_up[0], approximate=True) * gate_up[1]
     return lora.einsum("linear", hidden, p["linear"], scale)
+
+
+def _geglu(p: dict[str, Any], x: Array) -> Array:
+    """The GeGLU hidden ``gelu_tanh(x W_gate) * (x W_up)`` of the fused layout's ``gate_up`` ``[D, 2F]``."""
+    gate, up = jnp.split(x @ p["gate_up"]["w"].astype(x.dtype), 2, axis=-1)
+    return jax.nn.gelu(gate, approximate=True) * up
 
 
 def _qkv(p: dict[str, Any], h: Array, cfg: GemmaConfig, scale: float) -> tuple[Array, Array, Array]:
@@ -319,17 +324,12 @@ def forward(
         bias_new = cached_attention.mask_to_bias(mask[..., s_cache:])
 
     tiles = None
-    if expert_tiles is not None and unrolled and kv_cache is not None and len(present) == 1:
-        c = cfgs[last]
-        m = embeds[last].shape[0] * lens[0]
-        dims = {"qkv": (c.width, (c.num_heads + 2 * c.num_kv_heads) * c.head_dim),
-                "out": (c.num_heads * c.head_dim, c.width), "gate": (c.width, 2 * c.mlp_dim),
-                "down": (c.mlp_dim, c.width)}
-        if "qkv" in layer_params[0][0]["attn"] and all(
-                expert_kernels.supported(kd, m, *dims[kd], expert_tiles[kd], c.head_dim) for kd in dims):
-            tiles = expert_tiles
-            radians = rope_radians(positions, head_dim).reshape(-1, head_dim // 2)
-            rope = (jnp.cos(radians), jnp.sin(radians))  # the same angles at every layer
+    if (expert_tiles is not None and unrolled and kv_cache is not None and len(present) == 1
+            and "qkv" in layer_params[0][0]["attn"]
+            and expert_kernels.layer_supported(embeds[last].shape[0] * lens[0], cfgs[last], expert_tiles)):
+        tiles = expert_tiles
+        radians = rope_radians(positions, head_dim).reshape(-1, head_dim // 2)
+        rope = (jnp.cos(radians), jnp.sin(radians))  # the same angles at every layer
 
     def attend(q, k, v, cache_l):
         if isinstance(cache_l, int):  # the kernel path: cache_l is the layer index into the stacked cache
@@ -362,11 +362,8 @@ def forward(
         if hook is not None:
             x = hook(hook_l, x)
         h = rms_norm(x, lp["pre_ffw_norm"]["scale"])
-        if tiles["gate"] is None:
-            gate, up = jnp.split(h @ lp["mlp"]["gate_up"]["w"].astype(dt), 2, axis=-1)
-            hidden = jax.nn.gelu(gate, approximate=True) * up
-        else:
-            hidden = expert_kernels.geglu(h, lp["mlp"]["gate_up"]["w"].astype(dt), tile=tiles["gate"])
+        hidden = (_geglu(lp["mlp"], h) if tiles["gate"] is None
+                  else expert_kernels.geglu(h, lp["mlp"]["gate_up"]["w"].astype(dt), tile=tiles["gate"]))
         w_down = lp["mlp"]["linear"]["w"].astype(dt)
         x = x + hidden @ w_down if tiles["down"] is None else expert_kernels.matmul_residual(hidden, w_down, x,
                                                                                            tile=tiles["down"])
