@@ -72,6 +72,9 @@
 #               (~5 min)
 #   s28_pad     bench.model b1: prefill_cublas/xla at the defaults and with the prefix unpadded
 #               (prefill_token_multiple=1), the padding's A/B on an H100 (~3.5 min)
+#   s29_persist favla.bench.kernels' persistent chain (the expert's four products over every layer as one kernel
+#               with grid-wide barriers, favla.bench.persistent) against XLA's chain, profiled (~1.5 min), then
+#               s28_pad (~3.5 min)
 #   carry       the prelude only (the card's ceilings): the shortest first call that brings warp parts 00 + 01
 #   warp_modes  MJX-Warp (XLA-captured graphs) on all four tasks, then usb under Warp's staged graphs (needs the
 #               three .wheels/warp parts and .wheels/sim: two calls, as sim_both)
@@ -260,6 +263,11 @@ print(','.join(b.get('products_model_overrides', [])))" 2>/dev/null); echo "prod
       prefill_cublas/xla@prefill_token_multiple=1 "prefill_cublas/xla@expert_matmul=pallas,expert_qkv_tile=32:16:128:1:4:4,expert_out_tile=32:32:64:8:4:4,expert_gate_tile=xla,expert_down_tile=32:32:64:8:4:6" ;;
   s28_pad) bench_model "${PAD_MODEL_S:-230}" --batch-sizes 1 --runs 15 --variants prefill_cublas/xla \
       prefill_cublas/xla@prefill_token_multiple=1 ;;
+  s29_persist) timeout "${PERSIST_S:-150}" python -m favla.bench.kernels --config favla_full --dtype bfloat16 \
+      --kernels persistent --profile --runs 10 ${PERSIST_CONFIGS:+--persistent $PERSIST_CONFIGS} \
+      --out "$OUT/bench_kernels_gpu.json"; echo "kernels exit $?"; date -u +%FT%TZ
+    [ -z "${PERSIST_ONLY:-}" ] && bench_model "${PAD_MODEL_S:-230}" --batch-sizes 1 --runs 15 \
+      --variants prefill_cublas/xla prefill_cublas/xla@prefill_token_multiple=1 ;;
   graphs) bench_model 150 --batch-sizes 1 --compiler-options cuda_graphs ;;
   *) echo "unknown step $step" >&2; exit 2 ;;
 esac

@@ -23,6 +23,9 @@ inside XLA's command buffers; it is the wall time of the program over ``--repeat
   ``depth`` distinct weights, against XLA's ops; configs ``KIND=BM:BN:BK:SPLIT:WARPS:STAGES``.
 - layer: the four products of every layer in a row (the attention replaced by the queries, no adapter), configs
   ``QKV/OUT/GATE/DOWN`` tiles.
+- persistent: the same four products over every layer (no norms, no RoPE) as one persistent kernel with grid-wide
+  barriers (:mod:`favla.bench.persistent`) against XLA's ops; configs ``BN:BK:WARPS:STAGES:PROGRAMS[:MODE]``. Each
+  config's barrier counters are checked first (arrivals and timeouts); one whose barrier failed is not timed.
 
     python -m favla.bench.kernels --kernels products layer --profile --check-interpreter
 
@@ -51,6 +54,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from favla.bench import REPO, git_commit
+from favla.bench import persistent
 from favla.bench.model import time_fn
 from favla.io import write_text_atomic
 from favla.models import adapter_kernel, cached_attention, expert_kernels
@@ -62,6 +66,8 @@ from favla.models.testing import make_obs
 
 DEFAULT_ATTENTION = ("64:1:4:2", "64:3:4:2", "64:9:4:2", "64:3:8:2", "64:9:8:2", "32:6:4:2", "32:18:4:2",
                      "32:9:8:2", "64:3:4:3", "16:18:4:2", "64:9:4:2:2", "64:9:8:2:4", "32:18:8:2:2", "64:3:8:2:8")
+DEFAULT_PERSISTENT = ("16:128:4:3:0", "16:128:4:3:0:no_barrier", "16:128:4:3:0:barriers", "32:128:4:3:0",
+                      "16:256:4:3:0", "16:64:4:4:0", "16:128:8:3:0", "16:128:4:5:0", "32:64:4:4:0")
 DEFAULT_ADAPTER = ("128:128:4:2", "64:128:4:2", "32:128:4:2", "64:256:4:2", "64:64:4:2", "64:128:8:2",
                    "32:128:2:2", "128:256:8:2")
 
@@ -394,6 +400,42 @@ def _product_config(value: str) -> tuple[str, Any]:
         raise argparse.ArgumentTypeError(f"--products: {e}") from e
 
 
+def _persistent_config(value: str) -> persistent.PersistentConfig:
+    try:
+        return persistent.PersistentConfig.parse(value)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(f"--persistent: {e}") from e
+
+
+def persistent_sweep(s: dict[str, int], cfg: mcfg.ModelConfig, dtype, configs, *, runs: int, profile: bool,
+                     interpret: bool | None) -> list[dict[str, Any]]:
+    """The persistent chain at each config against XLA's chain (times per layer). Each config's barrier counters
+    are read first; a config with a timeout or a wrong arrival count is recorded with its counts, not timed (a
+    failed barrier spins to its cap at every wait)."""
+    e = cfg.expert
+    ci = persistent.chain_inputs(s["b"] * s["t"], e.width, (e.num_heads + 2 * e.num_kv_heads) * e.head_dim,
+                                 e.num_heads * e.head_dim, e.mlp_dim, e.depth, dtype)
+    rows, ok = [], []
+    for c in configs:
+        try:
+            cnt = persistent.check_counters(ci, c, interpret)
+        except Exception as err:  # Triton rejects the config (shared memory, registers): report it, go on
+            cnt = {"error": f"{type(err).__name__}: {str(err)[:300]}"}
+        if "error" in cnt or cnt["timeouts"] or cnt["arrivals"] != cnt["expected_arrivals"]:
+            rows.append({"kernel": "persistent", "variant": f"persistent {c}", "persistent": str(c),
+                         "error": cnt.get("error", f"barrier failed: {cnt}"), "counters": cnt})
+            print(f"persistent {c} FAILED {rows[-1]['error']}", flush=True)
+            continue
+        ok.append((c, cnt))
+    timed = sweep("persistent", persistent.chain_variants(ci, [c for c, _ in ok], interpret), ci["x"], repeat=1,
+                  runs=runs, per=e.depth, profile=profile)
+    counts = {f"persistent {c}": cnt for c, cnt in ok}
+    for r in timed:
+        if r["variant"] in counts:
+            r["counters"] = counts[r["variant"]]
+    return timed + rows
+
+
 def sweep(kind: str, variants: dict, x0: jax.Array, *, repeat: int, runs: int, per: int = 1, profile: bool = False,
           interpreted: dict | None = None) -> list[dict[str, Any]]:
     """Time each variant (``repeat`` chained calls per program) and compare one call's output with XLA's; ``per``:
@@ -515,8 +557,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                          "the default (default: expert_kernels.DEFAULT_TILES and each tile varied alone)")
     ap.add_argument("--products", nargs="*", type=_product_config, default=None,
                     help="expert products alone, KIND=BM:BN:BK:SPLIT:WARPS:STAGES (KIND qkv, out, gate or down)")
-    ap.add_argument("--kernels", nargs="+", choices=("attention", "adapter", "products", "layer"),
-                    default=["attention", "adapter", "products", "layer"], help="which sweeps to run")
+    ap.add_argument("--persistent", nargs="*", type=_persistent_config, default=None,
+                    help=f"persistent-chain configs BN:BK:WARPS:STAGES:PROGRAMS[:MODE] (PROGRAMS 0 = one per SM; "
+                         f"MODE {'/'.join(persistent.MODES)}; default {' '.join(DEFAULT_PERSISTENT)})")
+    ap.add_argument("--kernels", nargs="+", choices=("attention", "adapter", "products", "layer", "persistent"),
+                    default=["attention", "adapter", "products", "layer"],
+                    help="which sweeps to run (persistent only when named)")
     ap.add_argument("--profile", action="store_true",
                     help="products and layer: also each variant's GPU busy time per layer (profiler, no dispatch)")
     ap.add_argument("--check-interpreter", action="store_true",
@@ -562,6 +608,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         lay = a.layer if a.layer is not None else default_layer_configs()
         records += sweep("layer", layer_variants(li, cfg, lay, interpret=interpret), li["x"], repeat=1,
                          runs=a.runs, per=s["depth"], profile=a.profile)
+    if "persistent" in a.kernels:
+        pcs = a.persistent if a.persistent is not None else [_persistent_config(v) for v in DEFAULT_PERSISTENT]
+        records += persistent_sweep(s, cfg, dtype, pcs, runs=a.runs, profile=a.profile, interpret=interpret)
     meta = {"config": a.config, "dtype": a.dtype, "shapes": s,
             "device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}",
             "jax_version": jax.__version__, "commit": git_commit(), "repeat": a.repeat, "runs": a.runs,
