@@ -1,0 +1,81 @@
+"""favla.bench.persistent: the persistent chain kernel (interpreted, one program) equals XLA's chain, counts every
+barrier, lowers for CUDA at full size, refuses bad configs and shapes; bench.kernels' persistent sweep records it."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from favla.bench import kernels as bk
+from favla.bench import persistent as P
+
+
+def _run(inp, spec):
+    s = inp["stacked"]
+    return P.persistent_chain(inp["x"], s["qkv"], s["out"], s["gate_up"], s["down"], cfg=P.PersistentConfig.parse(spec))
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.bfloat16])
+def test_chain_equals_xla_and_passes_every_barrier(dtype):
+    depth = 3
+    inp = P.chain_inputs(m=32, d=64, q=96, a=64, f=128, depth=depth, dtype=dtype)
+    want = np.asarray(P.xla_chain(inp["x"], inp["layers"]), np.float32)
+    tol = 1e-5 if dtype == jnp.float32 else 2e-2 * np.abs(want).max()  # bf16: a few ulps of the largest value
+    for spec in ("16:32:4:2:0", "32:16:4:2:0"):  # tiles narrower and wider than a contraction step
+        x, cnt = _run(inp, spec)
+        assert x.dtype == dtype and x.shape == inp["x"].shape
+        np.testing.assert_allclose(np.asarray(x, np.float32), want, atol=tol, rtol=tol)
+        assert list(np.asarray(cnt)) == [4 * depth, 0]  # one program: four barriers per layer, no timeout
+    x, cnt = _run(inp, "16:32:4:2:0:barriers")  # the waits alone leave the rows as they were
+    np.testing.assert_array_equal(np.asarray(x), np.asarray(inp["x"]))
+    assert list(np.asarray(cnt)) == [4 * depth, 0]
+    x, cnt = _run(inp, "16:32:4:2:0:no_barrier")  # the products alone (one program: nothing to race with)
+    np.testing.assert_allclose(np.asarray(x, np.float32), want, atol=tol, rtol=tol)
+    assert list(np.asarray(cnt)) == [0, 0]
+    assert P.check_counters(inp, P.PersistentConfig.parse("16:32:4:2:0"), None) == {
+        "arrivals": 4 * depth, "timeouts": 0, "expected_arrivals": 4 * depth}
+
+
+def test_full_size_chain_lowers_for_cuda():
+    # favla_full's expert (width 1024, 8 + 2 x 1 heads of 256, mlp 4096, 18 layers) at batch 1: lowering builds the
+    # Triton IR here, so a construct Triton cannot take fails on the CPU, not in a device call
+    S = lambda *s: jax.ShapeDtypeStruct(s, jnp.bfloat16)  # noqa: E731
+    args = (S(32, 1024), S(18, 1024, 2560), S(18, 2048, 1024), S(18, 1024, 8192), S(18, 4096, 1024))
+    for spec in ("16:128:4:3:132", "32:64:4:4:132:barriers"):
+        c = P.PersistentConfig.parse(spec)
+        text = jax.jit(lambda *a, c=c: P.persistent_chain(*a, cfg=c)).trace(*args).lower(
+            lowering_platforms=("cuda",)).as_text()
+        assert text.count("__gpu$xla.gpu.triton") == 1  # one launch for the whole chain
+
+
+def test_bad_configs_and_shapes_are_refused_by_name():
+    for bad in ("16:128:4:3", "16:128:4:3:0:fast", "24:128:4:3:0", "16:128:3:3:0", "16:128:4:0:0"):
+        with pytest.raises(ValueError, match="persistent config"):
+            P.PersistentConfig.parse(bad)
+    assert str(P.PersistentConfig.parse("32:64:8:4:132")) == "32:64:8:4:132:full"
+    inp = P.chain_inputs(m=32, d=64, q=96, a=64, f=128, depth=2, dtype=jnp.float32)
+    s = inp["stacked"]
+    c = P.PersistentConfig.parse("16:32:4:2:0")
+    with pytest.raises(ValueError, match=r"wo \(2, 64, 48\) \(expected \(2, 64, 64\)\)"):
+        P.persistent_chain(inp["x"], s["qkv"], s["out"][:, :, :48], s["gate_up"], s["down"], cfg=c)
+    with pytest.raises(ValueError, match="divide by block_n 64"):
+        P.persistent_chain(inp["x"], s["qkv"], s["out"], s["gate_up"], s["down"],
+                           cfg=P.PersistentConfig.parse("64:32:4:2:0"))
+
+
+def test_sweep_cli_checks_counters_and_times_the_chain(tmp_path):
+    out = tmp_path / "k.json"
+    res = bk.main(["--config", "favla_tiny", "--dtype", "float32", "--model-overrides", "action_horizon=16",
+                   "--kernels", "persistent", "--persistent", "16:16:4:2:0", "16:16:4:2:0:barriers", "--runs", "1",
+                   "--out", str(out)])
+    rows = {r["variant"]: r for r in res["records"]}
+    assert set(rows) == {"xla", "persistent 16:16:4:2:0:full", "persistent 16:16:4:2:0:barriers"}
+    full = rows["persistent 16:16:4:2:0:full"]
+    assert full["max_abs_diff_vs_xla"] < 1e-5 and full["us_per_call"] > 0
+    assert full["counters"] == {"arrivals": 8, "timeouts": 0, "expected_arrivals": 8}  # favla_tiny: 2 layers
+    assert json.loads(out.read_text())["records"] == res["records"]
+    assert "persistent 16:16:4:2:0:full" in out.with_suffix(".md").read_text()
+    with pytest.raises(SystemExit):
+        bk.main(["--kernels", "persistent", "--persistent", "16:16:4:2", "--out", str(out)])
