@@ -23,7 +23,7 @@ def test_chain_equals_xla_and_passes_every_barrier(dtype):
     inp = P.chain_inputs(m=32, d=64, q=96, a=64, f=128, depth=depth, dtype=dtype)
     want = np.asarray(P.xla_chain(inp["x"], inp["layers"]), np.float32)
     tol = 1e-5 if dtype == jnp.float32 else 2e-2 * np.abs(want).max()  # bf16: a few ulps of the largest value
-    for spec in ("16:32:4:2:0", "32:16:4:2:0"):  # tiles narrower and wider than a contraction step
+    for spec in ("16:32:4:2:0", "32:16:4:2:0", "16:32:4:2:0:full_atomic"):  # tiles narrower / wider than a step
         x, cnt = _run(inp, spec)
         assert x.dtype == dtype and x.shape == inp["x"].shape
         np.testing.assert_allclose(np.asarray(x, np.float32), want, atol=tol, rtol=tol)
@@ -43,7 +43,7 @@ def test_full_size_chain_lowers_for_cuda():
     # Triton IR here, so a construct Triton cannot take fails on the CPU, not in a device call
     S = lambda *s: jax.ShapeDtypeStruct(s, jnp.bfloat16)  # noqa: E731
     args = (S(32, 1024), S(18, 1024, 2560), S(18, 2048, 1024), S(18, 1024, 8192), S(18, 4096, 1024))
-    for spec in ("16:128:4:3:132", "32:64:4:4:132:barriers"):
+    for spec in ("16:128:4:3:132", "32:64:4:4:132:barriers", "16:128:4:3:132:full_atomic"):
         c = P.PersistentConfig.parse(spec)
         text = jax.jit(lambda *a, c=c: P.persistent_chain(*a, cfg=c)).trace(*args).lower(
             lowering_platforms=("cuda",)).as_text()

@@ -14,12 +14,13 @@ wait for each other between products. This module measures whether that pays bef
 - :func:`persistent_chain`: one launch of ``programs`` programs (at most one wave, so every program is resident:
   the barrier would deadlock otherwise). Each product's output columns are cut into ``block_n`` tiles dealt out
   round robin; after a product every program adds one to an arrival counter (``atomic_add``, acquire-release at GPU
-  scope, after a CTA barrier so all its threads' stores are done) and spins until all have arrived, then a CTA
+  scope, after a CTA barrier so all its threads' stores are done), spins until all have arrived, then a CTA
   barrier again: the acquire by the spinning thread and the CTA barrier order every thread's later plain loads
   after the other programs' stores (PTX's memory model; how CUDA's grid sync works). A spin that runs past ``spin_cap`` gives up and counts
   a timeout (second counter), so a broken barrier gives wrong numbers and a count, not a hung device;
 - ``mode``: ``"full"``; ``"no_barrier"`` (the products without waiting: wrong values, the streaming alone);
-  ``"barriers"`` (the waits alone): together they split the time into streaming and synchronisation.
+  ``"barriers"`` (the waits alone): together they split the time into streaming and synchronisation. ``_atomic``
+  (``full_atomic``, ``barriers_atomic``): the spin reads the counter by atomics instead of volatile loads.
 
 In Pallas' interpreter (off CUDA) programs run one after another, so a barrier among several would never open;
 there it runs with one program, which does every tile (the tests check the tiling and the math that way).
@@ -39,7 +40,7 @@ from jaxtyping import Array, Float
 from favla.models.expert_kernels import _gelu_tanh, _round
 from favla.models.pallas_common import pow2
 
-MODES = ("full", "no_barrier", "barriers")
+MODES = ("full", "full_atomic", "no_barrier", "barriers", "barriers_atomic")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -72,20 +73,26 @@ class PersistentConfig:
         return f"{self.block_n}:{self.block_k}:{self.num_warps}:{self.num_stages}:{self.programs}:{self.mode}"
 
 
-def _barrier(cnt_ref, target, *, sync: bool, spin_cap: int):
-    """Wait until ``target`` arrivals: the grid-wide barrier (``cnt_ref[0]`` arrivals, ``cnt_ref[1]`` timeouts)."""
+def _barrier(cnt_ref, target, *, sync: bool, spin_cap: int, atomic_spin: bool):
+    """Wait until ``target`` arrivals: the grid-wide barrier (``cnt_ref[0]`` arrivals, ``cnt_ref[1]`` timeouts).
+    The spin reads the counter with volatile loads (``atomic_spin``: with atomics, every read a read-modify-write
+    on the one contended word); one acquire-release atomic after it orders the later loads."""
     from jax.experimental.pallas import triton as plgpu
 
     if sync:
         plgpu.debug_barrier()  # every thread's stores of this program done before its arrival is published
     one = jnp.ones((1,), jnp.int32)
-    seen = plgpu.atomic_add(cnt_ref, pl.ds(0, 1), one) + 1
+    first = plgpu.atomic_add(cnt_ref, pl.ds(0, 1), one) + 1
 
-    def waiting(c):
-        return (c[0][0] < target) & (c[1] < spin_cap)
+    def read(_):
+        if atomic_spin:
+            return plgpu.atomic_add(cnt_ref, pl.ds(0, 1), one * 0)
+        return plgpu.load(cnt_ref.at[pl.ds(0, 1)], volatile=True)
 
-    seen, _ = jax.lax.while_loop(waiting, lambda c: (plgpu.atomic_add(cnt_ref, pl.ds(0, 1), one * 0), c[1] + 1),
-                                 (seen, 0))
+    seen, _ = jax.lax.while_loop(lambda c: (c[0][0] < target) & (c[1] < spin_cap), lambda c: (read(c), c[1] + 1),
+                                 (first, 0))
+    if not atomic_spin:
+        seen = plgpu.atomic_add(cnt_ref, pl.ds(0, 1), one * 0)  # the acquire
 
     @pl.when(seen[0] < target)
     def _():
@@ -103,7 +110,8 @@ def _kernel(x_in, wqkv_ref, wo_ref, wgu_ref, wd_ref, cnt_in, x_ref, qkv_ref, h_r
     m, dt = x_ref.shape[0], x_ref.dtype
     bn, bk = cfg.block_n, cfg.block_k
     pid, programs = pl.program_id(0), pl.num_programs(0)
-    work, wait = cfg.mode != "barriers", cfg.mode != "no_barrier"
+    work, wait = not cfg.mode.startswith("barriers"), cfg.mode != "no_barrier"
+    atomic_spin = cfg.mode.endswith("_atomic")
 
     def tiles(n_tiles: int, body):
         mine = jnp.maximum((n_tiles - pid + programs - 1) // programs, 0)
@@ -145,7 +153,7 @@ def _kernel(x_in, wqkv_ref, wo_ref, wgu_ref, wd_ref, cnt_in, x_ref, qkv_ref, h_r
             tiles(n_cols // bn, body)
             arrivals = arrivals + programs
             if wait:
-                _barrier(cnt_ref, arrivals, sync=sync, spin_cap=spin_cap)
+                _barrier(cnt_ref, arrivals, sync=sync, spin_cap=spin_cap, atomic_spin=atomic_spin)
         return arrivals
 
     jax.lax.fori_loop(0, depth, layer, 0)
