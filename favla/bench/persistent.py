@@ -16,8 +16,9 @@ wait for each other between products. This module measures whether that pays bef
   round robin; after a product every program adds one to an arrival counter (``atomic_add``, acquire-release at GPU
   scope, after a CTA barrier so all its threads' stores are done), spins until all have arrived, then a CTA
   barrier again: the acquire by the spinning thread and the CTA barrier order every thread's later plain loads
-  after the other programs' stores (PTX's memory model; how CUDA's grid sync works). A spin that runs past ``spin_cap`` gives up and counts
-  a timeout (second counter), so a broken barrier gives wrong numbers and a count, not a hung device;
+  after the other programs' stores (PTX's memory model; how CUDA's grid sync works). A spin that runs past
+  ``spin_cap`` gives up and counts a timeout (second counter), so a broken barrier gives wrong numbers and a count,
+  not a hung device. Activations are plain loads: JAX's Triton lowering rejects ``cache_modifier=".cg"``;
 - ``mode``: ``"full"``; ``"no_barrier"`` (the products without waiting: wrong values, the streaming alone);
   ``"barriers"`` (the waits alone): together they split the time into streaming and synchronisation. ``_atomic``
   (``full_atomic``, ``barriers_atomic``): the spin reads the counter by atomics instead of volatile loads.
