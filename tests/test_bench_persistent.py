@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jax.extend import core as jcore
 
 from favla.bench import kernels as bk
 from favla.bench import persistent as P
@@ -48,6 +49,39 @@ def test_full_size_chain_lowers_for_cuda():
         text = jax.jit(lambda *a, c=c: P.persistent_chain(*a, cfg=c)).trace(*args).lower(
             lowering_platforms=("cuda",)).as_text()
         assert text.count("__gpu$xla.gpu.triton") == 1  # one launch for the whole chain
+
+
+def _eqns(j):
+    for e in getattr(j, "jaxpr", j).eqns:
+        yield e
+        for v in e.params.values():
+            for sub in (v if isinstance(v, (tuple, list)) else (v,)):
+                if isinstance(sub, (jcore.Jaxpr, jcore.ClosedJaxpr)):
+                    yield from _eqns(sub)
+
+
+@pytest.mark.parametrize("mode,spin", [("full", "volatile"), ("full_atomic", "atomic"), ("barriers", "volatile"),
+                                       ("no_barrier", None)])
+def test_the_kernel_for_triton_keeps_one_spin_per_barrier_and_float_counters(mode, spin):
+    # what the interpreter cannot show: with one program no spin ever waits, so a spin JAX removed as dead code
+    # (the first version: its volatile loads' result was unused) or an atomic Triton adds as the wrong type would
+    # pass there and deadlock or count garbage on a GPU
+    S = lambda *s: jax.ShapeDtypeStruct(s, jnp.bfloat16)  # noqa: E731
+    c = P.PersistentConfig.parse(f"16:64:4:3:132:{mode}")
+    traced = jax.make_jaxpr(lambda *a: P.persistent_chain(*a, cfg=c, interpret=False))(
+        S(32, 64), S(2, 64, 96), S(2, 64, 64), S(2, 64, 256), S(2, 128, 64))
+    (call,) = [e for e in _eqns(traced) if e.primitive.name == "pallas_call"]
+    kernel = list(_eqns(call.params["jaxpr"]))
+    spins = {"volatile": 0, "atomic": 0}
+    for e in kernel:
+        if e.primitive.name == "while":
+            body = list(_eqns(e.params["body_jaxpr"]))
+            spins["volatile"] += any(b.params.get("is_volatile") for b in body)
+            spins["atomic"] += any(b.primitive.name == "atomic_rmw" for b in body)
+    assert spins == {k: (4 if k == spin else 0) for k in spins}  # one per product of the (looped) layer
+    atomics = [e for e in kernel if e.primitive.name == "atomic_rmw"]
+    assert bool(atomics) == (spin is not None)
+    assert all(v.aval.dtype == jnp.float32 for e in atomics for v in e.outvars)
 
 
 def test_bad_configs_and_shapes_are_refused_by_name():

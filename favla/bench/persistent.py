@@ -76,13 +76,16 @@ class PersistentConfig:
 
 def _barrier(cnt_ref, target, *, sync: bool, spin_cap: int, atomic_spin: bool):
     """Wait until ``target`` arrivals: the grid-wide barrier (``cnt_ref[0]`` arrivals, ``cnt_ref[1]`` timeouts).
+    The counters are float32 (exact to 2**24 arrivals): Pallas' Triton lowering of ``atomic_add`` on an integer
+    block emits a float add (it tests the block's type, not its element type, for an integer; jax 0.10.2), which the
+    interpreter's integer add would hide.
     The spin reads the counter with volatile loads (``atomic_spin``: with atomics, every read a read-modify-write
     on the one contended word); one acquire-release atomic after it orders the later loads."""
     from jax.experimental.pallas import triton as plgpu
 
     if sync:
         plgpu.debug_barrier()  # every thread's stores of this program done before its arrival is published
-    one = jnp.ones((1,), jnp.int32)
+    one = jnp.ones((1,), jnp.float32)
     first = plgpu.atomic_add(cnt_ref, pl.ds(0, 1), one) + 1
 
     def read(_):
@@ -90,10 +93,14 @@ def _barrier(cnt_ref, target, *, sync: bool, spin_cap: int, atomic_spin: bool):
             return plgpu.atomic_add(cnt_ref, pl.ds(0, 1), one * 0)
         return plgpu.load(cnt_ref.at[pl.ds(0, 1)], volatile=True)
 
+    target = jnp.float32(target) if isinstance(target, int) else target.astype(jnp.float32)
     seen, _ = jax.lax.while_loop(lambda c: (c[0][0] < target) & (c[1] < spin_cap), lambda c: (read(c), c[1] + 1),
                                  (first, 0))
     if not atomic_spin:
-        seen = plgpu.atomic_add(cnt_ref, pl.ds(0, 1), one * 0)  # the acquire
+        # the acquire, after the spin: its operand depends on the spin's result. The timeout check below reads that
+        # result too: a loop of pure (volatile) loads whose result nothing uses is dead code to JAX, which removed
+        # it in the first version (found in the Triton IR on the CPU, tests/test_bench_persistent.py)
+        plgpu.atomic_add(cnt_ref, pl.ds(0, 1), seen * 0)
 
     @pl.when(seen[0] < target)
     def _():
@@ -194,7 +201,7 @@ def persistent_chain(
         raise ValueError(f"persistent_chain: columns {q}, {d}, {f} must divide by block_n {bn}, contractions {d}, "
                          f"{a}, {f} by block_k {bk}, and rows {m} by 16")
     out_shape = (jax.ShapeDtypeStruct((m, d), x.dtype), jax.ShapeDtypeStruct((m, q), x.dtype),
-                 jax.ShapeDtypeStruct((m, f), x.dtype), jax.ShapeDtypeStruct((2,), jnp.int32))
+                 jax.ShapeDtypeStruct((m, f), x.dtype), jax.ShapeDtypeStruct((2,), jnp.float32))
 
     def call(interp: bool, *args):
         kernel = functools.partial(_kernel, cfg=cfg, attn_cols=a, sync=not interp, spin_cap=spin_cap)
@@ -206,9 +213,9 @@ def persistent_chain(
         outs = pl.pallas_call(kernel, grid=(1 if interp else _programs(cfg),), out_shape=out_shape,
                               input_output_aliases={0: 0, 5: 3}, interpret=interp, name="favla_persistent_chain",
                               **extra)(*args)
-        return outs[0], outs[3]
+        return outs[0], outs[3].astype(jnp.int32)
 
-    operands = (x, wqkv, wo, wgu, wd, jnp.zeros((2,), jnp.int32))
+    operands = (x, wqkv, wo, wgu, wd, jnp.zeros((2,), jnp.float32))
     if interpret is None:
         return jax.lax.platform_dependent(*operands, cuda=lambda *o: call(False, *o),
                                           default=lambda *o: call(True, *o))
