@@ -79,6 +79,7 @@ def _barrier(cnt_ref, target, *, sync: bool, spin_cap: int, atomic_spin: bool):
     The counters are float32 (exact to 2**24 arrivals): Pallas' Triton lowering of ``atomic_add`` on an integer
     block emits a float add (it tests the block's type, not its element type, for an integer; jax 0.10.2), which the
     interpreter's integer add would hide.
+
     The spin reads the counter with volatile loads (``atomic_spin``: with atomics, every read a read-modify-write
     on the one contended word); one acquire-release atomic after it orders the later loads."""
     from jax.experimental.pallas import triton as plgpu
