@@ -414,8 +414,9 @@ def persistent_sweep(s: dict[str, int], cfg: mcfg.ModelConfig, dtype, configs, *
     are read first; a config with a timeout or a wrong arrival count is recorded with its counts, not timed (a
     failed barrier spins to its cap at every wait)."""
     e = cfg.expert
-    ci = persistent.chain_inputs(s["b"] * s["t"], e.width, (e.num_heads + 2 * e.num_kv_heads) * e.head_dim,
-                                 e.num_heads * e.head_dim, e.mlp_dim, e.depth, dtype)
+    dims = expert_kernels.product_shapes(e)
+    ci = persistent.chain_inputs(s["b"] * s["t"], e.width, dims["qkv"][1], dims["out"][0], dims["down"][0], e.depth,
+                                 dtype)
     rows, ok = [], []
     for c in configs:
         try:

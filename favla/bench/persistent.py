@@ -39,7 +39,7 @@ from jax.experimental import pallas as pl
 from jaxtyping import Array, Float
 
 from favla.models.expert_kernels import _gelu_tanh, _round
-from favla.models.pallas_common import pow2
+from favla.models.pallas_common import pow2, triton_params
 
 MODES = ("full", "full_atomic", "no_barrier", "barriers", "barriers_atomic")
 
@@ -94,7 +94,7 @@ def _barrier(cnt_ref, target, *, sync: bool, spin_cap: int, atomic_spin: bool):
             return plgpu.atomic_add(cnt_ref, pl.ds(0, 1), one * 0)
         return plgpu.load(cnt_ref.at[pl.ds(0, 1)], volatile=True)
 
-    target = jnp.float32(target) if isinstance(target, int) else target.astype(jnp.float32)
+    target = jnp.asarray(target, jnp.float32)
     seen, _ = jax.lax.while_loop(lambda c: (c[0][0] < target) & (c[1] < spin_cap), lambda c: (read(c), c[1] + 1),
                                  (first, 0))
     if not atomic_spin:
@@ -123,9 +123,10 @@ def _kernel(x_in, wqkv_ref, wo_ref, wgu_ref, wd_ref, cnt_in, x_ref, qkv_ref, h_r
     atomic_spin = cfg.mode.endswith("_atomic")
 
     def tiles(n_tiles: int, body):
+        if not work:
+            return
         mine = jnp.maximum((n_tiles - pid + programs - 1) // programs, 0)
-        if work:
-            jax.lax.fori_loop(0, mine, lambda i, c: (body(pl.multiple_of((pid + i * programs) * bn, bn)), c)[1], 0)
+        jax.lax.fori_loop(0, mine, lambda i, c: (body(pl.multiple_of((pid + i * programs) * bn, bn)), c)[1], 0)
 
     def products(act_ref, w_ref, l, k_len: int, cols):
         """``act[:, :k_len] @ w[l][:, c : c + bn]`` for each column offset ``c``, float32."""
@@ -206,11 +207,7 @@ def persistent_chain(
 
     def call(interp: bool, *args):
         kernel = functools.partial(_kernel, cfg=cfg, attn_cols=a, sync=not interp, spin_cap=spin_cap)
-        extra = {}
-        if not interp:
-            from jax.experimental.pallas import triton as plgpu
-
-            extra["compiler_params"] = plgpu.CompilerParams(num_warps=cfg.num_warps, num_stages=cfg.num_stages)
+        extra = {} if interp else {"compiler_params": triton_params(cfg.num_warps, cfg.num_stages)}
         outs = pl.pallas_call(kernel, grid=(1 if interp else _programs(cfg),), out_shape=out_shape,
                               input_output_aliases={0: 0, 5: 3}, interpret=interp, name="favla_persistent_chain",
                               **extra)(*args)
@@ -247,13 +244,13 @@ def chain_inputs(m: int, d: int, q: int, a: int, f: int, depth: int, dtype, seed
 def chain_variants(inp: dict[str, Any], configs, interpret: bool | None) -> dict[str, tuple]:
     """name -> (run(x, args) -> x, config dict, args) for ``bench.kernels.sweep``: XLA's chain, then the persistent
     kernel at each config (its barrier counters are checked by :func:`check_counters`)."""
-    out = {"xla": (lambda x, a: xla_chain(x, a["layers"]), {}, {"layers": [dict(lp) for lp in inp["layers"]]})}
+    out = {"xla": (lambda x, a: xla_chain(x, a["layers"]), {}, {"layers": inp["layers"]})}
     for c in configs:
         def kern(x, a, c=c):
             s = a["stacked"]
             return persistent_chain(x, s["qkv"], s["out"], s["gate_up"], s["down"], cfg=c, interpret=interpret)[0]
 
-        out[f"persistent {c}"] = (kern, {"persistent": str(c)}, {"stacked": dict(inp["stacked"])})
+        out[f"persistent {c}"] = (kern, {"persistent": str(c)}, {"stacked": inp["stacked"]})
     return out
 
 

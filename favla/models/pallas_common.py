@@ -28,7 +28,7 @@ def pallas_run(kernel: Callable, operands: Sequence[jax.Array], *, grid: tuple[i
     elsewhere when the caller is lowered."""
 
     def call(interp: bool, *args):
-        extra = {} if interp else {"compiler_params": _triton_params(num_warps, num_stages)}
+        extra = {} if interp else {"compiler_params": triton_params(num_warps, num_stages)}
         return pl.pallas_call(kernel, grid=grid, in_specs=in_specs, out_specs=out_specs, out_shape=out_shape,
                               interpret=interp, name=name, **extra)(*args)
 
@@ -38,7 +38,8 @@ def pallas_run(kernel: Callable, operands: Sequence[jax.Array], *, grid: tuple[i
     return call(interpret, *operands)
 
 
-def _triton_params(num_warps: int, num_stages: int):
+def triton_params(num_warps: int, num_stages: int):
+    """Triton's compiler params for ``pallas_call`` (CUDA only)."""
     from jax.experimental.pallas import triton as plgpu  # imported on use: the module needs jaxlib's Triton bindings
 
     return plgpu.CompilerParams(num_warps=num_warps, num_stages=num_stages)
