@@ -77,8 +77,16 @@ def test_products_and_layer_sweeps_check_the_expert_kernels_against_xla(tmp_path
         assert "error" not in r and r["max_abs_diff_vs_xla"] < 1e-4 and r["xla_abs_max"] > 0.1, r
         if r["variant"] != "xla" and r["kernel"] != "layer":
             assert r["max_abs_diff_vs_interpreter"] == 0.0  # on the CPU both are the interpreter
-    # the interpreter is slower than XLA's ops on the CPU: every product stays XLA's, so no kernel overrides
-    assert "products_model_overrides" not in res["best"]
+    # the winners follow the measured times (which side wins on the CPU is timing, so not asserted): a product
+    # names its kernel's tile only where that beat XLA's ops, and the overrides appear only if one did
+    won = {}
+    for kind, tile in fits.items():
+        kern, xla = rows[(kind, f"pallas {tile}")]["us_per_call"], rows[(kind, "xla")]["us_per_call"]
+        won[kind] = tile if kern < xla else "xla"
+        assert res["best"]["products"][kind]["tile"] == won[kind] if "products" in res["best"] else won[kind] == "xla"
+    assert res["best"].get("products_model_overrides") == (
+        ["expert_matmul=pallas"] + [f"expert_{k}_tile={v}" for k, v in won.items()]
+        if any(v != "xla" for v in won.values()) else None)
     with pytest.raises(SystemExit):
         bk.main(["--products", "mlp=16:16:32:1:4:3", "--out", str(out)])
     for bad in ("16:16:32:1:4:3", "xla///"):
