@@ -39,7 +39,7 @@ from jax.experimental import pallas as pl
 from jaxtyping import Array, Float
 
 from favla.models.expert_kernels import _gelu_tanh, _round
-from favla.models.pallas_common import pow2, triton_params
+from favla.models.pallas_common import grid_barrier, pow2, triton_params
 
 MODES = ("full", "full_atomic", "no_barrier", "barriers", "barriers_atomic")
 
@@ -72,43 +72,6 @@ class PersistentConfig:
 
     def __str__(self) -> str:
         return f"{self.block_n}:{self.block_k}:{self.num_warps}:{self.num_stages}:{self.programs}:{self.mode}"
-
-
-def _barrier(cnt_ref, target, *, sync: bool, spin_cap: int, atomic_spin: bool):
-    """Wait until ``target`` arrivals: the grid-wide barrier (``cnt_ref[0]`` arrivals, ``cnt_ref[1]`` timeouts).
-    The counters are float32 (exact to 2**24 arrivals): Pallas' Triton lowering of ``atomic_add`` on an integer
-    block emits a float add (it tests the block's type, not its element type, for an integer; jax 0.10.2), which the
-    interpreter's integer add would hide.
-
-    The spin reads the counter with volatile loads (``atomic_spin``: with atomics, every read a read-modify-write
-    on the one contended word); one acquire-release atomic after it orders the later loads."""
-    from jax.experimental.pallas import triton as plgpu
-
-    if sync:
-        plgpu.debug_barrier()  # every thread's stores of this program done before its arrival is published
-    one = jnp.ones((1,), jnp.float32)
-    first = plgpu.atomic_add(cnt_ref, pl.ds(0, 1), one) + 1
-
-    def read(_):
-        if atomic_spin:
-            return plgpu.atomic_add(cnt_ref, pl.ds(0, 1), one * 0)
-        return plgpu.load(cnt_ref.at[pl.ds(0, 1)], volatile=True)
-
-    target = jnp.asarray(target, jnp.float32)
-    seen, _ = jax.lax.while_loop(lambda c: (c[0][0] < target) & (c[1] < spin_cap), lambda c: (read(c), c[1] + 1),
-                                 (first, 0))
-    if not atomic_spin:
-        # the acquire, after the spin: its operand depends on the spin's result. The timeout check below reads that
-        # result too: a loop of pure (volatile) loads whose result nothing uses is dead code to JAX, which removed
-        # it in the first version (found in the Triton IR on the CPU, tests/test_bench_persistent.py)
-        plgpu.atomic_add(cnt_ref, pl.ds(0, 1), seen * 0)
-
-    @pl.when(seen[0] < target)
-    def _():
-        plgpu.atomic_add(cnt_ref, pl.ds(1, 1), one)
-
-    if sync:
-        plgpu.debug_barrier()
 
 
 def _kernel(x_in, wqkv_ref, wo_ref, wgu_ref, wd_ref, cnt_in, x_ref, qkv_ref, h_ref, cnt_ref, *, cfg: PersistentConfig,
@@ -163,7 +126,7 @@ def _kernel(x_in, wqkv_ref, wo_ref, wgu_ref, wd_ref, cnt_in, x_ref, qkv_ref, h_r
             tiles(n_cols // bn, body)
             arrivals = arrivals + programs
             if wait:
-                _barrier(cnt_ref, arrivals, sync=sync, spin_cap=spin_cap, atomic_spin=atomic_spin)
+                grid_barrier(cnt_ref, arrivals, sync=sync, spin_cap=spin_cap, atomic_spin=atomic_spin)
         return arrivals
 
     jax.lax.fori_loop(0, depth, layer, 0)

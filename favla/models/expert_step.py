@@ -1,0 +1,417 @@
+"""The action expert at a later Euler step of ``denoise``, every layer, as ONE persistent Pallas (Triton) kernel.
+
+Why: at batch 1 a later Euler step is 32 action tokens against ~33 MB of expert weights per layer, so it is bound by
+streaming the weights (floor ~13 us per layer-step on an H100). XLA runs a layer-step as ~21 kernels of 1.5-10 us
+(session 27: 11.2 ms per ``denoise`` call against a 2.75 ms floor), and per-product kernels did not help (session 28,
+:mod:`expert_kernels`): the launches and their ramp-up and tail are the cost, not the math. Here one launch runs all
+layers: ``programs`` resident programs (one per SM) deal each phase's work out round robin and meet at a grid-wide
+barrier (:func:`pallas_common.grid_barrier`) after each phase, so the activations move through L2 between phases and
+no kernel boundary remains. Phases per layer, with ``x`` the action tokens' residual stream ``[b t, D]``:
+
+1. ``qkv``: the merged Q/K/V product, RMSNorm folded in (below), RoPE on the query and key heads, the query scale;
+   a tile is ``block_n`` columns of both halves of a rotated head, or ``block_n`` value columns;
+2. attention over ``[cached keys ; the action tokens' own keys]`` (every action token sees the cache's valid keys
+   and all action tokens, as after the first Euler step): one item per (batch row, query head, key split), flash
+   attention's online softmax over ``attn_block_k``-key blocks; 3. (``attn_splits`` > 1) the splits' merge;
+4. ``out``: ``x += o W_o``, ``block_n`` columns per tile;
+5. (with the force adapter) ``x' = x + softmax(norm(x) qk) vo`` from ``force.adapter_precompute``'s folded
+   projections: each tile forms all heads' logits and writes its columns of ``x'`` into the other half of a
+   ping-pong buffer (the logits read whole rows of ``x``, which other tiles would be overwriting);
+6. ``gate``: the merged GeGLU product, ``gelu_tanh(gate) * up``; 7. ``down``: ``x += h W_down``.
+
+RMSNorm before a product is folded into it: ``norm(x) W = diag(r) x (diag(1 + g) W)`` with ``r`` the rows'
+``rsqrt(mean(x^2) + eps)``, so ``(1 + g)`` goes into the weight's rows once (:func:`stack_weights`, and per call
+the adapter's query norm into ``qk``: :func:`adapter_operands`) and each tile scales its float32 sums by ``r``, which
+it computes from the rows it reads anyway. The same function as ``transformer.forward``'s layers with the fused
+layout up to rounding: the layers round the normed rows to ``x``'s dtype before the product, the kernel rounds the
+folded weight; every product's output, the rotated heads, the probabilities, the GeGLU hidden and each residual
+add are rounded to ``x``'s dtype as the layers round them. Float32: equal to ~1e-6.
+
+As the other kernels, it is Triton when lowered for CUDA and Pallas' interpreter elsewhere (:mod:`pallas_common`);
+interpreted, one program does every tile and the barriers open at once. ``ModelConfig.expert_step = "pallas"``
+runs it in ``denoise``; its block sizes: :class:`StepKernel`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any, Sequence
+
+import jax
+import jax.numpy as jnp
+from jax.experimental import pallas as pl
+from jaxtyping import Array, Float
+
+from favla.models.cached_attention import BIG_NEG
+from favla.models.expert_kernels import _gelu_tanh, _round
+from favla.models.pallas_common import grid_barrier, pow2, triton_params
+
+F32 = jnp.float32
+WEIGHTS = ("qkv", "out", "gate_up", "down")
+"""The stacked weights :func:`stack_weights` makes: ``[depth, D, (N + 2K) H]``, ``[depth, N H, D]``,
+``[depth, D, 2F]``, ``[depth, F, D]``."""
+
+
+@dataclasses.dataclass(frozen=True)
+class StepKernel:
+    """How the kernel cuts its work: ``block_n`` output columns per product tile and ``block_k`` of the contraction
+    per pipelined step; ``attn_block_k`` keys per attention step and the cached keys split over ``attn_splits``
+    items per (batch row, head); Triton's ``num_warps`` / ``num_stages``; ``programs`` resident programs (0: one
+    per SM). Written ``BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS``."""
+
+    block_n: int = 16
+    block_k: int = 128
+    attn_block_k: int = 32
+    attn_splits: int = 16
+    num_warps: int = 4
+    num_stages: int = 3
+    programs: int = 0
+
+    @classmethod
+    def parse(cls, spec: str) -> "StepKernel":
+        """``""`` -> the defaults; ``"BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS"`` -> a StepKernel."""
+        if not spec:
+            return cls()
+        parts = spec.split(":")
+        if len(parts) != 7 or not all(p.isdigit() for p in parts):
+            raise ValueError(f"step kernel {spec!r}: expected BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS (seven "
+                             "integers, PROGRAMS 0 = one per SM)")
+        k = cls(*map(int, parts))
+        bad = [n for n in ("block_n", "block_k", "attn_block_k") if not pow2(getattr(k, n))]
+        bad += [n for n in ("attn_splits", "num_stages") if getattr(k, n) < 1]
+        bad += [] if pow2(k.num_warps, 1) else ["num_warps"]
+        if bad:
+            raise ValueError(f"step kernel {spec!r}: {', '.join(bad)} out of range (block sizes powers of two "
+                             ">= 16, warps a power of two, splits and stages >= 1)")
+        return k
+
+    def __str__(self) -> str:
+        return ":".join(str(getattr(self, f.name)) for f in dataclasses.fields(self))
+
+
+@dataclasses.dataclass(frozen=True)
+class _Dims:
+    batch: int
+    num_heads: int
+    num_kv_heads: int
+    head_dim: int
+    force_tokens: int  # per head of the adapter's folded logits; 0 = no adapter
+    splits: int  # attention key splits actually used (<= the cached key blocks)
+
+
+# ---------------------------------------------------------------------------------------------------- operands
+def stack_weights(layers: Sequence[dict[str, Any]]) -> dict[str, Array]:
+    """The expert's per-layer weights in the fused layout (``transformer.fuse_layer``, LoRA merged) stacked over
+    depth (:data:`WEIGHTS`), each RMSNorm's ``1 + scale`` folded into the rows of the product after it (float32
+    product, stored in the weight's dtype). Made once by ``model.prepare_inference_params``."""
+
+    def fold(w, scale):
+        return (w.astype(F32) * (1.0 + scale.astype(F32))[:, None]).astype(w.dtype)
+
+    return {
+        "qkv": jnp.stack([fold(lp["attn"]["qkv"]["w"], lp["pre_attention_norm"]["scale"]) for lp in layers]),
+        "out": jnp.stack([lp["attn"]["out"]["w"] for lp in layers]),
+        "gate_up": jnp.stack([fold(lp["mlp"]["gate_up"]["w"], lp["pre_ffw_norm"]["scale"]) for lp in layers]),
+        "down": jnp.stack([lp["mlp"]["linear"]["w"] for lp in layers]),
+    }
+
+
+def adapter_operands(query_scales: Sequence[Array], pre: Sequence[dict[str, Array]], gate: Array | None
+                     ) -> tuple[Array, Array]:
+    """The force adapter's per-call operands: ``qk`` ``[b, depth, D, M]`` with each layer's query-norm gain folded
+    into its rows, and ``vo`` ``[b, depth, M, D]`` times the layer's gate (0 where a layer has no adapter), from
+    ``force.adapter_precompute``'s ``qk`` ``[b, D, M]`` / ``vo`` ``[b, M, D]`` per layer."""
+    qk = jnp.stack([(p["qk"].astype(F32) * (1.0 + s.astype(F32))[None, :, None]).astype(p["qk"].dtype)
+                    for s, p in zip(query_scales, pre)], axis=1)
+    vo = jnp.stack([p["vo"] for p in pre], axis=1)
+    if gate is not None:
+        vo = vo * gate.astype(vo.dtype)[None, :, None, None]
+    return qk, vo
+
+
+# ------------------------------------------------------------------------------------------------------ kernel
+def _kernel(*refs, cfg: StepKernel, dims: _Dims, sync: bool, spin_cap: int):
+    adapter = dims.force_tokens > 0
+    n_in = 11 + 2 * adapter
+    x_in, wqkv, wo, wgu, wd, kc, vc, bias, cos, sin, cnt_in = refs[:11]
+    qk, vo = refs[11:n_in] if adapter else (None, None)
+    x_ref, qkv_ref, acc_ref, ml_ref, o_ref, h_ref, cnt_ref = refs[n_in:]
+    del x_in, cnt_in  # aliased to x_ref / cnt_ref
+    depth, d, _ = wqkv.shape
+    f, nh = wd.shape[1], wo.shape[1]
+    m, dt = x_ref.shape[1], x_ref.dtype
+    b, n, kvh, hd = dims.batch, dims.num_heads, dims.num_kv_heads, dims.head_dim
+    t, half, group, splits = m // b, hd // 2, n // kvh, dims.splits
+    bn, bk, abk = cfg.block_n, cfg.block_k, cfg.attn_block_k
+    chunks = kc.shape[2] // abk
+    pair_tiles = (n + kvh) * (half // bn)  # rotated heads: block_n columns of each half per tile
+    qkv_tiles = pair_tiles + kvh * hd // bn
+    rot_cols = (n + kvh) * hd
+    pid, programs = pl.program_id(0), pl.num_programs(0)
+    everyone = pl.ds(0, m)
+
+    def div(a, k: int):
+        """``(a // k, a % k)`` of a non-negative index. Not jnp's ``%``: its guard against a zero divisor (a
+        ``where`` on the divisor) lowers to an i1 operand of Triton's ``rem`` (jax 0.10.2), which fails."""
+        return (a, 0) if k == 1 else (jax.lax.div(a, k), jax.lax.rem(a, k))
+
+    def tiles(count: int, body):
+        mine = jnp.maximum((count - pid + programs - 1) // programs, 0)
+        jax.lax.fori_loop(0, mine, lambda i, c: (body(pid + i * programs), c)[1], 0)
+
+    def cols(c, width):  # multiple_of hints traced offsets only: on a constant Triton's lowering fails
+        return pl.ds(c if isinstance(c, int) else pl.multiple_of(c, width), width)
+
+    def matmul(load_a, k_len: int, loads, rows: int, width: int = bn):
+        """``a @ w_i`` (float32) for each weight tile loader, over the contraction in ``block_k`` steps."""
+        def body(i, accs):
+            k0 = pl.multiple_of(i * bk, bk)
+            a = load_a(k0)
+            return tuple(acc + jnp.dot(a, ld(k0), preferred_element_type=F32) for acc, ld in zip(accs, loads))
+
+        return jax.lax.fori_loop(0, k_len // bk, body, tuple(jnp.zeros((rows, width), F32) for _ in loads))
+
+    def inv_rms(buf, rows, count: int):
+        """RMSNorm's ``rsqrt(mean(x^2) + 1e-6)`` of ``count`` rows of ``x_ref[buf]``, ``[count, 1]``."""
+        def body(i, acc):
+            v = x_ref[buf, rows, pl.ds(pl.multiple_of(i * bk, bk), bk)].astype(F32)
+            return acc + jnp.sum(v * v, axis=1)
+
+        ss = jax.lax.fori_loop(0, d // bk, body, jnp.zeros((count,), F32))
+        return jax.lax.rsqrt(ss / d + 1e-6)[:, None]
+
+    def add_residual(dst, src, rows, cs, upd):
+        x_ref[dst, rows, cs] = (x_ref[src, rows, cs].astype(F32) + _round(upd, dt)).astype(dt)
+
+    def layer(l, arrivals):
+        cur = div(l, 2)[1] if adapter else 0  # the adapter writes the other buffer; later phases read that one
+        nxt = 1 - cur if adapter else 0
+
+        def x_rows(buf):
+            return lambda k0: x_ref[buf, :, pl.ds(k0, bk)]
+
+        def w_cols(w_ref, c):
+            return lambda k0: w_ref[l, pl.ds(k0, bk), pl.ds(c, bn)]
+
+        def qkv_tile(i):
+            r = inv_rms(cur, everyone, m)
+
+            @pl.when(i < pair_tiles)
+            def _():
+                head, j = div(i, half // bn)
+                c = pl.multiple_of(head * hd + j * bn, bn)
+                a1, a2 = matmul(x_rows(cur), d, (w_cols(wqkv, c), w_cols(wqkv, c + half)), m)
+                a1, a2 = _round(a1 * r, dt), _round(a2 * r, dt)
+                cs = cols(j * bn, bn)
+                co, si = cos[:, cs], sin[:, cs]
+                # q *= head_dim**-0.5 in x's dtype after RoPE, as the layer does; a float32 factor, not a bf16
+                # scalar times a bf16 tile, which Triton got wrong (expert_kernels._qkv_kernel, session 28)
+                scale = 1.0 + (head < n).astype(F32) * (hd**-0.5 - 1.0)
+                qkv_ref[:, cols(c, bn)] = (_round(a1 * co - a2 * si, dt) * scale).astype(dt)
+                qkv_ref[:, cols(c + half, bn)] = (_round(a2 * co + a1 * si, dt) * scale).astype(dt)
+
+            @pl.when(i >= pair_tiles)
+            def _():
+                c = pl.multiple_of(rot_cols + (i - pair_tiles) * bn, bn)
+                (a,) = matmul(x_rows(cur), d, (w_cols(wqkv, c),), m)
+                qkv_ref[:, cols(c, bn)] = (a * r).astype(dt)
+
+        def attn_item(w):
+            rest, sp = div(w, splits)
+            bi, head = div(rest, n)
+            kh = div(head, group)[0]
+            rows = cols(bi * t, t)
+            q = qkv_ref[rows, cols(head * hd, hd)]
+
+            def update(carry, k, v, key_bias):
+                mx, den, acc = carry
+                s = jax.lax.dot_general(q, k, (((1,), (1,)), ((), ())), preferred_element_type=F32) + key_bias[None]
+                mx_new = jnp.maximum(mx, jnp.max(s, axis=1))
+                alpha = jnp.exp(mx - mx_new)
+                p = jnp.exp(s - mx_new[:, None])
+                den = alpha * den + jnp.sum(p, axis=1)
+                acc = alpha[:, None] * acc + jnp.dot(p.astype(dt), v, preferred_element_type=F32)
+                return mx_new, den, acc
+
+            carry = (jnp.full((t,), BIG_NEG, F32), jnp.zeros((t,), F32), jnp.zeros((t, hd), F32))
+            # the action tokens' own keys belong to split 0 (masked for the others): every query sees at least
+            # itself there, and a split whose cached keys are all masked gets weight 0 in the merge
+            own = jnp.zeros((t,), F32) + (sp != 0).astype(F32) * BIG_NEG
+            carry = update(carry, qkv_ref[rows, cols((n + kh) * hd, hd)], qkv_ref[rows, cols((n + kvh + kh) * hd, hd)],
+                           own)
+
+            def block(i, carry):
+                ks = cols(i * abk, abk)
+                return update(carry, kc[l, bi, ks, kh, :], vc[l, bi, ks, kh, :], bias[bi, ks])
+
+            mx, den, acc = jax.lax.fori_loop(sp * chunks // splits, (sp + 1) * chunks // splits, block, carry)
+            if splits == 1:
+                o_ref[rows, cols(head * hd, hd)] = (acc / den[:, None]).astype(dt)
+            else:
+                acc_ref[bi, head, sp] = acc
+                ml_ref[bi, head, sp, 0] = mx
+                ml_ref[bi, head, sp, 1] = den
+
+        def merge_item(w):
+            bi, head = div(w, n)
+            top = jax.lax.fori_loop(0, splits, lambda s, a: jnp.maximum(a, ml_ref[bi, head, s, 0]),
+                                    jnp.full((t,), BIG_NEG, F32))
+
+            def body(s, c):
+                wgt = jnp.exp(ml_ref[bi, head, s, 0] - top)
+                return c[0] + wgt[:, None] * acc_ref[bi, head, s], c[1] + wgt * ml_ref[bi, head, s, 1]
+
+            num, den = jax.lax.fori_loop(0, splits, body, (jnp.zeros((t, hd), F32), jnp.zeros((t,), F32)))
+            o_ref[cols(bi * t, t), cols(head * hd, hd)] = (num / den[:, None]).astype(dt)
+
+        def out_tile(i):
+            c = pl.multiple_of(i * bn, bn)
+            (a,) = matmul(lambda k0: o_ref[:, pl.ds(k0, bk)], nh, (w_cols(wo, c),), m)
+            add_residual(cur, cur, everyone, cols(c, bn), a)
+
+        def adapter_tile(i):
+            c = pl.multiple_of(i * bn, bn)
+            mm = qk.shape[3]
+            for bi in range(b):  # each batch row has its own force tokens, so its own qk / vo
+                rows = cols(bi * t, t)
+                r = inv_rms(cur, rows, t)
+                (lg,) = matmul(lambda k0: x_ref[cur, rows, pl.ds(k0, bk)], d,
+                               (lambda k0: qk[bi, l, pl.ds(k0, bk), :],), t, width=mm)
+                z = (lg * r).reshape(t, n, dims.force_tokens)
+                p = jnp.exp(z - jnp.max(z, axis=2, keepdims=True))
+                p = (p / jnp.sum(p, axis=2, keepdims=True)).reshape(t, mm).astype(dt)
+                upd = jnp.dot(p, vo[bi, l, :, cols(c, bn)], preferred_element_type=F32)
+                add_residual(nxt, cur, rows, cols(c, bn), upd)
+
+        def gate_tile(i):
+            c = pl.multiple_of(i * bn, bn)
+            r = inv_rms(nxt, everyone, m)
+            g, u = matmul(x_rows(nxt), d, (w_cols(wgu, c), w_cols(wgu, c + f)), m)
+            h_ref[:, cols(c, bn)] = (_round(_gelu_tanh(_round(g * r, dt)), dt) * _round(u * r, dt)).astype(dt)
+
+        def down_tile(i):
+            c = pl.multiple_of(i * bn, bn)
+            (a,) = matmul(lambda k0: h_ref[:, pl.ds(k0, bk)], f, (w_cols(wd, c),), m)
+            add_residual(nxt, nxt, everyone, cols(c, bn), a)
+
+        phases = [(qkv_tiles, qkv_tile), (b * n * splits, attn_item)]
+        phases += [(b * n, merge_item)] if splits > 1 else []
+        phases += [(d // bn, out_tile)] + ([(d // bn, adapter_tile)] if adapter else [])
+        phases += [(f // bn, gate_tile), (d // bn, down_tile)]
+        for count, body in phases:
+            tiles(count, body)
+            arrivals = arrivals + programs
+            grid_barrier(cnt_ref, arrivals, sync=sync, spin_cap=spin_cap, atomic_spin=False)
+        return arrivals
+
+    jax.lax.fori_loop(0, depth, layer, 0)
+
+
+def phases_per_layer(splits: int, adapter: bool) -> int:
+    """Grid barriers per layer: qkv, attention, [merge], out, [adapter], gate, down."""
+    return 5 + (splits > 1) + adapter
+
+
+def splits_used(kernel: StepKernel, cache_len: int) -> int:
+    """The attention's key splits: ``attn_splits``, at most one per cached key block."""
+    return max(1, min(kernel.attn_splits, cache_len // kernel.attn_block_k))
+
+
+def supported(rows: int, width: int, mlp_dim: int, num_heads: int, num_kv_heads: int, head_dim: int,
+              cache_len: int, force_tokens: int, kernel: StepKernel) -> bool:
+    """Whether the kernel takes these shapes (else ``denoise`` keeps XLA's layers): every product divides into
+    ``block_n`` columns and ``block_k`` contraction steps, the cached keys into ``attn_block_k`` blocks, and Triton's
+    powers of two hold (tokens per batch row ``rows``, the head size, the adapter's heads x force tokens)."""
+    bn, bk = kernel.block_n, kernel.block_k
+    m = num_heads * force_tokens
+    return (pow2(rows) and pow2(head_dim) and num_heads % num_kv_heads == 0 and (head_dim // 2) % bn == 0
+            and width % bn == 0 and mlp_dim % bn == 0 and width % bk == 0 and mlp_dim % bk == 0
+            and (num_heads * head_dim) % bk == 0 and cache_len % kernel.attn_block_k == 0 and cache_len > 0
+            and (force_tokens == 0 or (pow2(m) and pow2(force_tokens, 1))))
+
+
+def _programs(kernel: StepKernel) -> int:
+    if kernel.programs:
+        return kernel.programs
+    return int(getattr(jax.devices()[0], "core_count", 0) or 132)
+
+
+@functools.partial(jax.jit, static_argnames=("num_heads", "kernel", "interpret", "spin_cap"))
+def expert_step(
+    x: Float[Array, "b t d"],
+    weights: dict[str, Array],
+    k_cache: Float[Array, "depth b s kv h"],
+    v_cache: Float[Array, "depth b s kv h"],
+    key_bias: Float[Array, "b s"],
+    cos: Float[Array, "bt half"],
+    sin: Float[Array, "bt half"],
+    qk: Float[Array, "b depth d m"] | None = None,
+    vo: Float[Array, "b depth m d"] | None = None,
+    *,
+    num_heads: int,
+    kernel: StepKernel = StepKernel(),
+    interpret: bool | None = None,
+    spin_cap: int = 1_000_000,
+) -> tuple[Float[Array, "b t d"], Array]:
+    """Every expert layer on the action tokens ``x`` in one launch -> (``x`` after the last layer, before the
+    final norm; ``[arrivals, timeouts]`` of the grid barriers, int32).
+
+    ``weights``: :func:`stack_weights`; ``k_cache`` / ``v_cache``: the cached keys (prefix and context tokens, RoPE'd)
+    every action token sees where ``key_bias`` is 0 (:data:`BIG_NEG` where masked); ``cos`` / ``sin``: RoPE at the
+    action tokens' positions, rows ``b t``; ``qk`` / ``vo``: :func:`adapter_operands` (None: no force adapter).
+    ``interpret=None``: Triton when lowered for CUDA, else Pallas' interpreter with one program. A broken barrier
+    shows as timeouts > 0 (a spin gave up after ``spin_cap`` reads) and arrivals below
+    ``programs x phases_per_layer x depth``."""
+    b, t, d = x.shape
+    depth, _, s, kvh, hd = k_cache.shape
+    f = weights["down"].shape[1]
+    want = {"qkv": (depth, d, (num_heads + 2 * kvh) * hd), "out": (depth, num_heads * hd, d),
+            "gate_up": (depth, d, 2 * f), "down": (depth, f, d)}
+    shapes = {f"weights[{k!r}]": (weights[k].shape, want[k]) for k in WEIGHTS}
+    shapes.update({"k_cache": (k_cache.shape, (depth, b, s, kvh, hd)), "v_cache": (v_cache.shape, k_cache.shape),
+                   "key_bias": (key_bias.shape, (b, s)), "cos": (cos.shape, (b * t, hd // 2)),
+                   "sin": (sin.shape, (b * t, hd // 2))})
+    if (qk is None) != (vo is None):
+        raise ValueError("expert_step: qk and vo go together (both None: no force adapter)")
+    nf = 0
+    if qk is not None:
+        mm = qk.shape[-1]
+        nf = mm // num_heads
+        shapes.update({"qk": (qk.shape, (b, depth, d, mm)), "vo": (vo.shape, (b, depth, mm, d))})
+    bad = [f"{k} {tuple(g)} (expected {tuple(w)})" for k, (g, w) in shapes.items() if tuple(g) != tuple(w)]
+    if bad or num_heads % kvh or (qk is not None and qk.shape[-1] % num_heads):
+        raise ValueError(f"expert_step: {'; '.join(bad) or f'{num_heads} heads over {kvh} kv heads / qk columns'}")
+    if not supported(t, d, f, num_heads, kvh, hd, s, nf, kernel):
+        raise ValueError(f"expert_step: t={t}, width={d}, mlp={f}, heads {num_heads}x{hd}, {s} cached keys, {nf} "
+                         f"force tokens per head do not fit kernel {kernel} (BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS): "
+                         "need powers of two for t, the head size and heads x force tokens, half a head and the "
+                         "width / mlp a multiple of BN, width / mlp / heads x head size of BK, the keys of ABK")
+    splits = splits_used(kernel, s)
+    dims = _Dims(b, num_heads, kvh, hd, nf, splits)
+    m, dt = b * t, x.dtype
+    out_shape = (jax.ShapeDtypeStruct((2, m, d), dt), jax.ShapeDtypeStruct((m, want["qkv"][2]), dt),
+                 jax.ShapeDtypeStruct((b, num_heads, splits, t, hd), F32),
+                 jax.ShapeDtypeStruct((b, num_heads, splits, 2, t), F32),
+                 jax.ShapeDtypeStruct((m, num_heads * hd), dt), jax.ShapeDtypeStruct((m, f), dt),
+                 jax.ShapeDtypeStruct((2,), F32))
+    xs = jnp.zeros((2, m, d), dt).at[0].set(x.reshape(m, d))
+    operands = [xs, *(weights[k].astype(dt) for k in WEIGHTS), k_cache.astype(dt), v_cache.astype(dt),
+                key_bias.astype(F32), cos.astype(F32), sin.astype(F32), jnp.zeros((2,), F32)]
+    if qk is not None:
+        operands += [qk.astype(dt), vo.astype(dt)]
+
+    def call(interp: bool, *args):
+        body = functools.partial(_kernel, cfg=kernel, dims=dims, sync=not interp, spin_cap=spin_cap)
+        extra = {} if interp else {"compiler_params": triton_params(kernel.num_warps, kernel.num_stages)}
+        outs = pl.pallas_call(body, grid=(1 if interp else _programs(kernel),), out_shape=out_shape,
+                              input_output_aliases={0: 0, 10: 6}, interpret=interp, name="favla_expert_step",
+                              **extra)(*args)
+        return outs[0][depth % 2 if nf else 0], outs[6].astype(jnp.int32)
+
+    if interpret is None:
+        y, cnt = jax.lax.platform_dependent(*operands, cuda=lambda *o: call(False, *o),
+                                            default=lambda *o: call(True, *o))
+    else:
+        y, cnt = call(interpret, *operands)
+    return y.reshape(b, t, d), cnt
