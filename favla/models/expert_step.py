@@ -237,7 +237,7 @@ def _kernel(*refs, cfg: StepKernel, dims: _Dims, sync: bool, spin_cap: int):
             carry = (jnp.full((t,), BIG_NEG, F32), jnp.zeros((t,), F32), jnp.zeros((t, hd), F32))
             # the action tokens' own keys belong to split 0 (masked for the others): every query sees at least
             # itself there, and a split whose cached keys are all masked gets weight 0 in the merge
-            own = jnp.zeros((t,), F32) + (sp != 0).astype(F32) * BIG_NEG
+            own = jnp.zeros((t,), F32) + jnp.asarray(sp != 0, F32) * BIG_NEG
             carry = update(carry, qkv_ref[rows, cols((n + kh) * hd, hd)], qkv_ref[rows, cols((n + kvh + kh) * hd, hd)],
                            own)
 
