@@ -75,6 +75,11 @@
 #   s29_persist favla.bench.kernels' persistent chain (the expert's four products over every layer as one kernel
 #               with grid-wide barriers, favla.bench.persistent) against XLA's chain, profiled (~1.5 min), then
 #               s28_pad (~3.5 min)
+#   s30_step    favla.bench.kernels: the persistent chain (full / no_barrier / barriers: streaming against the
+#               barriers' cost) and the whole later Euler step as favla.models.expert_step's persistent kernel
+#               against XLA's layers, counters checked, profiled (~3 min); then bench.model b1 prefill_cublas/xla
+#               with and without expert_step=pallas (~4 min). STEP_ONLY=1 skips the model; STEP_CONFIGS,
+#               PERSIST_CONFIGS, STEP_MODEL_KERNEL (the model's expert_step_kernel) override the configs
 #   carry       the prelude only (the card's ceilings): the shortest first call that brings warp parts 00 + 01
 #   warp_modes  MJX-Warp (XLA-captured graphs) on all four tasks, then usb under Warp's staged graphs (needs the
 #               three .wheels/warp parts and .wheels/sim: two calls, as sim_both)
@@ -268,6 +273,13 @@ print(','.join(b.get('products_model_overrides', [])))" 2>/dev/null); echo "prod
       --out "$OUT/bench_kernels_gpu.json"; echo "kernels exit $?"; date -u +%FT%TZ
     [ -z "${PERSIST_ONLY:-}" ] && bench_model "${PAD_MODEL_S:-230}" --batch-sizes 1 --runs 15 \
       --variants prefill_cublas/xla prefill_cublas/xla@prefill_token_multiple=1 ;;
+  s30_step) timeout "${STEP_S:-240}" python -m favla.bench.kernels --config favla_full --dtype bfloat16 \
+      --kernels persistent step --profile --runs 10 \
+      --persistent ${PERSIST_CONFIGS:-16:128:4:3:0 16:128:4:3:0:no_barrier 16:128:4:3:0:barriers} \
+      --step ${STEP_CONFIGS:-16:128:32:16:4:3:0 16:128:32:1:4:3:0 32:128:32:16:4:3:0} \
+      --out "$OUT/bench_kernels_gpu.json"; echo "kernels exit $?"; date -u +%FT%TZ
+    [ -z "${STEP_ONLY:-}" ] && bench_model "${STEP_MODEL_S:-280}" --batch-sizes 1 --runs 15 \
+      --variants prefill_cublas/xla "prefill_cublas/xla@expert_step=pallas${STEP_MODEL_KERNEL:+,expert_step_kernel=$STEP_MODEL_KERNEL}" ;;
   graphs) bench_model 150 --batch-sizes 1 --compiler-options cuda_graphs ;;
   *) echo "unknown step $step" >&2; exit 2 ;;
 esac

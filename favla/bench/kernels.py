@@ -26,6 +26,10 @@ inside XLA's command buffers; it is the wall time of the program over ``--repeat
 - persistent: the same four products over every layer (no norms, no RoPE) as one persistent kernel with grid-wide
   barriers (:mod:`favla.bench.persistent`) against XLA's ops; configs ``BN:BK:WARPS:STAGES:PROGRAMS[:MODE]``. Each
   config's barrier counters are checked first (arrivals and timeouts); one whose barrier failed is not timed.
+- step: one later Euler step of the action expert, every layer with norms, RoPE, the attention over the cached
+  keys and the force adapter, as :mod:`favla.models.expert_step`'s persistent kernel against the layers in XLA's
+  ops (:mod:`favla.bench.step_kernel`); configs ``BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS``, counters checked as for
+  persistent; times per Euler step.
 
     python -m favla.bench.kernels --kernels products layer --profile --check-interpreter
 
@@ -54,10 +58,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from favla.bench import REPO, git_commit
-from favla.bench import persistent
+from favla.bench import persistent, step_kernel
 from favla.bench.model import time_fn
 from favla.io import write_text_atomic
-from favla.models import adapter_kernel, cached_attention, expert_kernels
+from favla.models import adapter_kernel, cached_attention, expert_kernels, expert_step
 from favla.models import config as mcfg
 from favla.models import force as force_mod
 from favla.models import model
@@ -69,6 +73,9 @@ DEFAULT_ATTENTION = ("64:1:4:2", "64:3:4:2", "64:9:4:2", "64:3:8:2", "64:9:8:2",
 DEFAULT_PERSISTENT = ("16:128:4:3:0", "16:128:4:3:0:no_barrier", "16:128:4:3:0:barriers",
                       "16:128:4:3:0:barriers_atomic", "16:128:4:3:0:full_atomic", "32:128:4:3:0", "16:256:4:3:0",
                       "16:64:4:4:0", "16:128:8:3:0", "16:128:4:5:0", "32:64:4:4:0")
+DEFAULT_STEP = ("16:128:32:16:4:3:0", "16:128:32:8:4:3:0", "16:128:32:1:4:3:0", "16:256:32:16:4:3:0",
+                "16:64:32:16:4:4:0", "32:128:32:16:4:3:0", "16:128:32:16:8:3:0", "16:128:64:8:4:3:0",
+                "16:128:32:16:4:5:0")
 DEFAULT_ADAPTER = ("128:128:4:2", "64:128:4:2", "32:128:4:2", "64:256:4:2", "64:64:4:2", "64:128:8:2",
                    "32:128:2:2", "128:256:8:2")
 
@@ -408,34 +415,59 @@ def _persistent_config(value: str) -> persistent.PersistentConfig:
         raise argparse.ArgumentTypeError(f"--persistent: {e}") from e
 
 
-def persistent_sweep(s: dict[str, int], cfg: mcfg.ModelConfig, dtype, configs, *, runs: int, profile: bool,
-                     interpret: bool | None) -> list[dict[str, Any]]:
-    """The persistent chain at each config against XLA's chain (times per layer). Each config's barrier counters
-    are read first; a config with a timeout or a wrong arrival count is recorded with its counts, not timed (a
-    failed barrier spins to its cap at every wait)."""
-    e = cfg.expert
-    dims = expert_kernels.product_shapes(e)
-    ci = persistent.chain_inputs(s["b"] * s["t"], e.width, dims["qkv"][1], dims["out"][0], dims["down"][0], e.depth,
-                                 dtype)
+def counted_sweep(kind: str, configs, check: Callable, variants: Callable, x0: jax.Array, *, runs: int,
+                  per: int, profile: bool) -> list[dict[str, Any]]:
+    """A persistent kernel at each config against XLA's ops: each config's barrier counters are read first
+    (``check(config)`` -> arrivals / timeouts / expected arrivals); a config with a timeout or a wrong arrival count
+    is recorded with its counts, not timed (a failed barrier spins to its cap at every wait). ``variants(ok
+    configs)``: ``sweep``'s variants."""
     rows, ok = [], []
     for c in configs:
         try:
-            cnt = persistent.check_counters(ci, c, interpret)
+            cnt = check(c)
         except Exception as err:  # Triton rejects the config (shared memory, registers): report it, go on
             cnt = {"error": f"{type(err).__name__}: {str(err)[:300]}"}
         if "error" in cnt or cnt["timeouts"] or cnt["arrivals"] != cnt["expected_arrivals"]:
-            rows.append({"kernel": "persistent", "variant": f"persistent {c}", "persistent": str(c),
+            rows.append({"kernel": kind, "variant": f"{kind} {c}", kind: str(c),
                          "error": cnt.get("error", f"barrier failed: {cnt}"), "counters": cnt})
-            print(f"persistent {c} FAILED {rows[-1]['error']}", flush=True)
+            print(f"{kind} {c} FAILED {rows[-1]['error']}", flush=True)
             continue
         ok.append((c, cnt))
-    timed = sweep("persistent", persistent.chain_variants(ci, [c for c, _ in ok], interpret), ci["x"], repeat=1,
-                  runs=runs, per=e.depth, profile=profile)
-    counts = {f"persistent {c}": cnt for c, cnt in ok}
+    timed = sweep(kind, variants([c for c, _ in ok]), x0, repeat=1, runs=runs, per=per, profile=profile)
+    counts = {f"{kind} {c}": cnt for c, cnt in ok}
     for r in timed:
         if r["variant"] in counts:
             r["counters"] = counts[r["variant"]]
     return timed + rows
+
+
+def persistent_sweep(s: dict[str, int], cfg: mcfg.ModelConfig, dtype, configs, *, runs: int, profile: bool,
+                     interpret: bool | None) -> list[dict[str, Any]]:
+    """The persistent chain at each config against XLA's chain (times per layer)."""
+    e = cfg.expert
+    dims = expert_kernels.product_shapes(e)
+    ci = persistent.chain_inputs(s["b"] * s["t"], e.width, dims["qkv"][1], dims["out"][0], dims["down"][0], e.depth,
+                                 dtype)
+    return counted_sweep("persistent", configs, lambda c: persistent.check_counters(ci, c, interpret),
+                         lambda ok: persistent.chain_variants(ci, ok, interpret), ci["x"], runs=runs, per=e.depth,
+                         profile=profile)
+
+
+def step_sweep(s: dict[str, int], cfg: mcfg.ModelConfig, dtype, configs, *, runs: int, profile: bool,
+               interpret: bool | None) -> list[dict[str, Any]]:
+    """The whole later Euler step (every expert layer) as the persistent kernel at each config against the
+    layers in XLA's ops (times per Euler step)."""
+    si = step_kernel.step_inputs(s, cfg, dtype)
+    return counted_sweep("step", configs, lambda c: step_kernel.check_counters(si, cfg, c, interpret),
+                         lambda ok: step_kernel.step_variants(si, cfg, ok, interpret), si["x"], runs=runs, per=1,
+                         profile=profile)
+
+
+def _step_config(value: str) -> expert_step.StepKernel:
+    try:
+        return expert_step.StepKernel.parse(value)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(f"--step: {e}") from e
 
 
 def sweep(kind: str, variants: dict, x0: jax.Array, *, repeat: int, runs: int, per: int = 1, profile: bool = False,
@@ -517,6 +549,16 @@ def best_overrides(records: list[dict[str, Any]], tol: float = 0.05) -> dict[str
         won = top is not None and (xla is None or t(top) < xla)
         prods[kind] = {"tile": top["tile"] if won else "xla", "us_per_call": t(top) if won else xla,
                        "xla_us_per_call": xla}
+    steps = [r for r in records if r["kernel"] == "step" and "us_per_call" in r]
+    if steps:  # the whole-step kernel: the fastest config within 2% of XLA's scale, if it beats XLA's layers
+        t = lambda r: r.get("busy_us_per_call", r["us_per_call"])  # noqa: E731
+        xla = next((t(r) for r in steps if r["variant"] == "xla"), None)
+        ok = [r for r in steps if r["variant"] != "xla"
+              and r["max_abs_diff_vs_xla"] <= 0.02 * max(r.get("xla_abs_max", 0.0), 1.0)]
+        top = min(ok, key=t, default=None)
+        out["step"] = None if top is None or (xla is not None and t(top) >= xla) else {
+            "variant": top["variant"], "us_per_call": t(top), "xla_us_per_call": xla,
+            "model_overrides": ["expert_step=pallas", f"expert_step_kernel={top['step']}"]}
     if prods and any(v["tile"] != "xla" for v in prods.values()):
         out["products"] = prods
         out["products_model_overrides"] = ["expert_matmul=pallas"] + [f"expert_{k}_tile={v['tile']}"
@@ -562,9 +604,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--persistent", nargs="*", type=_persistent_config, default=None,
                     help=f"persistent-chain configs BN:BK:WARPS:STAGES:PROGRAMS[:MODE] (PROGRAMS 0 = one per SM; "
                          f"MODE {'/'.join(persistent.MODES)}; default {' '.join(DEFAULT_PERSISTENT)})")
-    ap.add_argument("--kernels", nargs="+", choices=("attention", "adapter", "products", "layer", "persistent"),
+    ap.add_argument("--step", nargs="*", type=_step_config, default=None,
+                    help=f"whole-step kernel configs BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS (favla.models.expert_step; "
+                         f"default {' '.join(DEFAULT_STEP)})")
+    ap.add_argument("--kernels", nargs="+",
+                    choices=("attention", "adapter", "products", "layer", "persistent", "step"),
                     default=["attention", "adapter", "products", "layer"],
-                    help="which sweeps to run (persistent only when named)")
+                    help="which sweeps to run (persistent and step only when named)")
     ap.add_argument("--profile", action="store_true",
                     help="products and layer: also each variant's GPU busy time per layer (profiler, no dispatch)")
     ap.add_argument("--check-interpreter", action="store_true",
@@ -613,6 +659,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if "persistent" in a.kernels:
         pcs = a.persistent if a.persistent is not None else [_persistent_config(v) for v in DEFAULT_PERSISTENT]
         records += persistent_sweep(s, cfg, dtype, pcs, runs=a.runs, profile=a.profile, interpret=interpret)
+    if "step" in a.kernels:
+        scs = a.step if a.step is not None else [_step_config(v) for v in DEFAULT_STEP]
+        records += step_sweep(s, cfg, dtype, scs, runs=a.runs, profile=a.profile, interpret=interpret)
     meta = {"config": a.config, "dtype": a.dtype, "shapes": s,
             "device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}",
             "jax_version": jax.__version__, "commit": git_commit(), "repeat": a.repeat, "runs": a.runs,

@@ -37,7 +37,7 @@ import numpy as np
 from favla.bench import REPO, device_memory_stat, git_commit, merge_records, quantile, xla_flags
 from favla.io import write_bytes_atomic
 from favla.models import config as mcfg
-from favla.models import model, packing
+from favla.models import expert_step, model, packing
 from favla.models.testing import make_obs
 from favla.xla_options import DEFAULT_PRESET, PRESETS, preset_arg
 from favla.xla_options import compiler_options as xla_compiler_options
@@ -307,6 +307,9 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
                                    suffix_attention=impl, suffix_attention_splits=splits, adapter_impl=adapter)
         if vover:
             label = label + "@" + ",".join(f"{k}={v}" for k, v in vover.items())
+        if (vcfg.expert_step == "pallas" and not args.raw_params and not args.no_fuse
+                and "expert_step" not in params):  # the step kernel's stacked weights, made once as prepare makes them
+            params = {**params, "expert_step": jax.jit(expert_step.stack_weights)(params["expert"]["layers"])}
         try:
             hlo = None  # write_bytes_atomic creates the directory
             if args.dump_hlo is not None:

@@ -158,6 +158,12 @@ class ModelConfig:
     # XLA's ops). Off by default: on an H200 at favla_full, batch 1, the kernels take denoise 10.63 -> 10.97 ms (qkv,
     # out, down) and 10.89 -> 10.86 (out, down); session 28, experiments/results/gpu_full.md.
     expert_matmul: str = "xla"
+    # denoise, after the first Euler step: every action-expert layer (norms, Q/K/V + RoPE, the attention over the
+    # cached keys, output, force adapter, GeGLU, down) as XLA's ops or as ONE persistent Pallas kernel per Euler step
+    # ("pallas", favla.models.expert_step: resident programs meeting at grid barriers between the phases; needs
+    # prepared params), with its blocks "BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS" ("" = expert_step.StepKernel()).
+    expert_step: str = "xla"
+    expert_step_kernel: str = ""
     expert_qkv_tile: str = ""
     expert_out_tile: str = ""
     expert_gate_tile: str = ""
@@ -201,13 +207,14 @@ class ModelConfig:
             raise ValueError("padded_action_dim must be >= action_dim and state_dim")
         if self.adapter_layers is not None and any(not 0 <= i < self.expert.depth for i in self.adapter_layers):
             raise ValueError(f"adapter_layers: indices must lie in [0, {self.expert.depth})")
-        for name in ("suffix_attention", "adapter_impl", "expert_matmul"):
+        for name in ("suffix_attention", "adapter_impl", "expert_matmul", "expert_step"):
             if getattr(self, name) not in KERNEL_IMPLS:
                 raise ValueError(f"{name}: expected one of {KERNEL_IMPLS}, got {getattr(self, name)!r}")
         for name in ("vision_attention", "prefix_attention", "train_attention"):
             if getattr(self, name) not in ATTENTION_IMPLS:
                 raise ValueError(f"{name}: expected one of {ATTENTION_IMPLS}, got {getattr(self, name)!r}")
         self.expert_tiles  # noqa: B018 -- a malformed tile fails here, naming its field
+        self.expert_step_kernel_spec  # noqa: B018 -- likewise the step kernel's blocks
         if self.suffix_attention_splits < 1:
             raise ValueError(f"suffix_attention_splits: expected >= 1, got {self.suffix_attention_splits}")
         for name in ("suffix_attention_block_k", "adapter_block_d", "suffix_attention_warps", "adapter_warps",
@@ -239,6 +246,16 @@ class ModelConfig:
             except ValueError as e:
                 raise ValueError(f"expert_{kind}_tile: {e}") from None
         return tiles
+
+    @property
+    def expert_step_kernel_spec(self):
+        """``expert_step_kernel`` as an ``expert_step.StepKernel``."""
+        from favla.models import expert_step
+
+        try:
+            return expert_step.StepKernel.parse(self.expert_step_kernel)
+        except ValueError as e:
+            raise ValueError(f"expert_step_kernel: {e}") from None
 
     @property
     def has_variance_head(self) -> bool:

@@ -352,7 +352,7 @@ def expert_step(
     num_heads: int,
     kernel: StepKernel = StepKernel(),
     interpret: bool | None = None,
-    spin_cap: int = 1_000_000,
+    spin_cap: int = 20_000,
 ) -> tuple[Float[Array, "b t d"], Array]:
     """Every expert layer on the action tokens ``x`` in one launch -> (``x`` after the last layer, before the
     final norm; ``[arrivals, timeouts]`` of the grid barriers, int32).

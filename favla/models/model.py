@@ -93,7 +93,7 @@ from jaxtyping import Array, Bool, Float
 
 from favla import types
 from favla.models import force as force_mod
-from favla.models import adapter_kernel, cached_attention, heads, init, lora, packing, transformer as tfm, vision
+from favla.models import adapter_kernel, cached_attention, expert_step, heads, init, lora, packing, transformer as tfm, vision
 from favla.models.config import ModelConfig
 from favla.types import Batch, InputError, Observation, PyTree
 
@@ -206,7 +206,7 @@ def is_prepared(params: PyTree) -> bool:
 # What only one of the two inference entry points reads (top-level keys, or (key, sub-key)); everything else goes
 # to both. ``entry_params`` hands each jitted call only its own part.
 _PREFILL_ONLY = ("vision", "vlm", "variance_head", "forcevla", ("force_proj", "vlm"))
-_DENOISE_ONLY = ("expert", "action_io", "force_adapter", "ta_vla", ("force_proj", "expert"))
+_DENOISE_ONLY = ("expert", "expert_step", "action_io", "force_adapter", "ta_vla", ("force_proj", "expert"))
 ENTRIES = ("prefill", "denoise")
 
 
@@ -243,6 +243,10 @@ def prepare_inference_params(params: PyTree, cfg: ModelConfig, *, fuse: bool = T
     4. ``fuse`` (default): each layer's projections as contiguous ``[in, out]`` matrices with Q/K/V (and the GeGLU
        gate/up) merged into one matmul (``transformer.fuse_layer``, ``vision.fuse_layer``,
        ``force.fuse_adapter_layer``). Exact: a re-layout of the same numbers.
+    5. With ``cfg.expert_step = "pallas"`` (and ``fuse``), also the expert's weights stacked over depth with the
+       RMSNorm gains folded in (``expert_step.stack_weights``), the persistent step kernel's operands: a second copy
+       of the expert's matmul weights (0.6 GB at favla_full, bf16), since the first Euler step keeps the per-layer
+       ones. Without them ``denoise`` stacks them at every call.
     """
     if is_prepared(params):
         return params
@@ -272,6 +276,8 @@ def prepare_inference_params(params: PyTree, cfg: ModelConfig, *, fuse: bool = T
                      "encoder": {**enc, "layers": split(enc["layers"], cfg.vision.depth, vision.fuse_layer)}}
     if cfg.use_force_adapter and len(cfg.adapter_layer_indices) == cfg.expert.depth:
         out["force_adapter"] = split(out["force_adapter"], cfg.expert.depth, force_mod.fuse_adapter_layer)
+    if fuse and cfg.expert_step == "pallas":
+        out["expert_step"] = expert_step.stack_weights(out["expert"]["layers"])
     return out
 
 
@@ -571,6 +577,43 @@ def _with_context_cached(cache: PrefixCache, ctx: _SuffixContext, kv: tuple[Arra
     return cache.replace(k=k, v=v, prefix_mask=mask), ctx
 
 
+def _step_kernel_operands(params, cfg: ModelConfig, cache: PrefixCache, ctx: _SuffixContext) -> dict | None:
+    """What the persistent step kernel (``cfg.expert_step = "pallas"``) reads at every later Euler step of one
+    ``denoise`` call, or None where it does not apply (XLA's layers run): unprepared params, shapes the kernel
+    does not take (``expert_step.supported``)."""
+    e, kern = cfg.expert, cfg.expert_step_kernel_spec
+    layers = params["expert"]["layers"]
+    if cfg.expert_step != "pallas" or not isinstance(layers, list) or "qkv" not in layers[0]["attn"]:
+        return None
+    nf = cfg.force.num_tokens if cfg.use_force_adapter else 0
+    if not expert_step.supported(cfg.action_horizon, e.width, e.mlp_dim, e.num_heads, e.num_kv_heads, e.head_dim,
+                                 cache.k.shape[2], nf, kern):
+        return None
+    b, h = cache.prefix_mask.shape[0], cfg.action_horizon
+    # the action tokens' RoPE positions after the cached keys, as _velocity_cached gives them
+    positions = jnp.sum(cache.prefix_mask, axis=-1, dtype=jnp.int32)[:, None] + jnp.arange(h, dtype=jnp.int32)
+    rad = tfm.rope_radians(positions, e.head_dim).reshape(b * h, -1)
+    ops = {"weights": params.get("expert_step") or expert_step.stack_weights(layers),
+           "bias": cached_attention.mask_to_bias(cache.prefix_mask[:, None])[:, 0], "cos": jnp.cos(rad),
+           "sin": jnp.sin(rad), "qk": None, "vo": None}
+    if cfg.use_force_adapter:
+        p, gate, pre = ctx.adapter_pre
+        per_layer = (lambda tree: tree) if isinstance(p, list) else (
+            lambda tree: [jax.tree.map(lambda a, l=l: a[l], tree) for l in range(e.depth)])
+        scales = [lp["query_norm"]["scale"] for lp in per_layer(p)]
+        ops["qk"], ops["vo"] = expert_step.adapter_operands(scales, per_layer(pre), gate)
+    return ops
+
+
+def _velocity_step_kernel(params, cfg: ModelConfig, cache: PrefixCache, ctx: _SuffixContext, ops: dict, x_t, t):
+    """``_velocity_cached`` of the later Euler steps with every expert layer in the persistent kernel."""
+    x, _, _ = embed_suffix(params, cfg, ctx, x_t, t)  # the action tokens alone: the context tokens are cached
+    y, _ = expert_step.expert_step(x, ops["weights"], cache.k, cache.v, ops["bias"], ops["cos"], ops["sin"],
+                                   ops["qk"], ops["vo"], num_heads=cfg.expert.num_heads,
+                                   kernel=cfg.expert_step_kernel_spec)
+    return _action_out(params, cfg, tfm.rms_norm(y, params["expert"]["final_norm"]["scale"]), cache.forcevla)
+
+
 def full_forward(
     params: PyTree,
     cfg: ModelConfig,
@@ -645,13 +688,17 @@ def context_keys_padded(cfg: ModelConfig, cached: int) -> int:
     """How many cached keys (prefix + context tokens, ``cached`` before padding) the later Euler steps read, with
     masked zero keys appended: a multiple of the Pallas attention kernel's key block where it runs (it reads the
     cache in blocks), else so many that cache + action tokens is a multiple of ``cfg.suffix_key_multiple`` (XLA's
-    attention GEMMs then need no padding of their own)."""
+    attention GEMMs then need no padding of their own), rounded up to the step kernel's key block where
+    ``cfg.expert_step = "pallas"``."""
     bk = cfg.suffix_attention_block_k
     if cfg.suffix_attention == "pallas" and cached_attention.supported(cfg.action_horizon, cfg.expert.head_dim, bk,
                                                                        bk):
         return -(-cached // bk) * bk
     m, h = cfg.suffix_key_multiple, cfg.action_horizon
-    return -(-(cached + h) // m) * m - h
+    n = -(-(cached + h) // m) * m - h
+    if cfg.expert_step == "pallas":  # the step kernel reads the keys in blocks too
+        n = -(-n // cfg.expert_step_kernel_spec.attn_block_k) * cfg.expert_step_kernel_spec.attn_block_k
+    return n
 
 
 def _euler_update(cfg: ModelConfig, x: Array, v: Array) -> Array:
@@ -695,8 +742,12 @@ def denoise(
         x1 = _euler_update(cfg, x1, v1)
         cache, ctx = _with_context_cached(cache, ctx, kv, cfg)
         first = 1
-    x0 = euler_integrate(lambda x, t: _velocity_cached(params, cfg, cache, ctx, x, t), x1, cfg,
-                         unroll=is_prepared(params), first_step=first)
+    ops = _step_kernel_operands(params, cfg, cache, ctx) if first else None
+    if ops is not None:
+        velocity = functools.partial(_velocity_step_kernel, params, cfg, cache, ctx, ops)
+    else:
+        velocity = functools.partial(_velocity_cached, params, cfg, cache, ctx)
+    x0 = euler_integrate(velocity, x1, cfg, unroll=is_prepared(params), first_step=first)
     return x0[..., : cfg.action_dim]
 
 
