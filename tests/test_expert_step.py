@@ -1,0 +1,153 @@
+"""favla.models.expert_step: the action expert's later Euler step (every layer) as one persistent Pallas kernel,
+interpreted on the CPU, equals the layers as XLA runs them; denoise through it gives the same actions; at the full
+model's shapes it lowers for CUDA as one launch; bad specs and shapes are refused, naming the field."""
+
+import dataclasses
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from favla.bench import kernels as bench_kernels
+from favla.bench import step_kernel
+from favla.models import config, expert_step, model, testing
+
+K = expert_step.StepKernel.parse
+# the smallest shapes the kernel takes: half a head (16) = block_n, heads x force tokens = 16
+SMALL = dict(action_horizon=16, vlm={"head_dim": 32}, expert={"width": 64, "head_dim": 32}, force={"num_tokens": 8})
+SHAPES = {"b": 2, "t": 16, "cache_len": 40}
+
+
+def _cfg(variant="favla", **kw):
+    return config.get_model_config(f"{variant}_tiny", **{**SMALL, **kw})
+
+
+@pytest.mark.parametrize("variant,dtype,spec", [
+    ("favla", "float32", "16:16:16:1:4:3:0"),  # one key split: the attention writes its output directly
+    ("favla", "float32", "16:32:16:3:4:3:0"),  # three splits (uneven key blocks per split) and their merge
+    ("favla", "bfloat16", "16:16:16:4:4:3:0"),
+    ("pi0", "float32", "16:16:16:4:4:3:0"),  # no force adapter: no ping-pong buffer, one phase fewer
+])
+def test_step_kernel_equals_the_layers_in_xla(variant, dtype, spec):
+    """Against ``transformer.forward`` with the adapter hook over a masked cache, 2 batch rows, random norm gains:
+    float32 to 1e-5; bf16 within 2% of the output's scale (rounding the folded weight instead of the normed rows).
+    Every barrier is counted (interpreted: one program, phases x depth arrivals)."""
+    cfg = _cfg(variant, dtype=dtype)
+    inp = step_kernel.step_inputs(SHAPES, cfg, jnp.dtype(dtype))
+    args = {k: v for k, v in inp.items() if k != "x"}
+    want = np.asarray(jax.jit(lambda x, a: step_kernel.xla_step(x, a, cfg))(inp["x"], args), np.float32)
+    got, cnt = jax.jit(lambda x, a: step_kernel.kernel_step(x, a, cfg, K(spec), True))(inp["x"], args)
+    scale = np.abs(want).max()
+    assert scale > 0.5
+    tol = 1e-5 if dtype == "float32" else 0.02 * scale
+    np.testing.assert_allclose(np.asarray(got, np.float32), want, rtol=0, atol=tol)
+    counts = step_kernel.check_counters(inp, cfg, K(spec), True)
+    splits = expert_step.splits_used(K(spec), inp["k_cache"].shape[2])
+    assert counts == {"arrivals": counts["expected_arrivals"], "timeouts": 0,
+                      "expected_arrivals": expert_step.phases_per_layer(splits, variant == "favla") * cfg.expert.depth}
+    assert [int(v) for v in cnt] == [counts["arrivals"], 0]
+
+
+def _perturbed_params(cfg, seed=0):
+    """init_params with the zero-initialised norm gains and adapter output projections made random (else the
+    kernel's norm folding and adapter phase would be checked against zeros)."""
+    r = np.random.default_rng(seed)
+
+    def f(path, a):
+        keys = "/".join(str(getattr(k, "key", k)) for k in path)
+        if "norm" in keys or ("force_adapter" in keys and "attn_vec" in keys):
+            return a + jnp.asarray(r.normal(size=a.shape) * 0.2, a.dtype)
+        return a
+
+    return jax.tree_util.tree_map_with_path(f, model.init_params(cfg, jax.random.key(0)))
+
+
+def test_denoise_with_the_step_kernel_gives_the_same_actions():
+    """End to end: the later Euler steps run the kernel (jaxpr) with the prepared stacked weights, with weights
+    stacked per call (params prepared without expert_step), with the adapter on some layers only (gated, stacked
+    adapter params); the actions equal XLA's path's. A kernel that does not fit the shapes falls back to XLA."""
+    base = _cfg()
+    obs = testing.make_obs(base, 2)
+    noise = model.make_noise(base, jax.random.key(1), 2)
+    step = dict(expert_step="pallas", expert_step_kernel="16:32:16:4:4:3:0")
+    variants = {  # name: (config overrides, prepare with the kernel's config, the kernel expected in the jaxpr)
+        "xla": ({}, True, False),
+        "kernel": (step, True, True),
+        "stacked per call": (step, False, True),
+        "no fit": ({**step, "expert_step_kernel": "32:32:16:4:4:3:0"}, True, False),  # block_n 32 > half head 16
+    }
+    outs = {}
+    for adapted in (None, (1,)):
+        raw = _perturbed_params(dataclasses.replace(base, adapter_layers=adapted))
+        for name, (kw, prep_with, kernel) in variants.items():
+            c = dataclasses.replace(base, adapter_layers=adapted, **kw)
+            params = model.prepare_inference_params(raw, c if prep_with else dataclasses.replace(c, expert_step="xla"))
+            assert ("expert_step" in params) == (prep_with and kw.get("expert_step") == "pallas")
+            cache = jax.jit(model.prefill, static_argnums=1)(params, c, obs)
+            fn = lambda p, k, o, n, c=c: model.denoise(p, c, k, o, n)  # noqa: E731
+            assert ("favla_expert_step" in str(jax.make_jaxpr(fn)(params, cache, obs, noise))) == kernel, name
+            outs[adapted, name] = np.asarray(jax.jit(fn)(params, cache, obs, noise))
+        ref = outs[adapted, "xla"]
+        assert np.abs(ref).max() > 0.1
+        for name in variants:
+            np.testing.assert_allclose(outs[adapted, name], ref, rtol=2e-5, atol=2e-5, err_msg=f"{adapted} {name}")
+    assert np.abs(outs[None, "xla"] - outs[(1,), "xla"]).max() > 1e-3  # the adapter layers matter
+
+
+def test_full_size_step_kernel_lowers_for_cuda():
+    """Pallas' Triton lowering runs at JAX lowering time, so ops Triton rejects fail here, on a CPU (jnp's ``%``
+    and a multiple_of hint on a constant did, in the first version)."""
+    sd, bf, f32 = jax.ShapeDtypeStruct, jnp.bfloat16, jnp.float32
+    cfg = config.get_model_config("favla_full", dtype="bfloat16", expert_step="pallas")
+    e = cfg.expert
+    depth, d, f, n, kvh, hd, t = e.depth, e.width, e.mlp_dim, e.num_heads, e.num_kv_heads, e.head_dim, 32
+    s, mm = model.context_keys_padded(cfg, cfg.prefill_len + 1), n * cfg.force.num_tokens
+    weights = {"qkv": sd((depth, d, (n + 2 * kvh) * hd), bf), "out": sd((depth, n * hd, d), bf),
+               "gate_up": sd((depth, d, 2 * f), bf), "down": sd((depth, f, d), bf)}
+    for b in (1, 8):
+        args = (sd((b, t, d), bf), weights, sd((depth, b, s, kvh, hd), bf), sd((depth, b, s, kvh, hd), bf),
+                sd((b, s), f32), sd((b * t, hd // 2), f32), sd((b * t, hd // 2), f32), sd((b, depth, d, mm), bf),
+                sd((b, depth, mm, d), bf))
+        fn = lambda *a: expert_step.expert_step(*a, num_heads=n, kernel=cfg.expert_step_kernel_spec)  # noqa: E731
+        text = jax.jit(fn).trace(*args).lower(lowering_platforms=("cuda",)).as_text()
+        assert text.count("xla.gpu.triton") == 1, b
+
+
+def test_step_kernel_specs_and_shapes_are_refused_naming_the_field():
+    assert str(K("16:128:32:16:4:3:0")) == "16:128:32:16:4:3:0" and K("") == expert_step.StepKernel()
+    for bad, msg in (("16:128:32:16:4:3", "seven integers"), ("24:128:32:16:4:3:0", "block_n"),
+                     ("16:128:32:0:4:3:0", "attn_splits"), ("16:128:32:16:3:3:0", "num_warps")):
+        with pytest.raises(ValueError, match=msg):
+            K(bad)
+    with pytest.raises(ValueError, match="expert_step_kernel"):
+        config.get_model_config("favla_tiny", expert_step_kernel="16:16")
+    with pytest.raises(ValueError, match="expert_step"):
+        config.get_model_config("favla_tiny", expert_step="triton")
+    cfg = _cfg()
+    inp = step_kernel.step_inputs(SHAPES, cfg, jnp.float32)
+    qk, vo = expert_step.adapter_operands(inp["adapter"]["query_scales"], inp["adapter"]["pre"], None)
+    args = [inp["x"], inp["stacked"], inp["k_cache"], inp["v_cache"], inp["bias"], inp["cos"], inp["sin"], qk, vo]
+    call = lambda *a, **kw: expert_step.expert_step(*a, num_heads=cfg.expert.num_heads, interpret=True, **kw)  # noqa
+    with pytest.raises(ValueError, match=r"weights\['down'\] \(64, 64\) \(expected \(2, 64, 64\)\)"):
+        call(*args[:1], {**inp["stacked"], "down": inp["stacked"]["down"][0]}, *args[2:])
+    with pytest.raises(ValueError, match="key_bias"):
+        call(*args[:4], inp["bias"][:, :-16], *args[5:])
+    with pytest.raises(ValueError, match="qk and vo go together"):
+        call(*args[:-1], None)
+    with pytest.raises(ValueError, match="do not fit kernel 32:"):
+        call(*args, kernel=K("32:16:16:1:4:3:0"))  # block_n 32 > half a head
+
+
+def test_step_sweep_cli_checks_counters_and_writes_tables(tmp_path):
+    out = tmp_path / "k.json"
+    res = bench_kernels.main(["--config", "favla_tiny", "--dtype", "float32", "--kernels", "step", "--runs", "1",
+                              "--step", "16:16:16:2:4:3:0", "--out", str(out), "--model-overrides",
+                              "action_horizon=16", "vlm={'head_dim': 32}", "expert={'width': 64, 'head_dim': 32}",
+                              "force={'num_tokens': 8}"])
+    rows = {r["variant"]: r for r in json.loads(out.read_text())["records"]}
+    assert set(rows) == {"xla", "step 16:16:16:2:4:3:0"} and res["records"]
+    r = rows["step 16:16:16:2:4:3:0"]
+    assert r["counters"]["arrivals"] == r["counters"]["expected_arrivals"] > 0 and r["counters"]["timeouts"] == 0
+    assert r["max_abs_diff_vs_xla"] < 1e-5 and "step" in out.with_suffix(".md").read_text()
