@@ -138,6 +138,9 @@ def test_step_kernel_specs_and_shapes_are_refused_naming_the_field():
         call(*args[:-1], None)
     with pytest.raises(ValueError, match="do not fit kernel 32:"):
         call(*args, kernel=K("32:16:16:1:4:3:0"))  # block_n 32 > half a head
+    # 3 batch rows: 48 tokens in all, not a power of two (Triton's block shapes)
+    assert not expert_step.supported(3, 16, 64, 64, 2, 1, 32, 48, 8, K("16:16:16:1:4:3:0"))
+    assert expert_step.supported(4, 16, 64, 64, 2, 1, 32, 48, 8, K("16:16:16:1:4:3:0"))
 
 
 def test_step_sweep_cli_checks_counters_and_writes_tables(tmp_path):

@@ -21,8 +21,10 @@ no kernel boundary remains. Phases per layer, with ``x`` the action tokens' resi
 
 RMSNorm before a product is folded into it: ``norm(x) W = diag(r) x (diag(1 + g) W)`` with ``r`` the rows'
 ``rsqrt(mean(x^2) + eps)``, so ``(1 + g)`` goes into the weight's rows once (:func:`stack_weights`, and per call
-the adapter's query norm into ``qk``: :func:`adapter_operands`) and each tile scales its float32 sums by ``r``, which
-it computes from the rows it reads anyway. The same function as ``transformer.forward``'s layers with the fused
+the adapter's query norm into ``qk``: :func:`adapter_operands`) and each tile scales its float32 sums by ``r``. The
+phases that write ``x`` (out, adapter, down) also write each column tile's sum of squares per row, so a reader
+forms ``r`` from ``[D / block_n, rows]`` float32 (8 KB at batch 1) instead of reading the rows (64 KB) once more;
+a fixed order of sums, so the result does not depend on the programs' timing. The same function as ``transformer.forward``'s layers with the fused
 layout up to rounding: the layers round the normed rows to ``x``'s dtype before the product, the kernel rounds the
 folded weight; every product's output, the rotated heads, the probabilities, the GeGLU hidden and each residual
 add are rounded to ``x``'s dtype as the layers round them. Float32: equal to ~1e-6.
@@ -133,11 +135,11 @@ def adapter_operands(query_scales: Sequence[Array], pre: Sequence[dict[str, Arra
 # ------------------------------------------------------------------------------------------------------ kernel
 def _kernel(*refs, cfg: StepKernel, dims: _Dims, sync: bool, spin_cap: int):
     adapter = dims.force_tokens > 0
-    n_in = 11 + 2 * adapter
-    x_in, wqkv, wo, wgu, wd, kc, vc, bias, cos, sin, cnt_in = refs[:11]
-    qk, vo = refs[11:n_in] if adapter else (None, None)
-    x_ref, qkv_ref, acc_ref, ml_ref, o_ref, h_ref, cnt_ref = refs[n_in:]
-    del x_in, cnt_in  # aliased to x_ref / cnt_ref
+    n_in = 12 + 2 * adapter
+    x_in, wqkv, wo, wgu, wd, kc, vc, bias, cos, sin, ss_in, cnt_in = refs[:12]
+    qk, vo = refs[12:n_in] if adapter else (None, None)
+    x_ref, qkv_ref, acc_ref, ml_ref, o_ref, h_ref, ss_ref, cnt_ref = refs[n_in:]
+    del x_in, ss_in, cnt_in  # aliased to x_ref / ss_ref / cnt_ref
     depth, d, _ = wqkv.shape
     f, nh = wd.shape[1], wo.shape[1]
     m, dt = x_ref.shape[1], x_ref.dtype
@@ -172,17 +174,18 @@ def _kernel(*refs, cfg: StepKernel, dims: _Dims, sync: bool, spin_cap: int):
 
         return jax.lax.fori_loop(0, k_len // bk, body, tuple(jnp.zeros((rows, width), F32) for _ in loads))
 
-    def inv_rms(buf, rows, count: int):
-        """RMSNorm's ``rsqrt(mean(x^2) + 1e-6)`` of ``count`` rows of ``x_ref[buf]``, ``[count, 1]``."""
-        def body(i, acc):
-            v = x_ref[buf, rows, pl.ds(pl.multiple_of(i * bk, bk), bk)].astype(F32)
-            return acc + jnp.sum(v * v, axis=1)
+    def inv_rms(slot, at, rows):
+        """RMSNorm's ``rsqrt(mean(x^2) + 1e-6)`` of ``rows`` of the residual stream, ``[rows, 1]``, from the
+        per-tile sums of squares its writers left in ``ss_ref[slot, at]`` (one ``[tiles, rows]`` read instead of
+        the rows themselves: 8 KB instead of 64 KB per tile at batch 1)."""
+        return jax.lax.rsqrt(jnp.sum(ss_ref[slot, at, :, rows], axis=0) / d + 1e-6)[:, None]
 
-        ss = jax.lax.fori_loop(0, d // bk, body, jnp.zeros((count,), F32))
-        return jax.lax.rsqrt(ss / d + 1e-6)[:, None]
-
-    def add_residual(dst, src, rows, cs, upd):
-        x_ref[dst, rows, cs] = (x_ref[src, rows, cs].astype(F32) + _round(upd, dt)).astype(dt)
+    def add_residual(dst, src, rows, cs, upd, slot, at, tile):
+        """``x[dst] = x[src] + upd`` on one column tile, and the new rows' sum of squares over the tile."""
+        new = (x_ref[src, rows, cs].astype(F32) + _round(upd, dt)).astype(dt)
+        x_ref[dst, rows, cs] = new
+        new = new.astype(F32)
+        ss_ref[slot, at, tile, rows] = jnp.sum(new * new, axis=1)
 
     def layer(l, arrivals):
         cur = div(l, 2)[1] if adapter else 0  # the adapter writes the other buffer; later phases read that one
@@ -195,7 +198,7 @@ def _kernel(*refs, cfg: StepKernel, dims: _Dims, sync: bool, spin_cap: int):
             return lambda k0: w_ref[l, pl.ds(k0, bk), pl.ds(c, bn)]
 
         def qkv_tile(i):
-            r = inv_rms(cur, everyone, m)
+            r = inv_rms(2, l, everyone)
 
             @pl.when(i < pair_tiles)
             def _():
@@ -268,32 +271,32 @@ def _kernel(*refs, cfg: StepKernel, dims: _Dims, sync: bool, spin_cap: int):
         def out_tile(i):
             c = pl.multiple_of(i * bn, bn)
             (a,) = matmul(lambda k0: o_ref[:, pl.ds(k0, bk)], nh, (w_cols(wo, c),), m)
-            add_residual(cur, cur, everyone, cols(c, bn), a)
+            add_residual(cur, cur, everyone, cols(c, bn), a, 0, l, i)
 
         def adapter_tile(i):
             c = pl.multiple_of(i * bn, bn)
             mm = qk.shape[3]
             for bi in range(b):  # each batch row has its own force tokens, so its own qk / vo
                 rows = cols(bi * t, t)
-                r = inv_rms(cur, rows, t)
+                r = inv_rms(0, l, rows)
                 (lg,) = matmul(lambda k0: x_ref[cur, rows, pl.ds(k0, bk)], d,
                                (lambda k0: qk[bi, l, pl.ds(k0, bk), :],), t, width=mm)
                 z = (lg * r).reshape(t, n, dims.force_tokens)
                 p = jnp.exp(z - jnp.max(z, axis=2, keepdims=True))
                 p = (p / jnp.sum(p, axis=2, keepdims=True)).reshape(t, mm).astype(dt)
                 upd = jnp.dot(p, vo[bi, l, :, cols(c, bn)], preferred_element_type=F32)
-                add_residual(nxt, cur, rows, cols(c, bn), upd)
+                add_residual(nxt, cur, rows, cols(c, bn), upd, 1, l, i)
 
         def gate_tile(i):
             c = pl.multiple_of(i * bn, bn)
-            r = inv_rms(nxt, everyone, m)
+            r = inv_rms(1 if adapter else 0, l, everyone)
             g, u = matmul(x_rows(nxt), d, (w_cols(wgu, c), w_cols(wgu, c + f)), m)
             h_ref[:, cols(c, bn)] = (_round(_gelu_tanh(_round(g * r, dt)), dt) * _round(u * r, dt)).astype(dt)
 
         def down_tile(i):
             c = pl.multiple_of(i * bn, bn)
             (a,) = matmul(lambda k0: h_ref[:, pl.ds(k0, bk)], f, (w_cols(wd, c),), m)
-            add_residual(nxt, nxt, everyone, cols(c, bn), a)
+            add_residual(nxt, nxt, everyone, cols(c, bn), a, 2, l + 1, i)
 
         phases = [(qkv_tiles, qkv_tile), (b * n * splits, attn_item)]
         phases += [(b * n, merge_item)] if splits > 1 else []
@@ -318,14 +321,15 @@ def splits_used(kernel: StepKernel, cache_len: int) -> int:
     return max(1, min(kernel.attn_splits, cache_len // kernel.attn_block_k))
 
 
-def supported(rows: int, width: int, mlp_dim: int, num_heads: int, num_kv_heads: int, head_dim: int,
+def supported(batch: int, rows: int, width: int, mlp_dim: int, num_heads: int, num_kv_heads: int, head_dim: int,
               cache_len: int, force_tokens: int, kernel: StepKernel) -> bool:
     """Whether the kernel takes these shapes (else ``denoise`` keeps XLA's layers): every product divides into
     ``block_n`` columns and ``block_k`` contraction steps, the cached keys into ``attn_block_k`` blocks, and Triton's
-    powers of two hold (tokens per batch row ``rows``, the head size, the adapter's heads x force tokens)."""
+    powers of two hold (tokens per batch row ``rows`` and in all, the head size, the width's column tiles, the
+    adapter's heads x force tokens)."""
     bn, bk = kernel.block_n, kernel.block_k
     m = num_heads * force_tokens
-    return (pow2(rows) and pow2(head_dim) and num_heads % num_kv_heads == 0 and (head_dim // 2) % bn == 0
+    return (pow2(rows) and pow2(batch * rows) and pow2(head_dim) and width % bn == 0 and pow2(width // bn, 1) and num_heads % num_kv_heads == 0 and (head_dim // 2) % bn == 0
             and width % bn == 0 and mlp_dim % bn == 0 and width % bk == 0 and mlp_dim % bk == 0
             and (num_heads * head_dim) % bk == 0 and cache_len % kernel.attn_block_k == 0 and cache_len > 0
             and (force_tokens == 0 or (pow2(m) and pow2(force_tokens, 1))))
@@ -382,10 +386,10 @@ def expert_step(
     bad = [f"{k} {tuple(g)} (expected {tuple(w)})" for k, (g, w) in shapes.items() if tuple(g) != tuple(w)]
     if bad or num_heads % kvh or (qk is not None and qk.shape[-1] % num_heads):
         raise ValueError(f"expert_step: {'; '.join(bad) or f'{num_heads} heads over {kvh} kv heads / qk columns'}")
-    if not supported(t, d, f, num_heads, kvh, hd, s, nf, kernel):
-        raise ValueError(f"expert_step: t={t}, width={d}, mlp={f}, heads {num_heads}x{hd}, {s} cached keys, {nf} "
+    if not supported(b, t, d, f, num_heads, kvh, hd, s, nf, kernel):
+        raise ValueError(f"expert_step: b={b}, t={t}, width={d}, mlp={f}, heads {num_heads}x{hd}, {s} cached keys, {nf} "
                          f"force tokens per head do not fit kernel {kernel} (BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS): "
-                         "need powers of two for t, the head size and heads x force tokens, half a head and the "
+                         "need powers of two for t, b x t, width / BN, the head size and heads x force tokens, half a head and the "
                          "width / mlp a multiple of BN, width / mlp / heads x head size of BK, the keys of ABK")
     splits = splits_used(kernel, s)
     dims = _Dims(b, num_heads, kvh, hd, nf, splits)
@@ -394,10 +398,14 @@ def expert_step(
                  jax.ShapeDtypeStruct((b, num_heads, splits, t, hd), F32),
                  jax.ShapeDtypeStruct((b, num_heads, splits, 2, t), F32),
                  jax.ShapeDtypeStruct((m, num_heads * hd), dt), jax.ShapeDtypeStruct((m, f), dt),
-                 jax.ShapeDtypeStruct((2,), F32))
+                 jax.ShapeDtypeStruct((3, depth + 1, d // kernel.block_n, m), F32), jax.ShapeDtypeStruct((2,), F32))
     xs = jnp.zeros((2, m, d), dt).at[0].set(x.reshape(m, d))
+    # the rows' sums of squares per column tile, [after out / after adapter / after down (the next layer's
+    # input), layer, tile, row]: the input's go where the first layer's Q/K/V product reads them
+    x_tiles = x.reshape(m, d // kernel.block_n, kernel.block_n).astype(F32)
+    ss = jnp.zeros(out_shape[6].shape, F32).at[2, 0].set(jnp.sum(x_tiles * x_tiles, axis=2).T)
     operands = [xs, *(weights[k].astype(dt) for k in WEIGHTS), k_cache.astype(dt), v_cache.astype(dt),
-                key_bias.astype(F32), cos.astype(F32), sin.astype(F32), jnp.zeros((2,), F32)]
+                key_bias.astype(F32), cos.astype(F32), sin.astype(F32), ss, jnp.zeros((2,), F32)]
     if qk is not None:
         operands += [qk.astype(dt), vo.astype(dt)]
 
@@ -405,9 +413,9 @@ def expert_step(
         body = functools.partial(_kernel, cfg=kernel, dims=dims, sync=not interp, spin_cap=spin_cap)
         extra = {} if interp else {"compiler_params": triton_params(kernel.num_warps, kernel.num_stages)}
         outs = pl.pallas_call(body, grid=(1 if interp else _programs(kernel),), out_shape=out_shape,
-                              input_output_aliases={0: 0, 10: 6}, interpret=interp, name="favla_expert_step",
-                              **extra)(*args)
-        return outs[0][depth % 2 if nf else 0], outs[6].astype(jnp.int32)
+                              input_output_aliases={0: 0, 10: 6, 11: 7}, interpret=interp,
+                              name="favla_expert_step", **extra)(*args)
+        return outs[0][depth % 2 if nf else 0], outs[7].astype(jnp.int32)
 
     if interpret is None:
         y, cnt = jax.lax.platform_dependent(*operands, cuda=lambda *o: call(False, *o),

@@ -586,10 +586,10 @@ def _step_kernel_operands(params, cfg: ModelConfig, cache: PrefixCache, ctx: _Su
     if cfg.expert_step != "pallas" or not isinstance(layers, list) or "qkv" not in layers[0]["attn"]:
         return None
     nf = cfg.force.num_tokens if cfg.use_force_adapter else 0
-    if not expert_step.supported(cfg.action_horizon, e.width, e.mlp_dim, e.num_heads, e.num_kv_heads, e.head_dim,
-                                 cache.k.shape[2], nf, kern):
-        return None
     b, h = cache.prefix_mask.shape[0], cfg.action_horizon
+    if not expert_step.supported(b, h, e.width, e.mlp_dim, e.num_heads, e.num_kv_heads, e.head_dim, cache.k.shape[2],
+                                 nf, kern):
+        return None
     # the action tokens' RoPE positions after the cached keys, as _velocity_cached gives them
     positions = jnp.sum(cache.prefix_mask, axis=-1, dtype=jnp.int32)[:, None] + jnp.arange(h, dtype=jnp.int32)
     rad = tfm.rope_radians(positions, e.head_dim).reshape(b * h, -1)
