@@ -28,6 +28,8 @@ def _cfg(variant="favla", **kw):
     ("favla", "float32", "16:16:16:1:4:3:0"),  # one key split: the attention writes its output directly
     ("favla", "float32", "16:32:16:3:4:3:0"),  # three splits (uneven key blocks per split) and their merge
     ("favla", "bfloat16", "16:16:16:4:4:3:0"),
+    ("favla", "float32", "16:16:16:4:4:3:0:4"),  # out / down contractions split 4 ways, the last split adds them
+    ("favla", "bfloat16", "16:16:16:1:4:3:0:2"),
     ("pi0", "float32", "16:16:16:4:4:3:0"),  # no force adapter: no ping-pong buffer, one phase fewer
 ])
 def test_step_kernel_equals_the_layers_in_xla(variant, dtype, spec):
@@ -106,18 +108,21 @@ def test_full_size_step_kernel_lowers_for_cuda():
     s, mm = model.context_keys_padded(cfg, cfg.prefill_len + 1), n * cfg.force.num_tokens
     weights = {"qkv": sd((depth, d, (n + 2 * kvh) * hd), bf), "out": sd((depth, n * hd, d), bf),
                "gate_up": sd((depth, d, 2 * f), bf), "down": sd((depth, f, d), bf)}
-    for b in (1, 8):
+    default = cfg.expert_step_kernel_spec
+    for b, spec in ((1, default), (8, default), (1, K("16:128:32:16:4:3:0:4"))):
         args = (sd((b, t, d), bf), weights, sd((depth, b, s, kvh, hd), bf), sd((depth, b, s, kvh, hd), bf),
                 sd((b, s), f32), sd((b * t, hd // 2), f32), sd((b * t, hd // 2), f32), sd((b, depth, d, mm), bf),
                 sd((b, depth, mm, d), bf))
-        fn = lambda *a: expert_step.expert_step(*a, num_heads=n, kernel=cfg.expert_step_kernel_spec)  # noqa: E731
+        fn = lambda *a, spec=spec: expert_step.expert_step(*a, num_heads=n, kernel=spec)  # noqa: E731
         text = jax.jit(fn).trace(*args).lower(lowering_platforms=("cuda",)).as_text()
-        assert text.count("xla.gpu.triton") == 1, b
+        assert text.count("xla.gpu.triton") == 1, (b, spec)
 
 
 def test_step_kernel_specs_and_shapes_are_refused_naming_the_field():
     assert str(K("16:128:32:16:4:3:0")) == "16:128:32:16:4:3:0" and K("") == expert_step.StepKernel()
-    for bad, msg in (("16:128:32:16:4:3", "seven integers"), ("24:128:32:16:4:3:0", "block_n"),
+    assert str(K("16:128:32:16:4:3:0:4")) == "16:128:32:16:4:3:0:4" and K("16:128:32:16:4:3:0:1").split_k == 1
+    for bad, msg in (("16:128:32:16:4:3", "seven or eight integers"), ("16:128:32:16:4:3:0:0", "split_k"),
+                     ("24:128:32:16:4:3:0", "block_n"),
                      ("16:128:32:0:4:3:0", "attn_splits"), ("16:128:32:16:3:3:0", "num_warps")):
         with pytest.raises(ValueError, match=msg):
             K(bad)

@@ -29,7 +29,8 @@ def step_inputs(s: dict[str, int], cfg: mcfg.ModelConfig, dtype, seed: int = 0) 
         return (jax.random.normal(next(keys), shape) * scale).astype(dtype)
 
     layers = [{"pre_attention_norm": {"scale": w((d,), 0.2)},
-               "attn": {"qkv": {"w": w((d, (n + 2 * kvh) * hd), d**-0.5)}, "out": {"w": w((n * hd, d), (n * hd)**-0.5)}},
+               "attn": {"qkv": {"w": w((d, (n + 2 * kvh) * hd), d**-0.5)},
+                        "out": {"w": w((n * hd, d), (n * hd)**-0.5)}},
                "pre_ffw_norm": {"scale": w((d,), 0.2)},
                "mlp": {"gate_up": {"w": w((d, 2 * f), d**-0.5)}, "linear": {"w": w((f, d), f**-0.5)}}}
               for _ in range(depth)]

@@ -158,16 +158,16 @@ class ModelConfig:
     # XLA's ops). Off by default: on an H200 at favla_full, batch 1, the kernels take denoise 10.63 -> 10.97 ms (qkv,
     # out, down) and 10.89 -> 10.86 (out, down); session 28, experiments/results/gpu_full.md.
     expert_matmul: str = "xla"
-    # denoise, after the first Euler step: every action-expert layer (norms, Q/K/V + RoPE, the attention over the
-    # cached keys, output, force adapter, GeGLU, down) as XLA's ops or as ONE persistent Pallas kernel per Euler step
-    # ("pallas", favla.models.expert_step: resident programs meeting at grid barriers between the phases; needs
-    # prepared params), with its blocks "BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS" ("" = expert_step.StepKernel()).
-    expert_step: str = "xla"
-    expert_step_kernel: str = ""
     expert_qkv_tile: str = ""
     expert_out_tile: str = ""
     expert_gate_tile: str = ""
     expert_down_tile: str = ""
+    # denoise, after the first Euler step: every action-expert layer (norms, Q/K/V + RoPE, the attention over the
+    # cached keys, output, force adapter, GeGLU, down) as XLA's ops or as ONE persistent Pallas kernel per Euler step
+    # ("pallas", favla.models.expert_step: resident programs meeting at grid barriers between the phases; needs
+    # prepared params), with its blocks "BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS[:SPLITK]" ("" = the defaults).
+    expert_step: str = "xla"
+    expert_step_kernel: str = ""
     # The attentions over whole sequences (ATTENTION_IMPLS): the SigLIP encoder's (prefill and training), the joint
     # prefix attention of prefill, and the joint prefix + suffix attention of training. H100, full size, session 27
     # (experiments/results/gpu_2026-12-21_s27_call1/): SigLIP's attention as one cuDNN kernel, in place of two GEMMs,

@@ -24,10 +24,11 @@ RMSNorm before a product is folded into it: ``norm(x) W = diag(r) x (diag(1 + g)
 the adapter's query norm into ``qk``: :func:`adapter_operands`) and each tile scales its float32 sums by ``r``. The
 phases that write ``x`` (out, adapter, down) also write each column tile's sum of squares per row, so a reader
 forms ``r`` from ``[D / block_n, rows]`` float32 (8 KB at batch 1) instead of reading the rows (64 KB) once more;
-a fixed order of sums, so the result does not depend on the programs' timing. The same function as ``transformer.forward``'s layers with the fused
-layout up to rounding: the layers round the normed rows to ``x``'s dtype before the product, the kernel rounds the
-folded weight; every product's output, the rotated heads, the probabilities, the GeGLU hidden and each residual
-add are rounded to ``x``'s dtype as the layers round them. Float32: equal to ~1e-6.
+a fixed order of sums, so the result does not depend on the programs' timing. The same function as
+``transformer.forward``'s layers with the fused layout up to rounding: the layers round the normed rows to ``x``'s
+dtype before the product, the kernel rounds the folded weight; every product's output, the rotated heads, the
+probabilities, the GeGLU hidden and each residual add are rounded to ``x``'s dtype as the layers round them.
+Float32: equal to ~1e-6.
 
 As the other kernels, it is Triton when lowered for CUDA and Pallas' interpreter elsewhere (:mod:`pallas_common`);
 interpreted, one program does every tile and the barriers open at once. ``ModelConfig.expert_step = "pallas"``
@@ -60,7 +61,10 @@ class StepKernel:
     """How the kernel cuts its work: ``block_n`` output columns per product tile and ``block_k`` of the contraction
     per pipelined step; ``attn_block_k`` keys per attention step and the cached keys split over ``attn_splits``
     items per (batch row, head); Triton's ``num_warps`` / ``num_stages``; ``programs`` resident programs (0: one
-    per SM). Written ``BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS``."""
+    per SM); ``split_k``: the attention output and down projections' contraction split over that many programs per
+    column tile (their ``D / block_n`` tiles alone would leave half of an H100's 132 SMs idle), the split that
+    completes a tile adding the partials in a fixed order.
+    Written ``BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS[:SPLITK]``."""
 
     block_n: int = 16
     block_k: int = 128
@@ -69,19 +73,20 @@ class StepKernel:
     num_warps: int = 4
     num_stages: int = 3
     programs: int = 0
+    split_k: int = 1
 
     @classmethod
     def parse(cls, spec: str) -> "StepKernel":
-        """``""`` -> the defaults; ``"BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS"`` -> a StepKernel."""
+        """``""`` -> the defaults; ``"BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS[:SPLITK]"`` -> a StepKernel."""
         if not spec:
             return cls()
         parts = spec.split(":")
-        if len(parts) != 7 or not all(p.isdigit() for p in parts):
-            raise ValueError(f"step kernel {spec!r}: expected BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS (seven "
-                             "integers, PROGRAMS 0 = one per SM)")
+        if len(parts) not in (7, 8) or not all(p.isdigit() for p in parts):
+            raise ValueError(f"step kernel {spec!r}: expected BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS[:SPLITK] (seven "
+                             "or eight integers, PROGRAMS 0 = one per SM)")
         k = cls(*map(int, parts))
         bad = [n for n in ("block_n", "block_k", "attn_block_k") if not pow2(getattr(k, n))]
-        bad += [n for n in ("attn_splits", "num_stages") if getattr(k, n) < 1]
+        bad += [n for n in ("attn_splits", "num_stages", "split_k") if getattr(k, n) < 1]
         bad += [] if pow2(k.num_warps, 1) else ["num_warps"]
         if bad:
             raise ValueError(f"step kernel {spec!r}: {', '.join(bad)} out of range (block sizes powers of two "
@@ -89,7 +94,8 @@ class StepKernel:
         return k
 
     def __str__(self) -> str:
-        return ":".join(str(getattr(self, f.name)) for f in dataclasses.fields(self))
+        fields = [getattr(self, f.name) for f in dataclasses.fields(self)]
+        return ":".join(map(str, fields if self.split_k > 1 else fields[:-1]))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -135,17 +141,17 @@ def adapter_operands(query_scales: Sequence[Array], pre: Sequence[dict[str, Arra
 # ------------------------------------------------------------------------------------------------------ kernel
 def _kernel(*refs, cfg: StepKernel, dims: _Dims, sync: bool, spin_cap: int):
     adapter = dims.force_tokens > 0
-    n_in = 12 + 2 * adapter
-    x_in, wqkv, wo, wgu, wd, kc, vc, bias, cos, sin, ss_in, cnt_in = refs[:12]
-    qk, vo = refs[12:n_in] if adapter else (None, None)
-    x_ref, qkv_ref, acc_ref, ml_ref, o_ref, h_ref, ss_ref, cnt_ref = refs[n_in:]
-    del x_in, ss_in, cnt_in  # aliased to x_ref / ss_ref / cnt_ref
+    n_in = 13 + 2 * adapter
+    x_in, wqkv, wo, wgu, wd, kc, vc, bias, cos, sin, ss_in, fix_in, cnt_in = refs[:13]
+    qk, vo = refs[13:n_in] if adapter else (None, None)
+    x_ref, qkv_ref, acc_ref, ml_ref, o_ref, h_ref, ss_ref, part_ref, fix_ref, cnt_ref = refs[n_in:]
+    del x_in, ss_in, fix_in, cnt_in  # aliased to x_ref / ss_ref / fix_ref / cnt_ref
     depth, d, _ = wqkv.shape
     f, nh = wd.shape[1], wo.shape[1]
     m, dt = x_ref.shape[1], x_ref.dtype
     b, n, kvh, hd = dims.batch, dims.num_heads, dims.num_kv_heads, dims.head_dim
     t, half, group, splits = m // b, hd // 2, n // kvh, dims.splits
-    bn, bk, abk = cfg.block_n, cfg.block_k, cfg.attn_block_k
+    bn, bk, abk, sk = cfg.block_n, cfg.block_k, cfg.attn_block_k, cfg.split_k
     chunks = kc.shape[2] // abk
     pair_tiles = (n + kvh) * (half // bn)  # rotated heads: block_n columns of each half per tile
     qkv_tiles = pair_tiles + kvh * hd // bn
@@ -165,10 +171,11 @@ def _kernel(*refs, cfg: StepKernel, dims: _Dims, sync: bool, spin_cap: int):
     def cols(c, width):  # multiple_of hints traced offsets only: on a constant Triton's lowering fails
         return pl.ds(c if isinstance(c, int) else pl.multiple_of(c, width), width)
 
-    def matmul(load_a, k_len: int, loads, rows: int, width: int = bn):
-        """``a @ w_i`` (float32) for each weight tile loader, over the contraction in ``block_k`` steps."""
+    def matmul(load_a, k_len: int, loads, rows: int, width: int = bn, k_start=0):
+        """``a @ w_i`` (float32) for each weight tile loader, over ``k_len`` of the contraction from ``k_start`` in
+        ``block_k`` steps."""
         def body(i, accs):
-            k0 = pl.multiple_of(i * bk, bk)
+            k0 = pl.multiple_of(k_start + i * bk, bk)
             a = load_a(k0)
             return tuple(acc + jnp.dot(a, ld(k0), preferred_element_type=F32) for acc, ld in zip(accs, loads))
 
@@ -268,10 +275,31 @@ def _kernel(*refs, cfg: StepKernel, dims: _Dims, sync: bool, spin_cap: int):
             num, den = jax.lax.fori_loop(0, splits, body, (jnp.zeros((t, hd), F32), jnp.zeros((t,), F32)))
             o_ref[cols(bi * t, t), cols(head * hd, hd)] = (num / den[:, None]).astype(dt)
 
+        def residual_tile(i, phase: int, a_ref, w_ref, k_len: int, dst, src, slot: int, at):
+            """Column tile ``i // split_k``, contraction split ``i % split_k`` of ``x[dst] = x[src] + a @ w``."""
+            ct, ks = div(i, sk)
+            c = pl.multiple_of(ct * bn, bn)
+            kl = k_len // sk
+            (a,) = matmul(lambda k0: a_ref[:, pl.ds(k0, bk)], kl, (w_cols(w_ref, c),), m, k_start=ks * kl)
+            if sk == 1:
+                add_residual(dst, src, everyone, cols(c, bn), a, slot, at, ct)
+                return
+            part_ref[ks, :, cols(c, bn)] = a
+            from jax.experimental.pallas import triton as plgpu
+
+            if sync:
+                plgpu.debug_barrier()  # every thread's partial stored before the arrival is published
+            # acq_rel, as the grid barrier's: the split that brings the count to split_k sees every partial
+            seen = plgpu.atomic_add(fix_ref, pl.ds((l * 2 + phase) * (d // bn) + ct, 1), jnp.ones((1,), F32))
+
+            @pl.when(seen[0] == sk - 1)
+            def _():
+                total = jax.lax.fori_loop(0, sk, lambda s, acc: acc + part_ref[s, :, cols(c, bn)],
+                                          jnp.zeros((m, bn), F32))
+                add_residual(dst, src, everyone, cols(c, bn), total, slot, at, ct)
+
         def out_tile(i):
-            c = pl.multiple_of(i * bn, bn)
-            (a,) = matmul(lambda k0: o_ref[:, pl.ds(k0, bk)], nh, (w_cols(wo, c),), m)
-            add_residual(cur, cur, everyone, cols(c, bn), a, 0, l, i)
+            residual_tile(i, 0, o_ref, wo, nh, cur, cur, 0, l)
 
         def adapter_tile(i):
             c = pl.multiple_of(i * bn, bn)
@@ -294,14 +322,12 @@ def _kernel(*refs, cfg: StepKernel, dims: _Dims, sync: bool, spin_cap: int):
             h_ref[:, cols(c, bn)] = (_round(_gelu_tanh(_round(g * r, dt)), dt) * _round(u * r, dt)).astype(dt)
 
         def down_tile(i):
-            c = pl.multiple_of(i * bn, bn)
-            (a,) = matmul(lambda k0: h_ref[:, pl.ds(k0, bk)], f, (w_cols(wd, c),), m)
-            add_residual(nxt, nxt, everyone, cols(c, bn), a, 2, l + 1, i)
+            residual_tile(i, 1, h_ref, wd, f, nxt, nxt, 2, l + 1)
 
         phases = [(qkv_tiles, qkv_tile), (b * n * splits, attn_item)]
         phases += [(b * n, merge_item)] if splits > 1 else []
-        phases += [(d // bn, out_tile)] + ([(d // bn, adapter_tile)] if adapter else [])
-        phases += [(f // bn, gate_tile), (d // bn, down_tile)]
+        phases += [(d // bn * sk, out_tile)] + ([(d // bn, adapter_tile)] if adapter else [])
+        phases += [(f // bn, gate_tile), (d // bn * sk, down_tile)]
         for count, body in phases:
             tiles(count, body)
             arrivals = arrivals + programs
@@ -327,11 +353,12 @@ def supported(batch: int, rows: int, width: int, mlp_dim: int, num_heads: int, n
     ``block_n`` columns and ``block_k`` contraction steps, the cached keys into ``attn_block_k`` blocks, and Triton's
     powers of two hold (tokens per batch row ``rows`` and in all, the head size, the width's column tiles, the
     adapter's heads x force tokens)."""
-    bn, bk = kernel.block_n, kernel.block_k
+    bn, bk, bks = kernel.block_n, kernel.block_k, kernel.block_k * kernel.split_k  # bks: each split's BK steps
     m = num_heads * force_tokens
-    return (pow2(rows) and pow2(batch * rows) and pow2(head_dim) and width % bn == 0 and pow2(width // bn, 1) and num_heads % num_kv_heads == 0 and (head_dim // 2) % bn == 0
-            and width % bn == 0 and mlp_dim % bn == 0 and width % bk == 0 and mlp_dim % bk == 0
-            and (num_heads * head_dim) % bk == 0 and cache_len % kernel.attn_block_k == 0 and cache_len > 0
+    return (pow2(rows) and pow2(batch * rows) and pow2(head_dim) and width % bn == 0 and pow2(width // bn, 1)
+            and num_heads % num_kv_heads == 0 and (head_dim // 2) % bn == 0
+            and width % bn == 0 and mlp_dim % bn == 0 and width % bk == 0 and mlp_dim % bks == 0
+            and (num_heads * head_dim) % bks == 0 and cache_len % kernel.attn_block_k == 0 and cache_len > 0
             and (force_tokens == 0 or (pow2(m) and pow2(force_tokens, 1))))
 
 
@@ -387,10 +414,11 @@ def expert_step(
     if bad or num_heads % kvh or (qk is not None and qk.shape[-1] % num_heads):
         raise ValueError(f"expert_step: {'; '.join(bad) or f'{num_heads} heads over {kvh} kv heads / qk columns'}")
     if not supported(b, t, d, f, num_heads, kvh, hd, s, nf, kernel):
-        raise ValueError(f"expert_step: b={b}, t={t}, width={d}, mlp={f}, heads {num_heads}x{hd}, {s} cached keys, {nf} "
-                         f"force tokens per head do not fit kernel {kernel} (BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS): "
-                         "need powers of two for t, b x t, width / BN, the head size and heads x force tokens, half a head and the "
-                         "width / mlp a multiple of BN, width / mlp / heads x head size of BK, the keys of ABK")
+        raise ValueError(f"expert_step: b={b}, t={t}, width={d}, mlp={f}, heads {num_heads}x{hd}, {s} cached keys, "
+                         f"{nf} force tokens per head do not fit kernel {kernel} "
+                         "(BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS[:SPLITK]): need powers of two for t, b x t, width / "
+                         "BN, the head size and heads x force tokens, half a head and the width / mlp a multiple of "
+                         "BN, the width of BK, mlp and heads x head size of BK x SPLITK, the keys of ABK")
     splits = splits_used(kernel, s)
     dims = _Dims(b, num_heads, kvh, hd, nf, splits)
     m, dt = b * t, x.dtype
@@ -398,14 +426,18 @@ def expert_step(
                  jax.ShapeDtypeStruct((b, num_heads, splits, t, hd), F32),
                  jax.ShapeDtypeStruct((b, num_heads, splits, 2, t), F32),
                  jax.ShapeDtypeStruct((m, num_heads * hd), dt), jax.ShapeDtypeStruct((m, f), dt),
-                 jax.ShapeDtypeStruct((3, depth + 1, d // kernel.block_n, m), F32), jax.ShapeDtypeStruct((2,), F32))
+                 jax.ShapeDtypeStruct((3, depth + 1, d // kernel.block_n, m), F32),
+                 jax.ShapeDtypeStruct((kernel.split_k, m, d), F32),  # the split products' partials
+                 jax.ShapeDtypeStruct((depth * 2 * (d // kernel.block_n),), F32),  # their arrivals per tile
+                 jax.ShapeDtypeStruct((2,), F32))
     xs = jnp.zeros((2, m, d), dt).at[0].set(x.reshape(m, d))
     # the rows' sums of squares per column tile, [after out / after adapter / after down (the next layer's
     # input), layer, tile, row]: the input's go where the first layer's Q/K/V product reads them
     x_tiles = x.reshape(m, d // kernel.block_n, kernel.block_n).astype(F32)
     ss = jnp.zeros(out_shape[6].shape, F32).at[2, 0].set(jnp.sum(x_tiles * x_tiles, axis=2).T)
     operands = [xs, *(weights[k].astype(dt) for k in WEIGHTS), k_cache.astype(dt), v_cache.astype(dt),
-                key_bias.astype(F32), cos.astype(F32), sin.astype(F32), ss, jnp.zeros((2,), F32)]
+                key_bias.astype(F32), cos.astype(F32), sin.astype(F32), ss, jnp.zeros(out_shape[8].shape, F32),
+                jnp.zeros((2,), F32)]
     if qk is not None:
         operands += [qk.astype(dt), vo.astype(dt)]
 
@@ -413,9 +445,9 @@ def expert_step(
         body = functools.partial(_kernel, cfg=kernel, dims=dims, sync=not interp, spin_cap=spin_cap)
         extra = {} if interp else {"compiler_params": triton_params(kernel.num_warps, kernel.num_stages)}
         outs = pl.pallas_call(body, grid=(1 if interp else _programs(kernel),), out_shape=out_shape,
-                              input_output_aliases={0: 0, 10: 6, 11: 7}, interpret=interp,
+                              input_output_aliases={0: 0, 10: 6, 11: 8, 12: 9}, interpret=interp,
                               name="favla_expert_step", **extra)(*args)
-        return outs[0][depth % 2 if nf else 0], outs[7].astype(jnp.int32)
+        return outs[0][depth % 2 if nf else 0], outs[9].astype(jnp.int32)
 
     if interpret is None:
         y, cnt = jax.lax.platform_dependent(*operands, cuda=lambda *o: call(False, *o),

@@ -93,7 +93,8 @@ from jaxtyping import Array, Bool, Float
 
 from favla import types
 from favla.models import force as force_mod
-from favla.models import adapter_kernel, cached_attention, expert_step, heads, init, lora, packing, transformer as tfm, vision
+from favla.models import adapter_kernel, cached_attention, expert_step, heads, init, lora, packing, vision
+from favla.models import transformer as tfm
 from favla.models.config import ModelConfig
 from favla.types import Batch, InputError, Observation, PyTree
 
