@@ -6,6 +6,7 @@ import dataclasses
 import json
 
 import jax
+import jax.extend.core
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -66,19 +67,34 @@ def _perturbed_params(cfg, seed=0):
     return jax.tree_util.tree_map_with_path(f, model.init_params(cfg, jax.random.key(0)))
 
 
+def _kernel_rows(jaxpr) -> set:
+    """The row counts (``x``'s token axis) of every ``expert_step`` call in a jaxpr, nested jaxprs included."""
+    rows = set()
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name in ("pjit", "jit") and eqn.params.get("name") == "expert_step":
+            rows.add(eqn.invars[0].aval.shape[1])
+        for sub in jax.extend.core.jaxprs_in_params(eqn.params):
+            rows |= _kernel_rows(sub)
+    return rows
+
+
 def test_denoise_with_the_step_kernel_gives_the_same_actions():
-    """End to end: the later Euler steps run the kernel (jaxpr) with the prepared stacked weights, with weights
-    stacked per call (params prepared without expert_step), with the adapter on some layers only (gated, stacked
-    adapter params); the actions equal XLA's path's. A kernel that does not fit the shapes falls back to XLA."""
+    """End to end: every Euler step runs the kernel (jaxpr: the first on the state token + 16 action tokens padded
+    to 32 rows, with the context tokens' keys kept, the later ones on the 16 action tokens), with the prepared
+    stacked weights, with weights stacked per call (params prepared without expert_step), with the adapter on some
+    layers only (gated, stacked adapter params); the actions equal XLA's path's. A kernel that does not fit the
+    shapes falls back to XLA."""
     base = _cfg()
     obs = testing.make_obs(base, 2)
     noise = model.make_noise(base, jax.random.key(1), 2)
     step = dict(expert_step="pallas", expert_step_kernel="16:32:16:4:4:3:0")
-    variants = {  # name: (config overrides, prepare with the kernel's config, the kernel expected in the jaxpr)
-        "xla": ({}, True, False),
-        "kernel": (step, True, True),
-        "stacked per call": (step, False, True),
-        "no fit": ({**step, "expert_step_kernel": "32:32:16:4:4:3:0"}, True, False),  # block_n 32 > half head 16
+    variants = {  # name: (config overrides, prepare with the kernel's config, the kernel's row counts in the jaxpr)
+        "xla": ({}, True, set()),
+        "kernel": (step, True, {32, 16}),
+        "stacked per call": (step, False, {32, 16}),
+        # the context tokens recomputed at every step: all ten steps on the 17-token suffix
+        "no context cache": ({**step, "cache_context_tokens": False}, True, {32}),
+        "no fit": ({**step, "expert_step_kernel": "32:32:16:4:4:3:0"}, True, set()),  # block_n 32 > half head 16
     }
     outs = {}
     for adapted in (None, (1,)):
@@ -89,7 +105,7 @@ def test_denoise_with_the_step_kernel_gives_the_same_actions():
             assert ("expert_step" in params) == (prep_with and kw.get("expert_step") == "pallas")
             cache = jax.jit(model.prefill, static_argnums=1)(params, c, obs)
             fn = lambda p, k, o, n, c=c: model.denoise(p, c, k, o, n)  # noqa: E731
-            assert ("favla_expert_step" in str(jax.make_jaxpr(fn)(params, cache, obs, noise))) == kernel, name
+            assert _kernel_rows(jax.make_jaxpr(fn)(params, cache, obs, noise).jaxpr) == kernel, name
             outs[adapted, name] = np.asarray(jax.jit(fn)(params, cache, obs, noise))
         ref = outs[adapted, "xla"]
         assert np.abs(ref).max() > 0.1

@@ -162,8 +162,8 @@ class ModelConfig:
     expert_out_tile: str = ""
     expert_gate_tile: str = ""
     expert_down_tile: str = ""
-    # denoise, after the first Euler step: every action-expert layer (norms, Q/K/V + RoPE, the attention over the
-    # cached keys, output, force adapter, GeGLU, down) as XLA's ops or as ONE persistent Pallas kernel per Euler step
+    # denoise, every Euler step: every action-expert layer (norms, Q/K/V + RoPE, the attention over the cached
+    # keys, output, force adapter, GeGLU, down) as XLA's ops or as ONE persistent Pallas kernel per Euler step
     # ("pallas", favla.models.expert_step: resident programs meeting at grid barriers between the phases; needs
     # prepared params), with its blocks "BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS[:SPLITK]" ("" = the defaults).
     expert_step: str = "xla"

@@ -1,4 +1,4 @@
-"""The action expert at a later Euler step of ``denoise``, every layer, as ONE persistent Pallas (Triton) kernel.
+"""The action expert at an Euler step of ``denoise``, every layer, as ONE persistent Pallas (Triton) kernel.
 
 Why: at batch 1 a later Euler step is 32 action tokens against ~33 MB of expert weights per layer, so it is bound by
 streaming the weights (floor ~13 us per layer-step on an H100). XLA runs a layer-step as ~21 kernels of 1.5-10 us
@@ -6,15 +6,17 @@ streaming the weights (floor ~13 us per layer-step on an H100). XLA runs a layer
 :mod:`expert_kernels`): the launches and their ramp-up and tail are the cost, not the math. Here one launch runs all
 layers: ``programs`` resident programs (one per SM) deal each phase's work out round robin and meet at a grid-wide
 barrier (:func:`pallas_common.grid_barrier`) after each phase, so the activations move through L2 between phases and
-no kernel boundary remains. Phases per layer, with ``x`` the action tokens' residual stream ``[b t, D]``:
+no kernel boundary remains. Phases per layer, with ``x`` the step's tokens' residual stream ``[b t, D]`` (the
+action tokens; at the first Euler step also the context tokens, rows padded to a power of two):
 
 1. ``qkv``: the merged Q/K/V product, RMSNorm folded in (below), RoPE on the query and key heads, the query scale;
    a tile is ``block_n`` columns of both halves of a rotated head, or ``block_n`` value columns;
-2. attention over ``[cached keys ; the action tokens' own keys]`` (every action token sees the cache's valid keys
-   and all action tokens, as after the first Euler step): one item per (batch row, query head, key split), flash
-   attention's online softmax over ``attn_block_k``-key blocks; 3. (``attn_splits`` > 1) the splits' merge;
+2. attention over ``[cached keys ; the tokens' own keys]``, each set under its mask bias (a token sees every
+   valid cached key; among the step's tokens the suffix's block mask): one item per (batch row, query head, key
+   split), flash attention's online softmax over ``attn_block_k``-key blocks; 3. (``attn_splits`` > 1) the
+   splits' merge;
 4. ``out``: ``x += o W_o``, ``block_n`` columns per tile;
-5. (with the force adapter) ``x' = x + softmax(norm(x) qk) vo`` from ``force.adapter_precompute``'s folded
+5. (with the force adapter, on the action tokens' rows) ``x' = x + softmax(norm(x) qk) vo`` from ``force.adapter_precompute``'s folded
    projections: each tile forms all heads' logits and writes its columns of ``x'`` into the other half of a
    ping-pong buffer (the logits read whole rows of ``x``, which other tiles would be overwriting);
 6. ``gate``: the merged GeGLU product, ``gelu_tanh(gate) * up``; 7. ``down``: ``x += h W_down``.
@@ -139,12 +141,12 @@ def adapter_operands(query_scales: Sequence[Array], pre: Sequence[dict[str, Arra
 
 
 # ------------------------------------------------------------------------------------------------------ kernel
-def _kernel(*refs, cfg: StepKernel, dims: _Dims, sync: bool, spin_cap: int):
+def _kernel(*refs, cfg: StepKernel, dims: _Dims, with_kv: bool, sync: bool, spin_cap: int):
     adapter = dims.force_tokens > 0
-    n_in = 13 + 2 * adapter
-    x_in, wqkv, wo, wgu, wd, kc, vc, bias, cos, sin, ss_in, fix_in, cnt_in = refs[:13]
-    qk, vo = refs[13:n_in] if adapter else (None, None)
-    x_ref, qkv_ref, acc_ref, ml_ref, o_ref, h_ref, ss_ref, part_ref, fix_ref, cnt_ref = refs[n_in:]
+    n_in = 15 + 2 * adapter
+    x_in, wqkv, wo, wgu, wd, kc, vc, bias, new_bias, cos, sin, row_gate, ss_in, fix_in, cnt_in = refs[:15]
+    qk, vo = refs[15:n_in] if adapter else (None, None)
+    x_ref, qkv_ref, acc_ref, ml_ref, o_ref, h_ref, ss_ref, part_ref, fix_ref, kv_ref, cnt_ref = refs[n_in:]
     del x_in, ss_in, fix_in, cnt_in  # aliased to x_ref / ss_ref / fix_ref / cnt_ref
     depth, d, _ = wqkv.shape
     f, nh = wd.shape[1], wo.shape[1]
@@ -218,14 +220,24 @@ def _kernel(*refs, cfg: StepKernel, dims: _Dims, sync: bool, spin_cap: int):
                 # q *= head_dim**-0.5 in x's dtype after RoPE, as the layer does; a float32 factor, not a bf16
                 # scalar times a bf16 tile, which Triton got wrong (expert_kernels._qkv_kernel, session 28)
                 scale = 1.0 + (head < n).astype(F32) * (hd**-0.5 - 1.0)
-                qkv_ref[:, cols(c, bn)] = (_round(a1 * co - a2 * si, dt) * scale).astype(dt)
-                qkv_ref[:, cols(c + half, bn)] = (_round(a2 * co + a1 * si, dt) * scale).astype(dt)
+                y1 = (_round(a1 * co - a2 * si, dt) * scale).astype(dt)
+                y2 = (_round(a2 * co + a1 * si, dt) * scale).astype(dt)
+                qkv_ref[:, cols(c, bn)] = y1
+                qkv_ref[:, cols(c + half, bn)] = y2
+                if with_kv:
+                    @pl.when(head >= n)
+                    def _():
+                        kv_ref[l, :, cols(c - n * hd, bn)] = y1
+                        kv_ref[l, :, cols(c + half - n * hd, bn)] = y2
 
             @pl.when(i >= pair_tiles)
             def _():
                 c = pl.multiple_of(rot_cols + (i - pair_tiles) * bn, bn)
                 (a,) = matmul(x_rows(cur), d, (w_cols(wqkv, c),), m)
-                qkv_ref[:, cols(c, bn)] = (a * r).astype(dt)
+                y = (a * r).astype(dt)
+                qkv_ref[:, cols(c, bn)] = y
+                if with_kv:
+                    kv_ref[l, :, cols(c - n * hd, bn)] = y
 
         def attn_item(w):
             rest, sp = div(w, splits)
@@ -236,7 +248,7 @@ def _kernel(*refs, cfg: StepKernel, dims: _Dims, sync: bool, spin_cap: int):
 
             def update(carry, k, v, key_bias):
                 mx, den, acc = carry
-                s = jax.lax.dot_general(q, k, (((1,), (1,)), ((), ())), preferred_element_type=F32) + key_bias[None]
+                s = jax.lax.dot_general(q, k, (((1,), (1,)), ((), ())), preferred_element_type=F32) + key_bias
                 mx_new = jnp.maximum(mx, jnp.max(s, axis=1))
                 alpha = jnp.exp(mx - mx_new)
                 p = jnp.exp(s - mx_new[:, None])
@@ -245,15 +257,15 @@ def _kernel(*refs, cfg: StepKernel, dims: _Dims, sync: bool, spin_cap: int):
                 return mx_new, den, acc
 
             carry = (jnp.full((t,), BIG_NEG, F32), jnp.zeros((t,), F32), jnp.zeros((t, hd), F32))
-            # the action tokens' own keys belong to split 0 (masked for the others): every query sees at least
-            # itself there, and a split whose cached keys are all masked gets weight 0 in the merge
-            own = jnp.zeros((t,), F32) + jnp.asarray(sp != 0, F32) * BIG_NEG
+            # the step's own keys belong to split 0 (masked for the others): a split whose keys are all masked
+            # gets weight 0 in the merge, and every query sees valid cached keys (the prefix) in some split
+            own = new_bias[bi] + jnp.asarray(sp != 0, F32) * BIG_NEG
             carry = update(carry, qkv_ref[rows, cols((n + kh) * hd, hd)], qkv_ref[rows, cols((n + kvh + kh) * hd, hd)],
                            own)
 
             def block(i, carry):
                 ks = cols(i * abk, abk)
-                return update(carry, kc[l, bi, ks, kh, :], vc[l, bi, ks, kh, :], bias[bi, ks])
+                return update(carry, kc[l, bi, ks, kh, :], vc[l, bi, ks, kh, :], bias[bi, ks][None, :])
 
             mx, den, acc = jax.lax.fori_loop(sp * chunks // splits, (sp + 1) * chunks // splits, block, carry)
             if splits == 1:
@@ -312,7 +324,7 @@ def _kernel(*refs, cfg: StepKernel, dims: _Dims, sync: bool, spin_cap: int):
                 z = (lg * r).reshape(t, n, dims.force_tokens)
                 p = jnp.exp(z - jnp.max(z, axis=2, keepdims=True))
                 p = (p / jnp.sum(p, axis=2, keepdims=True)).reshape(t, mm).astype(dt)
-                upd = jnp.dot(p, vo[bi, l, :, cols(c, bn)], preferred_element_type=F32)
+                upd = jnp.dot(p, vo[bi, l, :, cols(c, bn)], preferred_element_type=F32) * row_gate[rows][:, None]
                 add_residual(nxt, cur, rows, cols(c, bn), upd, 1, l, i)
 
         def gate_tile(i):
@@ -368,7 +380,7 @@ def _programs(kernel: StepKernel) -> int:
     return int(getattr(jax.devices()[0], "core_count", 0) or 132)
 
 
-@functools.partial(jax.jit, static_argnames=("num_heads", "kernel", "interpret", "spin_cap"))
+@functools.partial(jax.jit, static_argnames=("num_heads", "kernel", "with_kv", "interpret", "spin_cap"))
 def expert_step(
     x: Float[Array, "b t d"],
     weights: dict[str, Array],
@@ -381,19 +393,24 @@ def expert_step(
     vo: Float[Array, "b depth m d"] | None = None,
     *,
     num_heads: int,
+    new_bias: Float[Array, "b t t"] | None = None,
+    adapter_rows: Float[Array, "b t"] | None = None,
     kernel: StepKernel = StepKernel(),
+    with_kv: bool = False,
     interpret: bool | None = None,
     spin_cap: int = 20_000,
-) -> tuple[Float[Array, "b t d"], Array]:
-    """Every expert layer on the action tokens ``x`` in one launch -> (``x`` after the last layer, before the
-    final norm; ``[arrivals, timeouts]`` of the grid barriers, int32).
+) -> tuple[Array, ...]:
+    """Every expert layer on the step's tokens ``x`` in one launch -> (``x`` after the last layer, before the
+    final norm; ``[arrivals, timeouts]`` of the grid barriers, int32; with ``with_kv`` also the tokens' keys and
+    values at every layer, ``[depth, b, t, kv, h]`` each).
 
-    ``weights``: :func:`stack_weights`; ``k_cache`` / ``v_cache``: the cached keys (prefix and context tokens, RoPE'd)
-    every action token sees where ``key_bias`` is 0 (:data:`BIG_NEG` where masked); ``cos`` / ``sin``: RoPE at the
-    action tokens' positions, rows ``b t``; ``qk`` / ``vo``: :func:`adapter_operands` (None: no force adapter).
-    ``interpret=None``: Triton when lowered for CUDA, else Pallas' interpreter with one program. A broken barrier
-    shows as timeouts > 0 (a spin gave up after ``spin_cap`` reads) and arrivals below
-    ``programs x phases_per_layer x depth``."""
+    ``weights``: :func:`stack_weights`; ``k_cache`` / ``v_cache``: the cached keys (RoPE'd) every token sees where
+    ``key_bias`` is 0 (:data:`BIG_NEG` where masked); ``new_bias``: the same for the tokens' own keys (None: all
+    visible, the later Euler steps' action tokens); ``cos`` / ``sin``: RoPE at the tokens' positions, rows ``b t``;
+    ``qk`` / ``vo``: :func:`adapter_operands` (None: no force adapter), whose update goes to the rows where
+    ``adapter_rows`` is 1 (None: every row). ``interpret=None``: Triton when lowered for CUDA, else Pallas'
+    interpreter with one program. A broken barrier shows as timeouts > 0 (a spin gave up after ``spin_cap``
+    reads) and arrivals below ``programs x phases_per_layer x depth``."""
     b, t, d = x.shape
     depth, _, s, kvh, hd = k_cache.shape
     f = weights["down"].shape[1]
@@ -403,6 +420,9 @@ def expert_step(
     shapes.update({"k_cache": (k_cache.shape, (depth, b, s, kvh, hd)), "v_cache": (v_cache.shape, k_cache.shape),
                    "key_bias": (key_bias.shape, (b, s)), "cos": (cos.shape, (b * t, hd // 2)),
                    "sin": (sin.shape, (b * t, hd // 2))})
+    new_bias = jnp.zeros((b, t, t), F32) if new_bias is None else new_bias
+    adapter_rows = jnp.ones((b, t), F32) if adapter_rows is None else adapter_rows
+    shapes.update({"new_bias": (new_bias.shape, (b, t, t)), "adapter_rows": (adapter_rows.shape, (b, t))})
     if (qk is None) != (vo is None):
         raise ValueError("expert_step: qk and vo go together (both None: no force adapter)")
     nf = 0
@@ -429,6 +449,7 @@ def expert_step(
                  jax.ShapeDtypeStruct((3, depth + 1, d // kernel.block_n, m), F32),
                  jax.ShapeDtypeStruct((kernel.split_k, m, d), F32),  # the split products' partials
                  jax.ShapeDtypeStruct((depth * 2 * (d // kernel.block_n),), F32),  # their arrivals per tile
+                 jax.ShapeDtypeStruct((depth, m, 2 * kvh * hd) if with_kv else (1, 1, 1), dt),
                  jax.ShapeDtypeStruct((2,), F32))
     xs = jnp.zeros((2, m, d), dt).at[0].set(x.reshape(m, d))
     # the rows' sums of squares per column tile, [after out / after adapter / after down (the next layer's
@@ -436,22 +457,25 @@ def expert_step(
     x_tiles = x.reshape(m, d // kernel.block_n, kernel.block_n).astype(F32)
     ss = jnp.zeros(out_shape[6].shape, F32).at[2, 0].set(jnp.sum(x_tiles * x_tiles, axis=2).T)
     operands = [xs, *(weights[k].astype(dt) for k in WEIGHTS), k_cache.astype(dt), v_cache.astype(dt),
-                key_bias.astype(F32), cos.astype(F32), sin.astype(F32), ss, jnp.zeros(out_shape[8].shape, F32),
-                jnp.zeros((2,), F32)]
+                key_bias.astype(F32), new_bias.astype(F32), cos.astype(F32), sin.astype(F32),
+                adapter_rows.reshape(m).astype(F32), ss, jnp.zeros(out_shape[8].shape, F32), jnp.zeros((2,), F32)]
     if qk is not None:
         operands += [qk.astype(dt), vo.astype(dt)]
 
     def call(interp: bool, *args):
-        body = functools.partial(_kernel, cfg=kernel, dims=dims, sync=not interp, spin_cap=spin_cap)
+        body = functools.partial(_kernel, cfg=kernel, dims=dims, with_kv=with_kv, sync=not interp, spin_cap=spin_cap)
         extra = {} if interp else {"compiler_params": triton_params(kernel.num_warps, kernel.num_stages)}
         outs = pl.pallas_call(body, grid=(1 if interp else _programs(kernel),), out_shape=out_shape,
-                              input_output_aliases={0: 0, 10: 6, 11: 8, 12: 9}, interpret=interp,
+                              input_output_aliases={0: 0, 12: 6, 13: 8, 14: 10}, interpret=interp,
                               name="favla_expert_step", **extra)(*args)
-        return outs[0][depth % 2 if nf else 0], outs[9].astype(jnp.int32)
+        return outs[0][depth % 2 if nf else 0], outs[10].astype(jnp.int32), outs[9]
 
     if interpret is None:
-        y, cnt = jax.lax.platform_dependent(*operands, cuda=lambda *o: call(False, *o),
-                                            default=lambda *o: call(True, *o))
+        y, cnt, kv = jax.lax.platform_dependent(*operands, cuda=lambda *o: call(False, *o),
+                                                default=lambda *o: call(True, *o))
     else:
-        y, cnt = call(interpret, *operands)
-    return y.reshape(b, t, d), cnt
+        y, cnt, kv = call(interpret, *operands)
+    if not with_kv:
+        return y.reshape(b, t, d), cnt
+    kv = kv.reshape(depth, b, t, 2, kvh, hd)
+    return y.reshape(b, t, d), cnt, kv[:, :, :, 0], kv[:, :, :, 1]

@@ -578,41 +578,64 @@ def _with_context_cached(cache: PrefixCache, ctx: _SuffixContext, kv: tuple[Arra
     return cache.replace(k=k, v=v, prefix_mask=mask), ctx
 
 
-def _step_kernel_operands(params, cfg: ModelConfig, cache: PrefixCache, ctx: _SuffixContext) -> dict | None:
-    """What the persistent step kernel (``cfg.expert_step = "pallas"``) reads at every later Euler step of one
-    ``denoise`` call, or None where it does not apply (XLA's layers run): unprepared params, shapes the kernel
-    does not take (``expert_step.supported``)."""
-    e, kern = cfg.expert, cfg.expert_step_kernel_spec
+def _step_kernel_weights(params, cfg: ModelConfig, ctx: _SuffixContext) -> dict | None:
+    """What the persistent step kernel (``cfg.expert_step = "pallas"``) reads at every Euler step of one
+    ``denoise`` call: the stacked weights (``prepare_inference_params``'s, else stacked here) and the force
+    adapter's operands; None where the kernel is off or the params are not prepared (XLA's layers run)."""
     layers = params["expert"]["layers"]
     if cfg.expert_step != "pallas" or not isinstance(layers, list) or "qkv" not in layers[0]["attn"]:
         return None
-    nf = cfg.force.num_tokens if cfg.use_force_adapter else 0
-    b, h = cache.prefix_mask.shape[0], cfg.action_horizon
-    if not expert_step.supported(b, h, e.width, e.mlp_dim, e.num_heads, e.num_kv_heads, e.head_dim, cache.k.shape[2],
-                                 nf, kern):
-        return None
-    # the action tokens' RoPE positions after the cached keys, as _velocity_cached gives them
-    positions = jnp.sum(cache.prefix_mask, axis=-1, dtype=jnp.int32)[:, None] + jnp.arange(h, dtype=jnp.int32)
-    rad = tfm.rope_radians(positions, e.head_dim).reshape(b * h, -1)
-    ops = {"weights": params.get("expert_step") or expert_step.stack_weights(layers),
-           "bias": cached_attention.mask_to_bias(cache.prefix_mask[:, None])[:, 0], "cos": jnp.cos(rad),
-           "sin": jnp.sin(rad), "qk": None, "vo": None}
+    ops = {"weights": params.get("expert_step") or expert_step.stack_weights(layers), "qk": None, "vo": None}
     if cfg.use_force_adapter:
         p, gate, pre = ctx.adapter_pre
         per_layer = (lambda tree: tree) if isinstance(p, list) else (
-            lambda tree: [jax.tree.map(lambda a, l=l: a[l], tree) for l in range(e.depth)])
+            lambda tree: [jax.tree.map(lambda a, l=l: a[l], tree) for l in range(cfg.expert.depth)])
         scales = [lp["query_norm"]["scale"] for lp in per_layer(p)]
         ops["qk"], ops["vo"] = expert_step.adapter_operands(scales, per_layer(pre), gate)
     return ops
 
 
-def _velocity_step_kernel(params, cfg: ModelConfig, cache: PrefixCache, ctx: _SuffixContext, ops: dict, x_t, t):
-    """``_velocity_cached`` of the later Euler steps with every expert layer in the persistent kernel."""
-    x, _, _ = embed_suffix(params, cfg, ctx, x_t, t)  # the action tokens alone: the context tokens are cached
-    y, _ = expert_step.expert_step(x, ops["weights"], cache.k, cache.v, ops["bias"], ops["cos"], ops["sin"],
-                                   ops["qk"], ops["vo"], num_heads=cfg.expert.num_heads,
-                                   kernel=cfg.expert_step_kernel_spec)
-    return _action_out(params, cfg, tfm.rms_norm(y, params["expert"]["final_norm"]["scale"]), cache.forcevla)
+def _step_kernel_rows(cfg: ModelConfig, ctx: _SuffixContext) -> int:
+    """The suffix's tokens (context tokens, if not cached yet, and the H action tokens) padded to a power of two:
+    the kernel's row blocks (33 -> 64 at the first Euler step; the weights stream the same for either)."""
+    n = ctx.tokens.shape[1] + cfg.action_horizon
+    return 1 << (n - 1).bit_length()
+
+
+def _step_kernel_fits(cfg: ModelConfig, cache: PrefixCache, ctx: _SuffixContext) -> bool:
+    e, kern = cfg.expert, cfg.expert_step_kernel_spec
+    keys = -(-cache.k.shape[2] // kern.attn_block_k) * kern.attn_block_k  # _velocity_step_kernel pads to this
+    return expert_step.supported(cache.prefix_mask.shape[0], _step_kernel_rows(cfg, ctx), e.width, e.mlp_dim,
+                                 e.num_heads, e.num_kv_heads, e.head_dim, keys,
+                                 cfg.force.num_tokens if cfg.use_force_adapter else 0, kern)
+
+
+def _velocity_step_kernel(params, cfg: ModelConfig, cache: PrefixCache, ctx: _SuffixContext, ops: dict, x_t, t, *,
+                          with_kv: bool = False):
+    """``_velocity_cached`` with every expert layer in the persistent kernel: the same suffix, mask and positions,
+    its rows padded to :func:`_step_kernel_rows` (masked tokens that nothing sees), the adapter on the action
+    tokens only, the cached keys padded to the kernel's key block (a no-op after the first step, whose cache
+    ``context_keys_padded`` aligns)."""
+    e, kern = cfg.expert, cfg.expert_step_kernel_spec
+    x, smask, sar = embed_suffix(params, cfg, ctx, x_t, t)
+    b, ts = smask.shape
+    pad = _step_kernel_rows(cfg, ctx) - ts
+    k_cache, v_cache, prefix_mask = cached_attention.pad_cache(cache.k, cache.v, cache.prefix_mask,
+                                                               block_k=kern.attn_block_k)
+    positions = jnp.sum(cache.prefix_mask, axis=-1, dtype=jnp.int32)[:, None] + jnp.cumsum(smask, axis=1) - 1
+    rad = tfm.rope_radians(jnp.pad(positions, ((0, 0), (0, pad))), e.head_dim).reshape(-1, e.head_dim // 2)
+    smask_p = jnp.pad(smask, ((0, 0), (0, pad)))
+    sar_p = jnp.pad(jnp.broadcast_to(sar, smask.shape), ((0, 0), (0, pad)))
+    adapter_rows = jnp.broadcast_to((jnp.arange(ts + pad) >= ts - cfg.action_horizon) & (jnp.arange(ts + pad) < ts),
+                                    (b, ts + pad)).astype(jnp.float32)
+    out = expert_step.expert_step(
+        jnp.pad(x, ((0, 0), (0, pad), (0, 0))), ops["weights"], k_cache, v_cache,
+        cached_attention.mask_to_bias(prefix_mask[:, None])[:, 0], jnp.cos(rad), jnp.sin(rad), ops["qk"], ops["vo"],
+        num_heads=e.num_heads, new_bias=cached_attention.mask_to_bias(tfm.make_attn_mask(smask_p, sar_p)),
+        adapter_rows=adapter_rows, kernel=kern, with_kv=with_kv)
+    y = tfm.rms_norm(out[0][:, :ts], params["expert"]["final_norm"]["scale"])
+    v = _action_out(params, cfg, y, cache.forcevla)
+    return (v, (out[2][:, :, :ts], out[3][:, :, :ts])) if with_kv else v
 
 
 def full_forward(
@@ -735,20 +758,22 @@ def denoise(
     ctx = _suffix_context(params, cfg, obs)
     if cfg.use_force_adapter:  # the force tokens are fixed for the call: fold them into the adapter once
         ctx = ctx.replace(adapter_pre=_adapter_precompute(params, cfg, ctx.force_tokens))
+    ops = _step_kernel_weights(params, cfg, ctx)
+
+    def velocity(cache, ctx):  # v(x, t, with_kv=) at this cache: the step kernel where it fits, else XLA's layers
+        if ops is not None and _step_kernel_fits(cfg, cache, ctx):
+            return functools.partial(_velocity_step_kernel, params, cfg, cache, ctx, ops)
+        return functools.partial(_velocity_cached, params, cfg, cache, ctx)
+
     first = 0
     if cfg.cache_context_tokens and cfg.num_denoise_steps > 1:
         # First Euler step (t = 1) on the whole suffix, keeping the context tokens' keys/values; the later steps run
         # the H action tokens alone against them (one token fewer per matmul at every layer and step).
-        v1, kv = _velocity_cached(params, cfg, cache, ctx, x1, jnp.ones((b,), jnp.float32), with_kv=True)
+        v1, kv = velocity(cache, ctx)(x1, jnp.ones((b,), jnp.float32), with_kv=True)
         x1 = _euler_update(cfg, x1, v1)
         cache, ctx = _with_context_cached(cache, ctx, kv, cfg)
         first = 1
-    ops = _step_kernel_operands(params, cfg, cache, ctx) if first else None
-    if ops is not None:
-        velocity = functools.partial(_velocity_step_kernel, params, cfg, cache, ctx, ops)
-    else:
-        velocity = functools.partial(_velocity_cached, params, cfg, cache, ctx)
-    x0 = euler_integrate(velocity, x1, cfg, unroll=is_prepared(params), first_step=first)
+    x0 = euler_integrate(velocity(cache, ctx), x1, cfg, unroll=is_prepared(params), first_step=first)
     return x0[..., : cfg.action_dim]
 
 
