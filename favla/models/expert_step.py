@@ -16,9 +16,9 @@ action tokens; at the first Euler step also the context tokens, rows padded to a
    split), flash attention's online softmax over ``attn_block_k``-key blocks; 3. (``attn_splits`` > 1) the
    splits' merge;
 4. ``out``: ``x += o W_o``, ``block_n`` columns per tile;
-5. (with the force adapter, on the action tokens' rows) ``x' = x + softmax(norm(x) qk) vo`` from ``force.adapter_precompute``'s folded
-   projections: each tile forms all heads' logits and writes its columns of ``x'`` into the other half of a
-   ping-pong buffer (the logits read whole rows of ``x``, which other tiles would be overwriting);
+5. (with the force adapter, on the action tokens' rows) ``x' = x + softmax(norm(x) qk) vo`` from
+   ``force.adapter_precompute``'s folded projections: each tile forms all heads' logits and writes its columns of
+   ``x'`` into the other half of a ping-pong buffer (the logits read whole rows of ``x``, which other tiles would be overwriting);
 6. ``gate``: the merged GeGLU product, ``gelu_tanh(gate) * up``; 7. ``down``: ``x += h W_down``.
 
 RMSNorm before a product is folded into it: ``norm(x) W = diag(r) x (diag(1 + g) W)`` with ``r`` the rows'
