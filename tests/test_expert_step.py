@@ -31,6 +31,7 @@ def _cfg(variant="favla", **kw):
     ("favla", "bfloat16", "16:16:16:4:4:3:0"),
     ("favla", "float32", "16:16:16:4:4:3:0:4"),  # out / down contractions split 4 ways, the last split adds them
     ("favla", "bfloat16", "16:16:16:1:4:3:0:2"),
+    ("favla", "float32", "16:16:16:4:4:3:0:2:0"),  # the weights stored [in, out]
     ("pi0", "float32", "16:16:16:4:4:3:0"),  # no force adapter: no ping-pong buffer, one phase fewer
 ])
 def test_step_kernel_equals_the_layers_in_xla(variant, dtype, spec):
@@ -102,7 +103,7 @@ def test_denoise_with_the_step_kernel_gives_the_same_actions():
         for name, (kw, prep_with, kernel) in variants.items():
             c = dataclasses.replace(base, adapter_layers=adapted, **kw)
             params = model.prepare_inference_params(raw, c if prep_with else dataclasses.replace(c, expert_step="xla"))
-            assert ("expert_step" in params) == (prep_with and kw.get("expert_step") == "pallas")
+            assert list(params.get("expert_step", {})) == (["nk"] if prep_with and kw.get("expert_step") else [])
             cache = jax.jit(model.prefill, static_argnums=1)(params, c, obs)
             fn = lambda p, k, o, n, c=c: model.denoise(p, c, k, o, n)  # noqa: E731
             assert _kernel_rows(jax.make_jaxpr(fn)(params, cache, obs, noise).jaxpr) == kernel, name
@@ -122,10 +123,10 @@ def test_full_size_step_kernel_lowers_for_cuda():
     e = cfg.expert
     depth, d, f, n, kvh, hd, t = e.depth, e.width, e.mlp_dim, e.num_heads, e.num_kv_heads, e.head_dim, 32
     s, mm = model.context_keys_padded(cfg, cfg.prefill_len + 1), n * cfg.force.num_tokens
-    weights = {"qkv": sd((depth, d, (n + 2 * kvh) * hd), bf), "out": sd((depth, n * hd, d), bf),
-               "gate_up": sd((depth, d, 2 * f), bf), "down": sd((depth, f, d), bf)}
+    kn = {"qkv": (d, (n + 2 * kvh) * hd), "out": (n * hd, d), "gate_up": (d, 2 * f), "down": (f, d)}
     default = cfg.expert_step_kernel_spec
-    for b, spec in ((1, default), (8, default), (1, K("16:128:32:16:4:3:0:4"))):
+    for b, spec in ((1, default), (8, default), (1, K("16:128:32:16:4:3:0:4")), (1, K("16:128:32:16:4:3:0:1:0"))):
+        weights = {k: sd((depth, *(v[::-1] if spec.weights_nk else v)), bf) for k, v in kn.items()}
         args = (sd((b, t, d), bf), weights, sd((depth, b, s, kvh, hd), bf), sd((depth, b, s, kvh, hd), bf),
                 sd((b, s), f32), sd((b * t, hd // 2), f32), sd((b * t, hd // 2), f32), sd((b, depth, d, mm), bf),
                 sd((b, depth, mm, d), bf))
@@ -137,7 +138,9 @@ def test_full_size_step_kernel_lowers_for_cuda():
 def test_step_kernel_specs_and_shapes_are_refused_naming_the_field():
     assert str(K("16:128:32:16:4:3:0")) == "16:128:32:16:4:3:0" and K("") == expert_step.StepKernel()
     assert str(K("16:128:32:16:4:3:0:4")) == "16:128:32:16:4:3:0:4" and K("16:128:32:16:4:3:0:1").split_k == 1
-    for bad, msg in (("16:128:32:16:4:3", "seven or eight integers"), ("16:128:32:16:4:3:0:0", "split_k"),
+    assert str(K("16:128:32:16:4:3:0:1:0")) == "16:128:32:16:4:3:0:1:0" and K("16:128:32:16:4:3:0").weights_nk == 1
+    for bad, msg in (("16:128:32:16:4:3", "seven to nine integers"), ("16:128:32:16:4:3:0:0", "split_k"),
+                     ("16:128:32:16:4:3:0:1:2", "weights_nk"),
                      ("24:128:32:16:4:3:0", "block_n"),
                      ("16:128:32:0:4:3:0", "attn_splits"), ("16:128:32:16:3:3:0", "num_warps")):
         with pytest.raises(ValueError, match=msg):
@@ -149,10 +152,13 @@ def test_step_kernel_specs_and_shapes_are_refused_naming_the_field():
     cfg = _cfg()
     inp = step_kernel.step_inputs(SHAPES, cfg, jnp.float32)
     qk, vo = expert_step.adapter_operands(inp["adapter"]["query_scales"], inp["adapter"]["pre"], None)
-    args = [inp["x"], inp["stacked"], inp["k_cache"], inp["v_cache"], inp["bias"], inp["cos"], inp["sin"], qk, vo]
+    stacked = inp["stacked"]["nk"]
+    args = [inp["x"], stacked, inp["k_cache"], inp["v_cache"], inp["bias"], inp["cos"], inp["sin"], qk, vo]
     call = lambda *a, **kw: expert_step.expert_step(*a, num_heads=cfg.expert.num_heads, interpret=True, **kw)  # noqa
     with pytest.raises(ValueError, match=r"weights\['down'\] \(64, 64\) \(expected \(2, 64, 64\)\)"):
-        call(*args[:1], {**inp["stacked"], "down": inp["stacked"]["down"][0]}, *args[2:])
+        call(*args[:1], {**stacked, "down": stacked["down"][0]}, *args[2:])
+    with pytest.raises(ValueError, match=r"weights\['qkv'\] \(2, 64, 128\) \(expected \(2, 128, 64\)\)"):
+        call(*args[:1], inp["stacked"]["kn"], *args[2:])  # the [in, out] layout for an nk kernel
     with pytest.raises(ValueError, match="key_bias"):
         call(*args[:4], inp["bias"][:, :-16], *args[5:])
     with pytest.raises(ValueError, match="qk and vo go together"):

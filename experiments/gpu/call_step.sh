@@ -276,7 +276,7 @@ print(','.join(b.get('products_model_overrides', [])))" 2>/dev/null); echo "prod
   s30_step) timeout "${STEP_S:-240}" python -m favla.bench.kernels --config favla_full --dtype bfloat16 \
       --kernels persistent step --profile --runs 10 \
       --persistent ${PERSIST_CONFIGS:-16:128:4:3:0 16:128:4:3:0:no_barrier 16:128:4:3:0:barriers} \
-      --step ${STEP_CONFIGS:-16:128:32:16:4:3:0 16:128:32:16:4:3:0:4 16:128:32:16:4:3:66 32:128:32:16:4:3:0:4} \
+      --step ${STEP_CONFIGS:-16:128:32:16:4:3:0 16:128:32:16:4:3:0:1:0 16:128:32:16:4:3:0:4 16:128:32:16:4:3:66} \
       --out "$OUT/bench_kernels_gpu.json"; echo "kernels exit $?"; date -u +%FT%TZ
     [ -z "${STEP_ONLY:-}" ] && bench_model "${STEP_MODEL_S:-280}" --batch-sizes 1 --runs 15 \
       --variants prefill_cublas/xla "prefill_cublas/xla@expert_step=pallas${STEP_MODEL_KERNEL:+,expert_step_kernel=$STEP_MODEL_KERNEL}" ;;

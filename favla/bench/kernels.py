@@ -28,7 +28,7 @@ inside XLA's command buffers; it is the wall time of the program over ``--repeat
   config's barrier counters are checked first (arrivals and timeouts); one whose barrier failed is not timed.
 - step: one later Euler step of the action expert, every layer with norms, RoPE, the attention over the cached
   keys and the force adapter, as :mod:`favla.models.expert_step`'s persistent kernel against the layers in XLA's
-  ops (:mod:`favla.bench.step_kernel`); configs ``BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS[:SPLITK]``, counters
+  ops (:mod:`favla.bench.step_kernel`); configs ``BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS[:SPLITK[:NK]]``, counters
   checked as for persistent; times per Euler step.
 
     python -m favla.bench.kernels --kernels products layer --profile --check-interpreter
@@ -73,9 +73,10 @@ DEFAULT_ATTENTION = ("64:1:4:2", "64:3:4:2", "64:9:4:2", "64:3:8:2", "64:9:8:2",
 DEFAULT_PERSISTENT = ("16:128:4:3:0", "16:128:4:3:0:no_barrier", "16:128:4:3:0:barriers",
                       "16:128:4:3:0:barriers_atomic", "16:128:4:3:0:full_atomic", "32:128:4:3:0", "16:256:4:3:0",
                       "16:64:4:4:0", "16:128:8:3:0", "16:128:4:5:0", "32:64:4:4:0")
-DEFAULT_STEP = ("16:128:32:16:4:3:0", "16:128:32:16:4:3:0:2", "16:128:32:16:4:3:0:4", "16:128:32:16:4:3:66",
-                "16:128:32:8:4:3:0", "16:128:32:1:4:3:0", "16:256:32:16:4:3:0", "16:64:32:16:4:4:0",
-                "32:128:32:16:4:3:0:4", "16:128:32:16:8:3:0", "16:128:64:8:4:3:0", "16:128:32:16:4:5:0")
+DEFAULT_STEP = ("16:128:32:16:4:3:0", "16:128:32:16:4:3:0:1:0", "16:128:32:16:4:3:0:2", "16:128:32:16:4:3:0:4",
+                "16:128:32:16:4:3:66", "16:128:32:8:4:3:0", "16:128:32:1:4:3:0", "16:256:32:16:4:3:0",
+                "16:64:32:16:4:4:0", "32:128:32:16:4:3:0:4", "16:128:32:16:8:3:0", "16:128:64:8:4:3:0",
+                "16:128:32:16:4:5:0")
 DEFAULT_ADAPTER = ("128:128:4:2", "64:128:4:2", "32:128:4:2", "64:256:4:2", "64:64:4:2", "64:128:8:2",
                    "32:128:2:2", "128:256:8:2")
 
@@ -605,7 +606,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                     help=f"persistent-chain configs BN:BK:WARPS:STAGES:PROGRAMS[:MODE] (PROGRAMS 0 = one per SM; "
                          f"MODE {'/'.join(persistent.MODES)}; default {' '.join(DEFAULT_PERSISTENT)})")
     ap.add_argument("--step", nargs="*", type=_step_config, default=None,
-                    help=f"whole-step kernel configs BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS[:SPLITK] "
+                    help=f"whole-step kernel configs BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS[:SPLITK[:NK]] "
                          f"(favla.models.expert_step; default {' '.join(DEFAULT_STEP)})")
     ap.add_argument("--kernels", nargs="+",
                     choices=("attention", "adapter", "products", "layer", "persistent", "step"),

@@ -307,9 +307,11 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
                                    suffix_attention=impl, suffix_attention_splits=splits, adapter_impl=adapter)
         if vover:
             label = label + "@" + ",".join(f"{k}={v}" for k, v in vover.items())
+        lay = expert_step.layout(vcfg.expert_step_kernel_spec)
         if (vcfg.expert_step == "pallas" and not args.raw_params and not args.no_fuse
-                and "expert_step" not in params):  # the step kernel's stacked weights, made once as prepare makes them
-            params = {**params, "expert_step": jax.jit(expert_step.stack_weights)(params["expert"]["layers"])}
+                and lay not in params.get("expert_step", {})):  # the step kernel's weights, once, as prepare does
+            stacked = jax.jit(expert_step.stack_weights, static_argnums=1)(params["expert"]["layers"], lay == "nk")
+            params = {**params, "expert_step": {**params.get("expert_step", {}), lay: stacked}}
         try:
             hlo = None  # write_bytes_atomic creates the directory
             if args.dump_hlo is not None:

@@ -47,7 +47,8 @@ def step_inputs(s: dict[str, int], cfg: mcfg.ModelConfig, dtype, seed: int = 0) 
     rad = tfm.rope_radians(positions, hd).reshape(b * t, -1)
     return {"x": w((b, t, d), 1.0), "layers": layers, "final_scale": w((d,), 0.2), "k_cache": k_cache,
             "v_cache": v_cache, "valid": valid, "positions": positions, "adapter": adapter,
-            "stacked": expert_step.stack_weights(layers), "cos": jnp.cos(rad), "sin": jnp.sin(rad),
+            "stacked": {nk: expert_step.stack_weights(layers, nk == "nk") for nk in ("nk", "kn")},
+            "cos": jnp.cos(rad), "sin": jnp.sin(rad),
             "bias": cached_attention.mask_to_bias(valid[:, None])[:, 0]}
 
 
@@ -76,8 +77,9 @@ def kernel_step(x, a, cfg: mcfg.ModelConfig, kernel: expert_step.StepKernel, int
     qk = vo = None
     if a["adapter"] is not None:
         qk, vo = expert_step.adapter_operands(a["adapter"]["query_scales"], a["adapter"]["pre"], None)
-    y, cnt = expert_step.expert_step(x, a["stacked"], a["k_cache"], a["v_cache"], a["bias"], a["cos"], a["sin"], qk,
-                                     vo, num_heads=cfg.expert.num_heads, kernel=kernel, interpret=interpret)
+    y, cnt = expert_step.expert_step(x, a["stacked"][expert_step.layout(kernel)], a["k_cache"], a["v_cache"],
+                                     a["bias"], a["cos"], a["sin"], qk, vo, num_heads=cfg.expert.num_heads,
+                                     kernel=kernel, interpret=interpret)
     return tfm.rms_norm(y, a["final_scale"]), cnt
 
 

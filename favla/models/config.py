@@ -165,7 +165,7 @@ class ModelConfig:
     # denoise, every Euler step: every action-expert layer (norms, Q/K/V + RoPE, the attention over the cached
     # keys, output, force adapter, GeGLU, down) as XLA's ops or as ONE persistent Pallas kernel per Euler step
     # ("pallas", favla.models.expert_step: resident programs meeting at grid barriers between the phases; needs
-    # prepared params), with its blocks "BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS[:SPLITK]" ("" = the defaults).
+    # prepared params), with its blocks "BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS[:SPLITK[:NK]]" ("" = defaults).
     expert_step: str = "xla"
     expert_step_kernel: str = ""
     # The attentions over whole sequences (ATTENTION_IMPLS): the SigLIP encoder's (prefill and training), the joint

@@ -18,7 +18,8 @@ action tokens; at the first Euler step also the context tokens, rows padded to a
 4. ``out``: ``x += o W_o``, ``block_n`` columns per tile;
 5. (with the force adapter, on the action tokens' rows) ``x' = x + softmax(norm(x) qk) vo`` from
    ``force.adapter_precompute``'s folded projections: each tile forms all heads' logits and writes its columns of
-   ``x'`` into the other half of a ping-pong buffer (the logits read whole rows of ``x``, which other tiles would be overwriting);
+   ``x'`` into the other half of a ping-pong buffer (the logits read whole rows of ``x``, which other tiles would
+   be overwriting);
 6. ``gate``: the merged GeGLU product, ``gelu_tanh(gate) * up``; 7. ``down``: ``x += h W_down``.
 
 RMSNorm before a product is folded into it: ``norm(x) W = diag(r) x (diag(1 + g) W)`` with ``r`` the rows'
@@ -55,7 +56,7 @@ from favla.models.pallas_common import grid_barrier, pow2, triton_params
 F32 = jnp.float32
 WEIGHTS = ("qkv", "out", "gate_up", "down")
 """The stacked weights :func:`stack_weights` makes: ``[depth, D, (N + 2K) H]``, ``[depth, N H, D]``,
-``[depth, D, 2F]``, ``[depth, F, D]``."""
+``[depth, D, 2F]``, ``[depth, F, D]``, each matrix transposed in the ``nk`` layout."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,8 +66,10 @@ class StepKernel:
     items per (batch row, head); Triton's ``num_warps`` / ``num_stages``; ``programs`` resident programs (0: one
     per SM); ``split_k``: the attention output and down projections' contraction split over that many programs per
     column tile (their ``D / block_n`` tiles alone would leave half of an H100's 132 SMs idle), the split that
-    completes a tile adding the partials in a fixed order.
-    Written ``BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS[:SPLITK]``."""
+    completes a tile adding the partials in a fixed order; ``weights_nk``: the stacked weights stored ``[out, in]``
+    (1, the default: a weight tile is ``block_n`` rows of ``block_k`` contiguous elements, as a GEMV reads its
+    matrix) or ``[in, out]`` (0: ``block_k`` rows of ``block_n``, 32 bytes each at ``block_n`` 16 in bf16, as
+    :mod:`expert_kernels` reads them). Written ``BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS[:SPLITK[:NK]]``."""
 
     block_n: int = 16
     block_k: int = 128
@@ -76,20 +79,22 @@ class StepKernel:
     num_stages: int = 3
     programs: int = 0
     split_k: int = 1
+    weights_nk: int = 1
 
     @classmethod
     def parse(cls, spec: str) -> "StepKernel":
-        """``""`` -> the defaults; ``"BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS[:SPLITK]"`` -> a StepKernel."""
+        """``""`` -> the defaults; ``"BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS[:SPLITK[:NK]]"`` -> a StepKernel."""
         if not spec:
             return cls()
         parts = spec.split(":")
-        if len(parts) not in (7, 8) or not all(p.isdigit() for p in parts):
-            raise ValueError(f"step kernel {spec!r}: expected BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS[:SPLITK] (seven "
-                             "or eight integers, PROGRAMS 0 = one per SM)")
+        if len(parts) not in (7, 8, 9) or not all(p.isdigit() for p in parts):
+            raise ValueError(f"step kernel {spec!r}: expected BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS[:SPLITK[:NK]] "
+                             "(seven to nine integers, PROGRAMS 0 = one per SM)")
         k = cls(*map(int, parts))
         bad = [n for n in ("block_n", "block_k", "attn_block_k") if not pow2(getattr(k, n))]
         bad += [n for n in ("attn_splits", "num_stages", "split_k") if getattr(k, n) < 1]
         bad += [] if pow2(k.num_warps, 1) else ["num_warps"]
+        bad += [] if k.weights_nk in (0, 1) else ["weights_nk"]
         if bad:
             raise ValueError(f"step kernel {spec!r}: {', '.join(bad)} out of range (block sizes powers of two "
                              ">= 16, warps a power of two, splits and stages >= 1)")
@@ -97,7 +102,7 @@ class StepKernel:
 
     def __str__(self) -> str:
         fields = [getattr(self, f.name) for f in dataclasses.fields(self)]
-        return ":".join(map(str, fields if self.split_k > 1 else fields[:-1]))
+        return ":".join(map(str, fields if self.weights_nk != 1 else fields[:-1] if self.split_k > 1 else fields[:-2]))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -111,20 +116,29 @@ class _Dims:
 
 
 # ---------------------------------------------------------------------------------------------------- operands
-def stack_weights(layers: Sequence[dict[str, Any]]) -> dict[str, Array]:
+def stack_weights(layers: Sequence[dict[str, Any]], nk: bool = True) -> dict[str, Array]:
     """The expert's per-layer weights in the fused layout (``transformer.fuse_layer``, LoRA merged) stacked over
     depth (:data:`WEIGHTS`), each RMSNorm's ``1 + scale`` folded into the rows of the product after it (float32
-    product, stored in the weight's dtype). Made once by ``model.prepare_inference_params``."""
+    product, stored in the weight's dtype); ``nk``: each matrix transposed to ``[out, in]``
+    (``StepKernel.weights_nk``). Made once by ``model.prepare_inference_params``."""
 
     def fold(w, scale):
         return (w.astype(F32) * (1.0 + scale.astype(F32))[:, None]).astype(w.dtype)
 
+    def stack(ws):
+        return jnp.stack([w.T for w in ws] if nk else ws)
+
     return {
-        "qkv": jnp.stack([fold(lp["attn"]["qkv"]["w"], lp["pre_attention_norm"]["scale"]) for lp in layers]),
-        "out": jnp.stack([lp["attn"]["out"]["w"] for lp in layers]),
-        "gate_up": jnp.stack([fold(lp["mlp"]["gate_up"]["w"], lp["pre_ffw_norm"]["scale"]) for lp in layers]),
-        "down": jnp.stack([lp["mlp"]["linear"]["w"] for lp in layers]),
+        "qkv": stack([fold(lp["attn"]["qkv"]["w"], lp["pre_attention_norm"]["scale"]) for lp in layers]),
+        "out": stack([lp["attn"]["out"]["w"] for lp in layers]),
+        "gate_up": stack([fold(lp["mlp"]["gate_up"]["w"], lp["pre_ffw_norm"]["scale"]) for lp in layers]),
+        "down": stack([lp["mlp"]["linear"]["w"] for lp in layers]),
     }
+
+
+def layout(kernel: StepKernel) -> str:
+    """The key of a stacked-weights layout in ``params["expert_step"]`` (``"nk"`` or ``"kn"``)."""
+    return "nk" if kernel.weights_nk else "kn"
 
 
 def adapter_operands(query_scales: Sequence[Array], pre: Sequence[dict[str, Array]], gate: Array | None
@@ -148,8 +162,7 @@ def _kernel(*refs, cfg: StepKernel, dims: _Dims, with_kv: bool, sync: bool, spin
     qk, vo = refs[15:n_in] if adapter else (None, None)
     x_ref, qkv_ref, acc_ref, ml_ref, o_ref, h_ref, ss_ref, part_ref, fix_ref, kv_ref, cnt_ref = refs[n_in:]
     del x_in, ss_in, fix_in, cnt_in  # aliased to x_ref / ss_ref / fix_ref / cnt_ref
-    depth, d, _ = wqkv.shape
-    f, nh = wd.shape[1], wo.shape[1]
+    depth, d, f, nh = wqkv.shape[0], x_ref.shape[2], h_ref.shape[1], o_ref.shape[1]
     m, dt = x_ref.shape[1], x_ref.dtype
     b, n, kvh, hd = dims.batch, dims.num_heads, dims.num_kv_heads, dims.head_dim
     t, half, group, splits = m // b, hd // 2, n // kvh, dims.splits
@@ -173,13 +186,18 @@ def _kernel(*refs, cfg: StepKernel, dims: _Dims, with_kv: bool, sync: bool, spin
     def cols(c, width):  # multiple_of hints traced offsets only: on a constant Triton's lowering fails
         return pl.ds(c if isinstance(c, int) else pl.multiple_of(c, width), width)
 
-    def matmul(load_a, k_len: int, loads, rows: int, width: int = bn, k_start=0):
-        """``a @ w_i`` (float32) for each weight tile loader, over ``k_len`` of the contraction from ``k_start`` in
-        ``block_k`` steps."""
+    def matmul(load_a, k_len: int, loads, rows: int, width: int = bn, k_start=0, nk: bool = bool(cfg.weights_nk)):
+        """``a @ w_i`` (float32) for each weight tile loader (``[block_k, width]``, or ``[width, block_k]`` with
+        ``nk``), over ``k_len`` of the contraction from ``k_start`` in ``block_k`` steps."""
+        def dot(a, w):
+            if nk:
+                return jax.lax.dot_general(a, w, (((1,), (1,)), ((), ())), preferred_element_type=F32)
+            return jnp.dot(a, w, preferred_element_type=F32)
+
         def body(i, accs):
             k0 = pl.multiple_of(k_start + i * bk, bk)
             a = load_a(k0)
-            return tuple(acc + jnp.dot(a, ld(k0), preferred_element_type=F32) for acc, ld in zip(accs, loads))
+            return tuple(acc + dot(a, ld(k0)) for acc, ld in zip(accs, loads))
 
         return jax.lax.fori_loop(0, k_len // bk, body, tuple(jnp.zeros((rows, width), F32) for _ in loads))
 
@@ -204,6 +222,8 @@ def _kernel(*refs, cfg: StepKernel, dims: _Dims, with_kv: bool, sync: bool, spin
             return lambda k0: x_ref[buf, :, pl.ds(k0, bk)]
 
         def w_cols(w_ref, c):
+            if cfg.weights_nk:
+                return lambda k0: w_ref[l, pl.ds(c, bn), pl.ds(k0, bk)]
             return lambda k0: w_ref[l, pl.ds(k0, bk), pl.ds(c, bn)]
 
         def qkv_tile(i):
@@ -320,7 +340,7 @@ def _kernel(*refs, cfg: StepKernel, dims: _Dims, with_kv: bool, sync: bool, spin
                 rows = cols(bi * t, t)
                 r = inv_rms(0, l, rows)
                 (lg,) = matmul(lambda k0: x_ref[cur, rows, pl.ds(k0, bk)], d,
-                               (lambda k0: qk[bi, l, pl.ds(k0, bk), :],), t, width=mm)
+                               (lambda k0: qk[bi, l, pl.ds(k0, bk), :],), t, width=mm, nk=False)
                 z = (lg * r).reshape(t, n, dims.force_tokens)
                 p = jnp.exp(z - jnp.max(z, axis=2, keepdims=True))
                 p = (p / jnp.sum(p, axis=2, keepdims=True)).reshape(t, mm).astype(dt)
@@ -404,8 +424,8 @@ def expert_step(
     final norm; ``[arrivals, timeouts]`` of the grid barriers, int32; with ``with_kv`` also the tokens' keys and
     values at every layer, ``[depth, b, t, kv, h]`` each).
 
-    ``weights``: :func:`stack_weights`; ``k_cache`` / ``v_cache``: the cached keys (RoPE'd) every token sees where
-    ``key_bias`` is 0 (:data:`BIG_NEG` where masked); ``new_bias``: the same for the tokens' own keys (None: all
+    ``weights``: :func:`stack_weights` in ``kernel``'s layout; ``k_cache`` / ``v_cache``: the cached keys (RoPE'd)
+    every token sees where ``key_bias`` is 0 (:data:`BIG_NEG` where masked); ``new_bias``: the same for the tokens' own keys (None: all
     visible, the later Euler steps' action tokens); ``cos`` / ``sin``: RoPE at the tokens' positions, rows ``b t``;
     ``qk`` / ``vo``: :func:`adapter_operands` (None: no force adapter), whose update goes to the rows where
     ``adapter_rows`` is 1 (None: every row). ``interpret=None``: Triton when lowered for CUDA, else Pallas'
@@ -413,9 +433,10 @@ def expert_step(
     reads) and arrivals below ``programs x phases_per_layer x depth``."""
     b, t, d = x.shape
     depth, _, s, kvh, hd = k_cache.shape
-    f = weights["down"].shape[1]
-    want = {"qkv": (depth, d, (num_heads + 2 * kvh) * hd), "out": (depth, num_heads * hd, d),
-            "gate_up": (depth, d, 2 * f), "down": (depth, f, d)}
+    dd = weights["down"].shape[-2:]
+    f = dd[1] if dd[0] == d else dd[0]  # the MLP width whichever way the down projection is stored
+    want = {"qkv": (d, (num_heads + 2 * kvh) * hd), "out": (num_heads * hd, d), "gate_up": (d, 2 * f), "down": (f, d)}
+    want = {k: (depth, *(v[::-1] if kernel.weights_nk else v)) for k, v in want.items()}
     shapes = {f"weights[{k!r}]": (weights[k].shape, want[k]) for k in WEIGHTS}
     shapes.update({"k_cache": (k_cache.shape, (depth, b, s, kvh, hd)), "v_cache": (v_cache.shape, k_cache.shape),
                    "key_bias": (key_bias.shape, (b, s)), "cos": (cos.shape, (b * t, hd // 2)),
@@ -436,13 +457,13 @@ def expert_step(
     if not supported(b, t, d, f, num_heads, kvh, hd, s, nf, kernel):
         raise ValueError(f"expert_step: b={b}, t={t}, width={d}, mlp={f}, heads {num_heads}x{hd}, {s} cached keys, "
                          f"{nf} force tokens per head do not fit kernel {kernel} "
-                         "(BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS[:SPLITK]): need powers of two for t, b x t, width / "
-                         "BN, the head size and heads x force tokens, half a head and the width / mlp a multiple of "
-                         "BN, the width of BK, mlp and heads x head size of BK x SPLITK, the keys of ABK")
+                         "(BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS[:SPLITK[:NK]]): need powers of two for t, b x t, "
+                         "width / BN, the head size and heads x force tokens, half a head and the width / mlp a "
+                         "multiple of BN, the width of BK, mlp and heads x head size of BK x SPLITK, the keys of ABK")
     splits = splits_used(kernel, s)
     dims = _Dims(b, num_heads, kvh, hd, nf, splits)
     m, dt = b * t, x.dtype
-    out_shape = (jax.ShapeDtypeStruct((2, m, d), dt), jax.ShapeDtypeStruct((m, want["qkv"][2]), dt),
+    out_shape = (jax.ShapeDtypeStruct((2, m, d), dt), jax.ShapeDtypeStruct((m, (num_heads + 2 * kvh) * hd), dt),
                  jax.ShapeDtypeStruct((b, num_heads, splits, t, hd), F32),
                  jax.ShapeDtypeStruct((b, num_heads, splits, 2, t), F32),
                  jax.ShapeDtypeStruct((m, num_heads * hd), dt), jax.ShapeDtypeStruct((m, f), dt),

@@ -278,7 +278,9 @@ def prepare_inference_params(params: PyTree, cfg: ModelConfig, *, fuse: bool = T
     if cfg.use_force_adapter and len(cfg.adapter_layer_indices) == cfg.expert.depth:
         out["force_adapter"] = split(out["force_adapter"], cfg.expert.depth, force_mod.fuse_adapter_layer)
     if fuse and cfg.expert_step == "pallas":
-        out["expert_step"] = expert_step.stack_weights(out["expert"]["layers"])
+        kern = cfg.expert_step_kernel_spec
+        out["expert_step"] = {expert_step.layout(kern): expert_step.stack_weights(out["expert"]["layers"],
+                                                                                  bool(kern.weights_nk))}
     return out
 
 
@@ -585,7 +587,11 @@ def _step_kernel_weights(params, cfg: ModelConfig, ctx: _SuffixContext) -> dict 
     layers = params["expert"]["layers"]
     if cfg.expert_step != "pallas" or not isinstance(layers, list) or "qkv" not in layers[0]["attn"]:
         return None
-    ops = {"weights": params.get("expert_step") or expert_step.stack_weights(layers), "qk": None, "vo": None}
+    kern = cfg.expert_step_kernel_spec
+    weights = params.get("expert_step", {}).get(expert_step.layout(kern))
+    if weights is None:  # params prepared for another config: stacked at every call (a copy of the weights)
+        weights = expert_step.stack_weights(layers, bool(kern.weights_nk))
+    ops = {"weights": weights, "qk": None, "vo": None}
     if cfg.use_force_adapter:
         p, gate, pre = ctx.adapter_pre
         per_layer = (lambda tree: tree) if isinstance(p, list) else (
