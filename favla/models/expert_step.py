@@ -324,8 +324,10 @@ def _kernel(*refs, cfg: StepKernel, dims: _Dims, with_kv: bool, sync: bool, spin
             # acq_rel, as the grid barrier's: the split that brings the count to split_k sees every partial
             seen = plgpu.atomic_add(fix_ref, pl.ds((l * 2 + phase) * (d // bn) + ct, 1), jnp.ones((1,), F32))
 
-            @pl.when(seen[0] == sk - 1)
+            @pl.when(seen[0] == sk - 1)  # the same for every thread of the program: the barrier below is safe
             def _():
+                if sync:
+                    plgpu.debug_barrier()  # the other threads' partial loads after the acquire, as the grid barrier
                 total = jax.lax.fori_loop(0, sk, lambda s, acc: acc + part_ref[s, :, cols(c, bn)],
                                           jnp.zeros((m, bn), F32))
                 add_residual(dst, src, everyone, cols(c, bn), total, slot, at, ct)
