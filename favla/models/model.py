@@ -469,9 +469,14 @@ def embed_suffix(
     at = vision.dense(io["action_time_mlp_in"], jnp.concatenate([a, temb], axis=-1))
     at = vision.dense(io["action_time_mlp_out"], jax.nn.swish(at))
     x = jnp.concatenate([ctx.tokens.astype(dtype), at], axis=1)
-    mask = jnp.ones(x.shape[:2], bool)
+    return (x, *_suffix_masks(ctx, b, h))
+
+
+def _suffix_masks(ctx: _SuffixContext, b: int, h: int) -> tuple[Array, Array]:
+    """The suffix's input mask ``[b, s]`` (all valid) and ar_mask ``[s]``: context tokens as ``ctx.ar`` says, the H
+    action tokens one block."""
     ar = jnp.array(ctx.ar + (True,) + (False,) * (h - 1))
-    return x, mask, ar
+    return jnp.ones((b, ar.shape[0]), bool), ar
 
 
 def _adapter_params(params: PyTree, cfg: ModelConfig) -> tuple[Any, Array | None]:
@@ -616,29 +621,38 @@ def _step_kernel_fits(cfg: ModelConfig, cache: PrefixCache, ctx: _SuffixContext)
                                  cfg.force.num_tokens if cfg.use_force_adapter else 0, kern)
 
 
-def _velocity_step_kernel(params, cfg: ModelConfig, cache: PrefixCache, ctx: _SuffixContext, ops: dict, x_t, t, *,
-                          with_kv: bool = False):
-    """``_velocity_cached`` with every expert layer in the persistent kernel: the same suffix, mask and positions,
-    its rows padded to :func:`_step_kernel_rows` (masked tokens that nothing sees), the adapter on the action
-    tokens only, the cached keys padded to the kernel's key block (a no-op after the first step, whose cache
-    ``context_keys_padded`` aligns)."""
-    e, kern = cfg.expert, cfg.expert_step_kernel_spec
-    x, smask, sar = embed_suffix(params, cfg, ctx, x_t, t)
-    b, ts = smask.shape
+def _step_kernel_rows_context(cfg: ModelConfig, cache: PrefixCache, ctx: _SuffixContext) -> dict:
+    """What the kernel reads besides the weights at one cache (the first Euler step's, or the later steps'), made
+    once per call: the cached keys padded to the kernel's key block (a no-op for the later steps, whose cache
+    ``context_keys_padded`` aligns), their mask bias, the suffix's RoPE tables and own-key bias (as
+    ``_velocity_cached`` builds the mask and positions), its rows padded to :func:`_step_kernel_rows` (masked tokens
+    that nothing sees), and the adapter's rows (the action tokens)."""
+    e, h = cfg.expert, cfg.action_horizon
+    b = cache.prefix_mask.shape[0]
+    smask, sar = _suffix_masks(ctx, b, h)
+    ts = smask.shape[1]
     pad = _step_kernel_rows(cfg, ctx) - ts
-    k_cache, v_cache, prefix_mask = cached_attention.pad_cache(cache.k, cache.v, cache.prefix_mask,
-                                                               block_k=kern.attn_block_k)
+    k, v, prefix_mask = cached_attention.pad_cache(cache.k, cache.v, cache.prefix_mask,
+                                                   block_k=cfg.expert_step_kernel_spec.attn_block_k)
     positions = jnp.sum(cache.prefix_mask, axis=-1, dtype=jnp.int32)[:, None] + jnp.cumsum(smask, axis=1) - 1
     rad = tfm.rope_radians(jnp.pad(positions, ((0, 0), (0, pad))), e.head_dim).reshape(-1, e.head_dim // 2)
-    smask_p = jnp.pad(smask, ((0, 0), (0, pad)))
-    sar_p = jnp.pad(jnp.broadcast_to(sar, smask.shape), ((0, 0), (0, pad)))
-    adapter_rows = jnp.broadcast_to((jnp.arange(ts + pad) >= ts - cfg.action_horizon) & (jnp.arange(ts + pad) < ts),
-                                    (b, ts + pad)).astype(jnp.float32)
+    own = tfm.make_attn_mask(jnp.pad(smask, ((0, 0), (0, pad))), jnp.pad(sar, (0, pad)))
+    rows = jnp.arange(ts + pad)
+    return {"k": k, "v": v, "key_bias": cached_attention.mask_to_bias(prefix_mask[:, None])[:, 0],
+            "new_bias": cached_attention.mask_to_bias(own), "cos": jnp.cos(rad), "sin": jnp.sin(rad), "pad": pad,
+            "adapter_rows": jnp.broadcast_to((rows >= ts - h) & (rows < ts), (b, ts + pad)).astype(jnp.float32)}
+
+
+def _velocity_step_kernel(params, cfg: ModelConfig, cache: PrefixCache, ctx: _SuffixContext, ops: dict, rc: dict,
+                          x_t, t, *, with_kv: bool = False):
+    """``_velocity_cached`` with every expert layer in the persistent kernel (``rc``:
+    :func:`_step_kernel_rows_context`)."""
+    x, _, _ = embed_suffix(params, cfg, ctx, x_t, t)
+    ts = x.shape[1]
     out = expert_step.expert_step(
-        jnp.pad(x, ((0, 0), (0, pad), (0, 0))), ops["weights"], k_cache, v_cache,
-        cached_attention.mask_to_bias(prefix_mask[:, None])[:, 0], jnp.cos(rad), jnp.sin(rad), ops["qk"], ops["vo"],
-        num_heads=e.num_heads, new_bias=cached_attention.mask_to_bias(tfm.make_attn_mask(smask_p, sar_p)),
-        adapter_rows=adapter_rows, kernel=kern, with_kv=with_kv)
+        jnp.pad(x, ((0, 0), (0, rc["pad"]), (0, 0))), ops["weights"], rc["k"], rc["v"], rc["key_bias"], rc["cos"],
+        rc["sin"], ops["qk"], ops["vo"], num_heads=cfg.expert.num_heads, new_bias=rc["new_bias"],
+        adapter_rows=rc["adapter_rows"], kernel=cfg.expert_step_kernel_spec, with_kv=with_kv)
     y = tfm.rms_norm(out[0][:, :ts], params["expert"]["final_norm"]["scale"])
     v = _action_out(params, cfg, y, cache.forcevla)
     return (v, (out[2][:, :, :ts], out[3][:, :, :ts])) if with_kv else v
@@ -768,7 +782,8 @@ def denoise(
 
     def velocity(cache, ctx):  # v(x, t, with_kv=) at this cache: the step kernel where it fits, else XLA's layers
         if ops is not None and _step_kernel_fits(cfg, cache, ctx):
-            return functools.partial(_velocity_step_kernel, params, cfg, cache, ctx, ops)
+            rc = _step_kernel_rows_context(cfg, cache, ctx)
+            return functools.partial(_velocity_step_kernel, params, cfg, cache, ctx, ops, rc)
         return functools.partial(_velocity_cached, params, cfg, cache, ctx)
 
     first = 0
