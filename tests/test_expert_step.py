@@ -181,3 +181,5 @@ def test_step_sweep_cli_checks_counters_and_writes_tables(tmp_path):
     r = rows["step 16:16:16:2:4:3:0"]
     assert r["counters"]["arrivals"] == r["counters"]["expected_arrivals"] > 0 and r["counters"]["timeouts"] == 0
     assert r["max_abs_diff_vs_xla"] < 1e-5 and "step" in out.with_suffix(".md").read_text()
+    # 2 layers of [64, 128] + [64, 64] + [128, 64] + [64, 64] float32 weights
+    assert r["weight_bytes"] == 2 * 4 * (64 * 128 + 64 * 64 + 128 * 64 + 64 * 64) and r["weights_tb_s"] > 0
