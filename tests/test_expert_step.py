@@ -39,7 +39,7 @@ def test_step_kernel_equals_the_layers_in_xla(variant, dtype, spec):
     float32 to 1e-5; bf16 within 2% of the output's scale (rounding the folded weight instead of the normed rows).
     Every barrier is counted (interpreted: one program, phases x depth arrivals)."""
     cfg = _cfg(variant, dtype=dtype)
-    inp = step_kernel.step_inputs(SHAPES, cfg, jnp.dtype(dtype))
+    inp = step_kernel.step_inputs(SHAPES, cfg, jnp.dtype(dtype), (K(spec),))
     args = {k: v for k, v in inp.items() if k != "x"}
     want = np.asarray(jax.jit(lambda x, a: step_kernel.xla_step(x, a, cfg))(inp["x"], args), np.float32)
     got, cnt = jax.jit(lambda x, a: step_kernel.kernel_step(x, a, cfg, K(spec), True))(inp["x"], args)
@@ -150,7 +150,7 @@ def test_step_kernel_specs_and_shapes_are_refused_naming_the_field():
     with pytest.raises(ValueError, match="expert_step"):
         config.get_model_config("favla_tiny", expert_step="triton")
     cfg = _cfg()
-    inp = step_kernel.step_inputs(SHAPES, cfg, jnp.float32)
+    inp = step_kernel.step_inputs(SHAPES, cfg, jnp.float32, (K(""), K("16:16:16:1:4:3:0:1:0")))
     qk, vo = expert_step.adapter_operands(inp["adapter"]["query_scales"], inp["adapter"]["pre"], None)
     stacked = inp["stacked"]["nk"]
     args = [inp["x"], stacked, inp["k_cache"], inp["v_cache"], inp["bias"], inp["cos"], inp["sin"], qk, vo]

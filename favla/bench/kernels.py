@@ -458,13 +458,13 @@ def step_sweep(s: dict[str, int], cfg: mcfg.ModelConfig, dtype, configs, *, runs
                interpret: bool | None) -> list[dict[str, Any]]:
     """The whole later Euler step (every expert layer) as the persistent kernel at each config against the
     layers in XLA's ops (times per Euler step)."""
-    si = step_kernel.step_inputs(s, cfg, dtype)
+    si = step_kernel.step_inputs(s, cfg, dtype, configs)
     rows = counted_sweep("step", configs, lambda c: step_kernel.check_counters(si, cfg, c, interpret),
                          lambda ok: step_kernel.step_variants(si, cfg, ok, interpret), si["x"], runs=runs, per=1,
                          profile=profile)
     # the rate each variant streams the step's weights at (GPU busy time where profiled), against the card's HBM
     # bandwidth: the floor of a weight-bound step is weight_bytes / bandwidth
-    weight_bytes = sum(w.size * w.dtype.itemsize for w in jax.tree.leaves(si["stacked"]["nk"]))
+    weight_bytes = sum(w.size * w.dtype.itemsize for w in jax.tree.leaves(next(iter(si["stacked"].values()))))
     for r in rows:
         r["weight_bytes"] = weight_bytes
         if "us_per_call" in r:

@@ -310,7 +310,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         lay = expert_step.layout(vcfg.expert_step_kernel_spec)
         if (vcfg.expert_step == "pallas" and not args.raw_params and not args.no_fuse
                 and lay not in params.get("expert_step", {})):  # the step kernel's weights, once, as prepare does
-            stacked = jax.jit(expert_step.stack_weights, static_argnums=1)(params["expert"]["layers"], lay == "nk")
+            stacked = jax.jit(expert_step.stack_weights, static_argnums=1)(params["expert"]["layers"], lay)
             params = {**params, "expert_step": {**params.get("expert_step", {}), lay: stacked}}
         try:
             hlo = None  # write_bytes_atomic creates the directory

@@ -17,9 +17,11 @@ from favla.models import force as force_mod
 from favla.models import transformer as tfm
 
 
-def step_inputs(s: dict[str, int], cfg: mcfg.ModelConfig, dtype, seed: int = 0) -> dict[str, Any]:
-    """Random operands at ``s``'s shapes (``bench.kernels._shapes``): the later steps' cache is the prefix cache
-    plus the state token, padded as ``denoise`` pads it, its last 3% of prefix keys masked."""
+def step_inputs(s: dict[str, int], cfg: mcfg.ModelConfig, dtype, kernels=(expert_step.StepKernel(),),
+                seed: int = 0) -> dict[str, Any]:
+    """Random operands at ``s``'s shapes (``bench.kernels._shapes``) for ``kernels``: the weights stacked in each
+    layout they name; the later steps' cache is the prefix cache plus the state token, padded as ``denoise`` pads
+    it and to every kernel's key block (masked keys), its last 3% of prefix keys masked."""
     e = cfg.expert
     b, t, depth, d, f, n, kvh, hd = s["b"], s["t"], e.depth, e.width, e.mlp_dim, e.num_heads, e.num_kv_heads, e.head_dim
     nf = cfg.force.num_tokens
@@ -36,7 +38,7 @@ def step_inputs(s: dict[str, int], cfg: mcfg.ModelConfig, dtype, seed: int = 0) 
               for _ in range(depth)]
     cached = s["cache_len"] + 1
     length = model.context_keys_padded(cfg, cached)
-    length += -length % cfg.expert_step_kernel_spec.attn_block_k
+    length += -length % max(k.attn_block_k for k in kernels)  # powers of two: the largest is a multiple of all
     valid = jnp.broadcast_to(jnp.arange(length) < cached - max(1, s["cache_len"] // 32), (b, length))
     k_cache, v_cache = w((depth, b, length, kvh, hd), 1.0), w((depth, b, length, kvh, hd), 1.0)
     positions = jnp.broadcast_to(jnp.sum(valid, axis=1, keepdims=True) + jnp.arange(t), (b, t)).astype(jnp.int32)
@@ -47,7 +49,7 @@ def step_inputs(s: dict[str, int], cfg: mcfg.ModelConfig, dtype, seed: int = 0) 
     rad = tfm.rope_radians(positions, hd).reshape(b * t, -1)
     return {"x": w((b, t, d), 1.0), "layers": layers, "final_scale": w((d,), 0.2), "k_cache": k_cache,
             "v_cache": v_cache, "valid": valid, "positions": positions, "adapter": adapter,
-            "stacked": {nk: expert_step.stack_weights(layers, nk == "nk") for nk in ("nk", "kn")},
+            "stacked": {lay: expert_step.stack_weights(layers, lay) for lay in map(expert_step.layout, kernels)},
             "cos": jnp.cos(rad), "sin": jnp.sin(rad),
             "bias": cached_attention.mask_to_bias(valid[:, None])[:, 0]}
 

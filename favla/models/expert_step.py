@@ -102,7 +102,10 @@ class StepKernel:
 
     def __str__(self) -> str:
         fields = [getattr(self, f.name) for f in dataclasses.fields(self)]
-        return ":".join(map(str, fields if self.weights_nk != 1 else fields[:-1] if self.split_k > 1 else fields[:-2]))
+        defaults = [f.default for f in dataclasses.fields(self)]
+        while len(fields) > 7 and fields[-1] == defaults[len(fields) - 1]:  # the optional fields, where default
+            fields.pop()
+        return ":".join(map(str, fields))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -116,17 +119,20 @@ class _Dims:
 
 
 # ---------------------------------------------------------------------------------------------------- operands
-def stack_weights(layers: Sequence[dict[str, Any]], nk: bool = True) -> dict[str, Array]:
+def stack_weights(layers: Sequence[dict[str, Any]], layout: str = "nk") -> dict[str, Array]:
     """The expert's per-layer weights in the fused layout (``transformer.fuse_layer``, LoRA merged) stacked over
     depth (:data:`WEIGHTS`), each RMSNorm's ``1 + scale`` folded into the rows of the product after it (float32
-    product, stored in the weight's dtype); ``nk``: each matrix transposed to ``[out, in]``
-    (``StepKernel.weights_nk``). Made once by ``model.prepare_inference_params``."""
+    product, stored in the weight's dtype); ``layout`` (:func:`layout`) ``"nk"``: each matrix transposed to
+    ``[out, in]``. Made once by ``model.prepare_inference_params``."""
 
     def fold(w, scale):
         return (w.astype(F32) * (1.0 + scale.astype(F32))[:, None]).astype(w.dtype)
 
+    if layout not in ("nk", "kn"):
+        raise ValueError(f"stack_weights: layout {layout!r}, expected 'nk' or 'kn'")
+
     def stack(ws):
-        return jnp.stack([w.T for w in ws] if nk else ws)
+        return jnp.stack([w.T for w in ws] if layout == "nk" else ws)
 
     return {
         "qkv": stack([fold(lp["attn"]["qkv"]["w"], lp["pre_attention_norm"]["scale"]) for lp in layers]),
@@ -427,8 +433,9 @@ def expert_step(
     values at every layer, ``[depth, b, t, kv, h]`` each).
 
     ``weights``: :func:`stack_weights` in ``kernel``'s layout; ``k_cache`` / ``v_cache``: the cached keys (RoPE'd)
-    every token sees where ``key_bias`` is 0 (:data:`BIG_NEG` where masked); ``new_bias``: the same for the tokens' own keys (None: all
-    visible, the later Euler steps' action tokens); ``cos`` / ``sin``: RoPE at the tokens' positions, rows ``b t``;
+    every token sees where ``key_bias`` is 0 (:data:`BIG_NEG` where masked); ``new_bias``: the same for the tokens'
+    own keys (None: all visible, the later Euler steps' action tokens); ``cos`` / ``sin``: RoPE at the tokens'
+    positions, rows ``b t``;
     ``qk`` / ``vo``: :func:`adapter_operands` (None: no force adapter), whose update goes to the rows where
     ``adapter_rows`` is 1 (None: every row). ``interpret=None``: Triton when lowered for CUDA, else Pallas'
     interpreter with one program. A broken barrier shows as timeouts > 0 (a spin gave up after ``spin_cap``

@@ -279,8 +279,8 @@ def prepare_inference_params(params: PyTree, cfg: ModelConfig, *, fuse: bool = T
         out["force_adapter"] = split(out["force_adapter"], cfg.expert.depth, force_mod.fuse_adapter_layer)
     if fuse and cfg.expert_step == "pallas":
         kern = cfg.expert_step_kernel_spec
-        out["expert_step"] = {expert_step.layout(kern): expert_step.stack_weights(out["expert"]["layers"],
-                                                                                  bool(kern.weights_nk))}
+        lay = expert_step.layout(kern)
+        out["expert_step"] = {lay: expert_step.stack_weights(out["expert"]["layers"], lay)}
     return out
 
 
@@ -592,10 +592,10 @@ def _step_kernel_weights(params, cfg: ModelConfig, ctx: _SuffixContext) -> dict 
     layers = params["expert"]["layers"]
     if cfg.expert_step != "pallas" or not isinstance(layers, list) or "qkv" not in layers[0]["attn"]:
         return None
-    kern = cfg.expert_step_kernel_spec
-    weights = params.get("expert_step", {}).get(expert_step.layout(kern))
+    lay = expert_step.layout(cfg.expert_step_kernel_spec)
+    weights = params.get("expert_step", {}).get(lay)
     if weights is None:  # params prepared for another config: stacked at every call (a copy of the weights)
-        weights = expert_step.stack_weights(layers, bool(kern.weights_nk))
+        weights = expert_step.stack_weights(layers, lay)
     ops = {"weights": weights, "qk": None, "vo": None}
     if cfg.use_force_adapter:
         p, gate, pre = ctx.adapter_pre
