@@ -25,10 +25,10 @@ def step_inputs(s: dict[str, int], cfg: mcfg.ModelConfig, dtype, kernels=(expert
     e = cfg.expert
     b, t, depth, d, f, n, kvh, hd = s["b"], s["t"], e.depth, e.width, e.mlp_dim, e.num_heads, e.num_kv_heads, e.head_dim
     nf = cfg.force.num_tokens
-    keys = iter(jax.random.split(jax.random.key(seed), 16 + 8 * depth))
+    root, count = jax.random.key(seed), iter(range(1 << 30))  # a key per operand, however many the layers take
 
     def w(shape, scale):
-        return (jax.random.normal(next(keys), shape) * scale).astype(dtype)
+        return (jax.random.normal(jax.random.fold_in(root, next(count)), shape) * scale).astype(dtype)
 
     layers = [{"pre_attention_norm": {"scale": w((d,), 0.2)},
                "attn": {"qkv": {"w": w((d, (n + 2 * kvh) * hd), d**-0.5)},
