@@ -13,7 +13,7 @@ import pytest
 
 from favla.bench import kernels as bench_kernels
 from favla.bench import step_kernel
-from favla.models import config, expert_step, model, testing
+from favla.models import config, expert_step, model, testing, transformer
 
 K = expert_step.StepKernel.parse
 # the smallest shapes the kernel takes: half a head (16) = block_n, heads x force tokens = 16
@@ -140,6 +140,19 @@ def test_full_size_step_kernel_lowers_for_cuda():
     assert inp["k_cache"].shape[2] % 64 == 0 and inp["k_cache"].shape[2] > shapes["cache_len"]
 
 
+def test_skipping_every_phase_leaves_the_rows_and_counts_every_barrier():
+    cfg = _cfg()
+    inp = step_kernel.step_inputs({**SHAPES, "b": 1}, cfg, jnp.float32)
+    a = {k: v for k, v in inp.items() if k != "x"}
+    kern = K("16:16:16:2:4:3:0")
+    x, _ = step_kernel.kernel_step(inp["x"], a, cfg, kern, True, skip=expert_step.PHASES)
+    ref = transformer.rms_norm(inp["x"], inp["final_scale"])
+    np.testing.assert_allclose(np.asarray(x), np.asarray(ref), rtol=1e-6, atol=1e-6)
+    assert step_kernel.check_counters(inp, cfg, kern, True)["arrivals"] > 0
+    with pytest.raises(ValueError, match="skip"):
+        step_kernel.kernel_step(inp["x"], a, cfg, kern, True, skip=("attention",))
+
+
 def test_step_kernel_specs_and_shapes_are_refused_naming_the_field():
     assert str(K("16:128:32:16:4:3:0")) == "16:128:32:16:4:3:0" and K("") == expert_step.StepKernel()
     assert str(K("16:128:32:16:4:3:0:4")) == "16:128:32:16:4:3:0:4" and K("16:128:32:16:4:3:0:1").split_k == 1
@@ -178,11 +191,21 @@ def test_step_kernel_specs_and_shapes_are_refused_naming_the_field():
 def test_step_sweep_cli_checks_counters_and_writes_tables(tmp_path):
     out = tmp_path / "k.json"
     res = bench_kernels.main(["--config", "favla_tiny", "--dtype", "float32", "--kernels", "step", "--runs", "1",
-                              "--step", "16:16:16:2:4:3:0", "--out", str(out), "--model-overrides",
+                              "--step", "16:16:16:2:4:3:0", "--step-skip", "attn+merge", "--out", str(out),
+                              "--model-overrides",
                               "action_horizon=16", "vlm={'head_dim': 32}", "expert={'width': 64, 'head_dim': 32}",
                               "force={'num_tokens': 8}"])
     rows = {r["variant"]: r for r in json.loads(out.read_text())["records"]}
-    assert set(rows) == {"xla", "step 16:16:16:2:4:3:0"} and res["records"]
+    assert set(rows) == {"xla", "step 16:16:16:2:4:3:0", "step 16:16:16:2:4:3:0 -attn+merge"} and res["records"]
+    # without the attention its output differs (NaN where it reads buffers never written); never the sweep's best
+    assert rows["step 16:16:16:2:4:3:0 -attn+merge"]["skip"] == "attn+merge"
+    assert not rows["step 16:16:16:2:4:3:0 -attn+merge"]["max_abs_diff_vs_xla"] <= 1e-3
+    fake = [dict(rows["xla"], us_per_call=10.0), dict(rows["step 16:16:16:2:4:3:0"], us_per_call=5.0),
+            dict(rows["step 16:16:16:2:4:3:0 -attn+merge"], us_per_call=1.0, max_abs_diff_vs_xla=0.0)]
+    fake = [{k: v for k, v in r.items() if k != "busy_us_per_call"} for r in fake]
+    assert bench_kernels.best_overrides(fake)["step"]["variant"] == "step 16:16:16:2:4:3:0"
+    with pytest.raises(SystemExit):
+        bench_kernels.main(["--kernels", "step", "--step-skip", "attn+bogus"])
     r = rows["step 16:16:16:2:4:3:0"]
     assert r["counters"]["arrivals"] == r["counters"]["expected_arrivals"] > 0 and r["counters"]["timeouts"] == 0
     assert r["max_abs_diff_vs_xla"] < 1e-5 and "step" in out.with_suffix(".md").read_text()

@@ -79,7 +79,8 @@
 #               barriers' cost) and the whole later Euler step as favla.models.expert_step's persistent kernel
 #               against XLA's layers, counters checked, profiled (~3 min); then bench.model b1 prefill_cublas/xla
 #               with and without expert_step=pallas at the fastest step config whose barrier counters were right
-#               (~4 min; skipped when none was). STEP_ONLY=1 skips the model; STEP_CONFIGS, PERSIST_CONFIGS,
+#               (~4 min; skipped when none was). STEP_ONLY=1 skips the model; STEP_SKIP="attn+merge adapter ..."
+#               also times each config with those phases left out (barriers kept); STEP_CONFIGS, PERSIST_CONFIGS,
 #               STEP_MODEL_KERNEL (the model's expert_step_kernel), STEP_BATCHES ("1 8") override the defaults
 #   carry       the prelude only (the card's ceilings): the shortest first call that brings warp parts 00 + 01
 #   warp_modes  MJX-Warp (XLA-captured graphs) on all four tasks, then usb under Warp's staged graphs (needs the
@@ -278,11 +279,12 @@ print(','.join(b.get('products_model_overrides', [])))" 2>/dev/null); echo "prod
       --kernels persistent step --profile --runs 10 \
       --persistent ${PERSIST_CONFIGS:-16:128:4:3:0 16:128:4:3:0:no_barrier 16:128:4:3:0:barriers} \
       --step ${STEP_CONFIGS:-16:128:32:16:4:3:0 16:128:32:16:4:3:0:1:0 16:128:32:16:4:3:0:4 16:128:32:16:4:3:66} \
+      ${STEP_SKIP:+--step-skip $STEP_SKIP} \
       --out "$OUT/bench_kernels_gpu.json"; echo "kernels exit $?"; date -u +%FT%TZ
     # the model with the fastest step config whose barriers all opened (a broken barrier would spin to its cap at
     # every wait of every denoise call); none healthy: the model part is skipped
     kern=${STEP_MODEL_KERNEL:-$(python3 -c "import json,sys; rs=[r for r in json.load(open(sys.argv[1]))['records']
-if r['kernel']=='step' and r['variant']!='xla' and 'us_per_call' in r and not r['counters']['timeouts']
+if r['kernel']=='step' and r['variant']!='xla' and not r.get('skip') and 'us_per_call' in r and not r['counters']['timeouts']
 and r['counters']['arrivals']==r['counters']['expected_arrivals']]
 print(min(rs, key=lambda r: r.get('busy_us_per_call', r['us_per_call']))['step'] if rs else '')" \
       "$OUT/bench_kernels_gpu.json" 2>/dev/null)}

@@ -29,7 +29,8 @@ inside XLA's command buffers; it is the wall time of the program over ``--repeat
 - step: one later Euler step of the action expert, every layer with norms, RoPE, the attention over the cached
   keys and the force adapter, as :mod:`favla.models.expert_step`'s persistent kernel against the layers in XLA's
   ops (:mod:`favla.bench.step_kernel`); configs ``BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS[:SPLITK[:NK]]``, counters
-  checked as for persistent; times per Euler step.
+  checked as for persistent; times per Euler step. ``--step-skip attn+merge ...`` also times each config with those
+  phases' tiles left out (barriers kept): a phase's cost by difference (those rows' outputs are meaningless).
 
     python -m favla.bench.kernels --kernels products layer --profile --check-interpreter
 
@@ -455,12 +456,12 @@ def persistent_sweep(s: dict[str, int], cfg: mcfg.ModelConfig, dtype, configs, *
 
 
 def step_sweep(s: dict[str, int], cfg: mcfg.ModelConfig, dtype, configs, *, runs: int, profile: bool,
-               interpret: bool | None) -> list[dict[str, Any]]:
+               interpret: bool | None, skips=()) -> list[dict[str, Any]]:
     """The whole later Euler step (every expert layer) as the persistent kernel at each config against the
-    layers in XLA's ops (times per Euler step)."""
+    layers in XLA's ops (times per Euler step); ``skips``: phase sets timed left out of each config."""
     si = step_kernel.step_inputs(s, cfg, dtype, configs)
     rows = counted_sweep("step", configs, lambda c: step_kernel.check_counters(si, cfg, c, interpret),
-                         lambda ok: step_kernel.step_variants(si, cfg, ok, interpret), si["x"], runs=runs, per=1,
+                         lambda ok: step_kernel.step_variants(si, cfg, ok, interpret, skips), si["x"], runs=runs, per=1,
                          profile=profile)
     # the rate each variant streams the step's weights at (GPU busy time where profiled), against the card's HBM
     # bandwidth: the floor of a weight-bound step is weight_bytes / bandwidth
@@ -470,6 +471,14 @@ def step_sweep(s: dict[str, int], cfg: mcfg.ModelConfig, dtype, configs, *, runs
         if "us_per_call" in r:
             r["weights_tb_s"] = weight_bytes / (r.get("busy_us_per_call", r["us_per_call"]) * 1e-6) / 1e12
     return rows
+
+
+def _step_skip(value: str) -> tuple[str, ...]:
+    names = tuple(value.split("+"))
+    if not value or set(names) - set(expert_step.PHASES):
+        raise argparse.ArgumentTypeError(f"--step-skip {value!r}: expected phases joined by '+' from "
+                                         f"{'/'.join(expert_step.PHASES)}")
+    return names
 
 
 def _step_config(value: str) -> expert_step.StepKernel:
@@ -562,7 +571,7 @@ def best_overrides(records: list[dict[str, Any]], tol: float = 0.05) -> dict[str
     if steps:  # the whole-step kernel: the fastest config within 2% of XLA's scale, if it beats XLA's layers
         t = lambda r: r.get("busy_us_per_call", r["us_per_call"])  # noqa: E731
         xla = next((t(r) for r in steps if r["variant"] == "xla"), None)
-        ok = [r for r in steps if r["variant"] != "xla"
+        ok = [r for r in steps if r["variant"] != "xla" and not r.get("skip")
               and r["max_abs_diff_vs_xla"] <= 0.02 * max(r.get("xla_abs_max", 0.0), 1.0)]
         top = min(ok, key=t, default=None)
         out["step"] = None if top is None or (xla is not None and t(top) >= xla) else {
@@ -616,6 +625,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--step", nargs="*", type=_step_config, default=None,
                     help=f"whole-step kernel configs BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS[:SPLITK[:NK]] "
                          f"(favla.models.expert_step; default {' '.join(DEFAULT_STEP)})")
+    ap.add_argument("--step-skip", nargs="*", type=_step_skip, default=[],
+                    help="also time each step config with these phases' tiles left out, barriers kept (e.g. "
+                         "attn+merge adapter): a phase's time by difference")
     ap.add_argument("--kernels", nargs="+",
                     choices=("attention", "adapter", "products", "layer", "persistent", "step"),
                     default=["attention", "adapter", "products", "layer"],
@@ -670,7 +682,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         records += persistent_sweep(s, cfg, dtype, pcs, runs=a.runs, profile=a.profile, interpret=interpret)
     if "step" in a.kernels:
         scs = a.step if a.step is not None else [_step_config(v) for v in DEFAULT_STEP]
-        records += step_sweep(s, cfg, dtype, scs, runs=a.runs, profile=a.profile, interpret=interpret)
+        records += step_sweep(s, cfg, dtype, scs, runs=a.runs, profile=a.profile, interpret=interpret,
+                              skips=a.step_skip)
     meta = {"config": a.config, "dtype": a.dtype, "shapes": s,
             "device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}",
             "jax_version": jax.__version__, "commit": git_commit(), "repeat": a.repeat, "runs": a.runs,

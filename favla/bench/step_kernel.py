@@ -6,7 +6,7 @@ output projection non-zero, so every phase's math shows in the comparison)."""
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -74,24 +74,31 @@ def xla_step(x, a, cfg: mcfg.ModelConfig):
     return out
 
 
-def kernel_step(x, a, cfg: mcfg.ModelConfig, kernel: expert_step.StepKernel, interpret: bool | None):
-    """The same through the persistent kernel -> (output after the final norm, barrier counters)."""
+def kernel_step(x, a, cfg: mcfg.ModelConfig, kernel: expert_step.StepKernel, interpret: bool | None,
+                skip: tuple[str, ...] = ()):
+    """The same through the persistent kernel -> (output after the final norm, barrier counters); ``skip``: phases
+    left out (``expert_step.PHASES``), for their time by difference."""
     qk = vo = None
     if a["adapter"] is not None:
         qk, vo = expert_step.adapter_operands(a["adapter"]["query_scales"], a["adapter"]["pre"], None)
     y, cnt = expert_step.expert_step(x, a["stacked"][expert_step.layout(kernel)], a["k_cache"], a["v_cache"],
                                      a["bias"], a["cos"], a["sin"], qk, vo, num_heads=cfg.expert.num_heads,
-                                     kernel=kernel, interpret=interpret)
+                                     kernel=kernel, interpret=interpret, skip=skip)
     return tfm.rms_norm(y, a["final_scale"]), cnt
 
 
-def step_variants(inp: dict[str, Any], cfg: mcfg.ModelConfig, kernels, interpret: bool | None) -> dict[str, tuple]:
+def step_variants(inp: dict[str, Any], cfg: mcfg.ModelConfig, kernels, interpret: bool | None,
+                  skips: Sequence[tuple[str, ...]] = ()) -> dict[str, tuple]:
     """name -> (run(x, args) -> output, config dict, args) for ``bench.kernels.sweep``: XLA's layers, then the
-    kernel at each :class:`expert_step.StepKernel`."""
+    kernel at each :class:`expert_step.StepKernel`, and at each with each of ``skips``' phase sets left out
+    (``"step CONFIG -attn+merge"``; their outputs are meaningless, their config dicts carry ``skip``)."""
     args = {k: v for k, v in inp.items() if k != "x"}
     out = {"xla": (lambda x, a: xla_step(x, a, cfg), {}, args)}
     for k in kernels:
         out[f"step {k}"] = (lambda x, a, k=k: kernel_step(x, a, cfg, k, interpret)[0], {"step": str(k)}, args)
+        for sk in skips:
+            out[f"step {k} -{'+'.join(sk)}"] = (lambda x, a, k=k, sk=sk: kernel_step(x, a, cfg, k, interpret, sk)[0],
+                                                {"step": str(k), "skip": "+".join(sk)}, args)
     return out
 
 

@@ -55,6 +55,7 @@ from favla.models.pallas_common import grid_barrier, pow2, triton_params
 
 F32 = jnp.float32
 WEIGHTS = ("qkv", "out", "gate_up", "down")
+PHASES = ("qkv", "attn", "merge", "out", "adapter", "gate", "down")  # a layer's, in order
 """The stacked weights :func:`stack_weights` makes: ``[depth, D, (N + 2K) H]``, ``[depth, N H, D]``,
 ``[depth, D, 2F]``, ``[depth, F, D]``, each matrix transposed in the ``nk`` layout."""
 
@@ -161,7 +162,7 @@ def adapter_operands(query_scales: Sequence[Array], pre: Sequence[dict[str, Arra
 
 
 # ------------------------------------------------------------------------------------------------------ kernel
-def _kernel(*refs, cfg: StepKernel, dims: _Dims, with_kv: bool, sync: bool, spin_cap: int):
+def _kernel(*refs, cfg: StepKernel, dims: _Dims, with_kv: bool, sync: bool, spin_cap: int, skip: tuple):
     adapter = dims.force_tokens > 0
     n_in = 15 + 2 * adapter
     x_in, wqkv, wo, wgu, wd, kc, vc, bias, new_bias, cos, sin, row_gate, ss_in, fix_in, cnt_in = refs[:15]
@@ -364,12 +365,13 @@ def _kernel(*refs, cfg: StepKernel, dims: _Dims, with_kv: bool, sync: bool, spin
         def down_tile(i):
             residual_tile(i, 1, h_ref, wd, f, nxt, nxt, 2, l + 1)
 
-        phases = [(qkv_tiles, qkv_tile), (b * n * splits, attn_item)]
-        phases += [(b * n, merge_item)] if splits > 1 else []
-        phases += [(d // bn * sk, out_tile)] + ([(d // bn, adapter_tile)] if adapter else [])
-        phases += [(f // bn, gate_tile), (d // bn * sk, down_tile)]
-        for count, body in phases:
-            tiles(count, body)
+        phases = [("qkv", qkv_tiles, qkv_tile), ("attn", b * n * splits, attn_item)]
+        phases += [("merge", b * n, merge_item)] if splits > 1 else []
+        phases += [("out", d // bn * sk, out_tile)] + ([("adapter", d // bn, adapter_tile)] if adapter else [])
+        phases += [("gate", f // bn, gate_tile), ("down", d // bn * sk, down_tile)]
+        for name, count, body in phases:
+            if name not in skip:
+                tiles(count, body)
             arrivals = arrivals + programs
             grid_barrier(cnt_ref, arrivals, sync=sync, spin_cap=spin_cap, atomic_spin=False)
         return arrivals
@@ -408,7 +410,7 @@ def _programs(kernel: StepKernel) -> int:
     return int(getattr(jax.devices()[0], "core_count", 0) or 132)
 
 
-@functools.partial(jax.jit, static_argnames=("num_heads", "kernel", "with_kv", "interpret", "spin_cap"))
+@functools.partial(jax.jit, static_argnames=("num_heads", "kernel", "with_kv", "interpret", "spin_cap", "skip"))
 def expert_step(
     x: Float[Array, "b t d"],
     weights: dict[str, Array],
@@ -427,6 +429,7 @@ def expert_step(
     with_kv: bool = False,
     interpret: bool | None = None,
     spin_cap: int = 20_000,
+    skip: tuple[str, ...] = (),
 ) -> tuple[Array, ...]:
     """Every expert layer on the step's tokens ``x`` in one launch -> (``x`` after the last layer, before the
     final norm; ``[arrivals, timeouts]`` of the grid barriers, int32; with ``with_kv`` also the tokens' keys and
@@ -439,7 +442,10 @@ def expert_step(
     ``qk`` / ``vo``: :func:`adapter_operands` (None: no force adapter), whose update goes to the rows where
     ``adapter_rows`` is 1 (None: every row). ``interpret=None``: Triton when lowered for CUDA, else Pallas'
     interpreter with one program. A broken barrier shows as timeouts > 0 (a spin gave up after ``spin_cap``
-    reads) and arrivals below ``programs x phases_per_layer x depth``."""
+    reads) and arrivals below ``programs x phases_per_layer x depth``. ``skip``: names from :data:`PHASES` whose
+    tiles are left out (their barriers kept), for timing the phases apart; the output is then meaningless."""
+    if set(skip) - set(PHASES):
+        raise ValueError(f"expert_step: skip {tuple(skip)}: expected names from {PHASES}")
     b, t, d = x.shape
     depth, _, s, kvh, hd = k_cache.shape
     dd = weights["down"].shape[-2:]
@@ -493,7 +499,8 @@ def expert_step(
         operands += [qk.astype(dt), vo.astype(dt)]
 
     def call(interp: bool, *args):
-        body = functools.partial(_kernel, cfg=kernel, dims=dims, with_kv=with_kv, sync=not interp, spin_cap=spin_cap)
+        body = functools.partial(_kernel, cfg=kernel, dims=dims, with_kv=with_kv, sync=not interp, spin_cap=spin_cap,
+                                 skip=tuple(skip))
         extra = {} if interp else {"compiler_params": triton_params(kernel.num_warps, kernel.num_stages)}
         outs = pl.pallas_call(body, grid=(1 if interp else _programs(kernel),), out_shape=out_shape,
                               input_output_aliases={0: 0, 12: 6, 13: 8, 14: 10}, interpret=interp,
