@@ -474,11 +474,10 @@ def step_sweep(s: dict[str, int], cfg: mcfg.ModelConfig, dtype, configs, *, runs
 
 
 def _step_skip(value: str) -> tuple[str, ...]:
-    names = tuple(value.split("+"))
-    if not value or set(names) - set(expert_step.PHASES):
-        raise argparse.ArgumentTypeError(f"--step-skip {value!r}: expected phases joined by '+' from "
-                                         f"{'/'.join(expert_step.PHASES)}")
-    return names
+    try:
+        return expert_step.check_skip([n for n in value.split("+") if n])
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(f"--step-skip {value!r} (phases joined by '+'): {e}") from e
 
 
 def _step_config(value: str) -> expert_step.StepKernel:

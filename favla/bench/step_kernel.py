@@ -6,6 +6,7 @@ output projection non-zero, so every phase's math shows in the comparison)."""
 
 from __future__ import annotations
 
+import itertools
 from typing import Any, Sequence
 
 import jax
@@ -25,7 +26,7 @@ def step_inputs(s: dict[str, int], cfg: mcfg.ModelConfig, dtype, kernels=(expert
     e = cfg.expert
     b, t, depth, d, f, n, kvh, hd = s["b"], s["t"], e.depth, e.width, e.mlp_dim, e.num_heads, e.num_kv_heads, e.head_dim
     nf = cfg.force.num_tokens
-    root, count = jax.random.key(seed), iter(range(1 << 30))  # a key per operand, however many the layers take
+    root, count = jax.random.key(seed), itertools.count()  # a key per operand, however many the layers take
 
     def w(shape, scale):
         return (jax.random.normal(jax.random.fold_in(root, next(count)), shape) * scale).astype(dtype)

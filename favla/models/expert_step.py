@@ -55,9 +55,11 @@ from favla.models.pallas_common import grid_barrier, pow2, triton_params
 
 F32 = jnp.float32
 WEIGHTS = ("qkv", "out", "gate_up", "down")
-PHASES = ("qkv", "attn", "merge", "out", "adapter", "gate", "down")  # a layer's, in order
 """The stacked weights :func:`stack_weights` makes: ``[depth, D, (N + 2K) H]``, ``[depth, N H, D]``,
 ``[depth, D, 2F]``, ``[depth, F, D]``, each matrix transposed in the ``nk`` layout."""
+PHASES = ("qkv", "attn", "merge", "out", "adapter", "gate", "down")
+"""A layer's phases, in order (merge only with key splits, adapter only with force tokens): the names
+:func:`expert_step`'s ``skip`` takes."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -404,6 +406,13 @@ def supported(batch: int, rows: int, width: int, mlp_dim: int, num_heads: int, n
             and (force_tokens == 0 or (pow2(m) and pow2(force_tokens, 1))))
 
 
+def check_skip(names: Sequence[str]) -> tuple[str, ...]:
+    """``names`` as ``expert_step``'s ``skip`` tuple, or a ValueError naming the phases it takes."""
+    if not names or set(names) - set(PHASES):
+        raise ValueError(f"skip {tuple(names)}: expected phase names from {'/'.join(PHASES)}")
+    return tuple(names)
+
+
 def _programs(kernel: StepKernel) -> int:
     if kernel.programs:
         return kernel.programs
@@ -444,8 +453,8 @@ def expert_step(
     interpreter with one program. A broken barrier shows as timeouts > 0 (a spin gave up after ``spin_cap``
     reads) and arrivals below ``programs x phases_per_layer x depth``. ``skip``: names from :data:`PHASES` whose
     tiles are left out (their barriers kept), for timing the phases apart; the output is then meaningless."""
-    if set(skip) - set(PHASES):
-        raise ValueError(f"expert_step: skip {tuple(skip)}: expected names from {PHASES}")
+    if skip:
+        check_skip(skip)
     b, t, d = x.shape
     depth, _, s, kvh, hd = k_cache.shape
     dd = weights["down"].shape[-2:]
@@ -500,7 +509,7 @@ def expert_step(
 
     def call(interp: bool, *args):
         body = functools.partial(_kernel, cfg=kernel, dims=dims, with_kv=with_kv, sync=not interp, spin_cap=spin_cap,
-                                 skip=tuple(skip))
+                                 skip=skip)
         extra = {} if interp else {"compiler_params": triton_params(kernel.num_warps, kernel.num_stages)}
         outs = pl.pallas_call(body, grid=(1 if interp else _programs(kernel),), out_shape=out_shape,
                               input_output_aliases={0: 0, 12: 6, 13: 8, 14: 10}, interpret=interp,
