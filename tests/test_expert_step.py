@@ -33,12 +33,17 @@ def _cfg(variant="favla", **kw):
     ("favla", "bfloat16", "16:16:16:1:4:3:0:2"),
     ("favla", "float32", "16:16:16:4:4:3:0:2:0"),  # the weights stored [in, out]
     ("pi0", "float32", "16:16:16:4:4:3:0"),  # no force adapter: no ping-pong buffer, one phase fewer
+    # heads of 64: the merge in two column items per head, Q/K/V tiles of 32 columns against 16 elsewhere
+    ("favla64", "float32", "16:16:16:3:4:3:0:2:1:32"),
+    ("favla64", "bfloat16", "16:16:16:4:4:3:0:1:1:16"),
 ])
 def test_step_kernel_equals_the_layers_in_xla(variant, dtype, spec):
     """Against ``transformer.forward`` with the adapter hook over a masked cache, 2 batch rows, random norm gains:
     float32 to 1e-5; bf16 within 2% of the output's scale (rounding the folded weight instead of the normed rows).
     Every barrier is counted (interpreted: one program, phases x depth arrivals)."""
-    cfg = _cfg(variant, dtype=dtype)
+    wide = {"vlm": {"head_dim": 64}, "expert": {"width": 64, "head_dim": 64}} if variant == "favla64" else {}
+    variant = variant.removesuffix("64")
+    cfg = _cfg(variant, dtype=dtype, **wide)
     inp = step_kernel.step_inputs(SHAPES, cfg, jnp.dtype(dtype), (K(spec),))
     args = {k: v for k, v in inp.items() if k != "x"}
     want = np.asarray(jax.jit(lambda x, a: step_kernel.xla_step(x, a, cfg))(inp["x"], args), np.float32)
@@ -125,7 +130,8 @@ def test_full_size_step_kernel_lowers_for_cuda():
     s, mm = model.context_keys_padded(cfg, cfg.prefill_len + 1), n * cfg.force.num_tokens
     kn = {"qkv": (d, (n + 2 * kvh) * hd), "out": (n * hd, d), "gate_up": (d, 2 * f), "down": (f, d)}
     default = cfg.expert_step_kernel_spec
-    for b, spec in ((1, default), (8, default), (1, K("16:128:32:16:4:3:0:4")), (1, K("16:128:32:16:4:3:0:1:0"))):
+    for b, spec in ((1, default), (8, default), (1, K("16:128:32:16:4:3:0:4")), (1, K("16:128:32:16:4:3:0:1:0")),
+                    (1, K("32:256:32:16:4:3:0:4:1:16"))):
         weights = {k: sd((depth, *(v[::-1] if spec.weights_nk else v)), bf) for k, v in kn.items()}
         args = (sd((b, t, d), bf), weights, sd((depth, b, s, kvh, hd), bf), sd((depth, b, s, kvh, hd), bf),
                 sd((b, s), f32), sd((b * t, hd // 2), f32), sd((b * t, hd // 2), f32), sd((b, depth, d, mm), bf),
@@ -157,8 +163,10 @@ def test_step_kernel_specs_and_shapes_are_refused_naming_the_field():
     assert str(K("16:128:32:16:4:3:0")) == "16:128:32:16:4:3:0" and K("") == expert_step.StepKernel()
     assert str(K("16:128:32:16:4:3:0:4")) == "16:128:32:16:4:3:0:4" and K("16:128:32:16:4:3:0:1").split_k == 1
     assert str(K("16:128:32:16:4:3:0:1:0")) == "16:128:32:16:4:3:0:1:0" and K("16:128:32:16:4:3:0").weights_nk == 1
-    for bad, msg in (("16:128:32:16:4:3", "seven to nine integers"), ("16:128:32:16:4:3:0:0", "split_k"),
-                     ("16:128:32:16:4:3:0:1:2", "weights_nk"),
+    assert str(K("16:128:32:16:4:3:0:1:1:32")) == "16:128:32:16:4:3:0:1:1:32" and K("32:128:32:16:4:3:0").qkv_cols == 32
+    assert K("32:128:32:16:4:3:0:1:1:16").qkv_cols == 16
+    for bad, msg in (("16:128:32:16:4:3", "seven to ten integers"), ("16:128:32:16:4:3:0:0", "split_k"),
+                     ("16:128:32:16:4:3:0:1:2", "weights_nk"), ("16:128:32:16:4:3:0:1:1:24", "qkv_block_n"),
                      ("24:128:32:16:4:3:0", "block_n"),
                      ("16:128:32:0:4:3:0", "attn_splits"), ("16:128:32:16:3:3:0", "num_warps")):
         with pytest.raises(ValueError, match=msg):
@@ -183,6 +191,8 @@ def test_step_kernel_specs_and_shapes_are_refused_naming_the_field():
         call(*args[:-1], None)
     with pytest.raises(ValueError, match="do not fit kernel 32:"):
         call(*args, kernel=K("32:16:16:1:4:3:0"))  # block_n 32 > half a head
+    with pytest.raises(ValueError, match="do not fit kernel 16:"):
+        call(*args, kernel=K("16:16:16:1:4:3:0:1:1:32"))  # Q/K/V tiles of 32 > half a head
     # 3 batch rows: 48 tokens in all, not a power of two (Triton's block shapes)
     assert not expert_step.supported(3, 16, 64, 64, 2, 1, 32, 48, 8, K("16:16:16:1:4:3:0"))
     assert expert_step.supported(4, 16, 64, 64, 2, 1, 32, 48, 8, K("16:16:16:1:4:3:0"))

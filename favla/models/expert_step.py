@@ -72,7 +72,9 @@ class StepKernel:
     completes a tile adding the partials in a fixed order; ``weights_nk``: the stacked weights stored ``[out, in]``
     (1, the default: a weight tile is ``block_n`` rows of ``block_k`` contiguous elements, as a GEMV reads its
     matrix) or ``[in, out]`` (0: ``block_k`` rows of ``block_n``, 32 bytes each at ``block_n`` 16 in bf16, as
-    :mod:`expert_kernels` reads them). Written ``BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS[:SPLITK[:NK]]``."""
+    :mod:`expert_kernels` reads them); ``qkv_block_n``: the Q/K/V product's columns per tile (0: ``block_n``; its
+    tiles are pairs of half-head columns that do not split their contraction, so a wide ``block_n`` leaves SMs idle
+    there). Written ``BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS[:SPLITK[:NK[:QBN]]]``."""
 
     block_n: int = 16
     block_k: int = 128
@@ -83,18 +85,26 @@ class StepKernel:
     programs: int = 0
     split_k: int = 1
     weights_nk: int = 1
+    qkv_block_n: int = 0
+
+    @property
+    def qkv_cols(self) -> int:
+        """The Q/K/V product's columns per tile."""
+        return self.qkv_block_n or self.block_n
 
     @classmethod
     def parse(cls, spec: str) -> "StepKernel":
-        """``""`` -> the defaults; ``"BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS[:SPLITK[:NK]]"`` -> a StepKernel."""
+        """``""`` -> the defaults; ``"BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS[:SPLITK[:NK[:QBN]]]"`` -> a
+        StepKernel."""
         if not spec:
             return cls()
         parts = spec.split(":")
-        if len(parts) not in (7, 8, 9) or not all(p.isdigit() for p in parts):
-            raise ValueError(f"step kernel {spec!r}: expected BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS[:SPLITK[:NK]] "
-                             "(seven to nine integers, PROGRAMS 0 = one per SM)")
+        if len(parts) not in (7, 8, 9, 10) or not all(p.isdigit() for p in parts):
+            raise ValueError(f"step kernel {spec!r}: expected BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS[:SPLITK[:NK"
+                             "[:QBN]]] (seven to ten integers, PROGRAMS 0 = one per SM, QBN 0 = BN)")
         k = cls(*map(int, parts))
         bad = [n for n in ("block_n", "block_k", "attn_block_k") if not pow2(getattr(k, n))]
+        bad += [] if k.qkv_block_n == 0 or pow2(k.qkv_block_n) else ["qkv_block_n"]
         bad += [n for n in ("attn_splits", "num_stages", "split_k") if getattr(k, n) < 1]
         bad += [] if pow2(k.num_warps, 1) else ["num_warps"]
         bad += [] if k.weights_nk in (0, 1) else ["weights_nk"]
@@ -119,6 +129,10 @@ class _Dims:
     head_dim: int
     force_tokens: int  # per head of the adapter's folded logits; 0 = no adapter
     splits: int  # attention key splits actually used (<= the cached key blocks)
+
+
+MERGE_COLS = 32
+"""Head columns per item of the splits' merge."""
 
 
 # ---------------------------------------------------------------------------------------------------- operands
@@ -175,10 +189,11 @@ def _kernel(*refs, cfg: StepKernel, dims: _Dims, with_kv: bool, sync: bool, spin
     m, dt = x_ref.shape[1], x_ref.dtype
     b, n, kvh, hd = dims.batch, dims.num_heads, dims.num_kv_heads, dims.head_dim
     t, half, group, splits = m // b, hd // 2, n // kvh, dims.splits
-    bn, bk, abk, sk = cfg.block_n, cfg.block_k, cfg.attn_block_k, cfg.split_k
+    bn, bk, abk, sk, qbn = cfg.block_n, cfg.block_k, cfg.attn_block_k, cfg.split_k, cfg.qkv_cols
     chunks = kc.shape[2] // abk
-    pair_tiles = (n + kvh) * (half // bn)  # rotated heads: block_n columns of each half per tile
-    qkv_tiles = pair_tiles + kvh * hd // bn
+    mcw = min(hd, MERGE_COLS)
+    pair_tiles = (n + kvh) * (half // qbn)  # rotated heads: qkv_cols columns of each half per tile
+    qkv_tiles = pair_tiles + kvh * hd // qbn
     rot_cols = (n + kvh) * hd
     pid, programs = pl.program_id(0), pl.num_programs(0)
     everyone = pl.ds(0, m)
@@ -230,43 +245,43 @@ def _kernel(*refs, cfg: StepKernel, dims: _Dims, with_kv: bool, sync: bool, spin
         def x_rows(buf):
             return lambda k0: x_ref[buf, :, pl.ds(k0, bk)]
 
-        def w_cols(w_ref, c):
+        def w_cols(w_ref, c, width=bn):
             if cfg.weights_nk:
-                return lambda k0: w_ref[l, pl.ds(c, bn), pl.ds(k0, bk)]
-            return lambda k0: w_ref[l, pl.ds(k0, bk), pl.ds(c, bn)]
+                return lambda k0: w_ref[l, pl.ds(c, width), pl.ds(k0, bk)]
+            return lambda k0: w_ref[l, pl.ds(k0, bk), pl.ds(c, width)]
 
         def qkv_tile(i):
             r = inv_rms(2, l, everyone)
 
             @pl.when(i < pair_tiles)
             def _():
-                head, j = div(i, half // bn)
-                c = pl.multiple_of(head * hd + j * bn, bn)
-                a1, a2 = matmul(x_rows(cur), d, (w_cols(wqkv, c), w_cols(wqkv, c + half)), m)
+                head, j = div(i, half // qbn)
+                c = pl.multiple_of(head * hd + j * qbn, qbn)
+                a1, a2 = matmul(x_rows(cur), d, (w_cols(wqkv, c, qbn), w_cols(wqkv, c + half, qbn)), m, qbn)
                 a1, a2 = _round(a1 * r, dt), _round(a2 * r, dt)
-                cs = cols(j * bn, bn)
+                cs = cols(j * qbn, qbn)
                 co, si = cos[:, cs], sin[:, cs]
                 # q *= head_dim**-0.5 in x's dtype after RoPE, as the layer does; a float32 factor, not a bf16
                 # scalar times a bf16 tile, which Triton got wrong (expert_kernels._qkv_kernel, session 28)
                 scale = 1.0 + (head < n).astype(F32) * (hd**-0.5 - 1.0)
                 y1 = (_round(a1 * co - a2 * si, dt) * scale).astype(dt)
                 y2 = (_round(a2 * co + a1 * si, dt) * scale).astype(dt)
-                qkv_ref[:, cols(c, bn)] = y1
-                qkv_ref[:, cols(c + half, bn)] = y2
+                qkv_ref[:, cols(c, qbn)] = y1
+                qkv_ref[:, cols(c + half, qbn)] = y2
                 if with_kv:
                     @pl.when(head >= n)
                     def _():
-                        kv_ref[l, :, cols(c - n * hd, bn)] = y1
-                        kv_ref[l, :, cols(c + half - n * hd, bn)] = y2
+                        kv_ref[l, :, cols(c - n * hd, qbn)] = y1
+                        kv_ref[l, :, cols(c + half - n * hd, qbn)] = y2
 
             @pl.when(i >= pair_tiles)
             def _():
-                c = pl.multiple_of(rot_cols + (i - pair_tiles) * bn, bn)
-                (a,) = matmul(x_rows(cur), d, (w_cols(wqkv, c),), m)
+                c = pl.multiple_of(rot_cols + (i - pair_tiles) * qbn, qbn)
+                (a,) = matmul(x_rows(cur), d, (w_cols(wqkv, c, qbn),), m, qbn)
                 y = (a * r).astype(dt)
-                qkv_ref[:, cols(c, bn)] = y
+                qkv_ref[:, cols(c, qbn)] = y
                 if with_kv:
-                    kv_ref[l, :, cols(c - n * hd, bn)] = y
+                    kv_ref[l, :, cols(c - n * hd, qbn)] = y
 
         def attn_item(w):
             rest, sp = div(w, splits)
@@ -305,16 +320,19 @@ def _kernel(*refs, cfg: StepKernel, dims: _Dims, with_kv: bool, sync: bool, spin
                 ml_ref[bi, head, sp, 1] = den
 
         def merge_item(w):
-            bi, head = div(w, n)
-            top = jax.lax.fori_loop(0, splits, lambda s, a: jnp.maximum(a, ml_ref[bi, head, s, 0]),
-                                    jnp.full((t,), BIG_NEG, F32))
-
-            def body(s, c):
-                wgt = jnp.exp(ml_ref[bi, head, s, 0] - top)
-                return c[0] + wgt[:, None] * acc_ref[bi, head, s], c[1] + wgt * ml_ref[bi, head, s, 1]
-
-            num, den = jax.lax.fori_loop(0, splits, body, (jnp.zeros((t, hd), F32), jnp.zeros((t,), F32)))
-            o_ref[cols(bi * t, t), cols(head * hd, hd)] = (num / den[:, None]).astype(dt)
+            # one item per (batch row, head, MERGE_COLS columns), the splits unrolled: one item per head left
+            # b x heads programs (8 of 132) reading every split's partials one after another (session 32: 24 us
+            # per layer at 16 splits)
+            rest, cc = div(w, hd // mcw)
+            bi, head = div(rest, n)
+            cs = cols(cc * mcw, mcw)
+            mx = [ml_ref[bi, head, s, 0] for s in range(splits)]
+            top = functools.reduce(jnp.maximum, mx)
+            num, den = jnp.zeros((t, mcw), F32), jnp.zeros((t,), F32)
+            for s in range(splits):  # the order of the sums is fixed: the result does not depend on timing
+                wgt = jnp.exp(mx[s] - top)
+                num, den = num + wgt[:, None] * acc_ref[bi, head, s, :, cs], den + wgt * ml_ref[bi, head, s, 1]
+            o_ref[cols(bi * t, t), cols(head * hd + cc * mcw, mcw)] = (num / den[:, None]).astype(dt)
 
         def residual_tile(i, phase: int, a_ref, w_ref, k_len: int, dst, src, slot: int, at):
             """Column tile ``i // split_k``, contraction split ``i % split_k`` of ``x[dst] = x[src] + a @ w``."""
@@ -368,7 +386,7 @@ def _kernel(*refs, cfg: StepKernel, dims: _Dims, with_kv: bool, sync: bool, spin
             residual_tile(i, 1, h_ref, wd, f, nxt, nxt, 2, l + 1)
 
         phases = [("qkv", qkv_tiles, qkv_tile), ("attn", b * n * splits, attn_item)]
-        phases += [("merge", b * n, merge_item)] if splits > 1 else []
+        phases += [("merge", b * n * (hd // mcw), merge_item)] if splits > 1 else []
         phases += [("out", d // bn * sk, out_tile)] + ([("adapter", d // bn, adapter_tile)] if adapter else [])
         phases += [("gate", f // bn, gate_tile), ("down", d // bn * sk, down_tile)]
         for name, count, body in phases:
@@ -400,7 +418,7 @@ def supported(batch: int, rows: int, width: int, mlp_dim: int, num_heads: int, n
     bn, bk, bks = kernel.block_n, kernel.block_k, kernel.block_k * kernel.split_k  # bks: each split's BK steps
     m = num_heads * force_tokens
     return (pow2(rows) and pow2(batch * rows) and pow2(head_dim) and width % bn == 0 and pow2(width // bn, 1)
-            and num_heads % num_kv_heads == 0 and (head_dim // 2) % bn == 0
+            and num_heads % num_kv_heads == 0 and (head_dim // 2) % kernel.qkv_cols == 0
             and width % bn == 0 and mlp_dim % bn == 0 and width % bk == 0 and mlp_dim % bks == 0
             and (num_heads * head_dim) % bks == 0 and cache_len % kernel.attn_block_k == 0 and cache_len > 0
             and (force_tokens == 0 or (pow2(m) and pow2(force_tokens, 1))))
@@ -481,9 +499,9 @@ def expert_step(
     if not supported(b, t, d, f, num_heads, kvh, hd, s, nf, kernel):
         raise ValueError(f"expert_step: b={b}, t={t}, width={d}, mlp={f}, heads {num_heads}x{hd}, {s} cached keys, "
                          f"{nf} force tokens per head do not fit kernel {kernel} "
-                         "(BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS[:SPLITK[:NK]]): need powers of two for t, b x t, "
-                         "width / BN, the head size and heads x force tokens, half a head and the width / mlp a "
-                         "multiple of BN, the width of BK, mlp and heads x head size of BK x SPLITK, the keys of ABK")
+                         "(BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS[:SPLITK[:NK[:QBN]]]): need powers of two for t, "
+                         "b x t, width / BN, the head size and heads x force tokens, half a head a multiple of QBN "
+                         "(0: BN), the width / mlp a multiple of BN, the width of BK, mlp and heads x head size of BK x SPLITK, the keys of ABK")
     splits = splits_used(kernel, s)
     dims = _Dims(b, num_heads, kvh, hd, nf, splits)
     m, dt = b * t, x.dtype
