@@ -36,7 +36,6 @@ def _cfg(variant="favla", **kw):
     # heads of 64: the merge in two column items per head, Q/K/V tiles of 32 columns against 16 elsewhere
     ("favla64", "float32", "16:16:16:3:4:3:0:2:1:32"),
     ("favla64", "bfloat16", "16:16:16:4:4:3:0:1:1:16"),
-    ("favla", "float32", "16:16:16:4:4:3:0:2:1:0:1"),  # the L2 prefetch (no effect on the values)
 ])
 def test_step_kernel_equals_the_layers_in_xla(variant, dtype, spec):
     """Against ``transformer.forward`` with the adapter hook over a masked cache, 2 batch rows, random norm gains:
@@ -132,7 +131,7 @@ def test_full_size_step_kernel_lowers_for_cuda():
     kn = {"qkv": (d, (n + 2 * kvh) * hd), "out": (n * hd, d), "gate_up": (d, 2 * f), "down": (f, d)}
     default = cfg.expert_step_kernel_spec
     for b, spec in ((1, default), (8, default), (1, K("16:128:32:16:4:3:0:4")), (1, K("16:128:32:16:4:3:0:1:0")),
-                    (1, K("32:256:32:16:4:3:0:4:1:16")), (1, K("32:256:32:16:8:3:0:4:1:16:1"))):
+                    (1, K("32:256:32:16:4:3:0:4:1:16"))):
         weights = {k: sd((depth, *(v[::-1] if spec.weights_nk else v)), bf) for k, v in kn.items()}
         args = (sd((b, t, d), bf), weights, sd((depth, b, s, kvh, hd), bf), sd((depth, b, s, kvh, hd), bf),
                 sd((b, s), f32), sd((b * t, hd // 2), f32), sd((b * t, hd // 2), f32), sd((b, depth, d, mm), bf),
@@ -160,34 +159,13 @@ def test_skipping_every_phase_leaves_the_rows_and_counts_every_barrier():
         step_kernel.kernel_step(inp["x"], a, cfg, kern, True, skip=("attention",))
 
 
-@pytest.mark.parametrize("variant,layout", [("favla", 1), ("favla", 0), ("pi0", 1)])
-def test_the_l2_prefetch_reads_every_weight_element_once_per_layer(variant, layout):
-    """With every weight 1, the prefetch's sum counts the elements it read: each layer's output, GeGLU and down
-    weights once, and the next layer's Q/K/V (the last layer's own again), with the adapter's phase or without."""
-    cfg = _cfg(variant)
-    spec = K(f"16:16:16:4:4:3:0:2:{layout}:0:1")
-    inp = step_kernel.step_inputs(SHAPES, cfg, jnp.float32, (spec,))
-    ones = {k: jnp.ones_like(v) for k, v in inp["stacked"][expert_step.layout(spec)].items()}
-    args = [inp["x"], ones, inp["k_cache"], inp["v_cache"], inp["bias"], inp["cos"], inp["sin"]]
-    if inp["adapter"]:
-        args += expert_step.adapter_operands(inp["adapter"]["query_scales"], inp["adapter"]["pre"], None)
-    run = lambda kern: expert_step.expert_step(*args, num_heads=cfg.expert.num_heads, kernel=kern,  # noqa: E731
-                                               interpret=True, return_prefetched=True)
-    fetched = float(run(spec)[-1])
-    per_layer = {k: v[0].size for k, v in ones.items()}
-    assert fetched == cfg.expert.depth * sum(per_layer.values())
-    assert float(run(dataclasses.replace(spec, prefetch=0))[-1]) == 0
-
-
 def test_step_kernel_specs_and_shapes_are_refused_naming_the_field():
     assert str(K("16:128:32:16:4:3:0")) == "16:128:32:16:4:3:0" and K("") == expert_step.StepKernel()
     assert str(K("16:128:32:16:4:3:0:4")) == "16:128:32:16:4:3:0:4" and K("16:128:32:16:4:3:0:1").split_k == 1
     assert str(K("16:128:32:16:4:3:0:1:0")) == "16:128:32:16:4:3:0:1:0" and K("16:128:32:16:4:3:0").weights_nk == 1
     assert str(K("16:128:32:16:4:3:0:1:1:32")) == "16:128:32:16:4:3:0:1:1:32" and K("32:128:32:16:4:3:0").qkv_cols == 32
-    assert K("32:128:32:16:4:3:0:1:1:16").qkv_cols == 16 and K("16:128:32:16:4:3:0:1:1:0:1").prefetch == 1
-    assert str(K("16:128:32:16:4:3:0:1:1:0:1")) == "16:128:32:16:4:3:0:1:1:0:1"
-    for bad, msg in (("16:128:32:16:4:3", "seven to eleven integers"), ("16:128:32:16:4:3:0:0", "split_k"),
-                     ("16:128:32:16:4:3:0:1:1:0:2", "prefetch"),
+    assert K("32:128:32:16:4:3:0:1:1:16").qkv_cols == 16
+    for bad, msg in (("16:128:32:16:4:3", "seven to ten integers"), ("16:128:32:16:4:3:0:0", "split_k"),
                      ("16:128:32:16:4:3:0:1:2", "weights_nk"), ("16:128:32:16:4:3:0:1:1:24", "qkv_block_n"),
                      ("24:128:32:16:4:3:0", "block_n"),
                      ("16:128:32:0:4:3:0", "attn_splits"), ("16:128:32:16:3:3:0", "num_warps")):

@@ -165,9 +165,11 @@ class ModelConfig:
     # denoise, every Euler step: every action-expert layer (norms, Q/K/V + RoPE, the attention over the cached
     # keys, output, force adapter, GeGLU, down) as XLA's ops or as ONE persistent Pallas kernel per Euler step
     # ("pallas", favla.models.expert_step: resident programs meeting at grid barriers between the phases; needs
-    # prepared params), with its blocks "BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS[:SPLITK[:NK]]" ("" = defaults).
+    # prepared params), with its blocks "BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS[:SPLITK[:NK[:QBN]]]" ("" =
+    # StepKernel's field defaults). The default blocks are session 32's fastest at full size (H200: one later Euler
+    # step 989-990 us against XLA's layers at 924-1000 us; denoise 12.35 against 11.88 ms, so "xla" stays).
     expert_step: str = "xla"
-    expert_step_kernel: str = ""
+    expert_step_kernel: str = "32:256:32:16:8:3:0:4:1:16"
     # The attentions over whole sequences (ATTENTION_IMPLS): the SigLIP encoder's (prefill and training), the joint
     # prefix attention of prefill, and the joint prefix + suffix attention of training. H100, full size, session 27
     # (experiments/results/gpu_2026-12-21_s27_call1/): SigLIP's attention as one cuDNN kernel, in place of two GEMMs,

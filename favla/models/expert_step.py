@@ -74,9 +74,7 @@ class StepKernel:
     matrix) or ``[in, out]`` (0: ``block_k`` rows of ``block_n``, 32 bytes each at ``block_n`` 16 in bf16, as
     :mod:`expert_kernels` reads them); ``qkv_block_n``: the Q/K/V product's columns per tile (0: ``block_n``; its
     tiles are pairs of half-head columns that do not split their contraction, so a wide ``block_n`` leaves SMs idle
-    there); ``prefetch``: 1 reads the output, GeGLU and down weights and the next layer's Q/K/V weights into L2 in
-    the phases that stream none (attention, adapter), so their products read L2 instead of HBM. Written
-    ``BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS[:SPLITK[:NK[:QBN[:PF]]]]``."""
+    there). Written ``BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS[:SPLITK[:NK[:QBN]]]``."""
 
     block_n: int = 16
     block_k: int = 128
@@ -88,7 +86,6 @@ class StepKernel:
     split_k: int = 1
     weights_nk: int = 1
     qkv_block_n: int = 0
-    prefetch: int = 0
 
     @property
     def qkv_cols(self) -> int:
@@ -97,20 +94,20 @@ class StepKernel:
 
     @classmethod
     def parse(cls, spec: str) -> "StepKernel":
-        """``""`` -> the defaults; ``"BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS[:SPLITK[:NK[:QBN[:PF]]]]"`` -> a
+        """``""`` -> the defaults; ``"BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS[:SPLITK[:NK[:QBN]]]"`` -> a
         StepKernel."""
         if not spec:
             return cls()
         parts = spec.split(":")
-        if not 7 <= len(parts) <= 11 or not all(p.isdigit() for p in parts):
+        if not 7 <= len(parts) <= 10 or not all(p.isdigit() for p in parts):
             raise ValueError(f"step kernel {spec!r}: expected BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS[:SPLITK[:NK"
-                             "[:QBN[:PF]]]] (seven to eleven integers, PROGRAMS 0 = one per SM, QBN 0 = BN, PF 0/1)")
+                             "[:QBN]]] (seven to ten integers, PROGRAMS 0 = one per SM, QBN 0 = BN)")
         k = cls(*map(int, parts))
         bad = [n for n in ("block_n", "block_k", "attn_block_k") if not pow2(getattr(k, n))]
         bad += [] if k.qkv_block_n == 0 or pow2(k.qkv_block_n) else ["qkv_block_n"]
         bad += [n for n in ("attn_splits", "num_stages", "split_k") if getattr(k, n) < 1]
         bad += [] if pow2(k.num_warps, 1) else ["num_warps"]
-        bad += [n for n in ("weights_nk", "prefetch") if getattr(k, n) not in (0, 1)]
+        bad += [] if k.weights_nk in (0, 1) else ["weights_nk"]
         if bad:
             raise ValueError(f"step kernel {spec!r}: {', '.join(bad)} out of range (block sizes powers of two "
                              ">= 16, warps a power of two, splits and stages >= 1)")
@@ -136,10 +133,6 @@ class _Dims:
 
 MERGE_COLS = 32
 """Head columns per item of the splits' merge."""
-PREFETCH_ELEMS = 4096
-"""Weight elements per block of the L2 prefetch (8 KB in bf16)."""
-PREFETCH_UNROLL = 4
-"""Blocks per step of a program's prefetch loop, loaded before any is used (32 KB in flight per SM in bf16)."""
 
 
 # ---------------------------------------------------------------------------------------------------- operands
@@ -190,7 +183,7 @@ def _kernel(*refs, cfg: StepKernel, dims: _Dims, with_kv: bool, sync: bool, spin
     n_in = 15 + 2 * adapter
     x_in, wqkv, wo, wgu, wd, kc, vc, bias, new_bias, cos, sin, row_gate, ss_in, fix_in, cnt_in = refs[:15]
     qk, vo = refs[15:n_in] if adapter else (None, None)
-    x_ref, qkv_ref, acc_ref, ml_ref, o_ref, h_ref, ss_ref, part_ref, fix_ref, kv_ref, cnt_ref, sink_ref = refs[n_in:]
+    x_ref, qkv_ref, acc_ref, ml_ref, o_ref, h_ref, ss_ref, part_ref, fix_ref, kv_ref, cnt_ref = refs[n_in:]
     del x_in, ss_in, fix_in, cnt_in  # aliased to x_ref / ss_ref / fix_ref / cnt_ref
     depth, d, f, nh = wqkv.shape[0], x_ref.shape[2], h_ref.shape[1], o_ref.shape[1]
     m, dt = x_ref.shape[1], x_ref.dtype
@@ -245,37 +238,7 @@ def _kernel(*refs, cfg: StepKernel, dims: _Dims, with_kv: bool, sync: bool, spin
         new = new.astype(F32)
         ss_ref[slot, at, tile, rows] = jnp.sum(new * new, axis=1)
 
-    def prefetch(loads, total):
-        """Each weight ``w_ref[at]`` of ``loads`` read once over all programs, round robin in blocks of
-        ``PREFETCH_ELEMS``, kept in L2 (``evict_last``) for the phase that reads it next; the blocks' sum goes to
-        ``total`` (into ``sink_ref`` at the end), or the loads would be dead code."""
-        from jax.experimental.pallas import triton as plgpu
-
-        for w_ref, at in loads:
-            rows, width = w_ref.shape[1:]
-            pc = _pow2_divisor(width, PREFETCH_ELEMS)
-            pr = _pow2_divisor(rows, PREFETCH_ELEMS // pc)
-            per_row = width // pc
-            count = rows // pr * per_row
-
-            mine = jnp.maximum((count - pid + programs - 1) // programs, 0)
-
-            def body(i, acc, w_ref=w_ref, at=at, pr=pr, pc=pc, per_row=per_row, mine=mine):
-                blocks = []
-                for u in range(PREFETCH_UNROLL):  # independent loads issued together: more bytes in flight per SM
-                    j = i * PREFETCH_UNROLL + u
-                    r, c = div(pid + jnp.minimum(j, mine - 1) * programs, per_row)
-                    blocks.append(plgpu.load(w_ref.at[at, cols(r * pr, pr), cols(c * pc, pc)],
-                                             mask=jnp.full((pr, pc), j < mine), other=0,
-                                             eviction_policy="evict_last"))
-                return acc + sum(blk.astype(F32) for blk in blocks)
-
-            trips = (mine + PREFETCH_UNROLL - 1) // PREFETCH_UNROLL
-            total = total + jnp.sum(jax.lax.fori_loop(0, trips, body, jnp.zeros((pr, pc), F32)))
-        return total
-
-    def layer(l, carry):
-        arrivals, total = carry
+    def layer(l, arrivals):
         cur = div(l, 2)[1] if adapter else 0  # the adapter writes the other buffer; later phases read that one
         nxt = 1 - cur if adapter else 0
 
@@ -438,27 +401,14 @@ def _kernel(*refs, cfg: StepKernel, dims: _Dims, with_kv: bool, sync: bool, spin
         phases += [("merge", b * n * (hd // mcw), merge_item)] if splits > 1 else []
         phases += [("out", d // bn * sk, out_tile)] + ([("adapter", d // bn, adapter_tile)] if adapter else [])
         phases += [("gate", f // bn, gate_tile), ("down", d // bn * sk, down_tile)]
-        # the later products' weights read into L2 in the phases that stream no weights (attention, adapter)
-        late = [(wd, l), (wqkv, jnp.minimum(l + 1, depth - 1))]  # the last layer's fetches its own again: harmless
-        plan = {"attn": [(wo, l), (wgu, l)] + ([] if adapter else late), "adapter": late} if cfg.prefetch else {}
         for name, count, body in phases:
             if name not in skip:
                 tiles(count, body)
-            total = prefetch(plan.get(name, ()), total)
             arrivals = arrivals + programs
             grid_barrier(cnt_ref, arrivals, sync=sync, spin_cap=spin_cap, atomic_spin=False)
-        return arrivals, total
+        return arrivals
 
-    _, total = jax.lax.fori_loop(0, depth, layer, (0, jnp.zeros((), F32)))
-    sink_ref[pl.ds(pid, 1)] = jnp.full((1,), total, F32)
-
-
-def _pow2_divisor(size: int, cap: int) -> int:
-    """The largest power of two dividing ``size``, at most ``cap``."""
-    k = 1
-    while k < cap and size % (2 * k) == 0:
-        k *= 2
-    return k
+    jax.lax.fori_loop(0, depth, layer, 0)
 
 
 def phases_per_layer(splits: int, adapter: bool) -> int:
@@ -500,8 +450,7 @@ def _programs(kernel: StepKernel) -> int:
     return int(getattr(jax.devices()[0], "core_count", 0) or 132)
 
 
-@functools.partial(jax.jit, static_argnames=("num_heads", "kernel", "with_kv", "interpret", "spin_cap", "skip",
-                                             "return_prefetched"))
+@functools.partial(jax.jit, static_argnames=("num_heads", "kernel", "with_kv", "interpret", "spin_cap", "skip"))
 def expert_step(
     x: Float[Array, "b t d"],
     weights: dict[str, Array],
@@ -521,7 +470,6 @@ def expert_step(
     interpret: bool | None = None,
     spin_cap: int = 20_000,
     skip: tuple[str, ...] = (),
-    return_prefetched: bool = False,
 ) -> tuple[Array, ...]:
     """Every expert layer on the step's tokens ``x`` in one launch -> (``x`` after the last layer, before the
     final norm; ``[arrivals, timeouts]`` of the grid barriers, int32; with ``with_kv`` also the tokens' keys and
@@ -535,9 +483,7 @@ def expert_step(
     ``adapter_rows`` is 1 (None: every row). ``interpret=None``: Triton when lowered for CUDA, else Pallas'
     interpreter with one program. A broken barrier shows as timeouts > 0 (a spin gave up after ``spin_cap``
     reads) and arrivals below ``programs x phases_per_layer x depth``. ``skip``: names from :data:`PHASES` whose
-    tiles are left out (their barriers kept), for timing the phases apart; the output is then meaningless.
-    ``return_prefetched``: also return the float32 sum of every block the L2 prefetch read (``prefetch``; 0 without),
-    last, so a test can check that it reads each weight element once."""
+    tiles are left out (their barriers kept), for timing the phases apart; the output is then meaningless."""
     if skip:
         check_skip(skip)
     b, t, d = x.shape
@@ -596,19 +542,17 @@ def expert_step(
         body = functools.partial(_kernel, cfg=kernel, dims=dims, with_kv=with_kv, sync=not interp, spin_cap=spin_cap,
                                  skip=skip)
         extra = {} if interp else {"compiler_params": triton_params(kernel.num_warps, kernel.num_stages)}
-        programs = 1 if interp else _programs(kernel)
-        outs = pl.pallas_call(body, grid=(programs,), out_shape=(*out_shape, jax.ShapeDtypeStruct((programs,), F32)),
+        outs = pl.pallas_call(body, grid=(1 if interp else _programs(kernel),), out_shape=out_shape,
                               input_output_aliases={0: 0, 12: 6, 13: 8, 14: 10}, interpret=interp,
                               name="favla_expert_step", **extra)(*args)
-        return outs[0][depth % 2 if nf else 0], outs[10].astype(jnp.int32), outs[9], jnp.sum(outs[11])
+        return outs[0][depth % 2 if nf else 0], outs[10].astype(jnp.int32), outs[9]
 
     if interpret is None:
-        y, cnt, kv, fetched = jax.lax.platform_dependent(*operands, cuda=lambda *o: call(False, *o),
-                                                         default=lambda *o: call(True, *o))
+        y, cnt, kv = jax.lax.platform_dependent(*operands, cuda=lambda *o: call(False, *o),
+                                                default=lambda *o: call(True, *o))
     else:
-        y, cnt, kv, fetched = call(interpret, *operands)
-    extra = (fetched,) if return_prefetched else ()
+        y, cnt, kv = call(interpret, *operands)
     if not with_kv:
-        return y.reshape(b, t, d), cnt, *extra
+        return y.reshape(b, t, d), cnt
     kv = kv.reshape(depth, b, t, 2, kvh, hd)
-    return y.reshape(b, t, d), cnt, kv[:, :, :, 0], kv[:, :, :, 1], *extra
+    return y.reshape(b, t, d), cnt, kv[:, :, :, 0], kv[:, :, :, 1]
