@@ -28,7 +28,7 @@ inside XLA's command buffers; it is the wall time of the program over ``--repeat
   config's barrier counters are checked first (arrivals and timeouts); one whose barrier failed is not timed.
 - step: one later Euler step of the action expert, every layer with norms, RoPE, the attention over the cached
   keys and the force adapter, as :mod:`favla.models.expert_step`'s persistent kernel against the layers in XLA's
-  ops (:mod:`favla.bench.step_kernel`); configs ``BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS[:SPLITK[:NK]]``, counters
+  ops (:mod:`favla.bench.step_kernel`); configs ``BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS[:SPLITK[:NK[:QBN]]]``, counters
   checked as for persistent; times per Euler step. ``--step-skip attn+merge ...`` also times each config with those
   phases' tiles left out (barriers kept): a phase's cost by difference (those rows' outputs are meaningless).
 
@@ -622,7 +622,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                     help=f"persistent-chain configs BN:BK:WARPS:STAGES:PROGRAMS[:MODE] (PROGRAMS 0 = one per SM; "
                          f"MODE {'/'.join(persistent.MODES)}; default {' '.join(DEFAULT_PERSISTENT)})")
     ap.add_argument("--step", nargs="*", type=_step_config, default=None,
-                    help=f"whole-step kernel configs BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS[:SPLITK[:NK]] "
+                    help=f"whole-step kernel configs BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS[:SPLITK[:NK[:QBN]]] "
                          f"(favla.models.expert_step; default {' '.join(DEFAULT_STEP)})")
     ap.add_argument("--step-skip", nargs="*", type=_step_skip, default=[],
                     help="also time each step config with these phases' tiles left out, barriers kept (e.g. "

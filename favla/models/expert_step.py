@@ -514,7 +514,8 @@ def expert_step(
                          f"{nf} force tokens per head do not fit kernel {kernel} "
                          "(BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS[:SPLITK[:NK[:QBN]]]): need powers of two for t, "
                          "b x t, width / BN, the head size and heads x force tokens, half a head a multiple of QBN "
-                         "(0: BN), the width / mlp a multiple of BN, the width of BK, mlp and heads x head size of BK x SPLITK, the keys of ABK")
+                         "(0: BN), the width / mlp a multiple of BN, the width of BK, mlp and heads x head size of "
+                         "BK x SPLITK, the keys of ABK")
     splits = splits_used(kernel, s)
     dims = _Dims(b, num_heads, kvh, hd, nf, splits)
     m, dt = b * t, x.dtype
