@@ -82,6 +82,9 @@
 #               (~4 min; skipped when none was). STEP_ONLY=1 skips the model; STEP_SKIP="attn+merge adapter ..."
 #               also times each config with those phases left out (barriers kept); STEP_CONFIGS, PERSIST_CONFIGS,
 #               STEP_MODEL_KERNEL (the model's expert_step_kernel), STEP_BATCHES ("1 8") override the defaults
+#   s32_first   bench.model b1, profiled: prefill_cublas/xla, then with expert_step=pallas at the default blocks
+#               (session 32's best): the kernels of the first Euler step (favla_expert_step_r64, context tokens
+#               too) and the later ones (_r32) by name against XLA's, which the step sweep does not time (~3 min)
 #   carry       the prelude only (the card's ceilings): the shortest first call that brings warp parts 00 + 01
 #   warp_modes  MJX-Warp (XLA-captured graphs) on all four tasks, then usb under Warp's staged graphs (needs the
 #               three .wheels/warp parts and .wheels/sim: two calls, as sim_both)
@@ -291,6 +294,8 @@ print(min(rs, key=lambda r: r.get('busy_us_per_call', r['us_per_call']))['step']
     echo "step kernel for the model: ${kern:-none healthy}"
     [ -z "${STEP_ONLY:-}" ] && [ -n "$kern" ] && bench_model "${STEP_MODEL_S:-280}" --batch-sizes ${STEP_BATCHES:-1} \
       --runs 15 --variants prefill_cublas/xla "prefill_cublas/xla@expert_step=pallas,expert_step_kernel=$kern" ;;
+  s32_first) bench_model 240 --batch-sizes 1 --runs 10 --profile --variants prefill_cublas/xla \
+      prefill_cublas/xla@expert_step=pallas ;;
   graphs) bench_model 150 --batch-sizes 1 --compiler-options cuda_graphs ;;
   *) echo "unknown step $step" >&2; exit 2 ;;
 esac

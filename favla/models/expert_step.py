@@ -543,9 +543,10 @@ def expert_step(
         body = functools.partial(_kernel, cfg=kernel, dims=dims, with_kv=with_kv, sync=not interp, spin_cap=spin_cap,
                                  skip=skip)
         extra = {} if interp else {"compiler_params": triton_params(kernel.num_warps, kernel.num_stages)}
+        # the rows in the name: a profile of denoise tells the first Euler step's launch from the later ones'
         outs = pl.pallas_call(body, grid=(1 if interp else _programs(kernel),), out_shape=out_shape,
                               input_output_aliases={0: 0, 12: 6, 13: 8, 14: 10}, interpret=interp,
-                              name="favla_expert_step", **extra)(*args)
+                              name=f"favla_expert_step_r{m}", **extra)(*args)
         return outs[0][depth % 2 if nf else 0], outs[10].astype(jnp.int32), outs[9]
 
     if interpret is None:
