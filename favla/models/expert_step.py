@@ -332,9 +332,9 @@ def _kernel(*refs, cfg: StepKernel, dims: _Dims, with_kv: bool, sync: bool, spin
                 ml_ref[bi, head, sp, 1] = den
 
         def merge_item(w):
-            # one item per (batch row, head, MERGE_COLS columns), the splits unrolled: one item per head left
-            # b x heads programs (8 of 132) reading every split's partials one after another (session 32: 24 us
-            # per layer at 16 splits)
+            # one item per (batch row, head, MERGE_COLS columns), the splits unrolled: with one item per head,
+            # b x heads programs (8 of 132) read every split's partials in turn (session 32: 24 us per layer at 16
+            # splits)
             rest, cc = div(w, hd // mcw)
             bi, head = div(rest, n)
             cs = cols(cc * mcw, mcw)
@@ -543,7 +543,7 @@ def expert_step(
         body = functools.partial(_kernel, cfg=kernel, dims=dims, with_kv=with_kv, sync=not interp, spin_cap=spin_cap,
                                  skip=skip)
         extra = {} if interp else {"compiler_params": triton_params(kernel.num_warps, kernel.num_stages)}
-        # the rows in the name: a profile of denoise tells the first Euler step's launch from the later ones'
+        # the rows in the name: a profile of denoise tells the first Euler step's launch from the later ones
         outs = pl.pallas_call(body, grid=(1 if interp else _programs(kernel),), out_shape=out_shape,
                               input_output_aliases={0: 0, 12: 6, 13: 8, 14: 10}, interpret=interp,
                               name=f"favla_expert_step_r{m}", **extra)(*args)
