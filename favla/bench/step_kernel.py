@@ -96,10 +96,10 @@ def step_variants(inp: dict[str, Any], cfg: mcfg.ModelConfig, kernels, interpret
     args = {k: v for k, v in inp.items() if k != "x"}
     out = {"xla": (lambda x, a: xla_step(x, a, cfg), {}, args)}
     for k in kernels:
-        out[f"step {k}"] = (lambda x, a, k=k: kernel_step(x, a, cfg, k, interpret)[0], {"step": str(k)}, args)
-        for sk in skips:
-            out[f"step {k} -{'+'.join(sk)}"] = (lambda x, a, k=k, sk=sk: kernel_step(x, a, cfg, k, interpret, sk)[0],
-                                                {"step": str(k), "skip": "+".join(sk)}, args)
+        for sk in ((), *skips):
+            tag = {"skip": "+".join(sk)} if sk else {}
+            out[f"step {k}" + (f" -{tag['skip']}" if sk else "")] = (
+                lambda x, a, k=k, sk=sk: kernel_step(x, a, cfg, k, interpret, sk)[0], {"step": str(k), **tag}, args)
     return out
 
 

@@ -319,10 +319,8 @@ def _kernel(*refs, cfg: StepKernel, dims: _Dims, with_kv: bool, sync: bool, spin
                 # when split 0 did both). A split whose keys are all masked gets weight 0 in the merge, and every
                 # query sees valid cached keys (the prefix) in some split
                 carry = jax.lax.fori_loop(0, (sp == 0).astype(jnp.int32), own, carry)
-                cached = splits - 1  # the splits over the cached blocks
-                spb = jnp.maximum(sp - 1, 0)
-                lo = spb * chunks // cached
-                hi = lo + (sp > 0).astype(jnp.int32) * ((spb + 1) * chunks // cached - lo)
+                cached = splits - 1  # the splits over the cached blocks; split 0's range is empty
+                lo, hi = jnp.maximum(sp - 1, 0) * chunks // cached, sp * chunks // cached
             mx, den, acc = jax.lax.fori_loop(lo, hi, block, carry)
             if splits == 1:
                 o_ref[rows, cols(head * hd, hd)] = (acc / den[:, None]).astype(dt)
