@@ -56,7 +56,8 @@ def test_full_size_adapter_kernel_lowers_for_cuda():
 def test_denoise_with_the_adapter_kernel_gives_the_same_actions():
     """End to end (with the attention kernel too): the later Euler steps' adapter runs in the kernel (jaxpr), the
     actions equal XLA's path's; the adapter's output projection is made non-zero so the update matters."""
-    cfg = config.get_model_config("favla_tiny", action_horizon=16, expert={"width": 128}, force={"num_tokens": 8})
+    cfg = config.get_model_config("favla_tiny", action_horizon=16, expert={"width": 128}, force={"num_tokens": 8},
+                                  num_denoise_steps=3)  # the first step and two later ones: steps unroll
     params = model.init_params(cfg, jax.random.key(0))
     w = params["force_adapter"]["attn_vec_einsum"]["w"]
     params["force_adapter"]["attn_vec_einsum"]["w"] = jax.random.normal(jax.random.key(3), w.shape, w.dtype) * 0.2

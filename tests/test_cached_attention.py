@@ -71,7 +71,7 @@ def test_kernel_rejects_shapes_it_cannot_take():
 def test_denoise_with_the_kernel_gives_the_same_actions(variant):
     """End to end: prepared params, the later Euler steps through the kernel (checked in the jaxpr), the cache
     padded to the key block; actions equal XLA's attention path's."""
-    cfg = config.get_model_config(f"{variant}_tiny", action_horizon=16)
+    cfg = config.get_model_config(f"{variant}_tiny", action_horizon=16, num_denoise_steps=3)  # steps unroll
     params = model.prepare_inference_params(model.init_params(cfg, jax.random.key(0)), cfg)
     obs = testing.make_obs(cfg, 2)
     cache = jax.jit(model.prefill, static_argnums=1)(params, cfg, obs)

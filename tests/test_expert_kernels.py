@@ -114,7 +114,8 @@ def test_denoise_with_the_expert_kernels_gives_the_same_actions():
     """End to end: the later Euler steps run the kernels (jaxpr), alone, mixed with XLA's products ("xla" tiles)
     and with the Pallas attention; the actions equal XLA's path's. A config whose shapes do not divide falls back."""
     cfg = config.get_model_config("favla_tiny", action_horizon=16, vlm={"head_dim": 32},
-                                  expert={"width": 128, "head_dim": 32}, force={"num_tokens": 8})
+                                  expert={"width": 128, "head_dim": 32}, force={"num_tokens": 8},
+                                  num_denoise_steps=3)  # the first step and two later ones: steps unroll
     params = model.prepare_inference_params(model.init_params(cfg, jax.random.key(0)), cfg)
     obs = testing.make_obs(cfg, 2)
     cache = jax.jit(model.prefill, static_argnums=1)(params, cfg, obs)

@@ -89,8 +89,9 @@ def test_denoise_with_the_step_kernel_gives_the_same_actions():
     to 32 rows, with the context tokens' keys kept, the later ones on the 16 action tokens), with the prepared
     stacked weights, with weights stacked per call (params prepared without expert_step), with the adapter on some
     layers only (gated, stacked adapter params); the actions equal XLA's path's. A kernel that does not fit the
-    shapes falls back to XLA."""
-    base = _cfg()
+    shapes falls back to XLA. Three Euler steps (the first and two later ones, the loop included): with prepared
+    params the steps unroll, and each interpreted kernel call is a large program to compile."""
+    base = _cfg(num_denoise_steps=3)
     obs = testing.make_obs(base, 2)
     noise = model.make_noise(base, jax.random.key(1), 2)
     step = dict(expert_step="pallas", expert_step_kernel="16:32:16:4:4:3:0")
