@@ -7,8 +7,8 @@ STATIC setting with n = that many AE calls per visual cycle (``static n=1`` is p
 every value of ``--n-max`` gives a FORCE-ADAPTIVE setting with that N_max (default: N_max = min(4, cycle length) for
 a model with a variance head, none otherwise). ``--static-n`` / ``--n-max`` with no values leave that kind out.
 Values above the cycle length are rejected (at most one AE call per control step; the cycle is min(8, H/2) unless
-``--cycle-length`` says otherwise: 4 for the tiny models' H = 8). ``--no-ensemble`` turns the ACT temporal ensemble
-off. A sweep over N_max: ``--static-n --n-max 1 2 4 8`` (``experiments.n_max_sweep`` tabulates and plots one).
+``--cycle-length`` says otherwise: 4 for the tiny models' H = 8). ``--ensemble act newest cycles none`` evaluates every
+setting under each temporal-ensemble mode (``favla.policy.ensemble``; default ``act``, ``--no-ensemble`` = ``none``). A sweep over N_max: ``--static-n --n-max 1 2 4 8`` (``experiments.n_max_sweep`` tabulates and plots one).
 
 Episodes: trials are split into batches of ``--num-worlds`` worlds; batch j resets the env with seed
 ``--seed + j``, so every setting and every checkpoint sees exactly the same randomized initial states. The per-cycle
@@ -40,7 +40,7 @@ import numpy as np
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from favla.policy import report  # noqa: E402
-from favla.policy.config import RuntimeConfig, default_cycle_length  # noqa: E402
+from favla.policy.config import ENSEMBLE_MODES, RuntimeConfig, default_cycle_length  # noqa: E402
 from favla.policy.record import stack_cycles  # noqa: E402
 from favla.policy.stats import summarize_setting  # noqa: E402
 from favla.xla_options import DEFAULT_PRESET, PRESETS, preset_arg  # noqa: E402
@@ -61,24 +61,26 @@ def make_settings(
     *,
     cycle_length: int = 8,
     execution_horizon: int | None = None,
-    temporal_ensemble: bool = True,
+    ensemble: str | Sequence[str] = "act",
     ensemble_m: float = 0.01,
     seed: int = 0,
     compiler_options: str = DEFAULT_PRESET,
 ) -> list[Setting]:
-    """Static settings for each n in ``static_n`` then adaptive settings for each N_max in ``adaptive_n_max``."""
-    common = dict(cycle_length=cycle_length, execution_horizon=execution_horizon,
-                  temporal_ensemble=temporal_ensemble, ensemble_m=ensemble_m, seed=seed,
-                  compiler_options=compiler_options)
+    """Static settings for each n in ``static_n`` then adaptive settings for each N_max in ``adaptive_n_max``, each
+    under every temporal-ensemble mode in ``ensemble`` (``RuntimeConfig.ensemble``; labels name the mode unless it
+    is the default ``"act"``, e.g. ``static n=4 [ens=cycles]``)."""
+    modes = (ensemble,) if isinstance(ensemble, str) else tuple(ensemble)
     out = []
-    for n in static_n:
-        rc = RuntimeConfig(mode="static", static_n=int(n), n_max=max(1, min(int(n), cycle_length)), **common)
-        out.append(Setting(f"static n={n}", rc))
-    for n_max in adaptive_n_max:
-        rc = RuntimeConfig(mode="adaptive", n_max=int(n_max), **common)
-        out.append(Setting(f"adaptive N_max={n_max}", rc))
-    if not temporal_ensemble:
-        out = [Setting(s.label + " (no ensemble)", s.runtime) for s in out]
+    for mode in modes:
+        common = dict(cycle_length=cycle_length, execution_horizon=execution_horizon, ensemble=mode,
+                      ensemble_m=ensemble_m, seed=seed, compiler_options=compiler_options)
+        tag = "" if mode == "act" else f" [ens={mode}]"
+        for n in static_n:
+            rc = RuntimeConfig(mode="static", static_n=int(n), n_max=max(1, min(int(n), cycle_length)), **common)
+            out.append(Setting(f"static n={n}{tag}", rc))
+        for n_max in adaptive_n_max:
+            rc = RuntimeConfig(mode="adaptive", n_max=int(n_max), **common)
+            out.append(Setting(f"adaptive N_max={n_max}{tag}", rc))
     return out
 
 
@@ -398,6 +400,15 @@ def check_task(task: str | None, prog: str) -> None:
         raise SystemExit(f"{prog}: --task {task!r} unknown; expected one of {', '.join(TASK_NAMES)}")
 
 
+def ensemble_modes(args: argparse.Namespace) -> tuple[str, ...]:
+    """The ensemble modes of ``--ensemble`` / ``--no-ensemble`` (exits when both disagree)."""
+    if args.no_ensemble and args.ensemble not in (None, ["none"]):
+        raise SystemExit(f"evaluate: --no-ensemble is --ensemble none; it contradicts --ensemble {' '.join(args.ensemble)}")
+    if args.no_ensemble:
+        return ("none",)
+    return tuple(dict.fromkeys(args.ensemble)) if args.ensemble else ("act",)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m favla.evaluate", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -422,9 +433,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="control steps per visual cycle (default: min(8, H/2): each step is covered by chunks of >= 2 cycles)")
     p.add_argument("--execution-horizon", type=positive_int, default=None,
                    help="leading actions of each chunk that may be executed or ensembled (default: the model's H)")
-    p.add_argument("--no-ensemble", action="store_true", help="execute the newest chunk (no temporal ensemble)")
+    p.add_argument("--ensemble", nargs="+", default=None, choices=ENSEMBLE_MODES,
+                   help="temporal-ensemble modes, every setting under each: act (all chunks, oldest-first ACT "
+                        "weights; default), newest (newest-first weights), cycles (one chunk per visual cycle, its "
+                        "newest call's), none (the newest chunk)")
+    p.add_argument("--no-ensemble", action="store_true", help="the same as --ensemble none")
     p.add_argument("--ensemble-m", type=float, default=0.01,
-                   help="temporal-ensemble weights exp(-m*i), i = 0 for the oldest prediction (default: 0.01)")
+                   help="temporal-ensemble weights exp(-m*i), i = 0 for the oldest prediction (the newest under "
+                        "--ensemble newest; default: 0.01)")
     p.add_argument("--seed", type=int, default=0, help="seeds the episodes' initial states and the policy noise")
     p.add_argument("--compiler-options", default=DEFAULT_PRESET, type=preset_arg,
                    help=f"XLA preset of the policy's jitted steps, one of {sorted(PRESETS)} or several joined by '+' "
@@ -472,7 +488,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
                          f"{mcfg.name} has none (use --static-n)")
     try:
         settings = make_settings(static_n, adaptive, cycle_length=cycle, execution_horizon=args.execution_horizon,
-                                 temporal_ensemble=not args.no_ensemble, ensemble_m=args.ensemble_m, seed=args.seed,
+                                 ensemble=ensemble_modes(args), ensemble_m=args.ensemble_m, seed=args.seed,
                                  compiler_options=args.compiler_options)
     except ValueError as e:  # RuntimeConfig's range checks (execution horizon against the cycle, ensemble_m)
         raise SystemExit(f"evaluate: {e}") from None

@@ -9,6 +9,10 @@ Shapes (``b`` batch; sizes come from the model config, never constants):
 - ``tokenized_prompt``: int32 ``[b, max_token_len]`` with ``tokenized_prompt_mask`` bool ``[b, max_token_len]``.
 - ``Batch.actions``: ``[b, horizon, action_dim]``; ``action_mask`` bool ``[b, horizon]`` is False where the chunk
   runs past the episode end; ``variance_target`` ``[b]`` in [0, 1]; ``future_force`` ``[b, horizon, 6]`` (TA-VLA).
+- ``Batch.expert_obs``: None, or the observation the action expert reads (state, force windows; no images) when
+  it is not the prefix's frame: a delayed-prefix batch (``TrainConfig.prefix_delay``) pairs the prefix of frame
+  t - d (``obs``) with the expert inputs and action targets of frame t, as the runtime's later AE calls of a
+  visual cycle do.
 """
 
 from __future__ import annotations
@@ -50,6 +54,7 @@ class Batch:
     action_mask: Bool[Array, "b horizon"]
     variance_target: Float[Array, " b"]
     future_force: Float[Array, "b horizon 6"]
+    expert_obs: Observation | None = None
 
 
 class InputError(ValueError):

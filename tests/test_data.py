@@ -522,6 +522,44 @@ def test_loader_action_chunk_mask_and_targets(ds, stats):
     jax.tree.map(np.testing.assert_array_equal, b.obs, ref)
 
 
+def test_loader_delayed_prefix_takes_the_prefix_from_t_minus_d(ds, stats):
+    """prefix_delay: obs (images, instruction, force history) and the variance label of frame max(t - d, 0);
+    expert_obs (state, latest force, the expert frame's force history) and the targets of frame t."""
+    dl = loader.DataLoader(ds, CFG, stats, batch_size=3, seed=0, label_config=labels.LabelConfig(window=8),
+                           prefix_delay=3)
+    ld = ds.lowdim(1)
+    b = dl.sample_batch([(1, 20), (1, 2), (1, 7)], delays=[3, 3, 0])  # 2 - 3 clamps at the episode start
+    build = transforms.ObservationBuilder(CFG, stats).from_episode
+    ref = lambda ts: build(ds.episode(1).images, ld.state, ld.force, ld.force_count, ts, instruction=ds.instruction(1))
+    prefix, expert = ref([17, 0, 7]), ref([20, 2, 7])
+    for cam in CFG.camera_names:
+        np.testing.assert_array_equal(b.obs.images[cam], prefix.images[cam])
+    np.testing.assert_array_equal(b.obs.force_history, prefix.force_history)
+    np.testing.assert_array_equal(b.obs.tokenized_prompt, prefix.tokenized_prompt)
+    assert b.expert_obs.images == {}
+    for name in ("state", "force_latest", "force_history"):
+        np.testing.assert_array_equal(getattr(b.expert_obs, name), getattr(expert, name))
+    # frames 17 and 20 differ in every field compared, so the test would notice a swapped field
+    for name in ("state", "force_latest", "force_history"):
+        assert not np.array_equal(getattr(prefix, name)[0], getattr(expert, name)[0]), name
+    assert not np.array_equal(prefix.images["head"][0], expert.images["head"][0])
+    np.testing.assert_allclose(b.actions[0], normalize.normalize(ld.actions[20:28], stats, "actions"), atol=1e-6)
+    np.testing.assert_array_equal(b.variance_target, dl.labels.variance_target[1][[17, 0, 7]])
+    latest = transforms.force_lib.per_frame_latest(ld.force, ld.force_count)
+    np.testing.assert_allclose(b.future_force[0], normalize.normalize(latest[20:28], stats, "force"), atol=1e-6)
+    # the delays are a pure function of (seed, step), uniform over 0..D, and D = 0 changes nothing
+    d0, d1 = dl.delays(4), loader.DataLoader(ds, CFG, stats, batch_size=3, seed=0, prefix_delay=3).delays(4)
+    np.testing.assert_array_equal(d0, d1)
+    many = np.concatenate([dl.delays(s) for s in range(200)])
+    assert set(many.tolist()) == {0, 1, 2, 3} and abs(many.mean() - 1.5) < 0.2
+    plain = loader.DataLoader(ds, CFG, stats, batch_size=3, seed=0, label_config=labels.LabelConfig(window=8))
+    assert plain.batch(2).expert_obs is None
+    jax.tree.map(np.testing.assert_array_equal, plain.batch(2).obs, dl.sample_batch(dl.indices(2), [0, 0, 0]).obs)
+    assert dl.indices(2) == plain.indices(2)  # the frame order does not depend on the delays
+    with pytest.raises(ValueError, match="prefix_delay: expected an integer >= 0"):
+        loader.DataLoader(ds, CFG, stats, batch_size=3, prefix_delay=-1)
+
+
 def test_stats_cli_with_config(ds_path, tmp_path, capsys, monkeypatch):
     import configs
     from favla.data import stats as cli

@@ -85,6 +85,45 @@ def test_kv_cache_equivalence(setups, variant):
 full_forward = jax.jit(model.full_forward, static_argnums=1)
 
 
+def _reference_delayed(params, cfg, obs, expert_obs, noise):
+    x1 = model._expand_noise(cfg, noise, noise.shape[0])
+    x0 = model.euler_integrate(
+        lambda x, t: model.full_forward(params, cfg, obs, x, t, expert_obs=expert_obs)[0], x1, cfg)
+    return x0[..., : cfg.action_dim]
+
+
+reference_delayed = jax.jit(_reference_delayed, static_argnums=1)
+
+
+@pytest.mark.parametrize("variant", ["favla", "ta_vla"])
+def test_delayed_prefix_forward_is_the_stale_cache_inference(setups, variant):
+    """Training's one-pass forward with ``expert_obs`` is what the runtime computes on a stale cache: prefill on the
+    prefix frame, denoise on a later frame's state and force (TA-VLA's suffix token reads that frame's history)."""
+    cfg, params = setups[variant]
+    obs, later = make_obs(cfg, B, seed=0), make_obs(cfg, B, seed=1)
+    expert = _replace_obs(later, images={}, image_masks={})
+    noise = _noise(cfg)
+    got = denoise(params, cfg, prefill(params, cfg, obs), expert, noise)
+    want = reference_delayed(params, cfg, obs, expert, noise)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-5, rtol=1e-5)
+    # the expert frame matters, and expert_obs = obs is the undelayed forward
+    undelayed = denoise(params, cfg, prefill(params, cfg, obs), obs, noise)
+    assert float(jnp.max(jnp.abs(got - undelayed))) > 1e-3
+    x = jax.random.normal(jax.random.key(2), (B, cfg.action_horizon, cfg.flow_dim))
+    t = jnp.full((B,), 0.4)
+    np.testing.assert_array_equal(np.asarray(full_forward(params, cfg, obs, x, t)[0]),
+                                  np.asarray(full_forward(params, cfg, obs, x, t, expert_obs=obs)[0]))
+    # the loss reads batch.expert_obs: the same value as the undelayed loss when it equals obs, another otherwise
+    batch = make_batch(cfg, B)
+    loss = jax.jit(model.compute_loss, static_argnums=1)
+    rng = jax.random.key(5)
+    base = loss(params, cfg, rng, batch)[0]
+    same = loss(params, cfg, rng, batch.replace(expert_obs=_replace_obs(batch.obs, images={}, image_masks={})))[0]
+    other = loss(params, cfg, rng, batch.replace(expert_obs=expert))[0]
+    np.testing.assert_allclose(float(same), float(base), rtol=1e-6)
+    assert abs(float(other) - float(base)) > 1e-4
+
+
 def _replace_obs(obs, **kw):
     return dataclasses.replace(obs, **kw)
 

@@ -74,32 +74,108 @@ def test_ensemble_hand_computed():
     chunks = {0: [1.0, 2, 3, 4], 1: [10.0, 20, 30, 40], 2: [100.0, 200, 300, 400]}
     for t, c in chunks.items():
         buf = ens.insert_jit(buf, jnp.array(c)[None, :, None], jnp.array([True]), jnp.int32(t))
-    a, count = ens.act_jit(buf, jnp.int32(2), m=m, temporal_ensemble=True)
+    a, count = ens.act_jit(buf, jnp.int32(2), m=m, mode="act")
     # step 2 is covered by chunk@0 (index 2 → 3, oldest, w=1), chunk@1 (index 1 → 20, w=e^-.5),
     # chunk@2 (index 0 → 100, w=e^-1)
     w = [1.0, math.exp(-0.5), math.exp(-1.0)]
     expect = (3 * w[0] + 20 * w[1] + 100 * w[2]) / sum(w)
     assert int(count[0]) == 3
     np.testing.assert_allclose(float(a[0, 0]), expect, rtol=1e-6)
-    a_new, _ = ens.act_jit(buf, jnp.int32(2), m=m, temporal_ensemble=False)
+    a_new, _ = ens.act_jit(buf, jnp.int32(2), m=m, mode="none")
     assert float(a_new[0, 0]) == 100.0
     # step 4: chunk@0 expired (covers 0..3); chunk@1 index 3 → 40 (oldest now), chunk@2 index 2 → 300
-    a4, c4 = ens.act_jit(buf, jnp.int32(4), m=m, temporal_ensemble=True)
+    a4, c4 = ens.act_jit(buf, jnp.int32(4), m=m, mode="act")
     assert int(c4[0]) == 2
     np.testing.assert_allclose(float(a4[0, 0]), (40 + 300 * math.exp(-0.5)) / (1 + math.exp(-0.5)), rtol=1e-6)
     # slot reuse: a chunk at step 4 goes to slot 0 (chunk@0's, expired) and leaves the live ones intact
     buf = ens.insert_jit(buf, jnp.array([1000.0, 0, 0, 0])[None, :, None], jnp.array([True]), jnp.int32(4))
-    a4b, c4b = ens.act_jit(buf, jnp.int32(4), m=m, temporal_ensemble=True)
+    a4b, c4b = ens.act_jit(buf, jnp.int32(4), m=m, mode="act")
     w3 = [1.0, math.exp(-0.5), math.exp(-1.0)]
     assert int(c4b[0]) == 3
     np.testing.assert_allclose(float(a4b[0, 0]), (40 * w3[0] + 300 * w3[1] + 1000 * w3[2]) / sum(w3), rtol=1e-6)
+
+
+def _filled_buffer(starts_values, horizon=4):
+    """One world, action dim 1: chunk k holds value ``v_k * 10**i`` at index i, so every blend is readable."""
+    buf = ens.init_buffer(1, horizon, 1)
+    for t, v in starts_values:
+        buf = ens.insert_jit(buf, (v * 10.0 ** jnp.arange(horizon))[None, :, None], jnp.array([True]), jnp.int32(t))
+    return buf
+
+
+def test_ensemble_modes_hand_computed():
+    # chunks at steps 2, 3 (cycle 0 for C = 4) and 4, 5 (cycle 1), horizon 4; at step 5 the chunks of steps 2..5
+    # cover it with indices 3, 2, 1, 0: values 1000, 200, 30, 4.
+    m = 0.5
+    buf = _filled_buffer([(2, 1.0), (3, 2.0), (4, 3.0), (5, 4.0)])
+    vals = [1000.0, 200.0, 30.0, 4.0]  # oldest first
+    e = [math.exp(-m * i) for i in range(4)]
+    a, count = ens.act_jit(buf, jnp.int32(5), m=m, mode="act")
+    np.testing.assert_allclose(float(a[0, 0]), sum(v * w for v, w in zip(vals, e)) / sum(e), rtol=1e-6)
+    assert int(count[0]) == 4
+    a, count = ens.act_jit(buf, jnp.int32(5), m=m, mode="newest")  # newest (4) weighs 1, oldest (1000) e^-1.5
+    np.testing.assert_allclose(float(a[0, 0]), sum(v * w for v, w in zip(vals[::-1], e)) / sum(e), rtol=1e-6)
+    assert int(count[0]) == 4
+    # cycles: cycle 0's newest call is step 3 (200), cycle 1's is step 5 (4); oldest first across cycles
+    a, count = ens.act_jit(buf, jnp.int32(5), m=m, mode="cycles", cycle_length=4)
+    np.testing.assert_allclose(float(a[0, 0]), (200.0 + 4.0 * e[1]) / (1 + e[1]), rtol=1e-6)
+    assert int(count[0]) == 4  # count reports coverage, whatever the mode blends
+    # with C = 2 the cycles are {2, 3} and {4, 5}: the same two chunks; with C = 1 every chunk is its own cycle
+    a2, _ = ens.act_jit(buf, jnp.int32(5), m=m, mode="cycles", cycle_length=2)
+    np.testing.assert_allclose(float(a2[0, 0]), float(a[0, 0]), rtol=1e-6)
+    a1, _ = ens.act_jit(buf, jnp.int32(5), m=m, mode="cycles", cycle_length=1)
+    a_act, _ = ens.act_jit(buf, jnp.int32(5), m=m, mode="act")
+    np.testing.assert_allclose(float(a1[0, 0]), float(a_act[0, 0]), rtol=1e-6)
+    # C = 8: one cycle holds all four, only the newest (step 5) is left
+    a8, _ = ens.act_jit(buf, jnp.int32(5), m=m, mode="cycles", cycle_length=8)
+    assert float(a8[0, 0]) == 4.0
+    a, _ = ens.act_jit(buf, jnp.int32(5), m=m, mode="none")
+    assert float(a[0, 0]) == 4.0
+    # at step 6 the chunk of step 2 has expired: cycle 0 is still its newest call's (step 3, index 3 -> 2000)
+    a, count = ens.act_jit(buf, jnp.int32(6), m=m, mode="cycles", cycle_length=4)
+    np.testing.assert_allclose(float(a[0, 0]), (2000.0 + 40.0 * e[1]) / (1 + e[1]), rtol=1e-6)
+    assert int(count[0]) == 3
+
+
+def test_ensemble_mode_checks_and_names():
+    from favla.policy.config import ENSEMBLE_MODES
+
+    assert ENSEMBLE_MODES == ens.MODES
+    buf = _filled_buffer([(0, 1.0)])
+    with pytest.raises(ValueError, match="ensemble: expected one of"):
+        ens.act_jit(buf, jnp.int32(0), m=0.01, mode="oldest")
+    with pytest.raises(ValueError, match="needs the visual cycle length"):
+        ens.act_jit(buf, jnp.int32(0), m=0.01, mode="cycles")
+    with pytest.raises(ValueError, match="RuntimeConfig.ensemble: expected one of"):
+        RuntimeConfig(ensemble="newest_first")
+    for bad in (float("nan"), -0.1, float("inf")):
+        with pytest.raises(ValueError, match="RuntimeConfig.ensemble_m: expected a finite number >= 0"):
+            RuntimeConfig(ensemble_m=bad)  # refused at construction, before any compile (cycle_length unset)
+    assert RuntimeConfig(ensemble="cycles").label() == "adaptive(N_max=4), ens=cycles"
+    assert RuntimeConfig().label() == "adaptive(N_max=4)" and not RuntimeConfig(ensemble="none").temporal_ensemble
+
+
+def test_evaluate_settings_per_ensemble_mode():
+    from favla import evaluate
+
+    args = evaluate.build_parser().parse_args(["--ensemble", "act", "cycles", "act"])
+    modes = evaluate.ensemble_modes(args)
+    assert modes == ("act", "cycles")
+    settings = evaluate.make_settings((1, 4), (4,), cycle_length=4, ensemble=modes)
+    assert [s.label for s in settings] == ["static n=1", "static n=4", "adaptive N_max=4", "static n=1 [ens=cycles]",
+                                           "static n=4 [ens=cycles]", "adaptive N_max=4 [ens=cycles]"]
+    assert [s.runtime.ensemble for s in settings] == ["act"] * 3 + ["cycles"] * 3
+    assert evaluate.ensemble_modes(evaluate.build_parser().parse_args(["--no-ensemble"])) == ("none",)
+    assert evaluate.ensemble_modes(evaluate.build_parser().parse_args([])) == ("act",)
+    with pytest.raises(SystemExit, match="--no-ensemble is --ensemble none"):
+        evaluate.ensemble_modes(evaluate.build_parser().parse_args(["--no-ensemble", "--ensemble", "act"]))
 
 
 def test_ensemble_mask_is_per_world():
     buf = ens.init_buffer(2, 4, 1)
     buf = ens.insert_jit(buf, jnp.ones((2, 4, 1)), jnp.array([True, True]), jnp.int32(0))
     buf = ens.insert_jit(buf, 5 * jnp.ones((2, 4, 1)), jnp.array([False, True]), jnp.int32(1))
-    a, count = ens.act_jit(buf, jnp.int32(1), m=0.0, temporal_ensemble=True)
+    a, count = ens.act_jit(buf, jnp.int32(1), m=0.0, mode="act")
     np.testing.assert_array_equal(np.asarray(count), [1, 2])
     np.testing.assert_allclose(np.asarray(a[:, 0]), [1.0, 3.0])
 
@@ -145,7 +221,7 @@ def _raw(b, nu, y=0.0):
 
 
 def test_noise_fixed_within_cycle_fresh_across_cycles():
-    cfg = RuntimeConfig(mode="static", static_n=4, cycle_length=4, execution_horizon=H, temporal_ensemble=False)
+    cfg = RuntimeConfig(mode="static", static_n=4, cycle_length=4, execution_horizon=H, ensemble="none")
     pol = FastSlowPolicy({"scale": jnp.float32(1.0)}, STUB, StubBuilder(), cfg)
     b = 3
     pol.reset(_raw(b, 0.0), episode_seed=7)
@@ -170,8 +246,37 @@ def test_noise_fixed_within_cycle_fresh_across_cycles():
     assert not np.allclose(np.asarray(pol.buf.preds[:, 0]), chunks[0])
 
 
+def test_runtime_ensemble_modes_blend_what_they_say():
+    # static n = 2 in cycles of 4 (calls at offsets 0 and 2), noise scale 0: the chunk of the call at step k is the
+    # constant state[1] = k, so the executed action is a readable blend of the calls' step numbers.
+    m = 0.3
+    e1 = math.exp(-m)
+    executed = {}
+    for mode in ("act", "newest", "cycles", "none"):
+        cfg = RuntimeConfig(mode="static", static_n=2, cycle_length=4, execution_horizon=H, ensemble=mode,
+                            ensemble_m=m)
+        pol = FastSlowPolicy({"scale": jnp.float32(0.0)}, STUB, StubBuilder(), cfg)
+        raw = _raw(1, 0.0)
+        pol.reset(raw)
+        out = []
+        for t in range(8):
+            raw["state"][:, 1] = t
+            out.append(float(pol.step(raw)[0, 0]))
+        executed[mode] = out
+    # step 6 (H = 8): chunks of steps 0, 2, 4, 6 cover it
+    w = [1, e1, e1**2, e1**3]
+    np.testing.assert_allclose(executed["act"][6], np.dot(w, [0, 2, 4, 6]) / sum(w), rtol=1e-6)
+    np.testing.assert_allclose(executed["newest"][6], np.dot(w, [6, 4, 2, 0]) / sum(w), rtol=1e-6)
+    # cycles: cycle 0's newest call is step 2, cycle 1's is step 6
+    np.testing.assert_allclose(executed["cycles"][6], (2 + 6 * e1) / (1 + e1), rtol=1e-6)
+    assert executed["none"][6] == 6.0
+    # step 3: cycle 0 alone (calls 0 and 2): cycles executes call 2's action, act blends both
+    assert executed["cycles"][3] == 2.0 and executed["none"][3] == 2.0
+    np.testing.assert_allclose(executed["act"][3], 2 * e1 / (1 + e1), rtol=1e-6)
+
+
 def test_ae_calls_follow_adaptive_schedule_and_latest_state():
-    cfg = RuntimeConfig(mode="adaptive", n_max=4, cycle_length=8, execution_horizon=H, temporal_ensemble=False)
+    cfg = RuntimeConfig(mode="adaptive", n_max=4, cycle_length=8, execution_horizon=H, ensemble="none")
     pol = FastSlowPolicy({"scale": jnp.float32(0.0)}, STUB, StubBuilder(), cfg)
     nu = np.array([0.0, 0.3, 1.0], np.float32)  # → n = 1, 2, 4
     raw = _raw(3, nu)
@@ -193,7 +298,7 @@ def test_ae_calls_follow_adaptive_schedule_and_latest_state():
     # fix_state_within_cycle: every call of a cycle reads the cycle-start state
     pol2 = FastSlowPolicy({"scale": jnp.float32(0.0)}, STUB,
                           StubBuilder(), RuntimeConfig(n_max=4, cycle_length=8, execution_horizon=H,
-                                                       temporal_ensemble=False, fix_state_within_cycle=True))
+                                                       ensemble="none", fix_state_within_cycle=True))
     raw = _raw(3, nu)
     pol2.reset(raw)
     ex2 = []
@@ -259,7 +364,7 @@ def test_adaptive_requires_variance_head_and_input_errors():
 
 
 def test_action_unnormalize_and_clip():
-    cfg = RuntimeConfig(mode="static", static_n=1, execution_horizon=H, temporal_ensemble=True)
+    cfg = RuntimeConfig(mode="static", static_n=1, execution_horizon=H, ensemble="act")
     scale = np.arange(1, A + 1, dtype=np.float32)
     low, high = -np.ones(A, np.float32) * 3, np.ones(A, np.float32) * 3
     pol = FastSlowPolicy({"scale": jnp.float32(0.0)}, STUB, StubBuilder(), cfg, action_scale=scale,

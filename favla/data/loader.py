@@ -11,6 +11,14 @@ Per sample ``(episode, t)``: ``Observation`` at ``t`` (``favla.data.transforms``
 ``variance_target`` = the stored force-variance label at ``t`` (``favla.data.labels``), ``future_force`` = per-frame
 force at ``t .. t+H-1`` normalized with the force stats (same mask; TA-VLA's target).
 
+Delayed prefix (``prefix_delay = D > 0``): sample ``i`` of step ``s`` also draws a delay
+``d ~ U{0..D}`` from ``default_rng([seed, s, PREFIX_DELAY_STREAM])`` and the prefix frame ``t' = max(t - d, 0)`` (clamped
+at the episode start). ``Batch.obs`` is then the observation at ``t'`` (images, instruction, force history: what
+the VLM reads) and ``Batch.expert_obs`` the one at ``t`` (state, latest-force window: what the action expert
+reads); the action chunk and ``future_force`` start at ``t``, the variance target is the label at ``t'`` (the
+slow branch predicts from its own frame). This is the runtime's pairing for an AE call ``d`` steps into a visual
+cycle; with ``D = C - 1`` every call of a cycle of ``C`` steps is in the training distribution.
+
 Prefetch: ``iterate`` runs ``batch(step)`` for the next ``prefetch`` steps in ``num_workers`` background threads
 (PNG decoding and numpy release the GIL) and yields them in order, so host work overlaps the accelerator step.
 ``put_fn`` (e.g. ``lambda b: jax.device_put(b, sharding)``) runs in the background too.
@@ -32,6 +40,8 @@ from favla.data.tokenizer import Tokenizer
 from favla.data.transforms import EpisodeForce, ObservationBuilder
 from favla.types import Batch
 
+PREFIX_DELAY_STREAM = 0x5EED_DE1A  # third seed word of the prefix-delay draws (independent of the frame order)
+
 
 class DataLoader:
     """See the module docstring.
@@ -49,14 +59,19 @@ class DataLoader:
       put_fn: applied to each batch in the background (device transfer / sharding).
       episodes: restrict sampling to these episodes (positions in ``dataset.episodes``; e.g. a train/val split);
         None = all. The order is then a permutation of those episodes' frames.
+      prefix_delay: D, the largest prefix delay in frames (module docstring); 0 = prefix and expert inputs from
+        the same frame, ``Batch.expert_obs`` None.
     """
 
     def __init__(self, dataset: LeRobotDataset, model_cfg: Any, norm_stats: norm_lib.NormStats, batch_size: int,
                  seed: int = 0, *, label_config: labels_lib.LabelConfig | None = None,
                  tokenizer: Tokenizer | None = None, prefetch: int = 4, num_workers: int = 2,
-                 put_fn: Callable[[Batch], Any] | None = None, episodes: Any = None):
+                 put_fn: Callable[[Batch], Any] | None = None, episodes: Any = None, prefix_delay: int = 0):
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        if not isinstance(prefix_delay, (int, np.integer)) or isinstance(prefix_delay, bool) or prefix_delay < 0:
+            raise ValueError(f"prefix_delay: expected an integer >= 0 (frames), got {prefix_delay!r}")
+        self.prefix_delay = int(prefix_delay)
         self.dataset = dataset
         self.cfg = model_cfg
         self.stats = norm_stats
@@ -120,40 +135,63 @@ class DataLoader:
             out.append(self.dataset.locate(g))
         return out
 
-    def sample_batch(self, pairs: list[tuple[int, int]]) -> Batch:
-        """Build the batch for explicit ``(episode, frame)`` pairs (numpy leaves)."""
+    def delays(self, step: int) -> np.ndarray:
+        """int ``[batch_size]``: the prefix delay of each sample of batch ``step`` (zeros when ``prefix_delay`` is 0)."""
+        if self.prefix_delay == 0:
+            return np.zeros(self.batch_size, np.int64)
+        rng = np.random.default_rng([self.seed, int(step), PREFIX_DELAY_STREAM])
+        return rng.integers(0, self.prefix_delay + 1, size=self.batch_size)
+
+    def sample_batch(self, pairs: list[tuple[int, int]], delays: Any = None) -> Batch:
+        """Build the batch for explicit ``(episode, frame)`` pairs (numpy leaves); ``delays`` (int per pair, or None
+        for none) moves each pair's prefix ``d`` frames back (clamped at the episode start) and adds
+        ``Batch.expert_obs``."""
         ds, H = self.dataset, self.horizon
+        delayed = delays is not None
+        d_all = np.zeros(len(pairs), np.int64) if delays is None else np.asarray(delays, np.int64).reshape(-1)
+        if d_all.shape != (len(pairs),) or np.any(d_all < 0):
+            raise ValueError(f"delays: expected {len(pairs)} integers >= 0, got {delays!r}")
         imgs: dict[str, list[np.ndarray]] = {c: [] for c in self.cfg.camera_names}
         state, hist, lat, acts, masks, var, fut, instr = [], [], [], [], [], [], [], []
-        for ep, t in pairs:
+        e_hist = []  # the expert frame's force history (TA-VLA's suffix token reads it)
+        for (ep, t), d in zip(pairs, d_all):
             ld = ds.lowdim(ep)
+            tp = max(int(t) - int(d), 0)  # the prefix frame
             for c in imgs:
-                imgs[c].append(ds.image(ep, c, t))
+                imgs[c].append(ds.image(ep, c, tp))
             state.append(ld.state[t])
             h, l = self.builder.force_windows(self._ep_force[ep], t)
-            hist.append(h)
+            hp = self.builder.force_windows(self._ep_force[ep], tp)[0] if tp != t else h
+            hist.append(hp)
+            e_hist.append(h)
             lat.append(l)
             idx = np.arange(t, t + H)
             acts.append(ld.actions[np.minimum(idx, ld.length - 1)])
             masks.append(idx < ld.length)
-            var.append(self.labels.variance_target[ep][t])
+            var.append(self.labels.variance_target[ep][tp])
             fut.append(labels_lib.future_force_chunk(self._ep_force[ep].latest, t, H)[0])
             instr.append(self._instructions[ep])
         obs = self.builder.build(images={c: np.stack(v) for c, v in imgs.items()}, state=np.stack(state),
                                  force_history=np.stack(hist), force_latest=np.stack(lat), instruction=instr)
+        expert_obs = None
+        if delayed:
+            # the VLM fields of obs stay the prefix frame's; the expert reads state and force of frame t
+            expert_obs = obs.replace(images={}, image_masks={}, force_history=norm_lib.normalize(
+                np.stack(e_hist).astype(np.float32), self.stats, "force").astype(np.float32))
         return Batch(
             obs=obs,
             actions=norm_lib.normalize(np.stack(acts), self.stats, "actions").astype(np.float32),
             action_mask=np.stack(masks),
             variance_target=np.asarray(var, np.float32),
             future_force=norm_lib.normalize(np.stack(fut), self.stats, "force").astype(np.float32),
+            expert_obs=expert_obs,
         )
 
     def batch(self, step: int) -> Batch:
         """Batch number ``step`` (pure function of dataset, seed, batch size and step)."""
         if step < 0:
             raise ValueError(f"step must be >= 0, got {step}")
-        return self.sample_batch(self.indices(step))
+        return self.sample_batch(self.indices(step), self.delays(step) if self.prefix_delay else None)
 
     def iterate(self, start_step: int = 0, num_steps: int | None = None) -> Iterator[tuple[int, Any]]:
         """Yield ``(step, batch)`` from ``start_step`` (endless unless ``num_steps``), prefetched in threads."""

@@ -35,6 +35,9 @@ How the paper reads in code
   during sampling, so a caller's ``[b, H, action_dim]`` noise is exactly the training distribution.
 - Loss = masked action MSE (``Batch.action_mask``) + variance_loss_weight * MSE(nu_hat, nu_tilde)
   (+ force_loss_weight * masked future-force MSE for TA-VLA).
+- Stale prefix: at inference the k-th AE call of a visual cycle runs on the cache of the cycle's first frame with
+  the state and force of frame k. A batch with ``expert_obs`` (``TrainConfig.prefix_delay``) trains exactly that
+  pairing: the prefix reads ``batch.obs`` (frame t - d), the suffix ``batch.expert_obs`` (frame t).
 
 Param tree (top-level keys; ``L`` = depth)::
 
@@ -667,14 +670,17 @@ def full_forward(
     *,
     rng: jax.Array | None = None,
     train: bool = False,
+    expert_obs: Observation | None = None,
 ) -> tuple[Float[Array, "b h a"], Float[Array, " b"] | None]:
     """One forward pass over the whole [prefix; suffix] sequence (both experts at once, as in training).
 
-    Returns (v over ``flow_dim`` channels, nu_hat or None). ``denoise`` on a prefilled cache computes the same thing.
+    The prefix reads ``obs``; the suffix (state token, latest-force tokens, TA-VLA's token) reads ``expert_obs``
+    (default ``obs``). Returns (v over ``flow_dim`` channels, nu_hat or None). ``denoise(prefill(obs), expert_obs)``
+    computes the same thing on a cache.
     """
     r_pre, r_suf, r_head = jax.random.split(rng, 3) if rng is not None else (None, None, None)
     px, pmask, par = embed_prefix(params, cfg, obs, rng=r_pre, train=train)
-    ctx = _suffix_context(params, cfg, obs, rng=r_suf, train=train)
+    ctx = _suffix_context(params, cfg, obs if expert_obs is None else expert_obs, rng=r_suf, train=train)
     sx, smask, sar = embed_suffix(params, cfg, ctx, x_t, t)
     mask = jnp.concatenate([pmask, smask], axis=1)
     attn = tfm.make_attn_mask(mask, jnp.concatenate([par, sar]))
@@ -814,6 +820,8 @@ def _validate_batch(cfg: ModelConfig, batch: Batch) -> None:
         raise InputError(f"batch: expected favla.types.Batch, got {type(batch).__name__}")
     _validate_obs(cfg, batch.obs)
     b = batch.obs.state.shape[0]
+    if batch.expert_obs is not None:
+        _validate_fast(cfg, batch.expert_obs, b)
     h = cfg.action_horizon
     _check("actions", batch.actions, (b, h, cfg.action_dim))
     _check("action_mask", batch.action_mask, (b, h), "bool", False)
@@ -844,7 +852,7 @@ def compute_loss(
     t = jax.random.beta(r_time, 1.5, 1.0, (b,)) * 0.999 + 0.001
     x_t = t[:, None, None] * eps + (1.0 - t[:, None, None]) * a
     u = eps - a
-    v, variance = full_forward(params, cfg, batch.obs, x_t, t, rng=r_model, train=train)
+    v, variance = full_forward(params, cfg, batch.obs, x_t, t, rng=r_model, train=train, expert_obs=batch.expert_obs)
     err = jnp.square(v - u)
     m = batch.action_mask.astype(jnp.float32)[..., None]
     n_valid = jnp.maximum(jnp.sum(m), 1.0)

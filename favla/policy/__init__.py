@@ -20,10 +20,11 @@ Timing model
   step it was predicted at. The steps of the cycle already executed before k are not re-planned (their actions
   are history); the chunk, like the training targets (actions[k:k+H] paired with o_k), starts at the present.
   Only the first E = ``execution_horizon`` (default H) actions of a chunk are used.
-- Temporal ensemble (ACT): step t executes Σ_i w_i a^{(i)}_t / Σ_i w_i over all chunks k with t-E < k ≤ t,
-  ordered oldest first, w_i = exp(-m·i) (m = 0.01), across AE calls of the cycle and across cycles. With the
-  ensemble off, the newest chunk's action for t is executed. With C ≤ E every step is covered (the cycle's first
-  call is at offset 0 and lasts ≥ C steps).
+- Temporal ensemble (``RuntimeConfig.ensemble``, ``ensemble.MODES``): step t blends the chunks k with t-E < k ≤ t.
+  ``"act"`` (the default): all of them, ordered oldest first, w_i = exp(-m·i) (m = 0.01), across AE calls of the
+  cycle and across cycles; ``"newest"``: the same chunks with the newest weighted most; ``"cycles"``: one chunk per
+  visual cycle (its newest call), blended across cycles; ``"none"``: the newest chunk alone. With C ≤ E every step
+  is covered (the cycle's first call is at offset 0 and lasts ≥ C steps).
 - Actions are ensembled in the model's normalized space, then unnormalized with the checkpoint's norm stats
   (affine) and clipped to the env's action limits.
 

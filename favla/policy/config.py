@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import dataclasses
+import numbers
 from typing import Literal
 
 from favla.xla_options import DEFAULT_PRESET
+
+ENSEMBLE_MODES = ("act", "newest", "cycles", "none")  # favla.policy.ensemble.MODES (checked equal in the tests)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -24,9 +27,12 @@ class RuntimeConfig:
             CLI uses; :meth:`resolved` fills it in when the policy is built.
         execution_horizon: how many leading actions of each predicted chunk may be executed / ensembled
             (``cycle_length ≤ execution_horizon ≤ action_horizon``). ``None`` = the model's full horizon H.
-        temporal_ensemble: ACT temporal ensemble over every chunk that covers a step (across AE calls and cycles).
-            False: execute the newest chunk's action for the step.
-        ensemble_m: m in the ACT weights w_i = exp(-m·i), i = 0 for the OLDEST covering prediction.
+        ensemble: how the chunks that cover a step are blended (``favla.policy.ensemble``): ``"act"`` every
+            chunk of every AE call and cycle with ACT's oldest-first weights; ``"newest"`` every chunk, newest-first
+            weights; ``"cycles"`` one chunk per visual cycle (the cycle's newest call replaces its earlier ones),
+            oldest-first across cycles; ``"none"`` the newest chunk alone.
+        ensemble_m: m in the weights w_i = exp(-m·i) (i = 0 for the oldest chunk, or the newest under
+            ``"newest"``).
         fix_state_within_cycle: False (default, the issue's spec): every AE call reads the latest state and force
             window. True: every AE call of a cycle reads the state captured at the cycle start (the paper figure's
             "we fix the sampled noise and robot state"); the force window is always the latest.
@@ -42,7 +48,7 @@ class RuntimeConfig:
     static_n: int = 1
     cycle_length: int | None = None
     execution_horizon: int | None = None
-    temporal_ensemble: bool = True
+    ensemble: Literal["act", "newest", "cycles", "none"] = "act"
     ensemble_m: float = 0.01
     fix_state_within_cycle: bool = False
     clip_actions: bool = True
@@ -53,12 +59,16 @@ class RuntimeConfig:
         from favla.xla_options import check_preset
 
         check_preset(self.compiler_options, "RuntimeConfig.compiler_options")
+        if self.ensemble not in ENSEMBLE_MODES:
+            raise ValueError(f"RuntimeConfig.ensemble: expected one of {list(ENSEMBLE_MODES)}, got {self.ensemble!r}")
         if self.mode not in ("adaptive", "static"):
             raise ValueError(f"RuntimeConfig.mode: expected 'adaptive' or 'static', got {self.mode!r}")
         for name in ("n_max", "static_n", "cycle_length", "execution_horizon"):
             v = getattr(self, name)
             if v is not None and (not isinstance(v, int) or isinstance(v, bool) or v < 1):
                 raise ValueError(f"RuntimeConfig.{name}: expected an integer >= 1, got {v!r}")
+        if not (isinstance(self.ensemble_m, numbers.Real) and 0 <= self.ensemble_m < float("inf")):
+            raise ValueError(f"RuntimeConfig.ensemble_m: expected a finite number >= 0, got {self.ensemble_m!r}")
         if self.cycle_length is None:
             return  # the cycle-bound checks run in resolved(), once the model's horizon is known
         # n_max bounds only the adaptive schedule, static_n only the static one
@@ -77,8 +87,11 @@ class RuntimeConfig:
                 f"RuntimeConfig.execution_horizon: expected >= cycle_length={self.cycle_length} (a chunk must "
                 f"last until the next cycle's first AE call), got {self.execution_horizon}"
             )
-        if self.ensemble_m < 0:
-            raise ValueError(f"RuntimeConfig.ensemble_m: expected >= 0, got {self.ensemble_m}")
+
+    @property
+    def temporal_ensemble(self) -> bool:
+        """Whether several chunks are blended (every mode but ``"none"``)."""
+        return self.ensemble != "none"
 
     @property
     def max_calls(self) -> int:
@@ -109,9 +122,9 @@ class RuntimeConfig:
         return e
 
     def label(self) -> str:
-        """Short human label, e.g. ``adaptive(N_max=4)`` or ``static(n=2)`` (+ ``, no-ens``)."""
+        """Short human label, e.g. ``adaptive(N_max=4)`` or ``static(n=2)`` (+ ``, ens=cycles`` off the default)."""
         base = f"adaptive(N_max={self.n_max})" if self.mode == "adaptive" else f"static(n={self.static_n})"
-        return base if self.temporal_ensemble else base + ", no-ens"
+        return base if self.ensemble == "act" else f"{base}, ens={self.ensemble}"
 
 
 def default_cycle_length(action_horizon: int) -> int:

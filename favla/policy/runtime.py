@@ -68,7 +68,7 @@ class _Spec:
     cycle_length: int
     horizon: int
     ensemble_m: float
-    temporal_ensemble: bool
+    ensemble: str
 
 
 def _prefill_step(spec: _Spec, params, obs: Observation, rng, adaptive, n_max, static_n):
@@ -95,12 +95,12 @@ def _ae_step(spec: _Spec, params, cache, obs, noise, buf, call, t, scale, offset
     chunk = spec.model.denoise(params, cache, obs, noise)[..., : spec.model.action_dim]
     # Ensemble in normalized space (affine unnormalization commutes with a convex combination).
     buf = ens.insert(buf, chunk, call, t)
-    a, count = ens.act(buf, t, m=spec.ensemble_m, temporal_ensemble=spec.temporal_ensemble)
+    a, count = ens.act(buf, t, m=spec.ensemble_m, mode=spec.ensemble, cycle_length=spec.cycle_length)
     return buf, _finish_action(a, scale, offset, low, high, clip), count
 
 
 def _act_step(spec: _Spec, buf, t, scale, offset, low, high, clip):
-    a, count = ens.act(buf, t, m=spec.ensemble_m, temporal_ensemble=spec.temporal_ensemble)
+    a, count = ens.act(buf, t, m=spec.ensemble_m, mode=spec.ensemble, cycle_length=spec.cycle_length)
     return _finish_action(a, scale, offset, low, high, clip), count
 
 
@@ -215,7 +215,7 @@ class FastSlowPolicy:
         config = config.resolved(model.action_horizon)  # cycle_length=None: the model's default_cycle_length
         self.config = config
         self.horizon = config.horizon(model.action_horizon)
-        self.spec = _Spec(model, config.cycle_length, self.horizon, float(config.ensemble_m), config.temporal_ensemble)
+        self.spec = _Spec(model, config.cycle_length, self.horizon, float(config.ensemble_m), config.ensemble)
         self._prefill_step, self._ae_step, self._act_step = _jitted_steps(config.compiler_options)
         a = model.action_dim
         self._scale = jnp.asarray(np.ones(a) if action_scale is None else action_scale, jnp.float32).reshape(a)

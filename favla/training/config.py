@@ -72,6 +72,12 @@ class TrainConfig:
     """EMA coefficient alpha of the variance label; None = the data pipeline's default."""
     label_sigma: float | None = None
     """tanh normalization scale sigma of the variance label; None = the data pipeline's default."""
+    prefix_delay: int = 0
+    """Largest prefix delay D (frames): each sample pairs the VLM prefix (images, instruction, force history,
+    variance label) of frame t - d, d ~ U{0..D} (clamped at the episode start), with the action expert's inputs
+    (state, latest force) and the action targets of frame t: what the k-th AE call of a visual cycle sees at
+    inference (favla.data.loader). D = C - 1 covers a cycle of C steps (3 for the tiny models, 7 for small/full);
+    0 = the same frame for both."""
     num_workers: int = 2
     """Host threads the data loader may use."""
     tokenizer_path: str | None = None
@@ -136,6 +142,9 @@ class TrainConfig:
     # ---------------------------------------------------------------------------------------------------------------
     def __post_init__(self) -> None:
         _positive(self, "batch_size", "num_train_steps", "save_interval", "log_interval", "fsdp_devices")
+        if not isinstance(self.prefix_delay, int) or isinstance(self.prefix_delay, bool) or self.prefix_delay < 0:
+            raise ConfigError(f"prefix_delay: expected an integer >= 0 (frames; the visual cycle length - 1 "
+                              f"covers every AE call of a cycle), got {self.prefix_delay!r}")
         if self.warmup_steps < 0:
             raise ConfigError(f"warmup_steps: expected >= 0, got {self.warmup_steps}")
         if self.decay_steps is not None and self.decay_steps <= self.warmup_steps:

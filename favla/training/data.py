@@ -87,6 +87,7 @@ def make_train_data(cfg: TrainConfig, model_cfg: Any, *, put_fn: Callable[[Any],
         tokenizer=make_tokenizer(cfg.tokenizer_path),
         num_workers=cfg.num_workers,
         put_fn=put_fn,
+        prefix_delay=cfg.prefix_delay,
     )
 
     def iterator(start_step: int) -> Iterator[Any]:
