@@ -1,0 +1,315 @@
+"""Why more action-expert calls did not help: one switch at a time, paired trials, several training seeds.
+
+A grid of (task, method, recipe, training seed) checkpoints, each evaluated under every temporal-ensemble mode at
+static n = 1, 2, 4 and adaptive N_max on the same seeded trials. Two trial splits: ``tune`` (``--tune-seed``,
+where recipes and modes are chosen) and ``report`` (``--seed``, the numbers that are reported). Stages:
+
+- ``collect``: one scripted-expert dataset per task (``sim_tasks.collect``), shared by every recipe;
+- ``train``: one ``favla.train`` run per grid cell; a recipe (:data:`RECIPES`) is a list of extra training flags;
+- ``eval``: one ``favla.evaluate`` run per (checkpoint, ensemble mode, split);
+- ``summarize``: success pooled over training seeds with Wilson intervals, McNemar tests against static n = 1 and
+  between rows, AE calls per cycle, peak force; ``<root>/summary.json`` and ``<root>/summary.md``.
+
+Every stage is resumable: a job whose output exists is skipped, training resumes from its last checkpoint. Jobs run
+as subprocesses, ``--jobs`` at a time (logs in ``<root>/logs``); ``--deadline`` stops starting jobs after that many
+seconds and ``--hard-deadline`` terminates the running ones (a device call's time limit).
+
+    python -m experiments.cause_ablation --root runs/cause --tasks gear wipe --seeds 0 1 2 \\
+        --recipes base delay delay_f40 --stages collect train eval summarize --jobs 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import pathlib
+import shlex
+import subprocess
+import sys
+import time
+
+REPO = pathlib.Path(__file__).resolve().parent.parent
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+from favla.policy.ensemble import MODES  # noqa: E402
+from favla.policy.stats import mcnemar_exact, wilson_interval  # noqa: E402
+
+# Extra `favla.train` flags per recipe, cumulative in the order the causes are tested. The tiny model's cycle is
+# C = 4 control steps, so a prefix delay of C - 1 = 3 covers every call of a cycle.
+RECIPES: dict[str, list[str]] = {
+    "base": [],
+    "delay": ["--prefix-delay", "3"],
+    "delay_f40": ["--prefix-delay", "3", "--model-overrides", "remat=False", "force_latest_len=40"],
+}
+# The CPU-scale training recipe (experiments/results/cpu_scale/README.md), shared by every cell.
+TRAIN_FLAGS = ["--model-size", "tiny", "--batch-size", "32", "--num-train-steps", "8000", "--peak-lr", "1e-3",
+               "--end-lr", "1e-5", "--warmup-steps", "200", "--save-interval", "1000", "--log-interval", "500",
+               "--ema-decay", "0.999", "--max-to-keep", "1", "--wandb-mode", "disabled", "--no-progress-bar"]
+METHODS = {"favla": "", "pi0": "_pi0", "pi0_force": "_pi0_force", "ta_vla": "_ta_vla", "forcevla": "_forcevla"}
+SPLITS = ("tune", "report")
+
+
+@dataclasses.dataclass
+class Job:
+    name: str
+    cmd: list[str]
+    done: pathlib.Path  # exists once the job finished
+    after: tuple[str, ...] = ()
+    threads: int = 1
+
+
+def _train_flags(recipe: str, override_steps: int | None) -> list[str]:
+    flags = list(TRAIN_FLAGS)
+    if override_steps is not None:
+        flags[flags.index("--num-train-steps") + 1] = str(override_steps)
+        flags[flags.index("--save-interval") + 1] = str(max(1, override_steps // 4))
+    extra = RECIPES[recipe]
+    if "--model-overrides" not in extra:
+        extra = [*extra, "--model-overrides", "remat=False"]
+    return flags + extra
+
+
+def ckpt_dir(root: pathlib.Path, task: str, method: str, recipe: str, seed: int) -> pathlib.Path:
+    return root / "ckpt" / f"s{seed}" / f"{task}_{method}_{recipe}"
+
+
+def eval_json(root: pathlib.Path, task: str, method: str, recipe: str, seed: int, mode: str, split: str):
+    return root / "evals" / split / f"{task}_{method}_{recipe}_s{seed}_{mode}.json"
+
+
+def build_jobs(args) -> list[Job]:
+    root, py = pathlib.Path(args.root), sys.executable
+    jobs: list[Job] = []
+    evals: list[tuple[int, int, Job]] = []
+    for task in args.tasks:
+        data = root / "data" / task
+        if "collect" in args.stages:
+            jobs.append(Job(f"collect_{task}", [py, "-m", "sim_tasks.collect", "--task", task, "--episodes",
+                                                 str(args.episodes), "--out", str(data), "--image-size",
+                                                 str(args.image_size), "--workers", str(args.collect_workers)],
+                            data / "meta" / "info.json", threads=args.collect_workers))
+        for method in args.methods:
+            for recipe in args.recipes:
+                for seed in args.seeds:
+                    ck = ckpt_dir(root, task, method, recipe, seed)
+                    tname = f"train_{task}_{method}_{recipe}_s{seed}"
+                    if "train" in args.stages:
+                        jobs.append(Job(tname, [py, "-m", "favla.train", "--config", f"{task}{METHODS[method]}",
+                                                "--data-dir", str(data), "--checkpoint-dir", str(ck), "--seed",
+                                                str(seed), *_train_flags(recipe, args.train_steps)],
+                                        ck / "DONE", after=(f"collect_{task}",)))
+                    if "eval" not in args.stages:
+                        continue
+                    static = [str(n) for n in args.static_n]
+                    adaptive = ["--n-max", str(args.n_max)] if method == "favla" else []
+                    for split in args.splits:
+                        for mode in args.modes:
+                            out = eval_json(root, task, method, recipe, seed, mode, split)
+                            seed_e = args.seed if split == "report" else args.tune_seed
+                            evals.append((args.splits.index(split), args.modes.index(mode), Job(
+                                f"eval_{split}_{task}_{method}_{recipe}_s{seed}_{mode}",
+                                [py, "-m", "favla.evaluate", "--checkpoint", str(ck), "--trials", str(args.trials),
+                                 "--num-worlds", str(args.num_worlds), "--static-n", *static, *adaptive,
+                                 "--ensemble", mode, "--seed", str(seed_e), "--json", str(out)]
+                                + (["--max-steps", str(args.max_steps)] if args.max_steps else []),
+                                out, after=(tname,))))
+    # Evaluations in the order of --splits, then --modes: a deadline leaves out the last-named first.
+    return jobs + [j for *_, j in sorted(evals, key=lambda e: e[:2])]
+
+
+def run_jobs(jobs: list[Job], *, root: pathlib.Path, slots: int, deadline: float, hard_deadline: float) -> dict:
+    """Run ``jobs`` respecting ``after``; returns {name: "done" | "skipped" | "failed rc" | "not started" | ...}."""
+    logs = root / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    names = {j.name for j in jobs}
+    status = {j.name: "done (before)" for j in jobs if j.done.exists()}
+    pending = [j for j in jobs if j.name not in status]
+    running: dict[str, tuple[subprocess.Popen, Job, float]] = {}
+    t0 = time.monotonic()
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    while pending or running:
+        now = time.monotonic() - t0
+        for name, (proc, job, started) in list(running.items()):
+            rc = proc.poll()
+            if rc is None and now > hard_deadline:
+                proc.terminate()
+                try:
+                    proc.wait(20)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                rc = "deadline"
+            if rc is None:
+                continue
+            del running[name]
+            if rc == 0 and job.name.startswith("train_"):
+                job.done.parent.mkdir(parents=True, exist_ok=True)
+                job.done.write_text(f"{time.monotonic() - t0 - started:.1f}\n")
+            ok = rc == 0 and job.done.exists()
+            status[name] = f"done {time.monotonic() - t0 - started:.0f}s" if ok else f"failed ({rc})"
+            print(f"[{now:7.1f}s] {name}: {status[name]}", flush=True)
+        if now > deadline:
+            for j in pending:
+                status[j.name] = "not started (deadline)"
+            pending = []
+        launched = True
+        while launched and len(running) < slots:
+            launched = False
+            for j in pending:
+                deps = [d for d in j.after if d in names]
+                if any(status.get(d, "").startswith("failed") or status.get(d, "").startswith("not") for d in deps):
+                    status[j.name] = "not started (dependency failed)"
+                    pending.remove(j)
+                    launched = True
+                    break
+                if all(status.get(d, "").startswith("done") for d in deps):
+                    log = open(logs / f"{j.name}.log", "w")
+                    jenv = dict(env, OMP_NUM_THREADS=str(j.threads))
+                    proc = subprocess.Popen(j.cmd, stdout=log, stderr=subprocess.STDOUT, env=jenv, cwd=REPO)
+                    running[j.name] = (proc, j, time.monotonic() - t0)
+                    pending.remove(j)
+                    print(f"[{now:7.1f}s] start {j.name}: {shlex.join(j.cmd[1:])}", flush=True)
+                    launched = True
+                    break
+        time.sleep(0.5)
+    return status
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Summary
+
+
+def _pooled(records: list[dict]) -> dict:
+    """Pool per-trial success over runs (same trials per run); records are evaluate's setting summaries."""
+    succ = [s for r in records for s in r["per_trial"]["success"]]
+    k, n = sum(map(bool, succ)), len(succ)
+    lo, hi = wilson_interval(k, n)
+    per_run = [r["success_rate"] for r in records]
+    peak = [p for r in records for p in r["per_trial"]["peak_force"]]
+    calls = [c for r in records for c in r["per_trial"]["ae_calls_per_cycle"]]
+    return {"success_rate": k / n, "ci_low": lo, "ci_high": hi, "trials": n, "runs": len(records),
+            "per_run": per_run, "peak_force_n": sum(peak) / len(peak),
+            "safety_stop_rate": sum(r["safety_stop_rate"] * r["trials"] for r in records) / n,
+            "ae_calls_per_cycle": sum(calls) / len(calls)}
+
+
+def _mcnemar(a: list[dict], b: list[dict]) -> dict:
+    """Paired exact McNemar over the concatenated trials of matching runs: b (only a) and c (only b)."""
+    sa = [bool(s) for r in a for s in r["per_trial"]["success"]]
+    sb = [bool(s) for r in b for s in r["per_trial"]["success"]]
+    only_a = sum(x and not y for x, y in zip(sa, sb))
+    only_b = sum(y and not x for x, y in zip(sa, sb))
+    return {"only_first": only_a, "only_second": only_b, "p": mcnemar_exact(only_a, only_b)}
+
+
+def load_grid(root: pathlib.Path, split: str) -> dict:
+    """{(task, method, recipe, mode): {setting label: [summary per training seed, ordered by seed]}}."""
+    grid: dict = {}
+    for f in sorted((root / "evals" / split).glob("*.json")):
+        d = json.loads(f.read_text())
+        task, method, recipe, seed, mode = _parse_name(f.stem)
+        if d["task"] != task:
+            raise ValueError(f"{f}: evaluated on task {d['task']!r}, but its name says {task!r}")
+        for label, summ in d["settings"].items():
+            base_label = label.split(" [ens=")[0]
+            grid.setdefault((task, method, recipe, mode), {}).setdefault(base_label, {})[seed] = summ
+    return grid
+
+
+def _parse_name(stem: str) -> tuple[str, str, str, int, str]:
+    for task in ("usb", "gear", "box", "wipe"):
+        if stem.startswith(task + "_"):
+            rest = stem[len(task) + 1:]
+            for method in sorted(METHODS, key=len, reverse=True):
+                if rest.startswith(method + "_"):
+                    rest = rest[len(method) + 1:]
+                    recipe, seed, mode = rest.rsplit("_", 2)
+                    return task, method, recipe, int(seed[1:]), mode
+    raise ValueError(f"evaluation file name {stem!r}: expected <task>_<method>_<recipe>_s<seed>_<mode>")
+
+
+def summarize(root: pathlib.Path, split: str) -> dict:
+    grid = load_grid(root, split)
+    out: dict = {}
+    for (task, method, recipe, mode), settings in sorted(grid.items()):
+        seeds = sorted(set.intersection(*(set(v) for v in settings.values())))
+        if not seeds:
+            continue
+        recs = {label: [v[s] for s in seeds] for label, v in settings.items()}
+        row = {"seeds": seeds, "settings": {label: _pooled(r) for label, r in recs.items()}}
+        ref = recs.get("static n=1")
+        if ref is not None:
+            for label, r in recs.items():
+                if label != "static n=1":
+                    row["settings"][label]["mcnemar_vs_static_1"] = _mcnemar(r, ref)
+        out.setdefault(task, {}).setdefault(method, {}).setdefault(recipe, {})[mode] = row
+    return out
+
+
+def markdown(summary: dict, split: str) -> str:
+    lines = [f"## split: {split}", ""]
+    for task, methods in summary.items():
+        lines += [f"### {task}", "", "| method | recipe | ensemble | seeds | setting | success [95% CI] | per run | "
+                  "AE calls/cycle | peak N | vs static n=1 (only this / only n=1, p) |", "|" + "---|" * 10]
+        for method, recipes in methods.items():
+            for recipe, modes in recipes.items():
+                for mode, row in modes.items():
+                    for label, s in row["settings"].items():
+                        mc = s.get("mcnemar_vs_static_1")
+                        mcs = f"{mc['only_first']} / {mc['only_second']}, p = {mc['p']:.3f}" if mc else ""
+                        runs = " ".join(f"{100 * x:.0f}" for x in s["per_run"])
+                        lines.append(f"| {method} | {recipe} | {mode} | {len(row['seeds'])} | {label} | "
+                                     f"{100 * s['success_rate']:.1f}% [{100 * s['ci_low']:.1f}, "
+                                     f"{100 * s['ci_high']:.1f}] | {runs} | {s['ae_calls_per_cycle']:.2f} | "
+                                     f"{s['peak_force_n']:.1f} | {mcs} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--root", default="runs/cause", help="datasets, checkpoints, evaluations and logs go here")
+    p.add_argument("--tasks", nargs="+", default=["gear", "wipe"], choices=["usb", "gear", "box", "wipe"])
+    p.add_argument("--methods", nargs="+", default=["favla"], choices=list(METHODS))
+    p.add_argument("--recipes", nargs="+", default=list(RECIPES), choices=list(RECIPES))
+    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2], help="training seeds")
+    p.add_argument("--modes", nargs="+", default=list(MODES), choices=list(MODES), help="ensemble modes")
+    p.add_argument("--splits", nargs="+", default=list(SPLITS), choices=list(SPLITS))
+    p.add_argument("--stages", nargs="+", default=["collect", "train", "eval", "summarize"],
+                   choices=["collect", "train", "eval", "summarize"])
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--image-size", type=int, default=32)
+    p.add_argument("--collect-workers", type=int, default=2)
+    p.add_argument("--train-steps", type=int, default=None, help="override the recipe's 8000 (smoke runs)")
+    p.add_argument("--trials", type=int, default=100)
+    p.add_argument("--num-worlds", type=int, default=50)
+    p.add_argument("--static-n", nargs="+", type=int, default=[1, 2, 4])
+    p.add_argument("--n-max", type=int, default=4)
+    p.add_argument("--max-steps", type=int, default=None)
+    p.add_argument("--seed", type=int, default=0, help="evaluation seed of the report split")
+    p.add_argument("--tune-seed", type=int, default=1000, help="evaluation seed of the tune split")
+    p.add_argument("--jobs", type=int, default=2, help="subprocesses at a time")
+    p.add_argument("--deadline", type=float, default=float("inf"), help="seconds after which no job starts")
+    p.add_argument("--hard-deadline", type=float, default=float("inf"), help="seconds after which jobs are ended")
+    args = p.parse_args(argv)
+    if args.tune_seed < args.seed + args.trials and args.seed < args.tune_seed + args.trials:
+        raise SystemExit(f"--tune-seed {args.tune_seed}: the tune split's episode seeds overlap the report split's "
+                         f"({args.seed}..{args.seed + args.trials - 1}); pick a seed >= {args.seed + args.trials}")
+    root = pathlib.Path(args.root)
+    status = run_jobs(build_jobs(args), root=root, slots=args.jobs, deadline=args.deadline,
+                      hard_deadline=args.hard_deadline)
+    (root / "status.json").write_text(json.dumps(status, indent=1))
+    summary = {}
+    if "summarize" in args.stages:
+        summary = {split: summarize(root, split) for split in args.splits}
+        (root / "summary.json").write_text(json.dumps(summary, indent=1))
+        (root / "summary.md").write_text("\n".join(markdown(summary[s], s) for s in args.splits))
+    failed = [k for k, v in status.items() if v.startswith("failed")]
+    print(f"{len(status)} jobs, {len(failed)} failed: {failed}", flush=True)
+    return summary
+
+
+if __name__ == "__main__":
+    main()
