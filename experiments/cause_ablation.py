@@ -47,7 +47,8 @@ RECIPES: dict[str, list[str]] = {
 # The CPU-scale training recipe (experiments/results/cpu_scale/README.md), shared by every cell.
 TRAIN_FLAGS = ["--model-size", "tiny", "--batch-size", "32", "--num-train-steps", "8000", "--peak-lr", "1e-3",
                "--end-lr", "1e-5", "--warmup-steps", "200", "--save-interval", "1000", "--log-interval", "500",
-               "--ema-decay", "0.999", "--max-to-keep", "1", "--wandb-mode", "disabled", "--no-progress-bar"]
+               "--ema-decay", "0.999", "--max-to-keep", "1", "--wandb-mode", "disabled", "--no-progress-bar",
+               "--resume"]
 METHODS = {"favla": "", "pi0": "_pi0", "pi0_force": "_pi0_force", "ta_vla": "_ta_vla", "forcevla": "_forcevla"}
 SPLITS = ("tune", "report")
 
