@@ -54,6 +54,24 @@ class PolicyModel:
     entry_params: Callable[[Any, str], Any] | None = None
 
 
+@dataclasses.dataclass(frozen=True)
+class PrefillResult:
+    """One visual cycle's VLM output (``FastSlowPolicy.prefill``): what its AE calls read, and its schedule.
+
+    ``nu`` f32[b] (NaN without a variance head), ``n`` i32[b], ``call_mask`` bool[b, C], ``state`` the cycle-start
+    state (for ``fix_state_within_cycle``), ``wall_s`` the prefill's wall time (schedule and noise draw included).
+    """
+
+    cycle: int
+    cache: Any
+    noise: jax.Array
+    nu: np.ndarray
+    n: np.ndarray
+    call_mask: np.ndarray
+    state: jax.Array
+    wall_s: float
+
+
 class ObsBuilder(Protocol):
     """Raw env observation (dict of numpy arrays, batched over worlds) → normalized model ``Observation``."""
 
@@ -99,18 +117,23 @@ def _ae_step(spec: _Spec, params, cache, obs, noise, buf, call, t, scale, offset
     return buf, _finish_action(a, scale, offset, low, high, clip), count
 
 
+def _chunk_step(spec: _Spec, params, cache, obs, noise, scale, offset, low, high, clip):
+    chunk = spec.model.denoise(params, cache, obs, noise)[..., : spec.model.action_dim]
+    return _finish_action(chunk, scale, offset, low, high, clip)
+
+
 def _act_step(spec: _Spec, buf, t, scale, offset, low, high, clip):
     a, count = ens.act(buf, t, m=spec.ensemble_m, mode=spec.ensemble, cycle_length=spec.cycle_length)
     return _finish_action(a, scale, offset, low, high, clip), count
 
 
 @functools.lru_cache(maxsize=None)
-def _jitted_steps(preset: str) -> tuple[Callable, Callable, Callable]:
-    """(prefill, AE, ensemble-only) steps jitted with the compiler options of ``preset`` (one set per preset)."""
+def _jitted_steps(preset: str) -> tuple[Callable, Callable, Callable, Callable]:
+    """(prefill, AE, ensemble-only, whole-chunk) steps jitted with the compiler options of ``preset`` (one set per preset)."""
     def jit(f, entry):
         return jax.jit(f, static_argnames=("spec",), compiler_options=compiler_options(preset, entry) or None)
 
-    return jit(_prefill_step, "prefill"), jit(_ae_step, "denoise"), jit(_act_step, "denoise")
+    return jit(_prefill_step, "prefill"), jit(_ae_step, "denoise"), jit(_act_step, "denoise"), jit(_chunk_step, "denoise")
 
 
 def check_raw_obs(raw_obs: dict, *, camera_names: tuple[str, ...], state_dim: int, num_worlds: int | None,
@@ -216,7 +239,7 @@ class FastSlowPolicy:
         self.config = config
         self.horizon = config.horizon(model.action_horizon)
         self.spec = _Spec(model, config.cycle_length, self.horizon, float(config.ensemble_m), config.ensemble)
-        self._prefill_step, self._ae_step, self._act_step = _jitted_steps(config.compiler_options)
+        self._prefill_step, self._ae_step, self._act_step, self._chunk_step = _jitted_steps(config.compiler_options)
         a = model.action_dim
         self._scale = jnp.asarray(np.ones(a) if action_scale is None else action_scale, jnp.float32).reshape(a)
         self._offset = jnp.asarray(np.zeros(a) if action_offset is None else action_offset, jnp.float32).reshape(a)
@@ -248,47 +271,60 @@ class FastSlowPolicy:
         self._cur: CycleRecord | None = None
         self._cycle_state = None
 
-    def _new_cycle(self, obs: Observation) -> None:
+    def prefill(self, obs: Observation, cycle: int) -> "PrefillResult":
+        """Run the VLM for visual cycle ``cycle`` on ``obs`` (a built observation with images): KV cache, ν̃, the
+        cycle's AE schedule and its noise ε. Reads only the params and the episode's key, so it may run on another
+        thread while :meth:`fast_step` serves the previous cycle (``favla.policy.executor``)."""
         cfg = self.config
-        self.cycle += 1
-        rng = jax.random.fold_in(self._key, self.cycle)  # fresh ε every cycle, shared by its AE calls
+        rng = jax.random.fold_in(self._key, cycle)  # fresh ε every cycle, shared by its AE calls
         t0 = time.perf_counter()
-        out = self._prefill_step(
+        cache, nu, n, mask, noise = self._prefill_step(
             self.spec, self._prefill_params, obs, rng,
             jnp.asarray(cfg.mode == "adaptive"), jnp.asarray(cfg.n_max, jnp.int32),
             jnp.asarray(cfg.static_n, jnp.int32),
         )
-        self.cache, nu, n, mask, self.noise = out
         nu, n, mask = jax.device_get((nu, n, mask))
-        wall = time.perf_counter() - t0
-        c, b, a = cfg.cycle_length, self._b, self.model.action_dim
+        # Copy: on CPU jnp.asarray may alias the caller's numpy buffer, which the env may overwrite in place.
+        state = jnp.array(obs.state, copy=True)
+        return PrefillResult(cycle, cache, noise, np.asarray(nu), np.asarray(n), np.asarray(mask), state,
+                             time.perf_counter() - t0)
+
+    def install(self, pre: "PrefillResult") -> CycleRecord:
+        """Make ``pre`` the cycle that the following AE calls read, starting at the current step."""
+        c, b, a = self.config.cycle_length, self._b, self.model.action_dim
+        self.cycle = pre.cycle
+        self.cache, self.noise, self._cycle_state = pre.cache, pre.noise, pre.state
         self._cur = CycleRecord(
-            cycle=self.cycle, start_step=self.t, nu=np.asarray(nu), n=np.asarray(n), call_mask=np.asarray(mask),
-            prefill_wall_s=wall, step_wall_s=np.full(c, np.nan), obs_wall_s=np.full(c, np.nan),
+            cycle=pre.cycle, start_step=self.t, nu=pre.nu, n=pre.n, call_mask=pre.call_mask,
+            prefill_wall_s=pre.wall_s, step_wall_s=np.full(c, np.nan), obs_wall_s=np.full(c, np.nan),
             actions=np.full((c, b, a), np.nan, np.float32), covered=np.zeros((c, b), np.int32), steps=0,
         )
         self.records.append(self._cur)
-        # Copy: on CPU jnp.asarray may alias the caller's numpy buffer, which the env may overwrite in place.
-        self._cycle_state = jnp.array(obs.state, copy=True)
+        return self._cur
 
-    def step(self, raw_obs: dict) -> np.ndarray:
-        """The action (f32[b, action_dim], unnormalized, clipped to the limits) to execute at the current step."""
-        if self._b is None:
-            raise RuntimeError("FastSlowPolicy.step called before reset")
-        cfg = self.config
-        s = self.t % cfg.cycle_length
+    def _new_cycle(self, obs: Observation) -> None:
+        self.install(self.prefill(obs, self.cycle + 1))
+
+    def build(self, raw_obs: dict, *, images: bool) -> tuple[Observation, float]:
+        """Check ``raw_obs`` and push it into the observation builder (force windows advance by one step): the
+        model observation and the seconds it took. ``images=False`` builds blank images (only a prefill reads
+        them); the raw obs may then lack them."""
         check_raw_obs(raw_obs, camera_names=self.camera_names, state_dim=self.state_dim, num_worlds=self._b,
-                      images_required=s == 0)
+                      images_required=images)
         t0 = time.perf_counter()
-        # only a cycle's prefill reads the images (the AE reads state and force): other steps build blank ones
-        obs = self.builder(raw_obs if s == 0 else {**raw_obs, "images": {}})
+        obs = self.builder(raw_obs if images else {**raw_obs, "images": {}})
         if self._validate is not None:
             validate_observation(obs, **self._validate)
-        obs_wall = time.perf_counter() - t0
-        if s == 0:
-            self._new_cycle(obs)
-        rec = self._cur
-        call = rec.call_mask[:, s]
+        return obs, time.perf_counter() - t0
+
+    def fast_step(self, obs: Observation, call: np.ndarray, *, slot: int | None = None,
+                  obs_wall_s: float = float("nan")) -> tuple[np.ndarray, np.ndarray]:
+        """The action at the current step ``t`` from the installed cycle: one AE call for the worlds in ``call``
+        (bool[b]; none: the ensemble alone), then the ensemble; ``t`` advances. ``slot``: the cycle offset the
+        step is recorded at in the cycle's record (None: not recorded). Returns (action f32[b, a], covering chunk
+        counts i32[b]); a step no chunk covers raises."""
+        cfg = self.config
+        call = np.asarray(call, bool)
         t_arr = jnp.asarray(self.t, jnp.int32)
         t1 = time.perf_counter()
         if call.any():
@@ -302,15 +338,46 @@ class FastSlowPolicy:
                 self.spec, self.buf, t_arr, self._scale, self._offset, self._low, self._high, self._clip
             )
         action, count = jax.device_get((action, count))
-        rec.step_wall_s[s] = time.perf_counter() - t1
-        rec.obs_wall_s[s] = obs_wall
-        rec.actions[s] = action
-        rec.covered[s] = count
-        rec.steps = s + 1
+        if slot is not None:
+            rec = self._cur
+            rec.step_wall_s[slot] = time.perf_counter() - t1
+            rec.obs_wall_s[slot] = obs_wall_s
+            rec.actions[slot] = action
+            rec.covered[slot] = count
+            rec.steps = slot + 1
         if np.any(count == 0):
             raise RuntimeError(f"step {self.t}: no chunk covers this step for worlds {np.flatnonzero(count == 0)}")
         self.t += 1
-        return np.asarray(action, np.float32)
+        return np.asarray(action, np.float32), np.asarray(count)
+
+    def predict_chunk(self, obs: Observation, rng: jax.Array) -> dict[str, Any]:
+        """One prefill and one AE call on ``obs`` with noise from ``rng``: the whole chunk, unnormalized and
+        clipped (``actions`` f32[b, H, a]), with ``nu`` f32[b], the schedule's ``n`` i32[b] and the wall times
+        ``prefill_s`` / ``ae_s`` (openpi's request/response loop; no ensemble, no episode state)."""
+        cfg = self.config
+        t0 = time.perf_counter()
+        cache, nu, n, _, noise = self._prefill_step(
+            self.spec, self._prefill_params, obs, rng, jnp.asarray(cfg.mode == "adaptive"),
+            jnp.asarray(cfg.n_max, jnp.int32), jnp.asarray(cfg.static_n, jnp.int32),
+        )
+        nu, n = jax.device_get((nu, n))
+        t1 = time.perf_counter()
+        chunk = self._chunk_step(self.spec, self._denoise_params, cache, obs, noise, self._scale, self._offset,
+                                 self._low, self._high, self._clip)
+        chunk = np.asarray(jax.device_get(chunk), np.float32)
+        return {"actions": chunk, "nu": np.asarray(nu), "n": np.asarray(n), "prefill_s": t1 - t0,
+                "ae_s": time.perf_counter() - t1}
+
+    def step(self, raw_obs: dict) -> np.ndarray:
+        """The action (f32[b, action_dim], unnormalized, clipped to the limits) to execute at the current step."""
+        if self._b is None:
+            raise RuntimeError("FastSlowPolicy.step called before reset")
+        s = self.t % self.config.cycle_length
+        obs, obs_wall = self.build(raw_obs, images=s == 0)
+        if s == 0:
+            self._new_cycle(obs)
+        action, _ = self.fast_step(obs, self._cur.call_mask[:, s], slot=s, obs_wall_s=obs_wall)
+        return action
 
     @property
     def needs_images(self) -> bool:
