@@ -63,17 +63,19 @@ class RealtimeExecutor:
         deadline_s: how long after its due time an action may be delivered (default: one tick).
         max_ticks: stop by itself after this many ticks (None: until :meth:`stop`).
         clock: a monotonic clock in seconds.
+        on_error: called (from the failing thread) when a thread stops on an exception; both threads then stop.
     """
 
     def __init__(self, policy: FastSlowPolicy, on_action: Callable[[dict], None], *, control_hz: float = 30.0,
                  lookahead_ticks: int = 1, deadline_s: float | None = None, max_ticks: int | None = None,
-                 clock: Callable[[], float] = time.perf_counter):
+                 clock: Callable[[], float] = time.perf_counter,
+                 on_error: Callable[[BaseException], None] | None = None):
         c = policy.config.cycle_length
         if not control_hz > 0:
             raise ValueError(f"control_hz: expected a rate > 0, got {control_hz!r}")
         if not (isinstance(lookahead_ticks, int) and 0 <= lookahead_ticks < c):
             raise ValueError(f"lookahead_ticks: expected an integer in [0, cycle_length={c}), got {lookahead_ticks!r}")
-        self.policy, self.on_action, self.clock = policy, on_action, clock
+        self.policy, self.on_action, self.clock, self.on_error = policy, on_action, clock, on_error
         self.dt = 1.0 / float(control_hz)
         self.deadline = self.dt if deadline_s is None else float(deadline_s)
         if not self.deadline > 0:
@@ -184,6 +186,8 @@ class RealtimeExecutor:
             except BaseException as e:  # noqa: BLE001  (reported to the owner, which ends the session)
                 self.error = e
                 self._stop.set()
+                if self.on_error is not None:
+                    self.on_error(e)
             finally:
                 if fn == self._fast_loop:
                     self.finished.set()
