@@ -17,6 +17,7 @@ Errors come back as text frames and raise :class:`ServerError` (the connection s
 
 from __future__ import annotations
 
+import inspect
 from typing import Any
 
 import numpy as np
@@ -26,6 +27,8 @@ import websockets.sync.client
 from favla_client import wire
 
 DEFAULT_MAX_MESSAGE_BYTES = 64 * 2**20
+# websockets >= 17 warns unless a directly used connection says so (its future default is a context manager)
+_CONNECT_KW = {"legacy": True} if "legacy" in inspect.signature(websockets.sync.client.connect).parameters else {}
 
 
 class ServerError(RuntimeError):
@@ -51,7 +54,8 @@ class PolicyClient:
         self.uri = uri
         headers = {"Authorization": f"Api-Key {api_key}"} if api_key else None
         self._ws = websockets.sync.client.connect(uri, compression=None, max_size=max_size,
-                                                  open_timeout=open_timeout, additional_headers=headers)
+                                                  open_timeout=open_timeout, additional_headers=headers,
+                                                  **_CONNECT_KW)
         self.metadata: dict = self._recv(timeout=open_timeout)
         self.needs_images = True
 
