@@ -53,6 +53,17 @@ def test_robot_loop_keeps_its_grid_and_skips_what_an_overrun_passed():
     assert RobotLoop(10.0).run(lambda t: t < 2, steps=10).ticks == 3
 
 
+def test_client_imports_without_jax_or_favla():
+    """The robot-side package needs numpy, websockets and msgpack only."""
+    import subprocess
+    import sys
+
+    code = ("import sys, favla_client, favla_client.client; "
+            "bad = [m for m in ('jax', 'favla', 'sim_tasks', 'mujoco') if m in sys.modules]; "
+            "assert not bad, bad")
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
+
+
 # ---------------------------------------------------------------------------------------------------- with a server
 @pytest.fixture(scope="module")
 def served(tiny_favla_checkpoint):
