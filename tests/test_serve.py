@@ -315,3 +315,22 @@ def test_executor_double_buffer_serves_the_old_cycle_while_a_slow_prefill_runs(s
     assert max(ages) > 4  # the expert served a cache older than a cycle
     assert stats["ae_calls"] > stats["prefills"]  # the old cycle's schedule repeated while waiting
     assert len(got) + stats["deadline_misses"] == 29 and all(np.all(np.isfinite(m["action"])) for m in got)
+
+
+def test_bench_serve_writes_its_table(served, tmp_path):
+    """``python -m favla.bench.serve`` on the tiny checkpoint, cut short: every row, the real-time counters, the
+    record of where it ran."""
+    import json
+
+    from favla.bench import serve as bench
+
+    server, _ = served
+    out = tmp_path / "serve.json"
+    bench.main(["--checkpoint", server.metadata["checkpoint"], "--calls", "2", "--realtime-s", "0.4",
+                "--json", str(out)])
+    data = json.loads(out.read_text())
+    assert {"openpi infer", "stream tick: prefill + AE"} <= set(data["rows"])
+    assert data["rows"]["openpi infer"]["round_trip"]["n"] == 2
+    assert data["realtime"]["executor"]["ticks"] >= 3 and data["commit"] and data["machine"]["cpus"] >= 1
+    md = out.with_suffix(".md").read_text()
+    assert "| openpi infer | 2 |" in md and "deadline misses" in md

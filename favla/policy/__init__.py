@@ -30,7 +30,8 @@ Timing model
 
 Modules: ``config`` (RuntimeConfig), ``schedule`` (n_t and call masks), ``ensemble`` (jitted batched buffer),
 ``runtime`` (FastSlowPolicy), ``record`` (CycleRecord), ``stats`` (Wilson interval, summaries), ``report``
-(JSON / markdown / plots), ``loading`` (checkpoint → policy).
+(JSON / markdown / plots), ``loading`` (checkpoint → policy), ``executor`` (RealtimeExecutor: the same policy on a
+wall clock, the next cycle's prefill on a second thread; what ``favla.serve``'s real-time mode runs).
 """
 
 from favla.policy.config import RuntimeConfig

@@ -221,9 +221,13 @@ class RealtimeExecutor:
             now = self.clock()
             behind = int((now - self._t0) / dt)
             if behind > t:  # whole ticks already passed: no action for them
+                if self.max_ticks is not None:
+                    behind = min(behind, self.max_ticks)
                 self._counts["deadline_misses"] += behind - t
                 t = behind
                 due = self._t0 + t * dt
+                if self.max_ticks is not None and t >= self.max_ticks:
+                    break
             with self._lock:
                 ready, self._ready = self._ready, None
             s = t - self._cycle_start
