@@ -21,16 +21,18 @@ from sim_tasks import robot
 FAILURE_REASONS = ["none", "safety_stop", "timeout", "released_early", "dropped", "slipped", "damage"]
 FAIL = {name: i for i, name in enumerate(FAILURE_REASONS)}
 GRAVITY = 9.81
-# Scene variants: the training distribution and the three generalization shifts (unseen colours, object size,
-# fixture rotation). The four tasks implement all of them; a task's ``TaskSpec.variants`` lists what it supports
+# Scene variants: the training distribution, the three generalization shifts (unseen colours, object size,
+# fixture rotation) and ``disturb`` (the default scene plus one disturbance per episode while in contact, see
+# :class:`Disturbance`). The four tasks implement all of them; a task's ``TaskSpec.variants`` lists what it supports
 # (a new task's default is ``("default",)``) and the CLIs refuse the others (``scene_error``).
-VARIANTS = ("default", "color", "size", "rotation")
+VARIANTS = ("default", "color", "size", "rotation", "disturb")
 
 
 def add_variant_argument(parser) -> None:
     """``--variant`` for the CLIs that build one scene (collect, view, evaluate)."""
     parser.add_argument("--variant", default="default", choices=VARIANTS,
-                        help="scene variant: default (the training distribution) or a generalization shift")
+                        help="scene variant: default (the training distribution), a generalization shift, or "
+                             "disturb (default plus one disturbance in contact)")
 
 
 def scene_error(task: str, variant: str = "default", *, expert: bool = False) -> str | None:
@@ -364,6 +366,124 @@ def wrap_angle(xp, a, period=2 * np.pi):
     return (a + period / 2) % period - period / 2
 
 
+DISTURB_KINDS = ("push", "lift")
+DISTURB_STREAM = 2_000_003  # world i of seed s draws its disturbance from default_rng([s, i, DISTURB_STREAM])
+
+
+@dataclasses.dataclass(frozen=True)
+class Disturbance:
+    """The one disturbance per episode of a task's ``disturb`` variant (``TaskSpec.disturbance``).
+
+    - ``kind``: ``"push"``, an external force on ``body`` (``xfrc_applied``, at its centre of mass, horizontal);
+      ``"lift"``, the mocap fixture ``body`` moved along world z (a step of its height).
+    - ``magnitude``: (lo, hi) of the uniform |force| (N, push) or |height offset| (m, lift; the sign is up or down
+      with equal odds).
+    - ``heading``: (lo, hi) of the uniform push direction (rad), measured from the x axis of the mocap fixture
+      ``frame``'s yaw (None: the world's); unused by a lift.
+    - ``delay``: (lo, hi) seconds from first contact to the start; ``duration``: (lo, hi) seconds, or None for a
+      step that lasts until the episode ends. Both are drawn as whole control steps (30 Hz).
+    - ``contact_force``: N; first contact is the first control step whose noise-free frame peak F/T force
+      (``view["frame_peak"]``, what the task logic sees) exceeds it; it must stay above the inertial load of free
+      motion (up to ~1.6 N).
+
+    Everything is drawn at reset from the episode's seed (:func:`sample_disturbance`) into ``info["disturb"]``;
+    the start is fixed once contact is seen (:func:`track_disturbance`) and the backends apply
+    :func:`disturbance_vector` before each control step's physics, so MuJoCo C and MJX run the same schedule.
+    """
+
+    kind: str
+    body: str
+    magnitude: tuple[float, float]
+    delay: tuple[float, float]
+    duration: tuple[float, float] | None
+    heading: tuple[float, float] = (-np.pi, np.pi)
+    frame: str | None = None
+    contact_force: float = 2.5
+
+    def __post_init__(self):
+        if self.kind not in DISTURB_KINDS:
+            raise ValueError(f"Disturbance.kind={self.kind!r}; expected one of {DISTURB_KINDS}")
+        for name in ("magnitude", "delay") + (("duration",) if self.duration is not None else ()):
+            lo, hi = getattr(self, name)
+            if not 0 <= lo <= hi:
+                raise ValueError(f"Disturbance.{name}=({lo}, {hi}): expected 0 <= lo <= hi")
+
+    def describe(self) -> dict:
+        """The disturbance's static description (JSON-ready), e.g. for a dataset's ``info.json``."""
+        unit = "N" if self.kind == "push" else "m"
+        return {"kind": self.kind, "body": self.body, f"magnitude_{unit}": list(self.magnitude),
+                "delay_s": list(self.delay), "duration_s": None if self.duration is None else list(self.duration),
+                "contact_force_n": self.contact_force,
+                **({"heading_rad": list(self.heading), "heading_frame": self.frame} if self.kind == "push" else {})}
+
+
+def disturbance_target(m, ids: ModelIds, spec, variant: str) -> tuple[Disturbance | None, int]:
+    """The scene's disturbance for ``variant`` and the index it acts on: (None, -1) outside ``disturb``; a push's
+    body id, a lift's mocap index. A task without one, or a name the scene lacks, fails here in one line."""
+    if variant != "disturb":
+        return None, -1
+    dist = spec.disturbance
+    if dist is None:
+        raise ValueError(f"variant='disturb': task {spec.name!r} has no TaskSpec.disturbance; give it a "
+                         "core.Disturbance or drop 'disturb' from its variants")
+    for role, name in (("body", dist.body), ("frame", dist.frame)):
+        if name is None:
+            continue
+        if name not in ids.bodies:
+            raise ValueError(f"{spec.name}: Disturbance.{role}={name!r}: the scene has no body of that name")
+        if (role == "frame" or dist.kind == "lift") and m.body_mocapid[ids.bodies[name]] < 0:
+            raise ValueError(f"{spec.name}: Disturbance.{role}={name!r} must be a mocap fixture "
+                             f"(<body mocap=\"true\">): {'a lift moves it' if role == 'body' else 'its yaw orients the push'}")
+    body = ids.bodies[dist.body]
+    return dist, int(body if dist.kind == "push" else m.body_mocapid[body])
+
+
+def sample_disturbance(dist: Disturbance, rng: np.random.Generator, init: dict, max_steps: int) -> dict:
+    """One world's disturbance state (host arrays), from its own Generator and its ``sample_init`` result.
+
+    Returns ``delay`` and ``duration`` (control steps; a step change lasts ``max_steps + 1``), ``vec`` (3,) (the
+    world-frame force in N of a push, the height offset (0, 0, dz) in m of a lift), ``origin`` (3,) (a lift's
+    fixture position at reset, zeros for a push) and ``start`` = -1 (the first disturbed control step, set once
+    contact is seen)."""
+    delay = max(int(round(rng.uniform(*dist.delay) * robot.CONTROL_HZ)), 1)
+    if dist.duration is None:
+        duration = max_steps + 1
+    else:
+        duration = max(int(round(rng.uniform(*dist.duration) * robot.CONTROL_HZ)), 1)
+    mag = rng.uniform(*dist.magnitude)
+    origin = np.zeros(3)
+    if dist.kind == "push":
+        heading = rng.uniform(*dist.heading)
+        if dist.frame is not None:
+            heading += float(quat_to_yaw(np, np.asarray(init["mocap"][dist.frame][1], float)))
+        vec = mag * np.array([np.cos(heading), np.sin(heading), 0.0])
+    else:
+        vec = np.array([0.0, 0.0, mag * rng.choice([-1.0, 1.0])])
+        origin = np.asarray(init["mocap"][dist.body][0], float)
+    return {"delay": np.int32(delay), "duration": np.int32(duration), "vec": vec, "origin": origin,
+            "start": np.int32(-1)}
+
+
+def disturbance_vector(xp, state: dict, steps) -> Float[Array, "b 3"]:
+    """``info["disturb"]["vec"]`` [B, 3] where the control step numbered ``steps`` (steps since reset after it; int or
+    traced) is disturbed, else zeros: from ``start`` for ``duration`` steps once contact fixed ``start``."""
+    start = state["start"]
+    on = (start >= 0) & (steps >= start) & (steps < start + state["duration"])
+    return state["vec"] * on[:, None]
+
+
+def track_disturbance(xp, dist: Disturbance, state: dict, frame_peak: Float[Array, " b"], steps, settle) -> dict:
+    """``info["disturb"]`` after a control step: a world's ``start`` becomes ``steps + delay`` on its first frame whose
+    peak force exceeds ``dist.contact_force`` (never on reset's settle frame; ``settle``: bool or traced bool)."""
+    if isinstance(settle, bool) and settle:
+        return state
+    first = (state["start"] < 0) & (frame_peak > dist.contact_force)
+    if not isinstance(settle, bool):
+        first = first & xp.logical_not(settle)
+    start = xp.where(first, steps + state["delay"], state["start"]).astype(np.int32)
+    return {**state, "start": start}
+
+
 INIT_KEYS = ("ee", "gripper", "held", "mocap", "free", "qpos", "info")  # what TaskSpec.sample_init may return
 
 
@@ -387,6 +507,7 @@ class TaskSpec:
       frame's force statistics ``frame_peak`` / ``frame_force`` / ``frame_fz``; ``fail_code`` indexes
       :data:`FAILURE_REASONS`. The keys ``new_info`` adds on the first frame must stay the same afterwards.
     - ``render_hook(model, ids, info, world)``: per-world visuals (geom colours) written into the renderer's model.
+    - ``disturbance``: the :class:`Disturbance` of the ``disturb`` variant (required when ``variants`` has it).
     - A new task also needs its name in ``sim_tasks.tasks.TASK_NAMES``, a scripted expert in
       ``sim_tasks.experts._EXPERTS`` (for collect / view) and, to train on it, its name in
       ``favla.training.config.Task`` (see ``sim_tasks/tasks/__init__.py``).
@@ -405,3 +526,4 @@ class TaskSpec:
     params: Callable[[str], dict] = lambda variant: {}
     privileged: Callable[..., dict] | None = None  # (xp, ids, view) -> expert-only quantities
     render_hook: Callable[..., None] | None = None  # (model, ids, info, world) -> set per-world visuals
+    disturbance: Disturbance | None = None  # what the ``disturb`` variant adds to the default scene

@@ -104,6 +104,8 @@ class Env:
         self.model = mujoco.MjModel.from_xml_string(self.xml)
         self.ids = core.model_ids(self.model, spec.held_body)
         self.params = spec.params(variant)
+        # the disturb variant's disturbance and the body (push) or mocap (lift) index it acts on
+        self.disturbance, self.disturb_index = core.disturbance_target(self.model, self.ids, spec, variant)
         self.failure_reasons = list(core.FAILURE_REASONS)
         self.instruction = spec.instruction
         self.max_episode_steps = spec.max_episode_steps
@@ -153,6 +155,10 @@ class Env:
         info = self.spec.init_info(np, b, self.params) if self.spec.init_info else {}
         for key in inits[0].get("info", {}):  # per-world task state sampled with the initial state
             info[key] = np.stack([np.asarray(x["info"][key]) for x in inits])
+        if self.disturbance is not None:  # its own stream: the scene is the default one of the same seed
+            drawn = [core.sample_disturbance(self.disturbance, np.random.default_rng([int(seed), i, core.DISTURB_STREAM]),
+                                             init, self.max_episode_steps) for i, init in enumerate(inits)]
+            info["disturb"] = {k: np.stack([x[k] for x in drawn]) for k in drawn[0]}
         info = {**info, "init": inits}
         state = EnvState(data=datas, target=target, grip_target=grip, held=held, frame=0, steps=0,
                          metrics=core.init_metrics(np, b), info=info,
@@ -260,7 +266,9 @@ class Env:
         new_target = state.target if settle else core.update_targets(np, state.target, self._pose(state), delta)
         held = state.held & (grip <= robot.RELEASE_WIDTH) if ids.held_body >= 0 else state.held
         plan = core.frame_plan(state.frame)
-        ft, view = self._advance_cpu(state, new_target, grip, held, plan)
+        steps = state.steps if settle else state.steps + 1
+        disturb = None if self.disturbance is None else core.disturbance_vector(np, state.info["disturb"], steps)
+        ft, view = self._advance_cpu(state, new_target, grip, held, plan, disturb)
         n = plan.n
         padded = np.zeros((b, robot.MAX_SAMPLES, 6), np.float32)  # zero padded to MAX_SAMPLES
         padded[:, :n] = ft
@@ -268,11 +276,13 @@ class Env:
         if self._noise_sd is not None:
             noise = np.zeros_like(padded)
             noise[:, :n] = (state.noise_rng.standard_normal((b, n, 6)) * self._noise_sd).astype(np.float32)
-        steps = state.steps if settle else state.steps + 1
         view, info, metrics, vec, force = core.finish_frame(
             np, self.spec, ids, self.params, view=view, ft=padded, n=n, held=held, info=state.info,
             metrics=state.metrics, time=np.float32(steps / robot.CONTROL_HZ), settle=settle, noise=noise,
             max_time=self._max_time)
+        if disturb is not None:
+            info = {**info, "disturb": core.track_disturbance(np, self.disturbance, info["disturb"],
+                                                              view["frame_peak"], steps, settle)}
         new = EnvState(data=state.data, target=new_target, grip_target=grip, held=held, frame=state.frame + 1,
                        steps=steps, metrics=metrics, info=info, noise_rng=state.noise_rng, view=view)
         obs = {
@@ -288,10 +298,11 @@ class Env:
             return state.view["ee_pose"]
         return np.stack([d.qpos[self.ids.ee_qpos] for d in state.data])
 
-    def _advance_cpu(self, state, new_target, grip, held, plan: core.FramePlan):
+    def _advance_cpu(self, state, new_target, grip, held, plan: core.FramePlan, disturb=None):
         """MuJoCo C: per world, run the plan's chunks of substeps (ctrl = the chunk's ramp point), copying the raw
         F/T inputs after each sampled chunk into preallocated [B, n, ...] arrays; then compensate all samples of all
-        worlds in one :func:`core.compensate_ft` call."""
+        worlds in one :func:`core.compensate_ft` call. ``disturb``: None, or the ``disturb`` variant's
+        :func:`core.disturbance_vector` [B, 3] for this control step (a push's force or a lift's offset)."""
         import mujoco
 
         m, ids, b = self.model, self.ids, self.num_worlds
@@ -317,10 +328,19 @@ class Env:
         step, kinematics = mujoco.mj_step, mujoco.mj_kinematics
         full = self._warn_full
 
+        push = self.disturbance is not None and self.disturbance.kind == "push"
+        target = self.disturb_index
+        origin = None if disturb is None else state.info["disturb"]["origin"]
+
         def run(i):
             d = state.data[i]
             if release and not held[i]:
                 d.eq_active[eq] = 0
+            if disturb is not None:  # constant over the control step, as the MJX step applies it
+                if push:
+                    d.xfrc_applied[target, :3] = disturb[i]
+                else:
+                    d.mocap_pos[target] = origin[i] + disturb[i]
             dctrl, dsd, dxip, dsp, dsm = d.ctrl, d.sensordata, d.xipos, d.site_xpos[site], d.site_xmat[site]
             ci, sdi, xi, spi, smi = ctrl[i], sd[i], xip[i], sp[i], sm[i]
             for c, (nstep, slot) in enumerate(chunks):

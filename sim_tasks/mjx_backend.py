@@ -163,6 +163,16 @@ class MjxStepper:
         noise_sd = env._noise_sd
         spec, params, max_time = env.spec, env.params, env._max_time
         release = ids.held_body >= 0
+        dist, dist_index = env.disturbance, env.disturb_index
+
+        def disturb(d, info, steps):
+            """The disturb variant's push (xfrc_applied) or lift (mocap_pos) for this control step, as the MuJoCo C
+            path sets it: constant over the step's substeps."""
+            vec = core.disturbance_vector(jnp, info["disturb"], steps)
+            if dist.kind == "push":
+                return d.replace(xfrc_applied=d.xfrc_applied.at[:, dist_index, :3].set(vec.astype(d.xfrc_applied.dtype)))
+            pos = (info["disturb"]["origin"] + vec).astype(d.mocap_pos.dtype)
+            return d.replace(mocap_pos=d.mocap_pos.at[:, dist_index].set(pos))
 
         def control_step(d, target, grip_t, held, info, metrics, key, action, ctl):
             """One 30 Hz control step of all worlds, as :meth:`sim_tasks.env.Env._advance` on the host: ctl =
@@ -173,6 +183,8 @@ class MjxStepper:
             new_t = jnp.where(settle, target, core.update_targets(jnp, target, pose, delta))
             if release:
                 held = held & (grip <= robot.RELEASE_WIDTH)
+            if dist is not None:
+                d = disturb(d, info, steps)
             d, ft, view = physics(d, target, new_t, grip_t, grip, jnp.asarray(fracs_tab)[phase], held,
                                   jnp.asarray(idx_tab)[phase])
             valid = jnp.asarray(valid_tab)[phase][None, :, None]
@@ -185,6 +197,9 @@ class MjxStepper:
                 jnp, spec, ids, params, view=view, ft=ft, n=jnp.asarray(n_tab)[phase], held=held, info=info,
                 metrics=metrics, time=steps.astype(jnp.float32) / robot.CONTROL_HZ, settle=settle, noise=noise,
                 max_time=max_time)
+            if dist is not None:
+                info = {**info, "disturb": core.track_disturbance(jnp, dist, info["disturb"], view["frame_peak"],
+                                                                  steps, settle)}
             overflow = getattr(getattr(d, "_impl", None), "overflow", None)
             return d, new_t, grip, held, info, metrics, key, view, vec, force, overflow
 

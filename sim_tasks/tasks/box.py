@@ -131,6 +131,9 @@ def privileged(xp, ids, view):
     }
 
 
+DISTURBANCE = core.Disturbance(kind="push", body="box", magnitude=(3.0, 6.0), delay=(0.1, 0.8), duration=(0.2, 0.5),
+                               heading=(np.pi - 0.5, np.pi + 0.5), frame="lip", contact_force=1.5)
+
 SPEC = core.TaskSpec(
     name="box",
     instruction="flip the box upright by pushing it",
@@ -144,4 +147,5 @@ SPEC = core.TaskSpec(
     variants=core.VARIANTS,
     params=params,
     privileged=privileged,
+    disturbance=DISTURBANCE,
 )

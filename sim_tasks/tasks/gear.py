@@ -176,6 +176,8 @@ def privileged(xp, ids, view):
     }
 
 
+DISTURBANCE = core.Disturbance(kind="push", body="gear", magnitude=(6.0, 12.0), delay=(0.0, 0.5), duration=(0.5, 1.2))
+
 SPEC = core.TaskSpec(
     name="gear",
     instruction="mesh the gear onto the central pillar",  # <= 46 bytes: fits the byte tokenizer (see tests)
@@ -187,4 +189,5 @@ SPEC = core.TaskSpec(
     evaluate=evaluate,
     variants=core.VARIANTS,
     privileged=privileged,
+    disturbance=DISTURBANCE,
 )

@@ -131,6 +131,8 @@ def privileged(xp, ids, view):
     }
 
 
+DISTURBANCE = core.Disturbance(kind="push", body="plug", magnitude=(4.0, 8.0), delay=(0.1, 0.8), duration=(0.5, 1.5))
+
 SPEC = core.TaskSpec(
     name="usb",
     instruction="insert the usb plug fully into the port",
@@ -142,4 +144,5 @@ SPEC = core.TaskSpec(
     evaluate=evaluate,
     variants=core.VARIANTS,
     privileged=privileged,
+    disturbance=DISTURBANCE,
 )

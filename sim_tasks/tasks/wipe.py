@@ -119,14 +119,15 @@ def _episode(xp, view, info):
 
 
 def eraser_in_board(xp, ids, view, board=None):
-    """Eraser centre (x, y), yaw and bottom height in the board frame."""
+    """Eraser centre (x, y), yaw and bottom height in the board frame. The height is taken from the board's
+    current position (the ``disturb`` variant steps it; otherwise it equals the cached fixture's)."""
     e = view["xpos"][:, ids.bodies["eraser"]]
     eyaw = core.quat_to_yaw(xp, view["xquat"][:, ids.bodies["eraser"]])
     bpos, byaw, c, s = board if board is not None else _board(xp, view)
     d = e - bpos
     d0, d1 = d[:, 0], d[:, 1]
     lx, ly = c * d0 + s * d1, c * d1 - s * d0
-    return lx, ly, eyaw - byaw, d[:, 2] - ERASER_HALF[2]
+    return lx, ly, eyaw - byaw, e[:, 2] - view["mocap_pos"][:, 0, 2] - ERASER_HALF[2]
 
 
 def evaluate(xp, ids: core.ModelIds, view: dict, info: dict, params: dict):
@@ -165,6 +166,8 @@ def render_hook(model, ids, info, i):
         model.geom_rgba[ids.geoms[f"ink{k}"], 3] = 1.0 if visible[k] else 0.0
 
 
+DISTURBANCE = core.Disturbance(kind="lift", body="board", magnitude=(0.005, 0.01), delay=(0.2, 1.2), duration=None)
+
 SPEC = core.TaskSpec(
     name="wipe",
     instruction="wipe the marker ink off the board",
@@ -179,4 +182,5 @@ SPEC = core.TaskSpec(
     params=params,
     privileged=privileged,
     render_hook=render_hook,
+    disturbance=DISTURBANCE,
 )
