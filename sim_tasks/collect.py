@@ -7,7 +7,10 @@ Layout (``DIR``): ``meta/info.json``, ``meta/episodes.jsonl``, ``meta/tasks.json
 {bytes: PNG, path: null}), ``observation.state`` f32[7], ``observation.force`` f32[7,6] (200 Hz F/T samples since
 the previous frame, zero padded at the end), ``observation.force_count`` int64, ``action`` f32[7], ``timestamp``
 f32, ``frame_index``, ``episode_index``, ``index``, ``task_index`` int64. ``info.json`` has an extra ``favla`` key
-(sensor rate, physics dt, task, variant, image size, seeds, expert success rate).
+(sensor rate, physics dt, task, variant, image size, seeds, expert success rate). With ``--variant disturb``,
+``favla.disturbance`` describes the disturbance's distribution (``core.Disturbance.describe``) and each
+``episodes.jsonl`` entry has a ``disturbance`` key: when and how that episode was disturbed
+(``core.disturbance_record``: contact step, start step and time, duration, force or offset, whether it applied).
 
 Episode ``k`` (attempt ``a``) is simulated from seed ``seed * 100003 + a``; by default only successful expert episodes
 are kept (``--keep-failed`` keeps all, with ``success`` false in ``episodes.jsonl``).
@@ -32,7 +35,7 @@ import time
 import numpy as np
 
 from sim_tasks import robot
-from sim_tasks.core import add_variant_argument, positive_int, scene_error
+from sim_tasks.core import add_variant_argument, disturbance_of, positive_int, scene_error
 from sim_tasks.tasks import TASK_NAMES
 
 STATE_NAMES = ["x", "y", "z", "roll", "pitch", "yaw", "gripper"]
@@ -69,7 +72,14 @@ def run_episode(task: str, seed: int, image_size: int = 96, variant: str = "defa
             if es["done"][0] or m["failed"][0]:
                 break
         m = env.metrics(state)
+        extra = {}
+        if env.disturbance is not None:  # the disturb variant: when and how this episode was disturbed
+            from sim_tasks.core import disturbance_record
+
+            extra["disturbance"] = disturbance_record(env.disturbance, env.privileged(state)["info"]["disturb"], 0,
+                                                      state.steps)
         return {
+            **extra,
             "frames": frames,
             "success": bool(m["success"][0]),
             "failure_reason": env.failure_reasons[int(m["failure_reason"][0])],
@@ -221,7 +231,8 @@ class DatasetWriter:
         self.stats.append(episode_stats(ep, k, self.total_frames))
         self.episodes.append({"episode_index": k, "tasks": [self.instruction], "length": ep["length"],
                               "success": ep["success"], "peak_force": ep["peak_force"], "seed": ep["seed"],
-                              "failure_reason": ep["failure_reason"]})
+                              "failure_reason": ep["failure_reason"],
+                              **({"disturbance": ep["disturbance"]} if "disturbance" in ep else {})})
         self.total_frames += ep["length"]
         self._write_meta()
 
@@ -272,8 +283,13 @@ def collect(task: str, episodes: int, out, *, seed: int = 0, image_size: int = 9
         raise ValueError(f"--episodes must be >= 1, got {episodes}")
     spec = get_spec(task)
     make_expert(task)  # no expert for the task: fail before the writer creates the dataset's directories
+    if variant not in spec.variants:  # before the writer creates the dataset's directories
+        raise ValueError(f"variant={variant!r} unknown for task {task!r}; expected one of {spec.variants}")
+    extra = {"seed": seed}
+    if (dist := disturbance_of(spec, variant)) is not None:  # the distribution each episode's disturbance came from
+        extra["disturbance"] = dist.describe()
     writer = DatasetWriter(out, task=task, instruction=spec.instruction, image_size=image_size, variant=variant,
-                           extra={"seed": seed}, overwrite=overwrite)
+                           extra=extra, overwrite=overwrite)
     max_attempts = max_attempts or episodes * 3
     attempts = successes = 0
     t0 = time.time()

@@ -382,6 +382,8 @@ class Disturbance:
       ``frame``'s yaw (None: the world's); unused by a lift.
     - ``delay``: (lo, hi) seconds from first contact to the start; ``duration``: (lo, hi) seconds, or None for a
       step that lasts until the episode ends. Both are drawn as whole control steps (30 Hz).
+    - ``rise``: seconds over which the force or offset ramps up linearly from the start (0: at once); a lift's
+      fixture then moves in whole-control-step increments instead of teleporting into a pressing tool.
     - ``contact_force``: N; first contact is the first control step whose noise-free frame peak F/T force
       (``view["frame_peak"]``, what the task logic sees) exceeds it; it must stay above the inertial load of free
       motion (up to ~1.6 N).
@@ -399,6 +401,7 @@ class Disturbance:
     heading: tuple[float, float] = (-np.pi, np.pi)
     frame: str | None = None
     contact_force: float = 2.5
+    rise: float = 0.0
 
     def __post_init__(self):
         if self.kind not in DISTURB_KINDS:
@@ -407,25 +410,35 @@ class Disturbance:
             lo, hi = getattr(self, name)
             if not 0 <= lo <= hi:
                 raise ValueError(f"Disturbance.{name}=({lo}, {hi}): expected 0 <= lo <= hi")
+        if not self.rise >= 0:
+            raise ValueError(f"Disturbance.rise={self.rise}: expected seconds >= 0")
 
     def describe(self) -> dict:
         """The disturbance's static description (JSON-ready), e.g. for a dataset's ``info.json``."""
         unit = "N" if self.kind == "push" else "m"
         return {"kind": self.kind, "body": self.body, f"magnitude_{unit}": list(self.magnitude),
                 "delay_s": list(self.delay), "duration_s": None if self.duration is None else list(self.duration),
-                "contact_force_n": self.contact_force,
+                "contact_force_n": self.contact_force, "rise_s": self.rise,
                 **({"heading_rad": list(self.heading), "heading_frame": self.frame} if self.kind == "push" else {})}
+
+
+def disturbance_of(spec, variant: str) -> Disturbance | None:
+    """The task's :class:`Disturbance` under ``variant`` (None outside ``disturb``); a task that lists ``disturb``
+    without a ``TaskSpec.disturbance`` fails here in one line."""
+    if variant != "disturb":
+        return None
+    if spec.disturbance is None:
+        raise ValueError(f"variant='disturb': task {spec.name!r} has no TaskSpec.disturbance; give it a "
+                         "core.Disturbance or drop 'disturb' from its variants")
+    return spec.disturbance
 
 
 def disturbance_target(m, ids: ModelIds, spec, variant: str) -> tuple[Disturbance | None, int]:
     """The scene's disturbance for ``variant`` and the index it acts on: (None, -1) outside ``disturb``; a push's
     body id, a lift's mocap index. A task without one, or a name the scene lacks, fails here in one line."""
-    if variant != "disturb":
-        return None, -1
-    dist = spec.disturbance
+    dist = disturbance_of(spec, variant)
     if dist is None:
-        raise ValueError(f"variant='disturb': task {spec.name!r} has no TaskSpec.disturbance; give it a "
-                         "core.Disturbance or drop 'disturb' from its variants")
+        return None, -1
     for role, name in (("body", dist.body), ("frame", dist.frame)):
         if name is None:
             continue
@@ -441,7 +454,8 @@ def disturbance_target(m, ids: ModelIds, spec, variant: str) -> tuple[Disturbanc
 def sample_disturbance(dist: Disturbance, rng: np.random.Generator, init: dict, max_steps: int) -> dict:
     """One world's disturbance state (host arrays), from its own Generator and its ``sample_init`` result.
 
-    Returns ``delay`` and ``duration`` (control steps; a step change lasts ``max_steps + 1``), ``vec`` (3,) (the
+    Returns ``delay``, ``duration`` (a step change lasts ``max_steps + 1``) and ``rise`` (>= 1), all in control
+    steps, ``vec`` (3,) (the
     world-frame force in N of a push, the height offset (0, 0, dz) in m of a lift), ``origin`` (3,) (a lift's
     fixture position at reset, zeros for a push) and ``start`` = -1 (the first disturbed control step, set once
     contact is seen)."""
@@ -460,16 +474,19 @@ def sample_disturbance(dist: Disturbance, rng: np.random.Generator, init: dict, 
     else:
         vec = np.array([0.0, 0.0, mag * rng.choice([-1.0, 1.0])])
         origin = np.asarray(init["mocap"][dist.body][0], float)
-    return {"delay": np.int32(delay), "duration": np.int32(duration), "vec": vec, "origin": origin,
-            "start": np.int32(-1)}
+    rise = max(int(round(dist.rise * robot.CONTROL_HZ)), 1)
+    return {"delay": np.int32(delay), "duration": np.int32(duration), "rise": np.int32(rise), "vec": vec,
+            "origin": origin, "start": np.int32(-1)}
 
 
 def disturbance_vector(xp, state: dict, steps) -> Float[Array, "b 3"]:
     """``info["disturb"]["vec"]`` [B, 3] where the control step numbered ``steps`` (steps since reset after it; int or
-    traced) is disturbed, else zeros: from ``start`` for ``duration`` steps once contact fixed ``start``."""
+    traced) is disturbed, else zeros: from ``start`` for ``duration`` steps once contact fixed ``start``, scaled by
+    (steps - start + 1) / rise up to 1 over the first ``rise`` steps."""
     start = state["start"]
     on = (start >= 0) & (steps >= start) & (steps < start + state["duration"])
-    return state["vec"] * on[:, None]
+    ramp = xp.minimum((steps - start + 1) / state["rise"], 1.0)
+    return state["vec"] * (on * ramp)[:, None]
 
 
 def track_disturbance(xp, dist: Disturbance, state: dict, frame_peak: Float[Array, " b"], steps, settle) -> dict:
@@ -482,6 +499,25 @@ def track_disturbance(xp, dist: Disturbance, state: dict, frame_peak: Float[Arra
         first = first & xp.logical_not(settle)
     start = xp.where(first, steps + state["delay"], state["start"]).astype(np.int32)
     return {**state, "start": start}
+
+
+def disturbance_record(dist: Disturbance, state: dict, world: int, steps: int) -> dict:
+    """World ``world``'s disturbance as a JSON-ready dict (a dataset's ``episodes.jsonl`` entry, a result file), from
+    a host copy of ``info["disturb"]`` after ``steps`` control steps of the episode.
+
+    ``contact_step``: the control step of first contact (None: never); ``start_step`` / ``start_time_s``: the first
+    disturbed step and its end time (None without contact); ``duration_steps``: how long it lasts once started
+    (``max_episode_steps + 1`` for a step change); ``applied``: it started within the ``steps`` run; ``vector``: the
+    world-frame force (N, a push) or height offset (m, a lift)."""
+    start = int(state["start"][world])
+    delay = int(state["delay"][world])
+    fired = start >= 0
+    vec = [float(v) for v in np.asarray(state["vec"][world], float)]
+    return {"kind": dist.kind, "body": dist.body, "contact_step": start - delay if fired else None,
+            "delay_steps": delay, "rise_steps": int(state["rise"][world]), "start_step": start if fired else None,
+            "start_time_s": start / robot.CONTROL_HZ if fired else None,
+            "duration_steps": int(state["duration"][world]), "applied": bool(fired and start <= steps),
+            ("force_n" if dist.kind == "push" else "offset_m"): vec}
 
 
 INIT_KEYS = ("ee", "gripper", "held", "mocap", "free", "qpos", "info")  # what TaskSpec.sample_init may return

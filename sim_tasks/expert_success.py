@@ -30,7 +30,7 @@ def run_task(task: str, episodes: int, *, variant: str = "default", batch: int =
     from sim_tasks import make_env
     from sim_tasks.experts import make_expert
 
-    succ, reasons, lengths, peaks = [], collections.Counter(), [], []
+    succ, reasons, lengths, peaks, disturbed = [], collections.Counter(), [], [], []
     t0 = time.time()
     k = 0
     while len(succ) < episodes:
@@ -54,12 +54,16 @@ def run_task(task: str, episodes: int, *, variant: str = "default", batch: int =
         reasons.update(env.failure_reasons[r] for r in m["failure_reason"] if r)
         lengths += length.tolist()
         peaks += m["peak_force"].tolist()
+        if env.disturbance is not None:  # the disturbance started before the world's episode ended
+            start = np.asarray(env.privileged(state)["info"]["disturb"]["start"])
+            disturbed += ((start >= 0) & (start <= length)).tolist()
         env.close()
         k += 1
     return {"task": task, "variant": variant, "episodes": len(succ), "success_rate": float(np.mean(succ)),
             "failures": dict(reasons), "mean_length_frames": float(np.mean(lengths)),
             "mean_peak_force_n": float(np.mean(peaks)), "max_peak_force_n": float(np.max(peaks)),
-            "wall_s": time.time() - t0}
+            "wall_s": time.time() - t0,
+            **({"disturbed_fraction": float(np.mean(disturbed))} if disturbed else {})}
 
 
 def _commit() -> str:

@@ -417,3 +417,188 @@ def test_finish_frame_numpy_and_jitted_agree(task):
         np.testing.assert_array_equal(gforce, wforce)
         assert not np.shares_memory(wforce, ft)
     assert stopped == (env.spec.safety_limit is not None)  # gear's 30 N stop latched in a merged frame; wipe has none
+
+
+# ---------------------------------------------------------------------------- disturb variant
+def _expert_rollout(task, variant, seed, worlds, steps=None):
+    """The scripted expert's episode (noise-free F/T); per step the observation, the frame peak force (what the
+    disturbance's contact detection reads) and the push force written into the held body's ``xfrc_applied``."""
+    env = make_env(task, num_worlds=worlds, backend="cpu", render=False, variant=variant, ft_noise=None)
+    state, obs = env.reset(seed)
+    ex = make_expert(task)
+    es = ex.init(env, state, seed)
+    out = {"state": [], "force": [], "peak": [], "xfrc": [], "mocap": []}
+    body = env.disturb_index if env.disturbance is not None and env.disturbance.kind == "push" else 0
+    for _ in range(steps or env.max_episode_steps):
+        a, es = ex(obs, es, env.privileged(state))
+        state, obs = env.step(state, a)
+        out["state"].append(obs["state"])
+        out["force"].append(obs["force"])
+        out["peak"].append(state.view["frame_peak"])
+        out["xfrc"].append(np.stack([d.xfrc_applied[body, :3].copy() for d in state.data]))
+        out["mocap"].append(state.view["mocap_pos"][:, 0].copy())
+        if steps is None and env.metrics(state)["done"].all():
+            break
+    out = {k: np.stack(v) for k, v in out.items()}  # [T, B, ...]; row t is control step t + 1
+    return env, state, out
+
+
+def test_disturbance_schedule_by_hand():
+    """``disturbance_vector`` / ``track_disturbance`` on hand-built states: on for ``duration`` steps from ``start``
+    with a linear rise over ``rise`` steps; the start is fixed on the first frame above the contact force, to that
+    step + delay, never on the settle frame, and then never moves."""
+    from sim_tasks import core
+
+    vec = np.array([[1.0, 2.0, 0.0], [0.0, 0.0, -0.004], [3.0, 0.0, 0.0]])
+    st = {"start": np.array([-1, 5, 5], np.int32), "duration": np.array([3, 3, 3], np.int32),
+          "rise": np.array([1, 1, 2], np.int32), "delay": np.array([2, 2, 2], np.int32), "vec": vec}
+    want = {4: [0, 0, 0], 5: [0, 1, 0.5], 6: [0, 1, 1], 7: [0, 1, 1], 8: [0, 0, 0]}  # scale per world
+    for steps, scale in want.items():
+        np.testing.assert_array_equal(core.disturbance_vector(np, st, steps), vec * np.array(scale)[:, None])
+    dist = core.Disturbance(kind="push", body="gear", magnitude=(1, 2), delay=(0, 1), duration=(0, 1))
+    peak = np.array([3.0, 3.0, 1.0])
+    fresh = {**st, "start": np.array([-1, 4, -1], np.int32)}
+    assert core.track_disturbance(np, dist, fresh, peak, 10, True) is fresh  # settle frame: nothing
+    np.testing.assert_array_equal(core.track_disturbance(np, dist, fresh, peak, 10, False)["start"], [12, 4, -1])
+
+
+@pytest.mark.parametrize("task", TASK_NAMES)
+def test_disturbance_fires_after_first_contact(task):
+    """``--variant disturb``: the scene is the default one of the same seed and the episode is bit-identical to the
+    default variant's until the disturbance starts, at first contact (first frame peak force above the
+    disturbance's ``contact_force``) + the seeded delay; it then pushes the held object (``xfrc_applied`` = the
+    recorded force, horizontal, within the heading range) or steps the fixture's height by the recorded offset,
+    for the recorded duration. The draw repeats with the seed and differs between worlds."""
+    from sim_tasks import core
+
+    env, state, dis = _expert_rollout(task, "disturb", 4, 3)
+    dist = env.disturbance
+    assert dist is not None and env.spec.disturbance is dist
+    info = env.privileged(state)["info"]["disturb"]
+    start, delay, duration, vec = info["start"], info["delay"], info["duration"], info["vec"]
+    lo, hi = dist.magnitude
+    mags = np.linalg.norm(vec, axis=-1)
+    assert np.all((mags >= lo) & (mags <= hi)) and len(set(mags.round(9))) == 3  # one draw per world
+    assert np.all((delay >= round(dist.delay[0] * 30)) & (delay <= round(dist.delay[1] * 30) + 1))
+    _, _, ref = _expert_rollout(task, "default", 4, 3, steps=len(dis["state"]))
+    for w in range(3):
+        contact = np.flatnonzero(dis["peak"][:, w] > dist.contact_force)
+        assert contact.size, "the expert makes contact"
+        assert start[w] == contact[0] + 1 + delay[w]  # row t is step t + 1
+        rec = core.disturbance_record(dist, info, w, state.steps)
+        assert rec["contact_step"] == contact[0] + 1 and rec["start_step"] == start[w] and rec["applied"]
+        first = start[w] - 1  # the row of the first disturbed step
+        assert first < len(dis["state"]), "the disturbance starts within the episode"
+        np.testing.assert_array_equal(dis["state"][:first, w], ref["state"][:first, w])
+        np.testing.assert_array_equal(dis["force"][:first, w], ref["force"][:first, w])
+        steps = np.arange(1, len(dis["state"]) + 1)
+        on = (steps >= start[w]) & (steps < start[w] + duration[w])
+        ramp = np.minimum((steps - start[w] + 1) / info["rise"][w], 1.0)[:, None]
+        if dist.kind == "push":
+            assert vec[w, 2] == 0
+            np.testing.assert_array_equal(dis["xfrc"][on, w], np.broadcast_to(vec[w] * ramp[on], (on.sum(), 3)))
+            np.testing.assert_array_equal(dis["xfrc"][~on, w], 0)
+            frame_yaw = 0.0
+            if dist.frame is not None:
+                frame_yaw = core.quat_to_yaw(np, np.asarray(state.info["init"][w]["mocap"][dist.frame][1]))
+            rel = core.wrap_angle(np, np.arctan2(vec[w, 1], vec[w, 0]) - frame_yaw - dist.heading[0])
+            assert 0 <= rel % (2 * np.pi) <= dist.heading[1] - dist.heading[0] + 1e-9
+        else:
+            assert duration[w] > env.max_episode_steps and np.all(vec[w, :2] == 0) and vec[w, 2] != 0
+            np.testing.assert_allclose(dis["mocap"][:, w] - dis["mocap"][0, w], vec[w] * (on[:, None] * ramp),
+                                       atol=1e-12)
+    again = make_env(task, num_worlds=3, backend="cpu", render=False, variant="disturb")
+    s1, _ = again.reset(4)
+    s2, _ = again.reset(5)
+    np.testing.assert_array_equal(s1.info["disturb"]["vec"], vec)
+    np.testing.assert_array_equal(s1.info["disturb"]["delay"], delay)
+    assert not np.array_equal(s2.info["disturb"]["vec"], vec)
+
+
+# sha256[:16] of the scripted expert's 3-world default-variant episodes (seed 7: action, state and F/T of every
+# step, then the metrics), measured on the commit before the disturb variant existed (bac17ff): the default
+# variant must stay bit-identical (MuJoCo C on x86-64; regenerate with _default_digest on that commit if a
+# platform's floating point differs)
+DEFAULT_DIGEST = {"usb": "9fa153577db99f50", "gear": "4d5a65a9cd28a64e", "box": "871d542289d28a7b",
+                  "wipe": "c8521a96f40207df"}
+
+
+def _default_digest(task):
+    import hashlib
+
+    h = hashlib.sha256()
+    env = make_env(task, num_worlds=3, backend="cpu", render=False)
+    state, obs = env.reset(7)
+    ex = make_expert(task)
+    es = ex.init(env, state, 7)
+    for _ in range(env.max_episode_steps):
+        a, es = ex(obs, es, env.privileged(state))
+        state, obs = env.step(state, a)
+        for x in (a, obs["state"], obs["force"]):
+            h.update(np.ascontiguousarray(x).tobytes())
+        if env.metrics(state)["done"].all():
+            break
+    m = env.metrics(state)
+    for k in sorted(m):
+        h.update(np.asarray(m[k]).tobytes())
+    assert "disturb" not in state.info and env.disturbance is None
+    assert all(not d.xfrc_applied.any() for d in state.data)
+    return h.hexdigest()[:16]
+
+
+@pytest.mark.parametrize("task", TASK_NAMES)
+def test_default_variant_is_unchanged(task):
+    assert _default_digest(task) == DEFAULT_DIGEST[task]
+
+
+def test_disturbance_bad_inputs_name_the_field():
+    import dataclasses
+
+    from sim_tasks import core
+    from sim_tasks.tasks import gear, wipe
+
+    kw = dict(body="gear", magnitude=(1.0, 2.0), delay=(0.1, 0.2), duration=(0.1, 0.2))
+    with pytest.raises(ValueError, match=r"^Disturbance.kind='shake'; expected one of \('push', 'lift'\)$"):
+        core.Disturbance(kind="shake", **kw)
+    with pytest.raises(ValueError, match=r"^Disturbance.magnitude=\(3.0, 1.0\): expected 0 <= lo <= hi$"):
+        core.Disturbance(kind="push", **{**kw, "magnitude": (3.0, 1.0)})
+    with pytest.raises(ValueError, match=r"^Disturbance.rise=-1.0: expected seconds >= 0$"):
+        core.Disturbance(kind="push", rise=-1.0, **kw)
+    with pytest.raises(ValueError, match="variant='disturbed' unknown for task 'gear'"):
+        make_env("gear", variant="disturbed", render=False)
+    bare = dataclasses.replace(gear.SPEC, disturbance=None)
+    with pytest.raises(ValueError, match=r"^variant='disturb': task 'gear' has no TaskSpec.disturbance; give it"):
+        core.disturbance_of(bare, "disturb")
+    from sim_tasks.env import Env
+
+    with pytest.raises(ValueError, match=r"^gear: Disturbance.body='cog': the scene has no body of that name$"):
+        Env(dataclasses.replace(gear.SPEC, disturbance=core.Disturbance(kind="push", **{**kw, "body": "cog"})),
+            variant="disturb", render=False)
+    lift_gear = core.Disturbance(kind="lift", **kw)  # the gear is a free body, not a mocap fixture
+    with pytest.raises(ValueError, match=r"^gear: Disturbance.body='gear' must be a mocap fixture"):
+        Env(dataclasses.replace(gear.SPEC, disturbance=lift_gear), variant="disturb", render=False)
+    assert core.disturbance_of(wipe.SPEC, "default") is None and core.disturbance_of(wipe.SPEC, "disturb").kind == "lift"
+
+
+def test_collect_records_the_disturbance(tmp_path):
+    """``collect --variant disturb``: info.json describes the disturbance's distribution, every episode entry says
+    when and how that episode was disturbed (the env's own record of it)."""
+    from sim_tasks import collect
+
+    out = tmp_path / "wipe"
+    assert collect.main(["--task", "wipe", "--episodes", "2", "--out", str(out), "--image-size", "16",
+                         "--variant", "disturb"]) == 0
+    info, eps, tables = _read_dataset(out)
+    assert info["favla"]["variant"] == "disturb"
+    assert info["favla"]["disturbance"] == {"kind": "lift", "body": "board", "magnitude_m": [0.005, 0.01],
+                                            "delay_s": [0.2, 1.2], "duration_s": None, "contact_force_n": 2.5,
+                                            "rise_s": 0.2}
+    env = make_env("wipe", num_worlds=1, backend="cpu", render=False, variant="disturb")
+    for e in eps:
+        d = e["disturbance"]
+        state, _ = env.reset(e["seed"])
+        assert d["kind"] == "lift" and d["delay_steps"] == int(state.info["disturb"]["delay"][0])
+        assert d["offset_m"] == state.info["disturb"]["vec"][0].tolist()
+        if d["applied"]:
+            assert d["start_step"] == d["contact_step"] + d["delay_steps"] <= e["length"]
+            assert d["start_time_s"] == pytest.approx(d["start_step"] / 30)

@@ -166,7 +166,8 @@ def render_hook(model, ids, info, i):
         model.geom_rgba[ids.geoms[f"ink{k}"], 3] = 1.0 if visible[k] else 0.0
 
 
-DISTURBANCE = core.Disturbance(kind="lift", body="board", magnitude=(0.005, 0.01), delay=(0.2, 1.2), duration=None)
+DISTURBANCE = core.Disturbance(kind="lift", body="board", magnitude=(0.005, 0.01), delay=(0.2, 1.2), duration=None,
+                               rise=0.2)
 
 SPEC = core.TaskSpec(
     name="wipe",
