@@ -255,3 +255,68 @@ def test_sim_bench_mjx_warp_row(tmp_path):
     assert rec["mujoco_c_steps_per_s"] > 0
     assert row["ls_iterations"] == 10
     assert "| usb | mjx_warp (jax graphs, ls 10) | 2 |" in (tmp_path / "sb.md").read_text()
+
+
+@pytest.mark.mjx
+@pytest.mark.parametrize("task", ["gear", "wipe"])  # a push on the held object, a step of the fixture's height
+def test_mjx_disturbance_matches_mujoco_c(task, monkeypatch):
+    """``--variant disturb`` on MJX-JAX: handed the MuJoCo C state a few frames before first contact, the device
+    step detects the same first contact, starts the disturbance at the same control step (contact + the seeded
+    delay, here fixed to 3 steps so the replayed piece covers it), and follows MuJoCo C's trajectory and forces
+    through it: end pose and object within 1 mm, the disturbed frames' mean F/T within 15 %, identical outcome."""
+    import importlib
+
+    from sim_tasks import core
+
+    mod = importlib.import_module(f"sim_tasks.tasks.{task}")
+    dist = dataclasses.replace(mod.SPEC.disturbance, delay=(0.1, 0.1),
+                               **({"duration": (0.3, 0.3)} if mod.SPEC.disturbance.kind == "push" else {}))
+    monkeypatch.setattr(mod, "SPEC", dataclasses.replace(mod.SPEC, disturbance=dist))
+    k, end = CONTACT[task]
+    cenv = make_env(task, num_worlds=1, backend="cpu", render=False, ft_noise=None, variant="disturb")
+    state, obs = cenv.reset(seed=2)
+    ex = make_expert(task)
+    es = ex.init(cenv, state, 2)
+    acts, cforces, start = [], [], None
+    for t in range(end):
+        if t == k:
+            start = dataclasses.replace(state, data=[copy.copy(d) for d in state.data])
+        a, es = ex(obs, es, cenv.privileged(state))
+        state, obs = cenv.step(state, a)
+        if t >= k:
+            acts.append(a)
+            cforces.append(obs["force"][:, : obs["force_count"][0]])
+    cdist = state.info["disturb"]
+    assert start.info["disturb"]["start"][0] == -1, "the piece begins before first contact"
+    assert k < cdist["start"][0] <= end - 5, "the disturbance starts inside the replayed piece"
+    env = make_env(task, num_worlds=1, backend="mjx_jax", render=False, ft_noise=None, mjx_fast_compile=True,
+                   variant="disturb")
+    jstate = dataclasses.replace(start, data=env._mjx.put(start.data))
+    jforces = []
+    for a in acts:
+        jstate, jobs = env.step(jstate, a)
+        jforces.append(jobs["force"][:, : jobs["force_count"][0]])
+    jdist = env.privileged(jstate)["info"]["disturb"]
+    assert jdist["start"][0] == cdist["start"][0]
+    np.testing.assert_allclose(jdist["vec"], cdist["vec"], rtol=1e-6)
+    pose_err = np.abs(jobs["state"] - obs["state"])[0]
+    assert pose_err[:3].max() < 1e-3 and pose_err[3:6].max() < 1e-2, pose_err
+    b = env.ids.bodies[OBJECT[task]]
+    assert np.abs(jstate.view["xpos"][0, b] - state.view["xpos"][0, b]).max() < 1e-3
+    if dist.kind == "lift":
+        np.testing.assert_allclose(np.asarray(jstate.view["mocap_pos"])[0, 0], state.view["mocap_pos"][0, 0],
+                                   atol=1e-7)
+    else:  # the push is on the device model's held body while it lasts (3 + 9 steps after first contact)
+        assert np.asarray(jstate.data.xfrc_applied).shape[1] == env.model.nbody
+    # the disturbed frames' F/T: the same mean; frame by frame the onset is a transient the float32 step resolves
+    # differently (gear: one frame's spike, 6.2 N on MuJoCo C vs 3.4 N on MJX; wipe's sliding eraser on the stepped
+    # board differs by up to 6 N in single frames)
+    s0 = int(cdist["start"][0]) - 1 - k
+    pc = np.array([np.linalg.norm(f[0, :, :3], axis=-1).max() for f in cforces[s0:]])
+    pj = np.array([np.linalg.norm(f[0, :, :3], axis=-1).max() for f in jforces[s0:]])
+    assert pc.max() > 1.5, "the disturbed frames are in contact"
+    assert abs(pc.mean() - pj.mean()) < max(0.3, 0.15 * pc.mean()), (pc, pj)
+    for key in ("success", "failed", "failure_reason"):
+        assert jstate.metrics[key][0] == state.metrics[key][0], key
+    assert env._mjx._step._cache_size() == 1
+    assert core.disturbance_record(dist, jdist, 0, jstate.steps)["start_step"] == int(cdist["start"][0])
