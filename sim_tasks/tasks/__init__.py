@@ -8,7 +8,8 @@
 | wipe | eraser (weld) | >= 90 % of inked cells erased (normal force in [3, 15] N) | released_early | 360 |
 
 Variants for all four: ``default``, ``color`` (unseen colours), ``size`` (scaled parts), ``rotation`` (wider yaw
-range).
+range), ``disturb`` (the default scene plus the module's ``DISTURBANCE``, a :class:`sim_tasks.core.Disturbance`,
+after first contact: a push on the plug / gear / box, a step of the board's height).
 
 Adding a task ``peg``:
 

@@ -11,7 +11,8 @@ Success: upright and stable — tilt within 80-100°, box speed < 2 cm/s and < 0
 after rising > 20°, or slid > 2.5 cm away from the lip), ``dropped`` (tipped over past 115°), ``timeout``.
 
 Randomized: lip/box position (±3 cm) and yaw (±0.3 rad), EE start pose. Variants: ``default``, ``color``,
-``size`` (box 12 × 8 × 4.8 cm, 170 g), ``rotation`` (yaw up to ±0.8 rad).
+``size`` (box 12 × 8 × 4.8 cm, 170 g), ``rotation`` (yaw up to ±0.8 rad). ``disturb``: a 3-6 N push on the
+box back toward the pusher (±0.5 rad) for 0.2-0.5 s, 0.1-0.8 s after first contact (> 1.5 N).
 """
 
 from __future__ import annotations

@@ -16,7 +16,8 @@ failure mode), ``released_early`` (gripper opened before the gear is seated), ``
 
 Randomized per episode: base position (±3 cm) and yaw (±0.3 rad), EE start offset (±4 cm, 5-8 cm above), gear mesh
 phase (±30°), small roll/pitch. Variants: ``default``; ``color`` (unseen colours); ``size`` (gear teeth/neighbours
-scaled ×1.15 about the pillar: wider mesh spacing, same hole); ``rotation`` (base yaw up to ±0.8 rad).
+scaled ×1.15 about the pillar: wider mesh spacing, same hole); ``rotation`` (base yaw up to ±0.8 rad). ``disturb``: a 6-12 N horizontal push on the gear for
+0.5-1.2 s, 0-0.5 s after first contact.
 """
 
 from __future__ import annotations

@@ -9,7 +9,8 @@ Success: plug inserted to full depth (plug tip within 0.8 mm of the slot floor, 
 
 Randomized: port position (±3 cm) and yaw (±30°), EE start offset (±4 cm, 4-7 cm above), small roll/pitch.
 Variants: ``default``; ``color`` (unseen colours); ``size`` (plug and slot ×1.25, same clearance);
-``rotation`` (port yaw up to ±50°).
+``rotation`` (port yaw up to ±50°). ``disturb``: a 4-8 N horizontal push on the plug for 0.5-1.5 s,
+0.1-0.8 s after first contact.
 """
 
 from __future__ import annotations

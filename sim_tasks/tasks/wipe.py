@@ -11,7 +11,8 @@ the images (per-world geom colours are applied just before each world is rendere
 
 Success: >= 90 % of the inked cells erased. Failures: ``released_early`` (the eraser was dropped), ``timeout``.
 Variants: ``default``; ``color`` (unseen ink/board colours); ``size`` (larger 10 × 8 ink grid, 1 cm cells);
-``rotation`` (board yaw up to ±0.9 rad).
+``rotation`` (board yaw up to ±0.9 rad). ``disturb``: the board's height steps by ±5-10 mm (ramped over
+0.2 s, kept to the end) 0.2-1.2 s after first contact; the erase rule reads the board's current height.
 """
 
 from __future__ import annotations
