@@ -11,7 +11,8 @@ Success: upright and stable — tilt within 80-100°, box speed < 2 cm/s and < 0
 after rising > 20°, or slid > 2.5 cm away from the lip), ``dropped`` (tipped over past 115°), ``timeout``.
 
 Randomized: lip/box position (±3 cm) and yaw (±0.3 rad), EE start pose. Variants: ``default``, ``color``,
-``size`` (box 12 × 8 × 4.8 cm, 170 g), ``rotation`` (yaw up to ±0.8 rad).
+``size`` (box 12 × 8 × 4.8 cm, 170 g), ``rotation`` (yaw up to ±0.8 rad). ``disturb``: a 3-6 N push on the
+box back toward the pusher (±0.5 rad) for 0.2-0.5 s, 0.1-0.8 s after first contact (> 1.5 N).
 """
 
 from __future__ import annotations
@@ -131,6 +132,9 @@ def privileged(xp, ids, view):
     }
 
 
+DISTURBANCE = core.Disturbance(kind="push", body="box", magnitude=(3.0, 6.0), delay=(0.1, 0.8), duration=(0.2, 0.5),
+                               heading=(np.pi - 0.5, np.pi + 0.5), frame="lip", contact_force=1.5)
+
 SPEC = core.TaskSpec(
     name="box",
     instruction="flip the box upright by pushing it",
@@ -144,4 +148,5 @@ SPEC = core.TaskSpec(
     variants=core.VARIANTS,
     params=params,
     privileged=privileged,
+    disturbance=DISTURBANCE,
 )

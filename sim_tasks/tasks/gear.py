@@ -16,7 +16,8 @@ failure mode), ``released_early`` (gripper opened before the gear is seated), ``
 
 Randomized per episode: base position (±3 cm) and yaw (±0.3 rad), EE start offset (±4 cm, 5-8 cm above), gear mesh
 phase (±30°), small roll/pitch. Variants: ``default``; ``color`` (unseen colours); ``size`` (gear teeth/neighbours
-scaled ×1.15 about the pillar: wider mesh spacing, same hole); ``rotation`` (base yaw up to ±0.8 rad).
+scaled ×1.15 about the pillar: wider mesh spacing, same hole); ``rotation`` (base yaw up to ±0.8 rad). ``disturb``: a 6-12 N horizontal push on the gear for
+0.5-1.2 s, 0-0.5 s after first contact.
 """
 
 from __future__ import annotations
@@ -176,6 +177,8 @@ def privileged(xp, ids, view):
     }
 
 
+DISTURBANCE = core.Disturbance(kind="push", body="gear", magnitude=(6.0, 12.0), delay=(0.0, 0.5), duration=(0.5, 1.2))
+
 SPEC = core.TaskSpec(
     name="gear",
     instruction="mesh the gear onto the central pillar",  # <= 46 bytes: fits the byte tokenizer (see tests)
@@ -187,4 +190,5 @@ SPEC = core.TaskSpec(
     evaluate=evaluate,
     variants=core.VARIANTS,
     privileged=privileged,
+    disturbance=DISTURBANCE,
 )

@@ -9,7 +9,8 @@ Success: plug inserted to full depth (plug tip within 0.8 mm of the slot floor, 
 
 Randomized: port position (±3 cm) and yaw (±30°), EE start offset (±4 cm, 4-7 cm above), small roll/pitch.
 Variants: ``default``; ``color`` (unseen colours); ``size`` (plug and slot ×1.25, same clearance);
-``rotation`` (port yaw up to ±50°).
+``rotation`` (port yaw up to ±50°). ``disturb``: a 4-8 N horizontal push on the plug for 0.5-1.5 s,
+0.1-0.8 s after first contact.
 """
 
 from __future__ import annotations
@@ -131,6 +132,8 @@ def privileged(xp, ids, view):
     }
 
 
+DISTURBANCE = core.Disturbance(kind="push", body="plug", magnitude=(4.0, 8.0), delay=(0.1, 0.8), duration=(0.5, 1.5))
+
 SPEC = core.TaskSpec(
     name="usb",
     instruction="insert the usb plug fully into the port",
@@ -142,4 +145,5 @@ SPEC = core.TaskSpec(
     evaluate=evaluate,
     variants=core.VARIANTS,
     privileged=privileged,
+    disturbance=DISTURBANCE,
 )
