@@ -15,6 +15,9 @@ $(BIN)/python:
 # constraints.txt pins the development / CI environment to the versions the suite last passed with.
 setup: $(BIN)/python
 	$(BIN)/pip install -c constraints.txt -e ".[test]"
+	# openpi-client (tests/test_serve.py drives the server with it) pins numpy<2, which its msgpack-numpy and
+	# websocket client do not need: installed without its dependencies, so the env keeps numpy 2.
+	$(BIN)/pip install --no-deps openpi-client==0.1.2
 
 # Re-resolve the newest versions pyproject.toml allows in a scratch venv and pin them (then `make test`, bring
 # constraints.txt's header up to date, commit both).
