@@ -1,4 +1,4 @@
-"""favla.models.adapter_kernel: the fused force-adapter update (interpreted on the CPU) equals XLA's ops."""
+"""favla.kernels.adapter_kernel: the fused force-adapter update (interpreted on the CPU) equals XLA's ops."""
 
 import dataclasses
 
@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from favla.models import adapter_kernel as ak
+from favla.kernels import adapter_kernel as ak
 from favla.models import config, force, model, testing
 from favla.models.config import GemmaConfig
 

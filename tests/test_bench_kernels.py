@@ -1,4 +1,4 @@
-"""``python -m favla.bench.kernels``: the denoise kernels' sweep against XLA's ops (interpreted on the CPU)."""
+"""``python -m favla.kernels.bench``: the denoise kernels' sweep against XLA's ops (interpreted on the CPU)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import json
 import jax.numpy as jnp
 import pytest
 
-from favla.bench import kernels as bk
+from favla.kernels import bench as bk
 
 
 def test_sweep_cli_times_attention_configs_and_checks_them_against_xla(tmp_path):

@@ -1,5 +1,5 @@
-"""favla.bench.persistent: the persistent chain kernel (interpreted, one program) equals XLA's chain, counts every
-barrier, lowers for CUDA at full size, refuses bad configs and shapes; bench.kernels' persistent sweep records it."""
+"""favla.kernels.persistent: the persistent chain kernel (interpreted, one program) equals XLA's chain, counts every
+barrier, lowers for CUDA at full size, refuses bad configs and shapes; kernels.bench's persistent sweep records it."""
 
 import json
 
@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from jax.extend import core as jcore
 
-from favla.bench import kernels as bk
-from favla.bench import persistent as P
+from favla.kernels import bench as bk
+from favla.kernels import persistent as P
 
 
 def _run(inp, spec):

@@ -1,4 +1,4 @@
-"""favla.models.cached_attention: the Pallas kernel (interpreted on the CPU) is the model's attention."""
+"""favla.kernels.cached_attention: the Pallas kernel (interpreted on the CPU) is the model's attention."""
 
 import dataclasses
 import gzip
@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from favla.models import cached_attention as ca
+from favla.kernels import cached_attention as ca
 from favla.models import config, model, testing
 from favla.models import transformer as tfm
 

@@ -1,4 +1,4 @@
-"""favla.models.expert_kernels: the action expert's weight products as Pallas kernels (interpreted on the CPU) equal
+"""favla.kernels.expert_kernels: the action expert's weight products as Pallas kernels (interpreted on the CPU) equal
 XLA's ops; at the full model's shapes they lower for CUDA; denoise with them gives the same actions."""
 
 import dataclasses
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from favla.models import config, model, testing
-from favla.models import expert_kernels as ek
+from favla.kernels import expert_kernels as ek
 from favla.models import transformer as tfm
 
 T = ek.Tile.parse

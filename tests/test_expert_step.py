@@ -1,4 +1,4 @@
-"""favla.models.expert_step: the action expert's later Euler step (every layer) as one persistent Pallas kernel,
+"""favla.kernels.expert_step: the action expert's later Euler step (every layer) as one persistent Pallas kernel,
 interpreted on the CPU, equals the layers as XLA runs them; denoise through it gives the same actions; at the full
 model's shapes it lowers for CUDA as one launch; bad specs and shapes are refused, naming the field."""
 
@@ -11,9 +11,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from favla.bench import kernels as bench_kernels
-from favla.bench import step_kernel
-from favla.models import config, expert_step, model, testing, transformer
+from favla.kernels import bench as bench_kernels
+from favla.kernels import step_kernel
+from favla.models import config, model, testing, transformer
+from favla.kernels import expert_step
 
 K = expert_step.StepKernel.parse
 # the smallest shapes the kernel takes: half a head (16) = block_n, heads x force tokens = 16

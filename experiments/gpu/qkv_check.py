@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from favla.models import expert_kernels as ek
+from favla.kernels import expert_kernels as ek
 
 r = np.random.default_rng(0)
 b, t, d, n, kv, h = 1, 32, 1024, 8, 1, 256

@@ -37,7 +37,8 @@ import numpy as np
 from favla.bench import REPO, device_memory_stat, git_commit, merge_records, quantile, xla_flags
 from favla.io import write_bytes_atomic
 from favla.models import config as mcfg
-from favla.models import expert_step, model, packing
+from favla.models import model, packing
+from favla.kernels import expert_step
 from favla.models.testing import make_obs
 from favla.xla_options import DEFAULT_PRESET, PRESETS, preset_arg
 from favla.xla_options import compiler_options as xla_compiler_options
@@ -232,8 +233,8 @@ def parse_args(argv: list[str] | None = None) -> tuple[argparse.Namespace, list[
                              "several joined by '+' (prefill_no_graphs+pdl)")
     parser.add_argument("--suffix-attention", nargs="+", default=[_suffix_attention("xla")], type=_suffix_attention,
                         help="denoise variants, each timed at every preset and batch size: the attention over the KV "
-                             "cache as xla, pallas or pallas:SPLITS (favla.models.cached_attention), optionally "
-                             "+adapter (the force adapter as favla.models.adapter_kernel), e.g. xla pallas:4 "
+                             "cache as xla, pallas or pallas:SPLITS (favla.kernels.cached_attention), optionally "
+                             "+adapter (the force adapter as favla.kernels.adapter_kernel), e.g. xla pallas:4 "
                              "pallas:4+adapter; variants after the first also record their actions' largest "
                              "difference from the first's")
     parser.add_argument("--variants", nargs="+", default=None, type=_variant, metavar="PRESET/ATTENTION",
@@ -243,7 +244,7 @@ def parse_args(argv: list[str] | None = None) -> tuple[argparse.Namespace, list[
                              "for that variant alone (default/xla@suffix_key_multiple=1); the first pair is the "
                              "reference for actions")
     parser.add_argument("--model-overrides", nargs="*", default=(),
-                        help="ModelConfig fields as key=value, e.g. the kernels' tuning from favla.bench.kernels "
+                        help="ModelConfig fields as key=value, e.g. the kernels' tuning from favla.kernels.bench "
                              "(suffix_attention_block_k=32 adapter_block_d=64)")
     parser.add_argument("--profile", action="store_true",
                         help="also record a kernel summary of prefill and denoise (favla.bench.profile)")

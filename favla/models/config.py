@@ -127,10 +127,10 @@ class ModelConfig:
     # after it (exact up to rounding; False recomputes them at every step, as training's layout does).
     cache_context_tokens: bool = True
     # denoise: attention of the action tokens over the prefix KV cache as XLA's ops ("xla") or one Pallas kernel
-    # per layer-step ("pallas", favla.models.cached_attention; interpreted off CUDA), with its key splits.
+    # per layer-step ("pallas", favla.kernels.cached_attention; interpreted off CUDA), with its key splits.
     suffix_attention: str = "xla"
     suffix_attention_splits: int = 1
-    # the kernel's keys per block and Triton warps (`python -m favla.bench.kernels` sweeps them on a GPU)
+    # the kernel's keys per block and Triton warps (`python -m favla.kernels.bench` sweeps them on a GPU)
     suffix_attention_block_k: int = 64
     suffix_attention_warps: int = 4
     suffix_attention_heads: int = 1  # query heads of one kv group per program
@@ -146,14 +146,14 @@ class ModelConfig:
     # gpu_2026-12-21_s27_call8). Masked tokens change no output; training's sequence is left as it is.
     prefill_token_multiple: int = 8
     # denoise: the force adapter's update (query norm, both folded products, softmax, residual add) as XLA's ops or
-    # one Pallas kernel per layer-step ("pallas", favla.models.adapter_kernel), where every expert layer is adapted;
+    # one Pallas kernel per layer-step ("pallas", favla.kernels.adapter_kernel), where every expert layer is adapted;
     # its output columns per program and Triton warps.
     adapter_impl: str = "xla"
     adapter_block_d: int = 128
     adapter_warps: int = 4
     # denoise, after the first Euler step: the action expert's four weight products per layer (RMSNorm + Q/K/V +
     # RoPE, attention output + residual, RMSNorm + GeGLU, down projection + residual) as XLA's ops or as one
-    # Pallas kernel each ("pallas", favla.models.expert_kernels; needs the fused inference layout), with each
+    # Pallas kernel each ("pallas", favla.kernels.expert_kernels; needs the fused inference layout), with each
     # product's tile "BM:BN:BK:SPLIT:WARPS:STAGES" ("" = expert_kernels.DEFAULT_TILES, "xla" = that product stays
     # XLA's ops). Off by default: on an H200 at favla_full, batch 1, the kernels take denoise 10.63 -> 10.97 ms (qkv,
     # out, down) and 10.89 -> 10.86 (out, down); session 28, experiments/results/gpu_full.md.
@@ -164,7 +164,7 @@ class ModelConfig:
     expert_down_tile: str = ""
     # denoise, every Euler step: every action-expert layer (norms, Q/K/V + RoPE, the attention over the cached
     # keys, output, force adapter, GeGLU, down) as XLA's ops or as ONE persistent Pallas kernel per Euler step
-    # ("pallas", favla.models.expert_step: resident programs meeting at grid barriers between the phases; needs
+    # ("pallas", favla.kernels.expert_step: resident programs meeting at grid barriers between the phases; needs
     # prepared params), with its blocks "BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS[:SPLITK[:NK[:QBN]]]" ("" =
     # StepKernel's field defaults). The default blocks are session 32's fastest at full size (H200: one later Euler
     # step 989-990 us against XLA's layers at 924-1000 us; denoise 12.35 against 11.88 ms, so "xla" stays).
@@ -238,7 +238,7 @@ class ModelConfig:
     @property
     def expert_tiles(self) -> dict:
         """Each expert product's ``expert_kernels.Tile`` (``expert_<kind>_tile``, or the module's default)."""
-        from favla.models import expert_kernels
+        from favla.kernels import expert_kernels
 
         tiles = {}
         for kind in expert_kernels.KINDS:
@@ -252,7 +252,7 @@ class ModelConfig:
     @property
     def expert_step_kernel_spec(self):
         """``expert_step_kernel`` as an ``expert_step.StepKernel``."""
-        from favla.models import expert_step
+        from favla.kernels import expert_step
 
         try:
             return expert_step.StepKernel.parse(self.expert_step_kernel)

@@ -96,7 +96,7 @@ from jaxtyping import Array, Bool, Float
 
 from favla import types
 from favla.models import force as force_mod
-from favla.models import adapter_kernel, cached_attention, expert_step, heads, init, lora, packing, vision
+from favla.models import heads, init, lora, packing, vision
 from favla.models import transformer as tfm
 from favla.models.config import ModelConfig
 from favla.types import Batch, InputError, Observation, PyTree
@@ -281,6 +281,8 @@ def prepare_inference_params(params: PyTree, cfg: ModelConfig, *, fuse: bool = T
     if cfg.use_force_adapter and len(cfg.adapter_layer_indices) == cfg.expert.depth:
         out["force_adapter"] = split(out["force_adapter"], cfg.expert.depth, force_mod.fuse_adapter_layer)
     if fuse and cfg.expert_step == "pallas":
+        from favla.kernels import expert_step
+
         kern = cfg.expert_step_kernel_spec
         lay = expert_step.layout(kern)
         out["expert_step"] = {lay: expert_step.stack_weights(out["expert"]["layers"], lay)}
@@ -514,6 +516,9 @@ def _adapter_hook(params: PyTree, cfg: ModelConfig, force_tokens: Array | None, 
 
     e = cfg.expert
 
+    if cfg.adapter_impl == "pallas":  # opt-in kernel (favla.kernels)
+        from favla.kernels import adapter_kernel
+
     def hook(xs_l, x):
         p_l, g, pre_l = xs_l
         if (cfg.adapter_impl == "pallas" and pre_l is not None and g is None and x.shape[1] == h
@@ -583,82 +588,9 @@ def _with_context_cached(cache: PrefixCache, ctx: _SuffixContext, kv: tuple[Arra
     k = jnp.concatenate([cache.k, kv[0][:, :, :n].astype(cache.k.dtype)], axis=2)
     v = jnp.concatenate([cache.v, kv[1][:, :, :n].astype(cache.v.dtype)], axis=2)
     mask = jnp.concatenate([cache.prefix_mask, jnp.ones((cache.prefix_mask.shape[0], n), bool)], axis=1)
-    k, v, mask = cached_attention.pad_cache(k, v, mask, length=context_keys_padded(cfg, k.shape[2]))
+    k, v, mask = tfm.pad_cache(k, v, mask, length=context_keys_padded(cfg, k.shape[2]))
     ctx = ctx.replace(tokens=ctx.tokens[:, :0], ar=())
     return cache.replace(k=k, v=v, prefix_mask=mask), ctx
-
-
-def _step_kernel_weights(params, cfg: ModelConfig, ctx: _SuffixContext) -> dict | None:
-    """What the persistent step kernel (``cfg.expert_step = "pallas"``) reads at every Euler step of one
-    ``denoise`` call: the stacked weights (``prepare_inference_params``'s, else stacked here) and the force
-    adapter's operands; None where the kernel is off or the params are not prepared (XLA's layers run)."""
-    layers = params["expert"]["layers"]
-    if cfg.expert_step != "pallas" or not isinstance(layers, list) or "qkv" not in layers[0]["attn"]:
-        return None
-    lay = expert_step.layout(cfg.expert_step_kernel_spec)
-    weights = params.get("expert_step", {}).get(lay)
-    if weights is None:  # params prepared for another config: stacked at every call (a copy of the weights)
-        weights = expert_step.stack_weights(layers, lay)
-    ops = {"weights": weights, "qk": None, "vo": None}
-    if cfg.use_force_adapter:
-        p, gate, pre = ctx.adapter_pre
-        per_layer = (lambda tree: tree) if isinstance(p, list) else (
-            lambda tree: [jax.tree.map(lambda a, l=l: a[l], tree) for l in range(cfg.expert.depth)])
-        scales = [lp["query_norm"]["scale"] for lp in per_layer(p)]
-        ops["qk"], ops["vo"] = expert_step.adapter_operands(scales, per_layer(pre), gate)
-    return ops
-
-
-def _step_kernel_rows(cfg: ModelConfig, ctx: _SuffixContext) -> int:
-    """The suffix's tokens (context tokens, if not cached yet, and the H action tokens) padded to a power of two:
-    the kernel's row blocks (33 -> 64 at the first Euler step; the weights stream the same for either)."""
-    n = ctx.tokens.shape[1] + cfg.action_horizon
-    return 1 << (n - 1).bit_length()
-
-
-def _step_kernel_fits(cfg: ModelConfig, cache: PrefixCache, ctx: _SuffixContext) -> bool:
-    e, kern = cfg.expert, cfg.expert_step_kernel_spec
-    keys = -(-cache.k.shape[2] // kern.attn_block_k) * kern.attn_block_k  # _velocity_step_kernel pads to this
-    return expert_step.supported(cache.prefix_mask.shape[0], _step_kernel_rows(cfg, ctx), e.width, e.mlp_dim,
-                                 e.num_heads, e.num_kv_heads, e.head_dim, keys,
-                                 cfg.force.num_tokens if cfg.use_force_adapter else 0, kern)
-
-
-def _step_kernel_rows_context(cfg: ModelConfig, cache: PrefixCache, ctx: _SuffixContext) -> dict:
-    """What the kernel reads besides the weights at one cache (the first Euler step's, or the later steps'), made
-    once per call: the cached keys padded to the kernel's key block (a no-op for the later steps, whose cache
-    ``context_keys_padded`` aligns), their mask bias, the suffix's RoPE tables and own-key bias (as
-    ``_velocity_cached`` builds the mask and positions), its rows padded to :func:`_step_kernel_rows` (masked tokens
-    that nothing sees), and the adapter's rows (the action tokens)."""
-    e, h = cfg.expert, cfg.action_horizon
-    b = cache.prefix_mask.shape[0]
-    smask, sar = _suffix_masks(ctx, b, h)
-    ts = smask.shape[1]
-    pad = _step_kernel_rows(cfg, ctx) - ts
-    k, v, prefix_mask = cached_attention.pad_cache(cache.k, cache.v, cache.prefix_mask,
-                                                   block_k=cfg.expert_step_kernel_spec.attn_block_k)
-    positions = jnp.sum(cache.prefix_mask, axis=-1, dtype=jnp.int32)[:, None] + jnp.cumsum(smask, axis=1) - 1
-    rad = tfm.rope_radians(jnp.pad(positions, ((0, 0), (0, pad))), e.head_dim).reshape(-1, e.head_dim // 2)
-    own = tfm.make_attn_mask(jnp.pad(smask, ((0, 0), (0, pad))), jnp.pad(sar, (0, pad)))
-    rows = jnp.arange(ts + pad)
-    return {"k": k, "v": v, "key_bias": cached_attention.mask_to_bias(prefix_mask[:, None])[:, 0],
-            "new_bias": cached_attention.mask_to_bias(own), "cos": jnp.cos(rad), "sin": jnp.sin(rad), "pad": pad,
-            "adapter_rows": jnp.broadcast_to((rows >= ts - h) & (rows < ts), (b, ts + pad)).astype(jnp.float32)}
-
-
-def _velocity_step_kernel(params, cfg: ModelConfig, cache: PrefixCache, ctx: _SuffixContext, ops: dict, rc: dict,
-                          x_t, t, *, with_kv: bool = False):
-    """``_velocity_cached`` with every expert layer in the persistent kernel (``rc``:
-    :func:`_step_kernel_rows_context`)."""
-    x, _, _ = embed_suffix(params, cfg, ctx, x_t, t)
-    ts = x.shape[1]
-    out = expert_step.expert_step(
-        jnp.pad(x, ((0, 0), (0, rc["pad"]), (0, 0))), ops["weights"], rc["k"], rc["v"], rc["key_bias"], rc["cos"],
-        rc["sin"], ops["qk"], ops["vo"], num_heads=cfg.expert.num_heads, new_bias=rc["new_bias"],
-        adapter_rows=rc["adapter_rows"], kernel=cfg.expert_step_kernel_spec, with_kv=with_kv)
-    y = tfm.rms_norm(out[0][:, :ts], params["expert"]["final_norm"]["scale"])
-    v = _action_out(params, cfg, y, cache.forcevla)
-    return (v, (out[2][:, :, :ts], out[3][:, :, :ts])) if with_kv else v
 
 
 def full_forward(
@@ -741,6 +673,8 @@ def context_keys_padded(cfg: ModelConfig, cached: int) -> int:
     attention GEMMs then need no padding of their own), rounded up to the step kernel's key block where
     ``cfg.expert_step = "pallas"``."""
     bk = cfg.suffix_attention_block_k
+    if cfg.suffix_attention == "pallas":
+        from favla.kernels import cached_attention
     if cfg.suffix_attention == "pallas" and cached_attention.supported(cfg.action_horizon, cfg.expert.head_dim, bk,
                                                                        bk):
         return -(-cached // bk) * bk
@@ -784,12 +718,16 @@ def denoise(
     ctx = _suffix_context(params, cfg, obs)
     if cfg.use_force_adapter:  # the force tokens are fixed for the call: fold them into the adapter once
         ctx = ctx.replace(adapter_pre=_adapter_precompute(params, cfg, ctx.force_tokens))
-    ops = _step_kernel_weights(params, cfg, ctx)
+    ops = None
+    if cfg.expert_step == "pallas":  # opt-in: every expert layer of an Euler step as one kernel (favla.kernels)
+        from favla.kernels import step_dispatch
+
+        ops = step_dispatch.weights(params, cfg, ctx)
 
     def velocity(cache, ctx):  # v(x, t, with_kv=) at this cache: the step kernel where it fits, else XLA's layers
-        if ops is not None and _step_kernel_fits(cfg, cache, ctx):
-            rc = _step_kernel_rows_context(cfg, cache, ctx)
-            return functools.partial(_velocity_step_kernel, params, cfg, cache, ctx, ops, rc)
+        if ops is not None and step_dispatch.fits(cfg, cache, ctx):
+            rc = step_dispatch.rows_context(cfg, cache, ctx)
+            return functools.partial(step_dispatch.velocity, params, cfg, cache, ctx, ops, rc)
         return functools.partial(_velocity_cached, params, cfg, cache, ctx)
 
     first = 0

@@ -35,10 +35,12 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-from favla.models import cached_attention, expert_kernels, init, lora
+from favla.models import init, lora
 from favla.models.config import KERNEL_IMPLS, GemmaConfig
 
-BIG_NEG = cached_attention.BIG_NEG  # the large negative logit openpi/big_vision use for masked positions
+BIG_NEG = -2.3819763e38
+"""The masked-logit value of every attention path (openpi / big_vision's): finite, so a fully masked block gives
+exp(0) = 1 in an online softmax, never NaN."""
 
 
 # ----------------------------------------------------------------------------------------------------------- pieces
@@ -75,6 +77,27 @@ def make_attn_mask(input_mask: Bool[Array, "b s"], ar_mask: Bool[Array, "b s"] |
     attn = cumsum[:, None, :] <= cumsum[:, :, None]
     valid = input_mask[:, None, :] & input_mask[:, :, None]
     return attn & valid
+
+
+def pad_cache(k: Array, v: Array, valid: Bool[Array, "b s"], block_k: int = 64, axis: int = 2,
+              length: int | None = None):
+    """Zero keys/values and ``False`` validity appended along ``axis`` (the sequence axis of the stacked cache
+    ``[depth, b, s, kv, h]``) up to a multiple of ``block_k``, or up to ``length`` keys when given; masked keys
+    change no output."""
+    s = k.shape[axis]
+    extra = -s % block_k if length is None else length - s
+    if extra < 0:
+        raise ValueError(f"pad_cache: length={length} is shorter than the {s} cached keys")
+    if not extra:
+        return k, v, valid
+    widths = [(0, 0)] * k.ndim
+    widths[axis] = (0, extra)
+    return jnp.pad(k, widths), jnp.pad(v, widths), jnp.pad(valid, ((0, 0), (0, extra)))
+
+
+def mask_to_bias(mask: Bool[Array, "b t s"]) -> Float[Array, "b t s"]:
+    """Additive float32 logit bias of a boolean attention mask (computed once per call, shared by every layer)."""
+    return jnp.where(mask, 0.0, BIG_NEG).astype(jnp.float32)
 
 
 def attention(
@@ -274,7 +297,7 @@ def forward(
     attn_impl: str = "xla",
     attn_kernel: Mapping[str, int] | None = None,
     joint_attention: str = "xla",
-    expert_tiles: Mapping[str, expert_kernels.Tile] | None = None,
+    expert_tiles: Mapping[str, Any] | None = None,
 ) -> tuple[list[Array | None], tuple[Array, Array], Array | None]:
     """Run the shared-attention decoder over the tokens of the experts that are present.
 
@@ -298,7 +321,7 @@ def forward(
         ``num_warps``, ``num_stages``; its defaults where absent).
       joint_attention: :func:`attention`'s ``impl`` for the calls without ``kv_cache`` (prefill, training):
         ``"xla"``, ``"cudnn"`` or ``"auto"``.
-      expert_tiles: each product's :class:`expert_kernels.Tile` (``expert_kernels.KINDS``) to run a layer's four
+      expert_tiles: each product's :class:`favla.kernels.expert_kernels.Tile` (``expert_kernels.KINDS``) to run a layer's four
         weight products as :mod:`expert_kernels` kernels: taken where one expert runs against ``kv_cache`` with the
         fused per-layer layout (``fuse_layer``) and every product divides into its tile, else XLA's ops. Same math.
 
@@ -315,13 +338,15 @@ def forward(
     layer_params = tuple(experts[i]["layers"] for i in present)
     unrolled = isinstance(layer_params[0], list)
     attn_kernel = dict(attn_kernel or {})
+    if attn_impl == "pallas" or expert_tiles is not None:  # opt-in kernels (favla.kernels), imported on use
+        from favla.kernels import cached_attention, expert_kernels
     kernel = (attn_impl == "pallas" and unrolled and kv_cache is not None
               and cached_attention.supported(sum(lens), head_dim, kv_cache[0].shape[2],
                                              attn_kernel.get("block_k", cached_attention.BLOCK_K)))
     if kernel:  # one bias for all layers; the kernel reads each layer's cache slice in place
         s_cache = kv_cache[0].shape[2]
-        bias_cache = cached_attention.mask_to_bias(mask[..., :s_cache])
-        bias_new = cached_attention.mask_to_bias(mask[..., s_cache:])
+        bias_cache = mask_to_bias(mask[..., :s_cache])
+        bias_new = mask_to_bias(mask[..., s_cache:])
 
     tiles = None
     if (expert_tiles is not None and unrolled and kv_cache is not None and len(present) == 1

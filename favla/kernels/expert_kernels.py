@@ -23,7 +23,7 @@ qkv / out / down as kernels). ``ModelConfig.expert_matmul`` therefore defaults t
 Math: what ``transformer.forward``'s layer gives with the fused inference layout (``transformer.fuse_layer``), with
 the same roundings (the normed rows and every product's output in ``x``'s dtype, products accumulated in float32),
 up to the order of the float32 sums. As in :mod:`cached_attention`, each kernel is Triton when lowered for CUDA and
-Pallas' interpreter elsewhere (:mod:`pallas_common`). Block sizes: :class:`Tile`, swept by ``favla.bench.kernels``.
+Pallas' interpreter elsewhere (:mod:`pallas_common`). Block sizes: :class:`Tile`, swept by ``favla.kernels.bench``.
 """
 
 from __future__ import annotations
@@ -39,8 +39,8 @@ import numpy as np
 from jax.experimental import pallas as pl
 from jaxtyping import Array, Float
 
-from favla.models.pallas_common import SQUEEZED as _SQ
-from favla.models.pallas_common import pallas_run, pow2
+from favla.kernels.pallas_common import SQUEEZED as _SQ
+from favla.kernels.pallas_common import pallas_run, pow2
 
 KINDS = ("qkv", "out", "gate", "down")
 """The four products of an expert layer, in the order they run."""

@@ -28,39 +28,16 @@ import jax.numpy as jnp
 from jax.experimental import pallas as pl
 from jaxtyping import Array, Bool, Float
 
-from favla.models.pallas_common import SQUEEZED as _SQ
-from favla.models.pallas_common import pallas_run, pow2
+from favla.kernels.pallas_common import SQUEEZED as _SQ
+from favla.kernels.pallas_common import pallas_run, pow2
+from favla.models.transformer import BIG_NEG, mask_to_bias, pad_cache  # noqa: F401 -- this module's API too
 
-BIG_NEG = -2.3819763e38
-"""The masked-logit value of every attention path (openpi / big_vision's; ``transformer.BIG_NEG`` is this one):
-finite, so a fully masked block gives exp(0) = 1 in the online softmax, never NaN."""
 BLOCK_K = 64
 """Keys per inner step: [32, 256] x [256, 64] logits and a [64, 256] value block per iteration."""
 
 def supported(t: int, head_dim: int, cache_len: int, block_k: int = BLOCK_K) -> bool:
     """Whether the kernel takes these shapes (else the caller uses XLA's attention)."""
     return pow2(t) and pow2(head_dim) and pow2(block_k) and cache_len % block_k == 0 and cache_len > 0
-
-
-def pad_cache(k: Array, v: Array, valid: Bool[Array, "b s"], block_k: int = BLOCK_K, axis: int = 2,
-              length: int | None = None):
-    """Zero keys/values and ``False`` validity appended along ``axis`` (the sequence axis of the stacked cache
-    ``[depth, b, s, kv, h]``) up to a multiple of ``block_k``, or up to ``length`` keys when given; masked keys
-    change no output."""
-    s = k.shape[axis]
-    extra = -s % block_k if length is None else length - s
-    if extra < 0:
-        raise ValueError(f"pad_cache: length={length} is shorter than the {s} cached keys")
-    if not extra:
-        return k, v, valid
-    widths = [(0, 0)] * k.ndim
-    widths[axis] = (0, extra)
-    return jnp.pad(k, widths), jnp.pad(v, widths), jnp.pad(valid, ((0, 0), (0, extra)))
-
-
-def mask_to_bias(mask: Bool[Array, "b t s"]) -> Float[Array, "b t s"]:
-    """Additive float32 logit bias of a boolean attention mask (computed once per call, shared by every layer)."""
-    return jnp.where(mask, 0.0, BIG_NEG).astype(jnp.float32)
 
 
 def _kernel(q_ref, kc_ref, vc_ref, kn_ref, vn_ref, bc_ref, bn_ref, *out_refs, block_k: int, chunks: int,
@@ -142,7 +119,7 @@ def cached_attention(
     with a small XLA reduction; 1 keeps it one kernel. Grouped-query heads (``n`` a multiple of ``kv``) share
     their group's keys; ``heads_per_program`` > 1 runs that many heads of one group in one program, so each key
     block is loaded once for all of them and the products have ``t x heads`` rows. ``num_warps`` /
-    ``num_stages``: Triton's (``favla.bench.kernels`` sweeps them).
+    ``num_stages``: Triton's (``favla.kernels.bench`` sweeps them).
     """
     b, t, n, h = q.shape
     depth, _, s, kvh, _ = k_cache.shape

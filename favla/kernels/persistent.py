@@ -3,12 +3,12 @@ persistent Pallas (Triton) kernel, its programs meeting at a grid-wide barrier b
 
 Why: ``denoise`` at batch 1 streams ~33 MB of weights per layer-step; XLA runs a layer-step as ~21 kernels of 1.5-10
 us each (3828 per call, 10.3 ms GPU busy on an H200, session 28), while the weight-streaming floor is ~13 us per
-layer-step on an H100. Per-product kernels did not help (session 28: ``favla.models.expert_kernels``). Reaching the
+layer-step on an H100. Per-product kernels did not help (session 28: ``favla.kernels.expert_kernels``). Reaching the
 issue's 4 ms needs fewer launches: one kernel whose programs stay resident, stream each product's weight tiles and
 wait for each other between products. This module measures whether that pays before it is built into the model:
 
 - the chain: per layer ``qkv = x @ Wqkv``; ``x += qkv[:, :A] @ Wo`` (the attention output replaced by the first
-  ``A`` columns, as ``bench.kernels``' layer sweep replaces it by the queries); ``h = gelu_tanh(x @ Wg) * (x @ Wu)``;
+  ``A`` columns, as ``kernels.bench``' layer sweep replaces it by the queries); ``h = gelu_tanh(x @ Wg) * (x @ Wu)``;
   ``x += h @ Wd``; with the full model's shapes, distinct weights per layer (so they stream from HBM), no norms,
   no RoPE, no adapter;
 - :func:`persistent_chain`: one launch of ``programs`` programs (at most one wave, so every program is resident:
@@ -38,8 +38,8 @@ import jax.numpy as jnp
 from jax.experimental import pallas as pl
 from jaxtyping import Array, Float
 
-from favla.models.expert_kernels import _gelu_tanh, _round
-from favla.models.pallas_common import grid_barrier, pow2, triton_params
+from favla.kernels.expert_kernels import _gelu_tanh, _round
+from favla.kernels.pallas_common import grid_barrier, pow2, triton_params
 
 MODES = ("full", "full_atomic", "no_barrier", "barriers", "barriers_atomic")
 
@@ -205,7 +205,7 @@ def chain_inputs(m: int, d: int, q: int, a: int, f: int, depth: int, dtype, seed
 
 
 def chain_variants(inp: dict[str, Any], configs, interpret: bool | None) -> dict[str, tuple]:
-    """name -> (run(x, args) -> x, config dict, args) for ``bench.kernels.sweep``: XLA's chain, then the persistent
+    """name -> (run(x, args) -> x, config dict, args) for ``kernels.bench.sweep``: XLA's chain, then the persistent
     kernel at each config (its barrier counters are checked by :func:`check_counters`)."""
     out = {"xla": (lambda x, a: xla_chain(x, a["layers"]), {}, {"layers": inp["layers"]})}
     for c in configs:

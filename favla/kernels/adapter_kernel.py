@@ -21,8 +21,8 @@ import jax.numpy as jnp
 from jax.experimental import pallas as pl
 from jaxtyping import Array, Float
 
-from favla.models.pallas_common import SQUEEZED as _SQ
-from favla.models.pallas_common import pallas_run, pow2
+from favla.kernels.pallas_common import SQUEEZED as _SQ
+from favla.kernels.pallas_common import pallas_run, pow2
 
 BLOCK_D = 128
 """Output columns per program (8 programs per batch row at the expert's width 1024)."""

@@ -1,5 +1,5 @@
-"""``favla.bench.kernels --kernels step``'s operands and variants: one later Euler step of the action expert (every
-layer) as :mod:`favla.models.expert_step`'s persistent kernel against the layers as ``denoise`` runs them with XLA's
+"""``favla.kernels.bench --kernels step``'s operands and variants: one later Euler step of the action expert (every
+layer) as :mod:`favla.kernels.expert_step`'s persistent kernel against the layers as ``denoise`` runs them with XLA's
 ops (``transformer.forward`` on the fused per-layer weights, the force adapter from its folded projections, the
 attention over the cached keys), at a config's full shapes with random weights (norm gains and the adapter's
 output projection non-zero, so every phase's math shows in the comparison)."""
@@ -12,7 +12,9 @@ from typing import Any, Sequence
 import jax
 import jax.numpy as jnp
 
-from favla.models import cached_attention, expert_step, model
+from favla.models import model
+
+from favla.kernels import cached_attention, expert_step
 from favla.models import config as mcfg
 from favla.models import force as force_mod
 from favla.models import transformer as tfm
@@ -20,7 +22,7 @@ from favla.models import transformer as tfm
 
 def step_inputs(s: dict[str, int], cfg: mcfg.ModelConfig, dtype, kernels=(expert_step.StepKernel(),),
                 seed: int = 0) -> dict[str, Any]:
-    """Random operands at ``s``'s shapes (``bench.kernels._shapes``) for ``kernels``: the weights stacked in each
+    """Random operands at ``s``'s shapes (``kernels.bench._shapes``) for ``kernels``: the weights stacked in each
     layout they name; the later steps' cache is the prefix cache plus the state token, padded as ``denoise`` pads
     it and to every kernel's key block (masked keys), its last 3% of prefix keys masked."""
     e = cfg.expert
@@ -90,7 +92,7 @@ def kernel_step(x, a, cfg: mcfg.ModelConfig, kernel: expert_step.StepKernel, int
 
 def step_variants(inp: dict[str, Any], cfg: mcfg.ModelConfig, kernels, interpret: bool | None,
                   skips: Sequence[tuple[str, ...]] = ()) -> dict[str, tuple]:
-    """name -> (run(x, args) -> output, config dict, args) for ``bench.kernels.sweep``: XLA's layers, then the
+    """name -> (run(x, args) -> output, config dict, args) for ``kernels.bench.sweep``: XLA's layers, then the
     kernel at each :class:`expert_step.StepKernel`, and at each with each of ``skips``' phase sets left out
     (``"step CONFIG -attn+merge"``; their outputs are meaningless, their config dicts carry ``skip``)."""
     args = {k: v for k, v in inp.items() if k != "x"}

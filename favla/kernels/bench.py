@@ -1,7 +1,7 @@
 """Kernel sweep (not a test): the ``denoise`` Pallas kernels alone, against XLA's ops, at a config's real shapes.
 
-    python -m favla.bench.kernels --config favla_full --dtype bfloat16
-    python -m favla.bench.kernels --config favla_full --dtype bfloat16 --attention 64:3:4:2 32:6:8:2 --adapter 64:128:4:2
+    python -m favla.kernels.bench --config favla_full --dtype bfloat16
+    python -m favla.kernels.bench --config favla_full --dtype bfloat16 --attention 64:3:4:2 32:6:8:2 --adapter 64:128:4:2
 
 Why: a ``denoise`` compile at full size takes ~40 s on an H100 host, one kernel compiles in about a second. So the
 kernels' block sizes, key splits and Triton warps/stages are chosen here, in one short device call, and only the
@@ -13,26 +13,26 @@ input, as consecutive layer-steps are), so the time per call includes the launch
 inside XLA's command buffers; it is the wall time of the program over ``--repeat``, median over ``--runs``.
 
 - attention: the action tokens' attention over one layer's slice of the stacked KV cache plus the new tokens'
-  keys (:mod:`favla.models.cached_attention`) against XLA's concatenation + :func:`transformer.attention`;
+  keys (:mod:`favla.kernels.cached_attention`) against XLA's concatenation + :func:`transformer.attention`;
   configs ``BLOCK_K:SPLITS:WARPS:STAGES[:HEADS]`` (splits are rounded down to a divisor of the key blocks; HEADS
   query heads of one kv group per program).
-- adapter: the force adapter's residual update (:mod:`favla.models.adapter_kernel`) against XLA's
+- adapter: the force adapter's residual update (:mod:`favla.kernels.adapter_kernel`) against XLA's
   ``x + adapter_apply_precomputed``; configs ``BLOCK_D:CHUNK:WARPS:STAGES``.
 
-- products: each of the action expert's four weight products (:mod:`favla.models.expert_kernels`) alone, over
+- products: each of the action expert's four weight products (:mod:`favla.kernels.expert_kernels`) alone, over
   ``depth`` distinct weights, against XLA's ops; configs ``KIND=BM:BN:BK:SPLIT:WARPS:STAGES``.
 - layer: the four products of every layer in a row (the attention replaced by the queries, no adapter), configs
   ``QKV/OUT/GATE/DOWN`` tiles.
 - persistent: the same four products over every layer (no norms, no RoPE) as one persistent kernel with grid-wide
-  barriers (:mod:`favla.bench.persistent`) against XLA's ops; configs ``BN:BK:WARPS:STAGES:PROGRAMS[:MODE]``. Each
+  barriers (:mod:`favla.kernels.persistent`) against XLA's ops; configs ``BN:BK:WARPS:STAGES:PROGRAMS[:MODE]``. Each
   config's barrier counters are checked first (arrivals and timeouts); one whose barrier failed is not timed.
 - step: one later Euler step of the action expert, every layer with norms, RoPE, the attention over the cached
-  keys and the force adapter, as :mod:`favla.models.expert_step`'s persistent kernel against the layers in XLA's
-  ops (:mod:`favla.bench.step_kernel`); configs ``BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS[:SPLITK[:NK[:QBN]]]``, counters
+  keys and the force adapter, as :mod:`favla.kernels.expert_step`'s persistent kernel against the layers in XLA's
+  ops (:mod:`favla.kernels.step_kernel`); configs ``BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS[:SPLITK[:NK[:QBN]]]``, counters
   checked as for persistent; times per Euler step. ``--step-skip attn+merge ...`` also times each config with those
   phases' tiles left out (barriers kept): a phase's cost by difference (those rows' outputs are meaningless).
 
-    python -m favla.bench.kernels --kernels products layer --profile --check-interpreter
+    python -m favla.kernels.bench --kernels products layer --profile --check-interpreter
 
 ``--profile`` adds each variant's GPU busy time per layer (what the products' best tiles are picked by: their wall
 time is mostly host dispatch), ``--check-interpreter`` each product kernel's difference from itself in Pallas'
@@ -59,10 +59,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from favla.bench import REPO, git_commit
-from favla.bench import persistent, step_kernel
+from favla.kernels import persistent
+from favla.kernels import step_kernel
 from favla.bench.model import time_fn
 from favla.io import write_text_atomic
-from favla.models import adapter_kernel, cached_attention, expert_kernels, expert_step
+from favla.kernels import adapter_kernel, cached_attention, expert_kernels, expert_step
 from favla.models import config as mcfg
 from favla.models import force as force_mod
 from favla.models import model
@@ -252,7 +253,7 @@ def layer_inputs(s: dict[str, int], cfg: mcfg.ModelConfig, dtype, seed: int = 0)
 def layer_variants(inp: dict[str, Any], cfg: mcfg.ModelConfig, configs, interpret: bool | None):
     """name -> (run(x, args) -> x after every layer, config dict, args): the expert's four weight products per layer
     (the attention output replaced by the RoPE'd queries, no adapter) as XLA's ops, and as
-    :mod:`favla.models.expert_kernels` at each config (a ``{kind: Tile}``)."""
+    :mod:`favla.kernels.expert_kernels` at each config (a ``{kind: Tile}``)."""
     e = cfg.expert
     n, kv, h = e.num_heads, e.num_kv_heads, e.head_dim
 
@@ -584,7 +585,7 @@ def best_overrides(records: list[dict[str, Any]], tol: float = 0.05) -> dict[str
 
 
 def markdown(records: list[dict[str, Any]], meta: dict[str, Any]) -> str:
-    lines = [f"# Kernel sweep (`python -m favla.bench.kernels`), {meta['device']}, commit `{meta['commit']}`, "
+    lines = [f"# Kernel sweep (`python -m favla.kernels.bench`), {meta['device']}, commit `{meta['commit']}`, "
              f"{meta['date']}", "", f"Command: `{meta['command']}`. Shapes: {json.dumps(meta['shapes'])}. "
              f"Time per call = wall of {meta['repeat']} chained calls in one program / {meta['repeat']} (products and "
              f"layer: of one program over every layer's distinct weights / depth), median of {meta['runs']} runs. "
@@ -623,7 +624,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                          f"MODE {'/'.join(persistent.MODES)}; default {' '.join(DEFAULT_PERSISTENT)})")
     ap.add_argument("--step", nargs="*", type=_step_config, default=None,
                     help=f"whole-step kernel configs BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS[:SPLITK[:NK[:QBN]]] "
-                         f"(favla.models.expert_step; default {' '.join(DEFAULT_STEP)})")
+                         f"(favla.kernels.expert_step; default {' '.join(DEFAULT_STEP)})")
     ap.add_argument("--step-skip", nargs="*", type=_step_skip, default=[],
                     help="also time each step config with these phases' tiles left out, barriers kept (e.g. "
                          "attn+merge adapter): a phase's time by difference")
@@ -687,7 +688,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             "device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}",
             "jax_version": jax.__version__, "commit": git_commit(), "repeat": a.repeat, "runs": a.runs,
             "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-            "command": "python -m favla.bench.kernels " + " ".join(argv if argv is not None else sys.argv[1:])}
+            "command": "python -m favla.kernels.bench " + " ".join(argv if argv is not None else sys.argv[1:])}
     result = {**meta, "records": records, "best": best_overrides(records)}
     out = pathlib.Path(a.out or REPO / "experiments" / "results" / f"bench_kernels_{dev.platform}.json")
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -49,9 +49,9 @@ import jax.numpy as jnp
 from jax.experimental import pallas as pl
 from jaxtyping import Array, Float
 
-from favla.models.cached_attention import BIG_NEG
-from favla.models.expert_kernels import _gelu_tanh, _round
-from favla.models.pallas_common import grid_barrier, pow2, triton_params
+from favla.kernels.cached_attention import BIG_NEG
+from favla.kernels.expert_kernels import _gelu_tanh, _round
+from favla.kernels.pallas_common import grid_barrier, pow2, triton_params
 
 F32 = jnp.float32
 WEIGHTS = ("qkv", "out", "gate_up", "down")
