@@ -9,6 +9,7 @@ import pytest
 
 from favla.kernels import adapter_kernel as ak
 from favla.models import config, force, model, testing
+from favla.models.impl import ImplConfig
 from favla.models.config import GemmaConfig
 
 
@@ -67,8 +68,8 @@ def test_denoise_with_the_adapter_kernel_gives_the_same_actions():
     noise = model.make_noise(cfg, jax.random.key(1), 2)
     outs = {}
     for kw in ({}, {"adapter_impl": "pallas"}, {"adapter_impl": "pallas", "suffix_attention": "pallas"}):
-        c = dataclasses.replace(cfg, **kw)
-        fn = lambda p, k, o, n, c=c: model.denoise(p, c, k, o, n)  # noqa: E731
+        ic = ImplConfig(**kw)
+        fn = lambda p, k, o, n, ic=ic: model.denoise(p, cfg, k, o, n, impl=ic)  # noqa: E731
         assert ("favla_adapter_residual" in str(jax.make_jaxpr(fn)(params, cache, obs, noise))) == bool(kw)
         outs[str(kw)] = np.asarray(jax.jit(fn)(params, cache, obs, noise))
     off = dataclasses.replace(cfg, use_force_adapter=False)
@@ -80,4 +81,4 @@ def test_denoise_with_the_adapter_kernel_gives_the_same_actions():
 
 def test_config_rejects_unknown_adapter_impl():
     with pytest.raises(ValueError, match="adapter_impl"):
-        config.get_model_config("favla_tiny", adapter_impl="cuda")
+        ImplConfig(adapter_impl="cuda")

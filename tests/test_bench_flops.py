@@ -16,6 +16,7 @@ import pytest
 
 from favla.bench import flops
 from favla.models import config as mcfg
+from favla.models.impl import ImplConfig
 from favla.models import model, testing
 
 B = 2
@@ -25,7 +26,7 @@ def _abstract(cfg):
     return jax.eval_shape(lambda: model.init_params(cfg, jax.random.key(0)))
 
 
-def _train_grad_flops(cfg, b):
+def _train_grad_flops(cfg, b, impl=ImplConfig()):
     """FLOPs of grad(compute_loss) w.r.t. the trainable leaves only (the frozen ones closed over as inputs)."""
     params = _abstract(cfg)
     mask = jax.tree.leaves(model.trainable_mask(params, cfg))
@@ -35,7 +36,7 @@ def _train_grad_flops(cfg, b):
     def loss(train_leaves, frozen_leaves):
         it, fz = iter(train_leaves), iter(frozen_leaves)
         full = jax.tree.unflatten(tdef, [next(it) if m else next(fz) for m in mask])
-        return model.compute_loss(full, cfg, jax.random.key(1), batch, train=True)[0]
+        return model.compute_loss(full, cfg, jax.random.key(1), batch, train=True, impl=impl)[0]
 
     tl = [x for x, m in zip(leaves, mask) if m]
     fz = [x for x, m in zip(leaves, mask) if not m]
@@ -76,16 +77,16 @@ def test_inference_ledgers_match_jaxpr(name, overrides):
      ("pi0_tiny", {"lora": True}), ("ta_vla_tiny", {}), ("forcevla_tiny", {})],
 )
 def test_train_ledger_matches_jaxpr_of_the_gradient(name, overrides):
-    cfg = mcfg.get_model_config(name, **overrides)
-    assert flops.train_step_cost(cfg, B).flops == pytest.approx(_train_grad_flops(cfg, B), rel=1e-3)
+    cfg, impl = mcfg.get_configs(name, **overrides)
+    assert flops.train_step_cost(cfg, B, impl=impl).flops == pytest.approx(_train_grad_flops(cfg, B, impl), rel=1e-3)
 
 
 def test_lora_backward_skips_frozen_vision_and_weight_grads():
     """Under LoRA the frozen SigLIP gets no backward and the frozen decoder weights no weight gradient, but the
     decoder's activations still need the data gradient: backward ~ 1x the decoder forward, not 2x."""
     full = mcfg.get_model_config("favla_tiny")
-    lo = mcfg.get_model_config("favla_tiny", lora=True, remat=False)
-    led_full, led_lo = flops.train_ledger(full, B), flops.train_ledger(lo, B)
+    lo, no_remat = mcfg.get_configs("favla_tiny", lora=True, remat=False)
+    led_full, led_lo = flops.train_ledger(full, B), flops.train_ledger(lo, B, no_remat)
     vis_bwd = sum(p.flops * (p.lhs_tangent + p.rhs_grad) for p in led_lo.items if p.name.startswith("vision"))
     assert vis_bwd == 0
     dec = [p for p in led_lo.items if p.name in ("decoder.q", "decoder.kv", "decoder.gating", "decoder.linear")]
@@ -125,12 +126,13 @@ def test_cost_analysis_agrees_on_depth_one():
 
 
 def test_train_bytes_count_frozen_weights_at_the_compute_dtype():
-    lo = mcfg.get_model_config("favla_tiny", lora=True, dtype="bfloat16", remat=False)
+    lo, no_remat = mcfg.get_configs("favla_tiny", lora=True, dtype="bfloat16", remat=False)
     n_cast, nbytes = flops._frozen_cast_count(lo)
     frozen = sum(x.size for x, t in zip(jax.tree.leaves(_abstract(lo)),
                                         jax.tree.leaves(model.trainable_mask(_abstract(lo), lo))) if not t)
     assert nbytes == 2.0 and 0 < n_cast <= frozen
-    on, off = flops.train_step_cost(lo, B), flops.train_step_cost(lo, B, frozen_in_compute_dtype=False)
+    on = flops.train_step_cost(lo, B, impl=no_remat)
+    off = flops.train_step_cost(lo, B, frozen_in_compute_dtype=False, impl=no_remat)
     assert off.bytes_parts["weights"] - on.bytes_parts["weights"] == pytest.approx(n_cast * 2.0 * 2)  # fwd + bwd
     assert on.flops == off.flops
     f32 = mcfg.get_model_config("favla_tiny", lora=True)  # float32 compute: nothing is cast

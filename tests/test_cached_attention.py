@@ -1,6 +1,6 @@
 """favla.kernels.cached_attention: the Pallas kernel (interpreted on the CPU) is the model's attention."""
 
-import dataclasses
+import functools
 import gzip
 
 import jax
@@ -11,6 +11,7 @@ import pytest
 from favla.kernels import cached_attention as ca
 from favla.models import config, model, testing
 from favla.models import transformer as tfm
+from favla.models.impl import ImplConfig
 
 
 def _inputs(b=2, t=16, n=4, kv=2, h=16, s=128, depth=3, seed=0, dtype=jnp.float32):
@@ -79,10 +80,9 @@ def test_denoise_with_the_kernel_gives_the_same_actions(variant):
     outs = {}
     for impl, splits, block_k, heads in (("xla", 1, 64, 1), ("pallas", 1, 64, 1), ("pallas", 2, 64, 1),
                                          ("pallas", 3, 16, 2)):
-        c = dataclasses.replace(cfg, suffix_attention=impl, suffix_attention_splits=splits,
-                                suffix_attention_block_k=block_k, suffix_attention_warps=8,
-                                suffix_attention_heads=heads)
-        fn = lambda p, k, o, n, c=c: model.denoise(p, c, k, o, n)  # noqa: E731
+        ic = ImplConfig(suffix_attention=impl, suffix_attention_splits=splits, suffix_attention_block_k=block_k,
+                        suffix_attention_warps=8, suffix_attention_heads=heads)
+        fn = lambda p, k, o, n, ic=ic: model.denoise(p, cfg, k, o, n, impl=ic)  # noqa: E731
         jaxpr = str(jax.make_jaxpr(fn)(params, cache, obs, noise))
         assert ("pallas_call" in jaxpr) == (impl == "pallas")
         if impl == "pallas":  # the cache padded to the configured key block
@@ -105,8 +105,8 @@ def test_xla_denoise_pads_the_cached_keys_to_the_key_multiple():
     s = cache.k.shape[2] + 1  # prefix + the state token
     outs = {}
     for mult in (1, 8, 64):
-        c = dataclasses.replace(cfg, suffix_key_multiple=mult)
-        fn = lambda p, k, o, n, c=c: model.denoise(p, c, k, o, n)  # noqa: E731
+        ic = ImplConfig(suffix_key_multiple=mult)
+        fn = lambda p, k, o, n, ic=ic: model.denoise(p, cfg, k, o, n, impl=ic)  # noqa: E731
         jaxpr = str(jax.make_jaxpr(fn)(params, cache, obs, noise)).replace(" ", "")
         keys = -(-(s + cfg.action_horizon) // mult) * mult - cfg.action_horizon
         assert (keys + cfg.action_horizon) % mult == 0 and keys >= s
@@ -118,27 +118,27 @@ def test_xla_denoise_pads_the_cached_keys_to_the_key_multiple():
     for mult in (8, 64):
         np.testing.assert_allclose(outs[mult], outs[1], rtol=1e-6, atol=1e-6, err_msg=str(mult))
     with pytest.raises(ValueError, match="suffix_key_multiple: expected an integer >= 1"):
-        config.get_model_config("favla_tiny", suffix_key_multiple=0)
+        config.get_configs("favla_tiny", suffix_key_multiple=0)
 
 
 def test_config_rejects_unknown_suffix_attention():
     with pytest.raises(ValueError, match="suffix_attention"):
-        config.get_model_config("favla_tiny", suffix_attention="cudnn")
+        config.get_configs("favla_tiny", suffix_attention="cudnn")
     with pytest.raises(ValueError, match="suffix_attention_splits"):
-        config.get_model_config("favla_tiny", suffix_attention_splits=0)
+        config.get_configs("favla_tiny", suffix_attention_splits=0)
     for name, bad in (("suffix_attention_block_k", 48), ("suffix_attention_block_k", 8), ("adapter_block_d", 100),
                       ("suffix_attention_warps", 3), ("adapter_warps", 0), ("suffix_attention_heads", 3)):
         with pytest.raises(ValueError, match=f"{name}: expected a power of two"):
-            config.get_model_config("favla_tiny", **{name: bad})
+            config.get_configs("favla_tiny", **{name: bad})
     with pytest.raises(ValueError, match="suffix_attention_heads: 4 must divide the expert's 2 query heads"):
-        config.get_model_config("favla_tiny", suffix_attention_heads=4)
+        config.get_configs("favla_tiny", suffix_attention_heads=4)
 
 
 def test_full_size_denoise_lowers_to_triton_kernels_for_cuda():
     """The Triton lowering (not the interpreter) at favla_full's shapes, checked without a GPU: denoise lowered for
     CUDA holds one Triton kernel per expert layer (the later Euler steps call them; 565 cached keys padded to 576)."""
-    cfg = config.get_model_config("favla_full", dtype="bfloat16", param_dtype="bfloat16", suffix_attention="pallas",
-                                  suffix_attention_splits=4)
+    cfg, ic = config.get_configs("favla_full", dtype="bfloat16", param_dtype="bfloat16", suffix_attention="pallas",
+                                 suffix_attention_splits=4)
 
     def parts(k):
         fast = model.prepare_inference_params(model.init_params(cfg, k), cfg)
@@ -148,7 +148,7 @@ def test_full_size_denoise_lowers_to_triton_kernels_for_cuda():
     obs = jax.eval_shape(lambda: testing.make_obs(cfg, 1))
     cache = jax.eval_shape(lambda p, o: model.prefill(p, cfg, o), pre_p, obs)
     noise = jax.ShapeDtypeStruct((1, cfg.action_horizon, cfg.action_dim), jnp.float32)
-    text = jax.jit(model.denoise, static_argnums=1).trace(den_p, cfg, cache, obs, noise).lower(
+    text = jax.jit(functools.partial(model.denoise, impl=ic), static_argnums=1).trace(den_p, cfg, cache, obs, noise).lower(
         lowering_platforms=("cuda",)).as_text()
     assert text.count("xla.gpu.triton") == cfg.expert.depth
     assert "tensor<18x1x576x1x256xbf16>" in text

@@ -1,7 +1,6 @@
 """favla.kernels.expert_kernels: the action expert's weight products as Pallas kernels (interpreted on the CPU) equal
 XLA's ops; at the full model's shapes they lower for CUDA; denoise with them gives the same actions."""
 
-import dataclasses
 
 import jax
 import jax.numpy as jnp
@@ -9,6 +8,7 @@ import numpy as np
 import pytest
 
 from favla.models import config, model, testing
+from favla.models.impl import ImplConfig
 from favla.kernels import expert_kernels as ek
 from favla.models import transformer as tfm
 
@@ -76,11 +76,11 @@ def test_tile_specs_parse_print_and_name_the_bad_field():
         with pytest.raises(ValueError, match=msg):
             T(bad)
     with pytest.raises(ValueError, match="expert_down_tile"):
-        config.get_model_config("favla_tiny", expert_down_tile="32:16")
+        ImplConfig(expert_down_tile="32:16")
     with pytest.raises(ValueError, match="expert_matmul"):
-        config.get_model_config("favla_tiny", expert_matmul="triton")
-    cfg = config.get_model_config("favla_tiny", expert_qkv_tile="xla", expert_out_tile="16:16:32:2:4:3")
-    assert cfg.expert_tiles == {"qkv": None, "out": T("16:16:32:2:4:3"), "gate": ek.DEFAULT_TILES["gate"],
+        ImplConfig(expert_matmul="triton")
+    impl = ImplConfig(expert_qkv_tile="xla", expert_out_tile="16:16:32:2:4:3")
+    assert impl.expert_tiles == {"qkv": None, "out": T("16:16:32:2:4:3"), "gate": ek.DEFAULT_TILES["gate"],
                                 "down": ek.DEFAULT_TILES["down"]}
 
 
@@ -90,7 +90,7 @@ def test_full_size_kernels_lower_for_cuda():
     sd, bf, f32 = jax.ShapeDtypeStruct, jnp.bfloat16, jnp.float32
     cfg = config.get_model_config("favla_full")
     e = cfg.expert
-    tiles = {**ek.DEFAULT_TILES, **{k: v for k, v in cfg.expert_tiles.items() if v is not None}}
+    tiles = {**ek.DEFAULT_TILES, **{k: v for k, v in ImplConfig().expert_tiles.items() if v is not None}}
     m, half = cfg.action_horizon, e.head_dim // 2
     for b in (1, 8):
         x = sd((b, m, e.width), bf)
@@ -133,8 +133,8 @@ def test_denoise_with_the_expert_kernels_gives_the_same_actions():
     }
     outs = {}
     for name, (kw, kernels) in variants.items():
-        c = dataclasses.replace(cfg, **kw)
-        fn = lambda p, k, o, n, c=c: model.denoise(p, c, k, o, n)  # noqa: E731
+        ic = ImplConfig(**kw)
+        fn = lambda p, k, o, n, ic=ic: model.denoise(p, cfg, k, o, n, impl=ic)  # noqa: E731
         jaxpr = str(jax.make_jaxpr(fn)(params, cache, obs, noise))
         assert {k for k in every if f"favla_{k}" in jaxpr} == kernels, name
         outs[name] = np.asarray(jax.jit(fn)(params, cache, obs, noise))

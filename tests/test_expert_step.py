@@ -14,6 +14,7 @@ import pytest
 from favla.kernels import bench as bench_kernels
 from favla.kernels import step_kernel
 from favla.models import config, model, testing, transformer
+from favla.models.impl import ImplConfig
 from favla.kernels import expert_step
 
 K = expert_step.StepKernel.parse
@@ -108,11 +109,12 @@ def test_denoise_with_the_step_kernel_gives_the_same_actions():
     for adapted in (None, (1,)):
         raw = _perturbed_params(dataclasses.replace(base, adapter_layers=adapted))
         for name, (kw, prep_with, kernel) in variants.items():
-            c = dataclasses.replace(base, adapter_layers=adapted, **kw)
-            params = model.prepare_inference_params(raw, c if prep_with else dataclasses.replace(c, expert_step="xla"))
+            c, ic = dataclasses.replace(base, adapter_layers=adapted), ImplConfig(**kw)
+            params = model.prepare_inference_params(
+                raw, c, impl=ic if prep_with else dataclasses.replace(ic, expert_step="xla"))
             assert list(params.get("expert_step", {})) == (["nk"] if prep_with and kw.get("expert_step") else [])
             cache = jax.jit(model.prefill, static_argnums=1)(params, c, obs)
-            fn = lambda p, k, o, n, c=c: model.denoise(p, c, k, o, n)  # noqa: E731
+            fn = lambda p, k, o, n, c=c, ic=ic: model.denoise(p, c, k, o, n, impl=ic)  # noqa: E731
             assert _kernel_rows(jax.make_jaxpr(fn)(params, cache, obs, noise).jaxpr) == kernel, name
             outs[adapted, name] = np.asarray(jax.jit(fn)(params, cache, obs, noise))
         ref = outs[adapted, "xla"]
@@ -126,12 +128,12 @@ def test_full_size_step_kernel_lowers_for_cuda():
     """Pallas' Triton lowering runs at JAX lowering time, so ops Triton rejects fail here, on a CPU (jnp's ``%``
     and a multiple_of hint on a constant did, in the first version)."""
     sd, bf, f32 = jax.ShapeDtypeStruct, jnp.bfloat16, jnp.float32
-    cfg = config.get_model_config("favla_full", dtype="bfloat16", expert_step="pallas")
+    cfg, ic = config.get_configs("favla_full", dtype="bfloat16", expert_step="pallas")
     e = cfg.expert
     depth, d, f, n, kvh, hd, t = e.depth, e.width, e.mlp_dim, e.num_heads, e.num_kv_heads, e.head_dim, 32
-    s, mm = model.context_keys_padded(cfg, cfg.prefill_len + 1), n * cfg.force.num_tokens
+    s, mm = model.context_keys_padded(cfg, ic.prefill_len(cfg) + 1, ic), n * cfg.force.num_tokens
     kn = {"qkv": (d, (n + 2 * kvh) * hd), "out": (n * hd, d), "gate_up": (d, 2 * f), "down": (f, d)}
-    default = cfg.expert_step_kernel_spec
+    default = ic.expert_step_kernel_spec
     for b, spec in ((1, default), (8, default), (1, K("16:128:32:16:4:3:0:4")), (1, K("16:128:32:16:4:3:0:1:0")),
                     (1, K("32:256:32:16:4:3:0:4:1:16"))):
         weights = {k: sd((depth, *(v[::-1] if spec.weights_nk else v)), bf) for k, v in kn.items()}
@@ -174,9 +176,9 @@ def test_step_kernel_specs_and_shapes_are_refused_naming_the_field():
         with pytest.raises(ValueError, match=msg):
             K(bad)
     with pytest.raises(ValueError, match="expert_step_kernel"):
-        config.get_model_config("favla_tiny", expert_step_kernel="16:16")
+        ImplConfig(expert_step_kernel="16:16")
     with pytest.raises(ValueError, match="expert_step"):
-        config.get_model_config("favla_tiny", expert_step="triton")
+        ImplConfig(expert_step="triton")
     cfg = _cfg()
     inp = step_kernel.step_inputs(SHAPES, cfg, jnp.float32, (K(""), K("16:16:16:1:4:3:0:1:0")))
     qk, vo = expert_step.adapter_operands(inp["adapter"]["query_scales"], inp["adapter"]["pre"], None)

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from favla.models import config as mcfg
+from favla.models.impl import ImplConfig
 from favla.models import model
 from favla.models import transformer as tfm
 from favla.models.testing import make_batch, make_obs
@@ -51,29 +52,28 @@ def test_fused_attention_names_bad_shapes():
 
 def test_config_rejects_unknown_attention():
     with pytest.raises(ValueError, match="prefix_attention: expected one of"):
-        mcfg.get_model_config("favla_tiny", prefix_attention="flash")
+        ImplConfig(prefix_attention="flash")
 
 
-XLA_ONLY = {"vision_attention": "xla", "prefix_attention": "xla", "train_attention": "xla"}
-CUDNN = {"vision_attention": "cudnn", "prefix_attention": "cudnn", "train_attention": "cudnn"}
+XLA_ONLY = ImplConfig(vision_attention="xla", prefix_attention="xla", train_attention="xla")
+CUDNN = ImplConfig(vision_attention="cudnn", prefix_attention="cudnn", train_attention="cudnn")
 
 
 def test_cudnn_option_same_prefill_and_loss_gradient(reference_lowering):
-    base = mcfg.get_model_config("favla_tiny", lora=True, **XLA_ONLY)
-    fused = mcfg.get_model_config("favla_tiny", lora=True, **CUDNN)
+    base = mcfg.get_model_config("favla_tiny", lora=True)
     params = model.init_params(base, jax.random.key(0))
     obs = make_obs(base, 2)
-    prefill = jax.jit(model.prefill, static_argnums=1)
-    c_ref, c_got = prefill(params, base, obs), prefill(params, fused, obs)
+    prefill = jax.jit(model.prefill, static_argnums=1, static_argnames="impl")
+    c_ref, c_got = prefill(params, base, obs, impl=XLA_ONLY), prefill(params, base, obs, impl=CUDNN)
     assert reference_lowering == ["cudnn", "cudnn"]  # the scanned layer bodies of the vision encoder and the decoder
     for a, b in ((c_got.k, c_ref.k), (c_got.v, c_ref.v), (c_got.variance, c_ref.variance)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=2e-5)
     batch = make_batch(base, 2)
 
-    def grads(cfg):
-        return jax.jit(jax.grad(lambda p: model.compute_loss(p, cfg, jax.random.key(1), batch)[0]))(params)
+    def grads(impl):
+        return jax.jit(jax.grad(lambda p: model.compute_loss(p, base, jax.random.key(1), batch, impl=impl)[0]))(params)
 
-    g_ref, g_got = grads(base), grads(fused)
+    g_ref, g_got = grads(XLA_ONLY), grads(CUDNN)
     for a, b in zip(jax.tree.leaves(g_got), jax.tree.leaves(g_ref)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=2e-5, rtol=1e-4)
 

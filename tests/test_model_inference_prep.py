@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from favla.models import config as mcfg
+from favla.models.impl import ImplConfig
 from favla.models import lora, model
 from favla.models.testing import make_batch, make_obs
 from favla.types import InputError
@@ -180,18 +181,21 @@ def test_prefill_padding_tokens_change_nothing(variant):
     """``prefill_token_multiple``: prefill's masked padding tokens leave the valid tokens' K/V, nu_hat, ForceVLA's
     fusion output and the denoised actions as they are; the cache is ``prefill_len`` long."""
     full = mcfg.get_model_config(f"{variant}_full")
-    assert full.prefill_len % 8 == 0 and 0 <= full.prefill_len - full.prefix_len < 8  # favla: 565 -> 568
-    base = mcfg.get_model_config(f"{variant}_tiny", prefill_token_multiple=1)
+    full_len = ImplConfig().prefill_len(full)
+    assert full_len % 8 == 0 and 0 <= full_len - full.prefix_len < 8  # favla: 565 -> 568
+    base = mcfg.get_model_config(f"{variant}_tiny")
+    one = ImplConfig(prefill_token_multiple=1)
     params = model.init_params(base, jax.random.key(0))
     obs = make_obs(base, B)
     noise = model.make_noise(base, jax.random.key(1), B)
-    ref = model.prefill(params, base, obs)
+    ref = model.prefill(params, base, obs, impl=one)
     assert ref.k.shape[2] == base.prefix_len
     for mult in (64,):  # pads both variants' tiny prefixes (85 / 80 tokens); the full size's 8 is the same code
-        cfg = mcfg.get_model_config(f"{variant}_tiny", prefill_token_multiple=mult)
-        got = model.prefill(params, cfg, obs)
+        cfg, impl = base, ImplConfig(prefill_token_multiple=mult)
+        got = model.prefill(params, cfg, obs, impl=impl)
         s = cfg.prefix_len
-        assert got.k.shape[2] == cfg.prefill_len and cfg.prefill_len % mult == 0 and cfg.prefill_len > s
+        n = impl.prefill_len(cfg)
+        assert got.k.shape[2] == n and n % mult == 0 and n > s
         assert not np.asarray(got.prefix_mask[:, s:]).any()
         np.testing.assert_array_equal(np.asarray(got.prefix_mask[:, :s]), np.asarray(ref.prefix_mask))
         # valid tokens only: an invalid token attends to nothing, so its (never read) K/V is an average over all keys
@@ -202,5 +206,5 @@ def test_prefill_padding_tokens_change_nothing(variant):
         for a, b in ((got.variance, ref.variance), (got.forcevla, ref.forcevla)):
             if b is not None:
                 np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-5)
-        np.testing.assert_allclose(np.asarray(model.denoise(params, cfg, got, obs, noise)),
-                                   np.asarray(model.denoise(params, base, ref, obs, noise)), atol=1e-5)
+        np.testing.assert_allclose(np.asarray(model.denoise(params, cfg, got, obs, noise, impl=impl)),
+                                   np.asarray(model.denoise(params, base, ref, obs, noise, impl=one)), atol=1e-5)

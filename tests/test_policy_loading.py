@@ -34,12 +34,12 @@ def test_model_config_of_an_older_checkpoint_rebuilds_quietly_and_names_real_cha
 
     cfg = mcfg.get_model_config("favla_tiny")
     stored = _jsonable(cfg)
-    del stored["train_attention"]  # as written before session 27
+    del stored["noise_on_padding"]  # as a checkpoint written before the field existed
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         got = model_config_from_json({"model_config_name": "favla_tiny", "model_config_kwargs": {},
                                       "model_config": stored})
-    assert got == cfg and dataclasses.asdict(got)["train_attention"] == "auto"
+    assert got == cfg and dataclasses.asdict(got)["noise_on_padding"] is False
     stored["num_denoise_steps"] = 5  # trained under another default
-    with pytest.warns(UserWarning, match=r"fields \['num_denoise_steps'\].*new fields at defaults: \['train_attention'\]"):
+    with pytest.warns(UserWarning, match=r"fields \['num_denoise_steps'\].*new fields at defaults: \['noise_on_padding'\]"):
         model_config_from_json({"model_config_name": "favla_tiny", "model_config_kwargs": {}, "model_config": stored})

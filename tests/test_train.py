@@ -325,7 +325,7 @@ OPENPI_PI0_NAMES = sorted(
 @pytest.fixture(scope="module")
 def pi0_ckpt(tmp_path_factory):
     """A tiny pi0 written as an openpi params checkpoint (orbax, {"params": ...}, openpi key names)."""
-    m = mcfg.get_model_config("pi0_tiny", remat=False)
+    m = mcfg.get_model_config("pi0_tiny")
     src = fmodel.init_params(m, jax.random.PRNGKey(11))
     flat = pi0_import.flatten(src)
     names = pi0_import.to_our_layout(flat)
@@ -351,7 +351,7 @@ def test_pi0_import_reproduces_pi0_and_favla_starts_from_it(pi0_ckpt):
 
     # FAVLA's force adapter is zero-initialized: with the prefix extras (force tokens, variance token) off, a
     # pi0-initialized FAVLA expert computes exactly pi0's actions.
-    m_ad = mcfg.get_model_config("favla_tiny", remat=False, use_prefix_force=False, use_variance_head=False)
+    m_ad = mcfg.get_model_config("favla_tiny", use_prefix_force=False, use_variance_head=False)
     p_ad, report = pi0_import.import_pi0(pi0_import.load_openpi_flat(path),
                                          fmodel.init_params(m_ad, jax.random.PRNGKey(3)))
     assert report["fresh"] and all(p.startswith(("force_", "variance_")) for p in report["fresh"])
@@ -408,7 +408,7 @@ def test_cli_demo_writes_checkpoint_that_load_for_inference_reads(tmp_path, coll
     assert "done: demo step 2" in r.stdout
     params, m, norm_stats, tcfg = ckpt.load_for_inference(ck)
     assert tcfg.name == "demo" and tcfg.num_train_steps == 2 and tcfg.data_dir == str(collected)
-    assert m == mcfg.get_model_config("favla_tiny", remat=False, dtype="float32", lora=None)
+    assert m == mcfg.get_model_config("favla_tiny", dtype="float32", lora=None)
     abstract = jax.eval_shape(lambda: fmodel.init_params(m, jax.random.PRNGKey(0)))
     assert jax.tree.structure(params) == jax.tree.structure(abstract)
     assert all(a.shape == b.shape for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(abstract)))

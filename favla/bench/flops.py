@@ -25,7 +25,7 @@ Paths:
   it) and one more when its weight is trainable. Under LoRA the base weights are frozen, but the VLM's activations
   still carry tangents (the force tokens, the variance query and the LoRA factors are trainable), so the backward
   through every decoder layer costs about one forward; SigLIP (frozen, no LoRA, no trainable input) needs none.
-  ``cfg.remat`` adds one more forward of the decoder layers (recomputed in the backward). The optimizer's work is
+  ``impl.remat`` adds one more forward of the decoder layers (recomputed in the backward). The optimizer's work is
   element-wise (bytes only).
 
 CLI::
@@ -45,6 +45,7 @@ import jax
 
 from favla.models import config as mcfg
 from favla.models.config import GemmaConfig, ModelConfig
+from favla.models.impl import ImplConfig
 
 
 # ----------------------------------------------------------------------------------------------------------- ledger
@@ -56,7 +57,7 @@ class _Product:
     flops: float  # forward FLOPs
     lhs_tangent: bool  # the (activation) input carries a tangent in training -> one more forward-worth backward
     rhs_grad: bool  # the weight is trainable, or the rhs is an activation with a tangent (attention)
-    remat: bool  # recomputed in the backward (decoder layers under cfg.remat)
+    remat: bool  # recomputed in the backward (decoder layers under impl.remat)
 
 
 class _Ledger:
@@ -258,9 +259,9 @@ def _param_bytes_by_group(cfg: ModelConfig, param_bytes: float) -> dict[str, flo
     return out
 
 
-def _kv_cache_bytes(cfg: ModelConfig, b: int, act_bytes: float) -> float:
+def _kv_cache_bytes(cfg: ModelConfig, b: int, act_bytes: float, impl: ImplConfig = ImplConfig()) -> float:
     g = cfg.vlm
-    return g.depth * b * cfg.prefill_len * 2 * g.num_kv_heads * g.head_dim * act_bytes
+    return g.depth * b * impl.prefill_len(cfg) * 2 * g.num_kv_heads * g.head_dim * act_bytes
 
 
 # --------------------------------------------------------------------------------------- independent jaxpr count
@@ -331,61 +332,61 @@ def _act_bytes(cfg: ModelConfig) -> float:
     return 2.0 if cfg.dtype == "bfloat16" else 4.0
 
 
-def prefill_ledger(cfg: ModelConfig, b: int) -> _Ledger:
+def prefill_ledger(cfg: ModelConfig, b: int, impl: ImplConfig = ImplConfig()) -> _Ledger:
     led = _Ledger()
     _vision(led, cfg, b * len(cfg.camera_names), train_w=False)
     if cfg.use_prefix_force:
         _tcn(led, cfg, b, cfg.force_history_len, [cfg.vlm.width])
-    s = cfg.prefill_len
+    s = impl.prefill_len(cfg)
     for _ in range(cfg.vlm.depth):
         _decoder_layer(led, cfg, [(0, cfg.vlm, b * s)], b * s, s, base_trainable=False, remat=False, tag="vlm")
     _prefix_extras(led, cfg, b, s)
     return led
 
 
-def prefill_cost(cfg: ModelConfig, b: int, param_bytes: float = 2.0) -> Cost:
+def prefill_cost(cfg: ModelConfig, b: int, param_bytes: float = 2.0, impl: ImplConfig = ImplConfig()) -> Cost:
     """``model.prefill`` at batch ``b``."""
-    led = prefill_ledger(cfg, b)
+    led = prefill_ledger(cfg, b, impl)
     pb = _param_bytes_by_group(cfg, param_bytes)
     ab = _act_bytes(cfg)
-    s = cfg.prefill_len
+    s = impl.prefill_len(cfg)
     weights = pb["vision"] + pb["vlm_layers"] + b * cfg.max_token_len * pb["embedding_row"] + pb["variance_head"]
     weights += pb["forcevla"]
     if cfg.use_prefix_force:
         weights += pb["force_tokenizer"] + pb["force_proj_vlm"]
     inputs = b * len(cfg.camera_names) * cfg.image_size**2 * 3 * 4.0 + b * cfg.max_token_len * 5.0
     inputs += b * cfg.force_history_len * cfg.force_dim * 4.0
-    kv = _kv_cache_bytes(cfg, b, ab)
+    kv = _kv_cache_bytes(cfg, b, ab, impl)
     resid = 2 * ab * b * (cfg.vision.depth * len(cfg.camera_names) * cfg.tokens_per_image * cfg.vision.width
                           + cfg.vlm.depth * s * cfg.vlm.width)
     bp = {"weights": weights, "inputs": inputs, "kv_cache_write": kv, "residual": resid}
     return Cost(led.forward(), sum(bp.values()), led.by_name(), bp)
 
 
-def _denoise_step_tokens(cfg: ModelConfig, k: int) -> list[int]:
+def _denoise_step_tokens(cfg: ModelConfig, k: int, impl: ImplConfig = ImplConfig()) -> list[int]:
     """Suffix tokens each Euler step runs: all of them, or (``cache_context_tokens``) only the H action tokens
     after step 1."""
-    if cfg.cache_context_tokens and k > 1:
+    if impl.cache_context_tokens and k > 1:
         return [cfg.suffix_len] + [cfg.action_horizon] * (k - 1)
     return [cfg.suffix_len] * k
 
 
-def denoise_ledger(cfg: ModelConfig, b: int, steps: int | None = None) -> _Ledger:
+def denoise_ledger(cfg: ModelConfig, b: int, steps: int | None = None, impl: ImplConfig = ImplConfig()) -> _Ledger:
     k = cfg.num_denoise_steps if steps is None else steps
     led = _Ledger()
     _suffix_context(led, cfg, b)
-    ts, s = cfg.suffix_len, cfg.prefill_len
+    ts, s = cfg.suffix_len, impl.prefill_len(cfg)
     # Partial adapter_layers still run the adapter in every layer with a 0 gate (see model._adapter_hook).
     if cfg.use_force_adapter:
         for _ in range(cfg.expert.depth):
             _adapter_precompute(led, cfg, b)
     from favla.models.model import context_keys_padded
 
-    for t in _denoise_step_tokens(cfg, k):
+    for t in _denoise_step_tokens(cfg, k, impl):
         _action_in(led, cfg, b)
         # the keys are prefix + whole suffix: after step 1 the context tokens' K/V sit in the cache, which is padded
         # with masked keys (computed like any other key)
-        keys = s + ts if t == ts else context_keys_padded(cfg, s + ts - t) + t
+        keys = s + ts if t == ts else context_keys_padded(cfg, s + ts - t, impl) + t
         for _ in range(cfg.expert.depth):
             _decoder_layer(led, cfg, [(1, cfg.expert, b * t)], b * t, keys, base_trainable=False, remat=False,
                            tag="expert")
@@ -396,10 +397,11 @@ def denoise_ledger(cfg: ModelConfig, b: int, steps: int | None = None) -> _Ledge
     return led
 
 
-def denoise_cost(cfg: ModelConfig, b: int, param_bytes: float = 2.0, steps: int | None = None) -> Cost:
+def denoise_cost(cfg: ModelConfig, b: int, param_bytes: float = 2.0, steps: int | None = None,
+                 impl: ImplConfig = ImplConfig()) -> Cost:
     """``model.denoise`` at batch ``b`` (``cfg.num_denoise_steps`` Euler steps unless ``steps``)."""
     k = cfg.num_denoise_steps if steps is None else steps
-    led = denoise_ledger(cfg, b, k)
+    led = denoise_ledger(cfg, b, k, impl)
     pb = _param_bytes_by_group(cfg, param_bytes)
     ab = _act_bytes(cfg)
     once = pb["state_proj"] + pb["ta_vla"]
@@ -409,23 +411,23 @@ def denoise_cost(cfg: ModelConfig, b: int, param_bytes: float = 2.0, steps: int 
         # W_q K^T and V W_o instead, [D, N n_f] each per layer.
         once += pb["force_tokenizer"] + pb["force_proj_expert"] + pb["force_adapter"]
         per_step += 2 * ab * b * cfg.expert.depth * cfg.expert.width * cfg.expert.num_heads * cfg.force.num_tokens
-    kv = _kv_cache_bytes(cfg, b, ab) * k  # every step reads the whole prefix cache again
+    kv = _kv_cache_bytes(cfg, b, ab, impl) * k  # every step reads the whole prefix cache again
     io = b * (cfg.state_dim + cfg.force_latest_len * cfg.force_dim + 2 * cfg.action_horizon * cfg.action_dim) * 4.0
-    resid = 2 * ab * b * cfg.expert.depth * sum(_denoise_step_tokens(cfg, k)) * cfg.expert.width
+    resid = 2 * ab * b * cfg.expert.depth * sum(_denoise_step_tokens(cfg, k, impl)) * cfg.expert.width
     bp = {"weights_once": once, "weights_per_step_x_k": per_step * k, "kv_cache_reads": kv, "io": io,
           "residual": resid}
     return Cost(led.forward(), sum(bp.values()), led.by_name(), bp)
 
 
-def cycle_cost(cfg: ModelConfig, b: int, n: int, param_bytes: float = 2.0) -> Cost:
+def cycle_cost(cfg: ModelConfig, b: int, n: int, param_bytes: float = 2.0, impl: ImplConfig = ImplConfig()) -> Cost:
     """One fast-slow cycle: one prefill + ``n`` denoise calls."""
-    p, d = prefill_cost(cfg, b, param_bytes), denoise_cost(cfg, b, param_bytes)
+    p, d = prefill_cost(cfg, b, param_bytes, impl), denoise_cost(cfg, b, param_bytes, impl=impl)
     parts = {"prefill": p.flops, "denoise_x_n": n * d.flops}
     return Cost(p.flops + n * d.flops, p.bytes + n * d.bytes, parts,
                 {"prefill": p.bytes, "denoise_x_n": n * d.bytes})
 
 
-def train_ledger(cfg: ModelConfig, b: int) -> _Ledger:
+def train_ledger(cfg: ModelConfig, b: int, impl: ImplConfig = ImplConfig()) -> _Ledger:
     """The forward of ``compute_loss`` with tangent/trainability flags for the backward."""
     led = _Ledger()
     lora = cfg.lora is not None
@@ -435,7 +437,7 @@ def train_ledger(cfg: ModelConfig, b: int) -> _Ledger:
     _suffix_context(led, cfg, b)
     _action_in(led, cfg, b)
     s, ts = cfg.prefix_len, cfg.suffix_len
-    remat = cfg.remat
+    remat = impl.remat
     for _ in range(cfg.vlm.depth):
         # Joint pass: both experts' projections on their own tokens, one attention over (s + ts)^2.
         # Every decoder activation carries a tangent (trainable LoRA factors / force tokens / action_io upstream;
@@ -461,19 +463,19 @@ def _frozen_cast_count(cfg: ModelConfig) -> tuple[float, float]:
 
 
 def train_step_cost(cfg: ModelConfig, b: int, param_bytes: float = 4.0, act_bytes_saved: float | None = None,
-                    frozen_in_compute_dtype: bool = True) -> Cost:
+                    frozen_in_compute_dtype: bool = True, impl: ImplConfig = ImplConfig()) -> Cost:
     """One optimizer step on a batch of ``b`` (forward + backward (+ remat recompute) FLOPs).
 
     Bytes: every parameter read in the forward, again in the backward (and once more under remat), plus the
     optimizer's read-modify-write of the trainable leaves (param, grad, Adam m and v in float32), plus the residual
     stream written in the forward and read in the backward. Parameters are stored at ``param_bytes``, except, with
     ``frozen_in_compute_dtype`` (the trainer's default), the LoRA-frozen matmul weights at the compute dtype's size."""
-    led = train_ledger(cfg, b)
+    led = train_ledger(cfg, b, impl)
     pb = _param_bytes_by_group(cfg, param_bytes)
     from favla.models import summary
 
     counts = summary.param_counts(cfg)
-    reads = 2 + (1 if cfg.remat else 0)
+    reads = 2 + (1 if impl.remat else 0)
     stored = pb["total"] - (cfg.vocab_size - b * cfg.max_token_len) * pb["embedding_row"]
     if frozen_in_compute_dtype:
         n_cast, cast_bytes = _frozen_cast_count(cfg)

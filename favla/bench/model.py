@@ -38,7 +38,7 @@ from favla.bench import REPO, device_memory_stat, git_commit, merge_records, qua
 from favla.io import write_bytes_atomic
 from favla.models import config as mcfg
 from favla.models import model, packing
-from favla.kernels import expert_step
+from favla.models.impl import KERNEL_IMPLS, ImplConfig
 from favla.models.testing import make_obs
 from favla.xla_options import DEFAULT_PRESET, PRESETS, preset_arg
 from favla.xla_options import compiler_options as xla_compiler_options
@@ -106,8 +106,8 @@ def _time_cycles(prefill, denoise, params, obs, noise, ns, runs, warmup) -> dict
 
 def bench_one(cfg: mcfg.ModelConfig, b: int, runs: int, warmup: int, params=None, cycle_ns=(1, 4, 8),
               profile: bool = False, compiler_options: str = DEFAULT_PRESET, entry_params: bool = True,
-              hlo_prefix: pathlib.Path | None = None) -> dict[str, Any]:
-    """Benchmark prefill / denoise / cycle (prefill + n denoise calls) for one config and batch size.
+              hlo_prefix: pathlib.Path | None = None, impl: ImplConfig = ImplConfig()) -> dict[str, Any]:
+    """Benchmark prefill / denoise / cycle (prefill + n denoise calls) for one config, implementation and batch size.
 
     ``compiler_options`` names a ``favla.xla_options`` preset applied to both compiles. ``entry_params``: each call
     gets only its part of the tree, norms packed (``model.entry_params``, what the policy runtime passes); False
@@ -124,16 +124,16 @@ def bench_one(cfg: mcfg.ModelConfig, b: int, runs: int, warmup: int, params=None
     obs = jax.device_put(make_obs(cfg, b))
     noise = jax.random.normal(jax.random.key(1), (b, cfg.action_horizon, cfg.action_dim), jnp.float32)
 
-    prefill_j = jax.jit(model.prefill, static_argnums=1)
-    denoise_j = jax.jit(model.denoise, static_argnums=1)
+    prefill_j = jax.jit(model.prefill, static_argnums=1, static_argnames="impl")
+    denoise_j = jax.jit(model.denoise, static_argnums=1, static_argnames="impl")
 
     rec: dict[str, Any] = {"batch_size": b, "compiler_options": compiler_options}
     t0 = time.perf_counter()
-    c_prefill = prefill_j.lower(pp, cfg, obs).compile(xla_compiler_options(compiler_options, "prefill"))
+    c_prefill = prefill_j.lower(pp, cfg, obs, impl=impl).compile(xla_compiler_options(compiler_options, "prefill"))
     rec["compile_prefill_s"] = time.perf_counter() - t0
     cache = c_prefill(pp, obs)
     t0 = time.perf_counter()
-    c_denoise = denoise_j.lower(dp, cfg, cache, obs, noise).compile(xla_compiler_options(compiler_options, "denoise"))
+    c_denoise = denoise_j.lower(dp, cfg, cache, obs, noise, impl=impl).compile(xla_compiler_options(compiler_options, "denoise"))
     rec["compile_denoise_s"] = time.perf_counter() - t0
     rec["argument_buffers"] = {"prefill": packing.num_buffers(pp), "denoise": packing.num_buffers(dp)}
     # the optimized HLO text (~12 MB for favla_full's denoise), read once for the profile and the dump
@@ -273,7 +273,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     from favla.training.config import parse_overrides
 
     overrides.update(parse_overrides(tuple(args.model_overrides)))
-    cfg = mcfg.get_model_config(args.config, **overrides)
+    cfg, base_impl = mcfg.get_configs(args.config, **overrides)
     dev = jax.devices()[0]
     common = {
         "config": args.config,
@@ -294,7 +294,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         params = jax.jit(lambda k: model.init_params(cfg, k))(jax.random.key(0))
     if not args.raw_params:
         # What a policy should run: LoRA merged, weights in the compute dtype, per-layer lists (experiments/gpu/NOTES.md)
-        prep = lambda p: model.prepare_inference_params(p, cfg, fuse=not args.no_fuse)  # noqa: E731
+        prep = lambda p: model.prepare_inference_params(p, cfg, fuse=not args.no_fuse, impl=base_impl)  # noqa: E731
         params = prep(params) if jax.default_backend() == "cpu" else jax.jit(prep)(params)
     common["params_layout"] = ("stacked" if args.raw_params else ("prepared" if args.no_fuse else "prepared_fused")) \
         + ("" if args.whole_params else "+entry")
@@ -304,21 +304,23 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
           f"{'compile s':>9s}  device={common['device']}")
     first_actions: dict[int, np.ndarray] = {}  # per batch size: the first variant timed
     for (opt_name, (label, impl, splits, adapter), vover), b in itertools.product(variants, args.batch_sizes):
-        vcfg = dataclasses.replace(mcfg.get_model_config(args.config, **{**overrides, **vover}) if vover else cfg,
-                                   suffix_attention=impl, suffix_attention_splits=splits, adapter_impl=adapter)
+        vcfg, vimpl = mcfg.get_configs(args.config, **{**overrides, **vover}) if vover else (cfg, base_impl)
+        vimpl = dataclasses.replace(vimpl, suffix_attention=impl, suffix_attention_splits=splits, adapter_impl=adapter)
         if vover:
             label = label + "@" + ",".join(f"{k}={v}" for k, v in vover.items())
-        lay = expert_step.layout(vcfg.expert_step_kernel_spec)
-        if (vcfg.expert_step == "pallas" and not args.raw_params and not args.no_fuse
-                and lay not in params.get("expert_step", {})):  # the step kernel's weights, once, as prepare does
-            stacked = jax.jit(expert_step.stack_weights, static_argnums=1)(params["expert"]["layers"], lay)
-            params = {**params, "expert_step": {**params.get("expert_step", {}), lay: stacked}}
+        if vimpl.expert_step == "pallas" and not args.raw_params and not args.no_fuse:
+            from favla.kernels import expert_step
+
+            lay = expert_step.layout(vimpl.expert_step_kernel_spec)
+            if lay not in params.get("expert_step", {}):  # the step kernel's weights, once, as prepare does
+                stacked = jax.jit(expert_step.stack_weights, static_argnums=1)(params["expert"]["layers"], lay)
+                params = {**params, "expert_step": {**params.get("expert_step", {}), lay: stacked}}
         try:
             hlo = None  # write_bytes_atomic creates the directory
             if args.dump_hlo is not None:
                 hlo = args.dump_hlo / re.sub(r"[^\w.=@+-]", "_", f"{args.config}_b{b}_{opt_name}_{label}")
             one = bench_one(vcfg, b, args.runs, args.warmup, params, tuple(args.cycle_n), args.profile, opt_name,
-                            entry_params=not args.whole_params, hlo_prefix=hlo)
+                            entry_params=not args.whole_params, hlo_prefix=hlo, impl=vimpl)
         except Exception as e:  # a kernel or an option this backend rejects: report it, time the other variants
             if impl == "xla" and adapter == "xla" and opt_name in ("default", DEFAULT_PRESET):
                 raise
@@ -352,8 +354,8 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
 
 
 def _variant(value: str) -> tuple[str, tuple[str, str, int, str], dict[str, Any]]:
-    """``PRESET/ATTENTION[@FIELD=VALUE,...]`` -> (preset, :func:`_suffix_attention`'s tuple, ModelConfig overrides of
-    this variant alone)."""
+    """``PRESET/ATTENTION[@FIELD=VALUE,...]`` -> (preset, :func:`_suffix_attention`'s tuple, ModelConfig /
+    ImplConfig overrides of this variant alone)."""
     spec, at, fields = value.partition("@")
     preset, slash, attention = spec.partition("/")
     if not slash or (at and not fields):
@@ -365,7 +367,7 @@ def _variant(value: str) -> tuple[str, tuple[str, str, int, str], dict[str, Any]
     try:
         overrides = parse_overrides(tuple(fields.split(","))) if at else {}
         if overrides:
-            mcfg.get_model_config("favla_tiny", **overrides)  # unknown or invalid fields fail here, not mid-run
+            mcfg.get_configs("favla_tiny", **overrides)  # unknown or invalid fields fail here, not mid-run
     except (TypeError, ValueError) as e:
         raise argparse.ArgumentTypeError(f"--variants: {value!r}: {e}") from e
     return preset_arg(preset), _suffix_attention(attention), overrides
@@ -375,7 +377,7 @@ def _suffix_attention(value: str) -> tuple[str, str, int, str]:
     """``ATTENTION[:SPLITS][+adapter]`` -> (label, suffix_attention, splits, adapter_impl)."""
     spec, plus, extra = value.partition("+")
     impl, _, splits = spec.partition(":")
-    if (impl not in mcfg.KERNEL_IMPLS or (splits and not splits.isdigit()) or (impl == "xla" and splits)
+    if (impl not in KERNEL_IMPLS or (splits and not splits.isdigit()) or (impl == "xla" and splits)
             or (plus and extra != "adapter")):
         raise argparse.ArgumentTypeError(f"--suffix-attention: {value!r}; expected xla, pallas or pallas:SPLITS, "
                                          "optionally followed by +adapter")

@@ -109,9 +109,9 @@ def bench(cfg, *, steps: int, warmup: int, data_dir: str | None = None, profile:
 
     from favla.data.synthetic import make_synthetic_dataset
     from favla.training import state as tstate
-    from favla.training.trainer import Trainer, build_model_config
+    from favla.training.trainer import Trainer, build_configs
 
-    model_cfg, _ = build_model_config(cfg)
+    model_cfg, impl_cfg, _ = build_configs(cfg)
     tmp = tempfile.TemporaryDirectory(prefix="favla-bench-train-")
     source = "dataset"
     if data_dir is not None:
@@ -198,7 +198,7 @@ def bench(cfg, *, steps: int, warmup: int, data_dir: str | None = None, profile:
         "lora": model_cfg.lora is not None,
         "ema": cfg.ema_decay is not None,
         "augment": cfg.augment,
-        "remat": getattr(model_cfg, "remat", None),
+        "remat": impl_cfg.remat,
         "model_overrides": list(cfg.model_overrides),
         "frozen_in_compute_dtype": cfg.frozen_in_compute_dtype,
         "data": source,

@@ -14,16 +14,17 @@ from favla.kernels import expert_step
 from favla.models import model as M
 from favla.models import transformer as tfm
 from favla.models.config import ModelConfig
+from favla.models.impl import ImplConfig
 
 
-def weights(params, cfg: ModelConfig, ctx: M._SuffixContext) -> dict | None:
-    """What the persistent step kernel (``cfg.expert_step = "pallas"``) reads at every Euler step of one
+def weights(params, cfg: ModelConfig, impl: ImplConfig, ctx: M._SuffixContext) -> dict | None:
+    """What the persistent step kernel (``impl.expert_step = "pallas"``) reads at every Euler step of one
     ``denoise`` call: the stacked weights (``model.prepare_inference_params``'s, else stacked here) and the force
     adapter's operands; None where the kernel is off or the params are not prepared (XLA's layers run)."""
     layers = params["expert"]["layers"]
-    if cfg.expert_step != "pallas" or not isinstance(layers, list) or "qkv" not in layers[0]["attn"]:
+    if impl.expert_step != "pallas" or not isinstance(layers, list) or "qkv" not in layers[0]["attn"]:
         return None
-    lay = expert_step.layout(cfg.expert_step_kernel_spec)
+    lay = expert_step.layout(impl.expert_step_kernel_spec)
     stacked = params.get("expert_step", {}).get(lay)
     if stacked is None:  # params prepared for another config: stacked at every call (a copy of the weights)
         stacked = expert_step.stack_weights(layers, lay)
@@ -44,15 +45,15 @@ def padded_rows(cfg: ModelConfig, ctx: M._SuffixContext) -> int:
     return 1 << (n - 1).bit_length()
 
 
-def fits(cfg: ModelConfig, cache: M.PrefixCache, ctx: M._SuffixContext) -> bool:
-    e, kern = cfg.expert, cfg.expert_step_kernel_spec
+def fits(cfg: ModelConfig, impl: ImplConfig, cache: M.PrefixCache, ctx: M._SuffixContext) -> bool:
+    e, kern = cfg.expert, impl.expert_step_kernel_spec
     keys = -(-cache.k.shape[2] // kern.attn_block_k) * kern.attn_block_k  # velocity pads to this
     return expert_step.supported(cache.prefix_mask.shape[0], padded_rows(cfg, ctx), e.width, e.mlp_dim,
                                  e.num_heads, e.num_kv_heads, e.head_dim, keys,
                                  cfg.force.num_tokens if cfg.use_force_adapter else 0, kern)
 
 
-def rows_context(cfg: ModelConfig, cache: M.PrefixCache, ctx: M._SuffixContext) -> dict:
+def rows_context(cfg: ModelConfig, impl: ImplConfig, cache: M.PrefixCache, ctx: M._SuffixContext) -> dict:
     """What the kernel reads besides the weights at one cache (the first Euler step's, or the later steps'), made
     once per call: the cached keys padded to the kernel's key block (a no-op for the later steps, whose cache
     ``context_keys_padded`` aligns), their mask bias, the suffix's RoPE tables and own-key bias (as
@@ -64,7 +65,7 @@ def rows_context(cfg: ModelConfig, cache: M.PrefixCache, ctx: M._SuffixContext) 
     ts = smask.shape[1]
     pad = padded_rows(cfg, ctx) - ts
     k, v, prefix_mask = tfm.pad_cache(cache.k, cache.v, cache.prefix_mask,
-                                                   block_k=cfg.expert_step_kernel_spec.attn_block_k)
+                                                   block_k=impl.expert_step_kernel_spec.attn_block_k)
     positions = jnp.sum(cache.prefix_mask, axis=-1, dtype=jnp.int32)[:, None] + jnp.cumsum(smask, axis=1) - 1
     rad = tfm.rope_radians(jnp.pad(positions, ((0, 0), (0, pad))), e.head_dim).reshape(-1, e.head_dim // 2)
     own = tfm.make_attn_mask(jnp.pad(smask, ((0, 0), (0, pad))), jnp.pad(sar, (0, pad)))
@@ -74,7 +75,7 @@ def rows_context(cfg: ModelConfig, cache: M.PrefixCache, ctx: M._SuffixContext) 
             "adapter_rows": jnp.broadcast_to((rows >= ts - h) & (rows < ts), (b, ts + pad)).astype(jnp.float32)}
 
 
-def velocity(params, cfg: ModelConfig, cache: M.PrefixCache, ctx: M._SuffixContext, ops: dict, rc: dict,
+def velocity(params, cfg: ModelConfig, impl: ImplConfig, cache: M.PrefixCache, ctx: M._SuffixContext, ops: dict, rc: dict,
                           x_t, t, *, with_kv: bool = False):
     """``model._velocity_cached`` with every expert layer in the persistent kernel (``rc``:
     :func:`rows_context`)."""
@@ -83,7 +84,7 @@ def velocity(params, cfg: ModelConfig, cache: M.PrefixCache, ctx: M._SuffixConte
     out = expert_step.expert_step(
         jnp.pad(x, ((0, 0), (0, rc["pad"]), (0, 0))), ops["weights"], rc["k"], rc["v"], rc["key_bias"], rc["cos"],
         rc["sin"], ops["qk"], ops["vo"], num_heads=cfg.expert.num_heads, new_bias=rc["new_bias"],
-        adapter_rows=rc["adapter_rows"], kernel=cfg.expert_step_kernel_spec, with_kv=with_kv)
+        adapter_rows=rc["adapter_rows"], kernel=impl.expert_step_kernel_spec, with_kv=with_kv)
     y = tfm.rms_norm(out[0][:, :ts], params["expert"]["final_norm"]["scale"])
     v = M._action_out(params, cfg, y, cache.forcevla)
     return (v, (out[2][:, :, :ts], out[3][:, :, :ts])) if with_kv else v

@@ -16,7 +16,8 @@ Variants (all share one implementation; flags select the paper's components):
 Sizes: ``full`` (pi0 sizes: SigLIP So400m/14 @ 224, Gemma-2B, Gemma-300M, d_f = 1024), ``small`` (a few tens of M
 parameters, 96 px images, for one-GPU sim experiments) and ``tiny`` (well under 1M parameters, for CPU tests).
 
-``get_model_config("favla_small", dtype="bfloat16")`` returns a config with dataclass-field overrides applied.
+``get_model_config("favla_small", dtype="bfloat16")`` returns a config with dataclass-field overrides applied;
+``get_configs(name, **overrides)`` also returns the ``ImplConfig`` of the implementation fields among them.
 Nested sub-configs can be overridden with a dict, e.g. ``vlm={"depth": 4}``.
 """
 
@@ -25,18 +26,11 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
+from favla.models import impl
+
 VARIANTS = ("favla", "favla_adapter_only", "pi0", "pi0_force", "ta_vla", "forcevla")
 SIZES = ("full", "small", "tiny")
 DTYPES = ("float32", "bfloat16")
-KERNEL_IMPLS = ("xla", "pallas")
-"""How ``denoise`` runs a piece that has a Pallas kernel (``suffix_attention``, ``adapter_impl``)."""
-ATTENTION_IMPLS = ("xla", "cudnn", "auto")
-"""How the full-sequence attentions run (``vision_attention``, ``prefix_attention``, ``train_attention``): XLA's
-einsums, ``jax.nn.dot_product_attention``'s cuDNN flash attention (one fused kernel, forward and backward; CUDA
-only), or ``auto``: cuDNN where it can run these shapes (a CUDA device, bf16/fp16, a head size cuDNN supports),
-XLA's einsums elsewhere (``transformer.attention``)."""
-
-
 @dataclasses.dataclass(frozen=True)
 class VisionConfig:
     """SigLIP-style ViT: patch embedding, learned position embedding, pre-norm blocks, final norm, projection."""
@@ -83,7 +77,9 @@ class LoRAConfig:
 
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:
-    """Everything that fixes the model's shapes and behaviour. Hashable: pass as a static jit argument."""
+    """The architecture: everything that fixes the parameter tree and the function the model computes. Hashable:
+    pass as a static jit argument. How it runs (attention implementations, padding, remat, kernels) is
+    ``favla.models.impl.ImplConfig``."""
 
     variant: str
     size: str
@@ -121,64 +117,6 @@ class ModelConfig:
     noise_on_padding: bool = False
     dtype: str = "float32"  # compute dtype
     param_dtype: str = "float32"  # storage dtype of init_params
-    remat: bool = True  # rematerialise decoder layers in the backward pass
-    # denoise: the suffix's context tokens (state, [TA-VLA token]) do not attend to the action tokens, so their keys
-    # and values are the same at every Euler step; take them from the first step and run only the H action tokens
-    # after it (exact up to rounding; False recomputes them at every step, as training's layout does).
-    cache_context_tokens: bool = True
-    # denoise: attention of the action tokens over the prefix KV cache as XLA's ops ("xla") or one Pallas kernel
-    # per layer-step ("pallas", favla.kernels.cached_attention; interpreted off CUDA), with its key splits.
-    suffix_attention: str = "xla"
-    suffix_attention_splits: int = 1
-    # the kernel's keys per block and Triton warps (`python -m favla.kernels.bench` sweeps them on a GPU)
-    suffix_attention_block_k: int = 64
-    suffix_attention_warps: int = 4
-    suffix_attention_heads: int = 1  # query heads of one kv group per program
-    # denoise with XLA's attention: after the first Euler step the cached keys (prefix + context tokens) are padded
-    # with masked zero keys so that they and the action tokens' keys make a multiple of this. Session 27's H100 HLO
-    # (experiments/results/gpu_2026-12-21_s27_call8): XLA splits the probs x V product's key axis 8 ways and pads
-    # 600 keys (566 + 2 + 32, the multiple 8 of sessions 10-26) to 640 with two pad kernels per layer-step (3.5 us,
-    # ~0.55 ms per call); 640 keys from the start need neither. Masked keys change no output; 1 = off.
-    suffix_key_multiple: int = 128
-    # prefill: masked zero tokens appended to the prefix up to a multiple of this. At batch 1 the prefix's 565 tokens
-    # are the rows (and keys) of every VLM GEMM, and XLA pads them to 568 for cuBLAS' bf16 GEMMs with five pad
-    # kernels per layer (the GeGLU output alone 18 us; session 27's prefill HLO, experiments/results/
-    # gpu_2026-12-21_s27_call8). Masked tokens change no output; training's sequence is left as it is.
-    prefill_token_multiple: int = 8
-    # denoise: the force adapter's update (query norm, both folded products, softmax, residual add) as XLA's ops or
-    # one Pallas kernel per layer-step ("pallas", favla.kernels.adapter_kernel), where every expert layer is adapted;
-    # its output columns per program and Triton warps.
-    adapter_impl: str = "xla"
-    adapter_block_d: int = 128
-    adapter_warps: int = 4
-    # denoise, after the first Euler step: the action expert's four weight products per layer (RMSNorm + Q/K/V +
-    # RoPE, attention output + residual, RMSNorm + GeGLU, down projection + residual) as XLA's ops or as one
-    # Pallas kernel each ("pallas", favla.kernels.expert_kernels; needs the fused inference layout), with each
-    # product's tile "BM:BN:BK:SPLIT:WARPS:STAGES" ("" = expert_kernels.DEFAULT_TILES, "xla" = that product stays
-    # XLA's ops). Off by default: on an H200 at favla_full, batch 1, the kernels take denoise 10.63 -> 10.97 ms (qkv,
-    # out, down) and 10.89 -> 10.86 (out, down); session 28, experiments/results/gpu_full.md.
-    expert_matmul: str = "xla"
-    expert_qkv_tile: str = ""
-    expert_out_tile: str = ""
-    expert_gate_tile: str = ""
-    expert_down_tile: str = ""
-    # denoise, every Euler step: every action-expert layer (norms, Q/K/V + RoPE, the attention over the cached
-    # keys, output, force adapter, GeGLU, down) as XLA's ops or as ONE persistent Pallas kernel per Euler step
-    # ("pallas", favla.kernels.expert_step: resident programs meeting at grid barriers between the phases; needs
-    # prepared params), with its blocks "BN:BK:ABK:SPLITS:WARPS:STAGES:PROGRAMS[:SPLITK[:NK[:QBN]]]" ("" =
-    # StepKernel's field defaults). The default blocks are session 32's fastest at full size (H200: one later Euler
-    # step 989-990 us against XLA's layers at 924-1000 us; denoise 12.35 against 11.88 ms, so "xla" stays).
-    expert_step: str = "xla"
-    expert_step_kernel: str = "32:256:32:16:8:3:0:4:1:16"
-    # The attentions over whole sequences (ATTENTION_IMPLS): the SigLIP encoder's (prefill and training), the joint
-    # prefix attention of prefill, and the joint prefix + suffix attention of training. H100, full size, session 27
-    # (experiments/results/gpu_2026-12-21_s27_call1/): SigLIP's attention as one cuDNN kernel, in place of two GEMMs,
-    # a softmax and four head-major transposes, takes prefill 8.16 -> 7.97 ms; the 565-token prefix attention
-    # (head size 256) is slower in cuDNN at batch 1 (7.97 -> 8.94 ms), so prefill keeps XLA's; LoRA training at
-    # batch 16 with both in cuDNN: 49.2 -> 52.4 samples/s (no float32 logits stored for the backward pass).
-    vision_attention: str = "auto"
-    prefix_attention: str = "xla"
-    train_attention: str = "auto"
     lora: LoRAConfig | None = None
     # Variant flags (set from ``variant`` by get_model_config; overridable for experiments).
     use_prefix_force: bool = True
@@ -209,56 +147,10 @@ class ModelConfig:
             raise ValueError("padded_action_dim must be >= action_dim and state_dim")
         if self.adapter_layers is not None and any(not 0 <= i < self.expert.depth for i in self.adapter_layers):
             raise ValueError(f"adapter_layers: indices must lie in [0, {self.expert.depth})")
-        for name in ("suffix_attention", "adapter_impl", "expert_matmul", "expert_step"):
-            if getattr(self, name) not in KERNEL_IMPLS:
-                raise ValueError(f"{name}: expected one of {KERNEL_IMPLS}, got {getattr(self, name)!r}")
-        for name in ("vision_attention", "prefix_attention", "train_attention"):
-            if getattr(self, name) not in ATTENTION_IMPLS:
-                raise ValueError(f"{name}: expected one of {ATTENTION_IMPLS}, got {getattr(self, name)!r}")
-        self.expert_tiles  # noqa: B018 -- a malformed tile fails here, naming its field
-        self.expert_step_kernel_spec  # noqa: B018 -- likewise the step kernel's blocks
-        if self.suffix_attention_splits < 1:
-            raise ValueError(f"suffix_attention_splits: expected >= 1, got {self.suffix_attention_splits}")
-        for name in ("suffix_attention_block_k", "adapter_block_d", "suffix_attention_warps", "adapter_warps",
-                     "suffix_attention_heads"):
-            v, least = getattr(self, name), (1 if name.endswith(("warps", "heads")) else 16)
-            if not (isinstance(v, int) and v >= least and v & (v - 1) == 0):
-                raise ValueError(f"{name}: expected a power of two >= {least}, got {v!r}")
-        for name in ("suffix_key_multiple", "prefill_token_multiple"):
-            if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 1):
-                raise ValueError(f"{name}: expected an integer >= 1, got {getattr(self, name)!r}")
-        group = self.expert.num_heads // self.expert.num_kv_heads
-        if group % self.suffix_attention_heads:
-            raise ValueError(f"suffix_attention_heads: {self.suffix_attention_heads} must divide the expert's {group} "
-                             "query heads per kv head")
         if self.use_variance_head and self.variance_readout_layers > self.vlm.depth:
             raise ValueError("variance_readout_layers must be <= vlm.depth")
 
     # ---- derived quantities ----
-    @property
-    def expert_tiles(self) -> dict:
-        """Each expert product's ``expert_kernels.Tile`` (``expert_<kind>_tile``, or the module's default)."""
-        from favla.kernels import expert_kernels
-
-        tiles = {}
-        for kind in expert_kernels.KINDS:
-            spec = getattr(self, f"expert_{kind}_tile")
-            try:
-                tiles[kind] = expert_kernels.Tile.parse(spec) if spec else expert_kernels.DEFAULT_TILES[kind]
-            except ValueError as e:
-                raise ValueError(f"expert_{kind}_tile: {e}") from None
-        return tiles
-
-    @property
-    def expert_step_kernel_spec(self):
-        """``expert_step_kernel`` as an ``expert_step.StepKernel``."""
-        from favla.kernels import expert_step
-
-        try:
-            return expert_step.StepKernel.parse(self.expert_step_kernel)
-        except ValueError as e:
-            raise ValueError(f"expert_step_kernel: {e}") from None
-
     @property
     def has_variance_head(self) -> bool:
         return self.use_variance_head
@@ -273,12 +165,6 @@ class ModelConfig:
         n += self.force.num_tokens if self.use_prefix_force else 0
         n += 1 if self.use_variance_head else 0
         return n
-
-    @property
-    def prefill_len(self) -> int:
-        """Prefill's sequence: ``prefix_len`` padded with masked tokens to a multiple of ``prefill_token_multiple``
-        (the length of the KV cache)."""
-        return -(-self.prefix_len // self.prefill_token_multiple) * self.prefill_token_multiple
 
     @property
     def suffix_len(self) -> int:
@@ -397,7 +283,19 @@ def get_model_config(name: str, **overrides: Any) -> ModelConfig:
             value = tuple(value)
         kwargs[key] = value
     field_names = {f.name for f in dataclasses.fields(ModelConfig)}
+    _, impl_kw = impl.split_fields(kwargs)
+    if impl_kw:
+        raise ValueError(f"{sorted(impl_kw)}: ImplConfig fields (how the model runs, not what it is); pass them as "
+                         "favla.models.impl.ImplConfig(...), or use get_configs(name, **overrides) to split a mixed list")
     unknown = set(kwargs) - field_names
     if unknown:
         raise ValueError(f"unknown ModelConfig fields: {sorted(unknown)}")
     return ModelConfig(**kwargs)
+
+
+def get_configs(name: str, **overrides: Any) -> tuple[ModelConfig, impl.ImplConfig]:
+    """``(get_model_config(name, **model fields), ImplConfig(**impl fields))`` from one mixed override dict (the
+    form of ``--model-overrides`` and of the model configs that older checkpoints stored)."""
+    model_kw, impl_kw = impl.split_fields(overrides)
+    cfg = get_model_config(name, **model_kw)
+    return cfg, impl.get_impl_config(**impl_kw).check(cfg)

@@ -98,6 +98,7 @@ from favla import types
 from favla.models import force as force_mod
 from favla.models import heads, init, lora, packing, vision
 from favla.models import transformer as tfm
+from favla.models.impl import ImplConfig
 from favla.models.config import ModelConfig
 from favla.types import Batch, InputError, Observation, PyTree
 
@@ -232,7 +233,8 @@ def entry_params(params: PyTree, entry: str, *, pack: bool = True) -> PyTree:
     return packing.pack(out) if pack else out
 
 
-def prepare_inference_params(params: PyTree, cfg: ModelConfig, *, fuse: bool = True) -> PyTree:
+def prepare_inference_params(params: PyTree, cfg: ModelConfig, *, fuse: bool = True,
+                             impl: ImplConfig = ImplConfig()) -> PyTree:
     """Parameters laid out for fast ``prefill`` / ``denoise`` / ``sample_actions`` (call once after loading).
 
     1. LoRA merged: ``W + (alpha/r) A B`` per adapted weight (float32 sum, stored in W's dtype). The same function up
@@ -247,7 +249,7 @@ def prepare_inference_params(params: PyTree, cfg: ModelConfig, *, fuse: bool = T
     4. ``fuse`` (default): each layer's projections as contiguous ``[in, out]`` matrices with Q/K/V (and the GeGLU
        gate/up) merged into one matmul (``transformer.fuse_layer``, ``vision.fuse_layer``,
        ``force.fuse_adapter_layer``). Exact: a re-layout of the same numbers.
-    5. With ``cfg.expert_step = "pallas"`` (and ``fuse``), also the expert's weights stacked over depth with the
+    5. With ``impl.expert_step = "pallas"`` (and ``fuse``), also the expert's weights stacked over depth with the
        RMSNorm gains folded in (``expert_step.stack_weights``), the persistent step kernel's operands: a second copy
        of the expert's matmul weights (0.6 GB at favla_full, bf16), since the first Euler step keeps the per-layer
        ones. Without them ``denoise`` stacks them at every call.
@@ -280,10 +282,10 @@ def prepare_inference_params(params: PyTree, cfg: ModelConfig, *, fuse: bool = T
                      "encoder": {**enc, "layers": split(enc["layers"], cfg.vision.depth, vision.fuse_layer)}}
     if cfg.use_force_adapter and len(cfg.adapter_layer_indices) == cfg.expert.depth:
         out["force_adapter"] = split(out["force_adapter"], cfg.expert.depth, force_mod.fuse_adapter_layer)
-    if fuse and cfg.expert_step == "pallas":
+    if fuse and impl.expert_step == "pallas":
         from favla.kernels import expert_step
 
-        kern = cfg.expert_step_kernel_spec
+        kern = impl.expert_step_kernel_spec
         lay = expert_step.layout(kern)
         out["expert_step"] = {lay: expert_step.stack_weights(out["expert"]["layers"], lay)}
     return out
@@ -334,14 +336,15 @@ def _validate_fast(cfg: ModelConfig, obs: Observation, b: int) -> None:
 
 # --------------------------------------------------------------------------------------------------------- prefix
 def embed_prefix(
-    params: PyTree, cfg: ModelConfig, obs: Observation, *, rng: jax.Array | None = None, train: bool = False
+    params: PyTree, cfg: ModelConfig, obs: Observation, *, rng: jax.Array | None = None, train: bool = False,
+    impl: ImplConfig = ImplConfig(),
 ) -> tuple[Float[Array, "b s d"], Bool[Array, "b s"], Bool[Array, " s"]]:
     """Prefix tokens (images, text, [force history], [variance query]), their validity mask and ar_mask."""
     dtype = _dt(cfg.dtype)
     b = obs.state.shape[0]
     cams = cfg.camera_names
     imgs = jnp.concatenate([obs.images[c] for c in cams], axis=0)  # one ViT pass over all cameras
-    img_tok = vision.encode(params["vision"], cfg.vision, imgs, dtype, attention=cfg.vision_attention)
+    img_tok = vision.encode(params["vision"], cfg.vision, imgs, dtype, attention=impl.vision_attention)
     img_tok = img_tok.reshape(len(cams), b, *img_tok.shape[1:])
     tokens, masks = [], []
     for i, c in enumerate(cams):
@@ -393,14 +396,14 @@ def _names_missing_params(fn):
 
 
 @_names_missing_params
-def prefill(params: PyTree, cfg: ModelConfig, obs: Observation) -> PrefixCache:
+def prefill(params: PyTree, cfg: ModelConfig, obs: Observation, *, impl: ImplConfig = ImplConfig()) -> PrefixCache:
     """Run the slow VLM over the prefix once: per-layer K/V cache, nu_hat (favla) and ForceVLA's fusion output."""
     _validate_obs(cfg, obs)
     params = packing.unpack(params)
-    x, mask, ar = embed_prefix(params, cfg, obs)
+    x, mask, ar = embed_prefix(params, cfg, obs, impl=impl)
     n = x.shape[1]
     collect = n - 1 if cfg.use_variance_head else None  # the variance token, last before any padding
-    pad = cfg.prefill_len - n
+    pad = impl.prefill_len(cfg) - n
     x = jnp.pad(x, ((0, 0), (0, pad), (0, 0)))
     mask, ar = jnp.pad(mask, ((0, 0), (0, pad))), jnp.pad(ar, (0, pad))
     attn = tfm.make_attn_mask(mask, ar)
@@ -414,7 +417,7 @@ def prefill(params: PyTree, cfg: ModelConfig, obs: Observation) -> PrefixCache:
         positions,
         collect_index=collect,
         remat=False,
-        joint_attention=cfg.prefix_attention,
+        joint_attention=impl.prefix_attention,
     )
     # the heads see the prefix as training does (ForceVLA reads its last tokens)
     variance, fvla = _prefix_heads(params, cfg, obs, out[:, :n], mask[:, :n], readout)
@@ -506,7 +509,8 @@ def _adapter_precompute(params: PyTree, cfg: ModelConfig, force_tokens: Array) -
     return p, gate, ([fn(pl) for pl in p] if isinstance(p, list) else jax.vmap(fn)(p))
 
 
-def _adapter_hook(params: PyTree, cfg: ModelConfig, force_tokens: Array | None, pre: Any = None):
+def _adapter_hook(params: PyTree, cfg: ModelConfig, force_tokens: Array | None, pre: Any = None,
+                  impl: ImplConfig = ImplConfig()):
     """(hook, hook_xs) applying the force adapter to the action tokens of the configured layers; with ``pre``
     (``_adapter_precompute``, what ``denoise`` passes) the force side comes folded into the projections."""
     if not cfg.use_force_adapter:
@@ -516,18 +520,18 @@ def _adapter_hook(params: PyTree, cfg: ModelConfig, force_tokens: Array | None, 
 
     e = cfg.expert
 
-    if cfg.adapter_impl == "pallas":  # opt-in kernel (favla.kernels)
+    if impl.adapter_impl == "pallas":  # opt-in kernel (favla.kernels)
         from favla.kernels import adapter_kernel
 
     def hook(xs_l, x):
         p_l, g, pre_l = xs_l
-        if (cfg.adapter_impl == "pallas" and pre_l is not None and g is None and x.shape[1] == h
+        if (impl.adapter_impl == "pallas" and pre_l is not None and g is None and x.shape[1] == h
                 and adapter_kernel.supported(h, e.width, e.num_heads, pre_l["qk"].shape[-1] // e.num_heads,
-                                             cfg.adapter_block_d)):
+                                             impl.adapter_block_d)):
             # the later Euler steps (only the action tokens run): norm, both products and residual in one kernel
             return adapter_kernel.adapter_residual(x, p_l["query_norm"]["scale"], pre_l["qk"], pre_l["vo"],
-                                                   num_heads=e.num_heads, block_d=cfg.adapter_block_d,
-                                                   num_warps=cfg.adapter_warps)
+                                                   num_heads=e.num_heads, block_d=impl.adapter_block_d,
+                                                   num_warps=impl.adapter_warps)
         if pre_l is None:
             upd = force_mod.adapter_apply(p_l, cfg.expert, x[:, -h:], force_tokens)
         else:
@@ -548,7 +552,8 @@ def _action_out(params, cfg, expert_out, fvla) -> Array:
     return vision.dense(params["action_io"]["action_out_proj"], out).astype(jnp.float32)
 
 
-def _velocity_cached(params, cfg, cache: PrefixCache, ctx: _SuffixContext, x_t, t, *, with_kv: bool = False):
+def _velocity_cached(params, cfg, impl: ImplConfig, cache: PrefixCache, ctx: _SuffixContext, x_t, t, *,
+                     with_kv: bool = False):
     """v(x_t, t) from the prefix cache: the suffix alone runs through the action expert. ``with_kv``: also return
     the suffix tokens' keys and values ``[depth, b, s, kv, h]`` (``denoise`` caches the context tokens' ones; off
     elsewhere, since unused stacked K/V still cost compile time before XLA drops them)."""
@@ -557,7 +562,7 @@ def _velocity_cached(params, cfg, cache: PrefixCache, ctx: _SuffixContext, x_t, 
     prefix_attn = jnp.broadcast_to(cache.prefix_mask[:, None, :], (b, ts, cache.prefix_mask.shape[1]))
     attn = jnp.concatenate([prefix_attn, tfm.make_attn_mask(smask, sar)], axis=-1)
     positions = jnp.sum(cache.prefix_mask, axis=-1, dtype=jnp.int32)[:, None] + jnp.cumsum(smask, axis=1) - 1
-    hook, hook_xs = _adapter_hook(params, cfg, ctx.force_tokens, ctx.adapter_pre)
+    hook, hook_xs = _adapter_hook(params, cfg, ctx.force_tokens, ctx.adapter_pre, impl)
     (_, out), kv, _ = tfm.forward(
         [params.get("vlm"), params["expert"]],
         [cfg.vlm, cfg.expert],
@@ -569,16 +574,17 @@ def _velocity_cached(params, cfg, cache: PrefixCache, ctx: _SuffixContext, x_t, 
         hook=hook,
         hook_xs=hook_xs,
         remat=False,
-        attn_impl=cfg.suffix_attention,
-        attn_kernel={"num_splits": cfg.suffix_attention_splits, "block_k": cfg.suffix_attention_block_k,
-                     "num_warps": cfg.suffix_attention_warps, "heads_per_program": cfg.suffix_attention_heads},
-        expert_tiles=cfg.expert_tiles if cfg.expert_matmul == "pallas" else None,
+        attn_impl=impl.suffix_attention,
+        attn_kernel={"num_splits": impl.suffix_attention_splits, "block_k": impl.suffix_attention_block_k,
+                     "num_warps": impl.suffix_attention_warps, "heads_per_program": impl.suffix_attention_heads},
+        expert_tiles=impl.expert_tiles if impl.expert_matmul == "pallas" else None,
     )
     v = _action_out(params, cfg, out, cache.forcevla)
     return (v, kv) if with_kv else v
 
 
-def _with_context_cached(cache: PrefixCache, ctx: _SuffixContext, kv: tuple[Array, Array], cfg: ModelConfig):
+def _with_context_cached(cache: PrefixCache, ctx: _SuffixContext, kv: tuple[Array, Array], cfg: ModelConfig,
+                         impl: ImplConfig):
     """(cache, ctx) for the Euler steps after the first: the context tokens' keys/values (the first ``n_ctx`` of
     the suffix's ``kv``) appended to the prefix cache as always-visible keys, and no context tokens left to embed.
     The action tokens keep their RoPE positions (prefix length + n_ctx + j) and see the same keys in the same
@@ -588,7 +594,7 @@ def _with_context_cached(cache: PrefixCache, ctx: _SuffixContext, kv: tuple[Arra
     k = jnp.concatenate([cache.k, kv[0][:, :, :n].astype(cache.k.dtype)], axis=2)
     v = jnp.concatenate([cache.v, kv[1][:, :, :n].astype(cache.v.dtype)], axis=2)
     mask = jnp.concatenate([cache.prefix_mask, jnp.ones((cache.prefix_mask.shape[0], n), bool)], axis=1)
-    k, v, mask = tfm.pad_cache(k, v, mask, length=context_keys_padded(cfg, k.shape[2]))
+    k, v, mask = tfm.pad_cache(k, v, mask, length=context_keys_padded(cfg, k.shape[2], impl))
     ctx = ctx.replace(tokens=ctx.tokens[:, :0], ar=())
     return cache.replace(k=k, v=v, prefix_mask=mask), ctx
 
@@ -603,6 +609,7 @@ def full_forward(
     rng: jax.Array | None = None,
     train: bool = False,
     expert_obs: Observation | None = None,
+    impl: ImplConfig = ImplConfig(),
 ) -> tuple[Float[Array, "b h a"], Float[Array, " b"] | None]:
     """One forward pass over the whole [prefix; suffix] sequence (both experts at once, as in training).
 
@@ -611,7 +618,7 @@ def full_forward(
     computes the same thing on a cache.
     """
     r_pre, r_suf, r_head = jax.random.split(rng, 3) if rng is not None else (None, None, None)
-    px, pmask, par = embed_prefix(params, cfg, obs, rng=r_pre, train=train)
+    px, pmask, par = embed_prefix(params, cfg, obs, rng=r_pre, train=train, impl=impl)
     ctx = _suffix_context(params, cfg, obs if expert_obs is None else expert_obs, rng=r_suf, train=train)
     sx, smask, sar = embed_suffix(params, cfg, ctx, x_t, t)
     mask = jnp.concatenate([pmask, smask], axis=1)
@@ -628,8 +635,8 @@ def full_forward(
         hook=hook,
         hook_xs=hook_xs,
         collect_index=px.shape[1] - 1 if cfg.use_variance_head else None,
-        remat=cfg.remat and train,
-        joint_attention=cfg.train_attention,
+        remat=impl.remat and train,
+        joint_attention=impl.train_attention,
     )
     variance, fvla = _prefix_heads(params, cfg, obs, pout, pmask, readout, rng=r_head, train=train)
     return _action_out(params, cfg, sout, fvla), variance
@@ -666,22 +673,22 @@ def _expand_noise(cfg: ModelConfig, noise: Array, b: int) -> Array:
     return noise * _channel_mask(cfg)
 
 
-def context_keys_padded(cfg: ModelConfig, cached: int) -> int:
+def context_keys_padded(cfg: ModelConfig, cached: int, impl: ImplConfig = ImplConfig()) -> int:
     """How many cached keys (prefix + context tokens, ``cached`` before padding) the later Euler steps read, with
     masked zero keys appended: a multiple of the Pallas attention kernel's key block where it runs (it reads the
-    cache in blocks), else so many that cache + action tokens is a multiple of ``cfg.suffix_key_multiple`` (XLA's
+    cache in blocks), else so many that cache + action tokens is a multiple of ``impl.suffix_key_multiple`` (XLA's
     attention GEMMs then need no padding of their own), rounded up to the step kernel's key block where
-    ``cfg.expert_step = "pallas"``."""
-    bk = cfg.suffix_attention_block_k
-    if cfg.suffix_attention == "pallas":
+    ``impl.expert_step = "pallas"``."""
+    bk = impl.suffix_attention_block_k
+    if impl.suffix_attention == "pallas":
         from favla.kernels import cached_attention
-    if cfg.suffix_attention == "pallas" and cached_attention.supported(cfg.action_horizon, cfg.expert.head_dim, bk,
-                                                                       bk):
-        return -(-cached // bk) * bk
-    m, h = cfg.suffix_key_multiple, cfg.action_horizon
+
+        if cached_attention.supported(cfg.action_horizon, cfg.expert.head_dim, bk, bk):
+            return -(-cached // bk) * bk
+    m, h = impl.suffix_key_multiple, cfg.action_horizon
     n = -(-(cached + h) // m) * m - h
-    if cfg.expert_step == "pallas":  # the step kernel reads the keys in blocks too
-        n = -(-n // cfg.expert_step_kernel_spec.attn_block_k) * cfg.expert_step_kernel_spec.attn_block_k
+    if impl.expert_step == "pallas":  # the step kernel reads the keys in blocks too
+        n = -(-n // impl.expert_step_kernel_spec.attn_block_k) * impl.expert_step_kernel_spec.attn_block_k
     return n
 
 
@@ -706,7 +713,8 @@ def euler_integrate(velocity_fn, x1: Array, cfg: ModelConfig, unroll: bool = Fal
 
 @_names_missing_params
 def denoise(
-    params: PyTree, cfg: ModelConfig, cache: PrefixCache, obs: Observation, noise: Float[Array, "b h a"]
+    params: PyTree, cfg: ModelConfig, cache: PrefixCache, obs: Observation, noise: Float[Array, "b h a"], *,
+    impl: ImplConfig = ImplConfig(),
 ) -> Float[Array, "b h a"]:
     """Fast action expert: K Euler steps of flow matching on the prefix cache, conditioned on the latest state and
     force window. Reads only ``obs.state`` and ``obs.force_latest`` (and ``obs.force_history`` for ta_vla).
@@ -719,37 +727,38 @@ def denoise(
     if cfg.use_force_adapter:  # the force tokens are fixed for the call: fold them into the adapter once
         ctx = ctx.replace(adapter_pre=_adapter_precompute(params, cfg, ctx.force_tokens))
     ops = None
-    if cfg.expert_step == "pallas":  # opt-in: every expert layer of an Euler step as one kernel (favla.kernels)
+    if impl.expert_step == "pallas":  # opt-in: every expert layer of an Euler step as one kernel (favla.kernels)
         from favla.kernels import step_dispatch
 
-        ops = step_dispatch.weights(params, cfg, ctx)
+        ops = step_dispatch.weights(params, cfg, impl, ctx)
 
     def velocity(cache, ctx):  # v(x, t, with_kv=) at this cache: the step kernel where it fits, else XLA's layers
-        if ops is not None and step_dispatch.fits(cfg, cache, ctx):
-            rc = step_dispatch.rows_context(cfg, cache, ctx)
-            return functools.partial(step_dispatch.velocity, params, cfg, cache, ctx, ops, rc)
-        return functools.partial(_velocity_cached, params, cfg, cache, ctx)
+        if ops is not None and step_dispatch.fits(cfg, impl, cache, ctx):
+            rc = step_dispatch.rows_context(cfg, impl, cache, ctx)
+            return functools.partial(step_dispatch.velocity, params, cfg, impl, cache, ctx, ops, rc)
+        return functools.partial(_velocity_cached, params, cfg, impl, cache, ctx)
 
     first = 0
-    if cfg.cache_context_tokens and cfg.num_denoise_steps > 1:
+    if impl.cache_context_tokens and cfg.num_denoise_steps > 1:
         # First Euler step (t = 1) on the whole suffix, keeping the context tokens' keys/values; the later steps run
         # the H action tokens alone against them (one token fewer per matmul at every layer and step).
         v1, kv = velocity(cache, ctx)(x1, jnp.ones((b,), jnp.float32), with_kv=True)
         x1 = _euler_update(cfg, x1, v1)
-        cache, ctx = _with_context_cached(cache, ctx, kv, cfg)
+        cache, ctx = _with_context_cached(cache, ctx, kv, cfg, impl)
         first = 1
     x0 = euler_integrate(velocity(cache, ctx), x1, cfg, unroll=is_prepared(params), first_step=first)
     return x0[..., : cfg.action_dim]
 
 
 def sample_actions(
-    params: PyTree, cfg: ModelConfig, rng: jax.Array, obs: Observation, noise: Array | None = None
+    params: PyTree, cfg: ModelConfig, rng: jax.Array, obs: Observation, noise: Array | None = None, *,
+    impl: ImplConfig = ImplConfig(),
 ) -> Float[Array, "b h a"]:
     """``prefill`` + ``denoise``; noise drawn with ``make_noise`` when not given."""
     _validate_obs(cfg, obs)
     if noise is None:
         noise = make_noise(cfg, rng, obs.state.shape[0])
-    return denoise(params, cfg, prefill(params, cfg, obs), obs, noise)
+    return denoise(params, cfg, prefill(params, cfg, obs, impl=impl), obs, noise, impl=impl)
 
 
 # ----------------------------------------------------------------------------------------------------------- loss
@@ -774,7 +783,8 @@ def _validate_batch(cfg: ModelConfig, batch: Batch) -> None:
 
 @_names_missing_params
 def compute_loss(
-    params: PyTree, cfg: ModelConfig, rng: jax.Array, batch: Batch, train: bool = True
+    params: PyTree, cfg: ModelConfig, rng: jax.Array, batch: Batch, train: bool = True, *,
+    impl: ImplConfig = ImplConfig(),
 ) -> tuple[Float[Array, ""], dict[str, Array]]:
     """Flow-matching loss (+ lambda * variance MSE, + TA-VLA future-force loss). Dropout only when ``train``."""
     if is_prepared(params):
@@ -790,7 +800,8 @@ def compute_loss(
     t = jax.random.beta(r_time, 1.5, 1.0, (b,)) * 0.999 + 0.001
     x_t = t[:, None, None] * eps + (1.0 - t[:, None, None]) * a
     u = eps - a
-    v, variance = full_forward(params, cfg, batch.obs, x_t, t, rng=r_model, train=train, expert_obs=batch.expert_obs)
+    v, variance = full_forward(params, cfg, batch.obs, x_t, t, rng=r_model, train=train, expert_obs=batch.expert_obs,
+                               impl=impl)
     err = jnp.square(v - u)
     m = batch.action_mask.astype(jnp.float32)[..., None]
     n_valid = jnp.maximum(jnp.sum(m), 1.0)

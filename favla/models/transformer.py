@@ -36,7 +36,8 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
 from favla.models import init, lora
-from favla.models.config import KERNEL_IMPLS, GemmaConfig
+from favla.models.config import GemmaConfig
+from favla.models.impl import KERNEL_IMPLS
 
 BIG_NEG = -2.3819763e38
 """The masked-logit value of every attention path (openpi / big_vision's): finite, so a fully masked block gives
@@ -109,7 +110,7 @@ def attention(
 ) -> Float[Array, "b t n h"]:
     """Grouped-query dot-product attention (q already scaled); float32 logits/softmax.
 
-    ``impl`` (``config.ATTENTION_IMPLS``): ``"cudnn"`` runs the same attention as one cuDNN kernel
+    ``impl`` (``impl.ATTENTION_IMPLS``): ``"cudnn"`` runs the same attention as one cuDNN kernel
     (:func:`cudnn_attention`), ``"auto"`` does so where cuDNN can."""
     out = cudnn_attention(q, k, v, mask, scale=1.0, impl=impl)
     if out is not None:

@@ -121,7 +121,7 @@ def patch_embed(params: dict[str, Any], cfg: VisionConfig, images: Float[Array, 
 
 def encode(params: dict[str, Any], cfg: VisionConfig, images: Float[Array, "b hh ww 3"], dtype,
            attention: str = "xla") -> Array:
-    """Images in [-1, 1] -> ``[b, tokens, D_vlm]`` patch tokens. ``attention`` (``config.ATTENTION_IMPLS``): each
+    """Images in [-1, 1] -> ``[b, tokens, D_vlm]`` patch tokens. ``attention`` (``impl.ATTENTION_IMPLS``): each
     layer's attention as XLA's einsums or one cuDNN flash-attention kernel (``transformer.cudnn_attention``)."""
     x = patch_embed(params, cfg, images, dtype)
     n = cfg.num_heads

@@ -26,32 +26,39 @@ from favla.types import Observation
 
 @dataclasses.dataclass(frozen=True)
 class _Prefill:
-    """``prefill`` of favla.models.model with its config bound; equal (and hashable) by config, so two
-    checkpoints of the same architecture share one compiled runtime."""
+    """``prefill`` of favla.models.model with its config (and ``ImplConfig``, None = the default) bound; equal
+    (and hashable) by config, so two checkpoints of the same architecture share one compiled runtime."""
 
     cfg: Any
+    impl: Any = None
 
     def __call__(self, params, obs: Observation):
         from favla.models import model as fmodel
 
-        cache = fmodel.prefill(params, self.cfg, obs)
+        cache = fmodel.prefill(params, self.cfg, obs, **_impl_kw(self.impl))
         return cache, (getattr(cache, "variance", None) if self.cfg.has_variance_head else None)
 
 
 @dataclasses.dataclass(frozen=True)
 class _Denoise:
     cfg: Any
+    impl: Any = None
 
     def __call__(self, params, cache, obs: Observation, noise):
         from favla.models import model as fmodel
 
-        return fmodel.denoise(params, self.cfg, cache, obs, noise)
+        return fmodel.denoise(params, self.cfg, cache, obs, noise, **_impl_kw(self.impl))
 
 
-def policy_model(model_cfg: Any) -> PolicyModel:
-    """The runtime's view of a ``favla.models`` model config."""
+def _impl_kw(impl: Any) -> dict[str, Any]:
+    return {} if impl is None else {"impl": impl}
+
+
+def policy_model(model_cfg: Any, impl: Any = None) -> PolicyModel:
+    """The runtime's view of a ``favla.models`` model config, run with ``impl`` (a ``favla.models.impl.ImplConfig``;
+    None = ``ImplConfig()``)."""
     return PolicyModel(
-        prefill=_Prefill(model_cfg), denoise=_Denoise(model_cfg), action_horizon=int(model_cfg.action_horizon),
+        prefill=_Prefill(model_cfg, impl), denoise=_Denoise(model_cfg, impl), action_horizon=int(model_cfg.action_horizon),
         action_dim=int(model_cfg.action_dim),
         # full flow-matching width (TA-VLA's future-force channels start from noise too, as in training); the model
         # zeroes its padding channels itself.

@@ -183,18 +183,24 @@ def _pick_step(mngr: ocp.CheckpointManager, ckpt_dir: Any, step: int | None) -> 
 
 
 def model_config_from_json(cfg_json: dict[str, Any]):
-    """Rebuild the ModelConfig exactly as training built it (name + kwargs), checked against the stored dict."""
-    from favla.models import config as mcfg
+    """Rebuild the ModelConfig exactly as training built it (name + kwargs), checked against the stored dict.
 
-    kwargs = _tuplify(cfg_json.get("model_config_kwargs", {}))
+    A checkpoint written while ``ModelConfig`` still held the implementation fields (``remat``,
+    ``vision_attention``, the kernel switches: ``favla.models.impl.ImplConfig`` now) stores them in both dicts; they
+    are dropped here, since they change no parameter and no output."""
+    from favla.models import config as mcfg
+    from favla.models import impl
+
+    kwargs = impl.split_fields(_tuplify(cfg_json.get("model_config_kwargs", {})))[0]
     model_cfg = mcfg.get_model_config(cfg_json["model_config_name"], **kwargs)
     stored = cfg_json.get("model_config")
+    stored = None if stored is None else impl.split_fields(stored)[0]
     if stored is not None and _jsonable(model_cfg) != stored:
         rebuilt = _jsonable(model_cfg)
         diff = sorted(k for k in stored if rebuilt.get(k) != stored[k])
         new = sorted(k for k in rebuilt if k not in stored)
-        # Fields added since training only take their defaults (e.g. vision_attention, session 27); say so, and
-        # warn only where a stored field now rebuilds to another value.
+        # Fields added since training only take their defaults; say so, and warn only where a stored field now
+        # rebuilds to another value.
         if diff:
             warnings.warn(f"model config rebuilt from the checkpoint differs from the stored one in fields {diff} "
                           f"(model defaults changed since training?){f'; new fields at defaults: {new}' if new else ''}",

@@ -41,34 +41,55 @@ class TrainResult:
 
 
 def model_config_kwargs(cfg: TrainConfig, platform: str | None = None) -> dict[str, Any]:
-    """The keyword arguments passed to ``get_model_config(cfg.model_config_name, **kwargs)``."""
+    """The keyword arguments passed to ``get_model_config(cfg.model_config_name, **kwargs)`` (the architecture
+    fields of ``model_overrides``; the ``ImplConfig`` fields among them are :func:`impl_config_kwargs`)."""
+    from favla.models import impl
+
     kwargs: dict[str, Any] = {"dtype": cfg.resolved_dtype(platform), "lora": True if cfg.use_lora() else None}
-    kwargs.update(parse_overrides(cfg.model_overrides))
+    kwargs.update(impl.split_fields(parse_overrides(cfg.model_overrides))[0])
     return kwargs
 
 
+def impl_config_kwargs(cfg: TrainConfig) -> dict[str, Any]:
+    """The ``ImplConfig`` fields of ``model_overrides`` (``remat=False``, ``train_attention=xla``, ...)."""
+    from favla.models import impl
+
+    return impl.split_fields(parse_overrides(cfg.model_overrides))[1]
+
+
 def build_model_config(cfg: TrainConfig, platform: str | None = None):
+    """``(ModelConfig, its kwargs)`` for ``cfg``; the kwargs are what a checkpoint stores to rebuild it."""
+    return build_configs(cfg, platform)[::2]
+
+
+def build_configs(cfg: TrainConfig, platform: str | None = None):
+    """``(ModelConfig, ImplConfig, the ModelConfig's kwargs)`` for ``cfg``."""
     from favla.models import config as mcfg
 
-    kwargs = model_config_kwargs(cfg, platform)
+    kwargs, impl_kw = model_config_kwargs(cfg, platform), impl_config_kwargs(cfg)
     try:
-        return mcfg.get_model_config(cfg.model_config_name, **kwargs), kwargs
+        model_cfg, impl_cfg = mcfg.get_configs(cfg.model_config_name, **kwargs, **impl_kw)
     except (TypeError, ValueError) as e:
-        raise ConfigError(f"model config {cfg.model_config_name} with {kwargs}: {e}") from e
+        raise ConfigError(f"model config {cfg.model_config_name} with {dict(kwargs, **impl_kw)}: {e}") from e
+    return model_cfg, impl_cfg, kwargs
 
 
-def make_loss_fn(model_cfg: Any, augment: Callable | None = None):
+def make_loss_fn(model_cfg: Any, augment: Callable | None = None, impl: Any = None):
     """``loss_fn(params, rng, batch) -> (loss, metrics)`` over ``favla.models.model.compute_loss``.
 
-    ``augment(rng, batch) -> batch`` (jitted image augmentation) runs inside the step when given.
+    ``augment(rng, batch) -> batch`` (jitted image augmentation) runs inside the step when given; ``impl``: the
+    ``ImplConfig`` the loss runs with (default ``ImplConfig()``).
     """
     from favla.models import model as fmodel
+    from favla.models.impl import ImplConfig
+
+    impl = ImplConfig() if impl is None else impl
 
     def loss_fn(params, rng, batch):
         if augment is not None:
             aug_rng, rng = jax.random.split(rng)
             batch = augment(aug_rng, batch)
-        loss, metrics = fmodel.compute_loss(params, model_cfg, rng, batch, train=True)
+        loss, metrics = fmodel.compute_loss(params, model_cfg, rng, batch, train=True, impl=impl)
         return loss, metrics
 
     return loss_fn
@@ -133,7 +154,7 @@ class Trainer:
         n_dev = self.mesh.devices.size
         if cfg.batch_size % n_dev:
             raise ConfigError(f"batch_size: must be divisible by the number of devices ({n_dev}), got {cfg.batch_size}")
-        self.model_cfg, self.model_kwargs = build_model_config(cfg)
+        self.model_cfg, self.impl_cfg, self.model_kwargs = build_configs(cfg)
         # Data first: a missing dataset should fail before any compile.
         self.data = data if data is not None else tdata.make_train_data(
             cfg, self.model_cfg, put_fn=lambda b: shard.shard_batch(b, self.mesh)
@@ -155,7 +176,7 @@ class Trainer:
         )
         self.state_sh = shard.state_shardings(self.abstract_state, self.mesh, min_fsdp_size)
         self.params_sh = self.state_sh.params
-        self.loss_fn = make_loss_fn(self.model_cfg, self.data.augment_fn if cfg.augment else None)
+        self.loss_fn = make_loss_fn(self.model_cfg, self.data.augment_fn if cfg.augment else None, self.impl_cfg)
         self._step_fn = tstate.make_train_step(self.loss_fn, self.tx, cfg.ema_decay)
         self._jit_step = None
 
@@ -314,4 +335,5 @@ def train(cfg: TrainConfig, *, stop_after: int | None = None, data: Any | None =
     return Trainer(cfg, data=data).run(stop_after=stop_after)
 
 
-__all__ = ["TrainResult", "Trainer", "build_model_config", "make_loss_fn", "model_config_kwargs", "train"]
+__all__ = ["TrainResult", "Trainer", "build_configs", "build_model_config", "impl_config_kwargs", "make_loss_fn",
+           "model_config_kwargs", "train"]
