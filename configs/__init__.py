@@ -1,4 +1,4 @@
-"""Named training configurations.
+"""Named training configurations: the presets ``python -m favla.train --config NAME`` starts from.
 
 ``get_config(name)`` returns a frozen ``favla.training.config.TrainConfig``; ``list_configs()`` lists the names.
 
@@ -24,16 +24,9 @@ from __future__ import annotations
 
 import dataclasses
 
-from favla.training.config import TASKS, ConfigError, TrainConfig
+from favla.training.config import TASKS, ConfigError, TrainConfig, default_episodes
 
 BASELINES: tuple[str, ...] = ("pi0", "pi0_force", "ta_vla", "forcevla", "favla_adapter_only")
-
-# Demonstrations per task that `python -m sim_tasks.collect` is asked for in the missing-dataset hint.
-_EPISODES = {"usb": 80, "gear": 80, "box": 50, "wipe": 50, "demo": 8}  # the paper's dataset sizes
-
-
-def default_episodes(task: str) -> int:
-    return _EPISODES.get(task, 80)
 
 
 # Label sigma (N) per task: the value that maps the task's 90th percentile of sqrt(EMA force variance) on expert

@@ -44,7 +44,7 @@ from favla.policy.config import ENSEMBLE_MODES, RuntimeConfig, default_cycle_len
 from favla.policy.record import stack_cycles  # noqa: E402
 from favla.policy.stats import summarize_setting  # noqa: E402
 from favla.xla_options import DEFAULT_PRESET, PRESETS, preset_arg  # noqa: E402
-from sim_tasks.core import add_variant_argument, positive_int, scene_error  # noqa: E402
+from sim_tasks.cli import add_variant_argument, positive_int, scene_error  # noqa: E402
 
 
 @dataclasses.dataclass(frozen=True)

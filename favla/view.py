@@ -34,7 +34,7 @@ def schedule_traces(records, n_max: int, cycle_length: int) -> list[tuple[np.nda
 
 def main(argv: list[str] | None = None) -> dict:
     from sim_tasks import view as sim_view
-    from sim_tasks.core import add_variant_argument, positive_int, scene_error
+    from sim_tasks.cli import add_variant_argument, positive_int, scene_error
 
     p = argparse.ArgumentParser(prog="python -m favla.view", description=__doc__.split("\n\n")[0])
     p.add_argument("--checkpoint", help="checkpoint directory written by favla.train")

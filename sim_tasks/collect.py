@@ -32,7 +32,7 @@ import time
 import numpy as np
 
 from sim_tasks import robot
-from sim_tasks.core import add_variant_argument, positive_int, scene_error
+from sim_tasks.cli import add_variant_argument, positive_int, scene_error
 from sim_tasks.tasks import TASK_NAMES
 
 STATE_NAMES = ["x", "y", "z", "roll", "pitch", "yaw", "gripper"]

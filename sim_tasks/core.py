@@ -23,44 +23,8 @@ FAIL = {name: i for i, name in enumerate(FAILURE_REASONS)}
 GRAVITY = 9.81
 # Scene variants: the training distribution and the three generalization shifts (unseen colours, object size,
 # fixture rotation). The four tasks implement all of them; a task's ``TaskSpec.variants`` lists what it supports
-# (a new task's default is ``("default",)``) and the CLIs refuse the others (``scene_error``).
+# (a new task's default is ``("default",)``) and the CLIs refuse the others (``sim_tasks.cli.scene_error``).
 VARIANTS = ("default", "color", "size", "rotation")
-
-
-def add_variant_argument(parser) -> None:
-    """``--variant`` for the CLIs that build one scene (collect, view, evaluate)."""
-    parser.add_argument("--variant", default="default", choices=VARIANTS,
-                        help="scene variant: default (the training distribution) or a generalization shift")
-
-
-def scene_error(task: str, variant: str = "default", *, expert: bool = False) -> str | None:
-    """Why (task, variant) cannot run, as one line for a CLI's ``parser.error``, or None: a variant the task does
-    not define or, with ``expert``, a task without a scripted expert (``sim_tasks.experts``)."""
-    from sim_tasks.tasks import get_spec
-
-    variants = get_spec(task).variants
-    if variant not in variants:
-        return f"--variant {variant}: task {task!r} defines {list(variants)}"
-    if expert:
-        from sim_tasks.experts import expert_tasks
-
-        if task not in expert_tasks():
-            return f"--task {task}: no scripted expert (sim_tasks.experts has {list(expert_tasks())})"
-    return None
-
-
-def positive_int(text: str) -> int:
-    """argparse ``type`` for counts (episodes, trials, worlds, steps): an integer >= 1; argparse turns the error
-    into one line naming the flag."""
-    import argparse
-
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {v}")
-    return v
 
 
 @dataclasses.dataclass(frozen=True)

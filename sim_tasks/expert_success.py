@@ -22,7 +22,7 @@ import time
 
 import numpy as np
 
-from sim_tasks.core import VARIANTS, positive_int, scene_error
+from sim_tasks.cli import VARIANTS, positive_int, scene_error
 from sim_tasks.tasks import TASK_NAMES
 
 

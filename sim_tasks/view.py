@@ -18,7 +18,7 @@ import sys
 
 import numpy as np
 
-from sim_tasks.core import add_variant_argument, positive_int, scene_error
+from sim_tasks.cli import add_variant_argument, positive_int, scene_error
 from sim_tasks.tasks import TASK_NAMES
 
 

@@ -9,8 +9,8 @@ import pytest
 
 from favla.kernels import adapter_kernel as ak
 from favla.models import config, force, model, testing
-from favla.models.impl import ImplConfig
 from favla.models.config import GemmaConfig
+from favla.models.impl import ImplConfig
 
 
 def _adapter(d=128, heads=4, nf=4, b=2, seed=0):

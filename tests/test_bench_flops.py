@@ -16,8 +16,8 @@ import pytest
 
 from favla.bench import flops
 from favla.models import config as mcfg
-from favla.models.impl import ImplConfig
 from favla.models import model, testing
+from favla.models.impl import ImplConfig
 
 B = 2
 

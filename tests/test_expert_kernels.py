@@ -7,10 +7,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from favla.models import config, model, testing
-from favla.models.impl import ImplConfig
 from favla.kernels import expert_kernels as ek
+from favla.models import config, model, testing
 from favla.models import transformer as tfm
+from favla.models.impl import ImplConfig
 
 T = ek.Tile.parse
 

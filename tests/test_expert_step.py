@@ -13,9 +13,9 @@ import pytest
 
 from favla.kernels import bench as bench_kernels
 from favla.kernels import step_kernel
+from favla.kernels import expert_step
 from favla.models import config, model, testing, transformer
 from favla.models.impl import ImplConfig
-from favla.kernels import expert_step
 
 K = expert_step.StepKernel.parse
 # the smallest shapes the kernel takes: half a head (16) = block_n, heads x force tokens = 16

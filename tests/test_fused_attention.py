@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from favla.models import config as mcfg
-from favla.models.impl import ImplConfig
 from favla.models import model
 from favla.models import transformer as tfm
+from favla.models.impl import ImplConfig
 from favla.models.testing import make_batch, make_obs
 
 

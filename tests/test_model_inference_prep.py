@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from favla.models import config as mcfg
-from favla.models.impl import ImplConfig
 from favla.models import lora, model
+from favla.models.impl import ImplConfig
 from favla.models.testing import make_batch, make_obs
 from favla.types import InputError
 

@@ -30,7 +30,7 @@ from jaxtyping import Array, Bool, Float
 
 from favla.kernels.pallas_common import SQUEEZED as _SQ
 from favla.kernels.pallas_common import pallas_run, pow2
-from favla.models.transformer import BIG_NEG, mask_to_bias, pad_cache  # noqa: F401 -- this module's API too
+from favla.models.masks import BIG_NEG, mask_to_bias, pad_cache  # noqa: F401 -- this module's API too
 
 BLOCK_K = 64
 """Keys per inner step: [32, 256] x [256, 64] logits and a [64, 256] value block per iteration."""

@@ -1,23 +1,25 @@
 """How ``model.denoise`` runs every action-expert layer of an Euler step as one persistent kernel
 (``ImplConfig.expert_step = "pallas"``, :mod:`favla.kernels.expert_step`): the operands it reads, whether the shapes
 fit, and the velocity it computes in place of ``model._velocity_cached``. ``denoise`` imports this module only when
-that option is on."""
+that option is on, and hands it the suffix's embedding, masks and output projection (``embed_suffix``,
+``_suffix_masks``, ``_action_out``), so this module does not import it back."""
 
 from __future__ import annotations
 
-import functools
+from typing import TYPE_CHECKING, Any, Callable
 
 import jax
 import jax.numpy as jnp
 
 from favla.kernels import expert_step
-from favla.models import model as M
 from favla.models import transformer as tfm
-from favla.models.config import ModelConfig
-from favla.models.impl import ImplConfig
+
+if TYPE_CHECKING:  # annotations only: favla.models.model imports this module when the step kernel is on
+    from favla.models.config import ModelConfig
+    from favla.models.impl import ImplConfig
 
 
-def weights(params, cfg: ModelConfig, impl: ImplConfig, ctx: M._SuffixContext) -> dict | None:
+def weights(params, cfg: ModelConfig, impl: ImplConfig, ctx: Any) -> dict | None:
     """What the persistent step kernel (``impl.expert_step = "pallas"``) reads at every Euler step of one
     ``denoise`` call: the stacked weights (``model.prepare_inference_params``'s, else stacked here) and the force
     adapter's operands; None where the kernel is off or the params are not prepared (XLA's layers run)."""
@@ -38,14 +40,14 @@ def weights(params, cfg: ModelConfig, impl: ImplConfig, ctx: M._SuffixContext) -
     return ops
 
 
-def padded_rows(cfg: ModelConfig, ctx: M._SuffixContext) -> int:
+def padded_rows(cfg: ModelConfig, ctx: Any) -> int:
     """The suffix's tokens (context tokens, if not cached yet, and the H action tokens) padded to a power of two:
     the kernel's row blocks (33 -> 64 at the first Euler step; the weights stream the same for either)."""
     n = ctx.tokens.shape[1] + cfg.action_horizon
     return 1 << (n - 1).bit_length()
 
 
-def fits(cfg: ModelConfig, impl: ImplConfig, cache: M.PrefixCache, ctx: M._SuffixContext) -> bool:
+def fits(cfg: ModelConfig, impl: ImplConfig, cache: Any, ctx: Any) -> bool:
     e, kern = cfg.expert, impl.expert_step_kernel_spec
     keys = -(-cache.k.shape[2] // kern.attn_block_k) * kern.attn_block_k  # velocity pads to this
     return expert_step.supported(cache.prefix_mask.shape[0], padded_rows(cfg, ctx), e.width, e.mlp_dim,
@@ -53,7 +55,8 @@ def fits(cfg: ModelConfig, impl: ImplConfig, cache: M.PrefixCache, ctx: M._Suffi
                                  cfg.force.num_tokens if cfg.use_force_adapter else 0, kern)
 
 
-def rows_context(cfg: ModelConfig, impl: ImplConfig, cache: M.PrefixCache, ctx: M._SuffixContext) -> dict:
+def rows_context(cfg: ModelConfig, impl: ImplConfig, cache: Any, ctx: Any,
+                 suffix_masks: Callable[[Any, int, int], tuple[Any, Any]]) -> dict:
     """What the kernel reads besides the weights at one cache (the first Euler step's, or the later steps'), made
     once per call: the cached keys padded to the kernel's key block (a no-op for the later steps, whose cache
     ``context_keys_padded`` aligns), their mask bias, the suffix's RoPE tables and own-key bias (as
@@ -61,7 +64,7 @@ def rows_context(cfg: ModelConfig, impl: ImplConfig, cache: M.PrefixCache, ctx: 
     that nothing sees), and the adapter's rows (the action tokens)."""
     e, h = cfg.expert, cfg.action_horizon
     b = cache.prefix_mask.shape[0]
-    smask, sar = M._suffix_masks(ctx, b, h)
+    smask, sar = suffix_masks(ctx, b, h)
     ts = smask.shape[1]
     pad = padded_rows(cfg, ctx) - ts
     k, v, prefix_mask = tfm.pad_cache(cache.k, cache.v, cache.prefix_mask,
@@ -75,16 +78,16 @@ def rows_context(cfg: ModelConfig, impl: ImplConfig, cache: M.PrefixCache, ctx: 
             "adapter_rows": jnp.broadcast_to((rows >= ts - h) & (rows < ts), (b, ts + pad)).astype(jnp.float32)}
 
 
-def velocity(params, cfg: ModelConfig, impl: ImplConfig, cache: M.PrefixCache, ctx: M._SuffixContext, ops: dict, rc: dict,
-                          x_t, t, *, with_kv: bool = False):
+def velocity(embed_suffix: Callable, action_out: Callable, params, cfg: ModelConfig, impl: ImplConfig, cache: Any,
+             ctx: Any, ops: dict, rc: dict, x_t, t, *, with_kv: bool = False):
     """``model._velocity_cached`` with every expert layer in the persistent kernel (``rc``:
     :func:`rows_context`)."""
-    x, _, _ = M.embed_suffix(params, cfg, ctx, x_t, t)
+    x, _, _ = embed_suffix(params, cfg, ctx, x_t, t)
     ts = x.shape[1]
     out = expert_step.expert_step(
         jnp.pad(x, ((0, 0), (0, rc["pad"]), (0, 0))), ops["weights"], rc["k"], rc["v"], rc["key_bias"], rc["cos"],
         rc["sin"], ops["qk"], ops["vo"], num_heads=cfg.expert.num_heads, new_bias=rc["new_bias"],
         adapter_rows=rc["adapter_rows"], kernel=impl.expert_step_kernel_spec, with_kv=with_kv)
     y = tfm.rms_norm(out[0][:, :ts], params["expert"]["final_norm"]["scale"])
-    v = M._action_out(params, cfg, y, cache.forcevla)
+    v = action_out(params, cfg, y, cache.forcevla)
     return (v, (out[2][:, :, :ts], out[3][:, :, :ts])) if with_kv else v

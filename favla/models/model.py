@@ -98,8 +98,8 @@ from favla import types
 from favla.models import force as force_mod
 from favla.models import heads, init, lora, packing, vision
 from favla.models import transformer as tfm
-from favla.models.impl import ImplConfig
 from favla.models.config import ModelConfig
+from favla.models.impl import ImplConfig
 from favla.types import Batch, InputError, Observation, PyTree
 
 
@@ -734,8 +734,9 @@ def denoise(
 
     def velocity(cache, ctx):  # v(x, t, with_kv=) at this cache: the step kernel where it fits, else XLA's layers
         if ops is not None and step_dispatch.fits(cfg, impl, cache, ctx):
-            rc = step_dispatch.rows_context(cfg, impl, cache, ctx)
-            return functools.partial(step_dispatch.velocity, params, cfg, impl, cache, ctx, ops, rc)
+            rc = step_dispatch.rows_context(cfg, impl, cache, ctx, _suffix_masks)
+            return functools.partial(step_dispatch.velocity, embed_suffix, _action_out, params, cfg, impl, cache, ctx,
+                                     ops, rc)
         return functools.partial(_velocity_cached, params, cfg, impl, cache, ctx)
 
     first = 0

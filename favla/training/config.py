@@ -28,6 +28,15 @@ WandbMode = Literal["offline", "online", "disabled"]
 VARIANTS: tuple[str, ...] = get_args(Variant)
 TASKS: tuple[str, ...] = get_args(Task)
 
+# Demonstrations per task that the missing-dataset hint asks `python -m sim_tasks.collect` for (the paper's dataset
+# sizes; "demo" is the demo preset's).
+EPISODES: dict[str, int] = {"usb": 80, "gear": 80, "box": 50, "wipe": 50, "demo": 8}
+
+
+def default_episodes(task: str) -> int:
+    """How many demonstrations a task's dataset holds by default (:data:`EPISODES`; 80 for a task not listed)."""
+    return EPISODES.get(task, 80)
+
 
 class ConfigError(ValueError):
     """A training configuration value is invalid; the message names the field."""
@@ -199,8 +208,6 @@ class TrainConfig:
 
     def collect_command(self) -> str:
         """The exact command that creates this config's dataset."""
-        from configs import default_episodes  # local import: configs imports this module
-
         episodes = self.episodes if self.episodes is not None else default_episodes(self.task)
         return f"python -m sim_tasks.collect --task {self.task} --episodes {episodes} --out {self.resolved_data_dir}"
 
