@@ -33,7 +33,7 @@ BASELINES: tuple[str, ...] = ("pi0", "pi0_force", "ta_vla", "forcevla", "favla_a
 # demonstrations to tanh(1) = 0.76 (W = 32), as `python -m favla.data.stats` suggests: box 0.916 (60 episodes), wipe
 # 4.52, usb 2.01, gear 2.18 (30 each). usb and gear keep the data pipeline's default of 2 N (None).
 # tests/test_data_sim.py re-measures these on fresh expert episodes so a change to a scene or an expert that moves
-# the force statistics cannot silently flatten (box used to be 7.5: labels <= 0.15, adaptive n stuck at 1) or
+# the force statistics cannot silently flatten (a box sigma of 7.5 gives labels <= 0.15, adaptive n stuck at 1) or
 # saturate the labels.
 _LABEL_SIGMA = {"box": 0.92, "wipe": 4.5}
 

@@ -2,7 +2,7 @@
 
 XLA's command buffers record a compiled program's kernels into CUDA graphs that the host launches as a whole; the
 batch-1 action expert runs ~4700 small kernels per ``denoise`` call. jax's defaults already put most of them into
-graphs (experiments/gpu/NOTES.md, session 3); ``cuda_graphs`` also captures the one-kernel stretches between them,
+graphs (docs/performance.md); ``cuda_graphs`` also captures the one-kernel stretches between them,
 ``no_graphs`` turns them off, and a preset may set prefill and ``denoise`` apart (``prefill_no_graphs``).
 The presets are passed per compile (``Lowered.compile(options)`` /
 ``jax.jit(..., compiler_options=...)``) rather than through the process-wide ``XLA_FLAGS``, so one process can
@@ -26,7 +26,7 @@ _NO_GRAPHS = MappingProxyType({"xla_gpu_enable_command_buffer": ""})  # every ke
 _NONE = MappingProxyType({})
 # XLA's Triton GEMM emitter for every dot, not only where its heuristics pick it: a Triton GEMM fusion can take
 # the elementwise producers and consumers of a dot (RMSNorm scale, GeGLU, residual add) into the GEMM's own
-# kernel, where cuBLAS leaves each as a separate ~1.8 us fusion (call 3's denoise profile: ~16 per layer-step).
+# kernel, where cuBLAS leaves each as a separate ~1.8 us fusion (an H100 denoise profile: ~16 per layer-step).
 _TRITON_GEMM = MappingProxyType({"xla_gpu_triton_gemm_any": True})
 # Programmatic dependent launch (Hopper): a kernel may start its prologue while the one before it drains. denoise is
 # ~4500 kernels of ~2.7 us, so the gap between two kernels is a large part of each.
@@ -36,9 +36,9 @@ _PDL = MappingProxyType({"xla_gpu_enable_pdl": True})
 _TRITON_FUSIONS = MappingProxyType({"xla_gpu_experimental_all_fusions_with_triton": True,
                                     "xla_gpu_experimental_enable_triton_heroless_priority_fusion": True})
 
-# Every dot as a cuBLAS / cuBLASLt call instead of XLA's Triton GEMM fusions. Session 27's prefill profile: SigLIP's
-# Triton GEMMs (512 rows: two images of 256 patches) run at ~330 TFLOP/s, half of the VLM's cuBLAS GEMMs; session 2
-# measured prefill 10.03 -> 9.36 ms with cuBLAS (denoise 15.7 -> 19.2 ms, so denoise keeps Triton's).
+# Every dot as a cuBLAS / cuBLASLt call instead of XLA's Triton GEMM fusions. An H100 prefill profile: SigLIP's
+# Triton GEMMs (512 rows: two images of 256 patches) run at ~330 TFLOP/s, half of the VLM's cuBLAS GEMMs; prefill
+# 10.03 -> 9.36 ms with cuBLAS (denoise 15.7 -> 19.2 ms, so denoise keeps Triton's).
 _CUBLAS_GEMM = MappingProxyType({"xla_gpu_enable_triton_gemm": False})
 # cuBLASLt, whose epilogues take a dot's bias add and GELU into the GEMM.
 _CUBLASLT = MappingProxyType({"xla_gpu_enable_cublaslt": True})
@@ -54,7 +54,7 @@ PRESETS: Mapping[str, Mapping[str, Mapping[str, str | bool]]] = MappingProxyType
     # which leaves the many small fusions between GEMMs launched one by one).
     "cuda_graphs": _per_entry(_ALL_GRAPHS, _ALL_GRAPHS),
     # No command buffers. Launching a CUDA graph is one host call that the GPU waits on: prefill's ~770-node graph
-    # took 2.4 ms of host time per call (call 3's trace), where kernels launched one by one (~4 us each) overlap
+    # took 2.4 ms of host time per call (an H100 trace), where kernels launched one by one (~4 us each) overlap
     # with prefill's ~9 us mean kernel. denoise's mean kernel (~2.7 us) is shorter than a launch, so it keeps them.
     "no_graphs": _per_entry(_NO_GRAPHS, _NO_GRAPHS),
     "prefill_no_graphs": _per_entry(_NO_GRAPHS, _NONE),
@@ -67,7 +67,7 @@ PRESETS: Mapping[str, Mapping[str, Mapping[str, str | bool]]] = MappingProxyType
 
 DEFAULT_PRESET = "prefill_cublas"
 """The preset the policy runtime, ``favla.evaluate`` and ``favla.bench.model`` compile with unless told otherwise.
-H100, full size, batch 1, session 27 (experiments/results/gpu_2026-12-21_s27_call5): prefill 7.32 ms against
+H100, full size, batch 1 (experiments/results/gpu_full.md): prefill 7.32 ms against
 7.55 under XLA's defaults (39.8 / 41.4 ms at batch 8), denoise the same (it keeps the defaults). The CPU backend
 ignores it."""
 

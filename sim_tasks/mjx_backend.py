@@ -29,7 +29,7 @@ the experts' trajectories.
 CUDA graphs (``impl="warp"``, ``warp_graph_mode``). MJX's default on a GPU, Warp's ``WARP`` mode, captures a graph
 keyed by the call's buffer addresses and replays it only for the same addresses (``warp/_src/jax/ffi.py``).
 ``env.step`` hands the jitted step new input buffers every control step, so under that mode a step most likely
-re-captures. Measured under it (call 6, H100, usb at 4096 worlds): 795k physics steps/s through ``env.step``
+re-captures. Measured under it (H100, usb at 4096 worlds, experiments/results/sim_bench_gpu.md): 795k physics steps/s through ``env.step``
 against 1.51M for the same jitted step called again on unchanged buffers, and the process's second scene (gear)
 failed with "Warp error: unknown stream" when it began a capture. The default here is ``JAX``: XLA records Warp's
 kernels in its own command buffers (or launches them), whatever the addresses, as MJX already does on the CPU. Not

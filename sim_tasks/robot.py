@@ -38,7 +38,7 @@ SOLVER_ITERATIONS = 10
 LS_ITERATIONS = 10
 # MJX-JAX's own line-search cap (MuJoCo C and MJX-Warp keep LS_ITERATIONS). Each of its steps evaluates three
 # points (lo/hi Newton steps and the midpoint), and under vmap all steps run in every Newton iteration: at 10 the
-# line search was ~40 % of the GPU time of a control step (experiments/gpu/NOTES.md, session 13). Replaying the
+# line search was ~40 % of the GPU time of a control step (experiments/results/sim_bench_gpu.md). Replaying the
 # experts' actions through contact on all four tasks, caps 4 and 5 give results bit-identical to 10's (no search
 # reached its 5th step); 3 moves EE positions by up to 7e-6 m and 2 by up to 1.4e-4 m (experiments/gpu/ls_cap.py,
 # experiments/results/ls_cap_cpu.md).

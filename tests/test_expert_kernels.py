@@ -86,7 +86,7 @@ def test_tile_specs_parse_print_and_name_the_bad_field():
 
 def test_full_size_kernels_lower_for_cuda():
     """Pallas' Triton lowering runs at JAX lowering time, so shapes and ops Triton rejects fail here, on a CPU: a
-    ``where`` between two scalars in the qkv kernel failed only on the device in session 28 (call 6)."""
+    ``where`` between two scalars in the qkv kernel once failed only on the device."""
     sd, bf, f32 = jax.ShapeDtypeStruct, jnp.bfloat16, jnp.float32
     cfg = config.get_model_config("favla_full")
     e = cfg.expert

@@ -143,7 +143,7 @@ def test_full_size_step_kernel_lowers_for_cuda():
         fn = lambda *a, spec=spec: expert_step.expert_step(*a, num_heads=n, kernel=spec)  # noqa: E731
         text = jax.jit(fn).trace(*args).lower(lowering_platforms=("cuda",)).as_text()
         assert text.count("xla.gpu.triton") == 1, (b, spec)
-    # the sweep's operands at full size, from shapes alone (session 31's device call ran out of random keys here)
+    # the sweep's operands at full size, from shapes alone (random keys at full size would take minutes here)
     shapes = bench_kernels._shapes(cfg, 1)
     inp = jax.eval_shape(lambda: step_kernel.step_inputs(shapes, cfg, bf, (default, K("16:128:64:16:4:3:0:1:0"))))
     assert set(inp["stacked"]) == {"nk", "kn"} and len(inp["layers"]) == depth == len(inp["adapter"]["pre"])

@@ -6,7 +6,7 @@ step executes), and the most contacts / constraint rows seen.
 
     MUJOCO_GL=disable python experiments/gpu/solver_iterations.py [--seeds 3] [--worlds 4] [--frames 120]
 
-Results of session 5 are in experiments/gpu/NOTES.md (Session 5).
+Its results are summarised in docs/sim.md.
 """
 
 from __future__ import annotations

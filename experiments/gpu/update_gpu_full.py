@@ -1,7 +1,7 @@
 """Fold one device call's outputs into experiments/results/gpu_full.{json,md} (issue 6's summary of the best batch-1
 run) and keep the previous summary under ``history``.
 
-    python experiments/gpu/update_gpu_full.py --call-dir experiments/results/gpu_2026-12-14_call3 \
+    python experiments/gpu/update_gpu_full.py --call-dir DIR \
         --label call3 --command "FAVLA_COMMIT=<hash> bash experiments/gpu/call_step.sh model_train"
 
 Reads ``roofline.json`` (card ceilings), ``bench_model_gpu*.json`` (favla.bench.model records, batch 1, one per

@@ -293,7 +293,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     else:  # on the device: seconds instead of a minute of NumPy draws for the full model
         params = jax.jit(lambda k: model.init_params(cfg, k))(jax.random.key(0))
     if not args.raw_params:
-        # What a policy should run: LoRA merged, weights in the compute dtype, per-layer lists (experiments/gpu/NOTES.md)
+        # What a policy should run: LoRA merged, weights in the compute dtype, per-layer lists (docs/performance.md)
         prep = lambda p: model.prepare_inference_params(p, cfg, fuse=not args.no_fuse, impl=base_impl)  # noqa: E731
         params = prep(params) if jax.default_backend() == "cpu" else jax.jit(prep)(params)
     common["params_layout"] = ("stacked" if args.raw_params else ("prepared" if args.no_fuse else "prepared_fused")) \

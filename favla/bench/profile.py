@@ -92,7 +92,7 @@ def _kernel_instruction(kernel: str, args: dict[str, Any], names: dict[str, str]
     """The HLO instruction a GPU kernel event ran: the instruction whose name with '.' and '-' as '_' is the
     kernel's name (XLA names a fusion's kernel that way), else the event's ``hlo_op`` argument (library calls such
     as cuBLAS' ``nvjet_*`` kernels). The name comes first because inside XLA's command buffers ``hlo_op`` is the
-    buffer (``command_buffer_1``, hundreds of kernels: session 27's H100 profiles)."""
+    buffer (``command_buffer_1``, hundreds of kernels in the H100 profiles)."""
     by_name = names.get(kernel)
     if by_name is not None:
         return by_name

@@ -2,9 +2,9 @@
 
 - matmul rate: large bf16 matrix products (default 4096^3 and 8192^3, float32 accumulation inside the GEMM, bf16
   out, as the model's own matmuls), random normal operands (never zeros: they can run faster than real data),
-  several operand sets rotated; the ceiling is the best median over the sizes. Why several: on call 2's H100 the
+  several operand sets rotated; the ceiling is the best median over the sizes. Why several: on an H100 the
   8192^3 product ran at 513 TFLOP/s while the VLM's own gate/up GEMM in prefill ran at ~760 TFLOP/s by kernel time
-  (experiments/gpu/NOTES.md), so one large square size under-states the rate a shorter GEMM gets.
+  (docs/performance.md), so one large square size under-states the rate a shorter GEMM gets.
 - HBM bandwidth: a large device-to-device elementwise pass ``y = x + 1`` over a buffer far larger than L2, counting
   bytes read plus bytes written.
 

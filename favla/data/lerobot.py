@@ -1,6 +1,6 @@
 """Reader for LeRobot v2.1 datasets (parquet + PNG image structs), with up-front schema validation.
 
-Layout (``NOTES.md`` §4, written by ``python -m sim_tasks.collect``)::
+Layout (written by ``python -m sim_tasks.collect``)::
 
     DIR/meta/info.json            codebase_version "v2.1", fps, features {name: {dtype, shape, names}}, data_path, ...
     DIR/meta/episodes.jsonl       {"episode_index": i, "tasks": [str], "length": n, ...}

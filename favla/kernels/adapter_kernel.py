@@ -3,7 +3,7 @@
 Why: with the force side folded into the projections (``force.adapter_precompute``) the adapter per layer-step is
 the query RMSNorm, a thin ``[t, D] x [D, N n]`` logits product, a per-head softmax over the n force tokens, a thin
 ``[t, N n] x [N n, D]`` product and the residual add. On an H100 at batch 1 that is ~5 small kernels of 1.5-2.5 us
-(call 3's profile, experiments/results/gpu_full.md), for ~130 KB of weights. Here each program normalises the
+(experiments/results/gpu_full.md), for ~130 KB of weights. Here each program normalises the
 action tokens, forms all heads' logits (both a loop over ``CHUNK``-column tiles) and their softmax, and writes one
 column block of ``x + update``.
 
@@ -28,8 +28,8 @@ BLOCK_D = 128
 """Output columns per program (8 programs per batch row at the expert's width 1024)."""
 CHUNK = 128
 """Columns of ``x`` / rows of ``qk`` per step of the norm and logits loops: a [t, 128] tile in registers, never the
-whole [t, D] row block (call 5, H100: the first version held [32, 1024] in float32, 10.7 us per call, slower than
-XLA's five kernels, most likely from register spills)."""
+whole [t, D] row block (on an H100 a [32, 1024] float32 tile took 10.7 us per call, slower than XLA's five kernels,
+most likely from register spills; experiments/results/gpu_full.md)."""
 
 
 def supported(t: int, width: int, num_heads: int, num_force_tokens: int, block_d: int = BLOCK_D,

@@ -5,7 +5,7 @@
 
 Why: a ``denoise`` compile at full size takes ~40 s on an H100 host, one kernel compiles in about a second. So the
 kernels' block sizes, key splits and Triton warps/stages are chosen here, in one short device call, and only the
-winners go through ``favla.bench.model``. Call 5 (experiments/results/gpu_full.md) is why: both kernels lost to
+winners go through ``favla.bench.model``. Why (experiments/results/gpu_full.md): both kernels lost to
 XLA's ops end to end, the attention kernel at 11.9 us and the adapter kernel at 10.7 us per layer-step.
 
 Each variant runs ``--repeat`` times back to back in one jitted program (the output of one call is the next call's
@@ -36,7 +36,7 @@ inside XLA's command buffers; it is the wall time of the program over ``--repeat
 
 ``--profile`` adds each variant's GPU busy time per layer (what the products' best tiles are picked by: their wall
 time is mostly host dispatch), ``--check-interpreter`` each product kernel's difference from itself in Pallas'
-interpreter on the same device (a Triton-only error shows there; session 28 found two). A product that wins here
+interpreter on the same device (a Triton-only error shows there). A product that wins here
 need not win in ``denoise``: time the winners with ``favla.bench.model --profile``.
 
 Every variant records its output's max |diff| from XLA's. Prints a table and writes JSON (atomic) and Markdown.

@@ -3,7 +3,7 @@
 Why a kernel: at batch 1 a ``denoise`` layer-step attends 32 action tokens to ~570 cached keys. XLA runs that as
 about ten small kernels (the cache/new-token K and V concatenations, the QK product, the mask select, softmax's
 max / exp / sum / scale, the PV product), each 1.6-3.4 us on an H100 and latency-bound: ~19 us of a ~72 us
-layer-step in call 3's profile (experiments/results/gpu_full.md). This kernel reads the cached keys and values
+layer-step in an H100 profile (experiments/results/gpu_full.md). This kernel reads the cached keys and values
 in place (the layer's slice of the stacked cache, no concatenation) and the new tokens' separately, and does the
 masked softmax and both products in registers: flash attention's online softmax, one program per (batch row,
 query head, key split).

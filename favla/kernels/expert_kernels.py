@@ -2,8 +2,7 @@
 elementwise work around it fused in.
 
 Why: after the first Euler step a layer-step of the action expert is 32 rows (batch 1) against ~33 MB of weights,
-so it is bound by streaming the weights. XLA ran it as 21 kernels per layer-step on an H100 (session 27, call 9:
-10.8 ms GPU busy per ``denoise`` call): split-K GEMMs with float32 partials and their reductions, RMSNorm's
+so it is bound by streaming the weights. XLA ran it as 21 kernels per layer-step on an H100 (10.8 ms GPU busy per ``denoise`` call): split-K GEMMs with float32 partials and their reductions, RMSNorm's
 reduce and scale, RoPE, the GeGLU product and the residual adds, each a launch of 1.5-3 us. Here each product is
 one kernel that streams its weight once and does its neighbours in registers:
 
@@ -15,7 +14,7 @@ one kernel that streams its weight once and does its neighbours in registers:
 The RMSNorms before ``qkv_rope`` and ``geglu`` stay XLA's (``transformer.rms_norm``, fused by XLA with the sum of
 the previous product's partials and the residual add): inside the kernels they kept the loads from pipelining.
 
-Measured (session 28, experiments/results/gpu_full.md): alone, ``qkv_rope`` and the split-K ``matmul_residual``
+Measured (experiments/results/gpu_full.md): alone, ``qkv_rope`` and the split-K ``matmul_residual``
 take less GPU time than XLA's ops for the same product, but in the model XLA's GEMMs are faster than alone and the
 split-K partials still need XLA's reduction, so ``denoise`` does not get faster (10.63 -> 10.97 ms on an H200 with
 qkv / out / down as kernels). ``ModelConfig.expert_matmul`` therefore defaults to XLA's ops.
@@ -87,8 +86,8 @@ DEFAULT_TILES = {
     "gate": Tile(32, 32, 64, 1, 4, 6),
     "down": Tile(32, 32, 64, 8, 4, 6),
 }
-"""Each product's tile where the config names none (``ModelConfig.expert_tiles``): the fastest of session 28's
-products sweeps at favla_full, batch 1, on an H200 (experiments/results/gpu_2026-12-21_s28_call5, _call6)."""
+"""Each product's tile where the config names none (``ImplConfig.expert_tiles``): the fastest of the
+products sweeps at favla_full, batch 1, on an H200 (experiments/results/gpu_full.md)."""
 
 
 # --------------------------------------------------------------------------------------------------------- kernels
@@ -98,9 +97,9 @@ def _cols(i, bk: int):
 
 def _accumulate(x_ref, loads: Sequence[Callable], width: int, bk: int):
     """``x @ w_i`` for each ``loads[i](cols)`` (a ``[bk, width]`` weight tile), float32, over the contraction in
-    ``bk`` steps. Nothing but the loads feeds the products: an elementwise op on an operand inside the loop (the
-    RMSNorm of session 28's first version) kept Triton from pipelining the loads, ~15 us per call whatever the
-    tile (H200, experiments/results/gpu_2026-12-21_s28_call4)."""
+    ``bk`` steps. Nothing but the loads feeds the products: an elementwise op on an operand inside the loop (an
+    RMSNorm inside the loop) kept Triton from pipelining the loads, ~15 us per call whatever the
+    tile (H200, experiments/results/gpu_full.md)."""
     m, k = x_ref.shape
 
     def body(i, accs):
@@ -126,9 +125,9 @@ def _qkv_kernel(x_ref, w_ref, cos_ref, sin_ref, o_ref, *, bk: int, n_rope: int, 
     cos = jnp.where(rope, cos_ref[...], 1.0)
     sin = jnp.where(rope, sin_ref[...], 0.0)
     # q *= head_dim**-0.5 after RoPE, as the layer does in x's dtype: the rotated value rounded, times the rounded
-    # scale (exact in float32), rounded. A bf16 scalar times a bf16 tile came out wrong from Triton (s28 call 5:
+    # scale (exact in float32), rounded. A bf16 scalar times a bf16 tile came out wrong from Triton (on the device:
     # every query head off by about its own size, the key and value heads right), and a `where` between two
-    # scalars does not lower (call 6). 1 + (s - 1) is s exactly for a bf16 s >= 2**-16.
+    # scalars does not lower. 1 + (s - 1) is s exactly for a bf16 s >= 2**-16.
     scale = 1.0 + (head < n_q).astype(jnp.float32) * (q_scale - 1.0)
     o_ref[:, 0, :] = (_round(a1 * cos - a2 * sin, dt) * scale).astype(dt)
     o_ref[:, 1, :] = (_round(a2 * cos + a1 * sin, dt) * scale).astype(dt)

@@ -2,8 +2,8 @@
 
 Why: at batch 1 a later Euler step is 32 action tokens against ~33 MB of expert weights per layer, so it is bound by
 streaming the weights (floor ~13 us per layer-step on an H100). XLA runs a layer-step as ~21 kernels of 1.5-10 us
-(session 27: 11.2 ms per ``denoise`` call against a 2.75 ms floor), and per-product kernels did not help (session 28,
-:mod:`expert_kernels`): the launches and their ramp-up and tail are the cost, not the math. Here one launch runs all
+(11.2 ms per ``denoise`` call against a 2.75 ms floor, experiments/results/gpu_full.md), and per-product kernels
+did not help (:mod:`expert_kernels`): the launches and their ramp-up and tail are the cost, not the math. Here one launch runs all
 layers: ``programs`` resident programs (one per SM) deal each phase's work out round robin and meet at a grid-wide
 barrier (:func:`pallas_common.grid_barrier`) after each phase, so the activations move through L2 between phases and
 no kernel boundary remains. Phases per layer, with ``x`` the step's tokens' residual stream ``[b t, D]`` (the
@@ -262,7 +262,7 @@ def _kernel(*refs, cfg: StepKernel, dims: _Dims, with_kv: bool, sync: bool, spin
                 cs = cols(j * qbn, qbn)
                 co, si = cos[:, cs], sin[:, cs]
                 # q *= head_dim**-0.5 in x's dtype after RoPE, as the layer does; a float32 factor, not a bf16
-                # scalar times a bf16 tile, which Triton got wrong (expert_kernels._qkv_kernel, session 28)
+                # scalar times a bf16 tile, which Triton got wrong (expert_kernels._qkv_kernel)
                 scale = 1.0 + (head < n).astype(F32) * (hd**-0.5 - 1.0)
                 y1 = (_round(a1 * co - a2 * si, dt) * scale).astype(dt)
                 y2 = (_round(a2 * co + a1 * si, dt) * scale).astype(dt)
@@ -315,8 +315,8 @@ def _kernel(*refs, cfg: StepKernel, dims: _Dims, with_kv: bool, sync: bool, spin
                 lo, hi = 0, chunks
             else:
                 # split 0 takes the step's own keys alone and the others the cached blocks, so no item runs more
-                # than one key set's chain (the items' latency is the phase's time: session 32, ~10 us per layer
-                # when split 0 did both). A split whose keys are all masked gets weight 0 in the merge, and every
+                # than one key set's chain (the items' latency is the phase's time: ~10 us per layer
+                # when split 0 did both, experiments/results/gpu_full.md). A split whose keys are all masked gets weight 0 in the merge, and every
                 # query sees valid cached keys (the prefix) in some split
                 carry = jax.lax.fori_loop(0, (sp == 0).astype(jnp.int32), own, carry)
                 cached = splits - 1  # the splits over the cached blocks; split 0's range is empty
@@ -331,8 +331,8 @@ def _kernel(*refs, cfg: StepKernel, dims: _Dims, with_kv: bool, sync: bool, spin
 
         def merge_item(w):
             # one item per (batch row, head, MERGE_COLS columns), the splits unrolled: with one item per head,
-            # b x heads programs (8 of 132) read every split's partials in turn (session 32: 24 us per layer at 16
-            # splits)
+            # b x heads programs (8 of 132) read every split's partials in turn (24 us per layer at 16 splits,
+            # experiments/results/gpu_full.md)
             rest, cc = div(w, hd // mcw)
             bi, head = div(rest, n)
             cs = cols(cc * mcw, mcw)

@@ -2,8 +2,8 @@
 persistent Pallas (Triton) kernel, its programs meeting at a grid-wide barrier between products.
 
 Why: ``denoise`` at batch 1 streams ~33 MB of weights per layer-step; XLA runs a layer-step as ~21 kernels of 1.5-10
-us each (3828 per call, 10.3 ms GPU busy on an H200, session 28), while the weight-streaming floor is ~13 us per
-layer-step on an H100. Per-product kernels did not help (session 28: ``favla.kernels.expert_kernels``). Reaching the
+us each (3828 per call, 10.3 ms GPU busy on an H200, experiments/results/gpu_full.md), while the weight-streaming floor is ~13 us per
+layer-step on an H100. Per-product kernels did not help (``favla.kernels.expert_kernels``). Reaching the
 issue's 4 ms needs fewer launches: one kernel whose programs stay resident, stream each product's weight tiles and
 wait for each other between products. This module measures whether that pays before it is built into the model:
 

@@ -245,7 +245,7 @@ def prepare_inference_params(params: PyTree, cfg: ModelConfig, *, fuse: bool = T
     3. Stacked layers split into per-layer lists (SigLIP, VLM, action expert, force adapter): the layers then run as
        straight-line code without slicing each layer's weights out of the stack (on an H100 at favla_full this and
        the merge take ``denoise`` from 32.2 to 15.3 ms and ``prefill`` from 15.6 to ~12.3 ms; see
-       experiments/gpu/NOTES.md). Training keeps the stacked tree (``compute_loss`` rejects a prepared one).
+       docs/performance.md). Training keeps the stacked tree (``compute_loss`` rejects a prepared one).
     4. ``fuse`` (default): each layer's projections as contiguous ``[in, out]`` matrices with Q/K/V (and the GeGLU
        gate/up) merged into one matmul (``transformer.fuse_layer``, ``vision.fuse_layer``,
        ``force.fuse_adapter_layer``). Exact: a re-layout of the same numbers.
@@ -539,7 +539,7 @@ def _adapter_hook(params: PyTree, cfg: ModelConfig, force_tokens: Array | None, 
         if g is not None:
             upd = upd * g.astype(upd.dtype)
         # A zero-padded add (exact: x + 0 == x) rather than ``x.at[:, -h:].add``: XLA fuses it into the residual's
-        # consumers, where the update-slice ran as its own kernel per layer and Euler step (call 2's profile).
+        # consumers, where the update-slice ran as its own kernel per layer and Euler step (H100 profile, docs/performance.md).
         return x + jnp.pad(upd.astype(x.dtype), ((0, 0), (x.shape[1] - h, 0), (0, 0)))
 
     return hook, (p, gate, pre_layers)

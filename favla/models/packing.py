@@ -1,12 +1,12 @@
 """Fewer argument buffers per inference call: small normalisation parameters travel in one flat buffer.
 
 A jitted call pays on the host for every argument buffer it is handed (pytree flattening, PJRT argument parsing and
-buffer bookkeeping): about a microsecond each. The prepared ``favla_full`` tree has 667 buffers, and the H100
-profile of call 3 shows ``ParseArguments`` alone at 0.7 ms of a 9.4 ms prefill (experiments/gpu/NOTES.md). About
+buffer bookkeeping): about a microsecond each. The prepared ``favla_full`` tree has 667 buffers, and an H100
+profile shows ``ParseArguments`` alone at 0.7 ms of a 9.4 ms prefill (docs/performance.md). About
 half of those buffers are 1-D normalisation gains and biases. Their consumers are element-wise fusions, where a
 static slice of a larger buffer costs nothing, so :func:`pack` moves them into one flat buffer per dtype and
 :func:`unpack` (traced inside the jitted function) slices them back out. Matmul weights stay separate buffers:
-XLA materialises a slice that feeds a GEMM as a copy (call 1's 900 ``memcpy`` kernels per denoise).
+XLA materialises a slice that feeds a GEMM as a copy (900 ``memcpy`` kernels per denoise with stacked weights).
 """
 
 from __future__ import annotations

@@ -408,7 +408,7 @@ def forward(
         # Per-layer params (``model.prepare_inference_params``): straight-line layers, each reading its own weight
         # buffers. With the stacked form XLA copies every layer's weight slice out of the stack before its matmuls
         # (H100 profile: 900 copies, ~5 ms of a 32 ms denoise call); unrolling the scan alone does not avoid them
-        # (experiments/gpu/NOTES.md).
+        # (docs/performance.md).
         xs, kvs, cols = xs0, [], []
         for l in range(depth):
             cache_l = l if kernel else None if kv_cache is None else (kv_cache[0][l], kv_cache[1][l])

@@ -89,7 +89,7 @@ def fuse_layer(lp: dict[str, Any], mlp_multiple: int = 128) -> dict[str, Any]:
 
     The padding is exact (GELU(0) = 0 meets zero rows of fc2) and done once here: So400m's 4304 is not a multiple of
     the GEMM tiles, and on an H100 XLA otherwise pads both MLP weights on every call (two copy kernels per layer,
-    ~12 us at batch 1, in call 2's prefill profile).
+    ~12 us at batch 1 in an H100 prefill profile).
     """
     a = lp["attn"]
     w = a["query"]["kernel"].shape[0]

@@ -4,7 +4,7 @@ A chunk predicted at control step k covers steps k .. k+E-1 (E = execution horiz
 chunk with k ≤ t < k+E holds a prediction for t. Which of them are blended, and with which weights, is the
 ensemble ``mode`` (:data:`MODES`):
 
-- ``"act"``: all covering chunks, ACT's weights w_i = exp(-m · i) with i = 0 for the OLDEST (NOTES.md §3),
+- ``"act"``: all covering chunks, ACT's weights w_i = exp(-m · i) with i = 0 for the OLDEST,
   normalized by Σ w. At N AE calls per cycle a step blends about N · E / C chunks.
 - ``"newest"``: all covering chunks, i = 0 for the NEWEST (the latest re-plan weighs most).
 - ``"cycles"``: one chunk per visual cycle, the newest of that cycle's calls (a later call of a cycle replaces the

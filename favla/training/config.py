@@ -7,7 +7,7 @@ logging, sharding, force-variance label settings), and it is saved as JSON into 
 alone is enough to rebuild the model for inference.
 
 Paper defaults (Appendix "Training Details"): 30k steps, batch 8, AdamW, cosine decay 2.5e-5 -> 1e-6, LoRA from pi0
-weights. openpi's optimizer facts (NOTES.md §1): b1 0.9, b2 0.95, weight decay 1e-10, global-norm clip 1.0. Those
+weights. openpi's optimizer settings: b1 0.9, b2 0.95, weight decay 1e-10, global-norm clip 1.0. Those
 learning rates are for LoRA fine-tuning a pre-trained pi0; the task presets in ``configs`` use larger rates for the
 small models trained from scratch on simulated data and say so.
 """
