@@ -12,9 +12,13 @@ $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --upgrade pip
 
-# constraints.txt pins the development / CI environment to the versions the suite last passed with.
-setup: $(BIN)/python
+# constraints.txt pins the development / CI environment to the versions the suite last passed with. The install is
+# editable (code changes need no reinstall), so it reruns only when pyproject.toml or constraints.txt changes.
+setup: $(VENV)/.installed
+
+$(VENV)/.installed: pyproject.toml constraints.txt | $(BIN)/python
 	$(BIN)/pip install -c constraints.txt -e ".[test]"
+	touch $@
 
 # Re-resolve the newest versions pyproject.toml allows in a scratch venv and pin them (then `make test`, bring
 # constraints.txt's header up to date, commit both).
@@ -28,8 +32,7 @@ demo: setup
 	$(BIN)/python -m favla.demo
 
 # Two pytest workers, one test file each at a time (module fixtures stay shared): the suite is compile-bound and two
-# processes keep both cores of the CI machine busy (cold clean clone: pytest 958 s -> 788 s,
-# experiments/results/ci_time_cpu.md); more workers each hold their own compiled functions, so raise TEST_WORKERS
+# processes keep both cores of the CI machine busy (experiments/results/ci_time_cpu.md); more workers each hold their own compiled functions, so raise TEST_WORKERS
 # with memory to spare.
 TEST_WORKERS ?= 2
 
@@ -40,7 +43,7 @@ test: setup
 # --config gear`; runs/demo/checkpoint after `make demo`). The test suite executes the same notebook headless.
 notebook: setup
 	$(BIN)/pip install -c constraints.txt -e ".[notebook]"
-	$(BIN)/jupyter lab experiments/notebooks/frequency_traces.ipynb
+	FAVLA_CWD=$(CURDIR) $(BIN)/jupyter lab experiments/notebooks/frequency_traces.ipynb
 
 clean:
 	rm -rf .cache data checkpoints wandb runs

@@ -66,7 +66,7 @@ def config_name(task: str, variant: str) -> str:
 def parser(description: str) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=description, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoint-root", default="checkpoints", help="dir holding one checkpoint dir per config")
-    p.add_argument("--out", default=None, help="results dir (default experiments/results[/quick])")
+    p.add_argument("--out", default=None, help="results dir (default runs/experiments[/quick])")
     p.add_argument("--quick", action="store_true", help="tiny-scale smoke run (creates tiny checkpoints if missing)")
     p.add_argument("--trials", type=int, default=None, help="trials per setting (default: paper's count per task)")
     p.add_argument("--num-worlds", type=int, default=25)
@@ -86,8 +86,8 @@ def parser(description: str) -> argparse.ArgumentParser:
 
 
 def finalize_args(args: argparse.Namespace) -> argparse.Namespace:
-    if args.out is None:
-        args.out = str(REPO / "experiments" / "results" / ("quick" if args.quick else ""))
+    if args.out is None:  # results worth committing are copied into experiments/results/ by hand, with a README
+        args.out = str(pathlib.Path("runs") / "experiments" / ("quick" if args.quick else ""))
     if args.quick:
         args.checkpoint_root = str(pathlib.Path(args.quick_root) / "checkpoints")
         if args.trials is None:
@@ -174,18 +174,35 @@ def cycle_length(args, variant_task=("gear", "favla")) -> int:
     """The visual cycle length: --cycle-length or min(8, H/2) of the (task, FAVLA) checkpoint."""
     if args.cycle_length:
         return args.cycle_length
+    return default_cycle_length(_model_config(args, variant_task).action_horizon)
+
+
+def _model_config(args, variant_task):
     from favla.policy.loading import peek_model_config
 
-    mc = peek_model_config(checkpoint_for(args, *variant_task))
-    return default_cycle_length(mc.action_horizon)
+    return peek_model_config(checkpoint_for(args, *variant_task))
+
+
+def check_calls_per_cycle(args, flag: str, values, cycle: int, variant_task=("gear", "favla")) -> None:
+    """Reject, as ``favla.evaluate`` does and with its reason, AE calls per cycle that do not fit the cycle."""
+    from favla.policy.config import calls_per_cycle_error
+
+    for n in values:
+        if not 1 <= n <= cycle:
+            mc = _model_config(args, variant_task)
+            why = calls_per_cycle_error(flag, n, cycle, model=mc.name, action_horizon=mc.action_horizon,
+                                        cycle_given=bool(args.cycle_length))
+            raise SystemExit(f"{pathlib.Path(sys.argv[0]).stem}: {why}")
 
 
 def static_setting(args, n: int, cycle: int) -> Setting:
+    check_calls_per_cycle(args, "--static-n", [n], cycle)
     return make_settings([n], [], cycle_length=cycle, seed=args.seed)[0]
 
 
 def adaptive_setting(args, cycle: int) -> Setting:
-    return make_settings([], [min(args.n_max, cycle)], cycle_length=cycle, seed=args.seed)[0]
+    check_calls_per_cycle(args, "--n-max", [args.n_max], cycle)
+    return make_settings([], [args.n_max], cycle_length=cycle, seed=args.seed)[0]
 
 
 def write_outputs(args, name: str, *, title: str, table_md: str, data: dict, notes: str = "") -> pathlib.Path:

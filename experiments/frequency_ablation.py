@@ -17,7 +17,7 @@ def main(argv=None) -> None:
     p.add_argument("--static", type=int, nargs="+", default=[1, 2, 4])
     args = C.finalize_args(p.parse_args(argv))
     cycle = C.cycle_length(args, (args.tasks[0], "favla"))
-    settings = [C.static_setting(args, n, cycle) for n in args.static if n <= cycle] + [C.adaptive_setting(args, cycle)]
+    settings = [C.static_setting(args, n, cycle) for n in args.static] + [C.adaptive_setting(args, cycle)]
     data, rates, errs = {}, {}, {}
     for task in args.tasks:
         res = C.evaluate(args, task, "favla", settings)

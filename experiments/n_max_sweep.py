@@ -1,5 +1,5 @@
-"""N_max sweep (not a paper figure): FAVLA's force-adaptive inference at N_max = 1, 2, 4, 8 (those that fit the
-visual cycle) against static n = ``--static-n``, on the same seeded trials: success, peak force, safety stops and
+"""N_max sweep (not a paper figure): FAVLA's force-adaptive inference at N_max = 1, 2, 4, 8 (by default those that
+fit the visual cycle) against static n = ``--static-n``, on the same seeded trials: success, peak force, safety stops and
 the expert calls each setting spends.
 
     python -m experiments.n_max_sweep [--checkpoint-root checkpoints] [--tasks gear] [--values 1 2 4 8] [--quick]
@@ -12,19 +12,21 @@ from __future__ import annotations
 
 from experiments import common as C
 from favla.evaluate import make_settings
-from sim_tasks.core import positive_int
+from sim_tasks.cli import positive_int
 
 
 def main(argv=None) -> None:
     p = C.parser(__doc__)
     p.add_argument("--tasks", nargs="+", default=["gear"], choices=C.TASKS)
-    p.add_argument("--values", type=positive_int, nargs="+", default=[1, 2, 4, 8],
-                   help="N_max values (those above the cycle length are left out)")
+    p.add_argument("--values", type=positive_int, nargs="+", default=None,
+                   help="N_max values, each at most the cycle length (default: 1, 2, 4, 8 where they fit)")
     args = C.finalize_args(p.parse_args(argv))
     cycle = C.cycle_length(args, (args.tasks[0], "favla"))
-    values = sorted({v for v in args.values if v <= cycle})
-    if not values:
-        raise SystemExit(f"n_max_sweep: no --values fit the cycle length {cycle}")
+    if args.values is None:
+        values = [v for v in (1, 2, 4, 8) if v <= cycle]
+    else:
+        C.check_calls_per_cycle(args, "--values", args.values, cycle, (args.tasks[0], "favla"))
+        values = sorted(set(args.values))
     static = C.static_setting(args, args.static_n, cycle)
     sweep = make_settings([], values, cycle_length=cycle, seed=args.seed)
     data, rows = {}, []

@@ -40,7 +40,8 @@ import numpy as np
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from favla.policy import report  # noqa: E402
-from favla.policy.config import ENSEMBLE_MODES, RuntimeConfig, default_cycle_length  # noqa: E402
+from favla.policy.config import (  # noqa: E402
+    ENSEMBLE_MODES, RuntimeConfig, calls_per_cycle_error, default_cycle_length)
 from favla.policy.record import stack_cycles  # noqa: E402
 from favla.policy.stats import summarize_setting  # noqa: E402
 from favla.xla_options import DEFAULT_PRESET, PRESETS, preset_arg  # noqa: E402
@@ -481,8 +482,9 @@ def main(argv: Sequence[str] | None = None) -> dict:
     adaptive = ([min(4, cycle)] if mcfg.has_variance_head else []) if args.n_max is None else args.n_max
     for flag, values in (("--static-n", static_n), ("--n-max", adaptive)):
         for n in values:
-            if not 1 <= n <= cycle:
-                raise SystemExit(f"evaluate: {flag} value {n} must be in [1, cycle length {cycle}]")
+            if (why := calls_per_cycle_error(flag, n, cycle, model=mcfg.name, action_horizon=mcfg.action_horizon,
+                                             cycle_given=bool(args.cycle_length))) is not None:
+                raise SystemExit(f"evaluate: {why}")
     if adaptive and not mcfg.has_variance_head:
         raise SystemExit(f"evaluate: --n-max (force-adaptive settings) needs a model with a variance head; "
                          f"{mcfg.name} has none (use --static-n)")

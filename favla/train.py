@@ -6,7 +6,8 @@
     python -m favla.train --config gear                                   # FAVLA on ./data/gear, preset defaults
     python -m favla.train --config gear_pi0 --model-size tiny --num-train-steps 3 --batch-size 2 \\
         --data-dir DIR --checkpoint-dir DIR
-    python -m favla.train --config gear --resume                          # continue after a crash / kill
+    python -m favla.train --config gear --resume                          # continue after a crash / kill (reads the
+                                                                          # saved config: no need to repeat flags)
     python -m favla.train --config gear_paper --init-from ~/openpi/pi0_base   # paper recipe from pi0 weights
     python -m favla.train --config demo --model-overrides num_denoise_steps=5 --wandb-mode disabled
 
@@ -16,6 +17,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 
 import tyro
@@ -38,9 +40,30 @@ def parse_args(argv: list[str] | None = None):
             return None, True
         raise SystemExit(f"error: --config NAME is required; known configs: {', '.join(configs.list_configs())}")
     base = configs.get_config(known.config)
-    cfg = tyro.cli(type(base), default=base, args=rest, prog=f"python -m favla.train --config {known.config}",
-                   description=__doc__)
+    prog = f"python -m favla.train --config {known.config}"
+    cfg = tyro.cli(type(base), default=base, args=rest, prog=prog, description=__doc__)
+    if cfg.resume:
+        saved = saved_config(cfg)
+        if saved is not None:  # the flags given now apply on top of the saved run; run() checks them against it
+            cfg = tyro.cli(type(base), default=dataclasses.replace(saved, resume=True), args=rest, prog=prog,
+                           description=__doc__)
     return cfg, False
+
+
+def saved_config(cfg):
+    """The ``TrainConfig`` of the latest checkpoint in ``cfg``'s checkpoint directory, or None if there is none:
+    ``--resume`` starts from it, so a resumed run needs none of the original run's flags again."""
+    from favla.training import checkpoint as ckpt
+    from favla.training.config import TrainConfig
+
+    if not ckpt.checkpoint_steps(cfg.resolved_checkpoint_dir):
+        return None
+    _, stored = ckpt.read_config(cfg.resolved_checkpoint_dir)
+    saved = TrainConfig.from_dict(stored["train_config"])
+    # the saved dtype is the resolved one ("float32"); keep the preset's "auto" when it resolves to the same
+    if cfg.dtype == "auto" and cfg.resolved_dtype() == saved.dtype:
+        saved = dataclasses.replace(saved, dtype="auto")
+    return saved
 
 
 def config_table() -> str:

@@ -4,7 +4,7 @@ task modules nor the experts."""
 
 from __future__ import annotations
 
-from sim_tasks.core import VARIANTS
+from sim_tasks.core import VARIANTS, positive_int  # noqa: F401 -- re-exported for the CLIs
 
 
 def add_variant_argument(parser) -> None:
@@ -27,17 +27,3 @@ def scene_error(task: str, variant: str = "default", *, expert: bool = False) ->
         if task not in expert_tasks():
             return f"--task {task}: no scripted expert (sim_tasks.experts has {list(expert_tasks())})"
     return None
-
-
-def positive_int(text: str) -> int:
-    """argparse ``type`` for counts (episodes, trials, worlds, steps): an integer >= 1; argparse turns the error
-    into one line naming the flag."""
-    import argparse
-
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {v}")
-    return v

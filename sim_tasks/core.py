@@ -27,6 +27,20 @@ GRAVITY = 9.81
 VARIANTS = ("default", "color", "size", "rotation")
 
 
+def positive_int(text: str) -> int:
+    """argparse ``type`` for counts (episodes, trials, worlds, steps): an integer >= 1; argparse turns the error
+    into one line naming the flag."""
+    import argparse
+
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {v}")
+    return v
+
+
 @dataclasses.dataclass(frozen=True)
 class ModelIds:
     """Static indices into a compiled model (shared by all backends)."""

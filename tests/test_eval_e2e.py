@@ -138,6 +138,8 @@ def test_evaluate_config_finds_the_checkpoint_training_wrote(tiny_favla_checkpoi
     # the checkpoint was found and read: the tiny model's cycle length bounds --n-max
     with pytest.raises(SystemExit, match=r"--n-max value 99 must be in \[1, cycle length \d+\]"):
         evaluate.main(["--config", "gear", "--n-max", "99"])
+    with pytest.raises(SystemExit, match=r"favla_tiny's cycle is 4 steps because H = 8 \(the cycle is min\(8, H/2\)"):
+        evaluate.main(["--config", "gear", "--n-max", "8"])
     with pytest.raises(SystemExit, match=r"--static-n value 99 must be in \[1, cycle length \d+\]"):
         evaluate.main(["--config", "gear", "--static-n", "99"])
     with pytest.raises(SystemExit, match=r"execution_horizon: expected >= cycle_length"):

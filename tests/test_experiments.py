@@ -149,12 +149,16 @@ def test_compare_evals_counts_discordant_trials_and_bit_identity(tmp_path, capsy
 
 def test_n_max_sweep_adaptive_one_is_static_one(two_roots, tmp_path):
     """``experiments.n_max_sweep``: N_max = 1 schedules one AE call per cycle, the same schedule as static n = 1, so
-    the two settings agree trial by trial; N_max values above the cycle are left out; table, data and plot written."""
+    the two settings agree trial by trial; an N_max above the cycle is rejected with evaluate's reason; table, data
+    and plot written."""
     from experiments import n_max_sweep
 
     a, _ = two_roots
-    n_max_sweep.main(["--checkpoint-root", str(a), "--out", str(tmp_path), "--trials", "2", "--num-worlds", "2",
-                      "--max-steps", "8", "--values", "1", "2", "99"])
+    args = ["--checkpoint-root", str(a), "--out", str(tmp_path), "--trials", "2", "--num-worlds", "2",
+            "--max-steps", "8"]
+    with pytest.raises(SystemExit, match=r"--values value 99 must be in \[1, cycle length 4\].*cycle is 4 steps because H = 8"):
+        n_max_sweep.main([*args, "--values", "1", "2", "99"])
+    n_max_sweep.main([*args, "--values", "1", "2"])
     data = json.loads((tmp_path / "n_max_sweep.json").read_text())
     assert data["n_max"] == [1, 2] and data["cycle_length"] >= 2
     res = data["results"]["gear"]

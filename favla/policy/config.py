@@ -131,3 +131,15 @@ def default_cycle_length(action_horizon: int) -> int:
     """The visual cycle a model is run with unless one is given: min(8, H/2) control steps, so every step is
     covered by the chunks of at least two cycles (temporal ensembling has something to blend)."""
     return min(8, max(1, int(action_horizon) // 2))
+
+
+def calls_per_cycle_error(flag: str, n: int, cycle: int, *, model: str, action_horizon: int,
+                          cycle_given: bool = False) -> str | None:
+    """Why ``n`` AE calls per visual cycle (``--n-max`` / ``--static-n`` value ``n``) cannot run, as one line, or
+    None: at most one call per control step, so ``n`` must lie in [1, cycle]. Names where the cycle comes from."""
+    if 1 <= n <= cycle:
+        return None
+    why = ("set by --cycle-length" if cycle_given else
+           f"because H = {action_horizon} (the cycle is min(8, H/2) control steps; --cycle-length sets another)")
+    return (f"{flag} value {n} must be in [1, cycle length {cycle}]: at most one action-expert call per control "
+            f"step; {model}'s cycle is {cycle} steps {why}")

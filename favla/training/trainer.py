@@ -292,6 +292,10 @@ class Trainer:
                  "num_trainable": _count(tstate.split_leaves(state.params, state.trainable)[0]),
                  "devices": [str(d) for d in self.mesh.devices.flat]}
         batches: Iterator = self.data.iterator(start)
+        for line in startup_lines(cfg, self.model_cfg, extra["num_params"], extra["num_trainable"], self.mesh,
+                                  ckpt_dir, start):
+            print(line, flush=True)
+        eta = _EtaClock(start, cfg.num_train_steps)
         with RunLogger(cfg, start_step=start, resuming=resuming, extra_config=extra) as log:
             t_last = time.perf_counter()
             steps_since = 0
@@ -303,6 +307,8 @@ class Trainer:
                     pending.append(metrics)
                     steps_since += 1
                     done = step + 1
+                    if (msg := eta.tick(done, metrics)) is not None:
+                        log.bar.write(msg)
                     log.advance()
                     if done % cfg.log_interval == 0 or done == cfg.num_train_steps:
                         host = jax.device_get(pending)
@@ -324,6 +330,72 @@ class Trainer:
         mngr.close()
         return TrainResult(state=state, history=history, checkpoint_dir=ckpt_dir, start_step=start,
                            model_cfg=self.model_cfg)
+
+
+GPU_SIZES = ("small", "full")
+"""Model sizes that train at a usable speed only on an accelerator (the small model: 25 s per step at batch 8 on a
+2-core CPU, experiments/results/bench_train_cpu.md)."""
+
+
+def startup_warnings(cfg: TrainConfig, platform: str | None = None) -> list[str]:
+    """What is probably not what the user meant: a GPU-sized preset on a CPU, a warmup longer than the run."""
+    platform = jax.default_backend() if platform is None else platform
+    out = []
+    if platform == "cpu" and cfg.model_size in GPU_SIZES:
+        out.append(f"warning: the {cfg.model_size} model on a CPU trains slowly (the small one at 25 s per step at "
+                   f"batch 8 on 2 cores): for a CPU run pass --model-size tiny (e.g. --config {cfg.name} --model-size tiny), or "
+                   "use --config demo")
+    if cfg.warmup_steps >= cfg.num_train_steps:
+        out.append(f"warning: warmup_steps={cfg.warmup_steps} >= num_train_steps={cfg.num_train_steps}: the learning "
+                   "rate never reaches peak_lr and the cosine decay never starts (pass --warmup-steps)")
+    return out
+
+
+def startup_lines(cfg: TrainConfig, model_cfg: Any, num_params: int, num_trainable: int, mesh: Any,
+                  ckpt_dir: pathlib.Path, start: int) -> list[str]:
+    """The banner a run prints before its first step, then :func:`startup_warnings`."""
+    dev = mesh.devices.flat[0]
+    kind = getattr(dev, "device_kind", "") or dev.platform
+    devices = f"{mesh.devices.size} x {dev.platform} ({kind})"
+    lora = ", LoRA" if model_cfg.lora is not None else ""
+    steps = f"{cfg.num_train_steps}" + (f" (resuming at {start})" if start else "")
+    lines = [f"train {cfg.name}: {model_cfg.name} ({model_cfg.dtype}{lora}), {num_params / 1e6:.2f} M parameters "
+             f"({num_trainable / 1e6:.2f} M trainable) on {devices}",
+             f"  steps {steps}, batch {cfg.batch_size}, warmup {cfg.warmup_steps}, data {cfg.resolved_data_dir}, "
+             f"checkpoints {ckpt_dir}"]
+    return lines + startup_warnings(cfg, dev.platform)
+
+
+class _EtaClock:
+    """An ETA measured over steps after the compile: the clock starts once the first step has finished (its time is
+    mostly compilation) and reports after :attr:`MEASURE` more steps."""
+
+    MEASURE = 5
+
+    def __init__(self, start: int, total: int):
+        self.start, self.total, self.t0 = start, total, None
+
+    def tick(self, done: int, metrics: Any) -> str | None:
+        if done == self.start + 1 and done < self.total:
+            jax.block_until_ready(metrics)
+            self.t0 = time.perf_counter()
+        elif self.t0 is not None and done == self.start + 1 + self.MEASURE:
+            jax.block_until_ready(metrics)
+            per_step = (time.perf_counter() - self.t0) / self.MEASURE
+            left = (self.total - done) * per_step
+            return (f"measured {per_step:.3g} s per step over {self.MEASURE} compiled steps: ETA "
+                    f"{_duration(left)} for the remaining {self.total - done} steps")
+        return None
+
+
+def _duration(seconds: float) -> str:
+    if seconds < 120:
+        return f"{seconds:.0f} s"
+    if seconds < 2 * 3600:
+        return f"{seconds / 60:.0f} min"
+    if seconds < 2 * 86400:
+        return f"{seconds / 3600:.1f} h"
+    return f"{seconds / 86400:.1f} days"
 
 
 def _count(tree: Any) -> int:
