@@ -1,4 +1,4 @@
-"""Named training configurations.
+"""Named training configurations: the presets ``python -m favla.train --config NAME`` starts from.
 
 ``get_config(name)`` returns a frozen ``favla.training.config.TrainConfig``; ``list_configs()`` lists the names.
 
@@ -24,23 +24,16 @@ from __future__ import annotations
 
 import dataclasses
 
-from favla.training.config import TASKS, ConfigError, TrainConfig
+from favla.training.config import TASKS, ConfigError, TrainConfig, default_episodes
 
 BASELINES: tuple[str, ...] = ("pi0", "pi0_force", "ta_vla", "forcevla", "favla_adapter_only")
-
-# Demonstrations per task that `python -m sim_tasks.collect` is asked for in the missing-dataset hint.
-_EPISODES = {"usb": 80, "gear": 80, "box": 50, "wipe": 50, "demo": 8}  # the paper's dataset sizes
-
-
-def default_episodes(task: str) -> int:
-    return _EPISODES.get(task, 80)
 
 
 # Label sigma (N) per task: the value that maps the task's 90th percentile of sqrt(EMA force variance) on expert
 # demonstrations to tanh(1) = 0.76 (W = 32), as `python -m favla.data.stats` suggests: box 0.916 (60 episodes), wipe
 # 4.52, usb 2.01, gear 2.18 (30 each). usb and gear keep the data pipeline's default of 2 N (None).
 # tests/test_data_sim.py re-measures these on fresh expert episodes so a change to a scene or an expert that moves
-# the force statistics cannot silently flatten (box used to be 7.5: labels <= 0.15, adaptive n stuck at 1) or
+# the force statistics cannot silently flatten (a box sigma of 7.5 gives labels <= 0.15, adaptive n stuck at 1) or
 # saturate the labels.
 _LABEL_SIGMA = {"box": 0.92, "wipe": 4.5}
 

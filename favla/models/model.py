@@ -96,9 +96,10 @@ from jaxtyping import Array, Bool, Float
 
 from favla import types
 from favla.models import force as force_mod
-from favla.models import adapter_kernel, cached_attention, expert_step, heads, init, lora, packing, vision
+from favla.models import heads, init, lora, packing, vision
 from favla.models import transformer as tfm
 from favla.models.config import ModelConfig
+from favla.models.impl import ImplConfig
 from favla.types import Batch, InputError, Observation, PyTree
 
 
@@ -232,7 +233,8 @@ def entry_params(params: PyTree, entry: str, *, pack: bool = True) -> PyTree:
     return packing.pack(out) if pack else out
 
 
-def prepare_inference_params(params: PyTree, cfg: ModelConfig, *, fuse: bool = True) -> PyTree:
+def prepare_inference_params(params: PyTree, cfg: ModelConfig, *, fuse: bool = True,
+                             impl: ImplConfig = ImplConfig()) -> PyTree:
     """Parameters laid out for fast ``prefill`` / ``denoise`` / ``sample_actions`` (call once after loading).
 
     1. LoRA merged: ``W + (alpha/r) A B`` per adapted weight (float32 sum, stored in W's dtype). The same function up
@@ -243,11 +245,11 @@ def prepare_inference_params(params: PyTree, cfg: ModelConfig, *, fuse: bool = T
     3. Stacked layers split into per-layer lists (SigLIP, VLM, action expert, force adapter): the layers then run as
        straight-line code without slicing each layer's weights out of the stack (on an H100 at favla_full this and
        the merge take ``denoise`` from 32.2 to 15.3 ms and ``prefill`` from 15.6 to ~12.3 ms; see
-       experiments/gpu/NOTES.md). Training keeps the stacked tree (``compute_loss`` rejects a prepared one).
+       docs/performance.md). Training keeps the stacked tree (``compute_loss`` rejects a prepared one).
     4. ``fuse`` (default): each layer's projections as contiguous ``[in, out]`` matrices with Q/K/V (and the GeGLU
        gate/up) merged into one matmul (``transformer.fuse_layer``, ``vision.fuse_layer``,
        ``force.fuse_adapter_layer``). Exact: a re-layout of the same numbers.
-    5. With ``cfg.expert_step = "pallas"`` (and ``fuse``), also the expert's weights stacked over depth with the
+    5. With ``impl.expert_step = "pallas"`` (and ``fuse``), also the expert's weights stacked over depth with the
        RMSNorm gains folded in (``expert_step.stack_weights``), the persistent step kernel's operands: a second copy
        of the expert's matmul weights (0.6 GB at favla_full, bf16), since the first Euler step keeps the per-layer
        ones. Without them ``denoise`` stacks them at every call.
@@ -280,8 +282,10 @@ def prepare_inference_params(params: PyTree, cfg: ModelConfig, *, fuse: bool = T
                      "encoder": {**enc, "layers": split(enc["layers"], cfg.vision.depth, vision.fuse_layer)}}
     if cfg.use_force_adapter and len(cfg.adapter_layer_indices) == cfg.expert.depth:
         out["force_adapter"] = split(out["force_adapter"], cfg.expert.depth, force_mod.fuse_adapter_layer)
-    if fuse and cfg.expert_step == "pallas":
-        kern = cfg.expert_step_kernel_spec
+    if fuse and impl.expert_step == "pallas":
+        from favla.kernels import expert_step
+
+        kern = impl.expert_step_kernel_spec
         lay = expert_step.layout(kern)
         out["expert_step"] = {lay: expert_step.stack_weights(out["expert"]["layers"], lay)}
     return out
@@ -332,14 +336,15 @@ def _validate_fast(cfg: ModelConfig, obs: Observation, b: int) -> None:
 
 # --------------------------------------------------------------------------------------------------------- prefix
 def embed_prefix(
-    params: PyTree, cfg: ModelConfig, obs: Observation, *, rng: jax.Array | None = None, train: bool = False
+    params: PyTree, cfg: ModelConfig, obs: Observation, *, rng: jax.Array | None = None, train: bool = False,
+    impl: ImplConfig = ImplConfig(),
 ) -> tuple[Float[Array, "b s d"], Bool[Array, "b s"], Bool[Array, " s"]]:
     """Prefix tokens (images, text, [force history], [variance query]), their validity mask and ar_mask."""
     dtype = _dt(cfg.dtype)
     b = obs.state.shape[0]
     cams = cfg.camera_names
     imgs = jnp.concatenate([obs.images[c] for c in cams], axis=0)  # one ViT pass over all cameras
-    img_tok = vision.encode(params["vision"], cfg.vision, imgs, dtype, attention=cfg.vision_attention)
+    img_tok = vision.encode(params["vision"], cfg.vision, imgs, dtype, attention=impl.vision_attention)
     img_tok = img_tok.reshape(len(cams), b, *img_tok.shape[1:])
     tokens, masks = [], []
     for i, c in enumerate(cams):
@@ -391,14 +396,14 @@ def _names_missing_params(fn):
 
 
 @_names_missing_params
-def prefill(params: PyTree, cfg: ModelConfig, obs: Observation) -> PrefixCache:
+def prefill(params: PyTree, cfg: ModelConfig, obs: Observation, *, impl: ImplConfig = ImplConfig()) -> PrefixCache:
     """Run the slow VLM over the prefix once: per-layer K/V cache, nu_hat (favla) and ForceVLA's fusion output."""
     _validate_obs(cfg, obs)
     params = packing.unpack(params)
-    x, mask, ar = embed_prefix(params, cfg, obs)
+    x, mask, ar = embed_prefix(params, cfg, obs, impl=impl)
     n = x.shape[1]
     collect = n - 1 if cfg.use_variance_head else None  # the variance token, last before any padding
-    pad = cfg.prefill_len - n
+    pad = impl.prefill_len(cfg) - n
     x = jnp.pad(x, ((0, 0), (0, pad), (0, 0)))
     mask, ar = jnp.pad(mask, ((0, 0), (0, pad))), jnp.pad(ar, (0, pad))
     attn = tfm.make_attn_mask(mask, ar)
@@ -412,7 +417,7 @@ def prefill(params: PyTree, cfg: ModelConfig, obs: Observation) -> PrefixCache:
         positions,
         collect_index=collect,
         remat=False,
-        joint_attention=cfg.prefix_attention,
+        joint_attention=impl.prefix_attention,
     )
     # the heads see the prefix as training does (ForceVLA reads its last tokens)
     variance, fvla = _prefix_heads(params, cfg, obs, out[:, :n], mask[:, :n], readout)
@@ -504,7 +509,8 @@ def _adapter_precompute(params: PyTree, cfg: ModelConfig, force_tokens: Array) -
     return p, gate, ([fn(pl) for pl in p] if isinstance(p, list) else jax.vmap(fn)(p))
 
 
-def _adapter_hook(params: PyTree, cfg: ModelConfig, force_tokens: Array | None, pre: Any = None):
+def _adapter_hook(params: PyTree, cfg: ModelConfig, force_tokens: Array | None, pre: Any = None,
+                  impl: ImplConfig = ImplConfig()):
     """(hook, hook_xs) applying the force adapter to the action tokens of the configured layers; with ``pre``
     (``_adapter_precompute``, what ``denoise`` passes) the force side comes folded into the projections."""
     if not cfg.use_force_adapter:
@@ -514,15 +520,18 @@ def _adapter_hook(params: PyTree, cfg: ModelConfig, force_tokens: Array | None, 
 
     e = cfg.expert
 
+    if impl.adapter_impl == "pallas":  # opt-in kernel (favla.kernels)
+        from favla.kernels import adapter_kernel
+
     def hook(xs_l, x):
         p_l, g, pre_l = xs_l
-        if (cfg.adapter_impl == "pallas" and pre_l is not None and g is None and x.shape[1] == h
+        if (impl.adapter_impl == "pallas" and pre_l is not None and g is None and x.shape[1] == h
                 and adapter_kernel.supported(h, e.width, e.num_heads, pre_l["qk"].shape[-1] // e.num_heads,
-                                             cfg.adapter_block_d)):
+                                             impl.adapter_block_d)):
             # the later Euler steps (only the action tokens run): norm, both products and residual in one kernel
             return adapter_kernel.adapter_residual(x, p_l["query_norm"]["scale"], pre_l["qk"], pre_l["vo"],
-                                                   num_heads=e.num_heads, block_d=cfg.adapter_block_d,
-                                                   num_warps=cfg.adapter_warps)
+                                                   num_heads=e.num_heads, block_d=impl.adapter_block_d,
+                                                   num_warps=impl.adapter_warps)
         if pre_l is None:
             upd = force_mod.adapter_apply(p_l, cfg.expert, x[:, -h:], force_tokens)
         else:
@@ -530,7 +539,7 @@ def _adapter_hook(params: PyTree, cfg: ModelConfig, force_tokens: Array | None, 
         if g is not None:
             upd = upd * g.astype(upd.dtype)
         # A zero-padded add (exact: x + 0 == x) rather than ``x.at[:, -h:].add``: XLA fuses it into the residual's
-        # consumers, where the update-slice ran as its own kernel per layer and Euler step (call 2's profile).
+        # consumers, where the update-slice ran as its own kernel per layer and Euler step (H100 profile, docs/performance.md).
         return x + jnp.pad(upd.astype(x.dtype), ((0, 0), (x.shape[1] - h, 0), (0, 0)))
 
     return hook, (p, gate, pre_layers)
@@ -543,7 +552,8 @@ def _action_out(params, cfg, expert_out, fvla) -> Array:
     return vision.dense(params["action_io"]["action_out_proj"], out).astype(jnp.float32)
 
 
-def _velocity_cached(params, cfg, cache: PrefixCache, ctx: _SuffixContext, x_t, t, *, with_kv: bool = False):
+def _velocity_cached(params, cfg, impl: ImplConfig, cache: PrefixCache, ctx: _SuffixContext, x_t, t, *,
+                     with_kv: bool = False):
     """v(x_t, t) from the prefix cache: the suffix alone runs through the action expert. ``with_kv``: also return
     the suffix tokens' keys and values ``[depth, b, s, kv, h]`` (``denoise`` caches the context tokens' ones; off
     elsewhere, since unused stacked K/V still cost compile time before XLA drops them)."""
@@ -552,7 +562,7 @@ def _velocity_cached(params, cfg, cache: PrefixCache, ctx: _SuffixContext, x_t, 
     prefix_attn = jnp.broadcast_to(cache.prefix_mask[:, None, :], (b, ts, cache.prefix_mask.shape[1]))
     attn = jnp.concatenate([prefix_attn, tfm.make_attn_mask(smask, sar)], axis=-1)
     positions = jnp.sum(cache.prefix_mask, axis=-1, dtype=jnp.int32)[:, None] + jnp.cumsum(smask, axis=1) - 1
-    hook, hook_xs = _adapter_hook(params, cfg, ctx.force_tokens, ctx.adapter_pre)
+    hook, hook_xs = _adapter_hook(params, cfg, ctx.force_tokens, ctx.adapter_pre, impl)
     (_, out), kv, _ = tfm.forward(
         [params.get("vlm"), params["expert"]],
         [cfg.vlm, cfg.expert],
@@ -564,16 +574,17 @@ def _velocity_cached(params, cfg, cache: PrefixCache, ctx: _SuffixContext, x_t, 
         hook=hook,
         hook_xs=hook_xs,
         remat=False,
-        attn_impl=cfg.suffix_attention,
-        attn_kernel={"num_splits": cfg.suffix_attention_splits, "block_k": cfg.suffix_attention_block_k,
-                     "num_warps": cfg.suffix_attention_warps, "heads_per_program": cfg.suffix_attention_heads},
-        expert_tiles=cfg.expert_tiles if cfg.expert_matmul == "pallas" else None,
+        attn_impl=impl.suffix_attention,
+        attn_kernel={"num_splits": impl.suffix_attention_splits, "block_k": impl.suffix_attention_block_k,
+                     "num_warps": impl.suffix_attention_warps, "heads_per_program": impl.suffix_attention_heads},
+        expert_tiles=impl.expert_tiles if impl.expert_matmul == "pallas" else None,
     )
     v = _action_out(params, cfg, out, cache.forcevla)
     return (v, kv) if with_kv else v
 
 
-def _with_context_cached(cache: PrefixCache, ctx: _SuffixContext, kv: tuple[Array, Array], cfg: ModelConfig):
+def _with_context_cached(cache: PrefixCache, ctx: _SuffixContext, kv: tuple[Array, Array], cfg: ModelConfig,
+                         impl: ImplConfig):
     """(cache, ctx) for the Euler steps after the first: the context tokens' keys/values (the first ``n_ctx`` of
     the suffix's ``kv``) appended to the prefix cache as always-visible keys, and no context tokens left to embed.
     The action tokens keep their RoPE positions (prefix length + n_ctx + j) and see the same keys in the same
@@ -583,82 +594,9 @@ def _with_context_cached(cache: PrefixCache, ctx: _SuffixContext, kv: tuple[Arra
     k = jnp.concatenate([cache.k, kv[0][:, :, :n].astype(cache.k.dtype)], axis=2)
     v = jnp.concatenate([cache.v, kv[1][:, :, :n].astype(cache.v.dtype)], axis=2)
     mask = jnp.concatenate([cache.prefix_mask, jnp.ones((cache.prefix_mask.shape[0], n), bool)], axis=1)
-    k, v, mask = cached_attention.pad_cache(k, v, mask, length=context_keys_padded(cfg, k.shape[2]))
+    k, v, mask = tfm.pad_cache(k, v, mask, length=context_keys_padded(cfg, k.shape[2], impl))
     ctx = ctx.replace(tokens=ctx.tokens[:, :0], ar=())
     return cache.replace(k=k, v=v, prefix_mask=mask), ctx
-
-
-def _step_kernel_weights(params, cfg: ModelConfig, ctx: _SuffixContext) -> dict | None:
-    """What the persistent step kernel (``cfg.expert_step = "pallas"``) reads at every Euler step of one
-    ``denoise`` call: the stacked weights (``prepare_inference_params``'s, else stacked here) and the force
-    adapter's operands; None where the kernel is off or the params are not prepared (XLA's layers run)."""
-    layers = params["expert"]["layers"]
-    if cfg.expert_step != "pallas" or not isinstance(layers, list) or "qkv" not in layers[0]["attn"]:
-        return None
-    lay = expert_step.layout(cfg.expert_step_kernel_spec)
-    weights = params.get("expert_step", {}).get(lay)
-    if weights is None:  # params prepared for another config: stacked at every call (a copy of the weights)
-        weights = expert_step.stack_weights(layers, lay)
-    ops = {"weights": weights, "qk": None, "vo": None}
-    if cfg.use_force_adapter:
-        p, gate, pre = ctx.adapter_pre
-        per_layer = (lambda tree: tree) if isinstance(p, list) else (
-            lambda tree: [jax.tree.map(lambda a, l=l: a[l], tree) for l in range(cfg.expert.depth)])
-        scales = [lp["query_norm"]["scale"] for lp in per_layer(p)]
-        ops["qk"], ops["vo"] = expert_step.adapter_operands(scales, per_layer(pre), gate)
-    return ops
-
-
-def _step_kernel_rows(cfg: ModelConfig, ctx: _SuffixContext) -> int:
-    """The suffix's tokens (context tokens, if not cached yet, and the H action tokens) padded to a power of two:
-    the kernel's row blocks (33 -> 64 at the first Euler step; the weights stream the same for either)."""
-    n = ctx.tokens.shape[1] + cfg.action_horizon
-    return 1 << (n - 1).bit_length()
-
-
-def _step_kernel_fits(cfg: ModelConfig, cache: PrefixCache, ctx: _SuffixContext) -> bool:
-    e, kern = cfg.expert, cfg.expert_step_kernel_spec
-    keys = -(-cache.k.shape[2] // kern.attn_block_k) * kern.attn_block_k  # _velocity_step_kernel pads to this
-    return expert_step.supported(cache.prefix_mask.shape[0], _step_kernel_rows(cfg, ctx), e.width, e.mlp_dim,
-                                 e.num_heads, e.num_kv_heads, e.head_dim, keys,
-                                 cfg.force.num_tokens if cfg.use_force_adapter else 0, kern)
-
-
-def _step_kernel_rows_context(cfg: ModelConfig, cache: PrefixCache, ctx: _SuffixContext) -> dict:
-    """What the kernel reads besides the weights at one cache (the first Euler step's, or the later steps'), made
-    once per call: the cached keys padded to the kernel's key block (a no-op for the later steps, whose cache
-    ``context_keys_padded`` aligns), their mask bias, the suffix's RoPE tables and own-key bias (as
-    ``_velocity_cached`` builds the mask and positions), its rows padded to :func:`_step_kernel_rows` (masked tokens
-    that nothing sees), and the adapter's rows (the action tokens)."""
-    e, h = cfg.expert, cfg.action_horizon
-    b = cache.prefix_mask.shape[0]
-    smask, sar = _suffix_masks(ctx, b, h)
-    ts = smask.shape[1]
-    pad = _step_kernel_rows(cfg, ctx) - ts
-    k, v, prefix_mask = cached_attention.pad_cache(cache.k, cache.v, cache.prefix_mask,
-                                                   block_k=cfg.expert_step_kernel_spec.attn_block_k)
-    positions = jnp.sum(cache.prefix_mask, axis=-1, dtype=jnp.int32)[:, None] + jnp.cumsum(smask, axis=1) - 1
-    rad = tfm.rope_radians(jnp.pad(positions, ((0, 0), (0, pad))), e.head_dim).reshape(-1, e.head_dim // 2)
-    own = tfm.make_attn_mask(jnp.pad(smask, ((0, 0), (0, pad))), jnp.pad(sar, (0, pad)))
-    rows = jnp.arange(ts + pad)
-    return {"k": k, "v": v, "key_bias": cached_attention.mask_to_bias(prefix_mask[:, None])[:, 0],
-            "new_bias": cached_attention.mask_to_bias(own), "cos": jnp.cos(rad), "sin": jnp.sin(rad), "pad": pad,
-            "adapter_rows": jnp.broadcast_to((rows >= ts - h) & (rows < ts), (b, ts + pad)).astype(jnp.float32)}
-
-
-def _velocity_step_kernel(params, cfg: ModelConfig, cache: PrefixCache, ctx: _SuffixContext, ops: dict, rc: dict,
-                          x_t, t, *, with_kv: bool = False):
-    """``_velocity_cached`` with every expert layer in the persistent kernel (``rc``:
-    :func:`_step_kernel_rows_context`)."""
-    x, _, _ = embed_suffix(params, cfg, ctx, x_t, t)
-    ts = x.shape[1]
-    out = expert_step.expert_step(
-        jnp.pad(x, ((0, 0), (0, rc["pad"]), (0, 0))), ops["weights"], rc["k"], rc["v"], rc["key_bias"], rc["cos"],
-        rc["sin"], ops["qk"], ops["vo"], num_heads=cfg.expert.num_heads, new_bias=rc["new_bias"],
-        adapter_rows=rc["adapter_rows"], kernel=cfg.expert_step_kernel_spec, with_kv=with_kv)
-    y = tfm.rms_norm(out[0][:, :ts], params["expert"]["final_norm"]["scale"])
-    v = _action_out(params, cfg, y, cache.forcevla)
-    return (v, (out[2][:, :, :ts], out[3][:, :, :ts])) if with_kv else v
 
 
 def full_forward(
@@ -671,6 +609,7 @@ def full_forward(
     rng: jax.Array | None = None,
     train: bool = False,
     expert_obs: Observation | None = None,
+    impl: ImplConfig = ImplConfig(),
 ) -> tuple[Float[Array, "b h a"], Float[Array, " b"] | None]:
     """One forward pass over the whole [prefix; suffix] sequence (both experts at once, as in training).
 
@@ -679,7 +618,7 @@ def full_forward(
     computes the same thing on a cache.
     """
     r_pre, r_suf, r_head = jax.random.split(rng, 3) if rng is not None else (None, None, None)
-    px, pmask, par = embed_prefix(params, cfg, obs, rng=r_pre, train=train)
+    px, pmask, par = embed_prefix(params, cfg, obs, rng=r_pre, train=train, impl=impl)
     ctx = _suffix_context(params, cfg, obs if expert_obs is None else expert_obs, rng=r_suf, train=train)
     sx, smask, sar = embed_suffix(params, cfg, ctx, x_t, t)
     mask = jnp.concatenate([pmask, smask], axis=1)
@@ -696,8 +635,8 @@ def full_forward(
         hook=hook,
         hook_xs=hook_xs,
         collect_index=px.shape[1] - 1 if cfg.use_variance_head else None,
-        remat=cfg.remat and train,
-        joint_attention=cfg.train_attention,
+        remat=impl.remat and train,
+        joint_attention=impl.train_attention,
     )
     variance, fvla = _prefix_heads(params, cfg, obs, pout, pmask, readout, rng=r_head, train=train)
     return _action_out(params, cfg, sout, fvla), variance
@@ -734,20 +673,22 @@ def _expand_noise(cfg: ModelConfig, noise: Array, b: int) -> Array:
     return noise * _channel_mask(cfg)
 
 
-def context_keys_padded(cfg: ModelConfig, cached: int) -> int:
+def context_keys_padded(cfg: ModelConfig, cached: int, impl: ImplConfig = ImplConfig()) -> int:
     """How many cached keys (prefix + context tokens, ``cached`` before padding) the later Euler steps read, with
     masked zero keys appended: a multiple of the Pallas attention kernel's key block where it runs (it reads the
-    cache in blocks), else so many that cache + action tokens is a multiple of ``cfg.suffix_key_multiple`` (XLA's
+    cache in blocks), else so many that cache + action tokens is a multiple of ``impl.suffix_key_multiple`` (XLA's
     attention GEMMs then need no padding of their own), rounded up to the step kernel's key block where
-    ``cfg.expert_step = "pallas"``."""
-    bk = cfg.suffix_attention_block_k
-    if cfg.suffix_attention == "pallas" and cached_attention.supported(cfg.action_horizon, cfg.expert.head_dim, bk,
-                                                                       bk):
-        return -(-cached // bk) * bk
-    m, h = cfg.suffix_key_multiple, cfg.action_horizon
+    ``impl.expert_step = "pallas"``."""
+    bk = impl.suffix_attention_block_k
+    if impl.suffix_attention == "pallas":
+        from favla.kernels import cached_attention
+
+        if cached_attention.supported(cfg.action_horizon, cfg.expert.head_dim, bk, bk):
+            return -(-cached // bk) * bk
+    m, h = impl.suffix_key_multiple, cfg.action_horizon
     n = -(-(cached + h) // m) * m - h
-    if cfg.expert_step == "pallas":  # the step kernel reads the keys in blocks too
-        n = -(-n // cfg.expert_step_kernel_spec.attn_block_k) * cfg.expert_step_kernel_spec.attn_block_k
+    if impl.expert_step == "pallas":  # the step kernel reads the keys in blocks too
+        n = -(-n // impl.expert_step_kernel_spec.attn_block_k) * impl.expert_step_kernel_spec.attn_block_k
     return n
 
 
@@ -772,7 +713,8 @@ def euler_integrate(velocity_fn, x1: Array, cfg: ModelConfig, unroll: bool = Fal
 
 @_names_missing_params
 def denoise(
-    params: PyTree, cfg: ModelConfig, cache: PrefixCache, obs: Observation, noise: Float[Array, "b h a"]
+    params: PyTree, cfg: ModelConfig, cache: PrefixCache, obs: Observation, noise: Float[Array, "b h a"], *,
+    impl: ImplConfig = ImplConfig(),
 ) -> Float[Array, "b h a"]:
     """Fast action expert: K Euler steps of flow matching on the prefix cache, conditioned on the latest state and
     force window. Reads only ``obs.state`` and ``obs.force_latest`` (and ``obs.force_history`` for ta_vla).
@@ -784,34 +726,40 @@ def denoise(
     ctx = _suffix_context(params, cfg, obs)
     if cfg.use_force_adapter:  # the force tokens are fixed for the call: fold them into the adapter once
         ctx = ctx.replace(adapter_pre=_adapter_precompute(params, cfg, ctx.force_tokens))
-    ops = _step_kernel_weights(params, cfg, ctx)
+    ops = None
+    if impl.expert_step == "pallas":  # opt-in: every expert layer of an Euler step as one kernel (favla.kernels)
+        from favla.kernels import step_dispatch
+
+        ops = step_dispatch.weights(params, cfg, impl, ctx)
 
     def velocity(cache, ctx):  # v(x, t, with_kv=) at this cache: the step kernel where it fits, else XLA's layers
-        if ops is not None and _step_kernel_fits(cfg, cache, ctx):
-            rc = _step_kernel_rows_context(cfg, cache, ctx)
-            return functools.partial(_velocity_step_kernel, params, cfg, cache, ctx, ops, rc)
-        return functools.partial(_velocity_cached, params, cfg, cache, ctx)
+        if ops is not None and step_dispatch.fits(cfg, impl, cache, ctx):
+            rc = step_dispatch.rows_context(cfg, impl, cache, ctx, _suffix_masks)
+            return functools.partial(step_dispatch.velocity, embed_suffix, _action_out, params, cfg, impl, cache, ctx,
+                                     ops, rc)
+        return functools.partial(_velocity_cached, params, cfg, impl, cache, ctx)
 
     first = 0
-    if cfg.cache_context_tokens and cfg.num_denoise_steps > 1:
+    if impl.cache_context_tokens and cfg.num_denoise_steps > 1:
         # First Euler step (t = 1) on the whole suffix, keeping the context tokens' keys/values; the later steps run
         # the H action tokens alone against them (one token fewer per matmul at every layer and step).
         v1, kv = velocity(cache, ctx)(x1, jnp.ones((b,), jnp.float32), with_kv=True)
         x1 = _euler_update(cfg, x1, v1)
-        cache, ctx = _with_context_cached(cache, ctx, kv, cfg)
+        cache, ctx = _with_context_cached(cache, ctx, kv, cfg, impl)
         first = 1
     x0 = euler_integrate(velocity(cache, ctx), x1, cfg, unroll=is_prepared(params), first_step=first)
     return x0[..., : cfg.action_dim]
 
 
 def sample_actions(
-    params: PyTree, cfg: ModelConfig, rng: jax.Array, obs: Observation, noise: Array | None = None
+    params: PyTree, cfg: ModelConfig, rng: jax.Array, obs: Observation, noise: Array | None = None, *,
+    impl: ImplConfig = ImplConfig(),
 ) -> Float[Array, "b h a"]:
     """``prefill`` + ``denoise``; noise drawn with ``make_noise`` when not given."""
     _validate_obs(cfg, obs)
     if noise is None:
         noise = make_noise(cfg, rng, obs.state.shape[0])
-    return denoise(params, cfg, prefill(params, cfg, obs), obs, noise)
+    return denoise(params, cfg, prefill(params, cfg, obs, impl=impl), obs, noise, impl=impl)
 
 
 # ----------------------------------------------------------------------------------------------------------- loss
@@ -836,7 +784,8 @@ def _validate_batch(cfg: ModelConfig, batch: Batch) -> None:
 
 @_names_missing_params
 def compute_loss(
-    params: PyTree, cfg: ModelConfig, rng: jax.Array, batch: Batch, train: bool = True
+    params: PyTree, cfg: ModelConfig, rng: jax.Array, batch: Batch, train: bool = True, *,
+    impl: ImplConfig = ImplConfig(),
 ) -> tuple[Float[Array, ""], dict[str, Array]]:
     """Flow-matching loss (+ lambda * variance MSE, + TA-VLA future-force loss). Dropout only when ``train``."""
     if is_prepared(params):
@@ -852,7 +801,8 @@ def compute_loss(
     t = jax.random.beta(r_time, 1.5, 1.0, (b,)) * 0.999 + 0.001
     x_t = t[:, None, None] * eps + (1.0 - t[:, None, None]) * a
     u = eps - a
-    v, variance = full_forward(params, cfg, batch.obs, x_t, t, rng=r_model, train=train, expert_obs=batch.expert_obs)
+    v, variance = full_forward(params, cfg, batch.obs, x_t, t, rng=r_model, train=train, expert_obs=batch.expert_obs,
+                               impl=impl)
     err = jnp.square(v - u)
     m = batch.action_mask.astype(jnp.float32)[..., None]
     n_valid = jnp.maximum(jnp.sum(m), 1.0)

@@ -35,11 +35,10 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-from favla.models import cached_attention, expert_kernels, init, lora
-from favla.models.config import KERNEL_IMPLS, GemmaConfig
-
-BIG_NEG = cached_attention.BIG_NEG  # the large negative logit openpi/big_vision use for masked positions
-
+from favla.models import init, lora
+from favla.models.masks import BIG_NEG, mask_to_bias, pad_cache  # noqa: F401 -- part of this module's API
+from favla.models.config import GemmaConfig
+from favla.models.impl import KERNEL_IMPLS
 
 # ----------------------------------------------------------------------------------------------------------- pieces
 def rms_norm(x: Float[Array, "... d"], scale: Float[Array, " d"]) -> Float[Array, "... d"]:
@@ -86,7 +85,7 @@ def attention(
 ) -> Float[Array, "b t n h"]:
     """Grouped-query dot-product attention (q already scaled); float32 logits/softmax.
 
-    ``impl`` (``config.ATTENTION_IMPLS``): ``"cudnn"`` runs the same attention as one cuDNN kernel
+    ``impl`` (``impl.ATTENTION_IMPLS``): ``"cudnn"`` runs the same attention as one cuDNN kernel
     (:func:`cudnn_attention`), ``"auto"`` does so where cuDNN can."""
     out = cudnn_attention(q, k, v, mask, scale=1.0, impl=impl)
     if out is not None:
@@ -274,7 +273,7 @@ def forward(
     attn_impl: str = "xla",
     attn_kernel: Mapping[str, int] | None = None,
     joint_attention: str = "xla",
-    expert_tiles: Mapping[str, expert_kernels.Tile] | None = None,
+    expert_tiles: Mapping[str, Any] | None = None,
 ) -> tuple[list[Array | None], tuple[Array, Array], Array | None]:
     """Run the shared-attention decoder over the tokens of the experts that are present.
 
@@ -298,7 +297,7 @@ def forward(
         ``num_warps``, ``num_stages``; its defaults where absent).
       joint_attention: :func:`attention`'s ``impl`` for the calls without ``kv_cache`` (prefill, training):
         ``"xla"``, ``"cudnn"`` or ``"auto"``.
-      expert_tiles: each product's :class:`expert_kernels.Tile` (``expert_kernels.KINDS``) to run a layer's four
+      expert_tiles: each product's :class:`favla.kernels.expert_kernels.Tile` (``expert_kernels.KINDS``) to run a layer's four
         weight products as :mod:`expert_kernels` kernels: taken where one expert runs against ``kv_cache`` with the
         fused per-layer layout (``fuse_layer``) and every product divides into its tile, else XLA's ops. Same math.
 
@@ -315,13 +314,15 @@ def forward(
     layer_params = tuple(experts[i]["layers"] for i in present)
     unrolled = isinstance(layer_params[0], list)
     attn_kernel = dict(attn_kernel or {})
+    if attn_impl == "pallas" or expert_tiles is not None:  # opt-in kernels (favla.kernels), imported on use
+        from favla.kernels import cached_attention, expert_kernels
     kernel = (attn_impl == "pallas" and unrolled and kv_cache is not None
               and cached_attention.supported(sum(lens), head_dim, kv_cache[0].shape[2],
                                              attn_kernel.get("block_k", cached_attention.BLOCK_K)))
     if kernel:  # one bias for all layers; the kernel reads each layer's cache slice in place
         s_cache = kv_cache[0].shape[2]
-        bias_cache = cached_attention.mask_to_bias(mask[..., :s_cache])
-        bias_new = cached_attention.mask_to_bias(mask[..., s_cache:])
+        bias_cache = mask_to_bias(mask[..., :s_cache])
+        bias_new = mask_to_bias(mask[..., s_cache:])
 
     tiles = None
     if (expert_tiles is not None and unrolled and kv_cache is not None and len(present) == 1
@@ -407,7 +408,7 @@ def forward(
         # Per-layer params (``model.prepare_inference_params``): straight-line layers, each reading its own weight
         # buffers. With the stacked form XLA copies every layer's weight slice out of the stack before its matmuls
         # (H100 profile: 900 copies, ~5 ms of a 32 ms denoise call); unrolling the scan alone does not avoid them
-        # (experiments/gpu/NOTES.md).
+        # (docs/performance.md).
         xs, kvs, cols = xs0, [], []
         for l in range(depth):
             cache_l = l if kernel else None if kv_cache is None else (kv_cache[0][l], kv_cache[1][l])

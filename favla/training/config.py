@@ -7,7 +7,7 @@ logging, sharding, force-variance label settings), and it is saved as JSON into 
 alone is enough to rebuild the model for inference.
 
 Paper defaults (Appendix "Training Details"): 30k steps, batch 8, AdamW, cosine decay 2.5e-5 -> 1e-6, LoRA from pi0
-weights. openpi's optimizer facts (NOTES.md §1): b1 0.9, b2 0.95, weight decay 1e-10, global-norm clip 1.0. Those
+weights. openpi's optimizer settings: b1 0.9, b2 0.95, weight decay 1e-10, global-norm clip 1.0. Those
 learning rates are for LoRA fine-tuning a pre-trained pi0; the task presets in ``configs`` use larger rates for the
 small models trained from scratch on simulated data and say so.
 """
@@ -27,6 +27,15 @@ WandbMode = Literal["offline", "online", "disabled"]
 
 VARIANTS: tuple[str, ...] = get_args(Variant)
 TASKS: tuple[str, ...] = get_args(Task)
+
+# Demonstrations per task that the missing-dataset hint asks `python -m sim_tasks.collect` for (the paper's dataset
+# sizes; "demo" is the demo preset's).
+EPISODES: dict[str, int] = {"usb": 80, "gear": 80, "box": 50, "wipe": 50, "demo": 8}
+
+
+def default_episodes(task: str) -> int:
+    """How many demonstrations a task's dataset holds by default (:data:`EPISODES`; 80 for a task not listed)."""
+    return EPISODES.get(task, 80)
 
 
 class ConfigError(ValueError):
@@ -199,8 +208,6 @@ class TrainConfig:
 
     def collect_command(self) -> str:
         """The exact command that creates this config's dataset."""
-        from configs import default_episodes  # local import: configs imports this module
-
         episodes = self.episodes if self.episodes is not None else default_episodes(self.task)
         return f"python -m sim_tasks.collect --task {self.task} --episodes {episodes} --out {self.resolved_data_dir}"
 

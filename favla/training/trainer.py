@@ -41,34 +41,55 @@ class TrainResult:
 
 
 def model_config_kwargs(cfg: TrainConfig, platform: str | None = None) -> dict[str, Any]:
-    """The keyword arguments passed to ``get_model_config(cfg.model_config_name, **kwargs)``."""
+    """The keyword arguments passed to ``get_model_config(cfg.model_config_name, **kwargs)`` (the architecture
+    fields of ``model_overrides``; the ``ImplConfig`` fields among them are :func:`impl_config_kwargs`)."""
+    from favla.models import impl
+
     kwargs: dict[str, Any] = {"dtype": cfg.resolved_dtype(platform), "lora": True if cfg.use_lora() else None}
-    kwargs.update(parse_overrides(cfg.model_overrides))
+    kwargs.update(impl.split_fields(parse_overrides(cfg.model_overrides))[0])
     return kwargs
 
 
+def impl_config_kwargs(cfg: TrainConfig) -> dict[str, Any]:
+    """The ``ImplConfig`` fields of ``model_overrides`` (``remat=False``, ``train_attention=xla``, ...)."""
+    from favla.models import impl
+
+    return impl.split_fields(parse_overrides(cfg.model_overrides))[1]
+
+
 def build_model_config(cfg: TrainConfig, platform: str | None = None):
+    """``(ModelConfig, its kwargs)`` for ``cfg``; the kwargs are what a checkpoint stores to rebuild it."""
+    return build_configs(cfg, platform)[::2]
+
+
+def build_configs(cfg: TrainConfig, platform: str | None = None):
+    """``(ModelConfig, ImplConfig, the ModelConfig's kwargs)`` for ``cfg``."""
     from favla.models import config as mcfg
 
-    kwargs = model_config_kwargs(cfg, platform)
+    kwargs, impl_kw = model_config_kwargs(cfg, platform), impl_config_kwargs(cfg)
     try:
-        return mcfg.get_model_config(cfg.model_config_name, **kwargs), kwargs
+        model_cfg, impl_cfg = mcfg.get_configs(cfg.model_config_name, **kwargs, **impl_kw)
     except (TypeError, ValueError) as e:
-        raise ConfigError(f"model config {cfg.model_config_name} with {kwargs}: {e}") from e
+        raise ConfigError(f"model config {cfg.model_config_name} with {dict(kwargs, **impl_kw)}: {e}") from e
+    return model_cfg, impl_cfg, kwargs
 
 
-def make_loss_fn(model_cfg: Any, augment: Callable | None = None):
+def make_loss_fn(model_cfg: Any, augment: Callable | None = None, impl: Any = None):
     """``loss_fn(params, rng, batch) -> (loss, metrics)`` over ``favla.models.model.compute_loss``.
 
-    ``augment(rng, batch) -> batch`` (jitted image augmentation) runs inside the step when given.
+    ``augment(rng, batch) -> batch`` (jitted image augmentation) runs inside the step when given; ``impl``: the
+    ``ImplConfig`` the loss runs with (default ``ImplConfig()``).
     """
     from favla.models import model as fmodel
+    from favla.models.impl import ImplConfig
+
+    impl = ImplConfig() if impl is None else impl
 
     def loss_fn(params, rng, batch):
         if augment is not None:
             aug_rng, rng = jax.random.split(rng)
             batch = augment(aug_rng, batch)
-        loss, metrics = fmodel.compute_loss(params, model_cfg, rng, batch, train=True)
+        loss, metrics = fmodel.compute_loss(params, model_cfg, rng, batch, train=True, impl=impl)
         return loss, metrics
 
     return loss_fn
@@ -133,7 +154,7 @@ class Trainer:
         n_dev = self.mesh.devices.size
         if cfg.batch_size % n_dev:
             raise ConfigError(f"batch_size: must be divisible by the number of devices ({n_dev}), got {cfg.batch_size}")
-        self.model_cfg, self.model_kwargs = build_model_config(cfg)
+        self.model_cfg, self.impl_cfg, self.model_kwargs = build_configs(cfg)
         # Data first: a missing dataset should fail before any compile.
         self.data = data if data is not None else tdata.make_train_data(
             cfg, self.model_cfg, put_fn=lambda b: shard.shard_batch(b, self.mesh)
@@ -155,7 +176,7 @@ class Trainer:
         )
         self.state_sh = shard.state_shardings(self.abstract_state, self.mesh, min_fsdp_size)
         self.params_sh = self.state_sh.params
-        self.loss_fn = make_loss_fn(self.model_cfg, self.data.augment_fn if cfg.augment else None)
+        self.loss_fn = make_loss_fn(self.model_cfg, self.data.augment_fn if cfg.augment else None, self.impl_cfg)
         self._step_fn = tstate.make_train_step(self.loss_fn, self.tx, cfg.ema_decay)
         self._jit_step = None
 
@@ -271,6 +292,10 @@ class Trainer:
                  "num_trainable": _count(tstate.split_leaves(state.params, state.trainable)[0]),
                  "devices": [str(d) for d in self.mesh.devices.flat]}
         batches: Iterator = self.data.iterator(start)
+        for line in startup_lines(cfg, self.model_cfg, extra["num_params"], extra["num_trainable"], self.mesh,
+                                  ckpt_dir, start):
+            print(line, flush=True)
+        eta = _EtaClock(start, cfg.num_train_steps)
         with RunLogger(cfg, start_step=start, resuming=resuming, extra_config=extra) as log:
             t_last = time.perf_counter()
             steps_since = 0
@@ -282,6 +307,8 @@ class Trainer:
                     pending.append(metrics)
                     steps_since += 1
                     done = step + 1
+                    if (msg := eta.tick(done, metrics)) is not None:
+                        log.bar.write(msg)
                     log.advance()
                     if done % cfg.log_interval == 0 or done == cfg.num_train_steps:
                         host = jax.device_get(pending)
@@ -305,6 +332,72 @@ class Trainer:
                            model_cfg=self.model_cfg)
 
 
+GPU_SIZES = ("small", "full")
+"""Model sizes that train at a usable speed only on an accelerator (the small model: 25 s per step at batch 8 on a
+2-core CPU, experiments/results/bench_train_cpu.md)."""
+
+
+def startup_warnings(cfg: TrainConfig, platform: str | None = None) -> list[str]:
+    """What is probably not what the user meant: a GPU-sized preset on a CPU, a warmup longer than the run."""
+    platform = jax.default_backend() if platform is None else platform
+    out = []
+    if platform == "cpu" and cfg.model_size in GPU_SIZES:
+        out.append(f"warning: the {cfg.model_size} model on a CPU trains slowly (the small one at 25 s per step at "
+                   f"batch 8 on 2 cores): for a CPU run pass --model-size tiny (e.g. --config {cfg.name} --model-size tiny), or "
+                   "use --config demo")
+    if cfg.warmup_steps >= cfg.num_train_steps:
+        out.append(f"warning: warmup_steps={cfg.warmup_steps} >= num_train_steps={cfg.num_train_steps}: the learning "
+                   "rate never reaches peak_lr and the cosine decay never starts (pass --warmup-steps)")
+    return out
+
+
+def startup_lines(cfg: TrainConfig, model_cfg: Any, num_params: int, num_trainable: int, mesh: Any,
+                  ckpt_dir: pathlib.Path, start: int) -> list[str]:
+    """The banner a run prints before its first step, then :func:`startup_warnings`."""
+    dev = mesh.devices.flat[0]
+    kind = getattr(dev, "device_kind", "") or dev.platform
+    devices = f"{mesh.devices.size} x {dev.platform} ({kind})"
+    lora = ", LoRA" if model_cfg.lora is not None else ""
+    steps = f"{cfg.num_train_steps}" + (f" (resuming at {start})" if start else "")
+    lines = [f"train {cfg.name}: {model_cfg.name} ({model_cfg.dtype}{lora}), {num_params / 1e6:.2f} M parameters "
+             f"({num_trainable / 1e6:.2f} M trainable) on {devices}",
+             f"  steps {steps}, batch {cfg.batch_size}, warmup {cfg.warmup_steps}, data {cfg.resolved_data_dir}, "
+             f"checkpoints {ckpt_dir}"]
+    return lines + startup_warnings(cfg, dev.platform)
+
+
+class _EtaClock:
+    """An ETA measured over steps after the compile: the clock starts once the first step has finished (its time is
+    mostly compilation) and reports after :attr:`MEASURE` more steps."""
+
+    MEASURE = 5
+
+    def __init__(self, start: int, total: int):
+        self.start, self.total, self.t0 = start, total, None
+
+    def tick(self, done: int, metrics: Any) -> str | None:
+        if done == self.start + 1 and done < self.total:
+            jax.block_until_ready(metrics)
+            self.t0 = time.perf_counter()
+        elif self.t0 is not None and done == self.start + 1 + self.MEASURE:
+            jax.block_until_ready(metrics)
+            per_step = (time.perf_counter() - self.t0) / self.MEASURE
+            left = (self.total - done) * per_step
+            return (f"measured {per_step:.3g} s per step over {self.MEASURE} compiled steps: ETA "
+                    f"{_duration(left)} for the remaining {self.total - done} steps")
+        return None
+
+
+def _duration(seconds: float) -> str:
+    if seconds < 120:
+        return f"{seconds:.0f} s"
+    if seconds < 2 * 3600:
+        return f"{seconds / 60:.0f} min"
+    if seconds < 2 * 86400:
+        return f"{seconds / 3600:.1f} h"
+    return f"{seconds / 86400:.1f} days"
+
+
 def _count(tree: Any) -> int:
     return int(sum(np.prod(x.shape) for x in jax.tree.leaves(tree)))
 
@@ -314,4 +407,5 @@ def train(cfg: TrainConfig, *, stop_after: int | None = None, data: Any | None =
     return Trainer(cfg, data=data).run(stop_after=stop_after)
 
 
-__all__ = ["TrainResult", "Trainer", "build_model_config", "make_loss_fn", "model_config_kwargs", "train"]
+__all__ = ["TrainResult", "Trainer", "build_configs", "build_model_config", "impl_config_kwargs", "make_loss_fn",
+           "model_config_kwargs", "train"]
