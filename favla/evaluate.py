@@ -368,6 +368,10 @@ def run_evaluation(
     if out_json is not None:
         out_json = pathlib.Path(out_json)
         stem = out_json.with_suffix("")
+        # A previous evaluation's files at this path go first: a plot that fails below must leave no older plot
+        # beside the new JSON looking current.
+        for old in output_paths(out_json):
+            old.unlink(missing_ok=True)
         report.write_json(out_json, out)
         cap = f", episodes capped at {max_steps} control steps (unfinished: cut by the cap)" if max_steps else ""
         head = (f"## {title or f'{task}: {parts.model_name}'}\n\n{trials} trials per setting, seed {seed}, "
@@ -380,6 +384,14 @@ def run_evaluation(
             report.write_json(f"{stem}_trace.json", trace_data)
     out["trace"] = trace_data
     return out
+
+
+def output_paths(out_json: str | os.PathLike) -> list[pathlib.Path]:
+    """Every file an evaluation writes for ``--json OUT``: OUT, OUT.md and the ``<stem>_*.png`` / trace files."""
+    out_json = pathlib.Path(out_json)
+    stem = out_json.with_suffix("")
+    return [out_json, out_json.with_suffix(".md"), *(pathlib.Path(f"{stem}{s}") for s in
+            ("_success.png", "_peak_force.png", "_trace.png", "_trace.json"))]
 
 
 class _Removed(argparse.Action):

@@ -95,11 +95,12 @@ def main(argv: list[str] | None = None) -> int:
     enable_compilation_cache()
     from favla.data.lerobot import DatasetError
     from favla.training import data as tdata
+    from favla.training.checkpoint import CheckpointError
     from favla.training.trainer import train
 
     try:
         result = train(cfg)
-    except (ConfigError, tdata.MissingDatasetError, DatasetError) as e:
+    except (ConfigError, tdata.MissingDatasetError, DatasetError, CheckpointError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     last = result.history[-1] if result.history else {}

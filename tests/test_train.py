@@ -205,6 +205,91 @@ def test_resume_after_crash_reproduces_uninterrupted_run_bit_for_bit(tmp_path, t
         np.testing.assert_array_equal(np.asarray(y), np.asarray(x))
 
 
+def _largest_file(d: pathlib.Path) -> pathlib.Path:
+    return max((f for f in d.rglob("*") if f.is_file()), key=lambda f: f.stat().st_size)
+
+
+def _one_line_checkpoint_error(fn, match: str) -> str:
+    with pytest.raises(ckpt.CheckpointError, match=match) as e:
+        fn()
+    assert "\n" not in str(e.value), str(e.value)
+    return str(e.value)
+
+
+def test_checkpoint_checksums_catch_corruption_and_resume_falls_back(tmp_path, tiny_data, capsys):
+    """Every step stores a SHA-256 per file; a flipped bit, a truncated file or a missing item is one error naming
+    the file (a flipped bit used to load silently, a tensor off by 1e38), and resume takes the newest step that
+    verifies, moving the bad one aside, with losses equal to an uninterrupted run's."""
+    n = 4
+    straight = train(std_cfg(tmp_path / "a", tiny_data, num_train_steps=n, save_interval=2, max_to_keep=None))
+    src = straight.checkpoint_dir
+    assert ckpt.checkpoint_steps(src) == [2, 4]
+    assert ckpt.verify_step(src / "4") and (src / "4" / ckpt.CHECKSUM_FILE).is_file()
+
+    def copy(name):
+        import shutil
+
+        return pathlib.Path(shutil.copytree(src, tmp_path / name))
+
+    flipped = copy("flipped")
+    f = _largest_file(flipped / "4" / "params")
+    data = bytearray(f.read_bytes())
+    data[len(data) // 2] ^= 0x40
+    f.write_bytes(bytes(data))
+    msg = _one_line_checkpoint_error(lambda: ckpt.load_for_inference(flipped), "checksum mismatch")
+    assert str(f) in msg
+    ckpt.load_for_inference(flipped, step=2)  # the older step is intact
+
+    truncated = copy("truncated")
+    f = _largest_file(truncated / "4" / "params")
+    os.truncate(f, 100)
+    _one_line_checkpoint_error(lambda: ckpt.load_for_inference(truncated), "checksum mismatch")
+    (truncated / "4" / ckpt.CHECKSUM_FILE).unlink()  # a step written before checksums: orbax's error, in one line
+    _one_line_checkpoint_error(lambda: ckpt.load_for_inference(truncated), r"cannot read params \(.*truncated")
+
+    missing = copy("missing")
+    import shutil
+
+    shutil.rmtree(missing / "4" / "params")
+    _one_line_checkpoint_error(lambda: ckpt.load_for_inference(missing), r"params/\S+: missing \(the step's checksums")
+    (missing / "4" / ckpt.CHECKSUM_FILE).unlink()  # the raw KeyError orbax raised before
+    _one_line_checkpoint_error(lambda: ckpt.load_for_inference(missing), "item 'params' is missing")
+
+    # NaN / inf in the stored norm stats (checksums rewritten: saved that way) are refused at load
+    nan_stats = copy("nan_stats")
+    meta = nan_stats / "4" / "norm_stats" / "metadata"
+    d = json.loads(meta.read_text())
+    d["keys"]["actions"]["std"][2] = float("nan")
+    d["keys"]["force"]["mean"][0] = float("inf")
+    meta.write_text(json.dumps(d))
+    ckpt.write_checksums(nan_stats / "4")
+    _one_line_checkpoint_error(lambda: ckpt.load_for_inference(nan_stats), r"norm stats 'actions': std is not finite "
+                                                                           r"at dims \[2\]")
+
+    # resume from the flipped copy: step 4 fails its checksums, is moved aside, training redoes steps 3-4 from 2
+    cfg = dataclasses.replace(std_cfg(tmp_path / "a", tiny_data, num_train_steps=n, save_interval=2,
+                                      max_to_keep=None), checkpoint_dir=str(flipped), resume=True)
+    capsys.readouterr()
+    resumed = train(cfg)
+    out = capsys.readouterr().out
+    assert "resume: step 4 does not verify" in out and "moved it to 4.corrupt" in out
+    assert resumed.start_step == 2 and (flipped / "4.corrupt").is_dir()
+    np.testing.assert_array_equal([h["loss"] for h in resumed.history], [h["loss"] for h in straight.history[2:]])
+    assert ckpt.checkpoint_steps(flipped) == [2, 4] and ckpt.verify_step(flipped / "4")
+
+
+def test_checkpoint_settings_that_would_lose_the_run_are_refused(tmp_path, tiny_data, capsys):
+    # --max-to-keep 0 deleted every checkpoint, the final one included, and exited 0
+    with pytest.raises(ConfigError, match=r"max_to_keep: expected an integer >= 1 .* got 0"):
+        std_cfg(tmp_path, tiny_data, max_to_keep=0)
+    with pytest.raises(SystemExit) as e:  # tyro's parse error (exit 2) carries the field's message
+        train_cli.main(["--config", "demo", "--max-to-keep", "0", "--data-dir", str(tiny_data)])
+    assert e.value.code == 2 and "max_to_keep: expected an integer >= 1" in " ".join(capsys.readouterr().err.split())
+    # --resume of a mistyped checkpoint dir trained from step 0 without a word
+    with pytest.raises(ConfigError, match=r"resume: checkpoint_dir .*nowhere holds no checkpoint"):
+        train(std_cfg(tmp_path, tiny_data, checkpoint_dir=str(tmp_path / "nowhere"), resume=True))
+
+
 def test_resume_check_allows_only_what_continues_the_run(tmp_path):
     """``check_resume_config``: paths and logging may change; a longer run stretches an unset decay (noted) or keeps
     the saved one with ``--decay-steps`` equal to it; any other schedule, batch, seed or model change is refused."""

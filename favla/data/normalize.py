@@ -67,7 +67,22 @@ class KeyStats:
         shapes = {a.shape for a in arrs.values()}
         if len(shapes) != 1 or len(next(iter(shapes))) != 1:
             raise ValueError(f"norm stats: mean/std/q01/q99 must be 1-D of equal length, got {shapes}")
-        return KeyStats(**arrs, count=int(d.get("count", 0)))
+        return KeyStats(**arrs, count=int(d.get("count", 0)))  # checked by NormStats, which names the key
+
+    def check(self, key: str = "") -> None:
+        """Raise ``ValueError`` naming the field and dims when a statistic is NaN/Inf, a std is negative or
+        q01 > q99: such stats turn every normalized input or unnormalized action into NaN or garbage, silently."""
+        where = f"norm stats{f' {key!r}' if key else ''}"
+        for name in ("mean", "std", "q01", "q99"):
+            v = getattr(self, name)
+            if not np.all(np.isfinite(v)):
+                bad = np.flatnonzero(~np.isfinite(v)).tolist()
+                raise ValueError(f"{where}: {name} is not finite at dims {bad} ({v[bad].tolist()}); recompute "
+                                 f"them from the data (python -m favla.data.stats)")
+        if np.any(self.std < 0):
+            raise ValueError(f"{where}: std is negative at dims {np.flatnonzero(self.std < 0).tolist()}")
+        if np.any(self.q01 > self.q99):
+            raise ValueError(f"{where}: q01 > q99 at dims {np.flatnonzero(self.q01 > self.q99).tolist()}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -82,6 +97,10 @@ class NormStats:
     def __post_init__(self):
         if self.mode not in MODES:
             raise ValueError(f"NormStats.mode must be one of {MODES}, got {self.mode!r}")
+        if not (np.isfinite(self.min_std) and self.min_std > 0):
+            raise ValueError(f"NormStats.min_std: expected a finite number > 0, got {self.min_std!r}")
+        for key, ks in self.keys.items():
+            ks.check(key)
 
     def __getitem__(self, key: str) -> KeyStats:
         if key not in self.keys:

@@ -86,7 +86,9 @@ def plot_success(results: dict[str, dict], path: str | os.PathLike, title: str =
     hi = np.array([results[k]["success_ci95"][1] for k in labels]) * 100
     fig, ax = plt.subplots(figsize=(max(4.0, 1.2 * len(labels) + 1), 3.2))
     colors = ["tab:orange" if "adaptive" in k else "tab:blue" for k in labels]
-    ax.bar(range(len(labels)), rate, yerr=[rate - lo, hi - rate], capsize=4, color=colors)
+    # error bars are lengths: never negative, whatever rounding the interval's bounds carry
+    yerr = [np.maximum(rate - lo, 0.0), np.maximum(hi - rate, 0.0)]
+    ax.bar(range(len(labels)), rate, yerr=yerr, capsize=4, color=colors)
     ax.set_xticks(range(len(labels)), labels, rotation=20, ha="right", fontsize=8)
     ax.set_ylabel("success rate (%)")
     ax.set_ylim(0, 105)

@@ -11,7 +11,8 @@ import numpy as np
 def wilson_interval(successes: int, trials: int, z: float = 1.959963984540054) -> tuple[float, float]:
     """Wilson score interval for a binomial proportion (default 95%). Returns (low, high) in [0, 1].
 
-    center = (p + z²/2n) / (1 + z²/n), half = z·sqrt(p(1-p)/n + z²/4n²) / (1 + z²/n).
+    center = (p + z²/2n) / (1 + z²/n), half = z·sqrt(p(1-p)/n + z²/4n²) / (1 + z²/n); always
+    ``low <= successes / trials <= high``, with ``low == 0`` exactly at 0 successes and ``high == 1`` at ``trials``.
     """
     if trials <= 0:
         raise ValueError(f"wilson_interval: trials must be > 0, got {trials}")
@@ -22,7 +23,11 @@ def wilson_interval(successes: int, trials: int, z: float = 1.959963984540054) -
     denom = 1.0 + z2 / trials
     center = (p + z2 / (2 * trials)) / denom
     half = z * math.sqrt(p * (1 - p) / trials + z2 / (4 * trials * trials)) / denom
-    return max(0.0, center - half), min(1.0, center + half)
+    # At k = 0 (k = n) the lower (upper) bound is exactly 0 (1); in floating point center - half is then off by an
+    # ulp either way (1.7e-18 at 0/100), which a plot's error bar (rate - low) turns into a negative length.
+    low = 0.0 if successes == 0 else min(p, max(0.0, center - half))
+    high = 1.0 if successes == trials else max(p, min(1.0, center + half))
+    return low, high
 
 
 def mcnemar_exact(b: int, c: int) -> float:

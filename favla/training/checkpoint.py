@@ -14,8 +14,14 @@ Checkpoint format (``ckpt_dir`` = ``TrainConfig.checkpoint_dir``)::
                                       "model_config": dataclasses.asdict(ModelConfig), "trainable": [bool per leaf],
                                       "ema": bool, "step": int}
 
+        favla_checksums.json          {"algorithm": "sha256", "files": {relative path: hex digest}} of every other file
+                                      of the step, written (atomically) once orbax has finalized the step
+
 ``load_for_inference(ckpt_dir, step=None) -> (params, model_cfg, norm_stats, train_cfg)`` restores the latest (or
-the given) step. ``model_cfg`` is rebuilt with ``favla.models.config.get_model_config(name, **kwargs)`` exactly as
+the given) step after checking the checksums of the files it reads: a truncated or bit-flipped file is one
+``CheckpointError`` naming it, never a silently wrong tensor (a step written before checksums were stored loads
+unverified). Resuming (``favla.training.trainer``) takes the newest step that verifies and restores, and moves the
+steps above it aside as ``<step>.corrupt``. ``model_cfg`` is rebuilt with ``favla.models.config.get_model_config(name, **kwargs)`` exactly as
 training built it (kwargs include the resolved dtype and LoRA setting) and checked against the stored dict.
 Saves are atomic (orbax finalizes a step by renaming its tmp dir), so a run killed mid-save leaves the previous step
 as the latest complete checkpoint.
@@ -25,6 +31,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import hashlib
 import json
 import logging
 import pathlib
@@ -41,6 +48,7 @@ from favla.training.state import TrainState, merge_leaves, split_leaves
 
 FORMAT_VERSION = 1
 ITEMS = ("params", "train_state", "norm_stats", "config")
+CHECKSUM_FILE = "favla_checksums.json"
 
 
 class CheckpointError(RuntimeError):
@@ -113,7 +121,85 @@ def save_checkpoint(
         force=True,
     )
     mngr.wait_until_finished()
+    write_checksums(pathlib.Path(mngr.directory) / str(step))
     return step
+
+
+def _sha256(path: pathlib.Path) -> str:
+    with open(path, "rb") as f:
+        return hashlib.file_digest(f, "sha256").hexdigest()
+
+
+def _step_files(step_dir: pathlib.Path, items: tuple[str, ...] | None = None) -> list[pathlib.Path]:
+    """Files of a step directory (all, or only those of ``items`` plus the step's own top-level files)."""
+    out = []
+    for path in sorted(step_dir.rglob("*")):
+        rel = path.relative_to(step_dir)
+        if not path.is_file() or rel.name == CHECKSUM_FILE or rel.name.startswith("."):
+            continue
+        if items is not None and len(rel.parts) > 1 and rel.parts[0] not in items:
+            continue
+        out.append(path)
+    return out
+
+
+def write_checksums(step_dir: str | pathlib.Path) -> pathlib.Path:
+    """Store the SHA-256 of every file of a finalized step in ``<step>/favla_checksums.json`` (atomic)."""
+    from favla.io import write_text_atomic
+
+    step_dir = pathlib.Path(step_dir)
+    files = {str(p.relative_to(step_dir)): _sha256(p) for p in _step_files(step_dir)}
+    return write_text_atomic(step_dir / CHECKSUM_FILE, json.dumps({"algorithm": "sha256", "files": files}, indent=0))
+
+
+def verify_step(step_dir: str | pathlib.Path, items: tuple[str, ...] | None = None) -> bool:
+    """Check the files of ``items`` (default: all) of a step against its stored checksums.
+
+    Returns False for a step without a checksum file (written before they were stored: nothing to verify), True when
+    every file matches; raises ``CheckpointError`` naming the first missing, truncated or changed file."""
+    step_dir = pathlib.Path(step_dir)
+    path = step_dir / CHECKSUM_FILE
+    if not path.is_file():
+        return False
+    try:
+        stored = json.loads(path.read_text())["files"]
+    except (json.JSONDecodeError, KeyError, TypeError) as e:
+        raise CheckpointError(f"{path}: unreadable checksum file ({e}); the step cannot be verified") from None
+    for rel, digest in sorted(stored.items()):
+        parts = pathlib.PurePath(rel).parts
+        if items is not None and len(parts) > 1 and parts[0] not in items:
+            continue
+        f = step_dir / rel
+        if not f.is_file():
+            raise CheckpointError(f"{f}: missing (the step's checksums list it); the checkpoint is incomplete")
+        if _sha256(f) != digest:
+            raise CheckpointError(f"{f}: checksum mismatch (the file changed or was truncated since it was saved, "
+                                  f"{f.stat().st_size} bytes now); use another step (--step) or a backup")
+    return True
+
+
+def _restore(mngr: ocp.CheckpointManager, step: int, **args) -> dict[str, Any]:
+    """``mngr.restore`` of some items, its failures as one ``CheckpointError`` naming the step and item (orbax
+    otherwise logs a traceback per array it could not read, then raises from deep inside tensorstore)."""
+    where = f"{mngr.directory}/{step}"
+    missing = [k for k in args if not (pathlib.Path(mngr.directory) / str(step) / k).is_dir()]
+    if missing:
+        raise CheckpointError(f"{where}: item {missing[0]!r} is missing (the checkpoint is incomplete or was "
+                              f"edited); use another step (--step)")
+    logger = logging.getLogger("absl")
+    level = logger.level
+    logger.setLevel(logging.CRITICAL)
+    try:
+        return mngr.restore(step, args=ocp.args.Composite(**args))
+    except Exception as e:  # tensorstore / orbax / JSON errors of many types: name the item, keep the first line
+        root = e
+        while root.__cause__ is not None:  # the innermost error says what is wrong (e.g. a truncated file)
+            root = root.__cause__
+        first = str(root).strip().splitlines()[0] if str(root).strip() else type(root).__name__
+        raise CheckpointError(f"{where}: cannot read {', '.join(args)} ({first[:300]}); the files are truncated "
+                              f"or corrupt: use another step (--step)") from None
+    finally:
+        logger.setLevel(level)
 
 
 def _abstract(tree: Any) -> Any:
@@ -132,7 +218,8 @@ def restore_train_state(mngr: ocp.CheckpointManager, template: TrainState, step:
     ts_t: dict[str, Any] = {"step": template.step, "rng": template.rng, "opt_state": template.opt_state}
     if template.ema is not None:
         ts_t["raw_trainable"] = split_leaves(template.params, template.trainable)[0]
-    stored_cfg = mngr.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore()))["config"]
+    verify_step(pathlib.Path(mngr.directory) / str(step))
+    stored_cfg = _restore(mngr, step, config=ocp.args.JsonRestore())["config"]
     if bool(stored_cfg.get("ema")) != (template.ema is not None):
         raise CheckpointError(
             f"{mngr.directory}/{step}: checkpoint ema={stored_cfg.get('ema')} but this run has "
@@ -140,13 +227,8 @@ def restore_train_state(mngr: ocp.CheckpointManager, template: TrainState, step:
         )
     if list(stored_cfg.get("trainable", [])) != list(template.trainable):
         raise CheckpointError(f"{mngr.directory}/{step}: trainable mask differs from this run's (LoRA setting?)")
-    out = mngr.restore(
-        step,
-        args=ocp.args.Composite(
-            params=ocp.args.StandardRestore(_abstract(template.params)),
-            train_state=ocp.args.StandardRestore(_abstract(ts_t)),
-        ),
-    )
+    out = _restore(mngr, step, params=ocp.args.StandardRestore(_abstract(template.params)),
+                   train_state=ocp.args.StandardRestore(_abstract(ts_t)))
     ts = out["train_state"]
     params = out["params"]
     ema = None
@@ -161,7 +243,7 @@ def read_config(ckpt_dir: str | pathlib.Path, step: int | None = None) -> tuple[
     """(step, stored config JSON) of the latest / given step, without reading any arrays."""
     mngr = _open_read_only(ckpt_dir)
     step = _pick_step(mngr, ckpt_dir, step)
-    return step, mngr.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore()))["config"]
+    return step, _restore(mngr, step, config=ocp.args.JsonRestore())["config"]
 
 
 def _open_read_only(ckpt_dir: str | pathlib.Path) -> ocp.CheckpointManager:
@@ -235,8 +317,8 @@ def load_for_inference(ckpt_dir: str | pathlib.Path, step: int | None = None
     """
     mngr = _open_read_only(ckpt_dir)
     step = _pick_step(mngr, ckpt_dir, step)
-    meta = mngr.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore(),
-                                                      norm_stats=ocp.args.JsonRestore()))
+    verify_step(pathlib.Path(mngr.directory) / str(step), items=("params", "config", "norm_stats"))
+    meta = _restore(mngr, step, config=ocp.args.JsonRestore(), norm_stats=ocp.args.JsonRestore())
     cfg_json = meta["config"]
     if cfg_json.get("format_version") != FORMAT_VERSION:
         raise CheckpointError(f"{ckpt_dir}/{step}: unsupported checkpoint format {cfg_json.get('format_version')}")
@@ -248,8 +330,11 @@ def load_for_inference(ckpt_dir: str | pathlib.Path, step: int | None = None
     abstract = jax.eval_shape(lambda: fmodel.init_params(model_cfg, jax.random.PRNGKey(0)))
     dev = jax.sharding.SingleDeviceSharding(jax.devices()[0])
     target = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=dev), abstract)
-    params = mngr.restore(step, args=ocp.args.Composite(params=ocp.args.StandardRestore(target)))["params"]
-    norm_stats = norm_stats_from_json(meta["norm_stats"])
+    params = _restore(mngr, step, params=ocp.args.StandardRestore(target))["params"]
+    try:
+        norm_stats = norm_stats_from_json(meta["norm_stats"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise CheckpointError(f"{ckpt_dir}/{step}: invalid norm stats ({e})") from None
     return params, model_cfg, norm_stats, train_cfg
 
 

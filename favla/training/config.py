@@ -128,9 +128,10 @@ class TrainConfig:
     save_interval: int = 1_000
     """Steps between checkpoints (one is also written at the last step)."""
     max_to_keep: int | None = 3
-    """Checkpoints kept (oldest deleted first); None keeps all."""
+    """Checkpoints kept (oldest deleted first), at least 1 (the final one); None keeps all."""
     resume: bool = False
-    """Continue from the latest checkpoint in checkpoint_dir."""
+    """Continue from the latest checkpoint in checkpoint_dir that verifies (a checkpoint_dir without one is an
+    error: a mistyped path must not start a new run)."""
     overwrite: bool = False
     """Delete an existing checkpoint_dir before training (otherwise an existing one without --resume is an error)."""
     log_interval: int = 50
@@ -154,6 +155,10 @@ class TrainConfig:
         if not isinstance(self.prefix_delay, int) or isinstance(self.prefix_delay, bool) or self.prefix_delay < 0:
             raise ConfigError(f"prefix_delay: expected an integer >= 0 (frames; the visual cycle length - 1 "
                               f"covers every AE call of a cycle), got {self.prefix_delay!r}")
+        if self.max_to_keep is not None and (not isinstance(self.max_to_keep, int) or isinstance(self.max_to_keep, bool)
+                                             or self.max_to_keep < 1):
+            raise ConfigError(f"max_to_keep: expected an integer >= 1 (1 keeps only the final checkpoint) or None "
+                              f"(keep all), got {self.max_to_keep!r}")
         if self.warmup_steps < 0:
             raise ConfigError(f"warmup_steps: expected >= 0, got {self.warmup_steps}")
         if self.decay_steps is not None and self.decay_steps <= self.warmup_steps:

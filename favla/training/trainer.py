@@ -102,6 +102,11 @@ def _prepare_checkpoint_dir(cfg: TrainConfig) -> tuple[pathlib.Path, bool]:
     if cfg.overwrite and path.exists():
         shutil.rmtree(path)
         steps = []
+    if cfg.resume and not steps and not cfg.overwrite:
+        raise ConfigError(
+            f"resume: checkpoint_dir {path} holds no checkpoint to resume from (mistyped --checkpoint-dir?); "
+            "drop --resume to start a new run there"
+        )
     if steps and not cfg.resume:
         raise ConfigError(
             f"checkpoint_dir: {path} already holds checkpoints (steps {steps}); pass --resume to continue that "
@@ -213,8 +218,29 @@ class Trainer:
             lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), self.abstract_state, self.state_sh
         )
 
-    def restore_state(self, mngr) -> tstate.TrainState:
-        return ckpt.restore_train_state(mngr, self.abstract_state_with_shardings())
+    def restore_state(self, mngr, step: int | None = None) -> tstate.TrainState:
+        return ckpt.restore_train_state(mngr, self.abstract_state_with_shardings(), step)
+
+    def restore_verified(self, mngr, log: Callable[[str], None] = print) -> tstate.TrainState:
+        """The newest step of ``mngr`` that verifies (checksums), continues this run (``check_resume_config``) and
+        restores. A step that fails verification or restore is moved aside to ``<step>.corrupt`` (kept, never
+        deleted) with a line saying so, and the next older step is tried; none left is a ``CheckpointError``."""
+        ckpt_dir = pathlib.Path(mngr.directory)
+        resolved = dataclasses.replace(self.cfg, dtype=self.model_kwargs["dtype"])  # the saved dtype is resolved
+        tried = []
+        for step in sorted(mngr.all_steps(), reverse=True):
+            try:
+                ckpt.verify_step(ckpt_dir / str(step))
+                for note in check_resume_config(resolved, ckpt.read_config(ckpt_dir, step)[1], ckpt_dir):
+                    log(f"resume: {note}")
+                return self.restore_state(mngr, step)
+            except ckpt.CheckpointError as e:
+                aside = _move_aside(ckpt_dir / str(step))
+                log(f"resume: step {step} does not verify ({e}); moved it to {aside.name}, trying an older step")
+                tried.append(step)
+                mngr.reload()
+        raise ckpt.CheckpointError(f"resume: no step of {ckpt_dir} verifies (tried {tried}, moved aside as "
+                                   f"<step>.corrupt); start over with --overwrite")
 
     # ------------------------------------------------------------------ step
     def lr_at(self, step: int) -> float:
@@ -277,12 +303,8 @@ class Trainer:
 
         cfg = self.cfg
         ckpt_dir, resuming = _prepare_checkpoint_dir(cfg)
-        if resuming:
-            resolved = dataclasses.replace(cfg, dtype=self.model_kwargs["dtype"])  # the saved dtype is resolved
-            for note in check_resume_config(resolved, ckpt.read_config(ckpt_dir)[1], ckpt_dir):
-                print(f"resume: {note}")
         mngr = ckpt.make_manager(ckpt_dir, max_to_keep=cfg.max_to_keep)
-        state = self.restore_state(mngr) if resuming else self.init_state()
+        state = self.restore_verified(mngr) if resuming else self.init_state()
         start = int(jax.device_get(state.step))
         ckpt.dump_json(ckpt_dir / "train_config.json", self.config_json())
         history: list[dict[str, float]] = []
@@ -396,6 +418,17 @@ def _duration(seconds: float) -> str:
     if seconds < 2 * 86400:
         return f"{seconds / 3600:.1f} h"
     return f"{seconds / 86400:.1f} days"
+
+
+def _move_aside(path: pathlib.Path) -> pathlib.Path:
+    """Rename a step directory to ``<step>.corrupt`` (``.corrupt2``, ... when taken): orbax ignores it from then
+    on, and nothing is deleted."""
+    for i in range(1, 1000):
+        aside = path.with_name(f"{path.name}.corrupt{'' if i == 1 else i}")
+        if not aside.exists():
+            path.rename(aside)
+            return aside
+    raise ckpt.CheckpointError(f"{path}: cannot move the unverified step aside (too many .corrupt copies)")
 
 
 def _count(tree: Any) -> int:
