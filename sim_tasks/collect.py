@@ -16,9 +16,13 @@ Episode ``k`` (attempt ``a``) is simulated from seed ``seed * 100003 + a``; by d
 are kept (``--keep-failed`` keeps all, with ``success`` false in ``episodes.jsonl``).
 
 Atomicity: each episode's parquet is written to a hidden temp file, fsync-ed and renamed into place, and only then
-are the meta files rewritten (temp + fsync + rename). Readers list episodes from ``meta/episodes.jsonl`` and
-``info.json``, so an interrupted run never exposes a half-written episode; a stray finished parquet without a meta
-entry is ignored by readers and overwritten by a rerun.
+are the meta files rewritten (temp + fsync + rename), ``info.json`` last: it is the commit point. Readers
+(``favla.data.lerobot``) list the ``total_episodes`` episodes ``info.json`` commits and leave out the one entry an
+append killed between ``episodes.jsonl`` and ``info.json`` can leave past it, so no crash point exposes a half-written
+episode or counts that disagree; a stray finished parquet without a meta entry is ignored and overwritten.
+``--resume`` continues an interrupted collection from its committed episodes and its next attempt
+(``info.json favla.next_attempt``): the result equals an uninterrupted run's. ``info.json`` records
+``favla.episodes_requested``, so a dataset left short says so when read.
 """
 
 from __future__ import annotations
@@ -195,24 +199,68 @@ def episode_stats(ep: dict, episode_index: int, start_index: int) -> dict:
     return {"episode_index": episode_index, "stats": st}
 
 
+MIN_IMAGE_SIZE = 8  # the renderer's smallest frame (sim_tasks.env)
+# what a resumed collection must share with the one it continues (info.json favla.*)
+RESUME_FIELDS = ("task", "variant", "image_size", "seed", "episodes_requested", "keep_failed")
+
+
 class DatasetWriter:
-    """Appends episodes to a LeRobot v2.1 directory atomically (see module docstring)."""
+    """Appends episodes to a LeRobot v2.1 directory atomically (see module docstring).
+
+    ``resume=True`` continues the dataset at ``root``: its committed episodes (``info.json``) stay, entries past them
+    are dropped, and ``extra`` must agree with the stored ``favla`` fields in :data:`RESUME_FIELDS`."""
 
     def __init__(self, root, *, task: str, instruction: str, image_size: int, variant: str, extra: dict | None = None,
-                 overwrite: bool = False):
+                 overwrite: bool = False, resume: bool = False):
         self.root = pathlib.Path(root)
-        if self.root.exists() and any(self.root.iterdir()):
-            if not overwrite:
-                raise FileExistsError(f"--out {self.root} exists and is not empty (pass --overwrite to replace it)")
-            shutil.rmtree(self.root)
-        (self.root / "meta").mkdir(parents=True, exist_ok=True)
-        (self.root / "data" / "chunk-000").mkdir(parents=True, exist_ok=True)
         self.task, self.instruction, self.image_size, self.variant = task, instruction, image_size, variant
         self.extra = dict(extra or {})
         self.episodes: list[dict] = []
         self.stats: list[dict] = []
         self.total_frames = 0
+        self.next_attempt = 0
+        self.created = False  # whether this writer made root (removed again when the collection adds nothing)
+        if resume and not overwrite:
+            self._resume()
+            return
+        if self.root.exists() and any(self.root.iterdir()):
+            if not overwrite:
+                raise FileExistsError(f"--out {self.root} exists and is not empty (pass --overwrite to replace it, "
+                                      "or --resume to continue the collection in it)")
+            shutil.rmtree(self.root)
+        self.created = not self.root.exists()
+        (self.root / "meta").mkdir(parents=True, exist_ok=True)
+        (self.root / "data" / "chunk-000").mkdir(parents=True, exist_ok=True)
         self._write_meta()
+
+    def _resume(self) -> None:
+        meta = self.root / "meta"
+        try:
+            info = json.loads((meta / "info.json").read_text())
+            n = int(info["total_episodes"])
+            eps = [json.loads(x) for x in (meta / "episodes.jsonl").read_text().splitlines() if x.strip()]
+            stats = [json.loads(x) for x in (meta / "episodes_stats.jsonl").read_text().splitlines() if x.strip()]
+        except (OSError, json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+            raise FileExistsError(f"--resume: {self.root} holds no collection to continue ({e}); drop --resume "
+                                  "(or pass --overwrite) to start one") from None
+        stored = info.get("favla", {})
+        want = {"task": self.task, "variant": self.variant, "image_size": self.image_size, **self.extra}
+        diffs = [f"{k}: stored {stored.get(k)!r}, now {want[k]!r}" for k in RESUME_FIELDS
+                 if k in want and k in stored and stored.get(k) != want[k]]
+        if diffs:
+            raise FileExistsError(f"--resume: {self.root} was collected with other settings ({'; '.join(diffs)}); "
+                                  "resume with the stored values or start over with --overwrite")
+        self.episodes = sorted(eps, key=lambda e: int(e["episode_index"]))[:n]
+        self.stats = sorted(stats, key=lambda e: int(e["episode_index"]))[:n]
+        if [int(e["episode_index"]) for e in self.episodes] != list(range(n)) or len(self.stats) != n:
+            raise FileExistsError(f"--resume: {meta} lists other episodes than info.json's {n}; the collection "
+                                  "cannot be continued (start over with --overwrite)")
+        self.total_frames = sum(int(e["length"]) for e in self.episodes)
+        last_seed = max((int(e["seed"]) for e in self.episodes), default=None)
+        base = int(stored.get("seed", 0)) * 100003
+        self.next_attempt = int(stored.get("next_attempt", 0 if last_seed is None else last_seed - base + 1))
+        self.extra.update({k: v for k, v in stored.items() if k.startswith("expert_")})
+        self._write_meta()  # drops entries past the committed episodes
 
     def add(self, ep: dict) -> None:
         import pyarrow.parquet as pq
@@ -257,7 +305,7 @@ class DatasetWriter:
                       "sensor_every": robot.SENSOR_EVERY, "max_force_samples": robot.MAX_SAMPLES,
                       "task": self.task, "variant": self.variant, "image_size": self.image_size,
                       "instruction": self.instruction, "action_low": robot.ACTION_LOW.tolist(),
-                      "action_high": robot.ACTION_HIGH.tolist(), **self.extra},
+                      "action_high": robot.ACTION_HIGH.tolist(), "next_attempt": self.next_attempt, **self.extra},
         }
         meta = self.root / "meta"
         # episodes/stats first, info.json last: info's total_episodes never promises more than the jsonl files hold
@@ -273,24 +321,39 @@ def _worker(args):
 
 def collect(task: str, episodes: int, out, *, seed: int = 0, image_size: int = 96, variant: str = "default",
             workers: int = 1, keep_failed: bool = False, overwrite: bool = False, max_attempts: int | None = None,
-            progress: bool = True) -> dict:
-    """Collect ``episodes`` expert demonstrations into ``out``; returns a summary dict."""
-    from tqdm import tqdm
-
+            progress: bool = True, resume: bool = False) -> dict:
+    """Collect ``episodes`` expert demonstrations into ``out``; returns a summary dict. ``resume`` continues an
+    interrupted collection at ``out`` (same task, seed, image size, variant and episode count)."""
     from sim_tasks import get_spec
     from sim_tasks.experts import make_expert
 
     if episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {episodes}")
+    if image_size < MIN_IMAGE_SIZE:
+        raise ValueError(f"--image-size {image_size}: expected >= {MIN_IMAGE_SIZE} pixels (the renderer's smallest)")
     spec = get_spec(task)
     make_expert(task)  # no expert for the task: fail before the writer creates the dataset's directories
     if variant not in spec.variants:  # before the writer creates the dataset's directories
         raise ValueError(f"variant={variant!r} unknown for task {task!r}; expected one of {spec.variants}")
-    extra = {"seed": seed}
+    extra = {"seed": seed, "episodes_requested": episodes, "keep_failed": keep_failed}
     if (dist := disturbance_of(spec, variant)) is not None:  # the distribution each episode's disturbance came from
         extra["disturbance"] = dist.describe()
     writer = DatasetWriter(out, task=task, instruction=spec.instruction, image_size=image_size, variant=variant,
-                           extra=extra, overwrite=overwrite)
+                           extra=extra, overwrite=overwrite, resume=resume)
+    try:
+        return _collect_into(writer, task, episodes, seed=seed, image_size=image_size, variant=variant,
+                             workers=workers, keep_failed=keep_failed, max_attempts=max_attempts, progress=progress)
+    except BaseException:
+        if writer.created and not writer.episodes:  # nothing collected: leave no folder that blocks the rerun
+            shutil.rmtree(writer.root, ignore_errors=True)
+        raise
+
+
+def _collect_into(writer: "DatasetWriter", task: str, episodes: int, *, seed: int, image_size: int, variant: str,
+                  workers: int, keep_failed: bool, max_attempts: int | None, progress: bool) -> dict:
+    from tqdm import tqdm
+
+    out = writer.root
     max_attempts = max_attempts or episodes * 3
     attempts = successes = 0
     t0 = time.time()
@@ -299,42 +362,51 @@ def collect(task: str, episodes: int, out, *, seed: int = 0, image_size: int = 9
     def job_args(a):
         return (task, seed * 100003 + a, image_size, variant)
 
-    def handle(ep):
+    def handle(ep, a):
         nonlocal attempts, successes
         attempts += 1
         successes += ep["success"]
         if ep["success"] or keep_failed:
             if len(writer.episodes) < episodes:
+                writer.next_attempt = a + 1  # committed with the episode: where a --resume goes on
                 writer.add(ep)
                 bar.update(1)
         bar.set_postfix(attempts=attempts, expert_success=f"{successes / attempts:.0%}")
 
+    bar.update(len(writer.episodes))
     if workers > 1:
         import multiprocessing as mp
 
         ctx = mp.get_context("spawn")
         with ctx.Pool(workers) as pool:
-            next_a = 0
+            next_a = writer.next_attempt
             while len(writer.episodes) < episodes and next_a < max_attempts:
                 need = episodes - len(writer.episodes)
                 batch = [job_args(a) for a in range(next_a, min(max_attempts, next_a + max(need, workers)))]
+                first = next_a
                 next_a += len(batch)
-                for ep in pool.imap(_worker, batch):
-                    handle(ep)
+                for i, ep in enumerate(pool.imap(_worker, batch)):
+                    handle(ep, first + i)
     else:
-        a = 0
+        a = writer.next_attempt
         while len(writer.episodes) < episodes and a < max_attempts:
-            handle(run_episode(*job_args(a)))
+            handle(run_episode(*job_args(a)), a)
             a += 1
     bar.close()
     summary = {"task": task, "episodes": len(writer.episodes), "attempts": attempts,
                "expert_success_rate": successes / max(attempts, 1), "frames": writer.total_frames,
                "wall_s": time.time() - t0, "out": str(out)}
-    writer.extra.update({"expert_attempts": attempts, "expert_success_rate": summary["expert_success_rate"]})
+    if attempts:  # (a resume of a complete collection attempts nothing and keeps the stored rates)
+        writer.extra.update({"expert_attempts": attempts, "expert_success_rate": summary["expert_success_rate"]})
     writer._write_meta()
     if len(writer.episodes) < episodes:
-        raise RuntimeError(f"only {len(writer.episodes)}/{episodes} successful episodes after {attempts} attempts")
+        raise CollectionError(f"only {len(writer.episodes)}/{episodes} successful episodes after {attempts} attempts "
+                              f"(--out {out} keeps them)")
     return summary
+
+
+class CollectionError(RuntimeError):
+    """The expert could not provide the requested episodes within the attempt budget."""
 
 
 def main(argv=None) -> int:
@@ -343,20 +415,30 @@ def main(argv=None) -> int:
     p.add_argument("--episodes", type=positive_int, required=True, help="successful demonstrations to write")
     p.add_argument("--out", required=True, help="dataset root (LeRobot v2.1 layout)")
     p.add_argument("--seed", type=int, default=0, help="dataset seed: attempt a runs from seed * 100003 + a (default: 0)")
-    p.add_argument("--image-size", type=positive_int, default=96, help="square camera images, pixels (default: 96)")
+    p.add_argument("--image-size", type=positive_int, default=96,
+                   help=f"square camera images, pixels, >= {MIN_IMAGE_SIZE} (default: 96)")
     add_variant_argument(p)
     p.add_argument("--workers", type=positive_int, default=1, help="processes stepping episodes in parallel (default: 1)")
     p.add_argument("--keep-failed", action="store_true", help="also write the expert's failed episodes")
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset at --out")
+    p.add_argument("--resume", action="store_true",
+                   help="continue an interrupted collection at --out (same flags): keeps its committed episodes")
     a = p.parse_args(argv)
     if (why := scene_error(a.task, a.variant, expert=True)) is not None:
         p.error(why)
+    if a.image_size < MIN_IMAGE_SIZE:
+        p.error(f"--image-size {a.image_size}: expected >= {MIN_IMAGE_SIZE} pixels (the renderer's smallest frame)")
+    if a.resume and a.overwrite:
+        p.error("--resume continues the dataset at --out, --overwrite replaces it: give one")
     os.environ.setdefault("MUJOCO_GL", "egl")
     try:
         summary = collect(a.task, a.episodes, a.out, seed=a.seed, image_size=a.image_size, variant=a.variant,
-                          workers=a.workers, keep_failed=a.keep_failed, overwrite=a.overwrite)
+                          workers=a.workers, keep_failed=a.keep_failed, overwrite=a.overwrite, resume=a.resume)
     except FileExistsError as e:  # --out holds data and no --overwrite: one line, nothing touched
         p.error(str(e))
+    except CollectionError as e:
+        print(f"collect: {e}; check the expert (sim_tasks.expert_success) or pass --keep-failed", file=sys.stderr)
+        return 1
     print(json.dumps(summary))
     return 0
 

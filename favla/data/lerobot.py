@@ -13,8 +13,12 @@ column can be read: pass ``keys=DatasetKeys(images=(("head", "observation.images
 Validation happens in the constructor and fails with :class:`DatasetError` naming the file and the field:
 ``info.json`` version and features (dtype, shape) of every mapped column, every episode's parquet exists and is a
 readable parquet file (a truncated file is reported as such), the mapped columns are present with the right nesting,
-the row count equals the ``length`` in ``episodes.jsonl``, and every low-dimensional column's per-frame shape,
-dtype and finiteness. Images are PNG structs ``{bytes, path}`` decoded with Pillow on demand; their shape is checked
+the row count equals the ``length`` in ``episodes.jsonl`` (each ``episode_index`` once, 0..N-1), ``fps`` and the
+F/T ``sensor_rate_hz`` are the rates the pipeline assumes (:data:`FPS`, :data:`SENSOR_RATE_HZ`), and every
+low-dimensional column's per-frame shape, dtype, finiteness and range (actions within the limits ``info.json``
+states, every value within +-:data:`VALUE_LIMIT`). ``info.json`` is the commit point of an append: one
+``episodes.jsonl`` entry past its ``total_episodes`` (a collection killed between the two writes) is left out with a
+warning, and a dataset with fewer episodes than its collection requested warns. Images are PNG structs ``{bytes, path}`` decoded with Pillow on demand; their shape is checked
 on decode.
 
 Caching: low-dimensional arrays of every episode are read once at construction (small). Compressed image bytes and
@@ -33,6 +37,8 @@ import os
 import pathlib
 import re
 import threading
+import time
+import warnings
 from typing import Any
 
 import numpy as np
@@ -42,6 +48,10 @@ from jaxtyping import Float, Int, UInt8
 from PIL import Image
 
 SUPPORTED_VERSIONS = ("v2.0", "v2.1")
+FPS = 30  # frame (control) rate the pipeline assumes: the runtime's cycles, label windows, traces' time axis
+SENSOR_RATE_HZ = 200  # F/T sample rate force_latest's window is sized for (model configs' force_latest_len)
+VALUE_LIMIT = 1e6  # any low-dim value beyond +-VALUE_LIMIT (m, rad, N, N m) is corrupt, whatever the column
+VERIFIED_FILENAME = "favla_verified.json"  # meta/ record of the last full verify(): which files, when
 
 
 class DatasetError(ValueError):
@@ -262,11 +272,24 @@ class LeRobotDataset:
             raise DatasetError(
                 f"{self.info_path}: codebase_version {version!r} is not supported (expected one of {SUPPORTED_VERSIONS})"
             )
-        self.fps = float(self.info["fps"])
+        try:
+            self.fps = float(self.info["fps"])
+        except (TypeError, ValueError):
+            raise DatasetError(f"{self.info_path}: fps {self.info['fps']!r} is not a number") from None
+        if self.fps != FPS:
+            raise DatasetError(f"{self.info_path}: fps {self.info['fps']!r}, but the pipeline runs at {FPS} frames/s "
+                               f"(favla.data.lerobot.FPS: control cycles, label windows); recollect or resample the "
+                               f"data at {FPS} fps")
         self.chunks_size = int(self.info.get("chunks_size", 1000))
         extras = self.info.get("favla", {}) or {}
         self.extras: dict = dict(extras)
         self.sensor_rate_hz: float | None = float(extras["sensor_rate_hz"]) if "sensor_rate_hz" in extras else None
+        if self.sensor_rate_hz is not None and self.sensor_rate_hz != SENSOR_RATE_HZ:
+            raise DatasetError(f"{self.info_path}: favla.sensor_rate_hz {extras['sensor_rate_hz']!r}, but the models' "
+                               f"force_latest window is sized for {SENSOR_RATE_HZ} Hz F/T samples "
+                               f"(favla.data.lerobot.SENSOR_RATE_HZ); recollect at {SENSOR_RATE_HZ} Hz")
+        requested = extras.get("episodes_requested")
+        self.episodes_requested: int | None = int(requested) if requested is not None else None
         k = self.keys
 
         # Images.
@@ -333,16 +356,40 @@ class LeRobotDataset:
             for field in ("episode_index", "length"):
                 if field not in ep:
                     raise DatasetError(f"{ep_path}: line {i + 1} has no {field!r}")
+        seen: dict[int, int] = {}
+        for i, ep in enumerate(self.episodes):
+            idx = int(ep["episode_index"])
+            if idx in seen:
+                raise DatasetError(f"{ep_path}: episode_index {idx} appears twice (lines {seen[idx]} and {i + 1}); "
+                                   "remove the duplicate line")
+            seen[idx] = i + 1
         self.episodes.sort(key=lambda e: int(e["episode_index"]))
-        if len(self.episodes) != int(self.info["total_episodes"]):
+        total = int(self.info["total_episodes"])
+        # info.json is the commit point of an append (sim_tasks.collect writes episodes.jsonl, then info.json): a
+        # writer killed between the two leaves exactly one entry past total_episodes, not yet part of the dataset.
+        self.uncommitted: list[dict] = []
+        if len(self.episodes) == total + 1 and int(self.episodes[-1]["episode_index"]) == total:
+            self.uncommitted = self.episodes[-1:]
+            self.episodes = self.episodes[:-1]
+            warnings.warn(f"{ep_path}: episode {total} is not in info.json yet (a collection was interrupted while "
+                          f"adding it); reading the {total} committed episodes (sim_tasks.collect --resume "
+                          "continues the collection)", stacklevel=3)
+        if len(self.episodes) != total:
             raise DatasetError(
                 f"{ep_path}: {len(self.episodes)} episodes but info.json total_episodes = {self.info['total_episodes']}"
             )
+        if [int(e["episode_index"]) for e in self.episodes] != list(range(total)):
+            gaps = sorted(set(range(total)) - set(seen))[:5]
+            raise DatasetError(f"{ep_path}: episode_index must run 0..{total - 1}; missing {gaps}")
         if len(self.episodes) == 0:
             raise DatasetError(f"{ep_path}: dataset has no episodes")
         for ep in self.episodes:
             if int(ep["length"]) < 1:
                 raise DatasetError(f"{ep_path}: episode {ep['episode_index']} has length {ep['length']} (must be >= 1)")
+        if self.episodes_requested is not None and total < self.episodes_requested:
+            warnings.warn(f"{self.info_path}: {total} of the {self.episodes_requested} episodes its collection "
+                          f"asked for (interrupted?); `python -m sim_tasks.collect ... --out {self.root} --resume` "
+                          "completes it", stacklevel=3)
         total = sum(int(e["length"]) for e in self.episodes)
         if total != int(self.info["total_frames"]):
             raise DatasetError(f"{ep_path}: lengths sum to {total} but info.json total_frames = {self.info['total_frames']}")
@@ -392,6 +439,7 @@ class LeRobotDataset:
             cols.append(k.frame_index)
         table = self._read_columns(ep, list(dict.fromkeys(cols)))
         n = int(self.episodes[ep]["length"])
+        ranges, ranges_src = self._value_ranges()
 
         def get(spec: str, shape: tuple[int, ...], kind: str) -> np.ndarray:
             col, sl = _split_spec(spec)
@@ -408,6 +456,15 @@ class LeRobotDataset:
                 if not np.all(np.isfinite(x)):
                     bad = int(np.argwhere(~np.isfinite(x.reshape(n, -1)))[0, 0])
                     raise DatasetError(f"{where}: non-finite value at frame {bad}")
+                lo, hi = ranges.get(spec, (-VALUE_LIMIT, VALUE_LIMIT))
+                out = (x < lo) | (x > hi)
+                if np.any(out):
+                    frame, dim = (int(v) for v in np.argwhere(out.reshape(n, -1))[0])
+                    value = x.reshape(n, -1)[frame, dim]
+                    lo_d, hi_d = (np.broadcast_to(b, x.shape[1:]).reshape(-1)[dim] for b in (lo, hi))
+                    raise DatasetError(f"{where}: value {value:.6g} at frame {frame} (dim {dim}) is outside "
+                                       f"[{lo_d:.6g}, {hi_d:.6g}] ({ranges_src.get(spec, 'any low-dim value')}); "
+                                       "the data are corrupt: recollect or fix this episode")
                 return x.astype(np.float32)
             if not np.issubdtype(x.dtype, np.integer):
                 raise DatasetError(f"{where}: dtype {x.dtype}, expected integer")
@@ -437,6 +494,20 @@ class LeRobotDataset:
         for a in arrays.values():
             a.setflags(write=False)  # shared by every loader thread: nobody may modify them in place
         return LowDim(**arrays, task_index=int(task[0]))
+
+    def _value_ranges(self) -> tuple[dict[str, tuple[Any, Any]], dict[str, str]]:
+        """Stated ranges per column spec: the action limits ``info.json`` records (``favla.action_low/high``, as
+        ``sim_tasks.collect`` writes them), else +-VALUE_LIMIT for every low-dim value."""
+        ranges: dict[str, tuple[Any, Any]] = {}
+        src: dict[str, str] = {}
+        low, high = self.extras.get("action_low"), self.extras.get("action_high")
+        if low is not None and high is not None:
+            low, high = np.asarray(low, np.float64), np.asarray(high, np.float64)
+            if low.shape == high.shape == (self.action_dim,):
+                tol = 1e-6 * np.maximum(high - low, 1.0)
+                ranges[self.keys.action] = (low - tol, high + tol)
+                src[self.keys.action] = "the action limits in info.json favla.action_low/action_high"
+        return ranges, src
 
     # ------------------------------------------------------------------ access
     @property
@@ -544,6 +615,38 @@ class LeRobotDataset:
                 for t in range(int(self.episode_lengths[ep])):
                     self.image(ep, cam, t)
         return int(self.total_frames)
+
+    def verify_key(self) -> str:
+        """``fingerprint`` plus every parquet file's modification time: what a cached ``verify`` result is keyed
+        by (a file rewritten in place, same size, gets a new key)."""
+        h = hashlib.sha256(self.fingerprint().encode())
+        for path in self.parquet_paths:
+            h.update(f"{path.name}:{path.stat().st_mtime_ns};".encode())
+        return h.hexdigest()[:16]
+
+    def verify_once(self, log=None) -> bool:
+        """``verify`` unless ``meta/favla_verified.json`` records a full pass over these exact files
+        (``verify_key``); records the pass (atomic write; a read-only dataset is verified every time). Returns
+        whether it verified now. Training calls this, so a corrupt PNG or page fails before the first step."""
+        from favla.io import write_text_atomic
+
+        record = self.root / "meta" / VERIFIED_FILENAME
+        key = self.verify_key()
+        try:
+            if json.loads(record.read_text()).get("key") == key:
+                return False
+        except (OSError, json.JSONDecodeError, AttributeError):
+            pass
+        t0 = time.perf_counter()
+        frames = self.verify()
+        if log is not None:
+            log(f"data: verified every value and image of {self.root} ({frames} frames, "
+                f"{time.perf_counter() - t0:.1f} s; cached in meta/{VERIFIED_FILENAME})")
+        try:
+            write_text_atomic(record, json.dumps({"key": key, "frames": frames, "episodes": self.num_episodes}))
+        except OSError:
+            pass
+        return True
 
     def content_digest(self) -> str:
         """SHA-256 (16 hex digits) of every value of every episode table, images included, in episode and column

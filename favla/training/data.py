@@ -75,6 +75,9 @@ def make_train_data(cfg: TrainConfig, model_cfg: Any, *, put_fn: Callable[[Any],
 
     check_dataset(cfg)
     dataset = lerobot.LeRobotDataset(cfg.resolved_data_dir)
+    # every value and image once per version of the files (cached in meta/): a corrupt PNG in the middle of an
+    # episode fails here, before any step, instead of training silently around it
+    dataset.verify_once(log=print)
     # sim_tasks.collect records the task; synthetic data says "synthetic" and foreign data may say nothing
     collected_for = dataset.extras.get("task")
     if collected_for not in (None, "synthetic") and collected_for != cfg.task:
