@@ -9,6 +9,7 @@ from typing import Literal
 from favla.xla_options import DEFAULT_PRESET
 
 ENSEMBLE_MODES = ("act", "newest", "cycles", "none")  # favla.policy.ensemble.MODES (checked equal in the tests)
+ON_UNSAFE = ("raise", "hold")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -37,6 +38,17 @@ class RuntimeConfig:
             window. True: every AE call of a cycle reads the state captured at the cycle start (the paper figure's
             "we fix the sampled noise and robot state"); the force window is always the latest.
         clip_actions: clip executed actions to the environment's action limits (when the caller supplies them).
+        on_unsafe: what a step does when its action would be unsafe (non-finite, or outside the action limits) or
+            its inputs are (normalized state / force beyond ``max_input_z``): ``"raise"`` (default) raises naming
+            the world, the field and the value; ``"hold"`` executes the hold action for that world instead (the
+            last safe one, or what the policy's ``hold_action`` makes of it), records a ``SafetyEvent`` and empties
+            its temporal-ensemble buffer, so nothing computed from the bad step is blended into later ones.
+        max_input_z: normalized inputs (z-scores against the checkpoint's norm stats) beyond this many training
+            standard deviations are a sensor fault, not an observation: unsafe (``on_unsafe``). 1e4 std is far
+            outside anything a robot reads (1e4 x a 2 N force std = 20 kN) yet well below where float32
+            activations overflow (a 1e38 N sample made every action NaN).
+        flag_input_z: inputs beyond this many training std (but within ``max_input_z``) are only counted, per
+            world, in ``FastSlowPolicy.input_flags``: far outside the training range, acted on as usual.
         seed: base seed of the per-cycle noise ε (fold_in(seed, episode), then fold_in(cycle)).
         compiler_options: the ``favla.xla_options`` preset the runtime's jitted prefill / AE / ensemble steps are
             compiled with (``DEFAULT_PRESET``: prefill's GEMMs in cuBLAS; ``"default"``: XLA's defaults;
@@ -52,6 +64,9 @@ class RuntimeConfig:
     ensemble_m: float = 0.01
     fix_state_within_cycle: bool = False
     clip_actions: bool = True
+    on_unsafe: Literal["raise", "hold"] = "raise"
+    max_input_z: float = 1e4
+    flag_input_z: float = 50.0
     seed: int = 0
     compiler_options: str = DEFAULT_PRESET
 
@@ -67,7 +82,14 @@ class RuntimeConfig:
             v = getattr(self, name)
             if v is not None and (not isinstance(v, int) or isinstance(v, bool) or v < 1):
                 raise ValueError(f"RuntimeConfig.{name}: expected an integer >= 1, got {v!r}")
-        if not (isinstance(self.ensemble_m, numbers.Real) and 0 <= self.ensemble_m < float("inf")):
+        if self.on_unsafe not in ON_UNSAFE:
+            raise ValueError(f"RuntimeConfig.on_unsafe: expected one of {list(ON_UNSAFE)}, got {self.on_unsafe!r}")
+        for name in ("max_input_z", "flag_input_z"):
+            v = getattr(self, name)
+            if not (isinstance(v, numbers.Real) and not isinstance(v, bool) and 0 < v < float("inf")):
+                raise ValueError(f"RuntimeConfig.{name}: expected a finite number > 0 (training std), got {v!r}")
+        if not isinstance(self.ensemble_m, numbers.Real) or isinstance(self.ensemble_m, bool) or not (
+                0 <= self.ensemble_m < float("inf")):
             raise ValueError(f"RuntimeConfig.ensemble_m: expected a finite number >= 0, got {self.ensemble_m!r}")
         if self.cycle_length is None:
             return  # the cycle-bound checks run in resolved(), once the model's horizon is known

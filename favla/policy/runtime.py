@@ -11,10 +11,18 @@ See the package docstring (``favla.policy``) for the timing model. This module h
 All per-step work is batched over worlds and runs in three jitted functions (prefill + schedule + noise, AE call +
 ensemble insert + act, act only) whose shapes never depend on ν̃ or on the setting, so switching between static
 and adaptive settings or N_max values in one process does not recompile.
+
+Safety contract: every action ``step`` returns is finite and inside the action limits (when given). A chunk with a
+non-finite value never enters the ensemble; an input beyond ``RuntimeConfig.max_input_z`` training std (or
+non-finite after normalization) never reaches the model; an action that would break the contract is never
+returned. Each such case raises (``on_unsafe="raise"``: ``UnsafeActionError`` / ``InputError`` naming the world,
+field and value) or, with ``on_unsafe="hold"``, holds that world's hold action, empties its ensemble buffer and
+appends a :class:`SafetyEvent` to ``policy.safety_events``.
 """
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import functools
 import time
@@ -59,7 +67,8 @@ class PrefillResult:
     """One visual cycle's VLM output (``FastSlowPolicy.prefill``): what its AE calls read, and its schedule.
 
     ``nu`` f32[b] (NaN without a variance head), ``n`` i32[b], ``call_mask`` bool[b, C], ``state`` the cycle-start
-    state (for ``fix_state_within_cycle``), ``wall_s`` the prefill's wall time (schedule and noise draw included).
+    state (for ``fix_state_within_cycle``), ``wall_s`` the prefill's wall time (schedule and noise draw included),
+    ``tainted`` bool[b] the worlds whose prefix inputs were unsafe (their AE calls are skipped this cycle).
     """
 
     cycle: int
@@ -70,6 +79,7 @@ class PrefillResult:
     call_mask: np.ndarray
     state: jax.Array
     wall_s: float
+    tainted: np.ndarray | None = None  # bool[b]: worlds whose prefix input was unsafe (no AE call this cycle)
 
 
 class ObsBuilder(Protocol):
@@ -111,10 +121,37 @@ def _finish_action(a, scale, offset, low, high, clip):
 
 def _ae_step(spec: _Spec, params, cache, obs, noise, buf, call, t, scale, offset, low, high, clip):
     chunk = spec.model.denoise(params, cache, obs, noise)[..., : spec.model.action_dim]
+    # a chunk with any non-finite value is not stored: the ensemble would blend it into the next E steps
+    chunk_ok = jnp.all(jnp.isfinite(chunk[:, : buf.horizon]), axis=(1, 2))
     # Ensemble in normalized space (affine unnormalization commutes with a convex combination).
-    buf = ens.insert(buf, chunk, call, t)
+    buf = ens.insert(buf, chunk, call & chunk_ok, t)
     a, count = ens.act(buf, t, m=spec.ensemble_m, mode=spec.ensemble, cycle_length=spec.cycle_length)
-    return buf, _finish_action(a, scale, offset, low, high, clip), count
+    return buf, _finish_action(a, scale, offset, low, high, clip), count, chunk_ok
+
+
+def _forget_worlds(buf: ens.EnsembleBuffer, mask) -> ens.EnsembleBuffer:
+    """Empty the ensemble buffer of the worlds in ``mask`` (their stored chunks cover nothing any more)."""
+    return buf.replace(start=jnp.where(mask[:, None], ens._NEVER, buf.start))
+
+
+_forget_worlds_jit = jax.jit(_forget_worlds)
+
+
+class UnsafeActionError(RuntimeError):
+    """A step's action would be non-finite or outside the action limits (``RuntimeConfig.on_unsafe="raise"``)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class SafetyEvent:
+    """One world's unsafe step under ``on_unsafe="hold"``: the hold action was executed instead, its ensemble
+    buffer emptied. ``kind``: ``"input"`` (an input beyond ``max_input_z`` or non-finite once normalized),
+    ``"chunk"`` (the action expert returned a non-finite value), ``"action"`` (the blended action was non-finite or
+    outside the limits)."""
+
+    step: int
+    world: int
+    kind: str
+    detail: str
 
 
 def _chunk_step(spec: _Spec, params, cache, obs, noise, scale, offset, low, high, clip):
@@ -153,6 +190,8 @@ def check_raw_obs(raw_obs: dict, *, camera_names: tuple[str, ...], state_dim: in
     if state.ndim != 2 or state.shape[1] != state_dim:
         raise InputError(f"obs['state']: expected shape (b, {state_dim}), got {state.shape}")
     b = state.shape[0]
+    if b < 1:
+        raise InputError("obs['state']: expected at least 1 world (shape (b, state_dim) with b >= 1), got 0")
     if num_worlds is not None and b != num_worlds:
         raise InputError(f"obs['state']: expected {num_worlds} worlds (as at reset), got {b}")
     if not np.all(np.isfinite(state)):
@@ -224,6 +263,7 @@ class FastSlowPolicy:
         camera_names: tuple[str, ...] = ("head", "wrist"),
         state_dim: int | None = None,
         validate: dict | None = None,
+        hold_action: Callable[[dict, np.ndarray], np.ndarray] | None = None,
     ) -> None:
         if config.mode == "adaptive" and not model.has_variance:
             raise ValueError(
@@ -253,8 +293,14 @@ class FastSlowPolicy:
         self.camera_names = tuple(camera_names)
         self.state_dim = state_dim if state_dim is not None else a
         self._validate = validate  # kwargs of favla.types.validate_observation for the built obs (or None)
+        # (raw_obs, last safe actions [b, a]) -> hold actions [b, a]; default: repeat the last safe action
+        self._hold_action = hold_action
+        self._limits = (low, high) if action_limits is not None else None
         self.records: list[CycleRecord] = []
+        self.safety_events: list[SafetyEvent] = []
         self._b: int | None = None
+        # the last built observations with their input checks (prefill / fast_step find theirs by identity)
+        self._recent: collections.deque = collections.deque(maxlen=32)
 
     # ------------------------------------------------------------------ episode control
     def reset(self, raw_obs: dict, *, episode_seed: int = 0) -> None:
@@ -270,12 +316,24 @@ class FastSlowPolicy:
         self.records = []
         self._cur: CycleRecord | None = None
         self._cycle_state = None
+        self.safety_events = []
+        self.input_flags = np.zeros(b, np.int64)  # per world: steps with an input beyond flag_input_z
+        self._last_safe = self._zero_action(b)
+        self._tainted = np.zeros(b, bool)  # worlds whose cycle prefix was unsafe: no AE call until the next cycle
+        self._recent.clear()
+
+    def _zero_action(self, b: int) -> np.ndarray:
+        """Zero (the no-motion command of a delta-action robot) inside the limits: the hold action before any safe
+        action was executed."""
+        zero = np.zeros((b, self.model.action_dim), np.float32)
+        return zero if self._limits is None else np.clip(zero, *self._limits).astype(np.float32)
 
     def prefill(self, obs: Observation, cycle: int) -> "PrefillResult":
         """Run the VLM for visual cycle ``cycle`` on ``obs`` (a built observation with images): KV cache, ν̃, the
         cycle's AE schedule and its noise ε. Reads only the params and the episode's key, so it may run on another
         thread while :meth:`fast_step` serves the previous cycle (``favla.policy.executor``)."""
         cfg = self.config
+        obs = self._checked(obs, prefix=True)[0]
         rng = jax.random.fold_in(self._key, cycle)  # fresh ε every cycle, shared by its AE calls
         t0 = time.perf_counter()
         cache, nu, n, mask, noise = self._prefill_step(
@@ -286,14 +344,18 @@ class FastSlowPolicy:
         nu, n, mask = jax.device_get((nu, n, mask))
         # Copy: on CPU jnp.asarray may alias the caller's numpy buffer, which the env may overwrite in place.
         state = jnp.array(obs.state, copy=True)
+        # worlds whose inputs build() found unsafe (and zeroed): this prefix is not theirs to act on
+        tainted = self._checked(obs, prefix=True)[1].copy()
         return PrefillResult(cycle, cache, noise, np.asarray(nu), np.asarray(n), np.asarray(mask), state,
-                             time.perf_counter() - t0)
+                             time.perf_counter() - t0, tainted)
 
     def install(self, pre: "PrefillResult") -> CycleRecord:
         """Make ``pre`` the cycle that the following AE calls read, starting at the current step."""
         c, b, a = self.config.cycle_length, self._b, self.model.action_dim
         self.cycle = pre.cycle
         self.cache, self.noise, self._cycle_state = pre.cache, pre.noise, pre.state
+        # a prefix built from a bad input serves none of the cycle's AE calls of that world
+        self._tainted = np.zeros(b, bool) if pre.tainted is None else np.asarray(pre.tainted, bool)
         self._cur = CycleRecord(
             cycle=pre.cycle, start_step=self.t, nu=pre.nu, n=pre.n, call_mask=pre.call_mask,
             prefill_wall_s=pre.wall_s, step_wall_s=np.full(c, np.nan), obs_wall_s=np.full(c, np.nan),
@@ -313,8 +375,10 @@ class FastSlowPolicy:
                       images_required=images)
         t0 = time.perf_counter()
         obs = self.builder(raw_obs if images else {**raw_obs, "images": {}})
+        obs, bad, why = self._check_inputs(obs, raw_obs, prefix=images)
         if self._validate is not None:
             validate_observation(obs, **self._validate)
+        self._recent.append((obs, bad, why, raw_obs))
         return obs, time.perf_counter() - t0
 
     def fast_step(self, obs: Observation, call: np.ndarray, *, slot: int | None = None,
@@ -324,12 +388,14 @@ class FastSlowPolicy:
         step is recorded at in the cycle's record (None: not recorded). Returns (action f32[b, a], covering chunk
         counts i32[b]); a step no chunk covers raises."""
         cfg = self.config
-        call = np.asarray(call, bool)
+        obs, bad_in, why_in, raw_obs = self._checked(obs, prefix=False)
+        call = np.asarray(call, bool) & ~bad_in & ~self._tainted
         t_arr = jnp.asarray(self.t, jnp.int32)
         t1 = time.perf_counter()
+        chunk_ok = np.ones(self._b, bool)
         if call.any():
             ae_obs = obs.replace(state=self._cycle_state) if cfg.fix_state_within_cycle else obs
-            self.buf, action, count = self._ae_step(
+            self.buf, action, count, chunk_ok = self._ae_step(
                 self.spec, self._denoise_params, self.cache, ae_obs, self.noise, self.buf, jnp.asarray(call), t_arr,
                 self._scale, self._offset, self._low, self._high, self._clip,
             )
@@ -337,24 +403,26 @@ class FastSlowPolicy:
             action, count = self._act_step(
                 self.spec, self.buf, t_arr, self._scale, self._offset, self._low, self._high, self._clip
             )
-        action, count = jax.device_get((action, count))
+        action, count, chunk_ok = jax.device_get((action, count, chunk_ok))
+        step_wall = time.perf_counter() - t1
+        action, count = self._enforce(raw_obs, np.array(action, np.float32), np.asarray(count), bad_in, why_in,
+                                      call & ~np.asarray(chunk_ok))
         if slot is not None:
             rec = self._cur
-            rec.step_wall_s[slot] = time.perf_counter() - t1
+            rec.step_wall_s[slot] = step_wall
             rec.obs_wall_s[slot] = obs_wall_s
             rec.actions[slot] = action
             rec.covered[slot] = count
             rec.steps = slot + 1
-        if np.any(count == 0):
-            raise RuntimeError(f"step {self.t}: no chunk covers this step for worlds {np.flatnonzero(count == 0)}")
         self.t += 1
-        return np.asarray(action, np.float32), np.asarray(count)
+        return action, count
 
     def predict_chunk(self, obs: Observation, rng: jax.Array) -> dict[str, Any]:
         """One prefill and one AE call on ``obs`` with noise from ``rng``: the whole chunk, unnormalized and
         clipped (``actions`` f32[b, H, a]), with ``nu`` f32[b], the schedule's ``n`` i32[b] and the wall times
         ``prefill_s`` / ``ae_s`` (openpi's request/response loop; no ensemble, no episode state)."""
         cfg = self.config
+        obs, bad_in, why_in = self._check_inputs(obs, None, prefix=True)
         t0 = time.perf_counter()
         cache, nu, n, _, noise = self._prefill_step(
             self.spec, self._prefill_params, obs, rng, jnp.asarray(cfg.mode == "adaptive"),
@@ -364,12 +432,13 @@ class FastSlowPolicy:
         t1 = time.perf_counter()
         chunk = self._chunk_step(self.spec, self._denoise_params, cache, obs, noise, self._scale, self._offset,
                                  self._low, self._high, self._clip)
-        chunk = np.asarray(jax.device_get(chunk), np.float32)
+        chunk = self._enforce_chunk(np.array(jax.device_get(chunk), np.float32), bad_in, why_in)
         return {"actions": chunk, "nu": np.asarray(nu), "n": np.asarray(n), "prefill_s": t1 - t0,
                 "ae_s": time.perf_counter() - t1}
 
     def step(self, raw_obs: dict) -> np.ndarray:
-        """The action (f32[b, action_dim], unnormalized, clipped to the limits) to execute at the current step."""
+        """The action (f32[b, action_dim], unnormalized, clipped to the limits) to execute at the current step:
+        always finite and inside the limits (see the module's safety contract)."""
         if self._b is None:
             raise RuntimeError("FastSlowPolicy.step called before reset")
         s = self.t % self.config.cycle_length
@@ -378,6 +447,139 @@ class FastSlowPolicy:
             self._new_cycle(obs)
         action, _ = self.fast_step(obs, self._cur.call_mask[:, s], slot=s, obs_wall_s=obs_wall)
         return action
+
+    # ------------------------------------------------------------------ safety contract
+    def _checked(self, obs: Observation, *, prefix: bool) -> tuple[Observation, np.ndarray, list[str], dict | None]:
+        """``obs`` as :meth:`build` checked it (found by identity among the last builds), or checked now for an
+        observation built elsewhere: (sanitized obs, unsafe worlds bool[b], reasons, raw obs or None)."""
+        for o, bad, why, raw in reversed(list(self._recent)):  # a snapshot: the executor's threads append
+            if o is obs:
+                return obs, bad, why, raw
+        obs, bad, why = self._check_inputs(obs, None, prefix=prefix)
+        return obs, bad, why, None
+
+    def _check_inputs(self, obs: Observation, raw_obs: dict | None, *, prefix: bool
+                      ) -> tuple[Observation, np.ndarray, list[str]]:
+        """Per world: whether a normalized input the model reads this step (state and the latest force; at a cycle
+        start also the force history) is non-finite or beyond ``max_input_z`` std. Under ``on_unsafe="raise"`` such
+        an input raises ``InputError``; otherwise those worlds' inputs are zeroed (they never reach the model: the
+        step holds) and the reasons returned. Inputs beyond ``flag_input_z`` are counted in ``input_flags``."""
+        cfg = self.config
+        b = int(obs.state.shape[0])
+        fields = [("state", obs.state), ("force_latest", obs.force_latest)]
+        if prefix:
+            fields.append(("force_history", obs.force_history))
+        bad = np.zeros(b, bool)
+        flagged = np.zeros(b, bool)
+        why = [""] * b
+        for name, x in fields:
+            z = np.abs(np.asarray(x, np.float32).reshape(b, -1))
+            with np.errstate(invalid="ignore"):
+                over = ~(z <= cfg.max_input_z)  # NaN counts as over
+                flagged |= np.any(z > cfg.flag_input_z, axis=1)
+            for w in np.flatnonzero(over.any(axis=1) & ~bad):
+                zmax = float(np.nanmax(np.where(np.isfinite(z[w]), z[w], np.inf)))
+                raw = ""
+                if raw_obs is not None:
+                    r = np.asarray(raw_obs.get("force" if name.startswith("force") else "state"))[w]
+                    raw = f" (raw |value| up to {float(np.max(np.abs(r))):.3g})"
+                why[w] = (f"{name} of world {w} is {zmax:.3g} training std from the training mean{raw}, beyond "
+                          f"RuntimeConfig.max_input_z={cfg.max_input_z:g}: far outside the training range (a sensor "
+                          "fault?)")
+            bad |= over.any(axis=1)
+        if getattr(self, "input_flags", None) is not None and len(self.input_flags) == b:
+            self.input_flags += flagged & ~bad
+        if not bad.any():
+            return obs, bad, why
+        if cfg.on_unsafe == "raise":
+            w = int(np.flatnonzero(bad)[0])
+            raise InputError(f"step {self.t}: {why[w]}; RuntimeConfig.on_unsafe='hold' holds the last safe action "
+                             "instead")
+
+        def zero(x):
+            keep = ~bad.reshape((b,) + (1,) * (np.ndim(x) - 1))
+            return jnp.asarray(np.where(keep, np.nan_to_num(np.asarray(x), posinf=0.0, neginf=0.0), 0.0), x.dtype)
+
+        obs = obs.replace(state=zero(obs.state), force_latest=zero(obs.force_latest),
+                          force_history=zero(obs.force_history))
+        return obs, bad, why
+
+    def _enforce(self, raw_obs: dict, action: np.ndarray, count: np.ndarray, bad_in: np.ndarray, why_in: list[str],
+                 bad_chunk: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The contract on this step's actions: every returned action finite and inside the limits, or the step
+        raises / holds (``on_unsafe``). Returns the actions to execute and the coverage counts."""
+        cfg = self.config
+        finite = np.all(np.isfinite(action), axis=1)
+        inside = np.ones_like(finite)
+        if self._limits is not None:
+            low, high = self._limits
+            tol = 1e-6 * np.maximum(high - low, 1.0)
+            with np.errstate(invalid="ignore"):
+                inside = np.all((action >= low - tol) & (action <= high + tol), axis=1)
+        bad_out = ~finite | ~inside
+        if cfg.on_unsafe == "raise":
+            if bad_chunk.any() or bad_out.any():
+                w = int(np.flatnonzero(bad_chunk | bad_out)[0])
+                what = ("the action expert returned a non-finite chunk" if bad_chunk[w] else
+                        "the action is not finite" if not finite[w] else "the action is outside the action limits")
+                raise UnsafeActionError(
+                    f"step {self.t}, world {w}: {what} (action {np.array2string(action[w], precision=4)}); "
+                    "refusing it (RuntimeConfig.on_unsafe='hold' holds the last safe action instead)")
+            if np.any(count == 0):
+                raise RuntimeError(f"step {self.t}: no chunk covers this step for worlds {np.flatnonzero(count == 0)}")
+            self._last_safe = action
+            return action, count
+        hold = bad_in | bad_chunk | bad_out | (count == 0)
+        for w in np.flatnonzero(bad_in | bad_chunk | bad_out):
+            kind, detail = (("input", why_in[w]) if bad_in[w] else
+                            ("chunk", "the action expert returned a non-finite chunk") if bad_chunk[w] else
+                            ("action", f"action {np.array2string(action[w], precision=4)} is "
+                                       f"{'not finite' if not finite[w] else 'outside the action limits'}"))
+            self.safety_events.append(SafetyEvent(step=self.t, world=int(w), kind=kind, detail=detail))
+        forget = bad_in | bad_chunk | bad_out
+        if forget.any():
+            self.buf = _forget_worlds_jit(self.buf, jnp.asarray(forget))
+            count = np.where(forget, 0, count)
+        if hold.any():
+            held = np.array(self._last_safe, np.float32)
+            if self._hold_action is not None:
+                held = np.asarray(self._hold_action(raw_obs if raw_obs is not None else {"state": np.asarray(
+                    self._cycle_state)}, held.copy()), np.float32).reshape(action.shape)
+            if self._limits is not None:
+                held = np.clip(held, *self._limits)
+            if not np.all(np.isfinite(held[hold])):
+                raise UnsafeActionError(f"step {self.t}: the hold action of worlds {np.flatnonzero(hold).tolist()} "
+                                        "is not finite; no safe action to execute")
+            action = np.where(hold[:, None], held, action).astype(np.float32)
+        self._last_safe = action
+        return action, count
+
+    def _enforce_chunk(self, chunk: np.ndarray, bad_in: np.ndarray, why_in: list[str]) -> np.ndarray:
+        """:meth:`predict_chunk`'s contract: every action of the chunk f32[b, H, a] finite and inside the limits, or
+        raise / (``hold``) the whole chunk of that world is its last safe action, with a ``SafetyEvent``."""
+        b = chunk.shape[0]
+        ok = np.all(np.isfinite(chunk), axis=(1, 2)) & ~bad_in
+        if self._limits is not None:
+            low, high = self._limits
+            tol = 1e-6 * np.maximum(high - low, 1.0)
+            with np.errstate(invalid="ignore"):
+                ok &= np.all((chunk >= low - tol) & (chunk <= high + tol), axis=(1, 2))
+        if ok.all():
+            self._last_chunk_safe = chunk[:, 0]
+            return chunk
+        w = int(np.flatnonzero(~ok)[0])
+        what = why_in[w] or "the predicted chunk is not finite or outside the action limits"
+        if self.config.on_unsafe == "raise":
+            raise UnsafeActionError(f"world {w}: {what}; refusing the chunk (RuntimeConfig.on_unsafe='hold' holds "
+                                    "the last safe action instead)")
+        last = getattr(self, "_last_chunk_safe", None)
+        last = self._zero_action(b) if last is None or len(last) != b else last
+        for v in np.flatnonzero(~ok):
+            self.safety_events.append(SafetyEvent(step=-1, world=int(v), kind="input" if bad_in[v] else "chunk",
+                                                  detail=why_in[v] or "non-finite or out-of-limits chunk"))
+        chunk = np.where(ok[:, None, None], chunk, last[:, None, :]).astype(np.float32)
+        self._last_chunk_safe = chunk[:, 0]
+        return chunk
 
     @property
     def needs_images(self) -> bool:
@@ -401,8 +603,8 @@ class FastSlowPolicy:
         obs = self.builder(raw_obs)
         call = jnp.ones((self._b,), bool)
         t = jnp.asarray(self.t, jnp.int32)
-        buf, a, c = self._ae_step(self.spec, self._denoise_params, self.cache, obs, self.noise, self.buf, call, t, self._scale,
-                             self._offset, self._low, self._high, self._clip)
+        buf, a, c, _ = self._ae_step(self.spec, self._denoise_params, self.cache, obs, self.noise, self.buf, call, t,
+                                     self._scale, self._offset, self._low, self._high, self._clip)
         for b in (buf, self.buf):
             jax.block_until_ready(self._act_step(self.spec, b, t, self._scale, self._offset, self._low, self._high,
                                             self._clip))
