@@ -66,15 +66,17 @@ def make_settings(
     ensemble_m: float = 0.01,
     seed: int = 0,
     compiler_options: str = DEFAULT_PRESET,
+    on_unsafe: str = "hold",
 ) -> list[Setting]:
     """Static settings for each n in ``static_n`` then adaptive settings for each N_max in ``adaptive_n_max``, each
     under every temporal-ensemble mode in ``ensemble`` (``RuntimeConfig.ensemble``; labels name the mode unless it
-    is the default ``"act"``, e.g. ``static n=4 [ens=cycles]``)."""
+    is the default ``"act"``, e.g. ``static n=4 [ens=cycles]``). ``on_unsafe``: ``RuntimeConfig.on_unsafe`` (the
+    evaluator holds by default: an unsafe step is counted, not the end of the evaluation)."""
     modes = (ensemble,) if isinstance(ensemble, str) else tuple(ensemble)
     out = []
     for mode in modes:
         common = dict(cycle_length=cycle_length, execution_horizon=execution_horizon, ensemble=mode,
-                      ensemble_m=ensemble_m, seed=seed, compiler_options=compiler_options)
+                      ensemble_m=ensemble_m, seed=seed, compiler_options=compiler_options, on_unsafe=on_unsafe)
         tag = "" if mode == "act" else f" [ens={mode}]"
         for n in static_n:
             rc = RuntimeConfig(mode="static", static_n=int(n), n_max=max(1, min(int(n), cycle_length)), **common)
@@ -138,6 +140,10 @@ def rollout_batch(env, policy, *, seed: int, max_steps: int | None = None, trace
         if stop_when_done and done.all():
             break
     metrics = {k: np.asarray(v) for k, v in env.metrics(state).items()}
+    events = np.zeros(b, np.int64)  # per world: steps the runtime held instead of an unsafe action
+    for e in getattr(policy, "safety_events", []):
+        if e.step < done_at[e.world]:
+            events[e.world] += 1
     steps = np.minimum(done_at, t + 1)
     cyc = stack_cycles(policy.records)
     # AE calls per cycle = the scheduled n_t (the frequency ratio), averaged over the cycles that started while the
@@ -151,6 +157,8 @@ def rollout_batch(env, policy, *, seed: int, max_steps: int | None = None, trace
         "steps": steps,
         "ae_calls_per_cycle": ae_per_cycle.astype(np.float64),
         "ae_calls_per_episode": executed.astype(np.int64),
+        "safety_events": events,
+        "input_flags": np.asarray(getattr(policy, "input_flags", np.zeros(b)), np.int64),
         "policy_wall_s": policy.policy_wall_s,
         "env_wall_s": env_wall,
         "num_steps": t + 1,
@@ -205,7 +213,11 @@ def evaluate_setting(make_env: Callable[[int], Any], make_policy: Callable[[Runt
                      ) -> dict[str, Any]:
     """Evaluate one setting on ``trials`` episodes (batches of ``num_worlds``, seeds ``seed + j``).
     ``stop_when_done=False`` runs every batch for the full step budget (benchmarks: fixed work per episode)."""
-    per = {k: [] for k in ("success", "peak_force", "safety_stop", "failure_reason", "ae", "ae_ep", "pol", "steps")}
+    for name, v in (("trials", trials), ("num_worlds", num_worlds)):
+        if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
+            raise ValueError(f"evaluate_setting: {name} must be an integer >= 1, got {v!r}")
+    per = {k: [] for k in ("success", "peak_force", "safety_stop", "failure_reason", "ae", "ae_ep", "pol", "steps",
+                           "unsafe", "flags")}
     traces = None
     wall0 = time.perf_counter()
     pol_wall = env_wall = compile_s = 0.0
@@ -232,6 +244,8 @@ def evaluate_setting(make_env: Callable[[int], Any], make_policy: Callable[[Runt
         per["ae_ep"].append(res["ae_calls_per_episode"])
         per["pol"].append(np.full(b, res["policy_wall_s"] / b))
         per["steps"].append(res["steps"])
+        per["unsafe"].append(res["safety_events"])
+        per["flags"].append(res["input_flags"])
         pol_wall += res["policy_wall_s"]
         env_wall += res["env_wall_s"]
         compile_s += res["compile_s"]
@@ -251,11 +265,16 @@ def evaluate_setting(make_env: Callable[[int], Any], make_policy: Callable[[Runt
         "runtime": dataclasses.asdict(setting.runtime),
         "wall_s": wall, "policy_wall_s": pol_wall, "env_wall_s": env_wall, "compile_s": compile_s,
         "ae_calls_per_episode_mean": float(np.mean(cat["ae_ep"])),
+        # the runtime's safety contract (RuntimeConfig.on_unsafe="hold"): steps it held instead of an unsafe
+        # action, and steps whose inputs lay beyond flag_input_z training std
+        "policy_unsafe_steps": int(cat["unsafe"].sum()),
+        "policy_input_flag_steps": int(cat["flags"].sum()),
         "policy_share": pol_wall / wall if wall > 0 else float("nan"),
         "episodes_per_min": 60.0 * trials / wall if wall > 0 else float("nan"),
         "per_trial": {"success": cat["success"], "peak_force": cat["peak_force"],
                       "failure_reason": cat["failure_reason"], "steps": cat["steps"],
-                      "ae_calls_per_cycle": cat["ae"], "ae_calls_per_episode": cat["ae_ep"]},
+                      "ae_calls_per_cycle": cat["ae"], "ae_calls_per_episode": cat["ae_ep"],
+                      "policy_unsafe_steps": cat["unsafe"]},
         "failure_code_names": failure_names,  # per_trial.failure_reason's codes by name (0 = "none")
     })
     return {"summary": summary, "trace_result": traces}
@@ -269,9 +288,18 @@ def policy_factory(checkpoint: str | os.PathLike, *, step: int | None = None, in
     parts = load_policy_parts(checkpoint, step=step)
 
     def make_policy(rc: RuntimeConfig, env):
-        return parts.make(rc, instruction=instruction or env.instruction, action_limits=env.action_limits)
+        return parts.make(rc, instruction=instruction or env.instruction, action_limits=env.action_limits,
+                          hold_action=sim_hold_action)
 
     return make_policy, parts
+
+
+def sim_hold_action(raw_obs: dict, last_safe: np.ndarray) -> np.ndarray:
+    """What a sim world executes instead of an unsafe action: no motion (the pose actions are deltas) and the
+    gripper width it has now (``sim_tasks.robot``: action 6 commands the width that state 6 reads)."""
+    hold = np.zeros_like(np.asarray(last_safe, np.float32))
+    hold[:, 6] = np.asarray(raw_obs["state"], np.float32)[:, 6]
+    return hold
 
 
 def git_commit() -> str:
@@ -422,6 +450,36 @@ def ensemble_modes(args: argparse.Namespace) -> tuple[str, ...]:
     return tuple(dict.fromkeys(args.ensemble)) if args.ensemble else ("act",)
 
 
+def nonnegative_float(text: str) -> float:
+    """argparse ``type``: a finite number >= 0 (``nan`` and ``inf`` are refused by argparse, naming the flag)."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {text!r}") from None
+    if not (0 <= v < float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {text!r}")
+    return v
+
+
+def image_size_arg(text: str) -> int:
+    """argparse ``type`` of ``--image-size``: an integer >= 8 (the renderer's smallest frame)."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 8 (pixels), got {text!r}") from None
+    if v < 8:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 8 (pixels), got {v}")
+    return v
+
+
+def warn_task_mismatch(checkpoint_task: str, task: str, prog: str) -> None:
+    """Say when a checkpoint is run on a task it was not trained for (a --task override): allowed, but its
+    results are then not the checkpoint's own task's."""
+    if task != checkpoint_task:
+        print(f"{prog}: warning: the checkpoint was trained on {checkpoint_task!r}; running it on {task!r} (--task)",
+              file=sys.stderr)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m favla.evaluate", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -451,7 +509,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "weights; default), newest (newest-first weights), cycles (one chunk per visual cycle, its "
                         "newest call's), none (the newest chunk)")
     p.add_argument("--no-ensemble", action="store_true", help="the same as --ensemble none")
-    p.add_argument("--ensemble-m", type=float, default=0.01,
+    p.add_argument("--ensemble-m", type=nonnegative_float, default=0.01,
                    help="temporal-ensemble weights exp(-m*i), i = 0 for the oldest prediction (the newest under "
                         "--ensemble newest; default: 0.01)")
     p.add_argument("--seed", type=int, default=0, help="seeds the episodes' initial states and the policy noise")
@@ -464,7 +522,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="threads that step (cpu backend) and render the worlds of a batch (default: 1). Faster on "
                         "a multi-core CPU; a world's images then move by a few edge pixels (their place in the "
                         "framebuffer changes), so results compare only at the same count")
-    p.add_argument("--image-size", type=int, default=None, help="render size (default: the model's image size)")
+    p.add_argument("--image-size", type=image_size_arg, default=None,
+                   help="render size, pixels >= 8 (default: the model's image size)")
+    p.add_argument("--on-unsafe", default="hold", choices=["raise", "hold"],
+                   help="an unsafe step (non-finite action or input beyond RuntimeConfig.max_input_z std): hold "
+                        "(default: the world stops, the step is counted in policy_unsafe_steps) or raise")
     add_variant_argument(p)
     p.add_argument("--max-steps", type=positive_int, default=None, help="cap on control steps per episode")
     p.add_argument("--trace", action="store_true", help="write the frequency-trace figure (adaptive setting)")
@@ -484,9 +546,11 @@ def main(argv: Sequence[str] | None = None) -> dict:
 
     try:
         mcfg = peek_model_config(checkpoint, step=args.step)
-        task = task or peek_task(checkpoint, step=args.step)
+        trained_task = peek_task(checkpoint, step=args.step)
     except CheckpointError as e:  # a missing / unfinished / foreign dir: one line, not a traceback
         raise SystemExit(f"evaluate: --checkpoint {e}") from None
+    task = task or trained_task
+    warn_task_mismatch(trained_task, task, "evaluate")
     if (why := scene_error(task, args.variant)) is not None:
         raise SystemExit(f"evaluate: {why}")
     cycle = args.cycle_length or default_cycle_length(mcfg.action_horizon)
@@ -503,7 +567,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     try:
         settings = make_settings(static_n, adaptive, cycle_length=cycle, execution_horizon=args.execution_horizon,
                                  ensemble=ensemble_modes(args), ensemble_m=args.ensemble_m, seed=args.seed,
-                                 compiler_options=args.compiler_options)
+                                 compiler_options=args.compiler_options, on_unsafe=args.on_unsafe)
     except ValueError as e:  # RuntimeConfig's range checks (execution horizon against the cycle, ensemble_m)
         raise SystemExit(f"evaluate: {e}") from None
     if not settings:
@@ -513,6 +577,12 @@ def main(argv: Sequence[str] | None = None) -> dict:
     except ValueError as e:
         raise SystemExit(f"evaluate: {e}") from None
     out_json = args.json or f"runs/eval/{args.config or pathlib.Path(checkpoint).name}.json"
+    if not pathlib.Path(out_json).parent.is_dir() and pathlib.Path(out_json).parent.exists():
+        raise SystemExit(f"evaluate: --json {out_json}: {pathlib.Path(out_json).parent} is not a folder")
+    existing = [str(f) for f in output_paths(out_json) if f.exists()]
+    if existing:
+        print(f"evaluate: warning: replacing {', '.join(existing)} (a previous evaluation's) when this one is "
+              "written", file=sys.stderr)
     res = run_evaluation(checkpoint=checkpoint, settings=settings, task=task, trials=args.trials,
                          num_worlds=min(args.num_worlds, args.trials), seed=args.seed, backend=args.backend,
                          image_size=args.image_size, sim_threads=args.sim_threads, variant=args.variant,

@@ -54,9 +54,11 @@ def main(argv: list[str] | None = None) -> dict:
                    help="enlarge frames by this integer factor (default: to at least 128 px)")
     args = p.parse_args(argv)
     sim_view.check_output(args.out)
+    if not pathlib.Path(args.out).absolute().parent.is_dir():  # before the episode runs, not after
+        p.error(f"--out {args.out}: folder {pathlib.Path(args.out).absolute().parent} does not exist; create it first")
     os.environ.setdefault("MUJOCO_GL", "egl")
 
-    from favla.evaluate import make_settings, policy_factory, resolve_checkpoint
+    from favla.evaluate import make_settings, policy_factory, resolve_checkpoint, warn_task_mismatch
     from favla.policy.config import default_cycle_length
     from favla.training.checkpoint import CheckpointError
 
@@ -66,7 +68,8 @@ def main(argv: list[str] | None = None) -> dict:
     except CheckpointError as e:
         raise SystemExit(f"view: --checkpoint {e}") from None
     cfg = parts.model_cfg
-    task = task or parts.train_cfg.task
+    task = task or parts.task
+    warn_task_mismatch(parts.task, task, "view")
     if (why := scene_error(task, args.variant)) is not None:
         p.error(why)
     cycle = args.cycle_length or default_cycle_length(cfg.action_horizon)

@@ -144,12 +144,14 @@ class PolicyParts:
         return make_label_config(self.train_cfg, self.model_cfg)
 
     def make(self, runtime: RuntimeConfig, *, instruction: str, action_limits=None,
-             validate_inputs: bool = True) -> FastSlowPolicy:
+             validate_inputs: bool = True, hold_action=None) -> FastSlowPolicy:
         """A policy for one setting (shares params and compiled functions with every other policy of these parts).
 
         ``runtime.cycle_length=None`` becomes the model's ``default_cycle_length`` (what the CLIs use);
         ``action_limits`` is the env's ``(low, high)``. The first ``step`` of a fresh policy compiles: call
-        ``policy.warmup(obs)`` first when timing (``CycleRecord`` wall times otherwise include the compile)."""
+        ``policy.warmup(obs)`` first when timing (``CycleRecord`` wall times otherwise include the compile).
+        ``hold_action(raw_obs, last_safe) -> actions`` is what a world executes under ``runtime.on_unsafe="hold"``
+        (default: its last safe action)."""
         from favla.data.transforms import ObservationBuilder
 
         from favla.data.tokenizer import make_tokenizer
@@ -167,7 +169,7 @@ class PolicyParts:
                             vocab_size=cfg.vocab_size)
         return FastSlowPolicy(self.params, self.pmodel, builder, runtime, action_scale=scale, action_offset=offset,
                               action_limits=action_limits, camera_names=tuple(cfg.camera_names),
-                              state_dim=int(cfg.state_dim), validate=validate)
+                              state_dim=int(cfg.state_dim), validate=validate, hold_action=hold_action)
 
 
 def load_policy_parts(ckpt_dir: str | os.PathLike, step: int | None = None, *,

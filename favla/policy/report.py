@@ -60,6 +60,8 @@ def settings_table(results: dict[str, dict]) -> str:
     rows = []
     for label, s in results.items():
         fails = ", ".join(f"{k}: {v}" for k, v in s["failure_reasons"].items()) or "-"
+        if s.get("policy_unsafe_steps"):  # the runtime held instead of executing an unsafe action
+            fails += f"; policy held {s['policy_unsafe_steps']} unsafe steps"
         rows.append([
             label, f"{fmt_rate(s)} ({s['successes']}/{s['trials']})", fmt_force(s),
             f"{100 * s['safety_stop_rate']:.1f}%", f"{s['ae_calls_per_cycle_mean']:.2f}",

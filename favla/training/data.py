@@ -45,6 +45,38 @@ def check_dataset(cfg: TrainConfig) -> None:
         )
 
 
+def batch_bytes(batch_size: int, model_cfg: Any) -> int:
+    """Host bytes of one training batch (float32 images of every camera at the model's size dominate; state, force
+    windows, prompt and action chunks are added), for the memory check before any batch is built."""
+    img = len(model_cfg.camera_names) * model_cfg.image_size ** 2 * 3 * 4
+    lowdim = 4 * (model_cfg.state_dim + 6 * (model_cfg.force_history_len + model_cfg.force_latest_len)
+                  + model_cfg.action_horizon * (model_cfg.action_dim + 6 + 1) + 2 * model_cfg.max_token_len + 1)
+    return int(batch_size) * (img + lowdim)
+
+
+def available_memory_bytes() -> int | None:
+    """``MemAvailable`` of /proc/meminfo (None where the platform has none)."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
+
+
+def check_batch_memory(cfg: TrainConfig, model_cfg: Any, in_flight: int) -> None:
+    """Raise ``ConfigError`` when ``in_flight`` batches of ``batch_size`` need more host memory than is available:
+    the loader would otherwise be OOM-killed without a word."""
+    need = batch_bytes(cfg.batch_size, model_cfg) * in_flight
+    have = available_memory_bytes()
+    if have is not None and need > 0.8 * have:
+        raise ConfigError(f"batch_size: {cfg.batch_size} samples need ~{need / 2**30:.1f} GiB of host memory "
+                          f"({in_flight} batches in flight at {batch_bytes(cfg.batch_size, model_cfg) / 2**30:.2f} GiB "
+                          f"each), more than the {have / 2**30:.1f} GiB available; lower --batch-size")
+
+
 def label_kwargs(cfg: TrainConfig, model_cfg: Any) -> dict[str, Any]:
     """Force-variance label settings for the data pipeline (None values = the pipeline's documented defaults)."""
     out: dict[str, Any] = {"window": cfg.label_window if cfg.label_window is not None else model_cfg.action_horizon}
@@ -74,6 +106,8 @@ def make_train_data(cfg: TrainConfig, model_cfg: Any, *, put_fn: Callable[[Any],
     from favla.data.tokenizer import make_tokenizer
 
     check_dataset(cfg)
+    prefetch = 4
+    check_batch_memory(cfg, model_cfg, in_flight=prefetch + 2)  # the prefetched batches, the step's, the next one
     dataset = lerobot.LeRobotDataset(cfg.resolved_data_dir)
     # every value and image once per version of the files (cached in meta/): a corrupt PNG in the middle of an
     # episode fails here, before any step, instead of training silently around it
@@ -91,6 +125,7 @@ def make_train_data(cfg: TrainConfig, model_cfg: Any, *, put_fn: Callable[[Any],
         num_workers=cfg.num_workers,
         put_fn=put_fn,
         prefix_delay=cfg.prefix_delay,
+        prefetch=prefetch,
     )
 
     def iterator(start_step: int) -> Iterator[Any]:
