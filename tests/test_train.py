@@ -290,6 +290,62 @@ def test_checkpoint_settings_that_would_lose_the_run_are_refused(tmp_path, tiny_
         train(std_cfg(tmp_path, tiny_data, checkpoint_dir=str(tmp_path / "nowhere"), resume=True))
 
 
+_KILL_DRIVER = """
+import json, os, pathlib, signal, sys
+from favla.cache import enable_compilation_cache
+enable_compilation_cache()
+import orbax.checkpoint._src.handlers.json_checkpoint_handler as jh
+from favla.training import checkpoint as ckpt
+from favla.training.config import TrainConfig
+from favla.training.trainer import train
+
+cfg, kill_step, where = TrainConfig.from_dict(json.loads(sys.argv[1])), sys.argv[2], sys.argv[3]
+save = jh.JsonCheckpointHandler._save_fn
+
+def killing_save(self, item, directory):
+    d = pathlib.Path(str(directory))
+    if where == "orbax" and d.name.startswith("config") and d.parent.name.startswith(kill_step + "."):
+        os.kill(os.getpid(), signal.SIGKILL)  # inside orbax's save: the step's tmp dir is half written
+    return save(self, item, directory)
+
+jh.JsonCheckpointHandler._save_fn = killing_save
+write = ckpt.write_checksums
+
+def killing_write(step_dir):
+    if where == "checksums" and pathlib.Path(step_dir).name == kill_step:
+        os.kill(os.getpid(), signal.SIGKILL)  # orbax finalized the step, its checksums are not written yet
+    return write(step_dir)
+
+ckpt.write_checksums = killing_write
+train(cfg)
+"""
+
+
+@pytest.mark.parametrize("where", ["orbax", "checksums"])
+def test_sigkill_mid_save_of_a_real_training_process_resumes_to_the_uninterrupted_losses(tmp_path, tiny_data, where):
+    """A training subprocess SIGKILLed while saving step 4 (inside orbax's write, or between orbax's finalize and
+    the checksums): resuming continues from the last complete step with losses and weights bit-equal to an
+    uninterrupted run's."""
+    n = 6
+    straight = train(std_cfg(tmp_path / "a", tiny_data, num_train_steps=n, save_interval=2))
+    cfg = std_cfg(tmp_path / "b", tiny_data, num_train_steps=n, save_interval=2)
+    r = subprocess.run([sys.executable, "-c", _KILL_DRIVER, cfg.to_json(), "4", where], cwd=REPO,
+                       capture_output=True, text=True, timeout=300, env=dict(os.environ, PYTHONPATH=str(REPO)))
+    assert r.returncode == -9, r.stderr[-3000:]
+    d = cfg.resolved_checkpoint_dir
+    if where == "orbax":
+        assert ckpt.checkpoint_steps(d) == [2] and any(".orbax-checkpoint-tmp" in p.name for p in d.iterdir())
+    else:
+        assert ckpt.checkpoint_steps(d) == [2, 4] and not ckpt.verify_step(d / "4")  # complete, unverified
+    resumed = train(dataclasses.replace(cfg, resume=True))
+    start = 2 if where == "orbax" else 4
+    assert resumed.start_step == start and int(resumed.state.step) == n
+    np.testing.assert_array_equal([h["loss"] for h in resumed.history],
+                                  [h["loss"] for h in straight.history[start:]])
+    for x, y in zip(jax.tree.leaves(straight.state), jax.tree.leaves(resumed.state)):
+        np.testing.assert_array_equal(np.asarray(y), np.asarray(x))
+
+
 def test_resume_check_allows_only_what_continues_the_run(tmp_path):
     """``check_resume_config``: paths and logging may change; a longer run stretches an unset decay (noted) or keeps
     the saved one with ``--decay-steps`` equal to it; any other schedule, batch, seed or model change is refused."""
