@@ -186,3 +186,93 @@ def test_collect_refuses_a_bad_image_size_before_writing_anything(tmp_path, caps
     with pytest.raises(ValueError, match="scene failed"):
         collect.collect("gear", 1, out, image_size=16, progress=False)
     assert not out.exists()
+
+
+# ----------------------------------------------------------------------------- fuzzing the reader
+from hypothesis import HealthCheck, given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+_JSON = st.recursive(st.one_of(st.none(), st.booleans(), st.integers(-3, 10**9), st.floats(allow_nan=False),
+                               st.text(max_size=5)),
+                     lambda inner: st.lists(inner, max_size=3), max_leaves=4)
+_INFO_FIELDS = ["fps", "total_episodes", "total_frames", "codebase_version", "data_path", "chunks_size",
+                ("features", "observation.state", "shape"), ("features", "action", "dtype"),
+                ("favla", "sensor_rate_hz"), ("favla", "action_low"), ("favla", "episodes_requested")]
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture,
+                                                                 HealthCheck.too_slow])
+@given(field=st.one_of(st.none(), st.sampled_from(_INFO_FIELDS)), value=_JSON,
+       line_edit=st.sampled_from(["none", "none", "drop", "dup", "length", "index", "garbage"]),
+       cell=st.one_of(st.none(), st.tuples(st.sampled_from(["action", "observation.state", "observation.force"]),
+                                           st.integers(0, 5), st.floats(width=32))))
+def test_fuzz_reader_gives_a_dataset_error_or_valid_data(tmp_path_factory, synth, field, value, line_edit, cell):
+    """Any edit of info.json, episodes.jsonl or one parquet value: ``LeRobotDataset`` raises ``DatasetError`` with
+    a message, or opens a dataset whose every low-dim value is finite and within the stated bound."""
+    d = _copy(synth, tmp_path_factory.mktemp("fuzz") / "ds")
+    if field is not None:
+        info = json.loads((d / "meta" / "info.json").read_text())
+        target = info
+        path = (field,) if isinstance(field, str) else field
+        for k in path[:-1]:
+            target = target[k]
+        target[path[-1]] = value
+        (d / "meta" / "info.json").write_text(json.dumps(info))
+    eps_path = d / "meta" / "episodes.jsonl"
+    lines = eps_path.read_text().splitlines()
+    if line_edit == "drop":
+        lines = lines[:1]
+    elif line_edit == "dup":
+        lines = lines + lines[:1]
+    elif line_edit in ("length", "index"):
+        e = json.loads(lines[0])
+        e["length" if line_edit == "length" else "episode_index"] = value
+        lines[0] = json.dumps(e)
+    elif line_edit == "garbage":
+        lines.append("{not json")
+    eps_path.write_text("\n".join(lines) + "\n")
+    if cell is not None:
+        col, frame, v = cell
+
+        def poke(c):
+            rows = c.to_pylist()
+            row = rows[frame]
+            if isinstance(row[0], list):
+                row[0][0] = v
+            else:
+                row[0] = v
+            return pa.array(rows, type=c.type)
+
+        _rewrite_column(d, 0, col, poke)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            ds = LeRobotDataset(d)
+    except DatasetError as e:
+        assert str(e).strip()
+        return
+    for ep in range(ds.num_episodes):
+        ld = ds.lowdim(ep)
+        for x in (ld.state, ld.actions, ld.force):
+            assert np.all(np.isfinite(x)) and np.all(np.abs(x) <= 1e6)
+    assert ds.fps == 30 and ds.total_frames == sum(ds.episode_lengths)
+
+
+def test_a_batch_larger_than_memory_is_refused_before_any_is_built(monkeypatch):
+    """--batch-size 100000 was OOM-killed with no output; now it is one ConfigError naming the flag."""
+    import configs
+
+    from favla.models import config as mcfg
+    from favla.training import data as tdata
+    from favla.training.config import ConfigError
+
+    m = mcfg.get_model_config("favla_tiny")
+    per_sample = tdata.batch_bytes(1, m)
+    assert per_sample >= 2 * m.image_size ** 2 * 3 * 4  # two float32 camera images at least
+    monkeypatch.setattr(tdata, "available_memory_bytes", lambda: 8 * 2**30)
+    cfg = configs.get_config("demo")
+    tdata.check_batch_memory(cfg, m, in_flight=6)  # the demo's batch fits
+    big = __import__("dataclasses").replace(cfg, batch_size=100_000)
+    with pytest.raises(ConfigError, match=r"batch_size: 100000 samples need ~\d+\.\d GiB .* more than the 8.0 GiB "
+                                          r"available; lower --batch-size"):
+        tdata.check_batch_memory(big, m, in_flight=6)

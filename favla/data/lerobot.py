@@ -99,6 +99,19 @@ class DatasetKeys:
         return DatasetKeys(**d)
 
 
+def _int_field(value: Any, field: str, where: Any, minimum: int = 0) -> int:
+    """``value`` as an integer >= ``minimum`` (JSON ints only: not bools, strings or fractions), else DatasetError."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or value != int(value) or value < minimum:
+        raise DatasetError(f"{where}: {field} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def _float_field(value: Any, field: str, where: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
+        raise DatasetError(f"{where}: {field} must be a finite number, got {value!r}")
+    return float(value)
+
+
 _SLICE = re.compile(r"^(?P<col>.+?)\[(?P<a>-?\d*):(?P<b>-?\d*)\]$")
 
 
@@ -234,8 +247,14 @@ class LeRobotDataset:
         self.keys = keys
         self._frames = _LRU(image_cache_bytes)
         self._bytes = _LRU(bytes_cache_bytes)
-        self._validate_meta()
-        self._lowdim: list[LowDim] = [self._read_lowdim(i) for i in range(self.num_episodes)]
+        try:
+            self._validate_meta()
+            self._lowdim: list[LowDim] = [self._read_lowdim(i) for i in range(self.num_episodes)]
+        except DatasetError:
+            raise
+        except (TypeError, ValueError, KeyError, AttributeError, IndexError, OverflowError) as e:
+            # a field of the wrong type somewhere the checks above do not name: still one error naming the dataset
+            raise DatasetError(f"{self.root / 'meta'}: malformed metadata ({type(e).__name__}: {e})") from None
         lengths = np.array([ld.length for ld in self._lowdim], dtype=np.int64)
         self.episode_lengths: Int[np.ndarray, " E"] = lengths
         self.episode_starts: Int[np.ndarray, " E"] = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
@@ -272,24 +291,29 @@ class LeRobotDataset:
             raise DatasetError(
                 f"{self.info_path}: codebase_version {version!r} is not supported (expected one of {SUPPORTED_VERSIONS})"
             )
-        try:
-            self.fps = float(self.info["fps"])
-        except (TypeError, ValueError):
-            raise DatasetError(f"{self.info_path}: fps {self.info['fps']!r} is not a number") from None
+        fps = self.info["fps"]
+        if isinstance(fps, bool) or not isinstance(fps, (int, float)):
+            raise DatasetError(f"{self.info_path}: fps {fps!r} is not a number")
+        self.fps = float(fps)
         if self.fps != FPS:
             raise DatasetError(f"{self.info_path}: fps {self.info['fps']!r}, but the pipeline runs at {FPS} frames/s "
                                f"(favla.data.lerobot.FPS: control cycles, label windows); recollect or resample the "
                                f"data at {FPS} fps")
-        self.chunks_size = int(self.info.get("chunks_size", 1000))
+        self.chunks_size = _int_field(self.info.get("chunks_size", 1000), "chunks_size", self.info_path, minimum=1)
         extras = self.info.get("favla", {}) or {}
+        if not isinstance(extras, dict):
+            raise DatasetError(f"{self.info_path}: 'favla' must be an object, got {type(extras).__name__}")
         self.extras: dict = dict(extras)
-        self.sensor_rate_hz: float | None = float(extras["sensor_rate_hz"]) if "sensor_rate_hz" in extras else None
+        self.sensor_rate_hz: float | None = None
+        if extras.get("sensor_rate_hz") is not None:
+            self.sensor_rate_hz = _float_field(extras["sensor_rate_hz"], "favla.sensor_rate_hz", self.info_path)
         if self.sensor_rate_hz is not None and self.sensor_rate_hz != SENSOR_RATE_HZ:
             raise DatasetError(f"{self.info_path}: favla.sensor_rate_hz {extras['sensor_rate_hz']!r}, but the models' "
                                f"force_latest window is sized for {SENSOR_RATE_HZ} Hz F/T samples "
                                f"(favla.data.lerobot.SENSOR_RATE_HZ); recollect at {SENSOR_RATE_HZ} Hz")
         requested = extras.get("episodes_requested")
-        self.episodes_requested: int | None = int(requested) if requested is not None else None
+        self.episodes_requested: int | None = (None if requested is None else
+                                               _int_field(requested, "favla.episodes_requested", self.info_path))
         k = self.keys
 
         # Images.
@@ -353,9 +377,12 @@ class LeRobotDataset:
         self.episodes = _read_jsonl(self.root / "meta" / "episodes.jsonl")
         ep_path = self.root / "meta" / "episodes.jsonl"
         for i, ep in enumerate(self.episodes):
+            if not isinstance(ep, dict):
+                raise DatasetError(f"{ep_path}: line {i + 1} is not an object")
             for field in ("episode_index", "length"):
                 if field not in ep:
                     raise DatasetError(f"{ep_path}: line {i + 1} has no {field!r}")
+                ep[field] = _int_field(ep[field], field, f"{ep_path}: line {i + 1}")
         seen: dict[int, int] = {}
         for i, ep in enumerate(self.episodes):
             idx = int(ep["episode_index"])
@@ -364,7 +391,8 @@ class LeRobotDataset:
                                    "remove the duplicate line")
             seen[idx] = i + 1
         self.episodes.sort(key=lambda e: int(e["episode_index"]))
-        total = int(self.info["total_episodes"])
+        total = _int_field(self.info["total_episodes"], "total_episodes", self.info_path)
+        _int_field(self.info["total_frames"], "total_frames", self.info_path)
         # info.json is the commit point of an append (sim_tasks.collect writes episodes.jsonl, then info.json): a
         # writer killed between the two leaves exactly one entry past total_episodes, not yet part of the dataset.
         self.uncommitted: list[dict] = []
