@@ -35,6 +35,7 @@ import time
 from typing import Any, Callable, Sequence
 
 import numpy as np
+from jaxtyping import Float
 
 # Headless rendering (the sim renders camera images with MuJoCo's EGL backend; set before mujoco is imported).
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -294,7 +295,7 @@ def policy_factory(checkpoint: str | os.PathLike, *, step: int | None = None, in
     return make_policy, parts
 
 
-def sim_hold_action(raw_obs: dict, last_safe: np.ndarray) -> np.ndarray:
+def sim_hold_action(raw_obs: dict, last_safe: Float[np.ndarray, "b a"]) -> Float[np.ndarray, "b a"]:
     """What a sim world executes instead of an unsafe action: no motion (the pose actions are deltas) and the
     gripper width it has now (``sim_tasks.robot``: action 6 commands the width that state 6 reads)."""
     hold = np.zeros_like(np.asarray(last_safe, np.float32))

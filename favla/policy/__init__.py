@@ -27,6 +27,10 @@ Timing model
   is covered (the cycle's first call is at offset 0 and lasts ≥ C steps).
 - Actions are ensembled in the model's normalized space, then unnormalized with the checkpoint's norm stats
   (affine) and clipped to the env's action limits.
+- Safety contract (``runtime``): every returned action is finite and inside the limits; a non-finite chunk never
+  enters the ensemble; an input beyond ``RuntimeConfig.max_input_z`` training std never reaches the model. Either
+  the step raises, or (``on_unsafe="hold"``, the evaluator's default) the world holds, its ensemble is emptied and
+  a ``SafetyEvent`` is recorded.
 
 Modules: ``config`` (RuntimeConfig), ``schedule`` (n_t and call masks), ``ensemble`` (jitted batched buffer),
 ``runtime`` (FastSlowPolicy), ``record`` (CycleRecord), ``stats`` (Wilson interval, summaries), ``report``
