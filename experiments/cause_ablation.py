@@ -47,8 +47,7 @@ RECIPES: dict[str, list[str]] = {
 # The CPU-scale training recipe (experiments/results/cpu_scale/README.md), shared by every cell.
 TRAIN_FLAGS = ["--model-size", "tiny", "--batch-size", "32", "--num-train-steps", "8000", "--peak-lr", "1e-3",
                "--end-lr", "1e-5", "--warmup-steps", "200", "--save-interval", "1000", "--log-interval", "500",
-               "--ema-decay", "0.999", "--max-to-keep", "1", "--wandb-mode", "disabled", "--no-progress-bar",
-               "--resume"]
+               "--ema-decay", "0.999", "--max-to-keep", "1", "--wandb-mode", "disabled", "--no-progress-bar"]
 METHODS = {"favla": "", "pi0": "_pi0", "pi0_force": "_pi0_force", "ta_vla": "_ta_vla", "forcevla": "_forcevla"}
 SPLITS = ("tune", "report")
 
@@ -71,6 +70,11 @@ def _train_flags(recipe: str, override_steps: int | None) -> list[str]:
     if "--model-overrides" not in extra:
         extra = [*extra, "--model-overrides", "remat=False"]
     return flags + extra
+
+
+def _has_checkpoint(ck: pathlib.Path) -> bool:
+    """Whether a training job's checkpoint dir holds a finished step (orbax names them by the step number)."""
+    return ck.is_dir() and any(p.name.isdigit() and p.is_dir() for p in ck.iterdir())
 
 
 def ckpt_dir(root: pathlib.Path, task: str, method: str, recipe: str, seed: int) -> pathlib.Path:
@@ -100,7 +104,10 @@ def build_jobs(args) -> list[Job]:
                     if "train" in args.stages:
                         jobs.append(Job(tname, [py, "-m", "favla.train", "--config", f"{task}{METHODS[method]}",
                                                 "--data-dir", str(data), "--checkpoint-dir", str(ck), "--seed",
-                                                str(seed), *_train_flags(recipe, args.train_steps)],
+                                                str(seed), *_train_flags(recipe, args.train_steps),
+                                                # --resume needs a checkpoint to continue (favla.train refuses one
+                                                # without: a mistyped dir must not start over silently)
+                                                *(["--resume"] if _has_checkpoint(ck) else [])],
                                         ck / "DONE", after=(f"collect_{task}",)))
                     if "eval" not in args.stages:
                         continue
