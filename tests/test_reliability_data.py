@@ -159,8 +159,10 @@ def test_collect_killed_between_meta_writes_resumes_to_the_uninterrupted_dataset
     with pytest.raises(KeyboardInterrupt):
         collect.collect("gear", 2, torn, image_size=16, progress=False)
     monkeypatch.setattr(collect, "_fsync_write", real)
-    with pytest.warns(UserWarning, match="episode 1 is not in info.json yet"):
+    with pytest.warns(UserWarning) as caught:
         ds = LeRobotDataset(torn)
+    said = " ".join(str(w.message) for w in caught)
+    assert "episode 1 is not in info.json yet" in said and "1 of the 2 episodes its collection asked for" in said
     assert ds.num_episodes == 1 and ds.episodes_requested == 2
     with pytest.raises(FileExistsError, match="--resume"):  # a plain rerun refuses, naming the way on
         collect.collect("gear", 2, torn, image_size=16, progress=False)
