@@ -67,12 +67,12 @@ def make_settings(
     ensemble_m: float = 0.01,
     seed: int = 0,
     compiler_options: str = DEFAULT_PRESET,
-    on_unsafe: str = "hold",
+    on_unsafe: str = "raise",
 ) -> list[Setting]:
     """Static settings for each n in ``static_n`` then adaptive settings for each N_max in ``adaptive_n_max``, each
     under every temporal-ensemble mode in ``ensemble`` (``RuntimeConfig.ensemble``; labels name the mode unless it
     is the default ``"act"``, e.g. ``static n=4 [ens=cycles]``). ``on_unsafe``: ``RuntimeConfig.on_unsafe`` (the
-    evaluator holds by default: an unsafe step is counted, not the end of the evaluation)."""
+    evaluate CLI passes ``"hold"`` by default: an unsafe step is counted, not the end of the evaluation)."""
     modes = (ensemble,) if isinstance(ensemble, str) else tuple(ensemble)
     out = []
     for mode in modes:
