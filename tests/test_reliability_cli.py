@@ -150,3 +150,39 @@ def test_fuzz_collect_numeric_flags_parse_or_refuse_in_one_line(flag, value, tmp
     assert rc == 0 and len(calls) == 1
     (task, episodes, _), kw = calls[0]
     assert episodes >= 1 and kw["image_size"] >= 8 and kw["workers"] >= 1 and isinstance(kw["seed"], int)
+
+
+def test_the_real_policy_refuses_or_holds_an_extreme_force_sample(tiny_favla_checkpoint):
+    """The issue's case on the trained tiny model: one fx = 1e38 sample made every action NaN, and the ensemble
+    carried NaN into the next steps with clean inputs. Now it raises, or holds (zero motion, the gripper where it
+    is) and the following steps are finite and inside the limits."""
+    import sim_tasks
+    from favla.policy.config import RuntimeConfig
+    from favla.types import InputError
+
+    make_policy, parts = evaluate.policy_factory(tiny_favla_checkpoint["checkpoint"])
+    env = sim_tasks.make_env(parts.task, num_worlds=1, backend="cpu", image_size=parts.image_size)
+    try:
+        for mode in ("raise", "hold"):
+            pol = make_policy(RuntimeConfig(mode="static", static_n=1, on_unsafe=mode), env)
+            state, obs = env.reset(0)
+            pol.reset(obs)
+            low, high = env.action_limits
+            for t in range(12):
+                if t == 2:
+                    obs = {**obs, "force": np.array(obs["force"])}
+                    obs["force"][0, 0, 0] = 1e38
+                if t == 2 and mode == "raise":
+                    with pytest.raises(InputError, match=r"step 2: force_\w+ of world 0 is .* training std"):
+                        pol.step(obs)
+                    break
+                a = pol.step(obs)
+                assert np.all(np.isfinite(a)) and np.all((a >= low) & (a <= high)), (t, a)
+                if t == 2:
+                    np.testing.assert_array_equal(a[0, :6], 0.0)  # held: no motion
+                    assert a[0, 6] == pytest.approx(obs["state"][0, 6])  # the gripper stays where it is
+                state, obs = env.step(state, a)
+            if mode == "hold":
+                assert [(e.step, e.kind) for e in pol.safety_events][:1] == [(2, "input")]
+    finally:
+        env.close()
