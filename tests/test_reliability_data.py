@@ -110,7 +110,11 @@ def test_short_collection_warns_and_training_verifies_once_per_file_version(tmp_
         ds = LeRobotDataset(d)
     _edit_info(d, favla_episodes_requested=2)
     ds = LeRobotDataset(d)
+    before = sorted(p.relative_to(d) for p in d.rglob("*"))
     assert ds.verify_once() is True and ds.verify_once() is False  # cached by the files' version
+    # the record lives in the project cache, keyed by the dataset's path: nothing is written into the dataset
+    assert sorted(p.relative_to(d) for p in d.rglob("*")) == before
+    assert ds.verify_record().is_file() and d.resolve() not in ds.verify_record().parents
     # a PNG corrupted in the middle of an episode (same file size class, new mtime): the full check runs again
     def corrupt(col):
         rows = col.to_pylist()

@@ -51,7 +51,7 @@ SUPPORTED_VERSIONS = ("v2.0", "v2.1")
 FPS = 30  # frame (control) rate the pipeline assumes: the runtime's cycles, label windows, traces' time axis
 SENSOR_RATE_HZ = 200  # F/T sample rate force_latest's window is sized for (model configs' force_latest_len)
 VALUE_LIMIT = 1e6  # any low-dim value beyond +-VALUE_LIMIT (m, rad, N, N m) is corrupt, whatever the column
-VERIFIED_FILENAME = "favla_verified.json"  # meta/ record of the last full verify(): which files, when
+VERIFIED_DIR = "verified"  # cache_dir()/verified/<hash of the dataset path>.json: the last full verify()
 
 
 class DatasetError(ValueError):
@@ -652,13 +652,21 @@ class LeRobotDataset:
             h.update(f"{path.name}:{path.stat().st_mtime_ns};".encode())
         return h.hexdigest()[:16]
 
+    def verify_record(self) -> pathlib.Path:
+        """Where a full ``verify`` pass over this dataset is recorded: the project cache
+        (``favla.cache.cache_dir()/verified``), one file per dataset path, never inside the user's dataset."""
+        from favla.cache import cache_dir
+
+        name = hashlib.sha256(str(self.root.resolve()).encode()).hexdigest()[:16]
+        return cache_dir() / VERIFIED_DIR / f"{name}.json"
+
     def verify_once(self, log=None) -> bool:
-        """``verify`` unless ``meta/favla_verified.json`` records a full pass over these exact files
-        (``verify_key``); records the pass (atomic write; a read-only dataset is verified every time). Returns
-        whether it verified now. Training calls this, so a corrupt PNG or page fails before the first step."""
+        """``verify`` unless :meth:`verify_record` records a full pass over these exact files (``verify_key``);
+        records the pass (atomic write; an unwritable cache means verifying every time). Returns whether it
+        verified now. Training calls this, so a corrupt PNG or page fails before the first step."""
         from favla.io import write_text_atomic
 
-        record = self.root / "meta" / VERIFIED_FILENAME
+        record = self.verify_record()
         key = self.verify_key()
         try:
             if json.loads(record.read_text()).get("key") == key:
@@ -669,9 +677,11 @@ class LeRobotDataset:
         frames = self.verify()
         if log is not None:
             log(f"data: verified every value and image of {self.root} ({frames} frames, "
-                f"{time.perf_counter() - t0:.1f} s; cached in meta/{VERIFIED_FILENAME})")
+                f"{time.perf_counter() - t0:.1f} s; recorded in {record})")
         try:
-            write_text_atomic(record, json.dumps({"key": key, "frames": frames, "episodes": self.num_episodes}))
+            record.parent.mkdir(parents=True, exist_ok=True)
+            write_text_atomic(record, json.dumps({"root": str(self.root.resolve()), "key": key, "frames": frames,
+                                                  "episodes": self.num_episodes}))
         except OSError:
             pass
         return True
