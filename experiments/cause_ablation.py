@@ -56,7 +56,7 @@ SPLITS = ("tune", "report")
 class Job:
     name: str
     cmd: list[str]
-    done: pathlib.Path  # exists once the job finished
+    done: pathlib.Path  # exists once the job finished: an evaluation's JSON, else a marker the runner writes on rc 0
     after: tuple[str, ...] = ()
     threads: int = 1
 
@@ -95,7 +95,7 @@ def build_jobs(args) -> list[Job]:
             jobs.append(Job(f"collect_{task}", [py, "-m", "sim_tasks.collect", "--task", task, "--episodes",
                                                  str(args.episodes), "--out", str(data), "--image-size",
                                                  str(args.image_size), "--workers", str(args.collect_workers)],
-                            data / "meta" / "info.json", threads=args.collect_workers))
+                            root / "markers" / f"collect_{task}", threads=args.collect_workers))
         for method in args.methods:
             for recipe in args.recipes:
                 for seed in args.seeds:
@@ -152,7 +152,7 @@ def run_jobs(jobs: list[Job], *, root: pathlib.Path, slots: int, deadline: float
             if rc is None:
                 continue
             del running[name]
-            if rc == 0 and job.name.startswith("train_"):
+            if rc == 0 and not job.name.startswith("eval_"):  # evaluations write their own output
                 job.done.parent.mkdir(parents=True, exist_ok=True)
                 job.done.write_text(f"{time.monotonic() - t0 - started:.1f}\n")
             ok = rc == 0 and job.done.exists()
