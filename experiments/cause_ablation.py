@@ -111,21 +111,32 @@ def build_jobs(args) -> list[Job]:
                                         ck / "DONE", after=(f"collect_{task}",)))
                     if "eval" not in args.stages:
                         continue
-                    static = [str(n) for n in args.static_n]
                     adaptive = ["--n-max", str(args.n_max)] if method == "favla" else []
                     for split in args.splits:
+                        tune = split == "tune"
+                        if tune and args.tune_seeds is not None and seed not in args.tune_seeds:
+                            continue
+                        static = [str(n) for n in (args.tune_static_n if tune else args.static_n)]
+                        trials = args.tune_trials if tune else args.trials
                         for mode in args.modes:
                             out = eval_json(root, task, method, recipe, seed, mode, split)
-                            seed_e = args.seed if split == "report" else args.tune_seed
                             evals.append((args.splits.index(split), args.modes.index(mode), Job(
                                 f"eval_{split}_{task}_{method}_{recipe}_s{seed}_{mode}",
-                                [py, "-m", "favla.evaluate", "--checkpoint", str(ck), "--trials", str(args.trials),
-                                 "--num-worlds", str(args.num_worlds), "--static-n", *static, *adaptive,
-                                 "--ensemble", mode, "--seed", str(seed_e), "--json", str(out)]
+                                [py, "-m", "favla.evaluate", "--checkpoint", str(ck), "--trials", str(trials),
+                                 "--num-worlds", str(min(args.num_worlds, trials)), "--static-n", *static,
+                                 *adaptive, "--ensemble", mode, "--seed", str(args.tune_seed if tune else args.seed),
+                                 "--json", str(out)]
                                 + (["--max-steps", str(args.max_steps)] if args.max_steps else []),
                                 out, after=(tname,))))
-    # Evaluations in the order of --splits, then --modes: a deadline leaves out the last-named first.
-    return jobs + [j for *_, j in sorted(evals, key=lambda e: e[:2])]
+    # Evaluations in the order of --splits, then --modes: a deadline leaves out the last-named first. With
+    # --tune-first the tune split's evaluations come before the training jobs (the runner starts the first job
+    # whose dependencies are done), so a choice made on it is ready while the other seeds train.
+    evals = [j for *_, j in sorted(evals, key=lambda e: e[:2])]
+    if args.tune_first:
+        tune = [j for j in evals if j.name.startswith("eval_tune_")]
+        collect = [j for j in jobs if j.name.startswith("collect_")]
+        return collect + tune + [j for j in jobs if j not in collect] + [j for j in evals if j not in tune]
+    return jobs + evals
 
 
 def run_jobs(jobs: list[Job], *, root: pathlib.Path, slots: int, deadline: float, hard_deadline: float) -> dict:
@@ -298,11 +309,16 @@ def main(argv=None) -> dict:
     p.add_argument("--max-steps", type=int, default=None)
     p.add_argument("--seed", type=int, default=0, help="evaluation seed of the report split")
     p.add_argument("--tune-seed", type=int, default=1000, help="evaluation seed of the tune split")
+    p.add_argument("--tune-trials", type=int, default=100, help="trials per setting of the tune split")
+    p.add_argument("--tune-static-n", nargs="+", type=int, default=[1, 2, 4], help="static settings of the tune split")
+    p.add_argument("--tune-seeds", nargs="+", type=int, default=None,
+                   help="training seeds evaluated on the tune split (default: all of --seeds)")
+    p.add_argument("--tune-first", action="store_true", help="run the tune split's evaluations before training")
     p.add_argument("--jobs", type=int, default=2, help="subprocesses at a time")
     p.add_argument("--deadline", type=float, default=float("inf"), help="seconds after which no job starts")
     p.add_argument("--hard-deadline", type=float, default=float("inf"), help="seconds after which jobs are ended")
     args = p.parse_args(argv)
-    if args.tune_seed < args.seed + args.trials and args.seed < args.tune_seed + args.trials:
+    if args.tune_seed < args.seed + args.trials and args.seed < args.tune_seed + args.tune_trials:
         raise SystemExit(f"--tune-seed {args.tune_seed}: the tune split's episode seeds overlap the report split's "
                          f"({args.seed}..{args.seed + args.trials - 1}); pick a seed >= {args.seed + args.trials}")
     root = pathlib.Path(args.root)
