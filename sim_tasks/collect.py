@@ -3,7 +3,8 @@
     python -m sim_tasks.collect --task gear --episodes 80 --out data/gear [--seed 0] [--image-size 96] [--workers 1]
 
 Layout (``DIR``): ``meta/info.json``, ``meta/episodes.jsonl``, ``meta/tasks.jsonl``, ``meta/episodes_stats.jsonl``,
-``data/chunk-000/episode_000000.parquet``. Per-frame columns: ``observation.images.{head,wrist}`` (struct
+``data/chunk-000/episode_000000.parquet`` (with the ``huggingface`` schema metadata LeRobot's writer adds, so that
+lerobot 0.3.3's ``LeRobotDataset`` reads it: docs/data.md). Per-frame columns: ``observation.images.{head,wrist}`` (struct
 {bytes: PNG, path: null}), ``observation.state`` f32[7], ``observation.force`` f32[7,6] (200 Hz F/T samples since
 the previous frame, zero padded at the end), ``observation.force_count`` int64, ``action`` f32[7], ``timestamp``
 f32, ``frame_index``, ``episode_index``, ``index``, ``task_index`` int64. ``info.json`` has an extra ``favla`` key
@@ -147,9 +148,12 @@ def features(image_size: int) -> dict:
     }
 
 
-def episode_table(ep: dict, episode_index: int, start_index: int, task_index: int = 0):
-    """pyarrow Table of one episode in the LeRobot v2.1 column layout."""
+def episode_table(ep: dict, episode_index: int, start_index: int, task_index: int = 0, image_size: int | None = None):
+    """pyarrow Table of one episode in the LeRobot v2.1 column layout, with the ``huggingface`` schema metadata
+    (``favla.data.hf_features``) that LeRobot's own loader needs to read the image columns as images."""
     import pyarrow as pa
+
+    from favla.data.hf_features import with_hf_metadata
 
     fr = ep["frames"]
     n = ep["length"]
@@ -166,7 +170,9 @@ def episode_table(ep: dict, episode_index: int, start_index: int, task_index: in
     cols["episode_index"] = pa.array(np.full(n, episode_index), type=pa.int64())
     cols["index"] = pa.array(start_index + np.arange(n), type=pa.int64())
     cols["task_index"] = pa.array(np.full(n, task_index), type=pa.int64())
-    return pa.table(cols)
+    if image_size is None:
+        image_size = _decode_png(fr[CAMERAS[0]][0]).shape[0] if fr[CAMERAS[0]] and fr[CAMERAS[0]][0] else 0
+    return with_hf_metadata(pa.table(cols), features(image_size))
 
 
 def _stats(x: np.ndarray, axis=0) -> dict:
@@ -269,7 +275,7 @@ class DatasetWriter:
         chunk = k // CHUNKS_SIZE
         d = self.root / "data" / f"chunk-{chunk:03d}"
         d.mkdir(parents=True, exist_ok=True)
-        table = episode_table(ep, k, self.total_frames)
+        table = episode_table(ep, k, self.total_frames, image_size=self.image_size)
         path = d / f"episode_{k:06d}.parquet"
         tmp = d / f".episode_{k:06d}.parquet.tmp"
         pq.write_table(table, tmp)

@@ -336,6 +336,16 @@ def test_collect_writes_lerobot_v21(tmp_path):
     assert np.all(act >= lo - 1e-6) and np.all(act <= hi + 1e-6)
     img = collect._decode_png(cols["observation.images.wrist"][0]["bytes"])
     assert img.shape == (16, 16, 3) and img.dtype == np.uint8
+    # LeRobot's loader (lerobot 0.3.3 through datasets.load_dataset) types the columns from this metadata alone:
+    # without it, images load as plain {bytes, path} structs and dataset[i] fails
+    from favla.data.hf_features import check_hf_metadata
+
+    hf = check_hf_metadata(out / "data" / "chunk-000" / "episode_000000.parquet", feats)
+    assert hf["observation.images.head"] == {"_type": "Image"}
+    assert hf["observation.state"] == {"feature": {"dtype": "float32", "_type": "Value"}, "length": 7,
+                                       "_type": "Sequence"}
+    assert hf["observation.force"] == {"shape": [7, 6], "dtype": "float32", "_type": "Array2D"}
+    assert hf["timestamp"] == {"dtype": "float32", "_type": "Value"}
     with pytest.raises(FileExistsError, match="--overwrite"):
         collect.collect("gear", 1, out, progress=False)
 

@@ -22,6 +22,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from PIL import Image
 
+from favla.data.hf_features import with_hf_metadata
+
 FPS = 30
 SENSOR_RATE_HZ = 200
 FORCE_WINDOW = 7
@@ -94,7 +96,7 @@ def write_dataset(
             cols["task_index"] = pa.array(np.full(n, int(ep.get("task_index", 0)), np.int64))
             path = tmp / "data" / f"chunk-{i // 1000:03d}" / f"episode_{i:06d}.parquet"
             path.parent.mkdir(parents=True, exist_ok=True)
-            pq.write_table(pa.table(cols), path)
+            pq.write_table(with_hf_metadata(pa.table(cols), features), path)
             row = {"episode_index": i, "tasks": [task_names[int(ep.get("task_index", 0))]], "length": n}
             for extra in ("success", "peak_force"):
                 if extra in ep:
