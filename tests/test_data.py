@@ -366,9 +366,9 @@ def test_schema_error_meta(tmp_path, ds_path):
     root, _ = _broken_copy(tmp_path, ds_path)
     info_path = root / "meta/info.json"
     info = json.loads(info_path.read_text())
-    bad = dict(info, codebase_version="v3.0")
+    bad = dict(info, codebase_version="v1.6")
     info_path.write_text(json.dumps(bad))
-    with pytest.raises(lerobot.DatasetError, match=r"info\.json: codebase_version 'v3\.0'"):
+    with pytest.raises(lerobot.DatasetError, match=r"info\.json: codebase_version 'v1\.6'"):
         lerobot.LeRobotDataset(root)
     bad = json.loads(json.dumps(info))
     bad["features"]["observation.force"]["shape"] = [7, 3]

@@ -1,29 +1,48 @@
-"""Reader for LeRobot v2.1 datasets (parquet + PNG image structs), with up-front schema validation.
+"""Reader for LeRobot datasets (v2.0, v2.1 and v3.0; images in parquet or mp4 video), with up-front validation.
 
-Layout (written by ``python -m sim_tasks.collect``)::
+Layouts::
 
-    DIR/meta/info.json            codebase_version "v2.1", fps, features {name: {dtype, shape, names}}, data_path, ...
-    DIR/meta/episodes.jsonl       {"episode_index": i, "tasks": [str], "length": n, ...}
-    DIR/meta/tasks.jsonl          {"task_index": k, "task": str}
-    DIR/data/chunk-000/episode_000000.parquet
+    v2.0 / v2.1 (one file per episode; what ``python -m sim_tasks.collect`` writes)
+      meta/info.json        codebase_version, fps, features {name: {dtype, shape, names}}, data_path, video_path
+      meta/episodes.jsonl   {"episode_index": i, "tasks": [str], "length": n, ...}
+      meta/tasks.jsonl      {"task_index": k, "task": str}
+      data/chunk-000/episode_000000.parquet
+      videos/chunk-000/<video_key>/episode_000000.mp4          (``video`` features)
+    v3.0 (many episodes per file, lerobot >= 0.4)
+      meta/info.json        data_path "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet", video_path
+                            "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+      meta/episodes/chunk-000/file-000.parquet   one row per episode: episode_index, tasks, length,
+                            data/chunk_index, data/file_index, dataset_from_index, dataset_to_index,
+                            videos/<key>/{chunk_index, file_index, from_timestamp, to_timestamp}
+      meta/tasks.parquet    task_index and the task string (column ``task``, or the pandas index)
 
-Which columns hold what is a :class:`DatasetKeys` (frozen dataclass), so any v2.1 dataset with a per-frame force
-column can be read: pass ``keys=DatasetKeys(images=(("head", "observation.images.top"), ...), force=..., ...)``.
+Which columns hold what is a :class:`DatasetKeys` (``--keys`` on the command line), so any dataset with cameras,
+a state and an action can be read; the F/T column is optional (``force=None``: only the ``pi0`` variant trains on
+such data, ``favla.training.data`` refuses the others).
 
-Validation happens in the constructor and fails with :class:`DatasetError` naming the file and the field:
-``info.json`` version and features (dtype, shape) of every mapped column, every episode's parquet exists and is a
-readable parquet file (a truncated file is reported as such), the mapped columns are present with the right nesting,
-the row count equals the ``length`` in ``episodes.jsonl`` (each ``episode_index`` once, 0..N-1), ``fps`` and the
-F/T ``sensor_rate_hz`` are the rates the pipeline assumes (:data:`FPS`, :data:`SENSOR_RATE_HZ`), and every
-low-dimensional column's per-frame shape, dtype, finiteness and range (actions within the limits ``info.json``
-states, every value within +-:data:`VALUE_LIMIT`). ``info.json`` is the commit point of an append: one
+Validation happens in the constructor and fails with :class:`DatasetError`, one line naming the file, the field
+and, for a column the mapping does not find, the ``--keys`` flag that maps it: ``info.json`` version and features
+(dtype, shape) of every mapped column, the episode table, every data file exists and is a readable parquet file (a
+truncated file is reported as such), the mapped columns are present with the right nesting, each episode's row
+count equals its ``length`` (each ``episode_index`` once, 0..N-1), ``fps`` and the F/T ``sensor_rate_hz`` are the
+rates the pipeline assumes (:data:`FPS`, :data:`SENSOR_RATE_HZ`), every low-dimensional column's per-frame shape,
+dtype, finiteness and range (actions within the limits ``info.json`` states, every value within
++-:data:`VALUE_LIMIT`), and every video file exists. ``info.json`` is the commit point of an append: one
 ``episodes.jsonl`` entry past its ``total_episodes`` (a collection killed between the two writes) is left out with a
-warning, and a dataset with fewer episodes than its collection requested warns. Images are PNG structs ``{bytes, path}`` decoded with Pillow on demand; their shape is checked
-on decode.
+warning, and a dataset with fewer episodes than its collection requested warns. Images are PNG structs ``{bytes, path}`` decoded with Pillow, or video frames decoded with PyAV (the
+FFmpeg bindings: h264, AV1 through libdav1d, and whatever else the wheel's FFmpeg has; chosen over torchcodec because
+it needs no torch). A video frame is addressed by the parquet ``timestamp`` (plus the episode's ``from_timestamp``
+in a v3.0 file) and must match a decoded frame's presentation time within ``video_tolerance_s``, else the read fails
+naming the file and both times: a video out of step with its parquet is never silently read off by a frame.
+
+Nothing is ever written into the dataset directory: derived files (norm stats, labels) go to
+:func:`derived_dir`, a cache folder keyed by the dataset's :meth:`LeRobotDataset.fingerprint`.
 
 Caching: low-dimensional arrays of every episode are read once at construction (small). Compressed image bytes and
 decoded frames are kept in byte-budgeted LRU caches (``image_cache_bytes``, default 1 GiB decoded), so small datasets
-end up fully in memory and large ones stream from disk. All caches are thread-safe (the loader prefetches in threads).
+end up fully in memory and large ones stream from disk. A video frame that is not cached is decoded from the
+keyframe before it, and every frame decoded on the way is cached. All caches are thread-safe (the loader prefetches
+in threads).
 """
 
 from __future__ import annotations
@@ -35,7 +54,6 @@ import io
 import json
 import os
 import pathlib
-import re
 import threading
 import time
 import warnings
@@ -47,11 +65,14 @@ import pyarrow.parquet as pq
 from jaxtyping import Float, Int, UInt8
 from PIL import Image
 
-SUPPORTED_VERSIONS = ("v2.0", "v2.1")
+from favla.data.keys import KEYS_FLAG, DatasetKeys, KeysError, split_spec  # noqa: F401 - re-exported
+
+SUPPORTED_VERSIONS = ("v2.0", "v2.1", "v3.0")
 FPS = 30  # frame (control) rate the pipeline assumes: the runtime's cycles, label windows, traces' time axis
 SENSOR_RATE_HZ = 200  # F/T sample rate force_latest's window is sized for (model configs' force_latest_len)
 VALUE_LIMIT = 1e6  # any low-dim value beyond +-VALUE_LIMIT (m, rad, N, N m) is corrupt, whatever the column
 VERIFIED_DIR = "verified"  # cache_dir()/verified/<hash of the dataset path>.json: the last full verify()
+_split_spec = split_spec
 
 
 class DatasetError(ValueError):
@@ -60,43 +81,6 @@ class DatasetError(ValueError):
 
 class DatasetNotFoundError(DatasetError, FileNotFoundError):
     """The dataset directory or its ``meta/info.json`` does not exist."""
-
-
-@dataclasses.dataclass(frozen=True)
-class DatasetKeys:
-    """Maps the roles the pipeline needs onto a dataset's column names.
-
-    ``images`` is a tuple of ``(camera_name, column)`` pairs; camera names are the model's ``camera_names``.
-    ``force`` is either a per-frame window ``[K, 6]`` of sensor-rate samples (valid rows counted by
-    ``force_count``; ``force_count=None`` means all K rows are valid) or a single ``[6]`` reading per frame.
-    ``task`` is the integer task-index column resolved through ``meta/tasks.jsonl``.
-
-    ``state``, ``action`` and ``force`` may select a slice of the last axis with ``"column[a:b]"``, e.g. a dataset
-    that stores the wrench inside the state vector (ForceVLA's layout) maps
-    ``state="observation.state[0:7]", force="observation.state[7:13]", force_count=None``.
-    """
-
-    images: tuple[tuple[str, str], ...] = (("head", "observation.images.head"), ("wrist", "observation.images.wrist"))
-    state: str = "observation.state"
-    force: str = "observation.force"
-    force_count: str | None = "observation.force_count"
-    action: str = "action"
-    task: str = "task_index"
-    frame_index: str = "frame_index"
-
-    @property
-    def camera_names(self) -> tuple[str, ...]:
-        return tuple(name for name, _ in self.images)
-
-    @staticmethod
-    def from_dict(d: dict) -> "DatasetKeys":
-        """From a JSON-style dict; ``images`` may be ``{camera: column}``."""
-        d = dict(d)
-        if isinstance(d.get("images"), dict):
-            d["images"] = tuple(d["images"].items())
-        elif "images" in d:
-            d["images"] = tuple(tuple(p) for p in d["images"])
-        return DatasetKeys(**d)
 
 
 def _int_field(value: Any, field: str, where: Any, minimum: int = 0) -> int:
@@ -112,16 +96,12 @@ def _float_field(value: Any, field: str, where: Any) -> float:
     return float(value)
 
 
-_SLICE = re.compile(r"^(?P<col>.+?)\[(?P<a>-?\d*):(?P<b>-?\d*)\]$")
+def derived_dir(fingerprint: str) -> pathlib.Path:
+    """Where files derived from a dataset (norm stats, force-variance labels) are kept: ``favla.cache.cache_dir()
+    / "datasets" / <fingerprint>``, outside the dataset, so reading a dataset never changes it."""
+    from favla.cache import cache_dir
 
-
-def _split_spec(spec: str) -> tuple[str, slice | None]:
-    """``"col[a:b]"`` -> ``("col", slice(a, b))``; a plain name -> ``(name, None)``."""
-    m = _SLICE.match(spec)
-    if m is None:
-        return spec, None
-    a, b = m.group("a"), m.group("b")
-    return m.group("col"), slice(int(a) if a else None, int(b) if b else None)
+    return cache_dir() / "datasets" / fingerprint
 
 
 @dataclasses.dataclass(frozen=True)
@@ -130,8 +110,8 @@ class LowDim:
 
     state: Float[np.ndarray, "T s"]
     actions: Float[np.ndarray, "T a"]
-    force: Float[np.ndarray, "T k 6"]  # sensor-rate samples per frame, zero padded at the end
-    force_count: Int[np.ndarray, " T"]  # valid rows of ``force`` per frame
+    force: Float[np.ndarray, "T k 6"]  # sensor-rate samples per frame, zero padded at the end (zeros: no F/T data)
+    force_count: Int[np.ndarray, " T"]  # valid rows of ``force`` per frame (all 0 without F/T data)
     task_index: int
 
     @property
@@ -151,6 +131,23 @@ class Episode:
     @property
     def length(self) -> int:
         return self.lowdim.length
+
+
+@dataclasses.dataclass(frozen=True)
+class _Segment:
+    """Where one episode's rows are: ``path`` rows ``start:stop``."""
+
+    path: pathlib.Path
+    start: int
+    stop: int
+
+
+@dataclasses.dataclass(frozen=True)
+class _VideoSegment:
+    """Where one episode's frames of one camera are: ``path`` from ``from_ts`` seconds on."""
+
+    path: pathlib.Path
+    from_ts: float
 
 
 class _LRU:
@@ -185,7 +182,7 @@ class _LRU:
 
 def _read_jsonl(path: pathlib.Path) -> list[dict]:
     if not path.is_file():
-        raise DatasetError(f"{path}: file not found (required by the LeRobot v2.1 layout)")
+        raise DatasetError(f"{path}: file not found (required by the LeRobot v2 layout)")
     rows = []
     with open(path) as f:
         for lineno, line in enumerate(f, 1):
@@ -197,6 +194,13 @@ def _read_jsonl(path: pathlib.Path) -> list[dict]:
             except json.JSONDecodeError as e:
                 raise DatasetError(f"{path}:{lineno}: invalid JSON ({e})") from None
     return rows
+
+
+def _read_parquet(path: pathlib.Path, columns: list[str] | None = None) -> pa.Table:
+    try:
+        return pq.read_table(path, columns=columns)
+    except (pa.ArrowException, OSError) as e:
+        raise DatasetError(f"{path}: not a readable parquet file (truncated or corrupt?): {e}") from None
 
 
 def _column_to_numpy(col: pa.ChunkedArray | pa.Array, where: str) -> np.ndarray:
@@ -216,7 +220,7 @@ def _column_to_numpy(col: pa.ChunkedArray | pa.Array, where: str) -> np.ndarray:
                     f"{where}: ragged per-frame lists (lengths {sorted(set(lens.tolist()))[:5]}); expected a fixed shape"
                 )
             n = int(lens[0]) if len(lens) else 0
-        arr = arr.flatten()
+        arr = arr.flatten()  # respects a sliced array's offset
         if arr.null_count:
             raise DatasetError(f"{where}: {arr.null_count} null value(s) inside lists")
         shape.append(n)
@@ -225,14 +229,29 @@ def _column_to_numpy(col: pa.ChunkedArray | pa.Array, where: str) -> np.ndarray:
     return np.asarray(arr.to_numpy(zero_copy_only=False)).reshape(shape)
 
 
+def _hwc(shape: tuple[int, ...], names: Any) -> tuple[int, int, int] | None:
+    """``[H, W, 3]`` of an image/video feature declared as HWC or CHW (LeRobot writes both); None if neither."""
+    if len(shape) != 3:
+        return None
+    if isinstance(names, (list, tuple)) and len(names) == 3 and str(names[0]).lower() in ("c", "channel", "channels"):
+        return (shape[1], shape[2], shape[0]) if shape[0] == 3 else None
+    if shape[2] == 3:
+        return shape  # type: ignore[return-value]
+    if shape[0] == 3:
+        return (shape[1], shape[2], shape[0])
+    return None
+
+
 class LeRobotDataset:
-    """A LeRobot v2.1 dataset on disk (see the module docstring).
+    """A LeRobot dataset on disk (see the module docstring).
 
     Args:
       root: dataset directory (holds ``meta/`` and ``data/``).
       keys: column mapping (defaults match ``sim_tasks.collect``).
       image_cache_bytes: budget of the decoded-frame LRU cache.
-      bytes_cache_bytes: budget of the compressed PNG-bytes LRU cache (per episode and camera).
+      bytes_cache_bytes: budget of the compressed PNG-bytes LRU cache.
+      video_tolerance_s: largest difference between a frame's parquet timestamp and the presentation time of the
+        video frame read for it (LeRobot's own default, 1e-4 s).
     """
 
     def __init__(
@@ -242,14 +261,18 @@ class LeRobotDataset:
         keys: DatasetKeys = DatasetKeys(),
         image_cache_bytes: int = 1 << 30,
         bytes_cache_bytes: int = 1 << 30,
+        video_tolerance_s: float = 1e-4,
     ):
         self.root = pathlib.Path(root)
         self.keys = keys
+        self.video_tolerance_s = float(video_tolerance_s)
         self._frames = _LRU(image_cache_bytes)
         self._bytes = _LRU(bytes_cache_bytes)
         try:
             self._validate_meta()
-            self._lowdim: list[LowDim] = [self._read_lowdim(i) for i in range(self.num_episodes)]
+            self._read_episodes()
+            self._locate_data()
+            self._lowdim: list[LowDim] = self._read_all_lowdim()
         except DatasetError:
             raise
         except (TypeError, ValueError, KeyError, AttributeError, IndexError, OverflowError) as e:
@@ -262,12 +285,18 @@ class LeRobotDataset:
             self.image(0, cam, 0)
 
     # ------------------------------------------------------------------ validation
-    def _feature(self, name: str, role: str) -> dict:
+    def _missing(self, name: str, role: str, field: str, extra: str = "") -> DatasetError:
+        feats = self.info["features"]
+        example = {"images": None}.get(field, "COLUMN")
+        flag = (f"{KEYS_FLAG} '{{\"images\": {{\"CAMERA\": \"COLUMN\", ...}}}}'" if field == "images"
+                else self.keys.flag(field, example))
+        return DatasetError(f"{self.info_path}: features has no {name!r} (the {role} column); available: "
+                            f"{sorted(feats)}; map it with {flag}{extra}")
+
+    def _feature(self, name: str, role: str, field: str, extra: str = "") -> dict:
         feats = self.info["features"]
         if name not in feats:
-            raise DatasetError(
-                f"{self.info_path}: features has no {name!r} (the {role} column); available: {sorted(feats)}"
-            )
+            raise self._missing(name, role, field, extra)
         feat = feats[name]
         if not isinstance(feat, dict) or "dtype" not in feat or "shape" not in feat:
             raise DatasetError(f"{self.info_path}: features[{name!r}] must have 'dtype' and 'shape'")
@@ -291,6 +320,7 @@ class LeRobotDataset:
             raise DatasetError(
                 f"{self.info_path}: codebase_version {version!r} is not supported (expected one of {SUPPORTED_VERSIONS})"
             )
+        self.version = str(version)
         fps = self.info["fps"]
         if isinstance(fps, bool) or not isinstance(fps, (int, float)):
             raise DatasetError(f"{self.info_path}: fps {fps!r} is not a number")
@@ -304,10 +334,10 @@ class LeRobotDataset:
         if not isinstance(extras, dict):
             raise DatasetError(f"{self.info_path}: 'favla' must be an object, got {type(extras).__name__}")
         self.extras: dict = dict(extras)
-        self.sensor_rate_hz: float | None = None
+        rate = None
         if extras.get("sensor_rate_hz") is not None:
-            self.sensor_rate_hz = _float_field(extras["sensor_rate_hz"], "favla.sensor_rate_hz", self.info_path)
-        if self.sensor_rate_hz is not None and self.sensor_rate_hz != SENSOR_RATE_HZ:
+            rate = _float_field(extras["sensor_rate_hz"], "favla.sensor_rate_hz", self.info_path)
+        if rate is not None and rate != SENSOR_RATE_HZ:
             raise DatasetError(f"{self.info_path}: favla.sensor_rate_hz {extras['sensor_rate_hz']!r}, but the models' "
                                f"force_latest window is sized for {SENSOR_RATE_HZ} Hz F/T samples "
                                f"(favla.data.lerobot.SENSOR_RATE_HZ); recollect at {SENSOR_RATE_HZ} Hz")
@@ -316,32 +346,38 @@ class LeRobotDataset:
                                                _int_field(requested, "favla.episodes_requested", self.info_path))
         k = self.keys
 
-        # Images.
+        # Images: parquet PNG structs ("image") or mp4 files ("video").
         self.image_shapes: dict[str, tuple[int, int, int]] = {}
+        self.video_cameras: tuple[str, ...] = ()
+        video = []
         for cam, col in k.images:
-            feat = self._feature(col, f"{cam!r} camera image")
+            feat = self._feature(col, f"{cam!r} camera image", "images")
+            if feat["dtype"] not in ("image", "video"):
+                raise DatasetError(f"{self.info_path}: features[{col!r}].dtype is {feat['dtype']!r}, expected 'image' "
+                                   "or 'video'")
+            shape = _hwc(tuple(int(s) for s in feat["shape"]), feat.get("names"))
+            if shape is None:
+                raise DatasetError(f"{self.info_path}: features[{col!r}].shape {list(feat['shape'])} is not [H, W, 3] "
+                                   "or [3, H, W]")
+            self.image_shapes[cam] = shape
             if feat["dtype"] == "video":
-                raise DatasetError(
-                    f"{self.info_path}: features[{col!r}] is stored as video (mp4); only 'image' (PNG in parquet) "
-                    "features are supported"
-                )
-            if feat["dtype"] != "image":
-                raise DatasetError(f"{self.info_path}: features[{col!r}].dtype is {feat['dtype']!r}, expected 'image'")
-            shape = tuple(int(s) for s in feat["shape"])
-            if len(shape) != 3 or 3 not in (shape[0], shape[2]):
-                raise DatasetError(f"{self.info_path}: features[{col!r}].shape {list(shape)} is not [H, W, 3]")
-            self.image_shapes[cam] = shape if shape[2] == 3 else (shape[1], shape[2], shape[0])
+                video.append(cam)
+                if not self.info.get("video_path"):
+                    raise DatasetError(f"{self.info_path}: features[{col!r}] is a video but video_path is "
+                                       f"{self.info.get('video_path')!r}")
+        self.video_cameras = tuple(video)
 
         self._decl_shapes: dict[str, tuple[int, ...]] = {}
 
-        def vec_feature(spec: str, role: str, kinds: str) -> tuple[int, ...]:
-            col, sl = _split_spec(spec)
-            feat = self._feature(col, role)
+        def vec_feature(spec: str, role: str, kinds: str, field: str, extra: str = "") -> tuple[int, ...]:
+            col, sl = split_spec(spec)
+            feat = self._feature(col, role, field, extra)
             dt = str(feat["dtype"])
             ok = (("float" in dt) and "f" in kinds) or (("int" in dt or dt == "bool") and "i" in kinds)
             if not ok:
                 raise DatasetError(
-                    f"{self.info_path}: features[{col!r}].dtype is {dt!r}, expected {'a float' if kinds == 'f' else 'an int'} type"
+                    f"{self.info_path}: features[{col!r}].dtype is {dt!r}, expected {'a float' if kinds == 'f' else 'an int'} "
+                    f"type (the {role} column; map another with {self.keys.flag(field)})"
                 )
             shape = tuple(int(s) for s in feat["shape"])
             self._decl_shapes[col] = shape
@@ -352,43 +388,101 @@ class LeRobotDataset:
                 shape = shape[:-1] + (n,)
             return shape
 
-        state_shape = vec_feature(k.state, "state", "f")
-        action_shape = vec_feature(k.action, "action", "f")
+        state_shape = vec_feature(k.state, "state", "f", "state")
+        action_shape = vec_feature(k.action, "action", "f", "action")
         for col, shape in ((k.state, state_shape), (k.action, action_shape)):
             if len(shape) != 1:
-                raise DatasetError(f"{self.info_path}: features[{col!r}].shape {list(shape)} must be 1-D")
+                raise DatasetError(f"{self.info_path}: features[{col!r}].shape {list(shape)} must be 1-D (select a "
+                                   f"slice with \"column[a:b]\")")
         self.state_dim, self.action_dim = state_shape[0], action_shape[0]
-        force_shape = vec_feature(k.force, "force", "f")
-        if force_shape == (6,):
-            self.force_window = 1
-        elif len(force_shape) == 2 and force_shape[1] == 6:
-            self.force_window = force_shape[0]
-        else:
-            raise DatasetError(f"{self.info_path}: features[{k.force!r}].shape {list(force_shape)}, expected [K, 6] or [6]")
-        self._force_shape = force_shape
-        if k.force_count is not None:
-            shape = vec_feature(k.force_count, "force count", "i")
-            if shape not in ((), (1,)):
-                raise DatasetError(f"{self.info_path}: features[{k.force_count!r}].shape {list(shape)}, expected [1]")
-        if k.task not in self.info["features"]:
-            raise DatasetError(f"{self.info_path}: features has no {k.task!r} (the task column)")
 
-        # Episodes and tasks.
-        self.episodes = _read_jsonl(self.root / "meta" / "episodes.jsonl")
-        ep_path = self.root / "meta" / "episodes.jsonl"
-        for i, ep in enumerate(self.episodes):
-            if not isinstance(ep, dict):
-                raise DatasetError(f"{ep_path}: line {i + 1} is not an object")
-            for field in ("episode_index", "length"):
-                if field not in ep:
-                    raise DatasetError(f"{ep_path}: line {i + 1} has no {field!r}")
-                ep[field] = _int_field(ep[field], field, f"{ep_path}: line {i + 1}")
+        # Force: a [K, 6] window per frame (with a valid-row count), a single [6] reading, or none at all.
+        self.has_force = k.force is not None
+        self._force_count_col: str | None = k.force_count
+        if self.has_force:
+            force_shape = vec_feature(k.force, "force", "f", "force",
+                                      extra=", or pass '{\"force\": null}' for a dataset without F/T data (pi0 only)")
+            if force_shape == (6,):
+                self.force_window = 1
+            elif len(force_shape) == 2 and force_shape[1] == 6:
+                self.force_window = force_shape[0]
+            else:
+                raise DatasetError(f"{self.info_path}: features[{k.force!r}].shape {list(force_shape)}, expected "
+                                   f"[K, 6] or [6] (select the 6 F/T channels with \"column[a:b]\" in {KEYS_FLAG})")
+            self._force_shape = force_shape
+            if k.force_count is not None and k.force_count not in self.info["features"] and self.force_window == 1:
+                self._force_count_col = None  # one reading per frame needs no count
+            if self._force_count_col is not None:
+                shape = vec_feature(self._force_count_col, "force count", "i", "force_count",
+                                    extra=", or pass '{\"force_count\": null}' if every row of the force window is valid")
+                if shape not in ((), (1,)):
+                    raise DatasetError(f"{self.info_path}: features[{k.force_count!r}].shape {list(shape)}, expected [1]")
+            if self.force_window == 1:
+                warnings.warn(f"{self.info_path}: {k.force!r} holds one F/T reading per frame: the force adapter and "
+                              f"labels see a single sample per frame at the frame rate ({self.fps:g} Hz), not a "
+                              "sensor-rate window", stacklevel=3)
+        else:
+            self.force_window = 1
+            self._force_shape = (6,)
+            self._force_count_col = None
+        # one reading per frame (no stated sensor rate): the samples come at the frame rate
+        self.sensor_rate_hz: float | None = (rate if rate is not None
+                                             else self.fps if self.has_force and self.force_window == 1 else None)
+        if k.task not in self.info["features"]:
+            raise self._missing(k.task, "task index", "task")
+        if self.video_cameras and k.timestamp not in self.info["features"]:
+            raise self._missing(k.timestamp, "timestamp (addresses the video frames)", "timestamp")
+
+    def _read_episodes(self) -> None:
+        """``self.episodes`` (dicts with at least episode_index and length, sorted) and ``self.tasks``."""
+        meta = self.root / "meta"
+        if self.version == "v3.0":
+            self._episodes_where = meta / "episodes"
+            files = sorted(self._episodes_where.glob("chunk-*/file-*.parquet"))
+            if not files:
+                raise DatasetError(f"{self._episodes_where}: no chunk-*/file-*.parquet (the v3.0 episode table)")
+            rows: list[dict] = []
+            for path in files:
+                rows += _read_parquet(path).drop_columns(
+                    [c for c in pq.read_schema(path).names if c.startswith("stats/")]).to_pylist()
+            need = ["episode_index", "length", "data/chunk_index", "data/file_index"]
+            for cam in self.video_cameras:
+                col = dict(self.keys.images)[cam]
+                need += [f"videos/{col}/chunk_index", f"videos/{col}/file_index", f"videos/{col}/from_timestamp"]
+            for row in rows:
+                for field in need:
+                    if row.get(field) is None:
+                        raise DatasetError(f"{self._episodes_where}: episode {row.get('episode_index')} has no "
+                                           f"{field!r}")
+            self.episodes = rows
+            tasks_path = meta / "tasks.parquet"
+            if not tasks_path.is_file():
+                raise DatasetError(f"{tasks_path}: file not found (required by the LeRobot v3.0 layout)")
+            t = _read_parquet(tasks_path)
+            text = next((c for c in ("task", "__index_level_0__") if c in t.column_names), None)
+            if "task_index" not in t.column_names or text is None:
+                raise DatasetError(f"{tasks_path}: expected columns 'task_index' and 'task' (or the pandas index), "
+                                   f"got {t.column_names}")
+            self.tasks = {int(i): str(s) for i, s in zip(t.column("task_index").to_pylist(), t.column(text).to_pylist())}
+        else:
+            self._episodes_where = meta / "episodes.jsonl"
+            self.episodes = _read_jsonl(self._episodes_where)
+            for i, ep in enumerate(self.episodes):
+                if not isinstance(ep, dict):
+                    raise DatasetError(f"{self._episodes_where}: line {i + 1} is not an object")
+                for field in ("episode_index", "length"):
+                    if field not in ep:
+                        raise DatasetError(f"{self._episodes_where}: line {i + 1} has no {field!r}")
+                    ep[field] = _int_field(ep[field], field, f"{self._episodes_where}: line {i + 1}")
+            self.tasks = {int(t["task_index"]): str(t["task"]) for t in _read_jsonl(meta / "tasks.jsonl")}
+        ep_path = self._episodes_where
+        line = "line" if self.version != "v3.0" else "row"
         seen: dict[int, int] = {}
         for i, ep in enumerate(self.episodes):
-            idx = int(ep["episode_index"])
+            idx = _int_field(ep["episode_index"], "episode_index", f"{ep_path}: {line} {i + 1}")
             if idx in seen:
-                raise DatasetError(f"{ep_path}: episode_index {idx} appears twice (lines {seen[idx]} and {i + 1}); "
-                                   "remove the duplicate line")
+                raise DatasetError(f"{ep_path}: episode_index {idx} appears twice ({line}s {seen[idx]} and {i + 1}); "
+                                   f"remove the duplicate {line}")
             seen[idx] = i + 1
         self.episodes.sort(key=lambda e: int(e["episode_index"]))
         total = _int_field(self.info["total_episodes"], "total_episodes", self.info_path)
@@ -401,7 +495,7 @@ class LeRobotDataset:
             self.episodes = self.episodes[:-1]
             warnings.warn(f"{ep_path}: episode {total} is not in info.json yet (a collection was interrupted while "
                           f"adding it); reading the {total} committed episodes (sim_tasks.collect --resume "
-                          "continues the collection)", stacklevel=3)
+                          "continues the collection)", stacklevel=4)
         if len(self.episodes) != total:
             raise DatasetError(
                 f"{ep_path}: {len(self.episodes)} episodes but info.json total_episodes = {self.info['total_episodes']}"
@@ -412,66 +506,159 @@ class LeRobotDataset:
         if len(self.episodes) == 0:
             raise DatasetError(f"{ep_path}: dataset has no episodes")
         for ep in self.episodes:
-            if int(ep["length"]) < 1:
+            if _int_field(ep["length"], "length", f"{ep_path}: episode {ep['episode_index']}") < 1:
                 raise DatasetError(f"{ep_path}: episode {ep['episode_index']} has length {ep['length']} (must be >= 1)")
         if self.episodes_requested is not None and total < self.episodes_requested:
             warnings.warn(f"{self.info_path}: {total} of the {self.episodes_requested} episodes its collection "
                           f"asked for (interrupted?); `python -m sim_tasks.collect ... --out {self.root} --resume` "
-                          "completes it", stacklevel=3)
+                          "completes it", stacklevel=4)
         total = sum(int(e["length"]) for e in self.episodes)
         if total != int(self.info["total_frames"]):
             raise DatasetError(f"{ep_path}: lengths sum to {total} but info.json total_frames = {self.info['total_frames']}")
-        self.tasks = {int(t["task_index"]): str(t["task"]) for t in _read_jsonl(self.root / "meta" / "tasks.jsonl")}
 
-        # Parquet files: existence, readable footer, columns and row counts (no data read yet).
-        self.parquet_paths: list[pathlib.Path] = []
-        needed = [col for _, col in k.images] + [_split_spec(c)[0] for c in (k.state, k.action, k.force)] + [k.task]
-        needed += [k.force_count] if k.force_count is not None else []
-        for ep in self.episodes:
-            idx = int(ep["episode_index"])
-            rel = self.info["data_path"].format(episode_chunk=idx // self.chunks_size, episode_index=idx)
-            path = self.root / rel
-            if not path.is_file():
-                raise DatasetError(f"{path}: parquet file for episode {idx} not found (data_path {self.info['data_path']!r})")
-            try:
-                meta = pq.ParquetFile(path).metadata
-                schema = meta.schema.to_arrow_schema()
-            except (pa.ArrowException, OSError) as e:
-                raise DatasetError(f"{path}: not a readable parquet file (truncated or corrupt?): {e}") from None
-            for col in needed:
-                if schema.get_field_index(col) < 0:
-                    raise DatasetError(f"{path}: column {col!r} missing; columns are {schema.names}")
-            for cam, col in k.images:
-                t = schema.field(col).type
-                if not (pa.types.is_struct(t) and t.get_field_index("bytes") >= 0):
-                    raise DatasetError(f"{path}: column {col!r} has type {t}, expected struct<bytes, path> (PNG image)")
-            if meta.num_rows != int(ep["length"]):
-                raise DatasetError(
-                    f"{path}: {meta.num_rows} rows but {ep_path} says episode {idx} has length {ep['length']}"
-                )
-            self.parquet_paths.append(path)
+    def _needed_columns(self) -> list[str]:
+        k = self.keys
+        cols = [col for cam, col in k.images if cam not in self.video_cameras]
+        cols += [split_spec(c)[0] for c in (k.state, k.action)] + [k.task]
+        cols += [split_spec(k.force)[0]] if self.has_force else []
+        cols += [self._force_count_col] if self._force_count_col is not None else []
+        cols += [k.timestamp] if self.video_cameras else []
+        return list(dict.fromkeys(cols))
+
+    def _check_schema(self, path: pathlib.Path) -> pa.Schema:
+        """Readable footer, mapped columns present, image columns PNG structs; the file's arrow schema."""
+        try:
+            schema = pq.ParquetFile(path).metadata.schema.to_arrow_schema()
+        except (pa.ArrowException, OSError) as e:
+            raise DatasetError(f"{path}: not a readable parquet file (truncated or corrupt?): {e}") from None
+        k = self.keys
+        field_of = {col: "images" for _, col in k.images}
+        field_of.update({split_spec(k.state)[0]: "state", split_spec(k.action)[0]: "action", k.task: "task",
+                         k.timestamp: "timestamp"})
+        if self.has_force:
+            field_of[split_spec(k.force)[0]] = "force"
+        if self._force_count_col is not None:
+            field_of[self._force_count_col] = "force_count"
+        for col in self._needed_columns():
+            if schema.get_field_index(col) < 0:
+                field = field_of.get(col, "images")
+                flag = (f"{KEYS_FLAG} '{{\"images\": {{\"CAMERA\": \"COLUMN\"}}}}'" if field == "images"
+                        else self.keys.flag(field))
+                raise DatasetError(f"{path}: column {col!r} missing; columns are {schema.names} (map the {field} "
+                                   f"column with {flag})")
+        for cam, col in k.images:
+            if cam in self.video_cameras:
+                continue
+            t = schema.field(col).type
+            if not (pa.types.is_struct(t) and t.get_field_index("bytes") >= 0):
+                raise DatasetError(f"{path}: column {col!r} has type {t}, expected struct<bytes, path> (PNG image)")
+        return schema
+
+    def _locate_data(self) -> None:
+        """``self._segments`` (rows of each episode) and ``self._videos`` (video file of each camera and episode)."""
+        self._segments: list[_Segment] = []
+        self._schemas: dict[pathlib.Path, pa.Schema] = {}
+        ep_where = self._episodes_where
+        data_path = str(self.info["data_path"])
+        if self.version == "v3.0":
+            by_file: dict[pathlib.Path, np.ndarray] = {}
+            for ep in self.episodes:
+                idx = int(ep["episode_index"])
+                path = self.root / data_path.format(chunk_index=int(ep["data/chunk_index"]),
+                                                    file_index=int(ep["data/file_index"]))
+                if not path.is_file():
+                    raise DatasetError(f"{path}: parquet file for episode {idx} not found (data_path {data_path!r}, "
+                                       f"{ep_where})")
+                if path not in by_file:
+                    self._schemas[path] = self._check_schema(path)
+                    if "episode_index" not in self._schemas[path].names:
+                        raise DatasetError(f"{path}: column 'episode_index' missing (a v3.0 data file holds several "
+                                           "episodes and names each row's)")
+                    by_file[path] = _column_to_numpy(_read_parquet(path, ["episode_index"]).column(0),
+                                                     f"{path}: column 'episode_index'").reshape(-1)
+                rows = np.flatnonzero(by_file[path] == idx)
+                n = int(ep["length"])
+                if len(rows) != n or (n and rows[-1] - rows[0] + 1 != n):
+                    raise DatasetError(f"{path}: {len(rows)} rows of episode {idx} (contiguous: "
+                                       f"{bool(len(rows)) and rows[-1] - rows[0] + 1 == len(rows)}) but {ep_where} "
+                                       f"says its length is {n}")
+                self._segments.append(_Segment(path, int(rows[0]), int(rows[0]) + n))
+        else:
+            for ep in self.episodes:
+                idx = int(ep["episode_index"])
+                path = self.root / data_path.format(episode_chunk=idx // self.chunks_size, episode_index=idx)
+                if not path.is_file():
+                    raise DatasetError(f"{path}: parquet file for episode {idx} not found (data_path {data_path!r})")
+                self._schemas[path] = self._check_schema(path)
+                rows = pq.ParquetFile(path).metadata.num_rows
+                if rows != int(ep["length"]):
+                    raise DatasetError(f"{path}: {rows} rows but {ep_where} says episode {idx} has length {ep['length']}")
+                self._segments.append(_Segment(path, 0, rows))
+        self.parquet_paths: list[pathlib.Path] = [s.path for s in self._segments]
+
+        self._videos: dict[str, list[_VideoSegment]] = {}
+        video_path = str(self.info.get("video_path") or "")
+        for cam in self.video_cameras:
+            col = dict(self.keys.images)[cam]
+            segs = []
+            for ep in self.episodes:
+                idx = int(ep["episode_index"])
+                if self.version == "v3.0":
+                    rel = video_path.format(video_key=col, chunk_index=int(ep[f"videos/{col}/chunk_index"]),
+                                            file_index=int(ep[f"videos/{col}/file_index"]))
+                    from_ts = float(ep[f"videos/{col}/from_timestamp"])
+                else:
+                    rel = video_path.format(episode_chunk=idx // self.chunks_size, video_key=col, episode_index=idx)
+                    from_ts = 0.0
+                path = self.root / rel
+                if not path.is_file():
+                    raise DatasetError(f"{path}: video of camera {cam!r} ({col!r}) for episode {idx} not found "
+                                       f"(video_path {video_path!r})")
+                segs.append(_VideoSegment(path, from_ts))
+            self._videos[cam] = segs
 
     def _read_columns(self, ep: int, columns: list[str] | None) -> pa.Table:
-        path = self.parquet_paths[ep]
+        seg = self._segments[ep]
         try:
-            return pq.read_table(path, columns=columns)
+            table = pq.read_table(seg.path, columns=columns)
         except (pa.ArrowException, OSError) as e:
-            raise DatasetError(f"{path}: failed reading columns {columns} (truncated or corrupt?): {e}") from None
+            raise DatasetError(f"{seg.path}: failed reading columns {columns} (truncated or corrupt?): {e}") from None
+        if (seg.start, seg.stop) != (0, table.num_rows):
+            table = table.slice(seg.start, seg.stop - seg.start)
+        return table
 
-    def _read_lowdim(self, ep: int) -> LowDim:
+    def _lowdim_columns(self, path: pathlib.Path) -> list[str]:
         k = self.keys
-        path = self.parquet_paths[ep]
-        cols = [_split_spec(c)[0] for c in (k.state, k.action, k.force)] + [k.task]
-        cols += [k.force_count] if k.force_count else []
-        if k.frame_index in pq.ParquetFile(path).schema_arrow.names:  # optional: checked when present
-            cols.append(k.frame_index)
-        table = self._read_columns(ep, list(dict.fromkeys(cols)))
+        cols = [c for c in self._needed_columns() if c not in {col for _, col in k.images}]
+        for opt in (k.frame_index, k.timestamp):  # optional: checked when present
+            if opt in self._schemas[path].names:
+                cols.append(opt)
+        return list(dict.fromkeys(cols))
+
+    def _read_all_lowdim(self) -> list[LowDim]:
+        """Every episode's low-dimensional arrays, reading each data file once."""
+        tables: dict[pathlib.Path, pa.Table] = {}
+        out: list[LowDim] = []
+        self._timestamps: list[np.ndarray | None] = []
+        for ep, seg in enumerate(self._segments):
+            if seg.path not in tables:
+                tables = {seg.path: _read_parquet(seg.path, self._lowdim_columns(seg.path))}  # files come in order
+            table = tables[seg.path]
+            if (seg.start, seg.stop) != (0, table.num_rows):
+                table = table.slice(seg.start, seg.stop - seg.start)
+            out.append(self._lowdim_from(ep, table))
+        return out
+
+    def _lowdim_from(self, ep: int, table: pa.Table) -> LowDim:
+        k = self.keys
+        path = self._segments[ep].path
         n = int(self.episodes[ep]["length"])
+        where_ep = f" (episode {self.episodes[ep]['episode_index']})" if self.version == "v3.0" else ""
         ranges, ranges_src = self._value_ranges()
 
         def get(spec: str, shape: tuple[int, ...], kind: str) -> np.ndarray:
-            col, sl = _split_spec(spec)
-            where = f"{path}: column {col!r}"
+            col, sl = split_spec(spec)
+            where = f"{path}: column {col!r}{where_ep}"
             x = _column_to_numpy(table.column(col), where)
             full = self._decl_shapes.get(col, shape)
             if x.shape[1:] != full and not (full in ((1,), ()) and x.shape[1:] in ((1,), ())):
@@ -500,24 +687,38 @@ class LeRobotDataset:
 
         state = get(k.state, (self.state_dim,), "f")
         actions = get(k.action, (self.action_dim,), "f")
-        force = get(k.force, self._force_shape, "f")
-        if force.ndim == 2:
-            force = force[:, None, :]
-        if k.force_count is not None:
-            count = get(k.force_count, (1,), "i")
+        if self.has_force:
+            force = get(k.force, self._force_shape, "f")
+            if force.ndim == 2:
+                force = force[:, None, :]
+        else:
+            force = np.zeros((n, 1, 6), np.float32)
+        if self._force_count_col is not None:
+            count = get(self._force_count_col, (1,), "i")
             if np.any(count < 0) or np.any(count > self.force_window):
                 bad = int(np.argmax((count < 0) | (count > self.force_window)))
                 raise DatasetError(
-                    f"{path}: column {k.force_count!r} = {count[bad]} at frame {bad}, expected 0..{self.force_window}"
+                    f"{path}: column {self._force_count_col!r}{where_ep} = {count[bad]} at frame {bad}, expected "
+                    f"0..{self.force_window}"
                 )
         else:
-            count = np.full((n,), self.force_window, np.int64)
+            count = np.full((n,), self.force_window if self.has_force else 0, np.int64)
         task = get(k.task, (1,), "i")
         if k.frame_index in table.column_names:
             fi = get(k.frame_index, (1,), "i")
             if not np.array_equal(fi, np.arange(n)):
                 bad = int(np.argmax(fi != np.arange(n)))
-                raise DatasetError(f"{path}: column {k.frame_index!r} is not 0..{n - 1} (frame {bad} has {fi[bad]})")
+                raise DatasetError(f"{path}: column {k.frame_index!r}{where_ep} is not 0..{n - 1} (frame {bad} has "
+                                   f"{fi[bad]})")
+        ts = None
+        if k.timestamp in table.column_names:
+            ts = _column_to_numpy(table.column(k.timestamp), f"{path}: column {k.timestamp!r}").reshape(n)
+            ts = ts.astype(np.float64)
+            if not np.all(np.isfinite(ts)) or np.any(np.diff(ts) <= 0):
+                bad = int(np.argmax(~np.isfinite(ts[1:]) | (np.diff(ts) <= 0))) + 1
+                raise DatasetError(f"{path}: column {k.timestamp!r}{where_ep} is not increasing (frame {bad}: "
+                                   f"{ts[bad]} after {ts[bad - 1]})")
+        self._timestamps.append(ts)
         arrays = dict(state=state, actions=actions, force=force, force_count=count.astype(np.int32))
         for a in arrays.values():
             a.setflags(write=False)  # shared by every loader thread: nobody may modify them in place
@@ -555,28 +756,38 @@ class LeRobotDataset:
         self._check_index(ep)
         return self._lowdim[ep]
 
+    def timestamps(self, ep: int) -> Float[np.ndarray, " T"] | None:
+        """The parquet ``timestamp`` column of episode ``ep`` (seconds from the episode start), None if absent."""
+        self._check_index(ep)
+        return self._timestamps[ep]
+
     def instruction(self, ep: int) -> str:
-        """Language instruction of episode ``ep`` (via its task index; falls back to episodes.jsonl 'tasks')."""
+        """Language instruction of episode ``ep`` (via its task index; falls back to the episode's 'tasks')."""
         ti = self._lowdim[ep].task_index
         if ti in self.tasks:
             return self.tasks[ti]
         tasks = self.episodes[ep].get("tasks") or []
         if tasks:
             return str(tasks[0])
-        raise DatasetError(f"{self.root / 'meta' / 'tasks.jsonl'}: no task with task_index {ti} (episode {ep})")
+        where = "tasks.parquet" if self.version == "v3.0" else "tasks.jsonl"
+        raise DatasetError(f"{self.root / 'meta' / where}: no task with task_index {ti} (episode {ep})")
 
     def _png_bytes(self, ep: int, cam: str) -> list[Any]:
-        key = (ep, cam)
-        hit = self._bytes.get(key)
-        if hit is not None:
-            return hit
+        """The PNG items (bytes, or a path relative to the root) of every row of the episode's data file."""
+        seg = self._segments[ep]
         col = dict(self.keys.images)[cam]
-        struct = self._read_columns(ep, [col]).column(col).combine_chunks()
-        data = struct.field("bytes").to_pylist()
-        paths = struct.field("path").to_pylist() if struct.type.get_field_index("path") >= 0 else [None] * len(data)
-        items = [b if b is not None else p for b, p in zip(data, paths)]
-        self._bytes.put(key, items, sum(len(b) if isinstance(b, bytes) else 64 for b in items if b is not None) + 64)
-        return items
+        key = (seg.path, col)
+        hit = self._bytes.get(key)
+        if hit is None:
+            try:
+                struct = pq.read_table(seg.path, columns=[col]).column(col).combine_chunks()
+            except (pa.ArrowException, OSError) as e:
+                raise DatasetError(f"{seg.path}: failed reading column {col!r} (truncated or corrupt?): {e}") from None
+            data = struct.field("bytes").to_pylist()
+            paths = struct.field("path").to_pylist() if struct.type.get_field_index("path") >= 0 else [None] * len(data)
+            hit = [b if b is not None else p for b, p in zip(data, paths)]
+            self._bytes.put(key, hit, sum(len(b) if isinstance(b, bytes) else 64 for b in hit if b is not None) + 64)
+        return hit[seg.start:seg.stop]
 
     def _check_index(self, ep: int, t: int | None = None, cam: str | None = None) -> None:
         """Episode positions, frames and camera names in range (numpy would wrap a negative index silently)."""
@@ -595,6 +806,8 @@ class LeRobotDataset:
         hit = self._frames.get(key)
         if hit is not None:
             return hit
+        if cam in self.video_cameras:
+            return self._decode_video(ep, cam, int(t))
         item = self._png_bytes(ep, cam)[t]
         col = dict(self.keys.images)[cam]
         where = f"{self.parquet_paths[ep]}: column {col!r} frame {t}"
@@ -606,19 +819,78 @@ class LeRobotDataset:
                 img = np.asarray(im.convert("RGB"), dtype=np.uint8)
         except Exception as e:  # Pillow raises several types for corrupt data
             raise DatasetError(f"{where}: cannot decode image ({e})") from None
+        return self._keep(ep, cam, t, img, where)
+
+    def _keep(self, ep: int, cam: str, t: int, img: np.ndarray, where: str) -> np.ndarray:
         if img.shape != self.image_shapes[cam]:
             raise DatasetError(f"{where}: decoded image shape {list(img.shape)}, info.json says {list(self.image_shapes[cam])}")
         img.setflags(write=False)
-        self._frames.put(key, img, img.nbytes)
+        self._frames.put((ep, cam, int(t)), img, img.nbytes)
         return img
+
+    def _video_times(self, ep: int, cam: str) -> np.ndarray:
+        """Presentation time in the video file of every frame of episode ``ep`` (from_timestamp + timestamp)."""
+        return self._videos[cam][ep].from_ts + self._timestamps[ep]
+
+    def _decode_video(self, ep: int, cam: str, t: int | None) -> np.ndarray | None:
+        """Decode frame ``t`` (None: every frame) of the episode's video, caching each frame decoded on the way.
+
+        Frame ``i`` is the decoded frame whose presentation time is within ``video_tolerance_s`` of
+        ``_video_times(ep, cam)[i]``; a frame the video does not have is an error naming both times."""
+        import av
+
+        seg = self._videos[cam][ep]
+        want = self._video_times(ep, cam)
+        tol = self.video_tolerance_s
+        first = 0 if t is None else t
+        last = len(want) - 1 if t is None else t
+        target, found, seen = want[first], {}, []
+        where = f"{seg.path}: episode {self.episodes[ep]['episode_index']} camera {cam!r}"
+        try:
+            with av.open(str(seg.path)) as container:
+                if not container.streams.video:
+                    raise DatasetError(f"{seg.path}: no video stream")
+                stream = container.streams.video[0]
+                tb = float(stream.time_base)
+                if target > tol:  # to the keyframe at or before the first frame wanted
+                    container.seek(max(int((target - tol) / tb), 0), stream=stream, backward=True, any_frame=False)
+                for frame in container.decode(stream):
+                    if frame.pts is None:
+                        continue
+                    tau = float(frame.pts * stream.time_base)
+                    seen.append(tau)
+                    i = int(np.clip(np.searchsorted(want, tau), 1, len(want) - 1)) if len(want) > 1 else 0
+                    i = i - 1 if abs(want[i - 1] - tau) < abs(want[i] - tau) else i
+                    if abs(want[i] - tau) <= tol and i not in found:
+                        img = frame.to_ndarray(format="rgb24")
+                        found[i] = self._keep(ep, cam, i, img, f"{where} frame {i} (t = {tau:.4f} s)")
+                    if tau > want[last] + tol:
+                        break
+        except (av.error.FFmpegError, OSError) as e:
+            raise DatasetError(f"{where}: cannot decode video ({e})") from None
+        for i in range(first, last + 1):
+            if i not in found:
+                near = min(seen, key=lambda s: abs(s - want[i])) if seen else None
+                have = f"the nearest decoded frame is at {near:.6f} s" if near is not None else "no frame decoded"
+                raise DatasetError(
+                    f"{where}: no video frame at {want[i]:.6f} s for frame {i} (parquet {self.keys.timestamp} "
+                    f"{self._timestamps[ep][i]:.6f} + from_timestamp {seg.from_ts:.6f}); {have}, tolerance "
+                    f"{tol:g} s: the video and the parquet timestamps disagree (re-encode the video or fix the "
+                    "timestamps)")
+        return None if t is None else found[t]
 
     def images(self, ep: int, t: int) -> dict[str, UInt8[np.ndarray, "h w 3"]]:
         return {cam: self.image(ep, cam, t) for cam in self.camera_names}
 
     def episode(self, ep: int) -> Episode:
         """Fully decode episode ``ep`` (all frames of all cameras)."""
+        self._check_index(ep)
         n = int(self.episode_lengths[ep])
-        images = {cam: np.stack([self.image(ep, cam, t) for t in range(n)]) for cam in self.camera_names}
+        images = {}
+        for cam in self.camera_names:
+            if cam in self.video_cameras and any(self._frames.get((ep, cam, t)) is None for t in range(n)):
+                self._decode_video(ep, cam, None)  # one sequential pass, not one seek per frame
+            images[cam] = np.stack([self.image(ep, cam, t) for t in range(n)])
         return Episode(index=int(self.episodes[ep]["episode_index"]), instruction=self.instruction(ep), images=images,
                        lowdim=self._lowdim[ep])
 
@@ -630,25 +902,30 @@ class LeRobotDataset:
         return ep, int(global_index - self.episode_starts[ep])
 
     def verify(self) -> int:
-        """Read every column of every episode and decode every image; returns the frames checked.
+        """Read every column of every episode and decode every image and video frame; returns the frames checked.
 
         Opening a dataset checks its metadata and schema only, so a corrupt page inside a parquet file (or a bad
-        PNG) would otherwise surface when training first samples that episode, possibly hours in. Raises
-        ``DatasetError`` naming the file, column and frame."""
+        PNG, or a video out of step with its timestamps) would otherwise surface when training first samples that
+        episode, possibly hours in. Raises ``DatasetError`` naming the file, column and frame."""
         image_cols = {col for _, col in self.keys.images}  # read (once) by image() below
         for ep, path in enumerate(self.parquet_paths):
-            other = [c for c in pq.ParquetFile(path).schema_arrow.names if c not in image_cols]
+            other = [c for c in self._schemas[path].names if c not in image_cols]
             self._read_columns(ep, other)
             for cam in self.camera_names:
+                if cam in self.video_cameras:
+                    self._decode_video(ep, cam, None)
+                    continue
                 for t in range(int(self.episode_lengths[ep])):
                     self.image(ep, cam, t)
         return int(self.total_frames)
 
     def verify_key(self) -> str:
-        """``fingerprint`` plus every parquet file's modification time: what a cached ``verify`` result is keyed
-        by (a file rewritten in place, same size, gets a new key)."""
+        """``fingerprint`` plus every data and video file's modification time: what a cached ``verify`` result is
+        keyed by (a file rewritten in place, same size, gets a new key)."""
         h = hashlib.sha256(self.fingerprint().encode())
-        for path in self.parquet_paths:
+        files = list(dict.fromkeys(self.parquet_paths))
+        files += [seg.path for cam in self.video_cameras for seg in self._videos[cam]]
+        for path in dict.fromkeys(files):
             h.update(f"{path.name}:{path.stat().st_mtime_ns};".encode())
         return h.hexdigest()[:16]
 
@@ -687,25 +964,40 @@ class LeRobotDataset:
         return True
 
     def content_digest(self) -> str:
-        """SHA-256 (16 hex digits) of every value of every episode table, images included, in episode and column
-        order. Unlike ``fingerprint`` it reads all the data, and it does not depend on how the parquet files were
-        written (pyarrow version, row groups): two collections agree on it exactly when their tables are equal, so
-        it tells whether a collection on another machine gave the same demonstrations."""
+        """SHA-256 (16 hex digits) of every value of every episode table, images included (and the bytes of every
+        video file), in episode and column order. Unlike ``fingerprint`` it reads all the data, and it does not
+        depend on how the parquet files were written (pyarrow version, row groups, episodes per file): two
+        collections agree on it exactly when their tables are equal, so it tells whether a collection on another
+        machine gave the same demonstrations."""
         h = hashlib.sha256()
-        for ep, path in enumerate(self.parquet_paths):
+        for ep in range(self.num_episodes):
             table = self._read_columns(ep, None)
             for name in sorted(table.column_names):
                 h.update(f"{ep}:{name}:".encode())
                 for value in table[name].to_pylist():
                     h.update(repr(value).encode())  # repr: bytes exactly, floats by their shortest exact form
+        for cam in self.video_cameras:
+            for path in dict.fromkeys(seg.path for seg in self._videos[cam]):
+                h.update(f"video:{cam}:".encode())
+                with open(path, "rb") as f:
+                    for block in iter(lambda: f.read(1 << 20), b""):
+                        h.update(block)
         return h.hexdigest()[:16]
 
     def fingerprint(self) -> str:
-        """Hash of the metadata, column mapping, and parquet file sizes: changes when the data changes."""
+        """Hash of the metadata, column mapping, and data and video file sizes: changes when the data changes.
+        It keys the derived files (:func:`derived_dir`)."""
         h = hashlib.sha256()
         h.update(json.dumps(self.info, sort_keys=True, default=str).encode())
         h.update(json.dumps(dataclasses.asdict(self.keys), sort_keys=True).encode())
-        for ep, path in zip(self.episodes, self.parquet_paths):
-            h.update(f"{ep['episode_index']}:{ep['length']}:{path.stat().st_size};".encode())
+        for ep, seg in zip(self.episodes, self._segments):
+            h.update(f"{ep['episode_index']}:{ep['length']}:{seg.start}:{seg.path.stat().st_size};".encode())
+        for cam in self.video_cameras:
+            for seg in self._videos[cam]:
+                h.update(f"{cam}:{seg.from_ts!r}:{seg.path.stat().st_size};".encode())
         return h.hexdigest()[:16]
 
+    @property
+    def derived_dir(self) -> pathlib.Path:
+        """Cache folder for this dataset's derived files (:func:`derived_dir` of its fingerprint)."""
+        return derived_dir(self.fingerprint())
