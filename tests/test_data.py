@@ -93,7 +93,8 @@ def test_label_defaults_free_space_near_zero_contact_high():
 def test_labels_stored_and_keyed_by_config(ds):
     cfg = labels.LabelConfig(window=8)
     a = labels.load_or_compute_labels(ds, cfg)
-    assert a.path is not None and a.path.is_file() and a.path.parent == ds.root / "meta"
+    assert a.path is not None and a.path.is_file() and a.path.parent == ds.derived_dir
+    assert not any(p.name.startswith("favla") for p in (ds.root / "meta").iterdir())  # nothing in the dataset
     b = labels.load_or_compute_labels(ds, cfg)  # read back from disk
     for x, y in zip(a.variance_target, b.variance_target):
         np.testing.assert_array_equal(x, y)
@@ -581,11 +582,11 @@ def test_stats_cli_with_config(ds_path, tmp_path, capsys, monkeypatch):
 def test_norm_stats_recomputed_when_dataset_changes(tmp_path):
     root = synthetic.make_synthetic_dataset(tmp_path / "d", lengths=[20, 20], image_size=8)
     a = normalize.load_or_compute(lerobot.LeRobotDataset(root))
-    assert normalize.default_path(root).is_file() and a.fingerprint is not None
+    assert normalize.default_path(lerobot.LeRobotDataset(root)).is_file() and a.fingerprint is not None
     synthetic.make_synthetic_dataset(root, lengths=[20, 20, 30], image_size=8, seed=1)  # re-collected
     b = normalize.load_or_compute(lerobot.LeRobotDataset(root))
     assert b.fingerprint != a.fingerprint and b["state"].count == 70
-    assert normalize.load(normalize.default_path(root)).fingerprint == b.fingerprint
+    assert normalize.load(normalize.default_path(lerobot.LeRobotDataset(root))).fingerprint == b.fingerprint
 
 
 def test_schema_error_image_shape(tmp_path, ds_path):

@@ -555,7 +555,9 @@ def test_cli_demo_writes_checkpoint_that_load_for_inference_reads(tmp_path, coll
     assert all(a.shape == b.shape for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(abstract)))
     from favla.data import normalize
 
-    stored = normalize.load(normalize.default_path(collected))
+    from favla.data.lerobot import LeRobotDataset
+
+    stored = normalize.load(normalize.default_path(LeRobotDataset(collected)))
     np.testing.assert_array_equal(norm_stats["actions"].mean, stored["actions"].mean)
     step, meta = ckpt.read_config(ck)
     assert step == 2 and meta["ema"] is True

@@ -24,10 +24,11 @@ Defaults (``LabelConfig``) and why:
   ``percentile``-th percentile of sqrt(nubar) maps to ``target``); ``sigma=None`` in the config does this
   automatically and stores the chosen value with the labels.
 
-Storage: ``<data>/meta/favla_labels_<hash>.parquet`` (columns episode_index, frame_index, raw_variance,
-ema_variance, variance_target; the config and sigma in the file metadata), written atomically. ``<hash>`` covers the
-label config and the dataset fingerprint, so changing either recomputes. If the dataset directory is read-only the
-file goes to ``favla.cache.cache_dir()/labels/`` instead.
+Storage: ``labels_<hash>.parquet`` in the dataset's cache folder (``LeRobotDataset.derived_dir``, keyed by its
+fingerprint; never inside the dataset), columns episode_index, frame_index, raw_variance, ema_variance,
+variance_target, the config and sigma in the file metadata, written atomically. ``<hash>`` covers the label config
+and the dataset fingerprint, so changing either recomputes. If the cache folder is not writable the labels are
+computed and used without being kept.
 """
 
 from __future__ import annotations
@@ -215,26 +216,18 @@ def _atomic_write_table(table: pa.Table, path: pathlib.Path) -> None:
 
 
 def label_path(dataset: "LeRobotDataset", cfg: LabelConfig) -> pathlib.Path:
-    """Where the labels of ``dataset`` under ``cfg`` are stored."""
-    return dataset.root / "meta" / f"favla_labels_{_config_hash(cfg, dataset.fingerprint())}.parquet"
+    """Where the labels of ``dataset`` under ``cfg`` are stored (its cache folder, outside the dataset)."""
+    return dataset.derived_dir / f"labels_{_config_hash(cfg, dataset.fingerprint())}.parquet"
 
 
 def load_or_compute_labels(dataset: "LeRobotDataset", cfg: LabelConfig = LabelConfig()) -> Labels:
     """Load stored labels for ``(dataset, cfg)``, or compute and store them (atomically)."""
     path = label_path(dataset, cfg)
-    fallback = None
-    try:
-        from favla.cache import cache_dir
-
-        fallback = cache_dir() / "labels" / f"{dataset.fingerprint()}_{path.name}"
-    except Exception:  # pragma: no cover - cache dir unavailable
-        pass
-    for p in (path, fallback):
-        if p is not None and p.is_file():
-            try:
-                return _read_labels(p, dataset, cfg)
-            except (pa.ArrowException, OSError, KeyError, ValueError):
-                pass  # unreadable or stale: recompute below
+    if path.is_file():
+        try:
+            return _read_labels(path, dataset, cfg)
+        except (pa.ArrowException, OSError, KeyError, ValueError):
+            pass  # unreadable or stale: recompute below
     labels = compute_labels(dataset, cfg)
     lengths = dataset.episode_lengths
     table = pa.table({
@@ -244,15 +237,11 @@ def load_or_compute_labels(dataset: "LeRobotDataset", cfg: LabelConfig = LabelCo
         "ema_variance": np.concatenate(labels.ema_variance),
         "variance_target": np.concatenate(labels.variance_target),
     }).replace_schema_metadata({"favla_label_config": json.dumps(dataclasses.asdict(cfg)), "sigma": repr(labels.sigma)})
-    for p in (path, fallback):
-        if p is None:
-            continue
-        try:
-            _atomic_write_table(table, p)
-            return dataclasses.replace(labels, path=p)
-        except OSError:
-            continue
-    return labels
+    try:
+        _atomic_write_table(table, path)
+    except OSError:
+        return labels  # read-only cache: used without being kept
+    return dataclasses.replace(labels, path=path)
 
 
 def _read_labels(path: pathlib.Path, dataset: "LeRobotDataset", cfg: LabelConfig) -> Labels:

@@ -85,14 +85,20 @@ class DataLoader:
         if missing:
             raise DatasetError(
                 f"{dataset.root}: model cameras {missing} not in the dataset's cameras {list(dataset.camera_names)} "
-                "(map them with DatasetKeys(images=...))"
+                f"(map them with --keys '{{\"images\": {{\"{missing[0]}\": \"COLUMN\", ...}}}}', or set the model's "
+                f"cameras with --model-overrides camera_names='{tuple(dataset.camera_names)!r}')"
             )
+        keys = dataset.keys
         if dataset.state_dim != model_cfg.state_dim:
-            raise DatasetError(f"{dataset.info_path}: state dim {dataset.state_dim}, model_cfg.state_dim = {model_cfg.state_dim}")
+            raise DatasetError(f"{dataset.info_path}: state {keys.state!r} has {dataset.state_dim} dims, the model's "
+                               f"state_dim is {model_cfg.state_dim}; select {model_cfg.state_dim} with --keys "
+                               f"'{{\"state\": \"COLUMN[0:{model_cfg.state_dim}]\"}}' or set --model-overrides "
+                               f"state_dim={dataset.state_dim}")
         if dataset.action_dim != model_cfg.action_dim:
-            raise DatasetError(
-                f"{dataset.info_path}: action dim {dataset.action_dim}, model_cfg.action_dim = {model_cfg.action_dim}"
-            )
+            raise DatasetError(f"{dataset.info_path}: action {keys.action!r} has {dataset.action_dim} dims, the "
+                               f"model's action_dim is {model_cfg.action_dim}; select {model_cfg.action_dim} with "
+                               f"--keys '{{\"action\": \"COLUMN[0:{model_cfg.action_dim}]\"}}' or set "
+                               f"--model-overrides action_dim={dataset.action_dim}")
         self.builder = ObservationBuilder(model_cfg, norm_stats, tokenizer)
         if label_config is None:
             label_config = labels_lib.LabelConfig(window=self.horizon)

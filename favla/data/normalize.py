@@ -13,7 +13,9 @@ others): for a binary open/closed gripper that maps the two widths to roughly +-
 (a model's zero-padded action dims, e.g. 7 -> 32) are normalized on the first ``D`` dims and the rest passes
 through unchanged, so padding stays zero.
 
-Default file location: ``<data_dir>/meta/favla_norm_stats.json`` (``default_path``); writes are atomic.
+Default file location: ``favla.data.lerobot.derived_dir(fingerprint)/norm_stats.json`` (``default_path``), a
+cache folder keyed by the dataset's fingerprint, never inside the dataset; writes are atomic. A dataset without F/T
+data (``LeRobotDataset.has_force`` False) gets identity force stats (mean 0, std 1): its force inputs are zeros.
 """
 
 from __future__ import annotations
@@ -34,7 +36,7 @@ from favla.io import write_text_atomic
 if TYPE_CHECKING:
     from favla.data.lerobot import LeRobotDataset
 
-STATS_FILENAME = "favla_norm_stats.json"
+STATS_FILENAME = "norm_stats.json"
 MODES = ("zscore", "quantile")
 
 
@@ -170,14 +172,20 @@ def compute_norm_stats(dataset: "LeRobotDataset", *, mode: str = "zscore", min_s
         states.append(ld.state)
         actions.append(ld.actions)
         forces.append(force_lib.flatten_samples(ld.force, ld.force_count)[0])
+    samples = np.concatenate(forces)
+    if getattr(dataset, "has_force", True) and len(samples):
+        force = KeyStats.from_samples(samples)
+    else:  # no F/T data: the force inputs are zeros, identity stats keep them zeros
+        z, o = np.zeros(6, np.float32), np.ones(6, np.float32)
+        force = KeyStats(z, o, -o, o, 0)
     return NormStats({"state": KeyStats.from_samples(np.concatenate(states)),
                       "actions": KeyStats.from_samples(np.concatenate(actions)),
-                      "force": KeyStats.from_samples(np.concatenate(forces))}, mode=mode, min_std=min_std,
-                     fingerprint=dataset.fingerprint())
+                      "force": force}, mode=mode, min_std=min_std, fingerprint=dataset.fingerprint())
 
 
-def default_path(data_dir: str | os.PathLike) -> pathlib.Path:
-    return pathlib.Path(data_dir) / "meta" / STATS_FILENAME
+def default_path(dataset: "LeRobotDataset") -> pathlib.Path:
+    """Where ``load_or_compute`` keeps the stats of ``dataset``: its cache folder (``dataset.derived_dir``)."""
+    return dataset.derived_dir / STATS_FILENAME
 
 
 def save(stats: NormStats, path: str | os.PathLike) -> pathlib.Path:
@@ -197,12 +205,12 @@ def load(path: str | os.PathLike) -> NormStats:
 
 
 def load_or_compute(dataset: "LeRobotDataset", path: str | os.PathLike | None = None, **kw) -> NormStats:
-    """Load stats from ``path`` (default ``<data>/meta/favla_norm_stats.json``) or compute and save them there.
+    """Load stats from ``path`` (default :func:`default_path`, outside the dataset) or compute and save them there.
 
     Stored stats whose ``fingerprint`` differs from the dataset's (episodes added or rewritten since) are recomputed;
     a file without a fingerprint (hand-made, or from another dataset on purpose) is used as is.
     """
-    path = pathlib.Path(path) if path is not None else default_path(dataset.root)
+    path = pathlib.Path(path) if path is not None else default_path(dataset)
     if path.is_file():
         stats = load(path)
         if stats.fingerprint is None or stats.fingerprint == dataset.fingerprint():
@@ -211,5 +219,5 @@ def load_or_compute(dataset: "LeRobotDataset", path: str | os.PathLike | None = 
     try:
         save(stats, path)
     except OSError:
-        pass  # read-only dataset: the stats still work, they just are not cached
+        pass  # read-only cache: the stats still work, they just are not kept
     return stats

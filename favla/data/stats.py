@@ -7,10 +7,11 @@
     python -m favla.data.stats --data-dir DIR --digest     # only the content digest: are two collections equal?
 
 The dataset is validated first: metadata and schema, then every value read and every image decoded
-(``--no-verify``: metadata and schema only; training itself checks only those when it opens a dataset). Stats go to
-``<data_dir>/meta/favla_norm_stats.json`` unless ``--out`` is given; labels to
-``<data_dir>/meta/favla_labels_<hash>.parquet`` (``favla.data.labels``) with the config's label settings
-(``label_window/label_weights/label_alpha/label_sigma``; window defaults to the model's action horizon).
+(``--no-verify``: metadata and schema only; training itself checks only those when it opens a dataset). Nothing is
+written into the dataset: stats go to the dataset's cache folder (``LeRobotDataset.derived_dir``:
+``$FAVLA_CACHE_DIR/datasets/<fingerprint>/norm_stats.json``, where training looks for them) unless ``--out`` is
+given; labels to ``labels_<hash>.parquet`` in the same folder (``favla.data.labels``) with the config's label
+settings (``label_window/label_weights/label_alpha/label_sigma``; window defaults to the model's action horizon).
 Prints a JSON summary (paths, frames, per-key mean/std, label sigma, label quantiles, and ``suggested_sigma``: the
 sigma that maps this dataset's 90th percentile of sqrt(EMA variance) to tanh(1) = 0.76; set it as the config's
 ``label_sigma`` when the default saturates or flattens the labels: board wiping's forces vary ~2x more than gear's,
@@ -29,7 +30,7 @@ import numpy as np
 
 from favla.data import labels as labels_lib
 from favla.data import normalize
-from favla.data.lerobot import DatasetError, DatasetKeys, DatasetNotFoundError, LeRobotDataset
+from favla.data.lerobot import DatasetError, DatasetKeys, DatasetNotFoundError, KeysError, LeRobotDataset
 
 
 def label_config_from_train_config(cfg: Any) -> labels_lib.LabelConfig:
@@ -57,7 +58,7 @@ def run(data_dir: pathlib.Path, out: pathlib.Path | None, mode: str, label_cfg: 
     if verify:  # every byte read and every image decoded: a corrupt file fails here, not hours into training
         ds.verify()
     stats = normalize.compute_norm_stats(ds, mode=mode)
-    path = normalize.save(stats, out if out is not None else normalize.default_path(data_dir))
+    path = normalize.save(stats, out if out is not None else normalize.default_path(ds))
     summary: dict[str, Any] = {
         "data_dir": str(data_dir), "norm_stats": str(path), "episodes": ds.num_episodes, "frames": ds.total_frames,
         "stats": {k: {"mean": np.round(v.mean, 5).tolist(), "std": np.round(v.std, 5).tolist()} for k, v in stats.keys.items()},
@@ -78,8 +79,8 @@ def run(data_dir: pathlib.Path, out: pathlib.Path | None, mode: str, label_cfg: 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m favla.data.stats", description=__doc__.split("\n")[0])
     p.add_argument("--config", help="training config name (configs.get_config): data_dir and label settings")
-    p.add_argument("--data-dir", type=pathlib.Path, help="LeRobot v2.1 dataset directory (overrides the config's)")
-    p.add_argument("--out", type=pathlib.Path, default=None, help="stats JSON path (default <data>/meta/favla_norm_stats.json)")
+    p.add_argument("--data-dir", type=pathlib.Path, help="LeRobot v2.x/v3.0 dataset directory (overrides the config's)")
+    p.add_argument("--out", type=pathlib.Path, default=None, help="stats JSON path (default: the dataset's cache folder, where training reads them)")
     p.add_argument("--mode", choices=normalize.MODES, default="zscore")
     p.add_argument("--no-labels", action="store_true", help="do not compute the force-variance labels")
     p.add_argument("--no-verify", action="store_true",
@@ -91,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.config is None and args.data_dir is None:
         p.error("give --config NAME or --data-dir DIR")
-    data_dir, label_cfg, hint = args.data_dir, labels_lib.LabelConfig(), ""
+    data_dir, label_cfg, hint, cfg = args.data_dir, labels_lib.LabelConfig(), "", None
     if args.config is not None:
         import configs
 
@@ -105,9 +106,9 @@ def main(argv: list[str] | None = None) -> int:
         if data_dir is None:
             data_dir, hint = cfg.resolved_data_dir, f"\ncreate it with: {cfg.collect_command()}"
     try:
-        keys = DatasetKeys.from_dict(json.loads(args.keys)) if args.keys else DatasetKeys()
-    except (json.JSONDecodeError, TypeError) as e:
-        p.error(f"--keys: {e}")
+        keys = DatasetKeys.parse(args.keys) if args.keys else getattr(cfg, "keys", DatasetKeys()) if args.config else DatasetKeys()
+    except KeysError as e:
+        p.error(str(e))
     try:
         if args.digest:
             ds = LeRobotDataset(data_dir, keys=keys)

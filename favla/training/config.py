@@ -18,7 +18,11 @@ import ast
 import dataclasses
 import json
 import pathlib
-from typing import Any, Literal, get_args
+from typing import Annotated, Any, Literal, get_args
+
+import tyro
+
+from favla.data.keys import DatasetKeys, KeysError
 
 Task = Literal["usb", "gear", "box", "wipe"]
 Variant = Literal["favla", "favla_adapter_only", "pi0", "pi0_force", "ta_vla", "forcevla"]
@@ -40,6 +44,13 @@ def default_episodes(task: str) -> int:
 
 class ConfigError(ValueError):
     """A training configuration value is invalid; the message names the field."""
+
+
+# ``--keys '{"images": {"head": "observation.images.cam_high"}, "force": null}'``: the column mapping as JSON on the
+# command line (fields not given keep DatasetKeys' defaults); stored in checkpoints as its dict.
+_KEYS_ARG = tyro.constructors.PrimitiveConstructorSpec(
+    nargs=1, metavar="JSON", instance_from_str=lambda args: DatasetKeys.parse(args[0]),
+    is_instance=lambda x: isinstance(x, DatasetKeys), str_from_instance=lambda k: [k.to_json()])
 
 
 @dataclasses.dataclass(frozen=True)
@@ -68,7 +79,12 @@ class TrainConfig:
 
     # --- data -----------------------------------------------------------------------------------------------------
     data_dir: str | None = None
-    """LeRobot v2.1 dataset directory; default ./data/<task>."""
+    """LeRobot dataset directory (v2.0, v2.1 or v3.0; images or videos); default ./data/<task>."""
+    keys: Annotated[DatasetKeys, _KEYS_ARG] = DatasetKeys()
+    """Dataset column mapping as JSON (favla.data.keys.DatasetKeys): cameras, state, action, force (null: no F/T
+    data, pi0 only), force_count, task, timestamp; "column[a:b]" selects a slice, e.g. --keys '{"images": {"head":
+    "observation.images.cam_high", "wrist": "observation.images.cam_left_wrist"}, "state": "observation.state[0:7]",
+    "action": "action[0:7]", "force": null}'. Fields not given keep their defaults (what sim_tasks.collect writes)."""
     episodes: int | None = None
     """Number of episodes the missing-dataset hint tells collect to write (default: the task's preset)."""
     augment: bool = True
@@ -174,6 +190,8 @@ class TrainConfig:
         if self.variant not in VARIANTS:
             raise ConfigError(f"variant: expected one of {VARIANTS}, got {self.variant!r}")
         parse_overrides(self.model_overrides)  # fail early on malformed key=value
+        if not isinstance(self.keys, DatasetKeys):
+            raise ConfigError(f"keys: expected a DatasetKeys, got {self.keys!r}")
 
     # --- derived values -------------------------------------------------------------------------------------------
     @property
@@ -231,6 +249,11 @@ class TrainConfig:
         if unknown:
             raise ConfigError(f"TrainConfig: unknown fields {unknown}")
         fixed = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+        if "keys" in fixed:
+            try:
+                fixed["keys"] = DatasetKeys.from_dict(fixed["keys"])
+            except KeysError as e:
+                raise ConfigError(f"keys: {e}") from None
         return cls(**fixed)
 
 

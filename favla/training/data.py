@@ -89,6 +89,13 @@ def label_kwargs(cfg: TrainConfig, model_cfg: Any) -> dict[str, Any]:
     return out
 
 
+def model_reads_force(model_cfg: Any) -> bool:
+    """Whether a model config has any input or target that comes from F/T data (every variant but pi0)."""
+    return any(bool(getattr(model_cfg, f, False)) for f in (
+        "use_prefix_force", "use_force_adapter", "use_variance_head", "use_ta_force_token", "predict_future_force",
+        "use_forcevla"))
+
+
 def make_label_config(cfg: TrainConfig, model_cfg: Any):
     from favla.data import labels as labels_lib
 
@@ -98,9 +105,11 @@ def make_label_config(cfg: TrainConfig, model_cfg: Any):
 def make_train_data(cfg: TrainConfig, model_cfg: Any, *, put_fn: Callable[[Any], Any] | None = None) -> TrainData:
     """Build the training data for ``cfg`` (see module docstring).
 
-    Normalization statistics are read from (or computed once into) ``<data_dir>/meta`` by ``favla.data.normalize``;
-    labels likewise by ``favla.data.labels`` (keyed by the label settings). ``put_fn`` runs in the loader's
-    background threads (device transfer / sharding).
+    The columns are read through ``cfg.keys``. Normalization statistics are read from (or computed once into) the
+    dataset's cache folder (``LeRobotDataset.derived_dir``, outside the dataset: nothing in ``data_dir`` is ever
+    written) by ``favla.data.normalize``; labels likewise by ``favla.data.labels`` (keyed by the label settings).
+    A variant that reads force refuses a dataset without F/T data. ``put_fn`` runs in the loader's background
+    threads (device transfer / sharding).
     """
     from favla.data import lerobot, loader, normalize
     from favla.data.tokenizer import make_tokenizer
@@ -108,9 +117,14 @@ def make_train_data(cfg: TrainConfig, model_cfg: Any, *, put_fn: Callable[[Any],
     check_dataset(cfg)
     prefetch = 4
     check_batch_memory(cfg, model_cfg, in_flight=prefetch + 2)  # the prefetched batches, the step's, the next one
-    dataset = lerobot.LeRobotDataset(cfg.resolved_data_dir)
-    # every value and image once per version of the files (cached in meta/): a corrupt PNG in the middle of an
-    # episode fails here, before any step, instead of training silently around it
+    dataset = lerobot.LeRobotDataset(cfg.resolved_data_dir, keys=cfg.keys)
+    if not dataset.has_force and model_reads_force(model_cfg):
+        raise lerobot.DatasetError(
+            f"{dataset.info_path}: no force column (keys.force is null) but variant {cfg.variant!r} reads F/T data; "
+            f"map the dataset's [K, 6] or [6] F/T column with --keys '{{\"force\": \"COLUMN\"}}', or train the "
+            f"pi0 baseline (--config {cfg.task}_pi0), which needs none")
+    # every value and image once per version of the files (recorded in the project cache): a corrupt PNG in the
+    # middle of an episode fails here, before any step, instead of training silently around it
     dataset.verify_once(log=print)
     # sim_tasks.collect records the task; synthetic data says "synthetic" and foreign data may say nothing
     collected_for = dataset.extras.get("task")
