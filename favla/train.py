@@ -96,11 +96,12 @@ def main(argv: list[str] | None = None) -> int:
     from favla.data.lerobot import DatasetError
     from favla.training import data as tdata
     from favla.training.checkpoint import CheckpointError
+    from favla.training.pi0_import import Pi0ImportError
     from favla.training.trainer import train
 
     try:
         result = train(cfg)
-    except (ConfigError, tdata.MissingDatasetError, DatasetError, CheckpointError) as e:
+    except (ConfigError, tdata.MissingDatasetError, DatasetError, CheckpointError, Pi0ImportError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     last = result.history[-1] if result.history else {}

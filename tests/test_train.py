@@ -528,6 +528,25 @@ def test_trainer_init_from_pi0_checkpoint(pi0_ckpt, tmp_path, tiny_data):
         assert np.array_equal(np.asarray(a), np.asarray(b))
 
 
+def test_init_from_is_checked_before_the_data_and_the_model(pi0_ckpt, tmp_path, tiny_data, monkeypatch):
+    path, _, _ = pi0_ckpt
+    built = []
+    monkeypatch.setattr(tdata, "make_train_data", lambda *a, **k: built.append("data"))
+    monkeypatch.setattr(Trainer, "_init_params", lambda *a, **k: built.append("params"))
+    with pytest.raises(pi0_import.Pi0ImportError, match=r"init_from: .*/nope does not exist"):
+        Trainer(std_cfg(tmp_path, tiny_data, variant="pi0", init_from=str(tmp_path / "nope")))
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(pi0_import.Pi0ImportError, match=r"empty is not an orbax params checkpoint in openpi's layout"):
+        pi0_import.check_pi0_checkpoint(tmp_path / "empty", {})
+    assert built == []  # neither the data nor any parameter was touched
+    monkeypatch.undo()
+    small = jax.eval_shape(lambda: fmodel.init_params(mcfg.get_model_config("pi0_small"), jax.random.PRNGKey(0)))
+    with pytest.raises(pi0_import.Pi0ImportError, match=r"does not fit the model .*shape mismatches"):
+        pi0_import.check_pi0_checkpoint(path, small)  # metadata only: no array is read, nothing is allocated
+    tiny = jax.eval_shape(lambda: fmodel.init_params(mcfg.get_model_config("pi0_tiny"), jax.random.PRNGKey(0)))
+    assert len(pi0_import.check_pi0_checkpoint(path, tiny)) == len(OPENPI_PI0_NAMES)
+
+
 # --------------------------------------------------------------------------------------------------- CLI smoke
 @pytest.fixture(scope="module")
 def collected(tmp_path_factory) -> pathlib.Path:

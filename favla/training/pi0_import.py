@@ -114,6 +114,72 @@ def load_openpi_flat(path: str | pathlib.Path) -> dict[str, np.ndarray]:
     return flat
 
 
+def openpi_shapes(path: str | pathlib.Path) -> dict[str, tuple[int, ...]]:
+    """``{openpi_name: shape}`` of an openpi params checkpoint, from its orbax metadata alone (no array is read)."""
+    d = params_dir(path)
+    try:
+        meta = ocp.PyTreeCheckpointer().metadata(d)
+        tree = getattr(meta, "item_metadata", None)
+        tree = meta.tree if tree is None and hasattr(meta, "tree") else (tree or meta)
+    except Exception as e:  # orbax raises several types; all mean "not a readable params checkpoint"
+        raise Pi0ImportError(f"init_from: {d} is not an orbax params checkpoint in openpi's layout "
+                             f"(<ckpt>/params holding {{'params': ...}}): {e}") from None
+    not_params = Pi0ImportError(f"init_from: {d} is not an orbax params checkpoint in openpi's layout "
+                                "(<ckpt>/params holding {'params': ...}): no arrays in its metadata")
+    if isinstance(tree, dict) and set(tree) == {"params"}:
+        tree = tree["params"]
+    out = {}
+    for k, v in flatten(tree).items():
+        if k.endswith("/value"):
+            k = k[: -len("/value")]
+        shape = getattr(v, "shape", None)
+        if shape is None or not k:
+            raise not_params
+        out[k] = tuple(int(n) for n in shape)
+    if not out:
+        raise not_params
+    if all(k.startswith("params/") for k in out):  # the {"params": ...} level of a metadata mapping
+        out = {k[len("params/"):]: v for k, v in out.items()}
+    return out
+
+
+def check_pi0_checkpoint(path: str | pathlib.Path, abstract_params: PyTree) -> dict[str, tuple[int, ...]]:
+    """Check before any model is built that the checkpoint at ``path`` fits ``abstract_params`` (the model's
+    ``jax.eval_shape`` tree): the path exists, it is an openpi params checkpoint, and every name and shape the
+    import needs is there (what :func:`import_pi0` would refuse, found from the metadata in seconds rather than
+    after initialising the model). Returns the checkpoint's shapes; raises ``Pi0ImportError``."""
+    shapes = openpi_shapes(path)
+    ours = flatten(abstract_params)
+    unknown = sorted(p for p in ours if openpi_name(p) == UNKNOWN)
+    missing, mismatched, used = [], [], set()
+    for p, leaf in ours.items():
+        name = openpi_name(p)
+        if name is None or name == UNKNOWN:
+            continue
+        if name not in shapes:
+            missing.append(f"{p} (expects {name})")
+            continue
+        used.add(name)
+        if shapes[name] != tuple(leaf.shape) and not _widened(name, tuple(leaf.shape), shapes[name]):
+            mismatched.append(f"{name}: checkpoint {shapes[name]} vs model {p} {tuple(leaf.shape)}")
+    unused = sorted(set(shapes) - used)
+    problems = []
+    where = f"checkpoint {params_dir(path)}"
+    if unknown:
+        problems.append(f"model parameters neither in the pi0 rename table nor expected new ({len(unknown)}): "
+                        + ", ".join(unknown))
+    if missing:
+        problems.append(f"model parameters not found in the {where} ({len(missing)}): " + ", ".join(sorted(missing)))
+    if unused:
+        problems.append(f"{where} keys the model does not use ({len(unused)}): " + ", ".join(unused))
+    if mismatched:
+        problems.append(f"shape mismatches ({len(mismatched)}): " + ", ".join(sorted(mismatched)))
+    if problems:
+        raise Pi0ImportError("init_from: the checkpoint does not fit the model (use the model size and overrides it "
+                             "was trained with, e.g. --model-size full): " + "; ".join(problems))
+    return shapes
+
+
 def save_openpi_flat(path: str | pathlib.Path, flat: dict[str, np.ndarray]) -> pathlib.Path:
     """Write ``{openpi_name: array}`` as an openpi-style params checkpoint at ``path/params`` (tree
     ``{"params": nested}``). Used by tests to build a small checkpoint in openpi's layout."""

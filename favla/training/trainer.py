@@ -160,6 +160,13 @@ class Trainer:
         if cfg.batch_size % n_dev:
             raise ConfigError(f"batch_size: must be divisible by the number of devices ({n_dev}), got {cfg.batch_size}")
         self.model_cfg, self.impl_cfg, self.model_kwargs = build_configs(cfg)
+        # The pi0 checkpoint only matters at step 0: a resumed run may no longer have it.
+        check_init = cfg.init_from is not None and not (
+            cfg.resume and ckpt.checkpoint_steps(cfg.resolved_checkpoint_dir))
+        if check_init:
+            from favla.training import pi0_import
+
+            pi0_import.params_dir(cfg.init_from)  # a missing path fails now, before the data and the model
         # Data first: a missing dataset should fail before any compile.
         self.data = data if data is not None else tdata.make_train_data(
             cfg, self.model_cfg, put_fn=lambda b: shard.shard_batch(b, self.mesh)
@@ -173,6 +180,8 @@ class Trainer:
         self.train_rng = jax.random.fold_in(root, 1)
 
         abstract_params = jax.eval_shape(self._init_params, self.params_rng)
+        if check_init:  # names and shapes from the checkpoint's metadata, before any parameter is allocated
+            pi0_import.check_pi0_checkpoint(cfg.init_from, abstract_params)
         self.trainable = tstate.mask_to_tuple(abstract_params, fmodel.trainable_mask(abstract_params, self.model_cfg))
         use_ema = cfg.ema_decay is not None
         self.abstract_state = jax.eval_shape(
