@@ -1,12 +1,12 @@
-"""FAVLA data pipeline: LeRobot v2.1 reader, force-variance labels, normalization, tokenizer, transforms, loader.
+"""FAVLA data pipeline: LeRobot reader (v2.x, v3.0, image or video features), force-variance labels, normalization, tokenizer, transforms, loader.
 
 Modules:
 
 - ``lerobot``: ``LeRobotDataset(root, keys=DatasetKeys())`` validates the dataset up front (``DatasetError`` names
   the file and the field) and serves low-dim arrays and PNG-decoded frames from byte-budgeted caches.
 - ``labels``: force-variance labels ``nutilde_t = tanh(sqrt(EMA_alpha(sum_j w_j Var(f_{t:t+W-1}^(j)))) / sigma)``
-  over the 200 Hz samples of the next W frames; stored in ``<data>/meta/favla_labels_<hash>.parquet``.
-- ``normalize``: ``NormStats`` (z-score or quantile) for state/actions/force; ``<data>/meta/favla_norm_stats.json``.
+  over the 200 Hz samples of the next W frames; stored in the dataset's cache folder (``derived_dir``).
+- ``normalize``: ``NormStats`` (z-score or quantile) for state/actions/force; kept in the dataset's cache folder.
 - ``tokenizer``: ``make_tokenizer(path=None)``: SentencePiece (Gemma) or the offline byte tokenizer (vocab 259).
 - ``transforms``: ``ObservationBuilder`` — the one raw -> ``Observation`` transform, random-access (training) and
   streaming (policy) forms with identical output.
@@ -19,7 +19,7 @@ Typical use (training)::
 
     from favla.data import lerobot, normalize, loader
     ds = lerobot.LeRobotDataset("data/gear")                      # validates the schema up front
-    stats = normalize.load_or_compute(ds)                          # <data>/meta/favla_norm_stats.json
+    stats = normalize.load_or_compute(ds)                          # ds.derived_dir / norm_stats.json
     dl = loader.DataLoader(ds, model_cfg, stats, batch_size=8, seed=0)
     for step, batch in dl.iterate(start_step=0):                   # favla.types.Batch (numpy), prefetched
         ...
