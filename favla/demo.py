@@ -7,12 +7,18 @@
    seeded trials (``favla.evaluate``); print the table and write ``runs/demo/eval.{json,md}``, the success /
    peak-force plots and the frequency-trace figure ``runs/demo/frequency_trace.png``.
 
+4. evaluate the committed pretrained tiny FAVLA (``experiments/checkpoints/gear_favla_tiny``: the CPU-scale recipe,
+   50 demonstrations, 8000 steps; its ``reference.json`` records the recipe and the data digest) the same way, after
+   checking that it still gives its recorded actions under the current model code: the smoke model of steps 1-3
+   shows the pipeline runs, this one what a trained policy does (``--pretrained-trials``, 0 skips it).
+
 Budget on 2 CPU cores: about 80 s from an empty compile cache, 50 s when re-run (README; the compiles are
 cached under ``.cache/jax`` for the next run). Progress is printed throughout. Re-running reuses the dataset and the
 checkpoint when they exist (``--fresh`` starts over). A tiny model trained for minutes is a smoke test of the
 pipeline, not a good policy: expect low success rates.
 
     python -m favla.demo [--out runs/demo] [--episodes 8] [--train-steps 300] [--trials 8] [--fresh]
+    python -m favla.demo --export-pretrained CKPT --data DIR --recipe "..."   # refresh the committed checkpoint
 """
 
 from __future__ import annotations
@@ -109,6 +115,82 @@ def build_tiny_checkpoint(root: str | os.PathLike, *, episodes: int = 2, steps: 
     return {"data": data, "checkpoint": ckpt, "task": tc.task}
 
 
+PRETRAINED = pathlib.Path(__file__).resolve().parent.parent / "experiments" / "checkpoints" / "gear_favla_tiny"
+REFERENCE_FILE = "reference.json"
+REFERENCE_ATOL = 2e-3  # normalized action units; bf16 compute moves single actions by ~1e-3 across CPUs
+
+
+def reference_actions(ckpt: str | os.PathLike):
+    """The checkpoint's actions (normalized, f32[2, H, a]) for a fixed observation and noise
+    (``favla.models.testing.make_obs`` seed 0, noise from key 0): a fingerprint of the weights under the current
+    model code."""
+    import jax
+    import numpy as np
+
+    from favla.models import model as fmodel
+    from favla.models.testing import make_obs
+    from favla.training.checkpoint import load_for_inference
+
+    params, cfg, _, _ = load_for_inference(ckpt)
+    obs = make_obs(cfg, 2, seed=0)
+    noise = jax.random.normal(jax.random.key(0), (2, cfg.action_horizon, cfg.action_dim))
+    return np.asarray(fmodel.denoise(params, cfg, fmodel.prefill(params, cfg, obs), obs, noise), np.float32)
+
+
+def check_pretrained(ckpt: str | os.PathLike = PRETRAINED) -> dict:
+    """Raise ``SystemExit`` (one line) unless ``ckpt``'s reference actions match its ``reference.json``; returns the
+    record (recipe, data digest, training machine)."""
+    import json
+
+    import numpy as np
+
+    ckpt = pathlib.Path(ckpt)
+    ref_path = ckpt / REFERENCE_FILE
+    if not ref_path.is_file():
+        raise SystemExit(f"{ref_path}: missing; the pretrained checkpoint is incomplete (restore it from git)")
+    ref = json.loads(ref_path.read_text())
+    got, want = reference_actions(ckpt), np.asarray(ref["reference_actions"], np.float32)
+    err = float(np.max(np.abs(got - want))) if got.shape == want.shape else float("inf")
+    if not err <= REFERENCE_ATOL:
+        raise SystemExit(f"{ckpt}: its actions for the reference observation differ from the recorded ones by {err:.3g} "
+                         f"(> {REFERENCE_ATOL}): the model code changed since it was trained; retrain it with the "
+                         f"recipe in {ref_path} and refresh it with `python -m favla.demo --export-pretrained`")
+    return ref
+
+
+def export_pretrained(ckpt: str | os.PathLike, *, data: str | os.PathLike, recipe: str,
+                      out: str | os.PathLike = PRETRAINED) -> pathlib.Path:
+    """Copy ``ckpt`` without optimizer state to ``out`` and record its recipe, the data's content digest and its
+    reference actions in ``out/reference.json``."""
+    import json
+    import platform
+
+    from favla.data.lerobot import LeRobotDataset
+    from favla.io import write_text_atomic
+    from favla.training.checkpoint import export_for_inference
+
+    out = export_for_inference(ckpt, out)
+    ref = {"recipe": recipe, "data": str(data), "data_content_digest": LeRobotDataset(data).content_digest(),
+           "exported_on": platform.platform(), "reference_actions": reference_actions(out).tolist()}
+    write_text_atomic(out / REFERENCE_FILE, json.dumps(ref))
+    return out
+
+
+def evaluate_pretrained(out: pathlib.Path, *, trials: int, n_max: int, seed: int) -> dict:
+    """Step 4: the committed checkpoint, checked against its reference, static n = 1 against adaptive."""
+    from favla.evaluate import make_settings, run_evaluation
+    from favla.policy.config import default_cycle_length
+    from favla.policy.loading import peek_model_config
+
+    ref = check_pretrained(PRETRAINED)
+    _log(f"[pretrained] {PRETRAINED.name}: reference actions match; trained by: {ref['recipe']}")
+    cycle = default_cycle_length(peek_model_config(PRETRAINED).action_horizon)
+    settings = make_settings([1], [min(n_max, cycle)], cycle_length=cycle, seed=seed)
+    return run_evaluation(checkpoint=PRETRAINED, settings=settings, trials=trials, num_worlds=trials,
+                          seed=1000 + seed, trace=True, out_json=out / "pretrained_eval.json",
+                          title="demo: the committed tiny FAVLA on gear (trained 8000 steps on 50 demonstrations)")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m favla.demo", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
@@ -123,7 +205,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--max-steps", type=int, default=None, help="cap on control steps per evaluation episode")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--fresh", action="store_true", help="delete OUT first (re-collect, re-train)")
+    p.add_argument("--pretrained-trials", type=int, default=20,
+                   help="trials of the committed pretrained checkpoint per setting (0: skip step 4)")
+    p.add_argument("--export-pretrained", metavar="CKPT", default=None,
+                   help="instead of the demo: copy CKPT to experiments/checkpoints/gear_favla_tiny (with --data, "
+                        "--recipe)")
+    p.add_argument("--data", default=None, help="with --export-pretrained: the dataset CKPT was trained on")
+    p.add_argument("--recipe", default=None, help="with --export-pretrained: the command that trained CKPT")
     args = p.parse_args(argv)
+    if args.export_pretrained:
+        if not (args.data and args.recipe):
+            p.error("--export-pretrained needs --data DIR and --recipe 'COMMAND'")
+        _log(f"exported to {export_pretrained(args.export_pretrained, data=args.data, recipe=args.recipe)}")
+        return 0
 
     from favla.cache import enable_compilation_cache
 
@@ -169,11 +263,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     trace_png = out / "eval_trace.png"
     if trace_png.exists():
         shutil.copyfile(trace_png, out / "frequency_trace.png")
+    pre = None
+    if args.pretrained_trials > 0:
+        t0 = time.time()
+        _log("== 4/4 the committed pretrained tiny FAVLA: adaptive vs static n=1 ==")
+        pre = evaluate_pretrained(out, trials=args.pretrained_trials, n_max=args.n_max, seed=args.seed)
+        timings["pretrained_eval_s"] = time.time() - t0
     total = time.time() - t_all
     _log("")
     _log(res["markdown"])
+    if pre is not None:
+        _log(pre["markdown"])
+        _log(f"wrote {out / 'pretrained_eval.json'} and its plots ({out / 'pretrained_eval_trace.png'})")
     _log(f"timings: collect {timings['collect_s']:.0f}s, train {timings['train_s']:.0f}s, "
-         f"evaluate {timings['eval_s']:.0f}s, total {total:.0f}s")
+         f"evaluate {timings['eval_s']:.0f}s, pretrained {timings.get('pretrained_eval_s', 0):.0f}s, "
+         f"total {total:.0f}s")
     _log(f"wrote {out / 'eval.json'}, {out / 'eval.md'}, {out / 'eval_success.png'}, {out / 'eval_peak_force.png'}, "
          f"{out / 'frequency_trace.png'}")
     from favla.policy.report import write_json

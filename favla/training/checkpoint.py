@@ -338,6 +338,31 @@ def load_for_inference(ckpt_dir: str | pathlib.Path, step: int | None = None
     return params, model_cfg, norm_stats, train_cfg
 
 
+def export_for_inference(ckpt_dir: str | pathlib.Path, out_dir: str | pathlib.Path, step: int | None = None
+                         ) -> pathlib.Path:
+    """Copy one step of ``ckpt_dir`` without its optimizer state (``train_state``) into ``out_dir``: a smaller
+    checkpoint that ``load_for_inference`` (and every policy loader) reads but training cannot resume. The copy gets
+    fresh checksums. Refuses an existing ``out_dir``."""
+    import shutil
+
+    out = pathlib.Path(out_dir)
+    if out.exists():
+        raise CheckpointError(f"{out}: already exists; remove it or pick another output dir")
+    mngr = _open_read_only(ckpt_dir)
+    step = _pick_step(mngr, ckpt_dir, step)
+    src = pathlib.Path(mngr.directory)
+    verify_step(src / str(step), items=("params", "config", "norm_stats"))
+    tmp = out.with_name(out.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(src / str(step), tmp / str(step), ignore=shutil.ignore_patterns("train_state", CHECKSUM_FILE))
+    for f in src.iterdir():
+        if f.is_file():
+            shutil.copy2(f, tmp / f.name)
+    write_checksums(tmp / str(step))
+    tmp.rename(out)
+    return out
+
+
 def checkpoint_steps(ckpt_dir: str | pathlib.Path) -> list[int]:
     """Complete checkpoint steps in ``ckpt_dir`` (sorted); [] when there are none."""
     path = pathlib.Path(ckpt_dir)
