@@ -160,6 +160,7 @@ def test_openpi_client_loop_works_unchanged(served):
     assert policy.infer(server.blank_openpi_obs())["actions"].shape == (server.metadata["action_horizon"], 7)
     with pytest.raises(RuntimeError, match=r"obs\['state'\]: expected shape \(7,\), got \(6,\)"):
         policy.infer({**server.blank_openpi_obs(), "state": np.zeros(6, np.float32)})
+    policy._ws.close()  # openpi-client has no close(); a session left open would count in later tests' server.active
 
 
 def test_bad_input_names_the_field_and_the_server_stays_up(served):
