@@ -208,7 +208,15 @@ def _pooled(records: list[dict]) -> dict:
     per_run = [r["success_rate"] for r in records]
     peak = [p for r in records for p in r["per_trial"]["peak_force"]]
     calls = [c for r in records for c in r["per_trial"]["ae_calls_per_cycle"]]
+    names = records[0].get("failure_code_names") or []
+    reasons: dict[str, int] = {}
+    for r in records:
+        for code in r["per_trial"]["failure_reason"]:
+            name = names[code] if code < len(names) else str(code)
+            if name != "none":
+                reasons[name] = reasons.get(name, 0) + 1
     return {"success_rate": k / n, "ci_low": lo, "ci_high": hi, "trials": n, "runs": len(records),
+            "failure_reasons": dict(sorted(reasons.items(), key=lambda kv: -kv[1])),
             "per_run": per_run, "peak_force_n": sum(peak) / len(peak),
             "safety_stop_rate": sum(r["safety_stop_rate"] * r["trials"] for r in records) / n,
             "ae_calls_per_cycle": sum(calls) / len(calls)}
@@ -267,6 +275,49 @@ def summarize(root: pathlib.Path, split: str) -> dict:
     return out
 
 
+def cumulative(root: pathlib.Path, split: str, task: str, method: str, path: list[tuple[str, str]]) -> list[dict]:
+    """The ablation that adds one switch at a time: rows ``path`` = [(recipe, ensemble mode), ...], each setting
+    pooled over the training seeds all rows share, and paired (exact McNemar, same trials and seeds) against the
+    previous row and against the first."""
+    grid = load_grid(root, split)
+    cells = [grid.get((task, method, recipe, mode)) for recipe, mode in path]
+    missing = [f"{r}:{m}" for (r, m), c in zip(path, cells) if c is None]
+    if missing:
+        raise SystemExit(f"--path: no {split} evaluations of {task}/{method} for {missing}")
+    labels = [lab for lab in cells[0] if all(lab in c for c in cells)]
+    seeds = sorted(set.intersection(*(set(c[lab]) for c in cells for lab in labels)))
+    rows = []
+    for i, ((recipe, mode), c) in enumerate(zip(path, cells)):
+        row = {"recipe": recipe, "ensemble": mode, "seeds": seeds, "settings": {}}
+        for lab in labels:
+            recs = [c[lab][s] for s in seeds]
+            cell = _pooled(recs)
+            if i > 0:
+                cell["mcnemar_vs_previous"] = _mcnemar(recs, [cells[i - 1][lab][s] for s in seeds])
+                cell["mcnemar_vs_first"] = _mcnemar(recs, [cells[0][lab][s] for s in seeds])
+            row["settings"][lab] = cell
+        rows.append(row)
+    return rows
+
+
+def cumulative_markdown(rows: list[dict]) -> str:
+    labels = list(rows[0]["settings"])
+    head = "| recipe + ensemble | " + " | ".join(labels) + " |"
+    lines = [f"training seeds {rows[0]['seeds']}; success [95% CI] (vs previous row: only this / only previous, p)",
+             "", head, "|" + "---|" * (len(labels) + 1)]
+    for row in rows:
+        cells = []
+        for lab in labels:
+            c = row["settings"][lab]
+            txt = f"{100 * c['success_rate']:.1f}% [{100 * c['ci_low']:.1f}, {100 * c['ci_high']:.1f}]"
+            mc = c.get("mcnemar_vs_previous")
+            if mc:
+                txt += f" ({mc['only_first']}/{mc['only_second']}, p = {mc['p']:.3f})"
+            cells.append(txt)
+        lines.append(f"| {row['recipe']} + {row['ensemble']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def markdown(summary: dict, split: str) -> str:
     lines = [f"## split: {split}", ""]
     for task, methods in summary.items():
@@ -287,7 +338,8 @@ def markdown(summary: dict, split: str) -> str:
     return "\n".join(lines)
 
 
-def main(argv=None) -> dict:
+def parse_args(argv=None) -> argparse.Namespace:
+    """The command line (see the module docstring), checked: the two splits' episode seeds must not overlap."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--root", default="runs/cause", help="datasets, checkpoints, evaluations and logs go here")
     p.add_argument("--tasks", nargs="+", default=["gear", "wipe"], choices=["usb", "gear", "box", "wipe"])
@@ -314,6 +366,9 @@ def main(argv=None) -> dict:
     p.add_argument("--tune-seeds", nargs="+", type=int, default=None,
                    help="training seeds evaluated on the tune split (default: all of --seeds)")
     p.add_argument("--tune-first", action="store_true", help="run the tune split's evaluations before training")
+    p.add_argument("--path", nargs="+", default=None, metavar="RECIPE:MODE",
+                   help="summarize: also the cumulative ablation along these rows (e.g. base:act base:none "
+                        "delay:none), per task, for the first --methods entry, on the last --splits entry")
     p.add_argument("--jobs", type=int, default=2, help="subprocesses at a time")
     p.add_argument("--deadline", type=float, default=float("inf"), help="seconds after which no job starts")
     p.add_argument("--hard-deadline", type=float, default=float("inf"), help="seconds after which jobs are ended")
@@ -321,6 +376,11 @@ def main(argv=None) -> dict:
     if args.tune_seed < args.seed + args.trials and args.seed < args.tune_seed + args.tune_trials:
         raise SystemExit(f"--tune-seed {args.tune_seed}: the tune split's episode seeds overlap the report split's "
                          f"({args.seed}..{args.seed + args.trials - 1}); pick a seed >= {args.seed + args.trials}")
+    return args
+
+
+def main(argv=None) -> dict:
+    args = parse_args(argv)
     root = pathlib.Path(args.root)
     status = run_jobs(build_jobs(args), root=root, slots=args.jobs, deadline=args.deadline,
                       hard_deadline=args.hard_deadline)
@@ -329,7 +389,22 @@ def main(argv=None) -> dict:
     if "summarize" in args.stages:
         summary = {split: summarize(root, split) for split in args.splits}
         (root / "summary.json").write_text(json.dumps(summary, indent=1))
-        (root / "summary.md").write_text("\n".join(markdown(summary[s], s) for s in args.splits))
+        text = "\n".join(markdown(summary[s], s) for s in args.splits)
+        if args.path:
+            path = [tuple(x.split(":", 1)) for x in args.path]
+            bad = [x for x in args.path if ":" not in x or x.split(":")[0] not in RECIPES
+                   or x.split(":", 1)[1] not in MODES]
+            if bad:
+                raise SystemExit(f"--path: expected RECIPE:MODE with a recipe of {list(RECIPES)} and a mode of "
+                                 f"{list(MODES)}, got {bad}")
+            summary["cumulative"] = {}
+            for task in args.tasks:
+                rows = cumulative(root, args.splits[-1], task, args.methods[0], path)
+                summary["cumulative"][task] = rows
+                text += f"\n## cumulative ablation: {task}, {args.methods[0]}, {args.splits[-1]} split\n\n"
+                text += cumulative_markdown(rows) + "\n"
+            (root / "summary.json").write_text(json.dumps(summary, indent=1))
+        (root / "summary.md").write_text(text)
     failed = [k for k, v in status.items() if v.startswith("failed")]
     print(f"{len(status)} jobs, {len(failed)} failed: {failed}", flush=True)
     return summary

@@ -1,0 +1,103 @@
+"""experiments.cause_ablation: job grid, tune/report splits, pooling and paired tests (no training, no sim)."""
+
+from __future__ import annotations
+
+import json
+import sys
+
+import pytest
+
+from experiments import cause_ablation as ca
+
+
+def _args(tmp_path, *extra):
+    return ca.parse_args(["--root", str(tmp_path), "--tasks", "gear", "--seeds", "0", "1", "--recipes", "base",
+                          "delay", "--modes", "act", "none", "--stages", "train", "eval", *extra])
+
+
+def test_jobs_recipes_splits_and_order(tmp_path):
+    args = _args(tmp_path, "--tune-seeds", "0", "--tune-trials", "50", "--tune-static-n", "4", "--tune-first")
+    jobs = ca.build_jobs(args)
+    names = [j.name for j in jobs]
+    # tune evaluations only of training seed 0, placed before the training jobs; report ones after
+    tune = [n for n in names if n.startswith("eval_tune_")]
+    assert tune == ["eval_tune_gear_favla_base_s0_act", "eval_tune_gear_favla_delay_s0_act",
+                    "eval_tune_gear_favla_base_s0_none", "eval_tune_gear_favla_delay_s0_none"]
+    first_train = min(i for i, n in enumerate(names) if n.startswith("train_"))
+    assert max(names.index(n) for n in tune) < first_train
+    assert all(names.index(n) > first_train for n in names if n.startswith("eval_report_"))
+    by = {j.name: j for j in jobs}
+    delay = by["train_gear_favla_delay_s1"].cmd
+    assert delay[delay.index("--prefix-delay") + 1] == "3" and "--resume" not in delay  # no checkpoint yet
+    assert by["train_gear_favla_base_s0"].cmd.count("--prefix-delay") == 0
+    t = by["eval_tune_gear_favla_base_s0_act"].cmd
+    assert t[t.index("--trials") + 1] == "50" and t[t.index("--seed") + 1] == "1000"
+    assert t[t.index("--static-n") + 1:t.index("--n-max")] == ["4"]
+    r = by["eval_report_gear_favla_delay_s1_none"].cmd
+    assert r[r.index("--seed") + 1] == "0" and r[r.index("--static-n") + 1:r.index("--n-max")] == ["1", "2", "4"]
+    assert by["eval_report_gear_favla_delay_s1_none"].after == ("train_gear_favla_delay_s1",)
+
+
+def test_overlapping_tune_and_report_episode_seeds_are_refused(tmp_path):
+    with pytest.raises(SystemExit, match=r"--tune-seed 50: the tune split's episode seeds overlap"):
+        ca.main(["--root", str(tmp_path), "--tune-seed", "50", "--stages", "summarize"])
+
+
+def test_parse_name_round_trips_every_method_and_recipe():
+    for method in ca.METHODS:
+        for recipe in ca.RECIPES:
+            stem = ca.eval_json(ca.pathlib.Path("r"), "wipe", method, recipe, 2, "cycles", "report").stem
+            assert ca._parse_name(stem) == ("wipe", method, recipe, 2, "cycles")
+    with pytest.raises(ValueError, match="expected <task>_<method>_<recipe>_s<seed>_<mode>"):
+        ca._parse_name("lift_favla_base_s0_act")
+
+
+def _setting(success, reasons=None):
+    n = len(success)
+    reasons = reasons or [0 if s else 3 for s in success]
+    return {"trials": n, "success_rate": sum(success) / n, "safety_stop_rate": reasons.count(1) / n,
+            "failure_code_names": ["none", "safety_stop", "timeout", "released_early"],
+            "per_trial": {"success": success, "peak_force": [10.0] * n, "ae_calls_per_cycle": [1.0] * n,
+                          "failure_reason": reasons}}
+
+
+def _write(root, recipe, mode, seed, settings):
+    f = ca.eval_json(root, "gear", "favla", recipe, seed, mode, "report")
+    f.parent.mkdir(parents=True, exist_ok=True)
+    f.write_text(json.dumps({"task": "gear", "settings": settings}))
+
+
+def test_pooling_and_paired_tests_by_hand(tmp_path):
+    T, F = True, False
+    # seed 0 and 1, four trials each; static n=1 and adaptive under two rows
+    _write(tmp_path, "base", "act", 0, {"static n=1": _setting([T, F, F, F]), "adaptive N_max=4": _setting([F, F, F, F])})
+    _write(tmp_path, "base", "act", 1, {"static n=1": _setting([T, T, F, F]), "adaptive N_max=4": _setting([T, F, F, F])})
+    _write(tmp_path, "base", "none", 0, {"static n=1": _setting([T, F, F, F]), "adaptive N_max=4": _setting([T, T, T, F])})
+    _write(tmp_path, "base", "none", 1, {"static n=1": _setting([T, T, F, F]),
+                                         "adaptive N_max=4 [ens=none]": _setting([T, T, T, T], [0, 0, 0, 0])})
+    summ = ca.summarize(tmp_path, "report")["gear"]["favla"]["base"]
+    a = summ["act"]["settings"]["adaptive N_max=4"]
+    assert a["success_rate"] == 1 / 8 and a["trials"] == 8 and a["per_run"] == [0.0, 0.25]
+    assert a["failure_reasons"] == {"released_early": 7}
+    # act, adaptive vs static n=1 over the 8 paired trials: only adaptive 0, only static 2 -> p = 0.5
+    assert a["mcnemar_vs_static_1"] == {"only_first": 0, "only_second": 2, "p": 0.5}
+    rows = ca.cumulative(tmp_path, "report", "gear", "favla", [("base", "act"), ("base", "none")])
+    n = rows[1]["settings"]["adaptive N_max=4"]  # the [ens=none] label suffix is folded into the setting
+    assert n["success_rate"] == 7 / 8 and rows[1]["seeds"] == [0, 1]
+    # none vs act, adaptive: none-only 6 (3 + 3), act-only 0 -> exact two-sided p = 2 / 2**6
+    assert n["mcnemar_vs_previous"] == {"only_first": 6, "only_second": 0, "p": pytest.approx(2 / 64)}
+    assert "| base + none |" in ca.cumulative_markdown(rows)
+    with pytest.raises(SystemExit, match=r"no report evaluations of gear/favla for \['delay:none'\]"):
+        ca.cumulative(tmp_path, "report", "gear", "favla", [("base", "act"), ("delay", "none")])
+
+
+def test_runner_respects_dependencies_and_deadlines(tmp_path):
+    py = sys.executable
+    ok = ca.Job("collect_a", [py, "-c", "pass"], tmp_path / "markers" / "a")
+    fail = ca.Job("train_b", [py, "-c", "raise SystemExit(3)"], tmp_path / "b" / "DONE", after=("collect_a",))
+    dep = ca.Job("eval_c", [py, "-c", "pass"], tmp_path / "c.json", after=("train_b",))
+    late = ca.Job("train_d", [py, "-c", "import time; time.sleep(30)"], tmp_path / "d" / "DONE")
+    status = ca.run_jobs([ok, fail, dep, late], root=tmp_path, slots=4, deadline=60, hard_deadline=3)
+    assert status["collect_a"].startswith("done") and (tmp_path / "markers" / "a").exists()
+    assert status["train_b"] == "failed (3)" and status["eval_c"] == "not started (dependency failed)"
+    assert status["train_d"] == "failed (deadline)" and not (tmp_path / "d" / "DONE").exists()
