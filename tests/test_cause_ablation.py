@@ -101,3 +101,18 @@ def test_runner_respects_dependencies_and_deadlines(tmp_path):
     assert status["collect_a"].startswith("done") and (tmp_path / "markers" / "a").exists()
     assert status["train_b"] == "failed (3)" and status["eval_c"] == "not started (dependency failed)"
     assert status["train_d"] == "failed (deadline)" and not (tmp_path / "d" / "DONE").exists()
+
+
+def test_ensemble_staleness_by_hand():
+    import math
+
+    from experiments.ensemble_staleness import staleness
+
+    none1 = staleness(1, "none", cycle_length=4, horizon=8)
+    assert none1["chunks_blended"] == 1 and none1["mean_age_steps"] == pytest.approx(1.5)  # ages 0, 1, 2, 3
+    assert staleness(4, "none", cycle_length=4, horizon=8)["mean_age_steps"] == 0  # a fresh chunk every step
+    act4 = staleness(4, "act", cycle_length=4, horizon=8)
+    w = [math.exp(-0.01 * r) for r in range(8)]  # rank 0 = the oldest (age 7), rank 7 = the newest (age 0)
+    assert act4["chunks_blended"] == 8
+    assert act4["newest_weight"] == pytest.approx(w[7] / sum(w), rel=1e-5)
+    assert act4["mean_age_steps"] == pytest.approx(sum(wi * (7 - r) for r, wi in enumerate(w)) / sum(w), rel=1e-5)
