@@ -318,6 +318,27 @@ def cumulative_markdown(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+FREQUENCY_KEYS = {"static n=1": "static_1", "static n=2": "static_2", "static n=4": "static_4"}
+
+
+def frequency_table(summary: dict, task: str, method: str, recipe: str, mode: str) -> dict:
+    """``sim_frequency.json``'s entry of one task: static n = 1, 2, 4 and adaptive (pooled over training seeds), each
+    with its AE calls per cycle, and the paired McNemar p of adaptive against static n = 1."""
+    row = summary[task][method][recipe][mode]
+    out: dict = {}
+    for label, cell in row["settings"].items():
+        key = FREQUENCY_KEYS.get(label, "adaptive" if label.startswith("adaptive") else None)
+        if key is None:
+            continue
+        out[key] = {"success_rate": cell["success_rate"], "ci_low": cell["ci_low"], "ci_high": cell["ci_high"],
+                    "trials": cell["trials"], "seeds": row["seeds"], "ae_calls_per_cycle": cell["ae_calls_per_cycle"],
+                    "peak_force_n": cell["peak_force_n"], "safety_stop_rate": cell["safety_stop_rate"]}
+        if key == "adaptive" and "mcnemar_vs_static_1" in cell:
+            out["mcnemar_p_adaptive_vs_static_1"] = cell["mcnemar_vs_static_1"]["p"]
+    out["recipe"], out["ensemble"] = recipe, mode
+    return out
+
+
 def markdown(summary: dict, split: str) -> str:
     lines = [f"## split: {split}", ""]
     for task, methods in summary.items():
@@ -369,6 +390,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--path", nargs="+", default=None, metavar="RECIPE:MODE",
                    help="summarize: also the cumulative ablation along these rows (e.g. base:act base:none "
                         "delay:none), per task, for the first --methods entry, on the last --splits entry")
+    p.add_argument("--frequency", default=None, metavar="RECIPE:MODE",
+                   help="summarize: also write <root>/sim_frequency.json (the frequency ablation of these defaults, "
+                        "per task, last --splits entry)")
     p.add_argument("--jobs", type=int, default=2, help="subprocesses at a time")
     p.add_argument("--deadline", type=float, default=float("inf"), help="seconds after which no job starts")
     p.add_argument("--hard-deadline", type=float, default=float("inf"), help="seconds after which jobs are ended")
@@ -404,6 +428,11 @@ def main(argv=None) -> dict:
                 text += f"\n## cumulative ablation: {task}, {args.methods[0]}, {args.splits[-1]} split\n\n"
                 text += cumulative_markdown(rows) + "\n"
             (root / "summary.json").write_text(json.dumps(summary, indent=1))
+        if args.frequency:
+            recipe, mode = args.frequency.split(":", 1)
+            freq = {task: frequency_table(summary[args.splits[-1]], task, args.methods[0], recipe, mode)
+                    for task in args.tasks if task in summary[args.splits[-1]]}
+            (root / "sim_frequency.json").write_text(json.dumps(freq, indent=1))
         (root / "summary.md").write_text(text)
     failed = [k for k, v in status.items() if v.startswith("failed")]
     print(f"{len(status)} jobs, {len(failed)} failed: {failed}", flush=True)

@@ -116,3 +116,15 @@ def test_ensemble_staleness_by_hand():
     assert act4["chunks_blended"] == 8
     assert act4["newest_weight"] == pytest.approx(w[7] / sum(w), rel=1e-5)
     assert act4["mean_age_steps"] == pytest.approx(sum(wi * (7 - r) for r, wi in enumerate(w)) / sum(w), rel=1e-5)
+
+
+def test_frequency_table_keys(tmp_path):
+    T, F = True, False
+    for seed in (0, 1):
+        _write(tmp_path, "delay", "none", seed, {"static n=1": _setting([T, F]), "static n=2": _setting([T, T]),
+                                                  "adaptive N_max=4 [ens=none]": _setting([T, T])})
+    summ = ca.summarize(tmp_path, "report")
+    f = ca.frequency_table(summ, "gear", "favla", "delay", "none")
+    assert set(f) == {"static_1", "static_2", "adaptive", "mcnemar_p_adaptive_vs_static_1", "recipe", "ensemble"}
+    assert f["static_1"]["success_rate"] == 0.5 and f["adaptive"]["trials"] == 4 and f["adaptive"]["seeds"] == [0, 1]
+    assert f["mcnemar_p_adaptive_vs_static_1"] == 0.5  # adaptive-only 2, static-only 0
