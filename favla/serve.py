@@ -1,6 +1,7 @@
 """Serve a trained FAVLA checkpoint to a robot over a websocket (msgpack with numpy arrays; never pickle).
 
     python -m favla.serve --checkpoint DIR [--port 8000] [--host 127.0.0.1] [--n-max 4 | --static-n N] [--api-key K]
+                          [--on-unsafe raise|hold]
 
 On connect the server sends one metadata message (model, variant, cameras and image size, state / action / force
 dims, force window lengths, normalization stats, control and sensor rates, cycle length, N_max, action limits). Then
@@ -19,7 +20,10 @@ every client message is one of (``docs/deploy.md`` has the formats and the timin
   sends one ``{"type": "action", ...}`` per control tick; ``{"type": "stop"}`` ends it with ``{"type": "stats"}``.
 
 A message the server cannot use gets a text frame naming the field, the value and what was expected; the session
-stays usable and no action is sent for it. Messages over ``--max-message-mb`` are refused by the websocket layer
+stays usable and no action is sent for it. A step whose action would be unsafe (an input far outside the training
+range, a non-finite chunk or action; ``favla.policy.runtime``'s safety contract) is refused the same way under
+``--on-unsafe raise`` (default); under ``--on-unsafe hold`` the reply carries the hold action and the step's
+``safety_events`` instead (the metadata says which, and what the hold action is). Messages over ``--max-message-mb`` are refused by the websocket layer
 (close code 1009). The server binds to 127.0.0.1 unless ``--host`` says otherwise; with ``--api-key`` a client must
 send ``Authorization: Api-Key <key>``. ``GET /healthz`` answers 200.
 """
@@ -39,7 +43,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from favla.policy.config import RuntimeConfig, default_cycle_length
+from favla.policy.config import ON_UNSAFE, RuntimeConfig, default_cycle_length
 from favla.types import InputError
 from favla_client import wire
 
@@ -126,6 +130,12 @@ def _prompt(msg: dict, key: str = "prompt") -> str | None:
     return p
 
 
+def _events(events: Sequence[Any]) -> list[dict]:
+    """A reply's ``safety_events``: the runtime's ``SafetyEvent``s of this request (one world: no world index).
+    ``kind`` is ``"input"``, ``"chunk"`` or ``"action"``; ``step`` is the control tick (-1 in openpi mode)."""
+    return [{"step": int(e.step), "kind": e.kind, "detail": e.detail} for e in events]
+
+
 # ---------------------------------------------------------------------------------------------------- the server
 class PolicyServer:
     """The policy behind the websocket: one loaded checkpoint, one policy per session (shared compiled functions).
@@ -139,12 +149,16 @@ class PolicyServer:
             executor ticks at ``control_hz``).
         api_key: required ``Authorization: Api-Key <key>`` header (None: none).
         max_message_bytes: larger messages are refused (websocket close code 1009).
+        hold_action: ``(raw_obs, last_safe f32[1, a]) -> f32[1, a]``, what a streaming step executes under
+            ``runtime.on_unsafe="hold"`` (None: the last safe action); ``hold_action_doc`` describes it in the
+            metadata.
     """
 
     def __init__(self, parts: Any, runtime: RuntimeConfig, *, action_limits: tuple | None, instruction: str,
                  control_hz: float = 30.0, sensor_hz: float = 200.0, api_key: str | None = None,
                  max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES, checkpoint: str | None = None,
-                 step: int | None = None):
+                 step: int | None = None, hold_action: Any = None,
+                 hold_action_doc: str = "the last safe action"):
         self.parts = parts
         cfg = parts.model_cfg
         self.runtime = runtime.resolved(int(cfg.action_horizon))
@@ -153,6 +167,7 @@ class PolicyServer:
         self.control_hz, self.sensor_hz = float(control_hz), float(sensor_hz)
         self.api_key = api_key
         self.max_message_bytes = int(max_message_bytes)
+        self.hold_action = hold_action
         self.cameras = tuple(cfg.camera_names)
         self.state_dim = int(cfg.state_dim)
         self.tau, self.tau_latest = int(cfg.force_history_len), int(cfg.force_latest_len)
@@ -171,6 +186,9 @@ class PolicyServer:
             "n_max": int(self.runtime.n_max) if self.runtime.mode == "adaptive" else None,
             "static_n": int(self.runtime.static_n) if self.runtime.mode == "static" else None,
             "ensemble": self.runtime.ensemble, "has_variance_head": bool(cfg.has_variance_head),
+            "on_unsafe": self.runtime.on_unsafe,
+            "hold_action": hold_action_doc if self.runtime.on_unsafe == "hold" else None,
+            "max_input_z": float(self.runtime.max_input_z),
             "normalization": parts.norm_stats.to_json() if hasattr(parts.norm_stats, "to_json") else None,
             "action_limits": None if action_limits is None else [np.asarray(x, np.float32) for x in action_limits],
             "max_message_bytes": self.max_message_bytes, "max_force_rows": MAX_FORCE_ROWS,
@@ -180,7 +198,8 @@ class PolicyServer:
 
     def make_policy(self, prompt: str | None):
         """A fresh one-world policy for a session (no reload, no recompile after :meth:`warmup`)."""
-        return self.parts.make(self.runtime, instruction=prompt or self.instruction, action_limits=self.action_limits)
+        return self.parts.make(self.runtime, instruction=prompt or self.instruction, action_limits=self.action_limits,
+                               hold_action=self.hold_action)
 
     def blank_raw_obs(self) -> dict:
         """A one-world raw observation of zeros (compiles every entry point in :meth:`warmup`)."""
@@ -225,6 +244,8 @@ class PolicyServer:
         """One connection: metadata, then messages until the client goes away (its session ends with it)."""
         import websockets
 
+        from favla.policy.runtime import UnsafeActionError
+
         self.sessions += 1
         self.active += 1
         session = Session(self)
@@ -243,7 +264,7 @@ class PolicyServer:
                 try:
                     data = wire.unpackb(msg)
                     reply = await asyncio.to_thread(session.handle, data, received)
-                except (InputError, wire.WireError) as e:
+                except (InputError, UnsafeActionError, wire.WireError) as e:
                     reply = str(e)
                 except Exception as e:  # noqa: BLE001  (one session's failure must not take the server down)
                     log.exception("session %d: internal error", session.number)
@@ -365,11 +386,13 @@ class Session:
             validate_observation(obs, **self.policy._validate)
         rng = jax.random.fold_in(jax.random.PRNGKey(self.seed), self.requests)
         self.requests += 1
+        seen = len(self.policy.safety_events)
         out = self.policy.predict_chunk(obs, rng)
         if not np.all(np.isfinite(out["actions"])):
             raise InputError("actions: the policy produced non-finite actions for this observation; none were sent")
         total = time.perf_counter() - t0
         return {"actions": out["actions"][0], "nu": float(out["nu"][0]), "n": int(out["n"][0]),
+                "safety_events": _events(self.policy.safety_events[seen:]),
                 "server_timing": {"infer_ms": total * 1e3, "prefill_ms": out["prefill_s"] * 1e3,
                                   "ae_ms": out["ae_s"] * 1e3, "queue_ms": (t0 - received) * 1e3}}
 
@@ -416,12 +439,14 @@ class Session:
         p = self.policy
         raw = self.stream_obs(obs, images_required=p.needs_images)
         t0 = time.perf_counter()
+        seen = len(p.safety_events)
         action = p.step(raw)
         if not np.all(np.isfinite(action)):
             raise InputError(f"action: the policy produced a non-finite action at step {p.t - 1}; none was sent")
         rec = p.records[-1]
         k = (p.t - 1) - rec.start_step
         return {"type": "action", "action": action[0], "t": p.t - 1, "needs_images": p.needs_images,
+                "safety_events": _events(p.safety_events[seen:]),
                 "timing": {"prefill_ms": rec.prefill_wall_s * 1e3 if k == 0 else 0.0,
                            "ae_ms": float(rec.step_wall_s[k]) * 1e3, "obs_ms": float(rec.obs_wall_s[k]) * 1e3,
                            "queue_ms": (t0 - received) * 1e3, "total_ms": (time.perf_counter() - t0) * 1e3,
@@ -467,7 +492,8 @@ class Session:
             return None
         stats = ex.stop()
         self.mode = None
-        return {"type": "stats", **stats, "dropped_actions": self.dropped_actions}
+        return {"type": "stats", **stats, "dropped_actions": self.dropped_actions,
+                "safety_events": len(self.policy.safety_events)}
 
     def close(self) -> None:
         self._stop_realtime()
@@ -526,7 +552,11 @@ def load_server(checkpoint: str, *, step: int | None = None, runtime: RuntimeCon
                 action_limits: str | tuple = "sim", api_key: str | None = None,
                 max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES) -> PolicyServer:
     """A :class:`PolicyServer` for a checkpoint directory (``action_limits``: ``"sim"`` = the simulated robot's
-    limits the demonstrations were recorded with, ``None`` = no clipping, or an explicit ``(low, high)``)."""
+    limits the demonstrations were recorded with, ``None`` = no clipping, or an explicit ``(low, high)``).
+
+    Under ``runtime.on_unsafe="hold"`` a checkpoint of a sim task holds what the evaluator holds
+    (``favla.evaluate.sim_hold_action``: no motion, the gripper width it reads now; its pose actions are deltas);
+    any other checkpoint repeats its last safe action."""
     from favla.policy.loading import load_policy_parts
     from favla.training.checkpoint import read_config
 
@@ -535,14 +565,20 @@ def load_server(checkpoint: str, *, step: int | None = None, runtime: RuntimeCon
         from sim_tasks import robot
 
         action_limits = (robot.ACTION_LOW.copy(), robot.ACTION_HIGH.copy())
+    from sim_tasks.tasks import TASK_NAMES, get_spec
+
     instruction = prompt
     if instruction is None:
-        from sim_tasks.tasks import TASK_NAMES, get_spec
-
         instruction = get_spec(parts.task).instruction if parts.task in TASK_NAMES else "do the task"
     step_read, _ = read_config(checkpoint, step)
+    hold, hold_doc = None, "the last safe action"
+    if parts.task in TASK_NAMES:
+        from favla.evaluate import sim_hold_action
+
+        hold, hold_doc = sim_hold_action, "no motion (zero delta pose), the gripper width the state reads"
     return PolicyServer(parts, runtime, action_limits=action_limits, instruction=instruction, api_key=api_key,
-                        max_message_bytes=max_message_bytes, checkpoint=str(checkpoint), step=int(step_read))
+                        max_message_bytes=max_message_bytes, checkpoint=str(checkpoint), step=int(step_read),
+                        hold_action=hold, hold_action_doc=hold_doc)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -565,6 +601,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="base seed of the per-cycle noise")
     p.add_argument("--prompt", default=None, help="default instruction (default: the checkpoint's sim task's)")
     p.add_argument("--no-clip", action="store_true", help="do not clip actions to the simulated robot's limits")
+    p.add_argument("--on-unsafe", default="raise", choices=list(ON_UNSAFE),
+                   help="a step whose action would be unsafe (an input beyond RuntimeConfig.max_input_z training "
+                        "std, a non-finite chunk or action): raise (default: an error reply, no action) or hold "
+                        "(the hold action, with the step's safety_events in the reply)")
     p.add_argument("--api-key", default=None, help="require 'Authorization: Api-Key KEY' from clients")
     p.add_argument("--max-message-mb", type=float, default=DEFAULT_MAX_MESSAGE_BYTES / 2**20,
                    help="refuse larger messages (default: 16)")
@@ -576,9 +616,9 @@ def runtime_from_args(args: argparse.Namespace, model_cfg: Any) -> RuntimeConfig
     if args.static_n is not None or not model_cfg.has_variance_head:
         n = args.static_n or 1
         return RuntimeConfig(mode="static", static_n=n, n_max=max(1, min(n, cycle)), cycle_length=cycle,
-                             ensemble=args.ensemble, seed=args.seed)
+                             ensemble=args.ensemble, seed=args.seed, on_unsafe=args.on_unsafe)
     return RuntimeConfig(mode="adaptive", n_max=args.n_max or min(4, cycle), cycle_length=cycle,
-                         ensemble=args.ensemble, seed=args.seed)
+                         ensemble=args.ensemble, seed=args.seed, on_unsafe=args.on_unsafe)
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -609,9 +649,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     log.info("warming up (compiles once per process; cached under FAVLA_CACHE_DIR)")
     log.info("warm in %.1f s", server.warmup())
     md = server.metadata
-    log.info("serving %s (%s, %s) on ws://%s:%d: %s, cycle %d ticks at %.0f Hz, cameras %s", md["model"],
-             md["checkpoint"], runtime.label(), args.host, args.port, md["mode"], md["cycle_length"],
-             md["control_hz"], md["cameras"])
+    log.info("serving %s (%s, %s) on ws://%s:%d: %s, cycle %d ticks at %.0f Hz, cameras %s, on unsafe: %s",
+             md["model"], md["checkpoint"], runtime.label(), args.host, args.port, md["mode"], md["cycle_length"],
+             md["control_hz"], md["cameras"], md["on_unsafe"])
 
     async def run() -> None:
         async with serve(server, args.host, args.port):

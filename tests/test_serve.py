@@ -335,3 +335,53 @@ def test_bench_serve_writes_its_table(served, tmp_path):
     assert data["realtime"]["executor"]["ticks"] >= 3 and data["commit"] and data["machine"]["cpus"] >= 1
     md = out.with_suffix(".md").read_text()
     assert "| openpi infer | 2 |" in md and "deadline misses" in md
+
+
+def test_on_unsafe_hold_sends_the_hold_action_and_a_safety_event(served):
+    """``--on-unsafe hold`` (issue 41): a finite 1e38 N force sample, which once made every action NaN, gets the hold
+    action (sim robot: no motion, the gripper width the state reads) and the step's safety event instead of an error,
+    in both the streaming and the openpi modes; under ``raise`` (the fixture's server) the same step is refused in
+    one line naming the field and the flag. The connect metadata says which."""
+    from favla.serve import ServerThread, build_parser, load_server, runtime_from_args
+
+    server, st = served
+    args = build_parser().parse_args(["--checkpoint", server.metadata["checkpoint"], "--n-max", "2",
+                                      "--on-unsafe", "hold"])
+    runtime = runtime_from_args(args, server.parts.model_cfg)
+    assert runtime.on_unsafe == "hold" and build_parser().parse_args(["--checkpoint", "x"]).on_unsafe == "raise"
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["--checkpoint", "x", "--on-unsafe", "stop"])
+    hold_server = load_server(server.metadata["checkpoint"], runtime=runtime, max_message_bytes=2**20)
+    env = _env(server)
+    _, obs = env.reset(1)
+    env.close()
+    good = sim_obs_to_wire(obs)
+    spiked = good["force"].copy()
+    spiked[-1, 0] = 1e38  # finite, so the wire check passes; 1e37+ training std once normalized
+    bad_openpi = {**server.blank_openpi_obs(), "force_latest": np.zeros((10, 6), np.float32) + [[1e38, 0, 0, 0, 0, 0]]}
+    assert server.metadata["on_unsafe"] == "raise" and server.metadata["hold_action"] is None
+    with PolicyClient("127.0.0.1", st.port) as client:
+        client.reset(good, seed=1)
+        client.step(good)
+        with pytest.raises(ServerError, match=r"^step 1: force_latest of world 0 is .* training std .*beyond "
+                                              r"RuntimeConfig.max_input_z=10000.*on_unsafe='hold'"):
+            client.step({"state": good["state"], "force": spiked})
+        with pytest.raises(ServerError, match=r"force_latest of world 0 is .* training std"):
+            client.infer(bad_openpi)
+    with ServerThread(hold_server) as hst, PolicyClient("127.0.0.1", hst.port) as client:
+        md = client.metadata
+        assert md["on_unsafe"] == "hold" and md["hold_action"].startswith("no motion")
+        client.reset(good, seed=1)
+        first = client.step(good)
+        assert first["safety_events"] == [] and np.any(first["action"][:6] != 0)
+        out = client.step({"state": good["state"], "force": spiked})
+        want = np.zeros(7, np.float32)
+        want[6] = good["state"][6]
+        np.testing.assert_array_equal(out["action"], want)
+        ((event,),) = [out["safety_events"]]
+        assert event["step"] == 1 and event["kind"] == "input" and "force_latest" in event["detail"]
+        later = client.step({"state": good["state"], "force": good["force"]})
+        assert later["t"] == 2 and np.all(np.isfinite(later["action"]))
+        chunk = client.infer(bad_openpi)
+        assert np.all(np.isfinite(chunk["actions"])) and [e["kind"] for e in chunk["safety_events"]] == ["input"]
+        assert client.infer(server.blank_openpi_obs())["safety_events"] == []
