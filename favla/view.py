@@ -53,9 +53,7 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--scale", type=positive_int, default=None,
                    help="enlarge frames by this integer factor (default: to at least 128 px)")
     args = p.parse_args(argv)
-    sim_view.check_output(args.out)
-    if not pathlib.Path(args.out).absolute().parent.is_dir():  # before the episode runs, not after
-        p.error(f"--out {args.out}: folder {pathlib.Path(args.out).absolute().parent} does not exist; create it first")
+    sim_view.check_output(args.out)  # extension, folder, encoder: before the checkpoint loads and the episode runs
     os.environ.setdefault("MUJOCO_GL", "egl")
 
     from favla.evaluate import make_settings, policy_factory, resolve_checkpoint, warn_task_mismatch

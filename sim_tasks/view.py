@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
+import pathlib
 import sys
 
 import numpy as np
@@ -26,10 +27,16 @@ FORMATS = (".png", ".gif", ".mp4")
 
 
 def check_output(out: str) -> None:
-    """Fail before any simulation when ``out`` cannot be written: unknown extension, or .mp4 without its encoder."""
+    """Fail before any simulation when ``out`` cannot be written: unknown extension, a folder that does not exist
+    (or is a file), or .mp4 without its encoder. Each refusal is one line naming ``--out`` and the fix."""
     ext = os.path.splitext(out)[1].lower()
     if ext not in FORMATS:
         raise SystemExit(f"--out {out}: the extension must be one of {', '.join(FORMATS)} (a strip or a video)")
+    folder = pathlib.Path(out).absolute().parent
+    if not folder.is_dir():
+        what = "is a file, not a folder" if folder.exists() else "does not exist"
+        raise SystemExit(f"--out {out}: folder {folder} {what}; create it first (mkdir -p {folder}) or write "
+                         "elsewhere")
     if ext == ".mp4":
         try:
             import imageio_ffmpeg  # noqa: F401

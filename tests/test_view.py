@@ -76,3 +76,26 @@ def test_favla_view_replays_the_evaluated_episode_with_its_schedule(tiny_favla_c
     with pytest.raises(SystemExit, match="view: --checkpoint .*nowhere: checkpoint directory does not exist"):
         favla_view.main(["--checkpoint", str(tmp_path / "nowhere"), "--out", str(tmp_path / "x.png")])
 
+
+
+def test_view_refuses_a_missing_out_folder_before_the_episode_runs(tmp_path, monkeypatch, capsys):
+    """Issue 41: ``sim_tasks.view`` (like ``favla.view``) to a folder that does not exist, or to a path under a file,
+    is refused in one line naming ``--out`` and the fix, before any episode or checkpoint load runs."""
+
+    def never(*a, **k):
+        raise AssertionError("the episode ran before --out was checked")
+
+    monkeypatch.setattr(sim_view, "rollout", never)
+    # favla.view's checkpoint does not exist either: a check after its load would name --checkpoint instead
+    a_file = tmp_path / "a_file"
+    a_file.write_text("")
+    missing = tmp_path / "no" / "such"
+    for out, what in ((missing / "ep.png", "does not exist"), (a_file / "ep.gif", "is a file, not a folder")):
+        for main, extra in ((sim_view.main, ["--task", "usb"]),
+                            (favla_view.main, ["--checkpoint", str(tmp_path / "ck")])):
+            with pytest.raises(SystemExit) as e:
+                main([*extra, "--out", str(out)])
+            msg = str(e.value.code)
+            assert msg == (f"--out {out}: folder {out.parent} {what}; create it first (mkdir -p {out.parent}) or "
+                           "write elsewhere"), msg
+    assert not missing.exists() and capsys.readouterr().err == ""
