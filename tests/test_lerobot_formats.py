@@ -36,12 +36,12 @@ def _fixed_list(x: np.ndarray) -> pa.Array:
     return arr
 
 
-def _encode(path: pathlib.Path, frames: np.ndarray, codec: str) -> None:
-    """Encode uint8 ``[T, h, w, 3]`` frames at FPS with PyAV (frame k at k / FPS; a keyframe every 4 frames, so
+def _encode(path: pathlib.Path, frames: np.ndarray, codec: str, fps: int = FPS) -> None:
+    """Encode uint8 ``[T, h, w, 3]`` frames at ``fps`` with PyAV (frame k at k / fps; a keyframe every 4 frames, so
     random access has to seek)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     with av.open(str(path), "w") as c:
-        s = c.add_stream(codec, rate=FPS)
+        s = c.add_stream(codec, rate=fps)
         s.width, s.height, s.pix_fmt = frames.shape[2], frames.shape[1], "yuv420p"
         s.codec_context.gop_size = 4
         if codec == "libx264":
@@ -61,18 +61,19 @@ def _decode_all(path: pathlib.Path) -> list[np.ndarray]:
 
 def write_lerobot(root: pathlib.Path, eps: list[dict], *, version: str = "v2.1", video: str | None = None,
                   cams: dict[str, str] | None = None, extra_dims: int = 0, force: str | None = "window",
-                  files: list[list[int]] | None = None) -> pathlib.Path:
+                  files: list[list[int]] | None = None, fps: int = FPS) -> pathlib.Path:
     """A LeRobot dataset as LeRobot lays it out: ``version`` v2.1 (a file per episode) or v3.0 (the episodes of
     each entry of ``files`` in one data file, each camera's video of all episodes in one mp4); images as PNG structs,
     or mp4 videos encoded with ``video`` (a PyAV codec); ``extra_dims`` more state/action dims (ALOHA's 14);
-    ``force`` "window" ([7, 6] + count), "frame" (one [6] reading, no count) or None (no F/T column)."""
+    ``force`` "window" ([7, 6] + count), "frame" (one [6] reading, no count) or None (no F/T column);
+    ``fps`` the frame rate (info.json, timestamps, videos)."""
     cams = cams or {"head": "observation.images.head", "wrist": "observation.images.wrist"}
     h, w = eps[0]["images"]["head"].shape[1:3]
     feats: dict[str, dict] = {}
     for col in cams.values():
         feats[col] = {"dtype": "video" if video else "image", "shape": [h, w, 3], "names": ["height", "width", "channels"]}
         if video:
-            feats[col]["info"] = {"video.fps": FPS, "video.codec": video, "video.pix_fmt": "yuv420p"}
+            feats[col]["info"] = {"video.fps": fps, "video.codec": video, "video.pix_fmt": "yuv420p"}
     d = 7 + extra_dims
     feats["observation.state"] = {"dtype": "float32", "shape": [d], "names": None}
     feats["action"] = {"dtype": "float32", "shape": [d], "names": None}
@@ -101,7 +102,7 @@ def write_lerobot(root: pathlib.Path, eps: list[dict], *, version: str = "v2.1",
             cols["observation.force_count"] = pa.array(np.asarray(ep["force_count"], np.int64))
         elif force == "frame":
             cols["observation.force"] = _fixed_list(per_frame_latest(ep["force"], np.asarray(ep["force_count"])))
-        cols["timestamp"] = pa.array((np.arange(n) / FPS).astype(np.float32))
+        cols["timestamp"] = pa.array((np.arange(n) / fps).astype(np.float32))
         cols["frame_index"] = pa.array(np.arange(n, dtype=np.int64))
         cols["episode_index"] = pa.array(np.full(n, i, np.int64))
         cols["index"] = pa.array(np.arange(start, start + n, dtype=np.int64))
@@ -112,7 +113,7 @@ def write_lerobot(root: pathlib.Path, eps: list[dict], *, version: str = "v2.1",
     (root / "meta").mkdir(parents=True)
     task = "press the peg onto the plate"
     info = {"codebase_version": version, "robot_type": "aloha", "total_episodes": len(eps),
-            "total_frames": int(starts[-1]), "total_tasks": 1, "chunks_size": 1000, "fps": FPS,
+            "total_frames": int(starts[-1]), "total_tasks": 1, "chunks_size": 1000, "fps": fps,
             "splits": {"train": f"0:{len(eps)}"}, "features": feats}
     if version == "v3.0":
         files = files or [list(range(len(eps)))]
@@ -131,12 +132,12 @@ def write_lerobot(root: pathlib.Path, eps: list[dict], *, version: str = "v2.1",
         if video:
             for cam, col in cams.items():  # one file per camera: episodes back to back, each from its offset
                 _encode(root / f"videos/{col}/chunk-000/file-000.mp4",
-                        np.concatenate([e["images"][cam] for e in eps]), video)
+                        np.concatenate([e["images"][cam] for e in eps]), video, fps)
                 for r in rows:
                     i = r["episode_index"]
                     r.update({f"videos/{col}/chunk_index": 0, f"videos/{col}/file_index": 0,
-                              f"videos/{col}/from_timestamp": starts[i] / FPS,
-                              f"videos/{col}/to_timestamp": starts[i + 1] / FPS})
+                              f"videos/{col}/from_timestamp": starts[i] / fps,
+                              f"videos/{col}/to_timestamp": starts[i + 1] / fps})
         (root / "meta/episodes/chunk-000").mkdir(parents=True)
         rows.sort(key=lambda r: r["episode_index"])
         pq.write_table(pa.Table.from_pylist(rows), root / "meta/episodes/chunk-000/file-000.parquet")
@@ -153,7 +154,7 @@ def write_lerobot(root: pathlib.Path, eps: list[dict], *, version: str = "v2.1",
             pq.write_table(table(i, ep, starts[i]), path)
             if video:
                 for cam, col in cams.items():
-                    _encode(root / f"videos/chunk-000/{col}/episode_{i:06d}.mp4", ep["images"][cam], video)
+                    _encode(root / f"videos/chunk-000/{col}/episode_{i:06d}.mp4", ep["images"][cam], video, fps)
         (root / "meta/episodes.jsonl").write_text("".join(
             json.dumps({"episode_index": i, "tasks": [task], "length": len(e["state"])}) + "\n" for i, e in enumerate(eps)))
         (root / "meta/tasks.jsonl").write_text(json.dumps({"task_index": 0, "task": task}) + "\n")
@@ -291,3 +292,33 @@ def test_per_frame_force_without_count_is_a_one_sample_window(tmp_path):
     with pytest.raises(lerobot.DatasetError, match=r"features has no 'observation\.force_count' \(the force count "
                        r"column\).*--keys '\{\"force_count\": \"COLUMN\"\}', or pass '\{\"force_count\": null\}'"):
         lerobot.LeRobotDataset(window)
+
+
+# ------------------------------------------------------------------------------------------------------ frame rate
+def test_a_foreign_frame_rate_reads_with_one_warning_and_a_bad_one_is_refused(tmp_path, recwarn):
+    """ALOHA records at 50 fps: a LeRobot dataset without the favla fields reads at its own rate, with one warning
+    (per dataset and rate) of what the model assumes; an fps that is not a positive number is refused in one line.
+    (sim_tasks.collect's own datasets must be exactly 30 fps: test_reliability_data.)"""
+    eps = _episodes([6], seed=7)
+    root = write_lerobot(tmp_path / "aloha50", eps, fps=50)
+    with pytest.warns(UserWarning) as got:
+        ds = lerobot.LeRobotDataset(root)
+    (w,) = [str(x.message) for x in got if "fps 50" in str(x.message)]
+    assert w.startswith(f"{root / 'meta' / 'info.json'}: fps 50, read at its own rate") and "\n" not in w
+    assert "H/50 s (not H/30 s)" in w and "10 frames by default) 200 ms (not 333 ms)" in w and "run at 30 Hz" in w
+    assert ds.fps == 50.0 and not ds.sim_collected and ds.num_episodes == 1
+    np.testing.assert_array_equal(ds.lowdim(0).actions, eps[0]["action"])
+    recwarn.clear()
+    lerobot.LeRobotDataset(root)  # the same dataset again (stats, training, verify): no second warning
+    assert not [x for x in recwarn if "read at its own rate" in str(x.message)]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # 30 fps is what the code assumes: nothing to warn about
+        lerobot.LeRobotDataset(write_lerobot(tmp_path / "at30", eps))
+    info_path = root / "meta" / "info.json"
+    info = json.loads(info_path.read_text())
+    for bad in (0, -5, "fast", None, True, float("nan")):
+        info_path.write_text(json.dumps({**info, "fps": bad}))
+        with pytest.raises(lerobot.DatasetError) as e:
+            lerobot.LeRobotDataset(root)
+        assert str(e.value) == (f"{info_path}: fps {bad!r} must be a positive number of frames per second (the rate "
+                                "the episodes were recorded at); correct it in info.json")

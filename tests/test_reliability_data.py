@@ -78,9 +78,11 @@ def test_validator_refuses_duplicate_episode_lines_and_foreign_rates(tmp_path, s
     _edit_info(dup, total_episodes=3)  # counts made to agree: only the duplicate is wrong
     with pytest.raises(DatasetError, match=r"episode_index 1 appears twice \(lines 2 and 3\)"):
         LeRobotDataset(dup)
-    for changes, match in (({"fps": 15}, r"fps 15, but the pipeline runs at 30 frames/s"),
-                           ({"fps": 0}, r"fps 0, but the pipeline runs at 30"),
-                           ({"fps": "x"}, r"fps 'x' is not a number"),
+    # a sim_tasks.collect dataset (the favla fields) must have the rates the code's timing assumes, exactly
+    for changes, match in (({"fps": 15}, r"fps 15, but sim_tasks.collect data runs at 30 frames/s .*recollect it"),
+                           ({"fps": 50}, r"fps 50, but sim_tasks.collect data runs at 30 frames/s"),
+                           ({"fps": 0}, r"fps 0 must be a positive number of frames per second"),
+                           ({"fps": "x"}, r"fps 'x' must be a positive number"),
                            ({"favla_sensor_rate_hz": 100}, r"sensor_rate_hz 100, but .* sized for 200 Hz")):
         d = _copy(synth, tmp_path / f"rate{len(list(tmp_path.iterdir()))}")
         _edit_info(d, **changes)

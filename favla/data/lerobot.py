@@ -24,8 +24,11 @@ Validation happens in the constructor and fails with :class:`DatasetError`, one 
 and, for a column the mapping does not find, the ``--keys`` flag that maps it: ``info.json`` version and features
 (dtype, shape) of every mapped column, the episode table, every data file exists and is a readable parquet file (a
 truncated file is reported as such), the mapped columns are present with the right nesting, each episode's row
-count equals its ``length`` (each ``episode_index`` once, 0..N-1), ``fps`` and the F/T ``sensor_rate_hz`` are the
-rates the pipeline assumes (:data:`FPS`, :data:`SENSOR_RATE_HZ`), every low-dimensional column's per-frame shape,
+count equals its ``length`` (each ``episode_index`` once, 0..N-1), ``fps`` is a positive number (and, for a dataset
+``sim_tasks.collect`` wrote, i.e. one whose ``info.json`` has the ``favla`` fields, ``fps`` and the F/T
+``sensor_rate_hz`` are exactly the rates the code's timing assumes, :data:`FPS` and :data:`SENSOR_RATE_HZ`; any
+other dataset is read at its own rate with a one-time warning of what the model assumes), every low-dimensional
+column's per-frame shape,
 dtype, finiteness and range (actions within the limits ``info.json`` states, every value within
 +-:data:`VALUE_LIMIT`), and every video file exists. ``info.json`` is the commit point of an append: one
 ``episodes.jsonl`` entry past its ``total_episodes`` (a collection killed between the two writes) is left out with a
@@ -71,6 +74,7 @@ SUPPORTED_VERSIONS = ("v2.0", "v2.1", "v3.0")
 FPS = 30  # frame (control) rate the pipeline assumes: the runtime's cycles, label windows, traces' time axis
 SENSOR_RATE_HZ = 200  # F/T sample rate force_latest's window is sized for (model configs' force_latest_len)
 VALUE_LIMIT = 1e6  # any low-dim value beyond +-VALUE_LIMIT (m, rad, N, N m) is corrupt, whatever the column
+_RATE_WARNED: set[tuple[str, float]] = set()  # (dataset root, fps): foreign frame rates already warned about
 VERIFIED_DIR = "verified"  # cache_dir()/verified/<hash of the dataset path>.json: the last full verify()
 _split_spec = split_spec
 
@@ -321,19 +325,14 @@ class LeRobotDataset:
                 f"{self.info_path}: codebase_version {version!r} is not supported (expected one of {SUPPORTED_VERSIONS})"
             )
         self.version = str(version)
-        fps = self.info["fps"]
-        if isinstance(fps, bool) or not isinstance(fps, (int, float)):
-            raise DatasetError(f"{self.info_path}: fps {fps!r} is not a number")
-        self.fps = float(fps)
-        if self.fps != FPS:
-            raise DatasetError(f"{self.info_path}: fps {self.info['fps']!r}, but the pipeline runs at {FPS} frames/s "
-                               f"(favla.data.lerobot.FPS: control cycles, label windows); recollect or resample the "
-                               f"data at {FPS} fps")
         self.chunks_size = _int_field(self.info.get("chunks_size", 1000), "chunks_size", self.info_path, minimum=1)
         extras = self.info.get("favla", {}) or {}
         if not isinstance(extras, dict):
             raise DatasetError(f"{self.info_path}: 'favla' must be an object, got {type(extras).__name__}")
         self.extras: dict = dict(extras)
+        # the favla fields mark a dataset sim_tasks.collect (or favla.data.synthetic) wrote at the code's rates
+        self.sim_collected: bool = "favla" in self.info
+        self.fps = self._check_rates()
         rate = None
         if extras.get("sensor_rate_hz") is not None:
             rate = _float_field(extras["sensor_rate_hz"], "favla.sensor_rate_hz", self.info_path)
@@ -432,6 +431,34 @@ class LeRobotDataset:
             raise self._missing(k.task, "task index", "task")
         if self.video_cameras and k.timestamp not in self.info["features"]:
             raise self._missing(k.timestamp, "timestamp (addresses the video frames)", "timestamp")
+
+    def _check_rates(self) -> float:
+        """``info.json``'s ``fps`` as a float: any positive number, and exactly :data:`FPS` for a dataset with the
+        ``favla`` fields (``sim_tasks.collect``'s, whose timing the code assumes). A foreign rate warns once per
+        dataset and rate: the model then runs on frames, not seconds."""
+        fps = self.info["fps"]
+        if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not (0 < fps < float("inf")):
+            raise DatasetError(f"{self.info_path}: fps {fps!r} must be a positive number of frames per second "
+                               f"(the rate the episodes were recorded at); correct it in info.json")
+        if self.sim_collected:
+            if float(fps) != FPS:
+                raise DatasetError(f"{self.info_path}: fps {fps!r}, but sim_tasks.collect data runs at {FPS} "
+                                   f"frames/s (favla.data.lerobot.FPS: control cycles, label windows, the sim "
+                                   f"evaluation); recollect it with sim_tasks.collect")
+            return float(fps)
+        key = (str(self.root.resolve()), float(fps))
+        if float(fps) != FPS and key not in _RATE_WARNED:
+            _RATE_WARNED.add(key)
+            f = float(fps)
+            warnings.warn(
+                f"{self.info_path}: fps {f:g}, read at its own rate; the model counts frames, not seconds, and its "
+                f"timing was designed for {FPS} fps: an action chunk of H frames and the variance labels' window span "
+                f"H/{f:g} s (not H/{FPS} s), the force history (force_history_len, 10 frames by default) "
+                f"{10 / f * 1e3:.0f} ms (not {10 / FPS * 1e3:.0f} ms), the latest-force window (force_latest_len, 10 "
+                f"F/T samples by default) 50 ms at {SENSOR_RATE_HZ} Hz ({10 / f * 1e3:.0f} ms with one reading per "
+                f"frame); favla.evaluate's sim and favla.serve's real-time clock run at {FPS} Hz, so step the robot "
+                f"at {f:g} Hz through the synchronous mode", stacklevel=4)
+        return float(fps)
 
     def _read_episodes(self) -> None:
         """``self.episodes`` (dicts with at least episode_index and length, sorted) and ``self.tasks``."""
