@@ -107,7 +107,10 @@ def rollout_batch(env, policy, *, seed: int, max_steps: int | None = None, trace
     Worlds that finished keep receiving (ignored) actions until every world is done or ``max_steps`` is reached:
     the env latches metrics at the first terminal event. Returns metrics (numpy [b] each), ``steps`` [b] (control
     steps until done), ``ae_calls_per_cycle`` [b] (mean scheduled n_t over the cycles that started before the world was done), ``ae_calls_per_episode`` [b],
-    ``policy_wall_s``/``env_wall_s`` (whole batch) and, with ``trace``, per-step force / ν̃ / n arrays.
+    ``policy_wall_s``/``env_wall_s`` (whole batch) and, with ``trace``, per-step force / ν̃ / n arrays. Under the
+    ``disturb`` variant, ``disturbance`` is one ``sim_tasks.core.disturbance_record`` per world, read from the env's
+    ``info["disturb"]`` at the end (kind, contact and start step, duration, force or offset vector; ``applied``: it
+    started within the world's ``steps``).
     """
     T = int(max_steps if max_steps is not None else env.max_episode_steps)
     if T < 1:
@@ -166,6 +169,12 @@ def rollout_batch(env, policy, *, seed: int, max_steps: int | None = None, trace
         "compile_s": compile_s,
         "records": policy.records,
     }
+    dist = getattr(env, "disturbance", None)
+    if dist is not None:
+        from sim_tasks.core import disturbance_record
+
+        drawn = env.privileged(state)["info"]["disturb"]
+        out["disturbance"] = [disturbance_record(dist, drawn, w, int(steps[w])) for w in range(b)]
     if trace:
         out["trace"] = {
             "force_raw": np.stack(forces, 1),  # [b, T, 7, 6]
@@ -219,6 +228,7 @@ def evaluate_setting(make_env: Callable[[int], Any], make_policy: Callable[[Runt
             raise ValueError(f"evaluate_setting: {name} must be an integer >= 1, got {v!r}")
     per = {k: [] for k in ("success", "peak_force", "safety_stop", "failure_reason", "ae", "ae_ep", "pol", "steps",
                            "unsafe", "flags")}
+    disturbances: list[dict] = []  # the disturb variant: one disturbance_record per trial, in trial order
     traces = None
     wall0 = time.perf_counter()
     pol_wall = env_wall = compile_s = 0.0
@@ -247,6 +257,7 @@ def evaluate_setting(make_env: Callable[[int], Any], make_policy: Callable[[Runt
         per["steps"].append(res["steps"])
         per["unsafe"].append(res["safety_events"])
         per["flags"].append(res["input_flags"])
+        disturbances += res.get("disturbance", [])
         pol_wall += res["policy_wall_s"]
         env_wall += res["env_wall_s"]
         compile_s += res["compile_s"]
@@ -278,7 +289,24 @@ def evaluate_setting(make_env: Callable[[int], Any], make_policy: Callable[[Runt
                       "policy_unsafe_steps": cat["unsafe"]},
         "failure_code_names": failure_names,  # per_trial.failure_reason's codes by name (0 = "none")
     })
+    if disturbances:
+        summary["per_trial"]["disturbance"] = disturbances
+        summary["disturbance"] = disturbance_summary(disturbances, cat["success"])
     return {"summary": summary, "trace_result": traces}
+
+
+def disturbance_summary(records: Sequence[dict], success: Sequence[bool]) -> dict[str, Any]:
+    """Success split by whether each trial's disturbance fired within its episode (``records``: one
+    ``sim_tasks.core.disturbance_record`` per trial, ``success`` bool[trials]): ``applied`` / ``not_applied``
+    trial counts and their success rates (None for an empty group)."""
+    applied = np.array([bool(r["applied"]) for r in records])
+    ok = np.asarray(success, bool)
+
+    def rate(mask):
+        return float(ok[mask].mean()) if mask.any() else None
+
+    return {"kind": records[0]["kind"], "applied": int(applied.sum()), "not_applied": int((~applied).sum()),
+            "success_rate_applied": rate(applied), "success_rate_not_applied": rate(~applied)}
 
 
 # ---------------------------------------------------------------------------------------------------- checkpoint glue
@@ -392,6 +420,11 @@ def run_evaluation(
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "machine": machine_info(), "trained_on": trainer_machine, "settings": results,
     }
+    if variant == "disturb":  # the distribution every trial's disturbance was drawn from (per_trial has each one)
+        from sim_tasks.core import disturbance_of
+        from sim_tasks.tasks import get_spec
+
+        out["disturbance"] = disturbance_of(get_spec(task), variant).describe()
     table = report.settings_table(results)
     out["markdown"] = table
     if out_json is not None:

@@ -203,3 +203,55 @@ def test_trace_for_world_names_what_is_missing():
         evaluate.trace_for_world({"steps": np.array([3])}, 0, label_cfg=LabelConfig(window=8))
     with pytest.raises(ValueError, match="world 5 out of range; the result has 2 worlds"):
         evaluate.trace_for_world({"steps": np.array([3, 3]), "trace": {}}, 5, label_cfg=LabelConfig(window=8))
+
+
+def test_evaluate_disturb_variant_records_each_trials_disturbance(tiny_favla_checkpoint, tmp_path, monkeypatch):
+    """``--variant disturb`` runs, and each setting's ``per_trial`` records every trial's disturbance next to its
+    success: the push the env drew for that trial (``info["disturb"]``: force vector, delay), when it started and
+    whether it fired within the episode. Run twice on 2 trials: the task's own push (no contact within 6 steps:
+    nothing fires), then the same draws with contact at any force and a 1-step delay (both fire)."""
+    import dataclasses
+
+    import sim_tasks
+    from sim_tasks import core
+
+    ck, steps = str(tiny_favla_checkpoint["checkpoint"]), 6
+    env = sim_tasks.make_env("gear", num_worlds=2, backend="cpu", image_size=8, variant="disturb", render=False)
+    state, _ = env.reset(0)
+    drawn = env.privileged(state)["info"]["disturb"]
+    env.close()
+
+    def run(name):
+        out = tmp_path / f"{name}.json"
+        evaluate.main(["--checkpoint", ck, "--trials", "2", "--num-worlds", "2", "--static-n", "1", "--n-max",
+                       "--variant", "disturb", "--max-steps", str(steps), "--json", str(out)])
+        data = json.loads(out.read_text())
+        assert data["variant"] == "disturb"
+        assert data["disturbance"] == core.disturbance_of(sim_tasks.get_spec("gear"), "disturb").describe()
+        s = data["settings"]["static n=1"]
+        recs = s["per_trial"]["disturbance"]
+        assert len(recs) == len(s["per_trial"]["success"]) == 2
+        for w, r in enumerate(recs):  # trial w is world w of seed 0
+            assert (r["kind"], r["body"]) == ("push", "gear")
+            np.testing.assert_allclose(r["force_n"], drawn["vec"][w], rtol=0, atol=0)
+            assert r["duration_steps"] == int(drawn["duration"][w])
+            assert r["applied"] == (r["start_step"] is not None and r["start_step"] <= s["per_trial"]["steps"][w])
+        return s, recs
+
+    s, recs = run("task")
+    assert all(not r["applied"] and r["start_step"] is None and r["contact_step"] is None for r in recs)
+    assert [r["delay_steps"] for r in recs] == drawn["delay"].tolist()
+    assert s["disturbance"] == {"kind": "push", "applied": 0, "not_applied": 2, "success_rate_applied": None,
+                                "success_rate_not_applied": s["success_rate"]}
+
+    real = core.disturbance_of
+
+    def at_contact(spec, variant):  # the same draws (one uniform each), but contact at any force and a 1-step delay
+        d = real(spec, variant)
+        return d and dataclasses.replace(d, contact_force=0.0, delay=(0.0, 0.0))
+
+    monkeypatch.setattr(core, "disturbance_of", at_contact)
+    s, recs = run("fired")
+    assert all(r["applied"] and r["delay_steps"] == 1 and r["start_step"] == r["contact_step"] + 1 for r in recs)
+    assert all(0 <= r["contact_step"] < steps for r in recs)
+    assert s["disturbance"]["applied"] == 2 and s["disturbance"]["success_rate_applied"] == s["success_rate"]
