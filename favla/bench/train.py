@@ -123,6 +123,11 @@ def bench(cfg, *, steps: int, warmup: int, data_dir: str | None = None, profile:
         source = "synthetic"
     cfg = dataclasses.replace(cfg, checkpoint_dir=str(pathlib.Path(tmp.name) / "ckpt"), wandb_mode="disabled",
                               progress_bar=False)
+    if cfg.tokenizer_path is None and cfg.init_from is None:
+        # a full-size embedding from scratch: byte ids on purpose (the instruction's ids do not change a step's cost)
+        from favla.data.tokenizer import BYTE
+
+        cfg = dataclasses.replace(cfg, tokenizer_path=BYTE)
 
     trainer = Trainer(cfg)
     t0 = time.perf_counter()

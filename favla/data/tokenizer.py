@@ -6,8 +6,9 @@
   + pieces("\\n")`` with underscores in the text replaced by spaces (as openpi does, so task names like
   ``insert_usb`` read as words); padding id 0 (Gemma's ``<pad>``); ``vocab_size`` is the model's (257152 for
   PaliGemma).
-- without: ``ByteTokenizer`` (works offline, no files): ``vocab_size = 259``; id 0 = pad, 1 = bos, 2 = eos,
-  byte ``b`` -> ``b + 3``; sequence = ``[bos] + utf8(text) + [eos]``.
+- without (or with :data:`BYTE`, ``"byte"``: asked for on purpose): ``ByteTokenizer`` (works offline, no files):
+  ``vocab_size = 259``; id 0 = pad, 1 = bos, 2 = eos, byte ``b`` -> ``b + 3``; sequence = ``[bos] + utf8(text) +
+  [eos]``.
 
 ``encode(text, max_len) -> (ids int32[max_len], mask bool[max_len])``: mask is True on real tokens; shorter
 sequences are right-padded with the pad id; longer ones are truncated to the first ``max_len`` tokens (the eos /
@@ -84,6 +85,16 @@ class SentencePieceTokenizer:
         return self._sp.decode([int(i) for i in ids])
 
 
+BYTE = "byte"  # a tokenizer_path that asks for the byte tokenizer explicitly (e.g. a full-size model from scratch)
+
+
+def sentencepiece_path(path: str | os.PathLike | None) -> str | None:
+    """The SentencePiece model file ``path`` names, or None when it asks for the byte tokenizer (None or
+    :data:`BYTE`)."""
+    return None if path is None or str(path) in ("", BYTE) else str(path)
+
+
 def make_tokenizer(path: str | os.PathLike | None = None) -> ByteTokenizer | SentencePieceTokenizer:
-    """SentencePiece tokenizer from ``path``, or the offline byte tokenizer when ``path`` is None."""
-    return SentencePieceTokenizer(path) if path else ByteTokenizer()
+    """SentencePiece tokenizer from ``path``, or the offline byte tokenizer when ``path`` is None or :data:`BYTE`."""
+    sp = sentencepiece_path(path)
+    return SentencePieceTokenizer(sp) if sp else ByteTokenizer()

@@ -120,6 +120,7 @@ class PolicyParts:
     norm_stats: Any
     train_cfg: Any
     pmodel: PolicyModel
+    tokenizer_path: str | None = None  # the checkpoint's copy of its SentencePiece model (None: byte tokenizer)
 
     @property
     def task(self) -> str:
@@ -157,8 +158,8 @@ class PolicyParts:
         from favla.data.tokenizer import make_tokenizer
 
         cfg = self.model_cfg
-        # The tokenizer training used (train_cfg.tokenizer_path; None = the offline byte tokenizer).
-        tok = make_tokenizer(getattr(self.train_cfg, "tokenizer_path", None))
+        # The tokenizer training used: the checkpoint's own copy of it (None = the offline byte tokenizer).
+        tok = make_tokenizer(self.tokenizer_path)
         builder = StreamingObs(ObservationBuilder(cfg, self.norm_stats, tok), instruction)
         scale, offset = action_affine(self.norm_stats, int(cfg.action_dim))
         validate = None
@@ -183,12 +184,36 @@ def load_policy_parts(ckpt_dir: str | os.PathLike, step: int | None = None, *,
     import jax
 
     from favla.models import model as fmodel
-    from favla.training.checkpoint import load_for_inference
+    from favla.training.checkpoint import load_for_inference, read_config
 
+    step, _ = read_config(ckpt_dir, step)
     params, model_cfg, norm_stats, train_cfg = load_for_inference(ckpt_dir, step=step)
+    tokenizer = checkpoint_tokenizer(ckpt_dir, step, train_cfg)
     if prepare if prepare is not None else jax.default_backend() != "cpu":
         params = fmodel.prepare_inference_params(params, model_cfg)
-    return PolicyParts(params, model_cfg, norm_stats, train_cfg, policy_model(model_cfg))
+    return PolicyParts(params, model_cfg, norm_stats, train_cfg, policy_model(model_cfg), tokenizer_path=tokenizer)
+
+
+def checkpoint_tokenizer(ckpt_dir: str | os.PathLike, step: int, train_cfg: Any) -> str | None:
+    """The tokenizer file inference uses for step ``step`` of ``ckpt_dir``: the step's own copy of the SentencePiece
+    model training used (``favla.training.checkpoint.TOKENIZER_FILE``, checked against the step's checksums), or
+    None for the byte tokenizer. The path training read (``train_cfg.tokenizer_path``, another machine's, maybe) is
+    never opened; a checkpoint without the copy raises ``CheckpointError`` naming the file to put there."""
+    import pathlib
+
+    from favla.data.tokenizer import sentencepiece_path
+    from favla.training.checkpoint import TOKENIZER_FILE, CheckpointError, verify_step
+
+    trained_with = sentencepiece_path(getattr(train_cfg, "tokenizer_path", None))
+    if trained_with is None:
+        return None
+    step_dir = pathlib.Path(ckpt_dir).absolute() / str(step)
+    copy = step_dir / TOKENIZER_FILE
+    if not copy.is_file():
+        raise CheckpointError(f"{step_dir}: trained with the SentencePiece tokenizer {trained_with} but holds no copy "
+                              f"of it ({TOKENIZER_FILE}); copy that file to {copy}")
+    verify_step(step_dir, items=("tokenizer",))
+    return str(copy)
 
 
 def peek_task(ckpt_dir: str | os.PathLike, step: int | None = None) -> str:

@@ -9,6 +9,8 @@ Checkpoint format (``ckpt_dir`` = ``TrainConfig.checkpoint_dir``)::
         train_state/                  StandardSave: {"step": int32, "rng": uint32[2], "opt_state": optax state over
                                       the trainable leaves, ["raw_trainable": current trainable leaves, EMA only]}
         norm_stats/metadata           JsonSave: favla.data.normalize.NormStats as its JSON dict
+        tokenizer/tokenizer.model     the SentencePiece model training tokenized with (TrainConfig.tokenizer_path;
+                                      absent for the byte tokenizer): inference reads this copy, never the path
         config/metadata               JsonSave: {"format_version": 1, "train_config": TrainConfig.to_dict(),
                                       "model_config_name": "<variant>_<size>", "model_config_kwargs": {...},
                                       "model_config": dataclasses.asdict(ModelConfig), "trainable": [bool per leaf],
@@ -49,6 +51,7 @@ from favla.training.state import TrainState, merge_leaves, split_leaves
 FORMAT_VERSION = 1
 ITEMS = ("params", "train_state", "norm_stats", "config")
 CHECKSUM_FILE = "favla_checksums.json"
+TOKENIZER_FILE = "tokenizer/tokenizer.model"  # in a step dir: the copy of the run's SentencePiece model
 
 
 class CheckpointError(RuntimeError):
@@ -102,8 +105,11 @@ def save_checkpoint(
     *,
     norm_stats_json: dict[str, Any],
     config_json: dict[str, Any],
+    tokenizer_file: str | pathlib.Path | None = None,
 ) -> int:
-    """Save ``state`` at ``state.step``; blocks until the step is complete on disk. Returns the step."""
+    """Save ``state`` at ``state.step``; blocks until the step is complete on disk. Returns the step.
+    ``tokenizer_file``: the SentencePiece model training used, copied to ``<step>/`` :data:`TOKENIZER_FILE` (before
+    the checksums, which cover it) so the checkpoint carries its own tokenizer."""
     step = int(jax.device_get(state.step))
     ts: dict[str, Any] = {"step": state.step, "rng": state.rng, "opt_state": state.opt_state}
     if state.ema is not None:
@@ -121,7 +127,13 @@ def save_checkpoint(
         force=True,
     )
     mngr.wait_until_finished()
-    write_checksums(pathlib.Path(mngr.directory) / str(step))
+    step_dir = pathlib.Path(mngr.directory) / str(step)
+    if tokenizer_file is not None:
+        import shutil
+
+        (step_dir / TOKENIZER_FILE).parent.mkdir(exist_ok=True)
+        shutil.copyfile(tokenizer_file, step_dir / TOKENIZER_FILE)
+    write_checksums(step_dir)
     return step
 
 

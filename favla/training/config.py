@@ -106,7 +106,9 @@ class TrainConfig:
     num_workers: int = 2
     """Host threads the data loader may use."""
     tokenizer_path: str | None = None
-    """SentencePiece model (e.g. PaliGemma's) for the instruction; None = the offline byte-level tokenizer."""
+    """SentencePiece model (e.g. PaliGemma's) for the instruction, copied into every checkpoint; None = the offline
+    byte-level tokenizer (the small and tiny models' vocabulary; the full model refuses it), "byte" = that tokenizer
+    on purpose (a full-size model from scratch)."""
 
     # --- optimization ---------------------------------------------------------------------------------------------
     batch_size: int = 8

@@ -102,6 +102,46 @@ def make_label_config(cfg: TrainConfig, model_cfg: Any):
     return labels_lib.LabelConfig(**label_kwargs(cfg, model_cfg))
 
 
+def check_tokenizer(cfg: TrainConfig, model_cfg: Any):
+    """The instruction tokenizer of ``cfg`` (``tokenizer_path``), checked against the model's token embedding
+    (``model_cfg.vocab_size`` rows); a mismatch is one ``ConfigError`` line naming ``--tokenizer-path`` and the fix.
+
+    - A SentencePiece file must exist, load, and have exactly ``vocab_size`` pieces (PaliGemma's 257152 for the full
+      model): ids of another vocabulary index the wrong rows of the embedding.
+    - None (the default) is the byte tokenizer, whose 259 ids are the small and tiny models' whole embedding. The
+      full model's embedding is PaliGemma's (``<task>_paper``): it needs the SentencePiece model pi0 was trained
+      with, or ``"byte"`` to train it from scratch with byte ids on purpose (``favla.bench.train``), never with
+      ``init_from`` (pi0's embedding rows would be read by byte ids)."""
+    from favla.data.tokenizer import BYTE, ByteTokenizer, make_tokenizer, sentencepiece_path
+
+    rows, model = int(model_cfg.vocab_size), str(model_cfg.name)
+    sp = sentencepiece_path(cfg.tokenizer_path)
+    fix = (f"pass the SentencePiece model of a {rows}-token vocabulary with --tokenizer-path FILE (pi0 / PaliGemma: "
+           "paligemma_tokenizer.model, which openpi downloads from big_vision)")
+    if sp is None:
+        if rows == ByteTokenizer.vocab_size:
+            return ByteTokenizer()
+        if cfg.tokenizer_path == BYTE and cfg.init_from is None:
+            return ByteTokenizer()
+        what = ("--tokenizer-path byte with --init-from: pi0's embedding rows would be read by byte ids"
+                if cfg.tokenizer_path == BYTE else
+                f"--tokenizer-path is not set: the byte tokenizer's {ByteTokenizer.vocab_size} ids would index "
+                f"{model}'s {rows}-row (PaliGemma) embedding")
+        extra = "" if cfg.init_from is not None else " (or --tokenizer-path byte to train it from scratch with byte ids)"
+        raise ConfigError(f"tokenizer_path: {what}; {fix}{extra}")
+    try:
+        tok = make_tokenizer(sp)
+    except FileNotFoundError:
+        raise ConfigError(f"tokenizer_path: --tokenizer-path {sp} does not exist; {fix}") from None
+    except (RuntimeError, OSError) as e:
+        raise ConfigError(f"tokenizer_path: --tokenizer-path {sp} is not a SentencePiece model "
+                          f"({str(e).splitlines()[0] if str(e) else type(e).__name__}); {fix}") from None
+    if tok.vocab_size != rows:
+        raise ConfigError(f"tokenizer_path: --tokenizer-path {sp} has {tok.vocab_size} pieces, but {model}'s token "
+                          f"embedding has {rows} rows; {fix}")
+    return tok
+
+
 def make_train_data(cfg: TrainConfig, model_cfg: Any, *, put_fn: Callable[[Any], Any] | None = None) -> TrainData:
     """Build the training data for ``cfg`` (see module docstring).
 
@@ -112,8 +152,8 @@ def make_train_data(cfg: TrainConfig, model_cfg: Any, *, put_fn: Callable[[Any],
     threads (device transfer / sharding).
     """
     from favla.data import lerobot, loader, normalize
-    from favla.data.tokenizer import make_tokenizer
 
+    tokenizer = check_tokenizer(cfg, model_cfg)  # before the data and the model: a wrong one fails in one line
     check_dataset(cfg)
     prefetch = 4
     check_batch_memory(cfg, model_cfg, in_flight=prefetch + 2)  # the prefetched batches, the step's, the next one
@@ -135,7 +175,7 @@ def make_train_data(cfg: TrainConfig, model_cfg: Any, *, put_fn: Callable[[Any],
     dl = loader.DataLoader(
         dataset, model_cfg, stats, cfg.batch_size, cfg.seed,
         label_config=make_label_config(cfg, model_cfg),
-        tokenizer=make_tokenizer(cfg.tokenizer_path),
+        tokenizer=tokenizer,
         num_workers=cfg.num_workers,
         put_fn=put_fn,
         prefix_delay=cfg.prefix_delay,

@@ -22,6 +22,7 @@ from typing import Any
 import jax
 import numpy as np
 
+from favla.data.tokenizer import sentencepiece_path
 from favla.training import checkpoint as ckpt
 from favla.training import optimizer as optim
 from favla.training import sharding as shard
@@ -351,7 +352,8 @@ class Trainer:
                         log.log(done, avg)
                         pending, steps_since, t_last = [], 0, now
                     if done % cfg.save_interval == 0 or done == cfg.num_train_steps:
-                        ckpt.save_checkpoint(mngr, state, norm_stats_json=norm_json, config_json=self.config_json())
+                        ckpt.save_checkpoint(mngr, state, norm_stats_json=norm_json, config_json=self.config_json(),
+                                             tokenizer_file=sentencepiece_path(cfg.tokenizer_path))
             finally:
                 close = getattr(batches, "close", None)
                 if close is not None:
