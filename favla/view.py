@@ -53,7 +53,9 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--scale", type=positive_int, default=None,
                    help="enlarge frames by this integer factor (default: to at least 128 px)")
     args = p.parse_args(argv)
-    sim_view.check_output(args.out)  # extension, folder, encoder: before the checkpoint loads and the episode runs
+    sim_view.check_output(args.out)
+    if (why := sim_view.folder_error(args.out)) is not None:  # before the checkpoint loads and the episode runs
+        p.error(why)
     os.environ.setdefault("MUJOCO_GL", "egl")
 
     from favla.evaluate import make_settings, policy_factory, resolve_checkpoint, warn_task_mismatch

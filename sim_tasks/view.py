@@ -27,22 +27,26 @@ FORMATS = (".png", ".gif", ".mp4")
 
 
 def check_output(out: str) -> None:
-    """Fail before any simulation when ``out`` cannot be written: unknown extension, a folder that does not exist
-    (or is a file), or .mp4 without its encoder. Each refusal is one line naming ``--out`` and the fix."""
+    """Fail before any simulation when ``out`` cannot be written: unknown extension, or .mp4 without its encoder."""
     ext = os.path.splitext(out)[1].lower()
     if ext not in FORMATS:
         raise SystemExit(f"--out {out}: the extension must be one of {', '.join(FORMATS)} (a strip or a video)")
-    folder = pathlib.Path(out).absolute().parent
-    if not folder.is_dir():
-        what = "is a file, not a folder" if folder.exists() else "does not exist"
-        raise SystemExit(f"--out {out}: folder {folder} {what}; create it first (mkdir -p {folder}) or write "
-                         "elsewhere")
     if ext == ".mp4":
         try:
             import imageio_ffmpeg  # noqa: F401
         except ImportError:
             raise SystemExit(f"--out {out}: .mp4 needs imageio-ffmpeg (pip install -e .[video]); or write a .gif") \
                 from None
+
+
+def folder_error(out: str) -> str | None:
+    """Why ``out``'s folder cannot take the file (it does not exist, or is a file), naming ``--out`` and the fix, or
+    None. The viewers pass it to ``ArgumentParser.error`` before any checkpoint loads or episode runs."""
+    folder = pathlib.Path(out).absolute().parent
+    if folder.is_dir():
+        return None
+    what = "is a file, not a folder" if folder.exists() else "does not exist"
+    return f"--out {out}: folder {folder} {what}; create it first (mkdir -p {folder}) or write elsewhere"
 
 
 def rollout(task: str, *, seed: int = 0, variant: str = "default", image_size: int = 128, policy=None,
@@ -170,6 +174,8 @@ def main(argv=None) -> int:
     p.add_argument("--max-steps", type=positive_int, default=None, help="cut the episode after this many control steps")
     a = p.parse_args(argv)
     check_output(a.out)
+    if (why := folder_error(a.out)) is not None:  # before the episode runs, not after
+        p.error(why)
     if (why := scene_error(a.task, a.variant, expert=a.policy is None)) is not None:
         p.error(why)
     os.environ.setdefault("MUJOCO_GL", "egl")

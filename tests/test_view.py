@@ -95,7 +95,8 @@ def test_view_refuses_a_missing_out_folder_before_the_episode_runs(tmp_path, mon
                             (favla_view.main, ["--checkpoint", str(tmp_path / "ck")])):
             with pytest.raises(SystemExit) as e:
                 main([*extra, "--out", str(out)])
-            msg = str(e.value.code)
-            assert msg == (f"--out {out}: folder {out.parent} {what}; create it first (mkdir -p {out.parent}) or "
-                           "write elsewhere"), msg
-    assert not missing.exists() and capsys.readouterr().err == ""
+            err = capsys.readouterr().err.strip().splitlines()[-1]  # argparse: the usage line, then this one
+            assert e.value.code == 2 and err.endswith(
+                f": error: --out {out}: folder {out.parent} {what}; create it first (mkdir -p {out.parent}) or "
+                "write elsewhere"), err
+    assert not missing.exists()
