@@ -42,7 +42,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from favla.policy import report  # noqa: E402
 from favla.policy.config import (  # noqa: E402
-    ENSEMBLE_MODES, RuntimeConfig, calls_per_cycle_error, default_cycle_length)
+    DEFAULT_ENSEMBLE, ENSEMBLE_MODES, RuntimeConfig, calls_per_cycle_error, default_cycle_length)
 from favla.policy.record import stack_cycles  # noqa: E402
 from favla.policy.stats import summarize_setting  # noqa: E402
 from favla.xla_options import DEFAULT_PRESET, PRESETS, preset_arg  # noqa: E402
@@ -63,7 +63,7 @@ def make_settings(
     *,
     cycle_length: int = 8,
     execution_horizon: int | None = None,
-    ensemble: str | Sequence[str] = "act",
+    ensemble: str | Sequence[str] = DEFAULT_ENSEMBLE,
     ensemble_m: float = 0.01,
     seed: int = 0,
     compiler_options: str = DEFAULT_PRESET,
@@ -71,14 +71,14 @@ def make_settings(
 ) -> list[Setting]:
     """Static settings for each n in ``static_n`` then adaptive settings for each N_max in ``adaptive_n_max``, each
     under every temporal-ensemble mode in ``ensemble`` (``RuntimeConfig.ensemble``; labels name the mode unless it
-    is the default ``"act"``, e.g. ``static n=4 [ens=cycles]``). ``on_unsafe``: ``RuntimeConfig.on_unsafe`` (the
+    is the default ``DEFAULT_ENSEMBLE``, e.g. ``static n=4 [ens=cycles]``). ``on_unsafe``: ``RuntimeConfig.on_unsafe`` (the
     evaluate CLI passes ``"hold"`` by default: an unsafe step is counted, not the end of the evaluation)."""
     modes = (ensemble,) if isinstance(ensemble, str) else tuple(ensemble)
     out = []
     for mode in modes:
         common = dict(cycle_length=cycle_length, execution_horizon=execution_horizon, ensemble=mode,
                       ensemble_m=ensemble_m, seed=seed, compiler_options=compiler_options, on_unsafe=on_unsafe)
-        tag = "" if mode == "act" else f" [ens={mode}]"
+        tag = "" if mode == DEFAULT_ENSEMBLE else f" [ens={mode}]"
         for n in static_n:
             rc = RuntimeConfig(mode="static", static_n=int(n), n_max=max(1, min(int(n), cycle_length)), **common)
             out.append(Setting(f"static n={n}{tag}", rc))
@@ -481,7 +481,7 @@ def ensemble_modes(args: argparse.Namespace) -> tuple[str, ...]:
         raise SystemExit(f"evaluate: --no-ensemble is --ensemble none; it contradicts --ensemble {' '.join(args.ensemble)}")
     if args.no_ensemble:
         return ("none",)
-    return tuple(dict.fromkeys(args.ensemble)) if args.ensemble else ("act",)
+    return tuple(dict.fromkeys(args.ensemble)) if args.ensemble else (DEFAULT_ENSEMBLE,)
 
 
 def nonnegative_float(text: str) -> float:
@@ -539,9 +539,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--execution-horizon", type=positive_int, default=None,
                    help="leading actions of each chunk that may be executed or ensembled (default: the model's H)")
     p.add_argument("--ensemble", nargs="+", default=None, choices=ENSEMBLE_MODES,
-                   help="temporal-ensemble modes, every setting under each: act (all chunks, oldest-first ACT "
-                        "weights; default), newest (newest-first weights), cycles (one chunk per visual cycle, its "
-                        "newest call's), none (the newest chunk)")
+                   help="temporal-ensemble modes, every setting under each: none (the newest chunk; default), act "
+                        "(all chunks, oldest-first ACT weights), newest (newest-first weights), cycles (one chunk per "
+                        "visual cycle, its newest call's)")
     p.add_argument("--no-ensemble", action="store_true", help="the same as --ensemble none")
     p.add_argument("--ensemble-m", type=nonnegative_float, default=0.01,
                    help="temporal-ensemble weights exp(-m*i), i = 0 for the oldest prediction (the newest under "

@@ -43,7 +43,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from favla.policy.config import ON_UNSAFE, RuntimeConfig, default_cycle_length
+from favla.policy.config import DEFAULT_ENSEMBLE, ENSEMBLE_MODES, ON_UNSAFE, RuntimeConfig, default_cycle_length
 from favla.types import InputError
 from favla_client import wire
 
@@ -597,7 +597,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--static-n", type=positive_int, default=None, help="static: n AE calls per visual cycle")
     p.add_argument("--cycle-length", type=positive_int, default=None, help="control ticks per visual cycle "
                    "(default: min(8, H/2))")
-    p.add_argument("--ensemble", default="act", choices=["act", "newest", "cycles", "none"])
+    p.add_argument("--ensemble", default=DEFAULT_ENSEMBLE, choices=list(ENSEMBLE_MODES))
     p.add_argument("--seed", type=int, default=0, help="base seed of the per-cycle noise")
     p.add_argument("--prompt", default=None, help="default instruction (default: the checkpoint's sim task's)")
     p.add_argument("--no-clip", action="store_true", help="do not clip actions to the simulated robot's limits")

@@ -152,21 +152,24 @@ def test_ensemble_mode_checks_and_names():
         with pytest.raises(ValueError, match="RuntimeConfig.ensemble_m: expected a finite number >= 0"):
             RuntimeConfig(ensemble_m=bad)  # refused at construction, before any compile (cycle_length unset)
     assert RuntimeConfig(ensemble="cycles").label() == "adaptive(N_max=4), ens=cycles"
-    assert RuntimeConfig().label() == "adaptive(N_max=4)" and not RuntimeConfig(ensemble="none").temporal_ensemble
+    assert RuntimeConfig().label() == "adaptive(N_max=4)" and not RuntimeConfig().temporal_ensemble
+    assert RuntimeConfig(ensemble="act").label() == "adaptive(N_max=4), ens=act"
 
 
 def test_evaluate_settings_per_ensemble_mode():
     from favla import evaluate
 
-    args = evaluate.build_parser().parse_args(["--ensemble", "act", "cycles", "act"])
+    args = evaluate.build_parser().parse_args(["--ensemble", "none", "cycles", "none"])
     modes = evaluate.ensemble_modes(args)
-    assert modes == ("act", "cycles")
+    assert modes == ("none", "cycles")
     settings = evaluate.make_settings((1, 4), (4,), cycle_length=4, ensemble=modes)
+    # labels name the mode only off the default (none)
     assert [s.label for s in settings] == ["static n=1", "static n=4", "adaptive N_max=4", "static n=1 [ens=cycles]",
                                            "static n=4 [ens=cycles]", "adaptive N_max=4 [ens=cycles]"]
-    assert [s.runtime.ensemble for s in settings] == ["act"] * 3 + ["cycles"] * 3
+    assert [s.runtime.ensemble for s in settings] == ["none"] * 3 + ["cycles"] * 3
+    assert [s.label for s in evaluate.make_settings((1,), (), ensemble="act")] == ["static n=1 [ens=act]"]
     assert evaluate.ensemble_modes(evaluate.build_parser().parse_args(["--no-ensemble"])) == ("none",)
-    assert evaluate.ensemble_modes(evaluate.build_parser().parse_args([])) == ("act",)
+    assert evaluate.ensemble_modes(evaluate.build_parser().parse_args([])) == ("none",) == (RuntimeConfig().ensemble,)
     with pytest.raises(SystemExit, match="--no-ensemble is --ensemble none"):
         evaluate.ensemble_modes(evaluate.build_parser().parse_args(["--no-ensemble", "--ensemble", "act"]))
 

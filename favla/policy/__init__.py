@@ -21,10 +21,10 @@ Timing model
   are history); the chunk, like the training targets (actions[k:k+H] paired with o_k), starts at the present.
   Only the first E = ``execution_horizon`` (default H) actions of a chunk are used.
 - Temporal ensemble (``RuntimeConfig.ensemble``, ``ensemble.MODES``): step t blends the chunks k with t-E < k ≤ t.
-  ``"act"`` (the default): all of them, ordered oldest first, w_i = exp(-m·i) (m = 0.01), across AE calls of the
-  cycle and across cycles; ``"newest"``: the same chunks with the newest weighted most; ``"cycles"``: one chunk per
-  visual cycle (its newest call), blended across cycles; ``"none"``: the newest chunk alone. With C ≤ E every step
-  is covered (the cycle's first call is at offset 0 and lasts ≥ C steps).
+  ``"none"`` (the default, ``config.DEFAULT_ENSEMBLE``): the newest chunk alone; ``"act"``: all of them, ordered
+  oldest first, w_i = exp(-m·i) (m = 0.01), across AE calls of the cycle and across cycles; ``"newest"``: the same
+  chunks with the newest weighted most; ``"cycles"``: one chunk per visual cycle (its newest call), blended across
+  cycles. With C ≤ E every step is covered (the cycle's first call is at offset 0 and lasts ≥ C steps).
 - Actions are ensembled in the model's normalized space, then unnormalized with the checkpoint's norm stats
   (affine) and clipped to the env's action limits.
 - Safety contract (``runtime``): every returned action is finite and inside the limits; a non-finite chunk never

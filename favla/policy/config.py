@@ -9,6 +9,11 @@ from typing import Literal
 from favla.xla_options import DEFAULT_PRESET
 
 ENSEMBLE_MODES = ("act", "newest", "cycles", "none")  # favla.policy.ensemble.MODES (checked equal in the tests)
+# The default blend: the newest chunk alone. Under ACT's near-equal weights a re-plan never makes the executed action
+# fresher (mean age ~3.5 steps at n = 1, 2 and 4) and more calls only blend more chunks
+# (experiments/results/cause_ablation/ensemble_staleness.md); on gear, "none" beat "act" at every frequency on the
+# tune split and on the report split (experiments/results/cause_ablation/README.md).
+DEFAULT_ENSEMBLE = "none"
 ON_UNSAFE = ("raise", "hold")
 
 
@@ -28,7 +33,8 @@ class RuntimeConfig:
             CLI uses; :meth:`resolved` fills it in when the policy is built.
         execution_horizon: how many leading actions of each predicted chunk may be executed / ensembled
             (``cycle_length ≤ execution_horizon ≤ action_horizon``). ``None`` = the model's full horizon H.
-        ensemble: how the chunks that cover a step are blended (``favla.policy.ensemble``): ``"act"`` every
+        ensemble: how the chunks that cover a step are blended (``favla.policy.ensemble``; default
+            :data:`DEFAULT_ENSEMBLE`): ``"act"`` every
             chunk of every AE call and cycle with ACT's oldest-first weights; ``"newest"`` every chunk, newest-first
             weights; ``"cycles"`` one chunk per visual cycle (the cycle's newest call replaces its earlier ones),
             oldest-first across cycles; ``"none"`` the newest chunk alone.
@@ -60,7 +66,7 @@ class RuntimeConfig:
     static_n: int = 1
     cycle_length: int | None = None
     execution_horizon: int | None = None
-    ensemble: Literal["act", "newest", "cycles", "none"] = "act"
+    ensemble: Literal["act", "newest", "cycles", "none"] = DEFAULT_ENSEMBLE
     ensemble_m: float = 0.01
     fix_state_within_cycle: bool = False
     clip_actions: bool = True
@@ -146,7 +152,7 @@ class RuntimeConfig:
     def label(self) -> str:
         """Short human label, e.g. ``adaptive(N_max=4)`` or ``static(n=2)`` (+ ``, ens=cycles`` off the default)."""
         base = f"adaptive(N_max={self.n_max})" if self.mode == "adaptive" else f"static(n={self.static_n})"
-        return base if self.ensemble == "act" else f"{base}, ens={self.ensemble}"
+        return base if self.ensemble == DEFAULT_ENSEMBLE else f"{base}, ens={self.ensemble}"
 
 
 def default_cycle_length(action_horizon: int) -> int:
