@@ -10,6 +10,8 @@
                                                                           # saved config: no need to repeat flags)
     python -m favla.train --config gear_paper --init-from ~/openpi/pi0_base   # paper recipe from pi0 weights
     python -m favla.train --config demo --model-overrides num_denoise_steps=5 --wandb-mode disabled
+    python -m favla.train --config gear --coordinator-address host0:29500 --num-processes 2 --process-id 0  # + id 1
+                                                                          # on the second host (docs/training.md)
 
 ``python -m favla.train --config gear --help`` lists all flags with the preset's values as defaults.
 """
@@ -19,6 +21,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import sys
+import traceback
 
 import tyro
 
@@ -43,6 +46,10 @@ def parse_args(argv: list[str] | None = None):
     prog = f"python -m favla.train --config {known.config}"
     cfg = tyro.cli(type(base), default=base, args=rest, prog=prog, description=__doc__)
     if cfg.resume:
+        from favla.training import distributed
+
+        # reading the checkpoint starts a JAX backend: join the other processes first
+        distributed.initialize(cfg)
         saved = saved_config(cfg)
         if saved is not None:  # the flags given now apply on top of the saved run; run() checks them against it
             cfg = tyro.cli(type(base), default=dataclasses.replace(saved, resume=True), args=rest, prog=prog,
@@ -99,11 +106,22 @@ def main(argv: list[str] | None = None) -> int:
     from favla.training.pi0_import import Pi0ImportError
     from favla.training.trainer import train
 
+    from favla.training import distributed
+
+    known = (ConfigError, tdata.MissingDatasetError, DatasetError, CheckpointError, Pi0ImportError)
     try:
-        result = train(cfg)
-    except (ConfigError, tdata.MissingDatasetError, DatasetError, CheckpointError, Pi0ImportError) as e:
+        distributed.initialize(cfg)
+        # several processes: an error on any one ends every one with its message
+        with distributed.failure_guard(plain=known):
+            result = train(cfg)
+    except known as e:
         print(f"error: {e}", file=sys.stderr)
-        return 2
+        return distributed.leave(2)
+    except BaseException:
+        if not distributed.multi_process():
+            raise
+        traceback.print_exc()
+        return distributed.leave(1)
     last = result.history[-1] if result.history else {}
     summary = ", ".join(f"{k}={last[k]:.4g}" for k in ("loss", "action_loss", "variance_loss") if k in last)
     # the last step's own losses (the progress bar and wandb show means over each log interval)

@@ -19,6 +19,10 @@ reads); the action chunk and ``future_force`` start at ``t``, the variance targe
 slow branch predicts from its own frame). This is the runtime's pairing for an AE call ``d`` steps into a visual
 cycle; with ``D = C - 1`` every call of a cycle of ``C`` steps is in the training distribution.
 
+Several processes (multi-host training): ``rows=(start, stop)`` makes ``batch(step)`` build only those rows of the
+global batch of ``step`` (its positions ``s*B+start .. s*B+stop-1`` and the same rows of the delay draws), so the
+processes' shares of every step concatenate to exactly the batch one process would build.
+
 Prefetch: ``iterate`` runs ``batch(step)`` for the next ``prefetch`` steps in ``num_workers`` background threads
 (PNG decoding and numpy release the GIL) and yields them in order, so host work overlaps the accelerator step.
 ``put_fn`` (e.g. ``lambda b: jax.device_put(b, sharding)``) runs in the background too.
@@ -61,14 +65,21 @@ class DataLoader:
         None = all. The order is then a permutation of those episodes' frames.
       prefix_delay: D, the largest prefix delay in frames (module docstring); 0 = prefix and expert inputs from
         the same frame, ``Batch.expert_obs`` None.
+      rows: ``(start, stop)``, the rows of every global batch of ``batch_size`` this loader builds (a process's
+        share, ``favla.training.sharding.process_rows``); None = all.
     """
 
     def __init__(self, dataset: LeRobotDataset, model_cfg: Any, norm_stats: norm_lib.NormStats, batch_size: int,
                  seed: int = 0, *, label_config: labels_lib.LabelConfig | None = None,
                  tokenizer: Tokenizer | None = None, prefetch: int = 4, num_workers: int = 2,
-                 put_fn: Callable[[Batch], Any] | None = None, episodes: Any = None, prefix_delay: int = 0):
+                 put_fn: Callable[[Batch], Any] | None = None, episodes: Any = None, prefix_delay: int = 0,
+                 rows: tuple[int, int] | None = None):
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        start, stop = (0, batch_size) if rows is None else (int(rows[0]), int(rows[1]))
+        if not 0 <= start < stop <= batch_size:
+            raise ValueError(f"rows: expected 0 <= start < stop <= batch_size ({batch_size}), got {rows!r}")
+        self.rows = (start, stop)
         if not isinstance(prefix_delay, (int, np.integer)) or isinstance(prefix_delay, bool) or prefix_delay < 0:
             raise ValueError(f"prefix_delay: expected an integer >= 0 (frames), got {prefix_delay!r}")
         self.prefix_delay = int(prefix_delay)
@@ -132,9 +143,10 @@ class DataLoader:
             return p
 
     def indices(self, step: int) -> list[tuple[int, int]]:
-        """``(episode, frame)`` pairs of batch ``step``."""
+        """``(episode, frame)`` pairs of batch ``step`` (its ``rows``)."""
         N = len(self._frames)
-        pos = np.arange(step * self.batch_size, (step + 1) * self.batch_size, dtype=np.int64)
+        start, stop = self.rows
+        pos = np.arange(step * self.batch_size + start, step * self.batch_size + stop, dtype=np.int64)
         out = []
         for p in pos:
             g = int(self._perm(int(p // N))[p % N])
@@ -142,11 +154,13 @@ class DataLoader:
         return out
 
     def delays(self, step: int) -> np.ndarray:
-        """int ``[batch_size]``: the prefix delay of each sample of batch ``step`` (zeros when ``prefix_delay`` is 0)."""
+        """int ``[rows]``: the prefix delay of each sample of batch ``step`` (its ``rows``; zeros when
+        ``prefix_delay`` is 0)."""
+        start, stop = self.rows
         if self.prefix_delay == 0:
-            return np.zeros(self.batch_size, np.int64)
+            return np.zeros(stop - start, np.int64)
         rng = np.random.default_rng([self.seed, int(step), PREFIX_DELAY_STREAM])
-        return rng.integers(0, self.prefix_delay + 1, size=self.batch_size)
+        return rng.integers(0, self.prefix_delay + 1, size=self.batch_size)[start:stop]
 
     def sample_batch(self, pairs: list[tuple[int, int]], delays: Any = None) -> Batch:
         """Build the batch for explicit ``(episode, frame)`` pairs (numpy leaves); ``delays`` (int per pair, or None

@@ -107,9 +107,13 @@ def save_checkpoint(
     config_json: dict[str, Any],
     tokenizer_file: str | pathlib.Path | None = None,
 ) -> int:
-    """Save ``state`` at ``state.step``; blocks until the step is complete on disk. Returns the step.
-    ``tokenizer_file``: the SentencePiece model training used, copied to ``<step>/`` :data:`TOKENIZER_FILE` (before
-    the checksums, which cover it) so the checkpoint carries its own tokenizer."""
+    """Save ``state`` at ``state.step``; blocks until the step is complete on disk, checksums included. Returns
+    the step. ``tokenizer_file``: the SentencePiece model training used, copied to ``<step>/`` :data:`TOKENIZER_FILE`
+    (before the checksums, which cover it) so the checkpoint carries its own tokenizer.
+
+    In a multi-process run every process calls this: orbax writes each process's shards in one coordinated save
+    (process 0 the metadata and JSON items), then process 0 alone copies the tokenizer and hashes the finalized
+    step, and every process returns once it has."""
     step = int(jax.device_get(state.step))
     ts: dict[str, Any] = {"step": state.step, "rng": state.rng, "opt_state": state.opt_state}
     if state.ema is not None:
@@ -127,13 +131,17 @@ def save_checkpoint(
         force=True,
     )
     mngr.wait_until_finished()
-    step_dir = pathlib.Path(mngr.directory) / str(step)
-    if tokenizer_file is not None:
-        import shutil
+    from favla.training import distributed
 
-        (step_dir / TOKENIZER_FILE).parent.mkdir(exist_ok=True)
-        shutil.copyfile(tokenizer_file, step_dir / TOKENIZER_FILE)
-    write_checksums(step_dir)
+    step_dir = pathlib.Path(mngr.directory) / str(step)
+    if distributed.is_main():
+        if tokenizer_file is not None:
+            import shutil
+
+            (step_dir / TOKENIZER_FILE).parent.mkdir(exist_ok=True)
+            shutil.copyfile(tokenizer_file, step_dir / TOKENIZER_FILE)
+        write_checksums(step_dir)
+    distributed.barrier("checksums_written")
     return step
 
 
@@ -221,16 +229,20 @@ def _abstract(tree: Any) -> Any:
     )
 
 
-def restore_train_state(mngr: ocp.CheckpointManager, template: TrainState, step: int | None = None) -> TrainState:
+def restore_train_state(mngr: ocp.CheckpointManager, template: TrainState, step: int | None = None, *,
+                        verify: bool = True) -> TrainState:
     """Restore a full train state into the structure / shardings of ``template`` (e.g. a freshly built state,
-    abstract or concrete). ``step`` None = latest."""
+    abstract or concrete). ``step`` None = latest. ``verify`` False skips the checksums (the caller checked them:
+    in a multi-process run process 0 hashes the files once for all). Every process of a multi-process run calls
+    this; orbax reads each process's shards."""
     step = mngr.latest_step() if step is None else step
     if step is None:
         raise CheckpointError(f"{mngr.directory}: no complete checkpoint to resume from")
     ts_t: dict[str, Any] = {"step": template.step, "rng": template.rng, "opt_state": template.opt_state}
     if template.ema is not None:
         ts_t["raw_trainable"] = split_leaves(template.params, template.trainable)[0]
-    verify_step(pathlib.Path(mngr.directory) / str(step))
+    if verify:
+        verify_step(pathlib.Path(mngr.directory) / str(step))
     stored_cfg = _restore(mngr, step, config=ocp.args.JsonRestore())["config"]
     if bool(stored_cfg.get("ema")) != (template.ema is not None):
         raise CheckpointError(

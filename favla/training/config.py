@@ -165,7 +165,18 @@ class TrainConfig:
 
     # --- devices --------------------------------------------------------------------------------------------------
     fsdp_devices: int = 1
-    """Devices per FSDP group: the mesh is (batch = n_devices / fsdp_devices, fsdp = fsdp_devices)."""
+    """Devices per FSDP group: the mesh is (batch = n_devices / fsdp_devices, fsdp = fsdp_devices), over the devices
+    of every process in a multi-process run."""
+
+    # --- processes (multi-host, favla.training.distributed) -------------------------------------------------------
+    coordinator_address: str | None = None
+    """HOST:PORT of process 0's coordination service, the same on every process of a multi-process run; None = from
+    the environment (SLURM, Open MPI, $JAX_COORDINATOR_ADDRESS) or a single process. Not part of the saved run."""
+    num_processes: int | None = None
+    """Processes of a multi-process run (one per host, usually); None = from the environment or 1."""
+    process_id: int | None = None
+    """This process's index in 0..num_processes-1 (0 writes checkpoints' once-only files and logs); None = from the
+    environment."""
 
     # ---------------------------------------------------------------------------------------------------------------
     def __post_init__(self) -> None:
@@ -191,6 +202,13 @@ class TrainConfig:
             raise ConfigError(f"task: expected one of {TASKS}, got {self.task!r}")
         if self.variant not in VARIANTS:
             raise ConfigError(f"variant: expected one of {VARIANTS}, got {self.variant!r}")
+        if self.num_processes is not None and (not isinstance(self.num_processes, int) or self.num_processes < 1):
+            raise ConfigError(f"num_processes: expected a positive integer, got {self.num_processes!r}")
+        if self.process_id is not None:
+            top = self.num_processes - 1 if self.num_processes is not None else None
+            if not isinstance(self.process_id, int) or self.process_id < 0 or (top is not None and self.process_id > top):
+                raise ConfigError(f"process_id: expected an integer in 0..{'num_processes-1' if top is None else top}"
+                                  f", got {self.process_id!r}")
         parse_overrides(self.model_overrides)  # fail early on malformed key=value
         if not isinstance(self.keys, DatasetKeys):
             raise ConfigError(f"keys: expected a DatasetKeys, got {self.keys!r}")
@@ -236,6 +254,11 @@ class TrainConfig:
         episodes = self.episodes if self.episodes is not None else default_episodes(self.task)
         return f"python -m sim_tasks.collect --task {self.task} --episodes {episodes} --out {self.resolved_data_dir}"
 
+    def without_launch(self) -> TrainConfig:
+        """This config with the launch fields (:data:`LAUNCH_FIELDS`) unset: what a checkpoint stores, since a
+        resumed run may have another process layout."""
+        return dataclasses.replace(self, **{k: None for k in LAUNCH_FIELDS})
+
     # --- serialization --------------------------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -257,6 +280,10 @@ class TrainConfig:
             except KeysError as e:
                 raise ConfigError(f"keys: {e}") from None
         return cls(**fixed)
+
+
+LAUNCH_FIELDS = ("coordinator_address", "num_processes", "process_id")
+"""How this launch joins its processes; not part of the run (a checkpoint of 2 processes resumes on 1)."""
 
 
 def _positive(cfg: TrainConfig, *names: str) -> None:

@@ -66,14 +66,17 @@ def available_memory_bytes() -> int | None:
     return None
 
 
-def check_batch_memory(cfg: TrainConfig, model_cfg: Any, in_flight: int) -> None:
-    """Raise ``ConfigError`` when ``in_flight`` batches of ``batch_size`` need more host memory than is available:
-    the loader would otherwise be OOM-killed without a word."""
-    need = batch_bytes(cfg.batch_size, model_cfg) * in_flight
+def check_batch_memory(cfg: TrainConfig, model_cfg: Any, in_flight: int, rows: int | None = None) -> None:
+    """Raise ``ConfigError`` when ``in_flight`` batches of ``rows`` samples (default ``batch_size``; a process of a
+    multi-process run holds only its share) need more host memory than is available: the loader would otherwise
+    be OOM-killed without a word."""
+    rows = cfg.batch_size if rows is None else rows
+    need = batch_bytes(rows, model_cfg) * in_flight
     have = available_memory_bytes()
     if have is not None and need > 0.8 * have:
-        raise ConfigError(f"batch_size: {cfg.batch_size} samples need ~{need / 2**30:.1f} GiB of host memory "
-                          f"({in_flight} batches in flight at {batch_bytes(cfg.batch_size, model_cfg) / 2**30:.2f} GiB "
+        share = "" if rows == cfg.batch_size else f" (this process's share of {cfg.batch_size})"
+        raise ConfigError(f"batch_size: {rows} samples{share} need ~{need / 2**30:.1f} GiB of host memory "
+                          f"({in_flight} batches in flight at {batch_bytes(rows, model_cfg) / 2**30:.2f} GiB "
                           f"each), more than the {have / 2**30:.1f} GiB available; lower --batch-size")
 
 
@@ -142,44 +145,58 @@ def check_tokenizer(cfg: TrainConfig, model_cfg: Any):
     return tok
 
 
-def make_train_data(cfg: TrainConfig, model_cfg: Any, *, put_fn: Callable[[Any], Any] | None = None) -> TrainData:
+def make_train_data(cfg: TrainConfig, model_cfg: Any, *, put_fn: Callable[[Any], Any] | None = None,
+                    rows: tuple[int, int] | None = None) -> TrainData:
     """Build the training data for ``cfg`` (see module docstring).
 
     The columns are read through ``cfg.keys``. Normalization statistics are read from (or computed once into) the
     dataset's cache folder (``LeRobotDataset.derived_dir``, outside the dataset: nothing in ``data_dir`` is ever
     written) by ``favla.data.normalize``; labels likewise by ``favla.data.labels`` (keyed by the label settings).
     A variant that reads force refuses a dataset without F/T data. ``put_fn`` runs in the loader's background
-    threads (device transfer / sharding).
+    threads (device transfer / sharding). ``rows``: the rows of every global batch this process loads (its share
+    in a multi-process run, ``favla.training.sharding.process_rows``; None = all); there process 0 verifies the
+    dataset and writes its stats and labels first, and the others read them after it.
     """
+    from favla.data import labels as labels_lib
     from favla.data import lerobot, loader, normalize
+    from favla.training import distributed
 
     tokenizer = check_tokenizer(cfg, model_cfg)  # before the data and the model: a wrong one fails in one line
     check_dataset(cfg)
     prefetch = 4
-    check_batch_memory(cfg, model_cfg, in_flight=prefetch + 2)  # the prefetched batches, the step's, the next one
+    local_rows = None if rows is None else rows[1] - rows[0]
+    # the prefetched batches, the step's, the next one
+    check_batch_memory(cfg, model_cfg, in_flight=prefetch + 2, rows=local_rows)
     dataset = lerobot.LeRobotDataset(cfg.resolved_data_dir, keys=cfg.keys)
     if not dataset.has_force and model_reads_force(model_cfg):
         raise lerobot.DatasetError(
             f"{dataset.info_path}: no force column (keys.force is null) but variant {cfg.variant!r} reads F/T data; "
             f"map the dataset's [K, 6] or [6] F/T column with --keys '{{\"force\": \"COLUMN\"}}', or train the "
             f"pi0 baseline (--config {cfg.task}_pi0), which needs none")
-    # every value and image once per version of the files (recorded in the project cache): a corrupt PNG in the
-    # middle of an episode fails here, before any step, instead of training silently around it
-    dataset.verify_once(log=print)
     # sim_tasks.collect records the task; synthetic data says "synthetic" and foreign data may say nothing
     collected_for = dataset.extras.get("task")
     if collected_for not in (None, "synthetic") and collected_for != cfg.task:
         raise ConfigError(f"task: {cfg.task!r}, but {cfg.resolved_data_dir} holds {collected_for!r} demonstrations "
                           f"(meta/info.json); pass --task {collected_for} or the {cfg.task} dataset's --data-dir")
-    stats = normalize.load_or_compute(dataset)
+    label_config = make_label_config(cfg, model_cfg)
+
+    def derive():
+        # every value and image once per version of the files (recorded in the project cache): a corrupt PNG in
+        # the middle of an episode fails here, before any step, instead of training silently around it
+        dataset.verify_once(log=print if distributed.is_main() else None)
+        labels_lib.load_or_compute_labels(dataset, label_config)
+        return normalize.load_or_compute(dataset)
+
+    stats = distributed.main_first(derive)
     dl = loader.DataLoader(
         dataset, model_cfg, stats, cfg.batch_size, cfg.seed,
-        label_config=make_label_config(cfg, model_cfg),
+        label_config=label_config,
         tokenizer=tokenizer,
         num_workers=cfg.num_workers,
         put_fn=put_fn,
         prefix_delay=cfg.prefix_delay,
         prefetch=prefetch,
+        rows=rows,
     )
 
     def iterator(start_step: int) -> Iterator[Any]:

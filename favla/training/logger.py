@@ -18,12 +18,15 @@ from favla.io import write_text_atomic
 
 
 class RunLogger:
-    """wandb + tqdm for one training run. Use as a context manager."""
+    """wandb + tqdm for one training run. Use as a context manager. ``enabled`` False (the processes other than 0
+    of a multi-process run) logs and shows nothing."""
 
-    def __init__(self, cfg: TrainConfig, *, start_step: int, resuming: bool, extra_config: dict[str, Any]):
+    def __init__(self, cfg: TrainConfig, *, start_step: int, resuming: bool, extra_config: dict[str, Any],
+                 enabled: bool = True):
         self.cfg = cfg
+        self.enabled = enabled
         self.run = None
-        if cfg.wandb_mode != "disabled":
+        if enabled and cfg.wandb_mode != "disabled":
             import wandb
 
             ckpt_dir = cfg.resolved_checkpoint_dir
@@ -48,7 +51,7 @@ class RunLogger:
             initial=start_step,
             desc=cfg.name,
             dynamic_ncols=True,
-            disable=not cfg.progress_bar,
+            disable=not (cfg.progress_bar and enabled),
         )
 
     def log(self, step: int, metrics: dict[str, float]) -> None:
@@ -57,6 +60,11 @@ class RunLogger:
             self.run.log(metrics, step=step)
         shown = {k: metrics[k] for k in ("loss", "action_loss", "variance_loss", "grad_norm", "lr") if k in metrics}
         self.bar.set_postfix({k: f"{v:.3g}" for k, v in shown.items()}, refresh=False)
+
+    def write(self, msg: str) -> None:
+        """Print a line above the progress bar (nothing when not ``enabled``)."""
+        if self.enabled:
+            self.bar.write(msg)
 
     def advance(self, n: int = 1) -> None:
         self.bar.update(n)

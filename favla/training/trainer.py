@@ -8,6 +8,11 @@
 3. Parameters: fresh (``init_params``) or imported from a pi0 checkpoint in openpi's layout (``init_from``).
 4. Train state on a ``(batch, fsdp)`` device mesh; one jitted step with donated state.
 5. Orbax checkpoints every ``save_interval`` steps and at the end; ``resume`` continues from the latest one.
+
+Several processes (``favla.training.distributed``, ``--num-processes``): every process runs this same loop on the
+mesh of all processes' devices and loads only its rows of each global batch; orbax writes and restores each
+checkpoint in one coordinated operation; process 0 alone writes the once-only files (checksums,
+``train_config.json``), logs to wandb and prints.
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ import numpy as np
 
 from favla.data.tokenizer import sentencepiece_path
 from favla.training import checkpoint as ckpt
+from favla.training import distributed
 from favla.training import optimizer as optim
 from favla.training import sharding as shard
 from favla.training import state as tstate
@@ -97,11 +103,14 @@ def make_loss_fn(model_cfg: Any, augment: Callable | None = None, impl: Any = No
 
 
 def _prepare_checkpoint_dir(cfg: TrainConfig) -> tuple[pathlib.Path, bool]:
-    """Returns (dir, resuming). Refuses to silently mix a new run into an existing checkpoint dir."""
+    """Returns (dir, resuming). Refuses to silently mix a new run into an existing checkpoint dir. Every process
+    reads the directory; process 0 alone deletes (``overwrite``) and creates it."""
     path = cfg.resolved_checkpoint_dir
     steps = ckpt.checkpoint_steps(path)
+    distributed.barrier("checkpoint_dir_read")
     if cfg.overwrite and path.exists():
-        shutil.rmtree(path)
+        if distributed.is_main():
+            shutil.rmtree(path)
         steps = []
     if cfg.resume and not steps and not cfg.overwrite:
         raise ConfigError(
@@ -113,7 +122,9 @@ def _prepare_checkpoint_dir(cfg: TrainConfig) -> tuple[pathlib.Path, bool]:
             f"checkpoint_dir: {path} already holds checkpoints (steps {steps}); pass --resume to continue that "
             "run or --overwrite to start over"
         )
-    path.mkdir(parents=True, exist_ok=True)
+    if distributed.is_main():
+        path.mkdir(parents=True, exist_ok=True)
+    distributed.barrier("checkpoint_dir_ready")
     return path, bool(steps) and cfg.resume
 
 
@@ -160,6 +171,8 @@ class Trainer:
         n_dev = self.mesh.devices.size
         if cfg.batch_size % n_dev:
             raise ConfigError(f"batch_size: must be divisible by the number of devices ({n_dev}), got {cfg.batch_size}")
+        # this process's rows of every global batch (all of them on one process)
+        self.rows = shard.process_rows(self.mesh, cfg.batch_size)
         self.model_cfg, self.impl_cfg, self.model_kwargs = build_configs(cfg)
         # The pi0 checkpoint only matters at step 0: a resumed run may no longer have it.
         check_init = cfg.init_from is not None and not (
@@ -170,7 +183,8 @@ class Trainer:
             pi0_import.params_dir(cfg.init_from)  # a missing path fails now, before the data and the model
         # Data first: a missing dataset should fail before any compile.
         self.data = data if data is not None else tdata.make_train_data(
-            cfg, self.model_cfg, put_fn=lambda b: shard.shard_batch(b, self.mesh)
+            cfg, self.model_cfg, rows=self.rows,
+            put_fn=lambda b: shard.shard_batch(b, self.mesh, global_batch_size=cfg.batch_size),
         )
         self.tx = optim.make_optimizer(cfg)
         self.schedule = optim.make_schedule(cfg)
@@ -239,16 +253,24 @@ class Trainer:
         resolved = dataclasses.replace(self.cfg, dtype=self.model_kwargs["dtype"])  # the saved dtype is resolved
         tried = []
         for step in sorted(mngr.all_steps(), reverse=True):
-            try:
-                ckpt.verify_step(ckpt_dir / str(step))
+            # process 0 hashes the files and tells the others; every process restores (orbax, coordinated)
+            err = distributed.agree("verify", lambda: _verify_message(ckpt_dir / str(step)))
+            if err is None:
                 for note in check_resume_config(resolved, ckpt.read_config(ckpt_dir, step)[1], ckpt_dir):
                     log(f"resume: {note}")
-                return self.restore_state(mngr, step)
-            except ckpt.CheckpointError as e:
+                try:
+                    state = ckpt.restore_train_state(mngr, self.abstract_state_with_shardings(), step, verify=False)
+                except ckpt.CheckpointError as e:
+                    err, state = str(e), None
+                if distributed.all_true(err is None):
+                    return state
+                err = err or "the restore failed on another process"
+            if distributed.is_main():
                 aside = _move_aside(ckpt_dir / str(step))
-                log(f"resume: step {step} does not verify ({e}); moved it to {aside.name}, trying an older step")
-                tried.append(step)
-                mngr.reload()
+                log(f"resume: step {step} does not verify ({err}); moved it to {aside.name}, trying an older step")
+            distributed.barrier("moved_aside")
+            tried.append(step)
+            mngr.reload()
         raise ckpt.CheckpointError(f"resume: no step of {ckpt_dir} verifies (tried {tried}, moved aside as "
                                    f"<step>.corrupt); start over with --overwrite")
 
@@ -260,7 +282,7 @@ class Trainer:
         on it, so the next step could only be dispatched after the previous one finished. The table is computed once,
         on the CPU backend, with the same schedule function."""
         if self._lr_table is None:
-            with jax.default_device(jax.devices("cpu")[0]):
+            with jax.default_device(jax.local_devices(backend="cpu")[0]):
                 steps = np.arange(self.cfg.num_train_steps, dtype=np.int32)
                 self._lr_table = np.asarray(jax.jit(jax.vmap(self.schedule))(steps), np.float32)
         if 0 <= step < len(self._lr_table):
@@ -295,7 +317,8 @@ class Trainer:
     def config_json(self) -> dict[str, Any]:
         from favla.bench import host_info
 
-        resolved = dataclasses.replace(self.cfg, dtype=self.model_kwargs["dtype"])
+        # the launch fields (coordinator, process count) are not part of the run: a checkpoint resumes on any layout
+        resolved = dataclasses.replace(self.cfg.without_launch(), dtype=self.model_kwargs["dtype"])
         return {
             "train_config": resolved.to_dict(),
             "model_config_name": self.cfg.model_config_name,
@@ -303,6 +326,7 @@ class Trainer:
             "model_config": dataclasses.asdict(self.model_cfg),
             # the machine that wrote this step: the same recipe on another CPU gives other weights (host_info)
             "trained_on": host_info(),
+            "processes": distributed.process_count(),
         }
 
     # ------------------------------------------------------------------ loop
@@ -314,9 +338,10 @@ class Trainer:
         cfg = self.cfg
         ckpt_dir, resuming = _prepare_checkpoint_dir(cfg)
         mngr = ckpt.make_manager(ckpt_dir, max_to_keep=cfg.max_to_keep)
-        state = self.restore_verified(mngr) if resuming else self.init_state()
+        state = self.restore_verified(mngr, log=distributed.main_print) if resuming else self.init_state()
         start = int(jax.device_get(state.step))
-        ckpt.dump_json(ckpt_dir / "train_config.json", self.config_json())
+        if distributed.is_main():
+            ckpt.dump_json(ckpt_dir / "train_config.json", self.config_json())
         history: list[dict[str, float]] = []
         pending: list[dict[str, jax.Array]] = []
         norm_json = self.data.norm_stats_json
@@ -326,9 +351,10 @@ class Trainer:
         batches: Iterator = self.data.iterator(start)
         for line in startup_lines(cfg, self.model_cfg, extra["num_params"], extra["num_trainable"], self.mesh,
                                   ckpt_dir, start):
-            print(line, flush=True)
+            distributed.main_print(line, flush=True)
         eta = _EtaClock(start, cfg.num_train_steps)
-        with RunLogger(cfg, start_step=start, resuming=resuming, extra_config=extra) as log:
+        with RunLogger(cfg, start_step=start, resuming=resuming, extra_config=extra,
+                       enabled=distributed.is_main()) as log:
             t_last = time.perf_counter()
             steps_since = 0
             try:
@@ -340,7 +366,7 @@ class Trainer:
                     steps_since += 1
                     done = step + 1
                     if (msg := eta.tick(done, metrics)) is not None:
-                        log.bar.write(msg)
+                        log.write(msg)
                     log.advance()
                     if done % cfg.log_interval == 0 or done == cfg.num_train_steps:
                         host = jax.device_get(pending)
@@ -390,6 +416,8 @@ def startup_lines(cfg: TrainConfig, model_cfg: Any, num_params: int, num_trainab
     dev = mesh.devices.flat[0]
     kind = getattr(dev, "device_kind", "") or dev.platform
     devices = f"{mesh.devices.size} x {dev.platform} ({kind})"
+    if (n_proc := len({d.process_index for d in mesh.devices.flat})) > 1:
+        devices += f" in {n_proc} processes"
     lora = ", LoRA" if model_cfg.lora is not None else ""
     steps = f"{cfg.num_train_steps}" + (f" (resuming at {start})" if start else "")
     lines = [f"train {cfg.name}: {model_cfg.name} ({model_cfg.dtype}{lora}), {num_params / 1e6:.2f} M parameters "
@@ -431,6 +459,15 @@ def _duration(seconds: float) -> str:
     return f"{seconds / 86400:.1f} days"
 
 
+def _verify_message(step_dir: pathlib.Path) -> str | None:
+    """None when ``step_dir``'s checksums verify (or it has none), else the ``CheckpointError`` message."""
+    try:
+        ckpt.verify_step(step_dir)
+    except ckpt.CheckpointError as e:
+        return str(e)
+    return None
+
+
 def _move_aside(path: pathlib.Path) -> pathlib.Path:
     """Rename a step directory to ``<step>.corrupt`` (``.corrupt2``, ... when taken): orbax ignores it from then
     on, and nothing is deleted."""
@@ -447,7 +484,9 @@ def _count(tree: Any) -> int:
 
 
 def train(cfg: TrainConfig, *, stop_after: int | None = None, data: Any | None = None) -> TrainResult:
-    """Run training for ``cfg`` (see module docstring). ``data`` may inject a prepared ``TrainData`` (tests)."""
+    """Run training for ``cfg`` (see module docstring). ``data`` may inject a prepared ``TrainData`` (tests). Joins
+    the multi-process run that ``cfg`` or the environment describes first (``distributed.initialize``)."""
+    distributed.initialize(cfg)
     return Trainer(cfg, data=data).run(stop_after=stop_after)
 
 

@@ -1,0 +1,184 @@
+"""Multi-process training (``jax.distributed``) equals one process with as many devices.
+
+Two local processes with 4 fake CPU devices each (gloo collectives, a coordinator on a free localhost port)
+against one process with 8, on the same (batch=4, fsdp=2) mesh shape: the same losses step for step, a
+checkpoint written by the two that one process restores and continues, and one written by one process that the
+two continue. A failure on one process ends both with its message. Each run is a fresh interpreter, since the
+device count and ``jax.distributed`` are fixed at JAX's start.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import socket
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from favla.data.synthetic import make_synthetic_dataset
+
+REPO = pathlib.Path(__file__).resolve().parent.parent
+
+# One run: train (or resume) the tiny pi0 to `stop` steps and print the per-step losses. `coord` None = one process.
+SCRIPT = textwrap.dedent(
+    """
+    import json, sys
+    from favla.cache import enable_compilation_cache
+    enable_compilation_cache()
+    from favla.training.config import TrainConfig
+    from favla.training import distributed, trainer
+
+    a = json.loads(sys.argv[1])
+    cfg = TrainConfig(name="mh", task="gear", variant="pi0", model_size="tiny", model_overrides=("remat=False",),
+                      augment=False, batch_size=8, dtype="float32", data_dir=a["data"], checkpoint_dir=a["ck"],
+                      wandb_mode="disabled", progress_bar=False, peak_lr=1e-3, warmup_steps=0, ema_decay=0.9,
+                      num_train_steps=3, save_interval=2, max_to_keep=None, fsdp_devices=2, seed=3,
+                      resume=a["resume"], coordinator_address=a.get("coord"), num_processes=a.get("n"),
+                      process_id=a.get("pid"))
+    distributed.initialize(cfg)
+    import jax
+    with distributed.failure_guard():
+        res = trainer.train(cfg, stop_after=a.get("stop"))
+    print("RESULT", json.dumps({"process": jax.process_index(), "processes": jax.process_count(),
+                                "devices": len(jax.devices()), "local": len(jax.local_devices()),
+                                "start": res.start_step, "losses": [h["loss"] for h in res.history],
+                                "grad_norms": [h["grad_norm"] for h in res.history]}))
+    """
+)
+
+
+def _env(devices: int) -> dict[str, str]:
+    # the suite's cheap CPU codegen flags (conftest) stay next to the device count
+    flags = (os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={devices}").strip()
+    return dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu", PYTHONPATH=str(REPO))
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        return s.getsockname()[1]
+
+
+def _result(proc_out: str) -> dict:
+    line = next(x for x in proc_out.splitlines() if x.startswith("RESULT "))
+    return json.loads(line[len("RESULT "):])
+
+
+def run_single(**args) -> dict:
+    r = subprocess.run([sys.executable, "-c", SCRIPT, json.dumps(args)], cwd=REPO, env=_env(8), capture_output=True,
+                       text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-4000:]
+    return _result(r.stdout)
+
+
+def launch_pair(argvs: list[list[str]], timeout: float = 600) -> list[subprocess.CompletedProcess]:
+    """Start two processes (4 fake devices each) at once and wait for both."""
+    procs = [subprocess.Popen(argv, cwd=REPO, env=_env(4), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for argv in argvs]
+    out = []
+    try:
+        for p in procs:
+            so, se = p.communicate(timeout=timeout)
+            out.append(subprocess.CompletedProcess(p.args, p.returncode, so, se))
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    return out
+
+
+def run_pair(**args) -> list[dict]:
+    coord = f"localhost:{_free_port()}"
+    runs = launch_pair([[sys.executable, "-c", SCRIPT, json.dumps(dict(args, coord=coord, n=2, pid=pid))]
+                        for pid in (0, 1)])
+    for r in runs:
+        assert r.returncode == 0, r.stderr[-4000:]
+    return [_result(r.stdout) for r in runs]
+
+
+def test_two_processes_equal_one_process_save_and_resume_across_layouts(tmp_path):
+    from favla.training import checkpoint as ckpt
+
+    data = make_synthetic_dataset(tmp_path / "d", num_episodes=2, lengths=[10, 9], image_size=32, seed=1)
+    multi_ck, single_ck = tmp_path / "multi", tmp_path / "single"
+
+    # 2 processes x 4 devices: steps 0, 1, then the step-2 checkpoint
+    p0, p1 = run_pair(data=str(data), ck=str(multi_ck), resume=False, stop=2)
+    assert (p0["process"], p1["process"], p0["processes"]) == (0, 1, 2)
+    assert (p0["devices"], p0["local"]) == (8, 4)
+    assert p0["losses"] == p1["losses"] and len(p0["losses"]) == 2
+    assert ckpt.checkpoint_steps(multi_ck) == [2]
+    assert ckpt.verify_step(multi_ck / "2")  # process 0 wrote the checksums of the coordinated save
+    saved = json.loads((multi_ck / "train_config.json").read_text())
+    assert saved["processes"] == 2 and saved["train_config"]["num_processes"] is None
+
+    # 1 process x 8 devices: the same two steps, then it continues the two processes' checkpoint
+    single = run_single(data=str(data), ck=str(single_ck), resume=False, stop=2)
+    assert single["devices"] == 8 and single["processes"] == 1
+    # Same global batches, same per-device programs; only the all-reduce differs (gloo across processes vs XLA's
+    # in-process one), which may reorder float sums: losses agree to 1e-6 relative (bit-equal in practice).
+    np.testing.assert_allclose(p0["losses"], single["losses"], rtol=1e-6, atol=0)
+    np.testing.assert_allclose(p0["grad_norms"], single["grad_norms"], rtol=1e-5, atol=0)
+
+    # the two layouts' step-2 checkpoints hold the same weights (read by this single-device process)
+    multi_params = ckpt.load_for_inference(multi_ck, 2)[0]
+    single_params = ckpt.load_for_inference(single_ck, 2)[0]
+    import jax
+
+    diffs = [float(np.max(np.abs(np.asarray(a) - np.asarray(b)))) for a, b in
+             zip(jax.tree.leaves(multi_params), jax.tree.leaves(single_params))]
+    assert max(diffs) <= 1e-5, max(diffs)
+
+    # resume across layouts: one process continues the two processes' run, two processes the one process's
+    resumed_single = run_single(data=str(data), ck=str(multi_ck), resume=True)
+    q0, q1 = run_pair(data=str(data), ck=str(single_ck), resume=True)
+    assert resumed_single["start"] == q0["start"] == 2
+    assert len(resumed_single["losses"]) == len(q0["losses"]) == 1
+    np.testing.assert_allclose(q0["losses"], resumed_single["losses"], rtol=1e-6, atol=0)
+    assert ckpt.checkpoint_steps(multi_ck) == ckpt.checkpoint_steps(single_ck) == [2, 3]
+
+
+def test_failure_on_one_process_ends_both_with_its_message(tmp_path):
+    """Process 1 has no dataset: it fails with the missing-dataset error, and process 0 (waiting for it to reach
+    the data barrier) ends with the same message instead of hanging."""
+    data = make_synthetic_dataset(tmp_path / "d", num_episodes=1, lengths=[8], image_size=32, seed=1)
+    coord = f"localhost:{_free_port()}"
+    common = ["--config", "demo", "--num-train-steps", "2", "--wandb-mode", "disabled", "--no-progress-bar",
+              "--coordinator-address", coord, "--num-processes", "2"]
+    argv = [[sys.executable, "-m", "favla.train", *common, "--process-id", str(pid), "--data-dir", str(d),
+             "--checkpoint-dir", str(tmp_path / f"ck{pid}")] for pid, d in ((0, data), (1, tmp_path / "missing"))]
+    r0, r1 = launch_pair(argv, timeout=180)
+    assert r1.returncode == 2, r1.stderr[-3000:]
+    assert f"error: data_dir: no LeRobot dataset at {tmp_path / 'missing'}" in r1.stderr
+    assert r0.returncode == 1, r0.stderr[-3000:]
+    assert f"error: process 1 of 2 failed: data_dir: no LeRobot dataset at {tmp_path / 'missing'}" in r0.stderr
+
+
+def test_process_shares_concatenate_to_the_global_batch(tmp_path):
+    """The loader's rows of two processes are the one-process batch, delayed prefixes included."""
+    from favla.data import lerobot, loader, normalize
+    from favla.models import config as mcfg
+
+    data = make_synthetic_dataset(tmp_path / "d", num_episodes=2, lengths=[10, 9], image_size=32, seed=1)
+    ds = lerobot.LeRobotDataset(data)
+    model_cfg = mcfg.get_model_config("favla_tiny")
+    stats = normalize.load_or_compute(ds)
+    make = lambda rows: loader.DataLoader(ds, model_cfg, stats, 8, seed=5, prefix_delay=3, rows=rows)
+    whole, first, second = make(None), make((0, 4)), make((4, 8))
+    import jax
+
+    for step in (0, 3):
+        full = whole.batch(step)
+        halves = [first.batch(step), second.batch(step)]
+        assert first.indices(step) + second.indices(step) == whole.indices(step)
+        np.testing.assert_array_equal(np.concatenate([first.delays(step), second.delays(step)]), whole.delays(step))
+        for a, b, c in zip(jax.tree.leaves(full), *(jax.tree.leaves(h) for h in halves)):
+            np.testing.assert_array_equal(np.concatenate([b, c]), a)
+    with pytest.raises(ValueError, match=r"rows: expected 0 <= start < stop <= batch_size \(8\), got \(4, 9\)"):
+        make((4, 9))
