@@ -24,30 +24,32 @@ from favla.data.synthetic import make_synthetic_dataset
 
 REPO = pathlib.Path(__file__).resolve().parent.parent
 
-# One run: train (or resume) the tiny pi0 to `stop` steps and print the per-step losses. `coord` None = one process.
+# Runs in one interpreter, one after the other: each trains (or resumes) the tiny pi0 in `ck` until `stop` steps and
+# prints the per-step losses. `coord` None = one process.
 SCRIPT = textwrap.dedent(
     """
-    import json, sys
+    import dataclasses, json, sys
     from favla.cache import enable_compilation_cache
     enable_compilation_cache()
     from favla.training.config import TrainConfig
     from favla.training import distributed, trainer
 
     a = json.loads(sys.argv[1])
-    cfg = TrainConfig(name="mh", task="gear", variant="pi0", model_size="tiny", model_overrides=("remat=False",),
-                      augment=False, batch_size=8, dtype="float32", data_dir=a["data"], checkpoint_dir=a["ck"],
-                      wandb_mode="disabled", progress_bar=False, peak_lr=1e-3, warmup_steps=0, ema_decay=0.9,
-                      num_train_steps=3, save_interval=2, max_to_keep=None, fsdp_devices=2, seed=3,
-                      resume=a["resume"], coordinator_address=a.get("coord"), num_processes=a.get("n"),
-                      process_id=a.get("pid"))
-    distributed.initialize(cfg)
+    base = TrainConfig(name="mh", task="gear", variant="pi0", model_size="tiny", model_overrides=("remat=False",),
+                       augment=False, batch_size=8, dtype="float32", data_dir=a["data"], wandb_mode="disabled",
+                       progress_bar=False, peak_lr=1e-3, warmup_steps=0, ema_decay=0.9, num_train_steps=3,
+                       save_interval=2, max_to_keep=None, fsdp_devices=2, seed=3,
+                       coordinator_address=a.get("coord"), num_processes=a.get("n"), process_id=a.get("pid"))
+    distributed.initialize(base)
     import jax
-    with distributed.failure_guard():
-        res = trainer.train(cfg, stop_after=a.get("stop"))
-    print("RESULT", json.dumps({"process": jax.process_index(), "processes": jax.process_count(),
-                                "devices": len(jax.devices()), "local": len(jax.local_devices()),
-                                "start": res.start_step, "losses": [h["loss"] for h in res.history],
-                                "grad_norms": [h["grad_norm"] for h in res.history]}))
+    for run in a["runs"]:
+        with distributed.failure_guard():
+            cfg = dataclasses.replace(base, checkpoint_dir=run["ck"], resume=run["resume"])
+            res = trainer.train(cfg, stop_after=run.get("stop"))
+        print("RESULT", json.dumps({"process": jax.process_index(), "processes": jax.process_count(),
+                                    "devices": len(jax.devices()), "local": len(jax.local_devices()),
+                                    "start": res.start_step, "losses": [h["loss"] for h in res.history],
+                                    "grad_norms": [h["grad_norm"] for h in res.history]}))
     """
 )
 
@@ -64,16 +66,16 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _result(proc_out: str) -> dict:
-    line = next(x for x in proc_out.splitlines() if x.startswith("RESULT "))
-    return json.loads(line[len("RESULT "):])
+def _results(proc_out: str) -> list[dict]:
+    return [json.loads(x[len("RESULT "):]) for x in proc_out.splitlines() if x.startswith("RESULT ")]
 
 
-def run_single(**args) -> dict:
-    r = subprocess.run([sys.executable, "-c", SCRIPT, json.dumps(args)], cwd=REPO, env=_env(8), capture_output=True,
-                       text=True, timeout=600)
+def run_single(data: pathlib.Path, *runs: dict) -> list[dict]:
+    """``runs`` in one process of 8 devices."""
+    r = subprocess.run([sys.executable, "-c", SCRIPT, json.dumps(dict(data=str(data), runs=list(runs)))], cwd=REPO,
+                       env=_env(8), capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-4000:]
-    return _result(r.stdout)
+    return _results(r.stdout)
 
 
 def launch_pair(argvs: list[list[str]], timeout: float = 600) -> list[subprocess.CompletedProcess]:
@@ -93,13 +95,14 @@ def launch_pair(argvs: list[list[str]], timeout: float = 600) -> list[subprocess
     return out
 
 
-def run_pair(**args) -> list[dict]:
+def run_pair(data: pathlib.Path, run: dict) -> list[dict]:
+    """``run`` in two processes of 4 devices each: each process's result."""
     coord = f"localhost:{_free_port()}"
-    runs = launch_pair([[sys.executable, "-c", SCRIPT, json.dumps(dict(args, coord=coord, n=2, pid=pid))]
-                        for pid in (0, 1)])
-    for r in runs:
+    args = dict(data=str(data), runs=[run], coord=coord, n=2)
+    out = launch_pair([[sys.executable, "-c", SCRIPT, json.dumps(dict(args, pid=pid))] for pid in (0, 1)])
+    for r in out:
         assert r.returncode == 0, r.stderr[-4000:]
-    return [_result(r.stdout) for r in runs]
+    return [_results(r.stdout)[0] for r in out]
 
 
 def test_two_processes_equal_one_process_save_and_resume_across_layouts(tmp_path):
@@ -109,7 +112,7 @@ def test_two_processes_equal_one_process_save_and_resume_across_layouts(tmp_path
     multi_ck, single_ck = tmp_path / "multi", tmp_path / "single"
 
     # 2 processes x 4 devices: steps 0, 1, then the step-2 checkpoint
-    p0, p1 = run_pair(data=str(data), ck=str(multi_ck), resume=False, stop=2)
+    p0, p1 = run_pair(data, dict(ck=str(multi_ck), resume=False, stop=2))
     assert (p0["process"], p1["process"], p0["processes"]) == (0, 1, 2)
     assert (p0["devices"], p0["local"]) == (8, 4)
     assert p0["losses"] == p1["losses"] and len(p0["losses"]) == 2
@@ -118,11 +121,13 @@ def test_two_processes_equal_one_process_save_and_resume_across_layouts(tmp_path
     saved = json.loads((multi_ck / "train_config.json").read_text())
     assert saved["processes"] == 2 and saved["train_config"]["num_processes"] is None
 
-    # 1 process x 8 devices: the same two steps, then it continues the two processes' checkpoint
-    single = run_single(data=str(data), ck=str(single_ck), resume=False, stop=2)
+    # 1 process x 8 devices: the same two steps, then it continues the two processes' run (a resume across layouts)
+    single, resumed_single = run_single(data, dict(ck=str(single_ck), resume=False, stop=2),
+                                        dict(ck=str(multi_ck), resume=True))
     assert single["devices"] == 8 and single["processes"] == 1
-    # Same global batches, same per-device programs; only the all-reduce differs (gloo across processes vs XLA's
-    # in-process one), which may reorder float sums: losses agree to 1e-6 relative (bit-equal in practice).
+    # Same global batches, same per-device programs; only the all-reduces differ (gloo across processes vs XLA's
+    # in-process one) and sum in another order: the losses agree to 1e-6 relative (measured: ~1e-7, float32
+    # rounding of the step-0 loss already).
     np.testing.assert_allclose(p0["losses"], single["losses"], rtol=1e-6, atol=0)
     np.testing.assert_allclose(p0["grad_norms"], single["grad_norms"], rtol=1e-5, atol=0)
 
@@ -133,11 +138,10 @@ def test_two_processes_equal_one_process_save_and_resume_across_layouts(tmp_path
 
     diffs = [float(np.max(np.abs(np.asarray(a) - np.asarray(b)))) for a, b in
              zip(jax.tree.leaves(multi_params), jax.tree.leaves(single_params))]
-    assert max(diffs) <= 1e-5, max(diffs)
+    assert max(diffs) <= 1e-5, max(diffs)  # measured 1.2e-6 after two Adam steps at lr 1e-3
 
-    # resume across layouts: one process continues the two processes' run, two processes the one process's
-    resumed_single = run_single(data=str(data), ck=str(multi_ck), resume=True)
-    q0, q1 = run_pair(data=str(data), ck=str(single_ck), resume=True)
+    # and two processes continue the one process's run
+    q0, q1 = run_pair(data, dict(ck=str(single_ck), resume=True))
     assert resumed_single["start"] == q0["start"] == 2
     assert len(resumed_single["losses"]) == len(q0["losses"]) == 1
     np.testing.assert_allclose(q0["losses"], resumed_single["losses"], rtol=1e-6, atol=0)

@@ -5,7 +5,8 @@
 - ``state``: ``TrainState`` and ``make_train_step`` (frozen-leaf split for LoRA, EMA, host-side learning rate).
 - ``optimizer``: warmup-cosine schedule and AdamW (clip 1.0, b1 .9, b2 .95, wd 1e-10 by default).
 - ``checkpoint``: orbax checkpoints (format in its docstring) and ``load_for_inference(ckpt_dir, step=None)``.
-- ``sharding``: ``(batch, fsdp)`` mesh, FSDP parameter specs, batch sharding.
+- ``sharding``: ``(batch, fsdp)`` mesh, FSDP parameter specs, batch sharding (each process's rows of the batch).
+- ``distributed``: multi-process runs (``jax.distributed``): joining, process-0 writes, failure propagation.
 - ``pi0_import``: openpi-layout pi0 checkpoints -> our parameter tree (``--init-from``).
 - ``data``: ``TrainConfig`` -> ``favla.data`` loader (missing-dataset error with the collect command).
 - ``logger``: wandb (offline by default) + tqdm.

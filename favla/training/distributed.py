@@ -103,9 +103,9 @@ def initialize(cfg: TrainConfig) -> bool:
         raise ConfigError(f"coordinator_address/num_processes/process_id: jax.distributed.initialize refused "
                           f"{cfg.coordinator_address!r}, {cfg.num_processes!r}, {cfg.process_id!r} ({e})") from None
     if jax.process_count() > 1 and jax.default_backend() == "cpu":
-        # A multi-process CPU step loaded from the persistent compilation cache (written by process 0 of an earlier
-        # run) hangs in its first gloo collective (jax/jaxlib 0.10.2), where a freshly compiled one runs: CPU
-        # processes compile every program themselves.
+        # A multi-process CPU step loaded from the persistent compilation cache (which only process 0 writes)
+        # hangs in its first gloo collective (jax/jaxlib 0.10.2), on process 0 as on the others, where a freshly
+        # compiled one runs: CPU processes compile every program themselves.
         jax.config.update("jax_enable_compilation_cache", False)
     return jax.process_count() > 1
 
