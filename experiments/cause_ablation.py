@@ -359,6 +359,24 @@ def markdown(summary: dict, split: str) -> str:
     return "\n".join(lines)
 
 
+def _meta(argv) -> dict:
+    """What reproduces a summary: the command, the commit, this machine and the date."""
+    import datetime
+    import platform
+
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True,
+                                check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        commit = None
+    args = sys.argv[1:] if argv is None else list(argv)
+    return {"command": shlex.join(["python", "-m", "experiments.cause_ablation", *args]), "commit": commit,
+            "machine": f"{platform.platform()}, {os.cpu_count()} CPUs",
+            "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+            "evaluations": "each per-trial record: <root>/evals/<split>/*.json (favla.evaluate JSON with its own "
+                           "command, commit, machine and date)"}
+
+
 def parse_args(argv=None) -> argparse.Namespace:
     """The command line (see the module docstring), checked: the two splits' episode seeds must not overlap."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -432,6 +450,7 @@ def main(argv=None) -> dict:
             recipe, mode = args.frequency.split(":", 1)
             freq = {task: frequency_table(summary[args.splits[-1]], task, args.methods[0], recipe, mode)
                     for task in args.tasks if task in summary[args.splits[-1]]}
+            freq["meta"] = _meta(argv)
             (root / "sim_frequency.json").write_text(json.dumps(freq, indent=1))
         (root / "summary.md").write_text(text)
     failed = [k for k, v in status.items() if v.startswith("failed")]
