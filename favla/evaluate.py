@@ -47,6 +47,7 @@ from favla.policy.record import stack_cycles  # noqa: E402
 from favla.policy.stats import summarize_setting  # noqa: E402
 from favla.xla_options import DEFAULT_PRESET, PRESETS, preset_arg  # noqa: E402
 from sim_tasks.cli import add_variant_argument, positive_int, scene_error  # noqa: E402
+from sim_tasks.core import int_at_least  # noqa: E402
 
 
 @dataclasses.dataclass(frozen=True)
@@ -495,15 +496,7 @@ def nonnegative_float(text: str) -> float:
     return v
 
 
-def image_size_arg(text: str) -> int:
-    """argparse ``type`` of ``--image-size``: an integer >= 8 (the renderer's smallest frame)."""
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 8 (pixels), got {text!r}") from None
-    if v < 8:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 8 (pixels), got {v}")
-    return v
+image_size_arg = int_at_least(8, "pixels")  # argparse type of --image-size: the renderer's smallest frame is 8 px
 
 
 def warn_task_mismatch(checkpoint_task: str, task: str, prog: str) -> None:

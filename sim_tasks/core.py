@@ -28,18 +28,26 @@ GRAVITY = 9.81
 VARIANTS = ("default", "color", "size", "rotation", "disturb")
 
 
-def positive_int(text: str) -> int:
-    """argparse ``type`` for counts (episodes, trials, worlds, steps): an integer >= 1; argparse turns the error
-    into one line naming the flag."""
+def int_at_least(low: int, unit: str = ""):
+    """An argparse ``type``: an integer >= ``low`` (argparse turns the error into one line naming the flag)."""
     import argparse
 
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {v}")
-    return v
+    what = f"an integer >= {low}" + (f" ({unit})" if unit else "")
+
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+        if v < low:
+            raise argparse.ArgumentTypeError(f"expected {what}, got {v}")
+        return v
+
+    return parse
+
+
+positive_int = int_at_least(1)
+positive_int.__doc__ = "argparse ``type`` for counts (episodes, trials, worlds, steps): an integer >= 1."
 
 
 @dataclasses.dataclass(frozen=True)

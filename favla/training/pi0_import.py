@@ -143,6 +143,18 @@ def openpi_shapes(path: str | pathlib.Path) -> dict[str, tuple[int, ...]]:
     return out
 
 
+def _fit_problems(where: str, missing, unused, mismatched) -> list[str]:
+    """The ways a checkpoint does not fit the model, one phrase each (missing / unused / wrong-shape entries)."""
+    problems = []
+    if missing:
+        problems.append(f"model parameters not found in the {where} ({len(missing)}): " + ", ".join(sorted(missing)))
+    if unused:
+        problems.append(f"{where} keys the model does not use ({len(unused)}): " + ", ".join(unused))
+    if mismatched:
+        problems.append(f"shape mismatches ({len(mismatched)}): " + ", ".join(sorted(mismatched)))
+    return problems
+
+
 def check_pi0_checkpoint(path: str | pathlib.Path, abstract_params: PyTree) -> dict[str, tuple[int, ...]]:
     """Check before any model is built that the checkpoint at ``path`` fits ``abstract_params`` (the model's
     ``jax.eval_shape`` tree): the path exists, it is an openpi params checkpoint, and every name and shape the
@@ -168,12 +180,7 @@ def check_pi0_checkpoint(path: str | pathlib.Path, abstract_params: PyTree) -> d
     if unknown:
         problems.append(f"model parameters neither in the pi0 rename table nor expected new ({len(unknown)}): "
                         + ", ".join(unknown))
-    if missing:
-        problems.append(f"model parameters not found in the {where} ({len(missing)}): " + ", ".join(sorted(missing)))
-    if unused:
-        problems.append(f"{where} keys the model does not use ({len(unused)}): " + ", ".join(unused))
-    if mismatched:
-        problems.append(f"shape mismatches ({len(mismatched)}): " + ", ".join(sorted(mismatched)))
+    problems += _fit_problems(where, missing, unused, mismatched)
     if problems:
         raise Pi0ImportError("init_from: the checkpoint does not fit the model (use the model size and overrides it "
                              "was trained with, e.g. --model-size full): " + "; ".join(problems))
@@ -236,12 +243,7 @@ def map_params(
         loaded.append(path)
     unused = sorted(set(src) - used)
     problems = []
-    if missing:
-        problems.append(f"model parameters not found in the {where} ({len(missing)}): " + ", ".join(sorted(missing)))
-    if unused:
-        problems.append(f"{where} keys the model does not use ({len(unused)}): " + ", ".join(unused))
-    if mismatched:
-        problems.append(f"shape mismatches ({len(mismatched)}): " + ", ".join(sorted(mismatched)))
+    problems += _fit_problems(where, missing, unused, mismatched)
     if problems:
         raise Pi0ImportError("pi0 import failed:\n  " + "\n  ".join(problems))
     return unflatten_like(target, out), {"loaded": sorted(loaded), "fresh": sorted(fresh)}
