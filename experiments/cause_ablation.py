@@ -35,7 +35,7 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 from favla.policy.ensemble import MODES  # noqa: E402
-from favla.policy.stats import mcnemar_exact, wilson_interval  # noqa: E402
+from favla.policy.stats import wilson_interval  # noqa: E402
 
 # Extra `favla.train` flags per recipe, cumulative in the order the causes are tested. The tiny model's cycle is
 # C = 4 control steps, so a prefix delay of C - 1 = 3 covers every call of a cycle.
@@ -223,12 +223,12 @@ def _pooled(records: list[dict]) -> dict:
 
 
 def _mcnemar(a: list[dict], b: list[dict]) -> dict:
-    """Paired exact McNemar over the concatenated trials of matching runs: b (only a) and c (only b)."""
-    sa = [bool(s) for r in a for s in r["per_trial"]["success"]]
-    sb = [bool(s) for r in b for s in r["per_trial"]["success"]]
-    only_a = sum(x and not y for x, y in zip(sa, sb))
-    only_b = sum(y and not x for x, y in zip(sa, sb))
-    return {"only_first": only_a, "only_second": only_b, "p": mcnemar_exact(only_a, only_b)}
+    """Paired exact McNemar over the concatenated trials of matching runs (``seed_spread.paired``): trials only
+    ``a`` / only ``b`` succeeded, and p."""
+    from experiments.seed_spread import paired
+
+    r = paired(a, b)
+    return {"only_first": r["only_first"], "only_second": r["only_second"], "p": r["mcnemar_p"]}
 
 
 def load_grid(root: pathlib.Path, split: str) -> dict:
