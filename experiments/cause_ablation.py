@@ -43,6 +43,8 @@ RECIPES: dict[str, list[str]] = {
     "base": [],
     "delay": ["--prefix-delay", "3"],
     "delay_f40": ["--prefix-delay", "3", "--model-overrides", "remat=False", "force_latest_len=40"],
+    # half the samples on a fresh prefix (the first call of every cycle), the other half delayed 1..3 frames
+    "delay_p0": ["--prefix-delay", "3", "--prefix-delay-p0", "0.5"],
 }
 # The CPU-scale training recipe (experiments/results/cpu_scale/README.md), shared by every cell.
 TRAIN_FLAGS = ["--model-size", "tiny", "--batch-size", "32", "--num-train-steps", "8000", "--peak-lr", "1e-3",

@@ -561,6 +561,28 @@ def test_loader_delayed_prefix_takes_the_prefix_from_t_minus_d(ds, stats):
         loader.DataLoader(ds, CFG, stats, batch_size=3, prefix_delay=-1)
 
 
+def test_loader_prefix_delay_p0_weights_the_fresh_prefix(ds, stats):
+    """prefix_delay_p0 = p: d = 0 with probability p, the rest uniform over 1..D; p = 1 is all fresh, p = 0 never
+    fresh; the frame order is that of the uniform draw's loader; the config refuses p outside [0, 1] or D = 0."""
+    from favla.training.config import ConfigError, TrainConfig
+
+    make = lambda p0: loader.DataLoader(ds, CFG, stats, batch_size=8, seed=3, prefix_delay=3, prefix_delay_p0=p0)
+    half = np.concatenate([make(0.5).delays(s) for s in range(500)])  # 4000 draws
+    freq = np.bincount(half, minlength=4) / half.size
+    np.testing.assert_allclose(freq, [0.5, 1 / 6, 1 / 6, 1 / 6], atol=0.03)
+    assert not np.any(np.concatenate([make(1.0).delays(s) for s in range(50)]))
+    never = np.concatenate([make(0.0).delays(s) for s in range(50)])
+    assert never.min() == 1 and never.max() == 3
+    assert make(0.5).indices(7) == make(None).indices(7)
+    np.testing.assert_array_equal(make(0.5).delays(9), make(0.5).delays(9))  # a pure function of (seed, step)
+    with pytest.raises(ValueError, match="prefix_delay_p0"):
+        make(1.5)
+    with pytest.raises(ConfigError, match="prefix_delay_p0: expected a probability"):
+        TrainConfig(prefix_delay=3, prefix_delay_p0=-0.1)
+    with pytest.raises(ConfigError, match="prefix_delay is 0"):
+        TrainConfig(prefix_delay_p0=0.5)
+
+
 def test_stats_cli_with_config(ds_path, tmp_path, capsys, monkeypatch):
     import configs
     from favla.data import stats as cli

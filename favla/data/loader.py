@@ -12,7 +12,8 @@ Per sample ``(episode, t)``: ``Observation`` at ``t`` (``favla.data.transforms``
 force at ``t .. t+H-1`` normalized with the force stats (same mask; TA-VLA's target).
 
 Delayed prefix (``prefix_delay = D > 0``): sample ``i`` of step ``s`` also draws a delay
-``d ~ U{0..D}`` from ``default_rng([seed, s, PREFIX_DELAY_STREAM])`` and the prefix frame ``t' = max(t - d, 0)`` (clamped
+``d ~ U{0..D}`` (or, with ``prefix_delay_p0 = p``, d = 0 with probability p and else ``U{1..D}``) from
+``default_rng([seed, s, PREFIX_DELAY_STREAM])`` and the prefix frame ``t' = max(t - d, 0)`` (clamped
 at the episode start). ``Batch.obs`` is then the observation at ``t'`` (images, instruction, force history: what
 the VLM reads) and ``Batch.expert_obs`` the one at ``t`` (state, latest-force window: what the action expert
 reads); the action chunk and ``future_force`` start at ``t``, the variance target is the label at ``t'`` (the
@@ -65,6 +66,7 @@ class DataLoader:
         None = all. The order is then a permutation of those episodes' frames.
       prefix_delay: D, the largest prefix delay in frames (module docstring); 0 = prefix and expert inputs from
         the same frame, ``Batch.expert_obs`` None.
+      prefix_delay_p0: the probability of d = 0 (the rest spread equally over 1..D); None = ``U{0..D}``.
       rows: ``(start, stop)``, the rows of every global batch of ``batch_size`` this loader builds (a process's
         share, ``favla.training.sharding.process_rows``); None = all.
     """
@@ -73,7 +75,7 @@ class DataLoader:
                  seed: int = 0, *, label_config: labels_lib.LabelConfig | None = None,
                  tokenizer: Tokenizer | None = None, prefetch: int = 4, num_workers: int = 2,
                  put_fn: Callable[[Batch], Any] | None = None, episodes: Any = None, prefix_delay: int = 0,
-                 rows: tuple[int, int] | None = None):
+                 prefix_delay_p0: float | None = None, rows: tuple[int, int] | None = None):
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         start, stop = (0, batch_size) if rows is None else (int(rows[0]), int(rows[1]))
@@ -83,6 +85,9 @@ class DataLoader:
         if not isinstance(prefix_delay, (int, np.integer)) or isinstance(prefix_delay, bool) or prefix_delay < 0:
             raise ValueError(f"prefix_delay: expected an integer >= 0 (frames), got {prefix_delay!r}")
         self.prefix_delay = int(prefix_delay)
+        if prefix_delay_p0 is not None and not 0.0 <= float(prefix_delay_p0) <= 1.0:
+            raise ValueError(f"prefix_delay_p0: expected a probability in [0, 1] or None, got {prefix_delay_p0!r}")
+        self.prefix_delay_p0 = None if prefix_delay_p0 is None else float(prefix_delay_p0)
         self.dataset = dataset
         self.cfg = model_cfg
         self.stats = norm_stats
@@ -160,7 +165,11 @@ class DataLoader:
         if self.prefix_delay == 0:
             return np.zeros(stop - start, np.int64)
         rng = np.random.default_rng([self.seed, int(step), PREFIX_DELAY_STREAM])
-        return rng.integers(0, self.prefix_delay + 1, size=self.batch_size)[start:stop]
+        if self.prefix_delay_p0 is None:
+            return rng.integers(0, self.prefix_delay + 1, size=self.batch_size)[start:stop]
+        fresh = rng.random(self.batch_size) < self.prefix_delay_p0
+        stale = rng.integers(1, self.prefix_delay + 1, size=self.batch_size)
+        return np.where(fresh, 0, stale)[start:stop]
 
     def sample_batch(self, pairs: list[tuple[int, int]], delays: Any = None) -> Batch:
         """Build the batch for explicit ``(episode, frame)`` pairs (numpy leaves); ``delays`` (int per pair, or None

@@ -103,6 +103,9 @@ class TrainConfig:
     (state, latest force) and the action targets of frame t: what the k-th AE call of a visual cycle sees at
     inference (favla.data.loader). D = C - 1 covers a cycle of C steps (3 for the tiny models, 7 for small/full);
     0 = the same frame for both."""
+    prefix_delay_p0: float | None = None
+    """With ``prefix_delay`` D > 0: the probability of d = 0, the other delays 1..D sharing the rest equally (e.g.
+    0.5 keeps half the samples on a fresh prefix, like the first AE call of every cycle); None = d ~ U{0..D}."""
     num_workers: int = 2
     """Host threads the data loader may use."""
     tokenizer_path: str | None = None
@@ -184,6 +187,14 @@ class TrainConfig:
         if not isinstance(self.prefix_delay, int) or isinstance(self.prefix_delay, bool) or self.prefix_delay < 0:
             raise ConfigError(f"prefix_delay: expected an integer >= 0 (frames; the visual cycle length - 1 "
                               f"covers every AE call of a cycle), got {self.prefix_delay!r}")
+        if self.prefix_delay_p0 is not None:
+            p0 = self.prefix_delay_p0
+            if isinstance(p0, bool) or not isinstance(p0, (int, float)) or not 0.0 <= p0 <= 1.0:
+                raise ConfigError(f"prefix_delay_p0: expected a probability in [0, 1] or None (uniform delays), "
+                                  f"got {p0!r}")
+            if self.prefix_delay == 0:
+                raise ConfigError(f"prefix_delay_p0: set to {p0!r} but prefix_delay is 0 (no delays to draw); "
+                                  f"pass --prefix-delay D > 0 or drop --prefix-delay-p0")
         if self.max_to_keep is not None and (not isinstance(self.max_to_keep, int) or isinstance(self.max_to_keep, bool)
                                              or self.max_to_keep < 1):
             raise ConfigError(f"max_to_keep: expected an integer >= 1 (1 keeps only the final checkpoint) or None "

@@ -195,6 +195,7 @@ def make_train_data(cfg: TrainConfig, model_cfg: Any, *, put_fn: Callable[[Any],
         num_workers=cfg.num_workers,
         put_fn=put_fn,
         prefix_delay=cfg.prefix_delay,
+        prefix_delay_p0=cfg.prefix_delay_p0,
         prefetch=prefetch,
         rows=rows,
     )

@@ -133,7 +133,7 @@ def _prepare_checkpoint_dir(cfg: TrainConfig) -> tuple[pathlib.Path, bool]:
 RESUME_FIXED = ("task", "variant", "model_size", "model_overrides", "dtype", "frozen_in_compute_dtype", "lora",
                 "augment", "label_window", "label_weights", "label_alpha", "label_sigma", "tokenizer_path",
                 "batch_size", "peak_lr", "end_lr", "warmup_steps", "b1", "b2", "weight_decay", "clip_grad_norm",
-                "ema_decay", "seed", "prefix_delay", "keys")
+                "ema_decay", "seed", "prefix_delay", "prefix_delay_p0", "keys")
 
 
 def check_resume_config(cfg: TrainConfig, stored: dict[str, Any], ckpt_dir: pathlib.Path) -> list[str]:
