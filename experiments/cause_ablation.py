@@ -341,6 +341,29 @@ def frequency_table(summary: dict, task: str, method: str, recipe: str, mode: st
     return out
 
 
+MAIN_KEYS = ("success_rate", "ci_low", "ci_high", "trials", "peak_force_n", "safety_stop_rate")
+
+
+def main_table(summary: dict, task: str, recipe: str, mode: str, favla_setting: str = "adaptive") -> dict:
+    """``sim_main.json``'s entry of one task: each method trained with ``recipe`` and evaluated under ensemble
+    ``mode``; FAVLA at its ``favla_setting`` (the first setting label starting with it), the baselines at static
+    n = 1 (they have no variance head to adapt with), pooled over the training seeds, each with the paired McNemar
+    against pi0 where both share seeds and trials."""
+    out: dict = {}
+    methods = summary.get(task, {})
+    for method, recipes in methods.items():
+        row = recipes.get(recipe, {}).get(mode)
+        if row is None:
+            continue
+        want = favla_setting if method == "favla" else "static n=1"
+        label = next((lab for lab in row["settings"] if lab.startswith(want)), None)
+        if label is None:
+            continue
+        cell = row["settings"][label]
+        out[method] = {k: cell[k] for k in MAIN_KEYS} | {"seeds": row["seeds"], "setting": label}
+    return out
+
+
 def markdown(summary: dict, split: str) -> str:
     lines = [f"## split: {split}", ""]
     for task, methods in summary.items():
@@ -413,6 +436,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--frequency", default=None, metavar="RECIPE:MODE",
                    help="summarize: also write <root>/sim_frequency.json (the frequency ablation of these defaults, "
                         "per task, last --splits entry)")
+    p.add_argument("--main", default=None, metavar="RECIPE:MODE",
+                   help="write <root>/sim_main.json: every method of --methods under that recipe and ensemble "
+                        "(FAVLA adaptive, the baselines static n = 1)")
     p.add_argument("--jobs", type=int, default=2, help="subprocesses at a time")
     p.add_argument("--deadline", type=float, default=float("inf"), help="seconds after which no job starts")
     p.add_argument("--hard-deadline", type=float, default=float("inf"), help="seconds after which jobs are ended")
@@ -454,6 +480,13 @@ def main(argv=None) -> dict:
                     for task in args.tasks if task in summary[args.splits[-1]]}
             freq["meta"] = _meta(argv)
             (root / "sim_frequency.json").write_text(json.dumps(freq, indent=1))
+        if args.main:
+            recipe, mode = args.main.split(":", 1)
+            main = {task: main_table(summary[args.splits[-1]], task, recipe, mode) for task in args.tasks}
+            main["scale"] = {"model_size": "tiny", "image_size": args.image_size, "demos": args.episodes,
+                             "steps": args.train_steps or int(TRAIN_FLAGS[TRAIN_FLAGS.index("--num-train-steps") + 1]),
+                             "recipe": recipe, "ensemble": mode} | _meta(argv)
+            (root / "sim_main.json").write_text(json.dumps(main, indent=1))
         (root / "summary.md").write_text(text)
     failed = [k for k, v in status.items() if v.startswith("failed")]
     print(f"{len(status)} jobs, {len(failed)} failed: {failed}", flush=True)

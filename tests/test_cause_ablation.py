@@ -128,3 +128,17 @@ def test_frequency_table_keys(tmp_path):
     assert set(f) == {"static_1", "static_2", "adaptive", "mcnemar_p_adaptive_vs_static_1", "recipe", "ensemble"}
     assert f["static_1"]["success_rate"] == 0.5 and f["adaptive"]["trials"] == 4 and f["adaptive"]["seeds"] == [0, 1]
     assert f["mcnemar_p_adaptive_vs_static_1"] == 0.5  # adaptive-only 2, static-only 0
+
+
+def test_main_table_picks_favla_adaptive_and_baselines_static_1(tmp_path):
+    T, F = True, False
+    for method, settings in {"favla": {"static n=1": _setting([T, F]), "adaptive N_max=4 [ens=none]": _setting([T, T])},
+                             "pi0": {"static n=1": _setting([F, F], [1, 3])}}.items():
+        f = ca.eval_json(tmp_path, "gear", method, "base", 0, "none", "report")
+        f.parent.mkdir(parents=True, exist_ok=True)
+        f.write_text(json.dumps({"task": "gear", "settings": settings}))
+    m = ca.main_table(ca.summarize(tmp_path, "report"), "gear", "base", "none")
+    assert m["favla"]["setting"] == "adaptive N_max=4" and m["favla"]["success_rate"] == 1.0
+    assert m["pi0"]["setting"] == "static n=1" and m["pi0"]["success_rate"] == 0.0
+    assert m["pi0"]["safety_stop_rate"] == 0.5 and m["pi0"]["seeds"] == [0] and m["pi0"]["trials"] == 2
+    assert ca.main_table(ca.summarize(tmp_path, "report"), "gear", "delay", "none") == {}
