@@ -91,7 +91,7 @@ def test_auto_takes_cudnn_only_on_a_gpu_in_half_precision(reference_lowering, mo
     _attend("auto", jnp.float32)
     assert reference_lowering == []  # cuDNN's kernels take bf16 / fp16 only
     got = _attend("auto", jnp.bfloat16)
-    assert reference_lowering == ["cudnn"]
+    assert reference_lowering == ["cudnn", "cudnn"]  # the abstract VJP probe of "auto", then the call itself
     np.testing.assert_allclose(np.asarray(got, np.float32), np.asarray(_attend("xla", jnp.bfloat16), np.float32),
                                atol=2e-2)
 
@@ -106,3 +106,36 @@ def test_auto_falls_back_where_cudnn_rejects_the_shapes(monkeypatch):
                                   np.asarray(_attend("xla", jnp.bfloat16), np.float32))
     with pytest.raises(NotImplementedError, match="head dim"):  # asked for by name: no silent fallback
         _attend("cudnn", jnp.bfloat16)
+
+
+def test_auto_falls_back_where_cudnn_rejects_only_the_backward(monkeypatch):
+    """cuDNN may accept the forward call but reject the shapes in its VJP's forward rule, which ``jax.grad`` traces
+    after the call returned: "auto" must still fall back to the einsums (the training step of the pi0 variant, 89
+    tokens, hit this on an H100: the layers are a ``lax.scan``, whose body is differentiated from its traced jaxpr),
+    and "cudnn" must still raise."""
+    original = jax.nn.dot_product_attention
+
+    @jax.custom_vjp
+    def rejecting_grad(q, k, v):
+        return original(q, k, v, implementation="xla")
+
+    def fwd(q, k, v):
+        raise NotImplementedError("Unsupported sequence length Q 89, KV 89.")
+
+    rejecting_grad.defvjp(fwd, lambda res, g: (g, g, g))
+    monkeypatch.setattr(jax.nn, "dot_product_attention",
+                        lambda q, k, v, bias=None, mask=None, *, scale=None, implementation=None: rejecting_grad(q, k, v))
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    r = np.random.default_rng(2)
+    q, k, v = (jnp.asarray(r.normal(size=(1, 6, 2, 8)), jnp.bfloat16) for _ in range(3))
+    mask = jnp.ones((1, 6, 6), bool)
+    def loss(impl):
+        def layers(q):  # one scanned layer, as the model's stacked layers are
+            body = lambda c, _: (tfm.attention(c, k, v, mask, impl=impl), None)
+            return jax.lax.scan(body, q, None, length=1)[0].astype(jnp.float32).sum()
+        return layers
+
+    np.testing.assert_array_equal(np.asarray(jax.grad(loss("auto"))(q), np.float32),
+                                  np.asarray(jax.grad(loss("xla"))(q), np.float32))
+    with pytest.raises(NotImplementedError, match="Q 89"):
+        jax.grad(loss("cudnn"))(q)

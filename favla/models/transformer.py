@@ -140,9 +140,14 @@ def cudnn_attention(
         return None
     if impl == "auto" and (jax.default_backend() != "gpu" or q.dtype not in (jnp.bfloat16, jnp.float16)):
         return None
+    m = None if mask is None else mask[:, None]
+    run = lambda q, k, v: fused_attention(q, k, v, m, scale=scale, implementation="cudnn")
     try:
-        return fused_attention(q, k, v, None if mask is None else mask[:, None], scale=scale,
-                               implementation="cudnn")
+        if impl == "auto":
+            # cuDNN's shape checks also run in the backward's forward rule, which a gradient traces later than
+            # this call (outside this try): probe the VJP abstractly so that "auto" falls back here, not there
+            jax.eval_shape(lambda q, k, v: jax.vjp(run, q, k, v)[0], q, k, v)
+        return run(q, k, v)
     except (NotImplementedError, RuntimeError):
         if impl == "cudnn":
             raise
