@@ -10,7 +10,8 @@ Names
   the task, so that runs differ only in the model.
 - ``<task>_paper``: the paper's recipe (full-size model, LoRA, pi0 initialization expected via ``--init-from``
   (without it the full model starts from random weights, as ``favla.bench.train`` uses it),
-  batch 8, 30k steps, 2.5e-5 -> 1e-6 cosine). For a GPU with a pi0 checkpoint in openpi's layout.
+  batch 8, 30k steps, 2.5e-5 -> 1e-6 cosine; flow-matching noise on the padded action channels, as pi0 was trained:
+  ``favla.training.trainer.default_noise_on_padding``). For a GPU with a pi0 checkpoint in openpi's layout.
 - ``demo``: a tiny model for ``make demo`` and smoke tests (few minutes on a laptop CPU).
 
 Why the task presets differ from the paper: the paper LoRA-fine-tunes a pre-trained 3.3B pi0, for which 2.5e-5 is a

@@ -500,6 +500,36 @@ def test_pi0_import_reproduces_pi0_and_favla_starts_from_it(pi0_ckpt):
                                np.asarray(ref), rtol=0, atol=1e-5)
 
 
+_sample = jax.jit(fmodel.sample_actions, static_argnums=1)
+
+
+def test_pi0_weights_sample_with_noise_on_every_padded_channel_as_pi0_does(pi0_ckpt, tmp_path, tiny_data):
+    """pi0 draws its flow-matching noise at the padded action width (openpi: 32 channels, the tiny pi0 here: 8) and
+    integrates every channel, the padding included; the actions are the first ``action_dim`` of the result.
+
+    Reference: the source pi0 run with ``action_dim = padded_action_dim`` (no channel is padding, so nothing is masked:
+    openpi's ``sample_actions`` on padded actions), its output sliced to the first 7 channels afterwards. The model the
+    trainer builds for pi0 weights (``--init-from``; the ``<task>_paper`` presets) reproduces it at action_dim 7 from
+    the same full-width noise; ``noise_on_padding=False`` (zeroed padding noise) does not."""
+    path, src, m_pi0 = pi0_ckpt
+    assert (m_pi0.action_dim, m_pi0.padded_action_dim) == (7, 8)
+    cfg = std_cfg(tmp_path, tiny_data, variant="pi0", init_from=str(path))
+    m_on = build_model_config(cfg)[0]
+    assert m_on.noise_on_padding and m_on == dataclasses.replace(m_pi0, noise_on_padding=True)
+    assert not build_model_config(dataclasses.replace(cfg, init_from=None))[0].noise_on_padding  # tiny from scratch
+    assert build_model_config(configs.get_config("gear_paper"), platform="gpu")[0].noise_on_padding
+    imported = pi0_import.load_pi0_params(path, fmodel.init_params(m_on, jax.random.PRNGKey(99)))
+    obs = _obs(m_pi0)
+    noise = jax.random.normal(jax.random.PRNGKey(5), (2, m_pi0.action_horizon, m_pi0.padded_action_dim))
+    m_ref = dataclasses.replace(m_pi0, action_dim=m_pi0.padded_action_dim)
+    ref = np.asarray(_sample(src, m_ref, jax.random.PRNGKey(0), obs, noise))[..., : m_pi0.action_dim]
+    got = np.asarray(_sample(imported, m_on, jax.random.PRNGKey(0), obs, noise))
+    assert got.shape == ref.shape
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-6)
+    zeroed = np.asarray(_sample(imported, m_pi0, jax.random.PRNGKey(0), obs, noise))  # noise_on_padding=False
+    assert np.max(np.abs(zeroed - ref)) > 1e-2
+
+
 def test_pi0_import_errors_list_offending_keys(pi0_ckpt, tmp_path):
     path, src, m_pi0 = pi0_ckpt
     flat = pi0_import.load_openpi_flat(path)
@@ -523,9 +553,19 @@ def test_pi0_import_errors_list_offending_keys(pi0_ckpt, tmp_path):
 def test_trainer_init_from_pi0_checkpoint(pi0_ckpt, tmp_path, tiny_data):
     path, src, _ = pi0_ckpt
     cfg = std_cfg(tmp_path, tiny_data, variant="pi0", init_from=str(path), ema_decay=None)
-    state = Trainer(cfg).init_state()
+    trainer = Trainer(cfg)
+    state = trainer.init_state()
     for a, b in zip(jax.tree.leaves(state.params), jax.tree.leaves(src)):
         assert np.array_equal(np.asarray(a), np.asarray(b))
+    # pi0 weights train with noise on the padded channels; a resumed run keeps that without --init-from (read only at
+    # step 0), while a new run of the same settings without pi0 weights has it off.
+    assert trainer.model_cfg.noise_on_padding and trainer.model_kwargs["noise_on_padding"] is True
+    ckpt.save_checkpoint(ckpt.make_manager(cfg.resolved_checkpoint_dir), state,
+                         norm_stats_json=trainer.data.norm_stats_json, config_json=trainer.config_json())
+    resumed = Trainer(dataclasses.replace(cfg, init_from=None, resume=True))
+    assert resumed.model_cfg == trainer.model_cfg
+    fresh = Trainer(dataclasses.replace(cfg, init_from=None, checkpoint_dir=str(tmp_path / "other")))
+    assert not fresh.model_cfg.noise_on_padding
 
 
 def test_init_from_is_checked_before_the_data_and_the_model(pi0_ckpt, tmp_path, tiny_data, monkeypatch):

@@ -112,8 +112,10 @@ class ModelConfig:
     forcevla_num_experts: int = 4
     # TA-VLA force-history token MLP hidden width (None = expert width).
     ta_hidden: int | None = None
-    # Noise on the zero padding channels of the action vector during training (openpi does this; off by default so that
-    # a caller-supplied [b, H, action_dim] noise at inference matches what the model saw in training).
+    # Flow-matching noise on the padding channels (action_dim..padded_action_dim) in training and sampling, and their
+    # error in the loss: pi0 does this (its weights expect noise on all 32 channels). Off, the padding is held at 0 so
+    # that a caller's [b, H, action_dim] noise is the whole training distribution. The trainer turns it on for pi0
+    # weights (favla.training.trainer.default_noise_on_padding); a checkpoint rebuilds with the value it stored.
     noise_on_padding: bool = False
     dtype: str = "float32"  # compute dtype
     param_dtype: str = "float32"  # storage dtype of init_params

@@ -31,8 +31,10 @@ How the paper reads in code
 - Flow matching (openpi convention, t=1 noise, t=0 data): t ~ Beta(1.5, 1) * 0.999 + 0.001, x_t = t eps + (1-t) a,
   target u = eps - a; sampling integrates dx = v dt from t=1 with dt = -1/K (K = ``num_denoise_steps``).
 - State and actions are zero-padded to ``padded_action_dim`` inside the model; outputs are sliced back to
-  ``action_dim``. With ``noise_on_padding=False`` (default) the padding channels carry no noise and are held at 0
-  during sampling, so a caller's ``[b, H, action_dim]`` noise is exactly the training distribution.
+  ``action_dim``. With ``noise_on_padding=False`` (the model default) the padding channels carry no noise and are
+  held at 0 during sampling, so a caller's ``[b, H, action_dim]`` noise is exactly the training distribution. With
+  ``noise_on_padding=True`` (pi0's convention, which the trainer uses for pi0 weights) every padded channel carries
+  noise, is integrated and enters the loss; pass ``[b, H, flow_dim]`` noise to sample as pi0 does.
 - Loss = masked action MSE (``Batch.action_mask``) + variance_loss_weight * MSE(nu_hat, nu_tilde)
   (+ force_loss_weight * masked future-force MSE for TA-VLA).
 - Stale prefix: at inference the k-th AE call of a visual cycle runs on the cache of the cycle's first frame with

@@ -47,12 +47,27 @@ class TrainResult:
     model_cfg: Any
 
 
-def model_config_kwargs(cfg: TrainConfig, platform: str | None = None) -> dict[str, Any]:
+def default_noise_on_padding(cfg: TrainConfig) -> bool:
+    """``ModelConfig.noise_on_padding`` for a new run: on where the weights come from pi0 (``init_from``) or the model
+    is pi0-sized (``model_size="full"``: the ``<task>_paper`` recipes, the only size a real pi0 checkpoint fits),
+    since pi0 was trained with noise on all its padded action channels; off for the small and tiny models trained
+    from scratch. ``--model-overrides noise_on_padding=...`` overrides it."""
+    return cfg.init_from is not None or cfg.model_size == "full"
+
+
+def model_config_kwargs(cfg: TrainConfig, platform: str | None = None,
+                        saved_model_config: dict[str, Any] | None = None) -> dict[str, Any]:
     """The keyword arguments passed to ``get_model_config(cfg.model_config_name, **kwargs)`` (the architecture
-    fields of ``model_overrides``; the ``ImplConfig`` fields among them are :func:`impl_config_kwargs`)."""
+    fields of ``model_overrides``; the ``ImplConfig`` fields among them are :func:`impl_config_kwargs`).
+
+    ``saved_model_config``: the stored ``model_config`` of the run being resumed; its ``noise_on_padding`` (False
+    where it predates the field) is kept, since ``init_from``, which the default follows, is read only at step 0."""
     from favla.models import impl
 
-    kwargs: dict[str, Any] = {"dtype": cfg.resolved_dtype(platform), "lora": True if cfg.use_lora() else None}
+    noise = (default_noise_on_padding(cfg) if saved_model_config is None
+             else bool(saved_model_config.get("noise_on_padding", False)))
+    kwargs: dict[str, Any] = {"dtype": cfg.resolved_dtype(platform), "lora": True if cfg.use_lora() else None,
+                              "noise_on_padding": noise}
     kwargs.update(impl.split_fields(parse_overrides(cfg.model_overrides))[0])
     return kwargs
 
@@ -64,16 +79,18 @@ def impl_config_kwargs(cfg: TrainConfig) -> dict[str, Any]:
     return impl.split_fields(parse_overrides(cfg.model_overrides))[1]
 
 
-def build_model_config(cfg: TrainConfig, platform: str | None = None):
+def build_model_config(cfg: TrainConfig, platform: str | None = None,
+                       saved_model_config: dict[str, Any] | None = None):
     """``(ModelConfig, its kwargs)`` for ``cfg``; the kwargs are what a checkpoint stores to rebuild it."""
-    return build_configs(cfg, platform)[::2]
+    return build_configs(cfg, platform, saved_model_config)[::2]
 
 
-def build_configs(cfg: TrainConfig, platform: str | None = None):
-    """``(ModelConfig, ImplConfig, the ModelConfig's kwargs)`` for ``cfg``."""
+def build_configs(cfg: TrainConfig, platform: str | None = None, saved_model_config: dict[str, Any] | None = None):
+    """``(ModelConfig, ImplConfig, the ModelConfig's kwargs)`` for ``cfg`` (``saved_model_config``: see
+    :func:`model_config_kwargs`)."""
     from favla.models import config as mcfg
 
-    kwargs, impl_kw = model_config_kwargs(cfg, platform), impl_config_kwargs(cfg)
+    kwargs, impl_kw = model_config_kwargs(cfg, platform, saved_model_config), impl_config_kwargs(cfg)
     try:
         model_cfg, impl_cfg = mcfg.get_configs(cfg.model_config_name, **kwargs, **impl_kw)
     except (TypeError, ValueError) as e:
@@ -173,10 +190,11 @@ class Trainer:
             raise ConfigError(f"batch_size: must be divisible by the number of devices ({n_dev}), got {cfg.batch_size}")
         # this process's rows of every global batch (all of them on one process)
         self.rows = shard.process_rows(self.mesh, cfg.batch_size)
-        self.model_cfg, self.impl_cfg, self.model_kwargs = build_configs(cfg)
+        resuming = cfg.resume and not cfg.overwrite and bool(ckpt.checkpoint_steps(cfg.resolved_checkpoint_dir))
+        self.model_cfg, self.impl_cfg, self.model_kwargs = build_configs(
+            cfg, saved_model_config=_saved_model_config(cfg.resolved_checkpoint_dir) if resuming else None)
         # The pi0 checkpoint only matters at step 0: a resumed run may no longer have it.
-        check_init = cfg.init_from is not None and not (
-            cfg.resume and ckpt.checkpoint_steps(cfg.resolved_checkpoint_dir))
+        check_init = cfg.init_from is not None and not resuming
         if check_init:
             from favla.training import pi0_import
 
@@ -459,6 +477,17 @@ def _duration(seconds: float) -> str:
     return f"{seconds / 86400:.1f} days"
 
 
+def _saved_model_config(ckpt_dir: pathlib.Path) -> dict[str, Any] | None:
+    """The stored ``model_config`` of the newest step of ``ckpt_dir`` whose config reads ({} where it stores none),
+    None when none reads (``Trainer.restore_verified`` then reports the steps)."""
+    for step in reversed(ckpt.checkpoint_steps(ckpt_dir)):
+        try:
+            return ckpt.read_config(ckpt_dir, step)[1].get("model_config") or {}
+        except Exception:  # an unreadable step is moved aside by restore_verified, with its reason
+            continue
+    return None
+
+
 def _verify_message(step_dir: pathlib.Path) -> str | None:
     """None when ``step_dir``'s checksums verify (or it has none), else the ``CheckpointError`` message."""
     try:
@@ -490,5 +519,5 @@ def train(cfg: TrainConfig, *, stop_after: int | None = None, data: Any | None =
     return Trainer(cfg, data=data).run(stop_after=stop_after)
 
 
-__all__ = ["TrainResult", "Trainer", "build_configs", "build_model_config", "impl_config_kwargs", "make_loss_fn",
-           "model_config_kwargs", "train"]
+__all__ = ["TrainResult", "Trainer", "build_configs", "build_model_config", "default_noise_on_padding",
+           "impl_config_kwargs", "make_loss_fn", "model_config_kwargs", "train"]
