@@ -74,7 +74,8 @@ def test_inference_ledgers_match_jaxpr(name, overrides):
 @pytest.mark.parametrize(
     "name,overrides",
     [("favla_tiny", {}), ("favla_tiny", {"lora": True}), ("favla_tiny", {"lora": True, "remat": False}),
-     ("pi0_tiny", {"lora": True}), ("ta_vla_tiny", {}), ("forcevla_tiny", {})],
+     ("favla_tiny", {"lora": {"freeze_vision": True}}), ("pi0_tiny", {"lora": True}), ("ta_vla_tiny", {}),
+     ("forcevla_tiny", {})],
 )
 def test_train_ledger_matches_jaxpr_of_the_gradient(name, overrides):
     cfg, impl = mcfg.get_configs(name, **overrides)
@@ -82,16 +83,25 @@ def test_train_ledger_matches_jaxpr_of_the_gradient(name, overrides):
 
 
 def test_lora_backward_skips_frozen_vision_and_weight_grads():
-    """Under LoRA the frozen SigLIP gets no backward and the frozen decoder weights no weight gradient, but the
-    decoder's activations still need the data gradient: backward ~ 1x the decoder forward, not 2x."""
+    """Under LoRA the frozen decoder weights get no weight gradient, but the decoder's activations still need the data
+    gradient: backward ~ 1x the decoder forward, not 2x. SigLIP trains (a full backward) unless
+    ``lora.freeze_vision``, which leaves it no backward at all."""
     full = mcfg.get_model_config("favla_tiny")
     lo, no_remat = mcfg.get_configs("favla_tiny", lora=True, remat=False)
+    frozen_vis = mcfg.get_model_config("favla_tiny", lora={"freeze_vision": True})
     led_full, led_lo = flops.train_ledger(full, B), flops.train_ledger(lo, B, no_remat)
-    vis_bwd = sum(p.flops * (p.lhs_tangent + p.rhs_grad) for p in led_lo.items if p.name.startswith("vision"))
-    assert vis_bwd == 0
+
+    def vis_bwd(led):
+        return sum(p.flops * (p.lhs_tangent + p.rhs_grad) for p in led.items if p.name.startswith("vision"))
+
+    led_frozen_vis = flops.train_ledger(frozen_vis, B, no_remat)
+    assert vis_bwd(led_frozen_vis) == 0
+    assert vis_bwd(led_lo) == vis_bwd(led_full) > 0
     dec = [p for p in led_lo.items if p.name in ("decoder.q", "decoder.kv", "decoder.gating", "decoder.linear")]
     assert dec and all(p.lhs_tangent and not p.rhs_grad for p in dec)
-    assert led_lo.backward() < led_full.backward()
+    # whole backward with SigLIP frozen: on the tiny model (widths 64/32) the rank-16/32 LoRA products cost more than
+    # the weight gradients LoRA skips, so SigLIP's backward alone would tip the sum
+    assert led_frozen_vis.backward() < led_full.backward()
 
 
 def test_bytes_and_floors():

@@ -278,7 +278,8 @@ def test_lora_step_keeps_frozen_params_bit_identical():
     assert not names["['vlm']['layers']['attn']['q_einsum']['w']"]
     assert names["['vlm']['layers']['attn']['q_einsum']['lora_a']"]
     assert names["['expert']['layers']['mlp']['linear']['lora_b']"]
-    assert not names["['vision']['head']['kernel']"] and not names["['vlm']['embedder']['input_embedding']"]
+    # SigLIP trains under LoRA (openpi's filter freezes only the Gemma experts); the token embedding is the VLM's
+    assert names["['vision']['head']['kernel']"] and not names["['vlm']['embedder']['input_embedding']"]
     assert names["['force_tokenizer']['input_proj']['kernel']"] and names["['variance_head']['query']"]
     assert names["['action_io']['state_proj']['kernel']"] and names["['force_adapter']['q_einsum']['w']"]
     labels = jax.tree.map(lambda m: "train" if m else "freeze", mask)

@@ -365,16 +365,18 @@ def test_resume_check_allows_only_what_continues_the_run(tmp_path):
             check_resume_config(dataclasses.replace(saved, **change), stored, tmp_path)
 
 
-def test_lora_keeps_frozen_weights_bit_identical():
-    cfg = TrainConfig(lora="on", peak_lr=1e-2, warmup_steps=0, weight_decay=0.1)
-    m = mcfg.get_model_config("favla_tiny", lora=True)
+@pytest.mark.parametrize("freeze_vision", [False, True])
+def test_lora_keeps_frozen_weights_bit_identical(freeze_vision):
+    cfg = TrainConfig(lora="on", peak_lr=1e-2, warmup_steps=0, weight_decay=0.1, freeze_vision=freeze_vision)
+    m = mcfg.get_model_config("favla_tiny", lora={"freeze_vision": freeze_vision})
+    frozen_groups = ("vision", "vlm", "expert") if freeze_vision else ("vlm", "expert")
     params = fmodel.init_params(m, jax.random.PRNGKey(0))
     # Plant a -0.0 in a frozen weight: an "update" of +0.0 would turn it into +0.0.
     params["vlm"]["final_norm"]["scale"] = params["vlm"]["final_norm"]["scale"].at[0].set(-0.0)
     trainable = tstate.mask_to_tuple(params, fmodel.trainable_mask(params, m))
     flat_paths = list(pi0_import.flatten(params))
     assert not all(trainable) and any(trainable)
-    assert all(t == (p.endswith(("lora_a", "lora_b")) or not p.startswith(("vision", "vlm", "expert")))
+    assert all(t == (p.endswith(("lora_a", "lora_b")) or not p.startswith(frozen_groups))
                for p, t in zip(flat_paths, trainable))
     before = [np.asarray(x).copy() for x in jax.tree.leaves(params)]
 
@@ -395,6 +397,63 @@ def test_lora_keeps_frozen_weights_bit_identical():
     # Optimizer state exists only for the trainable leaves (no Adam memory for the frozen base model).
     n_train = sum(trainable)
     assert len(state.opt_state[1].mu) == n_train and len(state.ema) == n_train
+
+
+def test_lora_trains_siglip_as_openpi_unless_freeze_vision(tmp_path, tiny_data):
+    """Under LoRA the Gemma experts' pretrained weights are frozen (only their LoRA factors train) and SigLIP trains
+    in full, as in openpi's pi0 LoRA fine-tune; ``--freeze-vision`` freezes SigLIP too. Two real train steps move
+    every SigLIP leaf by default and none with the flag; the experts' non-LoRA weights stay bit-identical in both."""
+    from favla.train import parse_args
+
+    moved = {}
+    for freeze in (False, True):
+        trainer = Trainer(std_cfg(tmp_path / str(freeze), tiny_data, lora="on", freeze_vision=freeze, ema_decay=None))
+        assert trainer.model_cfg.lora.freeze_vision is freeze
+        paths = list(pi0_import.flatten(trainer.abstract_state.params))
+        mask = dict(zip(paths, trainer.trainable))
+        vision = [p for p in paths if p.startswith("vision/")]
+        assert vision and all(mask[p] == (not freeze) for p in vision)
+        base = [p for p in paths if p.startswith(("vlm/", "expert/")) and not p.endswith(("lora_a", "lora_b"))]
+        assert base and not any(mask[p] for p in base)
+        assert all(mask[p] for p in paths if p.endswith(("lora_a", "lora_b")) or p.startswith("action_io/"))
+        state = trainer.init_state()
+        before = {p: np.asarray(x).copy() for p, x in zip(paths, jax.tree.leaves(state.params))}
+        batches = trainer.data.iterator(0)
+        for step in range(2):
+            state, _ = trainer.step(state, next(batches), step)
+        after = dict(zip(paths, (np.asarray(x) for x in jax.tree.leaves(state.params))))
+        assert all(after[p].tobytes() == before[p].tobytes() for p in base)
+        moved[freeze] = [p for p in vision if not np.array_equal(after[p], before[p])]
+    assert moved[False] == vision and moved[True] == []
+    cfg, _ = parse_args(["--config", "gear", "--model-size", "tiny", "--lora", "on", "--freeze-vision"])
+    assert cfg.freeze_vision and build_model_config(cfg)[1]["lora"] == {"freeze_vision": True}
+
+
+def test_freeze_vision_needs_lora_is_saved_and_older_lora_runs_read_back_frozen(tmp_path):
+    import warnings
+
+    from favla.training.checkpoint import _jsonable, model_config_from_json
+    from favla.training.trainer import check_resume_config
+
+    with pytest.raises(ConfigError, match=r"^freeze_vision: applies only under LoRA .*got lora='auto'; pass --lora on "
+                                          r"or drop --freeze-vision$"):
+        TrainConfig(freeze_vision=True)  # lora auto without --init-from: off
+    saved = TrainConfig(**dict(_STD, lora="on", freeze_vision=True))
+    with pytest.raises(ConfigError, match=re.escape("freeze_vision: saved True, now False")):
+        check_resume_config(dataclasses.replace(saved, freeze_vision=False), {"train_config": saved.to_dict()}, tmp_path)
+    # A run saved before the flag existed: under LoRA it froze SigLIP, so it reads back frozen (and resuming it
+    # without --freeze-vision is refused by the check above); without LoRA nothing was frozen.
+    old = {k: v for k, v in TrainConfig(**dict(_STD, lora="on")).to_dict().items() if k != "freeze_vision"}
+    assert TrainConfig.from_dict(old).freeze_vision is True
+    assert TrainConfig.from_dict(dict(old, lora="off")).freeze_vision is False
+    m = mcfg.get_model_config("favla_tiny", lora=True)
+    stored = _jsonable(m)
+    del stored["lora"]["freeze_vision"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a sub-config field added since training takes its default quietly
+        got = model_config_from_json({"model_config_name": "favla_tiny", "model_config_kwargs": {"lora": True},
+                                      "model_config": stored})
+    assert got == m
 
 
 def test_frozen_weights_stored_in_compute_dtype_are_exact_and_load_for_inference(tmp_path, tiny_data):

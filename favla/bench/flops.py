@@ -24,7 +24,8 @@ Paths:
   product: a product costs one more forward-worth when its input carries a tangent (the gradient must flow through
   it) and one more when its weight is trainable. Under LoRA the base weights are frozen, but the VLM's activations
   still carry tangents (the force tokens, the variance query and the LoRA factors are trainable), so the backward
-  through every decoder layer costs about one forward; SigLIP (frozen, no LoRA, no trainable input) needs none.
+  through every decoder layer costs about one forward. SigLIP trains in full under LoRA (openpi's choice), a full
+  backward; with ``cfg.lora.freeze_vision`` (frozen, no LoRA, no trainable input) it needs none.
   ``impl.remat`` adds one more forward of the decoder layers (recomputed in the backward). The optimizer's work is
   element-wise (bytes only).
 
@@ -431,7 +432,7 @@ def train_ledger(cfg: ModelConfig, b: int, impl: ImplConfig = ImplConfig()) -> _
     """The forward of ``compute_loss`` with tangent/trainability flags for the backward."""
     led = _Ledger()
     lora = cfg.lora is not None
-    _vision(led, cfg, b * len(cfg.camera_names), train_w=not lora)
+    _vision(led, cfg, b * len(cfg.camera_names), train_w=not (lora and cfg.lora.freeze_vision))
     if cfg.use_prefix_force:
         _tcn(led, cfg, b, cfg.force_history_len, [cfg.vlm.width])
     _suffix_context(led, cfg, b)

@@ -26,8 +26,8 @@ out-of-memory error retries smaller (x0.85) up to ``--max-tries`` times. One dev
 speed issue asks for, without a list of guesses that each cost a compile.
 
 Results are printed as a table and merged into ``--out`` (JSON list; a record with the same config, size, batch,
-dtype, LoRA and device is replaced) plus a Markdown table next to it. Records carry device, jax version, git commit,
-date and the host load average (the CPU here is shared, so CPU timings are noisy).
+dtype, LoRA (SigLIP frozen or not) and device is replaced) plus a Markdown table next to it. Records carry device,
+jax version, git commit, date and the host load average (the CPU here is shared, so CPU timings are noisy).
 """
 
 from __future__ import annotations
@@ -201,6 +201,7 @@ def bench(cfg, *, steps: int, warmup: int, data_dir: str | None = None, profile:
         "batch_size": cfg.batch_size,
         "dtype": model_cfg.dtype,
         "lora": model_cfg.lora is not None,
+        "freeze_vision": model_cfg.lora is not None and model_cfg.lora.freeze_vision,
         "ema": cfg.ema_decay is not None,
         "augment": cfg.augment,
         "remat": impl_cfg.remat,
@@ -234,7 +235,9 @@ def bench(cfg, *, steps: int, warmup: int, data_dir: str | None = None, profile:
 
 
 def _key(r: dict[str, Any]) -> tuple:
-    return (r["config"], r["model_size"], r["batch_size"], r["dtype"], r["lora"], r.get("remat"),
+    # records written before freeze_vision existed froze SigLIP under LoRA
+    return (r["config"], r["model_size"], r["batch_size"], r["dtype"], r["lora"],
+            r.get("freeze_vision", r["lora"]), r.get("remat"),
             r.get("frozen_in_compute_dtype"), r["device"], r["n_devices"], r.get("xla_flags"),
             tuple(r.get("model_overrides") or ()))
 
@@ -250,7 +253,8 @@ def markdown(records: list[dict[str, Any]]) -> str:
         peak = r.get("device_peak_bytes")
         peak_mb = peak / 2**20 if peak else r.get("host_peak_rss_mb")
         lines.append(
-            f"| {r['config']} | {r['model_size']} | {r['batch_size']} | {r['dtype']} | {r['lora']} | {r.get('remat')} | "
+            f"| {r['config']} | {r['model_size']} | {r['batch_size']} | {r['dtype']} | "
+            f"{r['lora']}{', SigLIP frozen' if r['lora'] and r.get('freeze_vision', True) else ''} | {r.get('remat')} | "
             f"{r.get('frozen_in_compute_dtype', '-')} | "
             f"{r['device']} | "
             f"{r['params'] / 1e6:.2f}M | {r['trainable_params'] / 1e6:.2f}M | {r['step_ms_median']:.1f} | "
@@ -287,6 +291,8 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     p.add_argument("--augment", choices=["on", "off"])
     p.add_argument("--frozen-in-compute-dtype", choices=["on", "off"],
                    help="store LoRA-frozen weights in the compute dtype (TrainConfig.frozen_in_compute_dtype)")
+    p.add_argument("--freeze-vision", choices=["on", "off"],
+                   help="with LoRA, freeze SigLIP too (TrainConfig.freeze_vision)")
     p.add_argument("--data-dir")
     p.add_argument("--steps", type=int, default=10)
     p.add_argument("--warmup", type=int, default=2)
@@ -312,6 +318,8 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         repl["augment"] = a.augment == "on"
     if a.frozen_in_compute_dtype is not None:
         repl["frozen_in_compute_dtype"] = a.frozen_in_compute_dtype == "on"
+    if a.freeze_vision is not None:
+        repl["freeze_vision"] = a.freeze_vision == "on"
     sizes, want_max = _parse_batch_sizes(a.batch_size)
     if not sizes and not want_max:
         sizes = [base.batch_size]

@@ -67,12 +67,15 @@ class ForceConfig:
 
 @dataclasses.dataclass(frozen=True)
 class LoRAConfig:
-    """LoRA ranks/alphas for the VLM (expert 0) and the action expert (expert 1)."""
+    """LoRA ranks/alphas for the VLM (expert 0) and the action expert (expert 1), and what LoRA fine-tuning freezes
+    (``favla.models.model.trainable_mask``): the experts' pretrained weights always, SigLIP only with
+    ``freeze_vision`` (it has no LoRA factors; openpi's pi0 LoRA fine-tune trains it in full, the default here too)."""
 
     vlm_rank: int = 16
     vlm_alpha: float = 16.0
     expert_rank: int = 32
     expert_alpha: float = 32.0
+    freeze_vision: bool = False
 
 
 @dataclasses.dataclass(frozen=True)

@@ -169,15 +169,18 @@ def _init_params(cfg: ModelConfig, rng: jax.Array) -> PyTree:
     return params
 
 
-FROZEN_UNDER_LORA = ("vision", "vlm", "expert")
+FROZEN_UNDER_LORA = ("vlm", "expert")
+"""Top-level groups whose pretrained weights LoRA freezes (all but their LoRA factors): both Gemma experts, as
+openpi's pi0 LoRA filter does; ``vision`` joins them with ``LoRAConfig.freeze_vision``."""
 
 
 def trainable_mask(params: PyTree, cfg: ModelConfig) -> PyTree:
-    """Bool pytree like ``params``: with LoRA, the pretrained vision/VLM/expert weights are frozen (False) except their
-    LoRA factors; new modules (action_io, force_*, variance_head, ta_vla, forcevla) train. All True without LoRA."""
+    """Bool pytree like ``params``: with LoRA, the pretrained VLM/expert weights are frozen (False) except their LoRA
+    factors, and SigLIP (``vision``) too when ``cfg.lora.freeze_vision``; everything else trains (SigLIP by default, as
+    in openpi; action_io, force_*, variance_head, ta_vla, forcevla). All True without LoRA."""
     if cfg.lora is None:
         return jax.tree.map(lambda _: True, params)
-    return lora.freeze_mask(params, FROZEN_UNDER_LORA)
+    return lora.freeze_mask(params, FROZEN_UNDER_LORA + (("vision",) if cfg.lora.freeze_vision else ()))
 
 
 # ------------------------------------------------------------------------------------------- inference params
@@ -185,12 +188,13 @@ _CAST_LEAVES = ("w", "kernel", "pos_embedding")  # consumed as ``leaf.astype(com
 
 
 def cast_frozen_weights(params: PyTree, cfg: ModelConfig) -> PyTree:
-    """Frozen matmul weights (under LoRA: the pretrained vision / VLM / expert ``w``, ``kernel``, ``pos_embedding``)
-    stored in the compute dtype; trainable leaves and everything else unchanged.
+    """Frozen matmul weights (under LoRA: the pretrained VLM / expert ``w``, and SigLIP's ``kernel``,
+    ``pos_embedding`` when ``cfg.lora.freeze_vision``) stored in the compute dtype; trainable leaves and everything else
+    unchanged.
 
     Exact for training: every use casts these leaves to the compute dtype (``lora.einsum``, ``vision.dense``), and
     frozen leaves get no update. With bf16 compute it halves their memory and removes the per-layer f32 -> bf16
-    convert that each forward, remat recompute and backward pass otherwise re-does for ~3B frozen parameters
+    convert that each forward, remat recompute and backward pass otherwise re-does for ~2.8B frozen parameters
     (openpi likewise keeps frozen weights in bf16). No-op without LoRA or with float32 compute.
     """
     dtype = _dt(cfg.dtype)

@@ -12,6 +12,7 @@ counted in vision/vlm/expert), ``trainable`` (what ``trainable_mask`` leaves tra
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 
@@ -58,8 +59,15 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--config", default="favla_full", help="model config name <variant>_<size>")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument("--lora", choices=("default", "on", "off"), default="default", help="override cfg.lora")
+    parser.add_argument("--freeze-vision", action="store_true", help="with LoRA, count SigLIP as frozen too")
     args = parser.parse_args(argv)
     overrides = {} if args.lora == "default" else {"lora": args.lora == "on"}
+    if args.freeze_vision:
+        lora_cfg = mcfg.get_model_config(args.config, **overrides).lora
+        if lora_cfg is None:
+            parser.error(f"--freeze-vision: applies only under LoRA, and {args.config} with --lora {args.lora} has "
+                         "none; pass --lora on")
+        overrides["lora"] = dataclasses.replace(lora_cfg, freeze_vision=True)
     counts = param_counts(mcfg.get_model_config(args.config, **overrides))
     if args.json:
         print(json.dumps(counts))

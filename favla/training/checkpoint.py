@@ -303,8 +303,8 @@ def model_config_from_json(cfg_json: dict[str, Any]):
     stored = None if stored is None else impl.split_fields(stored)[0]
     if stored is not None and _jsonable(model_cfg) != stored:
         rebuilt = _jsonable(model_cfg)
-        diff = sorted(k for k in stored if rebuilt.get(k) != stored[k])
-        new = sorted(k for k in rebuilt if k not in stored)
+        diff = sorted(k for k in stored if not _stored_agrees(rebuilt.get(k), stored[k]))
+        new = sorted(_new_keys(rebuilt, stored))
         # Fields added since training only take their defaults; say so, and warn only where a stored field now
         # rebuilds to another value.
         if diff:
@@ -312,6 +312,25 @@ def model_config_from_json(cfg_json: dict[str, Any]):
                           f"(model defaults changed since training?){f'; new fields at defaults: {new}' if new else ''}",
                           stacklevel=2)
     return model_cfg
+
+
+def _stored_agrees(rebuilt: Any, stored: Any) -> bool:
+    """Whether a rebuilt config value equals the stored one, except for sub-config fields the stored one lacks
+    (added since training, e.g. ``lora.freeze_vision``)."""
+    if isinstance(rebuilt, dict) and isinstance(stored, dict):
+        return all(k in rebuilt and _stored_agrees(rebuilt[k], v) for k, v in stored.items())
+    return rebuilt == stored
+
+
+def _new_keys(rebuilt: dict[str, Any], stored: dict[str, Any], prefix: str = "") -> list[str]:
+    """Fields (``a.b`` inside sub-configs) of ``rebuilt`` that ``stored`` lacks."""
+    out = []
+    for k, v in rebuilt.items():
+        if k not in stored:
+            out.append(prefix + k)
+        elif isinstance(v, dict) and isinstance(stored[k], dict):
+            out += _new_keys(v, stored[k], f"{prefix}{k}.")
+    return out
 
 
 def _tuplify(x: Any) -> Any:

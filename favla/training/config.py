@@ -76,6 +76,9 @@ class TrainConfig:
     halves their memory and traffic under bf16). False keeps them in float32."""
     lora: Literal["auto", "on", "off"] = "auto"
     """LoRA fine-tuning: auto = on when --init-from is given and the model size is full, else off."""
+    freeze_vision: bool = False
+    """With LoRA: freeze SigLIP too (it has no LoRA factors, so it then does not change at all). Off by default: as in
+    openpi's pi0 LoRA fine-tune, LoRA freezes the Gemma experts' pretrained weights and SigLIP trains in full."""
 
     # --- data -----------------------------------------------------------------------------------------------------
     data_dir: str | None = None
@@ -220,6 +223,9 @@ class TrainConfig:
             if not isinstance(self.process_id, int) or self.process_id < 0 or (top is not None and self.process_id > top):
                 raise ConfigError(f"process_id: expected an integer in 0..{'num_processes-1' if top is None else top}"
                                   f", got {self.process_id!r}")
+        if self.freeze_vision and not self.use_lora():
+            raise ConfigError(f"freeze_vision: applies only under LoRA (lora='on', or 'auto' with --init-from and "
+                              f"--model-size full), got lora={self.lora!r}; pass --lora on or drop --freeze-vision")
         parse_overrides(self.model_overrides)  # fail early on malformed key=value
         if not isinstance(self.keys, DatasetKeys):
             raise ConfigError(f"keys: expected a DatasetKeys, got {self.keys!r}")
@@ -279,7 +285,8 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
-        """Inverse of ``to_dict`` (JSON turns tuples into lists; unknown keys are an error naming them)."""
+        """Inverse of ``to_dict`` (JSON turns tuples into lists; unknown keys are an error naming them). A LoRA run
+        saved without ``freeze_vision`` reads back with it True: LoRA froze SigLIP before the field existed."""
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - names)
         if unknown:
@@ -290,7 +297,10 @@ class TrainConfig:
                 fixed["keys"] = DatasetKeys.from_dict(fixed["keys"])
             except KeysError as e:
                 raise ConfigError(f"keys: {e}") from None
-        return cls(**fixed)
+        cfg = cls(**fixed)
+        if "freeze_vision" not in d and cfg.use_lora():
+            cfg = dataclasses.replace(cfg, freeze_vision=True)
+        return cfg
 
 
 LAUNCH_FIELDS = ("coordinator_address", "num_processes", "process_id")

@@ -66,8 +66,8 @@ def model_config_kwargs(cfg: TrainConfig, platform: str | None = None,
 
     noise = (default_noise_on_padding(cfg) if saved_model_config is None
              else bool(saved_model_config.get("noise_on_padding", False)))
-    kwargs: dict[str, Any] = {"dtype": cfg.resolved_dtype(platform), "lora": True if cfg.use_lora() else None,
-                              "noise_on_padding": noise}
+    lora = ({"freeze_vision": True} if cfg.freeze_vision else True) if cfg.use_lora() else None
+    kwargs: dict[str, Any] = {"dtype": cfg.resolved_dtype(platform), "lora": lora, "noise_on_padding": noise}
     kwargs.update(impl.split_fields(parse_overrides(cfg.model_overrides))[0])
     return kwargs
 
@@ -148,9 +148,9 @@ def _prepare_checkpoint_dir(cfg: TrainConfig) -> tuple[pathlib.Path, bool]:
 # What a run's trajectory depends on: resuming with any of these changed would not continue the same run (paths,
 # logging, save cadence, loader threads, sharding and num_train_steps may change; init_from is read only at step 0).
 RESUME_FIXED = ("task", "variant", "model_size", "model_overrides", "dtype", "frozen_in_compute_dtype", "lora",
-                "augment", "label_window", "label_weights", "label_alpha", "label_sigma", "tokenizer_path",
-                "batch_size", "peak_lr", "end_lr", "warmup_steps", "b1", "b2", "weight_decay", "clip_grad_norm",
-                "ema_decay", "seed", "prefix_delay", "prefix_delay_p0", "keys")
+                "freeze_vision", "augment", "label_window", "label_weights", "label_alpha", "label_sigma",
+                "tokenizer_path", "batch_size", "peak_lr", "end_lr", "warmup_steps", "b1", "b2", "weight_decay",
+                "clip_grad_norm", "ema_decay", "seed", "prefix_delay", "prefix_delay_p0", "keys")
 
 
 def check_resume_config(cfg: TrainConfig, stored: dict[str, Any], ckpt_dir: pathlib.Path) -> list[str]:
@@ -436,7 +436,7 @@ def startup_lines(cfg: TrainConfig, model_cfg: Any, num_params: int, num_trainab
     devices = f"{mesh.devices.size} x {dev.platform} ({kind})"
     if (n_proc := len({d.process_index for d in mesh.devices.flat})) > 1:
         devices += f" in {n_proc} processes"
-    lora = ", LoRA" if model_cfg.lora is not None else ""
+    lora = "" if model_cfg.lora is None else ", LoRA" + (", SigLIP frozen" if model_cfg.lora.freeze_vision else "")
     steps = f"{cfg.num_train_steps}" + (f" (resuming at {start})" if start else "")
     lines = [f"train {cfg.name}: {model_cfg.name} ({model_cfg.dtype}{lora}), {num_params / 1e6:.2f} M parameters "
              f"({num_trainable / 1e6:.2f} M trainable) on {devices}",
