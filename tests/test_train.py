@@ -589,6 +589,52 @@ def test_pi0_weights_sample_with_noise_on_every_padded_channel_as_pi0_does(pi0_c
     assert np.max(np.abs(zeroed - ref)) > 1e-2
 
 
+@pytest.mark.parametrize("variant,overrides", [("pi0", {}), ("favla", {"lora": True}),
+                                               ("ta_vla", {"param_dtype": "bfloat16"})])
+def test_streamed_pi0_import_is_bit_identical_to_the_whole_checkpoint_in_memory(pi0_ckpt, variant, overrides):
+    """``load_pi0_params`` reads one array at a time through tensorstore; its params equal, bit for bit and dtype for
+    dtype, ``import_pi0`` of the whole checkpoint read by orbax (``load_openpi_flat``): pi0 itself, FAVLA with LoRA
+    (fresh modules and factors kept), TA-VLA (widened projections) in bfloat16 storage (converted)."""
+    path, _, _ = pi0_ckpt
+    m = mcfg.get_model_config(f"{variant}_tiny", **overrides)
+    fresh = fmodel.init_params(m, jax.random.PRNGKey(4))
+    want, report = pi0_import.import_pi0(pi0_import.load_openpi_flat(path), fresh)
+    assert bool(report["widened"]) == (variant == "ta_vla") and bool(report["fresh"]) == (variant != "pi0")
+    dev = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    got_host = pi0_import.load_pi0_params(path, fresh)
+    got_dev = pi0_import.load_pi0_params(path, pi0_import.without_pi0_leaves(fresh), shardings=dev)
+    paths = list(pi0_import.flatten(want))
+    assert list(pi0_import.flatten(got_host)) == paths == list(pi0_import.flatten(got_dev))
+    for p, w, h, g in zip(paths, jax.tree.leaves(want), jax.tree.leaves(got_host), jax.tree.leaves(got_dev)):
+        assert isinstance(h, np.ndarray) and isinstance(g, jax.Array) and g.sharding == dev, p
+        w = np.asarray(w)
+        assert w.dtype == h.dtype == g.dtype and w.tobytes() == h.tobytes() == np.asarray(g).tobytes(), p
+    # the leaves that keep their fresh value must be arrays: a tree of shapes alone is refused, in one line
+    if variant != "pi0":
+        with pytest.raises(pi0_import.Pi0ImportError, match=r"^params: \d+ leaves that keep their fresh value are "
+                                                            r"jax.ShapeDtypeStruct \(.*\); pass the initialized"):
+            pi0_import.load_pi0_params(path, jax.eval_shape(lambda: fmodel.init_params(m, jax.random.PRNGKey(4))))
+    else:  # pi0 takes every leaf from the checkpoint: shapes suffice
+        shapes_only = jax.eval_shape(lambda: fmodel.init_params(m, jax.random.PRNGKey(4)))
+        for w, g in zip(jax.tree.leaves(want), jax.tree.leaves(pi0_import.load_pi0_params(path, shapes_only))):
+            assert np.asarray(w).tobytes() == g.tobytes()
+
+
+def test_streamed_pi0_import_peak_host_ram_in_a_fresh_process(tmp_path):
+    """The streamed import's peak RSS above what its process held when it started, on the 131 MiB checkpoint of
+    ``pi0_small`` (pi0's layout; its largest array 37% of it, like pi0's): at most 1.3x the checkpoint plus 0.1 GiB
+    for tensorstore's and XLA's fixed allocations (~65 MiB on the 2-core test VM, where streamed measured ~1.5x in
+    all and the whole checkpoint in memory ~2.9x). ``experiments/results/pi0_import_ram.md`` has the full-size
+    proportions at 0.7 and 1.4 GiB."""
+    from experiments import bench_pi0_import as bench
+
+    ck = bench.build_checkpoint(tmp_path / "pi0_small", "pi0_small")
+    r = bench.run_child("import", str(tmp_path / "pi0_small"), "pi0_small", "streamed")
+    assert r["params_bytes"] == ck["array_bytes"]
+    import_peak = (r["peak_mb"] - r["rss_before_import_mb"]) * 2**20
+    assert import_peak <= 1.3 * ck["array_bytes"] + 0.1 * 2**30, (import_peak / ck["array_bytes"], r)
+
+
 def test_pi0_import_errors_list_offending_keys(pi0_ckpt, tmp_path):
     path, src, m_pi0 = pi0_ckpt
     flat = pi0_import.load_openpi_flat(path)
@@ -607,6 +653,16 @@ def test_pi0_import_errors_list_offending_keys(pi0_ckpt, tmp_path):
         pi0_import.import_pi0(flat, unknown_target)
     with pytest.raises(pi0_import.Pi0ImportError, match="does not exist"):
         pi0_import.load_openpi_flat(tmp_path / "nope")
+    # the streamed import: a checkpoint whose array data is cut short is one line naming the array and the fix
+    import shutil
+
+    broken = tmp_path / "broken"
+    shutil.copytree(path, broken)
+    data = max((f for f in (broken / "params").rglob("*") if f.is_file()), key=lambda f: f.stat().st_size)
+    data.write_bytes(data.read_bytes()[: data.stat().st_size // 2])
+    with pytest.raises(pi0_import.Pi0ImportError, match=r"^init_from: cannot read \S+ \(params\.\S+\) from the "
+                                                        r"checkpoint at .*copy it with cp -a\)$"):
+        pi0_import.load_pi0_params(broken, target)
 
 
 def test_trainer_init_from_pi0_checkpoint(pi0_ckpt, tmp_path, tiny_data):

@@ -30,6 +30,11 @@ The mapping from OUR parameter paths to these names is the rename table document
 - TA-VLA widens ``action_in_proj``/``action_out_proj`` by the future-force channels: pi0's weights fill the leading
   slice, the extra rows/columns stay fresh.
 
+:func:`load_pi0_params` (what ``--init-from`` runs) streams: it checks names and shapes from the metadata, then reads
+one array at a time through tensorstore, largest first, converts it, places it and drops it, so host memory peaks near
+the imported parameters themselves (``python -m experiments.bench_pi0_import``). :func:`load_openpi_flat` +
+:func:`import_pi0` do the same mapping on the whole checkpoint in memory.
+
 What a pi0-initialized model computes before any training (same inputs, same noise; tiny models, checked by
 ``tests/test_train.py`` where marked, the rest by a one-off script, max |diff| relative to the action scale):
 
@@ -46,13 +51,16 @@ What a pi0-initialized model computes before any training (same inputs, same noi
 
 from __future__ import annotations
 
+import json
 import pathlib
+import warnings
 from collections.abc import Callable
 from typing import Any
 
 import jax
 import numpy as np
 import orbax.checkpoint as ocp
+import tensorstore as ts
 from jaxtyping import PyTree
 
 
@@ -93,7 +101,8 @@ def params_dir(path: str | pathlib.Path) -> pathlib.Path:
 
 
 def load_openpi_flat(path: str | pathlib.Path) -> dict[str, np.ndarray]:
-    """Read an openpi params checkpoint into ``{openpi_name: np.ndarray}`` (host memory, no sharding needed)."""
+    """Read an openpi params checkpoint into ``{openpi_name: np.ndarray}``: the whole checkpoint in host memory at
+    once, through orbax (the reference the streamed :func:`load_pi0_params` is tested against)."""
     d = params_dir(path)
     ckptr = ocp.PyTreeCheckpointer()
     try:
@@ -366,11 +375,122 @@ def import_pi0(src: dict[str, np.ndarray], params: PyTree, *, where: str = "chec
     return new, report
 
 
-def load_pi0_params(path: str | pathlib.Path, params: PyTree, model_cfg: Any | None = None) -> PyTree:
-    """``params`` (freshly initialized for the model) with every pi0 weight replaced by the checkpoint's at ``path``.
+# ------------------------------------------------------------------------------------------------ streamed import
+_WIDENABLE = ("action_in_proj/kernel", "action_out_proj/kernel", "action_out_proj/bias")
+"""openpi names whose fresh value the import may still need (TA-VLA widens them: see :func:`_widened`)."""
 
-    ``model_cfg`` is accepted for symmetry with the model API; the mapping depends only on parameter paths."""
+
+def without_pi0_leaves(params: PyTree) -> PyTree:
+    """``params`` with every leaf that :func:`load_pi0_params` takes from a pi0 checkpoint replaced by its
+    ``jax.ShapeDtypeStruct`` (shape and dtype only), so that the fresh values are freed before the checkpoint is read.
+    The leaves pi0 lacks (new modules, LoRA factors) and the three that TA-VLA widens stay as they are. Rebind the
+    caller's variable to the result (``params = without_pi0_leaves(params)``): the old tree holds the arrays."""
+    def keep_or_shape(path, leaf):
+        name = openpi_name("/".join(_key_name(k) for k in path))
+        if name is None or name == UNKNOWN or name in _WIDENABLE:
+            return leaf
+        return jax.ShapeDtypeStruct(leaf.shape, leaf.dtype)
+
+    return jax.tree_util.tree_map_with_path(keep_or_shape, params)
+
+
+class _LeafReader:
+    """Reads the arrays of an orbax PyTree checkpoint one at a time, through the tensorstore (zarr, OCDBT or one
+    directory per array) that orbax wrote them to, as its ``_METADATA`` file records."""
+
+    def __init__(self, d: pathlib.Path):
+        self.dir = d
+        meta = json.loads((d / "_METADATA").read_text())
+        self.use_ocdbt = bool(meta.get("use_ocdbt", True))
+        self.driver = "zarr3" if meta.get("use_zarr3") else "zarr"
+        self.param_names: dict[str, str] = {}  # openpi name -> orbax's parameter name (the keys joined by ".")
+        for entry in meta["tree_metadata"].values():
+            if entry.get("value_metadata", {}).get("skip_deserialize"):
+                continue
+            keys = [str(k["key"]) for k in entry["key_metadata"]]
+            name = keys[1:] if keys[:1] == ["params"] else keys
+            name = name[:-1] if name[-1:] == ["value"] else name  # nnx.State leaves saved as {"value": array}
+            self.param_names["/".join(name)] = ".".join(keys)
+
+    def read(self, name: str) -> np.ndarray:
+        param = self.param_names.get(name)
+        if param is None:
+            raise Pi0ImportError(f"init_from: {name} is in the checkpoint's orbax metadata but not in {self.dir}/"
+                                 "_METADATA; rewrite the checkpoint with orbax (its _METADATA lists every array)")
+        if self.use_ocdbt:
+            kvstore = {"driver": "ocdbt", "base": f"file://{self.dir}", "path": param}
+        else:
+            kvstore = {"driver": "file", "path": str(self.dir / param)}
+        try:
+            return ts.open({"driver": self.driver, "kvstore": kvstore}, read=True).result().read().result()
+        except Exception as e:  # tensorstore raises ValueError / OSError subclasses; all mean "cannot read it"
+            raise Pi0ImportError(f"init_from: cannot read {name} ({param}) from the checkpoint at {self.dir}: "
+                                 f"{' '.join(str(e).split())}; check that the checkpoint copy is complete (copy "
+                                 "it with cp -a)") from None
+
+
+def load_pi0_params(path: str | pathlib.Path, params: PyTree, model_cfg: Any | None = None, *,
+                    shardings: PyTree | jax.sharding.Sharding | None = None) -> PyTree:
+    """``params`` (freshly initialized for the model) with every pi0 weight replaced by the checkpoint's at ``path``,
+    read one array at a time.
+
+    Host memory: each checkpoint array is read (its compressed bytes and the decoded array: ~2x the array at most),
+    converted to the model's dtype, placed and dropped before the next, largest first, so the peak is about the
+    imported parameters plus twice one of the smaller arrays (``experiments/results/pi0_import_ram.md``: <= 1.3x the
+    checkpoint on the CPU, where the placed parameters are host memory too). That holds only if the fresh values of
+    the replaced leaves are gone: pass ``without_pi0_leaves(params)`` (the leaves pi0 covers may be
+    ``jax.ShapeDtypeStruct``; the others must be arrays).
+
+    ``shardings``: where each imported leaf goes (a pytree of ``jax.sharding.Sharding`` like ``params``, or one for
+    all); None keeps the leaves as host ``np.ndarray``. The names and shapes are checked first, from the metadata
+    (:func:`check_pi0_checkpoint`: one ``Pi0ImportError`` listing every problem). The values are those of
+    :func:`import_pi0` of :func:`load_openpi_flat`, which holds the whole checkpoint in memory. ``model_cfg`` is
+    accepted for symmetry with the model API; the mapping depends only on parameter paths."""
     del model_cfg
-    src = load_openpi_flat(path)
-    new, _ = import_pi0(src, jax.device_get(params), where=f"checkpoint {params_dir(path)}")
-    return new
+    d = params_dir(path)
+    shapes = check_pi0_checkpoint(path, params)
+    try:
+        reader = _LeafReader(d)
+    except (OSError, ValueError, KeyError, TypeError) as e:  # no _METADATA or another layout: orbax reads it whole
+        warnings.warn(f"init_from: {d} has no readable orbax _METADATA ({e}); reading the whole checkpoint into host "
+                      "memory at once", stacklevel=2)
+        reader = None
+    ours = flatten(params)
+    if shardings is None or isinstance(shardings, jax.sharding.Sharding):
+        where = {p: shardings for p in ours}
+    else:
+        where = flatten(shardings)
+    abstract = sorted(p for p, leaf in ours.items() if isinstance(leaf, jax.ShapeDtypeStruct)
+                      and (openpi_name(p) in (None, UNKNOWN) or _widened_leaf(p, leaf, shapes)))
+    if abstract:
+        raise Pi0ImportError(f"params: {len(abstract)} leaves that keep their fresh value are jax.ShapeDtypeStruct "
+                             f"({', '.join(abstract)}); pass the initialized arrays for them (without_pi0_leaves "
+                             "keeps them)")
+    src = load_openpi_flat(path) if reader is None else None
+    out: dict[str, Any] = {}
+    for p in sorted(ours, key=lambda p: -_nbytes(ours[p])):  # largest first: read while little is placed yet
+        leaf = ours[p]
+        name = openpi_name(p)
+        if name is None:
+            out[p] = np.asarray(jax.device_get(leaf)) if where[p] is None else jax.device_put(leaf, where[p])
+            continue
+        arr = src[name] if src is not None else reader.read(name)
+        if _widened_leaf(p, leaf, shapes):
+            full = np.array(jax.device_get(leaf), dtype=np.float32)
+            full[tuple(slice(0, n) for n in arr.shape)] = arr
+            arr = full
+        arr = np.asarray(arr).astype(leaf.dtype, copy=False)
+        out[p] = arr if where[p] is None else jax.device_put(arr, where[p])
+        ours[p] = arr = None  # this leaf's fresh value and its host copy go before the next one is read
+        if where[p] is not None:
+            out[p].block_until_ready()  # the transfer holds the host copy until it is done
+    return unflatten_like(params, out)
+
+
+def _widened_leaf(path: str, leaf: Any, shapes: dict[str, tuple[int, ...]]) -> bool:
+    name = openpi_name(path)
+    return name in shapes and _widened(name, tuple(leaf.shape), shapes[name])
+
+
+def _nbytes(leaf: Any) -> int:
+    return int(np.prod(leaf.shape)) * np.dtype(leaf.dtype).itemsize

@@ -239,13 +239,17 @@ class Trainer:
         if jax.default_backend() == "cpu":
             # Eager init draws from NumPy (favla.models.init): on a CPU host that avoids a ~100 s XLA compile of the
             # whole initializer; on accelerators the jitted init builds the params in place, already sharded.
-            params = jax.device_put(self._init_params(self.params_rng), self.params_sh)
+            params = self._init_params(self.params_rng)
         else:
             params = jax.jit(self._init_params, out_shardings=self.params_sh)(self.params_rng)
         if self.cfg.init_from is not None:
             from favla.training import pi0_import
 
-            params = pi0_import.load_pi0_params(self.cfg.init_from, params, self.model_cfg)
+            # the fresh values of the weights pi0 replaces are freed first; the checkpoint is then read and placed
+            # one array at a time (two statements: the old tree must lose its last reference)
+            params = pi0_import.without_pi0_leaves(params)
+            params = pi0_import.load_pi0_params(self.cfg.init_from, params, self.model_cfg, shardings=self.params_sh)
+        else:
             params = jax.device_put(params, self.params_sh)
         use_ema = self.cfg.ema_decay is not None
         return jax.jit(
