@@ -179,6 +179,16 @@ def markdown(rec: dict) -> str:
         lines.append(f"| {r['depth']} | {r['path']} | {r['peak_mb'] / 1024:.3f} | **{r['peak_over_checkpoint']:.2f}x** "
                      f"| {r['rss_after_mb'] / 1024:.3f} | {r['rss_before_import_mb'] / 1024:.3f} | "
                      f"{r['init_peak_mb'] / 1024:.3f} | {r['wall_s']:.1f} |")
+    lines += [
+        "",
+        "Reading the table: the whole-checkpoint path holds the restored checkpoint, a host copy of the fresh "
+        "parameters and the converted copy at once, then the placed copy. Streamed, the peak is the placed parameters"
+        " plus ~0.2 GiB (XLA's runtime, tensorstore): each array's read costs about twice the array (compressed bytes"
+        " + decoded array) but the arrays come largest first, while little is placed yet. On an accelerator (not "
+        "measured here) the placed parameters are device memory, so the host holds about one array's read at a time. "
+        "On a CPU the trainer's eager init of the fresh parameters ('init peak', unchanged by the import) is now the "
+        "larger of the two peaks.",
+    ]
     return "\n".join(lines) + "\n"
 
 

@@ -440,7 +440,8 @@ def test_freeze_vision_needs_lora_is_saved_and_older_lora_runs_read_back_frozen(
         TrainConfig(freeze_vision=True)  # lora auto without --init-from: off
     saved = TrainConfig(**dict(_STD, lora="on", freeze_vision=True))
     with pytest.raises(ConfigError, match=re.escape("freeze_vision: saved True, now False")):
-        check_resume_config(dataclasses.replace(saved, freeze_vision=False), {"train_config": saved.to_dict()}, tmp_path)
+        check_resume_config(dataclasses.replace(saved, freeze_vision=False), {"train_config": saved.to_dict()},
+                            tmp_path)
     # A run saved before the flag existed: under LoRA it froze SigLIP, so it reads back frozen (and resuming it
     # without --freeze-vision is refused by the check above); without LoRA nothing was frozen.
     old = {k: v for k, v in TrainConfig(**dict(_STD, lora="on")).to_dict().items() if k != "freeze_vision"}
