@@ -699,12 +699,13 @@ def context_keys_padded(cfg: ModelConfig, cached: int, impl: ImplConfig = ImplCo
 
 
 def _euler_update(cfg: ModelConfig, x: Array, v: Array) -> Array:
-    """x + dt v with dt = -1/K, padding channels held at 0."""
+    """x + dt v with dt = -1/K, padding channels held at 0 unless ``cfg.noise_on_padding``."""
     return (x + (-1.0 / cfg.num_denoise_steps) * v) * _channel_mask(cfg)
 
 
 def euler_integrate(velocity_fn, x1: Array, cfg: ModelConfig, unroll: bool = False, first_step: int = 0) -> Array:
-    """K Euler steps from t=1 (noise) to t=0 with dt = -1/K; padding channels held at 0 (see ``_channel_mask``).
+    """K Euler steps from t=1 (noise) to t=0 with dt = -1/K; padding channels held at 0 unless
+    ``cfg.noise_on_padding`` (see ``_channel_mask``).
     ``unroll``: the K steps as straight-line code (used with prepared inference params). ``first_step``: start at
     step i (t = 1 - i/K) from an ``x1`` that already took the steps before it."""
     k = cfg.num_denoise_steps

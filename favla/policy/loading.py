@@ -61,7 +61,7 @@ def policy_model(model_cfg: Any, impl: Any = None) -> PolicyModel:
         prefill=_Prefill(model_cfg, impl), denoise=_Denoise(model_cfg, impl), action_horizon=int(model_cfg.action_horizon),
         action_dim=int(model_cfg.action_dim),
         # full flow-matching width (TA-VLA's future-force channels start from noise too, as in training); the model
-        # zeroes its padding channels itself.
+        # zeroes its padding channels itself unless it trained with noise on them (noise_on_padding, as pi0).
         noise_dim=int(getattr(model_cfg, "flow_dim", model_cfg.action_dim)),
         has_variance=bool(model_cfg.has_variance_head), name=str(model_cfg.name), entry_params=_entry_params,
     )
