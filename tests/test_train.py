@@ -365,16 +365,18 @@ def test_resume_check_allows_only_what_continues_the_run(tmp_path):
             check_resume_config(dataclasses.replace(saved, **change), stored, tmp_path)
 
 
-def test_lora_keeps_frozen_weights_bit_identical():
-    cfg = TrainConfig(lora="on", peak_lr=1e-2, warmup_steps=0, weight_decay=0.1)
-    m = mcfg.get_model_config("favla_tiny", lora=True)
+@pytest.mark.parametrize("freeze_vision", [False, True])
+def test_lora_keeps_frozen_weights_bit_identical(freeze_vision):
+    cfg = TrainConfig(lora="on", peak_lr=1e-2, warmup_steps=0, weight_decay=0.1, freeze_vision=freeze_vision)
+    m = mcfg.get_model_config("favla_tiny", lora={"freeze_vision": freeze_vision})
+    frozen_groups = ("vision", "vlm", "expert") if freeze_vision else ("vlm", "expert")
     params = fmodel.init_params(m, jax.random.PRNGKey(0))
     # Plant a -0.0 in a frozen weight: an "update" of +0.0 would turn it into +0.0.
     params["vlm"]["final_norm"]["scale"] = params["vlm"]["final_norm"]["scale"].at[0].set(-0.0)
     trainable = tstate.mask_to_tuple(params, fmodel.trainable_mask(params, m))
     flat_paths = list(pi0_import.flatten(params))
     assert not all(trainable) and any(trainable)
-    assert all(t == (p.endswith(("lora_a", "lora_b")) or not p.startswith(("vision", "vlm", "expert")))
+    assert all(t == (p.endswith(("lora_a", "lora_b")) or not p.startswith(frozen_groups))
                for p, t in zip(flat_paths, trainable))
     before = [np.asarray(x).copy() for x in jax.tree.leaves(params)]
 
@@ -395,6 +397,64 @@ def test_lora_keeps_frozen_weights_bit_identical():
     # Optimizer state exists only for the trainable leaves (no Adam memory for the frozen base model).
     n_train = sum(trainable)
     assert len(state.opt_state[1].mu) == n_train and len(state.ema) == n_train
+
+
+def test_lora_trains_siglip_as_openpi_unless_freeze_vision(tmp_path, tiny_data):
+    """Under LoRA the Gemma experts' pretrained weights are frozen (only their LoRA factors train) and SigLIP trains
+    in full, as in openpi's pi0 LoRA fine-tune; ``--freeze-vision`` freezes SigLIP too. Two real train steps move
+    every SigLIP leaf by default and none with the flag; the experts' non-LoRA weights stay bit-identical in both."""
+    from favla.train import parse_args
+
+    moved = {}
+    for freeze in (False, True):
+        trainer = Trainer(std_cfg(tmp_path / str(freeze), tiny_data, lora="on", freeze_vision=freeze, ema_decay=None))
+        assert trainer.model_cfg.lora.freeze_vision is freeze
+        paths = list(pi0_import.flatten(trainer.abstract_state.params))
+        mask = dict(zip(paths, trainer.trainable))
+        vision = [p for p in paths if p.startswith("vision/")]
+        assert vision and all(mask[p] == (not freeze) for p in vision)
+        base = [p for p in paths if p.startswith(("vlm/", "expert/")) and not p.endswith(("lora_a", "lora_b"))]
+        assert base and not any(mask[p] for p in base)
+        assert all(mask[p] for p in paths if p.endswith(("lora_a", "lora_b")) or p.startswith("action_io/"))
+        state = trainer.init_state()
+        before = {p: np.asarray(x).copy() for p, x in zip(paths, jax.tree.leaves(state.params))}
+        batches = trainer.data.iterator(0)
+        for step in range(2):
+            state, _ = trainer.step(state, next(batches), step)
+        after = dict(zip(paths, (np.asarray(x) for x in jax.tree.leaves(state.params))))
+        assert all(after[p].tobytes() == before[p].tobytes() for p in base)
+        moved[freeze] = [p for p in vision if not np.array_equal(after[p], before[p])]
+    assert moved[False] == vision and moved[True] == []
+    cfg, _ = parse_args(["--config", "gear", "--model-size", "tiny", "--lora", "on", "--freeze-vision"])
+    assert cfg.freeze_vision and build_model_config(cfg)[1]["lora"] == {"freeze_vision": True}
+
+
+def test_freeze_vision_needs_lora_is_saved_and_older_lora_runs_read_back_frozen(tmp_path):
+    import warnings
+
+    from favla.training.checkpoint import _jsonable, model_config_from_json
+    from favla.training.trainer import check_resume_config
+
+    with pytest.raises(ConfigError, match=r"^freeze_vision: applies only under LoRA .*got lora='auto'; pass --lora on "
+                                          r"or drop --freeze-vision$"):
+        TrainConfig(freeze_vision=True)  # lora auto without --init-from: off
+    saved = TrainConfig(**dict(_STD, lora="on", freeze_vision=True))
+    with pytest.raises(ConfigError, match=re.escape("freeze_vision: saved True, now False")):
+        check_resume_config(dataclasses.replace(saved, freeze_vision=False), {"train_config": saved.to_dict()},
+                            tmp_path)
+    # A run saved before the flag existed: under LoRA it froze SigLIP, so it reads back frozen (and resuming it
+    # without --freeze-vision is refused by the check above); without LoRA nothing was frozen.
+    old = {k: v for k, v in TrainConfig(**dict(_STD, lora="on")).to_dict().items() if k != "freeze_vision"}
+    assert TrainConfig.from_dict(old).freeze_vision is True
+    assert TrainConfig.from_dict(dict(old, lora="off")).freeze_vision is False
+    m = mcfg.get_model_config("favla_tiny", lora=True)
+    stored = _jsonable(m)
+    del stored["lora"]["freeze_vision"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a sub-config field added since training takes its default quietly
+        got = model_config_from_json({"model_config_name": "favla_tiny", "model_config_kwargs": {"lora": True},
+                                      "model_config": stored})
+    assert got == m
 
 
 def test_frozen_weights_stored_in_compute_dtype_are_exact_and_load_for_inference(tmp_path, tiny_data):
@@ -500,6 +560,82 @@ def test_pi0_import_reproduces_pi0_and_favla_starts_from_it(pi0_ckpt):
                                np.asarray(ref), rtol=0, atol=1e-5)
 
 
+_sample = jax.jit(fmodel.sample_actions, static_argnums=1)
+
+
+def test_pi0_weights_sample_with_noise_on_every_padded_channel_as_pi0_does(pi0_ckpt, tmp_path, tiny_data):
+    """pi0 draws its flow-matching noise at the padded action width (openpi: 32 channels, the tiny pi0 here: 8) and
+    integrates every channel, the padding included; the actions are the first ``action_dim`` of the result.
+
+    Reference: the source pi0 run with ``action_dim = padded_action_dim`` (no channel is padding, so nothing is masked:
+    openpi's ``sample_actions`` on padded actions), its output sliced to the first 7 channels afterwards. The model the
+    trainer builds for pi0 weights (``--init-from``; the ``<task>_paper`` presets) reproduces it at action_dim 7 from
+    the same full-width noise; ``noise_on_padding=False`` (zeroed padding noise) does not."""
+    path, src, m_pi0 = pi0_ckpt
+    assert (m_pi0.action_dim, m_pi0.padded_action_dim) == (7, 8)
+    cfg = std_cfg(tmp_path, tiny_data, variant="pi0", init_from=str(path))
+    m_on = build_model_config(cfg)[0]
+    assert m_on.noise_on_padding and m_on == dataclasses.replace(m_pi0, noise_on_padding=True)
+    assert not build_model_config(dataclasses.replace(cfg, init_from=None))[0].noise_on_padding  # tiny from scratch
+    assert build_model_config(configs.get_config("gear_paper"), platform="gpu")[0].noise_on_padding
+    imported = pi0_import.load_pi0_params(path, fmodel.init_params(m_on, jax.random.PRNGKey(99)))
+    obs = _obs(m_pi0)
+    noise = jax.random.normal(jax.random.PRNGKey(5), (2, m_pi0.action_horizon, m_pi0.padded_action_dim))
+    m_ref = dataclasses.replace(m_pi0, action_dim=m_pi0.padded_action_dim)
+    ref = np.asarray(_sample(src, m_ref, jax.random.PRNGKey(0), obs, noise))[..., : m_pi0.action_dim]
+    got = np.asarray(_sample(imported, m_on, jax.random.PRNGKey(0), obs, noise))
+    assert got.shape == ref.shape
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-6)
+    zeroed = np.asarray(_sample(imported, m_pi0, jax.random.PRNGKey(0), obs, noise))  # noise_on_padding=False
+    assert np.max(np.abs(zeroed - ref)) > 1e-2
+
+
+@pytest.mark.parametrize("variant,overrides", [("pi0", {}), ("favla", {"lora": True}),
+                                               ("ta_vla", {"param_dtype": "bfloat16"})])
+def test_streamed_pi0_import_is_bit_identical_to_the_whole_checkpoint_in_memory(pi0_ckpt, variant, overrides):
+    """``load_pi0_params`` reads one array at a time through tensorstore; its params equal, bit for bit and dtype for
+    dtype, ``import_pi0`` of the whole checkpoint read by orbax (``load_openpi_flat``): pi0 itself, FAVLA with LoRA
+    (fresh modules and factors kept), TA-VLA (widened projections) in bfloat16 storage (converted)."""
+    path, _, _ = pi0_ckpt
+    m = mcfg.get_model_config(f"{variant}_tiny", **overrides)
+    fresh = fmodel.init_params(m, jax.random.PRNGKey(4))
+    want, report = pi0_import.import_pi0(pi0_import.load_openpi_flat(path), fresh)
+    assert bool(report["widened"]) == (variant == "ta_vla") and bool(report["fresh"]) == (variant != "pi0")
+    dev = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    got_host = pi0_import.load_pi0_params(path, fresh)
+    got_dev = pi0_import.load_pi0_params(path, pi0_import.without_pi0_leaves(fresh), shardings=dev)
+    paths = list(pi0_import.flatten(want))
+    assert list(pi0_import.flatten(got_host)) == paths == list(pi0_import.flatten(got_dev))
+    for p, w, h, g in zip(paths, jax.tree.leaves(want), jax.tree.leaves(got_host), jax.tree.leaves(got_dev)):
+        assert isinstance(h, np.ndarray) and isinstance(g, jax.Array) and g.sharding == dev, p
+        w = np.asarray(w)
+        assert w.dtype == h.dtype == g.dtype and w.tobytes() == h.tobytes() == np.asarray(g).tobytes(), p
+    # the leaves that keep their fresh value must be arrays: a tree of shapes alone is refused, in one line
+    if variant != "pi0":
+        with pytest.raises(pi0_import.Pi0ImportError, match=r"^params: \d+ leaves that keep their fresh value are "
+                                                            r"jax.ShapeDtypeStruct \(.*\); pass the initialized"):
+            pi0_import.load_pi0_params(path, jax.eval_shape(lambda: fmodel.init_params(m, jax.random.PRNGKey(4))))
+    else:  # pi0 takes every leaf from the checkpoint: shapes suffice
+        shapes_only = jax.eval_shape(lambda: fmodel.init_params(m, jax.random.PRNGKey(4)))
+        for w, g in zip(jax.tree.leaves(want), jax.tree.leaves(pi0_import.load_pi0_params(path, shapes_only))):
+            assert np.asarray(w).tobytes() == g.tobytes()
+
+
+def test_streamed_pi0_import_peak_host_ram_in_a_fresh_process(tmp_path):
+    """The streamed import's peak RSS above what its process held when it started, on the 131 MiB checkpoint of
+    ``pi0_small`` (pi0's layout; its largest array 37% of it, like pi0's): at most 1.3x the checkpoint plus 0.1 GiB
+    for tensorstore's and XLA's fixed allocations (~65 MiB on the 2-core test VM, where streamed measured ~1.5x in
+    all and the whole checkpoint in memory ~2.9x). ``experiments/results/pi0_import_ram.md`` has the full-size
+    proportions at 0.7 and 1.4 GiB."""
+    from experiments import bench_pi0_import as bench
+
+    ck = bench.build_checkpoint(tmp_path / "pi0_small", "pi0_small")
+    r = bench.run_child("import", str(tmp_path / "pi0_small"), "pi0_small", "streamed")
+    assert r["params_bytes"] == ck["array_bytes"]
+    import_peak = (r["peak_mb"] - r["rss_before_import_mb"]) * 2**20
+    assert import_peak <= 1.3 * ck["array_bytes"] + 0.1 * 2**30, (import_peak / ck["array_bytes"], r)
+
+
 def test_pi0_import_errors_list_offending_keys(pi0_ckpt, tmp_path):
     path, src, m_pi0 = pi0_ckpt
     flat = pi0_import.load_openpi_flat(path)
@@ -518,14 +654,34 @@ def test_pi0_import_errors_list_offending_keys(pi0_ckpt, tmp_path):
         pi0_import.import_pi0(flat, unknown_target)
     with pytest.raises(pi0_import.Pi0ImportError, match="does not exist"):
         pi0_import.load_openpi_flat(tmp_path / "nope")
+    # the streamed import: a checkpoint whose array data is cut short is one line naming the array and the fix
+    import shutil
+
+    broken = tmp_path / "broken"
+    shutil.copytree(path, broken)
+    data = max((f for f in (broken / "params").rglob("*") if f.is_file()), key=lambda f: f.stat().st_size)
+    data.write_bytes(data.read_bytes()[: data.stat().st_size // 2])
+    with pytest.raises(pi0_import.Pi0ImportError, match=r"^init_from: cannot read \S+ \(params\.\S+\) from the "
+                                                        r"checkpoint at .*copy it with cp -a\)$"):
+        pi0_import.load_pi0_params(broken, target)
 
 
 def test_trainer_init_from_pi0_checkpoint(pi0_ckpt, tmp_path, tiny_data):
     path, src, _ = pi0_ckpt
     cfg = std_cfg(tmp_path, tiny_data, variant="pi0", init_from=str(path), ema_decay=None)
-    state = Trainer(cfg).init_state()
+    trainer = Trainer(cfg)
+    state = trainer.init_state()
     for a, b in zip(jax.tree.leaves(state.params), jax.tree.leaves(src)):
         assert np.array_equal(np.asarray(a), np.asarray(b))
+    # pi0 weights train with noise on the padded channels; a resumed run keeps that without --init-from (read only at
+    # step 0), while a new run of the same settings without pi0 weights has it off.
+    assert trainer.model_cfg.noise_on_padding and trainer.model_kwargs["noise_on_padding"] is True
+    ckpt.save_checkpoint(ckpt.make_manager(cfg.resolved_checkpoint_dir), state,
+                         norm_stats_json=trainer.data.norm_stats_json, config_json=trainer.config_json())
+    resumed = Trainer(dataclasses.replace(cfg, init_from=None, resume=True))
+    assert resumed.model_cfg == trainer.model_cfg
+    fresh = Trainer(dataclasses.replace(cfg, init_from=None, checkpoint_dir=str(tmp_path / "other")))
+    assert not fresh.model_cfg.noise_on_padding
 
 
 def test_init_from_is_checked_before_the_data_and_the_model(pi0_ckpt, tmp_path, tiny_data, monkeypatch):

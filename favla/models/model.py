@@ -31,8 +31,10 @@ How the paper reads in code
 - Flow matching (openpi convention, t=1 noise, t=0 data): t ~ Beta(1.5, 1) * 0.999 + 0.001, x_t = t eps + (1-t) a,
   target u = eps - a; sampling integrates dx = v dt from t=1 with dt = -1/K (K = ``num_denoise_steps``).
 - State and actions are zero-padded to ``padded_action_dim`` inside the model; outputs are sliced back to
-  ``action_dim``. With ``noise_on_padding=False`` (default) the padding channels carry no noise and are held at 0
-  during sampling, so a caller's ``[b, H, action_dim]`` noise is exactly the training distribution.
+  ``action_dim``. With ``noise_on_padding=False`` (the model default) the padding channels carry no noise and are
+  held at 0 during sampling, so a caller's ``[b, H, action_dim]`` noise is exactly the training distribution. With
+  ``noise_on_padding=True`` (pi0's convention, which the trainer uses for pi0 weights) every padded channel carries
+  noise, is integrated and enters the loss; pass ``[b, H, flow_dim]`` noise to sample as pi0 does.
 - Loss = masked action MSE (``Batch.action_mask``) + variance_loss_weight * MSE(nu_hat, nu_tilde)
   (+ force_loss_weight * masked future-force MSE for TA-VLA).
 - Stale prefix: at inference the k-th AE call of a visual cycle runs on the cache of the cycle's first frame with
@@ -167,15 +169,18 @@ def _init_params(cfg: ModelConfig, rng: jax.Array) -> PyTree:
     return params
 
 
-FROZEN_UNDER_LORA = ("vision", "vlm", "expert")
+FROZEN_UNDER_LORA = ("vlm", "expert")
+"""Top-level groups whose pretrained weights LoRA freezes (all but their LoRA factors): both Gemma experts, as
+openpi's pi0 LoRA filter does; ``vision`` joins them with ``LoRAConfig.freeze_vision``."""
 
 
 def trainable_mask(params: PyTree, cfg: ModelConfig) -> PyTree:
-    """Bool pytree like ``params``: with LoRA, the pretrained vision/VLM/expert weights are frozen (False) except their
-    LoRA factors; new modules (action_io, force_*, variance_head, ta_vla, forcevla) train. All True without LoRA."""
+    """Bool pytree like ``params``: with LoRA, the pretrained VLM/expert weights are frozen (False) except their LoRA
+    factors, and SigLIP (``vision``) too when ``cfg.lora.freeze_vision``; everything else trains (SigLIP by default, as
+    in openpi; action_io, force_*, variance_head, ta_vla, forcevla). All True without LoRA."""
     if cfg.lora is None:
         return jax.tree.map(lambda _: True, params)
-    return lora.freeze_mask(params, FROZEN_UNDER_LORA)
+    return lora.freeze_mask(params, FROZEN_UNDER_LORA + (("vision",) if cfg.lora.freeze_vision else ()))
 
 
 # ------------------------------------------------------------------------------------------- inference params
@@ -183,12 +188,13 @@ _CAST_LEAVES = ("w", "kernel", "pos_embedding")  # consumed as ``leaf.astype(com
 
 
 def cast_frozen_weights(params: PyTree, cfg: ModelConfig) -> PyTree:
-    """Frozen matmul weights (under LoRA: the pretrained vision / VLM / expert ``w``, ``kernel``, ``pos_embedding``)
-    stored in the compute dtype; trainable leaves and everything else unchanged.
+    """Frozen matmul weights (under LoRA: the pretrained VLM / expert ``w``, and SigLIP's ``kernel``,
+    ``pos_embedding`` when ``cfg.lora.freeze_vision``) stored in the compute dtype; trainable leaves and everything else
+    unchanged.
 
     Exact for training: every use casts these leaves to the compute dtype (``lora.einsum``, ``vision.dense``), and
     frozen leaves get no update. With bf16 compute it halves their memory and removes the per-layer f32 -> bf16
-    convert that each forward, remat recompute and backward pass otherwise re-does for ~3B frozen parameters
+    convert that each forward, remat recompute and backward pass otherwise re-does for ~2.8B frozen parameters
     (openpi likewise keeps frozen weights in bf16). No-op without LoRA or with float32 compute.
     """
     dtype = _dt(cfg.dtype)
@@ -693,12 +699,13 @@ def context_keys_padded(cfg: ModelConfig, cached: int, impl: ImplConfig = ImplCo
 
 
 def _euler_update(cfg: ModelConfig, x: Array, v: Array) -> Array:
-    """x + dt v with dt = -1/K, padding channels held at 0."""
+    """x + dt v with dt = -1/K, padding channels held at 0 unless ``cfg.noise_on_padding``."""
     return (x + (-1.0 / cfg.num_denoise_steps) * v) * _channel_mask(cfg)
 
 
 def euler_integrate(velocity_fn, x1: Array, cfg: ModelConfig, unroll: bool = False, first_step: int = 0) -> Array:
-    """K Euler steps from t=1 (noise) to t=0 with dt = -1/K; padding channels held at 0 (see ``_channel_mask``).
+    """K Euler steps from t=1 (noise) to t=0 with dt = -1/K; padding channels held at 0 unless
+    ``cfg.noise_on_padding`` (see ``_channel_mask``).
     ``unroll``: the K steps as straight-line code (used with prepared inference params). ``first_step``: start at
     step i (t = 1 - i/K) from an ``x1`` that already took the steps before it."""
     k = cfg.num_denoise_steps
