@@ -87,6 +87,12 @@ def eval_json(root: pathlib.Path, task: str, method: str, recipe: str, seed: int
     return root / "evals" / split / f"{task}_{method}_{recipe}_s{seed}_{mode}.json"
 
 
+def split_dir(split: str, variant: str | None) -> str:
+    """The evaluations folder of ``split`` on the scene ``variant`` (``<split>_<variant>``; the split itself for
+    the default scene), so that evaluations of the same checkpoints on another variant are never pooled with them."""
+    return split if variant in (None, "default") else f"{split}_{variant}"
+
+
 def build_jobs(args) -> list[Job]:
     root, py = pathlib.Path(args.root), sys.executable
     jobs: list[Job] = []
@@ -121,14 +127,16 @@ def build_jobs(args) -> list[Job]:
                         static = [str(n) for n in (args.tune_static_n if tune else args.static_n)]
                         trials = args.tune_trials if tune else args.trials
                         for mode in args.modes:
-                            out = eval_json(root, task, method, recipe, seed, mode, split)
+                            folder = split_dir(split, args.variant)
+                            out = eval_json(root, task, method, recipe, seed, mode, folder)
                             evals.append((args.splits.index(split), args.modes.index(mode), Job(
-                                f"eval_{split}_{task}_{method}_{recipe}_s{seed}_{mode}",
+                                f"eval_{folder}_{task}_{method}_{recipe}_s{seed}_{mode}",
                                 [py, "-m", "favla.evaluate", "--checkpoint", str(ck), "--trials", str(trials),
                                  "--num-worlds", str(min(args.num_worlds, trials)), "--static-n", *static,
                                  *adaptive, "--ensemble", mode, "--seed", str(args.tune_seed if tune else args.seed),
                                  "--json", str(out)]
-                                + (["--max-steps", str(args.max_steps)] if args.max_steps else []),
+                                + (["--max-steps", str(args.max_steps)] if args.max_steps else [])
+                                + (["--variant", args.variant] if split_dir(split, args.variant) != split else []),
                                 out, after=(tname,))))
     # Evaluations in the order of --splits, then --modes: a deadline leaves out the last-named first. With
     # --tune-first the tune split's evaluations come before the training jobs (the runner starts the first job
@@ -439,6 +447,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--main", default=None, metavar="RECIPE:MODE",
                    help="write <root>/sim_main.json: every method of --methods under that recipe and ensemble "
                         "(FAVLA adaptive, the baselines static n = 1)")
+    p.add_argument("--variant", default=None, help="evaluate on this scene variant (e.g. disturb): evaluations in "
+                   "evals/<split>_<variant>/, summaries as summary_<variant>.{json,md} and likewise")
     p.add_argument("--jobs", type=int, default=2, help="subprocesses at a time")
     p.add_argument("--deadline", type=float, default=float("inf"), help="seconds after which no job starts")
     p.add_argument("--hard-deadline", type=float, default=float("inf"), help="seconds after which jobs are ended")
@@ -456,9 +466,10 @@ def main(argv=None) -> dict:
                       hard_deadline=args.hard_deadline)
     (root / "status.json").write_text(json.dumps(status, indent=1))
     summary = {}
+    sfx = "" if args.variant in (None, "default") else f"_{args.variant}"  # a variant's summaries beside the default's
     if "summarize" in args.stages:
-        summary = {split: summarize(root, split) for split in args.splits}
-        (root / "summary.json").write_text(json.dumps(summary, indent=1))
+        summary = {split: summarize(root, split_dir(split, args.variant)) for split in args.splits}
+        (root / f"summary{sfx}.json").write_text(json.dumps(summary, indent=1))
         text = "\n".join(markdown(summary[s], s) for s in args.splits)
         if args.path:
             path = [tuple(x.split(":", 1)) for x in args.path]
@@ -469,25 +480,25 @@ def main(argv=None) -> dict:
                                  f"{list(MODES)}, got {bad}")
             summary["cumulative"] = {}
             for task in args.tasks:
-                rows = cumulative(root, args.splits[-1], task, args.methods[0], path)
+                rows = cumulative(root, split_dir(args.splits[-1], args.variant), task, args.methods[0], path)
                 summary["cumulative"][task] = rows
                 text += f"\n## cumulative ablation: {task}, {args.methods[0]}, {args.splits[-1]} split\n\n"
                 text += cumulative_markdown(rows) + "\n"
-            (root / "summary.json").write_text(json.dumps(summary, indent=1))
+            (root / f"summary{sfx}.json").write_text(json.dumps(summary, indent=1))
         if args.frequency:
             recipe, mode = args.frequency.split(":", 1)
             freq = {task: frequency_table(summary[args.splits[-1]], task, args.methods[0], recipe, mode)
                     for task in args.tasks if task in summary[args.splits[-1]]}
             freq["meta"] = _meta(argv)
-            (root / "sim_frequency.json").write_text(json.dumps(freq, indent=1))
+            (root / f"sim_frequency{sfx}.json").write_text(json.dumps(freq, indent=1))
         if args.main:
             recipe, mode = args.main.split(":", 1)
             main = {task: main_table(summary[args.splits[-1]], task, recipe, mode) for task in args.tasks}
             main["scale"] = {"model_size": "tiny", "image_size": args.image_size, "demos": args.episodes,
                              "steps": args.train_steps or int(TRAIN_FLAGS[TRAIN_FLAGS.index("--num-train-steps") + 1]),
                              "recipe": recipe, "ensemble": mode} | _meta(argv)
-            (root / "sim_main.json").write_text(json.dumps(main, indent=1))
-        (root / "summary.md").write_text(text)
+            (root / f"sim_main{sfx}.json").write_text(json.dumps(main, indent=1))
+        (root / f"summary{sfx}.md").write_text(text)
     failed = [k for k, v in status.items() if v.startswith("failed")]
     print(f"{len(status)} jobs, {len(failed)} failed: {failed}", flush=True)
     return summary

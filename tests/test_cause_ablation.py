@@ -142,3 +142,12 @@ def test_main_table_picks_favla_adaptive_and_baselines_static_1(tmp_path):
     assert m["pi0"]["setting"] == "static n=1" and m["pi0"]["success_rate"] == 0.0
     assert m["pi0"]["safety_stop_rate"] == 0.5 and m["pi0"]["seeds"] == [0] and m["pi0"]["trials"] == 2
     assert ca.main_table(ca.summarize(tmp_path, "report"), "gear", "delay", "none") == {}
+
+
+def test_variant_evaluations_go_to_their_own_folder(tmp_path):
+    jobs = {j.name: j for j in ca.build_jobs(_args(tmp_path, "--variant", "disturb", "--splits", "report"))}
+    j = jobs["eval_report_disturb_gear_favla_delay_s1_none"]
+    assert j.cmd[j.cmd.index("--variant") + 1] == "disturb"
+    assert j.done == tmp_path / "evals" / "report_disturb" / "gear_favla_delay_s1_none.json"
+    plain = {j.name: j for j in ca.build_jobs(_args(tmp_path, "--splits", "report"))}
+    assert "--variant" not in plain["eval_report_gear_favla_delay_s1_none"].cmd
