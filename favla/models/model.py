@@ -785,9 +785,15 @@ def _validate_batch(cfg: ModelConfig, batch: Batch) -> None:
 @_names_missing_params
 def compute_loss(
     params: PyTree, cfg: ModelConfig, rng: jax.Array, batch: Batch, train: bool = True, *,
-    impl: ImplConfig = ImplConfig(),
+    impl: ImplConfig = ImplConfig(), axis_name: str | tuple[str, ...] | None = None,
 ) -> tuple[Float[Array, ""], dict[str, Array]]:
-    """Flow-matching loss (+ lambda * variance MSE, + TA-VLA future-force loss). Dropout only when ``train``."""
+    """Flow-matching loss (+ lambda * variance MSE, + TA-VLA future-force loss). Dropout only when ``train``.
+
+    ``axis_name``: inside a ``shard_map`` whose devices each hold a part of the batch (named by these mesh axes,
+    the same number of samples each): the loss and metrics returned are this device's share, its samples' sums
+    divided by the whole batch's counts (the valid action steps are counted over all devices, exactly, in
+    integers), so the shares add up over the devices to the loss of the whole batch
+    (``favla.training.reduction``, ``ordered_reduction``). None: the loss of ``batch``."""
     if is_prepared(params):
         raise InputError("params: a prepare_inference_params tree (LoRA merged, layers split) is for inference only; "
                          "train on the stacked parameter tree")
@@ -805,13 +811,21 @@ def compute_loss(
                                impl=impl)
     err = jnp.square(v - u)
     m = batch.action_mask.astype(jnp.float32)[..., None]
-    n_valid = jnp.maximum(jnp.sum(m), 1.0)
+    if axis_name is None:
+        n_valid = jnp.maximum(jnp.sum(m), 1.0)
+    else:  # the whole batch's count, summed in integers: exact in any order
+        n_valid = jnp.maximum(jax.lax.psum(jnp.sum(batch.action_mask.astype(jnp.int32)), axis_name), 1)
+        n_valid = n_valid.astype(jnp.float32)
     act_ch = cfg.padded_action_dim if cfg.noise_on_padding else cfg.action_dim
     action_loss = jnp.sum(err[..., :act_ch] * m) / (n_valid * act_ch)
     metrics = {"action_loss": action_loss}
     loss = action_loss
     if variance is not None:
-        variance_loss = jnp.mean(jnp.square(variance - batch.variance_target.astype(jnp.float32)))
+        sq = jnp.square(variance - batch.variance_target.astype(jnp.float32))
+        if axis_name is None:
+            variance_loss = jnp.mean(sq)
+        else:  # this device's share of the mean over the whole batch
+            variance_loss = jnp.sum(sq) / (sq.size * jax.lax.axis_size(axis_name))
         loss = loss + cfg.variance_loss_weight * variance_loss
     else:
         variance_loss = jnp.zeros((), jnp.float32)

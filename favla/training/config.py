@@ -170,6 +170,13 @@ class TrainConfig:
     fsdp_devices: int = 1
     """Devices per FSDP group: the mesh is (batch = n_devices / fsdp_devices, fsdp = fsdp_devices), over the devices
     of every process in a multi-process run."""
+    ordered_reduction: bool = False
+    """Sum the devices' partial losses and gradients in a fixed order of the mesh positions (all-to-all and
+    all-gather carry them, copies only; favla.training.reduction) instead of XLA's all-reduces, whose order is the
+    collective library's: N processes x M devices then train bit-identically to 1 x N*M (and fsdp_devices changes
+    nothing either). Each device draws its own samples' randomness (the step key folded with its mesh position),
+    so the random draws depend on the device count. Costs memory: every device holds the whole parameters and
+    gradients during the step (FSDP still shards the optimizer state). Off: XLA's all-reduces (the default)."""
 
     # --- processes (multi-host, favla.training.distributed) -------------------------------------------------------
     coordinator_address: str | None = None

@@ -82,21 +82,23 @@ def build_configs(cfg: TrainConfig, platform: str | None = None):
 
 
 def make_loss_fn(model_cfg: Any, augment: Callable | None = None, impl: Any = None):
-    """``loss_fn(params, rng, batch) -> (loss, metrics)`` over ``favla.models.model.compute_loss``.
+    """``loss_fn(params, rng, batch, axis_name=None) -> (loss, metrics)`` over ``favla.models.model.compute_loss``.
 
     ``augment(rng, batch) -> batch`` (jitted image augmentation) runs inside the step when given; ``impl``: the
-    ``ImplConfig`` the loss runs with (default ``ImplConfig()``).
+    ``ImplConfig`` the loss runs with (default ``ImplConfig()``). ``axis_name``: the batch is split over these
+    mesh axes of a ``shard_map`` and the loss is this device's share (``compute_loss``; the ordered step).
     """
     from favla.models import model as fmodel
     from favla.models.impl import ImplConfig
 
     impl = ImplConfig() if impl is None else impl
 
-    def loss_fn(params, rng, batch):
+    def loss_fn(params, rng, batch, axis_name=None):
         if augment is not None:
             aug_rng, rng = jax.random.split(rng)
             batch = augment(aug_rng, batch)
-        loss, metrics = fmodel.compute_loss(params, model_cfg, rng, batch, train=True, impl=impl)
+        loss, metrics = fmodel.compute_loss(params, model_cfg, rng, batch, train=True, impl=impl,
+                                            axis_name=axis_name)
         return loss, metrics
 
     return loss_fn
@@ -206,7 +208,8 @@ class Trainer:
         self.state_sh = shard.state_shardings(self.abstract_state, self.mesh, min_fsdp_size)
         self.params_sh = self.state_sh.params
         self.loss_fn = make_loss_fn(self.model_cfg, self.data.augment_fn if cfg.augment else None, self.impl_cfg)
-        self._step_fn = tstate.make_train_step(self.loss_fn, self.tx, cfg.ema_decay)
+        self._step_fn = tstate.make_train_step(self.loss_fn, self.tx, cfg.ema_decay,
+                                               ordered_mesh=self.mesh if cfg.ordered_reduction else None)
         self._jit_step = None
 
     # ------------------------------------------------------------------ state
