@@ -357,6 +357,8 @@ def test_resume_check_allows_only_what_continues_the_run(tmp_path):
     (note,) = check_resume_config(dataclasses.replace(saved, num_train_steps=10), stored, tmp_path)
     assert "cosine decay now ends at step 10 (--decay-steps 6 keeps the saved schedule)" in note
     assert check_resume_config(dataclasses.replace(saved, num_train_steps=10, decay_steps=6), stored, tmp_path) == []
+    (note,) = check_resume_config(dataclasses.replace(saved, ordered_reduction=True), stored, tmp_path)
+    assert note.startswith("ordered_reduction False -> True: ")
     for change, message in (({"decay_steps": 8}, "decay length: saved 6, now 8"),
                             ({"batch_size": 4}, "batch_size: saved 8, now 4"),
                             ({"model_overrides": ()}, "model_overrides: saved ('remat=False',), now ()"),

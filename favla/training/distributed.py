@@ -105,7 +105,13 @@ def initialize(cfg: TrainConfig) -> bool:
     if jax.process_count() > 1 and jax.default_backend() == "cpu":
         # A multi-process CPU step loaded from the persistent compilation cache (which only process 0 writes)
         # hangs in its first gloo collective (jax/jaxlib 0.10.2), on process 0 as on the others, where a freshly
-        # compiled one runs: CPU processes compile every program themselves.
+        # compiled one runs: CPU processes compile every program themselves. The likely cause is not gloo: XLA's
+        # CPU compiler orders all collectives of a program through one shared "communicator" resource, and the
+        # executable's deserialization (as in XLA's thunk_proto_serdes of that time) gives every collective a
+        # resource of its own, so a cached program may start independent collectives in a different order on
+        # different devices, each waiting for the others. One process of 8 CPU devices shows it too (tiny-model
+        # steps under plain GSPMD: 6 of 7 runs from the cache aborted, its devices waiting at different
+        # collectives; 0 of 6 freshly compiled ones); docs/training.md.
         jax.config.update("jax_enable_compilation_cache", False)
     return jax.process_count() > 1
 

@@ -131,7 +131,8 @@ def _prepare_checkpoint_dir(cfg: TrainConfig) -> tuple[pathlib.Path, bool]:
 
 
 # What a run's trajectory depends on: resuming with any of these changed would not continue the same run (paths,
-# logging, save cadence, loader threads, sharding and num_train_steps may change; init_from is read only at step 0).
+# logging, save cadence, loader threads, sharding, ordered_reduction (noted) and num_train_steps may change;
+# init_from is read only at step 0).
 RESUME_FIXED = ("task", "variant", "model_size", "model_overrides", "dtype", "frozen_in_compute_dtype", "lora",
                 "augment", "label_window", "label_weights", "label_alpha", "label_sigma", "tokenizer_path",
                 "batch_size", "peak_lr", "end_lr", "warmup_steps", "b1", "b2", "weight_decay", "clip_grad_norm",
@@ -157,6 +158,10 @@ def check_resume_config(cfg: TrainConfig, stored: dict[str, Any], ckpt_dir: path
     if stretched and saved.num_train_steps != cfg.num_train_steps:
         notes.append(f"num_train_steps {saved.num_train_steps} -> {cfg.num_train_steps}: the cosine decay now ends "
                      f"at step {cfg.num_train_steps} (--decay-steps {saved.num_train_steps} keeps the saved schedule)")
+    if saved.ordered_reduction != cfg.ordered_reduction:
+        notes.append(f"ordered_reduction {saved.ordered_reduction} -> {cfg.ordered_reduction}: the steps from here sum "
+                     "over the devices in another order and draw other noise (the same recipe, not the same "
+                     "trajectory)")
     return notes
 
 
