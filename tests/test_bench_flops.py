@@ -209,3 +209,6 @@ def test_bench_train_times_the_trainers_step_and_profiles_it(tmp_path, monkeypat
     # an A/B of model options (e.g. vision_attention=cudnn) keeps one row per option set
     assert rec["model_overrides"] == ["remat=False"] and "| remat=False |" in btrain.markdown([rec])
     assert btrain._key(rec) != btrain._key(dict(rec, model_overrides=[]))
+    assert rec["ordered_reduction"] is False  # and an A/B of the reduction order keeps one row per setting
+    assert btrain._key(rec) != btrain._key(dict(rec, ordered_reduction=True))
+    assert btrain._key(rec) == btrain._key({k: v for k, v in rec.items() if k != "ordered_reduction"})  # old rows

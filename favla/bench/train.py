@@ -206,6 +206,7 @@ def bench(cfg, *, steps: int, warmup: int, data_dir: str | None = None, profile:
         "remat": impl_cfg.remat,
         "model_overrides": list(cfg.model_overrides),
         "frozen_in_compute_dtype": cfg.frozen_in_compute_dtype,
+        "ordered_reduction": cfg.ordered_reduction,
         "data": source,
         "params": n_params,
         "trainable_params": n_train,
@@ -236,7 +237,7 @@ def bench(cfg, *, steps: int, warmup: int, data_dir: str | None = None, profile:
 def _key(r: dict[str, Any]) -> tuple:
     return (r["config"], r["model_size"], r["batch_size"], r["dtype"], r["lora"], r.get("remat"),
             r.get("frozen_in_compute_dtype"), r["device"], r["n_devices"], r.get("xla_flags"),
-            tuple(r.get("model_overrides") or ()))
+            tuple(r.get("model_overrides") or ()), bool(r.get("ordered_reduction")))
 
 
 def markdown(records: list[dict[str, Any]]) -> str:
@@ -287,6 +288,8 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     p.add_argument("--augment", choices=["on", "off"])
     p.add_argument("--frozen-in-compute-dtype", choices=["on", "off"],
                    help="store LoRA-frozen weights in the compute dtype (TrainConfig.frozen_in_compute_dtype)")
+    p.add_argument("--ordered-reduction", choices=["on", "off"],
+                   help="sum the devices' losses and gradients in mesh order (TrainConfig.ordered_reduction)")
     p.add_argument("--data-dir")
     p.add_argument("--steps", type=int, default=10)
     p.add_argument("--warmup", type=int, default=2)
@@ -312,6 +315,8 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         repl["augment"] = a.augment == "on"
     if a.frozen_in_compute_dtype is not None:
         repl["frozen_in_compute_dtype"] = a.frozen_in_compute_dtype == "on"
+    if a.ordered_reduction is not None:
+        repl["ordered_reduction"] = a.ordered_reduction == "on"
     sizes, want_max = _parse_batch_sizes(a.batch_size)
     if not sizes and not want_max:
         sizes = [base.batch_size]
