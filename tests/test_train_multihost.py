@@ -132,8 +132,10 @@ def test_two_processes_equal_one_process_save_and_resume_across_layouts(tmp_path
     assert saved["processes"] == 2 and saved["train_config"]["num_processes"] is None
 
     # 1 process x 8 devices: the same two steps, then it continues the two processes' run (a resume across layouts)
-    single, resumed_single = run_single(data, dict(ck=str(single_ck), resume=False, stop=2),
-                                        dict(ck=str(multi_ck), resume=True))
+    # and its own
+    single, resumed_single, resumed_own = run_single(data, dict(ck=str(single_ck), resume=False, stop=2),
+                                                     dict(ck=str(multi_ck), resume=True),
+                                                     dict(ck=str(single_ck), resume=True))
     assert single["devices"] == 8 and single["processes"] == 1
     # Same global batches, same per-device programs, and every cross-device sum added in mesh order
     # (ordered_reduction): bit for bit the same steps. (XLA's all-reduces instead sum in the collective library's
@@ -153,7 +155,10 @@ def test_two_processes_equal_one_process_save_and_resume_across_layouts(tmp_path
     # restore code with the roles swapped; left out to keep the suite's time: a 2-process launch compiles twice)
     assert resumed_single["start"] == 2 and len(resumed_single["losses"]) == 1
     assert np.isfinite(resumed_single["losses"]).all()
-    assert ckpt.checkpoint_steps(multi_ck) == [2, 3] and ckpt.checkpoint_steps(single_ck) == [2]
+    # step 3 from the two processes' checkpoint is step 3 from the one process's, bit for bit
+    for key in ("losses", "grad_norms", "param_norms", "state"):
+        assert resumed_single[key] == resumed_own[key], (key, resumed_single[key], resumed_own[key])
+    assert ckpt.checkpoint_steps(multi_ck) == [2, 3] and ckpt.checkpoint_steps(single_ck) == [2, 3]
 
 
 def test_failure_on_one_process_ends_both_with_its_message(tmp_path):
@@ -223,11 +228,11 @@ def test_loss_shares_add_up_to_the_whole_batch_loss(variant):
     np.testing.assert_allclose(4 * np.asarray(shares[0]), float(whole[0]), rtol=1e-6)
 
 
-def test_ordered_step_on_one_device_is_the_plain_step_and_restores_its_checkpoints():
+def test_ordered_step_on_one_device_matches_the_plain_step_and_keeps_its_optimizer_state_tree():
     """The ordered step's plumbing on a one-device mesh, with a loss that draws nothing (so both steps see the same
     numbers): the gradient, the clip with the norm passed in (clipping here: the norm is far above 1), Adam, the
     EMA and the metrics agree with the plain step to float rounding, and both optimizers have the same state tree
-    (either restores the other's checkpoints)."""
+    (so either setting restores the other's checkpoints)."""
     import jax
     import jax.numpy as jnp
     import optax
