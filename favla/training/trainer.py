@@ -99,21 +99,23 @@ def build_configs(cfg: TrainConfig, platform: str | None = None, saved_model_con
 
 
 def make_loss_fn(model_cfg: Any, augment: Callable | None = None, impl: Any = None):
-    """``loss_fn(params, rng, batch) -> (loss, metrics)`` over ``favla.models.model.compute_loss``.
+    """``loss_fn(params, rng, batch, axis_name=None) -> (loss, metrics)`` over ``favla.models.model.compute_loss``.
 
     ``augment(rng, batch) -> batch`` (jitted image augmentation) runs inside the step when given; ``impl``: the
-    ``ImplConfig`` the loss runs with (default ``ImplConfig()``).
+    ``ImplConfig`` the loss runs with (default ``ImplConfig()``). ``axis_name``: the batch is split over these
+    mesh axes of a ``shard_map`` and the loss is this device's share (``compute_loss``; the ordered step).
     """
     from favla.models import model as fmodel
     from favla.models.impl import ImplConfig
 
     impl = ImplConfig() if impl is None else impl
 
-    def loss_fn(params, rng, batch):
+    def loss_fn(params, rng, batch, axis_name=None):
         if augment is not None:
             aug_rng, rng = jax.random.split(rng)
             batch = augment(aug_rng, batch)
-        loss, metrics = fmodel.compute_loss(params, model_cfg, rng, batch, train=True, impl=impl)
+        loss, metrics = fmodel.compute_loss(params, model_cfg, rng, batch, train=True, impl=impl,
+                                            axis_name=axis_name)
         return loss, metrics
 
     return loss_fn
@@ -146,7 +148,8 @@ def _prepare_checkpoint_dir(cfg: TrainConfig) -> tuple[pathlib.Path, bool]:
 
 
 # What a run's trajectory depends on: resuming with any of these changed would not continue the same run (paths,
-# logging, save cadence, loader threads, sharding and num_train_steps may change; init_from is read only at step 0).
+# logging, save cadence, loader threads, sharding, ordered_reduction (noted) and num_train_steps may change;
+# init_from is read only at step 0).
 RESUME_FIXED = ("task", "variant", "model_size", "model_overrides", "dtype", "frozen_in_compute_dtype", "lora",
                 "freeze_vision", "augment", "label_window", "label_weights", "label_alpha", "label_sigma",
                 "tokenizer_path", "batch_size", "peak_lr", "end_lr", "warmup_steps", "b1", "b2", "weight_decay",
@@ -172,6 +175,10 @@ def check_resume_config(cfg: TrainConfig, stored: dict[str, Any], ckpt_dir: path
     if stretched and saved.num_train_steps != cfg.num_train_steps:
         notes.append(f"num_train_steps {saved.num_train_steps} -> {cfg.num_train_steps}: the cosine decay now ends "
                      f"at step {cfg.num_train_steps} (--decay-steps {saved.num_train_steps} keeps the saved schedule)")
+    if saved.ordered_reduction != cfg.ordered_reduction:
+        notes.append(f"ordered_reduction {saved.ordered_reduction} -> {cfg.ordered_reduction}: the steps from here sum "
+                     "over the devices in another order and draw other noise (the same recipe, not the same "
+                     "trajectory)")
     return notes
 
 
@@ -224,7 +231,8 @@ class Trainer:
         self.state_sh = shard.state_shardings(self.abstract_state, self.mesh, min_fsdp_size)
         self.params_sh = self.state_sh.params
         self.loss_fn = make_loss_fn(self.model_cfg, self.data.augment_fn if cfg.augment else None, self.impl_cfg)
-        self._step_fn = tstate.make_train_step(self.loss_fn, self.tx, cfg.ema_decay)
+        self._step_fn = tstate.make_train_step(self.loss_fn, self.tx, cfg.ema_decay,
+                                               ordered_mesh=self.mesh if cfg.ordered_reduction else None)
         self._jit_step = None
 
     # ------------------------------------------------------------------ state
