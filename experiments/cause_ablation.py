@@ -126,8 +126,8 @@ def build_jobs(args) -> list[Job]:
                             continue
                         static = [str(n) for n in (args.tune_static_n if tune else args.static_n)]
                         trials = args.tune_trials if tune else args.trials
+                        folder = split_dir(split, args.variant)
                         for mode in args.modes:
-                            folder = split_dir(split, args.variant)
                             out = eval_json(root, task, method, recipe, seed, mode, folder)
                             evals.append((args.splits.index(split), args.modes.index(mode), Job(
                                 f"eval_{folder}_{task}_{method}_{recipe}_s{seed}_{mode}",
@@ -136,7 +136,7 @@ def build_jobs(args) -> list[Job]:
                                  *adaptive, "--ensemble", mode, "--seed", str(args.tune_seed if tune else args.seed),
                                  "--json", str(out)]
                                 + (["--max-steps", str(args.max_steps)] if args.max_steps else [])
-                                + (["--variant", args.variant] if split_dir(split, args.variant) != split else []),
+                                + (["--variant", args.variant] if folder != split else []),
                                 out, after=(tname,))))
     # Evaluations in the order of --splits, then --modes: a deadline leaves out the last-named first. With
     # --tune-first the tune split's evaluations come before the training jobs (the runner starts the first job
@@ -355,8 +355,8 @@ MAIN_KEYS = ("success_rate", "ci_low", "ci_high", "trials", "peak_force_n", "saf
 def main_table(summary: dict, task: str, recipe: str, mode: str, favla_setting: str = "adaptive") -> dict:
     """``sim_main.json``'s entry of one task: each method trained with ``recipe`` and evaluated under ensemble
     ``mode``; FAVLA at its ``favla_setting`` (the first setting label starting with it), the baselines at static
-    n = 1 (they have no variance head to adapt with), pooled over the training seeds, each with the paired McNemar
-    against pi0 where both share seeds and trials."""
+    n = 1 (they have no variance head to adapt with), pooled over the training seeds; a method without that row
+    or setting is left out."""
     out: dict = {}
     methods = summary.get(task, {})
     for method, recipes in methods.items():

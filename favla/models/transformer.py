@@ -145,7 +145,9 @@ def cudnn_attention(
     try:
         if impl == "auto":
             # cuDNN's shape checks also run in the backward's forward rule, which a gradient traces later than
-            # this call (outside this try): probe the VJP abstractly so that "auto" falls back here, not there
+            # this call (outside this try): probe the VJP abstractly so that "auto" falls back here, not there.
+            # The probe applies the training checks to every call, so a shape cuDNN runs only forward (odd
+            # lengths with a mask) takes the einsums under "auto" in prefill too; "cudnn" skips the probe.
             jax.eval_shape(lambda q, k, v: jax.vjp(run, q, k, v)[0], q, k, v)
         return run(q, k, v)
     except (NotImplementedError, RuntimeError):
