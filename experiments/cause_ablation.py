@@ -45,12 +45,16 @@ RECIPES: dict[str, list[str]] = {
     "delay_f40": ["--prefix-delay", "3", "--model-overrides", "remat=False", "force_latest_len=40"],
     # half the samples on a fresh prefix (the first call of every cycle), the other half delayed 1..3 frames
     "delay_p0": ["--prefix-delay", "3", "--prefix-delay-p0", "0.5"],
+    # the delayed prefix, and the expert told each sample's delay (ModelConfig.prefix_age_embedding)
+    "delay_age": ["--prefix-delay", "3", "--model-overrides", "remat=False", "prefix_age_embedding=3"],
 }
 # The CPU-scale training recipe (experiments/results/cpu_scale/README.md), shared by every cell.
 TRAIN_FLAGS = ["--model-size", "tiny", "--batch-size", "32", "--num-train-steps", "8000", "--peak-lr", "1e-3",
                "--end-lr", "1e-5", "--warmup-steps", "200", "--save-interval", "1000", "--log-interval", "500",
                "--ema-decay", "0.999", "--max-to-keep", "1", "--wandb-mode", "disabled", "--no-progress-bar"]
-METHODS = {"favla": "", "pi0": "_pi0", "pi0_force": "_pi0_force", "ta_vla": "_ta_vla", "forcevla": "_forcevla"}
+METHODS = {"favla": "", "pi0": "_pi0", "pi0_force": "_pi0_force", "ta_vla": "_ta_vla", "forcevla": "_forcevla",
+           # the component ablation's "+ Force-Injected AE" row: force tokens and adapter, no variance head
+           "favla_adapter_only": "_favla_adapter_only"}
 SPLITS = ("tune", "report")
 
 

@@ -55,6 +55,9 @@ class Batch:
     variance_target: Float[Array, " b"]
     future_force: Float[Array, "b horizon 6"]
     expert_obs: Observation | None = None
+    # frames from the prefix's observation (``obs``) to the expert's (``expert_obs``) per sample, after the clamp at
+    # the episode start; None = 0 (prefix and expert from one frame). Read with ModelConfig.prefix_age_embedding.
+    prefix_delay: Int[Array, " b"] | None = None
 
 
 class InputError(ValueError):

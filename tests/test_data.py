@@ -546,6 +546,9 @@ def test_loader_delayed_prefix_takes_the_prefix_from_t_minus_d(ds, stats):
     assert not np.array_equal(prefix.images["head"][0], expert.images["head"][0])
     np.testing.assert_allclose(b.actions[0], normalize.normalize(ld.actions[20:28], stats, "actions"), atol=1e-6)
     np.testing.assert_array_equal(b.variance_target, dl.labels.variance_target[1][[17, 0, 7]])
+    # the model is told the delay after the clamp: frame 2 with d = 3 has its prefix 2 frames back
+    np.testing.assert_array_equal(b.prefix_delay, [3, 2, 0])
+    assert b.prefix_delay.dtype == np.int32
     latest = transforms.force_lib.per_frame_latest(ld.force, ld.force_count)
     np.testing.assert_allclose(b.future_force[0], normalize.normalize(latest[20:28], stats, "force"), atol=1e-6)
     # the delays are a pure function of (seed, step), uniform over 0..D, and D = 0 changes nothing
@@ -554,7 +557,7 @@ def test_loader_delayed_prefix_takes_the_prefix_from_t_minus_d(ds, stats):
     many = np.concatenate([dl.delays(s) for s in range(200)])
     assert set(many.tolist()) == {0, 1, 2, 3} and abs(many.mean() - 1.5) < 0.2
     plain = loader.DataLoader(ds, CFG, stats, batch_size=3, seed=0, label_config=labels.LabelConfig(window=8))
-    assert plain.batch(2).expert_obs is None
+    assert plain.batch(2).expert_obs is None and plain.batch(2).prefix_delay is None
     jax.tree.map(np.testing.assert_array_equal, plain.batch(2).obs, dl.sample_batch(dl.indices(2), [0, 0, 0]).obs)
     assert dl.indices(2) == plain.indices(2)  # the frame order does not depend on the delays
     with pytest.raises(ValueError, match="prefix_delay: expected an integer >= 0"):

@@ -124,6 +124,58 @@ def test_delayed_prefix_forward_is_the_stale_cache_inference(setups, variant):
     assert abs(float(other) - float(base)) > 1e-4
 
 
+def _reference_aged(params, cfg, obs, expert_obs, noise, age):
+    x1 = model._expand_noise(cfg, noise, noise.shape[0])
+    x0 = model.euler_integrate(
+        lambda x, t: model.full_forward(params, cfg, obs, x, t, expert_obs=expert_obs, prefix_age=age)[0], x1, cfg)
+    return x0[..., : cfg.action_dim]
+
+
+reference_aged = jax.jit(_reference_aged, static_argnums=1)
+
+
+def test_prefix_age_embedding_tells_the_expert_its_prefix_age(setups):
+    """``prefix_age_embedding = A``: a zero-initialized table adds row clip(d, 0, A) to the state token. Untrained it
+    computes the model without it; trained, denoise on a cache with ``prefix_age`` is the one-pass forward with it,
+    each sample reads its own row, ages past A read row A, and the loss reads ``Batch.prefix_delay``."""
+    base_cfg, base = setups["favla"]
+    cfg = dataclasses.replace(base_cfg, prefix_age_embedding=3)
+    fresh = model.init_params(cfg, jax.random.key(0))
+    assert fresh["prefix_age"]["embedding"].shape == (4, cfg.expert.width)
+    assert not np.any(np.asarray(fresh["prefix_age"]["embedding"]))
+    assert "prefix_age" not in model.init_params(base_cfg, jax.random.key(0))
+    assert "prefix_age" in model.entry_params(fresh, "denoise", pack=False)
+    assert "prefix_age" not in model.entry_params(fresh, "prefill", pack=False)
+    obs, later = make_obs(cfg, B, seed=0), make_obs(cfg, B, seed=1)
+    expert = _replace_obs(later, images={}, image_masks={})
+    noise = _noise(cfg)
+    cache = prefill(base, base_cfg, obs)
+    age = jnp.array([2, 0], jnp.int32)
+    untrained = {**base, "prefix_age": fresh["prefix_age"]}
+    np.testing.assert_array_equal(np.asarray(denoise(untrained, cfg, cache, expert, noise, prefix_age=age)),
+                                  np.asarray(denoise(base, base_cfg, cache, expert, noise)))
+    table = jax.random.normal(jax.random.key(9), fresh["prefix_age"]["embedding"].shape)
+    params = {**base, "prefix_age": {"embedding": table}}
+    got = denoise(params, cfg, cache, expert, noise, prefix_age=age)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(reference_aged(params, cfg, obs, expert, noise, age)),
+                               atol=1e-5, rtol=1e-5)
+    zero = denoise(params, cfg, cache, expert, noise, prefix_age=jnp.zeros((B,), jnp.int32))
+    np.testing.assert_array_equal(np.asarray(zero), np.asarray(denoise(params, cfg, cache, expert, noise)))  # None = 0
+    assert float(jnp.max(jnp.abs(got[0] - zero[0]))) > 1e-3  # sample 0 is 2 frames old
+    np.testing.assert_array_equal(np.asarray(got[1]), np.asarray(zero[1]))  # sample 1 is fresh
+    np.testing.assert_array_equal(np.asarray(denoise(params, cfg, cache, expert, noise, prefix_age=jnp.array([3, 0]))),
+                                  np.asarray(denoise(params, cfg, cache, expert, noise, prefix_age=jnp.array([9, 0]))))
+    with pytest.raises(InputError, match="prefix_age: expected shape"):
+        denoise(params, cfg, cache, expert, noise, prefix_age=jnp.zeros((B + 1,), jnp.int32))
+    # the loss: only the rows of the ages in the batch get a gradient
+    batch = make_batch(cfg, B).replace(expert_obs=expert, prefix_delay=np.array([1, 1], np.int32))
+    grad = jax.jit(jax.grad(lambda p, b: model.compute_loss(p, cfg, jax.random.key(5), b)[0]))(params, batch)
+    g = np.abs(np.asarray(grad["prefix_age"]["embedding"])).sum(axis=1)
+    assert g[1] > 0 and g[0] == g[2] == g[3] == 0
+    with pytest.raises(ValueError, match="prefix_age_embedding: expected an integer >= 0"):
+        dataclasses.replace(base_cfg, prefix_age_embedding=-1)
+
+
 def _replace_obs(obs, **kw):
     return dataclasses.replace(obs, **kw)
 

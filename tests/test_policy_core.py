@@ -5,6 +5,7 @@ Uses a stub model (pure jnp prefill/denoise) so these tests do not depend on the
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import jax.numpy as jnp
@@ -276,6 +277,26 @@ def test_runtime_ensemble_modes_blend_what_they_say():
     # step 3: cycle 0 alone (calls 0 and 2): cycles executes call 2's action, act blends both
     assert executed["cycles"][3] == 2.0 and executed["none"][3] == 2.0
     np.testing.assert_allclose(executed["act"][3], 2 * e1 / (1 + e1), rtol=1e-6)
+
+
+def test_runtime_tells_an_aged_model_the_steps_since_its_prefix():
+    """A model with ``uses_prefix_age`` gets, at each AE call, the steps since its cycle's prefix observation: the
+    call offsets floor(j C / n) within every cycle, per world of the batch."""
+    aged = dataclasses.replace(STUB, uses_prefix_age=True, denoise=lambda p, c, o, n, prefix_age: jnp.broadcast_to(
+        prefix_age.astype(jnp.float32)[:, None, None], n.shape))
+    cfg = RuntimeConfig(mode="static", static_n=2, cycle_length=4, execution_horizon=H, ensemble="none")
+    pol = FastSlowPolicy({"scale": jnp.float32(0.0)}, aged, StubBuilder(), cfg)
+    raw = _raw(2, 0.0)
+    pol.reset(raw)
+    out = [pol.step(raw)[:, 0].tolist() for _ in range(8)]
+    # calls at steps 0, 2 of each cycle (ages 0, 2); with ensemble none a step executes its newest call's chunk
+    assert out == [[0.0, 0.0], [0.0, 0.0], [2.0, 2.0], [2.0, 2.0]] * 2
+    # a prefix built at an earlier step (the threaded executor's lookahead) makes the first call older
+    pol.reset(raw)
+    pol.t = 5
+    pol.install(pol.prefill(pol.build(raw, images=True)[0], 0), prefix_step=3)
+    obs = pol.build(raw, images=False)[0]
+    assert pol.fast_step(obs, np.ones(2, bool))[0][:, 0].tolist() == [2.0, 2.0]
 
 
 def test_ae_calls_follow_adaptive_schedule_and_latest_state():

@@ -17,7 +17,8 @@ Delayed prefix (``prefix_delay = D > 0``): sample ``i`` of step ``s`` also draws
 at the episode start). ``Batch.obs`` is then the observation at ``t'`` (images, instruction, force history: what
 the VLM reads) and ``Batch.expert_obs`` the one at ``t`` (state, latest-force window: what the action expert
 reads); the action chunk and ``future_force`` start at ``t``, the variance target is the label at ``t'`` (the
-slow branch predicts from its own frame). This is the runtime's pairing for an AE call ``d`` steps into a visual
+slow branch predicts from its own frame), ``Batch.prefix_delay`` is ``t - t'`` (what a model with
+``prefix_age_embedding`` is told). This is the runtime's pairing for an AE call ``d`` steps into a visual
 cycle; with ``D = C - 1`` every call of a cycle of ``C`` steps is in the training distribution.
 
 Several processes (multi-host training): ``rows=(start, stop)`` makes ``batch(step)`` build only those rows of the
@@ -183,9 +184,11 @@ class DataLoader:
         imgs: dict[str, list[np.ndarray]] = {c: [] for c in self.cfg.camera_names}
         state, hist, lat, acts, masks, var, fut, instr = [], [], [], [], [], [], [], []
         e_hist = []  # the expert frame's force history (TA-VLA's suffix token reads it)
+        ages = []  # t - t': the delay after the clamp at the episode start (Batch.prefix_delay)
         for (ep, t), d in zip(pairs, d_all):
             ld = ds.lowdim(ep)
             tp = max(int(t) - int(d), 0)  # the prefix frame
+            ages.append(int(t) - tp)
             for c in imgs:
                 imgs[c].append(ds.image(ep, c, tp))
             state.append(ld.state[t])
@@ -214,6 +217,7 @@ class DataLoader:
             variance_target=np.asarray(var, np.float32),
             future_force=norm_lib.normalize(np.stack(fut), self.stats, "force").astype(np.float32),
             expert_obs=expert_obs,
+            prefix_delay=np.asarray(ages, np.int32) if delayed else None,
         )
 
     def batch(self, step: int) -> Batch:

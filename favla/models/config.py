@@ -120,6 +120,11 @@ class ModelConfig:
     # that a caller's [b, H, action_dim] noise is the whole training distribution. The trainer turns it on for pi0
     # weights (favla.training.trainer.default_noise_on_padding); a checkpoint rebuilds with the value it stored.
     noise_on_padding: bool = False
+    # Prefix age: 0 = off. A > 0: a learned embedding of d, the frames between the observation the prefix cache was
+    # built from and the one the action expert reads (the k-th AE call of a visual cycle runs d = its cycle offset
+    # later), is added to the state token; d is clipped to A. Zero-initialized, so an untrained table computes what
+    # the model without it computes. Trained with TrainConfig.prefix_delay (d = the drawn delay, else 0).
+    prefix_age_embedding: int = 0
     dtype: str = "float32"  # compute dtype
     param_dtype: str = "float32"  # storage dtype of init_params
     lora: LoRAConfig | None = None
@@ -152,6 +157,10 @@ class ModelConfig:
             raise ValueError("padded_action_dim must be >= action_dim and state_dim")
         if self.adapter_layers is not None and any(not 0 <= i < self.expert.depth for i in self.adapter_layers):
             raise ValueError(f"adapter_layers: indices must lie in [0, {self.expert.depth})")
+        if (not isinstance(self.prefix_age_embedding, int) or isinstance(self.prefix_age_embedding, bool)
+                or self.prefix_age_embedding < 0):
+            raise ValueError(f"prefix_age_embedding: expected an integer >= 0 (the largest prefix age in frames; "
+                             f"0 = off), got {self.prefix_age_embedding!r}")
         if self.use_variance_head and self.variance_readout_layers > self.vlm.depth:
             raise ValueError("variance_readout_layers must be <= vlm.depth")
 

@@ -39,7 +39,9 @@ How the paper reads in code
   (+ force_loss_weight * masked future-force MSE for TA-VLA).
 - Stale prefix: at inference the k-th AE call of a visual cycle runs on the cache of the cycle's first frame with
   the state and force of frame k. A batch with ``expert_obs`` (``TrainConfig.prefix_delay``) trains exactly that
-  pairing: the prefix reads ``batch.obs`` (frame t - d), the suffix ``batch.expert_obs`` (frame t).
+  pairing: the prefix reads ``batch.obs`` (frame t - d), the suffix ``batch.expert_obs`` (frame t). With
+  ``ModelConfig.prefix_age_embedding`` the expert is also told d: a learned embedding of it (``Batch.prefix_delay``
+  in training, ``denoise(prefix_age=)`` at inference) is added to the state token.
 
 Param tree (top-level keys; ``L`` = depth)::
 
@@ -55,6 +57,7 @@ Param tree (top-level keys; ``L`` = depth)::
     variance_head/{query [1, D0], mlp/fc1..fc3}
     ta_vla/{fc1, fc2}                  TA-VLA's force-history token MLP
     forcevla/{force_in, block, moe, out}
+    prefix_age/embedding [A + 1, D1]   (ModelConfig.prefix_age_embedding = A > 0)
     LoRA factors sit next to the weights they adapt: .../q_einsum/{w, lora_a, lora_b}
 
 openpi pi0 checkpoint -> this tree (a documented rename; the importer lives in the training workstream)
@@ -94,7 +97,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
-from jaxtyping import Array, Bool, Float
+from jaxtyping import Array, Bool, Float, Int
 
 from favla import types
 from favla.models import force as force_mod
@@ -166,6 +169,8 @@ def _init_params(cfg: ModelConfig, rng: jax.Array) -> PyTree:
         params["ta_vla"] = heads.init_ta_token(next(ks), cfg, pd)
     if cfg.use_forcevla:
         params["forcevla"] = heads.init_forcevla(next(ks), cfg, pd)
+    if cfg.prefix_age_embedding:
+        params["prefix_age"] = {"embedding": jnp.zeros((cfg.prefix_age_embedding + 1, D1), pd)}
     return params
 
 
@@ -217,7 +222,8 @@ def is_prepared(params: PyTree) -> bool:
 # What only one of the two inference entry points reads (top-level keys, or (key, sub-key)); everything else goes
 # to both. ``entry_params`` hands each jitted call only its own part.
 _PREFILL_ONLY = ("vision", "vlm", "variance_head", "forcevla", ("force_proj", "vlm"))
-_DENOISE_ONLY = ("expert", "expert_step", "action_io", "force_adapter", "ta_vla", ("force_proj", "expert"))
+_DENOISE_ONLY = ("expert", "expert_step", "action_io", "force_adapter", "ta_vla", "prefix_age",
+                 ("force_proj", "expert"))
 ENTRIES = ("prefill", "denoise")
 
 
@@ -453,7 +459,13 @@ class _SuffixContext:
     adapter_pre: Any = None  # the adapter's per-layer hook inputs (``_adapter_precompute``), set by ``denoise``
 
 
-def _suffix_context(params, cfg, obs, *, rng=None, train=False) -> _SuffixContext:
+def _prefix_age_embedding(params, cfg, prefix_age, b: int, dtype) -> Array:
+    """``[b, d]``: the learned embedding of each sample's prefix age (None = 0), clipped to the table."""
+    age = jnp.zeros((b,), jnp.int32) if prefix_age is None else jnp.asarray(prefix_age, jnp.int32).reshape(b)
+    return params["prefix_age"]["embedding"][jnp.clip(age, 0, cfg.prefix_age_embedding)].astype(dtype)
+
+
+def _suffix_context(params, cfg, obs, *, prefix_age=None, rng=None, train=False) -> _SuffixContext:
     dtype = _dt(cfg.dtype)
     io = params["action_io"]
     state = _pad_last(obs.state.astype(dtype), cfg.padded_action_dim)
@@ -461,7 +473,10 @@ def _suffix_context(params, cfg, obs, *, rng=None, train=False) -> _SuffixContex
     if cfg.use_ta_force_token:
         toks.append(heads.ta_token(params["ta_vla"], obs.force_history, dtype))
         ar.append(True)
-    toks.append(vision.dense(io["state_proj"], state)[:, None])
+    state_tok = vision.dense(io["state_proj"], state)
+    if cfg.prefix_age_embedding:
+        state_tok = state_tok + _prefix_age_embedding(params, cfg, prefix_age, state.shape[0], dtype)
+    toks.append(state_tok[:, None])
     ar.append(not cfg.use_ta_force_token)
     ftok = None
     if cfg.use_force_adapter:
@@ -615,17 +630,20 @@ def full_forward(
     rng: jax.Array | None = None,
     train: bool = False,
     expert_obs: Observation | None = None,
+    prefix_age: Int[Array, " b"] | None = None,
     impl: ImplConfig = ImplConfig(),
 ) -> tuple[Float[Array, "b h a"], Float[Array, " b"] | None]:
     """One forward pass over the whole [prefix; suffix] sequence (both experts at once, as in training).
 
     The prefix reads ``obs``; the suffix (state token, latest-force tokens, TA-VLA's token) reads ``expert_obs``
-    (default ``obs``). Returns (v over ``flow_dim`` channels, nu_hat or None). ``denoise(prefill(obs), expert_obs)``
-    computes the same thing on a cache.
+    (default ``obs``) and, with ``cfg.prefix_age_embedding``, ``prefix_age`` (frames from ``obs`` to ``expert_obs``;
+    None = 0). Returns (v over ``flow_dim`` channels, nu_hat or None).
+    ``denoise(prefill(obs), expert_obs, prefix_age=)`` computes the same thing on a cache.
     """
     r_pre, r_suf, r_head = jax.random.split(rng, 3) if rng is not None else (None, None, None)
     px, pmask, par = embed_prefix(params, cfg, obs, rng=r_pre, train=train, impl=impl)
-    ctx = _suffix_context(params, cfg, obs if expert_obs is None else expert_obs, rng=r_suf, train=train)
+    ctx = _suffix_context(params, cfg, obs if expert_obs is None else expert_obs, prefix_age=prefix_age, rng=r_suf,
+                          train=train)
     sx, smask, sar = embed_suffix(params, cfg, ctx, x_t, t)
     mask = jnp.concatenate([pmask, smask], axis=1)
     attn = tfm.make_attn_mask(mask, jnp.concatenate([par, sar]))
@@ -721,16 +739,19 @@ def euler_integrate(velocity_fn, x1: Array, cfg: ModelConfig, unroll: bool = Fal
 @_names_missing_params
 def denoise(
     params: PyTree, cfg: ModelConfig, cache: PrefixCache, obs: Observation, noise: Float[Array, "b h a"], *,
-    impl: ImplConfig = ImplConfig(),
+    prefix_age: Int[Array, " b"] | None = None, impl: ImplConfig = ImplConfig(),
 ) -> Float[Array, "b h a"]:
     """Fast action expert: K Euler steps of flow matching on the prefix cache, conditioned on the latest state and
-    force window. Reads only ``obs.state`` and ``obs.force_latest`` (and ``obs.force_history`` for ta_vla).
-    Returns actions ``[b, H, action_dim]`` (still normalized)."""
+    force window. Reads only ``obs.state`` and ``obs.force_latest`` (and ``obs.force_history`` for ta_vla), and
+    with ``cfg.prefix_age_embedding`` the frames since the cache's observation ``prefix_age`` (None = 0; ignored
+    without it). Returns actions ``[b, H, action_dim]`` (still normalized)."""
     b = cache.prefix_mask.shape[0]
     _validate_fast(cfg, obs, b)
+    if prefix_age is not None:
+        _check("prefix_age", prefix_age, (b,), "int")
     params = packing.unpack(params)
     x1 = _expand_noise(cfg, noise, b)
-    ctx = _suffix_context(params, cfg, obs)
+    ctx = _suffix_context(params, cfg, obs, prefix_age=prefix_age)
     if cfg.use_force_adapter:  # the force tokens are fixed for the call: fold them into the adapter once
         ctx = ctx.replace(adapter_pre=_adapter_precompute(params, cfg, ctx.force_tokens))
     ops = None
@@ -777,6 +798,8 @@ def _validate_batch(cfg: ModelConfig, batch: Batch) -> None:
     b = batch.obs.state.shape[0]
     if batch.expert_obs is not None:
         _validate_fast(cfg, batch.expert_obs, b)
+    if batch.prefix_delay is not None:
+        _check("prefix_delay", batch.prefix_delay, (b,), "int")
     h = cfg.action_horizon
     _check("actions", batch.actions, (b, h, cfg.action_dim))
     _check("action_mask", batch.action_mask, (b, h), "bool", False)
@@ -815,7 +838,7 @@ def compute_loss(
     x_t = t[:, None, None] * eps + (1.0 - t[:, None, None]) * a
     u = eps - a
     v, variance = full_forward(params, cfg, batch.obs, x_t, t, rng=r_model, train=train, expert_obs=batch.expert_obs,
-                               impl=impl)
+                               prefix_age=batch.prefix_delay, impl=impl)
     err = jnp.square(v - u)
     m = batch.action_mask.astype(jnp.float32)[..., None]
     if axis_name is None:

@@ -195,7 +195,7 @@ class RealtimeExecutor:
 
     def _install(self, pre: PrefillResult, info: dict, t: int) -> None:
         self.policy.t = t
-        self.policy.install(pre)
+        self.policy.install(pre, prefix_step=info["launch_tick"])  # the prefix's observation: its launch tick
         self._mask = pre.call_mask
         self._cycle_start, self._cycle_info, self._pre = t, info, pre
 

@@ -44,10 +44,10 @@ class _Denoise:
     cfg: Any
     impl: Any = None
 
-    def __call__(self, params, cache, obs: Observation, noise):
+    def __call__(self, params, cache, obs: Observation, noise, prefix_age=None):
         from favla.models import model as fmodel
 
-        return fmodel.denoise(params, self.cfg, cache, obs, noise, **_impl_kw(self.impl))
+        return fmodel.denoise(params, self.cfg, cache, obs, noise, prefix_age=prefix_age, **_impl_kw(self.impl))
 
 
 def _impl_kw(impl: Any) -> dict[str, Any]:
@@ -64,6 +64,7 @@ def policy_model(model_cfg: Any, impl: Any = None) -> PolicyModel:
         # zeroes its padding channels itself unless it trained with noise on them (noise_on_padding, as pi0).
         noise_dim=int(getattr(model_cfg, "flow_dim", model_cfg.action_dim)),
         has_variance=bool(model_cfg.has_variance_head), name=str(model_cfg.name), entry_params=_entry_params,
+        uses_prefix_age=bool(getattr(model_cfg, "prefix_age_embedding", 0)),
     )
 
 

@@ -60,6 +60,9 @@ class PolicyModel:
     has_variance: bool
     name: str = "model"
     entry_params: Callable[[Any, str], Any] | None = None
+    # denoise also takes ``prefix_age=`` i32[b], the steps since the cycle's prefix observation
+    # (ModelConfig.prefix_age_embedding); the runtime passes it only then
+    uses_prefix_age: bool = False
 
 
 @dataclasses.dataclass(frozen=True)
@@ -119,8 +122,17 @@ def _finish_action(a, scale, offset, low, high, clip):
     return jnp.where(clip, jnp.clip(raw, low, high), raw)
 
 
-def _ae_step(spec: _Spec, params, cache, obs, noise, buf, call, t, scale, offset, low, high, clip):
-    chunk = spec.model.denoise(params, cache, obs, noise)[..., : spec.model.action_dim]
+def _denoise(spec: _Spec, params, cache, obs, noise, age):
+    """The model's AE call; ``age`` (i32 scalar: steps since the prefix's observation) reaches a model that reads
+    it."""
+    if spec.model.uses_prefix_age:
+        age = jnp.broadcast_to(jnp.asarray(age, jnp.int32), (obs.state.shape[0],))
+        return spec.model.denoise(params, cache, obs, noise, prefix_age=age)
+    return spec.model.denoise(params, cache, obs, noise)
+
+
+def _ae_step(spec: _Spec, params, cache, obs, noise, buf, call, t, age, scale, offset, low, high, clip):
+    chunk = _denoise(spec, params, cache, obs, noise, age)[..., : spec.model.action_dim]
     # a chunk with any non-finite value is not stored: the ensemble would blend it into the next E steps
     chunk_ok = jnp.all(jnp.isfinite(chunk[:, : buf.horizon]), axis=(1, 2))
     # Ensemble in normalized space (affine unnormalization commutes with a convex combination).
@@ -155,7 +167,7 @@ class SafetyEvent:
 
 
 def _chunk_step(spec: _Spec, params, cache, obs, noise, scale, offset, low, high, clip):
-    chunk = spec.model.denoise(params, cache, obs, noise)[..., : spec.model.action_dim]
+    chunk = _denoise(spec, params, cache, obs, noise, 0)[..., : spec.model.action_dim]
     return _finish_action(chunk, scale, offset, low, high, clip)
 
 
@@ -316,6 +328,7 @@ class FastSlowPolicy:
         self.records = []
         self._cur: CycleRecord | None = None
         self._cycle_state = None
+        self._prefix_step = 0
         self.safety_events = []
         self.input_flags = np.zeros(b, np.int64)  # per world: steps with an input beyond flag_input_z
         self._last_safe = self._zero_action(b)
@@ -349,10 +362,13 @@ class FastSlowPolicy:
         return PrefillResult(cycle, cache, noise, np.asarray(nu), np.asarray(n), np.asarray(mask), state,
                              time.perf_counter() - t0, tainted)
 
-    def install(self, pre: "PrefillResult") -> CycleRecord:
-        """Make ``pre`` the cycle that the following AE calls read, starting at the current step."""
+    def install(self, pre: "PrefillResult", *, prefix_step: int | None = None) -> CycleRecord:
+        """Make ``pre`` the cycle that the following AE calls read, starting at the current step. ``prefix_step``:
+        the step whose observation ``pre`` was built from (None: the current one); an AE call's prefix age is the
+        steps since then."""
         c, b, a = self.config.cycle_length, self._b, self.model.action_dim
         self.cycle = pre.cycle
+        self._prefix_step = self.t if prefix_step is None else int(prefix_step)
         self.cache, self.noise, self._cycle_state = pre.cache, pre.noise, pre.state
         # a prefix built from a bad input serves none of the cycle's AE calls of that world
         self._tainted = np.zeros(b, bool) if pre.tainted is None else np.asarray(pre.tainted, bool)
@@ -395,9 +411,10 @@ class FastSlowPolicy:
         chunk_ok = np.ones(self._b, bool)
         if call.any():
             ae_obs = obs.replace(state=self._cycle_state) if cfg.fix_state_within_cycle else obs
+            age = jnp.asarray(self.t - self._prefix_step, jnp.int32)
             self.buf, action, count, chunk_ok = self._ae_step(
                 self.spec, self._denoise_params, self.cache, ae_obs, self.noise, self.buf, jnp.asarray(call), t_arr,
-                self._scale, self._offset, self._low, self._high, self._clip,
+                age, self._scale, self._offset, self._low, self._high, self._clip,
             )
         else:
             action, count = self._act_step(
@@ -603,8 +620,9 @@ class FastSlowPolicy:
         obs = self.builder(raw_obs)
         call = jnp.ones((self._b,), bool)
         t = jnp.asarray(self.t, jnp.int32)
+        age = jnp.asarray(self.t - self._prefix_step, jnp.int32)
         buf, a, c, _ = self._ae_step(self.spec, self._denoise_params, self.cache, obs, self.noise, self.buf, call, t,
-                                     self._scale, self._offset, self._low, self._high, self._clip)
+                                     age, self._scale, self._offset, self._low, self._high, self._clip)
         for b in (buf, self.buf):
             jax.block_until_ready(self._act_step(self.spec, b, t, self._scale, self._offset, self._low, self._high,
                                             self._clip))
