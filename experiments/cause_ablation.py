@@ -47,7 +47,13 @@ RECIPES: dict[str, list[str]] = {
     "delay_p0": ["--prefix-delay", "3", "--prefix-delay-p0", "0.5"],
     # the delayed prefix, and the expert told each sample's delay (ModelConfig.prefix_age_embedding)
     "delay_age": ["--prefix-delay", "3", "--model-overrides", "remat=False", "prefix_age_embedding=3"],
+    # the default training on demonstrations of the disturb scene (RECIPE_DATA): a policy learns to react only to
+    # what it saw
+    "disturb_demos": [],
 }
+# Recipes that train on another scene variant's demonstrations: {recipe: variant}; that dataset is
+# <root>/data/<task>_<variant>, collected with ``sim_tasks.collect --variant``.
+RECIPE_DATA: dict[str, str] = {"disturb_demos": "disturb"}
 # The CPU-scale training recipe (experiments/results/cpu_scale/README.md), shared by every cell.
 TRAIN_FLAGS = ["--model-size", "tiny", "--batch-size", "32", "--num-train-steps", "8000", "--peak-lr", "1e-3",
                "--end-lr", "1e-5", "--warmup-steps", "200", "--save-interval", "1000", "--log-interval", "500",
@@ -108,19 +114,29 @@ def build_jobs(args) -> list[Job]:
                                                  str(args.episodes), "--out", str(data), "--image-size",
                                                  str(args.image_size), "--workers", str(args.collect_workers)],
                             root / "markers" / f"collect_{task}", threads=args.collect_workers))
+        for variant in sorted({RECIPE_DATA[r] for r in args.recipes if r in RECIPE_DATA}):
+            if "collect" in args.stages:
+                jobs.append(Job(f"collect_{task}_{variant}", [
+                    py, "-m", "sim_tasks.collect", "--task", task, "--episodes", str(args.episodes), "--out",
+                    str(root / "data" / f"{task}_{variant}"), "--image-size", str(args.image_size), "--workers",
+                    str(args.collect_workers), "--variant", variant],
+                    root / "markers" / f"collect_{task}_{variant}", threads=args.collect_workers))
         for method in args.methods:
             for recipe in args.recipes:
+                dvar = RECIPE_DATA.get(recipe)
+                rdata, collect = ((data, f"collect_{task}") if dvar is None else
+                                  (root / "data" / f"{task}_{dvar}", f"collect_{task}_{dvar}"))
                 for seed in args.seeds:
                     ck = ckpt_dir(root, task, method, recipe, seed)
                     tname = f"train_{task}_{method}_{recipe}_s{seed}"
                     if "train" in args.stages:
                         jobs.append(Job(tname, [py, "-m", "favla.train", "--config", f"{task}{METHODS[method]}",
-                                                "--data-dir", str(data), "--checkpoint-dir", str(ck), "--seed",
+                                                "--data-dir", str(rdata), "--checkpoint-dir", str(ck), "--seed",
                                                 str(seed), *_train_flags(recipe, args.train_steps),
                                                 # --resume needs a checkpoint to continue (favla.train refuses one
                                                 # without: a mistyped dir must not start over silently)
                                                 *(["--resume"] if _has_checkpoint(ck) else [])],
-                                        ck / "DONE", after=(f"collect_{task}",)))
+                                        ck / "DONE", after=(collect,)))
                     if "eval" not in args.stages:
                         continue
                     adaptive = ["--n-max", str(args.n_max)] if method == "favla" else []

@@ -151,3 +151,21 @@ def test_variant_evaluations_go_to_their_own_folder(tmp_path):
     assert j.done == tmp_path / "evals" / "report_disturb" / "gear_favla_delay_s1_none.json"
     plain = {j.name: j for j in ca.build_jobs(_args(tmp_path, "--splits", "report"))}
     assert "--variant" not in plain["eval_report_gear_favla_delay_s1_none"].cmd
+
+
+def test_a_data_variant_recipe_collects_and_trains_on_its_own_dataset(tmp_path):
+    args = ca.parse_args(["--root", str(tmp_path), "--tasks", "wipe", "--seeds", "0", "--recipes", "base",
+                          "disturb_demos", "delay_age", "--stages", "collect", "train"])
+    by = {j.name: j for j in ca.build_jobs(args)}
+    assert set(by) == {"collect_wipe", "collect_wipe_disturb", "train_wipe_favla_base_s0",
+                       "train_wipe_favla_disturb_demos_s0", "train_wipe_favla_delay_age_s0"}
+    c = by["collect_wipe_disturb"].cmd
+    assert c[c.index("--variant") + 1] == "disturb" and c[c.index("--out") + 1] == str(tmp_path / "data" / "wipe_disturb")
+    assert "--variant" not in by["collect_wipe"].cmd
+    t = by["train_wipe_favla_disturb_demos_s0"]
+    assert t.cmd[t.cmd.index("--data-dir") + 1] == str(tmp_path / "data" / "wipe_disturb")
+    assert t.after == ("collect_wipe_disturb",)
+    b = by["train_wipe_favla_base_s0"]
+    assert b.cmd[b.cmd.index("--data-dir") + 1] == str(tmp_path / "data" / "wipe") and b.after == ("collect_wipe",)
+    a = by["train_wipe_favla_delay_age_s0"].cmd
+    assert a[a.index("--model-overrides") + 1:][:2] == ["remat=False", "prefix_age_embedding=3"]
