@@ -348,6 +348,54 @@ def cumulative_markdown(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+# The paper's component ablation (Table "Ablation study on proposed components"): each row adds one component to
+# the one above; (row, method, setting prefix).
+COMPONENT_ROWS = (("Vision-Only", "pi0", "static n=1"),
+                  ("+ Force-Injected AE", "favla_adapter_only", "static n=1"),
+                  ("+ Force Variance Prediction", "favla", "static n=1"),
+                  ("+ Force-Adaptive Inference", "favla", "adaptive"))
+
+
+def component_table(root: pathlib.Path, split: str, task: str, recipe: str, mode: str) -> list[dict]:
+    """The component ablation of one task (:data:`COMPONENT_ROWS`, every method trained with ``recipe`` and
+    evaluated under ensemble ``mode``): each row pooled over the training seeds all rows share, paired (exact
+    McNemar on the same trials) against the row above. A row whose evaluations are missing raises."""
+    grid = load_grid(root, split)
+    cells = []
+    for row, method, want in COMPONENT_ROWS:
+        settings = grid.get((task, method, recipe, mode), {})
+        label = next((lab for lab in settings if lab.startswith(want)), None)
+        if label is None:
+            raise SystemExit(f"--components: no {split} evaluation of {task}/{method} ({recipe}, {mode}) at {want}")
+        cells.append((row, method, label, settings[label]))
+    seeds = sorted(set.intersection(*(set(c[3]) for c in cells)))
+    out = []
+    for i, (row, method, label, by_seed) in enumerate(cells):
+        recs = [by_seed[s] for s in seeds]
+        cell = {"row": row, "method": method, "setting": label, "seeds": seeds} | _pooled(recs)
+        if i > 0:
+            cell["mcnemar_vs_previous"] = _mcnemar(recs, [cells[i - 1][3][s] for s in seeds])
+        out.append(cell)
+    return out
+
+
+def component_markdown(tables: dict[str, list[dict]]) -> str:
+    tasks = list(tables)
+    lines = ["success [95% CI] (vs the row above: trials only this / only the row above succeeded, p)", "",
+             "| configuration | " + " | ".join(tasks) + " |", "|" + "---|" * (len(tasks) + 1)]
+    for i, (row, _, _) in enumerate(COMPONENT_ROWS):
+        cells = []
+        for t in tasks:
+            c = tables[t][i]
+            txt = f"{100 * c['success_rate']:.1f}% [{100 * c['ci_low']:.1f}, {100 * c['ci_high']:.1f}]"
+            mc = c.get("mcnemar_vs_previous")
+            if mc:
+                txt += f" ({mc['only_first']}/{mc['only_second']}, p = {mc['p']:.3f})"
+            cells.append(txt)
+        lines.append(f"| {row} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 FREQUENCY_KEYS = {"static n=1": "static_1", "static n=2": "static_2", "static n=4": "static_4"}
 
 
@@ -467,6 +515,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--main", default=None, metavar="RECIPE:MODE",
                    help="write <root>/sim_main.json: every method of --methods under that recipe and ensemble "
                         "(FAVLA adaptive, the baselines static n = 1)")
+    p.add_argument("--components", default=None, metavar="RECIPE:MODE",
+                   help="summarize: also write <root>/component_ablation.{json,md} (pi0, favla_adapter_only, FAVLA "
+                        "static n = 1 and adaptive under that recipe and ensemble, per task, last --splits entry)")
     p.add_argument("--variant", default=None, help="evaluate on this scene variant (e.g. disturb): evaluations in "
                    "evals/<split>_<variant>/, summaries as summary_<variant>.{json,md} and likewise")
     p.add_argument("--jobs", type=int, default=2, help="subprocesses at a time")
@@ -518,6 +569,12 @@ def main(argv=None) -> dict:
                              "steps": args.train_steps or int(TRAIN_FLAGS[TRAIN_FLAGS.index("--num-train-steps") + 1]),
                              "recipe": recipe, "ensemble": mode} | _meta(argv)
             (root / f"sim_main{sfx}.json").write_text(json.dumps(main, indent=1))
+        if args.components:
+            recipe, mode = args.components.split(":", 1)
+            comp = {task: component_table(root, split_dir(args.splits[-1], args.variant), task, recipe, mode)
+                    for task in args.tasks}
+            (root / f"component_ablation{sfx}.json").write_text(json.dumps(comp | {"meta": _meta(argv)}, indent=1))
+            (root / f"component_ablation{sfx}.md").write_text(component_markdown(comp) + "\n")
         (root / f"summary{sfx}.md").write_text(text)
     failed = [k for k, v in status.items() if v.startswith("failed")]
     print(f"{len(status)} jobs, {len(failed)} failed: {failed}", flush=True)

@@ -169,3 +169,27 @@ def test_a_data_variant_recipe_collects_and_trains_on_its_own_dataset(tmp_path):
     assert b.cmd[b.cmd.index("--data-dir") + 1] == str(tmp_path / "data" / "wipe") and b.after == ("collect_wipe",)
     a = by["train_wipe_favla_delay_age_s0"].cmd
     assert a[a.index("--model-overrides") + 1:][:2] == ["remat=False", "prefix_age_embedding=3"]
+
+
+def test_component_table_adds_one_component_per_row_by_hand(tmp_path):
+    T, F = True, False
+    rows = {"pi0": {"static n=1": [F, F, T, F]}, "favla_adapter_only": {"static n=1": [T, F, T, F]},
+            "favla": {"static n=1": [T, T, F, F], "static n=2": [F, F, F, F], "adaptive N_max=4 [ens=none]": [T, T, T, T]}}
+    for method, settings in rows.items():
+        for seed in (0, 1):
+            f = ca.eval_json(tmp_path, "gear", method, "base", seed, "none", "report")
+            f.parent.mkdir(parents=True, exist_ok=True)
+            f.write_text(json.dumps({"task": "gear", "settings": {k: _setting(v) for k, v in settings.items()}}))
+    t = ca.component_table(tmp_path, "report", "gear", "base", "none")
+    assert [c["method"] for c in t] == ["pi0", "favla_adapter_only", "favla", "favla"]
+    assert [c["setting"] for c in t] == ["static n=1", "static n=1", "static n=1", "adaptive N_max=4"]
+    assert [c["success_rate"] for c in t] == [0.25, 0.5, 0.5, 1.0] and t[0]["trials"] == 8
+    assert "mcnemar_vs_previous" not in t[0]
+    # adapter vs pi0: adapter-only trial 0 of both seeds, pi0-only none -> 2 / 0, p = 0.5
+    assert t[1]["mcnemar_vs_previous"] == {"only_first": 2, "only_second": 0, "p": 0.5}
+    # favla n=1 vs adapter: trial 1 only favla, trial 2 only adapter (x2 seeds) -> 2 / 2, p = 1
+    assert t[2]["mcnemar_vs_previous"] == {"only_first": 2, "only_second": 2, "p": 1.0}
+    md = ca.component_markdown({"gear": t})
+    assert "| + Force-Adaptive Inference | 100.0% [" in md
+    with pytest.raises(SystemExit, match="no report evaluation of gear/pi0 \\(delay, none\\) at static n=1"):
+        ca.component_table(tmp_path, "report", "gear", "delay", "none")
