@@ -73,8 +73,12 @@ class Job:
     threads: int = 1
 
 
-def _train_flags(recipe: str, override_steps: int | None) -> list[str]:
+def _train_flags(recipe: str, override_steps: int | None, model_size: str = "tiny",
+                 peak_lr: float | None = None) -> list[str]:
     flags = list(TRAIN_FLAGS)
+    flags[flags.index("--model-size") + 1] = model_size
+    if peak_lr is not None:
+        flags[flags.index("--peak-lr") + 1] = str(peak_lr)
     if override_steps is not None:
         flags[flags.index("--num-train-steps") + 1] = str(override_steps)
         flags[flags.index("--save-interval") + 1] = str(max(1, override_steps // 4))
@@ -132,7 +136,7 @@ def build_jobs(args) -> list[Job]:
                     if "train" in args.stages:
                         jobs.append(Job(tname, [py, "-m", "favla.train", "--config", f"{task}{METHODS[method]}",
                                                 "--data-dir", str(rdata), "--checkpoint-dir", str(ck), "--seed",
-                                                str(seed), *_train_flags(recipe, args.train_steps),
+                                                str(seed), *_train_flags(recipe, args.train_steps, args.model_size, args.peak_lr),
                                                 # --resume needs a checkpoint to continue (favla.train refuses one
                                                 # without: a mistyped dir must not start over silently)
                                                 *(["--resume"] if _has_checkpoint(ck) else [])],
@@ -494,6 +498,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--image-size", type=int, default=32)
     p.add_argument("--collect-workers", type=int, default=2)
     p.add_argument("--train-steps", type=int, default=None, help="override the recipe's 8000 (smoke runs)")
+    p.add_argument("--model-size", default="tiny", choices=["tiny", "small"],
+                   help="the model of every cell (small: pair with --image-size 96, the scale probe for usb/box)")
+    p.add_argument("--peak-lr", type=float, default=None, help="override the recipe's 1e-3 (the tiny model's)")
     p.add_argument("--trials", type=int, default=100)
     p.add_argument("--num-worlds", type=int, default=50)
     p.add_argument("--static-n", nargs="+", type=int, default=[1, 2, 4])
@@ -565,7 +572,7 @@ def main(argv=None) -> dict:
         if args.main:
             recipe, mode = args.main.split(":", 1)
             main = {task: main_table(summary[args.splits[-1]], task, recipe, mode) for task in args.tasks}
-            main["scale"] = {"model_size": "tiny", "image_size": args.image_size, "demos": args.episodes,
+            main["scale"] = {"model_size": args.model_size, "image_size": args.image_size, "demos": args.episodes,
                              "steps": args.train_steps or int(TRAIN_FLAGS[TRAIN_FLAGS.index("--num-train-steps") + 1]),
                              "recipe": recipe, "ensemble": mode} | _meta(argv)
             (root / f"sim_main{sfx}.json").write_text(json.dumps(main, indent=1))

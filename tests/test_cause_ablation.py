@@ -30,6 +30,11 @@ def test_jobs_recipes_splits_and_order(tmp_path):
     delay = by["train_gear_favla_delay_s1"].cmd
     assert delay[delay.index("--prefix-delay") + 1] == "3" and "--resume" not in delay  # no checkpoint yet
     assert by["train_gear_favla_base_s0"].cmd.count("--prefix-delay") == 0
+    base = by["train_gear_favla_base_s0"].cmd
+    assert base[base.index("--model-size") + 1] == "tiny" and base[base.index("--peak-lr") + 1] == "1e-3"
+    small = {j.name: j for j in ca.build_jobs(_args(tmp_path, "--model-size", "small", "--peak-lr", "3e-4"))}
+    sc = small["train_gear_favla_base_s0"].cmd
+    assert sc[sc.index("--model-size") + 1] == "small" and sc[sc.index("--peak-lr") + 1] == "0.0003"
     t = by["eval_tune_gear_favla_base_s0_act"].cmd
     assert t[t.index("--trials") + 1] == "50" and t[t.index("--seed") + 1] == "1000"
     assert t[t.index("--static-n") + 1:t.index("--n-max")] == ["4"]
