@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import sys
 
+import numpy as np
 import pytest
 
 from experiments import cause_ablation as ca
@@ -198,3 +199,18 @@ def test_component_table_adds_one_component_per_row_by_hand(tmp_path):
     assert "| + Force-Adaptive Inference | 100.0% [" in md
     with pytest.raises(SystemExit, match="no report evaluation of gear/pi0 \\(delay, none\\) at static n=1"):
         ca.component_table(tmp_path, "report", "gear", "delay", "none")
+
+
+def test_release_profile_by_hand():
+    from experiments import release_force as rf
+
+    assert rf.frame_force([[3.0, 4.0, 0.0, 9.0, 9.0, 9.0], [0.0, 0.0, 1.0, 0, 0, 0], [7.0, 0, 0, 0, 0, 0]], 2) == 3.0
+    assert rf.frame_force([[0.0, 0.0, 2.0, 0, 0, 0]], 0) == 2.0  # a frame without new samples keeps the first
+    closed, opened = 0.034, 0.08
+    a = (np.array([1.0, 5.0, 2.0, 3.0, 4.0, 0.0]), np.array([closed] * 4 + [opened] * 2))  # opens at frame 4
+    b = (np.array([2.0, 1.0, 6.0, 1.0, 2.0, 0.0]), np.array([closed] * 4 + [opened] * 2))
+    early = (np.ones(6), np.array([opened] * 6))  # opens at once: skipped
+    r = rf.release_profile([a, b, early], before=2, after=1)
+    assert r["offsets"] == [-2, -1, 0, 1] and r["episodes"] == 2 and r["skipped"] == 1
+    assert r["mean_force_n"] == [4.0, 2.0, 3.0, 0.0]
+    assert r["peak_before_window_n_median"] == 3.5  # peaks 5 and 2 before frame 2
