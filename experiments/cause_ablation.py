@@ -571,7 +571,8 @@ def main(argv=None) -> dict:
             (root / f"sim_frequency{sfx}.json").write_text(json.dumps(freq, indent=1))
         if args.main:
             recipe, mode = args.main.split(":", 1)
-            main = {task: main_table(summary[args.splits[-1]], task, recipe, mode) for task in args.tasks}
+            main = {task: {m: v for m, v in main_table(summary[args.splits[-1]], task, recipe, mode).items()
+                           if m in args.methods} for task in args.tasks}
             main["scale"] = {"model_size": args.model_size, "image_size": args.image_size, "demos": args.episodes,
                              "steps": args.train_steps or int(TRAIN_FLAGS[TRAIN_FLAGS.index("--num-train-steps") + 1]),
                              "recipe": recipe, "ensemble": mode} | _meta(argv)
