@@ -340,16 +340,18 @@ def cumulative_markdown(rows: list[dict]) -> str:
     lines = [f"training seeds {rows[0]['seeds']}; success [95% CI] (vs previous row: only this / only previous, p)",
              "", head, "|" + "---|" * (len(labels) + 1)]
     for row in rows:
-        cells = []
-        for lab in labels:
-            c = row["settings"][lab]
-            txt = f"{100 * c['success_rate']:.1f}% [{100 * c['ci_low']:.1f}, {100 * c['ci_high']:.1f}]"
-            mc = c.get("mcnemar_vs_previous")
-            if mc:
-                txt += f" ({mc['only_first']}/{mc['only_second']}, p = {mc['p']:.3f})"
-            cells.append(txt)
+        cells = [_cell_vs_previous(row["settings"][lab]) for lab in labels]
         lines.append(f"| {row['recipe']} + {row['ensemble']} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def _cell_vs_previous(c: dict) -> str:
+    """A pooled cell as ``rate% [low, high]``, with its paired test against the row above when it has one."""
+    txt = f"{100 * c['success_rate']:.1f}% [{100 * c['ci_low']:.1f}, {100 * c['ci_high']:.1f}]"
+    mc = c.get("mcnemar_vs_previous")
+    if mc:
+        txt += f" ({mc['only_first']}/{mc['only_second']}, p = {mc['p']:.3f})"
+    return txt
 
 
 # The paper's component ablation (Table "Ablation study on proposed components"): each row adds one component to
@@ -388,15 +390,7 @@ def component_markdown(tables: dict[str, list[dict]]) -> str:
     lines = ["success [95% CI] (vs the row above: trials only this / only the row above succeeded, p)", "",
              "| configuration | " + " | ".join(tasks) + " |", "|" + "---|" * (len(tasks) + 1)]
     for i, (row, _, _) in enumerate(COMPONENT_ROWS):
-        cells = []
-        for t in tasks:
-            c = tables[t][i]
-            txt = f"{100 * c['success_rate']:.1f}% [{100 * c['ci_low']:.1f}, {100 * c['ci_high']:.1f}]"
-            mc = c.get("mcnemar_vs_previous")
-            if mc:
-                txt += f" ({mc['only_first']}/{mc['only_second']}, p = {mc['p']:.3f})"
-            cells.append(txt)
-        lines.append(f"| {row} | " + " | ".join(cells) + " |")
+        lines.append(f"| {row} | " + " | ".join(_cell_vs_previous(tables[t][i]) for t in tasks) + " |")
     return "\n".join(lines)
 
 
