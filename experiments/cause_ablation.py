@@ -107,36 +107,36 @@ def split_dir(split: str, variant: str | None) -> str:
     return split if variant in (None, "default") else f"{split}_{variant}"
 
 
+def _dataset(root: pathlib.Path, task: str, variant: str | None) -> tuple[str, pathlib.Path]:
+    """(collect job name, dataset dir) of ``task``'s demonstrations on scene ``variant`` (None: the default)."""
+    stem = task if variant is None else f"{task}_{variant}"
+    return f"collect_{stem}", root / "data" / stem
+
+
 def build_jobs(args) -> list[Job]:
     root, py = pathlib.Path(args.root), sys.executable
     jobs: list[Job] = []
     evals: list[tuple[int, int, Job]] = []
     for task in args.tasks:
-        data = root / "data" / task
         if "collect" in args.stages:
-            jobs.append(Job(f"collect_{task}", [py, "-m", "sim_tasks.collect", "--task", task, "--episodes",
-                                                 str(args.episodes), "--out", str(data), "--image-size",
-                                                 str(args.image_size), "--workers", str(args.collect_workers)],
-                            root / "markers" / f"collect_{task}", threads=args.collect_workers))
-        for variant in sorted({RECIPE_DATA[r] for r in args.recipes if r in RECIPE_DATA}):
-            if "collect" in args.stages:
-                jobs.append(Job(f"collect_{task}_{variant}", [
-                    py, "-m", "sim_tasks.collect", "--task", task, "--episodes", str(args.episodes), "--out",
-                    str(root / "data" / f"{task}_{variant}"), "--image-size", str(args.image_size), "--workers",
-                    str(args.collect_workers), "--variant", variant],
-                    root / "markers" / f"collect_{task}_{variant}", threads=args.collect_workers))
+            for variant in [None, *sorted({RECIPE_DATA[r] for r in args.recipes if r in RECIPE_DATA})]:
+                name, out = _dataset(root, task, variant)
+                jobs.append(Job(name, [py, "-m", "sim_tasks.collect", "--task", task, "--episodes",
+                                       str(args.episodes), "--out", str(out), "--image-size", str(args.image_size),
+                                       "--workers", str(args.collect_workers),
+                                       *(["--variant", variant] if variant else [])],
+                                root / "markers" / name, threads=args.collect_workers))
         for method in args.methods:
             for recipe in args.recipes:
-                dvar = RECIPE_DATA.get(recipe)
-                rdata, collect = ((data, f"collect_{task}") if dvar is None else
-                                  (root / "data" / f"{task}_{dvar}", f"collect_{task}_{dvar}"))
+                collect, rdata = _dataset(root, task, RECIPE_DATA.get(recipe))
                 for seed in args.seeds:
                     ck = ckpt_dir(root, task, method, recipe, seed)
                     tname = f"train_{task}_{method}_{recipe}_s{seed}"
                     if "train" in args.stages:
                         jobs.append(Job(tname, [py, "-m", "favla.train", "--config", f"{task}{METHODS[method]}",
                                                 "--data-dir", str(rdata), "--checkpoint-dir", str(ck), "--seed",
-                                                str(seed), *_train_flags(recipe, args.train_steps, args.model_size, args.peak_lr),
+                                                str(seed),
+                                                *_train_flags(recipe, args.train_steps, args.model_size, args.peak_lr),
                                                 # --resume needs a checkpoint to continue (favla.train refuses one
                                                 # without: a mistyped dir must not start over silently)
                                                 *(["--resume"] if _has_checkpoint(ck) else [])],

@@ -131,8 +131,9 @@ def _denoise(spec: _Spec, params, cache, obs, noise, age):
     return spec.model.denoise(params, cache, obs, noise)
 
 
-def _ae_step(spec: _Spec, params, cache, obs, noise, buf, call, t, age, scale, offset, low, high, clip):
-    chunk = _denoise(spec, params, cache, obs, noise, age)[..., : spec.model.action_dim]
+def _ae_step(spec: _Spec, params, cache, obs, noise, buf, call, t, prefix_t, scale, offset, low, high, clip):
+    # the prefix's age: steps from its observation (step prefix_t) to this call's (step t)
+    chunk = _denoise(spec, params, cache, obs, noise, t - prefix_t)[..., : spec.model.action_dim]
     # a chunk with any non-finite value is not stored: the ensemble would blend it into the next E steps
     chunk_ok = jnp.all(jnp.isfinite(chunk[:, : buf.horizon]), axis=(1, 2))
     # Ensemble in normalized space (affine unnormalization commutes with a convex combination).
@@ -328,7 +329,7 @@ class FastSlowPolicy:
         self.records = []
         self._cur: CycleRecord | None = None
         self._cycle_state = None
-        self._prefix_step = 0
+        self._prefix_t = jnp.asarray(0, jnp.int32)
         self.safety_events = []
         self.input_flags = np.zeros(b, np.int64)  # per world: steps with an input beyond flag_input_z
         self._last_safe = self._zero_action(b)
@@ -368,7 +369,7 @@ class FastSlowPolicy:
         steps since then."""
         c, b, a = self.config.cycle_length, self._b, self.model.action_dim
         self.cycle = pre.cycle
-        self._prefix_step = self.t if prefix_step is None else int(prefix_step)
+        self._prefix_t = jnp.asarray(self.t if prefix_step is None else int(prefix_step), jnp.int32)
         self.cache, self.noise, self._cycle_state = pre.cache, pre.noise, pre.state
         # a prefix built from a bad input serves none of the cycle's AE calls of that world
         self._tainted = np.zeros(b, bool) if pre.tainted is None else np.asarray(pre.tainted, bool)
@@ -411,10 +412,9 @@ class FastSlowPolicy:
         chunk_ok = np.ones(self._b, bool)
         if call.any():
             ae_obs = obs.replace(state=self._cycle_state) if cfg.fix_state_within_cycle else obs
-            age = jnp.asarray(self.t - self._prefix_step, jnp.int32)
             self.buf, action, count, chunk_ok = self._ae_step(
                 self.spec, self._denoise_params, self.cache, ae_obs, self.noise, self.buf, jnp.asarray(call), t_arr,
-                age, self._scale, self._offset, self._low, self._high, self._clip,
+                self._prefix_t, self._scale, self._offset, self._low, self._high, self._clip,
             )
         else:
             action, count = self._act_step(
@@ -620,9 +620,8 @@ class FastSlowPolicy:
         obs = self.builder(raw_obs)
         call = jnp.ones((self._b,), bool)
         t = jnp.asarray(self.t, jnp.int32)
-        age = jnp.asarray(self.t - self._prefix_step, jnp.int32)
         buf, a, c, _ = self._ae_step(self.spec, self._denoise_params, self.cache, obs, self.noise, self.buf, call, t,
-                                     age, self._scale, self._offset, self._low, self._high, self._clip)
+                                     self._prefix_t, self._scale, self._offset, self._low, self._high, self._clip)
         for b in (buf, self.buf):
             jax.block_until_ready(self._act_step(self.spec, b, t, self._scale, self._offset, self._low, self._high,
                                             self._clip))
