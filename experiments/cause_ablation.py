@@ -50,6 +50,9 @@ RECIPES: dict[str, list[str]] = {
     # the default training on demonstrations of the disturb scene (RECIPE_DATA): a policy learns to react only to
     # what it saw
     "disturb_demos": [],
+    # the default, with half the samples trained without their force inputs (TrainConfig.force_dropout): the
+    # copycat test, fixed at ChauffeurNet's 50% before any evaluation
+    "drop_force": ["--force-dropout", "0.5"],
 }
 # Recipes that train on another scene variant's demonstrations: {recipe: variant}; that dataset is
 # <root>/data/<task>_<variant>, collected with ``sim_tasks.collect --variant``.
@@ -418,6 +421,25 @@ def frequency_table(summary: dict, task: str, method: str, recipe: str, mode: st
 MAIN_KEYS = ("success_rate", "ci_low", "ci_high", "trials", "peak_force_n", "safety_stop_rate")
 
 
+def evaluated_scale(root: pathlib.Path, split: str, tasks: list[str], methods: list[str], recipe: str,
+                    mode: str) -> dict:
+    """What the evaluations of a table actually ran: ``{"model": [...], "image_size": [...], "steps": [...]}`` from
+    the ``favla.evaluate`` JSONs of these cells (model config name, image size, checkpoint step; sorted distinct
+    values), so that a table's scale never comes from a summarizing command's flags. Missing keys are skipped."""
+    seen: dict[str, set] = {"model": set(), "image_size": set(), "steps": set()}
+    for f in sorted((root / "evals" / split).glob("*.json")):
+        try:
+            task, method, rec, _, md = _parse_name(f.stem)
+        except ValueError:
+            continue
+        if task in tasks and method in methods and rec == recipe and md == mode:
+            d = json.loads(f.read_text())
+            for key, field in (("model", "model"), ("image_size", "image_size"), ("steps", "step")):
+                if d.get(field) is not None:
+                    seen[key].add(d[field])
+    return {k: sorted(v) for k, v in seen.items()}
+
+
 def main_table(summary: dict, task: str, recipe: str, mode: str, favla_setting: str = "adaptive") -> dict:
     """``sim_main.json``'s entry of one task: each method trained with ``recipe`` and evaluated under ensemble
     ``mode``; FAVLA at its ``favla_setting`` (the first setting label starting with it), the baselines at static
@@ -567,9 +589,15 @@ def main(argv=None) -> dict:
             recipe, mode = args.main.split(":", 1)
             main = {task: {m: v for m, v in main_table(summary[args.splits[-1]], task, recipe, mode).items()
                            if m in args.methods} for task in args.tasks}
-            main["scale"] = {"model_size": args.model_size, "image_size": args.image_size, "demos": args.episodes,
-                             "steps": args.train_steps or int(TRAIN_FLAGS[TRAIN_FLAGS.index("--num-train-steps") + 1]),
-                             "recipe": recipe, "ensemble": mode} | _meta(argv)
+            # model, image size and steps as evaluated (the flags' values where no JSON records them); demos: the
+            # collect flag
+            ran = evaluated_scale(root, split_dir(args.splits[-1], args.variant), args.tasks, args.methods, recipe,
+                                  mode)
+            steps = args.train_steps or int(TRAIN_FLAGS[TRAIN_FLAGS.index("--num-train-steps") + 1])
+            one = lambda v, default: (v[0] if len(v) == 1 else v) if v else default  # noqa: E731
+            main["scale"] = {"model_size": one(sorted({m.rpartition("_")[2] for m in ran["model"]}), args.model_size),
+                             "image_size": one(ran["image_size"], args.image_size), "demos": args.episodes,
+                             "steps": one(ran["steps"], steps), "recipe": recipe, "ensemble": mode} | _meta(argv)
             (root / f"sim_main{sfx}.json").write_text(json.dumps(main, indent=1))
         if args.components:
             recipe, mode = args.components.split(":", 1)

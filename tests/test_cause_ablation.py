@@ -214,3 +214,23 @@ def test_release_profile_by_hand():
     assert r["offsets"] == [-2, -1, 0, 1] and r["episodes"] == 2 and r["skipped"] == 1
     assert r["mean_force_n"] == [4.0, 2.0, 3.0, 0.0]
     assert r["peak_before_window_n_median"] == 3.5  # peaks 5 and 2 before frame 2
+
+
+def test_main_table_scale_is_what_the_evaluations_ran(tmp_path):
+    T, F = True, False
+    for seed in (0, 1):
+        f = ca.eval_json(tmp_path, "gear", "favla", "base", seed, "none", "report")
+        f.parent.mkdir(parents=True, exist_ok=True)
+        f.write_text(json.dumps({"task": "gear", "model": "favla_small", "image_size": 96, "step": 3000,
+                                 "settings": {"static n=1": _setting([T, F]), "adaptive N_max=4": _setting([T, T])}}))
+    # another recipe's evaluation at another scale is not this table's
+    g = ca.eval_json(tmp_path, "gear", "favla", "delay", 0, "none", "report")
+    g.write_text(json.dumps({"task": "gear", "model": "favla_tiny", "image_size": 32, "step": 8000,
+                             "settings": {"static n=1": _setting([T, F])}}))
+    assert ca.evaluated_scale(tmp_path, "report", ["gear"], ["favla"], "base", "none") == {
+        "model": ["favla_small"], "image_size": [96], "steps": [3000]}
+    # the summarizing command's flags say tiny / 32 px / 8000 steps; the table reports the evaluated scale
+    ca.main(["--root", str(tmp_path), "--tasks", "gear", "--methods", "favla", "--seeds", "0", "1", "--recipes", "base",
+             "--modes", "none", "--splits", "report", "--stages", "summarize", "--main", "base:none"])
+    scale = json.loads((tmp_path / "sim_main.json").read_text())["scale"]
+    assert (scale["model_size"], scale["image_size"], scale["steps"]) == ("small", 96, 3000)

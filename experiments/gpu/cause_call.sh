@@ -2,6 +2,7 @@
 # One device call of experiments/cause_ablation.py: collect, train and evaluate on the lent machine (16 CPU cores
 # for the simulator, the GPU for the models), then return the summary, the logs and the trained checkpoints
 # (parameters only once a run is finished) in <= 15 MiB parts. Carry .wheels/sim and .gl.
+# A later call on the still-warm machine finds runs/cause as this one left it (don't carry it then).
 # usage: bash experiments/gpu/cause_call.sh DEADLINE_S HARD_DEADLINE_S [cause_ablation flags...] [:: flags...]...
 # Flag groups separated by "::" are separate drivers over the same root: the first runs to the end (e.g. the
 # collect stage), then the others run side by side (grids that the driver's tasks x methods x recipes x seeds
@@ -34,6 +35,9 @@ cp runs/cause/status.json runs/cause/summary.json runs/cause/summary.md "$OUT/" 
 # Training speed and final losses from the logs, one line per run.
 grep -h "done:\|steps/s\|it/s" runs/cause/logs/train_*.log 2>/dev/null | tail -n 40 > "$OUT/train_tail.txt"
 tar -C runs/cause -cf - logs evals driver_*.log 2>/dev/null | xz -T8 > "$OUT/evals_logs.tar.xz"
-ex=(); for d in runs/cause/ckpt/s*/*; do [ -f "$d/DONE" ] && ex+=(--exclude="${d#runs/cause/}/*/train_state"); done
-tar -C runs/cause "${ex[@]}" -cf - ckpt 2>/dev/null | xz -T8 | split -b 15M -d - "$OUT/ckpt.tar.xz.part"
+# RETURN_CKPT=0 keeps them on the device (the small model's parameters do not fit what a call returns).
+if [ "${RETURN_CKPT:-1}" != 0 ]; then
+  ex=(); for d in runs/cause/ckpt/s*/*; do [ -f "$d/DONE" ] && ex+=(--exclude="${d#runs/cause/}/*/train_state"); done
+  tar -C runs/cause "${ex[@]}" -cf - ckpt 2>/dev/null | xz -T8 | split -b 15M -d - "$OUT/ckpt.tar.xz.part"
+fi
 ls -la "$OUT"

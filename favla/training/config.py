@@ -109,6 +109,12 @@ class TrainConfig:
     prefix_delay_p0: float | None = None
     """With ``prefix_delay`` D > 0: the probability of d = 0, the other delays 1..D sharing the rest equally (e.g.
     0.5 keeps half the samples on a fresh prefix, like the first AE call of every cycle); None = d ~ U{0..D}."""
+    force_dropout: float = 0.0
+    """Probability per training sample that its force inputs (the prefix's history and the action expert's latest
+    window, of every frame the sample reads) are zeroed, i.e. set to the normalized mean reading: the sample must be
+    solved from the images and the state. A remedy for a policy that keys its actions on its own contact force, the
+    "copycat" shortcut of imitation from observation histories (ChauffeurNet's past-motion dropout); 0 = off.
+    Inference always sees the force."""
     num_workers: int = 2
     """Host threads the data loader may use."""
     tokenizer_path: str | None = None
@@ -197,6 +203,8 @@ class TrainConfig:
         if not isinstance(self.prefix_delay, int) or isinstance(self.prefix_delay, bool) or self.prefix_delay < 0:
             raise ConfigError(f"prefix_delay: expected an integer >= 0 (frames; the visual cycle length - 1 "
                               f"covers every AE call of a cycle), got {self.prefix_delay!r}")
+        if not 0.0 <= self.force_dropout <= 1.0:
+            raise ConfigError(f"force_dropout: expected a probability in [0, 1] (0 = off), got {self.force_dropout!r}")
         if self.prefix_delay_p0 is not None:
             p0 = self.prefix_delay_p0
             if isinstance(p0, bool) or not isinstance(p0, (int, float)) or not 0.0 <= p0 <= 1.0:

@@ -25,6 +25,7 @@ from collections.abc import Callable, Iterator
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from favla.data.tokenizer import sentencepiece_path
@@ -98,12 +99,31 @@ def build_configs(cfg: TrainConfig, platform: str | None = None, saved_model_con
     return model_cfg, impl_cfg, kwargs
 
 
-def make_loss_fn(model_cfg: Any, augment: Callable | None = None, impl: Any = None):
+def drop_force(rng: jax.Array, batch: Any, p: float) -> Any:
+    """``batch`` with each sample's force inputs zeroed with probability ``p`` (``TrainConfig.force_dropout``).
+
+    One draw per sample covers both windows (``force_history`` of the prefix, ``force_latest`` of the expert) of
+    ``obs`` and, for a delayed-prefix batch, of ``expert_obs``: the dropped sample sees no force anywhere. Zero is
+    the normalized mean reading. Labels (variance, future force) stay as they are."""
+    keep = jax.random.uniform(rng, (batch.obs.state.shape[0],)) >= p  # [b]
+
+    def mask(obs):
+        if obs is None:
+            return None
+        k = keep[:, None, None]
+        return obs.replace(force_history=jnp.where(k, obs.force_history, 0).astype(obs.force_history.dtype),
+                           force_latest=jnp.where(k, obs.force_latest, 0).astype(obs.force_latest.dtype))
+
+    return batch.replace(obs=mask(batch.obs), expert_obs=mask(batch.expert_obs))
+
+
+def make_loss_fn(model_cfg: Any, augment: Callable | None = None, impl: Any = None, force_dropout: float = 0.0):
     """``loss_fn(params, rng, batch, axis_name=None) -> (loss, metrics)`` over ``favla.models.model.compute_loss``.
 
     ``augment(rng, batch) -> batch`` (jitted image augmentation) runs inside the step when given; ``impl``: the
     ``ImplConfig`` the loss runs with (default ``ImplConfig()``). ``axis_name``: the batch is split over these
     mesh axes of a ``shard_map`` and the loss is this device's share (``compute_loss``; the ordered step).
+    ``force_dropout``: :func:`drop_force`'s probability, drawn inside the step (0 = off, the step unchanged).
     """
     from favla.models import model as fmodel
     from favla.models.impl import ImplConfig
@@ -114,6 +134,9 @@ def make_loss_fn(model_cfg: Any, augment: Callable | None = None, impl: Any = No
         if augment is not None:
             aug_rng, rng = jax.random.split(rng)
             batch = augment(aug_rng, batch)
+        if force_dropout > 0:
+            drop_rng, rng = jax.random.split(rng)
+            batch = drop_force(drop_rng, batch, force_dropout)
         loss, metrics = fmodel.compute_loss(params, model_cfg, rng, batch, train=True, impl=impl,
                                             axis_name=axis_name)
         return loss, metrics
@@ -153,7 +176,7 @@ def _prepare_checkpoint_dir(cfg: TrainConfig) -> tuple[pathlib.Path, bool]:
 RESUME_FIXED = ("task", "variant", "model_size", "model_overrides", "dtype", "frozen_in_compute_dtype", "lora",
                 "freeze_vision", "augment", "label_window", "label_weights", "label_alpha", "label_sigma",
                 "tokenizer_path", "batch_size", "peak_lr", "end_lr", "warmup_steps", "b1", "b2", "weight_decay",
-                "clip_grad_norm", "ema_decay", "seed", "prefix_delay", "prefix_delay_p0", "keys")
+                "clip_grad_norm", "ema_decay", "seed", "prefix_delay", "prefix_delay_p0", "force_dropout", "keys")
 
 
 def check_resume_config(cfg: TrainConfig, stored: dict[str, Any], ckpt_dir: pathlib.Path) -> list[str]:
@@ -230,7 +253,8 @@ class Trainer:
         )
         self.state_sh = shard.state_shardings(self.abstract_state, self.mesh, min_fsdp_size)
         self.params_sh = self.state_sh.params
-        self.loss_fn = make_loss_fn(self.model_cfg, self.data.augment_fn if cfg.augment else None, self.impl_cfg)
+        self.loss_fn = make_loss_fn(self.model_cfg, self.data.augment_fn if cfg.augment else None, self.impl_cfg,
+                                    cfg.force_dropout)
         self._step_fn = tstate.make_train_step(self.loss_fn, self.tx, cfg.ema_decay,
                                                ordered_mesh=self.mesh if cfg.ordered_reduction else None)
         self._jit_step = None
@@ -532,4 +556,4 @@ def train(cfg: TrainConfig, *, stop_after: int | None = None, data: Any | None =
 
 
 __all__ = ["TrainResult", "Trainer", "build_configs", "build_model_config", "default_noise_on_padding",
-           "impl_config_kwargs", "make_loss_fn", "model_config_kwargs", "train"]
+           "drop_force", "impl_config_kwargs", "make_loss_fn", "model_config_kwargs", "train"]
