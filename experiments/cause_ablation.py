@@ -277,7 +277,7 @@ def load_grid(root: pathlib.Path, split: str) -> dict:
         if d["task"] != task:
             raise ValueError(f"{f}: evaluated on task {d['task']!r}, but its name says {task!r}")
         for label, summ in d["settings"].items():
-            base_label = label.split(" [ens=")[0]
+            base_label = label.split(" [")[0]  # "static n=1 [ens=act]" -> "static n=1"
             grid.setdefault((task, method, recipe, mode), {}).setdefault(base_label, {})[seed] = summ
     return grid
 

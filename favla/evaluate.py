@@ -42,7 +42,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from favla.policy import report  # noqa: E402
 from favla.policy.config import (  # noqa: E402
-    DEFAULT_ENSEMBLE, ENSEMBLE_MODES, RuntimeConfig, calls_per_cycle_error, default_cycle_length)
+    DEFAULT_ENSEMBLE, ENSEMBLE_MODES, FORCE_MASKS, RuntimeConfig, calls_per_cycle_error, default_cycle_length)
 from favla.policy.record import stack_cycles  # noqa: E402
 from favla.policy.stats import summarize_setting  # noqa: E402
 from favla.xla_options import DEFAULT_PRESET, PRESETS, preset_arg  # noqa: E402
@@ -69,17 +69,22 @@ def make_settings(
     seed: int = 0,
     compiler_options: str = DEFAULT_PRESET,
     on_unsafe: str = "raise",
+    force_mask: str = "none",
 ) -> list[Setting]:
     """Static settings for each n in ``static_n`` then adaptive settings for each N_max in ``adaptive_n_max``, each
     under every temporal-ensemble mode in ``ensemble`` (``RuntimeConfig.ensemble``; labels name the mode unless it
     is the default ``DEFAULT_ENSEMBLE``, e.g. ``static n=4 [ens=cycles]``). ``on_unsafe``: ``RuntimeConfig.on_unsafe`` (the
-    evaluate CLI passes ``"hold"`` by default: an unsafe step is counted, not the end of the evaluation)."""
+    evaluate CLI passes ``"hold"`` by default: an unsafe step is counted, not the end of the evaluation).
+    ``force_mask``: ``RuntimeConfig.force_mask`` (an intervention: labels then name it, ``static n=1 [force=history]``)."""
     modes = (ensemble,) if isinstance(ensemble, str) else tuple(ensemble)
     out = []
     for mode in modes:
         common = dict(cycle_length=cycle_length, execution_horizon=execution_horizon, ensemble=mode,
-                      ensemble_m=ensemble_m, seed=seed, compiler_options=compiler_options, on_unsafe=on_unsafe)
-        tag = "" if mode == DEFAULT_ENSEMBLE else f" [ens={mode}]"
+                      ensemble_m=ensemble_m, seed=seed, compiler_options=compiler_options, on_unsafe=on_unsafe,
+                      force_mask=force_mask)
+        tags = ([] if mode == DEFAULT_ENSEMBLE else [f"ens={mode}"]) + ([] if force_mask == "none" else
+                                                                       [f"force={force_mask}"])
+        tag = f" [{', '.join(tags)}]" if tags else ""
         for n in static_n:
             rc = RuntimeConfig(mode="static", static_n=int(n), n_max=max(1, min(int(n), cycle_length)), **common)
             out.append(Setting(f"static n={n}{tag}", rc))
@@ -536,6 +541,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "(all chunks, oldest-first ACT weights), newest (newest-first weights), cycles (one chunk per "
                         "visual cycle, its newest call's)")
     p.add_argument("--no-ensemble", action="store_true", help="the same as --ensemble none")
+    p.add_argument("--force-mask", default="none", choices=FORCE_MASKS,
+                   help="an intervention for analysis: zero these normalized force inputs before the model reads them "
+                        "(history: the VLM prefix's force history; latest: the action expert's latest-force window; "
+                        "all: both; default none). RuntimeConfig.force_mask")
     p.add_argument("--ensemble-m", type=nonnegative_float, default=0.01,
                    help="temporal-ensemble weights exp(-m*i), i = 0 for the oldest prediction (the newest under "
                         "--ensemble newest; default: 0.01)")
@@ -594,7 +603,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
     try:
         settings = make_settings(static_n, adaptive, cycle_length=cycle, execution_horizon=args.execution_horizon,
                                  ensemble=ensemble_modes(args), ensemble_m=args.ensemble_m, seed=args.seed,
-                                 compiler_options=args.compiler_options, on_unsafe=args.on_unsafe)
+                                 compiler_options=args.compiler_options, on_unsafe=args.on_unsafe,
+                                 force_mask=args.force_mask)
     except ValueError as e:  # RuntimeConfig's range checks (execution horizon against the cycle, ensemble_m)
         raise SystemExit(f"evaluate: {e}") from None
     if not settings:

@@ -8,6 +8,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -169,6 +170,13 @@ def test_evaluate_settings_per_ensemble_mode():
                                            "static n=4 [ens=cycles]", "adaptive N_max=4 [ens=cycles]"]
     assert [s.runtime.ensemble for s in settings] == ["none"] * 3 + ["cycles"] * 3
     assert [s.label for s in evaluate.make_settings((1,), (), ensemble="act")] == ["static n=1 [ens=act]"]
+    # a force mask is named in the label, after the ensemble mode
+    assert [s.label for s in evaluate.make_settings((1,), (4,), cycle_length=4, ensemble=("none", "act"),
+                                                    force_mask="history")] == [
+        "static n=1 [force=history]", "adaptive N_max=4 [force=history]", "static n=1 [ens=act, force=history]",
+        "adaptive N_max=4 [ens=act, force=history]"]
+    assert evaluate.build_parser().parse_args(["--force-mask", "latest"]).force_mask == "latest"
+    assert evaluate.build_parser().parse_args([]).force_mask == "none" == RuntimeConfig().force_mask
     assert evaluate.ensemble_modes(evaluate.build_parser().parse_args(["--no-ensemble"])) == ("none",)
     assert evaluate.ensemble_modes(evaluate.build_parser().parse_args([])) == ("none",) == (RuntimeConfig().ensemble,)
     with pytest.raises(SystemExit, match="--no-ensemble is --ensemble none"):
@@ -297,6 +305,41 @@ def test_runtime_tells_an_aged_model_the_steps_since_its_prefix():
     pol.install(pol.prefill(pol.build(raw, images=True)[0], 0), prefix_step=3)
     obs = pol.build(raw, images=False)[0]
     assert pol.fast_step(obs, np.ones(2, bool))[0][:, 0].tolist() == [2.0, 2.0]
+
+
+class ForceBuilder(StubBuilder):
+    """StubBuilder with force inputs: the history reads 1, the latest window 2 (normalized)."""
+
+    def __call__(self, raw):
+        obs = super().__call__(raw)
+        return obs.replace(force_history=jnp.ones_like(obs.force_history),
+                           force_latest=jnp.full_like(obs.force_latest, 2.0))
+
+
+def test_force_mask_zeroes_the_inputs_it_names():
+    """``RuntimeConfig.force_mask``: the prefix sees the history, the expert the latest window, unless masked. The stub
+    prefill's ν̃ and context are the history's mean, the chunk is context + 10 x the latest window's mean, so the
+    executed action is 1 + 20 unmasked, and adaptive n = ceil(ν̃ N_max) falls to 1 once the history is masked."""
+    force_model = dataclasses.replace(
+        STUB, prefill=lambda p, o: ({"ctx": jnp.mean(o.force_history, axis=(1, 2))}, jnp.mean(o.force_history, (1, 2))),
+        denoise=lambda p, c, o, n: jnp.broadcast_to((c["ctx"] + 10 * jnp.mean(o.force_latest, (1, 2)))[:, None, None],
+                                                    n.shape))
+    expected = {"none": (21.0, 4), "history": (20.0, 1), "latest": (1.0, 4), "all": (0.0, 1)}
+    for mask, (action, n) in expected.items():
+        cfg = RuntimeConfig(mode="adaptive", n_max=4, cycle_length=4, execution_horizon=H, ensemble="none",
+                            force_mask=mask)
+        pol = FastSlowPolicy({"scale": jnp.float32(0.0)}, force_model, ForceBuilder(), cfg)
+        raw = _raw(2, 0.0)
+        pol.reset(raw)
+        out = [pol.step(raw) for _ in range(4)]
+        np.testing.assert_array_equal(np.stack(out), np.full((4, 2, A), action, np.float32), err_msg=mask)
+        np.testing.assert_array_equal(pol.records[0].n, [n, n], err_msg=mask)
+        # the request/response path (serving) masks alike
+        chunk = pol.predict_chunk(ForceBuilder()(raw), jax.random.key(0))["actions"]
+        np.testing.assert_array_equal(chunk, np.full((2, H, A), action, np.float32), err_msg=mask)
+    with pytest.raises(ValueError, match=r"RuntimeConfig.force_mask: expected one of \['none', 'history', 'latest', "
+                                         r"'all'\], got 'prefix'"):
+        RuntimeConfig(force_mask="prefix")
 
 
 def test_ae_calls_follow_adaptive_schedule_and_latest_state():

@@ -15,6 +15,8 @@ ENSEMBLE_MODES = ("act", "newest", "cycles", "none")  # favla.policy.ensemble.MO
 # tune split and on the report split (experiments/results/cause_ablation/README.md).
 DEFAULT_ENSEMBLE = "none"
 ON_UNSAFE = ("raise", "hold")
+# Which normalized force inputs the runtime zeroes before the model reads them (RuntimeConfig.force_mask).
+FORCE_MASKS = ("none", "history", "latest", "all")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,6 +61,11 @@ class RuntimeConfig:
         compiler_options: the ``favla.xla_options`` preset the runtime's jitted prefill / AE / ensemble steps are
             compiled with (``DEFAULT_PRESET``: prefill's GEMMs in cuBLAS; ``"default"``: XLA's defaults;
             ``"cuda_graphs"``: every kernel in XLA command buffers).
+        force_mask: an intervention for analysis, not a deployment setting: the normalized force inputs set to 0
+            (the training mean reading) before the model reads them. ``"none"`` (default) masks nothing;
+            ``"history"`` the force history of the VLM prefix (its TCN force tokens and so the variance
+            prediction ν̃); ``"latest"`` the latest-force window of the action expert's adapter; ``"all"`` both.
+            A policy trained with ``TrainConfig.force_dropout`` has seen ``"all"`` in training.
     """
 
     mode: Literal["adaptive", "static"] = "adaptive"
@@ -75,6 +82,7 @@ class RuntimeConfig:
     flag_input_z: float = 50.0
     seed: int = 0
     compiler_options: str = DEFAULT_PRESET
+    force_mask: Literal["none", "history", "latest", "all"] = "none"
 
     def __post_init__(self) -> None:
         from favla.xla_options import check_preset
@@ -88,6 +96,8 @@ class RuntimeConfig:
             v = getattr(self, name)
             if v is not None and (not isinstance(v, int) or isinstance(v, bool) or v < 1):
                 raise ValueError(f"RuntimeConfig.{name}: expected an integer >= 1, got {v!r}")
+        if self.force_mask not in FORCE_MASKS:
+            raise ValueError(f"RuntimeConfig.force_mask: expected one of {list(FORCE_MASKS)}, got {self.force_mask!r}")
         if self.on_unsafe not in ON_UNSAFE:
             raise ValueError(f"RuntimeConfig.on_unsafe: expected one of {list(ON_UNSAFE)}, got {self.on_unsafe!r}")
         for name in ("max_input_z", "flag_input_z"):

@@ -186,6 +186,18 @@ def _jitted_steps(preset: str) -> tuple[Callable, Callable, Callable, Callable]:
     return jit(_prefill_step, "prefill"), jit(_ae_step, "denoise"), jit(_act_step, "denoise"), jit(_chunk_step, "denoise")
 
 
+def mask_force(obs: Observation, mask: str) -> Observation:
+    """``obs`` with the normalized force inputs that ``mask`` names (``RuntimeConfig.force_mask``) set to 0, the
+    training mean reading: ``"history"`` the prefix's force history, ``"latest"`` the expert's latest-force window,
+    ``"all"`` both, ``"none"`` nothing (``obs`` itself). The observation builder's own windows are untouched."""
+    if mask == "none":
+        return obs
+    fields = {"history": ("force_history",), "latest": ("force_latest",), "all": ("force_history", "force_latest")}
+    if mask not in fields:
+        raise ValueError(f"mask_force: expected a mask of {['none', *fields]}, got {mask!r}")
+    return obs.replace(**{f: jnp.zeros_like(getattr(obs, f)) for f in fields[mask]})
+
+
 def check_raw_obs(raw_obs: dict, *, camera_names: tuple[str, ...], state_dim: int, num_worlds: int | None,
                   images_required: bool = True) -> int:
     """Validate a raw env observation batch (the sim API's obs dict); returns the batch size.
@@ -391,7 +403,7 @@ class FastSlowPolicy:
         check_raw_obs(raw_obs, camera_names=self.camera_names, state_dim=self.state_dim, num_worlds=self._b,
                       images_required=images)
         t0 = time.perf_counter()
-        obs = self.builder(raw_obs if images else {**raw_obs, "images": {}})
+        obs = mask_force(self.builder(raw_obs if images else {**raw_obs, "images": {}}), self.config.force_mask)
         obs, bad, why = self._check_inputs(obs, raw_obs, prefix=images)
         if self._validate is not None:
             validate_observation(obs, **self._validate)
@@ -439,7 +451,7 @@ class FastSlowPolicy:
         clipped (``actions`` f32[b, H, a]), with ``nu`` f32[b], the schedule's ``n`` i32[b] and the wall times
         ``prefill_s`` / ``ae_s`` (openpi's request/response loop; no ensemble, no episode state)."""
         cfg = self.config
-        obs, bad_in, why_in = self._check_inputs(obs, None, prefix=True)
+        obs, bad_in, why_in = self._check_inputs(mask_force(obs, cfg.force_mask), None, prefix=True)
         t0 = time.perf_counter()
         cache, nu, n, _, noise = self._prefill_step(
             self.spec, self._prefill_params, obs, rng, jnp.asarray(cfg.mode == "adaptive"),
