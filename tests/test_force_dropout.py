@@ -68,6 +68,31 @@ def test_loss_with_force_dropout_is_the_loss_of_the_dropped_batch():
     assert abs(float(got) - float(plain(params, loss_rng, batch)[0])) > 1e-6
 
 
+def test_dropped_force_gives_a_finite_gradient_at_initialization():
+    """A fresh model's tokenizer biases are zero, so a zeroed window reaches its LayerNorms as a zero-variance vector
+    (backward x 1e3 per norm): without the guard in ``tcn_encode`` the global gradient norm was inf, clipping zeroed
+    every update and a force-dropout run never trained. The guard: no tokenizer gradient from such a window, the
+    same tokens."""
+    import optax
+
+    from favla.models import force as force_mod
+
+    cfg = mcfg.get_model_config("favla_tiny")
+    params = model.init_params(cfg, jax.random.key(0))
+    batch = make_batch(cfg, 8)
+    norms = {}
+    for p in (0.0, 0.5, 1.0):
+        grads = jax.jit(jax.grad(lambda w, p=p: make_loss_fn(cfg, force_dropout=p)(w, jax.random.key(2), batch)[0]))(
+            params)
+        norms[p] = (float(optax.tree.norm(grads)), float(optax.tree.norm(grads["force_tokenizer"])))
+    assert all(np.isfinite(n) and n < 1e3 for n, _ in norms.values()), norms
+    assert norms[1.0][1] == 0.0 < norms[0.5][1]  # every window dropped: the tokenizer learns nothing from the batch
+    zero = jnp.zeros((2, cfg.force_history_len, cfg.force_dim))
+    tok = force_mod.tcn_encode(params["force_tokenizer"], cfg.force, zero, jnp.float32)
+    raw = force_mod.tcn_encode(params["force_tokenizer"], cfg.force, zero + 1e-30, jnp.float32)  # unguarded path
+    np.testing.assert_allclose(np.asarray(tok), np.asarray(raw), atol=1e-6)
+
+
 @pytest.mark.parametrize("p", [-0.1, 1.5])
 def test_force_dropout_outside_0_1_is_refused(p):
     with pytest.raises(ConfigError, match=r"force_dropout: expected a probability in \[0, 1\]"):

@@ -79,7 +79,13 @@ def tcn_encode(
     rng: jax.Array | None = None,
     train: bool = False,
 ) -> Float[Array, "b n d_f"]:
-    """Force sequence (oldest first) -> ``N_f`` tokens of width ``d_f``. Dropout only when ``train`` and ``rng``."""
+    """Force sequence (oldest first) -> ``N_f`` tokens of width ``d_f``. Dropout only when ``train`` and ``rng``.
+
+    A window that is exactly zero everywhere (a force input removed on purpose: ``TrainConfig.force_dropout``,
+    ``RuntimeConfig.force_mask``) gives the same tokens but no gradient to the tokenizer. Its features are the same
+    vector at every step, zero while the biases are (at initialization), and a LayerNorm of a zero-variance vector
+    scales its backward by 1/sqrt(eps) = 1e3: over the eight norms the gradient reached 1e21, the global norm
+    overflowed to inf and gradient clipping zeroed every update. Real readings never form such a window."""
     x = dense(params["input_proj"], force.astype(dtype))
     conv, norm = params["blocks"]["conv"], params["blocks"]["norm"]
     use_dropout = train and rng is not None and cfg.dropout > 0
@@ -94,7 +100,9 @@ def tcn_encode(
                 keep = jax.random.bernoulli(keys[2 * bi + ci], 1.0 - cfg.dropout, y.shape)
                 y = jnp.where(keep, y / (1.0 - cfg.dropout), 0.0).astype(y.dtype)
         x = x + y
-    return _adaptive_avg_pool(x, cfg.num_tokens)
+    z = _adaptive_avg_pool(x, cfg.num_tokens)
+    silent = jnp.all(force == 0, axis=(1, 2))[:, None, None]
+    return jnp.where(silent, jax.lax.stop_gradient(z), z)
 
 
 # -------------------------------------------------------------------------------------------------------- adapter
