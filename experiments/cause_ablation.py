@@ -10,6 +10,9 @@ where recipes and modes are chosen) and ``report`` (``--seed``, the numbers that
 - ``summarize``: success pooled over training seeds with Wilson intervals, McNemar tests against static n = 1 and
   between rows, AE calls per cycle, peak force; ``<root>/summary.json`` and ``<root>/summary.md``.
 
+``--force-mask M`` evaluates the same checkpoints with force inputs zeroed (``favla.evaluate --force-mask``, an
+intervention) into their own folders; ``--force-mask-table RECIPE:MODE`` pairs them against the unmasked evaluations.
+
 Every stage is resumable: a job whose output exists is skipped, training resumes from its last checkpoint. Jobs run
 as subprocesses, ``--jobs`` at a time (logs in ``<root>/logs``); ``--deadline`` stops starting jobs after that many
 seconds and ``--hard-deadline`` terminates the running ones (a device call's time limit).
@@ -34,6 +37,7 @@ REPO = pathlib.Path(__file__).resolve().parent.parent
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
+from favla.policy.config import FORCE_MASKS  # noqa: E402
 from favla.policy.ensemble import MODES  # noqa: E402
 from favla.policy.stats import wilson_interval  # noqa: E402
 
@@ -104,10 +108,13 @@ def eval_json(root: pathlib.Path, task: str, method: str, recipe: str, seed: int
     return root / "evals" / split / f"{task}_{method}_{recipe}_s{seed}_{mode}.json"
 
 
-def split_dir(split: str, variant: str | None) -> str:
+def split_dir(split: str, variant: str | None, force_mask: str | None = None) -> str:
     """The evaluations folder of ``split`` on the scene ``variant`` (``<split>_<variant>``; the split itself for
-    the default scene), so that evaluations of the same checkpoints on another variant are never pooled with them."""
-    return split if variant in (None, "default") else f"{split}_{variant}"
+    the default scene), with the force inputs ``force_mask`` zeroed (``..._mask-<mask>``; ``favla.evaluate
+    --force-mask``), so that evaluations of the same checkpoints on another variant or under an intervention are
+    never pooled with them."""
+    folder = split if variant in (None, "default") else f"{split}_{variant}"
+    return folder if force_mask in (None, "none") else f"{folder}_mask-{force_mask}"
 
 
 def _dataset(root: pathlib.Path, task: str, variant: str | None) -> tuple[str, pathlib.Path]:
@@ -153,7 +160,7 @@ def build_jobs(args) -> list[Job]:
                             continue
                         static = [str(n) for n in (args.tune_static_n if tune else args.static_n)]
                         trials = args.tune_trials if tune else args.trials
-                        folder = split_dir(split, args.variant)
+                        folder = split_dir(split, args.variant, args.force_mask)
                         for mode in args.modes:
                             out = eval_json(root, task, method, recipe, seed, mode, folder)
                             evals.append((args.splits.index(split), args.modes.index(mode), Job(
@@ -163,7 +170,8 @@ def build_jobs(args) -> list[Job]:
                                  *adaptive, "--ensemble", mode, "--seed", str(args.tune_seed if tune else args.seed),
                                  "--json", str(out)]
                                 + (["--max-steps", str(args.max_steps)] if args.max_steps else [])
-                                + (["--variant", args.variant] if folder != split else []),
+                                + (["--variant", args.variant] if args.variant not in (None, "default") else [])
+                                + (["--force-mask", args.force_mask] if args.force_mask != "none" else []),
                                 out, after=(tname,))))
     # Evaluations in the order of --splits, then --modes: a deadline leaves out the last-named first. With
     # --tune-first the tune split's evaluations come before the training jobs (the runner starts the first job
@@ -397,6 +405,55 @@ def component_markdown(tables: dict[str, list[dict]]) -> str:
     return "\n".join(lines)
 
 
+def force_mask_table(root: pathlib.Path, split: str, variant: str | None, task: str, method: str, recipe: str,
+                     mode: str) -> list[dict]:
+    """The force-mask intervention of one cell: its unmasked evaluations and, for every mask evaluated
+    (``--force-mask``), the same checkpoints with those force inputs zeroed, pooled over the training seeds all rows
+    share and paired (exact McNemar, same trials) against the unmasked row, setting by setting."""
+    key = (task, method, recipe, mode)
+    base = load_grid(root, split_dir(split, variant)).get(key)
+    if base is None:
+        raise SystemExit(f"--force-mask-table: no unmasked {split} evaluations of {task}/{method} ({recipe}, {mode})")
+    masked = {m: g[key] for m in FORCE_MASKS[1:] if (g := load_grid(root, split_dir(split, variant, m))).get(key)}
+    if not masked:
+        raise SystemExit(f"--force-mask-table: no evaluation of {task}/{method} ({recipe}, {mode}) under a force mask "
+                         f"(run the eval stage with --force-mask M, M of {list(FORCE_MASKS[1:])})")
+    cells = {"none": base} | masked
+    labels = [lab for lab in base if all(lab in c for c in cells.values())]
+    seeds = sorted(set.intersection(*(set(c[lab]) for c in cells.values() for lab in labels)))
+    rows = []
+    for m, c in cells.items():
+        row = {"mask": m, "seeds": seeds, "settings": {}}
+        for lab in labels:
+            recs = [c[lab][s] for s in seeds]
+            cell = _pooled(recs)
+            if m != "none":
+                cell["mcnemar_vs_previous"] = _mcnemar(recs, [base[lab][s] for s in seeds])  # vs unmasked
+            row["settings"][lab] = cell
+        rows.append(row)
+    return rows
+
+
+def force_mask_markdown(tables: dict[str, list[dict]]) -> str:
+    lines = []
+    for task, rows in tables.items():
+        labels = list(rows[0]["settings"])
+        lines += [f"### {task} (training seeds {rows[0]['seeds']})", "",
+                  "success [95% CI] (vs unmasked: trials only masked / only unmasked succeeded, p)", "",
+                  "| force inputs zeroed | " + " | ".join(labels) + " |", "|" + "---|" * (len(labels) + 1)]
+        lines += [f"| {r['mask']} | " + " | ".join(_cell_vs_previous(r["settings"][lab]) for lab in labels) + " |"
+                  for r in rows]
+        lines += ["", "| force inputs zeroed | setting | peak force N | AE calls / cycle | failures |", "|---|---|---|---|---|"]
+        for r in rows:
+            for lab in labels:
+                c = r["settings"][lab]
+                fails = ", ".join(f"{k} {v}" for k, v in c["failure_reasons"].items())
+                lines.append(f"| {r['mask']} | {lab} | {c['peak_force_n']:.1f} | {c['ae_calls_per_cycle']:.2f} | "
+                             f"{fails} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
 FREQUENCY_KEYS = {"static n=1": "static_1", "static n=2": "static_2", "static n=4": "static_4"}
 
 
@@ -543,6 +600,14 @@ def parse_args(argv=None) -> argparse.Namespace:
                         "static n = 1 and adaptive under that recipe and ensemble, per task, last --splits entry)")
     p.add_argument("--variant", default=None, help="evaluate on this scene variant (e.g. disturb): evaluations in "
                    "evals/<split>_<variant>/, summaries as summary_<variant>.{json,md} and likewise")
+    p.add_argument("--force-mask", default="none", choices=FORCE_MASKS,
+                   help="evaluate with these force inputs zeroed (favla.evaluate --force-mask, an intervention): "
+                        "evaluations in evals/<split>[_<variant>]_mask-<mask>/, summaries as summary[_<variant>]"
+                        "_mask-<mask>.{json,md}")
+    p.add_argument("--force-mask-table", default=None, metavar="RECIPE:MODE",
+                   help="summarize: also write <root>/force_mask[_<variant>].{json,md}: the first --methods entry's "
+                        "evaluations under every force mask evaluated, paired against the unmasked ones, per task, "
+                        "last --splits entry")
     p.add_argument("--jobs", type=int, default=2, help="subprocesses at a time")
     p.add_argument("--deadline", type=float, default=float("inf"), help="seconds after which no job starts")
     p.add_argument("--hard-deadline", type=float, default=float("inf"), help="seconds after which jobs are ended")
@@ -560,9 +625,11 @@ def main(argv=None) -> dict:
                       hard_deadline=args.hard_deadline)
     (root / "status.json").write_text(json.dumps(status, indent=1))
     summary = {}
-    sfx = "" if args.variant in (None, "default") else f"_{args.variant}"  # a variant's summaries beside the default's
+    vsfx = "" if args.variant in (None, "default") else f"_{args.variant}"  # a variant's summaries beside the default's
+    sfx = vsfx + ("" if args.force_mask == "none" else f"_mask-{args.force_mask}")
+    folder = lambda split: split_dir(split, args.variant, args.force_mask)  # noqa: E731
     if "summarize" in args.stages:
-        summary = {split: summarize(root, split_dir(split, args.variant)) for split in args.splits}
+        summary = {split: summarize(root, folder(split)) for split in args.splits}
         (root / f"summary{sfx}.json").write_text(json.dumps(summary, indent=1))
         text = "\n".join(markdown(summary[s], s) for s in args.splits)
         if args.path:
@@ -574,7 +641,7 @@ def main(argv=None) -> dict:
                                  f"{list(MODES)}, got {bad}")
             summary["cumulative"] = {}
             for task in args.tasks:
-                rows = cumulative(root, split_dir(args.splits[-1], args.variant), task, args.methods[0], path)
+                rows = cumulative(root, folder(args.splits[-1]), task, args.methods[0], path)
                 summary["cumulative"][task] = rows
                 text += f"\n## cumulative ablation: {task}, {args.methods[0]}, {args.splits[-1]} split\n\n"
                 text += cumulative_markdown(rows) + "\n"
@@ -591,7 +658,7 @@ def main(argv=None) -> dict:
                            if m in args.methods} for task in args.tasks}
             # model, image size and steps as evaluated (the flags' values where no JSON records them); demos: the
             # collect flag
-            ran = evaluated_scale(root, split_dir(args.splits[-1], args.variant), args.tasks, args.methods, recipe,
+            ran = evaluated_scale(root, folder(args.splits[-1]), args.tasks, args.methods, recipe,
                                   mode)
             steps = args.train_steps or int(TRAIN_FLAGS[TRAIN_FLAGS.index("--num-train-steps") + 1])
             one = lambda v, default: (v[0] if len(v) == 1 else v) if v else default  # noqa: E731
@@ -601,10 +668,16 @@ def main(argv=None) -> dict:
             (root / f"sim_main{sfx}.json").write_text(json.dumps(main, indent=1))
         if args.components:
             recipe, mode = args.components.split(":", 1)
-            comp = {task: component_table(root, split_dir(args.splits[-1], args.variant), task, recipe, mode)
+            comp = {task: component_table(root, folder(args.splits[-1]), task, recipe, mode)
                     for task in args.tasks}
             (root / f"component_ablation{sfx}.json").write_text(json.dumps(comp | {"meta": _meta(argv)}, indent=1))
             (root / f"component_ablation{sfx}.md").write_text(component_markdown(comp) + "\n")
+        if args.force_mask_table:
+            recipe, mode = args.force_mask_table.split(":", 1)
+            masks = {task: force_mask_table(root, args.splits[-1], args.variant, task, args.methods[0], recipe, mode)
+                     for task in args.tasks}
+            (root / f"force_mask{vsfx}.json").write_text(json.dumps(masks | {"meta": _meta(argv)}, indent=1))
+            (root / f"force_mask{vsfx}.md").write_text(force_mask_markdown(masks) + "\n")
         (root / f"summary{sfx}.md").write_text(text)
     failed = [k for k, v in status.items() if v.startswith("failed")]
     print(f"{len(status)} jobs, {len(failed)} failed: {failed}", flush=True)

@@ -234,3 +234,37 @@ def test_main_table_scale_is_what_the_evaluations_ran(tmp_path):
              "--modes", "none", "--splits", "report", "--stages", "summarize", "--main", "base:none"])
     scale = json.loads((tmp_path / "sim_main.json").read_text())["scale"]
     assert (scale["model_size"], scale["image_size"], scale["steps"]) == ("small", 96, 3000)
+
+
+def test_force_mask_evaluations_and_their_paired_table_by_hand(tmp_path):
+    jobs = {j.name: j for j in ca.build_jobs(_args(tmp_path, "--force-mask", "history", "--splits", "report",
+                                                   "--variant", "disturb"))}
+    j = jobs["eval_report_disturb_mask-history_gear_favla_delay_s1_none"]
+    assert j.cmd[j.cmd.index("--force-mask") + 1] == "history" and j.cmd[j.cmd.index("--variant") + 1] == "disturb"
+    assert j.done == tmp_path / "evals" / "report_disturb_mask-history" / "gear_favla_delay_s1_none.json"
+    assert "--force-mask" not in {j.name: j for j in ca.build_jobs(_args(tmp_path))}[
+        "eval_report_gear_favla_delay_s1_none"].cmd
+    T, F = True, False
+    plain = {"static n=1": [T, T, F, F], "adaptive N_max=4": [T, F, F, F]}
+    masked = {"history": {"static n=1 [force=history]": [T, T, T, F], "adaptive N_max=4 [force=history]": [F, T, F, F]},
+              "all": {"static n=1 [force=all]": [F, F, F, F], "adaptive N_max=4 [force=all]": [F, F, F, F]}}
+    for seed in (0, 1):
+        for folder, settings in [("report", plain)] + [(f"report_mask-{m}", s) for m, s in masked.items()]:
+            f = ca.eval_json(tmp_path, "gear", "favla", "drop_force", seed, "none", folder)
+            f.parent.mkdir(parents=True, exist_ok=True)
+            f.write_text(json.dumps({"task": "gear", "settings": {k: _setting(v) for k, v in settings.items()}}))
+    rows = ca.force_mask_table(tmp_path, "report", None, "gear", "favla", "drop_force", "none")
+    assert [r["mask"] for r in rows] == ["none", "history", "all"]  # FORCE_MASKS order, the ones evaluated
+    assert [r["settings"]["static n=1"]["success_rate"] for r in rows] == [0.5, 0.75, 0.0]
+    assert "mcnemar_vs_previous" not in rows[0]["settings"]["static n=1"]
+    # history vs unmasked, static n=1: trial 2 only masked (x2 seeds), none only unmasked -> 2 / 0, p = 0.5
+    assert rows[1]["settings"]["static n=1"]["mcnemar_vs_previous"] == {"only_first": 2, "only_second": 0, "p": 0.5}
+    # adaptive: trial 0 only unmasked, trial 1 only masked (x2) -> 2 / 2, p = 1
+    assert rows[1]["settings"]["adaptive N_max=4"]["mcnemar_vs_previous"] == {"only_first": 2, "only_second": 2,
+                                                                               "p": 1.0}
+    assert rows[2]["settings"]["static n=1"]["mcnemar_vs_previous"]["only_second"] == 4
+    md = ca.force_mask_markdown({"gear": rows})
+    assert "| history | 75.0% [" in md and "released_early 2" in md
+    with pytest.raises(SystemExit, match=r"no evaluation of gear/favla \(base, none\) under a force mask"):
+        _write(tmp_path, "base", "none", 0, {"static n=1": _setting([T])})
+        ca.force_mask_table(tmp_path, "report", None, "gear", "favla", "base", "none")
