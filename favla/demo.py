@@ -117,14 +117,20 @@ def build_tiny_checkpoint(root: str | os.PathLike, *, episodes: int = 2, steps: 
 
 PRETRAINED = pathlib.Path(__file__).resolve().parent.parent / "experiments" / "checkpoints" / "gear_favla_tiny"
 REFERENCE_FILE = "reference.json"
-REFERENCE_ATOL = 2e-3  # normalized action units; bf16 compute moves single actions by ~1e-3 across CPUs
+# Normalized action units. The fingerprint runs in float32 whatever the checkpoint's compute dtype: in bfloat16 the
+# roundings differ between CPUs (with and without AVX-512 BF16) and moved single actions by up to 0.04; in float32 a
+# 1e-6 relative change of every weight moves them by ~2e-5.
+REFERENCE_ATOL = 2e-3
 
 
 def reference_actions(ckpt: str | os.PathLike):
     """The checkpoint's actions (normalized, f32[2, H, a]) for a fixed observation and noise
-    (``favla.models.testing.make_obs`` seed 0, noise from key 0): a fingerprint of the weights under the current
-    model code."""
+    (``favla.models.testing.make_obs`` seed 0, noise from key 0), computed in float32 (weights upcast): a fingerprint
+    of the weights under the current model code, the same on every CPU (:data:`REFERENCE_ATOL`)."""
+    import dataclasses
+
     import jax
+    import jax.numpy as jnp
     import numpy as np
 
     from favla.models import model as fmodel
@@ -132,6 +138,8 @@ def reference_actions(ckpt: str | os.PathLike):
     from favla.training.checkpoint import load_for_inference
 
     params, cfg, _, _ = load_for_inference(ckpt)
+    cfg = dataclasses.replace(cfg, dtype="float32")
+    params = jax.tree.map(lambda x: x.astype(jnp.float32) if jnp.issubdtype(x.dtype, jnp.floating) else x, params)
     obs = make_obs(cfg, 2, seed=0)
     noise = jax.random.normal(jax.random.key(0), (2, cfg.action_horizon, cfg.action_dim))
     return np.asarray(fmodel.denoise(params, cfg, fmodel.prefill(params, cfg, obs), obs, noise), np.float32)
@@ -171,7 +179,8 @@ def export_pretrained(ckpt: str | os.PathLike, *, data: str | os.PathLike, recip
 
     out = export_for_inference(ckpt, out)
     ref = {"recipe": recipe, "data": str(data), "data_content_digest": LeRobotDataset(data).content_digest(),
-           "exported_on": platform.platform(), "reference_actions": reference_actions(out).tolist()}
+           "exported_on": platform.platform(), "reference_dtype": "float32",
+           "reference_actions": reference_actions(out).tolist()}
     write_text_atomic(out / REFERENCE_FILE, json.dumps(ref))
     return out
 
