@@ -80,10 +80,10 @@ def test_dropped_force_gives_a_finite_gradient_at_initialization():
     cfg = mcfg.get_model_config("favla_tiny")
     params = model.init_params(cfg, jax.random.key(0))
     batch = make_batch(cfg, 8)
+    grad = jax.jit(jax.grad(lambda w, b: make_loss_fn(cfg)(w, jax.random.key(2), b)[0]))  # one compile for all p
     norms = {}
     for p in (0.0, 0.5, 1.0):
-        grads = jax.jit(jax.grad(lambda w, p=p: make_loss_fn(cfg, force_dropout=p)(w, jax.random.key(2), batch)[0]))(
-            params)
+        grads = grad(params, drop_force(jax.random.key(1), batch, p))
         norms[p] = (float(optax.tree.norm(grads)), float(optax.tree.norm(grads["force_tokenizer"])))
     assert all(np.isfinite(n) and n < 1e3 for n, _ in norms.values()), norms
     assert norms[1.0][1] == 0.0 < norms[0.5][1]  # every window dropped: the tokenizer learns nothing from the batch
