@@ -15,8 +15,10 @@ ENSEMBLE_MODES = ("act", "newest", "cycles", "none")  # favla.policy.ensemble.MO
 # tune split and on the report split (experiments/results/cause_ablation/README.md).
 DEFAULT_ENSEMBLE = "none"
 ON_UNSAFE = ("raise", "hold")
-# Which normalized force inputs the runtime zeroes before the model reads them (RuntimeConfig.force_mask).
-FORCE_MASKS = ("none", "history", "latest", "all")
+# The Observation fields the runtime zeroes before the model reads them, per RuntimeConfig.force_mask.
+FORCE_MASK_FIELDS = {"none": (), "history": ("force_history",), "latest": ("force_latest",),
+                     "all": ("force_history", "force_latest")}
+FORCE_MASKS = tuple(FORCE_MASK_FIELDS)
 
 
 @dataclasses.dataclass(frozen=True)

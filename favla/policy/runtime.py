@@ -35,7 +35,7 @@ from jaxtyping import Array, Float
 
 from favla.policy import ensemble as ens
 from favla.policy import schedule
-from favla.policy.config import RuntimeConfig
+from favla.policy.config import FORCE_MASK_FIELDS, RuntimeConfig
 from favla.policy.record import CycleRecord
 from favla.types import InputError, Observation, validate_observation
 from favla.xla_options import compiler_options
@@ -190,12 +190,10 @@ def mask_force(obs: Observation, mask: str) -> Observation:
     """``obs`` with the normalized force inputs that ``mask`` names (``RuntimeConfig.force_mask``) set to 0, the
     training mean reading: ``"history"`` the prefix's force history, ``"latest"`` the expert's latest-force window,
     ``"all"`` both, ``"none"`` nothing (``obs`` itself). The observation builder's own windows are untouched."""
-    if mask == "none":
-        return obs
-    fields = {"history": ("force_history",), "latest": ("force_latest",), "all": ("force_history", "force_latest")}
-    if mask not in fields:
-        raise ValueError(f"mask_force: expected a mask of {['none', *fields]}, got {mask!r}")
-    return obs.replace(**{f: jnp.zeros_like(getattr(obs, f)) for f in fields[mask]})
+    if mask not in FORCE_MASK_FIELDS:
+        raise ValueError(f"mask_force: expected a mask of {list(FORCE_MASK_FIELDS)}, got {mask!r}")
+    fields = FORCE_MASK_FIELDS[mask]
+    return obs.replace(**{f: jnp.zeros_like(getattr(obs, f)) for f in fields}) if fields else obs
 
 
 def check_raw_obs(raw_obs: dict, *, camera_names: tuple[str, ...], state_dim: int, num_worlds: int | None,
